@@ -1,0 +1,1 @@
+"""Benchmarks: each `python -m benchmarks.<name>` prints one JSON object."""

@@ -1,0 +1,11 @@
+"""Errors a user can act on. The CLI prints their message on one line and exits non-zero; the API maps them to JSON."""
+
+
+class VantageError(Exception):
+    """A problem with the user's input or environment, with a message that says what is wrong and what to do."""
+
+    exit_code = 2
+
+
+class SceneError(VantageError):
+    """A scene (or a capture to import) is missing, malformed or inconsistent."""

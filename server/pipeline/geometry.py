@@ -1,0 +1,96 @@
+"""Pure, batched camera geometry in the canonical OpenCV / COLMAP frame (x right, y down, z forward).
+
+Poses are ``cam_from_world`` 3x4 (or 4x4) matrices: ``x_cam = R @ x_world + t``; the camera centre is ``-R.T @ t``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def to_4x4(cam_from_world: np.ndarray) -> np.ndarray:
+    """Homogeneous 4x4 of a 3x4 (or 4x4) rigid transform; works on stacks (..., 3|4, 4)."""
+    m = np.asarray(cam_from_world, dtype=np.float64)
+    if m.shape[-2] == 4:
+        return m.copy()
+    out = np.zeros(m.shape[:-2] + (4, 4))
+    out[..., :3, :] = m
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def invert_rigid(a_from_b: np.ndarray) -> np.ndarray:
+    """``b_from_a`` of a rigid ``a_from_b`` (3x4 or 4x4, stacks allowed); keeps the input's row count."""
+    m = np.asarray(a_from_b, dtype=np.float64)
+    R, t = m[..., :3, :3], m[..., :3, 3]
+    Rt = np.swapaxes(R, -1, -2)
+    out = np.zeros_like(m)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    if m.shape[-2] == 4:
+        out[..., 3, 3] = 1.0
+    return out
+
+
+def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
+    """World position of the camera centre, ``C = -R^T t``; (..., 3)."""
+    m = np.asarray(cam_from_world, dtype=np.float64)
+    R, t = m[..., :3, :3], m[..., :3, 3]
+    return -np.einsum("...ji,...j->...i", R, t)
+
+
+def viewing_direction(cam_from_world: np.ndarray) -> np.ndarray:
+    """World direction of the camera's +z axis (where it looks); (..., 3)."""
+    m = np.asarray(cam_from_world, dtype=np.float64)
+    return m[..., 2, :3]
+
+
+def world_to_camera(cam_from_world: np.ndarray, points_world: np.ndarray) -> np.ndarray:
+    """Points (N, 3) in world coordinates to camera coordinates (N, 3)."""
+    m = np.asarray(cam_from_world, dtype=np.float64)
+    return np.asarray(points_world, dtype=np.float64) @ m[:3, :3].T + m[:3, 3]
+
+
+def project(K: np.ndarray, cam_from_world: np.ndarray, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (N, 2) and depths (N,) of world points; pixel origin at the top-left pixel's corner."""
+    p_cam = world_to_camera(cam_from_world, points_world)
+    z = p_cam[:, 2]
+    uvw = p_cam @ np.asarray(K, dtype=np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = uvw[:, :2] / uvw[:, 2:3]
+    return uv, z
+
+
+def orthonormalize(R: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (SVD projection onto SO(3)); stacks allowed."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[..., :, -1] *= d[..., None]
+    return U @ Vt
+
+
+def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Angle of ``R_a R_b^T`` in degrees; stacks allowed."""
+    rel = np.asarray(R_a) @ np.swapaxes(np.asarray(R_b), -1, -2)
+    cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def look_at(center: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, -1.0, 0.0)) -> np.ndarray:
+    """``cam_from_world`` 3x4 of a camera at ``center`` looking at ``target``; ``up`` is the world direction that
+    should appear up in the image (default -y, since OpenCV's y points down)."""
+    center = np.asarray(center, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - center
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, dtype=np.float64))  # right = forward x up, since down x forward = right
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return np.concatenate([R, (-R @ center)[:, None]], axis=1)
+
+
+def rotation_about_axis(axis: np.ndarray, angle_rad: float) -> np.ndarray:
+    """Rodrigues rotation matrix for a unit-less axis and an angle in radians."""
+    axis = np.asarray(axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle_rad) * K + (1 - np.cos(angle_rad)) * (K @ K)

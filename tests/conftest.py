@@ -1,0 +1,23 @@
+"""Shared fixtures. Tests that need ../shared/data skip with a reason when it is absent."""
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+FLOWER = SHARED_DATA / "scenes" / "flower"
+PARA = SHARED_DATA / "para-train"
+
+
+@pytest.fixture
+def flower_dir() -> Path:
+    if not (FLOWER / "poses_bounds.npy").exists():
+        pytest.skip(f"shared flower capture not found at {FLOWER}")
+    return FLOWER
+
+
+@pytest.fixture
+def para_dir() -> Path:
+    if not (PARA / "labels.csv").exists():
+        pytest.skip(f"shared para-train data not found at {PARA}")
+    return PARA
