@@ -1,0 +1,1 @@
+"""Exporters: a :class:`server.pipeline.scene.Scene` written in other tools' formats (COLMAP text, LLFF)."""

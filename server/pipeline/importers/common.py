@@ -1,0 +1,45 @@
+"""Helpers shared by the importers: finding image files, matching their sizes, clear errors."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from server.errors import SceneError
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
+
+
+def is_image_file(path: Path) -> bool:
+    return path.is_file() and path.suffix.lower() in IMAGE_EXTENSIONS and not path.name.startswith(".")
+
+
+def list_images(folder: Path) -> list[Path]:
+    """Image files directly inside ``folder``, sorted by name (the order LLFF and COLMAP use)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise SceneError(f"image folder {folder} does not exist")
+    return sorted((p for p in folder.iterdir() if is_image_file(p)), key=lambda p: p.name)
+
+
+def resolve_folder(base: Path, name: str | os.PathLike | None) -> Path | None:
+    """``name`` as given (absolute, or relative to the working directory) or relative to ``base``."""
+    if name is None:
+        return None
+    path = Path(name)
+    if path.is_absolute():
+        return path
+    if (base / path).exists():
+        return base / path
+    return path if path.exists() else base / path
+
+
+def scale_factor(stored: tuple[int, int], actual: tuple[int, int], what: str) -> tuple[float, float]:
+    """(sx, sy) taking a camera of size ``stored`` (w, h) to the actual image size, or an error when the
+    aspect ratio differs by more than a rounding pixel (a wrong image folder, or rotated images)."""
+    (W, H), (w, h) = stored, actual
+    sx, sy = w / W, h / H
+    # a resized image is rounded to whole pixels: allow one pixel of slack on each side
+    if abs(sx * H - h) > 1.0 + 1e-9 and abs(sy * W - w) > 1.0 + 1e-9:
+        raise SceneError(f"{what} is {w}x{h} but its camera is {W}x{H} (a different aspect ratio); "
+                         f"choose the matching image folder with --images")
+    return sx, sy
