@@ -9,3 +9,9 @@ class VantageError(Exception):
 
 class SceneError(VantageError):
     """A scene (or a capture to import) is missing, malformed or inconsistent."""
+
+
+class Cancelled(VantageError):
+    """A long job (e.g. a recommendation) was cancelled by its caller."""
+
+    exit_code = 130

@@ -1,0 +1,240 @@
+"""Score every candidate, then refine around the best few with a local pattern search that needs few extra renders.
+
+The search knows nothing about MPIs or models: it gets ``render(poses) -> (rgb, coverage)`` and
+``score(images) -> [Assessment]`` callables, so it can be driven by the real renderer and scorer, or by anything else
+with the same shapes. A candidate is *valid* only when its rendering's mean coverage is at least ``MIN_COVERAGE``;
+invalid ones are kept (and reported) but never recommended. Refinement keeps the best pose seen, so its result is
+never worse than the grid's best.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from server.errors import VantageError
+from server.pipeline.candidates import KIND_REFINE, CandidateSet, moved, turned
+from server.pipeline.geometry import camera_center, rotation_error_deg
+
+MIN_COVERAGE = 0.97
+
+
+class NoValidCandidate(VantageError):
+    """Every candidate rendering has holes: the basis views do not cover the candidate set."""
+
+
+def _cancelled():
+    from server.errors import Cancelled  # the server's cancellation error; imported late so this module stands alone
+
+    return Cancelled
+
+
+@dataclass
+class Evaluated:
+    """Rendered and scored poses, aligned on the first axis."""
+
+    cam_from_world: np.ndarray  # (N, 3, 4)
+    coverage: np.ndarray  # (N,) mean per-pixel coverage of the rendering
+    assessments: list  # N Assessments
+    thumbs: np.ndarray  # (N, h, w, 3) uint8 renderings at the scoring resolution
+    kind: np.ndarray  # (N,) str
+    cell: np.ndarray  # (N, 2) int, (-1, -1) off any lattice
+    yaw_deg: np.ndarray
+    pitch_deg: np.ndarray
+    min_coverage: float = MIN_COVERAGE
+
+    @property
+    def overall(self) -> np.ndarray:
+        return np.array([a.overall for a in self.assessments], dtype=np.float64)
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.coverage >= self.min_coverage
+
+    def __len__(self) -> int:
+        return len(self.cam_from_world)
+
+    def concat(self, other: "Evaluated") -> "Evaluated":
+        return Evaluated(np.concatenate([self.cam_from_world, other.cam_from_world]),
+                         np.concatenate([self.coverage, other.coverage]), self.assessments + other.assessments,
+                         np.concatenate([self.thumbs, other.thumbs]), np.concatenate([self.kind, other.kind]),
+                         np.concatenate([self.cell, other.cell]), np.concatenate([self.yaw_deg, other.yaw_deg]),
+                         np.concatenate([self.pitch_deg, other.pitch_deg]), self.min_coverage)
+
+
+@dataclass
+class Evaluator:
+    """Renders poses in batches and scores the renderings; accumulates seconds per timing key."""
+
+    render: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # (B,3,4) -> rgb (B,h,w,3) uint8, coverage (B,h,w)
+    score: Callable[[list[np.ndarray]], list]
+    batch_size: int = 16
+    progress: Callable[[str, float], None] | None = None
+    cancel: Callable[[], bool] | None = None
+    min_coverage: float = MIN_COVERAGE
+    seconds: dict = field(default_factory=dict)
+    renders: int = 0
+
+    def _tick(self, key: str, t0: float) -> None:
+        self.seconds[key] = self.seconds.get(key, 0.0) + time.perf_counter() - t0
+
+    def check_cancel(self) -> None:
+        if self.cancel is not None and self.cancel():
+            raise _cancelled()("the recommendation was cancelled")
+
+    def __call__(self, poses: np.ndarray, render_key: str = "render", score_key: str = "score",
+                 stage: str | None = None, bar=None) -> tuple[np.ndarray, list, np.ndarray]:
+        """(coverage (N,), assessments, rgb (N,h,w,3)) of ``poses``; ``stage`` names the progress callback's stage."""
+        poses = np.asarray(poses, dtype=np.float64)
+        covs, assessments, rgbs = [], [], []
+        n = len(poses)
+        for start in range(0, n, self.batch_size):
+            self.check_cancel()
+            t0 = time.perf_counter()
+            rgb, coverage = self.render(poses[start:start + self.batch_size])
+            self._tick(render_key, t0)
+            t0 = time.perf_counter()
+            assessments += list(self.score(list(rgb)))
+            self._tick(score_key, t0)
+            covs.append(np.asarray(coverage, dtype=np.float64).reshape(len(rgb), -1).mean(axis=1))
+            rgbs.append(np.asarray(rgb, dtype=np.uint8))
+            self.renders += len(rgb)
+            if bar is not None:
+                bar.update(len(rgb))
+            if self.progress is not None and stage is not None:
+                self.progress(stage, min(1.0, (start + len(rgb)) / n))
+        if not rgbs:
+            return np.zeros(0), [], np.zeros((0, 1, 1, 3), np.uint8)
+        return np.concatenate(covs), assessments, np.concatenate(rgbs)
+
+
+def evaluate_candidates(candidates: CandidateSet, evaluator: Evaluator, bar=None) -> Evaluated:
+    """Render and score every candidate (stage ``render``/``score``)."""
+    coverage, assessments, rgb = evaluator(candidates.cam_from_world, "render", "score", stage="render", bar=bar)
+    return Evaluated(candidates.cam_from_world.copy(), coverage, assessments, rgb, candidates.kind.copy(),
+                     candidates.cell.copy(), candidates.yaw_deg.copy(), candidates.pitch_deg.copy(),
+                     evaluator.min_coverage)
+
+
+def _same_place(a: np.ndarray, b: np.ndarray, dist: float, angle_deg: float) -> bool:
+    return (np.linalg.norm(camera_center(a) - camera_center(b)) < dist
+            and float(rotation_error_deg(a[:3, :3], b[:3, :3])) < angle_deg)
+
+
+def top_indices(pool: Evaluated, k: int, min_distance: float, min_angle_deg: float = 2.5) -> list[int]:
+    """Indices of the ``k`` best valid poses, best first, skipping near-duplicates of a better one (same place and
+    nearly the same orientation)."""
+    scores = np.where(pool.valid, pool.overall, -np.inf)
+    chosen: list[int] = []
+    for i in np.argsort(-scores, kind="stable"):
+        if not np.isfinite(scores[i]) or len(chosen) >= k:
+            break
+        if any(_same_place(pool.cam_from_world[i], pool.cam_from_world[j], min_distance, min_angle_deg) for j in chosen):
+            continue
+        chosen.append(int(i))
+    return chosen
+
+
+@dataclass
+class _Seed:
+    pose: np.ndarray
+    score: float
+    step: float
+    step_deg: float
+
+
+def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: np.ndarray, step: float,
+           step_deg: float, rounds: int = 3, budget: int = 48, bar=None) -> Evaluated:
+    """Local pattern search around ``pool[seeds]``: each round tries +-step along two world axes (the mean camera's x
+    and y) and +-step_deg of yaw and pitch at every seed, moves a seed to its best valid improving neighbour, and halves
+    its steps where none improves. At most ``budget`` extra renders; returns what it rendered (kind "refine")."""
+    states = [_Seed(pool.cam_from_world[i].copy(), float(pool.overall[i]), step, step_deg) for i in seeds]
+    out = None
+    used = 0
+    for _ in range(rounds):
+        active = [s for s in states if s.step > 0]
+        per_seed = 8
+        active = active[:max(0, (budget - used) // per_seed)]
+        if not active:
+            break
+        poses, owner, moves = [], [], []
+        for si, s in enumerate(active):
+            for axis in (axes_world[0], axes_world[1]):
+                for sign in (1, -1):
+                    poses.append(moved(s.pose, sign * s.step * axis))
+                    owner.append(si)
+                    moves.append((0.0, 0.0))
+            for yaw, pitch in ((s.step_deg, 0), (-s.step_deg, 0), (0, s.step_deg), (0, -s.step_deg)):
+                poses.append(turned(s.pose, yaw, pitch))
+                owner.append(si)
+                moves.append((yaw, pitch))
+        poses = np.stack(poses)
+        coverage, assessments, rgb = evaluator(poses, "refine", "refine", stage="refine", bar=bar)
+        used += len(poses)
+        n = len(poses)
+        ev = Evaluated(poses, coverage, assessments, rgb, np.array([KIND_REFINE] * n), -np.ones((n, 2), int),
+                       np.array([m[0] for m in moves], float), np.array([m[1] for m in moves], float),
+                       evaluator.min_coverage)
+        out = ev if out is None else out.concat(ev)
+        scores = np.where(ev.valid, ev.overall, -np.inf)
+        owner = np.array(owner)
+        for si, s in enumerate(active):
+            mine = np.nonzero(owner == si)[0]
+            j = mine[np.argmax(scores[mine])]
+            if scores[j] > s.score:
+                s.pose, s.score = poses[j], float(scores[j])
+            else:
+                s.step /= 2
+                s.step_deg /= 2
+    if out is None:
+        return Evaluated(np.zeros((0, 3, 4)), np.zeros(0), [], np.zeros((0,) + pool.thumbs.shape[1:], np.uint8),
+                         np.array([], dtype=str), np.zeros((0, 2), int), np.zeros(0), np.zeros(0),
+                         evaluator.min_coverage)
+    return out
+
+
+@dataclass
+class SearchResult:
+    pool: Evaluated  # the candidates first (in CandidateSet order), then the refinement renders
+    n_candidates: int
+    best: int  # index into pool
+    grid_best: int  # the best valid candidate before refinement
+    top: list[int]
+    refine_gain: float  # best score after refinement minus the grid's best (>= 0)
+
+    @property
+    def refine_renders(self) -> int:
+        return len(self.pool) - self.n_candidates
+
+
+def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refine_seeds: int = 3,
+           refine_rounds: int = 3, refine_budget: int = 48, refine_step_deg: float | None = None,
+           bar=None, refine_bar=None) -> SearchResult:
+    """Render + score every candidate, refine around the best ``refine_seeds`` distinct ones, pick the top-k."""
+    pool = evaluate_candidates(candidates, evaluator, bar=bar)
+    n = len(pool)
+    if not pool.valid.any():
+        raise NoValidCandidate(
+            f"no candidate view is fully covered by the basis views (best coverage {pool.coverage.max():.2f} < "
+            f"{evaluator.min_coverage}); capture more overlapping views, or use --margin 0 or --no-synthesis")
+    distinct = top_indices(pool, max(top_k, refine_seeds), 0.5 * candidates.step)
+    grid_best = distinct[0]
+    if refine_step_deg is None:
+        offsets = np.abs(np.concatenate([candidates.yaw_deg[candidates.kind == "grid"],
+                                         candidates.pitch_deg[candidates.kind == "grid"]]))
+        offsets = offsets[offsets > 0]
+        refine_step_deg = float(offsets.min()) / 2 if len(offsets) else 2.5
+    axes = candidates.mean_cam_from_world[:2, :3]  # world directions of the mean camera's x and y
+    if refine_seeds > 0 and refine_budget > 0:
+        extra = refine(distinct[:refine_seeds], pool, evaluator, axes, candidates.step / 2, refine_step_deg,
+                       refine_rounds, refine_budget, bar=refine_bar)
+        pool = pool.concat(extra)
+    scores = np.where(pool.valid, pool.overall, -np.inf)
+    best = int(np.argmax(scores))
+    top = top_indices(pool, top_k, 0.5 * candidates.step)
+    assert top[0] == best or scores[top[0]] == scores[best]
+    gain = float(scores[best] - scores[grid_best])
+    assert gain >= 0
+    return SearchResult(pool, n, top[0], grid_best, top, gain)
