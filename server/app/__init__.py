@@ -1,0 +1,71 @@
+"""The Vantage web server: a Flask application factory with one blueprint per area.
+
+``create_app(config)`` -> Flask app; the JSON API lives under ``/api/v1`` (OpenAPI document at
+``/api/v1/openapi.json``), the dashboard at ``/``, the phone client at ``/client/``.
+"""
+from __future__ import annotations
+
+import atexit
+import logging
+import os
+from pathlib import Path
+
+from flask import Flask
+
+API_VERSION = "1.0.0"
+
+DEFAULTS = {
+    "DATA_DIR": None,  # folder for the database, uploads, results and TLS files
+    "MAX_IMAGE_BYTES": 25 * 1024 * 1024,
+    "MAX_VIEWS": 200,
+    "MAX_PIXELS": 40_000_000,
+    "GUIDANCE_HZ": 60.0,
+    "GUIDANCE_BURST": 30.0,
+    "JOB_WORKERS": 1,
+    "JOB_NICE": 10,
+    "JOB_THREADS": None,
+    "CANCEL_GRACE_S": 10.0,
+    "RECOMMEND_FUNCTION": "server.pipeline.recommend:run_recommendation",
+    "RECOMMEND_OPTIONS": {},
+    "COACH_OPTIONS": {},
+    "PUBLIC_URL": None,  # base URL the phone reaches (pairing links); default: the request's host
+    "CLIENT_DIR": None,  # the phone client's folder; default: android_client/ of the checkout
+    "CA_CERT": None,  # served at /ca.crt when set
+}
+
+
+def default_data_dir() -> Path:
+    return Path(os.environ.get("VANTAGE_DATA") or Path.home() / ".local" / "share" / "vantage")
+
+
+def create_app(config: dict | None = None) -> Flask:
+    """A Flask app for ``config`` (keys as in ``DEFAULTS``); opens (or creates) the data dir's database."""
+    from server.app import dashboard, errors, guidance_api, jobs_api, openapi, sessions, views
+    from server.app.core import Vantage
+
+    app = Flask(__name__, static_folder="static", template_folder="templates")
+    app.config.update(DEFAULTS)
+    app.config.update(config or {})
+    app.config["DATA_DIR"] = Path(app.config["DATA_DIR"] or default_data_dir()).resolve()
+    # the whole request may hold one image plus its metadata; anything larger is a 413 before it is read
+    app.config["MAX_CONTENT_LENGTH"] = int(app.config["MAX_IMAGE_BYTES"]) + 1024 * 1024
+    app.config["MAX_FORM_MEMORY_SIZE"] = 1024 * 1024
+    app.json.sort_keys = False
+    errors.register(app)
+    for module in (sessions, views, jobs_api, guidance_api, openapi, dashboard):
+        app.register_blueprint(module.bp)
+
+    @app.after_request
+    def _headers(response):
+        response.headers.setdefault("X-Content-Type-Options", "nosniff")
+        response.headers.setdefault("Referrer-Policy", "no-referrer")
+        response.headers.setdefault("X-Frame-Options", "SAMEORIGIN")
+        if response.mimetype == "application/json":
+            response.headers.setdefault("Cache-Control", "no-store")
+        return response
+
+    vantage = Vantage(app.config)
+    app.extensions["vantage"] = vantage
+    atexit.register(vantage.close)
+    logging.getLogger("vantage").setLevel(logging.INFO)
+    return app

@@ -1,0 +1,130 @@
+"""The per-app service object (database, storage, job pool, live session cache) and the token check."""
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from flask import current_app, request
+
+from server.app.db import Database
+from server.app.errors import ApiError
+from server.app.storage import Storage, is_id
+
+
+def token_digest(token: str) -> str:
+    return hashlib.sha256(token.encode("utf-8", "surrogatepass")).hexdigest()
+
+
+@dataclass
+class LiveSession:
+    """What the hot guidance path needs, kept in memory so a pose update touches no disk."""
+
+    id: str
+    token_sha256: str
+    plan: object | None = None  # guidance.plan.CapturePlan
+    coverage: dict = field(default_factory=lambda: {"done": [], "total": 0, "next": None})
+    best_world_from_cam: np.ndarray | None = None  # 4x4 GL, from the recommendation's ar_world_from_cam
+    coach: object | None = None  # guidance.coach.Coach
+    coach_mode: str | None = None
+    coach_target: object = None
+    coach_saved: float = 0.0
+    tokens: float = 0.0
+    refilled: float = field(default_factory=time.monotonic)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class Vantage:
+    """Everything one Flask app holds: reached from handlers through :func:`service`."""
+
+    def __init__(self, config: dict):
+        self.config = config
+        self.db = Database(config["DATA_DIR"] / "vantage.sqlite3")
+        self.storage = Storage(config["DATA_DIR"])
+        self._live: dict[str, LiveSession] = {}
+        self._live_lock = threading.Lock()
+        from server.app.jobs import JobPool
+
+        self.jobs = JobPool(self, workers=int(config["JOB_WORKERS"]))
+
+    # ------------------------------------------------------------ live sessions
+
+    def live(self, session_id: str) -> LiveSession | None:
+        with self._live_lock:
+            live = self._live.get(session_id)
+        if live is not None:
+            return live
+        row = self.db.one("SELECT id, token_sha256 FROM sessions WHERE id = ?", (session_id,))
+        if row is None:
+            return None
+        live = LiveSession(row["id"], row["token_sha256"], tokens=float(self.config["GUIDANCE_BURST"]))
+        self.refresh(live)
+        with self._live_lock:
+            return self._live.setdefault(session_id, live)
+
+    def forget(self, session_id: str) -> None:
+        with self._live_lock:
+            self._live.pop(session_id, None)
+
+    def refresh(self, live: LiveSession) -> None:
+        """Reload plan, coverage and the recommended pose from the database (after an upload, a delete, a job)."""
+        from server.app import plans
+
+        row = self.db.one("SELECT plan_json, coach_state, result_job FROM sessions WHERE id = ?", (live.id,))
+        if row is None:
+            return
+        poses = [json.loads(r["meta_json"]).get("world_from_cam") for r in
+                 self.db.query("SELECT meta_json FROM views WHERE session_id = ? ORDER BY seq", (live.id,))]
+        plan = plans.plan_from_json(row["plan_json"]) if row["plan_json"] else None
+        coverage = plans.coverage(plan, [p for p in poses if p is not None])
+        best = None
+        if row["result_job"]:
+            result = self.result_document(live.id, row["result_job"])
+            ar = ((result or {}).get("best") or {}).get("ar_world_from_cam")
+            if isinstance(ar, list) and len(ar) == 16:
+                best = np.asarray(ar, dtype=np.float64).reshape(4, 4).T
+        with live.lock:
+            live.plan, live.coverage, live.best_world_from_cam = plan, coverage, best
+            if live.coach is None and row["coach_state"]:
+                live.coach = plans.coach_from_state(row["coach_state"], self.config)
+
+    def refresh_id(self, session_id: str) -> None:
+        with self._live_lock:
+            live = self._live.get(session_id)
+        if live is not None:
+            self.refresh(live)
+
+    def result_document(self, session_id: str, job_id: str) -> dict | None:
+        path = self.storage.job_dir(session_id, job_id) / "result" / "result.json"
+        try:
+            return json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+
+    def close(self) -> None:
+        self.jobs.shutdown()
+        self.db.close()
+
+
+def service() -> Vantage:
+    return current_app.extensions["vantage"]
+
+
+def authorize(session_id: str) -> LiveSession:
+    """The session, if the request carries its token (401 without a token; 404 for any other token or id)."""
+    header = request.headers.get("Authorization", "")
+    scheme, _, token = header.partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        raise ApiError(401, "this route needs 'Authorization: Bearer <session token>'",
+                       headers={"WWW-Authenticate": 'Bearer realm="vantage"'})
+    if not is_id(session_id):
+        raise ApiError(404, "no such session")
+    live = service().live(session_id)
+    digest = token_digest(token.strip())
+    if live is None or not hmac.compare_digest(digest, live.token_sha256):
+        raise ApiError(404, "no such session")
+    return live

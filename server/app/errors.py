@@ -1,0 +1,60 @@
+"""API errors: every failure is ``{"error": {"code", "message"}}`` with the matching HTTP status."""
+from __future__ import annotations
+
+import logging
+
+from flask import Flask, jsonify, request
+from werkzeug.exceptions import HTTPException
+
+from server.errors import VantageError
+
+log = logging.getLogger("vantage.server")
+
+CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed",
+         406: "not_acceptable", 409: "conflict", 413: "too_large", 415: "unsupported_media_type",
+         429: "rate_limited", 500: "internal_error", 503: "unavailable"}
+
+
+class ApiError(Exception):
+    """Raised by a handler; turned into the JSON error body."""
+
+    def __init__(self, status: int, message: str, code: str | None = None, headers: dict | None = None):
+        super().__init__(message)
+        self.status = status
+        self.code = code or CODES.get(status, "error")
+        self.message = message
+        self.headers = headers or {}
+
+
+def error_response(status: int, code: str, message: str, headers: dict | None = None):
+    response = jsonify({"error": {"code": code, "message": message}})
+    response.status_code = status
+    for key, value in (headers or {}).items():
+        response.headers[key] = value
+    return response
+
+
+def register(app: Flask) -> None:
+    @app.errorhandler(ApiError)
+    def _api_error(exc: ApiError):
+        return error_response(exc.status, exc.code, exc.message, exc.headers)
+
+    @app.errorhandler(VantageError)
+    def _vantage_error(exc: VantageError):
+        return error_response(400, "bad_request", str(exc))
+
+    @app.errorhandler(HTTPException)
+    def _http_error(exc: HTTPException):
+        status = exc.code or 500
+        message = exc.description or exc.name
+        if status == 413:
+            message = f"the request is too large (at most {app.config['MAX_IMAGE_BYTES']} bytes per image)"
+        headers = {"Allow": exc.response.headers.get("Allow")} if exc.response is not None and status == 405 else {}
+        if status == 405 and not headers.get("Allow"):
+            headers = {}
+        return error_response(status, CODES.get(status, "error"), message, headers)
+
+    @app.errorhandler(Exception)
+    def _unexpected(exc: Exception):
+        log.exception("unexpected error on %s %s", request.method, request.path)
+        return error_response(500, "internal_error", "the server failed to handle this request; see its log")

@@ -1,0 +1,101 @@
+"""The live guidance endpoint: phone pose in, Instruction (DESIGN.md) out, from a per-session Coach.
+
+This is the hot path (10-30 Hz per phone): it reads only the in-memory session and persists the coach state
+at most once a second.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from flask import Blueprint, current_app, jsonify, request
+
+from server.app import plans
+from server.app.core import LiveSession, authorize, service
+from server.app.errors import ApiError
+from server.app.validation import bad, json_body, rigid_column_major
+
+bp = Blueprint("guidance", __name__, url_prefix="/api/v1")
+
+MODES = ("capture", "final")
+
+
+def rate_limit(live: LiveSession, hz: float, burst: float) -> None:
+    """Token bucket per session: ``hz`` requests a second, bursts of ``burst``; 429 beyond."""
+    now = time.monotonic()
+    with live.lock:
+        live.tokens = min(burst, live.tokens + (now - live.refilled) * hz)
+        live.refilled = now
+        if live.tokens < 1.0:
+            retry = (1.0 - live.tokens) / hz
+            raise ApiError(429, f"more than {hz:g} guidance requests a second for this session; slow down",
+                           headers={"Retry-After": str(max(1, int(np.ceil(retry))))})
+        live.tokens -= 1.0
+
+
+def plain(value):
+    """JSON-ready copy (numpy scalars and arrays become Python numbers and lists)."""
+    if isinstance(value, dict):
+        return {str(k): plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _done_instruction(text: str) -> dict:
+    return {"aligned": False, "capture": False, "position_error_m": 0.0, "angle_error_deg": 0.0,
+            "steps": [{"action": "hold", "amount": 0, "unit": ""}], "text": text,
+            "velocity": {"linear_mps": [0.0, 0.0, 0.0], "angular_dps": [0.0, 0.0, 0.0], "frame": "camera"}}
+
+
+@bp.post("/sessions/<session_id>/guidance")
+def guidance(session_id: str):
+    live = authorize(session_id)
+    cfg = current_app.config
+    rate_limit(live, float(cfg["GUIDANCE_HZ"]), float(cfg["GUIDANCE_BURST"]))
+    doc = json_body(request)
+    mode = doc.get("mode", "capture")
+    if mode not in MODES:
+        raise bad("mode", f"must be one of {list(MODES)}")
+    if doc.get("world_from_cam") is None:
+        raise bad("world_from_cam", "is required (16 numbers, column-major)")
+    from guidance.frames import matrix_from_column_major
+
+    current = matrix_from_column_major(rigid_column_major(doc["world_from_cam"]))
+    with live.lock:
+        coverage = dict(live.coverage)
+        if mode == "capture":
+            if live.plan is None:
+                raise ApiError(409, "the session has no capture plan", code="no_plan")
+            if coverage["next"] is None:
+                out = _done_instruction("All planned views are captured: find the best view")
+                out.update(mode=mode, target=None, done=True, coverage=coverage)
+                return jsonify(out)
+            target_key = ("cell", coverage["next"])
+            target = plans.cell_world_from_cam(live.plan, coverage["next"])
+        else:
+            if live.best_world_from_cam is None:
+                raise ApiError(409, "there is no recommended pose in the phone's frame yet; run the recommendation",
+                               code="no_recommendation")
+            target_key = ("best",)
+            target = live.best_world_from_cam
+        if live.coach is None:
+            live.coach = plans.new_coach(cfg)
+        if live.coach_mode != mode or live.coach_target != target_key:
+            live.coach.reset()
+            live.coach_mode, live.coach_target = mode, target_key
+        out = plain(live.coach.update(current, target, time.time()))
+        save = time.monotonic() - live.coach_saved > 1.0 or out.get("capture")
+        if save:
+            live.coach_saved = time.monotonic()
+            state = plans.coach_to_state(live.coach)
+    if save:
+        v = service()
+        with v.db.transaction() as conn:
+            conn.execute("UPDATE sessions SET coach_state = ? WHERE id = ?", (state, session_id))
+    out.update(mode=mode, target=target_key[1] if mode == "capture" else "best", done=False, coverage=coverage)
+    return jsonify(out)

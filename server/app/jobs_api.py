@@ -1,0 +1,127 @@
+"""The recommendation job: start (one at a time per session), progress, cancel, and its results."""
+from __future__ import annotations
+
+import json
+import time
+
+from flask import Blueprint, jsonify, request, send_file
+
+from server.app.core import authorize, service
+from server.app.errors import ApiError
+from server.app.sessions import job_json
+from server.app.storage import is_id, new_id
+from server.app.validation import bad, json_body
+
+bp = Blueprint("jobs", __name__, url_prefix="/api/v1")
+
+RESULT_FILES = {"heatmap.png": "image/png", "best.png": "image/png", "top.png": "image/png",
+                "report.html": "text/html"}
+
+
+def _options(doc: dict) -> dict:
+    options = {}
+    if doc.get("top_k") is not None:
+        k = doc["top_k"]
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 20:
+            raise bad("top_k", "must be a whole number from 1 to 20")
+        options["top_k"] = k
+    if doc.get("no_synthesis") is not None:
+        if not isinstance(doc["no_synthesis"], bool):
+            raise bad("no_synthesis", "must be true or false")
+        options["no_synthesis"] = doc["no_synthesis"]
+    return options
+
+
+@bp.post("/sessions/<session_id>/recommendation")
+def start_recommendation(session_id: str):
+    authorize(session_id)
+    options = _options(json_body(request))
+    v = service()
+    job_id = new_id()
+    with v.db.transaction() as conn:
+        running = conn.execute("SELECT id FROM jobs WHERE session_id = ? AND state IN ('queued','running')",
+                               (session_id,)).fetchone()
+        if running is not None:
+            raise ApiError(409, f"a recommendation job is already running ({running[0]}); wait or cancel it",
+                           code="job_running")
+        if conn.execute("SELECT COUNT(*) FROM views WHERE session_id = ?", (session_id,)).fetchone()[0] == 0:
+            raise ApiError(409, "the session has no views yet; capture some first", code="no_views")
+        conn.execute("INSERT INTO jobs (id, session_id, kind, state, created, options_json)"
+                     " VALUES (?, ?, 'recommendation', 'queued', ?, ?)", (job_id, session_id, time.time(), json.dumps(options)))
+    v.jobs.submit(job_id)
+    row = v.db.one("SELECT * FROM jobs WHERE id = ?", (job_id,))
+    return jsonify({"job_id": job_id, "job": job_json(row)}), 202, \
+        {"Location": f"/api/v1/sessions/{session_id}/jobs/{job_id}"}
+
+
+def _job_row(session_id: str, job_id: str):
+    row = service().db.one("SELECT * FROM jobs WHERE id = ? AND session_id = ?", (job_id, session_id)) \
+        if is_id(job_id) else None
+    if row is None:
+        raise ApiError(404, "no such job in this session")
+    return row
+
+
+@bp.get("/sessions/<session_id>/jobs/<job_id>")
+def get_job(session_id: str, job_id: str):
+    authorize(session_id)
+    return jsonify(job_json(_job_row(session_id, job_id)))
+
+
+@bp.post("/sessions/<session_id>/jobs/<job_id>/cancel")
+def cancel_job(session_id: str, job_id: str):
+    authorize(session_id)
+    row = _job_row(session_id, job_id)
+    if row["state"] not in ("queued", "running"):
+        raise ApiError(409, f"the job has already {row['state']}", code="job_finished")
+    service().jobs.cancel(job_id)
+    return jsonify(job_json(_job_row(session_id, job_id))), 202
+
+
+def _result_dir(session_id: str):
+    v = service()
+    row = v.db.one("SELECT result_job FROM sessions WHERE id = ?", (session_id,))
+    if not row or not row["result_job"]:
+        raise ApiError(404, "no recommendation yet; start one with POST .../recommendation")
+    return v.storage.job_dir(session_id, row["result_job"]) / "result", row["result_job"]
+
+
+@bp.get("/sessions/<session_id>/recommendation")
+def get_recommendation(session_id: str):
+    authorize(session_id)
+    _, job_id = _result_dir(session_id)
+    doc = service().result_document(session_id, job_id)
+    if doc is None:
+        raise ApiError(404, "the recommendation's result.json is missing")
+    return jsonify(doc)
+
+
+def _result_file(session_id: str, name: str):
+    authorize(session_id)
+    folder, _ = _result_dir(session_id)
+    path = folder / name  # name is one of RESULT_FILES, fixed by the route, never from the request
+    if not path.is_file():
+        raise ApiError(404, f"the recommendation has no {name}")
+    return send_file(path, mimetype=RESULT_FILES[name], max_age=0)
+
+
+@bp.get("/sessions/<session_id>/recommendation/heatmap.png")
+def result_heatmap(session_id: str):
+    return _result_file(session_id, "heatmap.png")
+
+
+@bp.get("/sessions/<session_id>/recommendation/best.png")
+def result_best(session_id: str):
+    return _result_file(session_id, "best.png")
+
+
+@bp.get("/sessions/<session_id>/recommendation/top.png")
+def result_top(session_id: str):
+    return _result_file(session_id, "top.png")
+
+
+@bp.get("/sessions/<session_id>/recommendation/report.html")
+def result_report(session_id: str):
+    response = _result_file(session_id, "report.html")
+    response.headers["Content-Security-Policy"] = "default-src 'none'; img-src 'self' data:; style-src 'unsafe-inline'"
+    return response

@@ -1,0 +1,232 @@
+"""The OpenAPI 3 document of ``/api/v1`` (kept true by tests/test_server_openapi.py)."""
+from __future__ import annotations
+
+from flask import Blueprint, jsonify
+
+bp = Blueprint("openapi", __name__, url_prefix="/api/v1")
+
+M16 = {"type": "array", "items": {"type": "number"}, "minItems": 16, "maxItems": 16,
+       "description": "4x4 matrix, 16 numbers in column-major order (WebXR's layout)"}
+M3x3 = {"type": "array", "items": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+        "minItems": 3, "maxItems": 3}
+NULLABLE_NUMBER = {"type": ["number", "null"]}
+
+
+def ref(name: str) -> dict:
+    return {"$ref": f"#/components/schemas/{name}"}
+
+
+def json_content(schema: dict) -> dict:
+    return {"application/json": {"schema": schema}}
+
+
+ERROR_TEXT = {400: "bad input (the message names the field)", 401: "no bearer token",
+              404: "no such session (or another session's token), or no such item", 409: "conflict with the state",
+              413: "too large (image bytes, or the per-session view limit)", 415: "not multipart/form-data",
+              429: "rate limited (guidance)"}
+
+
+def errors(*codes: int) -> dict:
+    return {str(c): {"description": ERROR_TEXT[c], "content": json_content(ref("Error"))} for c in codes}
+
+
+def binary(mimetype: str, description: str) -> dict:
+    return {"description": description, "content": {mimetype: {"schema": {"type": "string", "format": "binary"}}}}
+
+
+def session_param(*extra: str) -> list[dict]:
+    params = [{"name": "session_id", "in": "path", "required": True, "schema": {"type": "string"}}]
+    params += [{"name": name, "in": "path", "required": True, "schema": {"type": "string"}} for name in extra]
+    return params
+
+
+def op(summary: str, responses: dict, *, body: dict | None = None, body_required: bool = True,
+       params: list | None = None, auth: bool = True, op_id: str) -> dict:
+    out = {"operationId": op_id, "summary": summary, "responses": responses}
+    if params:
+        out["parameters"] = params
+    if body is not None:
+        out["requestBody"] = {"required": body_required, "content": body}
+    out["security"] = [{"bearer": []}] if auth else []
+    return out
+
+
+UPLOAD = {"multipart/form-data": {
+    "schema": {"type": "object", "required": ["image", "meta"],
+               "properties": {"image": {"type": "string", "format": "binary", "description": "JPEG or PNG"},
+                              "meta": {"type": "string", "description": "a JSON object as in components/schemas/ViewMeta"}}},
+    "encoding": {"image": {"contentType": "image/jpeg, image/png"}}}}
+
+SCHEMAS = {
+    "Error": {"type": "object", "required": ["error"], "properties": {"error": {
+        "type": "object", "required": ["code", "message"],
+        "properties": {"code": {"type": "string"}, "message": {"type": "string"}}}}},
+    "Coverage": {"type": "object", "required": ["done", "total", "next"], "properties": {
+        "done": {"type": "array", "items": {"type": "integer"}}, "total": {"type": "integer"},
+        "next": {"type": ["integer", "null"]}}},
+    "Plan": {"type": ["object", "null"], "description": "guidance.plan.CapturePlan.to_json(): cells with world_from_cam"},
+    "SessionCreate": {"type": "object", "properties": {
+        "subject_distance_m": {"type": "number", "minimum": 0.2, "maximum": 20},
+        "side_m": {"type": "number", "minimum": 0.05, "maximum": 10},
+        "width_px": {"type": "integer", "minimum": 64, "maximum": 8192},
+        "n_views": {"type": "integer", "minimum": 4, "maximum": 100},
+        "start_world_from_cam": M16}},
+    "SessionCreated": {"type": "object", "required": ["id", "token", "pair_url", "plan"], "properties": {
+        "id": {"type": "string"}, "token": {"type": "string"}, "pair_url": {"type": "string"},
+        "dashboard_url": {"type": "string"}, "plan": ref("Plan")}},
+    "ViewMeta": {"type": "object", "required": ["width", "height"], "properties": {
+        "world_from_cam": M16, "projection": M16, "K": M3x3,
+        "width": {"type": "integer", "minimum": 1}, "height": {"type": "integer", "minimum": 1},
+        "timestamp": {"type": "number"}, "idempotency_key": {"type": "string", "maxLength": 128}}},
+    "View": {"type": "object", "required": ["id", "seq", "width", "height", "bytes"], "properties": {
+        "id": {"type": "string"}, "seq": {"type": "integer"}, "width": {"type": "integer"},
+        "height": {"type": "integer"}, "bytes": {"type": "integer"}, "sha256": {"type": "string"},
+        "created": {"type": "number"}, "timestamp": NULLABLE_NUMBER,
+        "world_from_cam": {"type": ["array", "null"], "items": {"type": "number"}},
+        "image_url": {"type": "string"}, "thumb_url": {"type": "string"}}},
+    "ViewUploaded": {"type": "object", "required": ["id", "view", "coverage", "view_count", "duplicate"], "properties": {
+        "id": {"type": "string"}, "view": ref("View"), "coverage": ref("Coverage"),
+        "view_count": {"type": "integer"}, "duplicate": {"type": "boolean"}}},
+    "ViewDeleted": {"type": "object", "required": ["deleted", "coverage", "view_count"], "properties": {
+        "deleted": {"type": "string"}, "coverage": ref("Coverage"), "view_count": {"type": "integer"}}},
+    "Job": {"type": "object", "required": ["id", "state", "stage", "fraction"], "properties": {
+        "id": {"type": "string"}, "kind": {"type": "string"},
+        "state": {"type": "string", "enum": ["queued", "running", "done", "failed", "cancelled"]},
+        "stage": {"type": "string"}, "fraction": {"type": "number", "minimum": 0, "maximum": 1},
+        "error": {"type": ["string", "null"]}, "created": {"type": "number"}, "started": NULLABLE_NUMBER,
+        "finished": NULLABLE_NUMBER, "cancel_requested": {"type": "boolean"}}},
+    "JobStarted": {"type": "object", "required": ["job_id", "job"], "properties": {
+        "job_id": {"type": "string"}, "job": ref("Job")}},
+    "RecommendationRequest": {"type": "object", "properties": {
+        "top_k": {"type": "integer", "minimum": 1, "maximum": 20}, "no_synthesis": {"type": "boolean"}}},
+    "Result": {"type": "object", "description": "result.json (vantage.result/1, see DESIGN.md)",
+               "properties": {"format": {"type": "string"}, "best": {"type": "object"}, "top": {"type": "array"}}},
+    "Final": {"type": "object", "required": ["final"], "properties": {"final": {"type": "object", "properties": {
+        "width": {"type": "integer"}, "height": {"type": "integer"}, "bytes": {"type": "integer"},
+        "image_url": {"type": "string"}}}}},
+    "SessionState": {"type": "object", "required": ["id", "views", "coverage", "job", "recommendation"], "properties": {
+        "id": {"type": "string"}, "created": {"type": "number"}, "view_count": {"type": "integer"},
+        "views": {"type": "array", "items": ref("View")}, "plan": ref("Plan"), "coverage": ref("Coverage"),
+        "job": {"oneOf": [ref("Job"), {"type": "null"}]},
+        "recommendation": {"type": ["object", "null"], "description": "summary of result.json: best, top, best_basis"},
+        "final": {"type": ["object", "null"]}, "pair_url": {"type": "string"}, "limits": {"type": "object"}}},
+    "PlanAnchor": {"type": "object", "required": ["world_from_cam"], "properties": {
+        "world_from_cam": M16, "subject_distance_m": {"type": "number", "minimum": 0.2, "maximum": 20},
+        "side_m": {"type": "number", "minimum": 0.05, "maximum": 10},
+        "width_px": {"type": "integer", "minimum": 64, "maximum": 8192},
+        "n_views": {"type": "integer", "minimum": 4, "maximum": 100}}},
+    "PlanAnchored": {"type": "object", "required": ["plan", "coverage"], "properties": {
+        "plan": ref("Plan"), "coverage": ref("Coverage")}},
+    "GuidanceRequest": {"type": "object", "required": ["world_from_cam"], "properties": {
+        "world_from_cam": M16, "mode": {"type": "string", "enum": ["capture", "final"]}}},
+    "Instruction": {"type": "object", "required": ["aligned", "capture", "steps", "text", "mode", "coverage"],
+                    "properties": {
+        "aligned": {"type": "boolean"}, "capture": {"type": "boolean"},
+        "position_error_m": {"type": "number"}, "angle_error_deg": {"type": "number"},
+        "steps": {"type": "array", "items": {"type": "object", "properties": {
+            "action": {"type": "string"}, "amount": {"type": "number"}, "unit": {"type": "string"}}}},
+        "text": {"type": "string"}, "velocity": {"type": "object"},
+        "mode": {"type": "string", "enum": ["capture", "final"]},
+        "target": {"type": ["integer", "string", "null"], "description": "plan cell index, or 'best'"},
+        "done": {"type": "boolean"}, "coverage": ref("Coverage")}},
+}
+
+S = "/sessions/{session_id}"
+PATHS = {
+    "/health": {"get": op("Liveness", {"200": {"description": "up", "content": json_content({"type": "object"})}},
+                          auth=False, op_id="health")},
+    "/openapi.json": {"get": op("This document", {"200": {"description": "OpenAPI 3",
+                                                           "content": json_content({"type": "object"})}},
+                                auth=False, op_id="openapi")},
+    "/sessions": {"post": op("Create a session (token, pairing URL, capture plan)",
+                             {"201": {"description": "created", "content": json_content(ref("SessionCreated"))},
+                              **errors(400)}, body=json_content(ref("SessionCreate")), body_required=False,
+                             auth=False, op_id="createSession")},
+    S: {"get": op("Session state: views, coverage, job, recommendation summary, final photo",
+                  {"200": {"description": "state", "content": json_content(ref("SessionState"))}, **errors(401, 404)},
+                  params=session_param(), op_id="getSession"),
+        "delete": op("Delete the session and its files",
+                     {"200": {"description": "deleted", "content": json_content({"type": "object"})},
+                      **errors(401, 404)}, params=session_param(), op_id="deleteSession")},
+    S + "/plan": {"post": op("Re-anchor the capture plan at the phone's pose",
+                             {"200": {"description": "new plan", "content": json_content(ref("PlanAnchored"))},
+                              **errors(400, 401, 404)}, body=json_content(ref("PlanAnchor")),
+                             params=session_param(), op_id="anchorPlan")},
+    S + "/pair.svg": {"get": op("QR code of the pairing URL (SVG)", {"200": binary("image/svg+xml", "QR code"),
+                                                                      **errors(401, 404)},
+                                params=session_param(), op_id="pairSvg")},
+    S + "/pair.png": {"get": op("QR code of the pairing URL (PNG)", {"200": binary("image/png", "QR code"),
+                                                                      **errors(401, 404)},
+                                params=session_param(), op_id="pairPng")},
+    S + "/views": {"post": op("Upload a basis view (image + pose metadata); idempotent by idempotency_key",
+                              {"201": {"description": "stored", "content": json_content(ref("ViewUploaded"))},
+                               "200": {"description": "already stored (same idempotency_key)",
+                                       "content": json_content(ref("ViewUploaded"))},
+                               **errors(400, 401, 404, 413, 415)}, body=UPLOAD, params=session_param(),
+                              op_id="uploadView")},
+    S + "/views/{view_id}": {"delete": op("Delete a view",
+                                          {"200": {"description": "deleted", "content": json_content(ref("ViewDeleted"))},
+                                           **errors(401, 404)}, params=session_param("view_id"), op_id="deleteView")},
+    S + "/views/{view_id}/image": {"get": op("The view's image as uploaded",
+                                             {"200": {"description": "image", "content": {
+                                                 "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
+                                                 "image/png": {"schema": {"type": "string", "format": "binary"}}}},
+                                              **errors(401, 404)}, params=session_param("view_id"), op_id="viewImage")},
+    S + "/views/{view_id}/thumb.jpg": {"get": op("A small JPEG of the view", {"200": binary("image/jpeg", "thumbnail"),
+                                                                              **errors(401, 404)},
+                                                 params=session_param("view_id"), op_id="viewThumb")},
+    S + "/final": {"post": op("Upload the final photo (multipart like views)",
+                              {"201": {"description": "stored", "content": json_content(ref("Final"))},
+                               **errors(400, 401, 404, 413, 415)}, body=UPLOAD, params=session_param(),
+                              op_id="uploadFinal")},
+    S + "/final/image": {"get": op("The final photo", {"200": {"description": "image", "content": {
+        "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
+        "image/png": {"schema": {"type": "string", "format": "binary"}}}}, **errors(401, 404)},
+        params=session_param(), op_id="finalImage")},
+    S + "/recommendation": {
+        "post": op("Start the recommendation job (one at a time per session)",
+                   {"202": {"description": "queued", "content": json_content(ref("JobStarted"))},
+                    **errors(400, 401, 404, 409)}, body=json_content(ref("RecommendationRequest")), body_required=False,
+                   params=session_param(), op_id="startRecommendation"),
+        "get": op("The latest result.json", {"200": {"description": "result", "content": json_content(ref("Result"))},
+                                             **errors(401, 404)}, params=session_param(), op_id="getRecommendation")},
+    S + "/recommendation/heatmap.png": {"get": op("Heat-map of candidate scores", {
+        "200": binary("image/png", "heat-map"), **errors(401, 404)}, params=session_param(), op_id="resultHeatmap")},
+    S + "/recommendation/best.png": {"get": op("Rendering of the best pose", {
+        "200": binary("image/png", "best view"), **errors(401, 404)}, params=session_param(), op_id="resultBest")},
+    S + "/recommendation/top.png": {"get": op("Top-k renderings", {
+        "200": binary("image/png", "top-k"), **errors(401, 404)}, params=session_param(), op_id="resultTop")},
+    S + "/recommendation/report.html": {"get": op("The HTML report", {
+        "200": {"description": "report", "content": {"text/html": {"schema": {"type": "string"}}}},
+        **errors(401, 404)}, params=session_param(), op_id="resultReport")},
+    S + "/jobs/{job_id}": {"get": op("Job progress: state, stage, fraction, error",
+                                     {"200": {"description": "job", "content": json_content(ref("Job"))},
+                                      **errors(401, 404)}, params=session_param("job_id"), op_id="getJob")},
+    S + "/jobs/{job_id}/cancel": {"post": op("Cancel a queued or running job",
+                                             {"202": {"description": "cancelling", "content": json_content(ref("Job"))},
+                                              **errors(401, 404, 409)}, params=session_param("job_id"),
+                                             op_id="cancelJob")},
+    S + "/guidance": {"post": op("Live guidance: the phone's pose in, an Instruction out (rate limited per session)",
+                                 {"200": {"description": "instruction", "content": json_content(ref("Instruction"))},
+                                  **errors(400, 401, 404, 409, 429)}, body=json_content(ref("GuidanceRequest")),
+                                 params=session_param(), op_id="guidance")},
+}
+
+
+def document() -> dict:
+    return {
+        "openapi": "3.1.0",
+        "info": {"title": "Vantage API", "version": "1.0.0",
+                 "description": "Sessions, pairing, uploads, jobs and live guidance for the Vantage phone client "
+                                "and dashboard. Every error is {\"error\": {\"code\", \"message\"}}."},
+        "servers": [{"url": "/api/v1"}],
+        "paths": PATHS,
+        "components": {"schemas": SCHEMAS,
+                       "securitySchemes": {"bearer": {"type": "http", "scheme": "bearer",
+                                                      "description": "the session token from POST /sessions"}}},
+    }
+
+
+@bp.get("/openapi.json")
+def openapi_json():
+    return jsonify(document())

@@ -1,0 +1,168 @@
+"""Uploads: basis views (with pose and intrinsics) and the final photo; their images and thumbnails."""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+
+from flask import Blueprint, current_app, jsonify, request, send_file
+
+from server.app.core import authorize, service
+from server.app.errors import ApiError
+from server.app.sessions import view_json
+from server.app.storage import atomic_write_bytes, is_id, new_id
+from server.app.validation import IMAGE_FORMATS, decode_image, parse_meta, thumbnail_jpeg
+
+bp = Blueprint("views", __name__, url_prefix="/api/v1")
+
+
+def read_upload() -> tuple[bytes, str, int, int, dict]:
+    """(bytes, format, width, height, meta) of a multipart upload, validated."""
+    limit = current_app.config["MAX_IMAGE_BYTES"]
+    if not (request.mimetype or "").startswith("multipart/form-data"):
+        raise ApiError(415, "send multipart/form-data with an 'image' file and a 'meta' JSON field")
+    file = request.files.get("image")
+    if file is None:
+        raise ApiError(400, "image: the file field 'image' is missing", code="invalid_image")
+    data = file.stream.read(limit + 1)
+    if len(data) > limit:
+        raise ApiError(413, f"image: larger than the limit of {limit} bytes")
+    meta_text = request.form.get("meta")
+    if meta_text is None and "meta" in request.files:
+        meta_text = request.files["meta"].stream.read(1 << 20).decode("utf-8", "replace")
+    meta = parse_meta(meta_text)
+    fmt, width, height = decode_image(data, current_app.config["MAX_PIXELS"])
+    return data, fmt, width, height, meta
+
+
+def _coverage(live) -> dict:
+    with live.lock:
+        return dict(live.coverage)
+
+
+@bp.post("/sessions/<session_id>/views")
+def upload_view(session_id: str):
+    live = authorize(session_id)
+    v = service()
+    max_views = current_app.config["MAX_VIEWS"]
+    data, fmt, width, height, meta = read_upload()
+    key = meta.get("idempotency_key")
+
+    def existing():
+        if key is None:
+            return None
+        return v.db.one("SELECT * FROM views WHERE session_id = ? AND idempotency_key = ?", (session_id, key))
+
+    def duplicate(row):
+        return jsonify({"id": row["id"], "view": view_json(session_id, row), "coverage": _coverage(live),
+                        "view_count": count(), "duplicate": True}), 200
+
+    def count() -> int:
+        return v.db.one("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
+
+    row = existing()
+    if row is not None:
+        return duplicate(row)
+    if count() >= max_views:
+        raise ApiError(413, f"this session already has {max_views} views, the limit; delete some first")
+    view_id = new_id()
+    ext = IMAGE_FORMATS[fmt][0]
+    file_rel, thumb_rel = f"views/{view_id}.{ext}", f"thumbs/{view_id}.jpg"
+    atomic_write_bytes(v.storage.file(session_id, file_rel), data)
+    atomic_write_bytes(v.storage.file(session_id, thumb_rel), thumbnail_jpeg(data))
+    stored = None
+    try:
+        with v.db.transaction() as conn:
+            again = existing()
+            n = conn.execute("SELECT COUNT(*), COALESCE(MAX(seq), -1) FROM views WHERE session_id = ?",
+                             (session_id,)).fetchone()
+            if again is None and n[0] < max_views:
+                conn.execute("INSERT INTO views (id, session_id, seq, idempotency_key, created, file, thumb, width, height,"
+                             " bytes, sha256, meta_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                             (view_id, session_id, n[1] + 1, key, time.time(), file_rel, thumb_rel, width, height,
+                              len(data), hashlib.sha256(data).hexdigest(), json.dumps(meta)))
+                stored = True
+            else:
+                stored = again
+    finally:
+        if stored is not True:
+            v.storage.remove_file(session_id, file_rel)
+            v.storage.remove_file(session_id, thumb_rel)
+    if stored is None:
+        raise ApiError(413, f"this session already has {max_views} views, the limit; delete some first")
+    if stored is not True:
+        return duplicate(stored)
+    v.refresh(live)
+    row = v.db.one("SELECT * FROM views WHERE id = ?", (view_id,))
+    body = {"id": view_id, "view": view_json(session_id, row), "coverage": _coverage(live), "view_count": count(),
+            "duplicate": False}
+    return jsonify(body), 201, {"Location": f"/api/v1/sessions/{session_id}/views/{view_id}/image"}
+
+
+def _view_row(session_id: str, view_id: str):
+    row = service().db.one("SELECT * FROM views WHERE id = ? AND session_id = ?", (view_id, session_id)) \
+        if is_id(view_id) else None
+    if row is None:
+        raise ApiError(404, "no such view in this session")
+    return row
+
+
+@bp.delete("/sessions/<session_id>/views/<view_id>")
+def delete_view(session_id: str, view_id: str):
+    live = authorize(session_id)
+    row = _view_row(session_id, view_id)
+    v = service()
+    with v.db.transaction() as conn:
+        conn.execute("DELETE FROM views WHERE id = ?", (row["id"],))
+    v.storage.remove_file(session_id, row["file"])
+    v.storage.remove_file(session_id, row["thumb"])
+    v.refresh(live)
+    count = v.db.one("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
+    return jsonify({"deleted": row["id"], "coverage": _coverage(live), "view_count": count})
+
+
+@bp.get("/sessions/<session_id>/views/<view_id>/image")
+def view_image(session_id: str, view_id: str):
+    authorize(session_id)
+    row = _view_row(session_id, view_id)
+    path = service().storage.file(session_id, row["file"])
+    mimetype = "image/png" if path.suffix == ".png" else "image/jpeg"
+    return send_file(path, mimetype=mimetype, max_age=0)
+
+
+@bp.get("/sessions/<session_id>/views/<view_id>/thumb.jpg")
+def view_thumb(session_id: str, view_id: str):
+    authorize(session_id)
+    row = _view_row(session_id, view_id)
+    return send_file(service().storage.file(session_id, row["thumb"]), mimetype="image/jpeg", max_age=3600)
+
+
+@bp.post("/sessions/<session_id>/final")
+def upload_final(session_id: str):
+    authorize(session_id)
+    v = service()
+    data, fmt, width, height, meta = read_upload()
+    ext = IMAGE_FORMATS[fmt][0]
+    file_rel = f"final-{new_id()}.{ext}"
+    atomic_write_bytes(v.storage.file(session_id, file_rel), data)
+    final = {"file": file_rel, "width": width, "height": height, "bytes": len(data), "created": time.time(),
+             "sha256": hashlib.sha256(data).hexdigest(), **{k: meta[k] for k in ("world_from_cam", "timestamp") if k in meta}}
+    with v.db.transaction() as conn:
+        old = conn.execute("SELECT final_json FROM sessions WHERE id = ?", (session_id,)).fetchone()[0]
+        conn.execute("UPDATE sessions SET final_json = ? WHERE id = ?", (json.dumps(final), session_id))
+    if old:
+        v.storage.remove_file(session_id, json.loads(old)["file"])
+    body = {k: final[k] for k in ("width", "height", "bytes", "created", "sha256")}
+    body["image_url"] = f"/api/v1/sessions/{session_id}/final/image"
+    return jsonify({"final": body}), 201
+
+
+@bp.get("/sessions/<session_id>/final/image")
+def final_image(session_id: str):
+    authorize(session_id)
+    row = service().db.one("SELECT final_json FROM sessions WHERE id = ?", (session_id,))
+    if not row or not row["final_json"]:
+        raise ApiError(404, "no final photo yet")
+    final = json.loads(row["final_json"])
+    path = service().storage.file(session_id, final["file"])
+    return send_file(path, mimetype="image/png" if path.suffix == ".png" else "image/jpeg", max_age=0)
