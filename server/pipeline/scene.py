@@ -182,7 +182,19 @@ def checked_bounds(value, where: str) -> Bounds:
     return Bounds(near, far)
 
 
+def checked_distortion(value, where: str) -> dict:
+    """``{"model": name, "params": [finite numbers]}`` (COLMAP camera model names and parameter order)."""
+    if not isinstance(value, dict) or not isinstance(value.get("model"), str) or not isinstance(value.get("params"), list):
+        raise SceneError(f"{where} must be {{\"model\": \"OPENCV\", \"params\": [k1, k2, p1, p2]}}")
+    params = value["params"]
+    if not all(isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) for p in params):
+        raise SceneError(f"{where}: params must be finite numbers")
+    return value
+
+
 def _positive_int(value, where: str) -> int:
+    if isinstance(value, float) and not math.isfinite(value):
+        raise SceneError(f"{where} is a non-finite number ({value!r}); it must be a positive whole number")
     if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value) or value <= 0:
         raise SceneError(f"{where} must be a positive whole number, got {value!r}")
     return int(value)
@@ -244,9 +256,14 @@ def scene_from_json(doc, root: Path, check_images: bool = True, where: str = "sc
         view_bounds = checked_bounds(item["bounds"], f"{at}: bounds") if item.get("bounds") is not None else None
         ar = item.get("ar_world_from_cam")
         if ar is not None:
-            arr = np.asarray(ar, dtype=np.float64).ravel() if isinstance(ar, list) else np.zeros(0)
+            try:
+                arr = np.asarray(ar, dtype=np.float64).ravel() if isinstance(ar, list) else np.zeros(0)
+            except (TypeError, ValueError):
+                arr = np.zeros(0)
             if arr.size != 16 or not np.all(np.isfinite(arr)):
                 raise SceneError(f"{at}: ar_world_from_cam must be 16 finite numbers (column-major)")
+        if item.get("distortion") is not None:
+            checked_distortion(item["distortion"], f"{at}: distortion")
         known = {"name", "width", "height", "K", "cam_from_world", "bounds", "distortion", "ar_world_from_cam"}
         views.append(View(name, Camera(K, width, height, item.get("distortion")), pose, view_bounds, ar,
                           {k: v for k, v in item.items() if k not in known}))
@@ -262,7 +279,7 @@ def check_scene_images(scene: Scene, where: str = "scene") -> None:
     for i, view in enumerate(scene.views):
         path = scene.image_path(i)
         if not path.is_file():
-            raise SceneError(f"{where}: image {view.name!r}: file {path} does not exist")
+            raise SceneError(f"{where}: image {view.name!r}: name: file {path} does not exist")
         w, h = image_size(path)
         if (w, h) != (view.camera.width, view.camera.height):
             raise SceneError(f"{where}: image {view.name!r}: width/height say {view.camera.width}x{view.camera.height}"
