@@ -1,0 +1,124 @@
+"""Serving the app on waitress, with HTTPS in front of it.
+
+waitress speaks only plain HTTP, so for HTTPS it listens on a private unix socket (mode 0600, in the data dir) and
+an asyncio TLS front end (the standard library's ``ssl``, non-blocking handshakes) accepts the network connections
+and relays bytes both ways. waitress is told the scheme is https, so URLs the app builds are right.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import signal
+import ssl
+import threading
+from pathlib import Path
+
+log = logging.getLogger("vantage.server")
+
+
+class TlsFront:
+    """TLS listener on (host, port) relaying each connection to a unix socket."""
+
+    def __init__(self, host: str, port: int, context: ssl.SSLContext, upstream: Path):
+        self.host, self.port, self.context, self.upstream = host, port, context, str(upstream)
+        self.loop = asyncio.new_event_loop()
+        self.ready = threading.Event()
+        self.error: BaseException | None = None
+        self._server = None
+        self.thread = threading.Thread(target=self._run, name="vantage-tls", daemon=True)
+
+    def start(self) -> int:
+        self.thread.start()
+        self.ready.wait(30)
+        if self.error is not None:
+            raise self.error
+        return self.port
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self.loop)
+        try:
+            self._server = self.loop.run_until_complete(asyncio.start_server(
+                self._handle, self.host, self.port, ssl=self.context, ssl_handshake_timeout=15, backlog=256))
+            self.port = self._server.sockets[0].getsockname()[1]
+        except BaseException as exc:  # report a bind failure to the starting thread
+            self.error = exc
+            self.ready.set()
+            return
+        self.ready.set()
+        self.loop.run_forever()
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            up_reader, up_writer = await asyncio.open_unix_connection(self.upstream)
+        except OSError:
+            writer.close()
+            return
+
+        async def pump(src: asyncio.StreamReader, dst: asyncio.StreamWriter) -> None:
+            try:
+                while True:
+                    data = await src.read(65536)
+                    if not data:
+                        break
+                    dst.write(data)
+                    await dst.drain()
+            except (OSError, ssl.SSLError, asyncio.IncompleteReadError):
+                pass
+            finally:
+                try:
+                    dst.close()
+                except (OSError, RuntimeError):
+                    pass
+
+        await asyncio.gather(pump(reader, up_writer), pump(up_reader, writer))
+
+    def stop(self) -> None:
+        def _close():
+            if self._server is not None:
+                self._server.close()
+            self.loop.stop()
+
+        if self.loop.is_running():
+            self.loop.call_soon_threadsafe(_close)
+        self.thread.join(5)
+
+
+def serve(app, host: str, port: int, *, tls_context: ssl.SSLContext | None = None, socket_dir: Path | None = None,
+          threads: int = 8, on_ready=None) -> None:
+    """Run until SIGINT / SIGTERM. ``on_ready(port)`` is called once the listening port is known."""
+    from waitress import create_server
+
+    front = None
+    if tls_context is None:
+        server = create_server(app, host=host, port=port, threads=threads, channel_timeout=60, ident="vantage",
+                               connection_limit=200)
+        actual = server.effective_port
+    else:
+        sock = Path(socket_dir) / "waitress.sock"
+        sock.unlink(missing_ok=True)
+        server = create_server(app, unix_socket=str(sock), unix_socket_perms="600", url_scheme="https",
+                               threads=threads, channel_timeout=60, ident="vantage", connection_limit=200)
+        front = TlsFront(host, port, tls_context, sock)
+        actual = front.start()
+
+    def _stop(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _stop)
+    try:
+        if on_ready is not None:
+            on_ready(actual)
+        server.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if front is not None:
+            front.stop()
+        server.close()
+        if tls_context is not None:
+            try:
+                os.unlink(Path(socket_dir) / "waitress.sock")
+            except FileNotFoundError:
+                pass

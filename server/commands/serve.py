@@ -1,0 +1,101 @@
+"""`vantage serve`: the web server for the phone client and the dashboard (waitress; HTTPS with a local CA)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from server.errors import VantageError
+
+HELP = "run the web server for the phone client and the dashboard"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", default=None,
+                        help="address to listen on (default 0.0.0.0 so a phone on the LAN can reach it; "
+                             "127.0.0.1 with --http)")
+    parser.add_argument("--port", type=int, default=8443, help="port (default 8443; 0 picks a free one)")
+    parser.add_argument("--data", default=None, metavar="DIR",
+                        help="data folder for sessions, uploads, results and certificates "
+                             "(default $VANTAGE_DATA or ~/.local/share/vantage)")
+    parser.add_argument("--http", action="store_true",
+                        help="plain HTTP (for localhost, or a phone on USB with `adb reverse tcp:PORT tcp:PORT`)")
+    parser.add_argument("--threads", type=int, default=8, help="request threads (default 8)")
+    parser.add_argument("--workers", type=int, default=1, help="recommendation jobs run at once (default 1)")
+    parser.add_argument("--public-url", default=None,
+                        help="base URL the phone uses (default: this machine's LAN address and the port)")
+    parser.add_argument("--no-session", action="store_true", help="do not create a session at start")
+
+
+def _qr_text(url: str) -> str:
+    import io
+
+    import qrcode
+
+    qr = qrcode.QRCode(border=1)
+    qr.add_data(url)
+    qr.make(fit=True)
+    out = io.StringIO()
+    qr.print_ascii(out=out, invert=True)
+    return out.getvalue()
+
+
+def run(args) -> int:
+    from server.app import create_app, default_data_dir
+    from server.app import httpserver, tls
+
+    if not 0 <= args.port <= 65535:
+        raise VantageError(f"--port must be 0..65535, got {args.port}")
+    if args.threads < 1 or args.workers < 1:
+        raise VantageError("--threads and --workers must be at least 1")
+    host = args.host or ("127.0.0.1" if args.http else "0.0.0.0")
+    data = Path(args.data or default_data_dir()).expanduser().resolve()
+    try:
+        data.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise VantageError(f"cannot create the data folder {data}: {exc.strerror}") from None
+    scheme = "http" if args.http else "https"
+    lan = tls.lan_addresses()
+    phone_host = host if host not in ("0.0.0.0", "::") else (lan[0] if lan else "127.0.0.1")
+    config = {"DATA_DIR": data, "JOB_WORKERS": args.workers}
+    context = None
+    if not args.http:
+        names = tls.server_names([host] if host not in ("0.0.0.0", "::") else [])
+        files = tls.ensure_certificates(data / "tls", names)
+        config["CA_CERT"] = str(files.ca_cert)
+        context = tls.server_context(files)
+    app = create_app(config)
+
+    def ready(port: int) -> None:
+        base = args.public_url.rstrip("/") if args.public_url else f"{scheme}://{_url_host(phone_host)}:{port}"
+        app.config["PUBLIC_URL"] = base
+        local = f"{scheme}://{'localhost' if host in ('0.0.0.0', '::', '127.0.0.1') else _url_host(host)}:{port}"
+        print(f"Vantage server listening on {scheme}://{_url_host(host)}:{port} (data in {data})", flush=True)
+        if not args.no_session:
+            created = app.test_client().post("/api/v1/sessions", json={})
+            if created.status_code == 201:
+                doc = created.get_json()
+                print(f"Dashboard: {local}/#session={doc['id']}&token={doc['token']}")
+                print(f"Pair a phone (scan the code, or open the URL on the phone):\n  {doc['pair_url']}")
+                print(_qr_text(doc["pair_url"]))
+            else:
+                print(f"Dashboard: {local}/  (could not create a session: {created.get_json()})")
+        else:
+            print(f"Dashboard: {local}/")
+        if context is not None:
+            print(f"First time on a phone? Install the CA certificate from {base}/ca.crt", flush=True)
+        sys.stdout.flush()
+
+    try:
+        httpserver.serve(app, host, args.port, tls_context=context, socket_dir=data, threads=args.threads,
+                         on_ready=ready)
+    except OSError as exc:
+        raise VantageError(f"cannot listen on {host}:{args.port}: {exc.strerror or exc}") from None
+    finally:
+        app.extensions["vantage"].close()
+    print("Vantage server stopped", flush=True)
+    return 0
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
