@@ -64,7 +64,7 @@ def test_transforms_errors(tmp_path):
         read_transforms(tmp_path)
     doc, _ = write_transforms_capture(tmp_path / "a")
     (tmp_path / "a" / "images" / "frame_00001.png").unlink()
-    with pytest.raises(SceneError, match="frame 'images/frame_00001.png': image file not found"):
+    with pytest.raises(SceneError, match="transforms.json: frame .images/frame_00001.png.: image file not found"):
         read_transforms(tmp_path / "a")
     doc, _ = write_transforms_capture(tmp_path / "b")
     doc["frames"][0]["transform_matrix"][0][0] = float("nan")

@@ -23,7 +23,8 @@ def detect_format(path: str | os.PathLike) -> str:
     poses_bounds.npy, then a COLMAP model."""
     path = Path(path)
     if not path.exists():
-        raise SceneError(f"{path} does not exist")
+        raise SceneError(f"{path} does not exist; give a capture folder (with transforms.json, poses_bounds.npy and "
+                         f"images*/, or a COLMAP model) or the model file itself")
     if path.is_file():
         if path.suffix == ".json":
             return "transforms"

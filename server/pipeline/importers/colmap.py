@@ -54,6 +54,16 @@ def find_model_dir(path: str | os.PathLike) -> Path:
                      f"in sparse/0 or in sparse/")
 
 
+def project_dir(model_dir: Path) -> Path:
+    """The COLMAP project folder of a model: ``<project>/sparse/0`` or ``<project>/sparse``, else the model's folder."""
+    model_dir = Path(model_dir)
+    if model_dir.parent.name == "sparse" and model_dir.name.isdigit():
+        return model_dir.parent.parent
+    if model_dir.name == "sparse":
+        return model_dir.parent
+    return model_dir
+
+
 def find_images_dir(model_dir: Path, first_name: str | None) -> Path | None:
     """Where COLMAP's images are: ``<project>/images`` (the model is ``<project>/sparse/0`` or ``<project>/sparse``),
     or beside the model; the first folder that holds the model's first image wins."""
@@ -94,7 +104,7 @@ def read_colmap(model_dir: str | os.PathLike, images_dir: str | os.PathLike | No
         raise SceneError(f"the COLMAP model in {model} has no posed images")
 
     if images_dir is not None:
-        folder = resolve_folder(model.parent.parent, images_dir)
+        folder = resolve_folder(project_dir(model), images_dir)
         if not folder.is_dir():
             raise SceneError(f"image folder {folder} does not exist")
     else:

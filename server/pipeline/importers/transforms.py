@@ -42,7 +42,7 @@ def _number(value, where: str) -> float:
     return float(value)
 
 
-def _find_image(base: Path, file_path: str, images_dir: Path | None) -> Path:
+def _find_image(base: Path, file_path: str, images_dir: Path | None, at: str) -> Path:
     """The frame's image: ``file_path`` relative to the json's folder (NeRF-synthetic omits the extension), or its
     file name inside ``images_dir``."""
     candidates = []
@@ -56,7 +56,7 @@ def _find_image(base: Path, file_path: str, images_dir: Path | None) -> Path:
     for c in candidates:
         if c.is_file():
             return c
-    raise SceneError(f"frame {file_path!r}: image file not found (looked for {candidates[0]})")
+    raise SceneError(f"{at}: image file not found (looked for {candidates[0]})")
 
 
 def read_transforms(path: str | os.PathLike, images_dir: str | os.PathLike | None = None) -> Scene:
@@ -64,7 +64,7 @@ def read_transforms(path: str | os.PathLike, images_dir: str | os.PathLike | Non
     path = Path(path)
     file = path / TRANSFORMS if path.is_dir() else path
     if not file.is_file():
-        raise SceneError(f"{file} does not exist")
+        raise SceneError(f"{file} does not exist; a nerfstudio / instant-ngp capture needs a transforms.json")
     try:
         doc = json.loads(file.read_text())
     except json.JSONDecodeError as exc:
@@ -106,7 +106,7 @@ def read_transforms(path: str | os.PathLike, images_dir: str | os.PathLike | Non
             raise SceneError(f"{at}: transform_matrix contains a non-finite number")
         T = T.copy()
         T[:3, :3] = checked_rotation(T[:3, :3], f"{at}: transform_matrix")
-        image = _find_image(base, fp, folder)
+        image = _find_image(base, fp, folder, at)
         camera = _camera({**{k: doc[k] for k in INTRINSIC_KEYS if k in doc},
                           **{k: frame[k] for k in INTRINSIC_KEYS if k in frame}}, image, at)
         name = _name(image, base)
