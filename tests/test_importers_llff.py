@@ -125,5 +125,5 @@ def test_flower_points_lie_in_front_of_every_camera(flower_dir):
     assert scene.points_world is not None and len(scene.points_world) > 1000
     for view in scene.views:
         z = scene.points_world @ view.cam_from_world[2, :3] + view.cam_from_world[2, 3]
-        assert (z > 0).mean() > 0.999
+        assert np.all(z > 0)
         assert np.percentile(z, 50) > view.bounds.near and np.percentile(z, 50) < view.bounds.far

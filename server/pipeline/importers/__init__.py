@@ -68,10 +68,13 @@ def import_capture(path: str | os.PathLike, format: str | None = None, images: s
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise SceneError(f"{out} exists and is not a folder; give a folder for the scene")
-    out.mkdir(parents=True, exist_ok=True)
-    if copy:
-        scene = copy_images(scene, out / "images")
-    write_scene(scene, out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        if copy:
+            scene = copy_images(scene, out / "images")
+        write_scene(scene, out)
+    except OSError as exc:
+        raise SceneError(f"cannot write the scene to {out} ({exc.strerror or exc}); choose another -o folder") from None
     return read_scene(out)
 
 
