@@ -73,3 +73,25 @@ def test_flower_colmap_and_llff_give_the_same_camera_centres(flower_dir, tmp_pat
     assert colmap.bounds.near == pytest.approx(llff.bounds.near, rel=0.2)
     raw = np.load(flower_dir / "poses_bounds.npy")
     assert np.abs(np.load(write_llff(llff, tmp_path / "pb.npy")) - raw).max() < 1e-9
+
+
+def test_synthetic_scene_survives_both_exporters(tmp_path):
+    """A metric synthetic scene -> COLMAP text -> scene and -> LLFF -> scene keeps poses, intrinsics and (LLFF) bounds."""
+    from server.pipeline.scene import read_scene
+    from server.pipeline.synthetic import make_scene
+
+    make_scene(tmp_path / "syn", n_views=4, width=96, height=72, points=400)
+    scene = read_scene(tmp_path / "syn")
+    root = write_colmap_text(scene, tmp_path / "colmap")
+    back = read_colmap(tmp_path / "colmap", images_dir=root)
+    assert np.abs(back.centers - scene.centers).max() < 1e-12
+    assert all(np.allclose(a.camera.K, b.camera.K, rtol=1e-14) for a, b in zip(scene.views, back.views))
+    # bounds re-derived from the exported points bracket the true depth range loosely
+    assert back.bounds.near >= scene.bounds.near * 0.9 and back.bounds.far <= scene.bounds.far * 1.1
+    write_llff(scene, tmp_path / "llff")
+    (tmp_path / "llff" / "images").symlink_to((tmp_path / "syn" / "images").resolve())
+    again = read_llff(tmp_path / "llff")
+    assert np.abs(again.centers - scene.centers).max() < 1e-12
+    for a, b in zip(scene.views, again.views):
+        assert np.allclose(a.camera.K, b.camera.K, rtol=1e-14)
+        assert (a.bounds.near, a.bounds.far) == (b.bounds.near, b.bounds.far)
