@@ -4,7 +4,7 @@ from __future__ import annotations
 import mimetypes
 from pathlib import Path
 
-from flask import Blueprint, current_app, render_template, send_file, send_from_directory
+from flask import Blueprint, current_app, redirect, render_template, send_file, send_from_directory
 
 from server.app.errors import ApiError
 
@@ -33,6 +33,10 @@ def index():
 
 
 @bp.get("/client")
+def client_root():
+    return redirect("/client/", code=308)
+
+
 @bp.get("/client/")
 @bp.get("/client/<path:name>")
 def client(name: str = "index.html"):

@@ -49,9 +49,7 @@ def register(app: Flask) -> None:
         message = exc.description or exc.name
         if status == 413:
             message = f"the request is too large (at most {app.config['MAX_IMAGE_BYTES']} bytes per image)"
-        headers = {"Allow": exc.response.headers.get("Allow")} if exc.response is not None and status == 405 else {}
-        if status == 405 and not headers.get("Allow"):
-            headers = {}
+        headers = {k: v for k, v in exc.get_headers() if k in ("Allow", "Retry-After", "WWW-Authenticate")}
         return error_response(status, CODES.get(status, "error"), message, headers)
 
     @app.errorhandler(Exception)

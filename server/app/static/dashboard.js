@@ -1,0 +1,277 @@
+// Vantage dashboard: sessions (kept in localStorage), pairing QR, live views and plan coverage,
+// the recommendation job with its progress, then the heat-map, best view, top-k and the final photo.
+// Every API call carries the session's bearer token; images are fetched with it and shown as blob URLs.
+
+const API = "/api/v1";
+const STORE = "vantage.dashboard.sessions";
+const $ = (id) => document.getElementById(id);
+
+const state = { current: null, poll: null, blobs: new Map(), lastJob: null, lastResultJob: null, finalStamp: null };
+
+function saved() {
+  try { return JSON.parse(localStorage.getItem(STORE) || "[]"); } catch { return []; }
+}
+function save(list) { localStorage.setItem(STORE, JSON.stringify(list)); }
+
+function showError(message) {
+  const el = $("error");
+  el.textContent = message;
+  el.hidden = !message;
+  if (message) setTimeout(() => { if (el.textContent === message) el.hidden = true; }, 6000);
+}
+
+async function api(method, path, body) {
+  const headers = {};
+  if (state.current) headers.Authorization = `Bearer ${state.current.token}`;
+  if (body !== undefined) headers["Content-Type"] = "application/json";
+  const res = await fetch(API + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body), cache: "no-store" });
+  const doc = await res.json().catch(() => null);
+  if (!res.ok) {
+    const err = new Error((doc && doc.error && doc.error.message) || `HTTP ${res.status}`);
+    err.status = res.status;
+    throw err;
+  }
+  return doc;
+}
+
+async function blobUrl(path, key = path) {
+  if (state.blobs.has(key)) return state.blobs.get(key);
+  const res = await fetch(path, { headers: { Authorization: `Bearer ${state.current.token}` }, cache: "no-store" });
+  if (!res.ok) throw new Error(`HTTP ${res.status} for ${path}`);
+  const url = URL.createObjectURL(await res.blob());
+  state.blobs.set(key, url);
+  return url;
+}
+
+function clearBlobs() {
+  for (const url of state.blobs.values()) URL.revokeObjectURL(url);
+  state.blobs.clear();
+}
+
+// ------------------------------------------------------------------ sessions list
+
+function renderList() {
+  const list = $("session-list");
+  list.replaceChildren();
+  for (const s of saved()) {
+    const li = document.createElement("li");
+    li.className = state.current && state.current.id === s.id ? "active" : "";
+    const label = document.createElement("span");
+    label.textContent = `${new Date(s.created).toLocaleString()}`;
+    label.title = s.id;
+    const forget = document.createElement("button");
+    forget.textContent = "✕";
+    forget.title = "forget this session";
+    forget.addEventListener("click", (e) => {
+      e.stopPropagation();
+      save(saved().filter((x) => x.id !== s.id));
+      if (state.current && state.current.id === s.id) select(null);
+      renderList();
+    });
+    li.append(label, forget);
+    li.addEventListener("click", () => select(s));
+    list.append(li);
+  }
+}
+
+function remember(s) {
+  const list = saved().filter((x) => x.id !== s.id);
+  list.unshift(s);
+  save(list.slice(0, 30));
+}
+
+async function createSession(ev) {
+  ev.preventDefault();
+  const form = new FormData(ev.target);
+  const body = {};
+  for (const k of ["subject_distance_m", "side_m"]) if (form.get(k)) body[k] = Number(form.get(k));
+  $("create-session").disabled = true;
+  try {
+    state.current = null;
+    const doc = await api("POST", "/sessions", body);
+    const s = { id: doc.id, token: doc.token, pair_url: doc.pair_url, created: Date.now() };
+    remember(s);
+    select(s);
+  } catch (e) {
+    showError(`Could not create a session: ${e.message}`);
+  } finally {
+    $("create-session").disabled = false;
+  }
+}
+
+function select(s) {
+  clearInterval(state.poll);
+  clearBlobs();
+  Object.assign(state, { current: s, lastJob: null, lastResultJob: null, finalStamp: null });
+  renderList();
+  $("session").hidden = !s;
+  $("empty").hidden = Boolean(s);
+  $("results").hidden = true;
+  $("thumbs").replaceChildren();
+  if (!s) return;
+  $("session-id").textContent = `session ${s.id}`;
+  blobUrl(`${API}/sessions/${s.id}/pair.svg`).then((url) => { $("qr").src = url; }).catch((e) => showError(e.message));
+  refresh();
+  state.poll = setInterval(refresh, 1500);
+}
+
+// ------------------------------------------------------------------ live state
+
+async function refresh() {
+  const s = state.current;
+  if (!s) return;
+  let doc;
+  try {
+    doc = await api("GET", `/sessions/${s.id}`);
+  } catch (e) {
+    if (e.status === 404) {
+      showError("This session is gone from the server; it was removed from the list.");
+      save(saved().filter((x) => x.id !== s.id));
+      select(null);
+    }
+    return;
+  }
+  if (state.current !== s) return;
+  $("pair-link").href = doc.pair_url;
+  renderPlan(doc.plan, doc.coverage);
+  renderViews(doc.views);
+  renderJob(doc.job);
+  renderResult(doc);
+}
+
+function renderPlan(plan, coverage) {
+  const grid = $("plan-grid");
+  $("coverage-text").textContent = `${coverage.done.length} / ${coverage.total}`;
+  if (!plan) { grid.replaceChildren(); return; }
+  grid.style.gridTemplateColumns = `repeat(${plan.cols}, 1fr)`;
+  const done = new Set(coverage.done);
+  const cells = [...plan.cells].sort((a, b) => a.row - b.row || a.col - b.col);
+  const items = cells.map((c) => {
+    const div = document.createElement("div");
+    div.className = "cell" + (done.has(c.index) ? " done" : c.index === coverage.next ? " next" : "");
+    div.textContent = c.index + 1;
+    div.title = `view ${c.index + 1} (row ${c.row + 1}, column ${c.col + 1})`;
+    return div;
+  });
+  grid.replaceChildren(...items);
+}
+
+function renderViews(views) {
+  $("view-count").textContent = views.length;
+  const box = $("thumbs");
+  const have = new Map([...box.children].map((el) => [el.dataset.id, el]));
+  const want = new Set(views.map((v) => v.id));
+  for (const [id, el] of have) if (!want.has(id)) el.remove();
+  for (const v of views) {
+    if (have.has(v.id)) continue;
+    const fig = document.createElement("figure");
+    fig.dataset.id = v.id;
+    const img = document.createElement("img");
+    img.alt = `view ${v.seq + 1}`;
+    const cap = document.createElement("figcaption");
+    cap.textContent = `#${v.seq + 1} · ${v.width}×${v.height}${v.world_from_cam ? "" : " · no pose"}`;
+    const del = document.createElement("button");
+    del.textContent = "✕";
+    del.title = "delete this view";
+    del.addEventListener("click", async () => {
+      try { await api("DELETE", `/sessions/${state.current.id}/views/${v.id}`); refresh(); } catch (e) { showError(e.message); }
+    });
+    fig.append(img, cap, del);
+    box.append(fig);
+    blobUrl(v.thumb_url).then((url) => { img.src = url; }).catch(() => {});
+  }
+}
+
+function renderJob(job) {
+  const running = job && (job.state === "queued" || job.state === "running");
+  $("start-job").disabled = running;
+  $("cancel-job").hidden = !running;
+  $("progress").hidden = !job;
+  const status = $("job-status");
+  status.className = "status";
+  if (!job) { status.textContent = "Not started."; return; }
+  $("progress-bar").style.width = `${Math.round((job.state === "done" ? 1 : job.fraction) * 100)}%`;
+  if (running) status.textContent = `${job.state === "queued" ? "Waiting" : job.stage || "Working"} · ${Math.round(job.fraction * 100)}%`;
+  else if (job.state === "done") status.textContent = "Done.";
+  else if (job.state === "cancelled") status.textContent = "Cancelled.";
+  else { status.textContent = `Failed: ${job.error || "unknown error"}`; status.className = "status bad"; }
+  state.lastJob = job;
+}
+
+async function renderResult(doc) {
+  const rec = doc.recommendation;
+  const finalKey = doc.final ? `${doc.final.created}` : null;
+  if (!rec) { $("results").hidden = !doc.final; }
+  else $("results").hidden = false;
+  const s = state.current;
+  if (rec && state.lastResultJob !== doc.job?.id + JSON.stringify(rec.best?.overall)) {
+    state.lastResultJob = doc.job?.id + JSON.stringify(rec.best?.overall);
+    const base = `${API}/sessions/${s.id}/recommendation`;
+    const tag = `${Date.now()}`;
+    for (const [id, name] of [["best-img", "best.png"], ["heatmap-img", "heatmap.png"], ["top-img", "top.png"]]) {
+      blobUrl(`${base}/${name}`, `${name}:${tag}`).then((url) => { $(id).src = url; }).catch(() => { $(id).removeAttribute("src"); });
+    }
+    const b = rec.best || {};
+    $("best-caption").textContent = `Best view · overall ${fmt(b.overall)} · rating ${b.rating ?? "?"}/10`;
+    const rows = (rec.top || []).map((t, i) => {
+      const tr = document.createElement("tr");
+      for (const value of [i + 1, fmt(t.overall), t.rating ?? "", fmt(t.coverage)]) {
+        const td = document.createElement("td");
+        td.textContent = value;
+        tr.append(td);
+      }
+      return tr;
+    });
+    $("top-table").tBodies[0].replaceChildren(...rows);
+    const bb = rec.best_basis;
+    $("basis-line").textContent = bb ? `Best captured view: ${bb.name} · overall ${fmt(bb.overall)} · rating ${bb.rating}/10` : "";
+  }
+  if (finalKey !== state.finalStamp) {
+    state.finalStamp = finalKey;
+    if (doc.final) {
+      blobUrl(doc.final.image_url, `final:${finalKey}`).then((url) => { $("final-img").src = url; }).catch(() => {});
+      $("final-caption").textContent = `Final photo · ${doc.final.width}×${doc.final.height}`;
+    } else {
+      $("final-img").removeAttribute("src");
+      $("final-caption").textContent = "Final photo (not yet taken)";
+    }
+  }
+}
+
+function fmt(x) { return typeof x === "number" ? x.toFixed(3) : "–"; }
+
+async function startJob() {
+  try {
+    $("start-job").disabled = true;
+    await api("POST", `/sessions/${state.current.id}/recommendation`, {});
+    refresh();
+  } catch (e) {
+    showError(e.message);
+    $("start-job").disabled = false;
+  }
+}
+
+async function cancelJob() {
+  const job = state.lastJob;
+  if (!job) return;
+  try { await api("POST", `/sessions/${state.current.id}/jobs/${job.id}/cancel`); refresh(); } catch (e) { showError(e.message); }
+}
+
+function fromHash() {
+  // `vantage serve` prints a dashboard link with #session=...&token=... for the session it made at start
+  const p = new URLSearchParams(location.hash.replace(/^#/, ""));
+  const id = p.get("session"), token = p.get("token");
+  history.replaceState(null, "", location.pathname);
+  if (!id || !token) return null;
+  const s = saved().find((x) => x.id === id) || { id, token, created: Date.now() };
+  s.token = token;
+  remember(s);
+  return s;
+}
+
+$("new-session").addEventListener("submit", createSession);
+$("start-job").addEventListener("click", startJob);
+$("cancel-job").addEventListener("click", cancelJob);
+const initial = fromHash() || saved()[0] || null;
+renderList();
+select(initial);
