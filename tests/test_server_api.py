@@ -142,8 +142,8 @@ def test_pairing_qr_codes_carry_the_pairing_url(client):
     png = client.get(f"/api/v1/sessions/{s['id']}/pair.png", headers=auth(s))
     assert png.status_code == 200 and png.mimetype == "image/png"
     gray = np.asarray(Image.open(io.BytesIO(png.data)).convert("L"))
-    text, _, _ = cv2.QRCodeDetector().detectAndDecode(gray)
-    assert text == s["pair_url"]
+    decoded = {cv2.QRCodeDetector().detectAndDecode(gray)[0], cv2.QRCodeDetectorAruco().detectAndDecode(gray)[0]}
+    assert s["pair_url"] in decoded
 
 
 def test_plan_can_be_reanchored_at_the_phone_pose(client):

@@ -163,7 +163,7 @@ def anchor_plan(session_id: str):
 def _qr(session_id: str, box_size: int = 10):
     import qrcode
 
-    qr = qrcode.QRCode(error_correction=qrcode.constants.ERROR_CORRECT_M, border=2, box_size=box_size)
+    qr = qrcode.QRCode(error_correction=qrcode.constants.ERROR_CORRECT_M, border=4, box_size=box_size)
     qr.add_data(pair_url(session_id, bearer_token()))
     qr.make(fit=True)
     return qr
