@@ -14,7 +14,7 @@ export const ACTIONS = {
   tilt_down: { glyph: "⤓", label: "Tilt down", kind: "turn" },
   roll_left: { glyph: "⟲", label: "Roll left", kind: "turn" },
   roll_right: { glyph: "⟳", label: "Roll right", kind: "turn" },
-  hold: { glyph: "✋", label: "Hold still", kind: "hold" },
+  hold: { glyph: "◎", label: "Hold still", kind: "hold" },
   capture: { glyph: "◉", label: "Capturing", kind: "capture" },
 };
 

@@ -32,7 +32,7 @@ test("aligned, hold and capture", () => {
   const hold = renderInstruction({ aligned: true, capture: false, steps: [{ action: "hold" }], text: "Hold still",
     position_error_m: 0.01, angle_error_deg: 0.5 });
   assert.equal(hold.tone, "aligned");
-  assert.equal(hold.glyph, "✋");
+  assert.equal(hold.glyph, "◎");
   assert.equal(hold.aligned, true);
   const cap = renderInstruction({ aligned: true, capture: true, steps: [{ action: "capture" }], text: "Capture" });
   assert.equal(cap.tone, "capture");

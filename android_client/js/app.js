@@ -1,0 +1,517 @@
+// The phone app: pairing, checks, AR capture with live guidance, recommendation, final photo.
+// Pure logic lives in the sibling modules (unit-tested with node --test); this file wires it to the DOM and WebXR.
+import { snapshotView, packViewMeta, guidanceBody, frameSizeForViewport, newIdempotencyKey } from "./pose.js";
+import { UploadQueue, IndexedDBStore, MemoryStore, makeFetchSender } from "./queue.js";
+import { renderInstruction, AlignmentEdge, formatDistance, formatAngle } from "./instructions.js";
+import { checkSupport, parsePairing } from "./support.js";
+import { Api, ApiError, jobIdOf, JOB_DONE, JOB_FAILED } from "./api.js";
+import { readXRCameraPixels, pixelsToJpeg, videoFrameToJpeg, testCamera } from "./camera.js";
+
+const $ = (id) => document.getElementById(id);
+const params = new URLSearchParams(location.search);
+const FRAME_MAX = Math.max(64, Number(params.get("frame")) || 1280);
+const GUIDANCE_HZ = Math.min(30, Math.max(10, Number(params.get("hz")) || 15));
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+
+const S = {
+  mode: "intro", api: null, queue: null, plan: null, coverage: null, viewCount: 0, support: null,
+  xr: null, latest: null, camera: null, captureRequest: null, captureBusy: false,
+  autoBlockSeq: 0, guidanceSeq: 0, pending: { view: 0, final: 0 }, guiding: false, lastInstr: null,
+  lastCaptureInstr: null, edge: new AlignmentEdge(), result: null, bestUrl: null, finalUrl: null,
+  anchored: false, video: null, liveBusy: false, lastLive: 0,
+};
+
+function setMode(mode) {
+  S.mode = mode;
+  document.body.dataset.mode = mode;
+}
+
+function banner(text, tone = "warn") {
+  const el = $("banner");
+  el.hidden = !text;
+  el.textContent = text || "";
+  el.dataset.tone = tone;
+}
+
+function fatal(message) {
+  $("intro").hidden = true;
+  $("hud").hidden = true;
+  $("error").hidden = false;
+  $("error-text").textContent = message;
+  setMode("error");
+}
+
+// ---------- instruction panel ----------
+
+function showInstruction(instr, extra = {}) {
+  const r = renderInstruction(instr);
+  const el = $("instruction");
+  el.dataset.action = r.action;
+  el.dataset.tone = r.tone;
+  el.dataset.amount = r.amount == null ? "" : String(r.amount);
+  el.dataset.unit = r.unit || "";
+  el.dataset.aligned = String(r.aligned);
+  el.dataset.seq = String(extra.seq ?? "");
+  el.dataset.sentAt = String(extra.sentAt ?? "");
+  $("glyph").textContent = r.glyph;
+  $("instruction-text").textContent = r.text;
+  $("instruction-detail").textContent = r.detail;
+  $("instruction-secondary").textContent = r.secondary.length ? `then: ${r.secondary.join(", ")}` : "";
+  if (S.edge.update(r.aligned) && navigator.vibrate) navigator.vibrate([60, 40, 60]);
+  return r;
+}
+
+function showMessage(text, tone = "aligned", glyph = "✓") {
+  const el = $("instruction");
+  el.dataset.action = "none";
+  el.dataset.tone = tone;
+  el.dataset.amount = "";
+  el.dataset.unit = "";
+  $("glyph").textContent = glyph;
+  $("instruction-text").textContent = text;
+  $("instruction-detail").textContent = "";
+  $("instruction-secondary").textContent = "";
+}
+
+// ---------- plan progress ----------
+
+function renderProgress() {
+  const cov = S.coverage || { done: [], total: 0, next: null };
+  const done = new Set(cov.done || []);
+  const total = cov.total || 0;
+  const el = $("progress");
+  el.dataset.done = String(done.size);
+  el.dataset.total = String(total);
+  el.dataset.views = String(S.viewCount);
+  $("progress-text").textContent = total
+    ? `${done.size} / ${total} plan views · ${S.viewCount} photos`
+    : `${S.viewCount} photos`;
+  const grid = $("grid");
+  const cells = (S.plan && Array.isArray(S.plan.cells)) ? S.plan.cells : [];
+  const cols = cells.length ? Math.max(...cells.map((c) => (c.col ?? 0))) + 1 : 0;
+  grid.style.gridTemplateColumns = cols ? `repeat(${cols}, 1.4rem)` : "";
+  grid.replaceChildren(...cells.map((c) => {
+    const d = document.createElement("div");
+    d.className = "cell" + (done.has(c.index) ? " done" : "") + (c.index === cov.next ? " next" : "");
+    d.style.gridRow = String((c.row ?? 0) + 1);
+    d.style.gridColumn = String((c.col ?? 0) + 1);
+    d.title = `view ${c.index + 1}`;
+    return d;
+  }));
+}
+
+function allPlanDone() {
+  const cov = S.coverage;
+  return Boolean(cov && cov.total > 0 && cov.next == null && (cov.done || []).length >= cov.total);
+}
+
+async function renderQueue(pending) {
+  $("queue-text").textContent = pending ? `${pending} upload${pending > 1 ? "s" : ""} waiting${S.queue.online ? "" : " (offline, retrying)"}` : "";
+}
+
+// ---------- start-up ----------
+
+async function boot() {
+  if ("serviceWorker" in navigator) navigator.serviceWorker.register("./sw.js").catch(() => {});
+  const pairing = parsePairing(location.href, safeStorage());
+  if (pairing.fromUrl) history.replaceState(null, "", pairing.cleanUrl);
+  S.camera = testCamera(window);
+  const checks = $("checks");
+  const support = await checkSupport({
+    isSecureContext: window.isSecureContext, xr: navigator.xr, protocol: location.protocol,
+    hostname: location.hostname, port: location.port, mediaDevices: navigator.mediaDevices,
+  });
+  S.support = support;
+  const items = [];
+  const li = (text, cls) => { const e = document.createElement("li"); e.textContent = text; e.className = cls; return e; };
+  if (support.ar) items.push(li("AR (WebXR immersive-ar) is available", "ok"));
+  for (const p of support.problems) items.push(li(p.message, "bad"));
+  if (!pairing.sessionId || !pairing.token) {
+    items.push(li("No session: open this page through the pairing link (scan the QR code on the dashboard).", "bad"));
+  }
+  if (S.camera) items.push(li("Test camera source injected (end-to-end test)", "ok"));
+  checks.replaceChildren(...items);
+  if (!pairing.sessionId || !pairing.token) return;
+
+  S.api = new Api({ apiBase: pairing.apiBase, sessionId: pairing.sessionId, token: pairing.token });
+  let store;
+  try { store = new IndexedDBStore(); await store.ready; } catch { store = new MemoryStore(); }
+  S.queue = new UploadQueue({
+    store, send: makeFetchSender({ token: pairing.token }),
+    onDone: onUploadDone, onFailed: onUploadFailed, onChange: renderQueue,
+  });
+  window.addEventListener("online", () => S.queue.kick());
+  S.queue.kick();
+
+  try {
+    const doc = await S.api.session();
+    S.plan = doc.plan;
+    S.coverage = doc.coverage;
+    S.viewCount = doc.view_count || 0;
+    S.anchored = S.viewCount > 0;
+    $("session-line").textContent = `Session ${pairing.sessionId} · ${S.viewCount} photos so far`;
+    if (doc.recommendation) S.result = doc.recommendation;
+  } catch (err) {
+    items.push(li(err instanceof ApiError && (err.status === 401 || err.status === 404)
+      ? "The pairing link is not valid any more: create a new session on the dashboard and scan its QR code."
+      : `The server did not answer (${err.message}). Check that the phone can reach it.`, "bad"));
+    checks.replaceChildren(...items);
+    return;
+  }
+  $("start-ar").disabled = !support.ar;
+  $("start-photo").hidden = !support.degraded;
+  $("start-ar").addEventListener("click", () => startAR().catch((e) => fatal(`AR could not start: ${e.message}`)));
+  $("start-photo").addEventListener("click", () => startPhoto().catch((e) => fatal(`The camera could not start: ${e.message}`)));
+  $("shutter").addEventListener("click", () => manualShutter());
+  $("find-best").addEventListener("click", () => findBest().catch((e) => jobFailed(e.message)));
+  $("exit").addEventListener("click", () => exit());
+  $("preview-toggle").addEventListener("click", () => { $("preview").hidden = !$("preview").hidden; });
+  $("error-retry").addEventListener("click", () => location.reload());
+  renderProgress();
+}
+
+function safeStorage() {
+  try { localStorage.setItem("vantage.probe", "1"); return localStorage; } catch { return null; }
+}
+
+function showHud() {
+  $("intro").hidden = true;
+  $("error").hidden = true;
+  $("hud").hidden = false;
+  renderProgress();
+}
+
+// ---------- AR ----------
+
+async function startAR() {
+  const overlay = $("overlay");
+  const session = await navigator.xr.requestSession("immersive-ar", {
+    requiredFeatures: ["local"],
+    optionalFeatures: ["dom-overlay", "camera-access"],
+    domOverlay: { root: overlay },
+  });
+  const canvas = document.createElement("canvas");
+  const gl = canvas.getContext("webgl2", { xrCompatible: true, alpha: true }) || canvas.getContext("webgl", { xrCompatible: true, alpha: true });
+  if (!gl) throw new Error("WebGL is not available");
+  if (gl.makeXRCompatible) await gl.makeXRCompatible();
+  const baseLayer = new XRWebGLLayer(session, gl);
+  session.updateRenderState({ baseLayer });
+  const refSpace = await session.requestReferenceSpace("local");
+  const features = session.enabledFeatures ? Array.from(session.enabledFeatures) : null;
+  const cameraAccess = features ? features.includes("camera-access") : false;
+  const binding = cameraAccess && typeof XRWebGLBinding === "function" ? new XRWebGLBinding(session, gl) : null;
+  S.xr = { session, gl, baseLayer, refSpace, binding, cameraAccess, ending: false };
+  session.addEventListener("end", () => onXREnd());
+  document.body.classList.add("in-ar");
+  showHud();
+  if (!binding && !S.camera) {
+    banner("This phone did not grant camera access in AR, so AR photos cannot be taken. Exit and use Photo mode (no AR poses).");
+  } else if (S.camera) {
+    banner("Test camera: frames come from the synthetic scene", "info");
+    $("live").hidden = false;
+  } else {
+    banner("");
+  }
+  S.result && S.result.best ? await enterFinal() : enterCapture();
+  session.requestAnimationFrame(onXRFrame);
+  startGuidance();
+}
+
+function onXRFrame(t, frame) {
+  const xr = S.xr;
+  if (!xr) return;
+  xr.session.requestAnimationFrame(onXRFrame);
+  const pose = frame.getViewerPose(xr.refSpace);
+  if (!pose || !pose.views.length) {
+    S.latest = null;
+    showMessage("Tracking lost: move slowly and point at a textured surface", "hold", "⚠");
+    return;
+  }
+  const view = pose.views[0];
+  const snap = snapshotView(view, xr.baseLayer.getViewport(view));
+  S.latest = snap;
+  if (!S.anchored) {
+    S.anchored = true;
+    S.api.anchorPlan(snap.world_from_cam).then((doc) => {
+      S.plan = doc.plan; S.coverage = doc.coverage; renderProgress();
+    }).catch((e) => banner(`Could not anchor the capture plan: ${e.message}`));
+  }
+  if (S.captureRequest && !S.captureBusy) takeARPhoto(view, snap);
+  if (S.camera && performance.now() - S.lastLive > 350 && !S.liveBusy) refreshLive(snap);
+}
+
+async function refreshLive(snap) {
+  S.liveBusy = true;
+  S.lastLive = performance.now();
+  try {
+    const size = frameSizeForViewport(snap.viewport, Math.min(FRAME_MAX, 320));
+    const { blob } = await S.camera.frame(snap, size);
+    const img = $("live");
+    const old = img.src;
+    img.src = URL.createObjectURL(blob);
+    if (old) URL.revokeObjectURL(old);
+  } catch { /* the live view is cosmetic */ }
+  S.liveBusy = false;
+}
+
+async function takeARPhoto(view, snap) {
+  const req = S.captureRequest;
+  S.captureRequest = null;
+  S.captureBusy = true;
+  try {
+    let photo;
+    if (S.xr.binding && view.camera) {
+      const px = readXRCameraPixels(S.xr.gl, S.xr.binding, view, S.xr.baseLayer.framebuffer);
+      if (!px) throw new Error("the camera image could not be read");
+      photo = { blob: await pixelsToJpeg(px), width: px.width, height: px.height, source: "xr-camera" };
+    } else if (S.camera) {
+      const size = frameSizeForViewport(snap.viewport, FRAME_MAX);
+      photo = { ...(await S.camera.frame(snap, size)), source: "test-camera" };
+    } else {
+      throw new Error("no camera image in AR on this phone (camera-access was not granted)");
+    }
+    const meta = packViewMeta(snap, photo, { timestamp: Date.now() / 1000, idempotencyKey: newIdempotencyKey() });
+    await enqueuePhoto(req.kind, photo.blob, meta);
+  } catch (err) {
+    S.autoBlockSeq = S.guidanceSeq;
+    banner(`Photo failed: ${err.message}`);
+  } finally {
+    S.captureBusy = false;
+  }
+}
+
+async function enqueuePhoto(kind, blob, meta) {
+  flash();
+  S.pending[kind] += 1;
+  if (kind === "final") S.lastCaptureInstr = S.lastInstr;
+  await S.queue.enqueue({ url: kind === "final" ? S.api.finalUrl() : S.api.viewsUrl(), kind, meta, blob, filename: `${kind}.jpg` });
+}
+
+function flash() {
+  const o = $("overlay");
+  o.animate([{ background: "rgba(255,255,255,0.7)" }, { background: "rgba(255,255,255,0)" }], { duration: 250 });
+}
+
+function requestCapture(reason) {
+  if (S.captureRequest || S.captureBusy) return;
+  const kind = S.mode === "final" || S.mode === "photo-final" ? "final" : "view";
+  S.autoBlockSeq = Infinity;  // no new auto capture until this one is on the server
+  S.captureRequest = { kind, reason };
+}
+
+function manualShutter() {
+  if (S.mode === "photo" || S.mode === "photo-final") return takeVideoPhoto();
+  if (S.mode === "capture" || S.mode === "final") requestCapture("manual");
+}
+
+function onUploadDone(item, body) {
+  S.pending[item.kind] = Math.max(0, S.pending[item.kind] - 1);
+  if (item.kind === "view") {
+    if (body && body.coverage) S.coverage = body.coverage;
+    if (body && Number.isFinite(body.view_count)) S.viewCount = body.view_count;
+    S.autoBlockSeq = S.guidanceSeq;  // only replies to requests sent after this upload may capture again
+    renderProgress();
+    if (allPlanDone() && S.mode === "capture") {
+      showMessage(`All ${S.coverage.total} views captured. Tap “Find the best view”.`, "aligned", "✓");
+    }
+  } else if (item.kind === "final") {
+    finalDone(item, body);
+  }
+}
+
+function onUploadFailed(item, status, body) {
+  S.pending[item.kind] = Math.max(0, S.pending[item.kind] - 1);
+  S.autoBlockSeq = S.guidanceSeq;
+  const msg = body && body.error ? body.error.message : `HTTP ${status}`;
+  banner(`The server refused a photo: ${msg}`);
+}
+
+// ---------- guidance ----------
+
+function enterCapture() {
+  setMode("capture");
+  S.edge = new AlignmentEdge();
+  $("preview").hidden = true;
+  $("job").hidden = true;
+  $("result").hidden = true;
+  showInstruction(null);
+}
+
+function startGuidance() {
+  if (S.guiding) return;
+  S.guiding = true;
+  (async () => {
+    let interval = 1000 / GUIDANCE_HZ;
+    while (S.guiding) {
+      const t0 = performance.now();
+      const mode = S.mode === "final" ? "final" : S.mode === "capture" ? "capture" : null;
+      if (mode && S.latest && !(mode === "capture" && allPlanDone())) {
+        const seq = ++S.guidanceSeq;
+        const sentAt = performance.now();
+        try {
+          const instr = await S.api.guidance(guidanceBody(S.latest, mode));
+          if (S.mode === mode || (mode === "final" && S.mode === "final")) onInstruction(instr, seq, sentAt, mode);
+          interval = 1000 / GUIDANCE_HZ;
+        } catch (err) {
+          if (err instanceof ApiError && err.status === 429) interval = Math.min(1000, interval * 1.5);
+          else if (err instanceof ApiError && err.status === 409) showMessage(err.message, "hold", "⚠");
+          else showMessage(`No guidance: ${err.message}`, "hold", "⚠");
+        }
+      }
+      await sleep(Math.max(0, interval - (performance.now() - t0)));
+    }
+  })();
+}
+
+function onInstruction(instr, seq, sentAt, mode) {
+  S.lastInstr = instr;
+  if (instr && instr.coverage) { S.coverage = instr.coverage; renderProgress(); }
+  if (instr && instr.done) {  // the server says the plan is complete
+    showMessage(instr.text || "All planned views are captured: find the best view", "aligned", "✓");
+    $("instruction").dataset.seq = String(seq);
+    $("instruction").dataset.sentAt = String(sentAt);
+    return;
+  }
+  showInstruction(instr, { seq, sentAt });
+  if (instr && instr.capture && seq > S.autoBlockSeq && !S.pending.view && !S.pending.final) requestCapture("auto");
+}
+
+// ---------- recommendation ----------
+
+async function findBest() {
+  S.guiding = false;
+  setMode("recommending");
+  $("job").hidden = false;
+  $("job-bar").style.width = "0%";
+  showMessage("Finding the best view…", "hold", "…");
+  while ((await S.queue.pending()) > 0) {
+    $("job-text").textContent = "Uploading the last photos…";
+    S.queue.kick();
+    await sleep(300);
+  }
+  let jobId;
+  try {
+    jobId = jobIdOf(await S.api.startRecommendation({}));
+  } catch (err) {
+    if (!(err instanceof ApiError && err.code === "job_running")) throw err;
+    const doc = await S.api.session();
+    jobId = doc.job && doc.job.id;
+  }
+  if (!jobId) throw new Error("the server gave no job id");
+  $("job").dataset.jobId = jobId;
+  for (;;) {
+    const job = await S.api.job(jobId);
+    const pct = Math.round(100 * (job.fraction || 0));
+    $("job-bar").style.width = `${pct}%`;
+    $("job-text").textContent = `Finding the best view: ${job.stage || job.state} ${pct}%`;
+    $("job").dataset.state = job.state;
+    if (JOB_DONE.has(job.state)) break;
+    if (JOB_FAILED.has(job.state)) throw new Error(job.error || `the job ${job.state}`);
+    await sleep(700);
+  }
+  S.result = await S.api.recommendation();
+  await enterFinal();
+}
+
+function jobFailed(message) {
+  $("job-text").textContent = `The recommendation failed: ${message}`;
+  $("job").dataset.state = "failed";
+  banner(`The recommendation failed: ${message}`);
+  setMode(S.video ? "photo" : "capture");
+  startGuidance();
+}
+
+async function enterFinal() {
+  try {
+    const blob = await S.api.blob("/recommendation/best.png");
+    if (S.bestUrl) URL.revokeObjectURL(S.bestUrl);
+    S.bestUrl = URL.createObjectURL(blob);
+    $("preview").src = S.bestUrl;
+    $("result-best").src = S.bestUrl;
+    $("preview").hidden = false;
+    $("preview-toggle").hidden = false;
+  } catch (err) {
+    banner(`The preview could not be loaded: ${err.message}`);
+  }
+  $("job").hidden = true;
+  S.edge = new AlignmentEdge();
+  const best = S.result && S.result.best;
+  if (S.video) {
+    setMode("photo-final");
+    showMessage("Line the live view up with the preview, then take the photo", "hold", "⊕");
+    return;
+  }
+  setMode("final");
+  if (!best || !best.ar_world_from_cam) banner("The recommendation has no pose in the phone's frame, so no guidance: line up the preview by eye.");
+  showInstruction(null);
+  startGuidance();
+}
+
+function finalDone(item, body) {
+  S.guiding = false;
+  setMode("done");
+  if (S.finalUrl) URL.revokeObjectURL(S.finalUrl);
+  S.finalUrl = URL.createObjectURL(item.blob);
+  $("result-final").src = S.finalUrl;
+  $("result").hidden = false;
+  $("preview").hidden = true;
+  const i = S.lastCaptureInstr;
+  const how = i && Number.isFinite(i.position_error_m)
+    ? ` within ${formatDistance(i.position_error_m)} and ${formatAngle(i.angle_error_deg)} of the recommended pose` : "";
+  $("result-text").textContent = `Final photo saved${how}.`;
+  showMessage("Done: your photo is on the dashboard beside the recommendation", "aligned", "✓");
+  if (navigator.vibrate) navigator.vibrate(200);
+}
+
+// ---------- degraded photo mode (no AR poses) ----------
+
+async function startPhoto() {
+  const stream = await navigator.mediaDevices.getUserMedia({ video: { facingMode: { ideal: "environment" }, width: { ideal: 1920 } }, audio: false });
+  const video = $("video");
+  video.srcObject = stream;
+  video.hidden = false;
+  await video.play();
+  S.video = video;
+  showHud();
+  banner("Degraded mode: photos without AR poses. The server computes the poses; no live guidance.");
+  if (S.result && S.result.best) return enterFinal();
+  setMode("photo");
+  showMessage("Take 20–40 overlapping photos, moving about 10 cm sideways between shots", "hold", "⊕");
+}
+
+async function takeVideoPhoto() {
+  if (!S.video || !S.video.videoWidth) return;
+  const kind = S.mode === "photo-final" ? "final" : "view";
+  const photo = await videoFrameToJpeg(S.video, FRAME_MAX);
+  const meta = packViewMeta(null, photo, { timestamp: Date.now() / 1000, idempotencyKey: newIdempotencyKey(), source: "getUserMedia" });
+  await enqueuePhoto(kind, photo.blob, meta);
+}
+
+// ---------- leaving ----------
+
+function exit() {
+  S.guiding = false;
+  if (S.xr) { S.xr.ending = true; S.xr.session.end().catch(() => {}); }
+  if (S.video && S.video.srcObject) { for (const t of S.video.srcObject.getTracks()) t.stop(); S.video.hidden = true; S.video = null; }
+  backToIntro();
+}
+
+function onXREnd() {
+  const intentional = S.xr && S.xr.ending;
+  S.xr = null;
+  S.latest = null;
+  S.guiding = false;
+  document.body.classList.remove("in-ar");
+  backToIntro();
+  if (!intentional) $("session-line").textContent = "AR stopped (the phone ended the session). Tap Start AR capture to go on.";
+}
+
+function backToIntro() {
+  $("hud").hidden = true;
+  $("intro").hidden = false;
+  $("live").hidden = true;
+  setMode("intro");
+}
+
+window.__vantage = S;  // for the end-to-end test and for debugging on a phone (chrome://inspect)
+boot().catch((err) => fatal(err.message));

@@ -1,0 +1,374 @@
+// End to end: headless Chromium (playwright-core, /usr/bin/chromium) with iwer as the synthetic XR device,
+// against a real `vantage serve --http` on 127.0.0.1. A simulated person follows the instructions on the
+// screen through the capture plan and then to the recommended pose; the camera frames come from the
+// project's synthetic scene (scene_helper.py) for each pose. Screenshots of each stage go to
+// $VANTAGE_E2E_OUT (default out/client-e2e/); the path is printed.
+import test from "node:test";
+import assert from "node:assert/strict";
+import { spawn } from "node:child_process";
+import fs from "node:fs";
+import net from "node:net";
+import os from "node:os";
+import path from "node:path";
+import readline from "node:readline";
+import { fileURLToPath } from "node:url";
+import { createRequire } from "node:module";
+
+const ROOT = path.resolve(path.dirname(fileURLToPath(import.meta.url)), "../..");
+const require = createRequire(import.meta.url);
+const CHROMIUM = process.env.CHROMIUM_PATH || "/usr/bin/chromium";
+const PY = process.env.VANTAGE_PYTHON || (fs.existsSync(path.join(ROOT, ".venv/bin/python")) ? path.join(ROOT, ".venv/bin/python") : "python3");
+const OUT = path.resolve(process.env.VANTAGE_E2E_OUT || path.join(ROOT, "out/client-e2e"));
+const FRAME = 320;  // photo width: 320x240 frames keep the recommendation quick
+const VIEWPORT = { width: 640, height: 480 };
+const FOVY = 2 * Math.atan(120 / 288);  // the synthetic scene's phone-like camera (f = 0.9 W at 4:3)
+const PLAN = { subject_distance_m: 3.5, side_m: 0.8, width_px: 1050 };  // ceil((1050*0.8/(80*3.5))^2) = 9 views
+const log = (...a) => console.error("[e2e]", ...a);
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+
+const haveChromium = fs.existsSync(CHROMIUM);
+let playwright = null;
+try { playwright = require("playwright-core"); } catch { playwright = null; }
+const skip = !haveChromium ? `no Chromium at ${CHROMIUM}` : !playwright ? "playwright-core is not installed (npm ci)" : false;
+
+function freePort() {
+  return new Promise((resolve, reject) => {
+    const srv = net.createServer();
+    srv.listen(0, "127.0.0.1", () => { const { port } = srv.address(); srv.close(() => resolve(port)); });
+    srv.on("error", reject);
+  });
+}
+
+function startServer(port, dataDir) {
+  const vantage = path.join(ROOT, ".venv/bin/vantage");
+  const args = ["serve", "--http", "--host", "127.0.0.1", "--port", String(port), "--data", dataDir];
+  const [cmd, argv] = process.env.VANTAGE_E2E_SERVE
+    ? [PY, [process.env.VANTAGE_E2E_SERVE, String(port), dataDir]]  // development: a script that serves create_app
+    : fs.existsSync(vantage) ? [vantage, args] : [PY, ["-m", "server", ...args]];
+  const proc = spawn(cmd, argv, { cwd: ROOT, stdio: ["ignore", "pipe", "pipe"], env: { ...process.env, PYTHONUNBUFFERED: "1" } });
+  const lines = [];
+  const keep = (d) => { for (const l of String(d).split("\n")) if (l.trim()) { lines.push(l); if (lines.length > 200) lines.shift(); } };
+  proc.stdout.on("data", keep);
+  proc.stderr.on("data", keep);
+  return { proc, lines };
+}
+
+async function waitHttp(url, proc, timeoutMs = 60000) {
+  const t0 = Date.now();
+  while (Date.now() - t0 < timeoutMs) {
+    if (proc.exitCode !== null) throw new Error(`the server exited with ${proc.exitCode}`);
+    try { const r = await fetch(url); if (r.ok) return; } catch { /* not up yet */ }
+    await sleep(200);
+  }
+  throw new Error(`the server did not answer ${url} within ${timeoutMs} ms`);
+}
+
+/** The Python helper that renders the synthetic scene and converts poses with guidance.frames. */
+class SceneHelper {
+  constructor() {
+    this.proc = spawn(PY, [path.join(ROOT, "tests/client/scene_helper.py")], { cwd: ROOT, stdio: ["pipe", "pipe", "inherit"],
+      env: { ...process.env, PYTHONPATH: [ROOT, process.env.PYTHONPATH].filter(Boolean).join(path.delimiter) } });
+    this.next = 1;
+    this.waiting = new Map();
+    this.ready = new Promise((resolve, reject) => { this._ready = resolve; this.proc.on("exit", (c) => reject(new Error(`scene helper exited ${c}`))); });
+    readline.createInterface({ input: this.proc.stdout }).on("line", (line) => {
+      const msg = JSON.parse(line);
+      if (msg.ready) { this._ready(msg); return; }
+      const w = this.waiting.get(msg.id);
+      this.waiting.delete(msg.id);
+      if (w) msg.error ? w.reject(new Error(msg.error)) : w.resolve(msg);
+    });
+  }
+  request(req) {
+    const id = this.next++;
+    return new Promise((resolve, reject) => {
+      this.waiting.set(id, { resolve, reject });
+      this.proc.stdin.write(JSON.stringify({ ...req, id }) + "\n");
+    });
+  }
+  close() { this.proc.stdin.end(); }
+}
+
+// ---------- the simulated person and the pose maths (phone convention: y up, camera looks down -z) ----------
+
+function quatMul(a, b) {
+  const [ax, ay, az, aw] = a, [bx, by, bz, bw] = b;
+  return [aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+    aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz];
+}
+const axisQuat = (axis, rad) => { const s = Math.sin(rad / 2); return [axis[0] * s, axis[1] * s, axis[2] * s, Math.cos(rad / 2)]; };
+
+/** world_from_cam (column-major 16) of a position and quaternion [x, y, z, w]. */
+function matrixOf(p, q) {
+  const [x, y, z, w] = q;
+  return [1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 2 * (x * z - y * w), 0,
+    2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w), 0,
+    2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y), 0,
+    p[0], p[1], p[2], 1];
+}
+
+function rotationAngleDeg(a, b) {
+  // angle of R_a^T R_b from the trace; a, b column-major 4x4
+  let tr = 0;
+  for (let i = 0; i < 3; i++) for (let k = 0; k < 3; k++) tr += a[i * 4 + k] * b[i * 4 + k];
+  return (Math.acos(Math.min(1, Math.max(-1, (tr - 1) / 2))) * 180) / Math.PI;
+}
+const dist3 = (a, b) => Math.hypot(a[12] - b[12], a[13] - b[13], a[14] - b[14]);
+
+class Person {
+  constructor(seed = 1) { this.p = [0, 0, 0]; this.yaw = 0; this.pitch = 0; this.roll = 0; this.s = seed; }
+  rand() { this.s = (this.s * 1103515245 + 12345) % 2147483648; return this.s / 2147483648; }
+  quat() {
+    const qy = axisQuat([0, 1, 0], this.yaw), qx = axisQuat([1, 0, 0], this.pitch), qz = axisQuat([0, 0, 1], this.roll);
+    return quatMul(quatMul(qy, qx), qz);
+  }
+  matrix() { return matrixOf(this.p, this.quat()); }
+  /** Do what the screen says, as a person would: roughly the amount (80-100 %), in the person's frame. */
+  apply(action, amount, unit) {
+    const k = 0.8 + 0.2 * this.rand();
+    const m = unit === "cm" ? (amount / 100) * k : 0;
+    const r = unit === "deg" ? ((amount * Math.PI) / 180) * k : 0;
+    const right = [Math.cos(this.yaw), 0, -Math.sin(this.yaw)], fwd = [-Math.sin(this.yaw), 0, -Math.cos(this.yaw)];
+    const add = (v, s) => { for (let i = 0; i < 3; i++) this.p[i] += v[i] * s; };
+    switch (action) {
+      case "move_right": add(right, m); break;
+      case "move_left": add(right, -m); break;
+      case "move_forward": add(fwd, m); break;
+      case "move_back": add(fwd, -m); break;
+      case "move_up": this.p[1] += m; break;
+      case "move_down": this.p[1] -= m; break;
+      case "turn_left": this.yaw += r; break;
+      case "turn_right": this.yaw -= r; break;
+      case "tilt_up": this.pitch += r; break;
+      case "tilt_down": this.pitch -= r; break;
+      case "roll_left": this.roll += r; break;
+      case "roll_right": this.roll -= r; break;
+      default: return false;
+    }
+    return true;
+  }
+}
+
+// iwer's device starts at (0, 1.6, 0) and its 'local' space is the pose the session starts in, so the person keeps
+// the pose in that local frame (what the app sees) and the device gets it 1.6 m up.
+const EYE_HEIGHT = 1.6;
+
+async function pushPose(page, person) {
+  const q = person.quat();
+  await page.evaluate(([p, q, h]) => {
+    const d = window.__xrDevice;
+    d.position.set(p[0], p[1] + h, p[2]);
+    d.quaternion.set(q[0], q[1], q[2], q[3]);
+  }, [person.p, q, EYE_HEIGHT]);
+}
+
+function readInstruction(page) {
+  return page.evaluate(() => {
+    const el = document.getElementById("instruction");
+    return { action: el.dataset.action, amount: Number(el.dataset.amount), unit: el.dataset.unit, tone: el.dataset.tone,
+      seq: Number(el.dataset.seq || 0), sentAt: Number(el.dataset.sentAt || 0), text: document.getElementById("instruction-text").textContent,
+      mode: document.body.dataset.mode, now: performance.now() };
+  });
+}
+
+/** Follow the on-screen instructions until `done()`; each move waits for guidance computed after it. */
+async function follow(page, person, { done, timeoutMs, settleMs = 250, onMove = () => {} }) {
+  const t0 = Date.now();
+  let movedAt = -Infinity;
+  let moves = 0;
+  while (Date.now() - t0 < timeoutMs) {
+    if (await done()) return moves;
+    const ins = await readInstruction(page);
+    if (ins.sentAt > movedAt + settleMs && person.apply(ins.action, ins.amount, ins.unit)) {
+      await pushPose(page, person);
+      movedAt = (await readInstruction(page)).now;
+      moves += 1;
+      await onMove(ins, moves);
+    }
+    await sleep(50);
+  }
+  throw new Error(`the instructions did not get there within ${timeoutMs} ms (last: ${(await readInstruction(page)).text})`);
+}
+
+const DEVICE_SCRIPT = (fovy) => `
+  (() => {
+    const config = {
+      name: "Synthetic Android phone (ARCore-like)", controllerConfig: undefined,
+      supportedSessionModes: ["inline", "immersive-ar"],
+      supportedFeatures: ["viewer", "local", "local-floor", "unbounded", "dom-overlay", "hit-test", "anchors"],
+      supportedFrameRates: [30, 60], isSystemKeyboardSupported: false, internalNominalFrameRate: 30,
+      environmentBlendModes: { "immersive-ar": "alpha-blend" }, interactionMode: "screen-space",
+      userAgent: navigator.userAgent,
+    };
+    // one camera, no eye offset (ipd 0), as on a phone
+    const device = new IWER.XRDevice(config, { stereoEnabled: false, ipd: 0, fovy: ${fovy} });
+    device.installRuntime({ forceInstall: true });
+    window.__xrDevice = device;
+  })();`;
+
+test("phone client end to end: capture plan, recommendation, final photo", { skip, timeout: 20 * 60 * 1000 }, async (t) => {
+  fs.mkdirSync(OUT, { recursive: true });
+  console.log(`# screenshots: ${OUT}`);
+  const dataDir = fs.mkdtempSync(path.join(os.tmpdir(), "vantage-e2e-"));
+  const port = await freePort();
+  const server = startServer(port, dataDir);
+  const helper = new SceneHelper();
+  const base = `http://127.0.0.1:${port}`;
+  let browser;
+  t.after(async () => {
+    if (browser) await browser.close().catch(() => {});
+    helper.close();
+    server.proc.kill("SIGTERM");
+    await new Promise((r) => (server.proc.exitCode !== null ? r() : server.proc.on("exit", r)));
+    fs.rmSync(dataDir, { recursive: true, force: true });
+  });
+  try {
+    await waitHttp(`${base}/api/v1/health`, server.proc);
+  } catch (err) {
+    throw new Error(`${err.message}\n${server.lines.join("\n")}`);
+  }
+  await helper.ready;
+
+  // A session with a small plan, as the dashboard would create it.
+  const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
+    body: JSON.stringify(PLAN) })).json();
+  assert.ok(created.id && created.token && created.pair_url, JSON.stringify(created));
+  const auth = { Authorization: `Bearer ${created.token}` };
+  const getSession = async () => (await fetch(`${base}/api/v1/sessions/${created.id}`, { headers: auth })).json();
+  const pair = new URL(created.pair_url);
+  const pairUrl = `${base}${pair.pathname}${pair.search}${pair.search ? "&" : "?"}frame=${FRAME}${pair.hash}`;
+  log("pairing", pairUrl.replace(/token=[^&]+/, "token=…"));
+
+  browser = await playwright.chromium.launch({
+    executablePath: CHROMIUM,
+    args: ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+      "--disable-quic", "--no-first-run", "--disable-sync", "--disable-dev-shm-usage"],
+  });
+  const context = await browser.newContext({ viewport: VIEWPORT, deviceScaleFactor: 1, hasTouch: true });
+  await context.addInitScript({ path: require.resolve("iwer/build/iwer.min.js") });
+  await context.addInitScript({ content: DEVICE_SCRIPT(FOVY) });
+  await context.exposeFunction("__vantageTestCamera", async (req) => (await helper.request({ op: "render", ...req })).jpeg);
+  const page = await context.newPage();
+  const errors = [];
+  page.on("pageerror", (e) => errors.push(String(e)));
+  page.on("console", (m) => { if (m.type() === "error") errors.push(m.text()); });
+  const shot = async (name) => { await page.screenshot({ path: path.join(OUT, `${name}.png`) }); log("screenshot", name); };
+
+  await page.goto(pairUrl);
+  await page.waitForFunction(() => !document.getElementById("start-ar").disabled, null, { timeout: 20000 });
+  assert.ok(!page.url().includes(created.token), "the token is cleaned from the address bar");
+  await shot("01-intro");
+  const person = new Person(7);
+  await pushPose(page, person);
+  await page.click("#start-ar");
+  await page.waitForFunction(() => document.body.dataset.mode === "capture", null, { timeout: 20000 });
+  await page.waitForFunction(() => Number(document.getElementById("progress").dataset.total) > 0, null, { timeout: 20000 });
+  const total = Number(await page.getAttribute("#progress", "data-total"));
+  log("plan views", total);
+  await page.waitForFunction(() => document.getElementById("instruction").dataset.seq !== "", null, { timeout: 20000 });
+  await shot("02-capture-start");
+  // The app reads the device pose exactly as WebXR gives it.
+  {
+    const probe = new Person(3);
+    probe.p = [0.1, 0.2, 0.3]; probe.yaw = 0.2; probe.pitch = 0.1;
+    await pushPose(page, probe);
+    await sleep(300);
+    const seen = await page.evaluate(() => window.__vantage.latest.world_from_cam);
+    const want = probe.matrix();
+    const off = Math.max(...want.map((x, i) => Math.abs(x - seen[i])));
+    assert.ok(off < 1e-5, `the app sees ${JSON.stringify(seen)} for the device pose ${JSON.stringify(want)}`);
+    await pushPose(page, person);
+    await sleep(300);
+  }
+
+  // Capture: walk the plan by the instructions; the app captures by itself when the server says so.
+  const held = [];  // every pose the device was put in, to match the uploaded views against
+  held.push(person.matrix());
+  let shotMid = false;
+  const tCapture = Date.now();
+  await follow(page, person, {
+    timeoutMs: 240000,
+    done: async () => {
+      const p = await page.evaluate(() => ({ done: Number(document.getElementById("progress").dataset.done), views: Number(document.getElementById("progress").dataset.views),
+        pending: window.__vantage.pending.view }));
+      if (!shotMid && p.done >= Math.ceil(total / 2)) { shotMid = true; await shot("03-capture-half"); }
+      return p.done >= total && p.pending === 0;
+    },
+    onMove: async () => { held.push(person.matrix()); },
+  });
+  log(`capture took ${((Date.now() - tCapture) / 1000).toFixed(1)} s`);
+  await shot("04-capture-done");
+
+  // Every view reached the server with the pose the device had when it was taken, and its photo shows that pose.
+  const state = await getSession();
+  assert.equal(state.coverage.total, total);
+  assert.equal(state.coverage.done.length, total, "every plan cell is covered");
+  assert.ok(state.views.length >= total, `${state.views.length} views for ${total} cells`);
+  for (const v of state.views) {
+    const m = v.world_from_cam;
+    assert.equal(m.length, 16);
+    const offs = held.map((h) => Math.max(...h.map((x, i) => Math.abs(x - m[i]))));
+    const best = Math.min(...offs);
+    if (best >= 1e-5) log("sent", JSON.stringify(m.map((x) => +x.toFixed(4))), "\nnearest held", JSON.stringify(held[offs.indexOf(best)].map((x) => +x.toFixed(4))));
+    assert.ok(best < 1e-5, `view ${v.id} was sent with a pose the device never had (off by ${best})`);
+    const cv = (await helper.request({ op: "cam_from_world", world_from_cam: m })).cam_from_world;
+    const R = [0, 1, 2].map((i) => [0, 1, 2].map((k) => cv[i][k]));
+    const C = [0, 1, 2].map((k) => -(R[0][k] * cv[0][3] + R[1][k] * cv[1][3] + R[2][k] * cv[2][3]));
+    assert.ok(Math.hypot(C[0] - m[12], C[1] - m[13], C[2] - m[14]) < 1e-5, "OpenCV camera centre = WebXR translation");
+    assert.ok(Math.abs(R[2][0] + m[8]) < 1e-5 && Math.abs(R[2][1] + m[9]) < 1e-5 && Math.abs(R[2][2] + m[10]) < 1e-5,
+      "OpenCV +z = WebXR -z (viewing direction)");
+    assert.ok(v.width === FRAME && v.height === FRAME * 3 / 4, `view size ${v.width}x${v.height}`);
+  }
+  const img = await fetch(`${base}${state.views[0].image_url}`, { headers: auth });
+  assert.equal(img.status, 200);
+  const bytes = Buffer.from(await img.arrayBuffer());
+  assert.ok(bytes[0] === 0xff && bytes[1] === 0xd8, "the photo is a JPEG");
+  const projection = await page.evaluate(() => window.__vantage.latest.projection);
+  const check = await helper.request({ op: "compare", jpeg: bytes.toString("base64"), world_from_cam: state.views[0].world_from_cam,
+    projection, width: state.views[0].width, height: state.views[0].height });
+  assert.ok(check.psnr > 25, `the first photo matches a render of its pose (PSNR ${check.psnr})`);
+
+  // Recommendation.
+  await page.click("#find-best");
+  await page.waitForFunction(() => document.getElementById("job").dataset.state === "running" || document.body.dataset.mode === "final",
+    null, { timeout: 60000 });
+  await shot("05-recommending");
+  const tRec = Date.now();
+  await page.waitForFunction(() => document.body.dataset.mode === "final" || document.getElementById("job").dataset.state === "failed",
+    null, { timeout: 15 * 60 * 1000, polling: 500 });
+  const jobState = await page.getAttribute("#job", "data-state");
+  assert.notEqual(jobState, "failed", `the recommendation failed: ${await page.textContent("#job-text")}\n${server.lines.slice(-30).join("\n")}`);
+  log(`recommendation took ${((Date.now() - tRec) / 1000).toFixed(1)} s`);
+  const rec = (await getSession()).recommendation;
+  assert.ok(rec && rec.best && rec.best.ar_world_from_cam, "the recommendation has a pose in the phone's frame");
+  await page.waitForFunction(() => document.getElementById("instruction").dataset.seq !== "" && document.body.dataset.mode === "final", null, { timeout: 20000 });
+  await page.waitForFunction(() => !document.getElementById("preview").hidden && document.getElementById("preview").naturalWidth > 0, null, { timeout: 20000 });
+  await shot("06-final-guidance");
+
+  // Final: walk to the recommended pose by the instructions until the app takes the final photo.
+  let shotNear = false;
+  await follow(page, person, {
+    timeoutMs: 180000,
+    done: async () => {
+      const mode = await page.evaluate(() => document.body.dataset.mode);
+      if (!shotNear && mode === "final" && (await readInstruction(page)).tone === "aligned") { shotNear = true; await shot("07-final-aligned"); }
+      return mode === "done";
+    },
+  });
+  await page.waitForFunction(() => document.getElementById("result-final").naturalWidth > 0, null, { timeout: 10000 });
+  await shot("08-done");
+  const fin = (await getSession()).final;
+  assert.ok(fin && fin.world_from_cam, "the final photo is on the server with its pose");
+  const target = rec.best.ar_world_from_cam;
+  const dPos = dist3(fin.world_from_cam, target), dAng = rotationAngleDeg(fin.world_from_cam, target);
+  log(`final photo: ${(dPos * 100).toFixed(1)} cm and ${dAng.toFixed(2)} deg from the recommended pose`);
+  assert.ok(dPos <= 0.075 && dAng <= 4.5, `the final photo is at the recommended pose (${dPos} m, ${dAng} deg)`);
+  const finalImg = await fetch(`${base}${fin.image_url}`, { headers: auth });
+  assert.equal(finalImg.status, 200);
+
+  // Portrait too.
+  await page.setViewportSize({ width: 400, height: 760 });
+  await sleep(300);
+  await shot("09-done-portrait");
+  assert.deepEqual(errors.filter((e) => !/favicon|service worker/i.test(e)), [], "no errors in the page");
+});
