@@ -1,0 +1,692 @@
+"""Camera poses with pycolmap (CPU): structure-from-motion for a folder of photos, and triangulation with known
+(AR) poses for phone captures.
+
+`estimate_poses` runs SIFT extraction (downscaled to ``max_size``), matching (exhaustive for small sets, sequential
+for long ones, spatial when pose priors exist), geometric verification and GLOMAP (``global_mapping``) or the
+incremental mapper, falling back to the other when fewer than 90% of the images register. The model is checked
+(`server.pipeline.sfm_quality`) and repaired where possible; an unreliable model is flagged in ``scene.json``.
+COLMAP's own log goes to ``OUT/colmap.log``; the terminal gets one progress bar per stage.
+
+`triangulate_known_poses` keeps the views' poses fixed (metric AR poses), matches features and triangulates points,
+giving metric depth bounds; ``refine=True`` adds a bundle adjustment and keeps the original poses beside the refined.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from server.errors import VantageError
+from server.pipeline import sfm_quality
+from server.pipeline.geometry import camera_center
+from server.pipeline.scene import Bounds, Camera, Scene, View, depth_bounds_from_points, write_scene
+
+IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+EXHAUSTIVE_MAX_IMAGES = 60  # above this, sequential (or spatial) matching
+REGISTERED_FALLBACK = 0.9  # try the other mapper below this registered fraction
+MIN_VIEWS = 3
+MAPPERS = ("global", "incremental")
+LOG_NAME = "colmap.log"
+DB_NAME = "database.db"
+MIN_IMAGE_SIDE = 32
+
+Progress = Callable[[str, float], None]
+_FD_LOCK = threading.Lock()  # the log capture redirects the process's fd 1/2: one capture at a time
+
+
+# ---------------------------------------------------------------- log capture and progress
+
+
+@contextlib.contextmanager
+def colmap_log(path: Path):
+    """Send everything written to fd 1 and 2 (COLMAP's glog, Ceres) to ``path`` for the duration."""
+    import pycolmap
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pycolmap.logging.minloglevel = 0
+    with _FD_LOCK:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        saved = {n: os.dup(n) for n in (1, 2)}
+        try:
+            for n in (1, 2):
+                os.dup2(fd, n)
+            yield path
+        finally:
+            for n, s in saved.items():
+                os.dup2(s, n)
+                os.close(s)
+            os.close(fd)
+
+
+class _Stages:
+    """One tqdm bar per stage on the real terminal (fd 2 as it was before any log capture) plus the caller's
+    ``progress(stage, fraction)`` callback; the fraction is over all stages."""
+
+    WEIGHTS = {"images": 0.03, "features": 0.3, "matching": 0.3, "mapping": 0.3, "quality": 0.07}
+
+    def __init__(self, progress: Progress | None, weights: dict | None = None):
+        self.progress = progress
+        self.weights = weights or self.WEIGHTS
+        self.done = 0.0
+        self.bar = None
+        self.stage = None
+        try:
+            self.term = os.fdopen(os.dup(2), "w", buffering=1)
+        except OSError:
+            self.term = None
+
+    def start(self, stage: str, total: int, desc: str):
+        from tqdm import tqdm
+
+        self.finish()
+        self.stage, self.total, self.count = stage, max(int(total), 1), 0
+        self.bar = tqdm(total=self.total, desc=desc, file=self.term or sys.stderr, leave=True,
+                        disable=self.term is None, dynamic_ncols=True)
+        self._report()
+
+    def update(self, n: int = 1):
+        self.count = min(self.count + n, self.total)
+        if self.bar is not None:
+            self.bar.update(n)
+        self._report()
+
+    def _report(self):
+        if self.progress is not None and self.stage is not None:
+            w = self.weights.get(self.stage, 0.0)
+            self.progress(self.stage, min(1.0, self.done + w * self.count / self.total))
+
+    def finish(self):
+        if self.bar is not None:
+            self.bar.update(self.total - self.count)
+            self.bar.close()
+            self.done += self.weights.get(self.stage, 0.0)
+            self.bar = None
+
+    def close(self):
+        self.finish()
+        if self.progress is not None:
+            self.progress("done", 1.0)
+        if self.term is not None:
+            with contextlib.suppress(Exception):
+                self.term.close()
+            self.term = None
+
+
+# ---------------------------------------------------------------- input images
+
+
+@dataclass
+class ImageSet:
+    """The usable images of a folder (names relative to ``folder``, sorted) and what was skipped, with why."""
+
+    folder: Path
+    names: list[str]
+    sizes: dict[str, tuple[int, int]]
+    skipped: list[dict]
+
+
+def list_images(images_dir: str | os.PathLike, stages: _Stages | None = None) -> ImageSet:
+    """Every decodable image in ``images_dir`` (recursively, sorted by name); non-images, corrupt files, tiny
+    images and identical duplicates are skipped and listed with a reason."""
+    from PIL import Image
+
+    folder = Path(images_dir)
+    if not folder.is_dir():
+        raise VantageError(f"image folder {folder} does not exist; give a folder of photos")
+    files = sorted(p for p in folder.rglob("*") if p.is_file() and not any(part.startswith(".")
+                   for part in p.relative_to(folder).parts))
+    if stages:
+        stages.start("images", len(files), "checking images")
+    names, sizes, skipped, seen = [], {}, [], {}
+    for path in files:
+        name = path.relative_to(folder).as_posix()
+        if stages:
+            stages.update()
+        if path.suffix.lower() not in IMAGE_EXTENSIONS:
+            skipped.append({"name": name, "reason": "not an image file"})
+            continue
+        try:
+            with Image.open(path) as im:
+                im.load()  # decodes everything: a truncated or corrupt file fails here
+                size = im.size
+                pixels = np.asarray(im.convert("RGB"))
+        except Exception as exc:  # PIL raises many types for corrupt data
+            skipped.append({"name": name, "reason": f"cannot be decoded ({type(exc).__name__}: {exc})"[:200]})
+            continue
+        if min(size) < MIN_IMAGE_SIDE:
+            skipped.append({"name": name, "reason": f"too small ({size[0]}x{size[1]})"})
+            continue
+        digest = hashlib.sha1(pixels.tobytes()).hexdigest()
+        if digest in seen:
+            skipped.append({"name": name, "reason": f"identical duplicate of {seen[digest]}"})
+            continue
+        seen[digest] = name
+        names.append(name)
+        sizes[name] = size
+    return ImageSet(folder, names, sizes, skipped)
+
+
+def _describe_skipped(skipped: list[dict], limit: int = 3) -> str:
+    if not skipped:
+        return ""
+    parts = [f"{s['name']} ({s['reason'].split(' (')[0]})" for s in skipped[:limit]]
+    more = f" and {len(skipped) - limit} more" if len(skipped) > limit else ""
+    return f"; skipped {', '.join(parts)}{more}"
+
+
+# ---------------------------------------------------------------- pycolmap steps
+
+
+def _threads() -> int:
+    return max(1, min(os.cpu_count() or 1, 8))
+
+
+def _extraction_options(max_size: int):
+    """SIFT on the image downscaled to ``max_size`` (keypoints come back in full-resolution pixels). No upsampled
+    first octave: on flower it costs 3-4x the time for no gain in accuracy."""
+    import pycolmap
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = int(max_size)
+    extraction.num_threads = _threads()
+    extraction.use_gpu = False
+    extraction.sift.first_octave = 0
+    return extraction
+
+
+def _extract(db: Path, images: ImageSet, max_size: int, focal_px: float | None, seed: int, stages: _Stages,
+             log: Path) -> None:
+    import pycolmap
+
+    same_size = len(set(images.sizes.values())) == 1
+    mode = pycolmap.CameraMode.SINGLE if same_size else pycolmap.CameraMode.AUTO
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "SIMPLE_RADIAL"
+    extraction = _extraction_options(max_size)
+    stages.start("features", len(images.names), "extracting features")
+    with colmap_log(log):
+        pycolmap.Database.open(str(db)).close()
+        pycolmap.import_images(str(db), str(images.folder), camera_mode=mode, image_names=images.names,
+                               options=reader)
+    if focal_px is not None:
+        _set_focal_prior(db, float(focal_px))
+    chunk = max(1, len(images.names) // 10)
+    for i in range(0, len(images.names), chunk):
+        part = images.names[i:i + chunk]
+        with colmap_log(log):
+            pycolmap.extract_features(str(db), str(images.folder), image_names=part, camera_mode=mode,
+                                      reader_options=reader, extraction_options=extraction,
+                                      device=pycolmap.Device.cpu)
+        stages.update(len(part))
+
+
+def _set_focal_prior(db_path: Path, focal_px: float, scale_by_width: dict | None = None) -> None:
+    """Give every camera in the database this focal length (pixels at the image's resolution) as a prior."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for cam in db.read_all_cameras():
+            f = focal_px * (scale_by_width or {}).get(cam.width, 1.0)
+            for idx in cam.focal_length_idxs():
+                params = cam.params
+                params[idx] = f
+                cam.params = params
+            cam.has_prior_focal_length = True
+            db.update_camera(cam)
+    finally:
+        db.close()
+
+
+def _match(db: Path, n: int, strategy: str, seed: int, stages: _Stages, log: Path) -> str:
+    """Feature matching + geometric verification; returns the strategy used."""
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = _threads()
+    matching.use_gpu = False
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = seed
+    if strategy == "auto":
+        strategy = "exhaustive" if n <= EXHAUSTIVE_MAX_IMAGES else "sequential"
+    stages.start("matching", 1, f"matching ({strategy})")
+    with colmap_log(log):
+        if strategy == "exhaustive":
+            pycolmap.match_exhaustive(str(db), matching_options=matching, verification_options=verification,
+                                      device=pycolmap.Device.cpu)
+        elif strategy == "sequential":
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = 10
+            pairing.quadratic_overlap = True
+            pycolmap.match_sequential(str(db), matching_options=matching, pairing_options=pairing,
+                                      verification_options=verification, device=pycolmap.Device.cpu)
+        elif strategy == "spatial":
+            pairing = pycolmap.SpatialPairingOptions()
+            pairing.max_num_neighbors = min(50, max(10, n // 2))
+            pycolmap.match_spatial(str(db), matching_options=matching, pairing_options=pairing,
+                                   verification_options=verification, device=pycolmap.Device.cpu)
+        else:
+            raise ValueError(f"unknown matching strategy {strategy!r}")
+    stages.update()
+    return strategy
+
+
+def _map(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: int, stages: _Stages, log: Path):
+    """Run one mapper; returns the largest reconstruction or None."""
+    import pycolmap
+
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    pycolmap.set_random_seed(seed)
+    stages.start("mapping", n if mapper == "incremental" else 1, f"mapping ({mapper})")
+    with colmap_log(log):
+        if mapper == "global":
+            options = pycolmap.GlobalPipelineOptions()
+            options.num_threads = _threads()
+            options.random_seed = seed
+            # bounded track set for global positioning (10x faster); retriangulation restores all points
+            options.mapper.track_required_tracks_per_view = 300
+            options.mapper.keep_max_num_tracks = max(3000, 100 * n)
+            options.mapper.global_positioning.use_gpu = False
+            options.mapper.bundle_adjustment.ceres.use_gpu = False
+            recs = pycolmap.global_mapping(str(db), str(image_dir), str(out), options)
+        elif mapper == "incremental":
+            options = pycolmap.IncrementalPipelineOptions()
+            options.num_threads = _threads()
+            options.random_seed = seed
+            options.mapper.init_min_tri_angle = 4.0  # forward-facing captures have small baselines
+            options.min_model_size = 3
+            recs = pycolmap.incremental_mapping(str(db), str(image_dir), str(out), options,
+                                                next_image_callback=lambda: stages.update())
+        else:
+            raise VantageError(f"unknown mapper {mapper!r}; use one of {', '.join(MAPPERS)}")
+    if not recs:
+        return None
+    return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
+# ---------------------------------------------------------------- model -> numbers -> scene
+
+
+def _cam_from_world(image) -> np.ndarray:
+    return np.asarray(image.cam_from_world().matrix(), dtype=np.float64)
+
+
+def _registered(rec) -> dict[str, object]:
+    return {img.name: img for img in rec.images.values() if img.has_pose}
+
+
+def model_quality(rec, names: list[str], ordered: bool, ar_centres: dict | None = None) -> sfm_quality.Quality:
+    """The quality verdict of a pycolmap model over the input ``names`` (in input order)."""
+    reg = _registered(rec)
+    order = [n for n in names if n in reg]
+    poses = np.stack([_cam_from_world(reg[n]) for n in order]) if order else np.zeros((0, 3, 4))
+    ppv = [reg[n].num_points3D for n in order]
+    ar = None
+    if ar_centres:
+        ar = np.array([ar_centres.get(n, [np.nan] * 3) for n in order], dtype=np.float64).reshape(-1, 3)
+    n_points = rec.num_points3D()
+    reproj = rec.compute_mean_reprojection_error() if n_points else float("inf")
+    track = rec.compute_mean_track_length() if n_points else 0.0
+    return sfm_quality.assess(order, poses, len(names), reproj, track, ppv, n_points, ordered, ar)
+
+
+def _camera_of(cam) -> Camera:
+    """A scene Camera (pinhole K, distortion kept as COLMAP's model + params) from a pycolmap camera."""
+    K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
+    model = cam.model_name if hasattr(cam, "model_name") else str(cam.model).split(".")[-1]
+    extra = [float(cam.params[i]) for i in cam.extra_params_idxs()]
+    distortion = {"model": model, "params": extra} if extra else None
+    return Camera(K, int(cam.width), int(cam.height), distortion)
+
+
+def points_and_observations(rec) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """All 3D points (N, 3) and, per image id, the indices of the points it observes."""
+    ids = list(rec.points3D.keys())
+    if not ids:
+        return np.zeros((0, 3)), {}
+    index = {pid: i for i, pid in enumerate(ids)}
+    xyz = np.array([rec.points3D[pid].xyz for pid in ids], dtype=np.float64)
+    seen: dict[int, list[int]] = {}
+    for pid in ids:
+        for el in rec.points3D[pid].track.elements:
+            seen.setdefault(el.image_id, []).append(index[pid])
+    return xyz, {k: np.asarray(v) for k, v in seen.items()}
+
+
+def _bounds(xyz: np.ndarray, seen: dict, image_id: int, cam_from_world: np.ndarray) -> Bounds | None:
+    pts = xyz[seen[image_id]] if image_id in seen and len(seen[image_id]) >= 5 else xyz
+    return depth_bounds_from_points(pts, cam_from_world)
+
+
+def scene_bounds(views: list[View]) -> Bounds | None:
+    known = [v.bounds for v in views if v.bounds is not None]
+    if not known:
+        return None
+    return Bounds(min(b.near for b in known), max(b.far for b in known))
+
+
+# ---------------------------------------------------------------- structure from motion
+
+
+def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "global", focal_px: float | None = None,
+                   seed: int = 0, progress: Progress | None = None, *, matcher: str = "auto",
+                   ordered: bool | None = None, repair: bool = True, ar_centres: dict | None = None) -> Scene:
+    """Structure from motion for the photos in ``images_dir``; writes ``out_dir/scene.json`` (units up-to-scale,
+    source colmap, per-view and scene depth bounds), ``points3D.npy``, the sparse model ``out_dir/sparse/0`` and
+    ``out_dir/colmap.log``, and returns the scene.
+
+    ``mapper`` "global" (GLOMAP) or "incremental"; the other one is tried when fewer than 90% register.
+    ``matcher`` "auto" | "exhaustive" | "sequential" | "spatial". ``ordered`` says the names are in capture order
+    (video frames, the capture plan's order): neighbour jumps are then checked; None = ordered when sequential
+    matching is used. ``ar_centres`` {name: AR camera centre} adds the Sim(3) residual check. Raises VantageError,
+    saying why and what to try, when fewer than 3 views or fewer than half of the images register."""
+    import pycolmap  # noqa: F401  (fail early with a clear import error)
+
+    if mapper not in MAPPERS:
+        raise VantageError(f"unknown mapper {mapper!r}; use one of {', '.join(MAPPERS)}")
+    if int(max_size) < 64:
+        raise VantageError(f"--max-size must be at least 64 pixels, got {max_size}")
+    if focal_px is not None and not (np.isfinite(focal_px) and focal_px > 0):
+        raise VantageError(f"--focal-px must be a positive number of pixels, got {focal_px}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / LOG_NAME
+    log.write_text("")
+    stages = _Stages(progress)
+    timings: dict[str, float] = {}
+    try:
+        t0 = time.perf_counter()
+        images = list_images(images_dir, stages)
+        timings["images"] = time.perf_counter() - t0
+        n = len(images.names)
+        if n < MIN_VIEWS:
+            raise VantageError(f"{images.folder} holds {n} usable image(s){_describe_skipped(images.skipped)}; "
+                               f"at least {MIN_VIEWS} overlapping photos of the scene are needed")
+        work = out / "work"
+        if work.exists():
+            shutil.rmtree(work)
+        work.mkdir()
+        db = out / DB_NAME
+        if db.exists():
+            db.unlink()
+        t0 = time.perf_counter()
+        _extract(db, images, max_size, focal_px, seed, stages, log)
+        timings["features"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        used_matcher = _match(db, n, matcher, seed, stages, log)
+        timings["matching"] = time.perf_counter() - t0
+        if ordered is None:
+            ordered = used_matcher == "sequential"
+
+        attempts = []
+        t0 = time.perf_counter()
+
+        def attempt(label: str, db_path: Path, which: str):
+            rec = _map(db_path, images.folder, work / label, which, n, seed, stages, log)
+            q = model_quality(rec, images.names, ordered, ar_centres) if rec is not None else None
+            attempts.append({"attempt": label, "mapper": which,
+                             "registered": q.registered if q else 0,
+                             "reliable": q.reliable if q else False,
+                             "reasons": q.reasons if q else ["no model"]})
+            return rec, q
+
+        best = attempt("first", db, mapper)
+        other = MAPPERS[1 - MAPPERS.index(mapper)]
+
+        def better(a, b):
+            return b if (b[1] is not None and (a[1] is None or b[1].score() > a[1].score())) else a
+
+        if best[1] is None or best[1].registered_fraction < REGISTERED_FALLBACK:
+            best = better(best, attempt("fallback", db, other))
+        if repair and best[1] is not None and not best[1].reliable:
+            if ordered and used_matcher == "exhaustive":
+                seq_db = work / "sequential.db"
+                shutil.copy(db, seq_db)
+                d = pycolmap.Database.open(str(seq_db))
+                d.clear_matches()
+                d.clear_two_view_geometries()
+                d.close()
+                _match(seq_db, n, "sequential", seed, stages, log)
+                best = better(best, attempt("sequential-matching", seq_db, mapper))
+            if not best[1].reliable and not any(a["mapper"] == other for a in attempts):
+                best = better(best, attempt("other-mapper", db, other))
+            if not best[1].reliable and focal_px is None:
+                focal_db = work / "focal.db"
+                shutil.copy(db, focal_db)
+                cams = list(best[0].cameras.values())
+                _set_focal_prior(focal_db, float(cams[0].mean_focal_length()),
+                                 {c.width: c.mean_focal_length() / cams[0].mean_focal_length() for c in cams})
+                best = better(best, attempt("focal-from-first-pass", focal_db, "global"))
+        timings["mapping"] = time.perf_counter() - t0
+        rec, quality = best
+        if rec is None:
+            raise VantageError(_failure_message(db, images, 0))
+        registered = quality.registered
+        if registered < MIN_VIEWS or registered < n / 2:
+            raise VantageError(_failure_message(db, images, registered, rec))
+        stages.start("quality", 1, "writing the scene")
+        scene = _scene_from_model(rec, images, out, quality, attempts, used_matcher, max_size, seed, timings)
+        sparse = out / "sparse" / "0"
+        if sparse.exists():
+            shutil.rmtree(sparse)
+        sparse.mkdir(parents=True)
+        rec.write(str(sparse))
+        shutil.rmtree(work, ignore_errors=True)
+        write_scene(scene, out)
+        stages.update()
+        return scene
+    finally:
+        stages.close()
+
+
+def _failure_message(db: Path, images: ImageSet, registered: int, rec=None) -> str:
+    """Why the reconstruction failed and what to try."""
+    import pycolmap
+
+    n = len(images.names)
+    connected = set()
+    try:
+        d = pycolmap.Database.open(str(db))
+        id_to_name = {im.image_id: im.name for im in d.read_all_images()}
+        pair_ids, geoms = d.read_two_view_geometries()
+        for pid, g in zip(pair_ids, geoms):
+            if len(g.inlier_matches) >= 15:
+                a, b = pycolmap.pair_id_to_image_pair(pid)
+                connected.update({id_to_name.get(a), id_to_name.get(b)})
+        d.close()
+    except Exception:  # diagnosis is best effort; the failure itself is certain
+        pass
+    lonely = [name for name in images.names if name not in connected]
+    why = []
+    if lonely:
+        shown = ", ".join(lonely[:4]) + (f" and {len(lonely) - 4} more" if len(lonely) > 4 else "")
+        why.append(f"{len(lonely)} of {n} images share too few feature matches with any other ({shown})")
+    if registered == 0:
+        why.append("no initial image pair with enough matches and baseline was found")
+    reason = "; ".join(why) or "the images do not form one consistent model"
+    return (f"only {registered} of {n} images registered (need at least {MIN_VIEWS} and at least half): {reason}"
+            f"{_describe_skipped(images.skipped)}. Try photos of one scene that overlap by 60-80% and are sharp and "
+            f"textured, a larger --max-size, --focal-px if you know the focal length, or --mapper incremental")
+
+
+def _scene_from_model(rec, images: ImageSet, out: Path, quality: sfm_quality.Quality, attempts: list,
+                      matcher: str, max_size: int, seed: int, timings: dict) -> Scene:
+    reg = _registered(rec)
+    xyz, seen = points_and_observations(rec)
+    views = []
+    for name in images.names:
+        if name not in reg:
+            continue
+        img = reg[name]
+        cam_from_world = _cam_from_world(img)
+        path = images.folder / name
+        rel = Path(os.path.relpath(path.resolve(), out.resolve())).as_posix()
+        views.append(View(rel, _camera_of(rec.cameras[img.camera_id]), cam_from_world,
+                          _bounds(xyz, seen, img.image_id, cam_from_world)))
+    unregistered = [Path(os.path.relpath((images.folder / n).resolve(), out.resolve())).as_posix()
+                    for n in images.names if n not in reg]
+    extra = {"poses_quality": quality.to_json() | {"attempts": attempts},
+             "colmap": {"matcher": matcher, "mapper": next(a["mapper"] for a in attempts
+                                                             if a["registered"] == quality.registered),
+                        "max_size": int(max_size), "seed": int(seed), "log": LOG_NAME, "sparse": "sparse/0",
+                        "timings_s": {k: round(v, 2) for k, v in timings.items()}}}
+    if images.skipped:
+        extra["skipped"] = images.skipped
+    if not quality.reliable:
+        extra["poses_quality"]["unreliable"] = "; ".join(quality.reasons)
+    return Scene(views, units="up-to-scale", source="colmap", bounds=scene_bounds(views), root=out,
+                 unregistered=unregistered, points_world=xyz, extra=extra)
+
+
+# ---------------------------------------------------------------- known poses
+
+
+def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progress: Progress | None = None,
+                            *, max_size: int = 1600, seed: int = 0) -> Scene:
+    """Sparse points and depth bounds for a scene whose poses are known (the phone's metric AR poses): match
+    features, triangulate with the poses and intrinsics fixed. ``refine=True`` then runs bundle adjustment from
+    the AR poses, maps the result back onto the AR frame by a Sim(3) of the camera centres, and records the
+    original pose of each view in ``view.extra["ar_cam_from_world"]``. Returns a new Scene (units unchanged,
+    points_world filled, bounds set); COLMAP's log goes to ``work_dir/colmap.log``."""
+    import pycolmap
+
+    from guidance.align import ransac_umeyama
+
+    if len(scene.views) < 2:
+        raise VantageError(f"known-pose triangulation needs at least 2 views, the scene has {len(scene.views)}")
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    log = work / LOG_NAME
+    log.write_text("")
+    stages = _Stages(progress, {"features": 0.35, "matching": 0.35, "mapping": 0.25, "quality": 0.05})
+    try:
+        paths = [scene.image_path(i).resolve() for i in range(len(scene.views))]
+        for p in paths:
+            if not p.is_file():
+                raise VantageError(f"image {p} of the scene does not exist; check the scene's image names")
+        root = Path(os.path.commonpath([p.parent for p in paths]))
+        names = [p.relative_to(root).as_posix() for p in paths]
+        db = work / DB_NAME
+        if db.exists():
+            db.unlink()
+        rec = pycolmap.Reconstruction()
+        cam_ids: dict[tuple, int] = {}
+        for i, view in enumerate(scene.views):
+            cam = view.camera
+            key = (cam.width, cam.height, tuple(np.round(np.asarray(cam.K).ravel(), 6)))
+            if key not in cam_ids:
+                cam_ids[key] = len(cam_ids) + 1
+                K = cam.K
+                pc = pycolmap.Camera(model="PINHOLE", width=cam.width, height=cam.height,
+                                     params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=cam_ids[key])
+                rec.add_camera_with_trivial_rig(pc)
+            image = pycolmap.Image(name=names[i], camera_id=cam_ids[key], image_id=i + 1)
+            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(view.cam_from_world)[:3]))
+        # the database mirrors the model's cameras, rigs, frames and images (same ids); then features and matches
+        d = pycolmap.Database.open(str(db))
+        for cam_id in sorted(rec.cameras):
+            d.write_camera(rec.cameras[cam_id], use_camera_id=True)
+        for rig_id in sorted(rec.rigs):
+            d.write_rig(rec.rigs[rig_id], use_rig_id=True)
+        for frame_id in sorted(rec.frames):
+            d.write_frame(rec.frames[frame_id], use_frame_id=True)
+        for image_id in sorted(rec.images):
+            d.write_image(rec.images[image_id], use_image_id=True)
+        centres = camera_center(np.stack([np.asarray(v.cam_from_world)[:3] for v in scene.views]))
+        n = len(scene.views)
+        strategy = "exhaustive" if n <= EXHAUSTIVE_MAX_IMAGES else "spatial"
+        if strategy == "spatial":
+            for i in range(n):
+                prior = pycolmap.PosePrior()
+                prior.corr_data_id = rec.images[i + 1].data_id
+                prior.position = centres[i]
+                prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+                d.write_pose_prior(prior)
+        d.close()
+        images = ImageSet(root, names, {nm: (v.camera.width, v.camera.height) for nm, v in zip(names, scene.views)},
+                          [])
+        extraction = _extraction_options(max_size)
+        stages.start("features", n, "extracting features")
+        chunk = max(1, n // 10)
+        for i in range(0, n, chunk):
+            with colmap_log(log):
+                pycolmap.extract_features(str(db), str(root), image_names=names[i:i + chunk],
+                                          extraction_options=extraction, device=pycolmap.Device.cpu)
+            stages.update(len(names[i:i + chunk]))
+        _match(db, n, strategy, seed, stages, log)
+        stages.start("mapping", 2 if refine else 1, "triangulating (poses fixed)")
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = _threads()
+        options.random_seed = seed
+        pycolmap.set_random_seed(seed)
+        tri_dir = work / "triangulated"
+        tri_dir.mkdir(exist_ok=True)
+        with colmap_log(log):
+            rec = pycolmap.triangulate_points(rec, str(db), str(root), str(tri_dir), clear_points=True,
+                                              options=options, refine_intrinsics=False)
+        stages.update()
+        if rec.num_points3D() < 5:
+            raise VantageError(f"triangulation with the known poses found {rec.num_points3D()} 3D points: the views "
+                               "share too few feature matches or the poses do not fit the images; capture more "
+                               "overlapping, textured views")
+        refined_sim = None
+        if refine:
+            ba = pycolmap.BundleAdjustmentOptions()
+            ba.refine_focal_length = False
+            ba.refine_extra_params = False
+            ba.refine_principal_point = False
+            ba.print_summary = False
+            ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+            with colmap_log(log):
+                pycolmap.bundle_adjustment(rec, ba)
+            stages.update()
+            by_name = {img.name: img for img in rec.images.values()}
+            refined = np.stack([_cam_from_world(by_name[nm]) for nm in names])
+            # bundle adjustment's gauge drifts; map the refined model back onto the AR frame (metric)
+            refined_sim = ransac_umeyama(camera_center(refined), centres, seed=seed)
+            rec.transform(pycolmap.Sim3d(refined_sim.scale, pycolmap.Rotation3d(refined_sim.R), refined_sim.t))
+        stages.start("quality", 1, "writing the scene")
+        by_name = {img.name: img for img in rec.images.values()}
+        xyz, seen = points_and_observations(rec)
+        views = []
+        for i, view in enumerate(scene.views):
+            img = by_name[names[i]]
+            cam_from_world = _cam_from_world(img) if refine else np.asarray(view.cam_from_world)[:3].copy()
+            extra = dict(view.extra)
+            if refine:
+                extra["ar_cam_from_world"] = np.asarray(view.cam_from_world)[:3].tolist()
+            views.append(View(view.name, view.camera, cam_from_world,
+                              _bounds(xyz, seen, img.image_id, cam_from_world), view.ar_world_from_cam, extra))
+        reproj = rec.compute_mean_reprojection_error()
+        quality = {"points": int(rec.num_points3D()), "mean_reprojection_error_px": round(float(reproj), 4),
+                   "mean_track_length": round(float(rec.compute_mean_track_length()), 4),
+                   "views_without_points": [v.name for v, nm in zip(scene.views, names)
+                                            if by_name[nm].num_points3D == 0]}
+        if refined_sim is not None:
+            shift = np.linalg.norm(camera_center(np.stack([v.cam_from_world for v in views])) - centres, axis=1)
+            quality["refined_shift_m_median"] = round(float(np.median(shift)), 5)
+            quality["refined_shift_m_max"] = round(float(np.max(shift)), 5)
+            quality["refine_sim3_scale"] = round(float(refined_sim.scale), 6)
+        out = Scene(views, units=scene.units, source=scene.source, bounds=scene_bounds(views), root=scene.root,
+                    unregistered=list(scene.unregistered), points_world=xyz,
+                    extra=dict(scene.extra) | {"known_pose_triangulation": quality | {"refined": bool(refine),
+                                                                                       "log": str(log)}})
+        stages.update()
+        return out
+    finally:
+        stages.close()

@@ -1,0 +1,131 @@
+"""Quality checks of a structure-from-motion model, so that a wrong model is reported, never passed on silently.
+
+A model where every image registered can still be wrong (a mirrored or folded branch, repetitive texture, a focal
+guess far off). These checks are pure functions of numbers taken from the model (no pycolmap here):
+mean reprojection error, track length, points per view, orientation / position jumps between neighbours for an
+ordered input, and the Sim(3) residual against AR poses of the same views.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from guidance.align import umeyama
+from server.pipeline.geometry import camera_center, rotation_error_deg
+
+# thresholds (documented in docs/poses.md)
+MAX_REPROJ_PX = 1.5  # COLMAP models of sharp photos sit well under 1 px
+MIN_TRACK_LENGTH = 2.5  # mean observations per 3D point
+MIN_POINTS_PER_VIEW = 60  # median 3D points seen by a registered view
+JUMP_FACTOR = 6.0  # a neighbour step this many times the median step is a jump ...
+MIN_JUMP_DEG = 15.0  # ... when it is also at least this large (orientation)
+MIN_JUMP_REL = 0.25  # ... or this fraction of the path's extent (position)
+MAX_AR_RESIDUAL_REL = 0.05  # Sim(3) RMS residual to the AR centres / their extent
+
+
+@dataclass
+class Quality:
+    """Numbers and verdict of one model; ``reasons`` says why it is unreliable (empty when reliable)."""
+
+    registered: int
+    total: int
+    mean_reprojection_error_px: float
+    mean_track_length: float
+    points: int
+    points_per_view_median: float
+    points_per_view_min: int
+    neighbour_jumps: list[dict] = field(default_factory=list)
+    ar_residual_rel: float | None = None
+    reasons: list[str] = field(default_factory=list)
+
+    @property
+    def reliable(self) -> bool:
+        return not self.reasons
+
+    @property
+    def registered_fraction(self) -> float:
+        return self.registered / self.total if self.total else 0.0
+
+    def score(self) -> tuple:
+        """Higher is better: registered views first, then a reliable verdict, then fewer problems, then precision."""
+        return (self.registered, self.reliable, -len(self.reasons), -self.mean_reprojection_error_px)
+
+    def to_json(self) -> dict:
+        return {"reliable": self.reliable, "reasons": list(self.reasons), "registered": self.registered,
+                "total": self.total, "mean_reprojection_error_px": _round(self.mean_reprojection_error_px),
+                "mean_track_length": _round(self.mean_track_length), "points": int(self.points),
+                "points_per_view_median": _round(self.points_per_view_median),
+                "points_per_view_min": int(self.points_per_view_min),
+                "neighbour_jumps": self.neighbour_jumps,
+                "ar_residual_rel": None if self.ar_residual_rel is None else _round(self.ar_residual_rel)}
+
+
+def _round(x: float, digits: int = 4) -> float:
+    return float(round(float(x), digits)) if np.isfinite(x) else float("nan")
+
+
+def neighbour_jumps(names: list[str], cam_from_world: np.ndarray) -> list[dict]:
+    """Steps between consecutive views (in input order) whose orientation or position change is far larger than the
+    typical step: a fold or a wrongly placed branch in an ordered capture (video frames, the capture plan's order)."""
+    poses = np.asarray(cam_from_world, dtype=np.float64)
+    if len(poses) < 4:
+        return []
+    centres = camera_center(poses)
+    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    turns = rotation_error_deg(poses[1:, :3, :3], poses[:-1, :3, :3])
+    extent = float(np.max(np.linalg.norm(centres - centres.mean(0), axis=1))) * 2
+    med_step, med_turn = float(np.median(steps)), float(np.median(turns))
+    jumps = []
+    for i in range(len(steps)):
+        big_turn = turns[i] > max(JUMP_FACTOR * med_turn, MIN_JUMP_DEG)
+        big_step = steps[i] > max(JUMP_FACTOR * med_step, MIN_JUMP_REL * extent) and extent > 0
+        if big_turn or big_step:
+            jumps.append({"from": names[i], "to": names[i + 1], "turn_deg": _round(turns[i], 2),
+                          "step_rel_median": _round(steps[i] / med_step, 2) if med_step > 0 else None})
+    return jumps
+
+
+def ar_residual(sfm_centres: np.ndarray, ar_centres: np.ndarray) -> float:
+    """RMS residual of the Sim(3) fit of SfM centres onto AR centres, relative to the AR centres' extent."""
+    fit = umeyama(sfm_centres, ar_centres)
+    extent = float(np.max(np.linalg.norm(ar_centres - ar_centres.mean(0), axis=1))) * 2
+    return fit.rms / extent if extent > 0 else float("inf")
+
+
+def assess(names: list[str], cam_from_world: np.ndarray, total: int, mean_reprojection_error_px: float,
+           mean_track_length: float, points_per_view: list[int], points: int, ordered: bool = False,
+           ar_centres: np.ndarray | None = None) -> Quality:
+    """Verdict on a model from its numbers; ``names`` / ``cam_from_world`` are the registered views in input order;
+    ``ar_centres`` (same order, NaN rows where unknown) are the AR camera centres when the views carry AR poses."""
+    ppv = np.asarray(points_per_view if len(points_per_view) else [0])
+    q = Quality(len(names), total, float(mean_reprojection_error_px), float(mean_track_length), int(points),
+                float(np.median(ppv)), int(ppv.min()))
+    if not np.isfinite(q.mean_reprojection_error_px) or q.mean_reprojection_error_px > MAX_REPROJ_PX:
+        q.reasons.append(f"mean reprojection error {q.mean_reprojection_error_px:.2f} px is above {MAX_REPROJ_PX} px "
+                         "(wrong matches or a poor focal length)")
+    if q.mean_track_length < MIN_TRACK_LENGTH:
+        q.reasons.append(f"mean track length {q.mean_track_length:.2f} is below {MIN_TRACK_LENGTH} "
+                         "(views barely overlap)")
+    if q.points_per_view_median < MIN_POINTS_PER_VIEW:
+        q.reasons.append(f"a view sees {q.points_per_view_median:.0f} 3D points (median), fewer than "
+                         f"{MIN_POINTS_PER_VIEW} (too little texture or overlap)")
+    if ordered:
+        q.neighbour_jumps = neighbour_jumps(names, cam_from_world)
+        if q.neighbour_jumps:
+            first = q.neighbour_jumps[0]
+            q.reasons.append(f"{len(q.neighbour_jumps)} jump(s) between neighbouring views of the ordered input, "
+                             f"first {first['from']} -> {first['to']} (a folded or misplaced branch)")
+    if ar_centres is not None:
+        ar = np.asarray(ar_centres, dtype=np.float64)
+        known = np.all(np.isfinite(ar), axis=1)
+        if known.sum() >= 3:
+            try:
+                q.ar_residual_rel = ar_residual(camera_center(np.asarray(cam_from_world))[known], ar[known])
+            except ValueError:
+                q.ar_residual_rel = None
+            if q.ar_residual_rel is not None and q.ar_residual_rel > MAX_AR_RESIDUAL_REL:
+                q.reasons.append(f"camera centres disagree with the AR poses: Sim(3) residual "
+                                 f"{100 * q.ar_residual_rel:.1f}% of the capture's extent (over "
+                                 f"{100 * MAX_AR_RESIDUAL_REL:.0f}%)")
+    return q
