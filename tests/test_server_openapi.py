@@ -101,7 +101,7 @@ def test_schemathesis_ran_a_bounded_but_real_number_of_examples():
     documented = {(m.upper(), p) for m, p in document_routes()}
     assert documented - {("GET", "/openapi.json")} <= set(CALLS)  # schemathesis skips the schema itself
     for op, codes in CALLS.items():  # schemathesis also tries methods the document does not list: all 405
-        if op not in documented:
+        if op not in documented and op[0] not in ("OPTIONS", "HEAD"):  # those two Flask answers itself
             assert set(codes) == {405}, (op, codes)
     reached = {op for op, codes in CALLS.items() if any(200 <= c < 300 for c in codes)}
     for op in [("POST", "/sessions"), ("GET", "/sessions/{session_id}"), ("POST", "/sessions/{session_id}/guidance"),
