@@ -104,8 +104,10 @@ def test_schemathesis_ran_a_bounded_but_real_number_of_examples():
         if op not in documented and op[0] not in ("OPTIONS", "HEAD"):  # those two Flask answers itself
             assert set(codes) == {405}, (op, codes)
     reached = {op for op, codes in CALLS.items() if any(200 <= c < 300 for c in codes)}
-    for op in [("POST", "/sessions"), ("GET", "/sessions/{session_id}"), ("POST", "/sessions/{session_id}/guidance"),
-               ("GET", "/sessions/{session_id}/views/{view_id}/image"), ("POST", "/sessions/{session_id}/plan")]:
+    # (random 16-number matrices are almost never rigid, so guidance and plan mostly see 400s here; their happy
+    # paths are in test_server_api.py)
+    for op in [("POST", "/sessions"), ("GET", "/sessions/{session_id}"), ("GET", "/sessions/{session_id}/pair.svg"),
+               ("GET", "/sessions/{session_id}/views/{view_id}/image"), ("DELETE", "/sessions/{session_id}")]:
         assert op in reached, (op, CALLS.get(op))
 
 
