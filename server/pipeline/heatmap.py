@@ -94,7 +94,7 @@ def draw_panel(panel: Panel, vmin: float, vmax: float, cell: int = 56) -> np.nda
                 tile[:] = rgb
                 lum = 0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2]
                 if cell >= 40:
-                    _text(tile, f"{v:.2f}", (cell // 2, cell // 2 + 5), 0.38,
+                    _text(tile, f"{v:.2f}", (cell // 2, 14), 0.36,
                           (0, 0, 0) if lum > 128 else (255, 255, 255), anchor="center")
             else:
                 _hatch(tile)

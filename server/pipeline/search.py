@@ -217,7 +217,7 @@ def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refin
     n = len(pool)
     if not pool.valid.any():
         raise NoValidCandidate(
-            f"no candidate view is fully covered by the basis views (best coverage {pool.coverage.max():.2f} < "
+            f"no candidate view is fully covered by the basis views (best coverage {pool.coverage.max():.3f} < "
             f"{evaluator.min_coverage}); capture more overlapping views, or use --margin 0 or --no-synthesis")
     distinct = top_indices(pool, max(top_k, refine_seeds), 0.5 * candidates.step)
     grid_best = distinct[0]

@@ -1,0 +1,517 @@
+"""The recommender end to end: input -> scene -> MPIs -> candidates -> render + score -> refine -> outputs.
+
+``run_recommendation`` is what ``vantage recommend``, ``vantage demo`` and the server's jobs call. Outputs in OUT_DIR:
+``result.json`` (``vantage.result/1``), ``heatmap.png``, ``best.png``, ``top.png`` and ``report.html``. They are
+written into ``OUT_DIR/.partial`` and moved into place at the end, ``result.json`` last, after stale outputs were
+removed first: an OUT_DIR with a ``result.json`` is always a complete one.
+
+Intermediate results are cached: MPIs by ``build_mpis`` (next to the scene, keyed on its content), poses computed from
+photos and triangulated bounds under the user cache folder (``$VANTAGE_CACHE_DIR`` or ``~/.cache/vantage``), so a
+re-run with another model or candidate set rebuilds neither.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from server.errors import SceneError, VantageError
+from server.pipeline.candidates import KIND_ARC, KIND_BASIS, KIND_GRID, CandidateConfig, make_candidates
+from server.pipeline.geometry import camera_center, rotation_error_deg
+from server.pipeline.scene import Scene, read_scene, scene_file, scene_to_json, summary, write_scene
+from server.pipeline.search import MIN_COVERAGE, Evaluated, Evaluator, search, top_indices
+
+OUTPUTS = ("result.json", "report.html", "heatmap.png", "best.png", "top.png")  # result.json first: cleared first
+PARTIAL = ".partial"
+IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
+MIN_VIEWS = 3
+
+
+# ---------------------------------------------------------------- helpers
+
+
+class _Stages:
+    """Seconds per stage, and the progress callback (which must never break the run)."""
+
+    def __init__(self, progress: Callable[[str, float], None] | None, cancel: Callable[[], bool] | None):
+        self.seconds = {"poses": 0.0, "mpi": 0.0, "render": 0.0, "score": 0.0, "refine": 0.0, "report": 0.0}
+        self._progress = progress
+        self._cancel = cancel
+
+    def report(self, stage: str, fraction: float) -> None:
+        if self._progress is not None:
+            self._progress(stage, float(min(max(fraction, 0.0), 1.0)))
+
+    def check_cancel(self) -> None:
+        if self._cancel is not None and self._cancel():
+            from server.errors import Cancelled
+
+            raise Cancelled("the recommendation was cancelled")
+
+
+def _bar(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="view", leave=False, file=sys.stderr, disable=not enabled)
+
+
+def default_cache_dir(input_path: Path) -> Path:
+    """The user cache folder for poses/bounds computed from one input (keyed on its absolute path)."""
+    base = Path(os.environ.get("VANTAGE_CACHE_DIR") or Path.home() / ".cache" / "vantage")
+    key = hashlib.sha1(str(Path(input_path).resolve()).encode()).hexdigest()[:16]
+    return base / f"input-{key}"
+
+
+def _list_images(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS) if folder.is_dir() else []
+
+
+def _fingerprint(files: list[Path]) -> str:
+    h = hashlib.sha1()
+    for f in files:
+        st = f.stat()
+        h.update(f"{f.name}:{st.st_size}:{st.st_mtime_ns};".encode())
+    return h.hexdigest()
+
+
+def _has_bounds(scene: Scene) -> bool:
+    return scene.bounds is not None or all(v.bounds is not None for v in scene.views)
+
+
+def load_input(input_path, images: str | None = None, cache_dir: Path | None = None, device=None,
+               show_progress: bool = True) -> tuple[Scene, str]:
+    """The scene for INPUT (a scene folder / scene.json, an importable capture, or a folder of photos), with depth
+    bounds; and a word for how it was obtained ("scene" | "import" | "poses")."""
+    path = Path(input_path)
+    if not path.exists():
+        raise VantageError(f"{path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
+                           f"transforms.json) or a folder of photos")
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(path)
+    how = "scene"
+    if scene_file(path).is_file() and scene_file(path).name == "scene.json" or (path.is_file() and _is_scene_json(path)):
+        scene = read_scene(path)
+    else:
+        from server.pipeline.importers import detect_format, import_capture
+
+        try:
+            fmt = detect_format(path)
+        except SceneError:
+            fmt = None
+        if fmt is not None:
+            scene = import_capture(path, format=fmt, images=images)
+            how = "import"
+        else:
+            if path.is_file():
+                raise VantageError(f"{path} is neither a scene.json nor a capture; give a folder")
+            folder = path / images if images else path
+            photos = _list_images(folder) or (_list_images(path / "images") if not images else [])
+            if not photos:
+                raise VantageError(f"no images found in {folder} (looked for {', '.join(sorted(IMAGE_EXTS))}); give a "
+                                   f"folder of photos, a scene folder or a capture")
+            if len(photos) < MIN_VIEWS:
+                raise VantageError(f"only {len(photos)} photo(s) in {photos[0].parent}; at least {MIN_VIEWS} overlapping "
+                                   f"views are needed (30-40 on a grid is best)")
+            scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", device, show_progress)
+            how = "poses"
+    if len(scene.views) < MIN_VIEWS:
+        raise VantageError(f"only {len(scene.views)} usable (posed) view(s) in {path}; at least {MIN_VIEWS} are needed: "
+                           f"capture more overlapping photos")
+    if not _has_bounds(scene):
+        scene = _triangulated(scene, cache_dir / "triangulated", show_progress)
+    return scene, how
+
+
+def _is_scene_json(path: Path) -> bool:
+    try:
+        return json.loads(path.read_text()).get("format", "").startswith("vantage.scene/")
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _poses_from_photos(folder: Path, photos: list[Path], out: Path, device, show_progress: bool) -> Scene:
+    """Structure from motion on a folder of photos, cached on the photos' names, sizes and times."""
+    from server.pipeline.poses import estimate_poses
+
+    stamp = _fingerprint(photos)
+    mark = out / ".fingerprint"
+    if (out / "scene.json").is_file() and mark.is_file() and mark.read_text() == stamp:
+        try:
+            return read_scene(out)
+        except SceneError:
+            pass
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    scene = estimate_poses(folder, out)
+    mark.write_text(stamp)
+    return scene
+
+
+def _triangulated(scene: Scene, out: Path, show_progress: bool) -> Scene:
+    """Depth bounds (and points) for a scene that has poses only (e.g. phone AR poses), cached on the scene."""
+    from server.pipeline.poses import triangulate_known_poses
+
+    stamp = hashlib.sha1(json.dumps(scene_to_json(scene), sort_keys=True).encode()).hexdigest()
+    mark = out / ".fingerprint"
+    if (out / "scene.json").is_file() and mark.is_file() and mark.read_text() == stamp:
+        try:
+            cached = read_scene(out)
+            if _has_bounds(cached):
+                return cached
+        except SceneError:
+            pass
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    result = triangulate_known_poses(scene, out)
+    if not _has_bounds(result):
+        raise VantageError("could not triangulate depth bounds from the photos; capture views with more overlap")
+    write_scene(result, out)
+    mark.write_text(stamp)
+    return read_scene(out)
+
+
+def reference_camera(scene: Scene):
+    """The camera of the most common image size (the phone's): candidates are rendered with it."""
+    sizes = Counter((v.camera.width, v.camera.height) for v in scene.views)
+    size = sizes.most_common(1)[0][0]
+    return next(v.camera for v in scene.views if (v.camera.width, v.camera.height) == size)
+
+
+def scene_depth_range(scene: Scene) -> tuple[float, float]:
+    if scene.bounds is not None:
+        return scene.bounds.near, scene.bounds.far
+    near = min(scene.view_bounds(i).near for i in range(len(scene.views)))
+    far = max(scene.view_bounds(i).far for i in range(len(scene.views)))
+    return near, far
+
+
+def ar_pose(scene: Scene, cam_from_world: np.ndarray) -> list[float] | None:
+    """The pose in the phone's AR frame (WebXR ``world_from_cam``, 16 column-major numbers) when the scene has AR poses:
+    directly when the scene frame is the AR frame, else through a Sim(3) fit of the scene's camera centres to the AR ones."""
+    have = [i for i, v in enumerate(scene.views) if v.ar_world_from_cam is not None]
+    if not have:
+        return None
+    from guidance.frames import cam_from_world_from_webxr, webxr_from_cam_from_world
+
+    ar = np.stack([cam_from_world_from_webxr(scene.views[i].ar_world_from_cam) for i in have])
+    ours = np.stack([scene.views[i].cam_from_world for i in have])
+    scale = max(float(np.ptp(camera_center(ours), axis=0).max()), 1e-6)
+    same = (np.abs(camera_center(ar) - camera_center(ours)).max() < 1e-4 * max(scale, 1.0)
+            and float(np.max(rotation_error_deg(ar[:, :3, :3], ours[:, :3, :3]))) < 0.05)
+    if same:
+        return webxr_from_cam_from_world(cam_from_world)
+    if len(have) < 3:
+        return None
+    from guidance.align import umeyama
+
+    sim = umeyama(camera_center(ours), camera_center(ar), with_scale=True)  # AR from scene
+    return webxr_from_cam_from_world(sim.transform_cam_from_world(np.asarray(cam_from_world)[:3]))
+
+
+def _prepare_out_dir(out_dir: Path) -> Path:
+    """Clear stale outputs (result.json first) and give a fresh staging folder inside OUT_DIR."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise VantageError(f"{out_dir} exists and is not a folder; give a folder for the outputs")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for name in OUTPUTS:
+            (out_dir / name).unlink(missing_ok=True)
+        staging = out_dir / PARTIAL
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir()
+    except OSError as exc:
+        raise VantageError(f"cannot write to {out_dir}: {exc.strerror or exc}; give a writable folder with -o") from None
+    return staging
+
+
+def _publish(staging: Path, out_dir: Path) -> None:
+    for name in OUTPUTS[::-1]:  # result.json last
+        os.replace(staging / name, out_dir / name)
+    shutil.rmtree(staging, ignore_errors=True)
+
+
+def _resize(rgb: np.ndarray, w: int, h: int) -> np.ndarray:
+    if rgb.shape[1] == w and rgb.shape[0] == h:
+        return rgb
+    interp = cv2.INTER_AREA if rgb.shape[1] > w else cv2.INTER_LINEAR
+    return cv2.resize(rgb, (w, h), interpolation=interp)
+
+
+def _scoring(scorer) -> tuple[Callable, Callable]:
+    """(fast, full) scoring functions. Without a content-adaptive blend the overall score is the learned score alone,
+    so candidates are ranked without the (slower) attribute estimators and only the reported views get attributes;
+    with a blend every candidate gets the full assessment."""
+    import inspect
+
+    try:
+        takes_flag = "attributes" in inspect.signature(scorer.score).parameters
+    except (TypeError, ValueError):
+        takes_flag = False
+    if takes_flag and getattr(scorer, "blend", None) is None:
+        return (lambda images: scorer.score(images, attributes=False)), scorer.score
+    return scorer.score, scorer.score
+
+
+def _load_scorer(aesthetic_model):
+    from server.pipeline.aesthetics import load_scorer
+
+    if aesthetic_model is not None and not Path(aesthetic_model).is_file():
+        raise VantageError(f"aesthetic model {aesthetic_model} does not exist; give an .onnx file (see docs/aesthetics.md)")
+    return load_scorer(aesthetic_model)
+
+
+# ---------------------------------------------------------------- main entry point
+
+
+def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesis=False, device=None,
+                       aesthetic_model=None, scoring_width=256, progress=None, cancel=None,
+                       candidates: CandidateConfig | None = None, planes: int = 32, refine_budget: int = 48,
+                       refine_seeds: int = 3, cache_dir=None, show_progress: bool = True,
+                       title: str | None = None) -> dict:
+    """Recommend the pose to shoot from for INPUT; writes OUT_DIR and returns the ``result.json`` document.
+
+    ``progress(stage, fraction)`` is called often (stages poses, mpi, render, score, refine, report); ``cancel()``
+    returning True aborts with ``server.errors.Cancelled``. See the module docstring for the outputs and caching.
+    """
+    t_start = time.perf_counter()
+    stages = _Stages(progress, cancel)
+    if int(top_k) < 1:
+        raise VantageError(f"--top-k must be at least 1, got {top_k}")
+    if int(scoring_width) < 32:
+        raise VantageError(f"the scoring width must be at least 32 px, got {scoring_width}")
+    out_dir = Path(out_dir)
+    input_path = Path(input_path)
+    if not input_path.exists():
+        raise VantageError(f"{input_path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
+                           f"transforms.json) or a folder of photos")
+    scorer = _load_scorer(aesthetic_model)  # a model that does not fit fails here, before any heavy work
+    staging = _prepare_out_dir(out_dir)
+    try:
+        doc, images_out = _run(input_path, stages, scorer, images=images, top_k=int(top_k), no_synthesis=no_synthesis,
+                               device=device, scoring_width=int(scoring_width), config=candidates, planes=planes,
+                               refine_budget=refine_budget, refine_seeds=refine_seeds, cache_dir=cache_dir,
+                               show_progress=show_progress)
+        stages.check_cancel()
+        t0 = time.perf_counter()
+        stages.report("report", 0.0)
+        _write_outputs(staging, doc, images_out, stages, t0, t_start, title or f"Vantage: {input_path.name}")
+        _publish(staging, out_dir)
+        stages.report("report", 1.0)
+        return doc
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthesis, device, scoring_width, config,
+         planes, refine_budget, refine_seeds, cache_dir, show_progress) -> tuple[dict, dict]:
+    from server.pipeline.result import basis_entry, candidate_entry, package_versions, pose_entry, result_document
+
+    # ---- poses
+    t0 = time.perf_counter()
+    stages.report("poses", 0.0)
+    scene, how = load_input(input_path, images=images, cache_dir=cache_dir, device=device, show_progress=show_progress)
+    stages.seconds["poses"] = time.perf_counter() - t0
+    stages.report("poses", 1.0)
+    stages.check_cancel()
+
+    ref = reference_camera(scene)
+    sw = int(scoring_width)
+    sh = max(1, int(round(sw * ref.height / ref.width)))
+    score_cam = ref.scaled(sw, sh)
+    config = config or CandidateConfig()
+    near, far = scene_depth_range(scene)
+    basis_poses = np.stack([v.cam_from_world for v in scene.views])
+
+    # ---- basis views (scored at the same resolution as the candidates, for a fair comparison)
+    t0 = time.perf_counter()
+    basis_full = []
+    basis_small = []
+    for i in range(len(scene.views)):
+        rgb = scene.load_image(i)
+        basis_full.append(rgb)
+        basis_small.append(_resize(rgb, sw, sh))
+    score_fast, score_full = _scoring(scorer)
+    basis_scores = score_fast(basis_small)
+    b_overall = np.array([a.overall for a in basis_scores])
+    bi = int(np.argmax(b_overall))
+    basis_scores[bi] = score_full([basis_small[bi]])[0]
+    stages.seconds["score"] += time.perf_counter() - t0
+    best_basis = basis_entry(scene.views[bi].name, basis_scores[bi], index=bi)
+    stages.check_cancel()
+
+    geometry = make_candidates(basis_poses, near, far, config)
+    versions = package_versions() | {"scorer": {"name": str(getattr(scorer, "name", "")),
+                                                "version": str(getattr(scorer, "version", ""))}}
+
+    if no_synthesis:
+        pool = Evaluated(basis_poses.copy(), np.ones(len(basis_poses)), list(basis_scores),
+                         np.stack(basis_small), np.array([KIND_BASIS] * len(basis_poses)),
+                         -np.ones((len(basis_poses), 2), int), np.zeros(len(basis_poses)), np.zeros(len(basis_poses)))
+        top = top_indices(pool, top_k, 0.0)
+        for i, a in zip(top, score_full([basis_small[i] for i in top])):
+            pool.assessments[i] = a
+        best = top[0]
+        best_rgb = basis_full[best]
+        n_rendered, refine_gain, grid_best = 0, 0.0, best
+        mpi_info = None
+    else:
+        # ---- MPIs
+        from server.pipeline.mpi import build_mpis
+        from server.pipeline.render import render_views
+
+        t0 = time.perf_counter()
+        stages.report("mpi", 0.0)
+        bar = _bar(len(scene.views), "mpi", show_progress)
+        def mpi_progress(fraction: float) -> None:
+            stages.report("mpi", fraction)
+            bar.update(max(0, int(round(fraction * len(scene.views))) - bar.n))
+            stages.check_cancel()
+
+        # a scene folder keeps its MPIs beside it; an imported capture (maybe read-only shared data) or photos computed
+        # into the user cache keep them in the user cache
+        mpi_cache = None if how == "scene" else (Path(cache_dir) if cache_dir else default_cache_dir(input_path)) / "mpi"
+        mpis = build_mpis(scene, planes=planes, device=device, cache_dir=mpi_cache, progress=mpi_progress)
+        bar.close()
+        stages.seconds["mpi"] = time.perf_counter() - t0
+        stages.report("mpi", 1.0)
+        mpi_info = {"planes": mpis.planes, "from_cache": bool(mpis.from_cache), "key": mpis.key[:20]}
+
+        def render(poses):
+            r = render_views(mpis, score_cam.K, poses, sw, sh, device=device)
+            return r.rgb, r.coverage
+
+        evaluator = Evaluator(render, score_fast, batch_size=16, progress=stages.report, cancel=stages._cancel)
+        bar = _bar(len(geometry), "render+score", show_progress)
+        rbar = _bar(refine_budget, "refine", show_progress)
+        try:
+            found = search(geometry, evaluator, top_k=top_k, refine_seeds=refine_seeds, refine_budget=refine_budget,
+                           bar=bar, refine_bar=rbar)
+        finally:
+            bar.close()
+            rbar.close()
+        stages.seconds["render"] += evaluator.seconds.get("render", 0.0)
+        stages.seconds["score"] += evaluator.seconds.get("score", 0.0)
+        stages.seconds["refine"] += evaluator.seconds.get("refine", 0.0)
+        pool, top, best, grid_best = found.pool, found.top, found.best, found.grid_best
+        refine_gain = found.refine_gain
+        n_rendered = evaluator.renders
+        t0 = time.perf_counter()
+        for i, a in zip(top, score_full([pool.thumbs[i] for i in top])):  # attributes for what the report shows
+            pool.assessments[i] = a
+        stages.seconds["score"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        best_rgb = render_views(mpis, ref.K, pool.cam_from_world[best][None], ref.width, ref.height, device=device).rgb[0]
+        stages.seconds["render"] += time.perf_counter() - t0
+
+    def entry(i: int) -> dict:
+        """A best/top entry: novel views carry the reference camera (best.png's), basis views their own."""
+        cam = scene.views[i].camera if no_synthesis else ref
+        extra = {"name": scene.views[i].name} if no_synthesis else {}
+        return pose_entry(pool.cam_from_world[i], cam.K, cam.width, cam.height, pool.assessments[i],
+                          float(pool.coverage[i]), ar_pose(scene, pool.cam_from_world[i]), kind=str(pool.kind[i]),
+                          index=int(i), **extra)
+
+    best_doc = entry(best)
+    top_docs = [entry(i) for i in top]
+    cand_docs = [candidate_entry(pool.cam_from_world[i], pool.overall[i], pool.coverage[i], pool.valid[i],
+                                 None if pool.cell[i][0] < 0 else pool.cell[i], kind=str(pool.kind[i]),
+                                 yaw_deg=round(float(pool.yaw_deg[i]), 4), pitch_deg=round(float(pool.pitch_deg[i]), 4),
+                                 rating=int(pool.assessments[i].rating))
+                 for i in range(len(pool))]
+    grid_best_score = float(pool.overall[grid_best])
+    summary_doc = {
+        "input": str(input_path), "how": how, "scene": summary(scene), "views": len(scene.views),
+        "units": scene.units, "no_synthesis": bool(no_synthesis),
+        "candidates_rendered": int(n_rendered), "valid_candidates": int(pool.valid.sum()),
+        "refine_renders": int(len(pool) - len(geometry)) if not no_synthesis else 0,
+        "refine_gain": round(float(refine_gain), 6), "grid_best_overall": round(grid_best_score, 6),
+        "min_coverage": MIN_COVERAGE, "scoring": {"width": sw, "height": sh},
+        "mean_cam_from_world": np.round(geometry.mean_cam_from_world, 9).tolist(),
+        "grid": {"x": np.round(geometry.grid_x, 6).tolist(), "y": np.round(geometry.grid_y, 6).tolist(),
+                 "step": round(geometry.step, 6)},
+        "arc": {"angles_deg": np.round(geometry.arc_angles_deg, 4).tolist(),
+                "heights": np.round(geometry.arc_heights, 6).tolist(), "focus_depth": round(geometry.focus_depth, 6),
+                "subject_world": np.round(geometry.subject_world, 6).tolist()},
+        "mpi": mpi_info,
+    }
+    doc = result_document(best_doc, top_docs, cand_docs, best_basis, dict(stages.seconds), versions,
+                          summary=summary_doc)
+    images_out = {"best": best_rgb, "best_basis": basis_full[bi], "pool": pool, "geometry": geometry,
+                  "basis_poses": basis_poses, "top": top, "best_index": best, "scene_summary": summary(scene)}
+    return doc, images_out
+
+
+def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int) -> list:
+    """The heat-map's panels: the grid (best valid score per position over its orientations) and the arc."""
+    from server.pipeline.heatmap import Panel
+
+    ny, nx = geometry.grid_shape
+    best_xy = tuple(geometry.grid_coordinates(pool.cam_from_world[best]))
+    basis_xy = geometry.grid_coordinates(basis_poses)
+    panels = []
+    kind = pool.kind
+    if (kind == KIND_GRID).any():
+        values = np.full((ny, nx), np.nan)
+        for i in np.nonzero((kind == KIND_GRID) & pool.valid)[0]:
+            r, c = pool.cell[i]
+            if not np.isfinite(values[r, c]) or pool.overall[i] > values[r, c]:
+                values[r, c] = pool.overall[i]
+        panels.append(Panel(values, geometry.grid_x, geometry.grid_y, "score over the grid (mean camera frame)",
+                            "x (right)", "y (down)", basis_xy, best_xy))
+    elif (kind == KIND_BASIS).any():  # --no-synthesis: the basis views binned onto the grid
+        values = np.full((ny, nx), np.nan)
+        for i in range(len(pool)):
+            c = int(np.argmin(np.abs(geometry.grid_x - basis_xy[i, 0])))
+            r = int(np.argmin(np.abs(geometry.grid_y - basis_xy[i, 1])))
+            if not np.isfinite(values[r, c]) or pool.overall[i] > values[r, c]:
+                values[r, c] = pool.overall[i]
+        panels.append(Panel(values, geometry.grid_x, geometry.grid_y, "basis views binned on the grid",
+                            "x (right)", "y (down)", basis_xy, best_xy))
+    if (kind == KIND_ARC).any():
+        nh, na = len(geometry.arc_heights), len(geometry.arc_angles_deg)
+        values = np.full((nh, na), np.nan)
+        for i in np.nonzero((kind == KIND_ARC) & pool.valid)[0]:
+            r, c = pool.cell[i]
+            values[r, c] = pool.overall[i]
+        arc_best = None
+        if pool.kind[best] == KIND_ARC:
+            arc_best = (float(geometry.arc_angles_deg[pool.cell[best][1]]), float(geometry.arc_heights[pool.cell[best][0]]))
+        panels.append(Panel(values, geometry.arc_angles_deg, geometry.arc_heights, "semi-cylinder around the subject",
+                            "angle around the subject (deg)", "height", None, arc_best, x_fmt="{:+.1f}"))
+    return panels
+
+
+def _write_outputs(staging: Path, doc: dict, data: dict, stages: _Stages, t0: float, t_start: float, title: str) -> None:
+    from server.pipeline.heatmap import contact_sheet, heatmap_image, write_png
+    from server.pipeline.report import render_report
+    from server.pipeline.result import write_json_atomic
+
+    pool, geometry = data["pool"], data["geometry"]
+    heat = heatmap_image(heatmap_panels(pool, geometry, data["basis_poses"], data["best_index"]))
+    captions = [f"#{r + 1}  {pool.overall[i]:.3f}  {pool.assessments[i].rating}/10  {pool.kind[i]}"
+                for r, i in enumerate(data["top"])]
+    sheet = contact_sheet([pool.thumbs[i] for i in data["top"]], captions)
+    write_png(staging / "heatmap.png", heat)
+    write_png(staging / "top.png", sheet)
+    write_png(staging / "best.png", data["best"])
+    stages.report("report", 0.5)
+    stages.seconds["report"] = time.perf_counter() - t0
+    doc["timings"] = {k: round(float(v), 3) for k, v in stages.seconds.items()}
+    doc["summary"]["total_seconds"] = round(time.perf_counter() - t_start, 3)
+    html = render_report(doc, heatmap=heat, best=data["best"], best_basis=data["best_basis"], top=sheet, title=title,
+                         scene_summary=data["scene_summary"])
+    (staging / "report.html").write_text(html, encoding="utf-8")
+    stages.seconds["report"] = time.perf_counter() - t0
+    doc["timings"]["report"] = round(stages.seconds["report"], 3)
+    doc["summary"]["total_seconds"] = round(time.perf_counter() - t_start, 3)
+    write_json_atomic(staging / "result.json", doc)
