@@ -143,3 +143,29 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
     if np.linalg.det(Q) < 0:
         Q[:, 0] = -Q[:, 0]
     return Q
+
+
+def align_poses(src_cam_from_world: np.ndarray, dst_cam_from_world: np.ndarray, with_scale: bool = True) -> Sim3:
+    """Sim(3) ``dst_from_src`` between two sets of poses of the same cameras, using orientations as well as centres:
+    the rotation is the chordal mean of the per-camera rotations (well conditioned even when the centres lie nearly
+    on a plane or a line, as in a forward-facing capture), then scale and translation are fitted to the centres.
+    ``rms`` is the centre residual."""
+    A = np.asarray(src_cam_from_world, dtype=np.float64)
+    B = np.asarray(dst_cam_from_world, dtype=np.float64)
+    if A.ndim != 3 or A.shape[1:] not in ((3, 4), (4, 4)) or A.shape[0] != B.shape[0] or len(A) < 2:
+        raise ValueError(f"need two equal stacks of at least 2 poses (N, 3, 4), got {A.shape} and {B.shape}")
+    # cam_from_world_dst = cam_from_world_src @ world_src_from_world_dst, so R_dst_i = R_src_i Q^T -> Q ~ R_dst_i^T R_src_i
+    M = np.einsum("nji,njk->ik", B[:, :3, :3], A[:, :3, :3])
+    U, _, Vt = np.linalg.svd(M)
+    Q = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    ca = -np.einsum("nji,nj->ni", A[:, :3, :3], A[:, :3, 3])
+    cb = -np.einsum("nji,nj->ni", B[:, :3, :3], B[:, :3, 3])
+    a = (ca - ca.mean(0)) @ Q.T
+    b = cb - cb.mean(0)
+    denom = float((a * a).sum())
+    scale = float((a * b).sum() / denom) if with_scale and denom > 0 else 1.0
+    t = cb.mean(0) - scale * Q @ ca.mean(0)
+    sim = Sim3(scale, Q, t)
+    sim.rms = float(np.sqrt(np.mean(np.sum((sim.apply(ca) - cb) ** 2, axis=1))))
+    sim.inliers = np.ones(len(A), bool)
+    return sim

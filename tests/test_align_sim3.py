@@ -98,3 +98,23 @@ def test_inverse_and_matrix_round_trip():
     assert np.allclose(sim.inverse().apply(sim.apply(p)), p)
     h = np.c_[p, np.ones(4)] @ sim.matrix().T
     assert np.allclose(h[:, :3], sim.apply(p))
+
+
+def test_align_poses_recovers_sim3_from_poses_with_planar_centres():
+    from guidance.align import align_poses
+
+    rng = np.random.default_rng(21)
+    truth = _random_sim3(rng)
+    poses = []
+    for i in range(8):  # centres on a small plane (forward-facing), orientations varied a little
+        R = random_rotation(np.random.default_rng(100 + i))
+        C = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), 0.0])
+        poses.append(np.concatenate([R, (-R @ C)[:, None]], 1))
+    src = np.stack(poses)
+    dst = truth.transform_cam_from_world(src)
+    fit = align_poses(src, dst)
+    assert abs(fit.scale - truth.scale) < 1e-9 * truth.scale
+    assert np.abs(fit.R - truth.R).max() < 1e-9
+    assert np.abs(fit.t - truth.t).max() < 1e-8
+    assert fit.rms < 1e-8
+    assert np.allclose(fit.transform_cam_from_world(src), dst)

@@ -338,7 +338,7 @@ def model_quality(rec, names: list[str], ordered: bool, ar_centres: dict | None 
     ppv = [reg[n].num_points3D for n in order]
     ar = None
     if ar_centres:
-        ar = np.array([ar_centres.get(n, [np.nan] * 3) for n in order], dtype=np.float64).reshape(-1, 3)
+        ar = np.array([ar_centres.get(Path(n).name, [np.nan] * 3) for n in order], dtype=np.float64).reshape(-1, 3)
     n_points = rec.num_points3D()
     reproj = rec.compute_mean_reprojection_error() if n_points else float("inf")
     track = rec.compute_mean_track_length() if n_points else 0.0
@@ -487,6 +487,8 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
         sparse.mkdir(parents=True)
         rec.write(str(sparse))
         shutil.rmtree(work, ignore_errors=True)
+        if ar_centres:
+            scene = make_metric(scene, ar_centres, seed)
         write_scene(scene, out)
         stages.update()
         return scene
@@ -553,6 +555,55 @@ def _scene_from_model(rec, images: ImageSet, out: Path, quality: sfm_quality.Qua
                  unregistered=unregistered, points_world=xyz, extra=extra)
 
 
+# ---------------------------------------------------------------- AR poses: residual and metric scale
+
+
+def ar_centres_of(scene: Scene) -> dict[str, np.ndarray]:
+    """{image file name: AR camera centre (metres)} of a scene's views: from ``ar_world_from_cam`` (column-major,
+    translation in elements 12-14) where present, else the pose's centre when the scene is metric."""
+    out = {}
+    for view in scene.views:
+        if view.ar_world_from_cam is not None:
+            out[Path(view.name).name] = np.asarray(view.ar_world_from_cam, dtype=np.float64)[12:15]
+        elif scene.units == "metric":
+            out[Path(view.name).name] = camera_center(np.asarray(view.cam_from_world))
+    return out
+
+
+def make_metric(scene: Scene, ar_centres: dict, seed: int = 0) -> Scene:
+    """The SfM scene moved into the AR frame (metres) by a robust Sim(3) of its camera centres onto the AR centres
+    of the same images (by file name); unchanged, with the reason recorded, when fewer than 3 match or the fit fails."""
+    from guidance.align import ransac_umeyama
+
+    pairs = [(i, ar_centres[Path(v.name).name]) for i, v in enumerate(scene.views) if Path(v.name).name in ar_centres]
+    record = scene.extra.setdefault("metric_from_ar", {})
+    if len(pairs) < 3:
+        record["applied"] = False
+        record["reason"] = f"only {len(pairs)} views have AR poses; 3 are needed"
+        return scene
+    idx = [i for i, _ in pairs]
+    src = scene.centers[idx]
+    dst = np.stack([np.asarray(c, dtype=np.float64) for _, c in pairs])
+    try:
+        sim = ransac_umeyama(src, dst, seed=seed)
+    except ValueError as exc:
+        record["applied"] = False
+        record["reason"] = str(exc)
+        return scene
+    for view in scene.views:
+        view.cam_from_world = sim.transform_cam_from_world(view.cam_from_world)
+        if view.bounds is not None:
+            view.bounds = Bounds(view.bounds.near * sim.scale, view.bounds.far * sim.scale)
+    if scene.points_world is not None:
+        scene.points_world = sim.apply(scene.points_world)
+    scene.bounds = scene_bounds(scene.views)
+    scene.units = "metric"
+    record.update({"applied": True, "scale": float(sim.scale), "rms_m": float(sim.rms),
+                   "inliers": int(sim.inliers.sum()), "views_with_ar": len(pairs),
+                   "note": "sparse/0 stays in the SfM frame; scene.json and points3D.npy are in the AR frame"})
+    return scene
+
+
 # ---------------------------------------------------------------- known poses
 
 
@@ -565,7 +616,7 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
     points_world filled, bounds set); COLMAP's log goes to ``work_dir/colmap.log``."""
     import pycolmap
 
-    from guidance.align import ransac_umeyama
+    from guidance.align import align_poses
 
     if len(scene.views) < 2:
         raise VantageError(f"known-pose triangulation needs at least 2 views, the scene has {len(scene.views)}")
@@ -657,8 +708,10 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
             stages.update()
             by_name = {img.name: img for img in rec.images.values()}
             refined = np.stack([_cam_from_world(by_name[nm]) for nm in names])
-            # bundle adjustment's gauge drifts; map the refined model back onto the AR frame (metric)
-            refined_sim = ransac_umeyama(camera_center(refined), centres, seed=seed)
+            # bundle adjustment's gauge drifts; map the refined model back onto the AR frame (metric), fitting
+            # orientations and centres together (centres of a forward-facing capture barely fix a rotation)
+            ar_poses = np.stack([np.asarray(v.cam_from_world)[:3] for v in scene.views])
+            refined_sim = align_poses(refined, ar_poses)
             rec.transform(pycolmap.Sim3d(refined_sim.scale, pycolmap.Rotation3d(refined_sim.R), refined_sim.t))
         stages.start("quality", 1, "writing the scene")
         by_name = {img.name: img for img in rec.images.values()}

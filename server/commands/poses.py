@@ -1,0 +1,74 @@
+"""`vantage poses IMAGES_DIR -o SCENE_DIR` (pycolmap structure from motion) and
+`vantage poses --scene SCENE_DIR [--refine]` (triangulate with the scene's known AR poses)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+HELP = "compute camera poses with pycolmap (or triangulate with known AR poses)"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("images", nargs="?", metavar="IMAGES_DIR", help="folder of photos (SfM mode)")
+    parser.add_argument("-o", "--out", metavar="SCENE_DIR",
+                        help="folder to write scene.json, the sparse model and colmap.log into "
+                             "(required with IMAGES_DIR; with --scene it defaults to SCENE_DIR itself)")
+    parser.add_argument("--scene", metavar="SCENE_DIR",
+                        help="known-pose mode: a scene whose views carry (AR) poses; match and triangulate with the "
+                             "poses fixed to get metric points and depth bounds")
+    parser.add_argument("--refine", action="store_true",
+                        help="with --scene: bundle-adjust from the AR poses and keep the originals beside the refined")
+    parser.add_argument("--max-size", type=int, default=1600, metavar="PX",
+                        help="downscale images to this longest side for feature extraction (default 1600)")
+    parser.add_argument("--mapper", choices=("global", "incremental"), default="global",
+                        help="GLOMAP global mapper (default) or COLMAP's incremental one; the other is tried when "
+                             "fewer than 90%% of the images register")
+    parser.add_argument("--matcher", choices=("auto", "exhaustive", "sequential", "spatial"), default="auto",
+                        help="pairs to match (default: exhaustive up to 60 images, else sequential)")
+    parser.add_argument("--focal-px", type=float, metavar="F",
+                        help="focal length in pixels of the images as stored (default: from EXIF, else a guess)")
+    parser.add_argument("--ordered", action="store_true",
+                        help="the file names are in capture order (video frames, a capture plan): check for jumps")
+    parser.add_argument("--ar-scene", metavar="SCENE_DIR",
+                        help="a scene with the phone's AR poses of the same images (by file name): check the SfM "
+                             "poses against them and make the result metric")
+    parser.add_argument("--no-repair", action="store_true", help="do not retry a model that fails the quality checks")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0): the same seed, the same result")
+
+
+def run(args) -> int:
+    from server.errors import VantageError
+    from server.pipeline.scene import SCENE_FILE, read_scene, summary, write_scene
+
+    if args.scene:
+        if args.images:
+            raise VantageError("give either IMAGES_DIR (structure from motion) or --scene (known poses), not both")
+        from server.pipeline.poses import triangulate_known_poses
+
+        scene = read_scene(args.scene)
+        out = Path(args.out or args.scene)
+        result = triangulate_known_poses(scene, out / "known_poses", refine=args.refine, max_size=args.max_size,
+                                         seed=args.seed)
+        write_scene(result, out)
+        info = result.extra.get("known_pose_triangulation", {})
+        print(f"{out / SCENE_FILE}: {summary(result)}; {info.get('points')} points, "
+              f"reprojection {info.get('mean_reprojection_error_px')} px")
+        return 0
+    if args.refine:
+        raise VantageError("--refine goes with --scene SCENE_DIR (known poses)")
+    if not args.images or not args.out:
+        raise VantageError("give IMAGES_DIR and -o SCENE_DIR (or --scene SCENE_DIR for known poses)")
+    from server.pipeline.poses import ar_centres_of, estimate_poses
+
+    ar = ar_centres_of(read_scene(args.ar_scene, check_images=False)) if args.ar_scene else None
+    scene = estimate_poses(args.images, args.out, max_size=args.max_size, mapper=args.mapper,
+                           focal_px=args.focal_px, seed=args.seed, matcher=args.matcher,
+                           ordered=True if args.ordered else None, repair=not args.no_repair, ar_centres=ar)
+    print(f"{Path(args.out) / SCENE_FILE}: {summary(scene)}")
+    quality = scene.extra.get("poses_quality", {})
+    if scene.unregistered:
+        print(f"not registered: {', '.join(scene.unregistered)}")
+    for item in scene.extra.get("skipped", []):
+        print(f"skipped {item['name']}: {item['reason']}")
+    if not quality.get("reliable", True):
+        print(f"warning: the poses are unreliable: {quality.get('unreliable')}")
+    return 0
