@@ -64,9 +64,8 @@ def _read_pose(M) -> tuple[tuple[float, float, float], tuple[float, ...]]:
         v = M.ravel().tolist()
     else:
         v = as_matrix4(M).ravel().tolist()
-    for x in v:
-        if x != x or x in (math.inf, -math.inf):
-            raise ValueError("pose contains non-finite numbers; send finite floats")
+    if not math.isfinite(sum(v)):
+        raise ValueError("pose contains non-finite numbers; send finite floats")
     return (v[3], v[7], v[11]), (v[0], v[1], v[2], v[4], v[5], v[6], v[8], v[9], v[10])
 
 
@@ -164,15 +163,17 @@ class PoseError:
     angle_error_deg: float
     linear_cam: tuple  # displacement to the target in the current OpenCV camera frame (m)
     angular_cam: tuple  # rotation vector to the (roll-snapped) target in the current OpenCV camera frame (deg)
+    heading: tuple = (0.0, -1.0)  # current horizontal forward (x, z)
+    attitude: tuple = (0.0, 0.0, 0.0)  # current yaw, pitch, roll (radians)
 
     def axis(self, name: str) -> float:
         return {"right": self.right_m, "up": self.up_m, "forward": self.forward_m,
                 "turn": self.turn_deg, "tilt": self.tilt_deg, "roll": self.roll_deg}[name]
 
 
-def _pose_error(cp, cq, cr, tp, tq, tr, free_roll: bool) -> PoseError:
+def _pose_error(cp, cq, cr, tp, tq, tr, free_roll: bool, target_attitude=None) -> PoseError:
     hx, hz, yaw_c, pitch_c, roll_c = _attitude(cr)
-    _, _, yaw_t, pitch_t, roll_t = _attitude(tr)
+    _, _, yaw_t, pitch_t, roll_t = target_attitude or _attitude(tr)
     dx, dy, dz = tp[0] - cp[0], tp[1] - cp[1], tp[2] - cp[2]
     right = -hz * dx + hx * dz
     forward = hx * dx + hz * dz
@@ -203,7 +204,7 @@ def _pose_error(cp, cq, cr, tp, tq, tr, free_roll: bool) -> PoseError:
         -(cr[2] * dx + cr[5] * dy + cr[8] * dz),
     )
     return PoseError(right, dy, forward, turn, tilt, roll, math.sqrt(dx * dx + dy * dy + dz * dz), angle * _DEG,
-                     linear, angular)
+                     linear, angular, (hx, hz), (yaw_c, pitch_c, roll_c))
 
 
 def pose_error(current, target, free_roll: bool = True) -> PoseError:
@@ -257,14 +258,20 @@ def velocity_setpoint(err: PoseError, gain_linear: float = 1.0, max_linear_mps: 
 def _ordered_axes(err: PoseError, thr_m: float, thr_deg: float, coarse_m: float) -> list[str]:
     """Axes needing correction, coarse-to-fine: large translations, then rotations, then fine translations,
     each group by decreasing size."""
+    return _ordered_axes_values({ax: err.axis(ax) for ax in AXES}, thr_m, thr_deg, coarse_m)
+
+
+def _ordered_axes_values(ev: dict, thr_m: float, thr_deg: float, coarse_m: float) -> list[str]:
     coarse, rot, fine = [], [], []
-    for ax, v in (("right", err.right_m), ("up", err.up_m), ("forward", err.forward_m)):
+    for ax in _TRANSLATION:
+        v = ev[ax]
         a = abs(v)
         if a > coarse_m:
             coarse.append((a, ax))
         elif a > thr_m:
             fine.append((a, ax))
-    for ax, v in (("turn", err.turn_deg), ("tilt", err.tilt_deg), ("roll", err.roll_deg)):
+    for ax in ("turn", "tilt", "roll"):
+        v = ev[ax]
         if abs(v) > thr_deg:
             rot.append((abs(v), ax))
     out = []
@@ -335,6 +342,10 @@ class _CoachState:
     anchor_quat: list = field(default_factory=list)
     primary: str | None = None  # the axis being worked on
     done: list = field(default_factory=list)  # axes corrected once for this target (stricter to reopen)
+    prev_pos: list = field(default_factory=list)  # previous smoothed centre and attitude, for the speed estimate
+    prev_att: list = field(default_factory=list)
+    vel: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # smoothed world velocity (m/s)
+    rates: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # smoothed yaw, pitch, roll rates (deg/s)
 
 
 class Coach:
@@ -349,7 +360,9 @@ class Coach:
     def __init__(self, tolerance_m: float = 0.05, tolerance_deg: float = 3.0, hold_seconds: float = 0.5, *,
                  hysteresis: float = 1.5, coarse_m: float = 0.15, free_roll: bool = True,
                  min_cutoff_hz: float = 1.0, beta_position: float = 4.0, beta_rotation: float = 4.0,
-                 derivative_cutoff_hz: float = 1.0, steady_fraction: float = 0.5,
+                 derivative_cutoff_hz: float = 1.0, steady_fraction: float = 0.25, finish_fraction: float = 0.5,
+                 lead_seconds: float = 0.3, velocity_cutoff_hz: float = 2.0, axis_share: float = 1.0 / _SQRT3,
+                 capture_fraction: float = 0.85,
                  gain_linear: float = 1.0, max_linear_mps: float = 0.5, gain_angular: float = 1.0,
                  max_angular_dps: float = 45.0):
         if tolerance_m <= 0 or tolerance_deg <= 0 or hold_seconds < 0 or hysteresis < 1.0:
@@ -359,13 +372,16 @@ class Coach:
             hysteresis=float(hysteresis), coarse_m=float(coarse_m), free_roll=bool(free_roll),
             min_cutoff_hz=float(min_cutoff_hz), beta_position=float(beta_position),
             beta_rotation=float(beta_rotation), derivative_cutoff_hz=float(derivative_cutoff_hz),
-            steady_fraction=float(steady_fraction),
+            steady_fraction=float(steady_fraction), finish_fraction=float(finish_fraction),
+            lead_seconds=float(lead_seconds), velocity_cutoff_hz=float(velocity_cutoff_hz),
+            axis_share=float(axis_share), capture_fraction=float(capture_fraction),
             gain_linear=float(gain_linear), max_linear_mps=float(max_linear_mps),
             gain_angular=float(gain_angular), max_angular_dps=float(max_angular_dps),
         )
         for k, v in self.config.items():
             setattr(self, k, v)
         self._s = _CoachState()
+        self._target_cache = None  # parsed target, recomputed when the target changes (not part of the state)
 
     # -- state ---------------------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -402,78 +418,121 @@ class Coach:
             dt = 1e-4
         s.t = max(t, s.t)
         ad = _alpha(self.derivative_cutoff_hz, dt)
-        # position
-        pp = s.pos
-        d = [(p[i] - pp[i]) / dt for i in range(3)]
-        dp = [s.dpos[i] + ad * (d[i] - s.dpos[i]) for i in range(3)]
-        speed = math.sqrt(dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2])
-        a = _alpha(self.min_cutoff_hz + self.beta_position * speed, dt)
-        fp = [pp[i] + a * (p[i] - pp[i]) for i in range(3)]
-        # orientation (quaternion components, kept in the previous one's hemisphere)
-        qq = s.quat
-        if q[0] * qq[0] + q[1] * qq[1] + q[2] * qq[2] + q[3] * qq[3] < 0:
-            q = (-q[0], -q[1], -q[2], -q[3])
-        d = [(q[i] - qq[i]) / dt for i in range(4)]
-        dq = [s.dquat[i] + ad * (d[i] - s.dquat[i]) for i in range(4)]
-        rate = math.sqrt(sum(v * v for v in dq))
-        a = _alpha(self.min_cutoff_hz + self.beta_rotation * rate, dt)
-        fq = [qq[i] + a * (q[i] - qq[i]) for i in range(4)]
-        n = math.sqrt(sum(v * v for v in fq))
-        fq = [v / n for v in fq]
-        s.pos, s.quat, s.dpos, s.dquat = fp, fq, dp, dq
-        return tuple(fp), tuple(fq)
+        # position: derivative, speed-dependent cutoff, then the low-pass (unrolled: this is the hot path)
+        px, py, pz = s.pos
+        vx, vy, vz = s.dpos
+        vx += ad * ((p[0] - px) / dt - vx)
+        vy += ad * ((p[1] - py) / dt - vy)
+        vz += ad * ((p[2] - pz) / dt - vz)
+        a = _alpha(self.min_cutoff_hz + self.beta_position * math.sqrt(vx * vx + vy * vy + vz * vz), dt)
+        fp = (px + a * (p[0] - px), py + a * (p[1] - py), pz + a * (p[2] - pz))
+        # orientation: quaternion components, kept in the previous one's hemisphere, renormalised
+        qw, qx, qy, qz = s.quat
+        w, x, y, z = q
+        if w * qw + x * qx + y * qy + z * qz < 0:
+            w, x, y, z = -w, -x, -y, -z
+        dw, dx, dy, dz = s.dquat
+        dw += ad * ((w - qw) / dt - dw)
+        dx += ad * ((x - qx) / dt - dx)
+        dy += ad * ((y - qy) / dt - dy)
+        dz += ad * ((z - qz) / dt - dz)
+        a = _alpha(self.min_cutoff_hz + self.beta_rotation * math.sqrt(dw * dw + dx * dx + dy * dy + dz * dz), dt)
+        w, x, y, z = qw + a * (w - qw), qx + a * (x - qx), qy + a * (y - qy), qz + a * (z - qz)
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        fq = (w / n, x / n, y / n, z / n)
+        s.pos, s.quat, s.dpos, s.dquat = list(fp), list(fq), [vx, vy, vz], [dw, dx, dy, dz]
+        return fp, fq
 
     # -- policy --------------------------------------------------------------------------------------------------------
+    def _predict(self, err: PoseError, fp, t: float, dt: float) -> dict:
+        """Axis errors expected ``lead_seconds`` from now at the current (smoothed) speed: a person reacts late, so
+        showing what will be left when they react stops them on the target instead of past it."""
+        s = self._s
+        att = [err.attitude[0], err.attitude[1], err.attitude[2]]
+        if s.prev_pos and dt > 0:
+            a = _alpha(self.velocity_cutoff_hz, dt)
+            for i in range(3):
+                s.vel[i] += a * ((fp[i] - s.prev_pos[i]) / dt - s.vel[i])
+                s.rates[i] += a * (_wrap(att[i] - s.prev_att[i]) * _DEG / dt - s.rates[i])
+        s.prev_pos, s.prev_att = list(fp), att
+        lead = self.lead_seconds
+        hx, hz = err.heading
+        v = s.vel
+        return {
+            "right": err.right_m - lead * (-hz * v[0] + hx * v[2]),
+            "up": err.up_m - lead * v[1],
+            "forward": err.forward_m - lead * (hx * v[0] + hz * v[2]),
+            "turn": err.turn_deg - lead * s.rates[0],
+            "tilt": err.tilt_deg - lead * s.rates[1],
+            "roll": err.roll_deg - lead * s.rates[2],
+        }
+
     def update(self, current_world_from_cam, target, t_seconds: float) -> dict:
         """The Instruction for the phone at ``current_world_from_cam`` (4x4 or 16 column-major) heading for
         ``target`` at time ``t_seconds`` (any monotonic clock)."""
         s = self._s
+        t = float(t_seconds)
         cp, cr = _read_pose(current_world_from_cam)
-        tp, tr = _read_pose(target)
-        key = [*tp, *tr]
+        if isinstance(target, np.ndarray) and target.shape == (4, 4):
+            key = target.ravel().tolist()[:12]
+        else:
+            key = as_matrix4(target).ravel().tolist()[:12]
+        cache = self._target_cache
+        if cache is None or cache[0] != key:
+            tp, tr = _read_pose(target)
+            cache = self._target_cache = (key, tp, tr, _quat_from_rot(tr), _attitude(tr))
         if key != s.target:
             s.target = key
             s.aligned, s.steady_since, s.primary, s.done = False, None, None, []
-        fp, fq = self._filter(cp, _quat_from_rot(cr), float(t_seconds))
-        err = _pose_error(fp, fq, _rot_from_quat(fq), tp, _quat_from_rot(tr), tr, self.free_roll)
+        _, tp, tr, tq, tatt = cache
+        dt = t - s.t if s.t is not None else 0.0
+        fp, fq = self._filter(cp, _quat_from_rot(cr), t)
+        err = _pose_error(fp, fq, _rot_from_quat(fq), tp, tq, tr, self.free_roll, tatt)
+        ev = self._predict(err, fp, t, dt)
         vel = velocity_setpoint(err, self.gain_linear, self.max_linear_mps, self.gain_angular, self.max_angular_dps)
         tol_m, tol_deg, h = self.tolerance_m, self.tolerance_deg, self.hysteresis
+        thr_m, thr_deg = tol_m * self.axis_share, tol_deg * self.axis_share
         pe, ae = err.position_error_m, err.angle_error_deg
-        if s.aligned:
-            s.aligned = pe <= h * tol_m and ae <= h * tol_deg
-        else:
-            s.aligned = pe <= tol_m and ae <= tol_deg
-        t = float(t_seconds)
-        if s.aligned:
-            s.primary = None
-            return self._hold(err, fp, fq, t, vel)
-        s.steady_since = None
-        thr_m, thr_deg = tol_m / _SQRT3, tol_deg / _SQRT3
-        # the movement in progress ends once its axis is within its share of the tolerance
+        # the movement in progress ends once its axis is (about to be) well inside its share of the tolerance
         if s.primary is not None:
-            lim = thr_m if s.primary in _TRANSLATION else thr_deg
-            if abs(err.axis(s.primary)) <= lim:
+            lim = (thr_m if s.primary in _TRANSLATION else thr_deg) * self.finish_fraction
+            if abs(ev[s.primary]) <= lim:
                 if s.primary not in s.done:
                     s.done.append(s.primary)
                 s.primary = None
-        axes = _ordered_axes(err, thr_m, thr_deg, self.coarse_m)
+        if s.aligned:
+            s.aligned = pe <= h * tol_m and ae <= h * tol_deg
+        else:
+            s.aligned = pe <= tol_m and ae <= tol_deg and s.primary is None
+        if s.aligned:
+            s.primary = None
+            cf = self.capture_fraction
+            out = self._hold(err, fp, fq, t, vel, pe <= cf * tol_m and ae <= cf * tol_deg)
+            if out is not None:
+                return out
+            s.aligned = False  # held still, but outside the tolerance: it is a real error, not jitter
+        s.steady_since = None
+        axes = _ordered_axes_values(ev, thr_m, thr_deg, self.coarse_m)
         # an axis corrected once is reopened only beyond the hysteresis band (no flip-flopping around zero)
         if s.done:
             axes = [ax for ax in axes if ax not in s.done
-                    or abs(err.axis(ax)) > h * (thr_m if ax in _TRANSLATION else thr_deg)]
+                    or abs(ev[ax]) > h * (thr_m if ax in _TRANSLATION else thr_deg)]
+        # finish the movement in progress before starting another
+        if s.primary is not None:
+            if s.primary in axes:
+                axes.remove(s.primary)
+            axes.insert(0, s.primary)
         if not axes:
             axes = [_largest_missing(err, pe <= tol_m, tol_m, tol_deg)]
-        # finish the movement in progress before starting another
-        if s.primary in axes and axes[0] != s.primary:
-            axes.remove(s.primary)
-            axes.insert(0, s.primary)
         if s.primary != axes[0]:
             s.primary = axes[0]
             if s.primary in s.done:
                 s.done.remove(s.primary)
-        return _instruction(err, False, False, [_step(ax, err.axis(ax)) for ax in axes], vel)
+        return _instruction(err, False, False, [_step(ax, ev[ax]) for ax in axes], vel)
 
-    def _hold(self, err: PoseError, fp, fq, t: float, vel: dict) -> dict:
+    def _hold(self, err: PoseError, fp, fq, t: float, vel: dict, within: bool) -> dict | None:
+        """``hold`` while the pose settles; ``capture`` once it has been steady for ``hold_seconds`` within the
+        tolerance; None when it has been steady that long but only within the hysteresis band."""
         s = self._s
         r_m = self.steady_fraction * self.tolerance_m
         r_deg = self.steady_fraction * self.tolerance_deg
@@ -487,6 +546,9 @@ class Coach:
             s.steady_since, s.anchor_pos, s.anchor_quat = t, list(fp), list(fq)
         held = t - s.steady_since
         if held >= self.hold_seconds:
+            if not within:
+                s.steady_since = None
+                return None
             return _instruction(err, True, True, [{"action": "capture", "amount": 0, "unit": ""}], vel)
         left = round(max(0.0, self.hold_seconds - held), 1)
         return _instruction(err, True, False, [{"action": "hold", "amount": left, "unit": "s"}], vel)
