@@ -223,7 +223,7 @@ def depth_of_field(a: Analysis) -> float:
     hi = float(np.quantile(s, 0.85))
     top, rest = float(s[s >= hi].mean()), float(s[s < hi].mean()) if (s < hi).any() else float(s.mean())
     ratio = math.log10((top + 1e-6) / (rest + 1e-6))  # ~0.6 for uniform texture, 2+ for an isolated sharp subject
-    sharp_enough = min(1.0, top / 2e-3)
+    sharp_enough = min(1.0, top / 0.02)
     return _clip((math.tanh((ratio - 1.0) / 0.6)) * sharp_enough - (1 - sharp_enough))
 
 
@@ -243,7 +243,7 @@ def motion_blur(a: Analysis) -> float:
     """Unwanted blur, especially directional: image sharpness (90th percentile of local Laplacian energy) and the coherence of
     the global structure tensor (motion blur smears along one direction). +1 = crisp, -1 = strongly (motion-)blurred."""
     sharp = float(np.quantile(a.sharpness[::3, ::3], 0.9))
-    blurriness = 1.0 - math.tanh(sharp / 4e-3)
+    blurriness = 1.0 - math.tanh(sharp / 0.02)  # PARA photos: 0.02..0.16 sharp, ~0.002 after a 2.5 px blur
     gx = cv2.Sobel(a.grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(a.grey, cv2.CV_32F, 0, 1, ksize=3)
     jxx, jyy, jxy = float((gx * gx).mean()), float((gy * gy).mean()), float((gx * gy).mean())
