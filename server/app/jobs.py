@@ -196,6 +196,8 @@ class JobPool:
             with self._lock:
                 self._procs.pop(job_id, None)
                 self._cancel.discard(job_id)
+        if self._stopping.is_set() and outcome != "done":
+            return  # left 'running': the next start marks it failed ("interrupted by a server restart")
         if outcome == "done":
             result_file = out_dir / "result.json"
             if not result_file.exists():

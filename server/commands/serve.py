@@ -22,6 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="plain HTTP (for localhost, or a phone on USB with `adb reverse tcp:PORT tcp:PORT`)")
     parser.add_argument("--threads", type=int, default=8, help="request threads (default 8)")
     parser.add_argument("--workers", type=int, default=1, help="recommendation jobs run at once (default 1)")
+    parser.add_argument("--max-views", type=int, default=200, help="views per session (default 200)")
+    parser.add_argument("--max-image-mb", type=float, default=25, help="bytes per uploaded image, in MB (default 25)")
     parser.add_argument("--public-url", default=None,
                         help="base URL the phone uses (default: this machine's LAN address and the port)")
     parser.add_argument("--no-session", action="store_true", help="do not create a session at start")
@@ -57,7 +59,10 @@ def run(args) -> int:
     scheme = "http" if args.http else "https"
     lan = tls.lan_addresses()
     phone_host = host if host not in ("0.0.0.0", "::") else (lan[0] if lan else "127.0.0.1")
-    config = {"DATA_DIR": data, "JOB_WORKERS": args.workers}
+    if args.max_views < 1 or not args.max_image_mb > 0:
+        raise VantageError("--max-views must be at least 1 and --max-image-mb positive")
+    config = {"DATA_DIR": data, "JOB_WORKERS": args.workers, "MAX_VIEWS": args.max_views,
+              "MAX_IMAGE_BYTES": int(args.max_image_mb * 1024 * 1024)}
     context = None
     if not args.http:
         names = tls.server_names([host] if host not in ("0.0.0.0", "::") else [])

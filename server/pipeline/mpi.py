@@ -1,0 +1,524 @@
+"""Multi-plane images (MPIs) built from geometry: plane sweeps, photo-consistency and soft visibility.
+
+One MPI per basis view: D fronto-parallel RGBA planes, uniform in disparity between the view's depth bounds (plane 0 is
+the farthest, so index order is back-to-front compositing order). The thesis used LLFF's pretrained 3D CNN for this;
+no such weights can be had here, so Vantage follows the classical line of Soft3D (Penner & Zhang 2017):
+
+1. **Plane sweep** (at a reduced "cost" resolution): the k nearest views are warped onto every plane of the reference
+   view by the plane homography; the per-plane cost is the truncated colour difference to the reference, averaged over a
+   box window, and aggregated over the *best half* of the neighbours (robust to occlusion in the others).
+2. **Soft depth**: ``p_d = softmax(-cost_d / T)`` over planes; the alphas ``alpha_d = p_d / sum_{d' <= d} p_d'``
+   (back to front) make the "over" composite at the reference pose weigh plane d by exactly ``p_d``.
+3. **Visibility-aware colour**: every plane's colour blends the reference and its neighbours, each weighted by how
+   visible the plane point is from that view: for the reference the probability its surface lies at or behind the plane,
+   for a neighbour a soft test of the point's disparity against the neighbour's own depth map from step 2. So planes
+   hidden from the reference (revealed at novel poses) take colour from the neighbours that see them.
+4. **Hidden layers**: where a plane is hidden from the reference, its alpha comes from the agreement of the neighbours
+   that see it (a second, visibility-weighted sweep) instead of the reference's (meaningless) match there.
+
+MPIs are cached on disk as uint8 RGBA ``.npy`` files (memory-mapped on load) in ``SCENE_DIR/.vantage-cache/mpi-<key>/``,
+keyed on the images' bytes, poses, intrinsics, bounds and parameters.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from server.errors import SceneError, VantageError
+from server.pipeline.geometry import camera_center, viewing_direction
+from server.pipeline.homography import (_shift, corner_w, plane_homographies, resolve_device, use_torch_warps, warp_cv2,
+                                        warp_torch)
+from server.pipeline.scene import Scene
+
+ALGORITHM = "vantage-planesweep/1"
+CACHE_DIRNAME = ".vantage-cache"
+KEEP_CACHES = 3  # newest MPI sets kept per cache folder
+
+
+@dataclass(frozen=True)
+class MPIParams:
+    """Everything that changes the MPIs (part of the cache key)."""
+
+    planes: int = 32
+    neighbors: int = 4
+    cost_width: int = 256  # plane-sweep resolution (the distribution is upsampled to full size)
+    window: int = 5  # box window of the cost aggregation, in cost-resolution pixels
+    truncation: float = 0.12  # colour-difference cap (robust to outliers)
+    temperature: float = 0.012  # softmax temperature of the depth distribution
+    hidden_layers: bool = True
+    visible_at: float = 0.25  # transmittance from the reference above which a plane is taken as seen by it
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class MPISet:
+    """Per basis view: ``rgba[i]`` (D, H, W, 4) uint8 straight (non-premultiplied) colour and alpha, plane 0 farthest;
+    ``depths[i]`` (D,) plane depths back to front; ``K[i]``; ``cam_from_world[i]`` 3x4."""
+
+    rgba: list[np.ndarray]
+    depths: np.ndarray  # (V, D)
+    K: np.ndarray  # (V, 3, 3)
+    cam_from_world: np.ndarray  # (V, 3, 4)
+    names: list[str]
+    params: dict
+    key: str = ""
+    cache_path: Path | None = None
+    build_seconds: float = 0.0
+    from_cache: bool = False
+    _levels: dict = field(default_factory=dict, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.rgba)
+
+    @property
+    def planes(self) -> int:
+        return int(self.depths.shape[1])
+
+    def size(self, i: int) -> tuple[int, int]:
+        """(width, height) of MPI ``i``."""
+        return int(self.rgba[i].shape[2]), int(self.rgba[i].shape[1])
+
+    @property
+    def centers(self) -> np.ndarray:
+        return camera_center(self.cam_from_world)
+
+    @property
+    def directions(self) -> np.ndarray:
+        return viewing_direction(self.cam_from_world)
+
+    def level(self, i: int, factor: int) -> tuple[np.ndarray, np.ndarray]:
+        """MPI ``i`` downsampled by an integer ``factor`` (premultiplied area filter) and its K; cached in memory."""
+        if factor <= 1:
+            return self.rgba[i], self.K[i]
+        cached = self._levels.get((i, factor))
+        if cached is not None:
+            return cached
+        rgba = np.asarray(self.rgba[i])
+        D, H, W, _ = rgba.shape
+        w, h = max(1, W // factor), max(1, H // factor)
+        out = np.empty((D, h, w, 4), np.uint8)
+        for d in range(D):
+            f = rgba[d].astype(np.float32)
+            f[..., :3] *= f[..., 3:4] / 255.0
+            s = cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA)
+            a = s[..., 3:4]
+            s[..., :3] = np.where(a > 0.5, s[..., :3] * 255.0 / np.maximum(a, 1e-6),
+                                  cv2.resize(rgba[d, ..., :3], (w, h), interpolation=cv2.INTER_AREA))
+            out[d] = np.clip(s + 0.5, 0, 255).astype(np.uint8)
+        K = self.K[i].copy()
+        K[0] *= w / W
+        K[1] *= h / H
+        self._levels[(i, factor)] = (out, K)
+        return out, K
+
+
+# ---------------------------------------------------------------- public entry point
+
+
+def build_mpis(scene: Scene, planes: int = 32, neighbors: int = 4, device=None, cache_dir=None,
+               progress: Callable[[float], None] | None = None, use_cache: bool = True,
+               params: MPIParams | None = None) -> MPISet:
+    """One MPI per view of ``scene`` (cached on disk; rebuilt only when images, poses, intrinsics, bounds or
+    parameters change). ``cache_dir`` defaults to ``SCENE_DIR/.vantage-cache`` (or a user cache folder when the scene
+    folder is read-only); ``use_cache=False`` builds in memory only. ``progress(fraction)`` is called as views finish."""
+    if len(scene.views) < 2:
+        raise SceneError("an MPI needs at least 2 posed views; capture more basis views")
+    if planes < 2:
+        raise VantageError(f"planes must be at least 2, got {planes}")
+    params = params or MPIParams()
+    params = MPIParams(**{**params.to_json(), "planes": int(planes), "neighbors": int(neighbors)})
+    for i in range(len(scene.views)):
+        scene.view_bounds(i)  # raises a SceneError without bounds
+    key = scene_key(scene, params)
+    folder = None
+    if use_cache:
+        folder = _cache_folder(scene, cache_dir) / f"mpi-{key[:20]}"
+        cached = load_mpis(folder, key)
+        if cached is not None:
+            if progress:
+                progress(1.0)
+            return cached
+    t0 = time.perf_counter()
+    device = resolve_device(device)
+    with cpu_threads(device):
+        mpis = _build(scene, params, device, progress, folder, key)
+    mpis.build_seconds = time.perf_counter() - t0
+    return mpis
+
+
+@contextlib.contextmanager
+def cpu_threads(device: torch.device):
+    """torch's CPU thread count for a heavy step: ``VANTAGE_THREADS`` if set, else all cores, but one thread when the
+    machine is already oversubscribed (OpenMP workers spinning against other processes cost 2-4x, measured)."""
+    if torch.device(device).type != "cpu":
+        yield
+        return
+    before = torch.get_num_threads()
+    env = os.environ.get("VANTAGE_THREADS")
+    n = os.cpu_count() or 1
+    if env and env.isdigit() and int(env) > 0:
+        n = int(env)
+    elif hasattr(os, "getloadavg") and os.getloadavg()[0] > n:
+        n = 1
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def scene_key(scene: Scene, params: MPIParams) -> str:
+    """Hash of everything the MPIs depend on: image bytes, poses, intrinsics, bounds, parameters, algorithm."""
+    h = hashlib.sha256()
+    h.update(json.dumps({"algorithm": ALGORITHM, "params": params.to_json()}, sort_keys=True).encode())
+    for i, view in enumerate(scene.views):
+        b = scene.view_bounds(i)
+        h.update(json.dumps({"name": view.name, "w": view.camera.width, "h": view.camera.height,
+                             "K": np.round(np.asarray(view.camera.K, float), 9).tolist(),
+                             "pose": np.round(np.asarray(view.cam_from_world, float)[:3], 9).tolist(),
+                             "bounds": [round(b.near, 9), round(b.far, 9)]}).encode())
+        path = scene.image_path(i)
+        try:
+            h.update(hashlib.sha1(path.read_bytes()).digest())
+        except OSError:
+            raise SceneError(f"image {path} cannot be read") from None
+    return h.hexdigest()
+
+
+def plane_depths(near: float, far: float, planes: int) -> np.ndarray:
+    """Depths of ``planes`` planes uniform in disparity, farthest first."""
+    disp = np.linspace(1.0 / far, 1.0 / near, planes)
+    return 1.0 / disp
+
+
+def pose_distances(centers_a: np.ndarray, dirs_a: np.ndarray, centers_b: np.ndarray, dirs_b: np.ndarray,
+                   depth_scale: float) -> np.ndarray:
+    """(Na, Nb) dissimilarity of poses: centre distance plus the viewing-angle difference times half the scene depth
+    (how far a point at that depth appears to move)."""
+    dc = np.linalg.norm(centers_a[:, None] - centers_b[None], axis=-1)
+    cos = np.clip(np.einsum("ik,jk->ij", dirs_a, dirs_b), -1.0, 1.0)
+    return dc + 0.5 * depth_scale * np.arccos(cos)
+
+
+def nearest_views(scene_centers: np.ndarray, scene_dirs: np.ndarray, depth_scale: float, k: int) -> np.ndarray:
+    """(V, k) indices of each view's k nearest other views."""
+    dist = pose_distances(scene_centers, scene_dirs, scene_centers, scene_dirs, depth_scale)
+    np.fill_diagonal(dist, np.inf)
+    k = min(k, len(scene_centers) - 1)
+    return np.argsort(dist, axis=1, kind="stable")[:, :k]
+
+
+# ---------------------------------------------------------------- cache
+
+
+def _cache_folder(scene: Scene, cache_dir) -> Path:
+    if cache_dir is not None:
+        return Path(cache_dir)
+    folder = Path(scene.root) / CACHE_DIRNAME
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        if os.access(folder, os.W_OK):
+            return folder
+    except OSError:
+        pass
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "vantage"
+    return base / hashlib.sha1(str(Path(scene.root).resolve()).encode()).hexdigest()[:12]
+
+
+def load_mpis(folder: Path, key: str) -> MPISet | None:
+    """The MPIs cached in ``folder`` (memory-mapped) if they were built for ``key``; None otherwise."""
+    meta_file = Path(folder) / "meta.json"
+    if not meta_file.is_file():
+        return None
+    try:
+        meta = json.loads(meta_file.read_text())
+        if meta.get("key") != key or meta.get("algorithm") != ALGORITHM:
+            return None
+        rgba = [np.load(Path(folder) / f"view-{i:04d}.npy", mmap_mode="r") for i in range(len(meta["names"]))]
+    except (OSError, ValueError, KeyError):
+        return None
+    return MPISet(rgba, np.asarray(meta["depths"]), np.asarray(meta["K"]), np.asarray(meta["cam_from_world"]),
+                  list(meta["names"]), meta["params"], key, Path(folder), meta.get("build_seconds", 0.0), True)
+
+
+def _finish_cache(tmp: Path, folder: Path, mpis: MPISet) -> MPISet:
+    meta = {"format": "vantage.mpi/1", "algorithm": ALGORITHM, "key": mpis.key, "names": mpis.names,
+            "depths": mpis.depths.tolist(), "K": mpis.K.tolist(), "cam_from_world": mpis.cam_from_world.tolist(),
+            "params": mpis.params, "build_seconds": mpis.build_seconds}
+    (tmp / "meta.json").write_text(json.dumps(meta))
+    try:
+        os.replace(tmp, folder)
+    except OSError:  # another process finished first: use theirs
+        shutil.rmtree(tmp, ignore_errors=True)
+    loaded = load_mpis(folder, mpis.key)
+    # keep the newest few MPI sets of this folder
+    siblings = sorted((p for p in folder.parent.glob("mpi-*") if p.is_dir() and p != folder),
+                      key=lambda p: p.stat().st_mtime, reverse=True)
+    for old in siblings[KEEP_CACHES - 1:]:
+        shutil.rmtree(old, ignore_errors=True)
+    return loaded if loaded is not None else mpis
+
+
+# ---------------------------------------------------------------- the build
+
+
+def _resize(image: np.ndarray, w: int, h: int) -> np.ndarray:
+    if image.shape[1] == w and image.shape[0] == h:
+        return image
+    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def _scaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    K = np.array(K, dtype=np.float64)
+    K[0] *= sx
+    K[1] *= sy
+    return K
+
+
+def _warp_planes(src: np.ndarray | torch.Tensor, H: np.ndarray, w: int, h: int, device: torch.device) -> torch.Tensor:
+    """(D, h, w, C) float32 tensor: ``src`` (H, W, C) sampled through each of the homographies (dst -> src)."""
+    if use_torch_warps(device):
+        s = torch.as_tensor(src, device=device).permute(2, 0, 1)[None]
+        s = s.expand(len(H), -1, -1, -1)
+        out = warp_torch(s, torch.as_tensor(H, device=device), w, h)
+        return out.permute(0, 2, 3, 1)
+    src = np.ascontiguousarray(src, dtype=np.float32)
+    out = np.empty((len(H), h, w, src.shape[2]), np.float32)
+    for d, Hd in enumerate(H):
+        out[d] = warp_cv2(src, Hd, w, h)
+    return torch.from_numpy(out)
+
+
+def _box(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Box mean over a k x k window of (N, h, w), zero-padded at the borders (pair with a box of the valid mask)."""
+    if k <= 1:
+        return x
+    return F.avg_pool2d(x[:, None], k, stride=1, padding=k // 2, count_include_pad=True)[:, 0]
+
+
+def _cumsum_back(p: torch.Tensor) -> torch.Tensor:
+    """Sum over planes at or behind each plane (plane 0 is the farthest): (D, ...) -> (D, ...)."""
+    return torch.cumsum(p, dim=0)
+
+
+def alphas_from_distribution(p: torch.Tensor) -> torch.Tensor:
+    """Per-plane alphas whose back-to-front "over" composite weighs plane d by ``p_d`` (p sums to 1 over dim 0)."""
+    return (p / _cumsum_back(p).clamp_min(1e-12)).clamp(0.0, 1.0)
+
+
+def _sweep_cost(ref: torch.Tensor, warped: torch.Tensor, params: MPIParams) -> torch.Tensor:
+    """Windowed truncated colour difference (D, h, w) of warped neighbour planes (D, h, w, 4: rgb + valid) to ref."""
+    valid = (warped[..., 3] > 0.999).float()
+    diff = (warped[..., :3] - ref[None]).abs().mean(-1).clamp_max(params.truncation)
+    num = _box(diff * valid, params.window)
+    den = _box(valid, params.window)
+    cost = num / den.clamp_min(1e-6)
+    return torch.where(den > 0.5, cost, torch.full_like(cost, params.truncation))
+
+
+_MEAN3 = np.full((1, 3), 1.0 / 3.0, np.float32)
+
+
+def _sweep_cost_cv2(ref: np.ndarray, src: np.ndarray, Hs: np.ndarray, params: MPIParams) -> np.ndarray:
+    """CPU version of :func:`_sweep_cost`, one OpenCV pass per plane (NaN borders mark samples outside ``src``);
+    the out-of-view samples cost the truncation value."""
+    h, w = ref.shape[:2]
+    out = np.empty((len(Hs), h, w), np.float32)
+    nan4 = (np.nan,) * 4
+    for d, H in enumerate(Hs):
+        warped = cv2.warpPerspective(src, _shift(H), (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                     borderMode=cv2.BORDER_CONSTANT, borderValue=nan4)
+        if not np.all(corner_w(H, w, h) > 0):
+            warped = warp_cv2(src, H, w, h)  # some rays miss: the masked (slow) path
+            warped[np.all(warped == 0, axis=-1)] = np.nan
+        diff = cv2.transform(cv2.absdiff(warped, ref), _MEAN3)
+        cv2.patchNaNs(diff, params.truncation)
+        np.minimum(diff, params.truncation, out=diff)
+        out[d] = cv2.blur(diff, (params.window, params.window), borderType=cv2.BORDER_REFLECT)
+    return out
+
+
+def _robust_aggregate(costs: torch.Tensor) -> torch.Tensor:
+    """Mean of the best half of the neighbours' costs (N, D, h, w) -> (D, h, w): occluded neighbours drop out."""
+    n = costs.shape[0]
+    k = max(1, math.ceil(n / 2))
+    if k == n:
+        return costs.mean(0)
+    if n == 4:  # the two smallest of four by a min/max network (much faster than topk on the CPU)
+        lo1, hi1 = torch.minimum(costs[0], costs[1]), torch.maximum(costs[0], costs[1])
+        lo2, hi2 = torch.minimum(costs[2], costs[3]), torch.maximum(costs[2], costs[3])
+        second = torch.minimum(torch.maximum(lo1, lo2), torch.minimum(hi1, hi2))
+        return 0.5 * (torch.minimum(lo1, lo2) + second)
+    return torch.topk(costs, k, dim=0, largest=False).values.mean(0)
+
+
+def _build(scene: Scene, params: MPIParams, device: torch.device, progress, folder: Path | None, key: str) -> MPISet:
+    V, D = len(scene.views), params.planes
+    images = [scene.load_image(i) for i in range(V)]
+    for i, (img, view) in enumerate(zip(images, scene.views)):
+        if img.shape[1] != view.camera.width or img.shape[0] != view.camera.height:
+            raise SceneError(f"image {view.name!r} is {img.shape[1]}x{img.shape[0]} but the scene says "
+                             f"{view.camera.width}x{view.camera.height}")
+    poses = np.stack([np.asarray(v.cam_from_world, float)[:3] for v in scene.views])
+    Ks = np.stack([np.asarray(v.camera.K, float) for v in scene.views])
+    bounds = [scene.view_bounds(i) for i in range(V)]
+    depths = np.stack([plane_depths(b.near, b.far, D) for b in bounds])
+    disp_step = np.array([(1.0 / b.near - 1.0 / b.far) / max(D - 1, 1) for b in bounds])
+    depth_scale = float(np.median([2.0 / (1.0 / b.near + 1.0 / b.far) for b in bounds]))
+    nbrs = nearest_views(camera_center(poses), viewing_direction(poses), depth_scale, params.neighbors)
+    total_steps = 2 * V
+    done = 0
+
+    def tick():
+        nonlocal done
+        done += 1
+        if progress:
+            progress(done / total_steps)
+
+    # images as float32 [0, 1] (full size) and at the cost resolution
+    full = [img.astype(np.float32) / 255.0 for img in images]
+    small, Ks_small = [], []
+    for i, img in enumerate(full):
+        H, W = img.shape[:2]
+        f = max(1, round(W / params.cost_width))
+        w, h = max(8, W // f), max(8, H // f)
+        small.append(_resize(img, w, h))
+        Ks_small.append(_scaled_K(Ks[i], w / W, h / H))
+
+    # ---- pass 1: plane sweep at the cost resolution -> depth distributions
+    dists: list[torch.Tensor] = []
+    modes: list[np.ndarray] = []  # per view: disparity of the most likely plane, cost resolution
+    for r in range(V):
+        h, w = small[r].shape[:2]
+        ref = torch.from_numpy(small[r]).to(device)
+        costs = []
+        for j in nbrs[r]:
+            Hs = plane_homographies(Ks_small[r], poses[r], Ks_small[j], poses[j], depths[r], plane_in="a")
+            if use_torch_warps(device):
+                src = np.concatenate([small[j], np.ones(small[j].shape[:2] + (1,), np.float32)], axis=-1)
+                costs.append(_sweep_cost(ref, _warp_planes(src, Hs, w, h, device), params))
+            else:
+                costs.append(torch.from_numpy(_sweep_cost_cv2(small[r], small[j], Hs, params)))
+        cost = _robust_aggregate(torch.stack(costs))
+        p = torch.softmax(-cost / params.temperature, dim=0)
+        dists.append(p)
+        disp = (1.0 / torch.as_tensor(depths[r], dtype=torch.float32, device=device))[torch.argmax(p, dim=0)]
+        modes.append(disp.cpu().numpy())
+        tick()
+
+    # ---- pass 2: visibility-weighted neighbour colours and hidden layers (cost resolution), full-size RGBA
+    rgba_out: list[np.ndarray] = []
+    tmp = None
+    if folder is not None:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        for r in range(V):
+            alpha, vis_ref, nbr_col = _layers(r, small, modes, dists[r], poses, Ks_small, depths, disp_step, nbrs[r],
+                                              params, device)
+            rgba_out.append(_full_rgba(full[r], alpha, vis_ref, nbr_col, r, tmp))
+            tick()
+        mpis = MPISet(rgba_out, depths, Ks, poses, [v.name for v in scene.views], params.to_json(), key)
+        if tmp is not None:
+            mpis = _finish_cache(tmp, folder, mpis)
+            tmp = None
+        return mpis
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _layers(r: int, small, modes, p: torch.Tensor, poses, Ks_small, depths, disp_step, nbr_idx, params: MPIParams,
+            device: torch.device):
+    """At the cost resolution: alphas (D, h, w), visibility from the reference (D, h, w) and the colour the
+    neighbours that see each plane point agree on (D, h, w, 3)."""
+    h, w = small[r].shape[:2]
+    D = params.planes
+    z = torch.as_tensor(depths[r], dtype=torch.float32, device=device)
+    # P(surface at or behind the plane) = the plane's transmittance from r; a plane counts as seen from r unless that
+    # is clearly small, so the reference's own colour wins wherever its depth is merely uncertain
+    vis_ref = (_cumsum_back(p) / params.visible_at).clamp(0.0, 1.0)
+    ref = torch.from_numpy(small[r]).to(device)
+    num = 1e-3 * ref[None].expand(D, -1, -1, -1)  # falls back to the reference where no neighbour sees
+    den = torch.full((D, h, w), 1e-3, device=device)
+    Kinv = np.linalg.inv(Ks_small[r])
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ Kinv.T  # (h, w, 3), z = 1
+    seen = []
+    for j in nbr_idx:
+        Hs = plane_homographies(Ks_small[r], poses[r], Ks_small[j], poses[j], depths[r], plane_in="a")
+        src = np.concatenate([small[j], modes[j][..., None], np.ones(small[j].shape[:2] + (1,), np.float32)], -1)
+        wp = _warp_planes(src, Hs, w, h, device)  # (D, h, w, 5)
+        col, surf, valid = wp[..., :3], wp[..., 3], (wp[..., 4] > 0.999).float()
+        R_jr = poses[j][:, :3] @ poses[r][:, :3].T
+        t_jr = poses[j][:, 3] - R_jr @ poses[r][:, 3]
+        a = torch.as_tensor(rays @ R_jr[2], dtype=torch.float32, device=device)  # (h, w)
+        disp_j = 1.0 / (z[:, None, None] * a[None] + float(t_jr[2])).clamp_min(1e-6)  # plane points seen from j
+        step = float(disp_step[j])
+        vis = torch.sigmoid((disp_j - surf + 1.5 * step) / (0.5 * step)) * valid
+        num = num + vis[..., None] * col
+        den = den + vis
+        seen.append((col, vis))
+    nbr_col = num / den[..., None]
+    alpha = alphas_from_distribution(p)
+    if params.hidden_layers and len(seen) >= 2:
+        alpha = _hidden_alphas(alpha, vis_ref, seen, nbr_col, params)
+    return alpha, vis_ref, nbr_col
+
+
+def _full_rgba(ref_full: np.ndarray, alpha: torch.Tensor, vis_ref: torch.Tensor, nbr_col: torch.Tensor, r: int,
+               tmp: Path | None) -> np.ndarray:
+    """(D, H, W, 4) uint8: the reference's own colour where it sees a plane, the neighbours' where it does not;
+    alphas and visibility upsampled from the cost resolution."""
+    H, W = ref_full.shape[:2]
+    D = alpha.shape[0]
+    out = np.empty((D, H, W, 4), np.uint8)
+    a_np = alpha.cpu().numpy()
+    v_np = vis_ref.cpu().numpy()
+    c_np = nbr_col.cpu().numpy()
+    ref255 = np.ascontiguousarray(ref_full * 255.0, dtype=np.float32)
+    for d in range(D):
+        a = cv2.resize(a_np[d], (W, H), interpolation=cv2.INTER_LINEAR)
+        vis = cv2.resize(v_np[d], (W, H), interpolation=cv2.INTER_LINEAR)
+        col = cv2.resize(c_np[d], (W, H), interpolation=cv2.INTER_LINEAR) * 255.0
+        rgb = cv2.blendLinear(ref255, col, vis, 1.0 - vis)
+        out[d] = cv2.merge([cv2.convertScaleAbs(rgb), cv2.convertScaleAbs(a, alpha=255.0)])
+    if tmp is not None:
+        path = tmp / f"view-{r:04d}.npy"
+        np.save(path, out)
+        return np.load(path, mmap_mode="r")
+    return out
+
+
+def _hidden_alphas(alpha: torch.Tensor, vis_ref: torch.Tensor, warped_cols, color: torch.Tensor,
+                   params: MPIParams) -> torch.Tensor:
+    """Alphas for the planes the reference cannot see, from the agreement of the neighbours that do see them."""
+    cost_num = torch.zeros_like(alpha)
+    wsum = torch.zeros_like(alpha)
+    for col, vis in warped_cols:
+        diff = (col - color).abs().mean(-1).clamp_max(params.truncation)
+        cost_num += vis * diff
+        wsum += vis
+    seen = (wsum > 1.5).float()  # at least two neighbours see the point
+    cost = torch.where(seen > 0, cost_num / wsum.clamp_min(1e-6), torch.full_like(cost_num, params.truncation))
+    cost = _box(cost, params.window)
+    p_hidden = torch.softmax(-cost / params.temperature, dim=0)
+    a_hidden = alphas_from_distribution(p_hidden)
+    # the reference's alphas where it sees the plane, the neighbours' where it does not
+    return vis_ref * alpha + (1.0 - vis_ref) * a_hidden

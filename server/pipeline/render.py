@@ -1,0 +1,167 @@
+"""Render any pose from the MPIs: warp every plane of the nearest MPIs (plane homography, the thesis's Eq. 4.2),
+composite back to front ("over"), and blend the MPIs' renderings as LLFF does, favouring near MPIs and the pixels
+they actually cover.
+
+``coverage`` is, per pixel, the largest accumulated alpha among the blended MPIs: 1 inside some MPI's frustum (every
+MPI's back plane is opaque), 0 where no MPI sees. Many poses render in one call; rendering smaller than the MPIs uses
+a downsampled (premultiplied, area-filtered) MPI level, so 256 px candidates cost about a quarter of full size.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from server.errors import VantageError
+from server.pipeline.geometry import camera_center, viewing_direction
+from server.pipeline.homography import plane_homographies, resolve_device, use_torch_warps, warp_cv2, warp_torch
+from server.pipeline.mpi import MPISet, pose_distances
+
+DEFAULT_NUM_MPIS = 3
+
+
+@dataclass
+class Rendering:
+    """``rgb`` (N, H, W, 3) uint8 and ``coverage`` (N, H, W) float32 in [0, 1]; ``mpi_indices`` (N, M) the MPIs used."""
+
+    rgb: np.ndarray
+    coverage: np.ndarray
+    mpi_indices: np.ndarray
+
+
+def _as_batch(K, cam_from_world) -> tuple[np.ndarray, np.ndarray]:
+    poses = np.asarray(cam_from_world, dtype=np.float64)
+    if poses.ndim == 2:
+        poses = poses[None]
+    if poses.ndim != 3 or poses.shape[1:] not in ((3, 4), (4, 4)):
+        raise VantageError(f"cam_from_world must be (N, 3, 4), got shape {list(poses.shape)}")
+    poses = poses[:, :3]
+    Ks = np.asarray(K, dtype=np.float64)
+    if Ks.shape == (3, 3):
+        Ks = np.broadcast_to(Ks, (len(poses), 3, 3))
+    if Ks.shape != (len(poses), 3, 3):
+        raise VantageError(f"K must be (3, 3) or (N, 3, 3) with N = {len(poses)}, got shape {list(Ks.shape)}")
+    if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(Ks))):
+        raise VantageError("K and cam_from_world must be finite numbers")
+    return Ks, poses
+
+
+def blend_weights(mpis: MPISet, poses: np.ndarray, num_mpis: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, M) indices of the nearest MPIs per pose and their blending weights (inverse distance, normalised)."""
+    depth_scale = float(np.median(mpis.depths[:, [0, -1]].mean(1)))
+    centers = mpis.centers
+    dist = pose_distances(camera_center(poses), viewing_direction(poses), centers, mpis.directions, depth_scale)
+    M = max(1, min(num_mpis, len(mpis)))
+    idx = np.argsort(dist, axis=1, kind="stable")[:, :M]
+    d = np.take_along_axis(dist, idx, axis=1)
+    if len(mpis) > 1:
+        spacing = np.median(np.sort(pose_distances(centers, mpis.directions, centers, mpis.directions,
+                                                   depth_scale), axis=1)[:, 1])
+    else:
+        spacing = depth_scale * 0.1
+    w = 1.0 / (d + 1e-3 * max(spacing, 1e-9)) ** 2
+    return idx, w / w.sum(1, keepdims=True)
+
+
+def _level_factor(mpi_width: int, width: int) -> int:
+    """Largest integer downsampling that keeps the MPI at least ~90% of the requested width."""
+    return max(1, int(mpi_width / (0.9 * width)))
+
+
+def render_views(mpis: MPISet, K, cam_from_world, width: int, height: int, device=None, batch_size: int | None = None,
+                 num_mpis: int = DEFAULT_NUM_MPIS) -> Rendering:
+    """Render N poses: ``K`` (3, 3) or (N, 3, 3) for ``width x height`` (the caller scales it), ``cam_from_world``
+    (N, 3, 4). ``batch_size`` bounds how many poses are warped together on an accelerator."""
+    if width < 1 or height < 1:
+        raise VantageError(f"width and height must be positive, got {width}x{height}")
+    Ks, poses = _as_batch(K, cam_from_world)
+    N = len(poses)
+    device = resolve_device(device)
+    idx, weights = blend_weights(mpis, poses, num_mpis)
+    rgb = np.zeros((N, height, width, 3), np.uint8)
+    coverage = np.zeros((N, height, width), np.float32)
+    if N == 0:
+        return Rendering(rgb, coverage, idx)
+    if use_torch_warps(device):
+        _render_torch(mpis, Ks, poses, width, height, idx, weights, device, batch_size or 16, rgb, coverage)
+    else:
+        for n in range(N):
+            rgb[n], coverage[n] = _render_one_cpu(mpis, Ks[n], poses[n], width, height, idx[n], weights[n])
+    return Rendering(rgb, coverage, idx)
+
+
+def composite_over(colors: np.ndarray, alphas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Back-to-front "over" of planes (D, ..., 3) with alphas (D, ...) in [0, 1], plane 0 farthest:
+    premultiplied colour (..., 3) and accumulated alpha (...)."""
+    acc = np.zeros(colors.shape[1:], np.float64)
+    acc_a = np.zeros(alphas.shape[1:], np.float64)
+    for c, a in zip(colors, alphas):
+        acc = acc * (1.0 - a[..., None]) + c * a[..., None]
+        acc_a = acc_a * (1.0 - a) + a
+    return acc, acc_a
+
+
+def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights):
+    """CPU path: OpenCV warps and ``blendLinear`` "over" (acc = (1 - a) acc + a c, with the plane's alpha channel
+    set to 1 so the same blend accumulates alpha): about 4 ms a plane at 504x378 on 2 busy cores."""
+    num = np.zeros((height, width, 3), np.float32)
+    den = np.zeros((height, width), np.float32)
+    cover = np.zeros((height, width), np.float32)
+    for s, w in zip(idx, weights):
+        W_s, _ = mpis.size(s)
+        rgba, K_s = mpis.level(s, _level_factor(W_s, width))
+        Hs = plane_homographies(K, pose, K_s, mpis.cam_from_world[s], mpis.depths[s], plane_in="b")
+        acc = np.zeros((height, width, 4), np.float32)  # straight rgb (0..255) over black, alpha (0..255)
+        for d in range(len(Hs)):
+            plane = warp_cv2(rgba[d], Hs[d], width, height)
+            a = plane[..., 3].astype(np.float32) * (1.0 / 255.0)
+            if not a.any():
+                continue
+            plane[..., 3] = 255
+            acc = cv2.blendLinear(acc, plane.astype(np.float32), 1.0 - a, a)
+        alpha = acc[..., 3] * (1.0 / 255.0)
+        num += w * acc[..., :3]
+        den += w * alpha
+        np.maximum(cover, alpha, out=cover)
+    out = num / np.maximum(den, 1e-6)[..., None]
+    out[den < 1e-6] = 0
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8), np.clip(cover, 0.0, 1.0)
+
+
+def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, batch_size, rgb, coverage):
+    """Accelerator path: per MPI, all poses that use it warped together with ``grid_sample``."""
+    N = len(poses)
+    cache: dict = {}
+    for start in range(0, N, batch_size):
+        sel = np.arange(start, min(N, start + batch_size))
+        num = torch.zeros((len(sel), 3, height, width), device=device)
+        den = torch.zeros((len(sel), height, width), device=device)
+        cover = torch.zeros((len(sel), height, width), device=device)
+        for s in np.unique(idx[sel]):
+            rows, slots = np.nonzero(idx[sel] == s)
+            W_s, _ = mpis.size(s)
+            factor = _level_factor(W_s, width)
+            if (s, factor) not in cache:
+                rgba, K_s = mpis.level(s, factor)
+                cache[(s, factor)] = (torch.as_tensor(np.asarray(rgba), device=device).permute(0, 3, 1, 2), K_s)
+            planes, K_s = cache[(s, factor)]
+            Hs = np.stack([plane_homographies(Ks[sel[r]], poses[sel[r]], K_s, mpis.cam_from_world[s],
+                                              mpis.depths[s], plane_in="b") for r in rows])  # (n, D, 3, 3)
+            Hs = torch.as_tensor(Hs, dtype=torch.float32, device=device)
+            acc = torch.zeros((len(rows), 4, height, width), device=device)
+            for d in range(planes.shape[0]):
+                src = planes[d].float().div_(255.0)[None].expand(len(rows), -1, -1, -1)
+                p = warp_torch(src, Hs[:, d], width, height)
+                a = p[:, 3:4]
+                acc = acc * (1.0 - a) + torch.cat([p[:, :3] * a, a], dim=1)
+            w = torch.as_tensor(weights[sel[rows], slots], dtype=torch.float32, device=device)
+            rt = torch.as_tensor(rows, device=device)
+            num.index_add_(0, rt, w[:, None, None, None] * acc[:, :3])
+            den.index_add_(0, rt, w[:, None, None] * acc[:, 3])
+            cover[rt] = torch.maximum(cover[rt], acc[:, 3])
+        out = num / den.clamp_min(1e-6)[:, None]
+        out = torch.where((den < 1e-6)[:, None], torch.zeros_like(out), out)
+        rgb[sel] = (out * 255.0 + 0.5).clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+        coverage[sel] = cover.clamp(0, 1).cpu().numpy()
