@@ -725,11 +725,26 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
                 extra["ar_cam_from_world"] = np.asarray(view.cam_from_world)[:3].tolist()
             views.append(View(view.name, view.camera, cam_from_world,
                               _bounds(xyz, seen, img.image_id, cam_from_world), view.ar_world_from_cam, extra))
-        reproj = rec.compute_mean_reprojection_error()
-        quality = {"points": int(rec.num_points3D()), "mean_reprojection_error_px": round(float(reproj), 4),
-                   "mean_track_length": round(float(rec.compute_mean_track_length()), 4),
-                   "views_without_points": [v.name for v, nm in zip(scene.views, names)
-                                            if by_name[nm].num_points3D == 0]}
+        reproj = float(rec.compute_mean_reprojection_error())
+        track = float(rec.compute_mean_track_length())
+        empty = [v.name for v, nm in zip(scene.views, names) if by_name[nm].num_points3D == 0]
+        if len(empty) > n / 2:
+            raise VantageError(f"{len(empty)} of {n} views see none of the triangulated points: the poses do not fit "
+                               "the images (wrong AR poses, or the wrong images); re-capture or run `vantage poses "
+                               "IMAGES_DIR -o SCENE_DIR` to estimate poses from the images")
+        reasons = []
+        if reproj > sfm_quality.MAX_REPROJ_PX:
+            reasons.append(f"mean reprojection error {reproj:.2f} px is above {sfm_quality.MAX_REPROJ_PX} px")
+        if track < sfm_quality.MIN_TRACK_LENGTH:
+            reasons.append(f"mean track length {track:.2f} is below {sfm_quality.MIN_TRACK_LENGTH} "
+                           "(the poses barely agree with the matches)")
+        if empty:
+            reasons.append(f"{len(empty)} view(s) see no triangulated point: {', '.join(empty[:4])}")
+        quality = {"reliable": not reasons, "reasons": reasons, "points": int(rec.num_points3D()),
+                   "mean_reprojection_error_px": round(reproj, 4), "mean_track_length": round(track, 4),
+                   "views_without_points": empty}
+        if reasons:
+            quality["unreliable"] = "; ".join(reasons)
         if refined_sim is not None:
             shift = np.linalg.norm(camera_center(np.stack([v.cam_from_world for v in views])) - centres, axis=1)
             quality["refined_shift_m_median"] = round(float(np.median(shift)), 5)
