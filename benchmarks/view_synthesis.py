@@ -1,0 +1,153 @@
+"""View-synthesis benchmark (LLFF / NeRF protocol): hold out views 0, 8, 16, ...; build MPIs from the rest; render
+the held-out poses and compare with the photos (PSNR, SSIM). The baseline, measured in the same run, is the nearest
+basis view reprojected through one plane at the scene's mean depth.
+
+    python -m benchmarks.view_synthesis --scene /work/shared/data/scenes/flower --images images_8 --planes 32
+    python -m benchmarks.view_synthesis --synthetic
+
+Prints one JSON object on stdout; progress goes to stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from server.pipeline.geometry import camera_center, viewing_direction
+from server.pipeline.homography import plane_homographies, warp_cv2
+from server.pipeline.image_metrics import psnr, ssim
+from server.pipeline.mpi import MPIParams, build_mpis, pose_distances
+from server.pipeline.render import DEFAULT_NUM_MPIS, render_views
+from server.pipeline.scene import Scene, read_scene
+
+
+def load_scene(path: str, images: str | None) -> Scene:
+    folder = Path(path)
+    if (folder / "scene.json").exists() or folder.suffix == ".json":
+        return read_scene(folder)
+    from server.pipeline.importers.llff import read_llff
+
+    return read_llff(folder, images=images)
+
+
+def split(scene: Scene, every: int) -> tuple[Scene, list[int]]:
+    held = [i for i in range(len(scene.views)) if i % every == 0]
+    basis = [v for i, v in enumerate(scene.views) if i % every != 0]
+    return Scene(basis, scene.units, scene.source, scene.bounds, scene.root, [], scene.points_world, {}), held
+
+
+def mean_depth(scene: Scene) -> float:
+    """The scene's mean depth: the median depth of its sparse points in the basis views when known, otherwise the
+    disparity midpoint of the bounds."""
+    if scene.points_world is not None and len(scene.points_world):
+        zs = []
+        for v in scene.views:
+            m = np.asarray(v.cam_from_world)
+            z = scene.points_world @ m[2, :3] + m[2, 3]
+            zs.append(z[z > 0])
+        return float(np.median(np.concatenate(zs)))
+    depths = [2.0 / (1.0 / scene.view_bounds(i).near + 1.0 / scene.view_bounds(i).far) for i in range(len(scene.views))]
+    return float(np.median(depths))
+
+
+def baseline_render(basis: Scene, images: list[np.ndarray], K, pose, width, height, depth: float) -> np.ndarray:
+    poses = np.stack([np.asarray(v.cam_from_world)[:3] for v in basis.views])
+    d = pose_distances(camera_center(pose[None]), viewing_direction(pose[None]), camera_center(poses),
+                       viewing_direction(poses), depth)[0]
+    s = int(np.argmin(d))
+    H = plane_homographies(K, pose, basis.views[s].camera.K, poses[s], [depth], plane_in="b")[0]
+    return warp_cv2(images[s], H, width, height)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scene", help="an LLFF capture folder or a scene folder (scene.json)")
+    ap.add_argument("--images", default=None, help="LLFF image folder, e.g. images_8 or images_4")
+    ap.add_argument("--synthetic", action="store_true", help="use the synthetic generator's scene instead")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--planes", type=int, default=32)
+    ap.add_argument("--neighbors", type=int, default=4)
+    ap.add_argument("--num-mpis", type=int, default=DEFAULT_NUM_MPIS, help="MPIs blended per rendered view")
+    ap.add_argument("--every", type=int, default=8, help="hold out views 0, EVERY, 2*EVERY, ...")
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ap.add_argument("--temperature", type=float, default=None)
+    ap.add_argument("--no-hidden", action="store_true", help="disable the hidden-layer alphas (ablation)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    tmp = None
+    if args.synthetic:
+        from server.pipeline.synthetic import make_scene
+
+        tmp = tempfile.TemporaryDirectory(prefix="vantage-vs-")
+        print("making the synthetic scene ...", file=sys.stderr)
+        scene = make_scene(tmp.name, seed=args.seed)
+        label = f"synthetic seed {args.seed}"
+    elif args.scene:
+        scene = load_scene(args.scene, args.images)
+        label = str(args.scene)
+    else:
+        ap.error("give --scene DIR or --synthetic")
+    basis, held = split(scene, args.every)
+    overrides = {}
+    if args.temperature is not None:
+        overrides["temperature"] = args.temperature
+    if args.no_hidden:
+        overrides["hidden_layers"] = False
+    params = MPIParams(**overrides)
+    print(f"{label}: {len(basis.views)} basis views, {len(held)} held out; building MPIs ...", file=sys.stderr)
+    t0, c0 = time.perf_counter(), time.process_time()
+    mpis = build_mpis(basis, planes=args.planes, neighbors=args.neighbors, device=args.device, use_cache=False,
+                      params=params, progress=lambda f: print(f"\r  mpi {100 * f:5.1f}%", end="", file=sys.stderr))
+    build_seconds = time.perf_counter() - t0
+    build_cpu = time.process_time() - c0
+    print(f"\n  built in {build_seconds:.1f} s; rendering ...", file=sys.stderr)
+    views = [scene.views[i] for i in held]
+    width, height = views[0].camera.width, views[0].camera.height
+    Ks = np.stack([v.camera.K for v in views])
+    poses = np.stack([np.asarray(v.cam_from_world)[:3] for v in views])
+    render_views(mpis, Ks[:1], poses[:1], width, height, device=args.device, num_mpis=args.num_mpis)  # warm-up
+    t1, c1 = time.perf_counter(), time.process_time()
+    out = render_views(mpis, Ks, poses, width, height, device=args.device, num_mpis=args.num_mpis)
+    render_seconds = (time.perf_counter() - t1) / len(views)
+    render_cpu = (time.process_time() - c1) / len(views)
+    depth = mean_depth(basis)
+    basis_images = basis.load_images()
+    per_view, base = [], []
+    for n, i in enumerate(held):
+        truth = scene.load_image(i)
+        p, s = psnr(out.rgb[n], truth), ssim(out.rgb[n], truth)
+        b = baseline_render(basis, basis_images, Ks[n], poses[n], width, height, depth)
+        base.append(psnr(b, truth))
+        per_view.append({"name": scene.views[i].name, "psnr": round(p, 3), "ssim": round(s, 4),
+                         "baseline_psnr": round(base[-1], 3), "coverage": round(float(out.coverage[n].mean()), 4)})
+        print(f"  {scene.views[i].name}: {p:.2f} dB, ssim {s:.3f} (baseline {base[-1]:.2f} dB)", file=sys.stderr)
+    result = {
+        "scene": label, "psnr_mean": round(float(np.mean([v["psnr"] for v in per_view])), 3),
+        "ssim_mean": round(float(np.mean([v["ssim"] for v in per_view])), 4), "per_view": per_view,
+        "baseline_psnr_mean": round(float(np.mean(base)), 3), "build_seconds": round(build_seconds, 2),
+        "render_seconds_per_view": round(render_seconds, 4),
+        "build_cpu_seconds": round(build_cpu, 2), "render_cpu_seconds_per_view": round(render_cpu, 4),
+        "load_average_1min": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count(),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+        "width": width, "height": height, "planes": args.planes, "neighbors": args.neighbors,
+        "num_mpis": args.num_mpis, "basis_views": len(basis.views), "device": str(args.device or "auto"),
+        "torch_threads": torch.get_num_threads(),
+    }
+    print(json.dumps(result))
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
