@@ -1,0 +1,135 @@
+"""Heat-map, contact sheet, result.json and report.html from synthetic numbers; the AR-frame pose."""
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from server.pipeline.heatmap import HATCH_BG, HATCH_INK, Panel, colormap, contact_sheet, draw_panel, heatmap_image
+from server.pipeline.report import attribute_table, render_report
+from server.pipeline.result import (RESULT_FORMAT, candidate_entry, pose_entry, read_result, result_document,
+                                    write_json_atomic)
+
+
+@dataclass
+class _A:
+    overall: float
+    rating: int
+    attributes: dict
+    contributions: dict | None = None
+
+
+def _panel(values, best=(0.0, 0.0)):
+    ny, nx = values.shape
+    return Panel(values, np.linspace(-1, 1, nx), np.linspace(-0.5, 0.5, ny), "t", "x", "y",
+                 np.array([[-0.5, 0.0], [0.5, 0.25]]), best)
+
+
+def test_heatmap_hatches_invalid_cells_and_colours_valid_ones():
+    values = np.linspace(0.2, 0.8, 12).reshape(3, 4)
+    values[1, 2] = np.nan
+    cell = 40
+    img = draw_panel(_panel(values, best=None), 0.2, 0.8, cell=cell)
+    left, top = 64, 34
+    tile = img[top + cell:top + 2 * cell, left + 2 * cell:left + 3 * cell].reshape(-1, 3)
+    colours = {tuple(c) for c in tile}
+    assert tuple(HATCH_BG) in colours and len(colours) > 2  # hatching: background plus line pixels
+    assert np.abs(tile.astype(int) - np.array(HATCH_INK)).sum(1).min() < 60
+    # a valid cell is filled with its viridis colour (away from its value label)
+    corner = img[top + 3 * cell - 3, left + 3]
+    np.testing.assert_array_equal(corner, colormap((values[2, 0] - 0.2) / 0.6))
+
+
+def test_heatmap_marks_best_and_has_colour_bar():
+    values = np.random.default_rng(0).uniform(0.3, 0.6, (5, 9))
+    with_best = heatmap_image([_panel(values, best=(0.25, 0.0))])
+    without = heatmap_image([_panel(values, best=None)])
+    assert with_best.shape == without.shape
+    diff = np.abs(with_best.astype(int) - without.astype(int)).sum(-1) > 0
+    red = (with_best[..., 0] > 200) & (with_best[..., 1] < 80) & (with_best[..., 2] < 80)
+    assert (diff & red).sum() > 50  # the red star
+    # the colour bar on the right holds the full viridis ramp, from yellow (top) to dark purple (bottom)
+    right = with_best[:, -84:]
+    yellow = (right[..., 0] > 200) & (right[..., 1] > 200) & (right[..., 2] < 80)
+    purple = (right[..., 0] > 50) & (right[..., 0] < 90) & (right[..., 1] < 20) & (right[..., 2] > 70)
+    assert yellow.any() and purple.any()
+    assert np.nonzero(yellow)[0].mean() < np.nonzero(purple)[0].mean()
+
+
+def test_heatmap_with_only_invalid_cells_still_draws():
+    img = heatmap_image([_panel(np.full((2, 3), np.nan))])
+    assert img.ndim == 3 and img.dtype == np.uint8
+
+
+def test_contact_sheet_tiles_with_captions():
+    ims = [np.full((30, 40, 3), 40 * i, np.uint8) for i in range(5)]
+    sheet = contact_sheet(ims, [f"#{i}" for i in range(5)], columns=3, tile_width=80)
+    assert sheet.shape[1] == 3 * (80 + 12)
+    assert sheet.shape[0] == 2 * (60 + 24 + 12)
+    assert contact_sheet([], []).shape[0] > 0
+
+
+def _doc():
+    K = np.array([[100.0, 0, 80], [0, 100, 60], [0, 0, 1]])
+    pose = np.hstack([np.eye(3), [[0.1], [0.0], [0.0]]])
+    a = _A(0.71, 7, {"rule_of_thirds": 0.4, "light": -0.2})
+    b = _A(0.6, 6, {"rule_of_thirds": -0.1, "light": 0.1})
+    best = pose_entry(pose, K, 160, 120, a, 0.99, [1.0] * 16, kind="grid")
+    cands = [candidate_entry(pose, 0.71, 0.99, True, (1, 2), kind="grid"),
+             candidate_entry(pose, float("nan"), 0.5, False, None, kind="arc")]
+    basis = {"name": "images/a.png", "overall": 0.6, "rating": 6, "attributes": b.attributes}
+    return result_document(best, [best], cands, basis, {"poses": 1.0, "mpi": 2.0}, {"numpy": np.__version__},
+                           summary={"refine_gain": 0.01, "valid_candidates": 1, "candidates_rendered": 2})
+
+
+def test_result_document_follows_design_md(tmp_path):
+    doc = _doc()
+    assert list(doc)[:7] == ["format", "best", "top", "candidates", "best_basis", "timings", "versions"]
+    assert doc["format"] == RESULT_FORMAT
+    assert set(doc["timings"]) == {"poses", "mpi", "render", "score", "refine", "report"}
+    assert doc["candidates"][1]["overall"] is None  # NaN is not JSON: written as null
+    assert doc["best"]["ar_world_from_cam"] == [1.0] * 16 and doc["best"]["kind"] == "grid"
+    path = write_json_atomic(tmp_path / "result.json", doc)
+    assert read_result(tmp_path) == json.loads(path.read_text())
+    assert not [p for p in tmp_path.iterdir() if p.name != "result.json"]  # no temp file left
+    (tmp_path / "bad.json").write_text('{"format": "x"}')
+    with pytest.raises(ValueError):
+        read_result(tmp_path / "bad.json")
+
+
+def test_report_is_self_contained_and_compares_attributes():
+    doc = _doc()
+    img = np.zeros((12, 16, 3), np.uint8)
+    html = render_report(doc, heatmap=img, best=img, best_basis=img, top=img, title="T <&>", scene_summary="s")
+    assert html.count("data:image/") == 4 and "T &lt;&amp;&gt;" in html
+    assert "rule of thirds" in html and "+0.50" in html and "-0.30" in html  # recommended minus basis, per attribute
+    assert "WebXR" in html  # the AR pose is shown
+    assert "no named attributes" in attribute_table({"attributes": {}}, {"attributes": {}})
+
+
+def test_ar_pose_in_the_same_frame_and_through_a_sim3():
+    from guidance.frames import cam_from_world_from_webxr, webxr_from_cam_from_world
+    from server.pipeline.geometry import look_at, rotation_about_axis
+    from server.pipeline.recommend import ar_pose
+    from server.pipeline.scene import Camera, Scene, View
+
+    K = np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+    poses = [look_at(np.array([x, y, 0.0]), np.array([0.0, 0.0, 3.0])) for x in (-0.3, 0.3) for y in (-0.2, 0.2)]
+    target = look_at(np.array([0.1, -0.1, 0.2]), np.array([0.0, 0.0, 3.0]))
+    same = Scene([View(f"{i}.png", Camera(K, 100, 80), p, None, webxr_from_cam_from_world(p))
+                  for i, p in enumerate(poses)], units="metric", source="ar")
+    np.testing.assert_allclose(cam_from_world_from_webxr(ar_pose(same, target)), target, atol=1e-9)
+    # an SfM scene (other frame, other scale) whose views also carry their AR poses
+    R, s, t = rotation_about_axis(np.array([0.2, 1.0, -0.3]), 0.7), 2.5, np.array([1.0, -2.0, 0.5])
+
+    def to_sfm(p):  # x_sfm = s R x_ar + t  ->  cam_from_sfm
+        m = p.copy()
+        m[:, :3] = p[:, :3] @ R.T
+        m[:, 3] = s * p[:, 3] - m[:, :3] @ t
+        return m
+
+    sfm = Scene([View(f"{i}.png", Camera(K, 100, 80), to_sfm(p), None, webxr_from_cam_from_world(p))
+                 for i, p in enumerate(poses)], units="up-to-scale", source="colmap")
+    np.testing.assert_allclose(cam_from_world_from_webxr(ar_pose(sfm, to_sfm(target))), target, atol=1e-6)
+    none = Scene([View("a.png", Camera(K, 100, 80), poses[0])])
+    assert ar_pose(none, target) is None
