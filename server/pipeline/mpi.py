@@ -60,6 +60,7 @@ class MPIParams:
     truncation: float = 0.12  # colour-difference cap (robust to outliers)
     temperature: float = 0.012  # softmax temperature of the depth distribution
     hidden_layers: bool = True
+    relative_cost: bool = False  # divide each pixel's costs by their mean over the planes before the softmax
     visible_at: float = 0.25  # transmittance from the reference above which a plane is taken as seen by it
 
     def to_json(self) -> dict:
@@ -368,7 +369,8 @@ def _robust_aggregate(costs: torch.Tensor) -> torch.Tensor:
     return torch.topk(costs, k, dim=0, largest=False).values.mean(0)
 
 
-def _build(scene: Scene, params: MPIParams, device: torch.device, progress, folder: Path | None, key: str) -> MPISet:
+def _build(scene: Scene, params: MPIParams, device: torch.device, progress, folder: Path | None, key: str,
+           only=None) -> MPISet:
     V, D = len(scene.views), params.planes
     images = [scene.load_image(i) for i in range(V)]
     for i, (img, view) in enumerate(zip(images, scene.views)):
@@ -416,6 +418,8 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
             else:
                 costs.append(torch.from_numpy(_sweep_cost_cv2(small[r], small[j], Hs, params)))
         cost = _robust_aggregate(torch.stack(costs))
+        if params.relative_cost:  # scale-free: relative to the pixel's mean cost over the planes
+            cost = cost / (cost.mean(0, keepdim=True) + 1e-3)
         p = torch.softmax(-cost / params.temperature, dim=0)
         dists.append(p)
         disp = (1.0 / torch.as_tensor(depths[r], dtype=torch.float32, device=device))[torch.argmax(p, dim=0)]
@@ -430,6 +434,9 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
         tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
     try:
         for r in range(V):
+            if only is not None and r not in only:  # (tuning: build a subset)
+                rgba_out.append(None)
+                continue
             alpha, vis_ref, nbr_col = _layers(r, small, modes, dists[r], poses, Ks_small, depths, disp_step, nbrs[r],
                                               params, device)
             rgba_out.append(_full_rgba(full[r], alpha, vis_ref, nbr_col, r, tmp))

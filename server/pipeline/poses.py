@@ -251,6 +251,29 @@ def _set_focal_prior(db_path: Path, focal_px: float, scale_by_width: dict | None
         db.close()
 
 
+def _write_pose_priors(db_path: Path, centres_by_file: dict) -> int:
+    """Position priors (camera centres, e.g. from AR poses; keyed by file name) for the database's images, for
+    spatial matching; returns how many images got one."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    count = 0
+    try:
+        for image in db.read_all_images():
+            centre = centres_by_file.get(Path(image.name).name)
+            if centre is None or not np.all(np.isfinite(centre)):
+                continue
+            prior = pycolmap.PosePrior()
+            prior.corr_data_id = image.data_id
+            prior.position = np.asarray(centre, dtype=np.float64).reshape(3, 1)
+            prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+            db.write_pose_prior(prior)
+            count += 1
+    finally:
+        db.close()
+    return count
+
+
 def _match(db: Path, n: int, strategy: str, seed: int, stages: _Stages, log: Path) -> str:
     """Feature matching + geometric verification; returns the strategy used."""
     import pycolmap
@@ -428,6 +451,12 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
         _extract(db, images, max_size, focal_px, seed, stages, log)
         timings["features"] = time.perf_counter() - t0
         t0 = time.perf_counter()
+        priors = _write_pose_priors(db, ar_centres) if ar_centres else 0
+        if matcher == "spatial" and priors < n:
+            raise VantageError(f"--matcher spatial needs a position prior (AR pose) for every image; {priors} of "
+                               f"{n} have one")
+        if matcher == "auto" and n > EXHAUSTIVE_MAX_IMAGES and priors == n:
+            matcher = "spatial"
         used_matcher = _match(db, n, matcher, seed, stages, log)
         timings["matching"] = time.perf_counter() - t0
         if ordered is None:
@@ -661,14 +690,9 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
         centres = camera_center(np.stack([np.asarray(v.cam_from_world)[:3] for v in scene.views]))
         n = len(scene.views)
         strategy = "exhaustive" if n <= EXHAUSTIVE_MAX_IMAGES else "spatial"
-        if strategy == "spatial":
-            for i in range(n):
-                prior = pycolmap.PosePrior()
-                prior.corr_data_id = rec.images[i + 1].data_id
-                prior.position = centres[i]
-                prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
-                d.write_pose_prior(prior)
         d.close()
+        if strategy == "spatial":
+            _write_pose_priors(db, {Path(nm).name: c for nm, c in zip(names, centres)})
         images = ImageSet(root, names, {nm: (v.camera.width, v.camera.height) for nm, v in zip(names, scene.views)},
                           [])
         extraction = _extraction_options(max_size)

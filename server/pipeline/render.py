@@ -65,6 +65,23 @@ def blend_weights(mpis: MPISet, poses: np.ndarray, num_mpis: int) -> tuple[np.nd
     return idx, w / w.sum(1, keepdims=True)
 
 
+FEATHER_PX = 0.04  # blending weights ramp up over this fraction of an MPI's width from its border
+FEATHER_FLOOR = 1e-3  # so a pixel seen only near some MPI's border still gets that MPI's colour
+_FEATHERS: dict = {}
+
+
+def feather(width: int, height: int) -> np.ndarray:
+    """(H, W) float32 blending window of an MPI: 1 inside, ramping to 0 at its border, so the seams where one
+    MPI's frustum ends (and its opaque back plane shows through half-covered pixels) blend smoothly into the next."""
+    key = (width, height)
+    if key not in _FEATHERS:
+        ramp = max(1.0, FEATHER_PX * width)
+        x = np.minimum(np.arange(width) + 0.5, width - np.arange(width) - 0.5)
+        y = np.minimum(np.arange(height) + 0.5, height - np.arange(height) - 0.5)
+        _FEATHERS[key] = np.clip(np.minimum(x[None, :], y[:, None]) / ramp, 0.0, 1.0).astype(np.float32)
+    return _FEATHERS[key]
+
+
 def _level_factor(mpi_width: int, width: int) -> int:
     """Largest integer downsampling that keeps the MPI at least ~90% of the requested width."""
     return max(1, int(mpi_width / (0.9 * width)))
@@ -122,8 +139,10 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights):
             plane[..., 3] = 255
             acc = cv2.blendLinear(acc, plane.astype(np.float32), 1.0 - a, a)
         alpha = acc[..., 3] * (1.0 / 255.0)
-        num += w * acc[..., :3]
-        den += w * alpha
+        mid = len(Hs) // 2
+        f = warp_cv2(feather(rgba.shape[2], rgba.shape[1]), Hs[mid], width, height) + FEATHER_FLOOR
+        num += (w * f)[..., None] * acc[..., :3]
+        den += w * f * alpha
         np.maximum(cover, alpha, out=cover)
     out = num / np.maximum(den, 1e-6)[..., None]
     out[den < 1e-6] = 0
@@ -157,9 +176,12 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
                 a = p[:, 3:4]
                 acc = acc * (1.0 - a) + torch.cat([p[:, :3] * a, a], dim=1)
             w = torch.as_tensor(weights[sel[rows], slots], dtype=torch.float32, device=device)
+            fe = torch.as_tensor(feather(planes.shape[3], planes.shape[2]), device=device)[None, None]
+            f = warp_torch(fe.expand(len(rows), -1, -1, -1), Hs[:, planes.shape[0] // 2], width, height)[:, 0]
+            w = w[:, None, None] * (f + FEATHER_FLOOR)
             rt = torch.as_tensor(rows, device=device)
-            num.index_add_(0, rt, w[:, None, None, None] * acc[:, :3])
-            den.index_add_(0, rt, w[:, None, None] * acc[:, 3])
+            num.index_add_(0, rt, w[:, None] * acc[:, :3])
+            den.index_add_(0, rt, w * acc[:, 3])
             cover[rt] = torch.maximum(cover[rt], acc[:, 3])
         out = num / den.clamp_min(1e-6)[:, None]
         out = torch.where((den < 1e-6)[:, None], torch.zeros_like(out), out)

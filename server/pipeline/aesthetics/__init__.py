@@ -11,6 +11,8 @@ attribute moved `overall` when a content-adaptive blend is in use, else None.
 from __future__ import annotations
 
 import json
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -68,8 +70,9 @@ def _as_rgb(img) -> np.ndarray:
 class Scorer:
     """Scores RGB uint8 images: learned model (onnxruntime) + attributes + optional content-adaptive blend."""
 
-    def __init__(self, model: OnnxAestheticModel, blend: dict | None = None):
+    def __init__(self, model: OnnxAestheticModel, blend: dict | None = None, threads: int | None = None):
         self.model = model
+        self.threads = threads
         self.blend = blend
         self.name = model.contract.name
         self.version = model.contract.version + ("+blend" if blend else "")
@@ -93,13 +96,12 @@ class Scorer:
         raw = self.model.raw(imgs, batch_size)
         unit = self.model.to_unit(raw)
         extras = self._extras(raw)
+        analysed = self._analyse_all(imgs) if attributes else [None] * len(imgs)
         out = []
         for i, img in enumerate(imgs):
             attrs, kind, contrib, overall = {}, None, None, float(unit[i])
             if attributes:
-                a = analyse(img)
-                attrs = compute_attributes(img, a)
-                kind = content_type(a)
+                attrs, kind = analysed[i]
                 if "quality" in extras:
                     attrs["technical_quality"] = round(float(np.clip(2 * extras["quality"][i] - 1, -1, 1)), 4)
                 if self.blend:
@@ -110,6 +112,18 @@ class Scorer:
                 extras={k: round(float(v[i]), 4) for k, v in extras.items()},
             ))
         return out
+
+    def _analyse_all(self, imgs: list[np.ndarray]) -> list[tuple[dict, str]]:
+        """Attributes and content type per image; OpenCV and numpy release the GIL, so a thread pool uses the cores."""
+        def one(img):
+            a = analyse(img)
+            return compute_attributes(img, a), content_type(a)
+
+        workers = self.threads or min(4, os.cpu_count() or 1)
+        if workers <= 1 or len(imgs) < 4:
+            return [one(i) for i in imgs]
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            return list(pool.map(one, imgs))
 
     def _extras(self, raw: np.ndarray) -> dict[str, np.ndarray]:
         """Named secondary outputs (e.g. the bundled model's quality mean), mapped to [0, 1] over the score range."""
@@ -155,4 +169,4 @@ def load_scorer(model_path: str | Path | None = None, threads: int | None = None
         doc = json.loads(bp.read_text())
         if doc.get("kept") and doc.get("model_version") == model.contract.version:
             blend = doc
-    return Scorer(model, blend)
+    return Scorer(model, blend, threads=threads)

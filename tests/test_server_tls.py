@@ -1,0 +1,44 @@
+"""The local CA and server certificate: constraints a phone accepts, reuse, and re-issue when names change."""
+from __future__ import annotations
+
+import os
+import ssl
+
+from cryptography import x509
+
+from server.app.tls import ensure_certificates, server_context, server_names
+
+
+def test_ca_and_server_certificate(tmp_path):
+    files = ensure_certificates(tmp_path / "tls", ["localhost", "127.0.0.1", "192.0.2.7"])
+    ca = x509.load_pem_x509_certificate(files.ca_cert.read_bytes())
+    cert = x509.load_pem_x509_certificate(files.cert.read_bytes())
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca is True
+    assert ca.extensions.get_extension_for_class(x509.KeyUsage).value.key_cert_sign is True
+    assert cert.issuer == ca.subject
+    cert.verify_directly_issued_by(ca)
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert san.get_values_for_type(x509.DNSName) == ["localhost"]
+    assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1", "192.0.2.7"]
+    assert (cert.not_valid_after_utc - cert.not_valid_before_utc).days <= 398
+    assert x509.oid.ExtendedKeyUsageOID.SERVER_AUTH in cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    assert os.stat(files.key).st_mode & 0o077 == 0 and os.stat(tmp_path / "tls" / "ca.key").st_mode & 0o077 == 0
+    assert isinstance(server_context(files), ssl.SSLContext)
+
+
+def test_certificates_are_reused_and_reissued_when_names_change(tmp_path):
+    first = ensure_certificates(tmp_path, ["localhost", "127.0.0.1"])
+    ca_bytes, cert_bytes = first.ca_cert.read_bytes(), first.cert.read_bytes()
+    again = ensure_certificates(tmp_path, ["localhost", "127.0.0.1"])
+    assert again.cert.read_bytes() == cert_bytes and again.ca_cert.read_bytes() == ca_bytes
+    moved = ensure_certificates(tmp_path, ["localhost", "127.0.0.1", "198.51.100.4"])  # a new LAN address
+    assert moved.ca_cert.read_bytes() == ca_bytes  # the phone keeps trusting the same CA
+    assert moved.cert.read_bytes() != cert_bytes
+    san = x509.load_pem_x509_certificate(moved.cert.read_bytes()).extensions.get_extension_for_class(
+        x509.SubjectAlternativeName).value
+    assert "198.51.100.4" in [str(a) for a in san.get_values_for_type(x509.IPAddress)]
+
+
+def test_default_names_cover_loopback():
+    names = server_names()
+    assert {"localhost", "127.0.0.1", "::1"} <= set(names) and "0.0.0.0" not in names
