@@ -102,3 +102,10 @@ def test_known_poses_error_cases(truth, tmp_path):
         v.cam_from_world = np.c_[np.eye(3), rng.normal(0, 50, 3)]  # far away: nothing triangulates
     with pytest.raises(VantageError, match="do not fit the images|3D points"):
         triangulate_known_poses(wrong, tmp_path / "c")
+
+
+def test_spatial_matching_with_the_known_positions(truth, tmp_path):
+    out = triangulate_known_poses(_without_structure(truth), tmp_path / "work", matcher="spatial")
+    info = out.extra["known_pose_triangulation"]
+    assert info["reliable"] is True and info["points"] > 100
+    assert out.bounds.near == pytest.approx(truth.bounds.near, rel=0.25)

@@ -84,9 +84,13 @@ def test_ar_centres_make_the_scene_metric_and_a_mismatch_is_flagged(truth, tmp_p
     assert json.loads((tmp_path / "metric" / "scene.json").read_text())["units"] == "metric"
 
     shuffled = dict(zip(ar, np.random.default_rng(0).permutation(list(ar.values()))))
-    bad = estimate_poses(truth.root / "images", tmp_path / "mismatch", seed=0, ar_centres=shuffled, repair=False)
+    bad = estimate_poses(truth.root / "images", tmp_path / "mismatch", seed=0, ar_centres=shuffled, ordered=True)
     quality = bad.extra["poses_quality"]
     assert quality["reliable"] is False and "AR poses" in quality["unreliable"]
+    # every repair was tried (sequential matching for an ordered input, the other mapper, a focal from the first
+    # pass) and none could fix poses that disagree with the AR poses; the model is reported, not passed on silently
+    assert [a["attempt"] for a in quality["attempts"]] == ["first", "sequential-matching", "other-mapper",
+                                                          "focal-from-first-pass"]
     doc = json.loads((tmp_path / "mismatch" / "scene.json").read_text())
     assert doc["poses_quality"]["reliable"] is False and doc["poses_quality"]["reasons"]
 

@@ -637,12 +637,13 @@ def make_metric(scene: Scene, ar_centres: dict, seed: int = 0) -> Scene:
 
 
 def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progress: Progress | None = None,
-                            *, max_size: int = 1600, seed: int = 0) -> Scene:
+                            *, max_size: int = 1600, seed: int = 0, matcher: str = "auto") -> Scene:
     """Sparse points and depth bounds for a scene whose poses are known (the phone's metric AR poses): match
     features, triangulate with the poses and intrinsics fixed. ``refine=True`` then runs bundle adjustment from
     the AR poses, maps the result back onto the AR frame by a Sim(3) of the camera centres, and records the
     original pose of each view in ``view.extra["ar_cam_from_world"]``. Returns a new Scene (units unchanged,
-    points_world filled, bounds set); COLMAP's log goes to ``work_dir/colmap.log``."""
+    points_world filled, bounds set); COLMAP's log goes to ``work_dir/colmap.log``. Matching is exhaustive up to
+    60 views, else spatial (neighbours by the known positions); ``matcher`` forces one."""
     import pycolmap
 
     from guidance.align import align_poses
@@ -689,7 +690,7 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
             d.write_image(rec.images[image_id], use_image_id=True)
         centres = camera_center(np.stack([np.asarray(v.cam_from_world)[:3] for v in scene.views]))
         n = len(scene.views)
-        strategy = "exhaustive" if n <= EXHAUSTIVE_MAX_IMAGES else "spatial"
+        strategy = matcher if matcher != "auto" else ("exhaustive" if n <= EXHAUSTIVE_MAX_IMAGES else "spatial")
         d.close()
         if strategy == "spatial":
             _write_pose_priors(db, {Path(nm).name: c for nm, c in zip(names, centres)})

@@ -1,0 +1,78 @@
+"""Model quality checks (server/pipeline/sfm_quality.py): each check fires on the defect it is for, and stays quiet
+on a clean model."""
+import numpy as np
+
+from guidance.align import random_rotation
+from server.pipeline import sfm_quality
+from server.pipeline.geometry import look_at
+
+
+def _path(n=20):
+    """An ordered capture: cameras along a smooth arc, all looking at the origin region."""
+    names = [f"frame_{i:03d}.jpg" for i in range(n)]
+    poses = [look_at(np.array([np.cos(a) * 2, 0.0, np.sin(a) * 2 - 3]), np.zeros(3))
+             for a in np.linspace(1.2, 1.9, n)]
+    return names, np.stack(poses)
+
+
+def _assess(names, poses, **kw):
+    args = dict(total=len(names), mean_reprojection_error_px=0.6, mean_track_length=6.0,
+                points_per_view=[500] * len(names), points=3000, ordered=True)
+    args.update(kw)
+    return sfm_quality.assess(names, poses, **args)
+
+
+def test_clean_model_is_reliable():
+    names, poses = _path()
+    q = _assess(names, poses)
+    assert q.reliable and q.reasons == [] and q.neighbour_jumps == []
+    assert q.to_json()["reliable"] is True
+
+
+def test_fold_in_an_ordered_capture_is_a_jump():
+    names, poses = _path()
+    folded = poses.copy()
+    R = random_rotation(np.random.default_rng(0))
+    folded[12:, :, :3] = folded[12:, :, :3] @ R.T  # a branch rotated away: a mirrored / folded part of the model
+    q = _assess(names, folded)
+    assert not q.reliable and q.neighbour_jumps[0]["from"] == "frame_011.jpg"
+    assert "jump" in q.reasons[0]
+    assert _assess(names, folded, ordered=False).reliable  # unordered input: neighbours mean nothing
+
+
+def test_position_jump_is_found():
+    names, poses = _path()
+    jumped = poses.copy()
+    jumped[10:, :, 3] += np.array([0.0, 0.0, 1.5])  # the second half shifted by a large step
+    q = _assess(names, jumped)
+    assert [j["to"] for j in q.neighbour_jumps] == ["frame_010.jpg"]
+
+
+def test_reprojection_track_length_and_points_per_view():
+    names, poses = _path()
+    assert "reprojection" in _assess(names, poses, mean_reprojection_error_px=3.2).reasons[0]
+    assert "track length" in _assess(names, poses, mean_track_length=2.1).reasons[0]
+    assert "3D points" in _assess(names, poses, points_per_view=[20] * len(names)).reasons[0]
+    assert not _assess(names, poses, mean_reprojection_error_px=float("nan")).reliable
+
+
+def test_ar_residual():
+    names, poses = _path()
+    centres = -np.einsum("nji,nj->ni", poses[:, :3, :3], poses[:, :3, 3])
+    ar = 0.37 * centres @ random_rotation(np.random.default_rng(2)).T + 5.0  # same path, another frame and scale
+    q = _assess(names, poses, ar_centres=ar)
+    assert q.reliable and q.ar_residual_rel < 1e-9
+    shuffled = ar[np.random.default_rng(3).permutation(len(ar))]
+    q = _assess(names, poses, ar_centres=shuffled)
+    assert not q.reliable and "AR poses" in q.reasons[0]
+    partial = ar.copy()
+    partial[:-2] = np.nan  # too few known centres: no verdict
+    assert _assess(names, poses, ar_centres=partial).ar_residual_rel is None
+
+
+def test_score_prefers_more_registered_then_reliable():
+    names, poses = _path()
+    good = _assess(names, poses)
+    worse = _assess(names, poses, mean_reprojection_error_px=3.0)
+    fewer = _assess(names[:-1], poses[:-1], total=len(names))
+    assert good.score() > worse.score() and worse.score() > fewer.score()
