@@ -89,7 +89,7 @@ def guidance(session_id: str):
             live.coach.reset()
             live.coach_mode, live.coach_target = mode, target_key
         out = plain(live.coach.update(current, target, time.time()))
-        save = time.monotonic() - live.coach_saved > 1.0 or out.get("capture")
+        save = time.monotonic() - live.coach_saved > 1.0  # the hot path writes to disk at most once a second
         if save:
             live.coach_saved = time.monotonic()
             state = plans.coach_to_state(live.coach)

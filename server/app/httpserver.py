@@ -87,8 +87,12 @@ class TlsFront:
 def serve(app, host: str, port: int, *, tls_context: ssl.SSLContext | None = None, socket_dir: Path | None = None,
           threads: int = 8, on_ready=None) -> None:
     """Run until SIGINT / SIGTERM. ``on_ready(port)`` is called once the listening port is known."""
+    import sys
+
     from waitress import create_server
 
+    # short GIL slices: a request thread waiting for the GIL behind another one costs latency, not throughput
+    sys.setswitchinterval(float(os.environ.get("VANTAGE_SWITCH_INTERVAL", "0.0005")))
     front = None
     if tls_context is None:
         server = create_server(app, host=host, port=port, threads=threads, channel_timeout=60, ident="vantage",

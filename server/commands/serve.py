@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="recommendation jobs run at once (default 1)")
     parser.add_argument("--max-views", type=int, default=200, help="views per session (default 200)")
     parser.add_argument("--max-image-mb", type=float, default=25, help="bytes per uploaded image, in MB (default 25)")
+    parser.add_argument("--aesthetic-model", default=None, metavar="ONNX",
+                        help="plug-in aesthetic model for recommendation jobs (default: the bundled one)")
     parser.add_argument("--public-url", default=None,
                         help="base URL the phone uses (default: this machine's LAN address and the port)")
     parser.add_argument("--no-session", action="store_true", help="do not create a session at start")
@@ -63,6 +65,11 @@ def run(args) -> int:
         raise VantageError("--max-views must be at least 1 and --max-image-mb positive")
     config = {"DATA_DIR": data, "JOB_WORKERS": args.workers, "MAX_VIEWS": args.max_views,
               "MAX_IMAGE_BYTES": int(args.max_image_mb * 1024 * 1024)}
+    if args.aesthetic_model:
+        model = Path(args.aesthetic_model).expanduser().resolve()
+        if not model.is_file():
+            raise VantageError(f"--aesthetic-model {model} does not exist")
+        config["RECOMMEND_OPTIONS"] = {"aesthetic_model": str(model)}
     context = None
     if not args.http:
         names = tls.server_names([host] if host not in ("0.0.0.0", "::") else [])

@@ -23,7 +23,10 @@ KIND_REFINE = "refine"
 KIND_BASIS = "basis"
 
 DEFAULT_GRID = (9, 5)  # positions along the mean camera's x and y
-DEFAULT_OFFSETS_DEG = ((0.0, 0.0), (-6.0, 0.0), (6.0, 0.0), (0.0, -5.0), (0.0, 5.0))  # (yaw, pitch)
+DEFAULT_OFFSETS_DEG = ((0.0, 0.0), (-6.0, 0.0), (6.0, 0.0), (0.0, -5.0), (0.0, 5.0))  # (yaw, pitch), when no camera is known
+AUTO_FOV_FRACTION = 0.03  # automatic offsets: this much of the field of view ...
+AUTO_SPREAD_FRACTION = 0.5  # ... plus this much of the basis orientations' spread around the mean
+AUTO_RANGE_DEG = (1.0, 10.0)
 DEFAULT_ARC = (9, 3)  # angles x heights
 
 
@@ -33,14 +36,17 @@ class CandidateConfig:
 
     grid: tuple[int, int] = DEFAULT_GRID  # (nx, ny) positions on the grid
     margin: float = 0.15  # grid (and arc) extent beyond the basis views', as a fraction of that extent
-    offsets_deg: tuple[tuple[float, float], ...] = DEFAULT_OFFSETS_DEG  # (yaw, pitch) at each grid position
+    # (yaw, pitch) at each grid position; None = automatic: 0 and +-(3% of the field of view + half the spread of the
+    # basis orientations), as far as the basis frusta reach without holes (see auto_offsets)
+    offsets_deg: tuple[tuple[float, float], ...] | None = None
     arc: tuple[int, int] = DEFAULT_ARC  # (angles, heights) on the semi-cylinder; (0, 0) for none
     arc_span_deg: float | None = None  # total angle of the arc; None = the basis views' angular extent plus the margin
     min_extent: float = 1e-3  # smallest grid extent (scene units) along an axis, for captures along a line
 
     @property
     def count(self) -> int:
-        return self.grid[0] * self.grid[1] * len(self.offsets_deg) + self.arc[0] * self.arc[1]
+        n_offsets = len(self.offsets_deg) if self.offsets_deg is not None else 5
+        return self.grid[0] * self.grid[1] * n_offsets + self.arc[0] * self.arc[1]
 
 
 @dataclass
@@ -136,6 +142,31 @@ def moved(cam_from_world: np.ndarray, delta_world: np.ndarray) -> np.ndarray:
     return m
 
 
+def auto_offsets(basis_cam_from_world: np.ndarray, fov_deg: tuple[float, float] | None) -> tuple:
+    """Yaw/pitch offsets that stay mostly inside the basis frusta: a forward-facing capture (parallel cameras) has no
+    room to turn without holes at the frame's edge beyond a few percent of its field of view, a converging one has
+    about as much as its cameras' own spread of orientations."""
+    if fov_deg is None:
+        return DEFAULT_OFFSETS_DEG
+    basis = np.asarray(basis_cam_from_world, dtype=np.float64)
+    R_mean = mean_rotation(basis[:, :3, :3])
+    d = basis[:, 2, :3] @ R_mean.T  # viewing directions in the mean camera frame
+    spread_yaw = float(np.degrees(np.abs(np.arctan2(d[:, 0], d[:, 2]))).max())
+    spread_pitch = float(np.degrees(np.abs(np.arctan2(d[:, 1], d[:, 2]))).max())
+    lo, hi = AUTO_RANGE_DEG
+    yaw = float(np.clip(AUTO_FOV_FRACTION * fov_deg[0] + AUTO_SPREAD_FRACTION * spread_yaw, lo, hi))
+    pitch = float(np.clip(AUTO_FOV_FRACTION * fov_deg[1] + AUTO_SPREAD_FRACTION * spread_pitch, lo, hi))
+    yaw, pitch = round(yaw, 2), round(pitch, 2)
+    return ((0.0, 0.0), (-yaw, 0.0), (yaw, 0.0), (0.0, -pitch), (0.0, pitch))
+
+
+def field_of_view_deg(K: np.ndarray, width: int, height: int) -> tuple[float, float]:
+    """Horizontal and vertical field of view of a pinhole camera, degrees."""
+    K = np.asarray(K, dtype=np.float64)
+    return (float(np.degrees(2 * np.arctan(width / (2 * K[0, 0])))),
+            float(np.degrees(2 * np.arctan(height / (2 * K[1, 1])))))
+
+
 def focus_depth(near: float, far: float, dt: float = 0.75) -> float:
     """LLFF's focus depth: a disparity-weighted mean of the depth bounds (``1 / ((1-dt)/near + dt/far)``)."""
     if not 0 < near < far:
@@ -154,11 +185,13 @@ def _axis(lo: float, hi: float, n: int, margin: float, min_extent: float) -> np.
 
 
 def make_candidates(basis_cam_from_world: np.ndarray, near: float, far: float,
-                    config: CandidateConfig | None = None, subject_world: np.ndarray | None = None) -> CandidateSet:
+                    config: CandidateConfig | None = None, subject_world: np.ndarray | None = None,
+                    fov_deg: tuple[float, float] | None = None) -> CandidateSet:
     """Grid + semi-cylinder + orientation offsets around the basis views (see the module docstring).
 
     ``near``/``far`` are the scene's depth bounds (for the focus depth); ``subject_world`` overrides the point the arc
-    turns around (default: the mean camera's centre plus the focus depth along its viewing direction).
+    turns around (default: the mean camera's centre plus the focus depth along its viewing direction); ``fov_deg``
+    (the camera's horizontal and vertical field of view) sizes the automatic orientation offsets.
     """
     config = config or CandidateConfig()
     basis = np.asarray(basis_cam_from_world, dtype=np.float64)[:, :3]
@@ -181,10 +214,11 @@ def make_candidates(basis_cam_from_world: np.ndarray, near: float, far: float,
     subject_world = np.asarray(subject_world, dtype=np.float64)
     subject_local = positions_in_frame(mean, subject_world)
 
+    offsets = config.offsets_deg if config.offsets_deg is not None else auto_offsets(basis, fov_deg)
     poses, kinds, cells, yaws, pitches = [], [], [], [], []
     for j, y in enumerate(gy):
         for i, x in enumerate(gx):
-            for yaw, pitch in config.offsets_deg:
+            for yaw, pitch in offsets:
                 poses.append(pose_at(mean, np.array([x, y, 0.0]), offset_rotation(yaw, pitch)))
                 kinds.append(KIND_GRID)
                 cells.append((j, i))
@@ -223,4 +257,5 @@ def make_candidates(basis_cam_from_world: np.ndarray, near: float, far: float,
                 pitches.append(0.0)
 
     return CandidateSet(np.stack(poses), np.array(kinds), np.array(cells, dtype=int), np.array(yaws, dtype=float),
-                        np.array(pitches, dtype=float), mean, gx, gy, angles, heights, depth, subject_world, step)
+                        np.array(pitches, dtype=float), mean, gx, gy, angles, heights, depth, subject_world, step,
+                        {"offsets_deg": [list(o) for o in offsets]})

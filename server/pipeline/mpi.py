@@ -58,9 +58,9 @@ class MPIParams:
     cost_width: int = 256  # plane-sweep resolution (the distribution is upsampled to full size)
     window: int = 5  # box window of the cost aggregation, in cost-resolution pixels
     truncation: float = 0.12  # colour-difference cap (robust to outliers)
-    temperature: float = 0.012  # softmax temperature of the depth distribution
+    temperature: float = 0.05  # softmax temperature of the depth distribution (of the relative costs)
     hidden_layers: bool = True
-    relative_cost: bool = False  # divide each pixel's costs by their mean over the planes before the softmax
+    relative_cost: bool = True  # divide each pixel's costs by their mean over the planes before the softmax
     visible_at: float = 0.25  # transmittance from the reference above which a plane is taken as seen by it
 
     def to_json(self) -> dict:
@@ -268,6 +268,8 @@ def _finish_cache(tmp: Path, folder: Path, mpis: MPISet) -> MPISet:
     except OSError:  # another process finished first: use theirs
         shutil.rmtree(tmp, ignore_errors=True)
     loaded = load_mpis(folder, mpis.key)
+    if loaded is not None:
+        loaded.from_cache = False  # built just now
     # keep the newest few MPI sets of this folder
     siblings = sorted((p for p in folder.parent.glob("mpi-*") if p.is_dir() and p != folder),
                       key=lambda p: p.stat().st_mtime, reverse=True)

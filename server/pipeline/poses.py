@@ -138,16 +138,19 @@ class ImageSet:
     skipped: list[dict]
 
 
-def list_images(images_dir: str | os.PathLike, stages: _Stages | None = None) -> ImageSet:
-    """Every decodable image in ``images_dir`` (recursively, sorted by name); non-images, corrupt files, tiny
-    images and identical duplicates are skipped and listed with a reason."""
+def list_images(images_dir: str | os.PathLike, stages: _Stages | None = None, exclude=None) -> ImageSet:
+    """Every decodable image in ``images_dir`` (recursively, sorted by name, hidden files and the ``exclude``
+    folder left out); non-images, corrupt files, tiny images and identical duplicates are skipped and listed with
+    a reason."""
     from PIL import Image
 
     folder = Path(images_dir)
     if not folder.is_dir():
         raise VantageError(f"image folder {folder} does not exist; give a folder of photos")
+    skip = Path(exclude).resolve() if exclude is not None else None
     files = sorted(p for p in folder.rglob("*") if p.is_file() and not any(part.startswith(".")
-                   for part in p.relative_to(folder).parts))
+                   for part in p.relative_to(folder).parts)
+                   and not (skip is not None and p.resolve().is_relative_to(skip)))
     if stages:
         stages.start("images", len(files), "checking images")
     names, sizes, skipped, seen = [], {}, [], {}
@@ -434,7 +437,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
     timings: dict[str, float] = {}
     try:
         t0 = time.perf_counter()
-        images = list_images(images_dir, stages)
+        images = list_images(images_dir, stages, exclude=out)
         timings["images"] = time.perf_counter() - t0
         n = len(images.names)
         if n < MIN_VIEWS:
@@ -521,6 +524,9 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
         write_scene(scene, out)
         stages.update()
         return scene
+    except (RuntimeError, ValueError) as exc:  # pycolmap raises these for a failed check inside COLMAP
+        raise VantageError(f"COLMAP failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                           f"see {log} for details") from exc
     finally:
         stages.close()
 
