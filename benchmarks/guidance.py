@@ -125,13 +125,15 @@ def run_trials(trials: int, seed: int, rate_hz: float) -> dict:
 def run_plan(trials: int, seed: int, rate_hz: float) -> dict:
     """A person captures all cells of a 36-view plan (W=480, z_min=2, S=2) in the plan's order."""
     dt = 1.0 / rate_hz
-    totals, done_counts, ok_views = [], [], []
+    totals, done_counts, ok_views, plan_ms = [], [], [], []
     timings: list[int] = []
     n = 0
     for i in tqdm(range(trials), desc="36-view plans", file=sys.stderr):
         rng = np.random.default_rng([seed, 10_000 + i])
         start = random_target(rng)
+        tic = time.perf_counter()
         plan = make_plan(start, subject_distance_m=2.0, side_m=2.0, width_px=480)
+        plan_ms.append((time.perf_counter() - tic) * 1000.0)
         n = len(plan.cells)
         device = SimulatedDevice(start, seed=int(rng.integers(2**31)))
         coach = Coach(tolerance_m=TOL_M, tolerance_deg=TOL_DEG)
@@ -160,6 +162,7 @@ def run_plan(trials: int, seed: int, rate_hz: float) -> dict:
         "plan_views_within_tolerance": statistics.median(ok_views),
         "plan_cells_done": statistics.median(done_counts),
         "plan_trials": trials,
+        "make_plan_milliseconds": round(statistics.median(plan_ms), 3),
     }
 
 

@@ -321,6 +321,12 @@ def instruct(current, target, tolerance_m: float = 0.05, tolerance_deg: float = 
 # the stateful coach
 
 
+def _toward(error: float, expected_motion: float) -> float:
+    """What is left of ``error`` after ``expected_motion``, clamped at zero (no sign change)."""
+    left = error - expected_motion
+    return left if left * error > 0 else 0.0
+
+
 def _alpha(cutoff: float, dt: float) -> float:
     tau = 1.0 / (2.0 * math.pi * cutoff)
     return 1.0 / (1.0 + tau / dt)
@@ -361,8 +367,8 @@ class Coach:
                  hysteresis: float = 1.5, coarse_m: float = 0.15, free_roll: bool = True,
                  min_cutoff_hz: float = 1.0, beta_position: float = 4.0, beta_rotation: float = 4.0,
                  derivative_cutoff_hz: float = 1.0, steady_fraction: float = 0.25, finish_fraction: float = 0.5,
-                 lead_seconds: float = 0.3, velocity_cutoff_hz: float = 2.0, axis_share: float = 1.0 / _SQRT3,
-                 capture_fraction: float = 0.85,
+                 lead_seconds: float = 0.5, velocity_cutoff_hz: float = 2.0, axis_share: float = 1.0 / _SQRT3,
+                 capture_fraction: float = 0.85, speed_noise_mps: float = 0.02, rate_noise_dps: float = 0.7,
                  gain_linear: float = 1.0, max_linear_mps: float = 0.5, gain_angular: float = 1.0,
                  max_angular_dps: float = 45.0):
         if tolerance_m <= 0 or tolerance_deg <= 0 or hold_seconds < 0 or hysteresis < 1.0:
@@ -375,6 +381,7 @@ class Coach:
             steady_fraction=float(steady_fraction), finish_fraction=float(finish_fraction),
             lead_seconds=float(lead_seconds), velocity_cutoff_hz=float(velocity_cutoff_hz),
             axis_share=float(axis_share), capture_fraction=float(capture_fraction),
+            speed_noise_mps=float(speed_noise_mps), rate_noise_dps=float(rate_noise_dps),
             gain_linear=float(gain_linear), max_linear_mps=float(max_linear_mps),
             gain_angular=float(gain_angular), max_angular_dps=float(max_angular_dps),
         )
@@ -455,16 +462,22 @@ class Coach:
                 s.vel[i] += a * ((fp[i] - s.prev_pos[i]) / dt - s.vel[i])
                 s.rates[i] += a * (_wrap(att[i] - s.prev_att[i]) * _DEG / dt - s.rates[i])
         s.prev_pos, s.prev_att = list(fp), att
-        lead = self.lead_seconds
         hx, hz = err.heading
-        v = s.vel
+        v, r = s.vel, s.rates
+        # soft dead-band: below the noise floor of the speed estimate there is no motion to anticipate
+        speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        lead = self.lead_seconds * max(0.0, speed - self.speed_noise_mps) / speed if speed > 0 else 0.0
+        rate = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+        lead_r = self.lead_seconds * max(0.0, rate - self.rate_noise_dps) / rate if rate > 0 else 0.0
+        # the prediction only shortens what is left: a predicted overshoot reads as "there" (0), never as the
+        # opposite direction while the person is still on the way
         return {
-            "right": err.right_m - lead * (-hz * v[0] + hx * v[2]),
-            "up": err.up_m - lead * v[1],
-            "forward": err.forward_m - lead * (hx * v[0] + hz * v[2]),
-            "turn": err.turn_deg - lead * s.rates[0],
-            "tilt": err.tilt_deg - lead * s.rates[1],
-            "roll": err.roll_deg - lead * s.rates[2],
+            "right": _toward(err.right_m, lead * (-hz * v[0] + hx * v[2])),
+            "up": _toward(err.up_m, lead * v[1]),
+            "forward": _toward(err.forward_m, lead * (hx * v[0] + hz * v[2])),
+            "turn": _toward(err.turn_deg, lead_r * r[0]),
+            "tilt": _toward(err.tilt_deg, lead_r * r[1]),
+            "roll": _toward(err.roll_deg, lead_r * r[2]),
         }
 
     def update(self, current_world_from_cam, target, t_seconds: float) -> dict:
@@ -528,7 +541,7 @@ class Coach:
             s.primary = axes[0]
             if s.primary in s.done:
                 s.done.remove(s.primary)
-        return _instruction(err, False, False, [_step(ax, ev[ax]) for ax in axes], vel)
+        return _instruction(err, False, False, [_step(ax, ev[ax] or err.axis(ax)) for ax in axes], vel)
 
     def _hold(self, err: PoseError, fp, fq, t: float, vel: dict, within: bool) -> dict | None:
         """``hold`` while the pose settles; ``capture`` once it has been steady for ``hold_seconds`` within the
