@@ -127,10 +127,14 @@ def export_onnx(model: torch.nn.Module, path: str | Path, size: int, extra_meta:
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval()
     dummy = torch.zeros(1, 3, size, size)
-    torch.onnx.export(
-        model, (dummy,), str(path), input_names=["image"], output_names=["scores"], opset_version=17,
-        dynamic_axes={"image": {0: "batch"}, "scores": {0: "batch"}}, dynamo=False,
-    )
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter: exact, and fine for a plain CNN
+        torch.onnx.export(
+            model, (dummy,), str(path), input_names=["image"], output_names=["scores"], opset_version=17,
+            dynamic_axes={"image": {0: "batch"}, "scores": {0: "batch"}}, dynamo=False,
+        )
     proto = onnx.load(str(path))
     meta = {
         "vantage.contract": "1",
@@ -179,7 +183,7 @@ def load_data(args) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", required=True, help="PARA folder with labels.csv and images/")
+    ap.add_argument("--data", help="PARA folder with labels.csv and images/ (required unless --export-only)")
     ap.add_argument("--out", default="models/aesthetic.onnx", help="ONNX file to write")
     ap.add_argument("--workdir", default="/work/cache/aesthetic_run", help="checkpoints and the training log")
     ap.add_argument("--cache", default=None, help="decoded uint8 cache (.npy); default <workdir>/images160.npy")
@@ -201,7 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (for tests)")
     ap.add_argument("--limit", type=int, default=0, help="use only this many training images (for tests)")
     ap.add_argument("--export-every-epoch", action="store_true", help="also export --out after every epoch")
+    ap.add_argument("--export-only", action="store_true", help="export --out from <workdir>/last.pt and stop")
+    ap.add_argument("--weights", choices=("ema", "raw"), default="ema", help="which weights to export")
     args = ap.parse_args(argv)
+    if args.export_only:
+        return export_checkpoint(args)
+    if not args.data:
+        ap.error("--data is required")
 
     from tqdm import tqdm
 
@@ -316,10 +326,29 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _export(model, args, history, param_count, seconds, final: bool) -> Path:
+def export_checkpoint(args) -> int:
+    """Export the raw or EMA weights of <workdir>/last.pt with its recorded history (no training)."""
+    ck = torch.load(Path(args.workdir) / "last.pt", weights_only=False)
+    targs = argparse.Namespace(**{**ck["args"], "out": args.out, "workdir": args.workdir})
+    model = AestheticNet(targs.width)
+    if args.weights == "ema":
+        model.load_state_dict({k[len("module."):]: v for k, v in ck["ema"].items() if k.startswith("module.")})
+    else:
+        model.load_state_dict(ck["model"])
+    history = ck["history"]
+    done = history[-1].get("progress", 0) >= 1.0 or len(history) >= targs.epochs
+    param_count = sum(p.numel() for p in model.parameters())
+    out = _export(model, targs, history, param_count, sum(h.get("seconds", 0) for h in history), final=done,
+                  weights=args.weights)
+    print(json.dumps({"onnx": str(out), "weights": args.weights, "epoch": history[-1]["epoch"] if history else 0}))
+    return 0
+
+
+def _export(model, args, history, param_count, seconds, final: bool, weights: str = "ema") -> Path:
     h = history[-1] if history else {}
     meta = {
-        "vantage.version": f"{MODEL_NAME}-e{h.get('epoch', 0)}{'' if final else '-interim'}",
+        "vantage.version": f"{MODEL_NAME}-e{h.get('epoch', 0)}{'' if weights == 'ema' else '-raw'}"
+                           f"{'' if final else '-interim'}",
         "vantage.val_srcc": h.get("ema_srcc", ""),
         "vantage.val_plcc": h.get("ema_plcc", ""),
         "vantage.params": param_count,
@@ -327,6 +356,8 @@ def _export(model, args, history, param_count, seconds, final: bool) -> Path:
         "vantage.train_machine": f"{platform.machine()} {os.cpu_count()} cpu, torch {torch.__version__}, {args.threads} threads",
         "vantage.data": "PARA (Yang et al., CVPR 2022), OPPO research-only licence",
     }
+    if weights != "ema":
+        meta.pop("vantage.val_srcc"), meta.pop("vantage.val_plcc")
     out = export_onnx(model, args.out, args.size, meta)
     (Path(args.workdir) / "history.json").write_text(json.dumps({"history": history, "args": vars(args)}, indent=1))
     return out
