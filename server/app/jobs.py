@@ -20,6 +20,19 @@ from server.app.storage import atomic_write_text
 log = logging.getLogger("vantage.jobs")
 RESTART_REASON = "interrupted by a server restart"
 ACTIVE = ("queued", "running")
+# share of the whole job each pipeline stage takes (roughly, on a CPU): per-stage fractions -> one overall fraction
+STAGE_WEIGHTS = {"starting": 0.02, "poses": 0.13, "mpi": 0.3, "render": 0.2, "score": 0.15, "refine": 0.15,
+                 "report": 0.05}
+
+
+def overall_fraction(stage: str, fraction: float, previous: float) -> float:
+    """Overall progress from the pipeline's (stage, fraction-of-stage); never goes backwards."""
+    names = list(STAGE_WEIGHTS)
+    if stage not in STAGE_WEIGHTS:
+        return previous
+    done = sum(STAGE_WEIGHTS[n] for n in names[: names.index(stage)])
+    total = sum(STAGE_WEIGHTS.values())
+    return max(previous, min(0.99, (done + STAGE_WEIGHTS[stage] * fraction) / total))
 
 
 class JobPool:
@@ -172,7 +185,8 @@ class JobPool:
                     break
                 kind = message[0]
                 if kind == "progress":
-                    stage, fraction = str(message[1])[:80], min(1.0, max(0.0, float(message[2])))
+                    stage = str(message[1])[:80]
+                    fraction = overall_fraction(stage, min(1.0, max(0.0, float(message[2]))), fraction)
                     now = time.monotonic()
                     if now - last_write > 0.25:
                         last_write = now
