@@ -106,7 +106,8 @@ def main(argv=None) -> int:
     params = MPIParams(**overrides)
     print(f"{label}: {len(basis.views)} basis views, {len(held)} held out; building MPIs ...", file=sys.stderr)
     t0, c0 = time.perf_counter(), time.process_time()
-    mpis = build_mpis(basis, planes=args.planes, neighbors=args.neighbors, device=args.device, use_cache=False,
+    cache = tempfile.TemporaryDirectory(prefix="vantage-vs-cache-")  # fresh: the build is always measured
+    mpis = build_mpis(basis, planes=args.planes, neighbors=args.neighbors, device=args.device, cache_dir=cache.name,
                       params=params, progress=lambda f: print(f"\r  mpi {100 * f:5.1f}%", end="", file=sys.stderr))
     build_seconds = time.perf_counter() - t0
     build_cpu = time.process_time() - c0
@@ -144,6 +145,8 @@ def main(argv=None) -> int:
         "torch_threads": torch.get_num_threads(),
     }
     print(json.dumps(result))
+    del mpis, out
+    cache.cleanup()
     if tmp is not None:
         tmp.cleanup()
     return 0

@@ -191,8 +191,8 @@ def scene_key(scene: Scene, params: MPIParams) -> str:
     for i, view in enumerate(scene.views):
         b = scene.view_bounds(i)
         h.update(json.dumps({"name": view.name, "w": view.camera.width, "h": view.camera.height,
-                             "K": np.round(np.asarray(view.camera.K, float), 9).tolist(),
-                             "pose": np.round(np.asarray(view.cam_from_world, float)[:3], 9).tolist(),
+                             "K": (np.round(np.asarray(view.camera.K, float), 9) + 0.0).tolist(),  # no -0.0
+                             "pose": (np.round(np.asarray(view.cam_from_world, float)[:3], 9) + 0.0).tolist(),
                              "bounds": [round(b.near, 9), round(b.far, 9)]}).encode())
         path = scene.image_path(i)
         try:
