@@ -133,3 +133,12 @@ def test_list_images_sorted_and_hidden_files_ignored(views, tmp_path):
     (folder / ".DS_Store").write_bytes(b"junk")
     found = list_images(folder)
     assert found.names == sorted(found.names) and len(found.names) == 12 and not found.skipped
+
+
+def test_output_folder_inside_the_image_folder_is_not_read_as_input(views, tmp_path):
+    images = tmp_path / "photos"
+    shutil.copytree(views, images)
+    (images / "scene").mkdir()
+    (images / "scene" / "old.png").write_bytes((views / "view_000.png").read_bytes())
+    found = list_images(images, exclude=images / "scene")
+    assert len(found.names) == 12 and not found.skipped
