@@ -70,6 +70,8 @@ class Analysis:
     sharpness: np.ndarray  # float32 per-pixel local Laplacian energy
     subject: Subject
     faces: list = field(default_factory=list)  # (x, y, w, h) in working pixels
+    gx: np.ndarray | None = None  # Sobel gradients of grey
+    gy: np.ndarray | None = None
 
 
 def working_image(rgb: np.ndarray, size: int = WORK_SIZE) -> np.ndarray:
@@ -130,9 +132,9 @@ def find_subject(sal: np.ndarray, faces: list) -> Subject:
 
 
 def detect_faces(grey_u8: np.ndarray) -> list:
-    """Frontal faces (Viola-Jones Haar cascade) of at least 24 px / 10 % of the short side at the working size."""
-    min_side = max(24, int(0.1 * min(grey_u8.shape)))  # 24 px: the cascade's window
-    faces = _face_cascade().detectMultiScale(grey_u8, scaleFactor=1.25, minNeighbors=4, minSize=(min_side, min_side))
+    """Frontal faces (Viola-Jones Haar cascade) of at least 24 px / 15 % of the short side at the working size."""
+    min_side = max(24, int(0.15 * min(grey_u8.shape)))  # 24 px: the cascade's window
+    faces = _face_cascade().detectMultiScale(grey_u8, scaleFactor=1.3, minNeighbors=4, minSize=(min_side, min_side))
     return [tuple(int(v) for v in f) for f in (faces if len(faces) else [])]
 
 
@@ -150,7 +152,9 @@ def analyse(rgb: np.ndarray) -> Analysis:
     sharp = cv2.blur(lap * lap, (9, 9))
     faces = detect_faces(grey_u8)
     sal = saliency_map(small, lab)
-    return Analysis(small, grey, lab, hsv, sal, sharp, find_subject(sal, faces), faces)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    return Analysis(small, grey, lab, hsv, sal, sharp, find_subject(sal, faces), faces, gx, gy)
 
 
 # ---------------------------------------------------------------- AADB attributes
@@ -244,8 +248,7 @@ def motion_blur(a: Analysis) -> float:
     the global structure tensor (motion blur smears along one direction). +1 = crisp, -1 = strongly (motion-)blurred."""
     sharp = float(np.quantile(a.sharpness[::3, ::3], 0.9))
     blurriness = 1.0 - math.tanh(sharp / 0.02)  # PARA photos: 0.02..0.16 sharp, ~0.002 after a 2.5 px blur
-    gx = cv2.Sobel(a.grey, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(a.grey, cv2.CV_32F, 0, 1, ksize=3)
+    gx, gy = a.gx, a.gy
     jxx, jyy, jxy = float((gx * gx).mean()), float((gy * gy).mean()), float((gx * gy).mean())
     coherence = math.sqrt((jxx - jyy) ** 2 + 4 * jxy**2) / (jxx + jyy + 1e-9)
     return _clip(1.0 - 2.0 * blurriness * (0.6 + 0.4 * coherence))
@@ -262,19 +265,20 @@ def object_emphasis(a: Analysis) -> float:
 def repetition(a: Analysis) -> float:
     """Repeated patterns: the highest secondary peak of the normalised 2D autocorrelation of the (zero-mean) grey image,
     outside the central lobe; 1 = a strongly periodic image."""
-    g = cv2.resize(a.grey, (96, 96), interpolation=cv2.INTER_AREA)
-    g = g - cv2.GaussianBlur(g, (0, 0), 12)  # remove the illumination trend
+    n = 64
+    g = cv2.resize(a.grey, (n, n), interpolation=cv2.INTER_AREA)
+    g = g - cv2.GaussianBlur(g, (0, 0), 8)  # remove the illumination trend
     g = g - g.mean()
-    win = np.outer(np.hanning(96), np.hanning(96)).astype(np.float32)
+    win = np.outer(np.hanning(n), np.hanning(n)).astype(np.float32)
     f = np.fft.rfft2(g * win)
     ac = np.fft.fftshift(np.fft.irfft2(np.abs(f) ** 2, s=g.shape))
     if ac.max() <= 1e-9:
         return -1.0
     ac = ac / ac.max()
-    c = 48
-    yy, xx = np.mgrid[0:96, 0:96]
+    c = n // 2
+    yy, xx = np.mgrid[0:n, 0:n]
     r = np.hypot(yy - c, xx - c)
-    outside = ac[(r > 6) & (r < 40)]
+    outside = ac[(r > 4) & (r < 27)]
     peak = float(outside.max()) if outside.size else 0.0
     return _clip(2.0 * min(1.0, peak / 0.5) - 1.0)
 
@@ -382,21 +386,19 @@ def compute_attributes(rgb: np.ndarray, analysis: Analysis | None = None) -> dic
 
 
 def content_type(a: Analysis) -> str:
-    """'portrait' (a frontal face of at least ~1 % of the frame), 'architecture' (many long straight near-vertical /
-    near-horizontal lines), 'landscape' (a sky-like or green upper/lower band and few lines) or 'other'."""
+    """'portrait' (a frontal face of at least ~1 % of the frame), 'architecture' (strong edges that are mostly straight
+    horizontals / verticals: > 55 % of the strong-gradient pixels within 10 degrees of the axes, as walls, windows and
+    facades give; random orientations give ~22 %), 'landscape' (a sky-like top third or > 30 % green) or 'other'."""
     h, w = a.grey.shape
     if any(fw * fh >= 0.01 * h * w for _, _, fw, fh in a.faces):
         return "portrait"
-    edges = cv2.Canny((a.grey * 255).astype(np.uint8), 60, 150)
-    lines = cv2.HoughLinesP(edges, 1, np.pi / 180, threshold=30, minLineLength=int(0.2 * max(h, w)), maxLineGap=3)
-    n_axis = 0
-    if lines is not None:
-        for x0, y0, x1, y1 in np.asarray(lines).reshape(-1, 4):
-            ang = abs(math.degrees(math.atan2(y1 - y0, x1 - x0))) % 180
-            if min(ang, abs(ang - 90), abs(180 - ang)) < 12:
-                n_axis += 1
-    if n_axis >= 8:
-        return "architecture"
+    mag = np.hypot(a.gx, a.gy)
+    strong = mag > max(0.25, 0.5 * float(np.quantile(mag[::2, ::2], 0.9)))
+    if strong.mean() > 0.03:
+        ang = np.degrees(np.arctan2(a.gy[strong], a.gx[strong])) % 90.0
+        axis_share = float(((ang < 10) | (ang > 80)).mean())
+        if axis_share > 0.55:
+            return "architecture"
     hue, sat, val = a.hsv[..., 0], a.hsv[..., 1], a.hsv[..., 2]
     top = slice(0, h // 3)
     sky = ((hue[top] > 180) & (hue[top] < 250) & (sat[top] > 0.15) & (val[top] > 0.35)) | ((sat[top] < 0.12) & (val[top] > 0.75))
