@@ -76,3 +76,13 @@ def test_score_prefers_more_registered_then_reliable():
     worse = _assess(names, poses, mean_reprojection_error_px=3.0)
     fewer = _assess(names[:-1], poses[:-1], total=len(names))
     assert good.score() > worse.score() and worse.score() > fewer.score()
+
+
+def test_loop_pairs_span_the_sequence_and_skip_neighbours():
+    from server.pipeline.poses import loop_pairs
+
+    assert loop_pairs(10, overlap=10) == []
+    pairs = loop_pairs(200, overlap=10, keyframes=20)
+    assert all(0 <= i < j < 200 and j - i > 10 for i, j in pairs)
+    assert (0, 190) in pairs  # the end of the sequence meets its start
+    assert len(pairs) == len(set(pairs)) and 150 < len(pairs) <= 190

@@ -106,3 +106,14 @@ def test_cli_sfm(truth, tmp_path, capsys):
     scene = read_scene(tmp_path / "out")
     assert len(scene.views) == N_VIEWS and scene.extra["skipped"][0]["name"] == "readme.txt"
     assert np.all(np.isfinite(camera_center(np.stack([v.cam_from_world for v in scene.views]))))
+
+
+def test_sequential_matching_with_loop_pairs(truth, tmp_path):
+    scene = estimate_poses(truth.root / "images", tmp_path / "seq", seed=0, matcher="sequential")
+    assert len(scene.views) == N_VIEWS
+    assert scene.extra["colmap"]["matcher"] == "sequential"
+    quality = scene.extra["poses_quality"]
+    assert quality["reliable"] and quality["neighbour_jumps"] == []  # ordered input: the jump check ran
+    err = compare(scene, truth)
+    assert err["rot_err_deg_median"] <= 0.3 and err["center_err_rel_median"] <= 0.01
+    assert (tmp_path / "seq" / "database.loop_pairs.txt").read_text().split() == ["view_000.png", "view_011.png"]

@@ -38,6 +38,8 @@ MAPPERS = ("global", "incremental")
 LOG_NAME = "colmap.log"
 DB_NAME = "database.db"
 MIN_IMAGE_SIDE = 32
+SEQUENTIAL_OVERLAP = 10  # neighbours each frame is matched with (plus quadratic ones: 2, 4, 8, ...)
+LOOP_KEYFRAMES = 20  # frames matched pairwise for loop closure in a long sequence
 
 Progress = Callable[[str, float], None]
 _FD_LOCK = threading.Lock()  # the log capture redirects the process's fd 1/2: one capture at a time
@@ -254,6 +256,17 @@ def _set_focal_prior(db_path: Path, focal_px: float, scale_by_width: dict | None
         db.close()
 
 
+def loop_pairs(n: int, overlap: int = 10, keyframes: int = LOOP_KEYFRAMES) -> list[tuple[int, int]]:
+    """Index pairs (i < j) between ``keyframes`` frames spread evenly over a sequence of ``n``, leaving out pairs
+    that sequential matching with ``overlap`` already covers: a vocabulary-tree-free loop detection, so that a
+    capture circling back on itself closes the loop."""
+    if n <= overlap + 1:
+        return []
+    step = max(1, n // keyframes)
+    keys = list(range(0, n, step))
+    return [(a, b) for k, a in enumerate(keys) for b in keys[k + 1:] if b - a > overlap]
+
+
 def _write_pose_priors(db_path: Path, centres_by_file: dict) -> int:
     """Position priors (camera centres, e.g. from AR poses; keyed by file name) for the database's images, for
     spatial matching; returns how many images got one."""
@@ -295,12 +308,25 @@ def _match(db: Path, n: int, strategy: str, seed: int, stages: _Stages, log: Pat
                                       device=pycolmap.Device.cpu)
         elif strategy == "sequential":
             pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = 10
+            pairing.overlap = SEQUENTIAL_OVERLAP
             pairing.quadratic_overlap = True
             pycolmap.match_sequential(str(db), matching_options=matching, pairing_options=pairing,
                                       verification_options=verification, device=pycolmap.Device.cpu)
+            # loop closure without a vocabulary tree: keyframes spread over the sequence are matched pairwise
+            d = pycolmap.Database.open(str(db))
+            names = sorted(im.name for im in d.read_all_images())
+            d.close()
+            pairs = loop_pairs(len(names), SEQUENTIAL_OVERLAP)
+            if pairs:
+                pair_file = Path(db).with_suffix(".loop_pairs.txt")
+                pair_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
+                imported = pycolmap.ImportedPairingOptions()
+                imported.match_list_path = str(pair_file)
+                pycolmap.match_image_pairs(str(db), matching_options=matching, pairing_options=imported,
+                                           verification_options=verification, device=pycolmap.Device.cpu)
         elif strategy == "spatial":
             pairing = pycolmap.SpatialPairingOptions()
+            pairing.ignore_z = False  # AR positions are 3D
             pairing.max_num_neighbors = min(50, max(10, n // 2))
             pycolmap.match_spatial(str(db), matching_options=matching, pairing_options=pairing,
                                    verification_options=verification, device=pycolmap.Device.cpu)
