@@ -4,15 +4,17 @@ One MPI per basis view: D fronto-parallel RGBA planes, uniform in disparity betw
 the farthest, so index order is back-to-front compositing order). The thesis used LLFF's pretrained 3D CNN for this;
 no such weights can be had here, so Vantage follows the classical line of Soft3D (Penner & Zhang 2017):
 
-1. **Plane sweep** (at a reduced "cost" resolution): the k nearest views are warped onto every plane of the reference
-   view by the plane homography; the per-plane cost is the truncated colour difference to the reference, averaged over a
-   box window, and aggregated over the *best half* of the neighbours (robust to occlusion in the others).
-2. **Soft depth**: ``p_d = softmax(-cost_d / T)`` over planes; the alphas ``alpha_d = p_d / sum_{d' <= d} p_d'``
-   (back to front) make the "over" composite at the reference pose weigh plane d by exactly ``p_d``.
-3. **Visibility-aware colour**: every plane's colour blends the reference and its neighbours, each weighted by how
-   visible the plane point is from that view: for the reference the probability its surface lies at or behind the plane,
-   for a neighbour a soft test of the point's disparity against the neighbour's own depth map from step 2. So planes
-   hidden from the reference (revealed at novel poses) take colour from the neighbours that see them.
+1. **Plane sweep** (at a reduced "cost" resolution, ~256 px wide): the k nearest views are warped onto every plane of
+   the reference view by the plane homography; the per-plane cost is the truncated colour difference to the reference,
+   averaged over a box window, and aggregated over the *best half* of the neighbours (robust to occlusion in the others).
+2. **Soft depth**: each pixel's costs are divided by their mean over the planes (scale-free: a flat, textureless cost
+   stays uncertain, a sharp minimum becomes confident), then ``p_d = softmax(-cost_d / T)``; the alphas
+   ``alpha_d = p_d / sum_{d' <= d} p_d'`` (back to front) make the "over" composite at the reference pose weigh plane
+   d by exactly ``p_d``.
+3. **Visibility-aware colour**: where the reference sees a plane (its transmittance there is not small) the plane takes
+   the reference's own full-resolution colour; where it does not, the colour of the neighbours that see the plane
+   point, each weighted by a soft test of the point's disparity against that neighbour's own depth map from step 2.
+   So planes hidden from the reference (revealed at novel poses) take colour from the views that see them.
 4. **Hidden layers**: where a plane is hidden from the reference, its alpha comes from the agreement of the neighbours
    that see it (a second, visibility-weighted sweep) instead of the reference's (meaningless) match there.
 
