@@ -136,3 +136,22 @@ def test_single_line_capture_still_gives_a_grid():
     cands = make_candidates(poses, near=1.0, far=4.0, config=CandidateConfig(grid=(5, 3)))
     assert np.isfinite(cands.cam_from_world).all()
     assert len(np.unique(np.round(cands.grid_y, 9))) == 3
+
+
+def test_automatic_offsets_follow_the_field_of_view_and_the_orientation_spread():
+    from server.pipeline.candidates import auto_offsets, field_of_view_deg
+
+    fov = field_of_view_deg(np.array([[400.0, 0, 250], [0, 400.0, 190], [0, 0, 1]]), 500, 380)
+    assert fov[0] == pytest.approx(2 * np.degrees(np.arctan(250 / 400)))
+    parallel = np.stack([look_at(np.array([x, y, 0.0]), np.array([x, y, 1.0]))
+                         for x in np.linspace(-1, 1, 4) for y in np.linspace(-0.5, 0.5, 3)])
+    converging = _forward_facing(spacing=0.3, depth=2.0)
+    small = auto_offsets(parallel, fov)
+    large = auto_offsets(converging, fov)
+    assert small[0] == (0.0, 0.0) and len(small) == len(large) == 5
+    assert small[2][0] == pytest.approx(0.03 * fov[0], abs=0.01)  # parallel cameras: only a few % of the view
+    assert large[2][0] > small[2][0] + 2  # converging cameras cover more turning
+    assert all(1.0 <= abs(v) <= 10.0 for o in large[1:] for v in o if v)
+    cands = make_candidates(converging, 1.5, 8.0, fov_deg=fov)
+    assert sorted(set(np.round(cands.yaw_deg[cands.kind == KIND_GRID], 6))) == sorted({-large[2][0], 0.0, large[2][0]})
+    assert cands.extra["offsets_deg"] == [list(o) for o in large]

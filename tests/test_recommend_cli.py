@@ -89,4 +89,5 @@ def test_small_demo_says_where_the_report_is(capsys, tmp_path, model):
     assert printed["report"] == str(out / "report.html")
     assert (out / "report.html").is_file() and (out / "result.json").is_file()
     assert (out / "scene" / "scene.json").is_file()
-    assert 4 * 3 + 3 < printed["candidates_rendered"] <= 4 * 3 + 3 + 8  # grid + arc + some refinement
+    assert 4 * 3 + 3 < printed["candidates"] <= 4 * 3 + 3 + 8  # grid + arc + some refinement
+    assert printed["candidates_rendered"] <= printed["candidates"]

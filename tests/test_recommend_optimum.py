@@ -4,7 +4,6 @@ step of the true optimum, refinement never returns a worse score than the grid's
 """
 import json
 import re
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -77,7 +76,11 @@ def test_refinement_never_returns_worse_than_the_grid_best(run):
     assert s["refine_gain"] == pytest.approx(doc["best"]["overall"] - max(grid_scores), abs=1e-5)
     assert s["refine_gain"] >= 0
     assert 0 < s["refine_renders"] <= 48
-    assert s["candidates_rendered"] == len(doc["candidates"]) == 63 + s["refine_renders"]
+    assert s["candidates"] == len(doc["candidates"]) == 63 + s["refine_renders"]
+    assert s["candidates_rendered"] + s["coverage_prechecked_invalid"] == s["candidates"]
+    skipped = [c for c in doc["candidates"] if not c["rendered"]]
+    assert len(skipped) == s["coverage_prechecked_invalid"]
+    assert all(c["overall"] is None and not c["valid"] and c["coverage"] < 0.97 for c in skipped)
 
 
 def test_result_json_has_the_documented_shape(run):

@@ -143,3 +143,23 @@ def test_cancel_stops_between_batches():
     with pytest.raises(Cancelled):
         search(cands, Evaluator(render, score, batch_size=8, cancel=cancel))
     assert len(calls) == 3
+
+
+def test_coverage_precheck_skips_hopeless_candidates_without_rendering():
+    cands = make_candidates(_basis(), 2.0, 6.0, CandidateConfig(grid=(5, 4), arc=(0, 0)))
+    render, score, value = _objective((0.1, 0.0), [0, 0, 1.0])
+    checked = []
+
+    def precheck(poses):
+        checked.append(len(poses))
+        return np.array([0.5 if camera_center(p)[0] < -0.2 else 0.99 for p in poses])
+
+    ev = Evaluator(render, score, batch_size=6, precheck=precheck, size=(4, 4))
+    found = search(cands, ev, top_k=3, refine_budget=16)
+    pool = found.pool
+    left = camera_center(pool.cam_from_world)[:, 0] < -0.2
+    assert left.any() and not pool.rendered[left].any() and not pool.valid[left].any()
+    assert np.isnan(pool.overall[left]).all() and (pool.coverage[left] == 0.5).all()
+    assert ev.skipped == left.sum() and ev.renders == len(pool) - left.sum()
+    assert sum(checked) == len(pool) and pool.thumbs.shape[1:] == (4, 4, 3)
+    assert pool.valid[found.best] and np.isclose(pool.overall[found.best], value(pool.cam_from_world[found.best]))

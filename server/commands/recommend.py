@@ -25,10 +25,11 @@ def add_candidate_arguments(parser) -> None:
                    help="positions on the grid in the mean camera frame, across x right by y down (default 9x5)")
     g.add_argument("--margin", type=float, default=0.15,
                    help="grid and arc extent beyond the basis views', as a fraction of theirs (default 0.15)")
-    g.add_argument("--yaw", type=float, default=6.0, metavar="DEG",
-                   help="yaw offsets +-DEG tried at every grid position (default 6; 0 for none)")
-    g.add_argument("--pitch", type=float, default=5.0, metavar="DEG",
-                   help="pitch offsets +-DEG tried at every grid position (default 5; 0 for none)")
+    g.add_argument("--yaw", type=float, default=None, metavar="DEG",
+                   help="yaw offsets +-DEG tried at every grid position (default: automatic, from the field of view and the "
+                        "basis orientations' spread; 0 for none)")
+    g.add_argument("--pitch", type=float, default=None, metavar="DEG",
+                   help="pitch offsets +-DEG at every grid position (default: automatic; giving only --yaw means no pitch)")
     g.add_argument("--arc", default="9x3", metavar="NAxNH",
                    help="semi-cylinder around the subject at the focus depth: angles x heights (default 9x3; 0x0 for none)")
     g.add_argument("--arc-span", type=float, default=None, metavar="DEG",
@@ -41,13 +42,16 @@ def add_candidate_arguments(parser) -> None:
 def candidate_config(args):
     from server.pipeline.candidates import CandidateConfig
 
-    offsets = [(0.0, 0.0)]
-    if args.yaw < 0 or args.pitch < 0 or args.margin < 0:
+    if (args.yaw or 0) < 0 or (args.pitch or 0) < 0 or args.margin < 0:
         raise VantageError("--yaw, --pitch and --margin must not be negative")
-    if args.yaw > 0:
-        offsets += [(-args.yaw, 0.0), (args.yaw, 0.0)]
-    if args.pitch > 0:
-        offsets += [(0.0, -args.pitch), (0.0, args.pitch)]
+    offsets = None  # automatic
+    if args.yaw is not None or args.pitch is not None:
+        offsets = [(0.0, 0.0)]
+        if args.yaw:
+            offsets += [(-args.yaw, 0.0), (args.yaw, 0.0)]
+        if args.pitch:
+            offsets += [(0.0, -args.pitch), (0.0, args.pitch)]
+        offsets = tuple(offsets)
     grid = _pair(args.grid, "--grid")
     if min(grid) < 1:
         raise VantageError("--grid needs at least 1x1 positions")
@@ -56,7 +60,7 @@ def candidate_config(args):
         raise VantageError(f"--arc-span must be in (0, 180] degrees, got {args.arc_span}")
     if args.refine_budget < 0:
         raise VantageError("--refine-budget must not be negative")
-    return CandidateConfig(grid=grid, margin=args.margin, offsets_deg=tuple(offsets), arc=arc,
+    return CandidateConfig(grid=grid, margin=args.margin, offsets_deg=offsets, arc=arc,
                            arc_span_deg=args.arc_span)
 
 
@@ -100,7 +104,8 @@ def print_result(doc: dict, out_dir, as_json: bool) -> None:
         print(json.dumps({"report": str(out_dir / "report.html"), "result": str(out_dir / "result.json"),
                           "best": {k: b[k] for k in ("cam_from_world", "overall", "rating", "coverage", "kind")},
                           "best_basis": {k: bb[k] for k in ("name", "overall", "rating")},
-                          "candidates_rendered": s["candidates_rendered"], "valid_candidates": s["valid_candidates"],
+                          "candidates": s["candidates"], "candidates_rendered": s["candidates_rendered"],
+                          "valid_candidates": s["valid_candidates"],
                           "refine_gain": s["refine_gain"], "timings": doc["timings"],
                           "total_seconds": s["total_seconds"]}, indent=1))
         return
@@ -110,7 +115,8 @@ def print_result(doc: dict, out_dir, as_json: bool) -> None:
     c = -m[:, :3].T @ m[:, 3]
     print(f"best view: overall {b['overall']:.3f} ({b['rating']}/10), {b['kind']}, camera centre "
           f"({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}); best basis view {bb['name']}: {bb['overall']:.3f} ({bb['rating']}/10)")
-    print(f"{s['valid_candidates']} valid of {s['candidates_rendered']} rendered, refinement gain {s['refine_gain']:+.4f}, "
+    print(f"{s['valid_candidates']} valid of {s['candidates']} candidates ({s['candidates_rendered']} fully rendered), "
+          f"refinement gain {s['refine_gain']:+.4f}, "
           f"{s['total_seconds']:.1f} s", file=sys.stderr)
     print(f"report: {(out_dir / 'report.html').resolve()}")
 

@@ -25,7 +25,8 @@ import cv2
 import numpy as np
 
 from server.errors import SceneError, VantageError
-from server.pipeline.candidates import KIND_ARC, KIND_BASIS, KIND_GRID, CandidateConfig, make_candidates
+from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, CandidateConfig, field_of_view_deg,
+                                        make_candidates)
 from server.pipeline.geometry import camera_center, rotation_error_deg
 from server.pipeline.scene import Scene, read_scene, scene_file, scene_to_json, summary, write_scene
 from server.pipeline.search import MIN_COVERAGE, Evaluated, Evaluator, search, top_indices
@@ -34,6 +35,7 @@ OUTPUTS = ("result.json", "report.html", "heatmap.png", "best.png", "top.png")  
 PARTIAL = ".partial"
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
 MIN_VIEWS = 3
+PRECHECK_WIDTH = 64  # px: the coverage pre-check's rendering width
 
 
 # ---------------------------------------------------------------- helpers
@@ -277,7 +279,7 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
                        aesthetic_model=None, scoring_width=256, progress=None, cancel=None,
                        candidates: CandidateConfig | None = None, planes: int = 32, refine_budget: int = 48,
                        refine_seeds: int = 3, cache_dir=None, show_progress: bool = True,
-                       title: str | None = None) -> dict:
+                       title: str | None = None, precheck_coverage: bool = True) -> dict:
     """Recommend the pose to shoot from for INPUT; writes OUT_DIR and returns the ``result.json`` document.
 
     ``progress(stage, fraction)`` is called often (stages poses, mpi, render, score, refine, report); ``cancel()``
@@ -300,7 +302,7 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
         doc, images_out = _run(input_path, stages, scorer, images=images, top_k=int(top_k), no_synthesis=no_synthesis,
                                device=device, scoring_width=int(scoring_width), config=candidates, planes=planes,
                                refine_budget=refine_budget, refine_seeds=refine_seeds, cache_dir=cache_dir,
-                               show_progress=show_progress)
+                               show_progress=show_progress, precheck_coverage=precheck_coverage)
         stages.check_cancel()
         t0 = time.perf_counter()
         stages.report("report", 0.0)
@@ -313,7 +315,7 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
 
 
 def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthesis, device, scoring_width, config,
-         planes, refine_budget, refine_seeds, cache_dir, show_progress) -> tuple[dict, dict]:
+         planes, refine_budget, refine_seeds, cache_dir, show_progress, precheck_coverage) -> tuple[dict, dict]:
     from server.pipeline.result import basis_entry, candidate_entry, package_versions, pose_entry, result_document
 
     # ---- poses
@@ -349,7 +351,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
     best_basis = basis_entry(scene.views[bi].name, basis_scores[bi], index=bi)
     stages.check_cancel()
 
-    geometry = make_candidates(basis_poses, near, far, config)
+    geometry = make_candidates(basis_poses, near, far, config, fov_deg=field_of_view_deg(ref.K, ref.width, ref.height))
     versions = package_versions() | {"scorer": {"name": str(getattr(scorer, "name", "")),
                                                 "version": str(getattr(scorer, "version", ""))}}
 
@@ -362,7 +364,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
             pool.assessments[i] = a
         best = top[0]
         best_rgb = basis_full[best]
-        n_rendered, refine_gain, grid_best = 0, 0.0, best
+        n_rendered, n_skipped, refine_gain, grid_best = 0, 0, 0.0, best
         mpi_info = None
     else:
         # ---- MPIs
@@ -390,7 +392,15 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
             r = render_views(mpis, score_cam.K, poses, sw, sh, device=device)
             return r.rgb, r.coverage
 
-        evaluator = Evaluator(render, score_fast, batch_size=16, progress=stages.report, cancel=stages._cancel)
+        lw = min(sw, PRECHECK_WIDTH)
+        lh = max(1, int(round(lw * ref.height / ref.width)))
+        low_K = ref.scaled(lw, lh).K
+
+        def precheck(poses):  # coverage is geometry: a small rendering measures it for ~5% of the cost
+            return render_views(mpis, low_K, poses, lw, lh, device=device).coverage.reshape(len(poses), -1).mean(1)
+
+        evaluator = Evaluator(render, score_fast, batch_size=16, progress=stages.report, cancel=stages._cancel,
+                              precheck=precheck if precheck_coverage else None, size=(sw, sh))
         bar = _bar(len(geometry), "render+score", show_progress)
         rbar = _bar(refine_budget, "refine", show_progress)
         try:
@@ -404,7 +414,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         stages.seconds["refine"] += evaluator.seconds.get("refine", 0.0)
         pool, top, best, grid_best = found.pool, found.top, found.best, found.grid_best
         refine_gain = found.refine_gain
-        n_rendered = evaluator.renders
+        n_rendered, n_skipped = evaluator.renders, evaluator.skipped
         t0 = time.perf_counter()
         for i, a in zip(top, score_full([pool.thumbs[i] for i in top])):  # attributes for what the report shows
             pool.assessments[i] = a
@@ -426,13 +436,16 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
     cand_docs = [candidate_entry(pool.cam_from_world[i], pool.overall[i], pool.coverage[i], pool.valid[i],
                                  None if pool.cell[i][0] < 0 else pool.cell[i], kind=str(pool.kind[i]),
                                  yaw_deg=round(float(pool.yaw_deg[i]), 4), pitch_deg=round(float(pool.pitch_deg[i]), 4),
-                                 rating=int(pool.assessments[i].rating))
+                                 rating=None if pool.assessments[i] is None else int(pool.assessments[i].rating),
+                                 rendered=pool.assessments[i] is not None)
                  for i in range(len(pool))]
     grid_best_score = float(pool.overall[grid_best])
     summary_doc = {
         "input": str(input_path), "how": how, "scene": summary(scene), "views": len(scene.views),
         "units": scene.units, "no_synthesis": bool(no_synthesis),
-        "candidates_rendered": int(n_rendered), "valid_candidates": int(pool.valid.sum()),
+        "candidates": int(len(pool)), "candidates_rendered": int(n_rendered),
+        "coverage_prechecked_invalid": int(n_skipped), "valid_candidates": int(pool.valid.sum()),
+        "offsets_deg": geometry.extra.get("offsets_deg"),
         "refine_renders": int(len(pool) - len(geometry)) if not no_synthesis else 0,
         "refine_gain": round(float(refine_gain), 6), "grid_best_overall": round(grid_best_score, 6),
         "min_coverage": MIN_COVERAGE, "scoring": {"width": sw, "height": sh},

@@ -116,7 +116,7 @@ def render_report(doc: dict, *, heatmap: np.ndarray, best: np.ndarray, best_basi
  <div><b>{_fmt(bb['overall'])}</b><span class=muted>best basis view ({bb['rating']}/10)</span></div>
  <div><b>{'–' if delta is None else f'{delta:+.3f}'}</b><span class=muted>gain over the best photo taken</span></div>
  <div><b>{'–' if gain is None else f'{gain:+.4f}'}</b><span class=muted>gain from local refinement</span></div>
- <div><b>{s.get('valid_candidates', '–')} / {s.get('candidates_rendered', '–')}</b><span class=muted>valid / rendered candidates</span></div>
+ <div><b>{s.get('valid_candidates', '–')} / {s.get('candidates', s.get('candidates_rendered', '–'))}</b><span class=muted>valid / all candidates ({s.get('candidates_rendered', '–')} fully rendered)</span></div>
  <div><b>{_fmt(total, 1)} s</b><span class=muted>total time</span></div>
 </div>
 
@@ -142,7 +142,8 @@ K = {_e(b['K'])}</pre>
 <h2>Heat-map</h2>
 <div class="card"><img class="full" alt="heat-map" src="{data_uri(heatmap)}">
 <p class=muted>Each cell is the best valid score over the orientations tried at that position of the grid in the mean
-camera frame (x right, y down, as seen from behind the cameras); hatched cells had no rendering with coverage ≥ 0.97.</p></div>
+camera frame (x right, y down, as seen from behind the cameras); hatched cells had no rendering with coverage ≥ 0.97
+(candidates whose cheap low-resolution rendering already showed holes were not rendered in full).</p></div>
 
 <h2>Top {len(doc.get('top', []))}</h2>
 <div class="card"><img class="full" alt="top views" src="{data_uri(top, 'jpeg')}">

@@ -47,11 +47,16 @@ class Evaluated:
 
     @property
     def overall(self) -> np.ndarray:
-        return np.array([a.overall for a in self.assessments], dtype=np.float64)
+        """Scores; NaN where a candidate was not rendered (its coverage pre-check already made it invalid)."""
+        return np.array([np.nan if a is None else a.overall for a in self.assessments], dtype=np.float64)
+
+    @property
+    def rendered(self) -> np.ndarray:
+        return np.array([a is not None for a in self.assessments], dtype=bool)
 
     @property
     def valid(self) -> np.ndarray:
-        return self.coverage >= self.min_coverage
+        return (self.coverage >= self.min_coverage) & self.rendered
 
     def __len__(self) -> int:
         return len(self.cam_from_world)
@@ -66,7 +71,12 @@ class Evaluated:
 
 @dataclass
 class Evaluator:
-    """Renders poses in batches and scores the renderings; accumulates seconds per timing key."""
+    """Renders poses in batches and scores the renderings; accumulates seconds per timing key.
+
+    With ``precheck`` (poses -> mean coverage of a cheap low-resolution rendering), poses whose coverage is already
+    below ``min_coverage - precheck_margin`` there are marked invalid without the full rendering and scoring; their
+    coverage is the pre-check's and their assessment None.
+    """
 
     render: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # (B,3,4) -> rgb (B,h,w,3) uint8, coverage (B,h,w)
     score: Callable[[list[np.ndarray]], list]
@@ -74,8 +84,12 @@ class Evaluator:
     progress: Callable[[str, float], None] | None = None
     cancel: Callable[[], bool] | None = None
     min_coverage: float = MIN_COVERAGE
+    precheck: Callable[[np.ndarray], np.ndarray] | None = None
+    precheck_margin: float = 0.02
+    size: tuple[int, int] | None = None  # (width, height) of the renderings, for the thumbnails of skipped poses
     seconds: dict = field(default_factory=dict)
-    renders: int = 0
+    renders: int = 0  # full renderings
+    skipped: int = 0  # poses the pre-check made invalid
 
     def _tick(self, key: str, t0: float) -> None:
         self.seconds[key] = self.seconds.get(key, 0.0) + time.perf_counter() - t0
@@ -86,28 +100,46 @@ class Evaluator:
 
     def __call__(self, poses: np.ndarray, render_key: str = "render", score_key: str = "score",
                  stage: str | None = None, bar=None) -> tuple[np.ndarray, list, np.ndarray]:
-        """(coverage (N,), assessments, rgb (N,h,w,3)) of ``poses``; ``stage`` names the progress callback's stage."""
+        """(coverage (N,), assessments (None where skipped), rgb (N,h,w,3)) of ``poses``; ``stage`` names the
+        progress callback's stage."""
         poses = np.asarray(poses, dtype=np.float64)
-        covs, assessments, rgbs = [], [], []
         n = len(poses)
+        coverage = np.zeros(n)
+        assessments: list = [None] * n
+        rgbs: list = [None] * n
         for start in range(0, n, self.batch_size):
             self.check_cancel()
-            t0 = time.perf_counter()
-            rgb, coverage = self.render(poses[start:start + self.batch_size])
-            self._tick(render_key, t0)
-            t0 = time.perf_counter()
-            assessments += list(self.score(list(rgb)))
-            self._tick(score_key, t0)
-            covs.append(np.asarray(coverage, dtype=np.float64).reshape(len(rgb), -1).mean(axis=1))
-            rgbs.append(np.asarray(rgb, dtype=np.uint8))
-            self.renders += len(rgb)
+            idx = np.arange(start, min(n, start + self.batch_size))
+            keep = idx
+            if self.precheck is not None:
+                t0 = time.perf_counter()
+                low = np.asarray(self.precheck(poses[idx]), dtype=np.float64).reshape(len(idx))
+                self._tick(render_key, t0)
+                coverage[idx] = low
+                keep = idx[low >= self.min_coverage - self.precheck_margin]
+                self.skipped += len(idx) - len(keep)
+            if len(keep):
+                t0 = time.perf_counter()
+                rgb, cov = self.render(poses[keep])
+                self._tick(render_key, t0)
+                t0 = time.perf_counter()
+                scored = list(self.score(list(rgb)))
+                self._tick(score_key, t0)
+                coverage[keep] = np.asarray(cov, dtype=np.float64).reshape(len(keep), -1).mean(axis=1)
+                for j, k in enumerate(keep):
+                    assessments[k] = scored[j]
+                    rgbs[k] = np.asarray(rgb[j], dtype=np.uint8)
+                self.renders += len(keep)
+                if self.size is None:
+                    self.size = (int(rgb.shape[2]), int(rgb.shape[1]))
             if bar is not None:
-                bar.update(len(rgb))
+                bar.update(len(idx))
             if self.progress is not None and stage is not None:
-                self.progress(stage, min(1.0, (start + len(rgb)) / n))
-        if not rgbs:
-            return np.zeros(0), [], np.zeros((0, 1, 1, 3), np.uint8)
-        return np.concatenate(covs), assessments, np.concatenate(rgbs)
+                self.progress(stage, min(1.0, (idx[-1] + 1) / n))
+        w, h = self.size or (1, 1)
+        blank = np.zeros((h, w, 3), np.uint8)
+        thumbs = np.stack([blank if r is None else r for r in rgbs]) if n else np.zeros((0, h, w, 3), np.uint8)
+        return coverage, assessments, thumbs
 
 
 def evaluate_candidates(candidates: CandidateSet, evaluator: Evaluator, bar=None) -> Evaluated:
