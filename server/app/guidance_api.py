@@ -85,9 +85,8 @@ def guidance(session_id: str):
             target = live.best_world_from_cam
         if live.coach is None:
             live.coach = plans.new_coach(cfg)
-        if live.coach_mode != mode or live.coach_target != target_key:
-            live.coach.reset()
-            live.coach_mode, live.coach_target = mode, target_key
+        # a new target (next cell, or the recommended pose) is noticed by the coach itself, which keeps its smoothing
+        live.coach_mode, live.coach_target = mode, target_key
         out = plain(live.coach.update(current, target, time.time()))
         save = time.monotonic() - live.coach_saved > 1.0  # the hot path writes to disk at most once a second
         if save:
