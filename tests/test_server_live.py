@@ -1,5 +1,5 @@
 """The real server: `vantage serve` as a subprocess on 127.0.0.1 over HTTPS, checked with the CA it generated;
-persistence across a restart; 8 concurrent clients x 40 uploads lose nothing."""
+persistence across a restart; 8 concurrent clients x 40 uploads (over HTTPS too) lose nothing."""
 from __future__ import annotations
 
 import hashlib
@@ -132,10 +132,11 @@ def test_https_serve_with_generated_ca_and_restart(tmp_path):
 
 
 def test_eight_concurrent_clients_upload_forty_views_each_and_lose_nothing(tmp_path):
-    served = Served(tmp_path / "data", "--http", "--no-session", "--threads", "8", "--max-views", "400")
+    served = Served(tmp_path / "data", "--no-session", "--threads", "8", "--max-views", "400")  # HTTPS, its CA
+    ca = str(tmp_path / "data" / "tls" / "ca.crt")
     try:
         base = served.base
-        created = requests.post(base + "/api/v1/sessions", json={"n_views": 4}, timeout=10).json()
+        created = requests.post(base + "/api/v1/sessions", json={"n_views": 4}, timeout=10, verify=ca).json()
         auth = {"Authorization": f"Bearer {created['token']}"}
         pose = created["plan"]["cells"][0]["ar_world_from_cam"]
         sent: dict[str, str] = {}
@@ -144,6 +145,7 @@ def test_eight_concurrent_clients_upload_forty_views_each_and_lose_nothing(tmp_p
 
         def phone(p: int) -> None:
             http = requests.Session()
+            http.trust_env, http.verify = False, ca
             for i in range(40):
                 image = jpeg_bytes(noise_image(32, 24, seed=1000 * p + i))
                 key = f"phone{p}-view{i}"
@@ -165,12 +167,12 @@ def test_eight_concurrent_clients_upload_forty_views_each_and_lose_nothing(tmp_p
         for t in threads:
             t.join(120)
         assert errors == []
-        state = requests.get(f"{base}/api/v1/sessions/{created['id']}", headers=auth, timeout=10).json()
+        state = requests.get(f"{base}/api/v1/sessions/{created['id']}", headers=auth, timeout=10, verify=ca).json()
         assert state["view_count"] == 320 == len(sent)
         assert {v["id"]: v["sha256"] for v in state["views"]} == sent
         assert sorted(v["seq"] for v in state["views"]) == list(range(320))
         for v in state["views"][::37]:  # the stored bytes are the uploaded bytes
-            body = requests.get(base + v["image_url"], headers=auth, timeout=10).content
+            body = requests.get(base + v["image_url"], headers=auth, timeout=10, verify=ca).content
             assert hashlib.sha256(body).hexdigest() == sent[v["id"]]
     finally:
         served.stop()
