@@ -357,10 +357,20 @@ class _CoachState:
 class Coach:
     """Stateful guidance for a person: smoothing, hysteresis, hold-still-then-capture, one movement at a time.
 
-    ``update(current, target, t_seconds)`` returns the DESIGN.md Instruction. Once the smoothed pose is within
-    tolerance the coach says ``hold`` (amount = seconds left) and, after ``hold_seconds`` without the pose moving
-    more than ``steady_fraction`` of the tolerance, ``capture`` (``"capture": true``). It stays aligned until the
-    error exceeds ``hysteresis`` x tolerance. A new target (different matrix) starts over, keeping the smoothing.
+    ``update(current, target, t_seconds)`` returns the DESIGN.md Instruction.
+
+    - The pose is smoothed with a one-euro filter (position and orientation quaternion).
+    - Aligned when the smoothed pose is within the tolerance; aligned until the error exceeds ``hysteresis`` x
+      tolerance, so jitter near the edge does not flicker. While aligned the step is ``hold`` (amount = seconds left);
+      after ``hold_seconds`` without moving more than ``steady_fraction`` of the tolerance it is ``capture``
+      (``"capture": true``) provided the error is within ``capture_fraction`` x tolerance (a margin for tracking
+      drift); held still but only inside the hysteresis band, it goes back to instructing.
+    - Steps are coarse-to-fine (translations over ``coarse_m``, then rotations, then fine translations) and the
+      movement in progress is finished (to ``finish_fraction`` of its share of the tolerance) before another starts;
+      an axis once corrected is reopened only beyond the hysteresis band.
+    - Amounts are what will be left ``lead_seconds`` from now at the current speed (people react late), never past
+      zero: a predicted overshoot reads as "there", not as the opposite direction.
+    - A new target (different matrix) starts over, keeping the smoothing.
     """
 
     def __init__(self, tolerance_m: float = 0.05, tolerance_deg: float = 3.0, hold_seconds: float = 0.5, *,
