@@ -501,7 +501,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
                              "registered": q.registered if q else 0,
                              "reliable": q.reliable if q else False,
                              "reasons": q.reasons if q else ["no model"]})
-            return rec, q
+            return rec, q, label, which
 
         best = attempt("first", db, mapper)
         other = MAPPERS[1 - MAPPERS.index(mapper)]
@@ -531,7 +531,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
                                  {c.width: c.mean_focal_length() / cams[0].mean_focal_length() for c in cams})
                 best = better(best, attempt("focal-from-first-pass", focal_db, "global"))
         timings["mapping"] = time.perf_counter() - t0
-        rec, quality = best
+        rec, quality, chosen, chosen_mapper = best
         if rec is None:
             raise VantageError(_failure_message(db, images, 0))
         registered = quality.registered
@@ -539,6 +539,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
             raise VantageError(_failure_message(db, images, registered, rec))
         stages.start("quality", 1, "writing the scene")
         scene = _scene_from_model(rec, images, out, quality, attempts, used_matcher, max_size, seed, timings)
+        scene.extra["colmap"].update({"mapper": chosen_mapper, "kept_attempt": chosen})
         sparse = out / "sparse" / "0"
         if sparse.exists():
             shutil.rmtree(sparse)
@@ -604,10 +605,8 @@ def _scene_from_model(rec, images: ImageSet, out: Path, quality: sfm_quality.Qua
     unregistered = [Path(os.path.relpath((images.folder / n).resolve(), out.resolve())).as_posix()
                     for n in images.names if n not in reg]
     extra = {"poses_quality": quality.to_json() | {"attempts": attempts},
-             "colmap": {"matcher": matcher, "mapper": next(a["mapper"] for a in attempts
-                                                             if a["registered"] == quality.registered),
-                        "max_size": int(max_size), "seed": int(seed), "log": LOG_NAME, "sparse": "sparse/0",
-                        "timings_s": {k: round(v, 2) for k, v in timings.items()}}}
+             "colmap": {"matcher": matcher, "max_size": int(max_size), "seed": int(seed), "log": LOG_NAME,
+                        "sparse": "sparse/0", "timings_s": {k: round(v, 2) for k, v in timings.items()}}}
     if images.skipped:
         extra["skipped"] = images.skipped
     if not quality.reliable:
@@ -726,8 +725,6 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
         d.close()
         if strategy == "spatial":
             _write_pose_priors(db, {Path(nm).name: c for nm, c in zip(names, centres)})
-        images = ImageSet(root, names, {nm: (v.camera.width, v.camera.height) for nm, v in zip(names, scene.views)},
-                          [])
         extraction = _extraction_options(max_size)
         stages.start("features", n, "extracting features")
         chunk = max(1, n // 10)
