@@ -47,7 +47,7 @@ def test_default_has_at_least_200_candidates():
 
 def test_grid_spans_basis_extent_with_margin_in_mean_plane():
     basis = _forward_facing()
-    config = CandidateConfig(margin=0.2)
+    config = CandidateConfig(margin=0.2, orientation="mean")
     cands = make_candidates(basis, near=1.5, far=8.0, config=config)
     local_basis = positions_in_frame(cands.mean_cam_from_world, camera_center(basis))
     grid = cands.kind == KIND_GRID
@@ -155,3 +155,21 @@ def test_automatic_offsets_follow_the_field_of_view_and_the_orientation_spread()
     cands = make_candidates(converging, 1.5, 8.0, fov_deg=fov)
     assert sorted(set(np.round(cands.yaw_deg[cands.kind == KIND_GRID], 6))) == sorted({-large[2][0], 0.0, large[2][0]})
     assert cands.extra["offsets_deg"] == [list(o) for o in large]
+
+
+def test_local_orientation_follows_the_basis_views():
+    from server.pipeline.geometry import rotation_error_deg
+
+    basis = _forward_facing(n_x=5, n_y=3, spacing=0.25, depth=2.0)  # converging on the subject
+    cands = make_candidates(basis, 1.5, 8.0, CandidateConfig(grid=(5, 3), margin=0.0, offsets_deg=((0.0, 0.0),),
+                                                             arc=(0, 0)))
+    # with no margin the grid positions sit on the (jittered) basis centres: the orientation is close to theirs
+    for pose in cands.cam_from_world:
+        nearest = basis[np.argmin(np.linalg.norm(camera_center(basis) - camera_center(pose), axis=1))]
+        assert rotation_error_deg(pose[:, :3], nearest[:, :3]) < 4.0
+    mean_err = rotation_error_deg(cands.cam_from_world[:, :, :3], cands.mean_cam_from_world[:, :3]).max()
+    assert mean_err > 6.0  # the corners turn towards the subject, unlike the mean orientation
+    parallel = np.stack([look_at(np.array([x, y, 0.0]), np.array([x, y, 1.0]))
+                         for x in np.linspace(-1, 1, 4) for y in np.linspace(-0.5, 0.5, 3)])
+    flat = make_candidates(parallel, 1.0, 5.0, CandidateConfig(grid=(4, 3), offsets_deg=((0.0, 0.0),), arc=(0, 0)))
+    assert rotation_error_deg(flat.cam_from_world[:, :, :3], np.eye(3)).max() < 1e-6

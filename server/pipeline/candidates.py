@@ -42,6 +42,10 @@ class CandidateConfig:
     arc: tuple[int, int] = DEFAULT_ARC  # (angles, heights) on the semi-cylinder; (0, 0) for none
     arc_span_deg: float | None = None  # total angle of the arc; None = the basis views' angular extent plus the margin
     min_extent: float = 1e-3  # smallest grid extent (scene units) along an axis, for captures along a line
+    # base orientation at a grid position: "local" = the rotation average of the basis orientations weighted by their
+    # centres' distance (the mean orientation for a forward-facing capture, turned towards the subject for a converging
+    # one, so candidates stay inside the basis frusta); "mean" = the mean orientation everywhere (the thesis)
+    orientation: str = "local"
 
     @property
     def count(self) -> int:
@@ -89,6 +93,22 @@ def mean_rotation(rotations: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     return Rotation.from_matrix(np.asarray(rotations, dtype=np.float64)).mean().as_matrix()
+
+
+def local_rotations(basis_cam_from_world: np.ndarray, centers_world: np.ndarray, sigma: float) -> np.ndarray:
+    """``cam_from_world`` rotations (M, 3, 3) at ``centers_world`` (M, 3): Gaussian-weighted (by distance to the basis
+    centres, ``sigma``) rotation averages of the basis orientations."""
+    from scipy.spatial.transform import Rotation
+
+    basis = np.asarray(basis_cam_from_world, dtype=np.float64)
+    rots = Rotation.from_matrix(basis[:, :3, :3])
+    c = camera_center(basis)
+    out = []
+    for p in np.asarray(centers_world, dtype=np.float64).reshape(-1, 3):
+        d2 = ((c - p) ** 2).sum(1)
+        w = np.exp(-(d2 - d2.min()) / (2 * sigma ** 2))  # shifted so the nearest view always has weight 1
+        out.append(rots.mean(weights=w).as_matrix())
+    return np.stack(out)
 
 
 def mean_camera(cam_from_worlds: np.ndarray) -> np.ndarray:
@@ -215,11 +235,22 @@ def make_candidates(basis_cam_from_world: np.ndarray, near: float, far: float,
     subject_local = positions_in_frame(mean, subject_world)
 
     offsets = config.offsets_deg if config.offsets_deg is not None else auto_offsets(basis, fov_deg)
+    if config.orientation not in ("local", "mean"):
+        raise ValueError(f"orientation must be 'local' or 'mean', got {config.orientation!r}")
+    positions = np.array([[x, y, 0.0] for y in gy for x in gx])
+    if config.orientation == "local" and len(basis) > 1:
+        sigma = float(np.median(np.sort(np.linalg.norm(local[:, None] - local[None], axis=-1), axis=1)[:, 1]))
+        centres_world = (positions - mean[:, 3]) @ R_mw  # R^T (p - t), row-wise
+        base = local_rotations(basis, centres_world, max(0.5 * sigma, config.min_extent))
+    else:
+        base = np.broadcast_to(R_mw, (len(positions), 3, 3))
     poses, kinds, cells, yaws, pitches = [], [], [], [], []
     for j, y in enumerate(gy):
         for i, x in enumerate(gx):
+            R_base = base[j * len(gx) + i]  # cam_from_world of the position's base orientation
+            R_frame_from_base = R_mw @ R_base.T
             for yaw, pitch in offsets:
-                poses.append(pose_at(mean, np.array([x, y, 0.0]), offset_rotation(yaw, pitch)))
+                poses.append(pose_at(mean, np.array([x, y, 0.0]), R_frame_from_base @ offset_rotation(yaw, pitch)))
                 kinds.append(KIND_GRID)
                 cells.append((j, i))
                 yaws.append(yaw)
