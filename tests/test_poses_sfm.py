@@ -99,13 +99,15 @@ def test_cli_sfm(truth, tmp_path, capsys):
     images = tmp_path / "photos"
     shutil.copytree(truth.root / "images", images)
     (images / "readme.txt").write_text("not a photo")
-    rc = cli_main(["poses", str(images), "-o", str(tmp_path / "out")])
+    rc = cli_main(["poses", str(images), "-o", str(tmp_path / "out"), "--ar-scene", str(truth.root)])
     assert rc == 0
     out = capsys.readouterr().out
-    assert "12 images" in out and "skipped readme.txt: not an image file" in out
+    assert "12 images" in out and "metric" in out and "skipped readme.txt: not an image file" in out
     scene = read_scene(tmp_path / "out")
     assert len(scene.views) == N_VIEWS and scene.extra["skipped"][0]["name"] == "readme.txt"
-    assert np.all(np.isfinite(camera_center(np.stack([v.cam_from_world for v in scene.views]))))
+    assert scene.units == "metric" and scene.extra["metric_from_ar"]["applied"]
+    centres = camera_center(np.stack([v.cam_from_world for v in scene.views]))
+    assert np.median(np.linalg.norm(centres - truth.centers, axis=1)) < 0.01  # metres
 
 
 def test_sequential_matching_with_loop_pairs(truth, tmp_path):
