@@ -42,7 +42,9 @@ class Served:
             m = re.search(r"listening on (https?://127\.0\.0\.1:\d+)", line)
             if m:
                 self.base = m.group(1)
-            if self.base and ("ca.crt" in line or (line.startswith("Dashboard") and "--http" in extra)):
+            if self.base and ("--http" not in extra and "ca.crt" in line  # HTTPS: the CA line comes last
+                              or "--http" in extra and ("/client/?session=" in line
+                                                        or "--no-session" in extra and line.startswith("Dashboard"))):
                 break
         if self.base is None:
             self.stop()
@@ -176,3 +178,26 @@ def test_eight_concurrent_clients_upload_forty_views_each_and_lose_nothing(tmp_p
             assert hashlib.sha256(body).hexdigest() == sent[v["id"]]
     finally:
         served.stop()
+
+
+def test_plain_http_mode(tmp_path):
+    served = Served(tmp_path / "data", "--http")
+    try:
+        assert served.base.startswith("http://127.0.0.1:")
+        text = "".join(served.lines)
+        assert "/ca.crt" not in text and f"{served.base}/client/?session=" in text
+        assert requests.get(served.base + "/api/v1/health", timeout=10).json()["ok"] is True
+        r = requests.get(served.base + "/ca.crt", timeout=10)
+        assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
+        assert not (tmp_path / "data" / "tls").exists()
+    finally:
+        served.stop()
+
+
+@pytest.mark.parametrize("args, message", [(["--port", "70000"], "--port"), (["--threads", "0"], "--threads"),
+                                           (["--aesthetic-model", "/nonexistent.onnx"], "does not exist")])
+def test_bad_arguments_are_one_line_errors(tmp_path, args, message):
+    proc = subprocess.run([sys.executable, "-m", "server", "serve", "--http", "--data", str(tmp_path), *args],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert message in proc.stderr and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
