@@ -86,3 +86,13 @@ def test_loop_pairs_span_the_sequence_and_skip_neighbours():
     assert all(0 <= i < j < 200 and j - i > 10 for i, j in pairs)
     assert (0, 190) in pairs  # the end of the sequence meets its start
     assert len(pairs) == len(set(pairs)) and 150 < len(pairs) <= 190
+
+
+def test_looks_ordered():
+    from server.pipeline.poses import looks_ordered
+
+    assert looks_ordered([f"frame_{i:04d}.jpg" for i in range(30)])
+    assert looks_ordered([f"images/IMG_{i}.JPG" for i in range(100, 110)] + ["images/cover.jpg"])
+    assert not looks_ordered(["beach.jpg", "cat.png", "dog.jpg", "tree.jpg", "sky.jpg"])
+    assert not looks_ordered(["a1.jpg", "b2.jpg", "c3.jpg", "d4.jpg"])
+    assert not looks_ordered(["f1.jpg", "f2.jpg"])

@@ -256,6 +256,23 @@ def _set_focal_prior(db_path: Path, focal_px: float, scale_by_width: dict | None
         db.close()
 
 
+def looks_ordered(names: list[str]) -> bool:
+    """Whether file names look like one numbered sequence (video frames, a phone's IMG_0001...): one prefix and
+    a frame number for at least 80% of them."""
+    import re
+
+    prefixes = []
+    for name in names:
+        m = re.match(r"^(.*?)(\d+)\.[A-Za-z0-9]+$", Path(name).name)
+        if m:
+            prefixes.append((str(Path(name).parent), m.group(1)))
+    if len(names) < 4 or not prefixes:
+        return False
+    from collections import Counter
+
+    return Counter(prefixes).most_common(1)[0][1] >= 0.8 * len(names)
+
+
 def loop_pairs(n: int, overlap: int = 10, keyframes: int = LOOP_KEYFRAMES) -> list[tuple[int, int]]:
     """Index pairs (i < j) between ``keyframes`` frames spread evenly over a sequence of ``n``, leaving out pairs
     that sequential matching with ``overlap`` already covers: a vocabulary-tree-free loop detection, so that a
@@ -290,7 +307,7 @@ def _write_pose_priors(db_path: Path, centres_by_file: dict) -> int:
     return count
 
 
-def _match(db: Path, n: int, strategy: str, seed: int, stages: _Stages, log: Path) -> str:
+def _match(db: Path, n: int, strategy: str, seed: int, stages: _Stages, log: Path, loops: bool = True) -> str:
     """Feature matching + geometric verification; returns the strategy used."""
     import pycolmap
 
@@ -316,7 +333,7 @@ def _match(db: Path, n: int, strategy: str, seed: int, stages: _Stages, log: Pat
             d = pycolmap.Database.open(str(db))
             names = sorted(im.name for im in d.read_all_images())
             d.close()
-            pairs = loop_pairs(len(names), SEQUENTIAL_OVERLAP)
+            pairs = loop_pairs(len(names), SEQUENTIAL_OVERLAP) if loops else []
             if pairs:
                 pair_file = Path(db).with_suffix(".loop_pairs.txt")
                 pair_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
@@ -445,7 +462,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
     ``mapper`` "global" (GLOMAP) or "incremental"; the other one is tried when fewer than 90% register.
     ``matcher`` "auto" | "exhaustive" | "sequential" | "spatial". ``ordered`` says the names are in capture order
     (video frames, the capture plan's order): neighbour jumps are then checked; None = ordered when sequential
-    matching is used. ``ar_centres`` {name: AR camera centre} adds the Sim(3) residual check. Raises VantageError,
+    matching is used or the names are one numbered sequence (`looks_ordered`). ``ar_centres`` {name: AR camera centre} adds the Sim(3) residual check. Raises VantageError,
     saying why and what to try, when fewer than 3 views or fewer than half of the images register."""
     import pycolmap  # noqa: F401  (fail early with a clear import error)
 
@@ -489,7 +506,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
         used_matcher = _match(db, n, matcher, seed, stages, log)
         timings["matching"] = time.perf_counter() - t0
         if ordered is None:
-            ordered = used_matcher == "sequential"
+            ordered = used_matcher == "sequential" or looks_ordered(images.names)
 
         attempts = []
         t0 = time.perf_counter()
@@ -512,14 +529,14 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
         if best[1] is None or best[1].registered_fraction < REGISTERED_FALLBACK:
             best = better(best, attempt("fallback", db, other))
         if repair and best[1] is not None and not best[1].reliable:
-            if ordered and used_matcher == "exhaustive":
+            if ordered and used_matcher in ("exhaustive", "sequential"):
                 seq_db = work / "sequential.db"
                 shutil.copy(db, seq_db)
                 d = pycolmap.Database.open(str(seq_db))
                 d.clear_matches()
                 d.clear_two_view_geometries()
                 d.close()
-                _match(seq_db, n, "sequential", seed, stages, log)
+                _match(seq_db, n, "sequential", seed, stages, log, loops=False)  # neighbours only
                 best = better(best, attempt("sequential-matching", seq_db, mapper))
             if not best[1].reliable and not any(a["mapper"] == other for a in attempts):
                 best = better(best, attempt("other-mapper", db, other))
