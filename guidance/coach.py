@@ -352,6 +352,8 @@ class _CoachState:
     prev_att: list = field(default_factory=list)
     vel: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # smoothed world velocity (m/s)
     rates: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # smoothed yaw, pitch, roll rates (deg/s)
+    lead: float | None = None  # anticipation (s), learnt from this person's reactions; kept across targets
+    pending: list | None = None  # [axis, time, speed] of a movement just stopped being asked for
 
 
 class Coach:
@@ -379,6 +381,7 @@ class Coach:
                  derivative_cutoff_hz: float = 1.0, steady_fraction: float = 0.25, finish_fraction: float = 0.5,
                  lead_seconds: float = 0.5, velocity_cutoff_hz: float = 2.0, axis_share: float = 1.0 / _SQRT3,
                  capture_fraction: float = 0.85, speed_noise_mps: float = 0.02, rate_noise_dps: float = 0.7,
+                 min_lead_seconds: float = 0.3, max_lead_seconds: float = 1.2, lead_learning: float = 0.5,
                  gain_linear: float = 1.0, max_linear_mps: float = 0.5, gain_angular: float = 1.0,
                  max_angular_dps: float = 45.0):
         if tolerance_m <= 0 or tolerance_deg <= 0 or hold_seconds < 0 or hysteresis < 1.0:
@@ -392,6 +395,8 @@ class Coach:
             lead_seconds=float(lead_seconds), velocity_cutoff_hz=float(velocity_cutoff_hz),
             axis_share=float(axis_share), capture_fraction=float(capture_fraction),
             speed_noise_mps=float(speed_noise_mps), rate_noise_dps=float(rate_noise_dps),
+            min_lead_seconds=float(min_lead_seconds), max_lead_seconds=float(max_lead_seconds),
+            lead_learning=float(lead_learning),
             gain_linear=float(gain_linear), max_linear_mps=float(max_linear_mps),
             gain_angular=float(gain_angular), max_angular_dps=float(max_angular_dps),
         )
@@ -399,6 +404,7 @@ class Coach:
             setattr(self, k, v)
         self._s = _CoachState()
         self._target_cache = None  # parsed target, recomputed when the target changes (not part of the state)
+        self._speeds = {ax: 0.0 for ax in AXES}  # this update's speed along each axis (scratch)
 
     # -- state ---------------------------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -474,21 +480,44 @@ class Coach:
         s.prev_pos, s.prev_att = list(fp), att
         hx, hz = err.heading
         v, r = s.vel, s.rates
+        sp = {"right": -hz * v[0] + hx * v[2], "up": v[1], "forward": hx * v[0] + hz * v[2],
+              "turn": r[0], "tilt": r[1], "roll": r[2]}
+        if s.lead is None:
+            s.lead = self.lead_seconds
+        # learn this person's reaction: after the primary movement changed, the time until its speed halved
+        if s.pending is not None:
+            ax, t0, v0 = s.pending
+            if sp[ax] * (1.0 if v0 > 0 else -1.0) <= 0.5 * abs(v0):
+                s.lead += self.lead_learning * (min(self.max_lead_seconds, max(self.min_lead_seconds, t - t0))
+                                                - s.lead)
+                s.pending = None
+            elif t - t0 > 2.0:
+                s.pending = None
         # soft dead-band: below the noise floor of the speed estimate there is no motion to anticipate
         speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-        lead = self.lead_seconds * max(0.0, speed - self.speed_noise_mps) / speed if speed > 0 else 0.0
+        lead = s.lead * max(0.0, speed - self.speed_noise_mps) / speed if speed > 0 else 0.0
         rate = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
-        lead_r = self.lead_seconds * max(0.0, rate - self.rate_noise_dps) / rate if rate > 0 else 0.0
+        lead_r = s.lead * max(0.0, rate - self.rate_noise_dps) / rate if rate > 0 else 0.0
+        self._speeds = sp
         # the prediction only shortens what is left: a predicted overshoot reads as "there" (0), never as the
         # opposite direction while the person is still on the way
         return {
-            "right": _toward(err.right_m, lead * (-hz * v[0] + hx * v[2])),
-            "up": _toward(err.up_m, lead * v[1]),
-            "forward": _toward(err.forward_m, lead * (hx * v[0] + hz * v[2])),
+            "right": _toward(err.right_m, lead * sp["right"]),
+            "up": _toward(err.up_m, lead * sp["up"]),
+            "forward": _toward(err.forward_m, lead * sp["forward"]),
             "turn": _toward(err.turn_deg, lead_r * r[0]),
             "tilt": _toward(err.tilt_deg, lead_r * r[1]),
             "roll": _toward(err.roll_deg, lead_r * r[2]),
         }
+
+    def _primary_changed(self, old: str | None, t: float) -> None:
+        """Start timing the person's reaction when the movement they were making is no longer asked for."""
+        s = self._s
+        if old is None or s.primary == old:
+            return
+        v0 = self._speeds[old]
+        if abs(v0) > (3.0 * self.speed_noise_mps if old in _TRANSLATION else 3.0 * self.rate_noise_dps):
+            s.pending = [old, t, v0]
 
     def update(self, current_world_from_cam, target, t_seconds: float) -> dict:
         """The Instruction for the phone at ``current_world_from_cam`` (4x4 or 16 column-major) heading for
@@ -512,6 +541,7 @@ class Coach:
         fp, fq = self._filter(cp, _quat_from_rot(cr), t)
         err = _pose_error(fp, fq, _rot_from_quat(fq), tp, tq, tr, self.free_roll, tatt)
         ev = self._predict(err, fp, t, dt)
+        old_primary = s.primary
         vel = velocity_setpoint(err, self.gain_linear, self.max_linear_mps, self.gain_angular, self.max_angular_dps)
         tol_m, tol_deg, h = self.tolerance_m, self.tolerance_deg, self.hysteresis
         thr_m, thr_deg = tol_m * self.axis_share, tol_deg * self.axis_share
@@ -529,6 +559,7 @@ class Coach:
             s.aligned = pe <= tol_m and ae <= tol_deg and s.primary is None
         if s.aligned:
             s.primary = None
+            self._primary_changed(old_primary, t)
             cf = self.capture_fraction
             out = self._hold(err, fp, fq, t, vel, pe <= cf * tol_m and ae <= cf * tol_deg)
             if out is not None:
@@ -551,6 +582,7 @@ class Coach:
             s.primary = axes[0]
             if s.primary in s.done:
                 s.done.remove(s.primary)
+        self._primary_changed(old_primary, t)
         return _instruction(err, False, False, [_step(ax, ev[ax] or err.axis(ax)) for ax in axes], vel)
 
     def _hold(self, err: PoseError, fp, fq, t: float, vel: dict, within: bool) -> dict | None:

@@ -98,3 +98,15 @@ def test_rodrigues_is_a_rotation():
     R = rodrigues([1.0, 2.0, 3.0], 0.7)
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
     assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+def test_coach_learns_a_slow_persons_reaction_time():
+    leads = {}
+    for reaction in (0.25, 0.65):
+        rng = np.random.default_rng([9, 0])
+        target = random_target(rng)
+        start = random_start(rng, target)
+        coach = Coach()
+        guide(SimulatedDevice(start, seed=3, reaction_s=reaction, gain=1.3), coach, target, 0.05, 60.0, [])
+        leads[reaction] = coach.to_state()["state"]["lead"]
+    assert 0.3 <= leads[0.25] < leads[0.65] <= 1.2
