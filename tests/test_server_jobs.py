@@ -193,3 +193,13 @@ def test_unposed_views_go_to_the_pipeline_as_photos(tmp_path, model, done):
         assert sorted(p.name for p in (folder / "images").iterdir()) == ["view0000.jpg", "view0001.jpg", "view0002.jpg"]
     finally:
         app.extensions["vantage"].close()
+
+
+def test_worker_passes_only_the_options_the_pipeline_takes():
+    from server.app.worker import accepted_options
+
+    def pipeline(input_path, out_dir, *, top_k=6, progress=None, cancel=None):
+        return {}
+
+    assert accepted_options(pipeline, {"top_k": 3, "show_progress": False}) == {"top_k": 3}
+    assert accepted_options(lambda a, b, **kw: None, {"x": 1}) == {"x": 1}

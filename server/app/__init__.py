@@ -26,7 +26,7 @@ DEFAULTS = {
     "JOB_THREADS": None,
     "CANCEL_GRACE_S": 10.0,
     "RECOMMEND_FUNCTION": "server.pipeline.recommend:run_recommendation",
-    "RECOMMEND_OPTIONS": {},
+    "RECOMMEND_OPTIONS": {"show_progress": False},  # extra keyword arguments for run_recommendation
     "COACH_OPTIONS": {},
     "PUBLIC_URL": None,  # base URL the phone reaches (pairing links); default: the request's host
     "CLIENT_DIR": None,  # the phone client's folder; default: android_client/ of the checkout
@@ -55,13 +55,15 @@ def create_app(config: dict | None = None) -> Flask:
     for module in (sessions, views, jobs_api, guidance_api, openapi, dashboard):
         app.register_blueprint(module.bp)
 
+    security = [("X-Content-Type-Options", "nosniff"), ("Referrer-Policy", "no-referrer"),
+                ("X-Frame-Options", "SAMEORIGIN")]
+
     @app.after_request
     def _headers(response):
-        response.headers.setdefault("X-Content-Type-Options", "nosniff")
-        response.headers.setdefault("Referrer-Policy", "no-referrer")
-        response.headers.setdefault("X-Frame-Options", "SAMEORIGIN")
-        if response.mimetype == "application/json":
-            response.headers.setdefault("Cache-Control", "no-store")
+        headers = response.headers
+        headers.extend(security)  # no handler sets these, so appending is enough (and cheap on the hot path)
+        if response.mimetype == "application/json" and "Cache-Control" not in headers:
+            headers["Cache-Control"] = "no-store"
         return response
 
     vantage = Vantage(app.config)

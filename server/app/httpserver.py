@@ -17,6 +17,15 @@ from pathlib import Path
 log = logging.getLogger("vantage.server")
 
 
+def _quiet_tls_errors(loop, context) -> None:
+    """A phone that does not trust the CA yet fails the handshake: one log line, not a traceback."""
+    exc = context.get("exception")
+    if isinstance(exc, (ssl.SSLError, ConnectionError, TimeoutError)):
+        log.info("TLS connection failed: %s", exc)
+        return
+    loop.default_exception_handler(context)
+
+
 class TlsFront:
     """TLS listener on (host, port) relaying each connection to a unix socket."""
 
@@ -37,6 +46,7 @@ class TlsFront:
 
     def _run(self) -> None:
         asyncio.set_event_loop(self.loop)
+        self.loop.set_exception_handler(_quiet_tls_errors)
         try:
             self._server = self.loop.run_until_complete(asyncio.start_server(
                 self._handle, self.host, self.port, ssl=self.context, ssl_handshake_timeout=15, backlog=256))

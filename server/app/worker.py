@@ -21,6 +21,19 @@ def load_callable(dotted: str):
     return getattr(importlib.import_module(module_name), attr)
 
 
+def accepted_options(function, options: dict) -> dict:
+    """The options ``function`` takes (others are dropped with a note): the server's defaults never break a job."""
+    import inspect
+
+    params = inspect.signature(function).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return dict(options)
+    dropped = sorted(set(options) - set(params))
+    if dropped:
+        print(f"vantage job: ignoring options the pipeline does not take: {dropped}", file=sys.stderr)
+    return {k: v for k, v in options.items() if k in params}
+
+
 def main() -> int:
     out = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)  # the pipeline's prints must not corrupt the message stream
@@ -61,9 +74,9 @@ def main() -> int:
         except (ImportError, AttributeError) as exc:
             send("failed", f"the recommendation pipeline is not available in this build ({exc})")
             return 1
+        options = accepted_options(function, spec.get("options", {}))
         progress("starting", 0.0)
-        result = function(spec["input"], spec["out_dir"], progress=progress, cancel=cancelled.is_set,
-                          **spec.get("options", {}))
+        result = function(spec["input"], spec["out_dir"], progress=progress, cancel=cancelled.is_set, **options)
         if cancelled.is_set():
             send("cancelled")
             return 1

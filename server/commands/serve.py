@@ -69,7 +69,7 @@ def run(args) -> int:
         model = Path(args.aesthetic_model).expanduser().resolve()
         if not model.is_file():
             raise VantageError(f"--aesthetic-model {model} does not exist")
-        config["RECOMMEND_OPTIONS"] = {"aesthetic_model": str(model)}
+        config["RECOMMEND_OPTIONS"] = {"show_progress": False, "aesthetic_model": str(model)}
     context = None
     if not args.http:
         names = tls.server_names([host] if host not in ("0.0.0.0", "::") else [])

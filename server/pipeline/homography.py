@@ -10,6 +10,8 @@ machine, measured) and ``torch.grid_sample`` on CUDA (or anywhere, for checking 
 """
 from __future__ import annotations
 
+import os
+
 import cv2
 import numpy as np
 import torch
@@ -113,8 +115,9 @@ def warp_torch(images: torch.Tensor, H_src_from_dst: torch.Tensor, width: int, h
 
 
 def use_torch_warps(device: torch.device) -> bool:
-    """OpenCV on the CPU, ``grid_sample`` on an accelerator."""
-    return torch.device(device).type != "cpu"
+    """OpenCV on the CPU, ``grid_sample`` on an accelerator (``VANTAGE_WARP=torch`` forces the torch path on the CPU,
+    so the accelerator code is tested where there is none)."""
+    return torch.device(device).type != "cpu" or os.environ.get("VANTAGE_WARP") == "torch"
 
 
 def resolve_device(device=None) -> torch.device:

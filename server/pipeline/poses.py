@@ -238,6 +238,18 @@ def _extract(db: Path, images: ImageSet, max_size: int, focal_px: float | None, 
         stages.update(len(part))
 
 
+def _focal_prior_source(db_path: Path) -> str:
+    """Where the cameras' focal lengths come from: "exif" (all), "exif (some)" or "guess" (1.2 x the longest side)."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        flags = [cam.has_prior_focal_length for cam in db.read_all_cameras()]
+    finally:
+        db.close()
+    return "exif" if flags and all(flags) else "exif (some)" if any(flags) else "guess"
+
+
 def _set_focal_prior(db_path: Path, focal_px: float, scale_by_width: dict | None = None) -> None:
     """Give every camera in the database this focal length (pixels at the image's resolution) as a prior."""
     import pycolmap
@@ -496,6 +508,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
         t0 = time.perf_counter()
         _extract(db, images, max_size, focal_px, seed, stages, log)
         timings["features"] = time.perf_counter() - t0
+        focal_source = "given" if focal_px is not None else _focal_prior_source(db)
         t0 = time.perf_counter()
         priors = _write_pose_priors(db, ar_centres) if ar_centres else 0
         if matcher == "spatial" and priors < n:
@@ -556,7 +569,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
             raise VantageError(_failure_message(db, images, registered, rec))
         stages.start("quality", 1, "writing the scene")
         scene = _scene_from_model(rec, images, out, quality, attempts, used_matcher, max_size, seed, timings)
-        scene.extra["colmap"].update({"mapper": chosen_mapper, "kept_attempt": chosen})
+        scene.extra["colmap"].update({"mapper": chosen_mapper, "kept_attempt": chosen, "focal_prior": focal_source})
         sparse = out / "sparse" / "0"
         if sparse.exists():
             shutil.rmtree(sparse)

@@ -145,8 +145,30 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights):
         den += w * f * alpha
         np.maximum(cover, alpha, out=cover)
     out = num / np.maximum(den, 1e-6)[..., None]
-    out[den < 1e-6] = 0
+    out = fill_holes(out, cover)
     return np.clip(out + 0.5, 0, 255).astype(np.uint8), np.clip(cover, 0.0, 1.0)
+
+
+def fill_holes(rgb: np.ndarray, weight: np.ndarray, threshold: float = 0.5) -> np.ndarray:
+    """Push-pull fill: pixels with ``weight`` below ``threshold`` (no MPI sees them) take the colour of the covered
+    pixels around them, smoothly extrapolated from a weighted image pyramid, so a rendering has no black bands;
+    ``coverage`` still reports them as uncovered. An image with no coverage at all stays black."""
+    w = np.where(weight >= threshold, 1.0, weight / threshold).astype(np.float32)
+    if w.min() >= 1.0 or w.max() <= 0.0:
+        return rgb if w.max() > 0 else np.zeros_like(rgb)
+    levels = [(rgb.astype(np.float32) * w[..., None], w)]
+    while min(levels[-1][1].shape) > 2:
+        c, ww = levels[-1]
+        size = (max(1, c.shape[1] // 2), max(1, c.shape[0] // 2))
+        levels.append((cv2.resize(c, size, interpolation=cv2.INTER_AREA),
+                       cv2.resize(ww, size, interpolation=cv2.INTER_AREA)))
+    filled = levels[-1][0] / np.maximum(levels[-1][1], 1e-6)[..., None]
+    for c, ww in reversed(levels[:-1]):
+        up = cv2.resize(filled, (c.shape[1], c.shape[0]), interpolation=cv2.INTER_LINEAR)
+        a = np.clip(ww, 0.0, 1.0)[..., None]
+        own = c / np.maximum(ww, 1e-6)[..., None]
+        filled = a * own + (1.0 - a) * up
+    return np.where(w[..., None] >= 1.0, rgb, filled)
 
 
 def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, batch_size, rgb, coverage):
@@ -183,7 +205,9 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
             num.index_add_(0, rt, w[:, None] * acc[:, :3])
             den.index_add_(0, rt, w * acc[:, 3])
             cover[rt] = torch.maximum(cover[rt], acc[:, 3])
-        out = num / den.clamp_min(1e-6)[:, None]
-        out = torch.where((den < 1e-6)[:, None], torch.zeros_like(out), out)
-        rgb[sel] = (out * 255.0 + 0.5).clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+        out = (num / den.clamp_min(1e-6)[:, None] * 255.0).permute(0, 2, 3, 1).cpu().numpy()
+        cover_np = cover.cpu().numpy()
+        for k, n in enumerate(sel):
+            filled = fill_holes(out[k], cover_np[k])
+            rgb[n] = np.clip(filled + 0.5, 0, 255).astype(np.uint8)
         coverage[sel] = cover.clamp(0, 1).cpu().numpy()
