@@ -204,6 +204,7 @@ def main(argv=None) -> int:
                                              latencies, errors) for i, (sid, tok, cell) in enumerate(phones)])
 
             log(f"{args.phones} phones x {args.hz:g} Hz for {args.seconds:g} s against {base}")
+            load_before = os.getloadavg()[0]
             t0 = time.perf_counter()
             asyncio.run(run_all())
             wall = time.perf_counter() - t0
@@ -215,7 +216,8 @@ def main(argv=None) -> int:
                    "errors": len(errors), "requests": len(latencies) + sum(1 for e in errors if "HTTP" not in e),
                    "max_ms": round(float(lat.max()), 2), "achieved_rps": round(len(latencies) / wall, 1),
                    "phones": args.phones, "hz": args.hz, "seconds": args.seconds,
-                   "scheme": "http" if args.http else "https",
+                   "scheme": "http" if args.http else "https", "cpus": os.cpu_count(),
+                   "loadavg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # others' load matters
                    "job": {"enabled": job["enabled"], "runs": job["runs"], "ended": job["states"],
                            "stages_seen": sorted(job["stages"] - {""})}}
             print(json.dumps(out))

@@ -269,7 +269,20 @@ function fromHash() {
   return s;
 }
 
+async function openReport() {
+  // report.html is self-contained (images inline), so a blob URL of it opens in a tab without the token in a URL
+  const tab = window.open("", "_blank");
+  try {
+    const url = await blobUrl(`${API}/sessions/${state.current.id}/recommendation/report.html`, `report:${Date.now()}`);
+    if (tab) tab.location = url; else window.location = url;
+  } catch (e) {
+    if (tab) tab.close();
+    showError(e.message);
+  }
+}
+
 $("new-session").addEventListener("submit", createSession);
+$("open-report").addEventListener("click", openReport);
 $("start-job").addEventListener("click", startJob);
 $("cancel-job").addEventListener("click", cancelJob);
 const initial = fromHash() || saved()[0] || null;
