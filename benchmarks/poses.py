@@ -31,12 +31,12 @@ def _cpu_seconds() -> float:
 
 
 def compare(estimated, reference) -> dict:
-    """Pose errors of an estimated scene against a reference scene, matched by image file name."""
+    """Pose errors of an estimated scene against a reference scene, matched by image file name (without extension)."""
     from guidance.align import umeyama
     from server.pipeline.geometry import camera_center, rotation_error_deg
 
-    ref = {Path(v.name).name: v.cam_from_world for v in reference.views}
-    est = {Path(v.name).name: v.cam_from_world for v in estimated.views}
+    ref = {Path(v.name).stem: v.cam_from_world for v in reference.views}
+    est = {Path(v.name).stem: v.cam_from_world for v in estimated.views}
     common = sorted(set(ref) & set(est))
     if len(common) < 3:
         return {"compared": len(common)}

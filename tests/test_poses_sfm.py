@@ -119,3 +119,21 @@ def test_sequential_matching_with_loop_pairs(truth, tmp_path):
     err = compare(scene, truth)
     assert err["rot_err_deg_median"] <= 0.3 and err["center_err_rel_median"] <= 0.01
     assert (tmp_path / "seq" / "database.loop_pairs.txt").read_text().split() == ["view_000.png", "view_011.png"]
+
+
+def test_exif_focal_prior_is_used(truth, tmp_path):
+    from PIL import Image
+
+    folder = tmp_path / "jpegs"
+    folder.mkdir()
+    for view in truth.views:
+        exif = Image.Exif()
+        exif[0x010F], exif[0x0110] = "Vantage", "Synthetic"
+        exif.get_ifd(0x8769)[0xA405] = 32  # 35 mm equivalent focal length
+        Image.open(truth.root / view.name).save(folder / (view.name.split("/")[-1][:-4] + ".jpg"), exif=exif,
+                                                quality=95)
+    scene = estimate_poses(folder, tmp_path / "out", seed=0)
+    assert scene.extra["colmap"]["focal_prior"] == "exif"
+    assert len(scene.views) == N_VIEWS
+    err = compare(scene, truth)
+    assert err["rot_err_deg_median"] <= 0.3 and err["center_err_rel_median"] <= 0.01
