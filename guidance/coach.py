@@ -370,8 +370,10 @@ class Coach:
     - Steps are coarse-to-fine (translations over ``coarse_m``, then rotations, then fine translations) and the
       movement in progress is finished (to ``finish_fraction`` of its share of the tolerance) before another starts;
       an axis once corrected is reopened only beyond the hysteresis band.
-    - Amounts are what will be left ``lead_seconds`` from now at the current speed (people react late), never past
-      zero: a predicted overshoot reads as "there", not as the opposite direction.
+    - Amounts are what will be left a lead time from now at the current speed (people react late), never past
+      zero: a predicted overshoot reads as "there", not as the opposite direction. The lead starts at
+      ``lead_seconds`` and learns this person's reaction (time for a movement to halve its speed once it is no
+      longer asked for), within ``[min_lead_seconds, max_lead_seconds]``.
     - A new target (different matrix) starts over, keeping the smoothing.
     """
 
