@@ -147,8 +147,8 @@ def make_plan(start_world_from_cam, subject_distance_m: float = 2.0, side_m: flo
     The subject is ``subject_distance_m`` along the starting view; ``z_min_m`` (closest scene depth, default the
     subject distance) and ``side_m`` give the view count (``n_views`` overrides it). The grid spans ``side_m``
     horizontally and ``height_m`` vertically (default ``min(side_m, 1.0)``: a person cannot reach 2 m of height),
-    centred on the starting camera, with as many columns per row as the aspect asks; cells sit at the centres of
-    equal sub-rectangles. ``done_radius_m`` defaults to 40% of the smaller cell spacing.
+    centred on the starting camera, with as many columns per row as the aspect asks (rows x cols >= N: a few extra
+    cells when N does not fill a rectangle); cells sit at the centres of equal sub-rectangles. ``done_radius_m`` defaults to 40% of the smaller cell spacing.
     """
     start = as_matrix4(start_world_from_cam)
     if not subject_distance_m > 0:
