@@ -92,7 +92,8 @@ class Http:
 
 
 async def phone(index: int, host: str, port: int, ctx, sid: str, token: str, target16: list[float], hz: float,
-                seconds: float, start_at: float, latencies: list[float], errors: list[str]) -> None:
+                seconds: float, start_at: float, latencies: list[float], errors: list[str],
+                app_ms: list[float]) -> None:
     """One phone: a keep-alive connection, a pose wandering around a plan cell, a request every 1/hz seconds."""
     rng = np.random.default_rng(index)
     reader, writer = await asyncio.open_connection(host, port, ssl=ctx, server_hostname="127.0.0.1" if ctx else None)
@@ -120,6 +121,8 @@ async def phone(index: int, host: str, port: int, ctx, sid: str, token: str, tar
                     break
                 if line.lower().startswith(b"content-length:"):
                     length = int(line.split(b":")[1])
+                elif line.lower().startswith(b"server-timing:") and b"dur=" in line:
+                    app_ms.append(float(line.split(b"dur=")[1].split(b";")[0].split(b",")[0]))
             payload = await reader.readexactly(length)
             latencies.append((time.perf_counter() - t0) * 1000.0)
             status = int(status_line.split()[1])
@@ -144,6 +147,7 @@ def main(argv=None) -> int:
     p.add_argument("--hz", type=float, default=30.0)
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--http", action="store_true", help="plain HTTP instead of HTTPS")
+    p.add_argument("--threads", type=int, default=None, help="the server's request threads (default: serve's)")
     p.add_argument("--no-job", action="store_true", help="no recommendation job during the measurement")
     p.add_argument("--job-views", type=int, default=12, help="basis views of the job's synthetic session")
     p.add_argument("--aesthetic-model", default=None, help="plug-in ONNX scorer for the job (default: bundled)")
@@ -153,7 +157,7 @@ def main(argv=None) -> int:
 
     with tempfile.TemporaryDirectory(prefix="vantage-load-") as tmp:
         tmp = Path(tmp)
-        extra = ["--threads", "8"]
+        extra = ["--threads", str(args.threads)] if args.threads else []
         if args.aesthetic_model:
             extra += ["--aesthetic-model", str(Path(args.aesthetic_model).resolve())]
         proc, base, lines = start_server(tmp / "data", args.http, extra)
@@ -197,11 +201,12 @@ def main(argv=None) -> int:
             ctx = ssl.create_default_context(cafile=str(ca)) if ca else None
             latencies: list[float] = []
             errors: list[str] = []
+            app_ms: list[float] = []
 
             async def run_all():
                 start_at = time.perf_counter() + 0.5
                 await asyncio.gather(*[phone(i, host, port, ctx, sid, tok, cell, args.hz, args.seconds, start_at,
-                                             latencies, errors) for i, (sid, tok, cell) in enumerate(phones)])
+                                             latencies, errors, app_ms) for i, (sid, tok, cell) in enumerate(phones)])
 
             log(f"{args.phones} phones x {args.hz:g} Hz for {args.seconds:g} s against {base}")
             load_before = os.getloadavg()[0]
@@ -214,7 +219,9 @@ def main(argv=None) -> int:
                 log(e)
             out = {"p50_ms": round(float(np.percentile(lat, 50)), 2), "p99_ms": round(float(np.percentile(lat, 99)), 2),
                    "errors": len(errors), "requests": len(latencies) + sum(1 for e in errors if "HTTP" not in e),
-                   "max_ms": round(float(lat.max()), 2), "achieved_rps": round(len(latencies) / wall, 1),
+                   "max_ms": round(float(lat.max()), 2),
+                   "app_p50_ms": round(float(np.percentile(app_ms, 50)), 2) if app_ms else None,
+                   "app_p99_ms": round(float(np.percentile(app_ms, 99)), 2) if app_ms else None, "achieved_rps": round(len(latencies) / wall, 1),
                    "phones": args.phones, "hz": args.hz, "seconds": args.seconds,
                    "scheme": "http" if args.http else "https", "cpus": os.cpu_count(),
                    "loadavg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # others' load matters

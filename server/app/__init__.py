@@ -8,9 +8,10 @@ from __future__ import annotations
 import atexit
 import logging
 import os
+import time
 from pathlib import Path
 
-from flask import Flask
+from flask import Flask, g
 
 API_VERSION = "1.0.0"
 
@@ -58,9 +59,15 @@ def create_app(config: dict | None = None) -> Flask:
     security = [("X-Content-Type-Options", "nosniff"), ("Referrer-Policy", "no-referrer"),
                 ("X-Frame-Options", "SAMEORIGIN")]
 
+    @app.before_request
+    def _started():
+        g.started = time.perf_counter()
+
     @app.after_request
     def _headers(response):
         headers = response.headers
+        if "started" in g:  # how long the app itself took (the rest of a client's wait is network and queueing)
+            headers["Server-Timing"] = f"app;dur={(time.perf_counter() - g.started) * 1000:.2f}"
         headers.extend(security)  # no handler sets these, so appending is enough (and cheap on the hot path)
         if response.mimetype == "application/json" and "Cache-Control" not in headers:
             headers["Cache-Control"] = "no-store"

@@ -95,7 +95,7 @@ class TlsFront:
 
 
 def serve(app, host: str, port: int, *, tls_context: ssl.SSLContext | None = None, socket_dir: Path | None = None,
-          threads: int = 8, on_ready=None) -> None:
+          threads: int = 4, on_ready=None) -> None:
     """Run until SIGINT / SIGTERM. ``on_ready(port)`` is called once the listening port is known."""
     import sys
 

@@ -20,7 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default $VANTAGE_DATA or ~/.local/share/vantage)")
     parser.add_argument("--http", action="store_true",
                         help="plain HTTP (for localhost, or a phone on USB with `adb reverse tcp:PORT tcp:PORT`)")
-    parser.add_argument("--threads", type=int, default=8, help="request threads (default 8)")
+    parser.add_argument("--threads", type=int, default=4,
+                        help="request threads (default 4: on a few cores more threads only queue on the GIL)")
     parser.add_argument("--workers", type=int, default=1, help="recommendation jobs run at once (default 1)")
     parser.add_argument("--max-views", type=int, default=200, help="views per session (default 200)")
     parser.add_argument("--max-image-mb", type=float, default=25, help="bytes per uploaded image, in MB (default 25)")
