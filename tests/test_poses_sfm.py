@@ -111,9 +111,10 @@ def test_cli_sfm(truth, tmp_path, capsys):
 
 
 def test_sequential_matching_with_loop_pairs(truth, tmp_path):
-    scene = estimate_poses(truth.root / "images", tmp_path / "seq", seed=0, matcher="sequential")
+    scene = estimate_poses(truth.root / "images", tmp_path / "seq", seed=0, matcher="sequential", focal_px=288.0)
     assert len(scene.views) == N_VIEWS
-    assert scene.extra["colmap"]["matcher"] == "sequential"
+    assert scene.extra["colmap"]["matcher"] == "sequential" and scene.extra["colmap"]["focal_prior"] == "given"
+    assert scene.views[0].camera.K[0, 0] == pytest.approx(288.0, rel=0.01)
     quality = scene.extra["poses_quality"]
     assert quality["reliable"] and quality["neighbour_jumps"] == []  # ordered input: the jump check ran
     err = compare(scene, truth)

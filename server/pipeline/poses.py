@@ -250,14 +250,17 @@ def _focal_prior_source(db_path: Path) -> str:
     return "exif" if flags and all(flags) else "exif (some)" if any(flags) else "guess"
 
 
-def _set_focal_prior(db_path: Path, focal_px: float, scale_by_width: dict | None = None) -> None:
-    """Give every camera in the database this focal length (pixels at the image's resolution) as a prior."""
+def _set_focal_prior(db_path: Path, focal_px: float | dict) -> None:
+    """Give the database's cameras this focal length (pixels at the image's resolution; or {camera_id: focal} for
+    some of them) as a prior."""
     import pycolmap
 
     db = pycolmap.Database.open(str(db_path))
     try:
         for cam in db.read_all_cameras():
-            f = focal_px * (scale_by_width or {}).get(cam.width, 1.0)
+            f = focal_px.get(cam.camera_id) if isinstance(focal_px, dict) else focal_px
+            if f is None:
+                continue
             for idx in cam.focal_length_idxs():
                 params = cam.params
                 params[idx] = f
@@ -553,12 +556,11 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
                 best = better(best, attempt("sequential-matching", seq_db, mapper))
             if not best[1].reliable and not any(a["mapper"] == other for a in attempts):
                 best = better(best, attempt("other-mapper", db, other))
-            if not best[1].reliable and focal_px is None:
+            if not best[1].reliable and focal_source == "guess":  # frames without EXIF: refine the guess
                 focal_db = work / "focal.db"
                 shutil.copy(db, focal_db)
-                cams = list(best[0].cameras.values())
-                _set_focal_prior(focal_db, float(cams[0].mean_focal_length()),
-                                 {c.width: c.mean_focal_length() / cams[0].mean_focal_length() for c in cams})
+                _set_focal_prior(focal_db, {cam_id: float(cam.mean_focal_length())
+                                            for cam_id, cam in best[0].cameras.items()})
                 best = better(best, attempt("focal-from-first-pass", focal_db, "global"))
         timings["mapping"] = time.perf_counter() - t0
         rec, quality, chosen, chosen_mapper = best
