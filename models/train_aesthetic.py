@@ -185,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="PARA folder with labels.csv and images/ (required unless --export-only)")
     ap.add_argument("--out", default="models/aesthetic.onnx", help="ONNX file to write")
-    ap.add_argument("--workdir", default="/work/cache/aesthetic_run", help="checkpoints and the training log")
+    ap.add_argument("--workdir", default=str(Path.home() / ".cache" / "vantage" / "aesthetic_run"),
+                    help="checkpoints, decoded image cache and history (outside the repository)")
     ap.add_argument("--cache", default=None, help="decoded uint8 cache (.npy); default <workdir>/images160.npy")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--epochs", type=int, default=12)
