@@ -90,7 +90,7 @@ def test_ar_centres_make_the_scene_metric_and_a_mismatch_is_flagged(truth, tmp_p
     # every repair was tried (sequential matching for an ordered input, the other mapper, a focal from the first
     # pass) and none could fix poses that disagree with the AR poses; the model is reported, not passed on silently
     assert [a["attempt"] for a in quality["attempts"]] == ["first", "sequential-matching", "other-mapper",
-                                                          "focal-from-first-pass"]
+                                                          "focal-from-first-pass", "view-graph-calibration"]
     doc = json.loads((tmp_path / "mismatch" / "scene.json").read_text())
     assert doc["poses_quality"]["reliable"] is False and doc["poses_quality"]["reasons"]
 

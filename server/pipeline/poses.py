@@ -544,8 +544,11 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
 
         if best[1] is None or best[1].registered_fraction < REGISTERED_FALLBACK:
             best = better(best, attempt("fallback", db, other))
-        if repair and best[1] is not None and not best[1].reliable:
-            if ordered and used_matcher in ("exhaustive", "sequential"):
+        def bad(result) -> bool:
+            return result[1] is None or not result[1].reliable
+
+        if repair and bad(best):
+            if best[1] is not None and ordered and used_matcher in ("exhaustive", "sequential"):
                 seq_db = work / "sequential.db"
                 shutil.copy(db, seq_db)
                 d = pycolmap.Database.open(str(seq_db))
@@ -554,14 +557,23 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
                 d.close()
                 _match(seq_db, n, "sequential", seed, stages, log, loops=False)  # neighbours only
                 best = better(best, attempt("sequential-matching", seq_db, mapper))
-            if not best[1].reliable and not any(a["mapper"] == other for a in attempts):
+            if bad(best) and not any(a["mapper"] == other for a in attempts):
                 best = better(best, attempt("other-mapper", db, other))
-            if not best[1].reliable and focal_source == "guess":  # frames without EXIF: refine the guess
+            if bad(best) and focal_source == "guess" and best[0] is not None:  # no EXIF: refine the guess
                 focal_db = work / "focal.db"
                 shutil.copy(db, focal_db)
                 _set_focal_prior(focal_db, {cam_id: float(cam.mean_focal_length())
                                             for cam_id, cam in best[0].cameras.items()})
                 best = better(best, attempt("focal-from-first-pass", focal_db, "global"))
+            if bad(best) and focal_source == "guess":  # focal lengths from the fundamental matrices
+                calib_db = work / "calibrated.db"
+                shutil.copy(db, calib_db)
+                calibration = pycolmap.ViewGraphCalibrationOptions()
+                calibration.random_seed = seed
+                with colmap_log(log):
+                    calibrated = pycolmap.calibrate_view_graph(str(calib_db), calibration)
+                if calibrated:
+                    best = better(best, attempt("view-graph-calibration", calib_db, "global"))
         timings["mapping"] = time.perf_counter() - t0
         rec, quality, chosen, chosen_mapper = best
         if rec is None:
