@@ -86,6 +86,8 @@ function renderProgress() {
   $("progress-text").textContent = total
     ? `${done.size} / ${total} plan views · ${S.viewCount} photos`
     : `${S.viewCount} photos`;
+  $("find-best").disabled = S.viewCount === 0;
+  $("find-best").classList.toggle("ready", allPlanDone());
   const grid = $("grid");
   const cells = (S.plan && Array.isArray(S.plan.cells)) ? S.plan.cells : [];
   const cols = cells.length ? Math.max(...cells.map((c) => (c.col ?? 0))) + 1 : 0;

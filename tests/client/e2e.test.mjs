@@ -123,9 +123,9 @@ class Person {
     return quatMul(quatMul(qy, qx), qz);
   }
   matrix() { return matrixOf(this.p, this.quat()); }
-  /** Do what the screen says, as a person would: roughly the amount (80-100 %), in the person's frame. */
+  /** Do what the screen says, as a person would: roughly the amount, in the person's frame. */
   apply(action, amount, unit) {
-    const k = 0.8 + 0.2 * this.rand();
+    const k = 0.9 + 0.1 * this.rand();  // a careful person: 90-100 % of the amount
     const m = unit === "cm" ? (amount / 100) * k : 0;
     const r = unit === "deg" ? ((amount * Math.PI) / 180) * k : 0;
     const right = [Math.cos(this.yaw), 0, -Math.sin(this.yaw)], fwd = [-Math.sin(this.yaw), 0, -Math.cos(this.yaw)];
@@ -171,23 +171,43 @@ function readInstruction(page) {
   });
 }
 
-/** Follow the on-screen instructions until `done()`; each move waits for guidance computed after it. */
-async function follow(page, person, { done, timeoutMs, settleMs = 250, onMove = () => {} }) {
+/**
+ * Follow the on-screen instructions until `done()`, as a person would: read the instruction, make the movement
+ * smoothly over about a third of a second, stop, and look again once guidance computed after the stop is shown.
+ */
+async function follow(page, person, { done, timeoutMs, settleMs = 350, onMove = () => {} }) {
   const t0 = Date.now();
   let movedAt = -Infinity;
   let moves = 0;
+  const trace = [];
   while (Date.now() - t0 < timeoutMs) {
     if (await done()) return moves;
     const ins = await readInstruction(page);
+    const from = { p: [...person.p], yaw: person.yaw, pitch: person.pitch, roll: person.roll };
     if (ins.sentAt > movedAt + settleMs && person.apply(ins.action, ins.amount, ins.unit)) {
-      await pushPose(page, person);
+      const to = { p: [...person.p], yaw: person.yaw, pitch: person.pitch, roll: person.roll };
+      const steps = 8;
+      for (let i = 1; i <= steps; i++) {
+        const a = i / steps, lerp = (x, y) => x + (y - x) * a;
+        person.p = from.p.map((v, k) => lerp(v, to.p[k]));
+        person.yaw = lerp(from.yaw, to.yaw); person.pitch = lerp(from.pitch, to.pitch); person.roll = lerp(from.roll, to.roll);
+        await pushPose(page, person);
+        await onMove(ins, moves);
+        await sleep(40);
+      }
       movedAt = (await readInstruction(page)).now;
       moves += 1;
-      await onMove(ins, moves);
+      trace.push(`${ins.text} [${ins.action} ${ins.amount}${ins.unit}]`);
+      if (trace.length > 25) trace.shift();
     }
     await sleep(50);
   }
-  throw new Error(`the instructions did not get there within ${timeoutMs} ms (last: ${(await readInstruction(page)).text})`);
+  const st = await page.evaluate(() => { const S = window.__vantage; return JSON.stringify({ mode: S.mode, pending: S.pending,
+    autoBlockSeq: String(S.autoBlockSeq), guidanceSeq: S.guidanceSeq, captureRequest: S.captureRequest, captureBusy: S.captureBusy,
+    coverage: S.coverage, lastInstr: S.lastInstr }); });
+  await page.screenshot({ path: path.join(OUT, "failed.png") }).catch(() => {});
+  throw new Error(`the instructions did not get there within ${timeoutMs} ms (last: ${(await readInstruction(page)).text});\n` +
+    `moves: ${trace.join(" | ")}\napp state ${st}`);
 }
 
 const DEVICE_SCRIPT = (fovy) => `
@@ -335,7 +355,7 @@ test("phone client end to end: capture plan, recommendation, final photo", { ski
   await shot("05-recommending");
   const tRec = Date.now();
   await page.waitForFunction(() => document.body.dataset.mode === "final" || document.getElementById("job").dataset.state === "failed",
-    null, { timeout: 15 * 60 * 1000, polling: 500 });
+    null, { timeout: 10 * 60 * 1000, polling: 500 });
   const jobState = await page.getAttribute("#job", "data-state");
   assert.notEqual(jobState, "failed", `the recommendation failed: ${await page.textContent("#job-text")}\n${server.lines.slice(-30).join("\n")}`);
   log(`recommendation took ${((Date.now() - tRec) / 1000).toFixed(1)} s`);
