@@ -461,7 +461,7 @@ function finalDone(item, body) {
   const how = i && Number.isFinite(i.position_error_m)
     ? ` within ${formatDistance(i.position_error_m)} and ${formatAngle(i.angle_error_deg)} of the recommended pose` : "";
   $("result-text").textContent = `Final photo saved${how}.`;
-  showMessage("Done: your photo is on the dashboard beside the recommendation", "aligned", "✓");
+  showMessage("Done! Your photo is saved", "aligned", "✓");
   if (navigator.vibrate) navigator.vibrate(200);
 }
 
