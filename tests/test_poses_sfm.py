@@ -24,7 +24,19 @@ def truth(tmp_path_factory):
 @pytest.fixture(scope="module")
 def sfm(truth, tmp_path_factory):
     out = tmp_path_factory.mktemp("sfm")
-    return estimate_poses(truth.root / "images", out, seed=0), out
+    calls = []
+    scene = estimate_poses(truth.root / "images", out, seed=0, progress=lambda stage, f: calls.append((stage, f)))
+    scene.extra["_progress_calls"] = calls  # (not written: the scene was written before)
+    return scene, out
+
+
+def test_progress_reports_every_stage_monotonically(sfm):
+    calls = sfm[0].extra["_progress_calls"]
+    stages = [s for s, _ in calls]
+    assert [s for i, s in enumerate(stages) if i == 0 or stages[i - 1] != s] == [
+        "images", "features", "matching", "mapping", "quality", "done"]
+    fractions = [f for _, f in calls]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0 and 0 <= fractions[0] < 0.05
 
 
 def test_synthetic_poses_recovered_after_sim3(truth, sfm):
