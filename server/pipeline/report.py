@@ -42,6 +42,13 @@ def data_uri(rgb: np.ndarray, fmt: str = "png") -> str:
     return f"data:image/{fmt};base64,{base64.b64encode(data).decode('ascii')}"
 
 
+KIND_WORDS = {"grid": "grid", "arc": "semi-cylinder", "refine": "refined", "basis": "basis"}
+
+
+def _kind(entry: dict) -> str:
+    return KIND_WORDS.get(entry.get("kind", ""), entry.get("kind", "novel"))
+
+
 def _e(x) -> str:
     return html.escape(str(x))
 
@@ -96,7 +103,7 @@ def render_report(doc: dict, *, heatmap: np.ndarray, best: np.ndarray, best_basi
     timing_rows = "".join(f"<tr><td>{_e(k)}</td><td class=num>{_fmt(v, 2)} s</td></tr>" for k, v in timings.items())
     top_rows = "".join(
         f"<tr><td>#{i + 1}</td><td class=num>{_fmt(t['overall'])}</td><td class=num>{t['rating']}/10</td>"
-        f"<td>{_e(t.get('kind', ''))}</td><td class=num>{_fmt(t.get('coverage'), 3)}</td><td><code>{_e(_pose_text(t))}</code></td></tr>"
+        f"<td>{_e(_kind(t))}</td><td class=num>{_fmt(t.get('coverage'), 3)}</td><td><code>{_e(_pose_text(t))}</code></td></tr>"
         for i, t in enumerate(doc.get("top", [])))
     ar = ""
     if b.get("ar_world_from_cam"):
@@ -125,7 +132,7 @@ def render_report(doc: dict, *, heatmap: np.ndarray, best: np.ndarray, best_basi
  <figure><img alt="best basis view" src="{data_uri(best_basis, 'jpeg')}">
   <figcaption><span class=score>{_fmt(bb['overall'])}</span> · {bb['rating']}/10 · best basis view <code>{_e(bb.get('name', ''))}</code></figcaption></figure>
  <figure><img alt="recommended view" src="{data_uri(best, 'jpeg')}">
-  <figcaption><span class=score>{_fmt(b['overall'])}</span> · {b['rating']}/10 · recommended ({_e(b.get('kind', 'novel'))} view, coverage {_fmt(b.get('coverage'), 3)})</figcaption></figure>
+  <figcaption><span class=score>{_fmt(b['overall'])}</span> · {b['rating']}/10 · recommended ({_e(_kind(b))} view, coverage {_fmt(b.get('coverage'), 3)})</figcaption></figure>
 </div>
 <h2 style="margin-top:18px">Attributes (−1 hurts … +1 helps)</h2>
 {attribute_table(b, bb)}
