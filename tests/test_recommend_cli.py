@@ -91,3 +91,13 @@ def test_small_demo_says_where_the_report_is(capsys, tmp_path, model):
     assert (out / "scene" / "scene.json").is_file()
     assert 4 * 3 + 3 < printed["candidates"] <= 4 * 3 + 3 + 8  # grid + arc + some refinement
     assert printed["candidates_rendered"] <= printed["candidates"]
+
+
+def test_llff_capture_is_imported_with_bounds(flower_dir, tmp_path):
+    from server.pipeline.recommend import default_cache_dir, load_input
+
+    scene, how = load_input(flower_dir, images="images_8", cache_dir=tmp_path / "cache")
+    assert how == "import" and len(scene.views) >= 20
+    assert scene.bounds is not None or all(v.bounds is not None for v in scene.views)
+    assert scene.views[0].camera.width == 504
+    assert default_cache_dir(flower_dir) != default_cache_dir(tmp_path)
