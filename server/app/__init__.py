@@ -23,7 +23,7 @@ DEFAULTS = {
     "GUIDANCE_HZ": 60.0,
     "GUIDANCE_BURST": 30.0,
     "JOB_WORKERS": 1,
-    "JOB_NICE": 10,
+    "JOB_NICE": 19,  # batch priority: the pipeline gets idle CPU, the phones get their replies
     "JOB_THREADS": None,
     "CANCEL_GRACE_S": 10.0,
     "RECOMMEND_FUNCTION": "server.pipeline.recommend:run_recommendation",

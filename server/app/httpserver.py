@@ -1,8 +1,9 @@
 """Serving the app on waitress, with HTTPS in front of it.
 
 waitress speaks only plain HTTP, so for HTTPS it listens on a private unix socket (mode 0600, in the data dir) and
-an asyncio TLS front end (the standard library's ``ssl``, non-blocking handshakes) accepts the network connections
-and relays bytes both ways. waitress is told the scheme is https, so URLs the app builds are right.
+an asyncio TLS front end (the standard library's ``ssl``, non-blocking handshakes), in a process of its own,
+accepts the network connections and relays bytes both ways. waitress is told the scheme is https, so URLs the app
+builds are right.
 """
 from __future__ import annotations
 
@@ -94,9 +95,73 @@ class TlsFront:
         self.thread.join(5)
 
 
-def serve(app, host: str, port: int, *, tls_context: ssl.SSLContext | None = None, socket_dir: Path | None = None,
+class TlsFrontProcess:
+    """The TLS front end in its own process: relaying bytes then never waits on the app's GIL (nor the app on it)."""
+
+    def __init__(self, host: str, port: int, cert: Path, key: Path, upstream: Path):
+        import subprocess
+        import sys
+
+        root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
+        self.proc = subprocess.Popen([sys.executable, "-m", "server.app.httpserver", "front", host, str(port),
+                                      str(cert), str(key), str(upstream)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, text=True, env=env)
+
+    def start(self) -> int:
+        line = self.proc.stdout.readline().strip()
+        if not line.startswith("port "):
+            self.proc.wait(5)
+            raise OSError(line or f"the TLS front end exited with code {self.proc.returncode}")
+        return int(line.split()[1])
+
+    def stop(self) -> None:
+        import subprocess
+
+        try:
+            self.proc.stdin.close()  # the front end exits when its stdin closes (also if this process dies)
+            self.proc.wait(5)
+        except (OSError, subprocess.TimeoutExpired):
+            self.proc.kill()
+
+
+def _front_main(host: str, port: str, cert: str, key: str, upstream: str) -> int:
+    import sys
+    import threading
+
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+    ctx.load_cert_chain(cert, key)
+    front = TlsFront(host, int(port), ctx, Path(upstream))
+    try:
+        actual = front.start()
+    except OSError as exc:
+        print(f"cannot listen on {host}:{port}: {exc.strerror or exc}", flush=True)
+        return 1
+    print(f"port {actual}", flush=True)
+    signal.signal(signal.SIGTERM, lambda *_: sys.stdin.close())
+    done = threading.Event()
+
+    def watch():
+        try:
+            sys.stdin.read()
+        except (OSError, ValueError):
+            pass
+        done.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    try:
+        done.wait()
+    except KeyboardInterrupt:
+        pass
+    front.stop()
+    return 0
+
+
+def serve(app, host: str, port: int, *, tls_files=None, socket_dir: Path | None = None,
           threads: int = 4, on_ready=None) -> None:
-    """Run until SIGINT / SIGTERM. ``on_ready(port)`` is called once the listening port is known."""
+    """Run until SIGINT / SIGTERM. ``on_ready(port)`` is called once the listening port is known.
+    With ``tls_files`` (server.app.tls.TlsFiles) it serves HTTPS through a TLS front-end process."""
     import sys
 
     from waitress import create_server
@@ -104,7 +169,7 @@ def serve(app, host: str, port: int, *, tls_context: ssl.SSLContext | None = Non
     # short GIL slices: a request thread waiting for the GIL behind another one costs latency, not throughput
     sys.setswitchinterval(float(os.environ.get("VANTAGE_SWITCH_INTERVAL", "0.0005")))
     front = None
-    if tls_context is None:
+    if tls_files is None:
         server = create_server(app, host=host, port=port, threads=threads, channel_timeout=60, ident="vantage",
                                connection_limit=200)
         actual = server.effective_port
@@ -113,8 +178,12 @@ def serve(app, host: str, port: int, *, tls_context: ssl.SSLContext | None = Non
         sock.unlink(missing_ok=True)
         server = create_server(app, unix_socket=str(sock), unix_socket_perms="600", url_scheme="https",
                                threads=threads, channel_timeout=60, ident="vantage", connection_limit=200)
-        front = TlsFront(host, port, tls_context, sock)
-        actual = front.start()
+        front = TlsFrontProcess(host, port, tls_files.cert, tls_files.key, sock)
+        try:
+            actual = front.start()
+        except OSError:
+            server.close()
+            raise
 
     def _stop(signum, frame):
         raise KeyboardInterrupt
@@ -131,8 +200,16 @@ def serve(app, host: str, port: int, *, tls_context: ssl.SSLContext | None = Non
         if front is not None:
             front.stop()
         server.close()
-        if tls_context is not None:
+        if tls_files is not None:
             try:
                 os.unlink(Path(socket_dir) / "waitress.sock")
             except FileNotFoundError:
                 pass
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) == 7 and sys.argv[1] == "front":
+        sys.exit(_front_main(*sys.argv[2:]))
+    sys.exit("usage: python -m server.app.httpserver front HOST PORT CERT KEY UPSTREAM_SOCKET")

@@ -133,7 +133,7 @@ class JobPool:
         cfg = self.v.config
         spec = {"function": cfg["RECOMMEND_FUNCTION"], "input": str(input_path), "out_dir": str(out_dir),
                 "options": {**cfg.get("RECOMMEND_OPTIONS", {}), **json.loads(row["options_json"] or "{}")},
-                "nice": cfg.get("JOB_NICE", 10)}
+                "nice": cfg.get("JOB_NICE", 19)}
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])  # the worker imports server.* even from a bare checkout
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)

@@ -71,12 +71,11 @@ def run(args) -> int:
         if not model.is_file():
             raise VantageError(f"--aesthetic-model {model} does not exist")
         config["RECOMMEND_OPTIONS"] = {"show_progress": False, "aesthetic_model": str(model)}
-    context = None
+    files = None
     if not args.http:
         names = tls.server_names([host] if host not in ("0.0.0.0", "::") else [])
         files = tls.ensure_certificates(data / "tls", names)
         config["CA_CERT"] = str(files.ca_cert)
-        context = tls.server_context(files)
     app = create_app(config)
 
     def ready(port: int) -> None:
@@ -95,12 +94,12 @@ def run(args) -> int:
                 print(f"Dashboard: {local}/  (could not create a session: {created.get_json()})")
         else:
             print(f"Dashboard: {local}/")
-        if context is not None:
+        if files is not None:
             print(f"First time on a phone? Install the CA certificate from {base}/ca.crt", flush=True)
         sys.stdout.flush()
 
     try:
-        httpserver.serve(app, host, args.port, tls_context=context, socket_dir=data, threads=args.threads,
+        httpserver.serve(app, host, args.port, tls_files=files, socket_dir=data, threads=args.threads,
                          on_ready=ready)
     except OSError as exc:
         raise VantageError(f"cannot listen on {host}:{args.port}: {exc.strerror or exc}") from None

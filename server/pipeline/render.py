@@ -145,7 +145,7 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights):
         den += w * f * alpha
         np.maximum(cover, alpha, out=cover)
     out = num / np.maximum(den, 1e-6)[..., None]
-    out = fill_holes(out, cover)
+    out = fill_holes(out, np.clip(den, 0.0, 1.0))  # den: coverage x feather, so frustum seams are smoothed too
     return np.clip(out + 0.5, 0, 255).astype(np.uint8), np.clip(cover, 0.0, 1.0)
 
 
@@ -206,8 +206,8 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
             den.index_add_(0, rt, w * acc[:, 3])
             cover[rt] = torch.maximum(cover[rt], acc[:, 3])
         out = (num / den.clamp_min(1e-6)[:, None] * 255.0).permute(0, 2, 3, 1).cpu().numpy()
-        cover_np = cover.cpu().numpy()
+        den_np = den.clamp(0, 1).cpu().numpy()
         for k, n in enumerate(sel):
-            filled = fill_holes(out[k], cover_np[k])
+            filled = fill_holes(out[k], den_np[k])
             rgb[n] = np.clip(filled + 0.5, 0, 255).astype(np.uint8)
         coverage[sel] = cover.clamp(0, 1).cpu().numpy()
