@@ -78,6 +78,7 @@ def test_depth_bounds_match_truth_up_to_scale(truth, sfm):
     assert np.median(np.abs(far / t_far - 1)) < 0.25
 
 
+@pytest.mark.slow
 def test_same_seed_same_poses(truth, sfm, tmp_path):
     scene, _ = sfm
     again = estimate_poses(truth.root / "images", tmp_path / "again", seed=0)
@@ -86,6 +87,7 @@ def test_same_seed_same_poses(truth, sfm, tmp_path):
     assert diff < 1e-9
 
 
+@pytest.mark.slow
 def test_ar_centres_make_the_scene_metric_and_a_mismatch_is_flagged(truth, tmp_path):
     ar = {f"view_{i:03d}.png": c for i, c in enumerate(truth.centers)}
     scene = estimate_poses(truth.root / "images", tmp_path / "metric", seed=0, ar_centres=ar)
