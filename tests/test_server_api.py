@@ -465,5 +465,7 @@ def test_dashboard_client_and_ca(client, app, tmp_path):
     assert r.status_code == 200 and r.data == ca.read_bytes() and r.mimetype == "application/x-x509-ca-cert"
 
 
-def test_health(client):
-    assert client.get("/api/v1/health").json["ok"] is True
+def test_health_and_server_timing(client):
+    r = client.get("/api/v1/health")
+    assert r.json["ok"] is True
+    assert r.headers["Server-Timing"].startswith("app;dur=") and float(r.headers["Server-Timing"][8:]) >= 0
