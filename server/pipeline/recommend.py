@@ -416,13 +416,11 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         evaluator = Evaluator(render, score_fast, batch_size=16, progress=stages.report, cancel=stages._cancel,
                               precheck=precheck if precheck_coverage else None, size=(sw, sh))
         bar = _bar(len(geometry), "render+score", show_progress)
-        rbar = _bar(refine_budget, "refine", show_progress)
         try:
             found = search(geometry, evaluator, top_k=top_k, refine_seeds=refine_seeds, refine_budget=refine_budget,
-                           bar=bar, refine_bar=rbar)
+                           bar=bar, refine_bar=lambda: (bar.close(), _bar(refine_budget, "refine", show_progress))[1])
         finally:
             bar.close()
-            rbar.close()
         stages.seconds["render"] += evaluator.seconds.get("render", 0.0)
         stages.seconds["score"] += evaluator.seconds.get("score", 0.0)
         stages.seconds["refine"] += evaluator.seconds.get("refine", 0.0)

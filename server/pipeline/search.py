@@ -260,8 +260,13 @@ def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refin
         refine_step_deg = float(offsets.min()) / 2 if len(offsets) else 2.5
     axes = candidates.mean_cam_from_world[:2, :3]  # world directions of the mean camera's x and y
     if refine_seeds > 0 and refine_budget > 0:
-        extra = refine(distinct[:refine_seeds], pool, evaluator, axes, candidates.step / 2, refine_step_deg,
-                       refine_rounds, refine_budget, bar=refine_bar)
+        rbar = refine_bar() if callable(refine_bar) else refine_bar  # a factory: the bar starts when refining does
+        try:
+            extra = refine(distinct[:refine_seeds], pool, evaluator, axes, candidates.step / 2, refine_step_deg,
+                           refine_rounds, refine_budget, bar=rbar)
+        finally:
+            if rbar is not None and rbar is not refine_bar:
+                rbar.close()
         pool = pool.concat(extra)
     scores = np.where(pool.valid, pool.overall, -np.inf)
     best = int(np.argmax(scores))
