@@ -85,3 +85,20 @@ def test_lead_synthetic_scene_basis_pose(tmp_path):
     for i in (0, 5):
         out = render_views(mpis, scene.views[i].camera.K, scene.views[i].cam_from_world, 128, 96)
         assert psnr(out.rgb[0], scene.load_image(i)) > 36.0
+
+
+def test_torch_path_matches_opencv_path(plane, monkeypatch):
+    """The accelerator code (torch grid_sample build and batched render), run on the CPU, agrees with OpenCV's."""
+    scene, world, mpis = plane
+    monkeypatch.setenv("VANTAGE_WARP", "torch")
+    mpis_t = build_mpis(scene, planes=PLANES, neighbors=4, use_cache=False)
+    diff = np.abs(np.asarray(mpis_t.rgba[4], float) - np.asarray(mpis.rgba[4], float))
+    assert diff[..., 3].mean() < 2.0 and diff[..., :3].mean() < 3.0
+    poses = np.stack([translation_pose(0.05, 0.04, 0.1), translation_pose(-0.1, 0.0, 0.0)])
+    out_t = render_views(mpis_t, K, poses, W, H, batch_size=1)
+    monkeypatch.delenv("VANTAGE_WARP")
+    out_c = render_views(mpis, K, poses, W, H)
+    inner = np.s_[:, 6:-6, 6:-6]
+    assert np.abs(out_t.rgb[inner].astype(float) - out_c.rgb[inner]).mean() < 1.0
+    truth, _ = world.render(K, poses[0], W, H)
+    assert psnr(out_t.rgb[0], truth) > 40

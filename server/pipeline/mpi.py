@@ -46,7 +46,7 @@ from server.pipeline.homography import (_shift, corner_w, plane_homographies, re
                                         warp_torch)
 from server.pipeline.scene import Scene
 
-ALGORITHM = "vantage-planesweep/2"
+ALGORITHM = "vantage-planesweep/1"
 CACHE_DIRNAME = ".vantage-cache"
 KEEP_CACHES = 3  # newest MPI sets kept per cache folder
 
@@ -62,7 +62,6 @@ class MPIParams:
     truncation: float = 0.12  # colour-difference cap (robust to outliers)
     temperature: float = 0.05  # softmax temperature of the depth distribution (of the relative costs)
     hidden_layers: bool = True
-    pad: float = 0.08  # canvas margin (fraction of the size, each side) filled from the neighbours: wider MPIs
     relative_cost: bool = True  # divide each pixel's costs by their mean over the planes before the softmax
     visible_at: float = 0.25  # transmittance from the reference above which a plane is taken as seen by it
 
@@ -290,13 +289,6 @@ def _resize(image: np.ndarray, w: int, h: int) -> np.ndarray:
     return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
 
 
-def _shifted_K(K: np.ndarray, dx: float, dy: float) -> np.ndarray:
-    K = np.array(K, dtype=np.float64)
-    K[0, 2] += dx
-    K[1, 2] += dy
-    return K
-
-
 def _scaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     K = np.array(K, dtype=np.float64)
     K[0] *= sx
@@ -338,8 +330,7 @@ def alphas_from_distribution(p: torch.Tensor) -> torch.Tensor:
 def _sweep_cost(ref: torch.Tensor, warped: torch.Tensor, params: MPIParams) -> torch.Tensor:
     """Windowed truncated colour difference (D, h, w) of warped neighbour planes (D, h, w, 4: rgb + valid) to ref."""
     valid = (warped[..., 3] > 0.999).float()
-    diff = torch.nan_to_num((warped[..., :3] - ref[None]).abs().mean(-1), nan=params.truncation)
-    diff = diff.clamp_max(params.truncation)
+    diff = (warped[..., :3] - ref[None]).abs().mean(-1).clamp_max(params.truncation)
     num = _box(diff * valid, params.window)
     den = _box(valid, params.window)
     cost = num / den.clamp_min(1e-6)
@@ -409,43 +400,34 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
     # images as float32 [0, 1] (full size) and at the cost resolution
     full = [img.astype(np.float32) / 255.0 for img in images]
     small, Ks_small = [], []
-    canvas, Kc_small, Kc_full, full_pads = [], [], [], []  # the MPI canvas: the image plus a margin (NaN = unseen)
-    use_pad = params.pad > 0 and params.hidden_layers
     for i, img in enumerate(full):
         H, W = img.shape[:2]
         f = max(1, round(W / params.cost_width))
         w, h = max(8, W // f), max(8, H // f)
         small.append(_resize(img, w, h))
         Ks_small.append(_scaled_K(Ks[i], w / W, h / H))
-        pw, ph = (round(params.pad * w), round(params.pad * h)) if use_pad else (0, 0)
-        canvas.append(cv2.copyMakeBorder(small[i], ph, ph, pw, pw, cv2.BORDER_CONSTANT, value=(np.nan,) * 3))
-        Kc_small.append(_shifted_K(Ks_small[i], pw, ph))
-        PW, PH = round(pw * W / w), round(ph * H / h)
-        full_pads.append((PW, PH))
-        Kc_full.append(_shifted_K(Ks[i], PW, PH))
 
     # ---- pass 1: plane sweep at the cost resolution -> depth distributions
     dists: list[torch.Tensor] = []
     modes: list[np.ndarray] = []  # per view: disparity of the most likely plane, cost resolution
     for r in range(V):
-        h, w = canvas[r].shape[:2]
-        ref = torch.from_numpy(canvas[r]).to(device)
+        h, w = small[r].shape[:2]
+        ref = torch.from_numpy(small[r]).to(device)
         costs = []
         for j in nbrs[r]:
-            Hs = plane_homographies(Kc_small[r], poses[r], Ks_small[j], poses[j], depths[r], plane_in="a")
+            Hs = plane_homographies(Ks_small[r], poses[r], Ks_small[j], poses[j], depths[r], plane_in="a")
             if use_torch_warps(device):
                 src = np.concatenate([small[j], np.ones(small[j].shape[:2] + (1,), np.float32)], axis=-1)
                 costs.append(_sweep_cost(ref, _warp_planes(src, Hs, w, h, device), params))
             else:
-                costs.append(torch.from_numpy(_sweep_cost_cv2(canvas[r], small[j], Hs, params)))
+                costs.append(torch.from_numpy(_sweep_cost_cv2(small[r], small[j], Hs, params)))
         cost = _robust_aggregate(torch.stack(costs))
         if params.relative_cost:  # scale-free: relative to the pixel's mean cost over the planes
             cost = cost / (cost.mean(0, keepdim=True) + 1e-3)
         p = torch.softmax(-cost / params.temperature, dim=0)
         dists.append(p)
         disp = (1.0 / torch.as_tensor(depths[r], dtype=torch.float32, device=device))[torch.argmax(p, dim=0)]
-        ph, pw = (h - small[r].shape[0]) // 2, (w - small[r].shape[1]) // 2
-        modes.append(np.ascontiguousarray(disp.cpu().numpy()[ph:ph + small[r].shape[0], pw:pw + small[r].shape[1]]))
+        modes.append(disp.cpu().numpy())
         tick()
 
     # ---- pass 2: visibility-weighted neighbour colours and hidden layers (cost resolution), full-size RGBA
@@ -459,13 +441,11 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
             if only is not None and r not in only:  # (tuning: build a subset)
                 rgba_out.append(None)
                 continue
-            alpha, vis_ref, nbr_col = _layers(r, canvas[r], Kc_small[r], small, modes, dists[r], poses, Ks_small,
-                                              depths, disp_step, nbrs[r], params, device)
-            PW, PH = full_pads[r]
-            ref_full = cv2.copyMakeBorder(full[r], PH, PH, PW, PW, cv2.BORDER_CONSTANT, value=(0, 0, 0))
-            rgba_out.append(_full_rgba(ref_full, alpha, vis_ref, nbr_col, r, tmp))
+            alpha, vis_ref, nbr_col = _layers(r, small, modes, dists[r], poses, Ks_small, depths, disp_step, nbrs[r],
+                                              params, device)
+            rgba_out.append(_full_rgba(full[r], alpha, vis_ref, nbr_col, r, tmp))
             tick()
-        mpis = MPISet(rgba_out, depths, np.stack(Kc_full), poses, [v.name for v in scene.views], params.to_json(), key)
+        mpis = MPISet(rgba_out, depths, Ks, poses, [v.name for v in scene.views], params.to_json(), key)
         if tmp is not None:
             mpis = _finish_cache(tmp, folder, mpis)
             tmp = None
@@ -475,28 +455,25 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _layers(r: int, ref_canvas: np.ndarray, K_canvas: np.ndarray, small, modes, p: torch.Tensor, poses, Ks_small,
-            depths, disp_step, nbr_idx, params: MPIParams, device: torch.device):
-    """On the reference's canvas at the cost resolution: alphas (D, h, w), visibility from the reference (D, h, w) and
-    the colour the neighbours that see each plane point agree on (D, h, w, 3). The canvas margin (NaN in
-    ``ref_canvas``: the reference does not see it) gets colour and alpha from the neighbours alone."""
-    h, w = ref_canvas.shape[:2]
+def _layers(r: int, small, modes, p: torch.Tensor, poses, Ks_small, depths, disp_step, nbr_idx, params: MPIParams,
+            device: torch.device):
+    """At the cost resolution: alphas (D, h, w), visibility from the reference (D, h, w) and the colour the
+    neighbours that see each plane point agree on (D, h, w, 3)."""
+    h, w = small[r].shape[:2]
     D = params.planes
     z = torch.as_tensor(depths[r], dtype=torch.float32, device=device)
     # P(surface at or behind the plane) = the plane's transmittance from r; a plane counts as seen from r unless that
     # is clearly small, so the reference's own colour wins wherever its depth is merely uncertain
-    inside = torch.from_numpy(np.isfinite(ref_canvas[..., 0]).astype(np.float32)).to(device)
-    vis_ref = (_cumsum_back(p) / params.visible_at).clamp(0.0, 1.0) * inside
-    ref = torch.from_numpy(np.nan_to_num(ref_canvas, nan=0.0)).to(device)
+    vis_ref = (_cumsum_back(p) / params.visible_at).clamp(0.0, 1.0)
+    ref = torch.from_numpy(small[r]).to(device)
     num = 1e-3 * ref[None].expand(D, -1, -1, -1)  # falls back to the reference where no neighbour sees
     den = torch.full((D, h, w), 1e-3, device=device)
-    Kinv = np.linalg.inv(K_canvas)
-    any_valid = torch.zeros((D, h, w), device=device)
+    Kinv = np.linalg.inv(Ks_small[r])
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rays = np.stack([u, v, np.ones_like(u)], -1) @ Kinv.T  # (h, w, 3), z = 1
     seen = []
     for j in nbr_idx:
-        Hs = plane_homographies(K_canvas, poses[r], Ks_small[j], poses[j], depths[r], plane_in="a")
+        Hs = plane_homographies(Ks_small[r], poses[r], Ks_small[j], poses[j], depths[r], plane_in="a")
         src = np.concatenate([small[j], modes[j][..., None], np.ones(small[j].shape[:2] + (1,), np.float32)], -1)
         wp = _warp_planes(src, Hs, w, h, device)  # (D, h, w, 5)
         col, surf, valid = wp[..., :3], wp[..., 3], (wp[..., 4] > 0.999).float()
@@ -506,7 +483,6 @@ def _layers(r: int, ref_canvas: np.ndarray, K_canvas: np.ndarray, small, modes, 
         disp_j = 1.0 / (z[:, None, None] * a[None] + float(t_jr[2])).clamp_min(1e-6)  # plane points seen from j
         step = float(disp_step[j])
         vis = torch.sigmoid((disp_j - surf + 1.5 * step) / (0.5 * step)) * valid
-        any_valid = torch.maximum(any_valid, valid)
         num = num + vis[..., None] * col
         den = den + vis
         seen.append((col, vis))
@@ -514,8 +490,6 @@ def _layers(r: int, ref_canvas: np.ndarray, K_canvas: np.ndarray, small, modes, 
     alpha = alphas_from_distribution(p)
     if params.hidden_layers and len(seen) >= 2:
         alpha = _hidden_alphas(alpha, vis_ref, seen, nbr_col, params)
-        # the margin: nothing where no neighbour sees (coverage 0 there)
-        alpha = inside * alpha + (1.0 - inside) * alpha * any_valid
     return alpha, vis_ref, nbr_col
 
 
