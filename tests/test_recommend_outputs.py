@@ -134,15 +134,3 @@ def test_ar_pose_in_the_same_frame_and_through_a_sim3():
     none = Scene([View("a.png", Camera(K, 100, 80), poses[0])])
     assert ar_pose(none, target) is None
 
-
-def test_fill_holes_fills_only_uncovered_pixels():
-    from server.pipeline.recommend import fill_holes
-
-    rgb = np.full((40, 60, 3), 120, np.uint8)
-    rgb[:, :3] = 0  # a black strip where nothing was rendered
-    coverage = np.ones((40, 60), np.float32)
-    coverage[:, :3] = 0.0
-    out = fill_holes(rgb, coverage)
-    assert np.abs(out[:, :3].astype(int) - 120).max() < 10
-    np.testing.assert_array_equal(out[:, 3:], rgb[:, 3:])
-    np.testing.assert_array_equal(fill_holes(rgb, np.ones((40, 60))), rgb)

@@ -249,18 +249,6 @@ def _resize(rgb: np.ndarray, w: int, h: int) -> np.ndarray:
     return cv2.resize(rgb, (w, h), interpolation=interp)
 
 
-HOLE_COVERAGE = 0.95  # pixels below this coverage are filled before scoring and in best.png
-
-
-def fill_holes(rgb: np.ndarray, coverage: np.ndarray) -> np.ndarray:
-    """Fill the few uncovered pixels a valid rendering may have (at most 3% by the validity rule, usually a thin strip
-    at the frame's edge) by inpainting (Telea), so neither the scorer nor best.png sees black borders."""
-    mask = np.asarray(coverage) < HOLE_COVERAGE
-    if not mask.any() or mask.all():
-        return rgb
-    return cv2.inpaint(np.ascontiguousarray(rgb), mask.astype(np.uint8), 3, cv2.INPAINT_TELEA)
-
-
 def _scoring(scorer) -> tuple[Callable, Callable]:
     """(fast, full) scoring functions. Without a content-adaptive blend the overall score is the learned score alone,
     so candidates are ranked without the (slower) attribute estimators and only the reported views get attributes;
@@ -400,11 +388,9 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         stages.report("mpi", 1.0)
         mpi_info = {"planes": mpis.planes, "from_cache": bool(mpis.from_cache), "key": mpis.key[:20]}
 
-        def render(poses):
+        def render(poses):  # the renderer fills the few uncovered pixels itself (push-pull), coverage reports them
             r = render_views(mpis, score_cam.K, poses, sw, sh, device=device)
-            rgb = np.stack([fill_holes(im, cov) if cov.mean() >= MIN_COVERAGE else im
-                            for im, cov in zip(r.rgb, r.coverage)])
-            return rgb, r.coverage
+            return r.rgb, r.coverage
 
         lw = min(sw, PRECHECK_WIDTH)
         lh = max(1, int(round(lw * ref.height / ref.width)))
@@ -432,8 +418,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
             pool.assessments[i] = a
         stages.seconds["score"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        r = render_views(mpis, ref.K, pool.cam_from_world[best][None], ref.width, ref.height, device=device)
-        best_rgb = fill_holes(r.rgb[0], r.coverage[0])
+        best_rgb = render_views(mpis, ref.K, pool.cam_from_world[best][None], ref.width, ref.height, device=device).rgb[0]
         stages.seconds["render"] += time.perf_counter() - t0
 
     def entry(i: int) -> dict:
