@@ -57,7 +57,8 @@ def test_coverage_is_zero_where_no_mpi_sees(plane):
     side = translation_pose(3.0, 0.0)  # the right part of the image is outside every frustum
     out = render_views(mpis, np.stack([K, K]), np.stack([away, side]), W, H)
     assert out.coverage[0].max() == 0.0 and out.rgb[0].max() == 0
-    assert out.coverage[1][:, -20:].max() == 0.0 and out.rgb[1][:, -20:].max() == 0
+    assert out.coverage[1][:, -20:].max() == 0.0
+    assert out.rgb[1][:, -20:].min() > 0  # holes are filled from the covered colours; coverage says where
     assert out.coverage[1][:, :20].min() > 0.99
     assert out.coverage.dtype == np.float32 and 0.0 <= out.coverage.min() and out.coverage.max() <= 1.0
 

@@ -126,6 +126,7 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights):
     num = np.zeros((height, width, 3), np.float32)
     den = np.zeros((height, width), np.float32)
     cover = np.zeros((height, width), np.float32)
+    seen = np.zeros((height, width), np.float32)  # blending-weighted coverage, without the feather
     for s, w in zip(idx, weights):
         W_s, _ = mpis.size(s)
         rgba, K_s = mpis.level(s, _level_factor(W_s, width))
@@ -143,9 +144,11 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights):
         f = warp_cv2(feather(rgba.shape[2], rgba.shape[1]), Hs[mid], width, height) + FEATHER_FLOOR
         num += (w * f)[..., None] * acc[..., :3]
         den += w * f * alpha
+        seen += w * alpha
         np.maximum(cover, alpha, out=cover)
     out = num / np.maximum(den, 1e-6)[..., None]
-    out = fill_holes(out, np.clip(den, 0.0, 1.0))  # den: coverage x feather, so frustum seams are smoothed too
+    # holes: where the near MPIs see little (feathered: frustum seams count as half seen); a basis pose keeps its view
+    out = fill_holes(out, np.clip(np.maximum(den, seen), 0.0, 1.0))
     return np.clip(out + 0.5, 0, 255).astype(np.uint8), np.clip(cover, 0.0, 1.0)
 
 
@@ -157,7 +160,7 @@ def fill_holes(rgb: np.ndarray, weight: np.ndarray, threshold: float = 0.5) -> n
     if w.min() >= 1.0 or w.max() <= 0.0:
         return rgb if w.max() > 0 else np.zeros_like(rgb)
     levels = [(rgb.astype(np.float32) * w[..., None], w)]
-    while min(levels[-1][1].shape) > 2:
+    while max(levels[-1][1].shape) > 1 and levels[-1][1].min() < 1e-3:  # until every cell has seen colour
         c, ww = levels[-1]
         size = (max(1, c.shape[1] // 2), max(1, c.shape[0] // 2))
         levels.append((cv2.resize(c, size, interpolation=cv2.INTER_AREA),
@@ -178,6 +181,7 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
     for start in range(0, N, batch_size):
         sel = np.arange(start, min(N, start + batch_size))
         num = torch.zeros((len(sel), 3, height, width), device=device)
+        seen = torch.zeros((len(sel), height, width), device=device)
         den = torch.zeros((len(sel), height, width), device=device)
         cover = torch.zeros((len(sel), height, width), device=device)
         for s in np.unique(idx[sel]):
@@ -200,13 +204,15 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
             w = torch.as_tensor(weights[sel[rows], slots], dtype=torch.float32, device=device)
             fe = torch.as_tensor(feather(planes.shape[3], planes.shape[2]), device=device)[None, None]
             f = warp_torch(fe.expand(len(rows), -1, -1, -1), Hs[:, planes.shape[0] // 2], width, height)[:, 0]
+            wb = w
             w = w[:, None, None] * (f + FEATHER_FLOOR)
             rt = torch.as_tensor(rows, device=device)
             num.index_add_(0, rt, w[:, None] * acc[:, :3])
             den.index_add_(0, rt, w * acc[:, 3])
+            seen.index_add_(0, rt, wb[:, None, None] * acc[:, 3])
             cover[rt] = torch.maximum(cover[rt], acc[:, 3])
         out = (num / den.clamp_min(1e-6)[:, None] * 255.0).permute(0, 2, 3, 1).cpu().numpy()
-        den_np = den.clamp(0, 1).cpu().numpy()
+        den_np = torch.maximum(den, seen).clamp(0, 1).cpu().numpy()
         for k, n in enumerate(sel):
             filled = fill_holes(out[k], den_np[k])
             rgb[n] = np.clip(filled + 0.5, 0, 255).astype(np.uint8)
