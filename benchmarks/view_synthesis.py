@@ -121,6 +121,16 @@ def main(argv=None) -> int:
     out = render_views(mpis, Ks, poses, width, height, device=args.device, num_mpis=args.num_mpis)
     render_seconds = (time.perf_counter() - t1) / len(views)
     render_cpu = (time.process_time() - c1) / len(views)
+    # candidate-scoring speed: the recommendation renders at ~256 px width (a downsampled MPI level)
+    s = 256.0 / width
+    K_small = Ks.copy()
+    K_small[:, :2] *= s
+    reps = 4
+    t2, c2 = time.perf_counter(), time.process_time()
+    render_views(mpis, np.tile(K_small, (reps, 1, 1)), np.tile(poses, (reps, 1, 1)), 256, round(height * s),
+                 device=args.device, num_mpis=args.num_mpis)
+    render_256 = (time.perf_counter() - t2) / (reps * len(views))
+    render_256_cpu = (time.process_time() - c2) / (reps * len(views))
     depth = mean_depth(basis)
     basis_images = basis.load_images()
     per_view, base = [], []
@@ -137,6 +147,8 @@ def main(argv=None) -> int:
         "ssim_mean": round(float(np.mean([v["ssim"] for v in per_view])), 4), "per_view": per_view,
         "baseline_psnr_mean": round(float(np.mean(base)), 3), "build_seconds": round(build_seconds, 2),
         "render_seconds_per_view": round(render_seconds, 4),
+        "render_seconds_per_view_at_256px": round(render_256, 4),
+        "render_cpu_seconds_per_view_at_256px": round(render_256_cpu, 4),
         "build_cpu_seconds": round(build_cpu, 2), "render_cpu_seconds_per_view": round(render_cpu, 4),
         "load_average_1min": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count(),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
