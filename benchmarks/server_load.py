@@ -149,6 +149,8 @@ def main(argv=None) -> int:
     p.add_argument("--http", action="store_true", help="plain HTTP instead of HTTPS")
     p.add_argument("--threads", type=int, default=None, help="the server's request threads (default: serve's)")
     p.add_argument("--no-job", action="store_true", help="no recommendation job during the measurement")
+    p.add_argument("--baseline-seconds", type=float, default=0.0,
+                   help="first measure this long without a job, for comparison (reported as baseline_no_job)")
     p.add_argument("--job-views", type=int, default=12, help="basis views of the job's synthetic session")
     p.add_argument("--aesthetic-model", default=None, help="plug-in ONNX scorer for the job (default: bundled)")
     args = p.parse_args(argv)
@@ -170,6 +172,37 @@ def main(argv=None) -> int:
                 status, s = http.call("POST", "/api/v1/sessions", {})
                 assert status == 201, s
                 phones.append((s["id"], s["token"], s["plan"]["cells"][0]["ar_world_from_cam"]))
+            ctx = ssl.create_default_context(cafile=str(ca)) if ca else None
+
+            def measure(seconds: float) -> dict:
+                latencies: list[float] = []
+                errors: list[str] = []
+                app_ms: list[float] = []
+
+                async def run_all():
+                    start_at = time.perf_counter() + 0.5
+                    await asyncio.gather(*[phone(i, host, port, ctx, sid, tok, cell, args.hz, seconds, start_at,
+                                                 latencies, errors, app_ms)
+                                           for i, (sid, tok, cell) in enumerate(phones)])
+
+                load_before = os.getloadavg()[0]
+                t0 = time.perf_counter()
+                asyncio.run(run_all())
+                wall = time.perf_counter() - t0
+                for e in errors[:5]:
+                    log(e)
+                lat = np.asarray(latencies) if latencies else np.asarray([float("nan")])
+                pct = lambda a, q: round(float(np.percentile(a, q)), 2) if len(a) else None  # noqa: E731
+                return {"p50_ms": pct(lat, 50), "p99_ms": pct(lat, 99), "errors": len(errors),
+                        "requests": len(latencies) + sum(1 for e in errors if "HTTP" not in e),
+                        "max_ms": round(float(lat.max()), 2), "app_p50_ms": pct(app_ms, 50),
+                        "app_p99_ms": pct(app_ms, 99), "achieved_rps": round(len(latencies) / wall, 1),
+                        "loadavg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)]}  # others' load
+
+            baseline = None
+            if args.baseline_seconds > 0:
+                log(f"baseline without a job: {args.phones} phones x {args.hz:g} Hz for {args.baseline_seconds:g} s")
+                baseline = measure(args.baseline_seconds)
             job = {"enabled": not args.no_job, "runs": 0, "states": [], "stages": set()}
             stop = threading.Event()
             if not args.no_job:
@@ -198,35 +231,16 @@ def main(argv=None) -> int:
 
                 threading.Thread(target=keep_job_running, daemon=True).start()
                 time.sleep(8)  # let the job get past its start-up into the pipeline's heavy stages
-            ctx = ssl.create_default_context(cafile=str(ca)) if ca else None
-            latencies: list[float] = []
-            errors: list[str] = []
-            app_ms: list[float] = []
-
-            async def run_all():
-                start_at = time.perf_counter() + 0.5
-                await asyncio.gather(*[phone(i, host, port, ctx, sid, tok, cell, args.hz, args.seconds, start_at,
-                                             latencies, errors, app_ms) for i, (sid, tok, cell) in enumerate(phones)])
-
-            log(f"{args.phones} phones x {args.hz:g} Hz for {args.seconds:g} s against {base}")
-            load_before = os.getloadavg()[0]
-            t0 = time.perf_counter()
-            asyncio.run(run_all())
-            wall = time.perf_counter() - t0
+            log(f"{args.phones} phones x {args.hz:g} Hz for {args.seconds:g} s against {base}"
+                + (" while a recommendation job runs" if not args.no_job else ""))
+            out = measure(args.seconds)
             stop.set()
-            lat = np.asarray(latencies) if latencies else np.asarray([float("nan")])
-            for e in errors[:5]:
-                log(e)
-            out = {"p50_ms": round(float(np.percentile(lat, 50)), 2), "p99_ms": round(float(np.percentile(lat, 99)), 2),
-                   "errors": len(errors), "requests": len(latencies) + sum(1 for e in errors if "HTTP" not in e),
-                   "max_ms": round(float(lat.max()), 2),
-                   "app_p50_ms": round(float(np.percentile(app_ms, 50)), 2) if app_ms else None,
-                   "app_p99_ms": round(float(np.percentile(app_ms, 99)), 2) if app_ms else None, "achieved_rps": round(len(latencies) / wall, 1),
-                   "phones": args.phones, "hz": args.hz, "seconds": args.seconds,
-                   "scheme": "http" if args.http else "https", "cpus": os.cpu_count(),
-                   "loadavg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # others' load matters
-                   "job": {"enabled": job["enabled"], "runs": job["runs"], "ended": job["states"],
-                           "stages_seen": sorted(job["stages"] - {""})}}
+            out.update({"phones": args.phones, "hz": args.hz, "seconds": args.seconds,
+                        "scheme": "http" if args.http else "https", "cpus": os.cpu_count(),
+                        "job": {"enabled": job["enabled"], "runs": job["runs"], "ended": job["states"],
+                                "stages_seen": sorted(job["stages"] - {""})}})
+            if baseline is not None:
+                out["baseline_no_job"] = baseline
             print(json.dumps(out))
             return 0
         finally:
