@@ -97,6 +97,7 @@ def test_schemathesis_finds_no_server_error(case):
 def test_schemathesis_ran_a_bounded_but_real_number_of_examples():
     """Runs after the parametrized test (file order): about 300 calls, and the happy paths were reached."""
     total = sum(len(v) for v in CALLS.values())
+    print(f"schemathesis made {total} calls over {len(CALLS)} (method, path) pairs")
     assert 200 <= total <= 800, total
     documented = {(m.upper(), p) for m, p in document_routes()}
     assert documented - {("GET", "/openapi.json")} <= set(CALLS)  # schemathesis skips the schema itself
