@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 
 from server.pipeline.mpi import CACHE_DIRNAME, build_mpis, load_mpis, scene_key, MPIParams
-from server.pipeline.scene import read_scene, write_scene
+from server.pipeline.scene import read_scene
 from tests.mpi_scenes import plane_scene
 
 
