@@ -126,6 +126,7 @@ def main(argv=None) -> int:
     K_small = Ks.copy()
     K_small[:, :2] *= s
     reps = 4
+    render_views(mpis, K_small, poses, 256, round(height * s), device=args.device, num_mpis=args.num_mpis)  # levels
     t2, c2 = time.perf_counter(), time.process_time()
     render_views(mpis, np.tile(K_small, (reps, 1, 1)), np.tile(poses, (reps, 1, 1)), 256, round(height * s),
                  device=args.device, num_mpis=args.num_mpis)
