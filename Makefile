@@ -22,8 +22,10 @@ demo: setup
 test: setup client-setup
 	$(PY) -m pytest -q
 
+# The phone client's tests: Node (node --test), Debian's Chromium (never a browser download) and the npm packages.
 client-setup:
 	@if [ -f package.json ]; then \
-	  command -v chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium >/dev/null; }; \
+	  { command -v node >/dev/null 2>&1 && command -v npm >/dev/null 2>&1 && command -v chromium >/dev/null 2>&1; } || \
+	    { apt-get update -qq && apt-get install -y -qq chromium $$(command -v npm >/dev/null 2>&1 || echo nodejs npm) >/dev/null; }; \
 	  [ -d node_modules ] && [ node_modules/.package-lock.json -nt package-lock.json ] || PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 npm ci --no-audit --no-fund --silent; \
 	fi

@@ -239,7 +239,8 @@ function onXRFrame(t, frame) {
     }).catch((e) => banner(`Could not anchor the capture plan: ${e.message}`));
   }
   if (S.captureRequest && !S.captureBusy) takeARPhoto(view, snap);
-  if (S.camera && performance.now() - S.lastLive > 350 && !S.liveBusy) refreshLive(snap);
+  // the test camera's live view: only while someone is looking through it (not while the server works)
+  if (S.camera && (S.mode === "capture" || S.mode === "final") && performance.now() - S.lastLive > 500 && !S.liveBusy) refreshLive(snap);
 }
 
 async function refreshLive(snap) {
