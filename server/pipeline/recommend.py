@@ -509,7 +509,9 @@ def _write_outputs(staging: Path, doc: dict, data: dict, stages: _Stages, t0: fl
 
     pool, geometry = data["pool"], data["geometry"]
     heat = heatmap_image(heatmap_panels(pool, geometry, data["basis_poses"], data["best_index"]))
-    captions = [f"#{r + 1}  {pool.overall[i]:.3f}  {pool.assessments[i].rating}/10  {pool.kind[i]}"
+    from server.pipeline.report import KIND_WORDS
+
+    captions = [f"#{r + 1}  {pool.overall[i]:.3f}  {pool.assessments[i].rating}/10  {KIND_WORDS.get(pool.kind[i], pool.kind[i])}"
                 for r, i in enumerate(data["top"])]
     sheet = contact_sheet([pool.thumbs[i] for i in data["top"]], captions)
     write_png(staging / "heatmap.png", heat)
