@@ -53,12 +53,6 @@ def _e2e_missing() -> str | None:
 
 @pytest.mark.skipif(_e2e_missing() is not None, reason=str(_e2e_missing()))
 def test_client_end_to_end_in_headless_chromium():
-    from models import bundled_path
-
-    try:  # the recommendation needs the bundled aesthetics model (issue 5); without it the job cannot finish
-        bundled_path("aesthetic.onnx")
-    except FileNotFoundError as exc:
-        pytest.skip(f"the recommendation cannot run here yet: {exc}")
     rc, out = _run_node([CLIENT_TESTS / "e2e.test.mjs"], timeout=20 * 60)
     assert rc == 0, f"the end-to-end test failed:\n{out[-8000:]}"
     assert "fail 0" in out and "pass 2" in out

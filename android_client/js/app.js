@@ -83,7 +83,7 @@ function renderProgress() {
   el.dataset.done = String(done.size);
   el.dataset.total = String(total);
   el.dataset.views = String(S.viewCount);
-  $("progress-text").textContent = total
+  $("progress-text").textContent = S.video ? `${S.viewCount} photos (no AR poses)` : total
     ? `${done.size} / ${total} plan views · ${S.viewCount} photos`
     : `${S.viewCount} photos`;
   $("find-best").disabled = S.viewCount === 0;
