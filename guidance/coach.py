@@ -281,9 +281,11 @@ def _ordered_axes_values(ev: dict, thr_m: float, thr_deg: float, coarse_m: float
     return out
 
 
-def _largest_missing(err: PoseError, pos_ok: bool, tol_m: float, tol_deg: float) -> str:
-    """When no single axis passes its threshold but the pose is still off, the biggest contributor."""
-    if not pos_ok and err.position_error_m > tol_m:
+def _largest_missing(err: PoseError, tol_m: float, tol_deg: float) -> str:
+    """When no single axis passes its threshold but the pose is still off (or steady, yet outside the capture
+    margin), the biggest axis of whichever error is the larger fraction of its tolerance: asking for a turn
+    when the position is what is missing would leave the person stuck."""
+    if err.position_error_m / tol_m >= err.angle_error_deg / tol_deg:
         return max(("right", "up", "forward"), key=lambda a: abs(err.axis(a)))
     return max(("turn", "tilt", "roll"), key=lambda a: abs(err.axis(a)))
 
@@ -313,7 +315,7 @@ def instruct(current, target, tolerance_m: float = 0.05, tolerance_deg: float = 
         return _instruction(err, True, True, [{"action": "capture", "amount": 0, "unit": ""}], vel)
     axes = _ordered_axes(err, tolerance_m / _SQRT3, tolerance_deg / _SQRT3, coarse_m)
     if not axes:
-        axes = [_largest_missing(err, False, tolerance_m, tolerance_deg)]
+        axes = [_largest_missing(err, tolerance_m, tolerance_deg)]
     return _instruction(err, False, False, [_step(ax, err.axis(ax)) for ax in axes], vel)
 
 
@@ -579,7 +581,7 @@ class Coach:
                 axes.remove(s.primary)
             axes.insert(0, s.primary)
         if not axes:
-            axes = [_largest_missing(err, pe <= tol_m, tol_m, tol_deg)]
+            axes = [_largest_missing(err, tol_m, tol_deg)]
         if s.primary != axes[0]:
             s.primary = axes[0]
             if s.primary in s.done:

@@ -370,3 +370,24 @@ def test_velocity_is_proportional_and_saturated_in_the_opencv_camera_frame():
     np.testing.assert_allclose(v["angular_dps"], [0, -10.0, 0], atol=1e-3)  # turning left: about OpenCV -y
     v = instruct(pose(), pose(yaw=120.0))["velocity"]
     assert np.linalg.norm(v["angular_dps"]) == pytest.approx(45.0, abs=1e-3)
+
+
+def test_steady_just_outside_the_capture_margin_is_asked_to_move_not_to_turn():
+    """Regression: 4.3 cm off (each axis under its share of the tolerance) and 0.5 deg off used to give
+    'Hold still' and then only 1-degree turns, forever. The person must be told the move that is missing,
+    and following the instructions must end in a capture."""
+    target = pose()
+    current = pose(yaw=0.5, center=(-0.025, 1.5 + 0.025, 0.025))
+    coach = Coach(hold_seconds=0.5)
+    actions, t = [], 0.0
+    for _ in range(200):  # 10 s at 20 Hz
+        out = coach.update(current, target, t)
+        step = out["steps"][0]
+        actions.append(step["action"])
+        if out["capture"]:
+            break
+        if step["action"] not in ("hold", "capture"):
+            current = apply_step(current, step)
+        t += 0.05
+    assert any(a.startswith("move_") for a in actions), actions[:40]
+    assert actions[-1] == "capture", actions[-40:]
