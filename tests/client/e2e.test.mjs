@@ -125,10 +125,8 @@ class Person {
   matrix() { return matrixOf(this.p, this.quat()); }
   /** Do what the screen says, as a person would: roughly the amount, in the person's frame. */
   apply(action, amount, unit) {
-    // a careful person: 97-100 % of the amount. (A sloppier one, 80-100 %, can end 4.3-5 cm off with every axis
-    // under the coach's per-axis threshold, where the coach of this build says "hold still" and then only asks for
-    // 1-degree turns or tilts: reported to the guidance owner.)
-    const k = 0.97 + 0.03 * this.rand();
+    // an ordinary person: 80-100 % of the amount (the coach then asks for what is left)
+    const k = 0.8 + 0.2 * this.rand();
     const m = unit === "cm" ? (amount / 100) * k : 0;
     const r = unit === "deg" ? ((amount * Math.PI) / 180) * k : 0;
     const right = [Math.cos(this.yaw), 0, -Math.sin(this.yaw)], fwd = [-Math.sin(this.yaw), 0, -Math.cos(this.yaw)];
