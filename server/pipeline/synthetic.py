@@ -49,22 +49,39 @@ class SyntheticWorld:
     meta: dict = field(default_factory=dict)
 
     def render(self, K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int,
-               return_points: bool = False):
+               return_points: bool = False, supersample: int = 1):
         """Exact rendering (nearest ray-plane hit, bilinear texture lookup) at pixel centres.
 
         Returns ``(rgb uint8 HxWx3, depth float32 HxW)`` where depth is the camera z (inf where nothing is hit),
-        and also the world points (HxWx3) when ``return_points``.
+        and also the world points (HxWx3) when ``return_points``. ``supersample`` s > 1 averages s x s samples per
+        pixel, as a real sensor integrates over its pixel area (no texture aliasing); depth is then the nearest of them.
         """
+        if supersample > 1:
+            if return_points:
+                raise ValueError("return_points needs supersample=1 (points are per pixel centre)")
+            scale = np.diag([supersample, supersample, 1.0])
+            rgb, depth = self.render(scale @ np.asarray(K, dtype=np.float64), cam_from_world,
+                                     width * supersample, height * supersample)
+            rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+            depth = depth.reshape(height, supersample, width, supersample).min(axis=(1, 3))
+            return rgb, depth
         K = np.asarray(K, dtype=np.float64)
         m = np.asarray(cam_from_world, dtype=np.float64)
         R, t = m[:3, :3], m[:3, 3]
         center = -R.T @ t
-        jj, ii = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-        pix = np.stack([jj, ii, np.ones_like(jj)], axis=-1).reshape(-1, 3)
-        rays_cam = pix @ np.linalg.inv(K).T  # z = 1
-        rays_world = (rays_cam @ R).astype(np.float32)  # R^T applied to each row; float32 halves the time
-        best_s = np.full(len(pix), np.inf, dtype=np.float32)
-        rgb = np.empty((len(pix), 3), dtype=np.float32)
+        Kinv = np.linalg.inv(K)
+        u = (np.arange(width, dtype=np.float64) + 0.5)[None, :]  # pixel centres
+        v = (np.arange(height, dtype=np.float64) + 0.5)[:, None]
+        rays_cam = np.empty((height, width, 3))  # K^-1 [u, v, 1]: z = 1, so a ray's parameter is the camera depth
+        rays_cam[..., 0] = Kinv[0, 0] * u + Kinv[0, 1] * v + Kinv[0, 2]
+        rays_cam[..., 1] = Kinv[1, 1] * v + Kinv[1, 2] + 0.0 * u
+        rays_cam[..., 2] = 1.0
+        rays_cam = rays_cam.reshape(-1, 3)
+        rays_world = np.empty(rays_cam.shape, dtype=np.float32)  # R^T applied to each ray, in float32 (fast)
+        for k in range(3):
+            rays_world[:, k] = R[0, k] * rays_cam[:, 0] + R[1, k] * rays_cam[:, 1] + R[2, k]
+        best_s = np.full(len(rays_cam), np.inf, dtype=np.float32)
+        rgb = np.empty((len(rays_cam), 3), dtype=np.float32)
         rgb[:] = self.background
         for plane in self.planes:
             n = plane.normal
@@ -93,18 +110,16 @@ class SyntheticWorld:
 
 
 def _sample(plane: TexturedPlane, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Bilinear texture lookup at plane coordinates (metres)."""
+    """Bilinear texture lookup at plane coordinates (metres), with OpenCV's remap (edges clamped)."""
     h, w = plane.texture.shape[:2]
-    x = (a + plane.half_u) / (2 * plane.half_u) * w - 0.5
-    y = (b + plane.half_v) / (2 * plane.half_v) * h - 0.5
-    x = np.clip(x, 0, w - 1.001)
-    y = np.clip(y, 0, h - 1.001)
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    tex = plane.texture
-    top = tex[y0, x0] * (1 - fx) + tex[y0, x0 + 1] * fx  # gathers stay uint8 until here: textures are large
-    bottom = tex[y0 + 1, x0] * (1 - fx) + tex[y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
+    x = ((a + plane.half_u) * (w / (2 * plane.half_u)) - 0.5).astype(np.float32)
+    y = ((b + plane.half_v) * (h / (2 * plane.half_v)) - 0.5).astype(np.float32)
+    n, cols = len(x), 1024  # remap wants 2-D maps of fewer than 32767 rows and columns
+    pad = (-n) % cols
+    x, y = np.pad(x, (0, pad)).reshape(-1, cols), np.pad(y, (0, pad)).reshape(-1, cols)
+    out = cv2.remap(plane.texture, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = out.reshape(-1, 3)[:n].astype(np.float32)
+    return out
 
 
 # ---------------------------------------------------------------- procedural textures
@@ -209,12 +224,22 @@ def default_K(width: int, height: int) -> np.ndarray:
     return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
 
 
+def grid_shape(n_views: int, aspect: float = 0.75) -> tuple[int, int]:
+    """(rows, cols) for n views: a full rectangle of about the given rows/cols aspect when n has one (36 -> 6 x 6,
+    24 -> 4 x 6), else the nearest grid with a part-filled last row (a part-filled row extrapolates badly)."""
+    pairs = [(r, n_views // r) for r in range(1, n_views + 1) if n_views % r == 0 and r <= n_views // r]
+    r, c = min(pairs, key=lambda rc: abs(math.log(rc[0] / rc[1]) - math.log(aspect)))
+    if r / c >= aspect / 2:
+        return r, c
+    rows = max(1, round(math.sqrt(n_views * aspect)))
+    return rows, math.ceil(n_views / rows)
+
+
 def basis_poses(world: SyntheticWorld, n_views: int = 36, side_m: float = 0.8, aspect: float = 0.75,
                 jitter_m: float = 0.0, seed: int = 0) -> list[np.ndarray]:
     """Basis cameras on a rows x cols grid on the plane z = 0 (centred on the origin), serpentine order,
     each looking at the subject: the capture plan of DESIGN.md."""
-    rows = max(1, round(math.sqrt(n_views * aspect)))
-    cols = math.ceil(n_views / rows)
+    rows, cols = grid_shape(n_views, aspect)
     rng = np.random.default_rng(seed)
     poses = []
     for r in range(rows):
@@ -230,7 +255,7 @@ def basis_poses(world: SyntheticWorld, n_views: int = 36, side_m: float = 0.8, a
 
 
 def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, height: int = 360,
-               side_m: float = 0.8, points: int = 4000) -> Scene:
+               side_m: float = 0.8, points: int = 4000, supersample: int = 2) -> Scene:
     """Render basis views of ``make_world(seed)`` into ``folder/images`` and write ``folder/scene.json``
     with the exact poses, intrinsics and depth bounds (and sparse points sampled from the true depth)."""
     folder = Path(folder)
@@ -240,7 +265,7 @@ def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, heigh
     rng = np.random.default_rng(seed + 1)
     views, samples = [], []
     for i, cam_from_world in enumerate(basis_poses(world, n_views, side_m)):
-        rgb, depth = world.render(K, cam_from_world, width, height)
+        rgb, depth = world.render(K, cam_from_world, width, height, supersample=supersample)
         name = f"images/view_{i:03d}.png"
         cv2.imwrite(str(folder / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         finite = np.isfinite(depth)
@@ -252,6 +277,7 @@ def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, heigh
     scene = Scene(views, units="metric", source="synthetic",
                   bounds=Bounds(min(v.bounds.near for v in views), max(v.bounds.far for v in views)),
                   root=folder, points_world=np.concatenate(samples),
-                  extra={"synthetic": {"seed": seed, "subject_point": world.subject_point.tolist()}})
+                  extra={"synthetic": {"seed": seed, "subject_point": world.subject_point.tolist(),
+                                       "supersample": supersample}})
     write_scene(scene, folder)
     return scene
