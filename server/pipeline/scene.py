@@ -209,17 +209,22 @@ def scene_file(path: str | os.PathLike) -> Path:
     return path / SCENE_FILE if path.is_dir() else path
 
 
+def read_json_file(file: Path):
+    """The parsed JSON of a file, or a SceneError that says what is wrong with it."""
+    try:
+        return json.loads(Path(file).read_text())
+    except json.JSONDecodeError as exc:
+        raise SceneError(f"{file} is not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except UnicodeDecodeError:
+        raise SceneError(f"{file} is not a text file") from None
+
+
 def read_scene(path: str | os.PathLike, check_images: bool = True) -> Scene:
     """Read and validate a ``scene.json`` (or the folder holding one)."""
     file = scene_file(path)
     if not file.exists():
         raise SceneError(f"{file} does not exist; create it with `vantage import` or `vantage poses`")
-    try:
-        doc = json.loads(file.read_text())
-    except json.JSONDecodeError as exc:
-        raise SceneError(f"{file} is not valid JSON (line {exc.lineno}: {exc.msg})") from None
-    except UnicodeDecodeError:
-        raise SceneError(f"{file} is not a text file") from None
+    doc = read_json_file(file)
     scene = scene_from_json(doc, root=file.parent, check_images=check_images, where=str(file))
     points = file.parent / "points3D.npy"
     if points.exists():

@@ -10,7 +10,6 @@ load time and are not part of the file's world).
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -20,7 +19,7 @@ import numpy as np
 from server.errors import SceneError
 from server.pipeline.geometry import invert_rigid
 from server.pipeline.importers.common import IMAGE_EXTENSIONS, resolve_folder, scale_factor
-from server.pipeline.scene import Camera, Scene, View, checked_rotation, image_size
+from server.pipeline.scene import Camera, Scene, View, checked_rotation, image_size, read_json_file
 
 TRANSFORMS = "transforms.json"
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -65,12 +64,7 @@ def read_transforms(path: str | os.PathLike, images_dir: str | os.PathLike | Non
     file = path / TRANSFORMS if path.is_dir() else path
     if not file.is_file():
         raise SceneError(f"{file} does not exist; a nerfstudio / instant-ngp capture needs a transforms.json")
-    try:
-        doc = json.loads(file.read_text())
-    except json.JSONDecodeError as exc:
-        raise SceneError(f"{file} is not valid JSON (line {exc.lineno}: {exc.msg})") from None
-    except UnicodeDecodeError:
-        raise SceneError(f"{file} is not a text file") from None
+    doc = read_json_file(file)
     if not isinstance(doc, dict):
         raise SceneError(f"{file}: the top level must be a JSON object with 'frames'")
     frames = doc.get("frames")
