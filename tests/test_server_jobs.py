@@ -3,7 +3,6 @@ ONNX scorer, real MPIs): the scene the server writes from phone uploads, progres
 409 while running, cancellation, and a job interrupted by a restart."""
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
