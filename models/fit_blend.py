@@ -26,9 +26,10 @@ MIN_GAIN = 0.002
 
 
 def _ridge(X: np.ndarray, r: np.ndarray, lam: float, prior: np.ndarray | None = None) -> np.ndarray:
-    prior = np.zeros(X.shape[1]) if prior is None else prior
     reg = lam * np.eye(X.shape[1])
-    reg[0, 0] = 1e-6 if prior is None else reg[0, 0]  # bias nearly free
+    if prior is None:
+        prior = np.zeros(X.shape[1])
+        reg[0, 0] = 1e-6  # the global bias is (nearly) free; a content type's bias is shrunk towards it
     return np.linalg.solve(X.T @ X + reg, X.T @ r + reg @ prior)
 
 
@@ -50,10 +51,35 @@ def predict(weights: dict, X: np.ndarray, kinds: np.ndarray) -> np.ndarray:
     return out
 
 
+def _val_attributes(data: Path, names: list[str], cache: Path | None) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Attributes and content type of every validation image (model-independent, so cached between fits)."""
+    import cv2
+    from tqdm import tqdm
+
+    from server.pipeline.aesthetics.attributes import analyse, compute_attributes, content_type
+
+    if cache and cache.exists():
+        z = np.load(cache, allow_pickle=False)
+        if list(z["names"]) == names:
+            return list(z["attr_names"]), z["feats"], z["kinds"]
+    feats, kinds, attr_names = [], [], None
+    for n in tqdm(names, desc="attributes", file=sys.stderr, mininterval=5):
+        img = cv2.cvtColor(cv2.imread(str(data / n)), cv2.COLOR_BGR2RGB)
+        a = analyse(img)
+        attrs = compute_attributes(img, a)
+        attr_names = attr_names or list(attrs)
+        feats.append([attrs[k] for k in attr_names])
+        kinds.append(content_type(a))
+    feats, kinds = np.asarray(feats, np.float32), np.asarray(kinds)
+    if cache:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(cache, names=np.asarray(names), attr_names=np.asarray(attr_names), feats=feats, kinds=kinds)
+    return attr_names, feats, kinds
+
+
 def main(argv: list[str] | None = None) -> int:
     import cv2
     from scipy.stats import pearsonr, spearmanr
-    from tqdm import tqdm
 
     from server.pipeline.aesthetics import load_scorer
 
@@ -62,23 +88,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="models/aesthetic.onnx")
     ap.add_argument("--split", default=str(SPLIT_CSV))
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--cache", default=str(Path.home() / ".cache" / "vantage" / "val_attributes.npz"),
+                    help="cache of the validation attributes (they do not depend on the model)")
     args = ap.parse_args(argv)
 
     rows = list(csv.DictReader(open(args.split, newline="")))
     names = [r["image"] for r in rows]
     y = (np.array([float(r["score"]) for r in rows]) - 1.0) / 4.0
+    data = Path(args.data)
+    attr_names, feats, kinds = _val_attributes(data, names, Path(args.cache) if args.cache else None)
     scorer = load_scorer(args.model, threads=args.threads, use_blend=False)
-    model_u, feats, kinds, attr_names = [], [], [], None
-    for i in tqdm(range(0, len(names), 64), desc="score val", file=sys.stderr):
-        imgs = [cv2.cvtColor(cv2.imread(str(Path(args.data) / n)), cv2.COLOR_BGR2RGB) for n in names[i : i + 64]]
-        for a in scorer.score(imgs):
-            attr_names = attr_names or list(a.attributes)
-            model_u.append(a.model_score)
-            feats.append([a.attributes[k] for k in attr_names])
-            kinds.append(a.content)
-    m = np.array(model_u)
-    X = np.hstack([np.ones((len(m), 1)), np.array(feats)])
-    kinds = np.array(kinds)
+    raw = []
+    for i in range(0, len(names), 128):
+        imgs = [cv2.cvtColor(cv2.imread(str(data / n)), cv2.COLOR_BGR2RGB) for n in names[i : i + 128]]
+        raw.append(scorer.model.raw(imgs, 64))
+    raw = np.concatenate(raw)
+    m = scorer.model.to_unit(raw).astype(np.float64)
+    extras = scorer._extras(raw)
+    if "quality" in extras:  # the learned quality head, as the scorer reports it
+        attr_names = attr_names + ["technical_quality"]
+        feats = np.hstack([feats, (2 * extras["quality"] - 1)[:, None]])
+    X = np.hstack([np.ones((len(m), 1)), feats.astype(np.float64)])
     r = y - m
     sessions = np.array([session_of(n) for n in names])
     uniq = np.array(sorted(set(sessions)))
