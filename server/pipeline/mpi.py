@@ -60,10 +60,12 @@ class MPIParams:
     cost_width: int = 256  # plane-sweep resolution (the distribution is upsampled to full size)
     window: int = 5  # box window of the cost aggregation, in cost-resolution pixels
     truncation: float = 0.12  # colour-difference cap (robust to outliers)
-    temperature: float = 0.05  # softmax temperature of the depth distribution (of the relative costs)
+    temperature: float = 0.03  # softmax temperature of the depth distribution (of the relative costs) (0.05 before: -0.13 dB on the synthetic scene, -0.07 dB on flower)
     hidden_layers: bool = True
     relative_cost: bool = True  # divide each pixel's costs by their mean over the planes before the softmax
     visible_at: float = 0.25  # transmittance from the reference above which a plane is taken as seen by it
+    guided_eps: float = 0.0  # > 0: edge-aware (guided filter, the reference as guide) smoothing of the aggregated cost
+    guided_radius: int = 4
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
@@ -359,6 +361,17 @@ def _sweep_cost_cv2(ref: np.ndarray, src: np.ndarray, Hs: np.ndarray, params: MP
     return out
 
 
+def _guided(guide: np.ndarray, cost: torch.Tensor, radius: int, eps: float) -> torch.Tensor:
+    """Edge-aware smoothing of each plane's cost with the reference image as guide (He et al.'s guided filter), so
+    the cost of a foreground edge does not bleed onto the background next to it (no "foreground fattening")."""
+    gf = cv2.ximgproc.createGuidedFilter(np.ascontiguousarray(guide, dtype=np.float32), radius, eps)
+    c = cost.cpu().numpy()
+    out = np.empty_like(c)
+    for d in range(len(c)):  # (one plane a call: 2x faster than one (h, w, D) call, measured)
+        out[d] = gf.filter(c[d])
+    return torch.from_numpy(out).to(cost.device)
+
+
 def _robust_aggregate(costs: torch.Tensor) -> torch.Tensor:
     """Mean of the best half of the neighbours' costs (N, D, h, w) -> (D, h, w): occluded neighbours drop out."""
     n = costs.shape[0]
@@ -422,6 +435,8 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
             else:
                 costs.append(torch.from_numpy(_sweep_cost_cv2(small[r], small[j], Hs, params)))
         cost = _robust_aggregate(torch.stack(costs))
+        if params.guided_eps > 0:
+            cost = _guided(small[r], cost, params.guided_radius, params.guided_eps)
         if params.relative_cost:  # scale-free: relative to the pixel's mean cost over the planes
             cost = cost / (cost.mean(0, keepdim=True) + 1e-3)
         p = torch.softmax(-cost / params.temperature, dim=0)
