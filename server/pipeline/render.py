@@ -48,6 +48,9 @@ def _as_batch(K, cam_from_world) -> tuple[np.ndarray, np.ndarray]:
     return Ks, poses
 
 
+BLEND_POWER = 2.0  # blending weight of an MPI: 1 / pose distance ** BLEND_POWER (1 and 4 measured worse)
+
+
 def blend_weights(mpis: MPISet, poses: np.ndarray, num_mpis: int) -> tuple[np.ndarray, np.ndarray]:
     """(N, M) indices of the nearest MPIs per pose and their blending weights (inverse distance, normalised)."""
     depth_scale = float(np.median(mpis.depths[:, [0, -1]].mean(1)))
@@ -61,7 +64,7 @@ def blend_weights(mpis: MPISet, poses: np.ndarray, num_mpis: int) -> tuple[np.nd
                                                    depth_scale), axis=1)[:, 1])
     else:
         spacing = depth_scale * 0.1
-    w = 1.0 / (d + 1e-3 * max(spacing, 1e-9)) ** 2
+    w = 1.0 / (d + 1e-3 * max(spacing, 1e-9)) ** BLEND_POWER
     return idx, w / w.sum(1, keepdims=True)
 
 
