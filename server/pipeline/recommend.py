@@ -144,17 +144,11 @@ def _poses_from_photos(folder: Path, photos: list[Path], out: Path, device, show
     from server.pipeline.poses import estimate_poses
 
     stamp = _fingerprint(photos)
-    mark = out / ".fingerprint"
-    if (out / "scene.json").is_file() and mark.is_file() and mark.read_text() == stamp:
-        try:
-            return read_scene(out)
-        except SceneError:
-            pass
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
+    cached = _cached_scene(out, stamp)
+    if cached is not None:
+        return cached
     scene = estimate_poses(folder, out)
-    mark.write_text(stamp)
+    (out / ".fingerprint").write_text(stamp)
     return scene
 
 
@@ -163,23 +157,32 @@ def _triangulated(scene: Scene, out: Path, show_progress: bool) -> Scene:
     from server.pipeline.poses import triangulate_known_poses
 
     stamp = hashlib.sha1(json.dumps(scene_to_json(scene), sort_keys=True).encode()).hexdigest()
+    cached = _cached_scene(out, stamp, accept=_has_bounds)
+    if cached is not None:
+        return cached
+    result = triangulate_known_poses(scene, out)
+    if not _has_bounds(result):
+        raise VantageError("could not triangulate depth bounds from the photos; capture views with more overlap")
+    write_scene(result, out)
+    (out / ".fingerprint").write_text(stamp)
+    return read_scene(out)
+
+
+def _cached_scene(out: Path, stamp: str, accept=lambda scene: True) -> Scene | None:
+    """The scene cached in ``out`` when it was made from the same input (same fingerprint) and is acceptable;
+    otherwise ``out`` is emptied for a fresh run and None returned."""
     mark = out / ".fingerprint"
     if (out / "scene.json").is_file() and mark.is_file() and mark.read_text() == stamp:
         try:
             cached = read_scene(out)
-            if _has_bounds(cached):
+            if accept(cached):
                 return cached
         except SceneError:
             pass
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    result = triangulate_known_poses(scene, out)
-    if not _has_bounds(result):
-        raise VantageError("could not triangulate depth bounds from the photos; capture views with more overlap")
-    write_scene(result, out)
-    mark.write_text(stamp)
-    return read_scene(out)
+    return None
 
 
 def reference_camera(scene: Scene):
