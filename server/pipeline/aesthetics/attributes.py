@@ -8,6 +8,8 @@ computed once at a small working size, so scoring many candidate views stays che
 from __future__ import annotations
 
 import math
+import queue
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -33,8 +35,26 @@ def _gauss(d: float, sigma: float) -> float:
     return math.exp(-0.5 * (d / sigma) ** 2)
 
 
-@lru_cache(maxsize=1)
-def _face_cascade() -> cv2.CascadeClassifier:
+class _Borrowed:
+    """OpenCV detectors keep scratch state between calls and are not thread-safe (a shared CascadeClassifier fails
+    with 'getScaleData' assertions under the scorer's thread pool), so each caller borrows one of its own."""
+
+    def __init__(self, make):
+        self._make, self._free = make, queue.SimpleQueue()
+
+    @contextmanager
+    def borrow(self):
+        try:
+            obj = self._free.get_nowait()
+        except queue.Empty:
+            obj = self._make()
+        try:
+            yield obj
+        finally:
+            self._free.put(obj)
+
+
+def _load_face_cascade() -> cv2.CascadeClassifier:
     # OpenCV 5 (opencv-contrib-python) still ships the Haar cascades as package data under cv2.data.haarcascades.
     path = cv2.data.haarcascades + "haarcascade_frontalface_default.xml"
     cascade = cv2.CascadeClassifier(path)
@@ -43,9 +63,8 @@ def _face_cascade() -> cv2.CascadeClassifier:
     return cascade
 
 
-@lru_cache(maxsize=1)
-def _spectral_residual():
-    return cv2.saliency.StaticSaliencySpectralResidual_create()
+_FACE_CASCADES = _Borrowed(_load_face_cascade)
+_SPECTRAL_RESIDUALS = _Borrowed(cv2.saliency.StaticSaliencySpectralResidual_create)
 
 
 @dataclass
@@ -88,7 +107,8 @@ def saliency_map(rgb: np.ndarray, lab: np.ndarray) -> np.ndarray:
     distance of the blurred Lab image from its mean colour) and OpenCV's spectral residual (Hou & Zhang, CVPR 2007)."""
     blur = cv2.GaussianBlur(lab, (0, 0), 2.0)
     ft = np.linalg.norm(blur - lab.reshape(-1, 3).mean(0), axis=2)
-    ok, sr = _spectral_residual().computeSaliency(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    with _SPECTRAL_RESIDUALS.borrow() as saliency:
+        ok, sr = saliency.computeSaliency(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     sr = cv2.GaussianBlur(sr.astype(np.float32), (0, 0), 3.0) if ok else np.zeros_like(ft)
     if float(lab[..., 0].std()) < 1.0 and float(np.linalg.norm(lab[..., 1:].std((0, 1)))) < 1.0:
         return np.zeros(ft.shape, np.float32)  # featureless: no saliency at all
@@ -134,7 +154,8 @@ def find_subject(sal: np.ndarray, faces: list) -> Subject:
 def detect_faces(grey_u8: np.ndarray) -> list:
     """Frontal faces (Viola-Jones Haar cascade) of at least 24 px / 15 % of the short side at the working size."""
     min_side = max(24, int(0.15 * min(grey_u8.shape)))  # 24 px: the cascade's window
-    faces = _face_cascade().detectMultiScale(grey_u8, scaleFactor=1.3, minNeighbors=4, minSize=(min_side, min_side))
+    with _FACE_CASCADES.borrow() as cascade:
+        faces = cascade.detectMultiScale(grey_u8, scaleFactor=1.3, minNeighbors=4, minSize=(min_side, min_side))
     return [tuple(int(v) for v in f) for f in (faces if len(faces) else [])]
 
 
