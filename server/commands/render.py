@@ -13,7 +13,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--images", metavar="NAME", help="image folder of a capture (e.g. images_8 for LLFF)")
     parser.add_argument("--planes", type=int, default=32, help="planes per MPI (default 32)")
     parser.add_argument("--neighbors", type=int, default=4, help="views swept against each reference (default 4)")
-    parser.add_argument("--num-mpis", type=int, default=3, help="nearest MPIs blended (default 3)")
+    parser.add_argument("--num-mpis", type=int, default=None,
+                        help="nearest MPIs blended (default: the renderer's, 4)")
     parser.add_argument("--device", help="torch device (default: cuda when available, else cpu)")
     parser.add_argument("--cache-dir", metavar="DIR", help="where MPIs are cached (default SCENE_DIR/.vantage-cache)")
 
@@ -51,12 +52,13 @@ def run(args) -> int:
     from server.commands.mpi import load_scene_arg
     from server.errors import VantageError
     from server.pipeline.mpi import build_mpis
-    from server.pipeline.render import render_views
+    from server.pipeline.render import DEFAULT_NUM_MPIS, render_views
 
     K, width, height, cam_from_world = read_pose_file(args.pose)
     scene = load_scene_arg(args.scene, args.images)
     mpis = build_mpis(scene, planes=args.planes, neighbors=args.neighbors, device=args.device, cache_dir=args.cache_dir)
-    out = render_views(mpis, K, cam_from_world, width, height, device=args.device, num_mpis=args.num_mpis)
+    out = render_views(mpis, K, cam_from_world, width, height, device=args.device,
+                       num_mpis=args.num_mpis or DEFAULT_NUM_MPIS)
     if not cv2.imwrite(str(args.out), cv2.cvtColor(out.rgb[0], cv2.COLOR_RGB2BGR)):
         raise VantageError(f"cannot write {args.out}; check the folder exists and the extension (.png, .jpg)")
     if args.coverage and not cv2.imwrite(str(args.coverage), np.round(out.coverage[0] * 255).astype(np.uint8)):

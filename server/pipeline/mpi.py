@@ -59,14 +59,15 @@ class MPIParams:
     neighbors: int = 4
     cost_width: int = 256  # plane-sweep resolution (the distribution is upsampled to full size)
     window: int = 5  # box window of the cost aggregation, in cost-resolution pixels
-    truncation: float = 0.12  # colour-difference cap (robust to outliers)
+    truncation: float = 0.08  # colour-difference cap (robust to outliers); 0.12 before the guided filter was on
     temperature: float = 0.03  # softmax temperature of the relative costs (0.05: -0.13 dB synthetic, -0.07 dB flower)
     hidden_layers: bool = True
     relative_cost: bool = True  # divide each pixel's costs by their mean over the planes before the softmax
     visible_at: float = 0.25  # transmittance from the reference above which a plane is taken as seen by it
-    # > 0: edge-aware smoothing of the aggregated cost (guided filter, the reference as guide). 0.01: +0.46 dB synthetic
-    # but -0.04 dB flower and +7% build time (measured), so off
-    guided_eps: float = 0.0
+    # > 0: edge-aware smoothing of the aggregated cost (guided filter, the reference as guide). With truncation 0.08 and
+    # 4 MPIs per rendering (render.DEFAULT_NUM_MPIS): synthetic 30.94 -> 32.02 dB, flower images_8 26.78 -> 26.84 dB
+    # (measured); alone (eps 0.01, truncation 0.12, 3 MPIs) it helped only the synthetic scene
+    guided_eps: float = 0.005
     guided_radius: int = 4
 
     def to_json(self) -> dict:
