@@ -128,3 +128,16 @@ def authorize(session_id: str) -> LiveSession:
     if live is None or not hmac.compare_digest(digest, live.token_sha256):
         raise ApiError(404, "no such session")
     return live
+
+
+_SESSION_TABLES = {"jobs": "job", "views": "view"}  # table -> what a 404 calls its rows
+
+
+def session_row(table: str, session_id: str, row_id: str):
+    """A row of ``table`` that belongs to the session, or 404 (ids of other sessions look the same as unknown ids)."""
+    what = _SESSION_TABLES[table]  # a fixed table name, never user input
+    row = service().db.one(f"SELECT * FROM {table} WHERE id = ? AND session_id = ?", (row_id, session_id)) \
+        if is_id(row_id) else None
+    if row is None:
+        raise ApiError(404, f"no such {what} in this session")
+    return row

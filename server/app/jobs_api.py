@@ -6,10 +6,10 @@ import time
 
 from flask import Blueprint, jsonify, request, send_file
 
-from server.app.core import authorize, service
+from server.app.core import authorize, service, session_row
 from server.app.errors import ApiError
 from server.app.sessions import job_json
-from server.app.storage import is_id, new_id
+from server.app.storage import new_id
 from server.app.validation import bad, json_body
 
 bp = Blueprint("jobs", __name__, url_prefix="/api/v1")
@@ -54,28 +54,20 @@ def start_recommendation(session_id: str):
         {"Location": f"/api/v1/sessions/{session_id}/jobs/{job_id}"}
 
 
-def _job_row(session_id: str, job_id: str):
-    row = service().db.one("SELECT * FROM jobs WHERE id = ? AND session_id = ?", (job_id, session_id)) \
-        if is_id(job_id) else None
-    if row is None:
-        raise ApiError(404, "no such job in this session")
-    return row
-
-
 @bp.get("/sessions/<session_id>/jobs/<job_id>")
 def get_job(session_id: str, job_id: str):
     authorize(session_id)
-    return jsonify(job_json(_job_row(session_id, job_id)))
+    return jsonify(job_json(session_row("jobs", session_id, job_id)))
 
 
 @bp.post("/sessions/<session_id>/jobs/<job_id>/cancel")
 def cancel_job(session_id: str, job_id: str):
     authorize(session_id)
-    row = _job_row(session_id, job_id)
+    row = session_row("jobs", session_id, job_id)
     if row["state"] not in ("queued", "running"):
         raise ApiError(409, f"the job has already {row['state']}", code="job_finished")
     service().jobs.cancel(job_id)
-    return jsonify(job_json(_job_row(session_id, job_id))), 202
+    return jsonify(job_json(session_row("jobs", session_id, job_id))), 202
 
 
 def _result_dir(session_id: str):

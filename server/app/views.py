@@ -7,10 +7,10 @@ import time
 
 from flask import Blueprint, current_app, jsonify, request, send_file
 
-from server.app.core import authorize, service
+from server.app.core import authorize, service, session_row
 from server.app.errors import ApiError
 from server.app.sessions import view_json
-from server.app.storage import atomic_write_bytes, is_id, new_id
+from server.app.storage import atomic_write_bytes, new_id
 from server.app.validation import IMAGE_FORMATS, decode_image, parse_meta, thumbnail_jpeg
 
 bp = Blueprint("views", __name__, url_prefix="/api/v1")
@@ -99,18 +99,10 @@ def upload_view(session_id: str):
     return jsonify(body), 201, {"Location": f"/api/v1/sessions/{session_id}/views/{view_id}/image"}
 
 
-def _view_row(session_id: str, view_id: str):
-    row = service().db.one("SELECT * FROM views WHERE id = ? AND session_id = ?", (view_id, session_id)) \
-        if is_id(view_id) else None
-    if row is None:
-        raise ApiError(404, "no such view in this session")
-    return row
-
-
 @bp.delete("/sessions/<session_id>/views/<view_id>")
 def delete_view(session_id: str, view_id: str):
     live = authorize(session_id)
-    row = _view_row(session_id, view_id)
+    row = session_row("views", session_id, view_id)
     v = service()
     with v.db.transaction() as conn:
         conn.execute("DELETE FROM views WHERE id = ?", (row["id"],))
@@ -124,7 +116,7 @@ def delete_view(session_id: str, view_id: str):
 @bp.get("/sessions/<session_id>/views/<view_id>/image")
 def view_image(session_id: str, view_id: str):
     authorize(session_id)
-    row = _view_row(session_id, view_id)
+    row = session_row("views", session_id, view_id)
     path = service().storage.file(session_id, row["file"])
     mimetype = "image/png" if path.suffix == ".png" else "image/jpeg"
     return send_file(path, mimetype=mimetype, max_age=0)
@@ -133,7 +125,7 @@ def view_image(session_id: str, view_id: str):
 @bp.get("/sessions/<session_id>/views/<view_id>/thumb.jpg")
 def view_thumb(session_id: str, view_id: str):
     authorize(session_id)
-    row = _view_row(session_id, view_id)
+    row = session_row("views", session_id, view_id)
     return send_file(service().storage.file(session_id, row["thumb"]), mimetype="image/jpeg", max_age=3600)
 
 
