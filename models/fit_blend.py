@@ -56,11 +56,11 @@ def _val_attributes(data: Path, names: list[str], cache: Path | None) -> tuple[l
     import cv2
     from tqdm import tqdm
 
-    from server.pipeline.aesthetics.attributes import analyse, compute_attributes, content_type
+    from server.pipeline.aesthetics.attributes import ATTRIBUTES, analyse, compute_attributes, content_type
 
     if cache and cache.exists():
         z = np.load(cache, allow_pickle=False)
-        if list(z["names"]) == names:
+        if list(z["names"]) == names and list(z["attr_names"]) == list(ATTRIBUTES):
             return list(z["attr_names"]), z["feats"], z["kinds"]
     feats, kinds, attr_names = [], [], None
     for n in tqdm(names, desc="attributes", file=sys.stderr, mininterval=5):

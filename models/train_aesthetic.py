@@ -7,7 +7,9 @@ Seeded and resumable (`--resume` continues from the last epoch checkpoint in --w
 - an in-batch pairwise ranking loss (logistic, on every pair whose labels differ), because SRCC is the metric;
 - a RankIQA-style auxiliary ranking (Liu et al., ICCV 2017): a few images of every batch get a random synthetic degradation
   (blur, a blacked-out block, under-exposure, noise) and the model is asked to score the degraded copy lower than the original.
-Augmentation: horizontal flips only (crops and colour jitter would change composition and light, which raters judge).
+Augmentation: horizontal flips, and with `--crop-min F < 1` a mild random crop (each side keeps F..100 % of the 160-px
+photo, then resized to the model size; always a down-scale, so sharpness is not changed). Colour jitter is never used:
+colour and light are what raters judge.
 """
 from __future__ import annotations
 
@@ -61,6 +63,22 @@ def normalise(x01: torch.Tensor) -> torch.Tensor:
 def to_input(batch_u8: torch.Tensor) -> torch.Tensor:
     """(N, S, S, 3) uint8 -> (N, 3, S, S) float in [0, 1], channels-last memory (fast on CPU)."""
     return batch_u8.permute(0, 3, 1, 2).float().div_(255.0).contiguous(memory_format=torch.channels_last)
+
+
+def random_crops(src_u8: torch.Tensor, size: int, crop_min: float, gen: torch.Generator) -> torch.Tensor:
+    """(N, H, W, 3) uint8 source photos -> (N, 3, size, size) float in [0, 1]: a random crop of each (side F..1 of the
+    photo, F >= crop_min, aspect within +-7 %), bilinearly resized to `size` (a down-scale of at most H/size)."""
+    x = src_u8.permute(0, 3, 1, 2).float().div_(255.0)
+    n = len(x)
+    fx = crop_min + (1 - crop_min) * torch.rand(n, generator=gen)
+    fy = (fx * (0.93 + 0.14 * torch.rand(n, generator=gen))).clamp(max=1.0)
+    cx = (1 - fx) * (2 * torch.rand(n, generator=gen) - 1)
+    cy = (1 - fy) * (2 * torch.rand(n, generator=gen) - 1)
+    theta = torch.zeros(n, 2, 3)
+    theta[:, 0, 0], theta[:, 0, 2], theta[:, 1, 1], theta[:, 1, 2] = fx, cx, fy, cy
+    grid = F.affine_grid(theta, (n, 3, size, size), align_corners=False)
+    out = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return out.clamp_(0, 1).contiguous(memory_format=torch.channels_last)
 
 
 def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -161,7 +179,8 @@ def export_onnx(model: torch.nn.Module, path: str | Path, size: int, extra_meta:
     return path
 
 
-def load_data(args) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
+def load_data(args) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
+    """(images at the model size, the 160-px source photos for crops, labels, train indices, validation indices)."""
     labels = read_labels(args.data)
     n = len(labels.images)
     cache = Path(args.cache) if args.cache else Path(args.workdir) / "images160.npy"
@@ -178,7 +197,7 @@ def load_data(args) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
         rng = np.random.default_rng(args.seed)
         train_idx = np.sort(rng.permutation(train_idx)[: args.limit])
         val_idx = val_idx[: max(4, args.limit // 4)] if len(val_idx) else train_idx[:4]
-    return torch.from_numpy(small), y, train_idx, val_idx
+    return torch.from_numpy(small), torch.from_numpy(np.asarray(images)), y, train_idx, val_idx
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rank-weight", type=float, default=1.0)
     ap.add_argument("--degrade-per-batch", type=int, default=8)
     ap.add_argument("--width", type=float, default=1.0)
+    ap.add_argument("--crop-min", type=float, default=1.0,
+                    help="random-crop augmentation: each side keeps at least this fraction of the photo (1 = no crops)")
+    ap.add_argument("--crop-prob", type=float, default=0.75, help="share of each batch that gets a random crop")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2,
                     help="torch threads; on a crowded machine 1 is several times faster than 2 (no thread barriers)")
@@ -222,7 +244,9 @@ def main(argv: list[str] | None = None) -> int:
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
 
-    images, y, train_idx, val_idx = load_data(args)
+    images, source, y, train_idx, val_idx = load_data(args)
+    if args.crop_min < 1.0:
+        source = source.clone()  # into memory: random crops read every training photo each epoch
     y_t = torch.from_numpy(y)
     val_images = images[torch.from_numpy(val_idx)]
     print(f"train {len(train_idx)} val {len(val_idx)} size {args.size}", file=sys.stderr)
@@ -274,6 +298,10 @@ def main(argv: list[str] | None = None) -> int:
         for b in bar:
             idx = perm[b * args.batch : (b + 1) * args.batch]
             x = to_input(images[idx])
+            if args.crop_min < 1.0:
+                crop = torch.rand(len(idx), generator=gen) < args.crop_prob
+                if crop.any():
+                    x[crop] = random_crops(source[idx[crop]], args.size, args.crop_min, gen)
             flip = torch.rand(len(idx), generator=gen) < 0.5
             x[flip] = x[flip].flip(3)
             target = y_t[idx]

@@ -16,6 +16,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from server.pipeline.aesthetics.naturalness import naturalness
+
 WORK_SIZE = 160  # long side of the working image, pixels
 PHI = (1 + 5**0.5) / 2
 
@@ -24,7 +26,8 @@ AADB_ATTRIBUTES = (
     "object_emphasis", "repetition", "rule_of_thirds", "symmetry", "vivid_color",
 )
 COMPOSITION_RULES = ("golden_ratio", "no_middle", "empty_space", "edge_subject")
-ATTRIBUTES = AADB_ATTRIBUTES + COMPOSITION_RULES
+QUALITY_ATTRIBUTES = ("naturalness",)  # natural-scene statistics with a read-out fitted on PARA (naturalness.py)
+ATTRIBUTES = AADB_ATTRIBUTES + COMPOSITION_RULES + QUALITY_ATTRIBUTES
 
 
 def _clip(v: float) -> float:
@@ -403,7 +406,11 @@ ESTIMATORS = {
 def compute_attributes(rgb: np.ndarray, analysis: Analysis | None = None) -> dict[str, float]:
     """All named attributes of an RGB uint8 image, each in [-1, 1]."""
     a = analysis or analyse(rgb)
-    return {name: round(_clip(fn(a)), 4) for name, fn in ESTIMATORS.items()}
+    out = {name: round(_clip(fn(a)), 4) for name, fn in ESTIMATORS.items()}
+    nat = naturalness(a.rgb)  # None only when the bundled read-out file is missing
+    if nat is not None:
+        out["naturalness"] = round(_clip(nat), 4)
+    return out
 
 
 def content_type(a: Analysis) -> str:
