@@ -71,7 +71,7 @@ def random_crops(src_u8: torch.Tensor, size: int, crop_min: float, gen: torch.Ge
     x = src_u8.permute(0, 3, 1, 2).float().div_(255.0)
     n = len(x)
     fx = crop_min + (1 - crop_min) * torch.rand(n, generator=gen)
-    fy = (fx * (0.93 + 0.14 * torch.rand(n, generator=gen))).clamp(max=1.0)
+    fy = (fx * (0.93 + 0.14 * torch.rand(n, generator=gen))).clamp(min=crop_min, max=1.0)
     cx = (1 - fx) * (2 * torch.rand(n, generator=gen) - 1)
     cy = (1 - fy) * (2 * torch.rand(n, generator=gen) - 1)
     theta = torch.zeros(n, 2, 3)

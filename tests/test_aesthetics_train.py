@@ -74,3 +74,43 @@ def test_resume_continues_from_checkpoint(tmp_path):
     assert train_main(args[:-6] + ["--threads", "1", "--degrade-per-batch", "0", "--max-steps", "2", "--resume"]) == 0
     second = torch.load(work / "last.pt", weights_only=False)
     assert second["epoch"] == 1 and second["step"] == 2 and len(second["history"]) == 2
+
+
+def test_ensemble_export_averages_runs(tmp_path):
+    from models.ensemble import load_run
+    from models.ensemble import main as ensemble_main
+
+    data = tmp_path / "para"
+    _make_para_like(data, n=24)
+    works = []
+    for seed, width in ((0, "1.0"), (1, "0.5")):
+        work = tmp_path / f"run{seed}"
+        assert train_main(["--data", str(data), "--workdir", str(work), "--out", str(tmp_path / f"m{seed}.onnx"),
+                           "--size", "64", "--batch", "8", "--epochs", "1", "--max-steps", "2", "--threads", "1",
+                           "--degrade-per-batch", "0", "--width", width, "--seed", str(seed), "--crop-min", "0.8"]) == 0
+        works.append(work)
+    out = tmp_path / "ens.onnx"
+    assert ensemble_main(["--workdirs", *map(str, works), "--out", str(out), "--flip"]) == 0
+    x = torch.from_numpy(np.random.default_rng(2).normal(0, 1, (3, 3, 64, 64)).astype(np.float32))
+    with torch.no_grad():
+        nets = [load_run(w)[0] for w in works]
+        ref = torch.stack([n(v) for n in nets for v in (x, x.flip(3))]).mean(0).numpy()
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    np.testing.assert_allclose(sess.run(None, {"image": x.numpy()})[0], ref, atol=1e-4, rtol=0)
+    scorer = load_scorer(out, threads=1)
+    assert scorer.input_size == (64, 64) and "ens2f" in scorer.version
+
+    other = tmp_path / "run_other"
+    assert train_main(["--data", str(data), "--workdir", str(other), "--out", str(tmp_path / "o.onnx"), "--size", "48",
+                       "--batch", "8", "--epochs", "1", "--max-steps", "1", "--threads", "1", "--degrade-per-batch", "0"]) == 0
+    assert ensemble_main(["--workdirs", str(works[0]), str(other), "--out", str(tmp_path / "bad.onnx")]) == 2
+
+
+def test_random_crops_keep_range_and_size():
+    from models.train_aesthetic import random_crops
+
+    src = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (5, 160, 160, 3), dtype=np.uint8))
+    out = random_crops(src, 128, 0.8, torch.Generator().manual_seed(0))
+    assert out.shape == (5, 3, 128, 128) and float(out.min()) >= 0 and float(out.max()) <= 1
+    full = random_crops(src, 160, 1.0, torch.Generator().manual_seed(0))  # crop_min 1: the whole photo, unchanged
+    np.testing.assert_allclose(full.numpy(), src.permute(0, 3, 1, 2).float().numpy() / 255.0, atol=1e-4)
