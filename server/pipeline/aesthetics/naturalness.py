@@ -36,7 +36,7 @@ def nss_features(rgb_u8: np.ndarray) -> np.ndarray:
     brisque = np.asarray(cv2.quality.QualityBRISQUE_computeFeatures(rgb), np.float64).ravel()
     grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     g = grey.astype(np.float32) / 255.0
-    p05, p50, p95 = np.percentile(g, (5, 50, 95))
+    p01, p05, p50, p95, p99 = np.percentile(g, (1, 5, 50, 95, 99))
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     sat = hsv[..., 1].astype(np.float32) / 255.0
     lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
@@ -53,11 +53,11 @@ def nss_features(rgb_u8: np.ndarray) -> np.ndarray:
         lab[..., 1].mean() / 128 - 1, lab[..., 1].std() / 128, lab[..., 2].mean() / 128 - 1, lab[..., 2].std() / 128,
         np.log(lap.var() + 1e-6), np.log(lap_half.var() + 1e-6), np.log(np.hypot(gx, gy).mean() + 1e-6),
     ]
-    stats += sharpness_and_noise(g, lap)
+    stats += sharpness_and_noise(g, lap, p99 - p01)
     return np.nan_to_num(np.concatenate([brisque, np.asarray(stats, np.float64)]), nan=0.0, posinf=0.0, neginf=0.0)
 
 
-def sharpness_and_noise(g: np.ndarray, lap: np.ndarray, grid: int = 8) -> list[float]:
+def sharpness_and_noise(g: np.ndarray, lap: np.ndarray, dynamic_range: float, grid: int = 8) -> list[float]:
     """Where the photo is sharp, how noisy it is, how much tonal range it uses.
 
     Sharpness: log Laplacian energy of each cell of a grid x grid partition, its quantiles and maximum (a sharp subject on
@@ -78,9 +78,8 @@ def sharpness_and_noise(g: np.ndarray, lap: np.ndarray, grid: int = 8) -> list[f
     grad = np.abs(lap[1:-1, 1:-1])
     flat = resp[grad <= np.median(grad)]
     noise = float(np.sqrt(np.pi / 2) * flat.mean() / 6.0) if flat.size else 0.0
-    p01, p99 = np.percentile(g, (1, 99))
     thumb = cv2.resize(g, (16, 16), interpolation=cv2.INTER_AREA)
-    return [q10, q50, q90, float(energy.max()), centre_ratio, np.log(noise + 1e-4), p99 - p01, float(thumb.std())]
+    return [q10, q50, q90, float(energy.max()), centre_ratio, np.log(noise + 1e-4), dynamic_range, float(thumb.std())]
 
 
 class NaturalnessReadout:
