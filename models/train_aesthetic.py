@@ -179,8 +179,9 @@ def export_onnx(model: torch.nn.Module, path: str | Path, size: int, extra_meta:
     return path
 
 
-def load_data(args) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
-    """(images at the model size, the 160-px source photos for crops, labels, train indices, validation indices)."""
+def load_data(args) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(images at the model size, the 160-px source photos (memory-mapped) for crops, labels, train and validation
+    indices)."""
     labels = read_labels(args.data)
     n = len(labels.images)
     cache = Path(args.cache) if args.cache else Path(args.workdir) / "images160.npy"
@@ -197,7 +198,7 @@ def load_data(args) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray,
         rng = np.random.default_rng(args.seed)
         train_idx = np.sort(rng.permutation(train_idx)[: args.limit])
         val_idx = val_idx[: max(4, args.limit // 4)] if len(val_idx) else train_idx[:4]
-    return torch.from_numpy(small), torch.from_numpy(np.asarray(images)), y, train_idx, val_idx
+    return torch.from_numpy(small), images, y, train_idx, val_idx
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -245,8 +246,8 @@ def main(argv: list[str] | None = None) -> int:
     workdir.mkdir(parents=True, exist_ok=True)
 
     images, source, y, train_idx, val_idx = load_data(args)
-    if args.crop_min < 1.0:
-        source = source.clone()  # into memory: random crops read every training photo each epoch
+    # into memory (a writable copy): random crops read every training photo each epoch
+    source = torch.from_numpy(np.array(source)) if args.crop_min < 1.0 else None
     y_t = torch.from_numpy(y)
     val_images = images[torch.from_numpy(val_idx)]
     print(f"train {len(train_idx)} val {len(val_idx)} size {args.size}", file=sys.stderr)
