@@ -275,8 +275,10 @@ def _ordered_axes_values(ev: dict, thr_m: float, thr_deg: float, coarse_m: float
         if abs(v) > thr_deg:
             rot.append((abs(v), ax))
     out = []
+    order = list(_TRANSLATION) + ["turn", "tilt", "roll"]
     for group in (coarse, rot, fine):
-        group.sort(reverse=True)
+        # by size, compared at 1 mm / 0.001 deg so float noise cannot swap two equal errors; ties in a fixed axis order
+        group.sort(key=lambda item: (-round(item[0], 3), order.index(item[1])))
         out.extend(ax for _, ax in group)
     return out
 

@@ -2,6 +2,11 @@
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Property tests draw the same examples on every run (a fixed seed): CI must not pass or fail by luck.
+settings.register_profile("vantage", derandomize=True)
+settings.load_profile("vantage")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

@@ -391,3 +391,10 @@ def test_steady_just_outside_the_capture_margin_is_asked_to_move_not_to_turn():
         t += 0.05
     assert any(a.startswith("move_") for a in actions), actions[:40]
     assert actions[-1] == "capture", actions[-40:]
+
+
+def test_equal_errors_keep_one_order_under_a_quarter_roll():
+    """Regression (found by the property test below): tilt and roll errors of exactly 2 degrees each swapped order when
+    the phone was rolled 90 degrees, because float noise decided the sort."""
+    current, target = pose(0.0, 0.0, 0.0, (0.0, 1.0, 0.0)), pose(0.0, 2.0, 2.0, (0.0, 1.0, 1.0))
+    _same_steps(instruct(rotate_about_view_axis(current, 90.0), target), instruct(current, target))
