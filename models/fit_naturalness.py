@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.para_data import build_cache, read_labels, split_indices
+from models.para_data import DEFAULT_CACHE, build_cache, read_labels, split_indices
 from server.pipeline.aesthetics.naturalness import FEATURE_NAMES, FORMAT, nss_features
 
 
@@ -105,8 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="PARA folder with labels.csv and images/")
     ap.add_argument("--out", default="models/aesthetic.naturalness.json")
-    ap.add_argument("--cache", default=str(Path.home() / ".cache" / "vantage" / "images160.npy"),
-                    help="decoded 160-px uint8 image cache (shared with models.train_aesthetic)")
+    ap.add_argument("--cache", default=str(DEFAULT_CACHE),
+                    help="decoded 160-px uint8 image cache (the one models.para_data writes)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--degraded", type=int, default=4000, help="training photos that get a degraded copy (0 = none)")

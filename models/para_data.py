@@ -18,6 +18,7 @@ import numpy as np
 VAL_FRACTION = 0.10
 SPLIT_SEED = 0
 SPLIT_CSV = Path(__file__).resolve().parent / "para_val_split.csv"
+DEFAULT_CACHE = Path.home() / ".cache" / "vantage" / "para160.npy"  # decoded 160-px photos, shared by the scripts
 
 
 @dataclass
@@ -111,7 +112,7 @@ def write_split_csv(data_dir: str | Path, out: str | Path = SPLIT_CSV) -> Path:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="decode PARA into a uint8 cache and write the validation split CSV")
     ap.add_argument("--data", required=True)
-    ap.add_argument("--cache", default=str(Path.home() / ".cache" / "vantage" / "para160.npy"))
+    ap.add_argument("--cache", default=str(DEFAULT_CACHE))
     ap.add_argument("--size", type=int, default=160)
     args = ap.parse_args(argv)
     labels = read_labels(args.data)
