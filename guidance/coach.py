@@ -49,6 +49,7 @@ _WORDS = {
     "tilt_up": "Tilt up", "tilt_down": "Tilt down", "roll_left": "Roll left", "roll_right": "Roll right",
 }
 _TRANSLATION = ("right", "up", "forward")
+_AXIS_ORDER = _TRANSLATION + ("turn", "tilt", "roll")
 _DEG = 180.0 / math.pi
 _RAD = math.pi / 180.0
 _SQRT3 = math.sqrt(3.0)
@@ -275,10 +276,9 @@ def _ordered_axes_values(ev: dict, thr_m: float, thr_deg: float, coarse_m: float
         if abs(v) > thr_deg:
             rot.append((abs(v), ax))
     out = []
-    order = list(_TRANSLATION) + ["turn", "tilt", "roll"]
     for group in (coarse, rot, fine):
         # by size, compared at 1 mm / 0.001 deg so float noise cannot swap two equal errors; ties in a fixed axis order
-        group.sort(key=lambda item: (-round(item[0], 3), order.index(item[1])))
+        group.sort(key=lambda item: (-round(item[0], 3), _AXIS_ORDER.index(item[1])))
         out.extend(ax for _, ax in group)
     return out
 

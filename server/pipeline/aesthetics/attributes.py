@@ -16,8 +16,6 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from server.pipeline.aesthetics.naturalness import naturalness
-
 WORK_SIZE = 160  # long side of the working image, pixels
 PHI = (1 + 5**0.5) / 2
 
@@ -406,8 +404,10 @@ ESTIMATORS = {
 def compute_attributes(rgb: np.ndarray, analysis: Analysis | None = None) -> dict[str, float]:
     """All named attributes of an RGB uint8 image, each in [-1, 1]."""
     a = analysis or analyse(rgb)
+    from server.pipeline.aesthetics.naturalness import naturalness  # here: naturalness builds on this module
+
     out = {name: round(_clip(fn(a)), 4) for name, fn in ESTIMATORS.items()}
-    nat = naturalness(a.rgb)  # None only when the bundled read-out file is missing
+    nat = naturalness(a)  # None only when the bundled read-out file is missing
     if nat is not None:
         out["naturalness"] = round(_clip(nat), 4)
     return out

@@ -18,6 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from server.pipeline.aesthetics.attributes import Analysis, colourfulness
+
 NATURALNESS_FILE = "aesthetic.naturalness.json"
 FORMAT = "vantage.naturalness/1"
 FEATURE_NAMES = tuple(f"brisque_{i}" for i in range(36)) + (
@@ -29,27 +31,27 @@ FEATURE_NAMES = tuple(f"brisque_{i}" for i in range(36)) + (
 )
 
 
-def nss_features(rgb_u8: np.ndarray) -> np.ndarray:
+def nss_features(rgb_u8: np.ndarray, analysis: Analysis | None = None) -> np.ndarray:
     """The feature vector (len(FEATURE_NAMES),) of an RGB uint8 image at the attributes' working size (long side 160 px:
-    the read-out was fitted at that scale, and NSS statistics depend on scale)."""
+    the read-out was fitted at that scale, and NSS statistics depend on scale). With the attributes' `Analysis` of the
+    same image, its grey image and gradients are reused instead of recomputed (they are the same arrays)."""
     rgb = np.ascontiguousarray(rgb_u8)
     brisque = np.asarray(cv2.quality.QualityBRISQUE_computeFeatures(rgb), np.float64).ravel()
-    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    g = grey.astype(np.float32) / 255.0
+    if analysis is not None:
+        g, gx, gy = analysis.grey, analysis.gx, analysis.gy
+    else:
+        g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+        gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     p01, p05, p50, p95, p99 = np.percentile(g, (1, 5, 50, 95, 99))
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     sat = hsv[..., 1].astype(np.float32) / 255.0
     lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB).astype(np.float32)
-    f = rgb.astype(np.float32)
-    rg, yb = f[..., 0] - f[..., 1], 0.5 * (f[..., 0] + f[..., 1]) - f[..., 2]
-    colourfulness = np.hypot(rg.std(), yb.std()) + 0.3 * np.hypot(rg.mean(), yb.mean())  # Hasler & Suesstrunk 2003
     lap = cv2.Laplacian(g, cv2.CV_32F, ksize=3)
     half = cv2.resize(g, (max(8, g.shape[1] // 2), max(8, g.shape[0] // 2)), interpolation=cv2.INTER_AREA)
     lap_half = cv2.Laplacian(half, cv2.CV_32F, ksize=3)
-    gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     stats = [
         g.mean(), g.std(), p05, p50, p95, (g < 0.03).mean(), (g > 0.97).mean(),
-        sat.mean(), sat.std(), colourfulness / 100.0,
+        sat.mean(), sat.std(), colourfulness(rgb) / 100.0,
         lab[..., 1].mean() / 128 - 1, lab[..., 1].std() / 128, lab[..., 2].mean() / 128 - 1, lab[..., 2].std() / 128,
         np.log(lap.var() + 1e-6), np.log(lap_half.var() + 1e-6), np.log(np.hypot(gx, gy).mean() + 1e-6),
     ]
@@ -130,9 +132,9 @@ def load_readout(path: str | None = None) -> NaturalnessReadout | None:
     return NaturalnessReadout(json.loads(p.read_text()))
 
 
-def naturalness(rgb_working: np.ndarray) -> float | None:
-    """The attribute for one working-size RGB image, or None without a fitted read-out."""
+def naturalness(a: Analysis) -> float | None:
+    """The attribute of an analysed (working-size) image, or None without a fitted read-out."""
     readout = load_readout()
     if readout is None:
         return None
-    return float(readout.attribute(nss_features(rgb_working)[None])[0])
+    return float(readout.attribute(nss_features(a.rgb, a)[None])[0])
