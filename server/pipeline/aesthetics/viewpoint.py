@@ -1,0 +1,91 @@
+"""The viewpoint objective: the score that *decides* where to stand, blind to how an image was made.
+
+The photo score (``Scorer.score``: the learned model, technical quality and ``naturalness`` blended) rates a photograph
+as a photograph, and so it also rates rendering artefacts: blur, ghosted edges, stretched borders. Ranking rendered
+viewpoints with it ranks how sharp each rendering is (nearest to a captured camera wins). The viewpoint objective keeps
+what a viewpoint changes and drops what the renderer changes:
+
+* **image term**: the same learned model, on the image squashed to the model's input, lightly blurred (``blur_sigma``
+  pixels there, where MPI ghosting and sub-pixel resampling vanish) and averaged over a small grid of shifts (test-time
+  averaging: one 1-pixel shift moved the raw model by as much as the spread between photos). No quality terms.
+* **subject term**: from the scene's 3D subject (``server.pipeline.subject``) projected into the candidate camera:
+  ``subject_weight * placement`` (thirds or middle is good, edges are bad) and ``cut_penalty`` when the frame cuts the
+  subject, so a cut candidate never wins over one that frames it whole. It needs a pose, so photos without one get the
+  image term alone.
+
+Both are deterministic; the spread over the shifts is kept, so decisions can weigh a gain against noise. The settings
+were chosen on the fox capture's photos (``benchmarks.score_stability`` reports them on flower).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from server.pipeline.subject import Framing, FramingConfig
+
+
+@dataclass
+class ViewpointConfig:
+    """The viewpoint objective's settings (see the module docstring)."""
+
+    blur_sigma: float = 1.0  # Gaussian blur at the model's input size, pixels
+    shift_px: float = 1.0  # test-time shifts: a shift_grid x shift_grid lattice over +-shift_px at the input size
+    shift_grid: int = 3
+    subject_weight: float = 0.02  # weight of the subject's placement ([-1, 1]) in the objective
+    cut_penalty: float = 1.0  # subtracted when the candidate cuts the subject: below every whole framing
+    framing: FramingConfig = field(default_factory=FramingConfig)
+
+
+@dataclass
+class ViewpointScores:
+    """The image term per image: mean over the test-time shifts and their spread (std)."""
+
+    mean: np.ndarray  # (N,)
+    spread: np.ndarray  # (N,)
+
+
+class ViewpointObjective:
+    """Scores images (and, given a subject framing, viewpoints) with a learned aesthetics model."""
+
+    def __init__(self, model, config: ViewpointConfig | None = None):
+        self.model = model  # an OnnxAestheticModel (the scorer's)
+        self.config = config or ViewpointConfig()
+
+    @property
+    def name(self) -> str:
+        c = self.config
+        return f"viewpoint(blur {c.blur_sigma:g}px, {c.shift_grid}x{c.shift_grid} shifts of {c.shift_px:g}px)"
+
+    def _views(self, rgb: np.ndarray) -> list[np.ndarray]:
+        """The image at the model's input size, blurred, under each test-time shift."""
+        h, w = self.model.input_size
+        a = np.asarray(rgb)
+        interp = cv2.INTER_AREA if a.shape[0] > h else cv2.INTER_LINEAR
+        x = cv2.resize(a, (w, h), interpolation=interp).astype(np.float32)
+        c = self.config
+        if c.blur_sigma > 0:
+            x = cv2.GaussianBlur(x, (0, 0), c.blur_sigma)
+        steps = np.linspace(-c.shift_px, c.shift_px, c.shift_grid) if c.shift_grid > 1 else np.zeros(1)
+        out = []
+        for dy in steps:
+            for dx in steps:
+                m = np.float32([[1, 0, dx], [0, 1, dy]])
+                v = x if dx == 0 and dy == 0 else cv2.warpAffine(x, m, (w, h), flags=cv2.INTER_LINEAR,
+                                                                 borderMode=cv2.BORDER_REFLECT)
+                out.append(np.clip(v + 0.5, 0, 255).astype(np.uint8))
+        return out
+
+    def image_scores(self, images: list[np.ndarray], batch_size: int = 72) -> ViewpointScores:
+        """The image term of each RGB uint8 image: mean and spread over the test-time shifts."""
+        if not len(images):
+            return ViewpointScores(np.zeros(0), np.zeros(0))
+        views = [v for img in images for v in self._views(img)]
+        unit = self.model.to_unit(self.model.raw(views, batch_size)).reshape(len(images), -1).astype(np.float64)
+        return ViewpointScores(unit.mean(1), unit.std(1))
+
+    def subject_term(self, framing: Framing) -> np.ndarray:
+        """What the subject adds to each candidate's objective (N,)."""
+        c = self.config
+        return c.subject_weight * framing.placement - c.cut_penalty * framing.cuts.astype(np.float64)

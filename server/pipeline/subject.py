@@ -1,0 +1,151 @@
+"""The subject of a capture, from geometry alone, and how a camera frames it (pure functions, no pixels, no I/O).
+
+A photographer who captures 30-40 views of something points every camera at it: the point the basis views' optical
+axes pass closest to is the subject's centre (least squares over the rays). A forward-facing capture, whose axes are
+nearly parallel, does not pin that point down along the axes; there the centre is taken on the mean viewing axis at
+the capture's focus depth. The subject's extent is the sparse 3D points around that centre (when the scene has them),
+or a sphere sized from how much of the basis frames a subject usually fills.
+
+Projected into any candidate camera, the subject says what no 2D aesthetic scorer can: whether the frame holds all of
+it, how big it is, where it sits. A candidate that *cuts* the subject (less than ``FramingConfig.min_inside`` of its
+projected extent inside the frame, or its centre within ``edge_margin`` of an edge) never wins over one that frames
+it whole. A scene may also name its subject (``scene.json``'s optional top-level ``"subject": {"center": [x, y, z],
+"radius": r}``, e.g. from a tap on the phone); that overrides the estimate.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.pipeline.geometry import camera_center, project, viewing_direction
+
+SUBJECT_FILL = 0.5  # the subject's diameter as a fraction of the basis frames' short side, when no points say more
+MIN_POINTS = 30  # fewer sparse points near the centre than this: use the sphere
+SPHERE_SAMPLES = 200
+CONVERGENCE_MIN_ANGLE_DEG = 8.0  # axes spread less than this (forward-facing): the centre is on the mean axis
+
+
+@dataclass
+class Subject:
+    """The 3D subject: its centre, points that sample its extent, and where the estimate came from."""
+
+    center_world: np.ndarray  # (3,)
+    points_world: np.ndarray  # (M, 3) samples of the subject's extent
+    radius: float  # scene units
+    source: str  # "rays" | "axis" | "given"
+
+    def to_json(self) -> dict:
+        return {"center": np.round(self.center_world, 6).tolist(), "radius": round(float(self.radius), 6),
+                "source": self.source, "points": int(len(self.points_world))}
+
+
+@dataclass
+class FramingConfig:
+    """When a candidate cuts the subject, and how much the subject's placement counts in the viewpoint objective."""
+
+    min_inside: float = 0.9  # share of the subject's projected extent that must be inside the frame
+    edge_margin: float = 0.05  # the projected centre must be at least this far (fraction of the frame) from every edge
+
+
+@dataclass
+class Framing:
+    """How each of N cameras frames the subject; arrays of shape (N,)."""
+
+    inside: np.ndarray  # share of the subject's projected extent (its bounding box of points) inside the frame
+    center_xy: np.ndarray  # (N, 2) projected centre, fractions of the frame (0..1 inside)
+    size: np.ndarray  # area of the projected box inside the frame, as a fraction of the frame
+    cuts: np.ndarray  # bool: less than min_inside inside, centre near an edge, or the subject behind the camera
+    placement: np.ndarray  # [-1, 1]: centre near a third-line intersection or the middle (+1), near the edges (-1)
+
+    def entry(self, i: int) -> dict:
+        return {"inside": round(float(self.inside[i]), 4), "center": np.round(self.center_xy[i], 4).tolist(),
+                "size": round(float(self.size[i]), 4), "cuts": bool(self.cuts[i]),
+                "placement": round(float(self.placement[i]), 4)}
+
+
+def ray_convergence(cam_from_world: np.ndarray) -> tuple[np.ndarray, float]:
+    """The point closest (least squares) to all the cameras' optical axes, and the axes' angular spread in degrees."""
+    m = np.asarray(cam_from_world, dtype=np.float64)
+    c = camera_center(m)
+    d = viewing_direction(m)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # projectors orthogonal to each axis
+    A, b = P.sum(0), np.einsum("nij,nj->i", P, c)
+    mean_d = d.mean(0)
+    spread = float(np.degrees(np.arccos(np.clip(d @ (mean_d / np.linalg.norm(mean_d)), -1, 1))).max())
+    return np.linalg.lstsq(A, b, rcond=None)[0], spread
+
+
+def estimate_subject(cam_from_world: np.ndarray, K: np.ndarray, width: int, height: int, focus_depth: float,
+                     points_world: np.ndarray | None = None, given: dict | None = None) -> Subject:
+    """The subject the basis views look at (see the module docstring). ``K``/``width``/``height``: the basis camera."""
+    m = np.asarray(cam_from_world, dtype=np.float64)[:, :3]
+    centres = camera_center(m)
+    if given is not None:
+        center, radius, source = np.asarray(given["center"], dtype=np.float64), float(given["radius"]), "given"
+    else:
+        center, spread = ray_convergence(m)
+        mean_axis = viewing_direction(m).mean(0)
+        mean_axis /= np.linalg.norm(mean_axis)
+        ahead = float((center - centres.mean(0)) @ mean_axis)
+        source = "rays"
+        if len(m) < 2 or spread < CONVERGENCE_MIN_ANGLE_DEG or not np.isfinite(center).all() or ahead <= 0:
+            center, source = centres.mean(0) + focus_depth * mean_axis, "axis"
+        distance = float(np.median(np.linalg.norm(centres - center, axis=1)))
+        f = float(min(K[0, 0], K[1, 1]))
+        radius = 0.5 * SUBJECT_FILL * min(width, height) / f * distance  # half the fill of the short side
+    pts = None
+    if points_world is not None and len(points_world):
+        p = np.asarray(points_world, dtype=np.float64)
+        near = p[np.linalg.norm(p - center, axis=1) <= radius]
+        if len(near) >= MIN_POINTS:
+            pts = near[:: max(1, len(near) // 2000)]
+    if pts is None:
+        pts = center + radius * fibonacci_sphere(SPHERE_SAMPLES)
+    return Subject(center, pts, radius, source)
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """``n`` nearly evenly spread unit vectors (a deterministic sample of the sphere)."""
+    i = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * i / n)
+    theta = np.pi * (1 + 5 ** 0.5) * i
+    return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+
+
+def placement_score(center_xy: np.ndarray) -> np.ndarray:
+    """[-1, 1] for projected centres (N, 2): +1 at a third-line intersection or the middle (a single subject may sit
+    either way), falling off with distance (sigma 0.1 of the frame), -1 at the edges."""
+    xy = np.asarray(center_xy, dtype=np.float64).reshape(-1, 2)
+    anchors = np.array([(x, y) for x in (1 / 3, 2 / 3) for y in (1 / 3, 2 / 3)] + [(0.5, 0.5)])
+    d = np.linalg.norm(xy[:, None] - anchors[None], axis=2).min(1)
+    return np.clip(2 * np.exp(-0.5 * (d / 0.1) ** 2) - 1, -1, 1)
+
+
+def frame_subject(subject: Subject, K: np.ndarray, width: int, height: int, cam_from_world: np.ndarray,
+                  config: FramingConfig | None = None) -> Framing:
+    """Project the subject into each camera (N, 3, 4) of intrinsics ``K`` and size ``width x height``."""
+    config = config or FramingConfig()
+    poses = np.asarray(cam_from_world, dtype=np.float64).reshape(-1, 3, 4)
+    size = np.array([width, height], dtype=np.float64)
+    inside, centre, area, cuts = (np.zeros(len(poses)) for _ in range(4))
+    centre = np.zeros((len(poses), 2))
+    for i, pose in enumerate(poses):
+        uv_c, z_c = project(K, pose, subject.center_world[None])
+        uv, z = project(K, pose, subject.points_world)
+        front = z > 1e-6
+        if z_c[0] <= 1e-6 or front.mean() < 0.999:
+            centre[i] = (0.5, 0.5) if z_c[0] <= 1e-6 else uv_c[0] / size
+            cuts[i] = 1
+            continue
+        xy = uv / size
+        lo, hi = np.percentile(xy, 2, axis=0), np.percentile(xy, 98, axis=0)
+        box = np.prod(np.maximum(hi - lo, 1e-9))
+        inner = np.prod(np.clip(np.minimum(hi, 1) - np.maximum(lo, 0), 0, None))
+        inside[i] = inner / box
+        centre[i] = uv_c[0] / size
+        area[i] = inner
+        near_edge = (centre[i] < config.edge_margin).any() or (centre[i] > 1 - config.edge_margin).any()
+        cuts[i] = float(inside[i] < config.min_inside or near_edge)
+    return Framing(inside, centre, area, cuts.astype(bool), placement_score(centre))
