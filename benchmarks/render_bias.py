@@ -1,0 +1,176 @@
+"""Render-bias benchmark: does the viewpoint objective see how an image was made, and does the search rank distance?
+
+1. Leave-out over every view, as k folds (``benchmarks.holdout``): fold k holds out the views i with ``i % folds == k``,
+   builds MPIs from the rest, and renders the held-out poses with the reference camera at the scoring width, so every
+   view gets one rendering that never saw its photo. Each photo (resized to the scoring size as the recommender does)
+   and its rendering are scored with the viewpoint objective's image term and with the photo score (the full scorer's
+   ``overall``). The viewpoint objective's subject term depends only on the pose, which a photo and its rendering
+   share, so it cancels in the gap and is left out here. Printed: ``mean_gap`` (photo minus rendering, viewpoint
+   objective), ``spearman_photo_vs_render`` (viewpoint objective, across the views), the same two for the photo score
+   (``photo_score_mean_gap``, ``photo_score_spearman``), the photos' spread (std) under each score, and the held-out
+   PSNR at the scoring size as context.
+2. ``run_recommendation`` on the scene, cold (fresh temporary cache): over result.json's valid candidates that are not
+   captured poses (``kind != "basis"``), ``distance_spearman`` = Spearman of their ``overall`` (the decision's
+   objective) against the distance of their camera centre (``C = -R^T t``) to the nearest captured camera centre.
+   A search that ranks rendering sharpness gives a strongly negative value.
+
+Targets (issue #13): ``|mean_gap| <= 0.01``, ``spearman_photo_vs_render >= 0.8``, ``|distance_spearman| <= 0.15``.
+
+    python -m benchmarks.render_bias --scene ../shared/data/scenes/flower --images images_8 [--folds 8] [--planes 32]
+
+Prints one JSON object on stdout; progress goes to stderr. Nothing is written beside the scene (MPIs and the
+recommendation go to temporary folders).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+TARGETS = {"abs_mean_gap_max": 0.01, "spearman_min": 0.8, "abs_distance_spearman_max": 0.15}
+
+
+def camera_centers(cam_from_world) -> np.ndarray:
+    """Camera centres ``-R^T t`` of (N, 3, 4) (or 3x4) ``cam_from_world`` matrices, (N, 3)."""
+    m = np.asarray(cam_from_world, np.float64).reshape(-1, 3, 4)
+    R, t = m[:, :, :3], m[:, :, 3]
+    return -np.einsum("nji,nj->ni", R, t)
+
+
+def nearest_distance(centers: np.ndarray, captured: np.ndarray) -> np.ndarray:
+    """Distance of each centre (N, 3) to the nearest captured centre (M, 3)."""
+    d = np.linalg.norm(centers[:, None, :] - captured[None, :, :], axis=-1)
+    return d.min(axis=1)
+
+
+def distance_spearman(candidates: list[dict], captured_centers: np.ndarray) -> dict:
+    """Spearman of the valid, non-basis candidates' ``overall`` against their distance to the nearest capture."""
+    from benchmarks.score_stability import spearman
+
+    use = [c for c in candidates if c.get("valid") and c.get("kind") != "basis" and c.get("overall") is not None]
+    if len(use) < 3:
+        return {"distance_spearman": None, "distance_candidates": len(use)}
+    overall = np.array([float(c["overall"]) for c in use])
+    dist = nearest_distance(camera_centers([c["cam_from_world"] for c in use]), captured_centers)
+    rho = spearman(overall, dist)
+    return {"distance_spearman": None if rho is None else round(rho, 4), "distance_candidates": len(use),
+            "distance_median": round(float(np.median(dist)), 6)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.render_bias", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scene", required=True, help="a scene folder (scene.json) or a capture (LLFF, COLMAP, ...)")
+    ap.add_argument("--images", default=None, help="image folder of the capture, e.g. images_8")
+    ap.add_argument("--folds", type=int, default=8, help="leave-out folds: fold k holds out views i %% FOLDS == k")
+    ap.add_argument("--planes", type=int, default=32)
+    ap.add_argument("--scoring-width", type=int, default=256)
+    ap.add_argument("--device", choices=("cpu", "cuda"), default=None)
+    ap.add_argument("--aesthetic-model", default=None, help="plug-in ONNX model (default: the bundled one)")
+    ap.add_argument("--no-recommend", action="store_true", help="skip the recommendation (no distance_spearman)")
+    args = ap.parse_args(argv)
+
+    from benchmarks.holdout import holdout_renderings
+    from benchmarks.score_stability import spearman
+    from server.pipeline.aesthetics import load_scorer
+    from server.pipeline.aesthetics.viewpoint import ViewpointConfig, ViewpointObjective
+    from server.pipeline.image_metrics import psnr
+    from server.pipeline.recommend import load_input
+
+    t0 = time.perf_counter()
+    tmp = tempfile.TemporaryDirectory(prefix="vantage-render-bias-")
+    work = Path(tmp.name)
+    os.environ.setdefault("VANTAGE_CACHE_DIR", str(work / "user-cache"))
+    try:
+        scene, how = load_input(Path(args.scene), images=args.images, cache_dir=work / "load-cache",
+                                show_progress=True)
+        print(f"{len(scene.views)} views ({how}); leave-out in {args.folds} folds, {args.planes} planes ...",
+              file=sys.stderr)
+        photos, renders, poses, coverage = holdout_renderings(scene, args.folds, args.planes, args.scoring_width,
+                                                              work / "holdout-mpi", device=args.device,
+                                                              with_coverage=True)
+        holdout_seconds = time.perf_counter() - t0
+        print("scoring photos and renderings ...", file=sys.stderr)
+        scorer = load_scorer(args.aesthetic_model)
+        objective = ViewpointObjective(scorer.model, ViewpointConfig())
+        vp_photo = objective.image_scores(photos).mean
+        vp_render = objective.image_scores(renders).mean
+        ps_photo = np.array([a.overall for a in scorer.score(photos)], np.float64)
+        ps_render = np.array([a.overall for a in scorer.score(renders)], np.float64)
+        psnrs = [psnr(r, p) for r, p in zip(renders, photos)]
+        gap, ps_gap = vp_photo - vp_render, ps_photo - ps_render
+        vp_spread = float(np.std(vp_photo))
+        ps_spread = float(np.std(ps_photo))
+        result = {
+            "n": len(photos), "scene": str(args.scene), "images": args.images, "folds": args.folds,
+            "planes": args.planes, "scoring_width": args.scoring_width,
+            "mean_gap": round(float(gap.mean()), 6),
+            "spearman_photo_vs_render": _r(spearman(vp_photo, vp_render)),
+            "spread": round(vp_spread, 6),
+            "gap_over_spread": round(float(gap.mean()) / vp_spread, 4) if vp_spread > 0 else None,
+            "renders_below_photo": int((gap > 0).sum()),
+            "photo_score_mean_gap": round(float(ps_gap.mean()), 6),
+            "photo_score_spearman": _r(spearman(ps_photo, ps_render)),
+            "photo_score_spread": round(ps_spread, 6),
+            "photo_score_renders_below_photo": int((ps_gap > 0).sum()),
+            "holdout_psnr_mean": round(float(np.mean(psnrs)), 3),
+            "holdout_coverage_mean": round(float(np.mean(coverage)), 4),
+            "holdout_seconds": round(holdout_seconds, 2),
+        }
+        if args.no_recommend:
+            result.update({"distance_spearman": None, "distance_note": "skipped (--no-recommend)"})
+        else:
+            result.update(_distance(args, work, scene))
+        ok_gap = abs(result["mean_gap"]) <= TARGETS["abs_mean_gap_max"]
+        ok_sp = result["spearman_photo_vs_render"] is not None and \
+            result["spearman_photo_vs_render"] >= TARGETS["spearman_min"]
+        ds = result.get("distance_spearman")
+        ok_dist = None if ds is None else abs(ds) <= TARGETS["abs_distance_spearman_max"]
+        result.update({
+            "targets": dict(TARGETS),
+            "meets": {"abs_mean_gap": ok_gap, "spearman": ok_sp, "abs_distance_spearman": ok_dist},
+            "viewpoint_meets_targets": bool(ok_gap and ok_sp and ok_dist) if ok_dist is not None else None,
+            "objective": objective.name, "scorer": str(getattr(scorer, "name", "")),
+            "seconds": round(time.perf_counter() - t0, 2),
+        })
+    finally:
+        tmp.cleanup()
+    print(json.dumps(result))
+    return 0
+
+
+def _r(x, nd=4):
+    return None if x is None else round(float(x), nd)
+
+
+def _distance(args, work: Path, scene) -> dict:
+    """Run the recommendation cold and measure how its candidates' scores follow distance to the captures."""
+    from server.pipeline.recommend import run_recommendation
+
+    print("recommendation (cold) ...", file=sys.stderr)
+    t = time.perf_counter()
+    out = work / "out"
+    try:
+        run_recommendation(Path(args.scene), out, images=args.images, device=args.device,
+                           aesthetic_model=args.aesthetic_model, scoring_width=args.scoring_width, planes=args.planes,
+                           cache_dir=work / "cache", show_progress=True)
+        doc = json.loads((out / "result.json").read_text())
+    except Exception as exc:  # noqa: BLE001 - the rest of the benchmark stands on its own
+        print(f"recommendation failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return {"distance_spearman": None, "distance_note": f"recommendation failed: {type(exc).__name__}: {exc}"}
+    cands = doc.get("candidates", [])
+    res = distance_spearman(cands, scene.centers)
+    res.update({"candidates_basis": sum(1 for c in cands if c.get("kind") == "basis"),
+                "candidates_with_kind": sum(1 for c in cands if "kind" in c),
+                "decision": doc.get("decision"), "recommend_seconds": round(time.perf_counter() - t, 2)})
+    return res
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""The viewpoint benchmarks (score_stability, render_bias's held-out renderings) on small synthetic data."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks import holdout, score_stability
+from benchmarks.render_bias import camera_centers, distance_spearman, nearest_distance
+from server.pipeline.image_metrics import psnr
+
+
+@pytest.fixture(scope="module")
+def synthetic_scene(tmp_path_factory):
+    from server.pipeline.synthetic import make_scene
+
+    folder = tmp_path_factory.mktemp("viewpoint-bench")
+    return make_scene(folder / "scene", n_views=12, width=160, height=120)
+
+
+def _dot(h=40, w=60, y=20, x=30) -> np.ndarray:
+    img = np.zeros((h, w, 3), np.uint8)
+    img[y, x] = 255
+    return img
+
+
+def _centroid(img: np.ndarray) -> tuple[float, float]:
+    g = img[..., 0].astype(np.float64)
+    ys, xs = np.mgrid[: g.shape[0], : g.shape[1]]
+    return float((g * ys).sum() / g.sum()), float((g * xs).sum() / g.sum())
+
+
+@pytest.mark.parametrize("dx", [0.5, 1.0, 2.0])
+def test_shift_moves_a_dot_by_dx(dx):
+    img = _dot()
+    out = score_stability.shift(img, dx)
+    assert out.shape == img.shape and out.dtype == np.uint8
+    y0, x0 = _centroid(img)
+    y1, x1 = _centroid(out)
+    assert x1 - x0 == pytest.approx(dx, abs=0.02)
+    assert y1 == pytest.approx(y0, abs=1e-6)
+    if dx == 1.0:  # a whole pixel: the dot lands exactly one pixel to the right
+        assert out[20, 31, 0] == 255 and out[20, 30, 0] == 0
+
+
+def test_shift_reflects_borders():
+    img = np.full((10, 12, 3), 100, np.uint8)
+    out = score_stability.shift(img, 2.0)
+    assert (out == 100).all()  # no black band where the content moved away from the edge
+
+
+def test_rescale_gives_95_percent():
+    img = np.random.default_rng(0).integers(0, 256, (378, 504, 3), np.uint8)
+    out = score_stability.rescale(img)
+    assert out.shape == (round(378 * 0.95), round(504 * 0.95), 3)
+    assert score_stability.rescale(np.zeros((100, 200, 3), np.uint8)).shape == (95, 190, 3)
+    flat = np.full((100, 200, 3), 77, np.uint8)
+    assert (score_stability.rescale(flat) == 77).all()  # area averaging keeps a flat image flat
+
+
+def test_jpeg_reencodes_close_but_not_identical(synthetic_scene):
+    img = synthetic_scene.load_image(0)
+    out = score_stability.jpeg(img)
+    assert out.shape == img.shape and out.dtype == np.uint8
+    assert not np.array_equal(out, img)
+    assert psnr(out, img) > 28
+    assert psnr(score_stability.jpeg(img, 10), img) < psnr(out, img)
+
+
+def test_to_scoring_width_keeps_aspect():
+    img = np.zeros((378, 504, 3), np.uint8)
+    assert score_stability.to_scoring_width(img, 256).shape == (192, 256, 3)
+    assert score_stability.to_scoring_width(np.zeros((359, 479, 3), np.uint8), 256).shape == (192, 256, 3)
+
+
+def test_stability_statistics():
+    orig = np.array([0.1, 0.2, 0.3, 0.4])
+    s = score_stability.stability(orig, {"same": orig.copy(), "reversed": orig[::-1].copy()})
+    assert s["same"]["spearman"] == pytest.approx(1.0) and s["same"]["mean_abs_change"] == 0
+    assert s["reversed"]["spearman"] == pytest.approx(-1.0)
+    assert s["reversed"]["mean_abs_change"] == pytest.approx(0.2)
+    assert s["reversed"]["change_over_spread"] == pytest.approx(0.2 / np.std(orig), abs=1e-3)
+    assert score_stability.meets(s, ["same"]) and not score_stability.meets(s, ["same", "reversed"])
+
+
+def test_fold_split_holds_every_view_out_once():
+    n, folds = 13, 4
+    seen = []
+    for k in range(folds):
+        held, basis = holdout.fold_split(n, folds, k)
+        assert all(i % folds == k for i in held) and not set(held) & set(basis)
+        assert sorted(held + basis) == list(range(n))
+        seen += held
+    assert sorted(seen) == list(range(n))
+
+
+def test_holdout_renderings_one_per_view_without_leaking(synthetic_scene, tmp_path, monkeypatch):
+    import server.pipeline.mpi as mpi
+
+    built = []
+    real = mpi.build_mpis
+
+    def spy(scene, *a, **kw):
+        built.append([v.name for v in scene.views])
+        return real(scene, *a, **kw)
+
+    monkeypatch.setattr(mpi, "build_mpis", spy)
+    scene = synthetic_scene
+    folds = 3
+    photos, renders, poses, coverage = holdout.holdout_renderings(scene, folds, 8, 128, tmp_path / "cache",
+                                                                  with_coverage=True)
+    n = len(scene.views)
+    assert len(photos) == len(renders) == n and poses.shape == (n, 3, 4) and coverage.shape == (n,)
+    for i, view in enumerate(scene.views):
+        assert np.allclose(poses[i], np.asarray(view.cam_from_world)[:3])
+    assert all(p.shape == (96, 128, 3) and p.dtype == np.uint8 for p in photos)
+    assert all(r.shape == (96, 128, 3) and r.dtype == np.uint8 for r in renders)
+    # each fold's MPIs were built without the views it renders
+    assert len(built) == folds
+    for k, names in enumerate(built):
+        held = {scene.views[i].name for i in range(n) if i % folds == k}
+        assert held and not held & set(names) and len(names) == n - len(held)
+    values = [psnr(r, p) for r, p in zip(renders, photos)]
+    assert min(values) > 18, values
+    # and a rendering resembles its own photo more than a far-away view's photo
+    own = np.mean(values)
+    other = np.mean([psnr(renders[i], photos[(i + n // 2) % n]) for i in range(n)])
+    assert own > other + 1.0, (own, other)
+
+
+def test_holdout_rejects_too_few_views(synthetic_scene, tmp_path):
+    with pytest.raises(ValueError):
+        holdout.holdout_renderings(synthetic_scene, 1, 8, 64, tmp_path)
+
+
+def test_camera_centres_and_distance():
+    R = np.eye(3)
+    poses = np.stack([np.hstack([R, -R @ np.array([[1.0], [2.0], [3.0]])]),
+                      np.hstack([R, np.zeros((3, 1))])])
+    assert np.allclose(camera_centers(poses), [[1, 2, 3], [0, 0, 0]])
+    d = nearest_distance(np.array([[0.0, 0, 1], [1, 2, 3]]), camera_centers(poses))
+    assert np.allclose(d, [1.0, 0.0])
+    # overall falling with distance: strongly negative; basis and invalid candidates are left out
+    cands = [{"cam_from_world": np.hstack([R, -np.array([[x], [0.0], [0.0]])]).tolist(), "overall": 1 - x,
+              "valid": True, "kind": "grid"} for x in (0.1, 0.2, 0.3, 0.4)]
+    cands += [{"cam_from_world": np.hstack([R, np.zeros((3, 1))]).tolist(), "overall": 5.0, "valid": True,
+               "kind": "basis"},
+              {"cam_from_world": np.hstack([R, -np.array([[9.0], [0], [0]])]).tolist(), "overall": 9.0,
+               "valid": False, "kind": "grid"}]
+    res = distance_spearman(cands, np.zeros((1, 3)))
+    assert res["distance_spearman"] == pytest.approx(-1.0) and res["distance_candidates"] == 4
+
+
+def test_score_stability_main_prints_one_json(synthetic_scene, tmp_path, capsys):
+    import cv2
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for i in range(6):
+        cv2.imwrite(str(folder / f"p{i}.png"), cv2.cvtColor(synthetic_scene.load_image(2 * i), cv2.COLOR_RGB2BGR))
+    assert score_stability.main(["--scene", str(folder)]) == 0
+    out = capsys.readouterr().out.strip()
+    assert len(out.splitlines()) == 1
+    doc = json.loads(out)
+    assert doc["n"] == 6
+    names = ["shift_0.5", "shift_1", "shift_2", "jpeg_q90", "resize_0.95"]
+    assert doc["perturbations"] == names
+    for score in ("viewpoint", "photo"):
+        assert doc[score]["spread"] > 0
+        for name in names:
+            entry = doc[score][name]
+            assert set(entry) == {"spearman", "mean_abs_change", "change_over_spread"}
+            assert entry["mean_abs_change"] >= 0
+            assert -1 <= entry["spearman"] <= 1
+            assert entry["change_over_spread"] == pytest.approx(entry["mean_abs_change"] / doc[score]["spread"],
+                                                                rel=1e-2, abs=1e-4)
+    assert doc["targets"] == {"spearman_min": 0.9, "change_over_spread_max": 0.25}
+    assert isinstance(doc["viewpoint_meets_targets"], bool)
+    assert doc["seconds"] > 0
