@@ -28,7 +28,9 @@ class LiveSession:
     token_sha256: str
     plan: object | None = None  # guidance.plan.CapturePlan
     coverage: dict = field(default_factory=lambda: {"done": [], "total": 0, "next": None})
-    best_world_from_cam: np.ndarray | None = None  # 4x4 GL, from the recommendation's ar_world_from_cam
+    best_world_from_cam: np.ndarray | None = None  # 4x4 GL: the guidance target (result "target", else "best")
+    target_kind: str = "best"  # "best" (the recommended move) or "photo" (decision keep_photo: back to a photo)
+    target_problem: str | None = None  # why the result's target cannot be guided to (a malformed pose), if so
     coach: object | None = None  # guidance.coach.Coach
     coach_mode: str | None = None
     coach_target: object = None
@@ -81,14 +83,12 @@ class Vantage:
                  self.db.query("SELECT meta_json FROM views WHERE session_id = ? ORDER BY seq", (live.id,))]
         plan = plans.plan_from_json(row["plan_json"]) if row["plan_json"] else None
         coverage = plans.coverage(plan, [p for p in poses if p is not None])
-        best = None
+        best, kind, problem = None, "best", None
         if row["result_job"]:
-            result = self.result_document(live.id, row["result_job"])
-            ar = ((result or {}).get("best") or {}).get("ar_world_from_cam")
-            if isinstance(ar, list) and len(ar) == 16:
-                best = np.asarray(ar, dtype=np.float64).reshape(4, 4).T
+            best, kind, problem = guidance_target(self.result_document(live.id, row["result_job"]))
         with live.lock:
             live.plan, live.coverage, live.best_world_from_cam = plan, coverage, best
+            live.target_kind, live.target_problem = kind, problem
             if live.coach is None and row["coach_state"]:
                 live.coach = plans.coach_from_state(row["coach_state"], self.config)
 
@@ -108,6 +108,50 @@ class Vantage:
     def close(self) -> None:
         self.jobs.shutdown()
         self.db.close()
+
+
+def ar_matrix(value) -> np.ndarray | None:
+    """A 4x4 world_from_cam from 16 column-major numbers of a rigid pose; None when ``value`` is anything else."""
+    if not isinstance(value, list) or len(value) != 16 \
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+        return None
+    M = np.asarray(value, dtype=np.float64).reshape(4, 4).T
+    if not np.isfinite(M).all() or np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-3 or np.abs(M[:3, 3]).max() > 1e6:
+        return None
+    R = M[:3, :3]
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) <= 0:
+        return None
+    return M
+
+
+def guidance_target(result: dict | None) -> tuple[np.ndarray | None, str, str | None]:
+    """Where final-mode guidance leads, from a result document: (4x4 world_from_cam or None, kind, problem).
+
+    ``result["target"]["ar_world_from_cam"]`` when the result has a target (issue 13: with ``"decision":
+    "keep_photo"`` it is the kept photo's pose, kind "photo"), else ``best.ar_world_from_cam`` (older results).
+    A target whose pose is malformed falls back to ``best`` when the decision is a move (the target is the best
+    move then); with keep_photo it is a problem, never a silent walk to the move the recommender advised against.
+    """
+    if not isinstance(result, dict):
+        return None, "best", None
+    best = result.get("best") if isinstance(result.get("best"), dict) else {}
+    best_ar = best.get("ar_world_from_cam")
+    target = result.get("target")
+    if not isinstance(target, dict):
+        return ar_matrix(best_ar), "best", None
+    keep = result.get("decision") == "keep_photo" or target.get("kind") == "photo"
+    kind = "photo" if keep else "best"
+    ar = target.get("ar_world_from_cam")
+    if ar is None:
+        return None, kind, None  # the scene is not in the phone's AR frame: no guidance, as for best
+    M = ar_matrix(ar)
+    if M is not None:
+        return M, kind, None
+    if not keep and ar_matrix(best_ar) is not None:
+        return ar_matrix(best_ar), "best", None
+    what = f"photo {target.get('name')}" if keep and isinstance(target.get("name"), str) else "target"
+    return None, kind, (f"the recommendation's {what} has a malformed pose (target.ar_world_from_cam must be 16 "
+                        f"numbers, column-major, of a rigid transform); run the recommendation again")
 
 
 def service() -> Vantage:

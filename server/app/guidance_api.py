@@ -78,10 +78,12 @@ def guidance(session_id: str):
             target_key = ("cell", coverage["next"])
             target = plans.cell_world_from_cam(live.plan, coverage["next"])
         else:
+            if live.target_problem:
+                raise ApiError(409, live.target_problem, code="bad_target")
             if live.best_world_from_cam is None:
                 raise ApiError(409, "there is no recommended pose in the phone's frame yet; run the recommendation",
                                code="no_recommendation")
-            target_key = ("best",)
+            target_key = (live.target_kind,)  # "best" (the recommended move) or "photo" (back to the kept photo)
             target = live.best_world_from_cam
         if live.coach is None:
             live.coach = plans.new_coach(cfg)
@@ -96,5 +98,5 @@ def guidance(session_id: str):
         v = service()
         with v.db.transaction() as conn:
             conn.execute("UPDATE sessions SET coach_state = ? WHERE id = ?", (state, session_id))
-    out.update(mode=mode, target=target_key[1] if mode == "capture" else "best", done=False, coverage=coverage)
+    out.update(mode=mode, target=target_key[1] if mode == "capture" else target_key[0], done=False, coverage=coverage)
     return jsonify(out)

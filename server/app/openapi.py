@@ -57,6 +57,53 @@ UPLOAD = {"multipart/form-data": {
                               "meta": {"type": "string", "description": "a JSON object as in components/schemas/ViewMeta"}}},
     "encoding": {"image": {"contentType": "image/jpeg, image/png"}}}}
 
+M3x4 = {"type": "array", "items": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
+        "minItems": 3, "maxItems": 3, "description": "cam_from_world, OpenCV convention (x right, y down, z forward)"}
+VIEWPOINT = {"type": "object", "description": "the viewpoint objective (the decision's score): mean and spread under "
+                                             "small jitter", "properties": {"mean": {"type": "number"},
+                                                                            "spread": {"type": "number"}}}
+POSE = {"type": "object", "description": "a camera pose of the scene: a captured photo (name, index: its 0-based "
+                                         "position among the scene's views) or the recommended move",
+        "properties": {"name": {"type": "string"}, "index": {"type": "integer", "minimum": 0},
+                       "cam_from_world": M3x4, "K": M3x3, "width": {"type": "integer"}, "height": {"type": "integer"},
+                       "viewpoint": VIEWPOINT,
+                       "ar_world_from_cam": {**M16, "description": "the pose in the phone's AR frame (WebXR "
+                                                                   "world_from_cam, column-major), when the scene has "
+                                                                   "AR poses"}}}
+TARGET = {**POSE, "description": "where the phone's final guidance leads: the recommended pose (kind move) or, with "
+                                 "decision keep_photo, the kept photo's pose (kind photo, name)",
+          "properties": {**POSE["properties"], "kind": {"type": "string", "enum": ["move", "photo"]}}}
+SUBJECT = {"type": "object", "description": "the 3D subject the basis views look at",
+           "properties": {"center": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+                          "radius": {"type": "number"}, "source": {"type": "string", "enum": ["rays", "axis", "given"]},
+                          "points": {"type": "integer"}}}
+FRAMING = {"type": "object", "description": "how the best move frames the subject (cuts: less than the named share "
+                                            "of it inside the frame, or its centre near an edge)",
+           "properties": {"inside": {"type": "number"}, "size": {"type": "number"}, "cuts": {"type": "boolean"},
+                          "placement": {"type": "number"},
+                          "center": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2}}}
+BEST = {"type": "object", "description": "the best move found (a rendering), with its scores; with keep_photo it is "
+                                         "not where guidance leads",
+        "properties": {"overall": {"type": "number"}, "rating": {"type": ["number", "integer"]},
+                       "coverage": {"type": "number"}, "attributes": {"type": "object"}, "cam_from_world": M3x4,
+                       "ar_world_from_cam": M16, "width": {"type": "integer"}, "height": {"type": "integer"},
+                       "viewpoint": VIEWPOINT, "subject": FRAMING,
+                       "gain": {"type": "object", "description": "the move's gain over the best captured pose "
+                                                                 "(viewpoint objective) and its uncertainty",
+                                "properties": {"mean": {"type": "number"}, "sigma": {"type": "number"}}}}}
+DECISION = {"type": "string", "enum": ["move", "keep_photo"],
+            "description": "move: go to the recommended pose; keep_photo: the user's photo (keep) is already the best "
+                           "view found, the best move does not beat the noise (older results: move)"}
+DECISION_FIELDS = {"decision": DECISION, "best": BEST, "best_captured": POSE,
+                   "keep": {**POSE, "description": "the kept photo (present only with decision keep_photo)"},
+                   "target": TARGET, "why": {"type": "string", "description": "one sentence saying why"},
+                   "subject": SUBJECT}
+
+
+def nullable(schema: dict) -> dict:
+    return {"oneOf": [schema, {"type": "null"}]}
+
+
 SCHEMAS = {
     "Error": {"type": "object", "required": ["error"], "properties": {"error": {
         "type": "object", "required": ["code", "message"],
@@ -99,8 +146,17 @@ SCHEMAS = {
         "job_id": {"type": "string"}, "job": ref("Job")}},
     "RecommendationRequest": {"type": "object", "properties": {
         "top_k": {"type": "integer", "minimum": 1, "maximum": 20}, "no_synthesis": {"type": "boolean"}}},
-    "Result": {"type": "object", "description": "result.json (vantage.result/1, see DESIGN.md)",
-               "properties": {"format": {"type": "string"}, "best": {"type": "object"}, "top": {"type": "array"}}},
+    "Result": {"type": "object", "description": "result.json (vantage.result/1, see DESIGN.md); decision, target, "
+                                                "keep, best_captured, why and subject are absent from older results",
+               "properties": {"format": {"type": "string"}, "top": {"type": "array"}, **DECISION_FIELDS}},
+    "Recommendation": {"type": "object", "description": "summary of result.json (no candidate lists); decision and "
+                                                        "target are always present (older results: move, best's pose)",
+                       "properties": {"best": BEST, "top": {"type": "array", "items": {"type": "object"}},
+                                      "best_basis": {"type": ["object", "null"]},
+                                      "timings": {"type": ["object", "null"]}, "candidates": {"type": "integer"},
+                                      "decision": DECISION, "target": TARGET, "keep": nullable(DECISION_FIELDS["keep"]),
+                                      "best_captured": nullable(POSE), "why": {"type": ["string", "null"]},
+                                      "subject": nullable(SUBJECT)}},
     "Final": {"type": "object", "required": ["final"], "properties": {"final": {"type": "object", "properties": {
         "width": {"type": "integer"}, "height": {"type": "integer"}, "bytes": {"type": "integer"},
         "image_url": {"type": "string"}}}}},
@@ -108,7 +164,7 @@ SCHEMAS = {
         "id": {"type": "string"}, "created": {"type": "number"}, "view_count": {"type": "integer"},
         "views": {"type": "array", "items": ref("View")}, "plan": ref("Plan"), "coverage": ref("Coverage"),
         "job": {"oneOf": [ref("Job"), {"type": "null"}]},
-        "recommendation": {"type": ["object", "null"], "description": "summary of result.json: best, top, best_basis"},
+        "recommendation": {"oneOf": [ref("Recommendation"), {"type": "null"}]},
         "final": {"type": ["object", "null"]}, "pair_url": {"type": "string"}, "limits": {"type": "object"}}},
     "PlanAnchor": {"type": "object", "required": ["world_from_cam"], "properties": {
         "world_from_cam": M16, "subject_distance_m": {"type": "number", "minimum": 0.2, "maximum": 20},
@@ -127,7 +183,9 @@ SCHEMAS = {
             "action": {"type": "string"}, "amount": {"type": "number"}, "unit": {"type": "string"}}}},
         "text": {"type": "string"}, "velocity": {"type": "object"},
         "mode": {"type": "string", "enum": ["capture", "final"]},
-        "target": {"type": ["integer", "string", "null"], "description": "plan cell index, or 'best'"},
+        "target": {"type": ["integer", "string", "null"],
+                   "description": "capture: the plan cell index; final: 'best' (the recommended move) or 'photo' "
+                                  "(decision keep_photo: back to the kept photo's pose, the result's target)"},
         "done": {"type": "boolean"}, "coverage": ref("Coverage")}},
 }
 

@@ -88,15 +88,39 @@ def job_json(row) -> dict | None:
             "finished": row["finished"], "cancel_requested": bool(row["cancel_requested"])}
 
 
+BEST_KEYS = ("overall", "rating", "attributes", "coverage", "cam_from_world", "ar_world_from_cam", "width", "height",
+             "viewpoint", "gain", "subject")
+POSE_KEYS = ("name", "index", "kind", "cam_from_world", "K", "width", "height", "viewpoint", "ar_world_from_cam")
+
+
+def _pick(doc, keys) -> dict | None:
+    return {k: doc[k] for k in keys if k in doc} if isinstance(doc, dict) else None
+
+
 def recommendation_summary(result: dict | None) -> dict | None:
-    if not result:
+    """The session's view of result.json: small (no candidate lists), and the same shape for older results.
+
+    ``decision`` is "move" or "keep_photo" (issue 13); ``target`` is where the phone's final guidance leads: the
+    kept photo's pose with keep_photo, the recommended pose with a move (older results without a target: ``best``).
+    """
+    if not isinstance(result, dict) or not result:
         return None
-    best = result.get("best") or {}
-    keys = ("overall", "rating", "attributes", "coverage", "cam_from_world", "ar_world_from_cam", "width", "height")
-    return {"best": {k: best.get(k) for k in keys if k in best},
-            "top": [{k: t.get(k) for k in ("overall", "rating", "coverage") if k in t} for t in result.get("top", [])],
+    best = result.get("best") if isinstance(result.get("best"), dict) else {}
+    decision = result.get("decision") if result.get("decision") in ("move", "keep_photo") else "move"
+    target = _pick(result.get("target"), POSE_KEYS)
+    if target is None:  # a result from before decisions: guidance goes to the best move
+        target = {"kind": "move", **{k: best[k] for k in ("cam_from_world", "K", "width", "height", "ar_world_from_cam")
+                                     if k in best}}
+    top = result.get("top") if isinstance(result.get("top"), list) else []
+    return {"best": _pick(best, BEST_KEYS),
+            "top": [{k: t.get(k) for k in ("overall", "rating", "coverage") if k in t} for t in top if isinstance(t, dict)],
             "best_basis": result.get("best_basis"), "timings": result.get("timings"),
-            "candidates": len(result.get("candidates", []))}
+            "candidates": len(result.get("candidates", []) or []),
+            "decision": decision, "target": target,
+            "keep": _pick(result.get("keep"), POSE_KEYS) if decision == "keep_photo" else None,
+            "best_captured": _pick(result.get("best_captured"), POSE_KEYS),
+            "why": result.get("why") if isinstance(result.get("why"), str) else None,
+            "subject": _pick(result.get("subject"), ("center", "radius", "source", "points"))}
 
 
 @bp.get("/sessions/<session_id>")

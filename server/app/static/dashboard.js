@@ -204,15 +204,20 @@ async function renderResult(doc) {
   if (!rec) { $("results").hidden = !doc.final; }
   else $("results").hidden = false;
   const s = state.current;
-  if (rec && state.lastResultJob !== doc.job?.id + JSON.stringify(rec.best?.overall)) {
-    state.lastResultJob = doc.job?.id + JSON.stringify(rec.best?.overall);
+  const resultKey = doc.job?.id + JSON.stringify([rec?.best?.overall, rec?.decision, rec?.target?.name]);
+  if (rec && state.lastResultJob !== resultKey) {
+    state.lastResultJob = resultKey;
     const base = `${API}/sessions/${s.id}/recommendation`;
     const tag = `${Date.now()}`;
     for (const [id, name] of [["best-img", "best.png"], ["heatmap-img", "heatmap.png"], ["top-img", "top.png"]]) {
       blobUrl(`${base}/${name}`, `${name}:${tag}`).then((url) => { $(id).src = url; }).catch(() => { $(id).removeAttribute("src"); });
     }
     const b = rec.best || {};
-    $("best-caption").textContent = `Best view · overall ${fmt(b.overall)} · rating ${b.rating ?? "?"}/10`;
+    const d = decisionText(rec);
+    $("decision-line").textContent = d.headline;
+    $("decision-line").dataset.decision = d.decision;
+    $("why-line").textContent = rec.why || "";
+    $("best-caption").textContent = `${d.decision === "keep_photo" ? "Best move found" : "Best view"} · overall ${fmt(b.overall)} · rating ${b.rating ?? "?"}/10`;
     const rows = (rec.top || []).map((t, i) => {
       const tr = document.createElement("tr");
       for (const value of [i + 1, fmt(t.overall), t.rating ?? "", fmt(t.coverage)]) {
@@ -239,6 +244,37 @@ async function renderResult(doc) {
 }
 
 function fmt(x) { return typeof x === "number" ? x.toFixed(3) : "–"; }
+
+function gainText(gain) {
+  // the move's gain over the best captured pose (viewpoint objective) and its uncertainty, e.g. "+0.012 ± 0.003"
+  if (!gain || typeof gain.mean !== "number") return "";
+  const sign = gain.mean >= 0 ? "+" : "−";
+  const sigma = typeof gain.sigma === "number" ? ` ± ${gain.sigma.toFixed(3)}` : "";
+  return `${sign}${Math.abs(gain.mean).toFixed(3)}${sigma}`;
+}
+
+function photoLabel(p) {
+  // "photo 4 (images/view0003.jpg)": index is the photo's 0-based position among the captured views
+  if (!p) return "photo";
+  const n = Number.isInteger(p.index) ? ` ${p.index + 1}` : "";
+  return `photo${n}${p.name ? ` (${p.name})` : ""}`;
+}
+
+function decisionText(rec) {
+  // result.json's decision (issue 13): keep_photo = the user's own photo is already the best view found and the
+  // phone guides back to it (rec.target); move = the recommended pose beats the best captured one by its gain
+  const gain = gainText(rec.best && rec.best.gain);
+  if (rec.decision === "keep_photo") {
+    const keep = rec.keep || rec.target || {};
+    return { decision: "keep_photo",
+      headline: `Your ${photoLabel(keep)} is already the best view found${gain ? ` (best move: ${gain})` : ""}. ` +
+        "The phone's guidance leads back to that photo's pose." };
+  }
+  const cap = rec.best_captured;
+  return { decision: "move",
+    headline: gain ? `Move to the recommended view: ${gain} over ${cap ? `your best ${photoLabel(cap)}` : "your best photo"}. ` +
+      "The phone's guidance leads there." : "The phone's guidance leads to the recommended view." };
+}
 
 async function startJob() {
   try {
