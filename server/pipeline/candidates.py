@@ -290,3 +290,24 @@ def make_candidates(basis_cam_from_world: np.ndarray, near: float, far: float,
     return CandidateSet(np.stack(poses), np.array(kinds), np.array(cells, dtype=int), np.array(yaws, dtype=float),
                         np.array(pitches, dtype=float), mean, gx, gy, angles, heights, depth, subject_world, step,
                         {"offsets_deg": [list(o) for o in offsets]})
+
+
+def with_captured(candidates: CandidateSet, basis_cam_from_world: np.ndarray) -> CandidateSet:
+    """The candidates plus the captured poses themselves (kind "basis"), so a move is judged against the captured
+    views rendered the same way (same MPIs, resolution and blending), never against a photograph."""
+    basis = np.asarray(basis_cam_from_world, dtype=np.float64)[:, :3]
+    n = len(basis)
+    return CandidateSet(np.concatenate([candidates.cam_from_world, basis]),
+                        np.concatenate([candidates.kind, np.array([KIND_BASIS] * n)]),
+                        np.concatenate([candidates.cell, -np.ones((n, 2), dtype=int)]),
+                        np.concatenate([candidates.yaw_deg, np.zeros(n)]),
+                        np.concatenate([candidates.pitch_deg, np.zeros(n)]),
+                        candidates.mean_cam_from_world, candidates.grid_x, candidates.grid_y, candidates.arc_angles_deg,
+                        candidates.arc_heights, candidates.focus_depth, candidates.subject_world, candidates.step,
+                        dict(candidates.extra, captured=n))
+
+
+def capture_extent(basis_cam_from_world: np.ndarray) -> float:
+    """The capture's size: the largest side of the bounding box of the basis camera centres (scene units)."""
+    c = camera_center(np.asarray(basis_cam_from_world, dtype=np.float64))
+    return float(np.ptp(c, axis=0).max()) if len(c) > 1 else 0.0

@@ -25,17 +25,25 @@ import cv2
 import numpy as np
 
 from server.errors import SceneError, VantageError
-from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, CandidateConfig, field_of_view_deg,
-                                        make_candidates)
+from server.pipeline.aesthetics import Assessment, rating_from_overall
+from server.pipeline.aesthetics.viewpoint import ViewpointConfig
+from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, CandidateConfig, capture_extent,
+                                        field_of_view_deg, focus_depth, make_candidates, with_captured)
+from server.pipeline.decision import KEEP_PHOTO, MOVE, Decision, DecisionConfig, decide, why
+from server.pipeline.result import basis_entry, pose_entry
 from server.pipeline.geometry import camera_center, rotation_error_deg
 from server.pipeline.scene import Scene, read_scene, scene_file, scene_to_json, summary, write_scene
 from server.pipeline.search import MIN_COVERAGE, Evaluated, Evaluator, search, top_indices
+from server.pipeline.subject import estimate_subject, frame_subject
 
 OUTPUTS = ("result.json", "report.html", "heatmap.png", "best.png", "top.png")  # result.json first: cleared first
 PARTIAL = ".partial"
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
 MIN_VIEWS = 3
 PRECHECK_WIDTH = 64  # px: the coverage pre-check's rendering width
+TOP_MIN_DISTANCE = 0.1  # top-k: no two closer than this share of the capture's extent ...
+TOP_MIN_ANGLE_DEG = 5.0  # ... and turned less than this from each other
+FINALIST_CAPTURED = 2  # captured poses scored again under jitter (the best few by the first pass)
 
 
 # ---------------------------------------------------------------- helpers
@@ -252,21 +260,6 @@ def _resize(rgb: np.ndarray, w: int, h: int) -> np.ndarray:
     return cv2.resize(rgb, (w, h), interpolation=interp)
 
 
-def _scoring(scorer) -> tuple[Callable, Callable]:
-    """(fast, full) scoring functions. Without a content-adaptive blend the overall score is the learned score alone,
-    so candidates are ranked without the (slower) attribute estimators and only the reported views get attributes;
-    with a blend every candidate gets the full assessment."""
-    import inspect
-
-    try:
-        takes_flag = "attributes" in inspect.signature(scorer.score).parameters
-    except (TypeError, ValueError):
-        takes_flag = False
-    if takes_flag and getattr(scorer, "blend", None) is None:
-        return (lambda images: scorer.score(images, attributes=False)), scorer.score
-    return scorer.score, scorer.score
-
-
 def _load_scorer(aesthetic_model):
     from server.pipeline.aesthetics import load_scorer
 
@@ -282,11 +275,14 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
                        aesthetic_model=None, scoring_width=256, progress=None, cancel=None,
                        candidates: CandidateConfig | None = None, planes: int = 32, refine_budget: int = 48,
                        refine_seeds: int = 3, cache_dir=None, show_progress: bool = True,
-                       title: str | None = None, precheck_coverage: bool = True) -> dict:
+                       title: str | None = None, precheck_coverage: bool = True,
+                       viewpoint: ViewpointConfig | None = None, decision: DecisionConfig | None = None) -> dict:
     """Recommend the pose to shoot from for INPUT; writes OUT_DIR and returns the ``result.json`` document.
 
     ``progress(stage, fraction)`` is called often (stages poses, mpi, render, score, refine, report); ``cancel()``
     returning True aborts with ``server.errors.Cancelled``. See the module docstring for the outputs and caching.
+    Candidates (the captured poses among them) are ranked by the viewpoint objective (``viewpoint``); the best move
+    is recommended only when its gain over the best captured pose beats the noise (``decision``).
     """
     t_start = time.perf_counter()
     stages = _Stages(progress, cancel)
@@ -305,7 +301,8 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
         doc, images_out = _run(input_path, stages, scorer, images=images, top_k=int(top_k), no_synthesis=no_synthesis,
                                device=device, scoring_width=int(scoring_width), config=candidates, planes=planes,
                                refine_budget=refine_budget, refine_seeds=refine_seeds, cache_dir=cache_dir,
-                               show_progress=show_progress, precheck_coverage=precheck_coverage)
+                               show_progress=show_progress, precheck_coverage=precheck_coverage,
+                               viewpoint=viewpoint or ViewpointConfig(), decision_config=decision or DecisionConfig())
         stages.check_cancel()
         t0 = time.perf_counter()
         stages.report("report", 0.0)
@@ -318,8 +315,10 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
 
 
 def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthesis, device, scoring_width, config,
-         planes, refine_budget, refine_seeds, cache_dir, show_progress, precheck_coverage) -> tuple[dict, dict]:
-    from server.pipeline.result import basis_entry, candidate_entry, package_versions, pose_entry, result_document
+         planes, refine_budget, refine_seeds, cache_dir, show_progress, precheck_coverage, viewpoint, decision_config
+         ) -> tuple[dict, dict]:
+    from server.pipeline.aesthetics.viewpoint import ViewpointObjective
+    from server.pipeline.result import candidate_entry, package_versions, result_document
 
     # ---- poses
     t0 = time.perf_counter()
@@ -336,39 +335,46 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
     config = config or CandidateConfig()
     near, far = scene_depth_range(scene)
     basis_poses = np.stack([v.cam_from_world for v in scene.views])
+    objective = ViewpointObjective(scorer.model, viewpoint)
+    subject = estimate_subject(basis_poses, ref.K, ref.width, ref.height, focus_depth(near, far), scene.points_world,
+                               scene.extra.get("subject"))
 
-    # ---- basis views (scored at the same resolution as the candidates, for a fair comparison)
-    t0 = time.perf_counter()
-    basis_full = []
-    basis_small = []
-    for i in range(len(scene.views)):
-        rgb = scene.load_image(i)
-        basis_full.append(rgb)
-        basis_small.append(_resize(rgb, sw, sh))
-    score_fast, score_full = _scoring(scorer)
-    basis_scores = score_fast(basis_small)
-    b_overall = np.array([a.overall for a in basis_scores])
-    bi = int(np.argmax(b_overall))
-    basis_scores[bi] = score_full([basis_small[bi]])[0]
-    stages.seconds["score"] += time.perf_counter() - t0
-    best_basis = basis_entry(scene.views[bi].name, basis_scores[bi], index=bi)
-    stages.check_cancel()
+    def framing(poses, cam=score_cam):
+        return frame_subject(subject, cam.K, cam.width, cam.height, poses, objective.config.framing)
 
+    def pose_term(poses):  # the subject's framing: pure geometry, the same for a photo and a rendering at one pose
+        return objective.subject_term(framing(poses))
+
+    def score_view(images_):  # the image term of the viewpoint objective, with its spread over test-time shifts
+        s = objective.image_scores(images_)
+        return [Assessment(float(m), rating_from_overall(m), {}, extras={"spread": round(float(sp), 6)})
+                for m, sp in zip(s.mean, s.spread)]
+
+    basis_full = [scene.load_image(i) for i in range(len(scene.views))]
+    basis_small = [_resize(rgb, sw, sh) for rgb in basis_full]
     geometry = make_candidates(basis_poses, near, far, config, fov_deg=field_of_view_deg(ref.K, ref.width, ref.height))
     versions = package_versions() | {"scorer": {"name": str(getattr(scorer, "name", "")),
-                                                "version": str(getattr(scorer, "version", ""))}}
+                                                "version": str(getattr(scorer, "version", ""))},
+                                     "viewpoint_objective": objective.name}
+    extent = capture_extent(basis_poses)
+    min_distance = max(TOP_MIN_DISTANCE * extent, 0.5 * geometry.step if extent == 0 else 0.0)
+    photo_scores: dict = {}  # pool index -> the photo score (full scorer) of what the report shows
 
     if no_synthesis:
-        pool = Evaluated(basis_poses.copy(), np.ones(len(basis_poses)), list(basis_scores),
-                         np.stack(basis_small), np.array([KIND_BASIS] * len(basis_poses)),
-                         -np.ones((len(basis_poses), 2), int), np.zeros(len(basis_poses)), np.zeros(len(basis_poses)))
-        top = top_indices(pool, top_k, 0.0)
-        for i, a in zip(top, score_full([basis_small[i] for i in top])):
-            pool.assessments[i] = a
-        best = top[0]
-        best_rgb = basis_full[best]
-        n_rendered, n_skipped, refine_gain, grid_best = 0, 0, 0.0, best
-        mpi_info = None
+        # no renderings: the photos themselves are the candidates, compared with each other (like with like)
+        t0 = time.perf_counter()
+        n = len(basis_poses)
+        pool = Evaluated(basis_poses.copy(), np.ones(n), score_view(basis_small), np.stack(basis_small),
+                         np.array([KIND_BASIS] * n), -np.ones((n, 2), int), np.zeros(n), np.zeros(n),
+                         term=pose_term(basis_poses))
+        stages.seconds["score"] += time.perf_counter() - t0
+        top = top_indices(pool, top_k, min_distance, TOP_MIN_ANGLE_DEG)
+        best = kept = top[0]
+        stats = {i: (float(pool.overall[i]), float(pool.assessments[i].extras["spread"])) for i in top}
+        verdict = Decision(KEEP_PHOTO, 0.0, 0.0, 0.0)
+        best_rgb, kept_rgb = basis_full[best], basis_full[best]
+        n_rendered, n_skipped, refine_gain, grid_best, mpi_info = 0, 0, 0.0, best, None
+        n_geometry = 0
     else:
         # ---- MPIs
         from server.pipeline.mpi import build_mpis
@@ -402,54 +408,107 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         def precheck(poses):  # coverage is geometry: a small rendering measures it for ~5% of the cost
             return render_views(mpis, low_K, poses, lw, lh, device=device).coverage.reshape(len(poses), -1).mean(1)
 
-        evaluator = Evaluator(render, score_fast, batch_size=16, progress=stages.report, cancel=stages._cancel,
-                              precheck=precheck if precheck_coverage else None, size=(sw, sh))
+        geometry = with_captured(geometry, basis_poses)  # the captured poses, rendered like any other candidate
+        n_geometry = len(geometry)
+        evaluator = Evaluator(render, score_view, batch_size=16, progress=stages.report, cancel=stages._cancel,
+                              precheck=precheck if precheck_coverage else None, size=(sw, sh), pose_term=pose_term)
         bar = _bar(len(geometry), "render+score", show_progress)
         try:
             found = search(geometry, evaluator, top_k=top_k, refine_seeds=refine_seeds, refine_budget=refine_budget,
-                           bar=bar, refine_bar=lambda: (bar.close(), _bar(refine_budget, "refine", show_progress))[1])
+                           bar=bar, refine_bar=lambda: (bar.close(), _bar(refine_budget, "refine", show_progress))[1],
+                           min_distance=min_distance, min_angle_deg=TOP_MIN_ANGLE_DEG)
         finally:
             bar.close()
         stages.seconds["render"] += evaluator.seconds.get("render", 0.0)
         stages.seconds["score"] += evaluator.seconds.get("score", 0.0)
         stages.seconds["refine"] += evaluator.seconds.get("refine", 0.0)
-        pool, top, best, grid_best = found.pool, found.top, found.best, found.grid_best
+        pool, grid_best = found.pool, found.grid_best
         refine_gain = found.refine_gain
         n_rendered, n_skipped = evaluator.renders, evaluator.skipped
+
+        # ---- the decision: finalists scored again under jitter, the best move against the best captured pose
         t0 = time.perf_counter()
-        for i, a in zip(top, score_full([pool.thumbs[i] for i in top])):  # attributes for what the report shows
-            pool.assessments[i] = a
-        stages.seconds["score"] += time.perf_counter() - t0
+        captured = np.nonzero((pool.kind == KIND_BASIS) & pool.rendered)[0]
+        captured = captured[np.argsort(-pool.overall[captured], kind="stable")][:FINALIST_CAPTURED]
+        finalists = list(found.top) + [int(i) for i in captured]
+        samples = _jittered(finalists, pool, mpis, ref, sw, sh, objective, decision_config, device)
+        stats = {i: (float(v.mean()), float(v.std(ddof=1))) for i, v in samples.items()}
+        stages.seconds["decide"] = time.perf_counter() - t0
+        top = sorted(found.top, key=lambda i: -stats[i][0])
+        best = top[0]
+        if len(captured):
+            kept = max((int(i) for i in captured), key=lambda i: stats[i][0])
+            verdict = decide(samples[best], samples[kept], decision_config)
+        else:  # no captured pose rendered in full (cannot happen with own-pose coverage ~1; kept for safety)
+            kept, verdict = best, Decision(MOVE, 0.0, 0.0, 0.0)
         t0 = time.perf_counter()
-        best_rgb = render_views(mpis, ref.K, pool.cam_from_world[best][None], ref.width, ref.height, device=device).rgb[0]
+        full = render_views(mpis, ref.K, pool.cam_from_world[[best, kept]], ref.width, ref.height, device=device).rgb
+        best_rgb, kept_rgb = full[0], full[1]
         stages.seconds["render"] += time.perf_counter() - t0
 
+    # ---- photo scores for the report (the full scorer: quality included), never for the decision
+    t0 = time.perf_counter()
+    kept_view = _view_index(pool, kept, n_geometry, scene)
+    shown = list(dict.fromkeys(top + [kept]))
+    for i, a in zip(shown, scorer.score([pool.thumbs[i] for i in shown])):
+        photo_scores[i] = a
+    photo_assessment = scorer.score([basis_small[kept_view]])[0]
+    stages.seconds["score"] += time.perf_counter() - t0
+
+    frame_entries = framing(pool.cam_from_world[shown])
+    framed = {i: frame_entries.entry(j) for j, i in enumerate(shown)}
+
+    def viewpoint_doc(i: int) -> dict:
+        mean, spread = stats.get(i, (float(pool.overall[i]), 0.0))
+        term = float(pool.term[i]) if pool.term is not None else 0.0
+        return {"mean": round(mean, 6), "spread": round(spread, 6), "image": round(mean - term, 6),
+                "subject": round(term, 6)}
+
     def entry(i: int) -> dict:
-        """A best/top entry: novel views carry the reference camera (best.png's), basis views their own."""
-        cam = scene.views[i].camera if no_synthesis else ref
-        extra = {"name": scene.views[i].name} if no_synthesis else {}
-        return pose_entry(pool.cam_from_world[i], cam.K, cam.width, cam.height, pool.assessments[i],
+        """A best/top entry: novel views carry the reference camera (best.png's), captured photos their own."""
+        view = _view_index(pool, i, n_geometry, scene) if pool.kind[i] == KIND_BASIS else None
+        cam = scene.views[view].camera if view is not None else ref
+        extra = {"name": scene.views[view].name} if view is not None else {}
+        return pose_entry(pool.cam_from_world[i], cam.K, cam.width, cam.height, photo_scores.get(i, pool.assessments[i]),
                           float(pool.coverage[i]), ar_pose(scene, pool.cam_from_world[i]), kind=str(pool.kind[i]),
-                          index=int(i), **extra)
+                          index=int(i), viewpoint=viewpoint_doc(i), subject=framed.get(i), **extra)
 
     best_doc = entry(best)
+    best_doc["gain"] = verdict.to_json()
     top_docs = [entry(i) for i in top]
+    kept_doc = entry(kept)
+    kept_doc.update(name=scene.views[kept_view].name, index=int(kept_view), photo_overall=round(photo_assessment.overall, 6))
+    photo_label = f"your photo {kept_view + 1} ({Path(scene.views[kept_view].name).name})"
+    if verdict.decision == KEEP_PHOTO:
+        target = {"kind": "photo", "name": kept_doc["name"], "index": kept_doc["index"]}
+        target_src = kept_doc
+    else:
+        target, target_src = {"kind": "move"}, best_doc
+    target.update({k: target_src[k] for k in ("cam_from_world", "K", "width", "height", "ar_world_from_cam")
+                   if k in target_src})
+    because = why(verdict, best_doc["attributes"], photo_scores[kept].attributes, framed.get(best), framed.get(kept),
+                  photo_label, _offset_text(pool.cam_from_world[kept], pool.cam_from_world[best], scene.units))
     cand_docs = [candidate_entry(pool.cam_from_world[i], pool.overall[i], pool.coverage[i], pool.valid[i],
                                  None if pool.cell[i][0] < 0 else pool.cell[i], kind=str(pool.kind[i]),
                                  yaw_deg=round(float(pool.yaw_deg[i]), 4), pitch_deg=round(float(pool.pitch_deg[i]), 4),
                                  rating=None if pool.assessments[i] is None else int(pool.assessments[i].rating),
-                                 rendered=pool.assessments[i] is not None)
+                                 rendered=pool.assessments[i] is not None,
+                                 subject_term=None if pool.term is None else round(float(pool.term[i]), 6))
                  for i in range(len(pool))]
     grid_best_score = float(pool.overall[grid_best])
+    best_basis = basis_entry(scene.views[kept_view].name, photo_assessment, index=kept_view,
+                             rendering_overall=round(float(photo_scores[kept].overall), 6))
     summary_doc = {
         "input": str(input_path), "how": how, "scene": summary(scene), "views": len(scene.views),
         "units": scene.units, "no_synthesis": bool(no_synthesis),
         "candidates": int(len(pool)), "candidates_rendered": int(n_rendered),
         "coverage_prechecked_invalid": int(n_skipped), "valid_candidates": int(pool.valid.sum()),
+        "captured_candidates": int((pool.kind == KIND_BASIS).sum()),
         "offsets_deg": geometry.extra.get("offsets_deg"),
-        "refine_renders": int(len(pool) - len(geometry)) if not no_synthesis else 0,
+        "refine_renders": int(len(pool) - n_geometry) if not no_synthesis else 0,
         "refine_gain": round(float(refine_gain), 6), "grid_best_overall": round(grid_best_score, 6),
         "min_coverage": MIN_COVERAGE, "scoring": {"width": sw, "height": sh},
+        "objective": "viewpoint", "diversity": {"min_distance": round(min_distance, 6), "min_angle_deg": TOP_MIN_ANGLE_DEG},
         "mean_cam_from_world": np.round(geometry.mean_cam_from_world, 9).tolist(),
         "grid": {"x": np.round(geometry.grid_x, 6).tolist(), "y": np.round(geometry.grid_y, 6).tolist(),
                  "step": round(geometry.step, 6)},
@@ -458,11 +517,64 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
                 "subject_world": np.round(geometry.subject_world, 6).tolist()},
         "mpi": mpi_info,
     }
+    extra = {"decision": verdict.decision, "best_captured": kept_doc, "target": target, "why": because,
+             "subject": subject.to_json()}
+    if verdict.decision == KEEP_PHOTO:
+        extra["keep"] = kept_doc
     doc = result_document(best_doc, top_docs, cand_docs, best_basis, dict(stages.seconds), versions,
-                          summary=summary_doc)
-    images_out = {"best": best_rgb, "best_basis": basis_full[bi], "pool": pool, "geometry": geometry,
-                  "basis_poses": basis_poses, "top": top, "best_index": best, "scene_summary": summary(scene)}
+                          **extra, summary=summary_doc)
+    images_out = {"best": best_rgb, "best_basis": basis_full[kept_view], "kept_render": kept_rgb, "pool": pool,
+                  "geometry": geometry, "basis_poses": basis_poses, "top": top, "best_index": best,
+                  "scene_summary": summary(scene)}
     return doc, images_out
+
+
+def _view_index(pool: Evaluated, i: int, n_geometry: int, scene: Scene) -> int:
+    """The scene view a captured-pose candidate stands for: with synthesis the captured poses are the last
+    ``len(views)`` candidates; without it every candidate is a view."""
+    if n_geometry == 0:
+        return int(i)
+    first = n_geometry - len(scene.views)
+    if not first <= i < n_geometry:
+        raise ValueError(f"candidate {i} is not a captured pose")
+    return int(i - first)
+
+
+def _jittered(finalists: list[int], pool: Evaluated, mpis, ref, sw: int, sh: int, objective, config: DecisionConfig,
+              device) -> dict[int, np.ndarray]:
+    """Each finalist's objective over its rendering and the jittered ones (principal-point shifts and a second
+    resolution): pool index -> (S,) samples, in the same order for every finalist."""
+    from server.pipeline.render import render_views
+
+    poses = pool.cam_from_world[finalists]
+    samples = [np.array([pool.assessments[i].overall for i in finalists])]
+    base = ref.scaled(sw, sh)
+    for dx, dy in config.jitter_px:
+        K = base.K.copy()
+        K[0, 2] += dx
+        K[1, 2] += dy
+        samples.append(objective.image_scores(list(render_views(mpis, K, poses, sw, sh, device=device).rgb)).mean)
+    w2 = max(32, int(round(sw * config.second_scale)))
+    small = ref.scaled(w2, max(1, int(round(w2 * ref.height / ref.width))))
+    samples.append(objective.image_scores(list(render_views(mpis, small.K, poses, small.width, small.height,
+                                                            device=device).rgb)).mean)
+    term = pool.term[finalists] if pool.term is not None else np.zeros(len(finalists))
+    values = np.stack(samples, axis=1) + term[:, None]
+    return {int(i): values[j] for j, i in enumerate(finalists)}
+
+
+def _offset_text(kept_cam_from_world: np.ndarray, best_cam_from_world: np.ndarray, units: str) -> str:
+    """How far and which way the recommended camera is from the kept photo's, in that photo's camera frame."""
+    from server.pipeline.geometry import world_to_camera
+
+    d = world_to_camera(kept_cam_from_world, camera_center(best_cam_from_world)[None])[0]
+    unit = "m" if units == "metric" else " units"
+    parts = [f"{abs(v):.2f}{unit} {word[int(v < 0)]}" for v, word in
+             ((d[0], ("right", "left")), (-d[1], ("up", "down")), (d[2], ("forward", "back"))) if abs(v) >= 0.005]
+    turn = float(rotation_error_deg(best_cam_from_world[:3, :3], kept_cam_from_world[:3, :3]))
+    if turn >= 0.5:
+        parts.append(f"turned {turn:.1f}°")
+    return ("(" + ", ".join(parts) + " from it)") if parts else ""
 
 
 def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int) -> list:
@@ -525,7 +637,7 @@ def _write_outputs(staging: Path, doc: dict, data: dict, stages: _Stages, t0: fl
     doc["timings"] = {k: round(float(v), 3) for k, v in stages.seconds.items()}
     doc["summary"]["total_seconds"] = round(time.perf_counter() - t_start, 3)
     html = render_report(doc, heatmap=heat, best=data["best"], best_basis=data["best_basis"], top=sheet, title=title,
-                         scene_summary=data["scene_summary"])
+                         scene_summary=data["scene_summary"], kept_render=data["kept_render"])
     (staging / "report.html").write_text(html, encoding="utf-8")
     stages.seconds["report"] = time.perf_counter() - t0
     doc["timings"]["report"] = round(stages.seconds["report"], 3)

@@ -1,7 +1,9 @@
 """``report.html``: one self-contained page (images inlined as base64) that shows a recommendation and why.
 
-It puts the best basis view beside the best novel view with each attribute of both (the thesis's section 5.5
-comparison), the heat-map, the top-k contact sheet, the poses and the stage timings.
+It leads with the decision (move, or keep the photo you took) and one sentence of why, then shows side by side the
+best photo you took, its rendering and the recommended rendering (the decision compares the two renderings, made the
+same way), with each attribute of both (the thesis's section 5.5 comparison), the heat-map, the top-k contact sheet,
+the poses and the stage timings.
 """
 from __future__ import annotations
 
@@ -33,6 +35,8 @@ th{font-weight:600;color:#46505a} td.num{text-align:right;font-variant-numeric:t
 .kpi{display:flex;gap:28px;flex-wrap:wrap} .kpi div b{display:block;font-size:20px}
 code,pre{font:12px/1.4 ui-monospace,Menlo,Consolas,monospace} pre{white-space:pre-wrap;margin:0}
 .up{color:#1b7f4b;font-weight:600}.down{color:#b23b2a;font-weight:600}
+.trio{display:grid;grid-template-columns:1fr 1fr 1fr;gap:14px} .trio figure{margin:0}
+.verdict{font-size:18px;font-weight:600} .verdict.keep{color:#8a5a00} .verdict.move{color:#1b7f4b}
 """
 
 
@@ -80,7 +84,7 @@ def attribute_table(novel: dict, basis: dict) -> str:
                     f"<td class=num>{_fmt(a, 2)}</td><td>{_bar(a)}</td><td class=num>{diff}</td></tr>")
     if not rows:
         rows.append('<tr><td colspan=6 class=muted>this aesthetic model reports no named attributes</td></tr>')
-    return ("<table><tr><th>attribute</th><th class=num>best basis</th><th></th><th class=num>recommended</th><th></th>"
+    return ("<table><tr><th>attribute</th><th class=num>your photo (rendered)</th><th></th><th class=num>recommended</th><th></th>"
             "<th class=num>difference</th></tr>" + "".join(rows) + "</table>")
 
 
@@ -92,55 +96,75 @@ def _pose_text(entry: dict) -> str:
 
 
 def render_report(doc: dict, *, heatmap: np.ndarray, best: np.ndarray, best_basis: np.ndarray, top: np.ndarray,
-                  title: str = "Vantage recommendation", scene_summary: str = "") -> str:
-    """The HTML text of the report for a ``vantage.result/1`` document and its images (RGB uint8)."""
+                  title: str = "Vantage recommendation", scene_summary: str = "",
+                  kept_render: np.ndarray | None = None) -> str:
+    """The HTML text of the report for a ``vantage.result/1`` document and its images (RGB uint8): ``best_basis`` is
+    the best photo taken, ``kept_render`` its rendering, ``best`` the recommended rendering."""
     b, bb = doc["best"], doc["best_basis"]
+    kept = doc.get("best_captured") or {}
     s = doc.get("summary", {})
     gain = s.get("refine_gain")
-    delta = b["overall"] - bb["overall"] if b.get("overall") is not None and bb.get("overall") is not None else None
+    decision = doc.get("decision", "move")
+    g = b.get("gain") or {}
+    vp, kvp = b.get("viewpoint") or {}, kept.get("viewpoint") or {}
     timings = doc.get("timings", {})
     total = s.get("total_seconds", sum(v for v in timings.values() if v))
     timing_rows = "".join(f"<tr><td>{_e(k)}</td><td class=num>{_fmt(v, 2)} s</td></tr>" for k, v in timings.items())
     top_rows = "".join(
-        f"<tr><td>#{i + 1}</td><td class=num>{_fmt(t['overall'])}</td><td class=num>{t['rating']}/10</td>"
+        f"<tr><td>#{i + 1}</td><td class=num>{_fmt((t.get('viewpoint') or {}).get('mean'))}</td>"
+        f"<td class=num>{_fmt(t['overall'])}</td><td class=num>{t['rating']}/10</td>"
         f"<td>{_e(_kind(t))}</td><td class=num>{_fmt(t.get('coverage'), 3)}</td><td><code>{_e(_pose_text(t))}</code></td></tr>"
         for i, t in enumerate(doc.get("top", [])))
     ar = ""
-    if b.get("ar_world_from_cam"):
-        ar = (f"<p>In the phone's AR frame (WebXR <code>world_from_cam</code>, column-major):</p>"
-              f"<pre>{_e(', '.join(f'{v:.4f}' for v in b['ar_world_from_cam']))}</pre>")
+    target = doc.get("target") or b
+    if target.get("ar_world_from_cam"):
+        ar = (f"<p>Guidance target in the phone's AR frame (WebXR <code>world_from_cam</code>, column-major):</p>"
+              f"<pre>{_e(', '.join(f'{v:.4f}' for v in target['ar_world_from_cam']))}</pre>")
     versions = ", ".join(f"{_e(k)} {_e(v if not isinstance(v, dict) else ' '.join(map(str, v.values())))}"
                          for k, v in doc.get("versions", {}).items())
     when = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    photo_no = (kept.get("index", bb.get("index", 0)) or 0) + 1
+    headline = (f"Keep your photo {photo_no}: it is already the best view found" if decision == "keep_photo"
+                else f"Move: the recommended view beats your photo {photo_no}")
+    rendered_kept = "" if kept_render is None else f"""
+ <figure><img alt="rendering at your photo's pose" src="{data_uri(kept_render, 'jpeg')}">
+  <figcaption><span class=score>{_fmt(kvp.get('mean'))}</span> ± {_fmt(kvp.get('spread'))} · the same pose, rendered
+  (what the decision compares)</figcaption></figure>"""
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width,initial-scale=1">
 <title>{_e(title)}</title><style>{CSS}</style></head>
 <body><main>
 <h1>{_e(title)}</h1>
 <p class="sub">{_e(scene_summary)} · generated {when}</p>
+<div class="card"><p class="verdict {'keep' if decision == 'keep_photo' else 'move'}">{_e(headline)}</p>
+<p>{_e(doc.get('why', ''))}</p></div>
 <div class="card kpi">
- <div><b>{_fmt(b['overall'])}</b><span class=muted>best overall score ({b['rating']}/10)</span></div>
- <div><b>{_fmt(bb['overall'])}</b><span class=muted>best basis view ({bb['rating']}/10)</span></div>
- <div><b>{'–' if delta is None else f'{delta:+.3f}'}</b><span class=muted>gain over the best photo taken</span></div>
+ <div><b>{'–' if g.get('mean') is None else f"{g['mean']:+.3f} ± {g.get('sigma', 0):.3f}"}</b><span class=muted>gain of the best move over photo {photo_no} (viewpoint objective; had to beat {_fmt(g.get('threshold'))})</span></div>
+ <div><b>{_fmt(vp.get('mean'))}</b><span class=muted>best move, viewpoint objective</span></div>
+ <div><b>{_fmt(b['overall'])}</b><span class=muted>best move, photo score ({b['rating']}/10)</span></div>
+ <div><b>{_fmt(bb['overall'])}</b><span class=muted>photo {photo_no}, photo score ({bb['rating']}/10)</span></div>
  <div><b>{'–' if gain is None else f'{gain:+.4f}'}</b><span class=muted>gain from local refinement</span></div>
- <div><b>{s.get('valid_candidates', '–')} / {s.get('candidates', s.get('candidates_rendered', '–'))}</b><span class=muted>valid / all candidates ({s.get('candidates_rendered', '–')} fully rendered)</span></div>
+ <div><b>{s.get('valid_candidates', '–')} / {s.get('candidates', s.get('candidates_rendered', '–'))}</b><span class=muted>valid / all candidates ({s.get('candidates_rendered', '–')} fully rendered, {s.get('captured_candidates', 0)} of them your poses)</span></div>
  <div><b>{_fmt(total, 1)} s</b><span class=muted>total time</span></div>
 </div>
 
-<h2>Best basis view vs. recommended view</h2>
-<div class="card"><div class="pair">
- <figure><img alt="best basis view" src="{data_uri(best_basis, 'jpeg')}">
-  <figcaption><span class=score>{_fmt(bb['overall'])}</span> · {bb['rating']}/10 · best basis view <code>{_e(bb.get('name', ''))}</code></figcaption></figure>
+<h2>Your best photo, its rendering, and the recommended view</h2>
+<div class="card"><div class="trio">
+ <figure><img alt="your best photo" src="{data_uri(best_basis, 'jpeg')}">
+  <figcaption>your photo {photo_no} <code>{_e(bb.get('name', ''))}</code> · photo score {_fmt(bb['overall'])}</figcaption></figure>{rendered_kept}
  <figure><img alt="recommended view" src="{data_uri(best, 'jpeg')}">
-  <figcaption><span class=score>{_fmt(b['overall'])}</span> · {b['rating']}/10 · recommended ({_e(_kind(b))} view, coverage {_fmt(b.get('coverage'), 3)})</figcaption></figure>
+  <figcaption><span class=score>{_fmt(vp.get('mean'))}</span> ± {_fmt(vp.get('spread'))} · best move ({_e(_kind(b))} view, coverage {_fmt(b.get('coverage'), 3)})</figcaption></figure>
 </div>
-<h2 style="margin-top:18px">Attributes (−1 hurts … +1 helps)</h2>
-{attribute_table(b, bb)}
+<p class=muted>Viewpoints are compared through renderings made the same way (same MPIs, resolution and blending), with
+the viewpoint objective: the learned model on a lightly blurred, shift-averaged image (blind to rendering artefacts)
+plus the framing of the 3D subject. The photo score (quality included) is for photographs and is not used to decide.</p>
+<h2 style="margin-top:18px">Attributes of the two renderings (−1 hurts … +1 helps)</h2>
+{attribute_table(b, kept or bb)}
 </div>
 
 <h2>Where to stand</h2>
 <div class="card">
-<p>Recommended camera: <code>{_e(_pose_text(b))}</code> ({b['width']}×{b['height']} px, scene frame, OpenCV axes).</p>
+<p>Best move: <code>{_e(_pose_text(b))}</code> ({b['width']}×{b['height']} px, scene frame, OpenCV axes).</p>
 <pre>cam_from_world = {_e(b['cam_from_world'])}
 K = {_e(b['K'])}</pre>
 {ar}
@@ -154,7 +178,7 @@ camera frame (x right, y down, as seen from behind the cameras); hatched cells h
 
 <h2>Top {len(doc.get('top', []))}</h2>
 <div class="card"><img class="full" alt="top views" src="{data_uri(top, 'jpeg')}">
-<table><tr><th>rank</th><th class=num>overall</th><th class=num>rating</th><th>kind</th><th class=num>coverage</th><th>pose</th></tr>{top_rows}</table></div>
+<table><tr><th>rank</th><th class=num>viewpoint</th><th class=num>photo score</th><th class=num>rating</th><th>kind</th><th class=num>coverage</th><th>pose</th></tr>{top_rows}</table></div>
 
 <h2>Timings</h2>
 <div class="card"><table>{timing_rows}<tr><th>total</th><th class=num>{_fmt(total, 2)} s</th></tr></table>

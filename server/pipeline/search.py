@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 
 from server.errors import VantageError
-from server.pipeline.candidates import KIND_REFINE, CandidateSet, moved, turned
+from server.pipeline.candidates import KIND_BASIS, KIND_REFINE, CandidateSet, moved, turned
 from server.pipeline.geometry import camera_center, rotation_error_deg
 
 MIN_COVERAGE = 0.97
@@ -44,11 +44,14 @@ class Evaluated:
     yaw_deg: np.ndarray
     pitch_deg: np.ndarray
     min_coverage: float = MIN_COVERAGE
+    term: np.ndarray | None = None  # (N,) added to each image score: what the pose itself adds (the subject's framing)
 
     @property
     def overall(self) -> np.ndarray:
-        """Scores; NaN where a candidate was not rendered (its coverage pre-check already made it invalid)."""
-        return np.array([np.nan if a is None else a.overall for a in self.assessments], dtype=np.float64)
+        """The objective that is ranked: image score plus the pose's term; NaN where a candidate was not rendered
+        (its coverage pre-check already made it invalid)."""
+        image = np.array([np.nan if a is None else a.overall for a in self.assessments], dtype=np.float64)
+        return image if self.term is None else image + self.term
 
     @property
     def rendered(self) -> np.ndarray:
@@ -66,7 +69,12 @@ class Evaluated:
                          np.concatenate([self.coverage, other.coverage]), self.assessments + other.assessments,
                          np.concatenate([self.thumbs, other.thumbs]), np.concatenate([self.kind, other.kind]),
                          np.concatenate([self.cell, other.cell]), np.concatenate([self.yaw_deg, other.yaw_deg]),
-                         np.concatenate([self.pitch_deg, other.pitch_deg]), self.min_coverage)
+                         np.concatenate([self.pitch_deg, other.pitch_deg]), self.min_coverage,
+                         None if self.term is None and other.term is None else
+                         np.concatenate([self._terms(), other._terms()]))
+
+    def _terms(self) -> np.ndarray:
+        return np.zeros(len(self)) if self.term is None else self.term
 
 
 @dataclass
@@ -87,12 +95,19 @@ class Evaluator:
     precheck: Callable[[np.ndarray], np.ndarray] | None = None
     precheck_margin: float = 0.02
     size: tuple[int, int] | None = None  # (width, height) of the renderings, for the thumbnails of skipped poses
+    pose_term: Callable[[np.ndarray], np.ndarray] | None = None  # (B,3,4) -> (B,) added to the image scores
     seconds: dict = field(default_factory=dict)
     renders: int = 0  # full renderings
     skipped: int = 0  # poses the pre-check made invalid
 
     def _tick(self, key: str, t0: float) -> None:
         self.seconds[key] = self.seconds.get(key, 0.0) + time.perf_counter() - t0
+
+    def term(self, poses: np.ndarray) -> np.ndarray | None:
+        """What each pose adds to its image score (None without a ``pose_term``): pure geometry, so no rendering."""
+        if self.pose_term is None:
+            return None
+        return np.asarray(self.pose_term(np.asarray(poses, dtype=np.float64)), dtype=np.float64).reshape(len(poses))
 
     def check_cancel(self) -> None:
         if self.cancel is not None and self.cancel():
@@ -147,7 +162,7 @@ def evaluate_candidates(candidates: CandidateSet, evaluator: Evaluator, bar=None
     coverage, assessments, rgb = evaluator(candidates.cam_from_world, "render", "score", stage="render", bar=bar)
     return Evaluated(candidates.cam_from_world.copy(), coverage, assessments, rgb, candidates.kind.copy(),
                      candidates.cell.copy(), candidates.yaw_deg.copy(), candidates.pitch_deg.copy(),
-                     evaluator.min_coverage)
+                     evaluator.min_coverage, evaluator.term(candidates.cam_from_world))
 
 
 def _same_place(a: np.ndarray, b: np.ndarray, dist: float, angle_deg: float) -> bool:
@@ -155,10 +170,11 @@ def _same_place(a: np.ndarray, b: np.ndarray, dist: float, angle_deg: float) -> 
             and float(rotation_error_deg(a[:3, :3], b[:3, :3])) < angle_deg)
 
 
-def top_indices(pool: Evaluated, k: int, min_distance: float, min_angle_deg: float = 2.5) -> list[int]:
-    """Indices of the ``k`` best valid poses, best first, skipping near-duplicates of a better one (same place and
-    nearly the same orientation)."""
-    scores = np.where(pool.valid, pool.overall, -np.inf)
+def top_indices(pool: Evaluated, k: int, min_distance: float, min_angle_deg: float = 2.5,
+                among: np.ndarray | None = None) -> list[int]:
+    """Indices of the ``k`` best valid poses, best first, skipping near-duplicates of a better one (centres closer
+    than ``min_distance`` and orientations within ``min_angle_deg``); ``among`` (bool, N) limits the choice."""
+    scores = np.where(pool.valid if among is None else pool.valid & among, pool.overall, -np.inf)
     chosen: list[int] = []
     for i in np.argsort(-scores, kind="stable"):
         if not np.isfinite(scores[i]) or len(chosen) >= k:
@@ -208,7 +224,7 @@ def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: 
         n = len(poses)
         ev = Evaluated(poses, coverage, assessments, rgb, np.array([KIND_REFINE] * n), -np.ones((n, 2), int),
                        np.array([m[0] for m in moves], float), np.array([m[1] for m in moves], float),
-                       evaluator.min_coverage)
+                       evaluator.min_coverage, evaluator.term(poses))
         out = ev if out is None else out.concat(ev)
         scores = np.where(ev.valid, ev.overall, -np.inf)
         owner = np.array(owner)
@@ -243,16 +259,25 @@ class SearchResult:
 
 def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refine_seeds: int = 3,
            refine_rounds: int = 3, refine_budget: int = 48, refine_step_deg: float | None = None,
-           bar=None, refine_bar=None) -> SearchResult:
-    """Render + score every candidate, refine around the best ``refine_seeds`` distinct ones, pick the top-k."""
+           bar=None, refine_bar=None, min_distance: float | None = None, min_angle_deg: float = 2.5) -> SearchResult:
+    """Render + score every candidate, refine around the best ``refine_seeds`` distinct ones, pick the top-k.
+
+    Top-k are diverse: no two closer than ``min_distance`` (default half the grid step) with orientations within
+    ``min_angle_deg``. Candidates of kind "basis" (the captured poses, rendered like any other) take part in the
+    ranking and seed refinement, but ``top`` lists moves only: they are what the decision weighs against them."""
     pool = evaluate_candidates(candidates, evaluator, bar=bar)
     n = len(pool)
     if not pool.valid.any():
         raise NoValidCandidate(
             f"no candidate view is fully covered by the basis views (best coverage {pool.coverage.max():.3f} < "
             f"{evaluator.min_coverage}); capture more overlapping views, or use --margin 0 or --no-synthesis")
-    distinct = top_indices(pool, max(top_k, refine_seeds), 0.5 * candidates.step)
-    grid_best = distinct[0]
+    min_distance = 0.5 * candidates.step if min_distance is None else float(min_distance)
+    distinct = top_indices(pool, max(top_k, refine_seeds), min_distance, min_angle_deg)
+    moves = candidates.kind != KIND_BASIS
+    if not (pool.valid & moves).any():
+        raise NoValidCandidate("no candidate view other than the captured ones is fully covered by the basis views; "
+                               "capture more overlapping views, or use --margin 0 or --no-synthesis")
+    grid_best = top_indices(pool, 1, min_distance, min_angle_deg, among=moves)[0]
     if refine_step_deg is None:
         offsets = np.abs(np.concatenate([candidates.yaw_deg[candidates.kind == "grid"],
                                          candidates.pitch_deg[candidates.kind == "grid"]]))
@@ -268,9 +293,10 @@ def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refin
             if rbar is not None and rbar is not refine_bar:
                 rbar.close()
         pool = pool.concat(extra)
-    scores = np.where(pool.valid, pool.overall, -np.inf)
+    is_move = pool.kind != KIND_BASIS
+    top = top_indices(pool, top_k, min_distance, min_angle_deg, among=is_move)
+    scores = np.where(pool.valid & is_move, pool.overall, -np.inf)
     best = int(np.argmax(scores))
-    top = top_indices(pool, top_k, 0.5 * candidates.step)
     assert top[0] == best or scores[top[0]] == scores[best]
     gain = float(scores[best] - scores[grid_best])
     assert gain >= 0

@@ -1,0 +1,81 @@
+"""Move or keep the photo: a recommendation is worth walking for only when its gain beats the scoring noise.
+
+Each finalist (the best moves and the best captured poses, all rendered the same way) is scored several times under
+small jitter: sub-pixel shifts of the principal point and a second resolution. A finalist then has a mean and a
+spread. The comparison is paired: jitter sample j of the move is compared with jitter sample j of the captured pose
+(a second resolution lowers every score alike, which is no reason to doubt a gain), and the gain is recommended only
+when its mean over the samples exceeds both ``min_gain`` and ``z`` standard errors. Otherwise the user's own photo is
+the answer.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MOVE = "move"
+KEEP_PHOTO = "keep_photo"
+
+
+@dataclass
+class DecisionConfig:
+    min_gain: float = 0.005  # a gain smaller than this is not worth walking for, however certain
+    z: float = 2.0  # the gain must exceed this many standard errors of the difference of the two means
+    jitter_px: tuple[tuple[float, float], ...] = ((0.5, 0.5), (-0.5, -0.5))  # principal-point shifts, pixels
+    second_scale: float = 0.8  # one more rendering at this fraction of the scoring width
+
+
+@dataclass
+class Decision:
+    decision: str  # MOVE | KEEP_PHOTO
+    gain: float  # mean of the best move minus mean of the best captured pose
+    sigma: float  # standard error of that difference
+    threshold: float  # what the gain had to exceed
+
+    def to_json(self) -> dict:
+        return {"mean": round(float(self.gain), 6), "sigma": round(float(self.sigma), 6),
+                "threshold": round(float(self.threshold), 6)}
+
+
+def decide(move_samples: np.ndarray, kept_samples: np.ndarray, config: DecisionConfig | None = None) -> Decision:
+    """Move when the best move's gain over the best captured pose beats the noise (see the module docstring).
+    ``*_samples``: the objective of the two finalists under the same jitter samples, (S,) each."""
+    config = config or DecisionConfig()
+    diff = np.asarray(move_samples, dtype=np.float64) - np.asarray(kept_samples, dtype=np.float64)
+    if diff.ndim != 1 or len(diff) < 1:
+        raise ValueError("decide needs one objective value per jitter sample for both finalists")
+    gain = float(diff.mean())
+    sigma = float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else 0.0
+    threshold = max(config.min_gain, config.z * sigma)
+    return Decision(MOVE if gain > threshold else KEEP_PHOTO, gain, sigma, threshold)
+
+
+def _words(name: str) -> str:
+    return name.replace("_", " ")
+
+
+def why(decision: Decision, move_attrs: dict, kept_attrs: dict, move_framing: dict | None,
+        kept_framing: dict | None, photo_label: str, offset_text: str = "") -> str:
+    """One sentence for the report: what the move changes (attributes and the subject's framing), or why not."""
+    if decision.decision == KEEP_PHOTO:
+        return (f"{photo_label} is already the best view found: the best move scores {decision.gain:+.3f} "
+                f"± {decision.sigma:.3f}, within the noise (it had to beat {decision.threshold:.3f}).")
+    reasons = []
+    if move_framing and kept_framing:
+        if kept_framing.get("cuts") and not move_framing.get("cuts"):
+            reasons.append("it frames the whole subject, which your photo cuts")
+        dp = move_framing["placement"] - kept_framing["placement"]
+        if abs(dp) >= 0.1:
+            reasons.append(f"the subject sits {'better' if dp > 0 else 'less well'} in the frame "
+                           f"(placement {kept_framing['placement']:+.2f} -> {move_framing['placement']:+.2f})")
+        ds = move_framing["size"] / max(kept_framing["size"], 1e-6)
+        if abs(np.log(max(ds, 1e-6))) >= np.log(1.15):
+            reasons.append(f"the subject is {'larger' if ds > 1 else 'smaller'} (x{ds:.2f})")
+    changes = sorted(((move_attrs.get(k, 0.0) - v, k) for k, v in kept_attrs.items()
+                      if k in move_attrs and k not in ("naturalness", "technical_quality")), reverse=True)
+    ups = [_words(k) for d, k in changes[:2] if d > 0.1]
+    if ups:
+        reasons.append("it improves " + " and ".join(ups))
+    because = "; ".join(reasons) if reasons else "the learned score prefers its composition"
+    return (f"Move{(' ' + offset_text) if offset_text else ''}: {decision.gain:+.3f} ± {decision.sigma:.3f} over "
+            f"{photo_label}, because {because}.")
