@@ -168,6 +168,7 @@ async function boot() {
   $("find-best").addEventListener("click", () => findBest().catch((e) => jobFailed(e.message)));
   $("exit").addEventListener("click", () => exit());
   $("preview-toggle").addEventListener("click", () => { $("preview").hidden = !$("preview").hidden; });
+  $("guide-back").addEventListener("click", () => startFinalGuidance().catch((e) => banner(`No guidance: ${e.message}`)));
   $("error-retry").addEventListener("click", () => location.reload());
   renderProgress();
 }
@@ -337,6 +338,7 @@ function enterCapture() {
   $("preview").hidden = true;
   $("job").hidden = true;
   $("result").hidden = true;
+  $("decision").hidden = true;
   showInstruction(null);
 }
 
@@ -416,6 +418,70 @@ async function findBest() {
   await enterFinal();
 }
 
+// ---------- the decision (issue 13): move to the recommended pose, or keep a photo already taken ----------
+
+function isKeep(result) { return Boolean(result && result.decision === "keep_photo"); }
+
+/** Where the server's final guidance leads: result.target (the kept photo with keep_photo), else best (older results). */
+function guidanceTarget(result) {
+  if (!result) return null;
+  return result.target && typeof result.target === "object" ? result.target : result.best || null;
+}
+
+function targetInARFrame(result) {
+  const t = guidanceTarget(result);
+  return Boolean(t && Array.isArray(t.ar_world_from_cam) && t.ar_world_from_cam.length === 16);
+}
+
+/** "photo 4": the kept photo's number as the user counts (index is its 0-based position among the captured views). */
+function photoName(p) {
+  return p && Number.isInteger(p.index) ? `photo ${p.index + 1}` : "photo";
+}
+
+function gainText(gain) {
+  if (!gain || typeof gain.mean !== "number") return "";
+  const sigma = typeof gain.sigma === "number" ? ` ± ${gain.sigma.toFixed(3)}` : "";
+  return `${gain.mean >= 0 ? "+" : "−"}${Math.abs(gain.mean).toFixed(3)}${sigma}`;
+}
+
+function keptPhoto(result) { return (result && (result.keep || result.target)) || null; }
+
+function showDecision(result) {
+  const panel = $("decision");
+  const keep = isKeep(result);
+  const gain = gainText(result && result.best && result.best.gain);
+  panel.dataset.decision = keep ? "keep_photo" : "move";
+  panel.hidden = false;
+  $("guide-back").hidden = !keep;
+  if (keep) {
+    const photo = photoName(keptPhoto(result));
+    $("decision-text").textContent = `Your ${photo} is already the best view found`;
+    $("decision-detail").textContent = [gain ? `No move beats it by more than the scorer's noise (best move: ${gain}).` : "",
+      result.why || ""].filter(Boolean).join(" ");
+    $("guide-back").textContent = `Guide me back to ${photo}`;
+  } else {
+    const cap = result && result.best_captured;
+    $("decision-text").textContent = gain ? `Recommended move: ${gain} over your best ${photoName(cap)}` : "Recommended view";
+    $("decision-detail").textContent = result && result.why ? result.why : "";
+  }
+}
+
+/** The kept photo among the session's views: the one taken at its pose (else by its index), for the preview. */
+async function keptPhotoBlob(result) {
+  const kept = keptPhoto(result);
+  if (!kept) return null;
+  const views = [...((await S.api.session()).views || [])].sort((a, b) => a.seq - b.seq);
+  const ar = guidanceTarget(result) && guidanceTarget(result).ar_world_from_cam;
+  let view = null;
+  if (Array.isArray(ar) && ar.length === 16) {
+    const off = (v) => (Array.isArray(v.world_from_cam) ? Math.max(...v.world_from_cam.map((x, i) => Math.abs(x - ar[i]))) : Infinity);
+    const near = views.map((v) => [off(v), v]).sort((a, b) => a[0] - b[0])[0];
+    if (near && near[0] < 1e-3) view = near[1];
+  }
+  if (!view && Number.isInteger(kept.index)) view = views[kept.index] || null;
+  return view ? S.api.blob(`/views/${encodeURIComponent(view.id)}/image`) : null;
+}
+
 function jobFailed(message) {
   $("job-text").textContent = `The recommendation failed: ${message}`;
   $("job").dataset.state = "failed";
@@ -425,8 +491,10 @@ function jobFailed(message) {
 }
 
 async function enterFinal() {
+  const keep = isKeep(S.result);
   try {
-    const blob = await S.api.blob("/recommendation/best.png");
+    // the preview is what guidance leads to: the kept photo with keep_photo, the recommended rendering with a move
+    const blob = (keep && await keptPhotoBlob(S.result).catch(() => null)) || await S.api.blob("/recommendation/best.png");
     if (S.bestUrl) URL.revokeObjectURL(S.bestUrl);
     S.bestUrl = URL.createObjectURL(blob);
     $("preview").src = S.bestUrl;
@@ -437,15 +505,33 @@ async function enterFinal() {
     banner(`The preview could not be loaded: ${err.message}`);
   }
   $("job").hidden = true;
+  $("result-best-caption").textContent = keep ? `Your ${photoName(keptPhoto(S.result))}` : "Recommended";
   S.edge = new AlignmentEdge();
-  const best = S.result && S.result.best;
+  showDecision(S.result);
+  if (keep) {  // nothing to move to: say so, and offer to guide back to the kept photo's pose (the server's target)
+    setMode("keep");
+    $("preview").hidden = true;
+    if (S.bestUrl) { $("decision-img").src = S.bestUrl; $("decision-img").hidden = false; }
+    showMessage(`Your ${photoName(keptPhoto(S.result))} is already the best view found`, "aligned", "★");
+    return;
+  }
+  await startFinalGuidance();
+}
+
+async function startFinalGuidance() {
+  $("guide-back").hidden = true;
+  $("decision-img").hidden = true;
+  if (S.bestUrl) $("preview").hidden = false;
+  const back = isKeep(S.result) ? ` back to your ${photoName(keptPhoto(S.result))}` : "";
   if (S.video) {
     setMode("photo-final");
-    showMessage("Line the live view up with the preview, then take the photo", "hold", "⊕");
+    showMessage(`Line the live view up with the preview${back}, then take the photo`, "hold", "⊕");
     return;
   }
   setMode("final");
-  if (!best || !best.ar_world_from_cam) banner("The recommendation has no pose in the phone's frame, so no guidance: line up the preview by eye.");
+  if (!targetInARFrame(S.result)) {
+    banner(`The recommendation has no pose in the phone's frame, so no guidance${back}: line up the preview by eye.`);
+  }
   showInstruction(null);
   startGuidance();
 }
@@ -457,10 +543,12 @@ function finalDone(item, body) {
   S.finalUrl = URL.createObjectURL(item.blob);
   $("result-final").src = S.finalUrl;
   $("result").hidden = false;
+  $("decision").hidden = true;
   $("preview").hidden = true;
   const i = S.lastCaptureInstr;
+  const pose = isKeep(S.result) ? `your ${photoName(keptPhoto(S.result))}'s pose` : "the recommended pose";
   const how = i && Number.isFinite(i.position_error_m)
-    ? ` within ${formatDistance(i.position_error_m)} and ${formatAngle(i.angle_error_deg)} of the recommended pose` : "";
+    ? ` within ${formatDistance(i.position_error_m)} and ${formatAngle(i.angle_error_deg)} of ${pose}` : "";
   $("result-text").textContent = `Final photo saved${how}.`;
   showMessage("Done! Your photo is saved", "aligned", "✓");
   if (navigator.vibrate) navigator.vibrate(200);

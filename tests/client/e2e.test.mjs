@@ -355,13 +355,31 @@ test("phone client end to end: capture plan, recommendation, final photo", { ski
     null, { timeout: 60000 });
   await shot("05-recommending");
   const tRec = Date.now();
-  await page.waitForFunction(() => document.body.dataset.mode === "final" || document.getElementById("job").dataset.state === "failed",
+  await page.waitForFunction(() => ["final", "keep"].includes(document.body.dataset.mode) || document.getElementById("job").dataset.state === "failed",
     null, { timeout: 10 * 60 * 1000, polling: 500 });
   const jobState = await page.getAttribute("#job", "data-state");
   assert.notEqual(jobState, "failed", `the recommendation failed: ${await page.textContent("#job-text")}\n${server.lines.slice(-30).join("\n")}`);
   log(`recommendation took ${((Date.now() - tRec) / 1000).toFixed(1)} s`);
   const rec = (await getSession()).recommendation;
-  assert.ok(rec && rec.best && rec.best.ar_world_from_cam, "the recommendation has a pose in the phone's frame");
+  // issue 13: the decision may come out either way on this scene; guidance leads to rec.target in both cases
+  // (keep_photo: back to the kept photo's pose; move: the recommended pose, as best)
+  const keep = rec && rec.decision === "keep_photo";
+  const target = rec && ((rec.target && rec.target.ar_world_from_cam) || (rec.best && rec.best.ar_world_from_cam));
+  assert.ok(target, "the recommendation has a target pose in the phone's frame");
+  log(`decision: ${rec.decision}${keep ? ` (photo ${rec.keep.index + 1}, ${rec.keep.name})` : ""}`);
+  await page.waitForFunction(() => !document.getElementById("decision").hidden, null, { timeout: 20000 });
+  const said = await page.textContent("#decision-text");
+  if (keep) {
+    assert.equal(await page.evaluate(() => document.body.dataset.mode), "keep");
+    assert.ok(said.includes(`Your photo ${rec.keep.index + 1} is already the best view found`), `the phone says: ${said}`);
+    assert.equal(await page.isVisible("#guide-back"), true, "the phone offers to guide back to the kept photo");
+    await shot("06a-keep-photo");
+    await page.click("#guide-back");
+    await page.waitForFunction(() => document.body.dataset.mode === "final", null, { timeout: 20000 });
+  } else {
+    assert.ok(!/already the best view/.test(said), `a move, but the phone says: ${said}`);
+    assert.equal(await page.isVisible("#guide-back"), false);
+  }
   await page.waitForFunction(() => document.getElementById("instruction").dataset.seq !== "" && document.body.dataset.mode === "final", null, { timeout: 20000 });
   await page.waitForFunction(() => !document.getElementById("preview").hidden && document.getElementById("preview").naturalWidth > 0, null, { timeout: 20000 });
   await shot("06-final-guidance");
@@ -380,10 +398,10 @@ test("phone client end to end: capture plan, recommendation, final photo", { ski
   await shot("08-done");
   const fin = (await getSession()).final;
   assert.ok(fin && fin.world_from_cam, "the final photo is on the server with its pose");
-  const target = rec.best.ar_world_from_cam;
   const dPos = dist3(fin.world_from_cam, target), dAng = rotationAngleDeg(fin.world_from_cam, target);
-  log(`final photo: ${(dPos * 100).toFixed(1)} cm and ${dAng.toFixed(2)} deg from the recommended pose`);
-  assert.ok(dPos <= 0.075 && dAng <= 4.5, `the final photo is at the recommended pose (${dPos} m, ${dAng} deg)`);
+  log(`final photo: ${(dPos * 100).toFixed(1)} cm and ${dAng.toFixed(2)} deg from the ${keep ? "kept photo's" : "recommended"} pose`);
+  assert.ok(dPos <= 0.075 && dAng <= 4.5, `the final photo is at the target pose (${dPos} m, ${dAng} deg)`);
+  if (keep) assert.match(await page.textContent("#result-text"), new RegExp(`of your photo ${rec.keep.index + 1}'s pose`));
   const finalImg = await fetch(`${base}${fin.image_url}`, { headers: auth });
   assert.equal(finalImg.status, 200);
 
