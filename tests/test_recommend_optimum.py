@@ -33,6 +33,12 @@ def run(tmp_path_factory):
     return {"root": root, "scene": scene_dir, "model": model, "doc": doc, "out": root / "out", "stages": stages}
 
 
+def doc_why(out):
+    import html
+
+    return html.escape(json.loads((out / "result.json").read_text())["why"])
+
+
 def _centre(entry):
     return camera_center(np.asarray(entry["cam_from_world"]))
 
@@ -70,13 +76,17 @@ def test_recommended_pose_is_within_one_grid_step_of_the_true_optimum(run):
 def test_refinement_never_returns_worse_than_the_grid_best(run):
     doc = run["doc"]
     s = doc["summary"]
-    grid_scores = [e["overall"] for e in doc["candidates"] if e["kind"] != "refine" and e["valid"]]
+    # candidates' overall is the objective the search ranks (the captured poses, kind basis, are no move)
+    moves = [e for e in doc["candidates"] if e["kind"] != "basis" and e["valid"]]
+    grid_scores = [e["overall"] for e in moves if e["kind"] != "refine"]
     assert s["grid_best_overall"] == pytest.approx(max(grid_scores), abs=1e-6)
-    assert doc["best"]["overall"] >= max(grid_scores) - 1e-9
-    assert s["refine_gain"] == pytest.approx(doc["best"]["overall"] - max(grid_scores), abs=1e-5)
+    best_found = max(e["overall"] for e in moves)
+    assert best_found >= max(grid_scores) - 1e-9
+    assert s["refine_gain"] == pytest.approx(best_found - max(grid_scores), abs=1e-5)
     assert s["refine_gain"] >= 0
     assert 0 < s["refine_renders"] <= 48
-    assert s["candidates"] == len(doc["candidates"]) == 63 + s["refine_renders"]
+    assert s["captured_candidates"] == 12
+    assert s["candidates"] == len(doc["candidates"]) == 63 + 12 + s["refine_renders"]
     assert s["candidates_rendered"] + s["coverage_prechecked_invalid"] == s["candidates"]
     skipped = [c for c in doc["candidates"] if not c["rendered"]]
     assert len(skipped) == s["coverage_prechecked_invalid"]
@@ -94,12 +104,20 @@ def test_result_json_has_the_documented_shape(run):
     assert 0 <= best["overall"] <= 1 and 1 <= best["rating"] <= 10 and best["coverage"] >= 0.97
     assert best["attributes"] and all(-1 <= v <= 1 for v in best["attributes"].values())
     assert "ar_world_from_cam" not in best  # a synthetic scene has no phone frame
-    assert doc["top"][0]["overall"] == best["overall"] and len(doc["top"]) == 4
-    assert [t["overall"] for t in doc["top"]] == sorted((t["overall"] for t in doc["top"]), reverse=True)
+    assert doc["top"][0] == best | {"gain": doc["top"][0].get("gain")} or doc["top"][0]["index"] == best["index"]
+    assert len(doc["top"]) == 4 and all(t["kind"] != "basis" for t in doc["top"])
+    means = [t["viewpoint"]["mean"] for t in doc["top"]]
+    assert means == sorted(means, reverse=True)  # ranked by the jittered viewpoint objective
+    assert doc["decision"] in ("move", "keep_photo") and set(best["gain"]) >= {"mean", "sigma", "threshold"}
+    target = doc["target"]
+    assert target["kind"] == ("photo" if doc["decision"] == "keep_photo" else "move")
+    assert target["cam_from_world"] == (doc["keep"] if doc["decision"] == "keep_photo" else best)["cam_from_world"]
+    assert doc["best_captured"]["name"] == doc["best_basis"]["name"] and doc["why"]
     for c in doc["candidates"]:
         assert set(c) >= {"cam_from_world", "overall", "coverage", "valid", "grid"}
         assert c["valid"] == (c["coverage"] >= 0.97)
         assert (c["grid"] is None) == (c["kind"] != "grid")
+    assert sum(c["kind"] == "basis" for c in doc["candidates"]) == 12
     assert doc["best_basis"]["name"].startswith("images/") and doc["best_basis"]["attributes"]
     assert set(doc["timings"]) >= {"poses", "mpi", "render", "score", "refine", "report"}
     assert doc["versions"]["scorer"]["name"] == "test-thirds"
@@ -123,9 +141,9 @@ def test_images_and_report_are_complete(run):
     assert heat.shape[0] > 200 and heat.shape[1] > 400 and top.shape[1] >= 2 * 256
     html = (out / "report.html").read_text()
     srcs = re.findall(r'src="([^"]*)"', html)
-    assert len(srcs) == 4 and all(s.startswith("data:image/") for s in srcs)  # self-contained
+    assert len(srcs) == 5 and all(s.startswith("data:image/") for s in srcs)  # self-contained
     assert "http://" not in html and "https://" not in html
-    assert "best basis view" in html and "rule of thirds" in html
+    assert "your photo" in html and "rule of thirds" in html and doc_why(out) in html
     # the recommended view is the subject at the third point: the rendered best view scores high in numpy too
     assert third_score(cv2.cvtColor(best, cv2.COLOR_BGR2RGB)) > 0.85
 
@@ -138,7 +156,7 @@ def test_rerun_with_other_candidates_reuses_the_mpis(run, tmp_path):
                              top_k=2, refine_budget=8, show_progress=False)
     assert doc["summary"]["mpi"]["from_cache"] is True
     assert doc["timings"]["mpi"] < 5
-    assert {c["kind"] for c in doc["candidates"]} == {"grid", "arc", "refine"}
+    assert {c["kind"] for c in doc["candidates"]} == {"grid", "arc", "refine", "basis"}
     assert json.loads((out / "result.json").read_text())["summary"]["candidates_rendered"] == \
         doc["summary"]["candidates_rendered"]
 
@@ -167,8 +185,8 @@ def test_no_synthesis_scores_the_basis_views_only(run, tmp_path):
     doc = run_recommendation(run["scene"], tmp_path / "basis", aesthetic_model=run["model"], no_synthesis=True,
                              scoring_width=SCORING_WIDTH, top_k=3, show_progress=False)
     assert {c["kind"] for c in doc["candidates"]} == {"basis"} and len(doc["candidates"]) == 12
-    assert doc["best"]["overall"] == doc["best_basis"]["overall"]
-    assert doc["best"]["name"] == doc["best_basis"]["name"]
+    assert doc["best"]["name"] == doc["best_basis"]["name"] == doc["keep"]["name"]
+    assert doc["decision"] == "keep_photo" and doc["target"]["kind"] == "photo"
     assert doc["summary"]["candidates_rendered"] == 0
     assert (tmp_path / "basis" / "report.html").is_file()
 

@@ -107,14 +107,23 @@ def print_result(doc: dict, out_dir, as_json: bool) -> None:
                           "candidates": s["candidates"], "candidates_rendered": s["candidates_rendered"],
                           "valid_candidates": s["valid_candidates"],
                           "refine_gain": s["refine_gain"], "timings": doc["timings"],
+                          "decision": doc.get("decision"), "gain": b.get("gain"), "why": doc.get("why"),
+                          "target": {k: v for k, v in (doc.get("target") or {}).items() if k != "K"},
                           "total_seconds": s["total_seconds"]}, indent=1))
         return
     import numpy as np
 
     m = np.asarray(b["cam_from_world"])
     c = -m[:, :3].T @ m[:, 3]
-    print(f"best view: overall {b['overall']:.3f} ({b['rating']}/10), {b['kind']}, camera centre "
-          f"({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}); best basis view {bb['name']}: {bb['overall']:.3f} ({bb['rating']}/10)")
+    g = b.get("gain") or {}
+    if doc.get("decision") == "keep_photo":
+        print(f"keep your photo {bb['name']}: it is already the best view found "
+              f"(best move {g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f}, within the noise)")
+    else:
+        print(f"move: {b['kind']} view at camera centre ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}), "
+              f"{g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f} over your photo {bb['name']}")
+    if doc.get("why"):
+        print(doc["why"])
     print(f"{s['valid_candidates']} valid of {s['candidates']} candidates ({s['candidates_rendered']} fully rendered), "
           f"refinement gain {s['refine_gain']:+.4f}, "
           f"{s['total_seconds']:.1f} s", file=sys.stderr)

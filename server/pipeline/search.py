@@ -275,8 +275,8 @@ def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refin
     distinct = top_indices(pool, max(top_k, refine_seeds), min_distance, min_angle_deg)
     moves = candidates.kind != KIND_BASIS
     if not (pool.valid & moves).any():
-        raise NoValidCandidate("no candidate view other than the captured ones is fully covered by the basis views; "
-                               "capture more overlapping views, or use --margin 0 or --no-synthesis")
+        raise NoValidCandidate("no candidate view is fully covered by the basis views, except the captured poses "
+                               "themselves; capture more overlapping views, or use --margin 0 or --no-synthesis")
     grid_best = top_indices(pool, 1, min_distance, min_angle_deg, among=moves)[0]
     if refine_step_deg is None:
         offsets = np.abs(np.concatenate([candidates.yaw_deg[candidates.kind == "grid"],
