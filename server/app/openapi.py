@@ -66,7 +66,9 @@ POSE = {"type": "object", "description": "a camera pose of the scene: a captured
                                          "position among the scene's views) or the recommended move",
         "properties": {"name": {"type": "string"}, "index": {"type": "integer", "minimum": 0},
                        "cam_from_world": M3x4, "K": M3x3, "width": {"type": "integer"}, "height": {"type": "integer"},
-                       "viewpoint": VIEWPOINT,
+                       "viewpoint": VIEWPOINT, "overall": {"type": "number", "description": "photo score of the "
+                                                                                     "pose's rendering"},
+                       "photo_overall": {"type": "number", "description": "photo score of the captured photo"},
                        "ar_world_from_cam": {**M16, "description": "the pose in the phone's AR frame (WebXR "
                                                                    "world_from_cam, column-major), when the scene has "
                                                                    "AR poses"}}}

@@ -90,7 +90,8 @@ def job_json(row) -> dict | None:
 
 BEST_KEYS = ("overall", "rating", "attributes", "coverage", "cam_from_world", "ar_world_from_cam", "width", "height",
              "viewpoint", "gain", "subject")
-POSE_KEYS = ("name", "index", "kind", "cam_from_world", "K", "width", "height", "viewpoint", "ar_world_from_cam")
+POSE_KEYS = ("name", "index", "kind", "cam_from_world", "K", "width", "height", "viewpoint", "ar_world_from_cam",
+             "overall", "rating", "coverage", "photo_overall")
 
 
 def _pick(doc, keys) -> dict | None:

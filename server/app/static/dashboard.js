@@ -254,10 +254,11 @@ function gainText(gain) {
 }
 
 function photoLabel(p) {
-  // "photo 4 (images/view0003.jpg)": index is the photo's 0-based position among the captured views
+  // "photo 4 (view0003.jpg)": index is the photo's 0-based position among the captured views; the file name only
   if (!p) return "photo";
   const n = Number.isInteger(p.index) ? ` ${p.index + 1}` : "";
-  return `photo${n}${p.name ? ` (${p.name})` : ""}`;
+  const file = typeof p.name === "string" ? p.name.split(/[\\/]/).pop() : "";
+  return `photo${n}${file ? ` (${file})` : ""}`;
 }
 
 function decisionText(rec) {
