@@ -371,6 +371,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         top = top_indices(pool, top_k, min_distance, TOP_MIN_ANGLE_DEG)
         best = kept = top[0]
         stats = {i: (float(pool.overall[i]), float(pool.assessments[i].extras["spread"])) for i in top}
+        samples: dict = {}
         verdict = Decision(KEEP_PHOTO, 0.0, 0.0, 0.0)
         best_rgb, kept_rgb = basis_full[best], basis_full[best]
         n_rendered, n_skipped, refine_gain, grid_best, mpi_info = 0, 0, 0.0, best, None
@@ -461,8 +462,11 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
     def viewpoint_doc(i: int) -> dict:
         mean, spread = stats.get(i, (float(pool.overall[i]), 0.0))
         term = float(pool.term[i]) if pool.term is not None else 0.0
-        return {"mean": round(mean, 6), "spread": round(spread, 6), "image": round(mean - term, 6),
-                "subject": round(term, 6)}
+        doc = {"mean": round(mean, 6), "spread": round(spread, 6), "image": round(mean - term, 6),
+               "subject": round(term, 6)}
+        if i in samples:  # the jitter samples: as rendered, each principal-point shift, the second resolution
+            doc["samples"] = [round(float(v), 6) for v in samples[i]]
+        return doc
 
     def entry(i: int) -> dict:
         """A best/top entry: novel views carry the reference camera (best.png's), captured photos their own."""

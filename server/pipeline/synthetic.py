@@ -236,8 +236,8 @@ def grid_shape(n_views: int, aspect: float = 0.75) -> tuple[int, int]:
 
 
 def basis_poses(world: SyntheticWorld, n_views: int = 36, side_m: float = 0.8, aspect: float = 0.75,
-                jitter_m: float = 0.0, seed: int = 0) -> list[np.ndarray]:
-    """Basis cameras on a rows x cols grid on the plane z = 0 (centred on the origin), serpentine order,
+                jitter_m: float = 0.0, seed: int = 0, capture_center=(0.0, 0.0, 0.0)) -> list[np.ndarray]:
+    """Basis cameras on a rows x cols grid on the plane z = 0 (centred on ``capture_center``), serpentine order,
     each looking at the subject: the capture plan of DESIGN.md."""
     rows, cols = grid_shape(n_views, aspect)
     rng = np.random.default_rng(seed)
@@ -249,13 +249,13 @@ def basis_poses(world: SyntheticWorld, n_views: int = 36, side_m: float = 0.8, a
                 break
             cx = (c / max(cols - 1, 1) - 0.5) * side_m
             cy = (r / max(rows - 1, 1) - 0.5) * side_m * aspect
-            centre = np.array([cx, cy, 0.0]) + rng.normal(0, jitter_m, 3) * (jitter_m > 0)
+            centre = np.array([cx, cy, 0.0]) + np.asarray(capture_center, float) + rng.normal(0, jitter_m, 3) * (jitter_m > 0)
             poses.append(look_at(centre, world.subject_point))
     return poses
 
 
 def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, height: int = 360,
-               side_m: float = 0.8, points: int = 4000, supersample: int = 2) -> Scene:
+               side_m: float = 0.8, points: int = 4000, supersample: int = 2, capture_center=(0.0, 0.0, 0.0)) -> Scene:
     """Render basis views of ``make_world(seed)`` into ``folder/images`` and write ``folder/scene.json``
     with the exact poses, intrinsics and depth bounds (and sparse points sampled from the true depth)."""
     folder = Path(folder)
@@ -264,7 +264,7 @@ def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, heigh
     K = default_K(width, height)
     rng = np.random.default_rng(seed + 1)
     views, samples = [], []
-    for i, cam_from_world in enumerate(basis_poses(world, n_views, side_m)):
+    for i, cam_from_world in enumerate(basis_poses(world, n_views, side_m, capture_center=capture_center)):
         rgb, depth = world.render(K, cam_from_world, width, height, supersample=supersample)
         name = f"images/view_{i:03d}.png"
         cv2.imwrite(str(folder / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))

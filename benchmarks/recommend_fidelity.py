@@ -1,0 +1,147 @@
+"""Recommendation fidelity: on synthetic scenes an exact renderer gives the true objective at every candidate.
+
+    python -m benchmarks.recommend_fidelity --seeds 0,1,2,3,4
+
+For each seed: the synthetic scene (as ``vantage demo`` makes it, basis views shifted per seed so the captured poses
+sit differently around the optimum), the full recommendation (MPIs, candidates, the viewpoint objective, jitter,
+decision), then every valid rendered candidate again with the exact renderer, scored the same way (image term on the
+exact rendering + the same subject term). It prints one JSON object: per seed the Spearman of rendered vs true
+objective, ``regret`` (the true best minus the true score of the pick: the recommended move, or the kept photo's
+pose), whether the decision is right (a move whose true score is within ``--tolerance`` of the true best, or
+keep_photo when no move's true gain over the best captured pose exceeds it), and the jitter-to-spread ratio (the
+finalists' mean std over sub-pixel shifts of the rendering, over the spread of the true objective across candidates;
+the std with the second resolution included, and that resolution's common offset, are printed beside it); then the
+worst of each. Seed 4 is a dense capture (a grid of a third of the usual side around the optimum region), where a
+move may have nothing to gain: the case where keep_photo is the right answer.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import spearmanr
+
+TARGETS = {"spearman_min": 0.95, "regret_max": 0.005, "decisions_right": "all", "jitter_over_spread_max": 0.25}
+
+
+DENSE_SEED, DENSE_SIDE_M = 4, 0.27
+
+
+def capture_offset(seed: int, side_m: float) -> np.ndarray:
+    """Where seed ``seed`` centres its capture grid (metres, x right / y down): seed 0 at the origin (the demo),
+    the others moved by up to a third of the grid's side, so the optimum falls inside, at the edge of or outside
+    the captured grid."""
+    if seed in (0, DENSE_SEED):
+        return np.zeros(3)
+    rng = np.random.default_rng(1000 + seed)
+    return np.array([*rng.uniform(-side_m / 3, side_m / 3, 2), 0.0])
+
+
+def make_seed_scene(folder: Path, seed: int, n_views: int, width: int, side_m: float = 0.8):
+    """The synthetic scene of ``seed`` with its capture grid centred at :func:`capture_offset`."""
+    from server.pipeline import synthetic
+
+    offset = capture_offset(seed, side_m)
+    side_m = DENSE_SIDE_M if seed == DENSE_SEED else side_m
+    synthetic.make_scene(folder, seed=seed, n_views=n_views, width=width, height=int(round(width * 3 / 4)),
+                         side_m=side_m, capture_center=offset)
+    return synthetic.make_world(seed), offset
+
+
+def true_objective(world, objective, K: np.ndarray, width: int, height: int, poses: np.ndarray,
+                   terms: np.ndarray) -> np.ndarray:
+    """The objective on exact renderings (2x2 supersampled, as the basis photos were made)."""
+    images = [world.render(K, p, width, height, supersample=2)[0] for p in poses]
+    return objective.image_scores(images).mean + terms
+
+
+def run_seed(seed: int, work: Path, args) -> dict:
+    from server.pipeline.aesthetics import load_scorer
+    from server.pipeline.aesthetics.viewpoint import ViewpointObjective
+    from server.pipeline.geometry import camera_center
+    from server.pipeline.recommend import run_recommendation
+
+    t0 = time.perf_counter()
+    world, offset = make_seed_scene(work / f"scene-{seed}", seed, args.views, args.width)
+    doc = run_recommendation(work / f"scene-{seed}", work / f"out-{seed}", scoring_width=args.scoring_width,
+                             cache_dir=work / f"cache-{seed}", show_progress=not args.quiet)
+    s = doc["summary"]
+    sw, sh = s["scoring"]["width"], s["scoring"]["height"]
+    K = np.asarray(doc["best"]["K"], dtype=np.float64).copy()
+    K[0] *= sw / doc["best"]["width"]
+    K[1] *= sh / doc["best"]["height"]
+    objective = ViewpointObjective(load_scorer().model)
+    cands = [c for c in doc["candidates"] if c["valid"]]
+    poses = np.array([c["cam_from_world"] for c in cands])
+    rendered = np.array([c["overall"] for c in cands])
+    terms = np.array([c.get("subject_term") or 0.0 for c in cands])
+    truth = true_objective(world, objective, K, sw, sh, poses, terms)
+    is_move = np.array([c["kind"] != "basis" for c in cands])
+    pick = doc["target"]["cam_from_world"]
+    j = int(np.argmin([np.abs(np.asarray(c["cam_from_world"]) - np.asarray(pick)).max() for c in cands]))
+    true_best = float(truth.max())
+    regret = true_best - float(truth[j])
+    true_gain = float(truth[is_move].max() - truth[~is_move].max())
+    right = (regret <= args.tolerance) if doc["decision"] == "move" else (true_gain <= args.tolerance)
+    finalists = [t["viewpoint"]["samples"] for t in doc["top"]] + [doc["best_captured"]["viewpoint"]["samples"]]
+    shifts = len(finalists[0]) - 1  # as rendered + the principal-point shifts; the last sample is the second resolution
+    jitter = float(np.mean([np.std(f[:shifts], ddof=1) for f in finalists]))
+    jitter_all = float(np.mean([np.std(f, ddof=1) for f in finalists]))
+    resolution_offset = float(np.mean([f[-1] - np.mean(f[:shifts]) for f in finalists]))
+    spread = float(truth.std())
+    true_pick_rank = int((truth > truth[j]).sum()) + 1
+    return {
+        "seed": seed, "capture_offset_m": np.round(offset[:2], 3).tolist(), "candidates": len(cands),
+        "spearman": round(float(spearmanr(rendered, truth)[0]), 4), "regret": round(regret, 5),
+        "decision": doc["decision"], "gain": doc["best"]["gain"], "true_gain": round(true_gain, 5),
+        "decision_right": bool(right), "true_rank_of_pick": true_pick_rank,
+        "true_best_kind": cands[int(np.argmax(truth))]["kind"],
+        "jitter": round(jitter, 5), "true_spread": round(spread, 5), "jitter_over_spread": round(jitter / spread, 4),
+        "jitter_with_resolution": round(jitter_all, 5), "second_resolution_offset": round(resolution_offset, 5),
+        "pick_distance_to_true_best": round(float(np.linalg.norm(camera_center(poses[j]) -
+                                                                  camera_center(poses[int(np.argmax(truth))]))), 4),
+        "recommend_seconds": doc["summary"]["total_seconds"], "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.recommend_fidelity", description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", default="0,1,2,3,4", help="comma-separated seeds (default 0,1,2,3,4)")
+    parser.add_argument("--views", type=int, default=24, help="basis views per scene (default 24, as the demo)")
+    parser.add_argument("--width", type=int, default=384, help="basis image width (default 384, as the demo)")
+    parser.add_argument("--scoring-width", type=int, default=256)
+    parser.add_argument("--tolerance", type=float, default=0.005, help="what 'within the true best' means")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    if not seeds:
+        parser.error("--seeds names no seed")
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="vantage-fidelity-") as tmp:
+        rows = []
+        for seed in seeds:
+            rows.append(run_seed(seed, Path(tmp), args))
+            print(json.dumps(rows[-1]), file=sys.stderr)
+    worst = {"spearman_min": min(r["spearman"] for r in rows), "regret_max": max(r["regret"] for r in rows),
+             "decisions_right": sum(r["decision_right"] for r in rows),
+             "jitter_over_spread_max": max(r["jitter_over_spread"] for r in rows)}
+    out = {"seeds": seeds, "per_seed": rows, **worst, "of": len(rows),
+           "keep_photo_seeds_in_truth": [r["seed"] for r in rows if r["true_gain"] <= args.tolerance],
+           "targets": TARGETS,
+           "meets_targets": bool(worst["spearman_min"] >= 0.95 and worst["regret_max"] <= 0.005
+                                 and worst["decisions_right"] == len(rows) and worst["jitter_over_spread_max"] <= 0.25),
+           "seconds": round(time.perf_counter() - t0, 1)}
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
