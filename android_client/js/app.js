@@ -549,6 +549,7 @@ function finalDone(item, body) {
   const pose = isKeep(S.result) ? `your ${photoName(keptPhoto(S.result))}'s pose` : "the recommended pose";
   const how = i && Number.isFinite(i.position_error_m)
     ? ` within ${formatDistance(i.position_error_m)} and ${formatAngle(i.angle_error_deg)} of ${pose}` : "";
+  $("result-final").nextElementSibling.textContent = isKeep(S.result) ? "Just taken" : "Your photo";
   $("result-text").textContent = `Final photo saved${how}.`;
   showMessage("Done! Your photo is saved", "aligned", "✓");
   if (navigator.vibrate) navigator.vibrate(200);
