@@ -11,8 +11,10 @@ pose), whether the decision is right (a move whose true score is within ``--tole
 keep_photo when no move's true gain over the best captured pose exceeds it), and the jitter-to-spread ratio (the
 finalists' mean std over sub-pixel shifts of the rendering, over the spread of the true objective across candidates;
 the std with the second resolution included, and that resolution's common offset, are printed beside it); then the
-worst of each. Seed 4 is a dense capture (a grid of a third of the usual side around the optimum region), where a
-move may have nothing to gain: the case where keep_photo is the right answer.
+worst of each. Seed 4 is made so that the capture already holds the best view: a first pass finds the true best
+candidate of a capture with that seed (with the exact renderer), then the capture is taken again as a small 5x5 grid
+of cameras with that pose's orientation, centred on it: keep_photo (or a move within the tolerance) is the right
+answer there.
 """
 from __future__ import annotations
 
@@ -29,27 +31,26 @@ from scipy.stats import spearmanr
 TARGETS = {"spearman_min": 0.95, "regret_max": 0.005, "decisions_right": "all", "jitter_over_spread_max": 0.25}
 
 
-DENSE_SEED, DENSE_SIDE_M = 4, 0.27
+KEEP_SEED, KEEP_GRID, KEEP_STEP_M = 4, 5, 0.05
 
 
 def capture_offset(seed: int, side_m: float) -> np.ndarray:
     """Where seed ``seed`` centres its capture grid (metres, x right / y down): seed 0 at the origin (the demo),
     the others moved by up to a third of the grid's side, so the optimum falls inside, at the edge of or outside
     the captured grid."""
-    if seed in (0, DENSE_SEED):
+    if seed in (0, KEEP_SEED):
         return np.zeros(3)
     rng = np.random.default_rng(1000 + seed)
     return np.array([*rng.uniform(-side_m / 3, side_m / 3, 2), 0.0])
 
 
-def make_seed_scene(folder: Path, seed: int, n_views: int, width: int, side_m: float = 0.8):
-    """The synthetic scene of ``seed`` with its capture grid centred at :func:`capture_offset`."""
+def make_seed_scene(folder: Path, seed: int, n_views: int, width: int, side_m: float = 0.8, cam_from_worlds=None):
+    """The synthetic scene of ``seed`` with its capture grid centred at :func:`capture_offset` (or given poses)."""
     from server.pipeline import synthetic
 
     offset = capture_offset(seed, side_m)
-    side_m = DENSE_SIDE_M if seed == DENSE_SEED else side_m
     synthetic.make_scene(folder, seed=seed, n_views=n_views, width=width, height=int(round(width * 3 / 4)),
-                         side_m=side_m, capture_center=offset)
+                         side_m=side_m, capture_center=offset, cam_from_worlds=cam_from_worlds)
     return synthetic.make_world(seed), offset
 
 
@@ -60,16 +61,30 @@ def true_objective(world, objective, K: np.ndarray, width: int, height: int, pos
     return objective.image_scores(images).mean + terms
 
 
-def run_seed(seed: int, work: Path, args) -> dict:
+def capture_around(cam_from_world: np.ndarray, n: int = KEEP_GRID, step: float = KEEP_STEP_M) -> list[np.ndarray]:
+    """An n x n grid of cameras with one orientation, spaced ``step`` along that camera's x and y, centred on it."""
+    m = np.asarray(cam_from_world, dtype=np.float64)[:3]
+    out = []
+    for j in range(n):
+        for i in range(n):
+            d = np.array([(i - (n - 1) / 2) * step, (j - (n - 1) / 2) * step, 0.0])  # in the camera's frame
+            p = m.copy()
+            p[:, 3] = m[:, 3] - d  # the centre moves by R^T d in the world
+            out.append(p)
+    return out
+
+
+def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
     from server.pipeline.aesthetics import load_scorer
     from server.pipeline.aesthetics.viewpoint import ViewpointObjective
     from server.pipeline.geometry import camera_center
     from server.pipeline.recommend import run_recommendation
 
     t0 = time.perf_counter()
-    world, offset = make_seed_scene(work / f"scene-{seed}", seed, args.views, args.width)
-    doc = run_recommendation(work / f"scene-{seed}", work / f"out-{seed}", scoring_width=args.scoring_width,
-                             cache_dir=work / f"cache-{seed}", show_progress=not args.quiet)
+    tag = f"{seed}" if cam_from_worlds is None else f"{seed}-keep"
+    world, offset = make_seed_scene(work / f"scene-{tag}", seed, args.views, args.width, cam_from_worlds=cam_from_worlds)
+    doc = run_recommendation(work / f"scene-{tag}", work / f"out-{tag}", scoring_width=args.scoring_width,
+                             cache_dir=work / f"cache-{tag}", show_progress=not args.quiet)
     s = doc["summary"]
     sw, sh = s["scoring"]["width"], s["scoring"]["height"]
     K = np.asarray(doc["best"]["K"], dtype=np.float64).copy()
@@ -106,6 +121,7 @@ def run_seed(seed: int, work: Path, args) -> dict:
         "pick_distance_to_true_best": round(float(np.linalg.norm(camera_center(poses[j]) -
                                                                   camera_center(poses[int(np.argmax(truth))]))), 4),
         "recommend_seconds": doc["summary"]["total_seconds"], "seconds": round(time.perf_counter() - t0, 1),
+        "captured_views": doc["summary"]["views"], "_true_best_pose": poses[int(np.argmax(truth))].tolist(),
     }
 
 
@@ -128,7 +144,13 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="vantage-fidelity-") as tmp:
         rows = []
         for seed in seeds:
-            rows.append(run_seed(seed, Path(tmp), args))
+            row = run_seed(seed, Path(tmp), args)
+            if seed == KEEP_SEED:  # the capture taken again around the true best of the first pass
+                first = {k: row[k] for k in ("true_gain", "regret", "decision", "decision_right")}
+                row = run_seed(seed, Path(tmp), args, cam_from_worlds=capture_around(np.array(row["_true_best_pose"])))
+                row["first_pass"] = first
+            row.pop("_true_best_pose")
+            rows.append(row)
             print(json.dumps(rows[-1]), file=sys.stderr)
     worst = {"spearman_min": min(r["spearman"] for r in rows), "regret_max": max(r["regret"] for r in rows),
              "decisions_right": sum(r["decision_right"] for r in rows),

@@ -255,16 +255,21 @@ def basis_poses(world: SyntheticWorld, n_views: int = 36, side_m: float = 0.8, a
 
 
 def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, height: int = 360,
-               side_m: float = 0.8, points: int = 4000, supersample: int = 2, capture_center=(0.0, 0.0, 0.0)) -> Scene:
+               side_m: float = 0.8, points: int = 4000, supersample: int = 2, capture_center=(0.0, 0.0, 0.0),
+               cam_from_worlds: list[np.ndarray] | None = None) -> Scene:
     """Render basis views of ``make_world(seed)`` into ``folder/images`` and write ``folder/scene.json``
-    with the exact poses, intrinsics and depth bounds (and sparse points sampled from the true depth)."""
+    with the exact poses, intrinsics and depth bounds (and sparse points sampled from the true depth).
+    ``cam_from_worlds`` replaces the capture grid with given basis poses."""
     folder = Path(folder)
     (folder / "images").mkdir(parents=True, exist_ok=True)
     world = make_world(seed)
     K = default_K(width, height)
     rng = np.random.default_rng(seed + 1)
     views, samples = [], []
-    for i, cam_from_world in enumerate(basis_poses(world, n_views, side_m, capture_center=capture_center)):
+    poses = cam_from_worlds if cam_from_worlds is not None else basis_poses(world, n_views, side_m,
+                                                                            capture_center=capture_center)
+    n_views = len(poses)
+    for i, cam_from_world in enumerate(poses):
         rgb, depth = world.render(K, cam_from_world, width, height, supersample=supersample)
         name = f"images/view_{i:03d}.png"
         cv2.imwrite(str(folder / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
