@@ -52,28 +52,34 @@ def make_world(seed: int = 0):
     return SyntheticWorld([backdrop, subject], np.array([SUBJECT_XY[0], SUBJECT_XY[1], SUBJECT_Z]), seed)
 
 
-def basis_poses(cols: int = 4, rows: int = 3, side: float = 0.8, height: float = 0.6) -> list[np.ndarray]:
+def basis_poses(cols: int = 4, rows: int = 3, side: float = 0.8, height: float = 0.6,
+                offset=(0.0, 0.0)) -> list[np.ndarray]:
     poses = []
     for r in range(rows):
         for c in range(cols):
-            centre = np.array([(c / (cols - 1) - 0.5) * side, (r / (rows - 1) - 0.5) * height, 0.0])
+            centre = np.array([(c / (cols - 1) - 0.5) * side + offset[0], (r / (rows - 1) - 0.5) * height + offset[1], 0.0])
             poses.append(look_at(centre, centre + np.array([0.0, 0.0, 1.0])))
     return poses
 
 
-def make_scene(folder: Path, seed: int = 0) -> Scene:
-    """Render the basis views into ``folder/images`` and write ``folder/scene.json`` (exact poses and bounds)."""
+OPTIMUM_CAPTURED = (OPTIMUM_XY[0] - 0.8 / 6, OPTIMUM_XY[1])  # a grid offset that puts basis view 6 at the optimum
+SUBJECT = {"center": [SUBJECT_XY[0], SUBJECT_XY[1], SUBJECT_Z], "radius": 0.22}  # the disc, as a tap would name it
+
+
+def make_scene(folder: Path, seed: int = 0, offset=(0.0, 0.0), subject: dict | None = None) -> Scene:
+    """Render the basis views into ``folder/images`` and write ``folder/scene.json`` (exact poses and bounds);
+    ``offset`` moves the capture grid, ``subject`` names the scene's subject in scene.json."""
     folder = Path(folder)
     (folder / "images").mkdir(parents=True, exist_ok=True)
     world = make_world(seed)
     views = []
-    for i, pose in enumerate(basis_poses()):
+    for i, pose in enumerate(basis_poses(offset=offset)):
         rgb, depth = world.render(K(), pose, WIDTH, HEIGHT)
         name = f"images/view_{i:02d}.png"
         cv2.imwrite(str(folder / name), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         views.append(View(name, Camera(K(), WIDTH, HEIGHT), pose, Bounds(SUBJECT_Z * 0.9, BACKDROP_Z * 1.05)))
     scene = Scene(views, units="metric", source="synthetic", bounds=Bounds(SUBJECT_Z * 0.9, BACKDROP_Z * 1.05),
-                  root=folder)
+                  root=folder, extra={} if subject is None else {"subject": subject})
     write_scene(scene, folder)
     return scene
 

@@ -71,6 +71,9 @@ def test_recommended_pose_is_within_one_grid_step_of_the_true_optimum(run):
     g = _centre(grid_best)
     assert abs(g[0] - OPTIMUM_XY[0]) <= step and abs(g[1] - OPTIMUM_XY[1]) <= step
     assert doc["best"]["overall"] > 0.9
+    # no captured camera stands at the optimum (the nearest is 0.08 m away): the move is worth it
+    assert doc["decision"] == "move" and doc["target"]["kind"] == "move"
+    assert doc["best"]["gain"]["mean"] > doc["best"]["gain"]["threshold"]
 
 
 def test_refinement_never_returns_worse_than_the_grid_best(run):

@@ -110,14 +110,16 @@ def test_results_are_served(done):
 
 
 def test_final_mode_guides_to_the_recommended_pose(done):
+    """Final mode guides to the result's target: the best move, or (keep_photo) the kept photo's pose."""
     client, s, auth = done["client"], done["s"], done["auth"]
-    best = done["client"].get(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth).get_json()["best"]
+    rec = done["client"].get(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth).get_json()
+    best = rec["target"]
     url = f"/api/v1/sessions/{s['id']}/guidance"
     start = done["uploads"][0][1]["world_from_cam"]
     out = client.post(url, headers=auth, json={"world_from_cam": start, "mode": "final"}).get_json()
     M_best = np.asarray(best["ar_world_from_cam"]).reshape(4, 4).T
     M_start = np.asarray(start).reshape(4, 4).T
-    assert out["mode"] == "final" and out["target"] == "best"
+    assert out["mode"] == "final" and out["target"] == ("photo" if rec["decision"] == "keep_photo" else "best")
     assert out["position_error_m"] == pytest.approx(np.linalg.norm(M_best[:3, 3] - M_start[:3, 3]), abs=0.02)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 5:

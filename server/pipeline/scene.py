@@ -192,6 +192,19 @@ def checked_distortion(value, where: str) -> dict:
     return value
 
 
+def checked_subject(value, where: str) -> dict:
+    """The optional named subject: ``{"center": [x, y, z], "radius": r}`` (world frame, scene units, r > 0)."""
+    try:
+        center = np.asarray(value["center"], dtype=np.float64)
+        radius = float(value["radius"])
+    except (KeyError, TypeError, ValueError):
+        center, radius = np.zeros(0), float("nan")
+    if center.shape != (3,) or not np.all(np.isfinite(center)) or not np.isfinite(radius) or radius <= 0:
+        raise SceneError(f'{where} must be {{"center": [x, y, z], "radius": r}} with finite numbers and r > 0, '
+                         f"got {value!r}")
+    return {**value, "center": center.tolist(), "radius": radius}
+
+
 def _positive_int(value, where: str) -> int:
     if isinstance(value, float) and not math.isfinite(value):
         raise SceneError(f"{where} is a non-finite number ({value!r}); it must be a positive whole number")
@@ -273,6 +286,8 @@ def scene_from_json(doc, root: Path, check_images: bool = True, where: str = "sc
         views.append(View(name, Camera(K, width, height, item.get("distortion")), pose, view_bounds, ar,
                           {k: v for k, v in item.items() if k not in known}))
     extra = {k: v for k, v in doc.items() if k not in {"format", "units", "source", "bounds", "images", "unregistered"}}
+    if extra.get("subject") is not None:
+        extra["subject"] = checked_subject(extra["subject"], f"{where}: subject")
     scene = Scene(views, units, source, bounds, Path(root), list(doc.get("unregistered", [])), None, extra)
     if check_images:
         check_scene_images(scene, where)

@@ -1,0 +1,94 @@
+"""The subject from geometry: where the basis views' axes converge, and how any camera frames it."""
+import numpy as np
+import pytest
+
+from server.errors import SceneError
+from server.pipeline.geometry import look_at
+from server.pipeline.scene import scene_from_json
+from server.pipeline.subject import (FramingConfig, estimate_subject, frame_subject, placement_score,
+                                     ray_convergence)
+
+W, H = 160, 120
+K = np.array([[144.0, 0, 80], [0, 144.0, 60], [0, 0, 1]])
+TARGET = np.array([0.3, -0.2, 4.0])
+
+
+def converging(n=9, target=TARGET):
+    return np.stack([look_at(np.array([x, y, 0.0]), target) for x in np.linspace(-1, 1, 3) for y in np.linspace(-0.6, 0.6, 3)][:n])
+
+
+def test_converging_axes_meet_at_the_subject():
+    centre, spread = ray_convergence(converging())
+    np.testing.assert_allclose(centre, TARGET, atol=1e-9)
+    assert spread > 8
+    s = estimate_subject(converging(), K, W, H, focus_depth=2.0)
+    assert s.source == "rays" and np.allclose(s.center_world, TARGET)
+    assert len(s.points_world) > 50 and s.radius > 0
+
+
+def test_parallel_axes_fall_back_to_the_focus_depth_on_the_mean_axis():
+    parallel = np.stack([look_at(np.array([x, 0.0, 0.0]), np.array([x, 0.0, 1.0])) for x in (-0.2, 0.0, 0.2)])
+    s = estimate_subject(parallel, K, W, H, focus_depth=3.0)
+    assert s.source == "axis"
+    np.testing.assert_allclose(s.center_world, [0.0, 0.0, 3.0], atol=1e-9)
+
+
+def test_sparse_points_near_the_centre_give_the_extent_and_a_given_subject_wins():
+    rng = np.random.default_rng(0)
+    near = TARGET + rng.normal(0, 0.05, (200, 3))
+    far = rng.normal(0, 5, (500, 3)) + np.array([0, 0, 10])
+    s = estimate_subject(converging(), K, W, H, 2.0, points_world=np.concatenate([near, far]))
+    assert len(s.points_world) >= 100 and np.linalg.norm(s.points_world - TARGET, axis=1).max() <= s.radius
+    given = estimate_subject(converging(), K, W, H, 2.0, given={"center": [1, 2, 3], "radius": 0.5})
+    assert given.source == "given" and np.allclose(given.center_world, [1, 2, 3]) and given.radius == 0.5
+
+
+def test_a_camera_that_frames_the_subject_whole_does_not_cut_it():
+    s = estimate_subject(converging(), K, W, H, 2.0, given={"center": TARGET.tolist(), "radius": 0.3})
+    f = frame_subject(s, K, W, H, look_at(np.zeros(3), TARGET)[None])
+    assert not f.cuts[0] and f.inside[0] == pytest.approx(1.0) and np.allclose(f.center_xy[0], 0.5, atol=1e-6)
+    assert 0 < f.size[0] < 0.5 and f.placement[0] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("why", ["turned_away", "too_close", "behind", "centre_at_edge"])
+def test_cameras_that_cut_the_subject_are_flagged(why):
+    s = estimate_subject(converging(), K, W, H, 2.0, given={"center": TARGET.tolist(), "radius": 0.3})
+    if why == "turned_away":  # looking ~27 degrees to the side: part of the subject is outside the frame
+        pose = look_at(np.zeros(3), TARGET + np.array([2.2, 0, 0]))
+    elif why == "too_close":  # the subject is larger than the frame
+        pose = look_at(TARGET - np.array([0, 0, 0.5]), TARGET)
+    elif why == "behind":
+        pose = look_at(np.zeros(3), -TARGET)
+    else:  # a tiny subject whose centre sits 2 % from the left edge
+        s = estimate_subject(converging(), K, W, H, 2.0, given={"center": TARGET.tolist(), "radius": 0.001})
+        u = 0.02 * W
+        direction = np.linalg.inv(K) @ np.array([u, H / 2, 1.0])
+        pose = look_at(np.zeros(3), TARGET)
+        R = pose[:, :3]
+        # turn the camera about its y axis so the subject projects at u
+        ang = np.arctan(direction[0])
+        c, si = np.cos(-ang), np.sin(-ang)
+        Ry = np.array([[c, 0, si], [0, 1, 0], [-si, 0, c]])
+        pose = np.concatenate([Ry.T @ R, np.zeros((3, 1))], axis=1)
+        assert frame_subject(s, K, W, H, pose[None]).center_xy[0][0] == pytest.approx(0.02, abs=1e-3)
+    f = frame_subject(s, K, W, H, pose[None])
+    assert f.cuts[0]
+    assert not frame_subject(s, K, W, H, pose[None], FramingConfig(min_inside=0.0, edge_margin=0.0)).cuts[0] or why == "behind"
+
+
+def test_placement_prefers_thirds_and_middle_to_edges():
+    v = placement_score(np.array([[1 / 3, 1 / 3], [0.5, 0.5], [0.05, 0.5], [0.42, 0.42]]))
+    assert v[0] == pytest.approx(1) and v[1] == pytest.approx(1) and v[2] < -0.9 and -0.9 < v[3] < 0.9
+
+
+def _doc(subject):
+    return {"format": "vantage.scene/1", "images": [{"name": "a.png", "width": 4, "height": 3, "K": K.tolist(),
+                                                    "cam_from_world": np.eye(3, 4).tolist()}], "subject": subject}
+
+
+def test_scene_json_subject_is_validated(tmp_path):
+    scene = scene_from_json(_doc({"center": [0, 0, 3], "radius": 0.4}), tmp_path, check_images=False)
+    assert scene.extra["subject"]["radius"] == 0.4
+    for bad in ({"center": [0, 0], "radius": 1}, {"center": [0, 0, 1], "radius": -1}, {"radius": 1}, "here"):
+        with pytest.raises(SceneError, match="subject"):
+            scene_from_json(_doc(bad), tmp_path, check_images=False)
