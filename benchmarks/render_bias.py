@@ -12,7 +12,10 @@
 2. ``run_recommendation`` on the scene, cold (fresh temporary cache): over result.json's valid candidates that are not
    captured poses (``kind != "basis"``), ``distance_spearman`` = Spearman of their ``overall`` (the decision's
    objective) against the distance of their camera centre (``C = -R^T t``) to the nearest captured camera centre.
-   A search that ranks rendering sharpness gives a strongly negative value.
+   A search that ranks rendering sharpness gives a strongly negative value. As context, when the candidates carry
+   their ``subject_term``: the same Spearman for the image term alone (``overall - subject_term``,
+   ``distance_spearman_image_term``) and over the candidates that do not cut the subject (``distance_spearman_uncut``),
+   so a cut penalty that grows with distance is told apart from a render bias.
 
 Targets (issue #13): ``|mean_gap| <= 0.01``, ``spearman_photo_vs_render >= 0.8``, ``|distance_spearman| <= 0.15``.
 
@@ -52,6 +55,7 @@ def nearest_distance(centers: np.ndarray, captured: np.ndarray) -> np.ndarray:
 def distance_spearman(candidates: list[dict], captured_centers: np.ndarray) -> dict:
     """Spearman of the valid, non-basis candidates' ``overall`` against their distance to the nearest capture."""
     from benchmarks.score_stability import spearman
+    from server.pipeline.aesthetics.viewpoint import ViewpointConfig
 
     use = [c for c in candidates if c.get("valid") and c.get("kind") != "basis" and c.get("overall") is not None]
     if len(use) < 3:
@@ -59,8 +63,17 @@ def distance_spearman(candidates: list[dict], captured_centers: np.ndarray) -> d
     overall = np.array([float(c["overall"]) for c in use])
     dist = nearest_distance(camera_centers([c["cam_from_world"] for c in use]), captured_centers)
     rho = spearman(overall, dist)
-    return {"distance_spearman": None if rho is None else round(rho, 4), "distance_candidates": len(use),
-            "distance_median": round(float(np.median(dist)), 6)}
+    out = {"distance_spearman": None if rho is None else round(rho, 4), "distance_candidates": len(use),
+           "distance_median": round(float(np.median(dist)), 6)}
+    if all(c.get("subject_term") is not None for c in use):  # context: the image term alone, and uncut candidates
+        term = np.array([float(c["subject_term"]) for c in use])
+        image = spearman(overall - term, dist)
+        cut = term < -0.5 * ViewpointConfig().cut_penalty  # the placement part is a few hundredths at most
+        whole = spearman(overall[~cut], dist[~cut]) if (~cut).sum() >= 3 else None
+        out.update({"distance_spearman_image_term": None if image is None else round(image, 4),
+                    "distance_spearman_uncut": None if whole is None else round(whole, 4),
+                    "distance_candidates_cut": int(cut.sum())})
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

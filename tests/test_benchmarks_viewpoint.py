@@ -151,6 +151,18 @@ def test_camera_centres_and_distance():
                "valid": False, "kind": "grid"}]
     res = distance_spearman(cands, np.zeros((1, 3)))
     assert res["distance_spearman"] == pytest.approx(-1.0) and res["distance_candidates"] == 4
+    assert "distance_spearman_image_term" not in res  # no subject terms given
+    # with subject terms: the far candidates cut the subject; the image term alone rises with distance
+    image = [0.1, 0.2, 0.3, 0.4]
+    terms = [0.0, 0.0, -1.0, -1.0]
+    for c, v, t in zip(cands, image, terms):
+        c["overall"], c["subject_term"] = v + t, t
+    for c in cands[4:]:
+        c["subject_term"] = 0.0
+    res = distance_spearman(cands, np.zeros((1, 3)))
+    assert res["distance_spearman"] < 0
+    assert res["distance_spearman_image_term"] == pytest.approx(1.0)
+    assert res["distance_candidates_cut"] == 2 and res["distance_spearman_uncut"] is None  # 2 uncut: too few
 
 
 def test_score_stability_main_prints_one_json(synthetic_scene, tmp_path, capsys):
