@@ -35,10 +35,16 @@ def test_parallel_axes_fall_back_to_the_focus_depth_on_the_mean_axis():
 
 def test_sparse_points_near_the_centre_give_the_extent_and_a_given_subject_wins():
     rng = np.random.default_rng(0)
-    near = TARGET + rng.normal(0, 0.05, (200, 3))
+    radius = estimate_subject(converging(), K, W, H, 2.0).radius
+    d = rng.normal(size=(400, 3))
+    near = TARGET + d / np.linalg.norm(d, axis=1, keepdims=True) * radius * rng.uniform(0, 0.95, (400, 1)) ** (1 / 3)
     far = rng.normal(0, 5, (500, 3)) + np.array([0, 0, 10])
     s = estimate_subject(converging(), K, W, H, 2.0, points_world=np.concatenate([near, far]))
-    assert len(s.points_world) >= 100 and np.linalg.norm(s.points_world - TARGET, axis=1).max() <= s.radius
+    assert len(s.points_world) >= 300 and np.linalg.norm(s.points_world - TARGET, axis=1).max() <= s.radius
+    # a sliver of points (SIFT found only one edge of the subject) says too little: the sphere is kept
+    sliver = TARGET + rng.normal(0, 0.02 * radius, (200, 3))
+    s = estimate_subject(converging(), K, W, H, 2.0, points_world=sliver)
+    assert len(s.points_world) == 200 and np.isclose(np.linalg.norm(s.points_world - TARGET, axis=1), radius).all()
     given = estimate_subject(converging(), K, W, H, 2.0, given={"center": [1, 2, 3], "radius": 0.5})
     assert given.source == "given" and np.allclose(given.center_world, [1, 2, 3]) and given.radius == 0.5
 
