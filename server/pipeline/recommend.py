@@ -481,7 +481,8 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
     best_doc["gain"] = verdict.to_json()
     top_docs = [entry(i) for i in top]
     kept_doc = entry(kept)
-    kept_doc.update(name=scene.views[kept_view].name, index=int(kept_view), photo_overall=round(photo_assessment.overall, 6))
+    kept_doc.update(name=_photo_name(scene, kept_view, input_path), index=int(kept_view),
+                    photo_overall=round(photo_assessment.overall, 6))
     photo_label = f"your photo {kept_view + 1} ({Path(scene.views[kept_view].name).name})"
     if verdict.decision == KEEP_PHOTO:
         target = {"kind": "photo", "name": kept_doc["name"], "index": kept_doc["index"]}
@@ -500,7 +501,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
                                  subject_term=None if pool.term is None else round(float(pool.term[i]), 6))
                  for i in range(len(pool))]
     grid_best_score = float(pool.overall[grid_best])
-    best_basis = basis_entry(scene.views[kept_view].name, photo_assessment, index=kept_view,
+    best_basis = basis_entry(kept_doc["name"], photo_assessment, index=kept_view,
                              rendering_overall=round(float(photo_scores[kept].overall), 6))
     summary_doc = {
         "input": str(input_path), "how": how, "scene": summary(scene), "views": len(scene.views),
@@ -531,6 +532,18 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
                   "geometry": geometry, "basis_poses": basis_poses, "top": top, "best_index": best,
                   "scene_summary": summary(scene)}
     return doc, images_out
+
+
+def _photo_name(scene: Scene, index: int, input_path: Path) -> str:
+    """The photo's path as the user knows it: relative to the input folder when it lies inside it (a scene computed
+    into the user cache names its images relative to the cache), else absolute."""
+    path = scene.image_path(index).resolve()
+    base = Path(input_path).resolve()
+    base = base if base.is_dir() else base.parent
+    try:
+        return path.relative_to(base).as_posix()
+    except ValueError:
+        return str(path)
 
 
 def _view_index(pool: Evaluated, i: int, n_geometry: int, scene: Scene) -> int:

@@ -5,7 +5,7 @@ axes pass closest to is the subject's centre (least squares over the rays). A fo
 nearly parallel, does not pin that point down along the axes; there the centre is taken on the mean viewing axis at
 the capture's focus depth. The subject's extent is the sparse 3D points around that centre (when the scene has them),
 or a sphere sized from how much of the basis frames a subject usually fills. Sparse points are kept only when they
-spread over the sphere: SIFT finds few points on fur, skin or plain paint, and a sliver of points would make a
+fill the sphere in every direction (its thinnest principal axis): SIFT finds few points on fur, skin or plain paint, and a sliver of points would make a
 large subject look small.
 
 Projected into any candidate camera, the subject says what no 2D aesthetic scorer can: whether the frame holds all of
@@ -24,7 +24,7 @@ from server.pipeline.geometry import camera_center, project, viewing_direction
 
 SUBJECT_FILL = 0.5  # the subject's diameter as a fraction of the basis frames' short side, when no points say more
 MIN_POINTS = 30  # fewer sparse points near the centre than this: use the sphere
-MIN_POINT_SPREAD = 0.6  # points that fill less than this share of the sphere's radius (90th percentile) say too little
+MIN_POINT_SPREAD = 0.25  # points whose thinnest principal axis (std) is below this share of the radius say too little
 SPHERE_SAMPLES = 200
 CONVERGENCE_MIN_ANGLE_DEG = 8.0  # axes spread less than this (forward-facing): the centre is on the mean axis
 
@@ -102,8 +102,8 @@ def estimate_subject(cam_from_world: np.ndarray, K: np.ndarray, width: int, heig
     if points_world is not None and len(points_world):
         p = np.asarray(points_world, dtype=np.float64)
         near = p[np.linalg.norm(p - center, axis=1) <= radius]
-        spread = np.percentile(np.linalg.norm(near - center, axis=1), 90) if len(near) else 0.0
-        if len(near) >= MIN_POINTS and spread >= MIN_POINT_SPREAD * radius:
+        thinnest = np.linalg.svd(near - near.mean(0), compute_uv=False)[-1] / np.sqrt(len(near)) if len(near) >= 3 else 0.0
+        if len(near) >= MIN_POINTS and thinnest >= MIN_POINT_SPREAD * radius:
             pts = near[:: max(1, len(near) // 2000)]
     if pts is None:
         pts = center + radius * fibonacci_sphere(SPHERE_SAMPLES)
