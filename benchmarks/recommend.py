@@ -5,7 +5,9 @@
     python -m benchmarks.recommend --synthetic                                                   # the demo scene
 
 Prints one JSON object on stdout (progress on stderr): total_seconds, stage_seconds (poses, mpi, render, score, refine,
-report), candidates_rendered, valid_candidates, peak_rss_mb, best_score, best_basis_score, refine_gain, and context.
+report, decide), candidates_rendered, valid_candidates, peak_rss_mb, best_score / best_basis_score (photo scores),
+refine_gain, the decision (move | keep_photo) with the gain of the best move over the best captured pose and its
+uncertainty (viewpoint objective), and context.
 """
 from __future__ import annotations
 
@@ -84,6 +86,11 @@ def main(argv: list[str] | None = None) -> int:
         "best_score": doc["best"]["overall"],
         "best_basis_score": doc["best_basis"]["overall"],
         "refine_gain": s["refine_gain"],
+        "decision": doc.get("decision"), "gain": doc["best"].get("gain"),
+        "best_viewpoint": doc["best"].get("viewpoint", {}).get("mean"),
+        "best_captured": {"name": doc.get("best_captured", {}).get("name"),
+                          "viewpoint": doc.get("best_captured", {}).get("viewpoint", {}).get("mean")},
+        "captured_candidates": s.get("captured_candidates"),
         "grid_candidates": s["candidates"] - s["refine_renders"],
         "offsets_deg": s.get("offsets_deg"),
         "views": s["views"],
