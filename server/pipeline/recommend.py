@@ -492,7 +492,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
     target.update({k: target_src[k] for k in ("cam_from_world", "K", "width", "height", "ar_world_from_cam")
                    if k in target_src})
     because = why(verdict, best_doc["attributes"], photo_scores[kept].attributes, framed.get(best), framed.get(kept),
-                  photo_label, _offset_text(pool.cam_from_world[kept], pool.cam_from_world[best], scene.units))
+                  photo_label, _offset_text(pool.cam_from_world[kept], pool.cam_from_world[best], scene.units, extent))
     cand_docs = [candidate_entry(pool.cam_from_world[i], pool.overall[i], pool.coverage[i], pool.valid[i],
                                  None if pool.cell[i][0] < 0 else pool.cell[i], kind=str(pool.kind[i]),
                                  yaw_deg=round(float(pool.yaw_deg[i]), 4), pitch_deg=round(float(pool.pitch_deg[i]), 4),
@@ -580,14 +580,21 @@ def _jittered(finalists: list[int], pool: Evaluated, mpis, ref, sw: int, sh: int
     return {int(i): values[j] for j, i in enumerate(finalists)}
 
 
-def _offset_text(kept_cam_from_world: np.ndarray, best_cam_from_world: np.ndarray, units: str) -> str:
-    """How far and which way the recommended camera is from the kept photo's, in that photo's camera frame."""
+def _offset_text(kept_cam_from_world: np.ndarray, best_cam_from_world: np.ndarray, units: str, extent: float) -> str:
+    """How far and which way the recommended camera is from the kept photo's, in that photo's camera frame: metres
+    for a metric scene, else percent of the capture's extent (an up-to-scale unit means nothing to a user)."""
     from server.pipeline.geometry import world_to_camera
 
     d = world_to_camera(kept_cam_from_world, camera_center(best_cam_from_world)[None])[0]
-    unit = "m" if units == "metric" else " units"
-    parts = [f"{abs(v):.2f}{unit} {word[int(v < 0)]}" for v, word in
-             ((d[0], ("right", "left")), (-d[1], ("up", "down")), (d[2], ("forward", "back"))) if abs(v) >= 0.005]
+    if units == "metric" or extent <= 0:
+        parts = [f"{abs(v):.2f} m {word[int(v < 0)]}" for v, word in
+                 ((d[0], ("right", "left")), (-d[1], ("up", "down")), (d[2], ("forward", "back"))) if abs(v) >= 0.005]
+    else:
+        parts = [f"{word[int(v < 0)]} {100 * abs(v) / extent:.0f}%" for v, word in
+                 ((d[0], ("right", "left")), (-d[1], ("up", "down")), (d[2], ("forward", "back")))
+                 if abs(v) >= 0.005 * extent]
+        if parts:
+            parts[-1] += " of the capture's size"
     turn = float(rotation_error_deg(best_cam_from_world[:3, :3], kept_cam_from_world[:3, :3]))
     if turn >= 0.5:
         parts.append(f"turned {turn:.1f}°")
