@@ -30,12 +30,17 @@ from server.pipeline.subject import Framing, FramingConfig
 class ViewpointConfig:
     """The viewpoint objective's settings (see the module docstring)."""
 
-    blur_sigma: float = 1.0  # Gaussian blur at the model's input size, pixels
+    blur_sigma: float = 1.5  # Gaussian blur at the model's input size, pixels (chosen on fox: 1.0 left a 0.012 photo-render gap)
     shift_px: float = 1.0  # test-time shifts: a shift_grid x shift_grid lattice over +-shift_px at the input size
     shift_grid: int = 3
     subject_weight: float = 0.02  # weight of the subject's placement ([-1, 1]) in the objective
     cut_penalty: float = 1.0  # subtracted when the candidate cuts the subject: below every whole framing
     framing: FramingConfig = field(default_factory=FramingConfig)
+    # the image term's scorer: "head" = the viewpoint head (models/aesthetic.viewpoint.json: the model's score plus a
+    # read-out trained to rank a photo's own framing above shifted / tilted / zoomed ones and to ignore rendering
+    # artefacts), used when the objective's model is the bundled one and the read-out belongs to its version;
+    # otherwise (and with "model") the model's score
+    image_model: str = "model"
 
 
 @dataclass
@@ -52,18 +57,36 @@ class ViewpointObjective:
     def __init__(self, model, config: ViewpointConfig | None = None):
         self.model = model  # an OnnxAestheticModel (the scorer's)
         self.config = config or ViewpointConfig()
+        if self.config.image_model not in ("head", "model"):
+            raise ValueError(f"ViewpointConfig.image_model must be 'head' or 'model', not {self.config.image_model!r}")
+        self.head = None  # models.viewpoint_head.HeadScorer when the head is in use
+        if self.config.image_model == "head":
+            from models.viewpoint_head import head_scorer_for
+
+            self.head = head_scorer_for(model)
+
+    @property
+    def image_model(self) -> str:
+        """What the image term uses: "head" or "model" (a plug-in model, or no read-out for this model, gives "model")."""
+        return "head" if self.head is not None else "model"
 
     @property
     def name(self) -> str:
         c = self.config
-        return f"viewpoint(blur {c.blur_sigma:g}px, {c.shift_grid}x{c.shift_grid} shifts of {c.shift_px:g}px)"
+        head = f", head {self.head.head.version}" if self.head is not None else ""
+        return f"viewpoint(blur {c.blur_sigma:g}px, {c.shift_grid}x{c.shift_grid} shifts of {c.shift_px:g}px{head})"
 
     def _views(self, rgb: np.ndarray) -> list[np.ndarray]:
         """The image at the model's input size, blurred, under each test-time shift."""
         h, w = self.model.input_size
         a = np.asarray(rgb)
         interp = cv2.INTER_AREA if a.shape[0] > h else cv2.INTER_LINEAR
-        x = cv2.resize(a, (w, h), interpolation=interp).astype(np.float32)
+        side = self.head.head.common_side if self.head is not None else 0
+        if 0 < side < min(h, w):  # the head's common resolution (as in its training): area down, then up
+            x = cv2.resize(cv2.resize(a, (side, side), interpolation=cv2.INTER_AREA), (w, h), interpolation=cv2.INTER_LINEAR)
+        else:
+            x = cv2.resize(a, (w, h), interpolation=interp)
+        x = x.astype(np.float32)
         c = self.config
         if c.blur_sigma > 0:
             x = cv2.GaussianBlur(x, (0, 0), c.blur_sigma)
@@ -82,7 +105,12 @@ class ViewpointObjective:
         if not len(images):
             return ViewpointScores(np.zeros(0), np.zeros(0))
         views = [v for img in images for v in self._views(img)]
-        unit = self.model.to_unit(self.model.raw(views, batch_size)).reshape(len(images), -1).astype(np.float64)
+        if self.head is not None:
+            lo, hi = self.model.contract.score_range
+            unit = np.clip((self.head.scores(views, batch_size) - lo) / (hi - lo), 0.0, 1.0)
+        else:
+            unit = self.model.to_unit(self.model.raw(views, batch_size))
+        unit = unit.reshape(len(images), -1).astype(np.float64)
         return ViewpointScores(unit.mean(1), unit.std(1))
 
     def subject_term(self, framing: Framing) -> np.ndarray:
