@@ -12,9 +12,10 @@ keep_photo when no move's true gain over the best captured pose exceeds it), and
 finalists' mean std over sub-pixel shifts of the rendering, over the spread of the true objective across candidates;
 the std with the second resolution included, and that resolution's common offset, are printed beside it); then the
 worst of each. Seed 4 is made so that the capture already holds the best view: a first pass finds the true best
-candidate of a capture with that seed (with the exact renderer), then the capture is taken again as a small 5x5 grid
-of cameras with that pose's orientation, centred on it: keep_photo (or a move within the tolerance) is the right
-answer there.
+candidate of a capture with that seed (with the exact renderer), a local pattern search with the exact renderer
+climbs from there to a local optimum of the true objective, and the capture is taken again as a small 5x5 grid of
+cameras with that pose's orientation, centred on it; this is repeated (at most 3 times) while the truth still finds a
+move that gains more than the tolerance. keep_photo (or a move within the tolerance) is then the right answer.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from scipy.stats import spearmanr
 TARGETS = {"spearman_min": 0.95, "regret_max": 0.005, "decisions_right": "all", "jitter_over_spread_max": 0.25}
 
 
-KEEP_SEED, KEEP_GRID, KEEP_STEP_M = 4, 5, 0.05
+KEEP_SEED, KEEP_GRID, KEEP_STEP_M, KEEP_PASSES = 4, 5, 0.05, 3
 
 
 def capture_offset(seed: int, side_m: float) -> np.ndarray:
@@ -72,6 +73,33 @@ def capture_around(cam_from_world: np.ndarray, n: int = KEEP_GRID, step: float =
             p[:, 3] = m[:, 3] - d  # the centre moves by R^T d in the world
             out.append(p)
     return out
+
+
+def climb_truth(world, objective, K: np.ndarray, width: int, height: int, start: np.ndarray, subject_term,
+                step_m: float = 0.04, step_deg: float = 2.0, rounds: int = 5) -> np.ndarray:
+    """A local pattern search of the true objective (exact renderer) from ``start``: moves along the camera's x and y
+    and turns in yaw and pitch, halving the steps where nothing improves."""
+    from server.pipeline.candidates import turned
+
+    def value(poses):
+        poses = np.stack(poses)
+        return true_objective(world, objective, K, width, height, poses, subject_term(poses))
+
+    pose, best = np.asarray(start, dtype=np.float64)[:3], float(value([start])[0])
+    for _ in range(rounds):
+        tries = []
+        for axis in (0, 1):
+            for sign in (1, -1):
+                p = pose.copy()
+                p[axis, 3] -= sign * step_m  # the centre moves along the camera's own axis
+                tries.append(p)
+        tries += [turned(pose, y, t) for y, t in ((step_deg, 0), (-step_deg, 0), (0, step_deg), (0, -step_deg))]
+        v = value(tries)
+        if v.max() > best:
+            pose, best = tries[int(np.argmax(v))], float(v.max())
+        else:
+            step_m, step_deg = step_m / 2, step_deg / 2
+    return pose
 
 
 def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
@@ -122,7 +150,19 @@ def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
                                                                   camera_center(poses[int(np.argmax(truth))]))), 4),
         "recommend_seconds": doc["summary"]["total_seconds"], "seconds": round(time.perf_counter() - t0, 1),
         "captured_views": doc["summary"]["views"], "_true_best_pose": poses[int(np.argmax(truth))].tolist(),
+        "_climbed": climb_truth(world, objective, K, sw, sh, poses[int(np.argmax(truth))], subject_terms(doc, objective, K, sw, sh)).tolist()
+        if seed == KEEP_SEED else None,
     }
+
+
+def subject_terms(doc: dict, objective, K: np.ndarray, width: int, height: int):
+    """The subject term at any pose, from the subject the recommendation estimated (result.json's ``subject``)."""
+    from server.pipeline.subject import Subject, fibonacci_sphere, frame_subject
+
+    s = doc["subject"]
+    c, r = np.asarray(s["center"], dtype=np.float64), float(s["radius"])
+    subject = Subject(c, c + r * fibonacci_sphere(200), r, s["source"])
+    return lambda poses: objective.subject_term(frame_subject(subject, K, width, height, poses))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -145,11 +185,15 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for seed in seeds:
             row = run_seed(seed, Path(tmp), args)
-            if seed == KEEP_SEED:  # the capture taken again around the true best of the first pass
-                first = {k: row[k] for k in ("true_gain", "regret", "decision", "decision_right")}
-                row = run_seed(seed, Path(tmp), args, cam_from_worlds=capture_around(np.array(row["_true_best_pose"])))
-                row["first_pass"] = first
+            passes = []
+            while seed == KEEP_SEED and row["true_gain"] > args.tolerance and len(passes) < KEEP_PASSES:
+                # the capture taken again around the climbed true best, until the truth says no move gains
+                passes.append({k: row[k] for k in ("true_gain", "regret", "decision", "decision_right")})
+                row = run_seed(seed, Path(tmp), args, cam_from_worlds=capture_around(np.array(row["_climbed"])))
+            if passes:
+                row["earlier_passes"] = passes
             row.pop("_true_best_pose")
+            row.pop("_climbed")
             rows.append(row)
             print(json.dumps(rows[-1]), file=sys.stderr)
     worst = {"spearman_min": min(r["spearman"] for r in rows), "regret_max": max(r["regret"] for r in rows),
