@@ -75,3 +75,15 @@ def test_top_views_are_diverse(kept):
             close = np.linalg.norm(camera_center(poses[i]) - camera_center(poses[j])) < d["min_distance"]
             turned = rotation_error_deg(poses[i][:, :3], poses[j][:, :3]) < d["min_angle_deg"]
             assert not (close and turned)
+
+
+def test_the_cli_says_which_photo_to_keep(kept, model, capsys):
+    from server.cli import main
+
+    root, _ = kept
+    code = main(["recommend", str(root / "scene"), "-o", str(root / "cli"), "--aesthetic-model", str(model),
+                 "--scoring-width", "128", "--planes", "12", "--grid", "7x5", "--yaw", "8", "--pitch", "0",
+                 "--arc", "0x0", "--top-k", "3", "--refine-budget", "16", "--quiet"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "keep your photo 7 (images/view_06.png): it is already the best view found" in out

@@ -117,11 +117,12 @@ def print_result(doc: dict, out_dir, as_json: bool) -> None:
     c = -m[:, :3].T @ m[:, 3]
     g = b.get("gain") or {}
     if doc.get("decision") == "keep_photo":
-        print(f"keep your photo {bb['name']}: it is already the best view found "
-              f"(best move {g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f}, within the noise)")
+        print(f"keep your photo {bb.get('index', 0) + 1} ({bb['name']}): it is already the best view found "
+              f"(best move {g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f}, within the noise); "
+              f"guidance leads back to its pose")
     else:
         print(f"move: {b['kind']} view at camera centre ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}), "
-              f"{g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f} over your photo {bb['name']}")
+              f"{g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f} over your photo {bb.get('index', 0) + 1} ({bb['name']})")
     if doc.get("why"):
         print(doc["why"])
     print(f"{s['valid_candidates']} valid of {s['candidates']} candidates ({s['candidates_rendered']} fully rendered), "
