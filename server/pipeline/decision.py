@@ -31,10 +31,14 @@ class Decision:
     gain: float  # mean of the best move minus mean of the best captured pose
     sigma: float  # standard error of that difference
     threshold: float  # what the gain had to exceed
+    unreliable: bool = False  # no move could be rendered faithfully (its MPIs disagree), whatever its gain
 
     def to_json(self) -> dict:
-        return {"mean": round(float(self.gain), 6), "sigma": round(float(self.sigma), 6),
-                "threshold": round(float(self.threshold), 6)}
+        doc = {"mean": round(float(self.gain), 6), "sigma": round(float(self.sigma), 6),
+               "threshold": round(float(self.threshold), 6)}
+        if self.unreliable:
+            doc["unreliable"] = True
+        return doc
 
 
 def decide(move_samples: np.ndarray, kept_samples: np.ndarray, config: DecisionConfig | None = None) -> Decision:
@@ -57,6 +61,9 @@ def _words(name: str) -> str:
 def why(decision: Decision, move_attrs: dict, kept_attrs: dict, move_framing: dict | None,
         kept_framing: dict | None, photo_label: str, offset_text: str = "") -> str:
     """One sentence for the report: what the move changes (attributes and the subject's framing), or why not."""
+    if decision.decision == KEEP_PHOTO and decision.unreliable:
+        return (f"{photo_label} is already the best view found: no view the renderer shows faithfully beats it "
+                f"(the best-scoring moves are ghosted or smeared renderings).")
     if decision.decision == KEEP_PHOTO:
         return (f"{photo_label} is already the best view found: the best move scores {decision.gain:+.3f} "
                 f"± {decision.sigma:.3f}, within the noise (it had to beat {decision.threshold:.3f}).")

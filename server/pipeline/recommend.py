@@ -44,6 +44,10 @@ PRECHECK_WIDTH = 64  # px: the coverage pre-check's rendering width
 TOP_MIN_DISTANCE = 0.1  # top-k: no two closer than this share of the capture's extent ...
 TOP_MIN_ANGLE_DEG = 5.0  # ... and turned less than this from each other
 FINALIST_CAPTURED = 2  # captured poses scored again under jitter (the best few by the first pass)
+RELIABILITY_FACTOR = 2.5  # a move's MPIs may disagree this many times more than at the best captured pose (fox)
+RELIABILITY_FLOOR = 1.0  # grey levels: below this any disagreement is noise
+RELIABILITY_CANDIDATES = 2  # check this many times top-k moves, keep the top-k reliable ones
+RELIABILITY_WIDTH = 128  # px: the single-MPI renderings that measure the disagreement
 
 
 # ---------------------------------------------------------------- helpers
@@ -372,6 +376,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         best = kept = top[0]
         stats = {i: (float(pool.overall[i]), float(pool.assessments[i].extras["spread"])) for i in top}
         samples: dict = {}
+        reliability: dict = {}
         verdict = Decision(KEEP_PHOTO, 0.0, 0.0, 0.0)
         best_rgb, kept_rgb = basis_full[best], basis_full[best]
         n_rendered, n_skipped, refine_gain, grid_best, mpi_info = 0, 0, 0.0, best, None
@@ -427,19 +432,23 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         refine_gain = found.refine_gain
         n_rendered, n_skipped = evaluator.renders, evaluator.skipped
 
-        # ---- the decision: finalists scored again under jitter, the best move against the best captured pose
+        # ---- the decision: reliable finalists scored again under jitter, the best move against the best captured pose
         t0 = time.perf_counter()
         captured = np.nonzero((pool.kind == KIND_BASIS) & pool.rendered)[0]
         captured = captured[np.argsort(-pool.overall[captured], kind="stable")][:FINALIST_CAPTURED]
-        finalists = list(found.top) + [int(i) for i in captured]
+        moves, reliability = _reliable_moves(pool, mpis, ref, captured, top_k, min_distance, device)
+        finalists = moves + [int(i) for i in captured]
         samples = _jittered(finalists, pool, mpis, ref, sw, sh, objective, decision_config, device)
         stats = {i: (float(v.mean()), float(v.std(ddof=1))) for i, v in samples.items()}
         stages.seconds["decide"] = time.perf_counter() - t0
-        top = sorted(found.top, key=lambda i: -stats[i][0])
+        reliable = [i for i in moves if reliability[i]["reliable"]]
+        top = sorted(reliable, key=lambda i: -stats[i][0]) or sorted(moves, key=lambda i: -stats[i][0])
         best = top[0]
         if len(captured):
             kept = max((int(i) for i in captured), key=lambda i: stats[i][0])
             verdict = decide(samples[best], samples[kept], decision_config)
+            if not reliable:  # nothing the renderer can show faithfully is worth walking to
+                verdict = Decision(KEEP_PHOTO, verdict.gain, verdict.sigma, verdict.threshold, unreliable=True)
         else:  # no captured pose rendered in full (cannot happen with own-pose coverage ~1; kept for safety)
             kept, verdict = best, Decision(MOVE, 0.0, 0.0, 0.0)
         t0 = time.perf_counter()
@@ -473,6 +482,8 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         view = _view_index(pool, i, n_geometry, scene) if pool.kind[i] == KIND_BASIS else None
         cam = scene.views[view].camera if view is not None else ref
         extra = {"name": scene.views[view].name} if view is not None else {}
+        if i in reliability:
+            extra["reliability"] = {k: v for k, v in reliability[i].items()}
         return pose_entry(pool.cam_from_world[i], cam.K, cam.width, cam.height, photo_scores.get(i, pool.assessments[i]),
                           float(pool.coverage[i]), ar_pose(scene, pool.cam_from_world[i]), kind=str(pool.kind[i]),
                           index=int(i), viewpoint=viewpoint_doc(i), subject=framed.get(i), **extra)
@@ -555,6 +566,28 @@ def _view_index(pool: Evaluated, i: int, n_geometry: int, scene: Scene) -> int:
     if not first <= i < n_geometry:
         raise ValueError(f"candidate {i} is not a captured pose")
     return int(i - first)
+
+
+def _reliable_moves(pool: Evaluated, mpis, ref, captured: np.ndarray, top_k: int, min_distance: float,
+                    device) -> tuple[list[int], dict[int, dict]]:
+    """Up to ``top_k`` diverse moves that the renderer shows faithfully, best first by the first pass, with every
+    checked candidate's reliability. A move is reliable when the MPIs its rendering blends agree
+    (``render.mpi_disagreement``) within ``RELIABILITY_FACTOR`` times their agreement at the best captured pose: a
+    ghosted or smeared rendering can score well and still show nothing a camera would see there."""
+    from server.pipeline.render import mpi_disagreement
+
+    checked = top_indices(pool, RELIABILITY_CANDIDATES * top_k, min_distance, TOP_MIN_ANGLE_DEG,
+                          among=pool.kind != KIND_BASIS)
+    w = RELIABILITY_WIDTH
+    cam = ref.scaled(w, max(1, int(round(w * ref.height / ref.width))))
+    reference = [int(captured[0])] if len(captured) else []
+    values = mpi_disagreement(mpis, cam.K, pool.cam_from_world[checked + reference], cam.width, cam.height)
+    limit = RELIABILITY_FACTOR * float(values[-1]) if reference and np.isfinite(values[-1]) else np.inf
+    limit = max(limit, RELIABILITY_FLOOR)
+    info = {int(i): {"disagreement": round(float(v), 3), "limit": round(float(limit), 3),
+                     "reliable": bool(np.isfinite(v) and v <= limit)} for i, v in zip(checked, values)}
+    reliable = [i for i in checked if info[i]["reliable"]][:top_k]
+    return (reliable if reliable else checked[:top_k]), info
 
 
 def _jittered(finalists: list[int], pool: Evaluated, mpis, ref, sw: int, sh: int, objective, config: DecisionConfig,

@@ -220,3 +220,29 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
             filled = fill_holes(out[k], den_np[k])
             rgb[n] = np.clip(filled + 0.5, 0, 255).astype(np.uint8)
         coverage[sel] = cover.clamp(0, 1).cpu().numpy()
+
+
+def mpi_disagreement(mpis: MPISet, K, cam_from_world, width: int, height: int,
+                     num_mpis: int = DEFAULT_NUM_MPIS, blur_px: float = 1.0) -> np.ndarray:
+    """(N,) how much the MPIs a rendering blends disagree: each pose is rendered from each of its ``num_mpis``
+    nearest MPIs alone, and the mean absolute deviation of those renderings from their mean (grey levels 0-255,
+    lightly blurred, over the pixels all of them cover) is returned; NaN where they share no pixel.
+
+    Where the MPIs agree the blend is a faithful view; where they disagree it is ghosted or smeared, whatever a
+    scorer says of it. Rendered on the CPU at the given (small) size: it is meant for a few finalists."""
+    Ks, poses = _as_batch(K, cam_from_world)
+    idx, _ = blend_weights(mpis, poses, num_mpis)
+    out = np.full(len(poses), np.nan)
+    for n in range(len(poses)):
+        renders, covered = [], []
+        for j in idx[n]:
+            rgb, cov = _render_one_cpu(mpis, Ks[n], poses[n], width, height, np.array([j]), np.array([1.0]))
+            renders.append(cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), blur_px) if blur_px > 0 else rgb.astype(np.float32))
+            covered.append(cov > 0.5)
+        stack = np.stack(renders)
+        both = np.stack(covered).all(0)
+        if both.any() and len(stack) > 1:
+            out[n] = float(np.abs(stack - stack.mean(0, keepdims=True)).mean(-1)[:, both].mean())
+        elif both.any():
+            out[n] = 0.0
+    return out
