@@ -214,24 +214,29 @@ class Head:
     D-H-1 (GELU). The clip bounds the standardised features: many of the pooled ones are almost constant (ReLUs that
     rarely fire), so an unclipped rare activation is hundreds of standard deviations."""
 
-    def __new__(cls, dim: int, base_index: int, mean: np.ndarray, std: np.ndarray, hidden: int = 0, clip: float = 5.0):
+    def __new__(cls, dim: int, base_index: int, mean: np.ndarray, std: np.ndarray, hidden: int = 0, clip: float = 5.0,
+                columns: np.ndarray | None = None):
         import torch
         from torch import nn
+
+        cols = np.arange(dim) if columns is None else np.asarray(columns, int)
 
         class _Head(nn.Module):
             def __init__(self):
                 super().__init__()
                 self.base_index = base_index
                 self.clip = float(clip)
-                self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32))
-                self.register_buffer("std", torch.tensor(std, dtype=torch.float32))
-                layers = [nn.Linear(dim, hidden), nn.GELU("tanh"), nn.Linear(hidden, 1)] if hidden else [nn.Linear(dim, 1)]
+                self.register_buffer("cols", torch.tensor(cols, dtype=torch.long))
+                self.register_buffer("mean", torch.tensor(np.asarray(mean)[cols], dtype=torch.float32))
+                self.register_buffer("std", torch.tensor(np.asarray(std)[cols], dtype=torch.float32))
+                d = len(cols)
+                layers = [nn.Linear(d, hidden), nn.GELU("tanh"), nn.Linear(hidden, 1)] if hidden else [nn.Linear(d, 1)]
                 self.g = nn.Sequential(*layers)
                 nn.init.zeros_(self.g[-1].weight)
                 nn.init.zeros_(self.g[-1].bias)
 
             def forward(self, f):
-                z = ((f - self.mean) / self.std).clamp(-self.clip, self.clip)
+                z = ((f[..., self.cols] - self.mean) / self.std).clamp(-self.clip, self.clip)
                 return f[..., self.base_index] + self.g(z)[..., 0]
 
         return _Head()
@@ -246,15 +251,16 @@ def standardisation(feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_head(feats: np.ndarray, y: np.ndarray, base_index: int, w_rank: float, w_inv: float, hidden: int = 0,
-             epochs: int = 30, seed: int = 0, weight_decay: float = 0.05, lr: float = 1e-3, margin: float = 0.1,
-             tau: float = 0.05, median: float | None = None, batch: int = 256, clip: float = 5.0):
+             epochs: int = 15, seed: int = 0, weight_decay: float = 0.05, lr: float = 1e-4, margin: float = 0.1,
+             tau: float = 0.05, median: float | None = None, batch: int = 256, clip: float = 5.0,
+             columns: np.ndarray | None = None):
     """Train a head on (n, len(KINDS), D) features and the photos' aesthetic means; returns the torch module."""
     import torch
     from torch import nn
 
     torch.manual_seed(seed)
     mean, std = standardisation(feats)
-    head = Head(feats.shape[2], base_index, mean, std, hidden, clip)
+    head = Head(feats.shape[2], base_index, mean, std, hidden, clip, columns)
     opt = torch.optim.AdamW(head.parameters(), lr, weight_decay=weight_decay)
     ft = torch.from_numpy(np.ascontiguousarray(feats, np.float32))
     yt = torch.tensor(y, dtype=torch.float32)
@@ -294,6 +300,8 @@ def evaluate(s: np.ndarray, y: np.ndarray, median: float) -> dict:
     |original - degraded| per degradation (absolute and over the spread of the originals), SRCC on the originals."""
     from scipy.stats import spearmanr
 
+    if len(y) == 0:
+        return {}
     good = y >= median
     spread = float(s[:, 0].std())
     out = {"srcc": round(float(spearmanr(s[:, 0], y)[0]), 4) if len(y) > 2 else float("nan"),
@@ -311,14 +319,56 @@ def evaluate(s: np.ndarray, y: np.ndarray, median: float) -> dict:
     return out
 
 
+SRCC_SLACK = 0.03  # how much held-out SRCC (vs the model's, under the same blur) the framing terms may cost
+
+
 def choose(rows: list[dict], base: dict) -> dict:
-    """The held-out rule: among settings whose SRCC is within 0.01 of the model's and whose artefact change relative to
-    the spread is no larger than the model's, the best mean pairwise accuracy; with none, the best accuracy minus the
-    excess artefact change."""
-    ok = [r for r in rows if r["held_out"]["srcc"] >= base["srcc"] - 0.01 and r["held_out"]["inv_rel"] <= base["inv_rel"]]
+    """The held-out rule: among settings whose SRCC is within SRCC_SLACK of the model's and whose artefact change
+    relative to the spread is no larger than the model's, the best mean pairwise accuracy; with none, the best accuracy
+    minus the excess artefact change."""
+    ok = [r for r in rows if r["held_out"]["srcc"] >= base["srcc"] - SRCC_SLACK
+          and r["held_out"]["inv_rel"] <= base["inv_rel"]]
     if ok:
         return max(ok, key=lambda r: r["held_out"]["acc_mean"])
     return max(rows, key=lambda r: r["held_out"]["acc_mean"] - max(0.0, r["held_out"]["inv_rel"] - base["inv_rel"]))
+
+
+def _ranges(cols: np.ndarray) -> list[list[int]]:
+    """Sorted column indices as [start, stop) runs (compact in JSON)."""
+    out: list[list[int]] = []
+    for c in (int(v) for v in cols):
+        if out and out[-1][1] == c:
+            out[-1][1] = c + 1
+        else:
+            out.append([c, c + 1])
+    return out
+
+
+def low_level_columns(model_path: str | Path, fx: FeatureExtractor) -> np.ndarray:
+    """Feature columns of the early-stage statistics in each pooled vector (AestheticNet.features: after the last
+    stage's mean, max and 2x2 grid come the stage-1/2 channel means and stds: sharpness, noise, contrast, what a
+    rendering changes and a viewpoint should not be judged by). Found in the graph: the pooled Concat's inputs after its
+    Flatten (the grid), with their widths from onnx shape inference."""
+    import onnx
+
+    m = onnx.shape_inference.infer_shapes(onnx.load(str(model_path)))
+    width = {v.name: v.type.tensor_type.shape.dim[1].dim_value for v in m.graph.value_info
+             if len(v.type.tensor_type.shape.dim) == 2}
+    producer = {o: n for n in m.graph.node for o in n.output}
+    cols, off = [], 0
+    for group, w in zip(fx.groups, fx.widths):
+        node = producer.get(group[0])
+        if node is not None and node.op_type == "Concat":
+            k, after_grid = 0, False
+            for name in node.input:
+                if after_grid:
+                    cols.extend(range(off + k, off + k + width[name]))
+                after_grid = after_grid or producer[name].op_type == "Flatten"
+                k += width[name]
+            if k != w:
+                raise ValueError(f"{group[0]}: input widths {k} do not add up to {w}")
+        off += w
+    return np.asarray(cols, int)
 
 
 def readout_doc(head, fx: FeatureExtractor, meta: dict) -> dict:
@@ -334,7 +384,7 @@ def readout_doc(head, fx: FeatureExtractor, meta: dict) -> dict:
         "format": FORMAT, "model_version": fx.version, "feature_groups": fx.groups, "feature_dim": fx.dim,
         "base_index": fx.score_index, "score_range": [1.0, 5.0],
         "head": {"kind": "mlp" if len(linears) > 1 else "linear",
-                 "clip": head.clip, "mean": arr(head.mean), "std": arr(head.std),
+                 "columns": _ranges(head.cols.numpy()), "clip": head.clip, "mean": arr(head.mean), "std": arr(head.std),
                  "layers": [[arr(m.weight), arr(m.bias)] for m in linears]},
         **meta,
     }
@@ -350,10 +400,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=8000, help="training photos to use (0 = all of the training split)")
     ap.add_argument("--val-limit", type=int, default=0, help="validation photos to report on (0 = all)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--epochs", type=int, default=15)
+    ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--input-blur", type=float, default=1.0, help="blur at the model's input (ViewpointConfig.blur_sigma)")
-    ap.add_argument("--grid", default="0,0.5,2;0,1,10;0,32",
+    ap.add_argument("--grid", default="0,1,3,10;1,10;0",
                     help="w_rank values; w_inv values; hidden widths (0 = linear), ';'-separated lists")
+    ap.add_argument("--features", choices=("all", "no-low-level"), default="all",
+                    help="what the correction reads: every feature, or all but the early-stage statistics")
     ap.add_argument("--threads", type=int, default=None)
     args = ap.parse_args(argv)
     t0 = time.time()
@@ -384,6 +437,9 @@ def main(argv: list[str] | None = None) -> int:
     median = float(np.median(y_train))
     t_feat = time.time() - t0
 
+    columns = None
+    if args.features == "no-low-level":
+        columns = np.setdiff1d(np.arange(fx.dim), low_level_columns(args.model, fx))
     w_ranks, w_invs, hiddens = ([float(v) for v in part.split(",")] for part in args.grid.split(";"))
     base_hold = evaluate(f_hold[..., fx.score_index].astype(np.float64), y_hold, median)
     rows = []
@@ -391,18 +447,20 @@ def main(argv: list[str] | None = None) -> int:
         for w_rank in w_ranks:
             for w_inv in w_invs:
                 head = fit_head(f_fit, y_fit, fx.score_index, w_rank, w_inv, int(hidden), args.epochs, args.seed,
-                                median=median)
+                                lr=args.lr, median=median, columns=columns)
                 r = {"hidden": int(hidden), "w_rank": w_rank, "w_inv": w_inv,
                      "held_out": evaluate(predict(head, f_hold), y_hold, median)}
                 rows.append(r)
                 print(json.dumps(r), file=sys.stderr, flush=True)
     best = choose(rows, base_hold)
     head = fit_head(f_train, y_train, fx.score_index, best["w_rank"], best["w_inv"], best["hidden"], args.epochs,
-                    args.seed, median=median)
+                    args.seed, lr=args.lr, median=median, columns=columns)
     val_head = evaluate(predict(head, f_val), y_val, median)
     val_model = evaluate(f_val[..., fx.score_index].astype(np.float64), y_val, median)
-    chosen = {"hidden": best["hidden"], "w_rank": best["w_rank"], "w_inv": best["w_inv"], "w_reg": 1.0,
-              "margin": 0.1, "tau": 0.05, "epochs": args.epochs, "weight_decay": 0.05}
+    chosen = {"features": args.features, "hidden": best["hidden"], "w_rank": best["w_rank"], "w_inv": best["w_inv"], "w_reg": 1.0,
+              "margin": 0.1, "tau": 0.05, "epochs": args.epochs, "lr": args.lr, "weight_decay": 0.05,
+              "rule": f"max held-out pairwise accuracy with SRCC >= model - {SRCC_SLACK} and artefact change / spread "
+                      "<= the model's"}
     doc = readout_doc(head, fx, {
         "fitted_on": f"PARA training split: {len(train_idx)} photos (seed {args.seed}), weights chosen on "
                      f"{len(hold_idx)} held-out training photos, refitted on all {len(train_idx)}",

@@ -192,10 +192,13 @@ class ViewpointHead:
         self.input_blur_sigma = float(doc.get("input_blur_sigma", 0.0))  # the blur it was trained under
         h = doc["head"]
         self.clip = float(h.get("clip", np.inf))
+        runs = h.get("columns") or [[0, self.dim]]
+        self.columns = np.concatenate([np.arange(a, b) for a, b in runs]).astype(int)  # what g reads
         self.mean = np.asarray(h["mean"], np.float64)
         self.std = np.asarray(h["std"], np.float64)
         self.layers = [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in h["layers"]]
-        if self.mean.shape != (self.dim,) or self.layers[0][0].shape[1] != self.dim:
+        if (self.columns.max() >= self.dim or self.mean.shape != (len(self.columns),)
+                or self.layers[0][0].shape[1] != len(self.columns)):
             raise ValueError("viewpoint head: feature width does not match its layers")
 
     @property
@@ -205,7 +208,7 @@ class ViewpointHead:
     def predict(self, features: np.ndarray) -> np.ndarray:
         """(N, D) features -> (N,) score on the model's scale (1..5 for the bundled model)."""
         f = np.atleast_2d(np.asarray(features, np.float64))
-        x = np.clip((f - self.mean) / self.std, -self.clip, self.clip)
+        x = np.clip((f[:, self.columns] - self.mean) / self.std, -self.clip, self.clip)
         for i, (w, b) in enumerate(self.layers):
             x = x @ w.T + b
             if i < len(self.layers) - 1:

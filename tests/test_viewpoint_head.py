@@ -14,8 +14,8 @@ import torch
 import models.viewpoint_head as vh
 from models import bundled_path
 from models.fit_viewpoint_head import (
-    KINDS, Head, blurred, crop_side, framings, ghosted, original_crop, readout_doc, rotated_crop, shifted_crop,
-    stretched, zoomed_crop,
+    KINDS, Head, blurred, crop_side, framings, ghosted, low_level_columns, original_crop, readout_doc, rotated_crop,
+    shifted_crop, stretched, zoomed_crop,
 )
 from models.fit_viewpoint_head import main as fit_main
 from models.para_data import is_val_session
@@ -85,12 +85,13 @@ def test_wire_format_surgery_equals_the_onnx_package(fx, textures):
         assert np.array_equal(u, v)
 
 
-@pytest.mark.parametrize("hidden", [0, 8])
-def test_numpy_readout_equals_the_torch_head(fx, textures, hidden):
+@pytest.mark.parametrize("hidden,subset", [(0, False), (8, False), (0, True)])
+def test_numpy_readout_equals_the_torch_head(fx, textures, hidden, subset):
     feats = fx.features([cv2.resize(t, (128, 128), interpolation=cv2.INTER_AREA) for t in textures])
     rng = np.random.default_rng(hidden)
     mean, std = feats.mean(0), feats.std(0) + 0.5
-    head = Head(fx.dim, fx.score_index, mean, std, hidden)
+    columns = np.r_[0:100, 3000:3100, fx.dim - 2 : fx.dim] if subset else None
+    head = Head(fx.dim, fx.score_index, mean, std, hidden, columns=columns)
     with torch.no_grad():  # non-zero weights (a fresh head is exactly the model)
         for p in head.g.parameters():
             p.copy_(torch.from_numpy(rng.normal(0, 0.05, tuple(p.shape)).astype(np.float32)))
@@ -100,6 +101,16 @@ def test_numpy_readout_equals_the_torch_head(fx, textures, hidden):
     got = readout.predict(feats)
     assert np.abs(got - feats[:, fx.score_index]).max() > 1e-3  # the correction does something
     assert np.abs(got - expect).max() < 1e-6
+
+
+def test_low_level_columns_are_the_early_stage_statistics(fx):
+    pytest.importorskip("onnx")
+    cols = low_level_columns(MODEL, fx)
+    # AestheticNet.features: [last-stage mean, max, 2x2 grid | stage-1/2 mean, std] per member; channels (16, 32, 80,
+    # 160, 320) x width 1.0 and 1.25 -> 2 * (32 + 80) = 224 and 2 * (40 + 100) = 280 statistics at the end of each
+    assert len(cols) == 224 + 280
+    assert cols[0] == 320 * 6 and cols[223] == fx.widths[0] - 1
+    assert cols[224] == fx.widths[0] + 400 * 6 and cols[-1] == fx.widths[0] + fx.widths[1] - 1
 
 
 def test_original_and_shifted_crops_move_a_dot_by_the_shift():
@@ -155,16 +166,22 @@ def test_degradations_are_what_they_say():
     b = blurred(dot, rng)
     assert b.max() < 200 and abs(int(b.astype(np.int64).sum()) - int(dot.astype(np.int64).sum())) < 0.05 * dot.sum()
     tex = _texture(3)[:c, :c]
-    for seed in range(8):
+    sides = set()
+    for seed in range(24):
         st = stretched(tex, np.random.default_rng(seed))
         k = round(0.1 * c)
         bands = [st[:k], st[-k:], st[:, :k].transpose(1, 0, 2), st[:, -k:].transpose(1, 0, 2)]
         const = [np.all(band == band[:1]) for band in bands]
         assert sum(const) == 1  # exactly one side is its edge row / column repeated
         side = const.index(True)
+        sides.add(side)
+        edge = [tex[k], tex[c - k - 1], tex[:, k : k + 1], tex[:, c - k - 1 : c - k]][side]  # the inner edge, repeated
+        band = [st[:k], st[c - k :], st[:, :k], st[:, c - k :]][side]
+        assert np.array_equal(band, np.broadcast_to(edge, band.shape))
         changed = np.argwhere(np.any(st != tex, axis=2))  # only inside that band
         axis, inner = (0, side == 0) if side < 2 else (1, side == 2)
         assert len(changed) and (np.all(changed[:, axis] < k) if inner else np.all(changed[:, axis] >= c - k))
+    assert sides == {0, 1, 2, 3}
 
 
 def test_framings_are_deterministic_model_inputs():
@@ -231,7 +248,7 @@ def test_fitting_script_end_to_end(tmp_path, fx, capsys):
         csv.writer(f).writerows([["image", "aesthetic_mean", "quality_mean"]] + rows)
     out = tmp_path / "head.json"
     args = ["--data", str(data), "--out", str(out), "--para-cache", str(tmp_path / "c.npy"), "--cache-dir",
-            str(tmp_path / "feat"), "--limit", "30", "--epochs", "2", "--grid", "0,1;0,1;0,4", "--threads", "2"]
+            str(tmp_path / "feat"), "--limit", "30", "--epochs", "1", "--grid", "0,1;1;0,4", "--threads", "2"]
     assert fit_main(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["train_photos"] == 30 and summary["val_photos"] == 6

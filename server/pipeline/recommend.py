@@ -47,7 +47,7 @@ FINALIST_CAPTURED = 2  # captured poses scored again under jitter (the best few 
 RELIABILITY_FACTOR = 2.5  # a move's MPIs may disagree this many times more than at the best captured pose (fox)
 RELIABILITY_FLOOR = 1.0  # grey levels: below this any disagreement is noise
 RELIABILITY_CANDIDATES = 2  # check this many times top-k moves, keep the top-k reliable ones
-RELIABILITY_WIDTH = 128  # px: the single-MPI renderings that measure the disagreement
+RELIABILITY_WIDTH = 64  # px: the single-MPI renderings that measure the disagreement (64 and 128 separate alike on fox)
 
 
 # ---------------------------------------------------------------- helpers

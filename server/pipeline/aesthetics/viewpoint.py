@@ -8,6 +8,10 @@ what a viewpoint changes and drops what the renderer changes:
 * **image term**: the same learned model, on the image squashed to the model's input, lightly blurred (``blur_sigma``
   pixels there, where MPI ghosting and sub-pixel resampling vanish) and averaged over a small grid of shifts (test-time
   averaging: one 1-pixel shift moved the raw model by as much as the spread between photos). No quality terms.
+  With ``image_model="head"`` the score of each view is the viewpoint head's instead (``models/viewpoint_head.py``:
+  the model's score plus a read-out of its frozen features trained on PARA to rank a photo's own framing above shifted,
+  tilted and zoomed ones and to ignore ghosting, blur and stretched borders); only for the bundled model, and only when
+  ``models/aesthetic.viewpoint.json`` belongs to its version (otherwise the model's score).
 * **subject term**: from the scene's 3D subject (``server.pipeline.subject``) projected into the candidate camera:
   ``subject_weight * placement`` (thirds or middle is good, edges are bad) and ``cut_penalty`` when the frame cuts the
   subject, so a cut candidate never wins over one that frames it whole. It needs a pose, so photos without one get the
