@@ -64,6 +64,14 @@ def test_candidates_that_cut_the_subject_rank_below_every_whole_framing(large_su
     assert all(not t["subject"]["cuts"] for t in doc["top"])
 
 
+def test_moves_are_checked_for_reliability(kept):
+    _, doc = kept
+    for t in doc["top"]:
+        r = t["reliability"]
+        assert r["disagreement"] >= 0 and r["limit"] >= 1.0
+    assert all(t["reliability"]["reliable"] for t in doc["top"]) or doc["best"]["gain"].get("unreliable")
+
+
 def test_top_views_are_diverse(kept):
     _, doc = kept
     from server.pipeline.geometry import camera_center, rotation_error_deg
