@@ -113,9 +113,19 @@ class ViewpointObjective:
             lo, hi = self.model.contract.score_range
             unit = np.clip((self.head.scores(views, batch_size) - lo) / (hi - lo), 0.0, 1.0)
         else:
-            unit = self.model.to_unit(self.model.raw(views, batch_size))
+            unit = self._unclipped(self.model.raw(views, batch_size))
         unit = unit.reshape(len(images), -1).astype(np.float64)
         return ViewpointScores(unit.mean(1), unit.std(1))
+
+    def _unclipped(self, raw: np.ndarray) -> np.ndarray:
+        """The model's score over its declared range, *not* clipped to [0, 1]: blurred images of a dim scene can
+        score below the range's bottom, and clipping them all to 0 would erase the ranking between them (5 of the fox
+        capture's 67 photos were 0 in all nine shifted copies)."""
+        c = self.model.contract
+        if c.output_kind != "score":
+            return self.model.to_unit(raw)
+        lo, hi = c.score_range
+        return (raw[:, c.score_index] - lo) / (hi - lo)
 
     def subject_term(self, framing: Framing) -> np.ndarray:
         """What the subject adds to each candidate's objective (N,)."""
