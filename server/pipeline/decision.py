@@ -67,14 +67,15 @@ def why(decision: Decision, move_attrs: dict, kept_attrs: dict, move_framing: di
     if decision.decision == KEEP_PHOTO:
         return (f"{photo_label} is already the best view found: the best move scores {decision.gain:+.3f} "
                 f"± {decision.sigma:.3f}, within the noise (it had to beat {decision.threshold:.3f}).")
-    reasons = []
+    reasons, despite = [], []
     if move_framing and kept_framing:
         if kept_framing.get("cuts") and not move_framing.get("cuts"):
             reasons.append("it frames the whole subject, which your photo cuts")
         dp = move_framing["placement"] - kept_framing["placement"]
         if abs(dp) >= 0.1:
-            reasons.append(f"the subject sits {'better' if dp > 0 else 'less well'} in the frame "
-                           f"(placement {kept_framing['placement']:+.2f} -> {move_framing['placement']:+.2f})")
+            (reasons if dp > 0 else despite).append(
+                f"the subject sits {'better' if dp > 0 else 'less well'} in the frame "
+                f"(placement {kept_framing['placement']:+.2f} -> {move_framing['placement']:+.2f})")
         ds = move_framing["size"] / max(kept_framing["size"], 1e-6)
         if abs(np.log(max(ds, 1e-6))) >= np.log(1.15):
             reasons.append(f"the subject is {'larger' if ds > 1 else 'smaller'} (x{ds:.2f})")
@@ -84,5 +85,7 @@ def why(decision: Decision, move_attrs: dict, kept_attrs: dict, move_framing: di
     if ups:
         reasons.append("it improves " + " and ".join(ups))
     because = "; ".join(reasons) if reasons else "the learned score prefers its composition"
+    if despite:
+        because += ", although " + " and ".join(despite)
     return (f"Move{(' ' + offset_text) if offset_text else ''}: {decision.gain:+.3f} ± {decision.sigma:.3f} over "
             f"{photo_label}, because {because}.")
