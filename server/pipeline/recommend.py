@@ -1,4 +1,9 @@
-"""The recommender end to end: input -> scene -> MPIs -> candidates -> render + score -> refine -> outputs.
+"""The recommender end to end: input -> scene -> MPIs -> candidates -> render + score -> refine -> decide -> outputs.
+
+Every candidate, the captured poses among them, is rendered the same way and ranked by the viewpoint objective
+(``aesthetics.viewpoint``: artefact-blind image term + the framing of the 3D subject, ``subject``); reliable finalists
+are scored again under jitter and the best move is recommended only when it beats the best captured pose by more
+than the noise (``decision``), else the user keeps that photo. The photo score is computed for the report only.
 
 ``run_recommendation`` is what ``vantage recommend``, ``vantage demo`` and the server's jobs call. Outputs in OUT_DIR:
 ``result.json`` (``vantage.result/1``), ``heatmap.png``, ``best.png``, ``top.png`` and ``report.html``. They are
