@@ -13,7 +13,6 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-import cv2
 import numpy as np
 
 from server.pipeline.scene import Scene
@@ -26,12 +25,10 @@ def scoring_size(width: int, height: int, scoring_width: int) -> tuple[int, int]
 
 
 def to_scoring(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """``rgb`` resized to ``size`` = (w, h) like the recommender resizes photos: INTER_AREA down, INTER_LINEAR up."""
-    w, h = size
-    if rgb.shape[1] == w and rgb.shape[0] == h:
-        return rgb
-    interp = cv2.INTER_AREA if rgb.shape[1] > w else cv2.INTER_LINEAR
-    return cv2.resize(rgb, (int(w), int(h)), interpolation=interp)
+    """``rgb`` resized to ``size`` = (w, h) exactly as the recommender resizes photos."""
+    from server.pipeline.recommend import scoring_resize
+
+    return scoring_resize(rgb, int(size[0]), int(size[1]))
 
 
 def fold_split(n_views: int, folds: int, k: int) -> tuple[list[int], list[int]]:

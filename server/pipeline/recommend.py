@@ -262,7 +262,8 @@ def _publish(staging: Path, out_dir: Path) -> None:
     shutil.rmtree(staging, ignore_errors=True)
 
 
-def _resize(rgb: np.ndarray, w: int, h: int) -> np.ndarray:
+def scoring_resize(rgb: np.ndarray, w: int, h: int) -> np.ndarray:
+    """A photo resized to the scoring size the way every photo is: INTER_AREA down, INTER_LINEAR up."""
     if rgb.shape[1] == w and rgb.shape[0] == h:
         return rgb
     interp = cv2.INTER_AREA if rgb.shape[1] > w else cv2.INTER_LINEAR
@@ -360,7 +361,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
                 for m, sp in zip(s.mean, s.spread)]
 
     basis_full = [scene.load_image(i) for i in range(len(scene.views))]
-    basis_small = [_resize(rgb, sw, sh) for rgb in basis_full]
+    basis_small = [scoring_resize(rgb, sw, sh) for rgb in basis_full]
     geometry = make_candidates(basis_poses, near, far, config, fov_deg=field_of_view_deg(ref.K, ref.width, ref.height))
     versions = package_versions() | {"scorer": {"name": str(getattr(scorer, "name", "")),
                                                 "version": str(getattr(scorer, "version", ""))},
@@ -465,9 +466,8 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
     t0 = time.perf_counter()
     kept_view = _view_index(pool, kept, n_geometry, scene)
     shown = list(dict.fromkeys(top + [kept]))
-    for i, a in zip(shown, scorer.score([pool.thumbs[i] for i in shown])):
-        photo_scores[i] = a
-    photo_assessment = scorer.score([basis_small[kept_view]])[0]
+    *rendered_scores, photo_assessment = scorer.score([pool.thumbs[i] for i in shown] + [basis_small[kept_view]])
+    photo_scores.update(zip(shown, rendered_scores))
     stages.seconds["score"] += time.perf_counter() - t0
 
     frame_entries = framing(pool.cam_from_world[shown])
@@ -488,7 +488,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         cam = scene.views[view].camera if view is not None else ref
         extra = {"name": scene.views[view].name} if view is not None else {}
         if i in reliability:
-            extra["reliability"] = {k: v for k, v in reliability[i].items()}
+            extra["reliability"] = dict(reliability[i])
         return pose_entry(pool.cam_from_world[i], cam.K, cam.width, cam.height, photo_scores.get(i, pool.assessments[i]),
                           float(pool.coverage[i]), ar_pose(scene, pool.cam_from_world[i]), kind=str(pool.kind[i]),
                           index=int(i), viewpoint=viewpoint_doc(i), subject=framed.get(i), **extra)
