@@ -76,22 +76,10 @@ class SceneSubject:
     """The scene's 3D subject (as the recommender estimates it) and its framing at each view's pose."""
 
     def __init__(self, scene, objective):
-        import numpy as np
-
-        from server.pipeline.candidates import focus_depth
-        from server.pipeline.recommend import reference_camera, scene_depth_range
-        from server.pipeline.subject import estimate_subject
+        from server.pipeline.recommend import scene_subject
 
         self.scene, self.objective = scene, objective
-        near, far = scene_depth_range(scene)
-        ref = reference_camera(scene)
-        basis = np.stack([v.cam_from_world for v in scene.views])
-        try:
-            self.subject = estimate_subject(basis, ref.K, ref.width, ref.height, focus_depth(near, far),
-                                            points_world=scene.points_world, given=scene.extra.get("subject"))
-        except (KeyError, TypeError, ValueError) as exc:  # e.g. a malformed "subject" in scene.json
-            raise VantageError(f"--scene: cannot place the scene's subject ({type(exc).__name__}: {exc}); "
-                               f"scene.json's \"subject\" must be {{\"center\": [x, y, z], \"radius\": r}}") from None
+        self.subject = scene_subject(scene)  # scene.json's "subject" was validated when the scene was read
 
     def at_view(self, index: int) -> tuple[dict, float]:
         """(framing entry, subject term) of view ``index``'s pose."""

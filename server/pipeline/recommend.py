@@ -217,6 +217,15 @@ def scene_depth_range(scene: Scene) -> tuple[float, float]:
     return near, far
 
 
+def scene_subject(scene: Scene):
+    """The scene's 3D subject (``subject.estimate_subject``) from its views, reference camera and depth range, or
+    as scene.json names it."""
+    near, far = scene_depth_range(scene)
+    ref = reference_camera(scene)
+    return estimate_subject(np.stack([v.cam_from_world for v in scene.views]), ref.K, ref.width, ref.height,
+                            focus_depth(near, far), scene.points_world, scene.extra.get("subject"))
+
+
 def ar_pose(scene: Scene, cam_from_world: np.ndarray) -> list[float] | None:
     """The pose in the phone's AR frame (WebXR ``world_from_cam``, 16 column-major numbers) when the scene has AR poses:
     directly when the scene frame is the AR frame, else through a Sim(3) fit of the scene's camera centres to the AR ones."""
@@ -346,8 +355,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
     near, far = scene_depth_range(scene)
     basis_poses = np.stack([v.cam_from_world for v in scene.views])
     objective = ViewpointObjective(scorer.model, viewpoint)
-    subject = estimate_subject(basis_poses, ref.K, ref.width, ref.height, focus_depth(near, far), scene.points_world,
-                               scene.extra.get("subject"))
+    subject = scene_subject(scene)
 
     def framing(poses, cam=score_cam):
         return frame_subject(subject, cam.K, cam.width, cam.height, poses, objective.config.framing)
