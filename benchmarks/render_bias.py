@@ -15,7 +15,9 @@
    A search that ranks rendering sharpness gives a strongly negative value. As context, when the candidates carry
    their ``subject_term``: the same Spearman for the image term alone (``overall - subject_term``,
    ``distance_spearman_image_term``) and over the candidates that do not cut the subject (``distance_spearman_uncut``),
-   so a cut penalty that grows with distance is told apart from a render bias.
+   so a cut penalty that grows with distance is told apart from a render bias; and per k in 1, 1.5, 2 the Spearman
+   over the candidates within k capture spacings of a capture (``distance_spearman_within_spacings``), which shows
+   whether the correlation comes from extrapolated renderings far outside the capture.
 
 Targets (issue #13): ``|mean_gap| <= 0.01``, ``spearman_photo_vs_render >= 0.8``, ``|distance_spearman| <= 0.15``.
 
@@ -36,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+SPACINGS = (1.0, 1.5, 2.0)  # distance_spearman_within_spacings: candidates within k capture spacings
 TARGETS = {"abs_mean_gap_max": 0.01, "spearman_min": 0.8, "abs_distance_spearman_max": 0.15}
 
 
@@ -65,6 +68,17 @@ def distance_spearman(candidates: list[dict], captured_centers: np.ndarray) -> d
     rho = spearman(overall, dist)
     out = {"distance_spearman": None if rho is None else round(rho, 4), "distance_candidates": len(use),
            "distance_median": round(float(np.median(dist)), 6)}
+    # where the correlation comes from: the same Spearman over the candidates within k capture spacings (the median
+    # distance between neighbouring captured cameras) of a capture; context only, the target is on all candidates
+    if len(captured_centers) > 1:
+        gaps = np.linalg.norm(captured_centers[:, None] - captured_centers[None], axis=-1)
+        spacing = float(np.median(np.sort(gaps, axis=1)[:, 1]))
+        within = {}
+        for k in SPACINGS:
+            near = dist <= k * spacing
+            rho_k = spearman(overall[near], dist[near]) if near.sum() >= 10 else None
+            within[f"{k:g}"] = {"candidates": int(near.sum()), "spearman": None if rho_k is None else round(rho_k, 4)}
+        out.update({"capture_spacing": round(spacing, 6), "distance_spearman_within_spacings": within})
     if all(c.get("subject_term") is not None for c in use):  # context: the image term alone, and uncut candidates
         term = np.array([float(c["subject_term"]) for c in use])
         image = spearman(overall - term, dist)

@@ -164,6 +164,27 @@ def test_camera_centres_and_distance():
     assert res["distance_candidates_cut"] == 2 and res["distance_spearman_uncut"] is None  # 2 uncut: too few
 
 
+
+def test_distance_spearman_within_spacings_tells_extrapolation_apart():
+    """Scores flat near the captures and falling only far outside them: the whole set correlates strongly with
+    distance, the candidates within one capture spacing do not."""
+    R = np.eye(3)
+    captured = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]])  # spacing 1
+    rng = np.random.default_rng(0)
+    near = rng.uniform(0.05, 0.95, 20)  # distances to the nearest capture, all within one spacing ...
+    far = np.linspace(2.2, 4.0, 20)  # ... and beyond two spacings, where the scores fall
+    xs = np.concatenate([np.ones(20), 2.0 + far])  # above the middle capture, and beyond the last one
+    ys = np.concatenate([near, np.zeros(20)])
+    score = np.concatenate([rng.permutation(np.linspace(0.5, 0.6, 20)), 0.4 - 0.05 * far])
+    cands = [{"cam_from_world": np.hstack([R, -np.array([[x], [y], [0.0]])]).tolist(), "overall": float(v),
+              "valid": True, "kind": "grid"} for x, y, v in zip(xs, ys, score)]
+    res = distance_spearman(cands, captured)
+    assert res["capture_spacing"] == pytest.approx(1.0)
+    assert res["distance_spearman"] < -0.8
+    within = res["distance_spearman_within_spacings"]
+    assert within["1"]["candidates"] == 20 and abs(within["1"]["spearman"]) < 0.5
+    assert within["2"]["candidates"] == 20  # the far ones start beyond two spacings
+
 def test_score_stability_main_prints_one_json(synthetic_scene, tmp_path, capsys):
     import cv2
 

@@ -606,21 +606,27 @@ def _reliable_moves(pool: Evaluated, mpis, ref, captured: np.ndarray, top_k: int
 def _jittered(finalists: list[int], pool: Evaluated, mpis, ref, sw: int, sh: int, objective, config: DecisionConfig,
               device) -> dict[int, np.ndarray]:
     """Each finalist's objective over its rendering and the jittered ones (principal-point shifts and a second
-    resolution): pool index -> (S,) samples, in the same order for every finalist."""
+    resolution): pool index -> (S,) samples, in the same order for every finalist. Every sample is rendered anew at
+    ``config.supersample`` times its size and area-downsampled, as the photos were taken (a sensor integrates over
+    its pixel): that halves the scores' jitter from resampling, which the first pass (one plain rendering per
+    candidate) cannot afford for every candidate."""
     from server.pipeline.render import render_views
 
     poses = pool.cam_from_world[finalists]
-    samples = [np.array([pool.assessments[i].overall for i in finalists])]
-    base = ref.scaled(sw, sh)
-    for dx, dy in config.jitter_px:
-        K = base.K.copy()
-        K[0, 2] += dx
-        K[1, 2] += dy
-        samples.append(objective.image_scores(list(render_views(mpis, K, poses, sw, sh, device=device).rgb)).mean)
+    ss = max(1, int(config.supersample))
+
+    def scores(w: int, h: int, dx: float = 0.0, dy: float = 0.0) -> np.ndarray:
+        K = ref.scaled(w * ss, h * ss).K.copy()
+        K[0, 2] += dx * ss
+        K[1, 2] += dy * ss
+        rgb = render_views(mpis, K, poses, w * ss, h * ss, device=device).rgb
+        if ss > 1:
+            rgb = np.stack([cv2.resize(x, (w, h), interpolation=cv2.INTER_AREA) for x in rgb])
+        return objective.image_scores(list(rgb)).mean
+
+    samples = [scores(sw, sh)] + [scores(sw, sh, dx, dy) for dx, dy in config.jitter_px]
     w2 = max(32, int(round(sw * config.second_scale)))
-    small = ref.scaled(w2, max(1, int(round(w2 * ref.height / ref.width))))
-    samples.append(objective.image_scores(list(render_views(mpis, small.K, poses, small.width, small.height,
-                                                            device=device).rgb)).mean)
+    samples.append(scores(w2, max(1, int(round(w2 * ref.height / ref.width)))))
     term = pool.term[finalists] if pool.term is not None else np.zeros(len(finalists))
     values = np.stack(samples, axis=1) + term[:, None]
     return {int(i): values[j] for j, i in enumerate(finalists)}
