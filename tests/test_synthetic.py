@@ -51,3 +51,33 @@ def test_other_seeds_give_other_worlds():
     K = default_K(64, 48)
     pose = basis_poses(make_world(0), 4)[0]
     assert not np.array_equal(make_world(0).render(K, pose, 64, 48)[0], make_world(1).render(K, pose, 64, 48)[0])
+
+
+def test_a_plane_whose_extension_is_hit_but_not_its_patch_is_skipped():
+    """A portrait phone camera beside a small patch: its rays hit the patch's plane, no pixel falls inside it
+    (this raised OpenCV's -215 !_map1.empty() in the texture lookup)."""
+    from server.pipeline.geometry import look_at
+    from server.pipeline.synthetic import SyntheticWorld, TexturedPlane
+    patch = TexturedPlane("patch", np.array([0.0, 0.0, 5.0]), np.eye(3)[0], np.eye(3)[1], 0.05, 0.05,
+                          np.full((8, 8, 3), 200, np.uint8))
+    world = SyntheticWorld([patch], np.array([0.0, 0.0, 5.0]))
+    K = default_K(412, 915)
+    cam_from_world = look_at(np.array([3.0, 0.0, 0.0]), np.array([3.0, 0.0, 5.0]))  # looks at the plane, 3 m aside
+    rgb, depth = world.render(K, cam_from_world, 412, 915)
+    assert rgb.shape == (915, 412, 3) and np.all(np.isinf(depth)) and np.all(rgb == world.background)
+
+
+def test_the_demo_world_renders_from_any_pose_of_a_phone_plan():
+    """A portrait 412 x 915 camera over a 3.5 m x 2 m plan around the subject, turned up to 40 degrees off it:
+    every pose renders (planes out of view are skipped)."""
+    from server.pipeline.geometry import look_at
+    world = make_world(0)
+    K = default_K(412, 915) * np.array([[0.25, 1, 0.25], [1, 0.25, 0.25], [1, 1, 1]])  # the same view, 4x fewer pixels
+    w, h = 103, 229
+    for x in np.linspace(-1.75, 1.75, 5):
+        for y in np.linspace(-1.0, 1.0, 3):
+            for dx in (-3.0, 0.0, 3.0):
+                centre = np.array([x, y, 0.5])
+                cam_from_world = look_at(centre, world.subject_point + np.array([dx, 0.0, 0.0]))
+                rgb, depth = world.render(K, cam_from_world, w, h)
+                assert rgb.shape == (h, w, 3) and depth.shape == (h, w)

@@ -98,6 +98,8 @@ class SyntheticWorld:
                 inside = (a / plane.half_u) ** 2 + (b / plane.half_v) ** 2 <= 1.0
             else:
                 inside = (np.abs(a) <= plane.half_u) & (np.abs(b) <= plane.half_v)
+            if not inside.any():  # the plane's extension is hit but the patch itself is not in view
+                continue
             idx, a, b = idx[inside], a[inside], b[inside]
             best_s[idx] = s[idx]  # (float32 depth; hit points below are recomputed in float64)
             rgb[idx] = _sample(plane, a, b)
