@@ -16,6 +16,7 @@ COMMANDS = {
     "poses": "compute camera poses with pycolmap (or triangulate with known AR poses)",
     "mpi": "build or refresh the multi-plane images of a scene",
     "render": "render a novel view of a scene at a given pose",
+    "locate": "localize photos in a scene (their cam_from_world in the scene's frame)",
     "score": "score images for aesthetics (rating, overall score, attributes)",
     "serve": "run the web server for the phone client and the dashboard",
 }
