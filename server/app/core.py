@@ -31,6 +31,7 @@ class LiveSession:
     best_world_from_cam: np.ndarray | None = None  # 4x4 GL: the guidance target (result "target", else "best")
     target_kind: str = "best"  # "best" (the recommended move) or "photo" (decision keep_photo: back to a photo)
     target_problem: str | None = None  # why the result's target cannot be guided to (a malformed pose), if so
+    ar_frames: dict = field(default_factory=dict)  # AR session id -> scene_from_ar (4x4) of the registered ones
     coach: object | None = None  # guidance.coach.Coach
     coach_mode: str | None = None
     coach_target: object = None
@@ -50,8 +51,10 @@ class Vantage:
         self._live: dict[str, LiveSession] = {}
         self._live_lock = threading.Lock()
         from server.app.jobs import JobPool
+        from server.app.relocalizer import Relocalizer
 
         self.jobs = JobPool(self, workers=int(config["JOB_WORKERS"]))
+        self.relocalizer = Relocalizer()
 
     # ------------------------------------------------------------ live sessions
 
@@ -83,11 +86,15 @@ class Vantage:
                  self.db.query("SELECT meta_json FROM views WHERE session_id = ? ORDER BY seq", (live.id,))]
         plan = plans.plan_from_json(row["plan_json"]) if row["plan_json"] else None
         coverage = plans.coverage(plan, [p for p in poses if p is not None])
+        frames = {r["id"]: np.asarray(json.loads(r["scene_from_ar_json"]), dtype=np.float64) for r in
+                  self.db.query("SELECT id, scene_from_ar_json FROM ar_sessions WHERE session_id = ? AND registered "
+                                "IS NOT NULL", (live.id,))}
         best, kind, problem = None, "best", None
         if row["result_job"]:
             best, kind, problem = guidance_target(self.result_document(live.id, row["result_job"]))
         with live.lock:
             live.plan, live.coverage, live.best_world_from_cam = plan, coverage, best
+            live.ar_frames = frames
             live.target_kind, live.target_problem = kind, problem
             if live.coach is None and row["coach_state"]:
                 live.coach = plans.coach_from_state(row["coach_state"], self.config)
@@ -107,6 +114,7 @@ class Vantage:
 
     def close(self) -> None:
         self.jobs.shutdown()
+        self.relocalizer.shutdown()
         self.db.close()
 
 

@@ -48,6 +48,16 @@ CREATE TABLE IF NOT EXISTS jobs (
   options_json TEXT NOT NULL DEFAULT '{}'
 );
 CREATE INDEX IF NOT EXISTS jobs_by_session ON jobs (session_id, created);
+CREATE TABLE IF NOT EXISTS ar_sessions (
+  session_id TEXT NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+  id TEXT NOT NULL,
+  created REAL NOT NULL,
+  registered REAL,
+  method TEXT,
+  scene_from_ar_json TEXT,
+  photos_json TEXT NOT NULL DEFAULT '[]',
+  PRIMARY KEY (session_id, id)
+);
 """
 
 

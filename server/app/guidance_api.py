@@ -13,7 +13,7 @@ from flask import Blueprint, current_app, jsonify, request
 from server.app import plans
 from server.app.core import LiveSession, authorize, service
 from server.app.errors import ApiError
-from server.app.validation import bad, json_body, rigid_column_major
+from server.app.validation import ar_session_id, bad, json_body, rigid_column_major
 
 bp = Blueprint("guidance", __name__, url_prefix="/api/v1")
 
@@ -64,8 +64,10 @@ def guidance(session_id: str):
     if doc.get("world_from_cam") is None:
         raise bad("world_from_cam", "is required (16 numbers, column-major)")
     from guidance.frames import matrix_from_column_major
+    from server.app.ar_sessions import scene_pose
 
-    current = matrix_from_column_major(rigid_column_major(doc["world_from_cam"]))
+    ar_session = ar_session_id(doc["ar_session"]) if doc.get("ar_session") is not None else None
+    current = matrix_from_column_major(scene_pose(live, ar_session, rigid_column_major(doc["world_from_cam"])))
     with live.lock:
         coverage = dict(live.coverage)
         if mode == "capture":

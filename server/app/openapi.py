@@ -10,6 +10,7 @@ M16 = {"type": "array", "items": {"type": "number"}, "minItems": 16, "maxItems":
 M3x3 = {"type": "array", "items": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
         "minItems": 3, "maxItems": 3}
 NULLABLE_NUMBER = {"type": ["number", "null"]}
+AR_SESSION = {"type": "string", "minLength": 1, "maxLength": 64, "description": "the id the phone gave its AR (WebXR) session"}
 
 
 def ref(name: str) -> dict:
@@ -126,12 +127,15 @@ SCHEMAS = {
     "ViewMeta": {"type": "object", "required": ["width", "height"], "properties": {
         "world_from_cam": M16, "projection": M16, "K": M3x3,
         "width": {"type": "integer", "minimum": 1}, "height": {"type": "integer", "minimum": 1},
-        "timestamp": {"type": "number"}, "idempotency_key": {"type": "string", "maxLength": 128}}},
+        "timestamp": {"type": "number"}, "idempotency_key": {"type": "string", "maxLength": 128},
+        "ar_session": AR_SESSION}},
     "View": {"type": "object", "required": ["id", "seq", "width", "height", "bytes"], "properties": {
         "id": {"type": "string"}, "seq": {"type": "integer"}, "width": {"type": "integer"},
         "height": {"type": "integer"}, "bytes": {"type": "integer"}, "sha256": {"type": "string"},
         "created": {"type": "number"}, "timestamp": NULLABLE_NUMBER,
-        "world_from_cam": {"type": ["array", "null"], "items": {"type": "number"}},
+        "world_from_cam": {"type": ["array", "null"], "items": {"type": "number"},
+                           "description": "in the scene frame (the first AR session's world)"},
+        "ar_session": {"type": ["string", "null"]},
         "image_url": {"type": "string"}, "thumb_url": {"type": "string"}}},
     "ViewUploaded": {"type": "object", "required": ["id", "view", "coverage", "view_count", "duplicate"], "properties": {
         "id": {"type": "string"}, "view": ref("View"), "coverage": ref("Coverage"),
@@ -169,14 +173,26 @@ SCHEMAS = {
         "recommendation": {"oneOf": [ref("Recommendation"), {"type": "null"}]},
         "final": {"type": ["object", "null"]}, "pair_url": {"type": "string"}, "limits": {"type": "object"}}},
     "PlanAnchor": {"type": "object", "required": ["world_from_cam"], "properties": {
-        "world_from_cam": M16, "subject_distance_m": {"type": "number", "minimum": 0.2, "maximum": 20},
+        "world_from_cam": M16, "ar_session": AR_SESSION,
+        "subject_distance_m": {"type": "number", "minimum": 0.2, "maximum": 20},
         "side_m": {"type": "number", "minimum": 0.05, "maximum": 10},
         "width_px": {"type": "integer", "minimum": 64, "maximum": 8192},
         "n_views": {"type": "integer", "minimum": 4, "maximum": 100}}},
     "PlanAnchored": {"type": "object", "required": ["plan", "coverage"], "properties": {
         "plan": ref("Plan"), "coverage": ref("Coverage")}},
     "GuidanceRequest": {"type": "object", "required": ["world_from_cam"], "properties": {
-        "world_from_cam": M16, "mode": {"type": "string", "enum": ["capture", "final"]}}},
+        "world_from_cam": M16, "mode": {"type": "string", "enum": ["capture", "final"]}, "ar_session": AR_SESSION}},
+    "ArSessionStart": {"type": "object", "required": ["ar_session"], "properties": {"ar_session": AR_SESSION}},
+    "ArSession": {"type": "object", "required": ["ar_session", "registered"], "properties": {
+        "ar_session": {"type": "string"}, "registered": {"type": "boolean"},
+        "method": {"type": ["string", "null"], "enum": ["origin", "relocalized", "first_photo", None]},
+        "scene_from_ar": {"type": ["array", "null"], "description": "4x4 rows: AR-session world -> scene frame"},
+        "photos": {"type": "integer"}, "localized": {"type": "integer"},
+        "relocalize": {"type": "object", "description": "while unregistered: whether photos can localize it "
+                                                        "(enough views), and the first view for re-anchoring"},
+        "photo": {"type": "object"}, "fit": {"type": ["object", "null"]}, "message": {"type": "string"}}},
+    "Reanchor": {"type": "object", "required": ["how", "world_from_cam"], "properties": {
+        "how": {"type": "string", "enum": ["first_photo", "restart"]}, "world_from_cam": M16}},
     "Instruction": {"type": "object", "required": ["aligned", "capture", "steps", "text", "mode", "coverage"],
                     "properties": {
         "aligned": {"type": "boolean"}, "capture": {"type": "boolean"},
@@ -266,6 +282,27 @@ PATHS = {
                                              {"202": {"description": "cancelling", "content": json_content(ref("Job"))},
                                               **errors(401, 404, 409)}, params=session_param("job_id"),
                                              op_id="cancelJob")},
+    S + "/ar-sessions": {"post": op("The phone started an AR session: registered at once when it is the first (it "
+                                    "defines the scene frame), else it needs relocalization",
+                                    {"201": {"description": "new", "content": json_content(ref("ArSession"))},
+                                     "200": {"description": "known", "content": json_content(ref("ArSession"))},
+                                     **errors(400, 401, 404)}, body=json_content(ref("ArSessionStart")),
+                                    params=session_param(), op_id="startArSession")},
+    S + "/ar-sessions/{ar_session}": {"get": op("An AR session's registration", {
+        "200": {"description": "state", "content": json_content(ref("ArSession"))}, **errors(401, 404)},
+        params=session_param("ar_session"), op_id="getArSession")},
+    S + "/ar-sessions/{ar_session}/photos": {"post": op(
+        "A relocalization photo (multipart like views, pose in the new AR world): localized against the basis "
+        "views; the AR session is registered once 2-3 localized photos agree",
+        {"200": {"description": "localized or not, and the registration", "content": json_content(ref("ArSession"))},
+         **errors(400, 401, 404, 409, 413, 415)}, body=UPLOAD, params=session_param("ar_session"),
+        op_id="relocalizePhoto")},
+    S + "/ar-sessions/{ar_session}/reanchor": {"post": op(
+        "Re-anchor before relocalization is possible (fewer than 3 views): at the first photo's spot, or restart the "
+        "grid here (discards the photos so far)",
+        {"200": {"description": "registered", "content": json_content(ref("ArSession"))},
+         **errors(400, 401, 404, 409)}, body=json_content(ref("Reanchor")), params=session_param("ar_session"),
+        op_id="reanchorArSession")},
     S + "/guidance": {"post": op("Live guidance: the phone's pose in, an Instruction out (rate limited per session)",
                                  {"200": {"description": "instruction", "content": json_content(ref("Instruction"))},
                                   **errors(400, 401, 404, 409, 429)}, body=json_content(ref("GuidanceRequest")),

@@ -12,7 +12,7 @@ from flask import Blueprint, Response, current_app, jsonify, request
 from server.app import plans
 from server.app.core import authorize, service, token_digest
 from server.app.storage import new_id
-from server.app.validation import bad, json_body, rigid_column_major
+from server.app.validation import ar_session_id, bad, json_body, rigid_column_major
 
 bp = Blueprint("sessions", __name__, url_prefix="/api/v1")
 
@@ -77,7 +77,7 @@ def view_json(session_id: str, row) -> dict:
     base = f"/api/v1/sessions/{session_id}/views/{row['id']}"
     return {"id": row["id"], "seq": row["seq"], "width": row["width"], "height": row["height"], "bytes": row["bytes"],
             "sha256": row["sha256"], "created": row["created"], "timestamp": meta.get("timestamp"),
-            "world_from_cam": meta.get("world_from_cam"), "image_url": f"{base}/image", "thumb_url": f"{base}/thumb.jpg"}
+            "world_from_cam": meta.get("world_from_cam"), "ar_session": meta.get("ar_session"), "image_url": f"{base}/image", "thumb_url": f"{base}/thumb.jpg"}
 
 
 def job_json(row) -> dict | None:
@@ -134,7 +134,7 @@ def get_session(session_id: str):
     result = v.result_document(session_id, row["result_job"]) if row["result_job"] else None
     final = json.loads(row["final_json"]) if row["final_json"] else None
     if final:
-        final = {k: final[k] for k in ("width", "height", "bytes", "created", "world_from_cam", "timestamp") if k in final}
+        final = {k: final[k] for k in ("width", "height", "bytes", "created", "world_from_cam", "timestamp", "ar_session") if k in final}
         final["image_url"] = f"/api/v1/sessions/{session_id}/final/image"
     with live.lock:
         plan, coverage = live.plan, dict(live.coverage)
@@ -170,7 +170,10 @@ def anchor_plan(session_id: str):
     doc = json_body(request)
     if doc.get("world_from_cam") is None:
         raise bad("world_from_cam", "is required (16 numbers, column-major)")
-    start = rigid_column_major(doc["world_from_cam"])
+    from server.app.ar_sessions import scene_pose
+
+    ar_session = ar_session_id(doc["ar_session"]) if doc.get("ar_session") is not None else None
+    start = scene_pose(live, ar_session, rigid_column_major(doc["world_from_cam"]))
     v = service()
     row = v.db.one("SELECT options_json FROM sessions WHERE id = ?", (session_id,))
     options = json.loads(row["options_json"])

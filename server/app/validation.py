@@ -67,6 +67,13 @@ def projection(value, field: str = "projection") -> list[float]:
     return p
 
 
+def ar_session_id(value, field: str = "ar_session") -> str:
+    """The id the phone gave its AR (WebXR) session: a short printable string."""
+    if not isinstance(value, str) or not 0 < len(value) <= 64 or not value.isprintable():
+        raise bad(field, "must be a printable string of 1 to 64 characters")
+    return value
+
+
 def parse_meta(text: str | None, require_pose: bool = False) -> dict:
     """The ``meta`` form field of an upload, validated; field names in errors match the API."""
     if text is None:
@@ -95,6 +102,8 @@ def parse_meta(text: str | None, require_pose: bool = False) -> dict:
         if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not math.isfinite(ts):
             raise bad("timestamp", "must be a finite number")
         meta["timestamp"] = float(ts)
+    if doc.get("ar_session") is not None:
+        meta["ar_session"] = ar_session_id(doc["ar_session"])
     key = doc.get("idempotency_key")
     if key is not None:
         if not isinstance(key, str) or not 0 < len(key) <= 128 or not key.isprintable():

@@ -35,6 +35,19 @@ def read_upload() -> tuple[bytes, str, int, int, dict]:
     return data, fmt, width, height, meta
 
 
+def to_scene_frame(live, meta: dict) -> dict:
+    """The upload's meta with its pose in the scene frame (409 for an AR session not registered yet); the pose as
+    the phone sent it stays beside it as ``ar_session_world_from_cam``."""
+    from server.app.ar_sessions import scene_pose
+
+    if "world_from_cam" not in meta:
+        return meta
+    scene = scene_pose(live, meta.get("ar_session"), meta["world_from_cam"])
+    if meta.get("ar_session") is None:
+        return meta
+    return {**meta, "world_from_cam": scene, "ar_session_world_from_cam": meta["world_from_cam"]}
+
+
 def _coverage(live) -> dict:
     with live.lock:
         return dict(live.coverage)
@@ -63,6 +76,7 @@ def upload_view(session_id: str):
     row = existing()
     if row is not None:
         return duplicate(row)
+    meta = to_scene_frame(live, meta)
     if count() >= max_views:
         raise ApiError(413, f"this session already has {max_views} views, the limit; delete some first")
     view_id = new_id()
@@ -131,14 +145,16 @@ def view_thumb(session_id: str, view_id: str):
 
 @bp.post("/sessions/<session_id>/final")
 def upload_final(session_id: str):
-    authorize(session_id)
+    live = authorize(session_id)
     v = service()
     data, fmt, width, height, meta = read_upload()
+    meta = to_scene_frame(live, meta)
     ext = IMAGE_FORMATS[fmt][0]
     file_rel = f"final-{new_id()}.{ext}"
     atomic_write_bytes(v.storage.file(session_id, file_rel), data)
     final = {"file": file_rel, "width": width, "height": height, "bytes": len(data), "created": time.time(),
-             "sha256": hashlib.sha256(data).hexdigest(), **{k: meta[k] for k in ("world_from_cam", "timestamp") if k in meta}}
+             "sha256": hashlib.sha256(data).hexdigest(), **{k: meta[k] for k in ("world_from_cam", "timestamp", "ar_session", "ar_session_world_from_cam")
+                if k in meta}}
     with v.db.transaction() as conn:
         old = conn.execute("SELECT final_json FROM sessions WHERE id = ?", (session_id,)).fetchone()[0]
         conn.execute("UPDATE sessions SET final_json = ? WHERE id = ?", (json.dumps(final), session_id))

@@ -281,3 +281,53 @@ def localize(world_map: LocalizationMap, image_rgb: np.ndarray, K: np.ndarray, e
     if inliers < min_inliers:
         return Localization(False, None, inliers, n, f"could not localize: {n} matches, {inliers} consistent")
     return Localization(True, np.asarray(result["cam_from_world"].matrix(), dtype=np.float64), inliers, n)
+
+
+# ---------------------------------------------------------------- a long-lived localizer (the server's worker process)
+
+
+_FEATURES: dict[str, Features] = {}  # by image path: a basis view's features are extracted once
+_MAPS: dict[str, tuple[tuple, LocalizationMap]] = {}  # by session: the map of its current set of views
+_MAX_MAPS = 4
+
+
+def _load_rgb(path: str) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise LocateError(f"the image {path} could not be read")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def cached_map(key: str, views: list[dict]) -> LocalizationMap:
+    """The map of ``views`` ({"id", "path", "K", "cam_from_world"}), rebuilt only when the set of views changes."""
+    signature = tuple((v["id"], v["path"]) for v in views)
+    hit = _MAPS.get(key)
+    if hit is not None and hit[0] == signature:
+        return hit[1]
+    feats = []
+    for v in views:
+        if v["path"] not in _FEATURES:
+            _FEATURES[v["path"]] = extract(_load_rgb(v["path"]))
+        feats.append(_FEATURES[v["path"]])
+    world_map = build_map([v["id"] for v in views], [None] * len(views), [np.asarray(v["K"]) for v in views],
+                          [np.asarray(v["cam_from_world"]) for v in views], features=feats)
+    world_map.index()
+    _MAPS.pop(key, None)
+    _MAPS[key] = (signature, world_map)
+    while len(_MAPS) > _MAX_MAPS:  # (features stay cached by path: a session that comes back rebuilds only pairs)
+        _MAPS.pop(next(iter(_MAPS)))
+    return world_map
+
+
+def localize_request(spec: dict) -> dict:
+    """One request of the server's localizer process: build (or reuse) the session's map, localize ``spec["photo"]``
+    with ``spec["K"]`` (or only warm the map when there is no photo). Plain JSON in and out."""
+    import time
+
+    t0 = time.perf_counter()
+    world_map = cached_map(spec["key"], spec["views"])
+    built = time.perf_counter() - t0
+    if not spec.get("photo"):
+        return {"warmed": True, "map_seconds": round(built, 3)}
+    loc = localize(world_map, _load_rgb(spec["photo"]), np.asarray(spec["K"], dtype=np.float64))
+    return {**loc.to_json(), "map_seconds": round(built, 3), "seconds": round(time.perf_counter() - t0, 3)}
