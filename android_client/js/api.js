@@ -46,11 +46,40 @@ export class Api {
   }
 
   session() { return this.request("GET", ""); }
-  anchorPlan(worldFromCam16) { return this.request("POST", "/plan", { world_from_cam: worldFromCam16 }); }
+  anchorPlan(worldFromCam16, arSession) {
+    return this.request("POST", "/plan", { world_from_cam: worldFromCam16, ...(arSession ? { ar_session: arSession } : {}) });
+  }
   guidance(body) { return this.request("POST", "/guidance", body, { timeoutMs: 4000 }); }
   startRecommendation(options = {}) { return this.request("POST", "/recommendation", options); }
   job(jobId) { return this.request("GET", `/jobs/${encodeURIComponent(jobId)}`); }
   recommendation() { return this.request("GET", "/recommendation"); }
+  startArSession(arSession) { return this.request("POST", "/ar-sessions", { ar_session: arSession }); }
+  reanchor(arSession, how, worldFromCam16) {
+    return this.request("POST", `/ar-sessions/${encodeURIComponent(arSession)}/reanchor`, { how, world_from_cam: worldFromCam16 });
+  }
+  /** A relocalization photo (multipart, like a view); answers within seconds, so it is sent now, not queued. */
+  async relocalizePhoto(arSession, blob, meta, { timeoutMs = 30000 } = {}) {
+    const form = new FormData();
+    form.append("meta", JSON.stringify(meta));
+    form.append("image", blob, "relocalize.jpg");
+    const ctrl = typeof AbortController === "function" ? new AbortController() : null;
+    const timer = ctrl ? setTimeout(() => ctrl.abort(), timeoutMs) : null;
+    try {
+      const res = await this.fetchImpl(this.url(`/ar-sessions/${encodeURIComponent(arSession)}/photos`), {
+        method: "POST", headers: { Authorization: `Bearer ${this.token}` }, body: form, cache: "no-store",
+        signal: ctrl ? ctrl.signal : undefined,
+      });
+      let doc = null;
+      try { doc = await res.json(); } catch { doc = null; }
+      if (!res.ok) {
+        const err = (doc && doc.error) || {};
+        throw new ApiError(res.status, err.code || `http_${res.status}`, err.message || `HTTP ${res.status}`);
+      }
+      return doc;
+    } finally {
+      if (timer) clearTimeout(timer);
+    }
+  }
   viewsUrl() { return this.url("/views"); }
   finalUrl() { return this.url("/final"); }
 }

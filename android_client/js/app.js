@@ -19,7 +19,10 @@ const S = {
   autoBlockSeq: 0, guidanceSeq: 0, pending: { view: 0, final: 0 }, guiding: false, lastInstr: null,
   lastCaptureInstr: null, edge: new AlignmentEdge(), result: null, bestUrl: null, finalUrl: null,
   anchored: false, video: null, liveBusy: false, lastLive: 0,
+  arSession: null,  // the id of the current XR session: every pose sent carries it (its AR world)
+  reloc: null,  // while a new AR session finds where it is in the scene (relocalization)
 };
+const RELOC_STEP_M = 0.12;  // between relocalization photos: enough baseline to check the scale and agreement
 
 function setMode(mode) {
   S.mode = mode;
@@ -169,6 +172,8 @@ async function boot() {
   $("exit").addEventListener("click", () => exit());
   $("preview-toggle").addEventListener("click", () => { $("preview").hidden = !$("preview").hidden; });
   $("guide-back").addEventListener("click", () => startFinalGuidance().catch((e) => banner(`No guidance: ${e.message}`)));
+  $("reanchor-here").addEventListener("click", () => reanchor("first_photo"));
+  $("reanchor-restart").addEventListener("click", () => reanchor("restart"));
   $("error-retry").addEventListener("click", () => location.reload());
   renderProgress();
 }
@@ -203,6 +208,17 @@ async function startAR() {
   const features = session.enabledFeatures ? Array.from(session.enabledFeatures) : null;
   const cameraAccess = features ? features.includes("camera-access") : false;
   const binding = cameraAccess && typeof XRWebGLBinding === "function" ? new XRWebGLBinding(session, gl) : null;
+  // A new XR session has a new world origin: the server registers it (the first one defines the scene frame)
+  // or asks for relocalization; its poses are never mixed in before that.
+  S.arSession = newArSessionId();
+  let reg;
+  try {
+    reg = await S.api.startArSession(S.arSession);
+  } catch (err) {
+    session.end().catch(() => {});
+    throw err;
+  }
+  S.anchored = !(reg.registered && reg.method === "origin" && S.viewCount === 0);
   S.xr = { session, gl, baseLayer, refSpace, binding, cameraAccess, ending: false };
   session.addEventListener("end", () => onXREnd());
   document.body.classList.add("in-ar");
@@ -215,9 +231,17 @@ async function startAR() {
   } else {
     banner("");
   }
-  S.result && S.result.best ? await enterFinal() : enterCapture();
   session.requestAnimationFrame(onXRFrame);
+  if (!reg.registered) enterRelocalize(reg);
+  else if (S.result && S.result.best) await enterFinal();
+  else enterCapture();
   startGuidance();
+}
+
+function newArSessionId() {
+  const b = new Uint8Array(8);
+  (globalThis.crypto || { getRandomValues: (a) => a.map(() => Math.floor(Math.random() * 256)) }).getRandomValues(b);
+  return "ar-" + Array.from(b, (x) => x.toString(16).padStart(2, "0")).join("");
 }
 
 function onXRFrame(t, frame) {
@@ -231,11 +255,11 @@ function onXRFrame(t, frame) {
     return;
   }
   const view = pose.views[0];
-  const snap = snapshotView(view, xr.baseLayer.getViewport(view));
+  const snap = { ...snapshotView(view, xr.baseLayer.getViewport(view)), ar_session: S.arSession };
   S.latest = snap;
   if (!S.anchored) {
     S.anchored = true;
-    S.api.anchorPlan(snap.world_from_cam).then((doc) => {
+    S.api.anchorPlan(snap.world_from_cam, S.arSession).then((doc) => {
       S.plan = doc.plan; S.coverage = doc.coverage; renderProgress();
     }).catch((e) => banner(`Could not anchor the capture plan: ${e.message}`));
   }
@@ -275,9 +299,11 @@ async function takeARPhoto(view, snap) {
       throw new Error("no camera image in AR on this phone (camera-access was not granted)");
     }
     const meta = packViewMeta(snap, photo, { timestamp: Date.now() / 1000, idempotencyKey: newIdempotencyKey() });
-    await enqueuePhoto(req.kind, photo.blob, meta);
+    if (req.kind === "reloc") await sendRelocalizePhoto(photo, meta);
+    else await enqueuePhoto(req.kind, photo.blob, meta);
   } catch (err) {
     S.autoBlockSeq = S.guidanceSeq;
+    if (S.reloc) S.reloc.busy = false;
     banner(`Photo failed: ${err.message}`);
   } finally {
     S.captureBusy = false;
@@ -296,9 +322,9 @@ function flash() {
   o.animate([{ background: "rgba(255,255,255,0.7)" }, { background: "rgba(255,255,255,0)" }], { duration: 250 });
 }
 
-function requestCapture(reason) {
+function requestCapture(reason, kindOverride = null) {
   if (S.captureRequest || S.captureBusy) return;
-  const kind = S.mode === "final" || S.mode === "photo-final" ? "final" : "view";
+  const kind = kindOverride || (S.mode === "final" || S.mode === "photo-final" ? "final" : "view");
   S.autoBlockSeq = Infinity;  // no new auto capture until this one is on the server
   S.captureRequest = { kind, reason };
 }
@@ -328,6 +354,7 @@ function onUploadFailed(item, status, body) {
   S.autoBlockSeq = S.guidanceSeq;
   const msg = body && body.error ? body.error.message : `HTTP ${status}`;
   banner(`The server refused a photo: ${msg}`);
+  if (body && body.error && body.error.code === "ar_session_unregistered") relocalizeAgain();
 }
 
 // ---------- guidance ----------
@@ -339,6 +366,7 @@ function enterCapture() {
   $("job").hidden = true;
   $("result").hidden = true;
   $("decision").hidden = true;
+  $("reanchor").hidden = true;
   showInstruction(null);
 }
 
@@ -359,6 +387,7 @@ function startGuidance() {
           interval = 1000 / GUIDANCE_HZ;
         } catch (err) {
           if (err instanceof ApiError && err.status === 429) interval = Math.min(1000, interval * 1.5);
+          else if (err instanceof ApiError && err.code === "ar_session_unregistered") relocalizeAgain();
           else if (err instanceof ApiError && err.status === 409) showMessage(err.message, "hold", "⚠");
           else showMessage(`No guidance: ${err.message}`, "hold", "⚠");
         }
@@ -379,6 +408,139 @@ function onInstruction(instr, seq, sentAt, mode) {
   }
   showInstruction(instr, { seq, sentAt });
   if (instr && instr.capture && seq > S.autoBlockSeq && !S.pending.view && !S.pending.final) requestCapture("auto");
+}
+
+// ---------- a new AR session: relocalization (or, before 3 photos, an explicit re-anchoring) ----------
+
+function enterRelocalize(reg) {
+  setMode("relocalize");
+  S.edge = new AlignmentEdge();
+  for (const id of ["preview", "job", "result", "decision", "reanchor"]) $(id).hidden = true;
+  S.reloc = { arSession: S.arSession, busy: false, last: null, localized: 0, failures: 0 };
+  if (!(reg.relocalize && reg.relocalize.possible)) { showReanchor(reg); return; }
+  showMessage("New AR session: point the phone at the subject and hold still", "hold", "◎");
+  relocalizeLoop(S.reloc);
+}
+
+function relocalizeAgain() {
+  if (!S.xr || S.reloc || !(S.mode === "capture" || S.mode === "final")) return;
+  S.api.startArSession(S.arSession).then((reg) => (reg.registered ? null : enterRelocalize(reg)))
+    .catch((e) => banner(`Could not check the AR session: ${e.message}`));
+}
+
+const gap = (a, b) => Math.hypot(a[12] - b[12], a[13] - b[13], a[14] - b[14]);
+const turn = (a, b) => {
+  let tr = 0;
+  for (let i = 0; i < 3; i++) for (let k = 0; k < 3; k++) tr += a[i * 4 + k] * b[i * 4 + k];
+  return (Math.acos(Math.min(1, Math.max(-1, (tr - 1) / 2))) * 180) / Math.PI;
+};
+
+/** Takes a photo whenever the phone is steady; between localized photos, asks for a small step sideways. */
+async function relocalizeLoop(r) {
+  let prev = null;
+  let steadySince = performance.now();
+  while (S.reloc === r && S.mode === "relocalize") {
+    await sleep(150);
+    if (S.reloc !== r || S.mode !== "relocalize") break;
+    const cur = S.latest;
+    if (!cur || r.busy || S.captureRequest || S.captureBusy) continue;
+    const now = performance.now();
+    if (prev && (gap(prev.world_from_cam, cur.world_from_cam) > 0.005 || turn(prev.world_from_cam, cur.world_from_cam) > 0.5)) steadySince = now;
+    prev = cur;
+    if (r.last) {
+      const d = gap(r.last, cur.world_from_cam);
+      if (d < RELOC_STEP_M) {
+        const cm = Math.max(1, Math.round((RELOC_STEP_M + 0.03 - d) * 100));
+        showInstruction({ aligned: false, capture: false, position_error_m: cm / 100, angle_error_deg: 0,
+          steps: [{ action: "move_left", amount: cm, unit: "cm" }], text: `Move left ${cm} cm` }, { sentAt: now });
+        $("instruction-detail").textContent = "keep the subject in view: one more photo from a little aside";
+        steadySince = now;
+        continue;
+      }
+    }
+    if (now - steadySince < 500) {
+      showMessage(r.last ? "Hold still" : "Point the phone at the subject and hold still", "hold", "◎");
+      continue;
+    }
+    showMessage("Hold still: finding where the phone is…", "hold", "…");
+    r.busy = true;
+    requestCapture("auto", "reloc");  // taken on the next XR frame, sent by sendRelocalizePhoto
+  }
+}
+
+async function sendRelocalizePhoto(photo, meta) {
+  const r = S.reloc;
+  if (!r) { S.autoBlockSeq = S.guidanceSeq; return; }
+  flash();
+  try {
+    const reply = await S.api.relocalizePhoto(r.arSession, photo.blob, meta);
+    if (S.reloc !== r) return;
+    if (reply.registered) return relocalized(reply);
+    if (reply.photo && reply.photo.success) {
+      r.last = meta.world_from_cam;
+      r.localized += 1;
+      r.failures = 0;
+      banner(reply.message && r.localized > 1 ? `Not sure yet: ${reply.message}` : "", "info");
+    } else {
+      r.failures += 1;
+      banner(r.failures >= 3 ? "Still looking: point at the subject from near where you took the photos" : "", "info");
+    }
+  } catch (err) {
+    if (err instanceof ApiError && err.code === "relocalization_unavailable") {
+      showReanchor(await S.api.startArSession(r.arSession));
+    } else {
+      banner(`The photo could not be checked: ${err.message}`);
+      await sleep(1000);
+    }
+  } finally {
+    r.busy = false;
+    S.autoBlockSeq = S.guidanceSeq;  // (requestCapture blocked auto capture until this photo was answered)
+  }
+}
+
+function showReanchor(reg) {
+  const info = reg.relocalize || {};
+  const first = info.first_view;
+  const n = info.views || 0;
+  $("reanchor").hidden = false;
+  $("reanchor-here").hidden = !first;
+  $("reanchor-text").textContent = first
+    ? `New AR session, and only ${n} photo${n === 1 ? "" : "s"} so far: too few to find where the phone is. ` +
+      "Stand where you took photo 1, hold the phone as in the picture and tap “I'm there”, or start the grid again here."
+    : "New AR session: start the grid again here.";
+  showMessage(first ? "Go back to where you took photo 1" : "Start the grid again", "hold", "⟲");
+  if (first) {
+    S.api.blob(`/views/${encodeURIComponent(first.id)}/thumb.jpg`).then((b) => {
+      $("reanchor-img").src = URL.createObjectURL(b);
+      $("reanchor-img").hidden = false;
+    }).catch(() => {});
+  }
+}
+
+async function reanchor(how) {
+  if (!S.reloc || !S.latest) return;
+  try {
+    const reply = await S.api.reanchor(S.reloc.arSession, how, S.latest.world_from_cam);
+    if (how === "restart") {
+      S.plan = reply.plan;
+      S.coverage = reply.coverage;
+      S.viewCount = 0;
+      S.anchored = true;
+    }
+    relocalized(reply);
+  } catch (err) {
+    banner(`Could not re-anchor: ${err.message}`);
+  }
+}
+
+function relocalized(reply) {
+  S.reloc = null;
+  $("reanchor").hidden = true;
+  $("reanchor-img").hidden = true;
+  banner(reply.method === "relocalized" ? "Found: the phone knows where it is again" : "", "info");
+  renderProgress();
+  if (S.result && S.result.best) enterFinal().catch((e) => banner(`No guidance: ${e.message}`));
+  else enterCapture();
 }
 
 // ---------- recommendation ----------
@@ -593,6 +755,8 @@ function onXREnd() {
   S.xr = null;
   S.latest = null;
   S.guiding = false;
+  S.reloc = null;
+  $("reanchor").hidden = true;
   document.body.classList.remove("in-ar");
   backToIntro();
   if (!intentional) $("session-line").textContent = "AR stopped (the phone ended the session). Tap Start AR capture to go on.";

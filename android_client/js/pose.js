@@ -66,6 +66,7 @@ export function packViewMeta(snapshot, image, { timestamp, idempotencyKey, sourc
     meta.projection = toArray16(snapshot.projection, "projection");
     if (snapshot.viewport) meta.viewport = { ...snapshot.viewport };
   }
+  if (snapshot && snapshot.ar_session) meta.ar_session = String(snapshot.ar_session);  // which AR world the pose is in
   if (idempotencyKey) meta.idempotency_key = String(idempotencyKey);
   if (source) meta.source = source;
   return meta;
@@ -74,7 +75,9 @@ export function packViewMeta(snapshot, image, { timestamp, idempotencyKey, sourc
 /** The body of POST /guidance. */
 export function guidanceBody(snapshot, mode) {
   if (mode !== "capture" && mode !== "final") throw new TypeError(`mode must be "capture" or "final", not ${mode}`);
-  return { world_from_cam: toArray16(snapshot.world_from_cam, "world_from_cam"), mode };
+  const body = { world_from_cam: toArray16(snapshot.world_from_cam, "world_from_cam"), mode };
+  if (snapshot.ar_session) body.ar_session = String(snapshot.ar_session);
+  return body;
 }
 
 /** A fresh idempotency key (random 128 bits as hex), from crypto.getRandomValues when there is one. */

@@ -105,7 +105,8 @@ def _register(session_id: str, ar_session: str, method: str, scene_from_ar: np.n
 
 @bp.post("/sessions/<session_id>/ar-sessions")
 def start_ar_session(session_id: str):
-    """The phone started an AR session: the first one (with no posed views yet) defines the scene frame."""
+    """The phone started an AR session: while no posed view is stored, it defines the scene frame (the plan is
+    anchored in it); after that it needs relocalization (or an explicit re-anchoring) first."""
     live = authorize(session_id)
     doc = json_body(request)
     ar_session = ar_session_id(doc.get("ar_session"))
@@ -113,9 +114,10 @@ def start_ar_session(session_id: str):
     row = _row(session_id, ar_session)
     if row is None:
         views = _posed_views(session_id)
+        origin = not views  # no pose stored yet: nothing to mix with, so this AR world becomes the scene frame
         with v.db.transaction() as conn:
-            origin = conn.execute("SELECT COUNT(*) FROM ar_sessions WHERE session_id = ? AND registered IS NOT NULL",
-                                  (session_id,)).fetchone()[0] == 0 and not views
+            if origin:  # (an earlier AR session without photos defined a frame nothing uses any more)
+                conn.execute("DELETE FROM ar_sessions WHERE session_id = ?", (session_id,))
             conn.execute("INSERT OR IGNORE INTO ar_sessions (session_id, id, created, registered, method,"
                          " scene_from_ar_json) VALUES (?, ?, ?, ?, ?, ?)",
                          (session_id, ar_session, time.time(), time.time() if origin else None,

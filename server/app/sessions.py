@@ -77,7 +77,8 @@ def view_json(session_id: str, row) -> dict:
     base = f"/api/v1/sessions/{session_id}/views/{row['id']}"
     return {"id": row["id"], "seq": row["seq"], "width": row["width"], "height": row["height"], "bytes": row["bytes"],
             "sha256": row["sha256"], "created": row["created"], "timestamp": meta.get("timestamp"),
-            "world_from_cam": meta.get("world_from_cam"), "ar_session": meta.get("ar_session"), "image_url": f"{base}/image", "thumb_url": f"{base}/thumb.jpg"}
+            "world_from_cam": meta.get("world_from_cam"), "ar_session": meta.get("ar_session"),
+            "ar_session_world_from_cam": meta.get("ar_session_world_from_cam"), "image_url": f"{base}/image", "thumb_url": f"{base}/thumb.jpg"}
 
 
 def job_json(row) -> dict | None:
@@ -134,7 +135,8 @@ def get_session(session_id: str):
     result = v.result_document(session_id, row["result_job"]) if row["result_job"] else None
     final = json.loads(row["final_json"]) if row["final_json"] else None
     if final:
-        final = {k: final[k] for k in ("width", "height", "bytes", "created", "world_from_cam", "timestamp", "ar_session") if k in final}
+        final = {k: final[k] for k in ("width", "height", "bytes", "created", "world_from_cam", "timestamp", "ar_session",
+                                          "ar_session_world_from_cam") if k in final}
         final["image_url"] = f"/api/v1/sessions/{session_id}/final/image"
     with live.lock:
         plan, coverage = live.plan, dict(live.coverage)

@@ -470,3 +470,147 @@ test("photo mode without AR (degraded, labelled), and the app shell loads offlin
   await page.screenshot({ path: path.join(OUT, "12-offline-shell.png") });
   assert.deepEqual(errors, []);
 });
+
+// ---------- relocalization (issue 15): a new AR session has a new world origin ----------
+
+/** a @ b for column-major 4x4 matrices. */
+function mul4(a, b) {
+  const out = new Array(16).fill(0);
+  for (let c = 0; c < 4; c++) for (let r = 0; r < 4; r++) for (let k = 0; k < 4; k++) out[c * 4 + r] += a[k * 4 + r] * b[c * 4 + k];
+  return out;
+}
+const IDENTITY = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1];
+
+test("a new AR session is relocalized: exit and re-enter, a reload mid-capture, a new session after the recommendation",
+  { skip, timeout: 20 * 60 * 1000 }, async (t) => {
+  fs.mkdirSync(OUT, { recursive: true });
+  const dataDir = fs.mkdtempSync(path.join(os.tmpdir(), "vantage-e2e-reloc-"));
+  const port = await freePort();
+  const server = startServer(port, dataDir);
+  const helper = new SceneHelper();
+  const base = `http://127.0.0.1:${port}`;
+  let browser;
+  t.after(async () => {
+    if (browser) await browser.close().catch(() => {});
+    helper.close();
+    server.proc.kill("SIGTERM");
+    await new Promise((r) => (server.proc.exitCode !== null ? r() : server.proc.on("exit", r)));
+    fs.rmSync(dataDir, { recursive: true, force: true });
+  });
+  await waitHttp(`${base}/api/v1/health`, server.proc);
+  await helper.ready;
+  const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
+    body: JSON.stringify(PLAN) })).json();
+  const auth = { Authorization: `Bearer ${created.token}` };
+  const getSession = async () => (await fetch(`${base}/api/v1/sessions/${created.id}`, { headers: auth })).json();
+  const pair = new URL(created.pair_url);
+  const pairUrl = `${base}${pair.pathname}${pair.search}${pair.search ? "&" : "?"}frame=${FRAME}${pair.hash}`;
+  browser = await playwright.chromium.launch({
+    executablePath: CHROMIUM,
+    args: ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+      "--disable-quic", "--no-first-run", "--disable-sync", "--disable-dev-shm-usage"],
+  });
+  const context = await browser.newContext({ viewport: VIEWPORT, deviceScaleFactor: 1, hasTouch: true });
+  await context.addInitScript({ path: require.resolve("iwer/build/iwer.min.js") });
+  await context.addInitScript({ content: DEVICE_SCRIPT(FOVY) });
+  // The AR session's 'local' origin is where the phone was when it started (iwer does as ARCore does); the
+  // camera shows the scene from the phone's true pose: the session's origin (in the first session's frame) @ its pose.
+  let origin = IDENTITY;
+  const origins = {};  // AR session id -> its origin in the first session's frame
+  await context.exposeFunction("__vantageTestCamera", async (req) =>
+    (await helper.request({ op: "render", ...req, world_from_cam: mul4(origin, req.world_from_cam) })).jpeg);
+  const page = await context.newPage();
+  const errors = [];
+  page.on("pageerror", (e) => errors.push(String(e)));
+  const shot = async (name) => { await page.screenshot({ path: path.join(OUT, `${name}.png`) }); log("screenshot", name); };
+  const person = new Person(11);
+  const progress = () => page.evaluate(() => ({ done: Number(document.getElementById("progress").dataset.done),
+    pending: window.__vantage.pending.view, mode: document.body.dataset.mode }));
+
+  async function startAR(label) {
+    await page.waitForFunction(() => !document.getElementById("start-ar").disabled, null, { timeout: 20000 });
+    origin = person.matrix();  // (ARCore: the new session's origin is the phone's pose, gravity-aligned)
+    await pushPose(page, person);
+    await sleep(200);
+    await page.click("#start-ar");
+    await page.waitForFunction(() => ["capture", "relocalize", "final", "keep"].includes(document.body.dataset.mode), null, { timeout: 20000 });
+    const id = await page.evaluate(() => window.__vantage.arSession);
+    origins[id] = origin;
+    log(`${label}: AR session ${id}, mode ${await page.evaluate(() => document.body.dataset.mode)}`);
+    return id;
+  }
+  async function relocalize(label, leaveModes) {
+    await page.waitForFunction(() => document.body.dataset.mode === "relocalize", null, { timeout: 20000 });
+    await shot(`20-relocalize-${label}`);
+    const t0 = Date.now();
+    await follow(page, person, { timeoutMs: 120000, done: async () => leaveModes.includes((await progress()).mode) });
+    log(`${label}: relocalized in ${((Date.now() - t0) / 1000).toFixed(1)} s`);
+  }
+  async function captureUntil(n) {
+    await follow(page, person, { timeoutMs: 240000, done: async () => { const p = await progress(); return p.done >= n && p.pending === 0; } });
+  }
+  /** Leave the plan: somewhere 0.5-1 m away, turned 10-20 degrees, the phone level (a new session's origin). */
+  function wander(dx, dz, yawDeg) {
+    person.p[0] += dx; person.p[2] += dz; person.yaw += (yawDeg * Math.PI) / 180; person.pitch = 0; person.roll = 0;
+  }
+
+  await page.goto(pairUrl);
+  const first = await startAR("first session");
+  await page.waitForFunction(() => Number(document.getElementById("progress").dataset.total) > 0, null, { timeout: 20000 });
+  const total = Number(await page.getAttribute("#progress", "data-total"));
+  await captureUntil(3);
+
+  // 1. Exit and re-enter AR 0.75 m to the right, turned 15 degrees
+  await page.click("#exit");
+  await page.waitForFunction(() => document.body.dataset.mode === "intro", null, { timeout: 10000 });
+  wander(0.75, 0.0, 15);
+  await startAR("re-entered");
+  await relocalize("re-entered", ["capture"]);
+  await captureUntil(6);
+
+  // 2. A reload mid-capture, then Start AR 0.6 m to the left and 0.3 m back, turned 12 degrees the other way
+  wander(-0.6, 0.3, -12);
+  await page.reload();
+  await startAR("after a reload");
+  await relocalize("reload", ["capture"]);
+  await captureUntil(total);
+  await shot("21-capture-done-after-relocalization");
+
+  const state = await getSession();
+  const cells = state.plan.cells.map((c) => c.ar_world_from_cam);
+  const worst = { d: 0, a: 0 };
+  for (const v of state.views) {
+    if (v.ar_session === first) continue;
+    const o = origins[v.ar_session];
+    assert.ok(o && v.ar_session_world_from_cam, `view ${v.id} from an AR session the test did not start`);
+    const truePose = mul4(o, v.ar_session_world_from_cam);
+    const near = cells.map((c) => [dist3(c, truePose), rotationAngleDeg(c, truePose)]).sort((a, b) => a[0] - b[0])[0];
+    worst.d = Math.max(worst.d, near[0]); worst.a = Math.max(worst.a, near[1]);
+    assert.ok(near[0] <= 0.05 && near[1] <= 3, `a photo after relocalization is ${(near[0] * 100).toFixed(1)} cm / ${near[1].toFixed(2)} deg from its cell`);
+  }
+  log(`photos after relocalization: at most ${(worst.d * 100).toFixed(1)} cm and ${worst.a.toFixed(2)} deg from their cells (original frame)`);
+  assert.equal(state.coverage.done.length, total);
+
+  // 3. The recommendation, then a new AR session (the phone came back later) for the final photo
+  await page.click("#find-best");
+  await page.waitForFunction(() => ["final", "keep"].includes(document.body.dataset.mode) || document.getElementById("job").dataset.state === "failed",
+    null, { timeout: 10 * 60 * 1000, polling: 500 });
+  assert.notEqual(await page.getAttribute("#job", "data-state"), "failed", await page.textContent("#job-text"));
+  const rec = (await getSession()).recommendation;
+  const target = (rec.target && rec.target.ar_world_from_cam) || rec.best.ar_world_from_cam;
+  await page.click("#exit");
+  await page.waitForFunction(() => document.body.dataset.mode === "intro", null, { timeout: 10000 });
+  wander(-0.5, 0.2, -18);
+  await startAR("after the recommendation");
+  await relocalize("final", ["final", "keep"]);
+  if ((await progress()).mode === "keep") await page.click("#guide-back");
+  await page.waitForFunction(() => document.body.dataset.mode === "final", null, { timeout: 20000 });
+  await follow(page, person, { timeoutMs: 180000, done: async () => (await progress()).mode === "done" });
+  await shot("22-final-after-relocalization");
+  const fin = (await getSession()).final;
+  const truth = mul4(origins[fin.ar_session], fin.ar_session_world_from_cam);
+  const dPos = dist3(truth, target), dAng = rotationAngleDeg(truth, target);
+  log(`final photo after relocalization: ${(dPos * 100).toFixed(1)} cm and ${dAng.toFixed(2)} deg from the true target`);
+  assert.ok(dPos <= 0.05 && dAng <= 3, `the final photo is at the true target (${dPos} m, ${dAng} deg)`);
+  assert.deepEqual(errors, [], "no errors in the page");
+});
