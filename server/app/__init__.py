@@ -41,7 +41,7 @@ def default_data_dir() -> Path:
 
 def create_app(config: dict | None = None) -> Flask:
     """A Flask app for ``config`` (keys as in ``DEFAULTS``); opens (or creates) the data dir's database."""
-    from server.app import ar_sessions, dashboard, errors, guidance_api, jobs_api, openapi, sessions, views
+    from server.app import ar_sessions, dashboard, errors, guidance_api, jobs_api, openapi, phones, sessions, views
     from server.app.core import Vantage
 
     app = Flask(__name__, static_folder="static", template_folder="templates")
@@ -53,7 +53,7 @@ def create_app(config: dict | None = None) -> Flask:
     app.config["MAX_FORM_MEMORY_SIZE"] = 1024 * 1024
     app.json.sort_keys = False
     errors.register(app)
-    for module in (sessions, views, jobs_api, guidance_api, ar_sessions, openapi, dashboard):
+    for module in (sessions, views, jobs_api, guidance_api, ar_sessions, phones, openapi, dashboard):
         app.register_blueprint(module.bp)
 
     security = [("X-Content-Type-Options", "nosniff"), ("Referrer-Policy", "no-referrer"),

@@ -32,7 +32,9 @@ class LiveSession:
     target_kind: str = "best"  # "best" (the recommended move) or "photo" (decision keep_photo: back to a photo)
     target_problem: str | None = None  # why the result's target cannot be guided to (a malformed pose), if so
     ar_frames: dict = field(default_factory=dict)  # AR session id -> scene_from_ar (4x4) of the registered ones
-    coach: object | None = None  # guidance.coach.Coach
+    phone: str | None = None  # the phone that guides this session now (server/app/phones.py)
+    phone_seen: float = 0.0
+    coach: object | None = None  # guidance.coach.Coach (the active phone's)
     coach_mode: str | None = None
     coach_target: object = None
     coach_saved: float = 0.0
@@ -96,7 +98,7 @@ class Vantage:
             live.plan, live.coverage, live.best_world_from_cam = plan, coverage, best
             live.ar_frames = frames
             live.target_kind, live.target_problem = kind, problem
-            if live.coach is None and row["coach_state"]:
+            if live.coach is None and row["coach_state"] and live.phone is None:  # (not a taken-over phone's)
                 live.coach = plans.coach_from_state(row["coach_state"], self.config)
 
     def refresh_id(self, session_id: str) -> None:

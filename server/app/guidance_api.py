@@ -65,10 +65,13 @@ def guidance(session_id: str):
         raise bad("world_from_cam", "is required (16 numbers, column-major)")
     from guidance.frames import matrix_from_column_major
     from server.app.ar_sessions import scene_pose
+    from server.app.phones import check_phone, phone_id
 
     ar_session = ar_session_id(doc["ar_session"]) if doc.get("ar_session") is not None else None
     current = matrix_from_column_major(scene_pose(live, ar_session, rigid_column_major(doc["world_from_cam"])))
+    phone = phone_id(doc["phone"]) if doc.get("phone") is not None else None
     with live.lock:
+        check_phone(live, phone)
         coverage = dict(live.coverage)
         if mode == "capture":
             if live.plan is None:

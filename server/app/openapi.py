@@ -181,7 +181,10 @@ SCHEMAS = {
     "PlanAnchored": {"type": "object", "required": ["plan", "coverage"], "properties": {
         "plan": ref("Plan"), "coverage": ref("Coverage")}},
     "GuidanceRequest": {"type": "object", "required": ["world_from_cam"], "properties": {
-        "world_from_cam": M16, "mode": {"type": "string", "enum": ["capture", "final"]}, "ar_session": AR_SESSION}},
+        "world_from_cam": M16, "mode": {"type": "string", "enum": ["capture", "final"]}, "ar_session": AR_SESSION,
+        "phone": {"type": "string", "minLength": 1, "maxLength": 64, "description": "the phone's id (one guides at a time)"}}},
+    "PhoneClaim": {"type": "object", "required": ["phone"], "properties": {
+        "phone": {"type": "string", "minLength": 1, "maxLength": 64}, "take_over": {"type": "boolean"}}},
     "ArSessionStart": {"type": "object", "required": ["ar_session"], "properties": {"ar_session": AR_SESSION}},
     "ArSession": {"type": "object", "required": ["ar_session", "registered"], "properties": {
         "ar_session": {"type": "string"}, "registered": {"type": "boolean"},
@@ -303,6 +306,11 @@ PATHS = {
         {"200": {"description": "registered", "content": json_content(ref("ArSession"))},
          **errors(400, 401, 404, 409)}, body=json_content(ref("Reanchor")), params=session_param("ar_session"),
         op_id="reanchorArSession")},
+    S + "/phone": {"post": op("Become the phone that guides this session (409 another_phone_active while another "
+                              "phone is active, unless take_over)",
+                              {"200": {"description": "active", "content": json_content({"type": "object"})},
+                               **errors(400, 401, 404, 409)}, body=json_content(ref("PhoneClaim")),
+                              params=session_param(), op_id="claimPhone")},
     S + "/guidance": {"post": op("Live guidance: the phone's pose in, an Instruction out (rate limited per session)",
                                  {"200": {"description": "instruction", "content": json_content(ref("Instruction"))},
                                   **errors(400, 401, 404, 409, 429)}, body=json_content(ref("GuidanceRequest")),
