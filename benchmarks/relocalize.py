@@ -2,6 +2,7 @@
 
     python -m benchmarks.relocalize --scene ../shared/data/scenes/flower --images images_8
     python -m benchmarks.relocalize --synthetic
+    python -m benchmarks.relocalize --server      # through `vantage serve` while a job runs and 10 phones guide
 
 Real capture (LLFF protocol): the map is built from the training views (every 8th image held out) with their
 reference poses; each held-out photo is localized against it, and each training photo leave-one-out (its own
@@ -156,16 +157,119 @@ def run_synthetic(n_views: int = 24, n_queries: int = 20, width: int = 1280, hei
     return out
 
 
+def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 20.0, sessions: int = 3) -> dict:
+    """Relocalization through the real server while a recommendation job runs and ``phones`` phones stream
+    guidance: seconds per relocalization photo (target <= 3 s) and the guidance p99 meanwhile (server_load's target)."""
+    import asyncio
+    import signal
+    import threading
+
+    import cv2
+
+    from benchmarks.server_load import Http, phone, start_server
+    from guidance.frames import column_major_from_matrix, matrix_from_column_major
+    from server.app.simphone import phone_meta, synthetic_uploads
+    from server.pipeline.synthetic import basis_poses, default_K, make_world
+
+    w, h = 240, 180
+    with tempfile.TemporaryDirectory(prefix="vantage-reloc-") as tmp:
+        tmp = Path(tmp)
+        proc, base, lines = start_server(tmp / "data", True, [])
+        try:
+            http = Http(base, None)
+            host, port = "127.0.0.1", int(base.rsplit(":", 1)[1])
+            _, js = http.call("POST", "/api/v1/sessions", {})
+            for image, meta in synthetic_uploads(tmp / "synthetic", n_views=12, width=w, height=h):
+                assert http.upload(js["id"], js["token"], image, meta)[0] == 201
+            guiding = []
+            for _ in range(phones):
+                _, ps = http.call("POST", "/api/v1/sessions", {})
+                guiding.append((ps["id"], ps["token"], ps["plan"]["cells"][0]["ar_world_from_cam"]))
+            status, r = http.call("POST", f"/api/v1/sessions/{js['id']}/recommendation", {}, js["token"])
+            assert status == 202, r
+            time.sleep(8)  # into the job's heavy stages
+            world, K = make_world(0), default_K(w, h)
+            queries = basis_poses(world, 4, side_m=0.3, capture_center=(0.15, 0.05, -0.2))
+            rows, stop = [], threading.Event()
+
+            def relocalize():
+                for k in range(sessions):
+                    if stop.is_set():
+                        return
+                    a = math.radians(10 + 4 * k)
+                    T = np.eye(4)  # scene_from_ar of this AR session: a turn about the vertical and a shift
+                    T[:3, :3] = [[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]]
+                    T[:3, 3] = [0.6, 0.0, 0.3 + 0.1 * k]
+                    ar = f"later-{k}"
+                    http.call("POST", f"/api/v1/sessions/{js['id']}/ar-sessions", {"ar_session": ar}, js["token"])
+                    time.sleep(1.0)
+                    for q in queries[:3]:
+                        rgb = world.render(K, q, w, h, supersample=2)[0]
+                        meta = phone_meta(q, K, w, h)
+                        meta["world_from_cam"] = column_major_from_matrix(np.linalg.inv(T) @ matrix_from_column_major(meta["world_from_cam"]))
+                        meta["ar_session"] = ar
+                        jpeg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
+                        boundary = "relocb0undary"
+                        body = b"".join([f"--{boundary}\r\nContent-Disposition: form-data; name=\"meta\"\r\n\r\n{json.dumps(meta)}\r\n".encode(),
+                                         f"--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"r.jpg\"\r\n"
+                                         f"Content-Type: image/jpeg\r\n\r\n".encode() + jpeg + b"\r\n", f"--{boundary}--\r\n".encode()])
+                        t0 = time.perf_counter()
+                        status, doc = http.call("POST", f"/api/v1/sessions/{js['id']}/ar-sessions/{ar}/photos", body,
+                                                js["token"], f"multipart/form-data; boundary={boundary}")
+                        row = {"ar_session": ar, "status": status, "seconds": round(time.perf_counter() - t0, 3),
+                               "success": bool(doc and doc.get("photo", {}).get("success")),
+                               "registered": bool(doc and doc.get("registered"))}
+                        if row["registered"]:
+                            est = np.asarray(doc["scene_from_ar"])
+                            row["centre_err_m"] = round(float(np.linalg.norm(est[:3, 3] - T[:3, 3])), 4)
+                        rows.append(row)
+                        print(json.dumps(row), file=sys.stderr)
+                        if row["registered"]:
+                            break
+
+            latencies, errors, app_ms = [], [], []
+
+            async def run_all():
+                start_at = time.perf_counter() + 0.5
+                await asyncio.gather(*[phone(i, host, port, None, sid, tok, cell, hz, seconds, start_at, latencies,
+                                             errors, app_ms) for i, (sid, tok, cell) in enumerate(guiding)])
+
+            worker = threading.Thread(target=relocalize, daemon=True)
+            worker.start()
+            asyncio.run(run_all())
+            worker.join(120)
+            stop.set()
+            _, job = http.call("GET", f"/api/v1/sessions/{js['id']}/jobs/{r['job_id']}", None, js["token"])
+            lat = np.asarray(latencies) if latencies else np.asarray([float("nan")])
+            secs = [x["seconds"] for x in rows]
+            return {"relocalization_photos": len(rows), "registered_sessions": sum(x["registered"] for x in rows),
+                    "seconds_per_photo_max": max(secs) if secs else None,
+                    "seconds_per_photo_median": float(np.median(secs)) if secs else None,
+                    "centre_err_m_max": max((x.get("centre_err_m", 0) for x in rows), default=None),
+                    "guidance_p50_ms": round(float(np.percentile(lat, 50)), 2),
+                    "guidance_p99_ms": round(float(np.percentile(lat, 99)), 2), "guidance_errors": len(errors),
+                    "guidance_requests": len(latencies), "phones": phones, "hz": hz,
+                    "job_state_at_end": job.get("state"), "job_stage_at_end": job.get("stage"), "photo_size": [w, h]}
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(20)
+            except Exception:
+                proc.kill()
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", help="a capture with reference poses (LLFF folder, COLMAP model, scene.json)")
     parser.add_argument("--images", default=None, help="image folder inside the capture (e.g. images_8)")
     parser.add_argument("--synthetic", action="store_true", help="add the phone-scale synthetic case")
+    parser.add_argument("--server", action="store_true",
+                        help="relocalize through a real server while a recommendation job runs and phones stream guidance")
     parser.add_argument("--views", type=int, default=24)
     parser.add_argument("--queries", type=int, default=20)
     args = parser.parse_args(argv)
-    if not args.scene and not args.synthetic:
-        parser.error("give --scene PATH and/or --synthetic")
+    if not args.scene and not args.synthetic and not args.server:
+        parser.error("give --scene PATH, --synthetic and/or --server")
     out: dict = {"benchmark": "relocalize"}
     if args.scene:
         if not Path(args.scene).exists():
@@ -177,6 +281,8 @@ def main(argv=None) -> int:
             out[key] = out["capture"].get(key)
     if args.synthetic:
         out["synthetic"] = run_synthetic(args.views, args.queries)
+    if args.server:
+        out["server"] = run_server()
     out["load_average"] = [round(x, 2) for x in os.getloadavg()]
     print(json.dumps(out))
     return 0

@@ -55,4 +55,4 @@ def _e2e_missing() -> str | None:
 def test_client_end_to_end_in_headless_chromium():
     rc, out = _run_node([CLIENT_TESTS / "e2e.test.mjs"], timeout=20 * 60)
     assert rc == 0, f"the end-to-end test failed:\n{out[-8000:]}"
-    assert "fail 0" in out and "pass 3" in out
+    assert "fail 0" in out and "pass 4" in out

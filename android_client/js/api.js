@@ -53,6 +53,7 @@ export class Api {
   startRecommendation(options = {}) { return this.request("POST", "/recommendation", options); }
   job(jobId) { return this.request("GET", `/jobs/${encodeURIComponent(jobId)}`); }
   recommendation() { return this.request("GET", "/recommendation"); }
+  claimPhone(phone, takeOver = false) { return this.request("POST", "/phone", { phone, take_over: takeOver }); }
   startArSession(arSession) { return this.request("POST", "/ar-sessions", { ar_session: arSession }); }
   reanchor(arSession, how, worldFromCam16) {
     return this.request("POST", `/ar-sessions/${encodeURIComponent(arSession)}/reanchor`, { how, world_from_cam: worldFromCam16 });

@@ -12,6 +12,9 @@ const params = new URLSearchParams(location.search);
 const FRAME_MAX = Math.max(64, Number(params.get("frame")) || 1280);
 const GUIDANCE_HZ = Math.min(30, Math.max(10, Number(params.get("hz")) || 15));
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+/** ``promise``, or an Error after ``ms`` (a camera or a network call must never leave the app waiting for ever). */
+const withTimeout = (promise, ms, what) => Promise.race([promise,
+  new Promise((_, reject) => setTimeout(() => reject(new Error(`${what} did not answer within ${Math.round(ms / 1000)} s`)), ms))]);
 
 const S = {
   mode: "intro", api: null, queue: null, plan: null, coverage: null, viewCount: 0, support: null,
@@ -90,6 +93,7 @@ function renderProgress() {
     ? `${done.size} / ${total} plan views · ${S.viewCount} photos`
     : `${S.viewCount} photos`;
   $("find-best").disabled = S.viewCount === 0;
+  $("find-best").hidden = S.viewCount === 0;  // nothing to find yet: not a dimmed button to wonder about
   $("find-best").classList.toggle("ready", allPlanDone());
   const grid = $("grid");
   const cells = (S.plan && Array.isArray(S.plan.cells)) ? S.plan.cells : [];
@@ -148,22 +152,43 @@ async function boot() {
   window.addEventListener("online", () => S.queue.kick());
   S.queue.kick();
 
-  try {
-    const doc = await S.api.session();
+  // Offline (or the server down): say so, keep retrying, and go on by itself when the server answers again.
+  let doc = null;
+  const offline = li("", "bad");
+  while (!doc) {
+    try {
+      doc = await S.api.session();
+    } catch (err) {
+      if (err instanceof ApiError && (err.status === 401 || err.status === 404)) {
+        items.push(li("The pairing link is not valid any more: create a new session on the dashboard and scan its QR code.", "bad"));
+        checks.replaceChildren(...items);
+        return;
+      }
+      offline.textContent = `Offline: the server did not answer (${err.message}). Photos already taken wait on this phone ` +
+        "and upload when the network is back. Retrying…";
+      checks.replaceChildren(...items, offline);
+      $("retry").hidden = false;
+      await waitForRetry(3000);
+    }
+  }
+  $("retry").hidden = true;
+  checks.replaceChildren(...items);
+  {
     S.plan = doc.plan;
     S.coverage = doc.coverage;
     S.viewCount = doc.view_count || 0;
     S.anchored = S.viewCount > 0;
     $("session-line").textContent = `Session ${pairing.sessionId} · ${S.viewCount} photos so far`;
     if (doc.recommendation) S.result = doc.recommendation;
-  } catch (err) {
-    items.push(li(err instanceof ApiError && (err.status === 401 || err.status === 404)
-      ? "The pairing link is not valid any more: create a new session on the dashboard and scan its QR code."
-      : `The server did not answer (${err.message}). Check that the phone can reach it.`, "bad"));
-    checks.replaceChildren(...items);
-    return;
   }
-  $("start-ar").disabled = !support.ar;
+  S.phone = phoneId();
+  if (!(await claimPhone(false, items))) {
+    $("take-over").hidden = false;
+    $("take-over").addEventListener("click", async () => {
+      if (await claimPhone(true, items)) { $("take-over").hidden = true; $("start-ar").disabled = !support.ar; }
+    });
+  }
+  $("start-ar").disabled = !support.ar || !$("take-over").hidden;
   $("start-photo").hidden = !support.degraded;
   $("start-ar").addEventListener("click", () => startAR().catch((e) => fatal(`AR could not start: ${e.message}`)));
   $("start-photo").addEventListener("click", () => startPhoto().catch((e) => fatal(`The camera could not start: ${e.message}`)));
@@ -172,10 +197,53 @@ async function boot() {
   $("exit").addEventListener("click", () => exit());
   $("preview-toggle").addEventListener("click", () => { $("preview").hidden = !$("preview").hidden; });
   $("guide-back").addEventListener("click", () => startFinalGuidance().catch((e) => banner(`No guidance: ${e.message}`)));
+  $("see-report").addEventListener("click", () => openReport());
+  $("new-session").addEventListener("click", () => newSession());
   $("reanchor-here").addEventListener("click", () => reanchor("first_photo"));
   $("reanchor-restart").addEventListener("click", () => reanchor("restart"));
   $("error-retry").addEventListener("click", () => location.reload());
   renderProgress();
+}
+
+/** Resolves after ``ms``, or at once when the network comes back or the user taps Retry. */
+function waitForRetry(ms) {
+  return new Promise((resolve) => {
+    const done = () => { clearTimeout(timer); window.removeEventListener("online", done); $("retry").removeEventListener("click", done); resolve(); };
+    const timer = setTimeout(done, ms);
+    window.addEventListener("online", done);
+    $("retry").addEventListener("click", done);
+  });
+}
+
+/** This tab's phone id (kept across reloads): one phone guides a session at a time. */
+function phoneId() {
+  try {
+    const old = sessionStorage.getItem("vantage.phone");
+    if (old) return old;
+    const id = newArSessionId().replace(/^ar-/, "phone-");
+    sessionStorage.setItem("vantage.phone", id);
+    return id;
+  } catch {
+    return newArSessionId().replace(/^ar-/, "phone-");
+  }
+}
+
+async function claimPhone(takeOver, items) {
+  try {
+    await S.api.claimPhone(S.phone, takeOver);
+    $("checks").replaceChildren(...items);
+    return true;
+  } catch (err) {
+    const text = err instanceof ApiError && err.code === "another_phone_active"
+      ? "Another phone is guiding this session now. Take over to continue on this phone (the other one stops)."
+      : `Could not join the session: ${err.message}`;
+    const e = document.createElement("li");
+    e.textContent = text;
+    e.className = "bad";
+    e.id = "phone-busy";
+    $("checks").replaceChildren(...items, e);
+    return false;
+  }
 }
 
 function safeStorage() {
@@ -294,7 +362,7 @@ async function takeARPhoto(view, snap) {
       photo = { blob: await pixelsToJpeg(px), width: px.width, height: px.height, source: "xr-camera" };
     } else if (S.camera) {
       const size = frameSizeForViewport(snap.viewport, FRAME_MAX);
-      photo = { ...(await S.camera.frame(snap, size)), source: "test-camera" };
+      photo = { ...(await withTimeout(S.camera.frame(snap, size), 20000, "the camera")), source: "test-camera" };
     } else {
       throw new Error("no camera image in AR on this phone (camera-access was not granted)");
     }
@@ -382,12 +450,20 @@ function startGuidance() {
         const seq = ++S.guidanceSeq;
         const sentAt = performance.now();
         try {
-          const instr = await S.api.guidance(guidanceBody(S.latest, mode));
+          const instr = await S.api.guidance({ ...guidanceBody(S.latest, mode), phone: S.phone });
           if (S.mode === mode || (mode === "final" && S.mode === "final")) onInstruction(instr, seq, sentAt, mode);
           interval = 1000 / GUIDANCE_HZ;
         } catch (err) {
           if (err instanceof ApiError && err.status === 429) interval = Math.min(1000, interval * 1.5);
           else if (err instanceof ApiError && err.code === "ar_session_unregistered") relocalizeAgain();
+          else if (err instanceof ApiError && err.code === "another_phone_active") {
+            showMessage("Another phone took over this session", "hold", "⚠");
+            banner("Another phone is guiding this session now. Exit and take over to continue on this phone.");
+            interval = 2000;
+          } else if (!(err instanceof ApiError)) {
+            showMessage("Offline: photos wait on the phone and upload when the network is back", "hold", "⚠");
+            interval = Math.min(2000, interval * 1.5);
+          }
           else if (err instanceof ApiError && err.status === 409) showMessage(err.message, "hold", "⚠");
           else showMessage(`No guidance: ${err.message}`, "hold", "⚠");
         }
@@ -473,7 +549,7 @@ async function sendRelocalizePhoto(photo, meta) {
   if (!r) { S.autoBlockSeq = S.guidanceSeq; return; }
   flash();
   try {
-    const reply = await S.api.relocalizePhoto(r.arSession, photo.blob, meta);
+    const reply = await withTimeout(S.api.relocalizePhoto(r.arSession, photo.blob, meta), 35000, "the server");
     if (S.reloc !== r) return;
     if (reply.registered) return relocalized(reply);
     if (reply.photo && reply.photo.success) {
@@ -570,7 +646,7 @@ async function findBest() {
     const job = await S.api.job(jobId);
     const pct = Math.round(100 * (job.fraction || 0));
     $("job-bar").style.width = `${pct}%`;
-    $("job-text").textContent = `Finding the best view: ${job.stage || job.state} ${pct}%`;
+    $("job-text").textContent = `Finding the best view: ${stageWords(job)} ${pct}%`;
     $("job").dataset.state = job.state;
     if (JOB_DONE.has(job.state)) break;
     if (JOB_FAILED.has(job.state)) throw new Error(job.error || `the job ${job.state}`);
@@ -578,6 +654,17 @@ async function findBest() {
   }
   S.result = await S.api.recommendation();
   await enterFinal();
+}
+
+/** What the server's job is doing, in the user's words (never the pipeline's stage names). */
+const STAGE_WORDS = {
+  poses: "placing your photos", mpi: "building the 3D scene", render: "trying viewpoints", score: "rating the views",
+  refine: "refining the best ones", decide: "deciding", report: "writing the report",
+};
+function stageWords(job) {
+  if (job.state === "queued") return "waiting to start,";
+  const stage = String(job.stage || "").split(/[\s:]/)[0];
+  return STAGE_WORDS[stage] || "working";
 }
 
 // ---------- the decision (issue 13): move to the recommended pose, or keep a photo already taken ----------
@@ -714,7 +801,30 @@ function finalDone(item, body) {
   $("result-final").nextElementSibling.textContent = isKeep(S.result) ? "Just taken" : "Your photo";
   $("result-text").textContent = `Final photo saved${how}.`;
   showMessage("Done! Your photo is saved", "aligned", "✓");
+  $("done-next").hidden = false;
   if (navigator.vibrate) navigator.vibrate(200);
+}
+
+async function openReport() {
+  try {
+    const blob = await S.api.blob("/recommendation/report.html");
+    window.open(URL.createObjectURL(blob), "_blank");
+  } catch (err) {
+    banner(`The report could not be opened: ${err.message}`);
+  }
+}
+
+/** A new session on the same server (the route needs no token), then its pairing page. */
+async function newSession() {
+  try {
+    const res = await fetch(`${S.api.apiBase}/sessions`, { method: "POST", headers: { "Content-Type": "application/json" }, body: "{}" });
+    const doc = await res.json();
+    if (!res.ok || !doc.pair_url) throw new Error((doc.error && doc.error.message) || `HTTP ${res.status}`);
+    exit();
+    location.href = doc.pair_url;
+  } catch (err) {
+    banner(`Could not start a new session: ${err.message}`);
+  }
 }
 
 // ---------- degraded photo mode (no AR poses) ----------

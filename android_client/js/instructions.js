@@ -60,7 +60,13 @@ export function renderInstruction(instr) {
     : (typeof instr.text === "string" && instr.text) ? instr.text
     : primary ? stepText(primary) : "Waiting for guidance";
   const parts = [];
-  if (Number.isFinite(instr.position_error_m)) parts.push(formatDistance(instr.position_error_m));
+  // One number to act on: the total distance is shown only when it is what the big instruction says (a move on
+  // one axis); "Move right 3 cm" above "off by 22 cm" reads as a contradiction (the rest is under "then:").
+  const cm = Number.isFinite(instr.position_error_m) ? instr.position_error_m * 100 : null;
+  const moveCm = primary && primary.unit === "cm" && Number.isFinite(primary.amount) ? primary.amount : null;
+  const agrees = cm != null && (moveCm == null ? !(primary && primary.unit === "deg") || cm < 2
+    : Math.abs(cm - moveCm) <= Math.max(2, 0.25 * moveCm));
+  if (cm != null && (agrees || instr.aligned || instr.capture)) parts.push(formatDistance(instr.position_error_m));
   if (Number.isFinite(instr.angle_error_deg)) parts.push(formatAngle(instr.angle_error_deg));
   let tone = "idle";
   if (instr.capture) tone = "capture";

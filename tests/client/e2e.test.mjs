@@ -543,7 +543,12 @@ test("a new AR session is relocalized: exit and re-enter, a reload mid-capture, 
     await page.waitForFunction(() => document.body.dataset.mode === "relocalize", null, { timeout: 20000 });
     await shot(`20-relocalize-${label}`);
     const t0 = Date.now();
-    await follow(page, person, { timeoutMs: 120000, done: async () => leaveModes.includes((await progress()).mode) });
+    try {
+      await follow(page, person, { timeoutMs: 120000, done: async () => leaveModes.includes((await progress()).mode) });
+    } catch (err) {
+      const said = await page.textContent("#banner").catch(() => "");
+      throw new Error(`${err.message}\nbanner: ${said}\nserver:\n${server.lines.slice(-25).join("\n")}`);
+    }
     log(`${label}: relocalized in ${((Date.now() - t0) / 1000).toFixed(1)} s`);
   }
   async function captureUntil(n) {
@@ -613,4 +618,97 @@ test("a new AR session is relocalized: exit and re-enter, a reload mid-capture, 
   log(`final photo after relocalization: ${(dPos * 100).toFixed(1)} cm and ${dAng.toFixed(2)} deg from the true target`);
   assert.ok(dPos <= 0.05 && dAng <= 3, `the final photo is at the true target (${dPos} m, ${dAng} deg)`);
   assert.deepEqual(errors, [], "no errors in the page");
+});
+
+test("one phone guides at a time (the other may take over), and a reload while offline recovers by itself",
+  { skip, timeout: 5 * 60 * 1000 }, async (t) => {
+  const dataDir = fs.mkdtempSync(path.join(os.tmpdir(), "vantage-e2e-phones-"));
+  const port = await freePort();
+  const server = startServer(port, dataDir);
+  const helper = new SceneHelper();
+  const base = `http://127.0.0.1:${port}`;
+  let browser;
+  t.after(async () => {
+    if (browser) await browser.close().catch(() => {});
+    helper.close();
+    server.proc.kill("SIGTERM");
+    await new Promise((r) => (server.proc.exitCode !== null ? r() : server.proc.on("exit", r)));
+    fs.rmSync(dataDir, { recursive: true, force: true });
+  });
+  await waitHttp(`${base}/api/v1/health`, server.proc);
+  await helper.ready;
+  const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
+    body: JSON.stringify(PLAN) })).json();
+  const pair = new URL(created.pair_url);
+  const pairUrl = `${base}${pair.pathname}${pair.search}${pair.search ? "&" : "?"}frame=${FRAME}${pair.hash}`;
+  browser = await playwright.chromium.launch({
+    executablePath: CHROMIUM,
+    args: ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+      "--disable-quic", "--no-first-run", "--disable-sync", "--disable-dev-shm-usage"],
+  });
+  async function phone(name) {
+    const context = await browser.newContext({ viewport: VIEWPORT, deviceScaleFactor: 1, hasTouch: true });
+    await context.addInitScript({ path: require.resolve("iwer/build/iwer.min.js") });
+    await context.addInitScript({ content: DEVICE_SCRIPT(FOVY) });
+    await context.exposeFunction("__vantageTestCamera", async (req) => (await helper.request({ op: "render", ...req })).jpeg);
+    const page = await context.newPage();
+    page.on("pageerror", (e) => log(name, "page error", String(e)));
+    await page.goto(pairUrl);
+    return { context, page };
+  }
+  const a = await phone("A");
+  await a.page.waitForFunction(() => !document.getElementById("start-ar").disabled, null, { timeout: 20000 });
+  const pa = new Person(3);
+  await pushPose(a.page, pa);
+  await a.page.click("#start-ar");
+  await a.page.waitForFunction(() => document.body.dataset.mode === "capture" && document.getElementById("instruction").dataset.seq !== "",
+    null, { timeout: 20000 });
+
+  // a second phone on the same link is told, and cannot guide until it takes over
+  const b = await phone("B");
+  await b.page.waitForSelector("#take-over:not([hidden])", { timeout: 20000 });
+  assert.match(await b.page.textContent("#checks"), /Another phone is guiding this session/);
+  assert.equal(await b.page.isDisabled("#start-ar"), true);
+  await b.page.screenshot({ path: path.join(OUT, "30-second-phone.png") });
+  await b.page.click("#take-over");
+  await b.page.waitForFunction(() => !document.getElementById("start-ar").disabled, null, { timeout: 20000 });
+  const pb = new Person(5);
+  pb.p = [0.3, 0.1, 0.4];  // somewhere else than phone A
+  await pushPose(b.page, pb);
+  await b.page.click("#start-ar");
+  await b.page.waitForFunction(() => document.body.dataset.mode === "capture" && document.getElementById("instruction").dataset.seq !== "",
+    null, { timeout: 20000 });
+  await a.page.waitForFunction(() => /Another phone took over/.test(document.getElementById("instruction-text").textContent), null, { timeout: 20000 });
+  // phone B's guidance is its own: the distance it is told does not jump while phone A keeps moving
+  const seen = [];
+  for (let i = 0; i < 12; i++) {
+    pa.p[0] += (i % 2 ? 1 : -1) * 0.5;
+    await pushPose(a.page, pa);
+    await sleep(150);
+    seen.push(await b.page.evaluate(() => window.__vantage.lastInstr && window.__vantage.lastInstr.position_error_m));
+  }
+  const spread = Math.max(...seen) - Math.min(...seen);
+  log(`phone B's distance to its next cell over 2 s while phone A moved: ${seen.map((x) => (x * 100).toFixed(1)).join(" ")} cm`);
+  assert.ok(spread < 0.02, `phone B's guidance jumps by ${spread} m`);
+
+  // offline: a reload shows the offline state with a retry button, and recovers by itself when the server answers
+  await b.page.evaluate(() => navigator.serviceWorker.ready);
+  await b.page.click("#exit");
+  await b.page.reload();
+  await b.page.waitForFunction(() => !document.getElementById("start-ar").disabled, null, { timeout: 20000 });
+  await b.page.evaluate(() => navigator.serviceWorker.ready);
+  await b.context.setOffline(true);
+  await b.page.reload();
+  await b.page.waitForFunction(() => /Offline: the server did not answer/.test(document.getElementById("checks").textContent), null, { timeout: 20000 });
+  assert.equal(await b.page.isVisible("#retry"), true, "a retry button while offline");
+  await b.page.screenshot({ path: path.join(OUT, "31-offline.png") });
+  await b.page.click("#retry");  // retrying while still offline: still offline, still a retry button
+  await sleep(500);
+  assert.match(await b.page.textContent("#checks"), /Offline: the server did not answer/);
+  assert.equal(await b.page.isVisible("#retry"), true);
+  await b.context.setOffline(false);  // and back: the page goes on by itself
+  await b.page.waitForFunction(() => !document.getElementById("start-ar").disabled && !/Offline/.test(document.getElementById("checks").textContent),
+    null, { timeout: 20000 });
+  assert.equal(await b.page.isVisible("#retry"), false);
+  await b.page.screenshot({ path: path.join(OUT, "32-back-online.png") });
 });

@@ -63,3 +63,14 @@ test("vibration fires once per alignment", () => {
   const edge = new AlignmentEdge();
   assert.deepEqual([false, true, true, false, true].map((a) => edge.update(a)), [false, true, false, false, true]);
 });
+
+test("the detail never contradicts the big instruction's distance", () => {
+  const r = renderInstruction({ aligned: false, capture: false, position_error_m: 0.22, angle_error_deg: 1.0,
+    steps: [{ action: "move_right", amount: 3, unit: "cm" }, { action: "move_forward", amount: 21, unit: "cm" }],
+    text: "Move right 3 cm" });
+  assert.equal(r.text, "Move right 3 cm");
+  assert.ok(!/22 cm/.test(r.detail), r.detail);
+  assert.deepEqual(r.secondary, ["Step forward 21 cm"]);
+  const aligned = renderInstruction({ aligned: true, capture: false, position_error_m: 0.015, angle_error_deg: 0.8, steps: [] });
+  assert.match(aligned.detail, /2 cm|1\.5 cm|1 cm/);
+});

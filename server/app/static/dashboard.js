@@ -206,7 +206,10 @@ async function renderResult(doc) {
   const s = state.current;
   const resultKey = doc.job?.id + JSON.stringify([rec?.best?.overall, rec?.decision, rec?.target?.name]);
   if (rec && state.lastResultJob !== resultKey) {
+    const first = state.lastResultJob === null;
     state.lastResultJob = resultKey;
+    // a job that just ended: its result comes to the top of the window, not below the fold
+    if (!first || doc.job?.state === "done") requestAnimationFrame(() => $("results").scrollIntoView({ behavior: "smooth", block: "start" }));
     const base = `${API}/sessions/${s.id}/recommendation`;
     const tag = `${Date.now()}`;
     for (const [id, name] of [["best-img", "best.png"], ["heatmap-img", "heatmap.png"], ["top-img", "top.png"]]) {
@@ -229,15 +232,16 @@ async function renderResult(doc) {
     });
     $("top-table").tBodies[0].replaceChildren(...rows);
     const bb = rec.best_basis;
-    $("basis-line").textContent = bb ? `Best captured view: ${bb.name} · overall ${fmt(bb.overall)} · rating ${bb.rating}/10` : "";
+    $("basis-line").textContent = bb ? `Best captured view: ${photoLabel(bb)} · overall ${fmt(bb.overall)} · rating ${bb.rating}/10` : "";
   }
   if (finalKey !== state.finalStamp) {
     state.finalStamp = finalKey;
     if (doc.final) {
-      blobUrl(doc.final.image_url, `final:${finalKey}`).then((url) => { $("final-img").src = url; }).catch(() => {});
+      blobUrl(doc.final.image_url, `final:${finalKey}`).then((url) => { $("final-img").src = url; $("final-img").hidden = false; }).catch(() => {});
       $("final-caption").textContent = `Final photo · ${doc.final.width}×${doc.final.height}`;
     } else {
       $("final-img").removeAttribute("src");
+      $("final-img").hidden = true;  // no broken-image icon before there is a photo
       $("final-caption").textContent = "Final photo (not yet taken)";
     }
   }
