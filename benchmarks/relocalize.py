@@ -157,7 +157,7 @@ def run_synthetic(n_views: int = 24, n_queries: int = 20, width: int = 1280, hei
     return out
 
 
-def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 20.0, sessions: int = 3) -> dict:
+def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 15.0, sessions: int = 3) -> dict:
     """Relocalization through the real server while a recommendation job runs and ``phones`` phones stream
     guidance: seconds per relocalization photo (target <= 3 s) and the guidance p99 meanwhile (server_load's target)."""
     import asyncio
@@ -227,16 +227,19 @@ def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 20.0, sessio
                         if row["registered"]:
                             break
 
-            latencies, errors, app_ms = [], [], []
+            def guide(latencies, errors):
+                async def run_all():
+                    start_at = time.perf_counter() + 0.5
+                    await asyncio.gather(*[phone(i, host, port, None, sid, tok, cell, hz, seconds, start_at, latencies,
+                                                 errors, []) for i, (sid, tok, cell) in enumerate(guiding)])
+                asyncio.run(run_all())
 
-            async def run_all():
-                start_at = time.perf_counter() + 0.5
-                await asyncio.gather(*[phone(i, host, port, None, sid, tok, cell, hz, seconds, start_at, latencies,
-                                             errors, app_ms) for i, (sid, tok, cell) in enumerate(guiding)])
-
+            base_lat, base_err = [], []
+            guide(base_lat, base_err)  # the same job, no relocalization: the paired baseline on this (shared) machine
+            latencies, errors = [], []
             worker = threading.Thread(target=relocalize, daemon=True)
             worker.start()
-            asyncio.run(run_all())
+            guide(latencies, errors)
             worker.join(120)
             stop.set()
             _, job = http.call("GET", f"/api/v1/sessions/{js['id']}/jobs/{r['job_id']}", None, js["token"])
@@ -249,6 +252,8 @@ def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 20.0, sessio
                     "guidance_p50_ms": round(float(np.percentile(lat, 50)), 2),
                     "guidance_p99_ms": round(float(np.percentile(lat, 99)), 2), "guidance_errors": len(errors),
                     "guidance_requests": len(latencies), "phones": phones, "hz": hz,
+                    "baseline_guidance_p99_ms": round(float(np.percentile(base_lat, 99)), 2) if base_lat else None,
+                    "baseline_guidance_p50_ms": round(float(np.percentile(base_lat, 50)), 2) if base_lat else None,
                     "job_state_at_end": job.get("state"), "job_stage_at_end": job.get("stage"), "photo_size": [w, h]}
         finally:
             proc.send_signal(signal.SIGTERM)

@@ -1,8 +1,8 @@
 """The localizer's own small worker process: relocalization answers beside a running recommendation job.
 
-The recommendation runs in its own lower-priority process; localizing a photo (SIFT, matching, RANSAC) is a second
-CPU-bound task that must neither wait for that job nor hold the request threads' GIL, so it runs in one long-lived
-process of its own, which keeps each session's map (features of the basis views, triangulated points) between
+The recommendation runs in its own lowest-priority process; localizing a photo (SIFT, matching, RANSAC) is a second
+CPU-bound task that must neither wait for that job nor hold the request threads' GIL or their CPU, so it runs in one
+long-lived process of its own, niced between the two and on one OpenCV thread, which keeps each session's map (features of the basis views, triangulated points) between
 requests (server/pipeline/locate.py: ``localize_request``).
 """
 from __future__ import annotations
@@ -15,6 +15,7 @@ from concurrent.futures import TimeoutError as FutureTimeout
 from server.app.errors import ApiError
 
 TIMEOUT_S = 60.0
+NICE = 8  # below the request threads (guidance stays fast), above the recommendation job (nice 19)
 
 
 class Relocalizer:
@@ -25,7 +26,8 @@ class Relocalizer:
     def _executor(self) -> ProcessPoolExecutor:
         with self._lock:
             if self._pool is None:
-                self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+                self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=_lower_priority)
             return self._pool
 
     def warm(self, spec: dict) -> None:
@@ -56,6 +58,18 @@ class Relocalizer:
             if self._pool is not None:
                 self._pool.shutdown(wait=False, cancel_futures=True)
                 self._pool = None
+
+
+def _lower_priority() -> None:
+    import os
+
+    import cv2
+
+    try:
+        os.nice(NICE)
+    except OSError:
+        pass
+    cv2.setNumThreads(1)  # one core for the localizer: the other stays free for the server's request threads
 
 
 def _call(spec: dict) -> dict:
