@@ -54,12 +54,12 @@ def scene_pose(live: LiveSession, ar_session: str | None, world_from_cam16: list
     return to_scene(scene_from_ar, world_from_cam16)
 
 
-def _posed_views(session_id: str) -> list:
+def posed_views(session_id: str) -> list:
     rows = service().db.query("SELECT * FROM views WHERE session_id = ? ORDER BY seq", (session_id,))
     return [(r, json.loads(r["meta_json"])) for r in rows if "world_from_cam" in json.loads(r["meta_json"])]
 
 
-def _map_spec(session_id: str, views) -> dict:
+def map_spec(session_id: str, views) -> dict:
     from server.app.jobs import view_camera
 
     storage = service().storage
@@ -76,7 +76,7 @@ def _row(session_id: str, ar_session: str):
 
 
 def _status(session_id: str, row, views=None) -> dict:
-    views = _posed_views(session_id) if views is None else views
+    views = posed_views(session_id) if views is None else views
     photos = json.loads(row["photos_json"]) if row is not None else []
     out = {"ar_session": row["id"], "registered": row["registered"] is not None, "method": row["method"],
            "scene_from_ar": json.loads(row["scene_from_ar_json"]) if row["scene_from_ar_json"] else None,
@@ -113,7 +113,7 @@ def start_ar_session(session_id: str):
     v = service()
     row = _row(session_id, ar_session)
     if row is None:
-        views = _posed_views(session_id)
+        views = posed_views(session_id)
         origin = not views  # no pose stored yet: nothing to mix with, so this AR world becomes the scene frame
         with v.db.transaction() as conn:
             if origin:  # (an earlier AR session without photos defined a frame nothing uses any more)
@@ -125,7 +125,7 @@ def start_ar_session(session_id: str):
         v.refresh(live)
         row = _row(session_id, ar_session)
         if row["registered"] is None and len(views) >= MIN_VIEWS_TO_LOCALIZE:
-            v.relocalizer.warm(_map_spec(session_id, views))  # the map is ready by the time the first photo comes
+            v.relocalizer.warm(map_spec(session_id, views))  # the map is ready by the time the first photo comes
         return jsonify(_status(session_id, row, views)), 201
     return jsonify(_status(session_id, row))
 
@@ -157,7 +157,7 @@ def relocalize_photo(session_id: str, ar_session: str):
         return jsonify(_status(session_id, row))
     if "world_from_cam" not in meta:
         raise bad("world_from_cam", "is required (16 numbers, column-major): the photo's pose in the new AR world")
-    views = _posed_views(session_id)
+    views = posed_views(session_id)
     if len(views) < MIN_VIEWS_TO_LOCALIZE:
         raise ApiError(409, f"only {len(views)} photo(s) so far, too few to find where the phone is: stand where the "
                             "first photo was taken, or start the grid again", code="relocalization_unavailable")
@@ -167,7 +167,7 @@ def relocalize_photo(session_id: str, ar_session: str):
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, data)
     t0 = time.perf_counter()
-    result = v.relocalizer.localize({**_map_spec(session_id, views), "photo": str(path), "K": K.tolist()})
+    result = v.relocalizer.localize({**map_spec(session_id, views), "photo": str(path), "K": K.tolist()})
     seconds = time.perf_counter() - t0
     v.storage.remove_file(session_id, rel)
     photo = {"success": bool(result.get("success")), "inliers": result.get("inliers", 0),
@@ -211,7 +211,7 @@ def reanchor(session_id: str, ar_session: str):
     v = service()
     if _row(session_id, ar_session) is None:
         raise ApiError(404, "no such AR session in this session; start it first (POST .../ar-sessions)")
-    views = _posed_views(session_id)
+    views = posed_views(session_id)
     if how == "first_photo":
         if not views:
             raise ApiError(409, "there is no photo yet to go back to; start the grid again", code="no_views")

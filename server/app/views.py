@@ -48,6 +48,16 @@ def to_scene_frame(live, meta: dict) -> dict:
     return {**meta, "world_from_cam": scene, "ar_session_world_from_cam": meta["world_from_cam"]}
 
 
+def warm_relocalizer(session_id: str) -> None:
+    """Keep the session's localization map up to date as views arrive (in the localizer's process, at low priority),
+    so that a new AR session is relocalized in about a second instead of waiting for the whole map."""
+    from server.app.ar_sessions import MIN_VIEWS_TO_LOCALIZE, map_spec, posed_views
+
+    views = posed_views(session_id)
+    if len(views) >= MIN_VIEWS_TO_LOCALIZE:
+        service().relocalizer.warm(map_spec(session_id, views))
+
+
 def _coverage(live) -> dict:
     with live.lock:
         return dict(live.coverage)
@@ -107,6 +117,8 @@ def upload_view(session_id: str):
     if stored is not True:
         return duplicate(stored)
     v.refresh(live)
+    if "world_from_cam" in meta:
+        warm_relocalizer(session_id)
     row = v.db.one("SELECT * FROM views WHERE id = ?", (view_id,))
     body = {"id": view_id, "view": view_json(session_id, row), "coverage": _coverage(live), "view_count": count(),
             "duplicate": False}

@@ -212,9 +212,11 @@ class LocalizationMap:
 
 
 def build_map(names: list[str], images: list[np.ndarray], Ks: list[np.ndarray], cam_from_worlds: list[np.ndarray],
-              features: list[Features] | None = None) -> LocalizationMap:
+              features: list[Features] | None = None, pair_cache: dict | None = None,
+              keys: list[str] | None = None) -> LocalizationMap:
     """Features of every basis view (or the given ones), matched with each view's nearest views and triangulated
-    with the known poses."""
+    with the known poses. With ``pair_cache`` (and a ``keys`` entry per view that changes with its image and pose),
+    pairs already triangulated are reused: adding a view costs its own pairs only."""
     if len(names) < 2:
         raise LocateError(f"localization needs a scene of at least 2 views with poses, this one has {len(names)}")
     feats = features if features is not None else [extract(img) for img in images]
@@ -222,16 +224,27 @@ def build_map(names: list[str], images: list[np.ndarray], Ks: list[np.ndarray], 
              for n, K, m, f in zip(names, Ks, cam_from_worlds, feats)]
     for i, j in neighbour_pairs([v.cam_from_world for v in views]):
         a, b = views[i], views[j]
-        pairs = match(a.features.desc, b.features.desc)
-        if len(pairs) < 8:
-            continue
-        xyz, keep = triangulate_pair(a.K, a.cam_from_world, a.features.xy[pairs[:, 0]],
-                                     b.K, b.cam_from_world, b.features.xy[pairs[:, 1]])
-        if keep.sum() == 0:
-            continue
-        a.estimates.append((pairs[keep, 0], xyz[keep], j))
-        b.estimates.append((pairs[keep, 1], xyz[keep], i))
+        key = (keys[i], keys[j]) if pair_cache is not None and keys is not None else None
+        if key is not None and key in pair_cache:
+            kp_a, kp_b, xyz = pair_cache[key]
+        else:
+            kp_a, kp_b, xyz = _triangulated_pair(a, b)
+            if key is not None:
+                pair_cache[key] = (kp_a, kp_b, xyz)
+        if len(xyz):
+            a.estimates.append((kp_a, xyz, j))
+            b.estimates.append((kp_b, xyz, i))
     return LocalizationMap(views)
+
+
+def _triangulated_pair(a: MapView, b: MapView) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(keypoints of a, keypoints of b, xyz) of the matches of two views that triangulate well."""
+    pairs = match(a.features.desc, b.features.desc)
+    if len(pairs) < 8:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3))
+    xyz, keep = triangulate_pair(a.K, a.cam_from_world, a.features.xy[pairs[:, 0]],
+                                 b.K, b.cam_from_world, b.features.xy[pairs[:, 1]])
+    return pairs[keep, 0], pairs[keep, 1], xyz[keep]
 
 
 def map_from_scene(scene) -> LocalizationMap:
@@ -288,7 +301,9 @@ def localize(world_map: LocalizationMap, image_rgb: np.ndarray, K: np.ndarray, e
 
 _FEATURES: dict[str, Features] = {}  # by image path: a basis view's features are extracted once
 _MAPS: dict[str, tuple[tuple, LocalizationMap]] = {}  # by session: the map of its current set of views
+_PAIRS: dict[tuple[str, str], tuple] = {}  # triangulated pairs, by the two views' image and pose
 _MAX_MAPS = 4
+_MAX_PAIRS = 4000
 
 
 def _load_rgb(path: str) -> np.ndarray:
@@ -309,8 +324,13 @@ def cached_map(key: str, views: list[dict]) -> LocalizationMap:
         if v["path"] not in _FEATURES:
             _FEATURES[v["path"]] = extract(_load_rgb(v["path"]))
         feats.append(_FEATURES[v["path"]])
+    keys = [f'{v["path"]}|{np.round(np.asarray(v["cam_from_world"], float), 9).tobytes().hex()}|'
+            f'{np.round(np.asarray(v["K"], float), 6).tobytes().hex()}' for v in views]
+    if len(_PAIRS) > _MAX_PAIRS:
+        _PAIRS.clear()
     world_map = build_map([v["id"] for v in views], [None] * len(views), [np.asarray(v["K"]) for v in views],
-                          [np.asarray(v["cam_from_world"]) for v in views], features=feats)
+                          [np.asarray(v["cam_from_world"]) for v in views], features=feats, pair_cache=_PAIRS,
+                          keys=keys)
     world_map.index()
     _MAPS.pop(key, None)
     _MAPS[key] = (signature, world_map)
