@@ -440,7 +440,7 @@ def test_cors_is_off(client):
     pre = client.options(f"/api/v1/sessions/{s['id']}/views", headers={
         "Origin": "https://evil.example", "Access-Control-Request-Method": "POST"})
     assert "Access-Control-Allow-Origin" not in pre.headers
-    assert r.headers["X-Content-Type-Options"] == "nosniff" and r.headers["Cache-Control"] == "no-store"
+    assert r.headers["X-Content-Type-Options"] == "nosniff" and r.headers["Cache-Control"] == "private, no-store"
 
 
 def test_dashboard_client_and_ca(client, app, tmp_path):

@@ -18,7 +18,7 @@ from server.app.simphone import jpeg_bytes, multipart, noise_image
 EXAMPLES_PER_OPERATION = 5  # plus the coverage phase: about 500 calls in all
 
 _DATA = tempfile.TemporaryDirectory(prefix="vantage-schemathesis-")
-APP = create_app({"DATA_DIR": _DATA.name, "GUIDANCE_HZ": 1000, "GUIDANCE_BURST": 1000,
+APP = create_app({"DATA_DIR": _DATA.name, "GUIDANCE_HZ": 1000, "GUIDANCE_BURST": 1000, "SESSIONS_PER_MINUTE": 1e6,
                   "RECOMMEND_FUNCTION": "vantage_no_pipeline:run"})  # jobs end at once: HTTP only here
 _client = APP.test_client()
 SESSION = _client.post("/api/v1/sessions", json={"n_views": 4}).get_json()

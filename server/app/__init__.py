@@ -11,7 +11,7 @@ import os
 import time
 from pathlib import Path
 
-from flask import Flask, g
+from flask import Flask, g, request
 
 API_VERSION = "1.0.0"
 
@@ -32,7 +32,27 @@ DEFAULTS = {
     "PUBLIC_URL": None,  # base URL the phone reaches (pairing links); default: the request's host
     "CLIENT_DIR": None,  # the phone client's folder; default: android_client/ of the checkout
     "CA_CERT": None,  # served at /ca.crt when set
+    # limits for clients without a token (docs/server.md, "Limits")
+    "SESSIONS_PER_MINUTE": 30,  # POST /sessions per client address (30 phones behind one NAT fit)
+    "MAX_QUEUED_JOBS": 16,  # jobs waiting for a runner, all sessions together -> 503 beyond
+    "SESSION_TTL_S": 7 * 86400,  # a session unused this long is deleted
+    "QUOTA_GB": None,  # most the data folder may hold (None: no fixed cap) ...
+    "MIN_FREE_FRACTION": 0.10,  # ... and it never fills its disk beyond 90%
+    "WATCHDOG_S": 1.0,  # how often the job supervisor looks for dead runners and orphaned jobs
 }
+
+# the dashboard and the phone client load only their own files; tokens in their storage stay with them
+CONTENT_SECURITY_POLICY = ("default-src 'self'; img-src 'self' blob: data:; media-src 'self' blob:; "
+                           "connect-src 'self'; script-src 'self'; style-src 'self'; object-src 'none'; "
+                           "base-uri 'none'; form-action 'self'; frame-ancestors 'self'")
+HSTS = "max-age=31536000"
+
+
+def _is_localhost(host: str) -> bool:
+    """HSTS is left off for localhost: it would stick to the name and break `--http` on it later (adb reverse).
+    (Browsers ignore HSTS from an IP address anyway, so sending it there is harmless.)"""
+    name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
+    return name == "localhost" or name.endswith(".localhost")
 
 
 def default_data_dir() -> Path:
@@ -69,8 +89,15 @@ def create_app(config: dict | None = None) -> Flask:
         if "started" in g:  # how long the app itself took (the rest of a client's wait is network and queueing)
             headers["Server-Timing"] = f"app;dur={(time.perf_counter() - g.started) * 1000:.2f}"
         headers.extend(security)  # no handler sets these, so appending is enough (and cheap on the hot path)
-        if response.mimetype == "application/json" and "Cache-Control" not in headers:
+        if "Authorization" in request.headers:  # what a token opens is nobody else's to cache
+            headers["Cache-Control"] = "private, no-store"
+            headers.pop("Expires", None)
+        elif response.mimetype == "application/json" and "Cache-Control" not in headers:
             headers["Cache-Control"] = "no-store"
+        if response.mimetype in ("text/html", "text/javascript") and "Content-Security-Policy" not in headers:
+            headers["Content-Security-Policy"] = CONTENT_SECURITY_POLICY
+        if request.is_secure and not _is_localhost(request.host):
+            headers["Strict-Transport-Security"] = HSTS
         return response
 
     vantage = Vantage(app.config)

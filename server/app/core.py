@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
+import logging
 import threading
 import time
 from dataclasses import dataclass, field
@@ -13,7 +14,44 @@ from flask import current_app, request
 
 from server.app.db import Database
 from server.app.errors import ApiError
-from server.app.storage import Storage, is_id
+from server.app.storage import Quota, Storage, is_id
+
+log = logging.getLogger("vantage.server")
+
+
+def client_address() -> str:
+    """The client's address for per-client limits: waitress takes it from the X-Forwarded-For header the front end
+    (server.app.httpserver) sets on every request, replacing any the client sent; only the front end can reach
+    waitress's socket. With the test client it is the test client's ``remote_addr``."""
+    return request.remote_addr or "unknown"
+
+
+class RateLimiter:
+    """Token buckets per key (a client address): ``per_minute`` requests a minute, bursts of ``per_minute``.
+
+    One process, one limit on one route, the same bucket the guidance limit uses: twenty lines, no extra package.
+    Full buckets are forgotten, so a stranger with many addresses cannot grow the table without bound.
+    """
+
+    def __init__(self, per_minute: float):
+        self.rate, self.burst = per_minute / 60.0, float(per_minute)
+        self._buckets: dict[str, tuple[float, float]] = {}
+        self._lock = threading.Lock()
+
+    def take(self, key: str) -> float:
+        """0 when allowed; else the seconds until the next request would be."""
+        now = time.monotonic()
+        with self._lock:
+            tokens, then = self._buckets.get(key, (self.burst, now))
+            tokens = min(self.burst, tokens + (now - then) * self.rate)
+            if tokens < 1.0:
+                self._buckets[key] = (tokens, now)
+                return (1.0 - tokens) / self.rate
+            self._buckets[key] = (tokens - 1.0, now)
+            if len(self._buckets) > 10_000:
+                self._buckets = {k: (t, w) for k, (t, w) in self._buckets.items()
+                                 if t + (now - w) * self.rate < self.burst}
+            return 0.0
 
 
 def token_digest(token: str) -> str:
@@ -37,6 +75,7 @@ class LiveSession:
     coach_saved: float = 0.0
     tokens: float = 0.0
     refilled: float = field(default_factory=time.monotonic)
+    last_used: float = field(default_factory=time.time)  # kept here; written to the database by upkeep
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
@@ -46,12 +85,57 @@ class Vantage:
     def __init__(self, config: dict):
         self.config = config
         self.db = Database(config["DATA_DIR"] / "vantage.sqlite3")
-        self.storage = Storage(config["DATA_DIR"])
+        quota_gb = config.get("QUOTA_GB")
+        self.storage = Storage(config["DATA_DIR"], Quota(
+            max_bytes=int(quota_gb * 1e9) if quota_gb else None,
+            min_free_fraction=float(config.get("MIN_FREE_FRACTION", 0.10))))
+        self.storage.remove_orphans(self.db)
+        self.session_limiter = RateLimiter(float(config["SESSIONS_PER_MINUTE"]))
         self._live: dict[str, LiveSession] = {}
         self._live_lock = threading.Lock()
+        self._upkept = 0.0
         from server.app.jobs import JobPool
 
-        self.jobs = JobPool(self, workers=int(config["JOB_WORKERS"]))
+        self.jobs = JobPool(self, workers=int(config["JOB_WORKERS"]), watchdog_s=float(config["WATCHDOG_S"]))
+        self.jobs.start()  # its supervisor also runs upkeep (session expiry)
+
+    # ------------------------------------------------------------ upkeep
+
+    def upkeep(self, force: bool = False) -> None:
+        """Write sessions' last use and delete the ones unused for ``SESSION_TTL_S`` (called by the supervisor)."""
+        ttl = float(self.config["SESSION_TTL_S"])
+        interval = max(0.5, min(60.0, ttl / 4))
+        if not force and time.monotonic() - self._upkept < interval:
+            return
+        self._upkept = time.monotonic()
+        with self._live_lock:
+            used = [(live.last_used, live.id) for live in self._live.values()]
+        if used:
+            with self.db.transaction() as conn:
+                conn.executemany("UPDATE sessions SET last_used = MAX(COALESCE(last_used, 0), ?) WHERE id = ?", used)
+        cutoff = time.time() - ttl
+        stale = self.db.query(
+            "SELECT id FROM sessions s WHERE COALESCE(last_used, created) < ? AND NOT EXISTS "
+            "(SELECT 1 FROM jobs j WHERE j.session_id = s.id AND j.state IN ('queued','running'))", (cutoff,))
+        for row in stale:
+            self.delete_session(row["id"], only_if_unused_since=cutoff)
+            log.info("session %s expired (unused for %.0f s)", row["id"], ttl)
+
+    def delete_session(self, session_id: str, only_if_unused_since: float | None = None) -> bool:
+        """Remove a session, its rows and its files (cancelling its jobs first)."""
+        for job in self.db.query("SELECT id FROM jobs WHERE session_id = ? AND state IN ('queued','running')",
+                                 (session_id,)):
+            self.jobs.cancel(job["id"])
+        with self.db.transaction() as conn:
+            if only_if_unused_since is None:
+                deleted = conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,)).rowcount
+            else:  # expiry: not if a request used it meanwhile
+                deleted = conn.execute("DELETE FROM sessions WHERE id = ? AND COALESCE(last_used, created) < ?",
+                                       (session_id, only_if_unused_since)).rowcount
+        if deleted:
+            self.forget(session_id)
+            self.storage.remove_tree(self.storage.session_dir(session_id))
+        return bool(deleted)
 
     # ------------------------------------------------------------ live sessions
 
@@ -171,6 +255,7 @@ def authorize(session_id: str) -> LiveSession:
     digest = token_digest(token.strip())
     if live is None or not hmac.compare_digest(digest, live.token_sha256):
         raise ApiError(404, "no such session")
+    live.last_used = time.time()
     return live
 
 

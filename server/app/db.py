@@ -1,10 +1,21 @@
-"""The one way to reach the SQLite database: a connection per thread, WAL journal, schema created on first use."""
+"""The one way to reach the SQLite database: a connection per thread, WAL journal, schema created on first use.
+
+A write that another process holds the database locked against fails after the busy timeout; the job system
+retries its state writes with :func:`retry` (backoff) so such a lock delays a job but never strands it.
+"""
 from __future__ import annotations
 
+import logging
+import os
 import sqlite3
 import threading
+import time
 from contextlib import contextmanager
 from pathlib import Path
+
+log = logging.getLogger("vantage.db")
+# seconds one statement waits for a lock held elsewhere (VANTAGE_DB_BUSY_TIMEOUT_S tunes it, e.g. for tests)
+BUSY_TIMEOUT_S = float(os.environ.get("VANTAGE_DB_BUSY_TIMEOUT_S", "30"))
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS sessions (
@@ -15,7 +26,8 @@ CREATE TABLE IF NOT EXISTS sessions (
   coach_state TEXT,
   final_json TEXT,
   result_job TEXT,
-  options_json TEXT NOT NULL DEFAULT '{}'
+  options_json TEXT NOT NULL DEFAULT '{}',
+  last_used REAL
 );
 CREATE TABLE IF NOT EXISTS views (
   id TEXT PRIMARY KEY,
@@ -60,17 +72,21 @@ class Database:
         self._local = threading.local()
         self._all: list[sqlite3.Connection] = []
         self._lock = threading.Lock()
-        self.connect().executescript(SCHEMA)
+        conn = self.connect()
+        conn.executescript(SCHEMA)
+        columns = {r["name"] for r in conn.execute("PRAGMA table_info(sessions)")}
+        if "last_used" not in columns:  # a database from before session expiry
+            conn.execute("ALTER TABLE sessions ADD COLUMN last_used REAL")
 
     def connect(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
         if conn is None:
-            conn = sqlite3.connect(self.path, timeout=30, isolation_level=None, check_same_thread=False)
+            conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=False)
             conn.row_factory = sqlite3.Row
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA synchronous=NORMAL")
             conn.execute("PRAGMA foreign_keys=ON")
-            conn.execute("PRAGMA busy_timeout=30000")
+            conn.execute(f"PRAGMA busy_timeout={int(BUSY_TIMEOUT_S * 1000)}")
             self._local.conn = conn
             with self._lock:
                 self._all.append(conn)
@@ -106,3 +122,25 @@ class Database:
                     pass
             self._all.clear()
         self._local = threading.local()
+
+
+def is_busy(exc: BaseException) -> bool:
+    """A lock held by another connection or process (worth retrying), not a broken statement."""
+    return isinstance(exc, sqlite3.OperationalError) and ("locked" in str(exc) or "busy" in str(exc))
+
+
+def retry(fn, *, deadline_s: float = 600.0, what: str = "database write", stop: threading.Event | None = None):
+    """``fn()``, retried with exponential backoff (0.05 s doubling to 5 s) while the database is locked elsewhere.
+
+    Gives up (re-raising) after ``deadline_s`` or once ``stop`` is set; other errors are raised at once.
+    """
+    delay, start = 0.05, time.monotonic()
+    while True:
+        try:
+            return fn()
+        except sqlite3.OperationalError as exc:
+            if not is_busy(exc) or time.monotonic() - start > deadline_s or (stop is not None and stop.is_set()):
+                raise
+            log.warning("%s: %s; retrying in %.2f s", what, exc, delay)
+            time.sleep(delay)
+            delay = min(5.0, delay * 2)

@@ -5,6 +5,8 @@ at most once a second.
 """
 from __future__ import annotations
 
+import logging
+import sqlite3
 import time
 
 import numpy as np
@@ -16,6 +18,7 @@ from server.app.errors import ApiError
 from server.app.validation import bad, json_body, rigid_column_major
 
 bp = Blueprint("guidance", __name__, url_prefix="/api/v1")
+log = logging.getLogger("vantage.server")
 
 MODES = ("capture", "final")
 
@@ -94,9 +97,11 @@ def guidance(session_id: str):
         if save:
             live.coach_saved = time.monotonic()
             state = plans.coach_to_state(live.coach)
-    if save:
-        v = service()
-        with v.db.transaction() as conn:
-            conn.execute("UPDATE sessions SET coach_state = ? WHERE id = ?", (state, session_id))
+    if save:  # best-effort: a full disk or a locked database must not cost the phone its instruction
+        try:
+            with service().db.transaction() as conn:
+                conn.execute("UPDATE sessions SET coach_state = ? WHERE id = ?", (state, session_id))
+        except (sqlite3.Error, OSError) as exc:
+            log.warning("session %s: coach state not saved (%s)", session_id, exc)
     out.update(mode=mode, target=target_key[1] if mode == "capture" else target_key[0], done=False, coverage=coverage)
     return jsonify(out)

@@ -1,21 +1,52 @@
-"""Serving the app on waitress, with HTTPS in front of it.
+"""Serving the app on waitress, behind a front end that is the only thing facing the network.
 
-waitress speaks only plain HTTP, so for HTTPS it listens on a private unix socket (mode 0600, in the data dir) and
-an asyncio TLS front end (the standard library's ``ssl``, non-blocking handshakes), in a process of its own,
-accepts the network connections and relays bytes both ways. waitress is told the scheme is https, so URLs the app
-builds are right.
+waitress listens on a private unix socket (mode 0600, in the data dir). A front end (asyncio, in a process of its
+own so that relaying never waits on the app's GIL) accepts the network connections, with TLS (the standard
+library's ``ssl``) or, with ``--http``, without, and relays each request to waitress. It reads each request's
+head itself, which is what bounds what a stranger can hold (``FrontLimits``):
+
+- a request head must arrive within ``header_timeout_s`` of its first byte (408 otherwise: no slowloris);
+- at most ``per_client`` connections per client address; a new one first closes that client's connections
+  idling between requests (a school's phones behind one NAT keep working), else it is refused with 503;
+- a body larger than its route allows is refused with 413 before it is read (``Content-Length``) or as soon as
+  it is exceeded (chunked): uploads ``max_upload_bytes``, every other route ``max_body_bytes``;
+- ``X-Forwarded-For`` is set to the client's address (any copy the client sent is removed) and waitress trusts
+  it, as only the front end can reach its socket: the app's ``request.remote_addr`` is the real client.
 """
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import os
+import re
 import signal
 import ssl
 import threading
+from collections import defaultdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 log = logging.getLogger("vantage.server")
+
+UPLOAD_PATH = re.compile(rb"^/api/v1/sessions/[0-9a-f]{32}/(?:views|final)(?:\?.*)?$")
+# headers only the front end may set (compared lower-case, '_' as '-'; waitress drops names with '_' anyway)
+FRONT_HEADERS = {b"x-forwarded-for", b"x-forwarded-proto", b"x-forwarded-host", b"x-forwarded-port",
+                 b"x-forwarded-by", b"forwarded", b"x-real-ip"}
+
+
+@dataclass
+class FrontLimits:
+    """What one connection, and one client address, may hold (docs/server.md, "Limits")."""
+
+    header_timeout_s: float = 10.0  # from a request's first byte to the end of its head
+    idle_timeout_s: float = 75.0  # a keep-alive connection waiting for its next request
+    body_timeout_s: float = 60.0  # the longest pause inside a body (a slow phone upload keeps moving)
+    per_client: int = 32
+    max_connections: int = 1000  # all clients together
+    max_upload_bytes: int = 26 * 1024 * 1024 + 64 * 1024  # an image upload (set from --max-image-mb)
+    max_body_bytes: int = 1024 * 1024  # every other route takes small JSON
+    max_head_bytes: int = 64 * 1024
 
 
 def _quiet_tls_errors(loop, context) -> None:
@@ -27,16 +58,55 @@ def _quiet_tls_errors(loop, context) -> None:
     loop.default_exception_handler(context)
 
 
-class TlsFront:
-    """TLS listener on (host, port) relaying each connection to a unix socket."""
+class Refused(Exception):
+    """A request the front end answers itself (status, message) and then closes the connection."""
 
-    def __init__(self, host: str, port: int, context: ssl.SSLContext, upstream: Path):
+    def __init__(self, status: int, code: str, message: str, retry_after: int | None = None):
+        super().__init__(message)
+        self.status, self.code, self.message, self.retry_after = status, code, message, retry_after
+
+
+REASONS = {400: "Bad Request", 408: "Request Timeout", 413: "Content Too Large", 431: "Request Header Fields Too Large",
+           503: "Service Unavailable"}
+
+
+def error_bytes(status: int, code: str, message: str, retry_after: int | None = None) -> bytes:
+    body = json.dumps({"error": {"code": code, "message": message}}).encode()
+    head = [f"HTTP/1.1 {status} {REASONS.get(status, 'Error')}", "Content-Type: application/json",
+            f"Content-Length: {len(body)}", "Connection: close", "Cache-Control: no-store"]
+    if retry_after is not None:
+        head.append(f"Retry-After: {retry_after}")
+    return ("\r\n".join(head) + "\r\n\r\n").encode() + body
+
+
+class Connection:
+    """One client connection; ``idle`` while it waits between requests (the one a newcomer may close)."""
+
+    def __init__(self, writer: asyncio.StreamWriter):
+        self.writer = writer
+        self.idle = False
+
+    def close(self) -> None:
+        try:
+            self.writer.close()
+        except (OSError, RuntimeError):
+            pass
+
+
+class Front:
+    """The listener on (host, port), TLS with ``context`` or plain without, relaying requests to a unix socket."""
+
+    def __init__(self, host: str, port: int, context: ssl.SSLContext | None, upstream: Path,
+                 limits: FrontLimits | None = None):
         self.host, self.port, self.context, self.upstream = host, port, context, str(upstream)
+        self.limits = limits or FrontLimits()
         self.loop = asyncio.new_event_loop()
         self.ready = threading.Event()
         self.error: BaseException | None = None
         self._server = None
-        self.thread = threading.Thread(target=self._run, name="vantage-tls", daemon=True)
+        self._clients: dict[str, list[Connection]] = defaultdict(list)
+        self._total = 0
+        self.thread = threading.Thread(target=self._run, name="vantage-front", daemon=True)
 
     def start(self) -> int:
         self.thread.start()
@@ -49,8 +119,9 @@ class TlsFront:
         asyncio.set_event_loop(self.loop)
         self.loop.set_exception_handler(_quiet_tls_errors)
         try:
+            tls = {"ssl": self.context, "ssl_handshake_timeout": self.limits.header_timeout_s} if self.context else {}
             self._server = self.loop.run_until_complete(asyncio.start_server(
-                self._handle, self.host, self.port, ssl=self.context, ssl_handshake_timeout=15, backlog=256))
+                self._handle, self.host, self.port, backlog=512, limit=self.limits.max_head_bytes, **tls))
             self.port = self._server.sockets[0].getsockname()[1]
         except BaseException as exc:  # report a bind failure to the starting thread
             self.error = exc
@@ -59,30 +130,200 @@ class TlsFront:
         self.ready.set()
         self.loop.run_forever()
 
-    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        try:
-            up_reader, up_writer = await asyncio.open_unix_connection(self.upstream)
-        except OSError:
-            writer.close()
-            return
+    # ------------------------------------------------------------ admission
 
-        async def pump(src: asyncio.StreamReader, dst: asyncio.StreamWriter) -> None:
-            try:
-                while True:
-                    data = await src.read(65536)
-                    if not data:
-                        break
-                    dst.write(data)
-                    await dst.drain()
-            except (OSError, ssl.SSLError, asyncio.IncompleteReadError):
-                pass
-            finally:
+    def _admit(self, peer: str, conn: Connection) -> bool:
+        mine = self._clients[peer]
+        if len(mine) >= self.limits.per_client:
+            for other in [c for c in mine if c.idle][: len(mine) - self.limits.per_client + 1]:
+                other.close()  # an idle keep-alive connection: its browser opens a new one when it needs one
+                mine.remove(other)
+                self._total -= 1
+        if len(mine) >= self.limits.per_client or self._total >= self.limits.max_connections:
+            return False
+        mine.append(conn)
+        self._total += 1
+        return True
+
+    def _leave(self, peer: str, conn: Connection) -> None:
+        mine = self._clients.get(peer)
+        if mine is not None and conn in mine:
+            mine.remove(conn)
+            self._total -= 1
+            if not mine:
+                del self._clients[peer]
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        peername = writer.get_extra_info("peername")
+        peer = peername[0] if isinstance(peername, tuple) else "unknown"
+        conn = Connection(writer)
+        if not self._admit(peer, conn):
+            await self._refuse(writer, Refused(503, "too_many_connections",
+                                               f"more than {self.limits.per_client} connections from this address",
+                                               retry_after=5))
+            return
+        try:
+            await self._serve(reader, writer, conn, peer)
+        finally:
+            self._leave(peer, conn)
+            conn.close()
+
+    async def _refuse(self, writer: asyncio.StreamWriter, refused: Refused) -> None:
+        try:
+            writer.write(error_bytes(refused.status, refused.code, refused.message, refused.retry_after))
+            await asyncio.wait_for(writer.drain(), 5)
+        except (OSError, ssl.SSLError, asyncio.TimeoutError, RuntimeError):
+            pass
+        try:
+            writer.close()
+        except (OSError, RuntimeError):
+            pass
+
+    # ------------------------------------------------------------ relaying
+
+    async def _serve(self, reader, writer, conn: Connection, peer: str) -> None:
+        lim = self.limits
+        up_writer, pump = None, None
+        try:
+            while True:
+                conn.idle = True
                 try:
-                    dst.close()
+                    first = await asyncio.wait_for(reader.read(1), lim.idle_timeout_s)
+                except (asyncio.TimeoutError, OSError, ssl.SSLError):
+                    return
+                conn.idle = False
+                if not first:
+                    return
+                try:
+                    rest = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), lim.header_timeout_s)
+                except asyncio.TimeoutError:
+                    raise Refused(408, "header_timeout", f"the request head took longer than "
+                                                         f"{lim.header_timeout_s:g} s to arrive") from None
+                except asyncio.LimitOverrunError:
+                    raise Refused(431, "headers_too_large", f"the request head is larger than "
+                                                             f"{lim.max_head_bytes} bytes") from None
+                except asyncio.IncompleteReadError:
+                    return
+                head, length, chunked = self._rewrite(first + rest, peer)
+                if up_writer is None or up_writer.is_closing():
+                    if pump is not None:
+                        await pump
+                    try:
+                        up_reader, up_writer = await asyncio.open_unix_connection(self.upstream)
+                    except OSError:
+                        raise Refused(503, "unavailable", "the server is not accepting requests now",
+                                      retry_after=2) from None
+                    pump = asyncio.ensure_future(self._pump(up_reader, writer))
+                up_writer.write(head)
+                if chunked:
+                    await self._relay_chunked(reader, up_writer, self._limit_for(head))
+                elif length:
+                    await self._relay_exact(reader, up_writer, length)
+                await up_writer.drain()
+        except Refused as refused:
+            if up_writer is not None:
+                up_writer.close()
+            if pump is not None:
+                pump.cancel()
+            await self._refuse(writer, refused)
+        except (OSError, ssl.SSLError, asyncio.IncompleteReadError, asyncio.TimeoutError, RuntimeError):
+            pass
+        finally:
+            if up_writer is not None:
+                try:
+                    up_writer.close()
                 except (OSError, RuntimeError):
                     pass
+            if pump is not None and not pump.done():
+                try:
+                    await asyncio.wait_for(pump, 30)  # the last response may still be on its way
+                except (asyncio.TimeoutError, asyncio.CancelledError, OSError):
+                    pump.cancel()
 
-        await asyncio.gather(pump(reader, up_writer), pump(up_reader, writer))
+    def _limit_for(self, head: bytes) -> int:
+        target = head.split(b" ", 2)[1] if head.count(b" ") >= 2 else b""
+        return self.limits.max_upload_bytes if UPLOAD_PATH.match(target) else self.limits.max_body_bytes
+
+    def _rewrite(self, head: bytes, peer: str) -> tuple[bytes, int, bool]:
+        """The head to forward (front-end headers replaced) and how its body is framed: (head, length, chunked)."""
+        lines = head[:-4].split(b"\r\n")
+        request_line, out = lines[0], [lines[0]]
+        if request_line.count(b" ") != 2:
+            raise Refused(400, "bad_request", "malformed request line")
+        length, chunked, lengths = 0, False, set()
+        for line in lines[1:]:
+            name, sep, value = line.partition(b":")
+            if not sep:
+                raise Refused(400, "bad_request", "malformed header line")
+            key = name.strip().lower().replace(b"_", b"-")
+            if key in FRONT_HEADERS:
+                continue
+            value = value.strip()
+            if key == b"content-length":
+                if not value.isdigit():
+                    raise Refused(400, "bad_request", "Content-Length must be a whole number")
+                lengths.add(int(value))
+            elif key == b"transfer-encoding":
+                if value.lower() != b"chunked":
+                    raise Refused(400, "bad_request", "only Transfer-Encoding: chunked is accepted")
+                chunked = True
+            out.append(line)
+        if len(lengths) > 1 or (lengths and chunked):
+            raise Refused(400, "bad_request", "conflicting Content-Length / Transfer-Encoding")
+        length = lengths.pop() if lengths else 0
+        limit = self._limit_for(head)
+        if length > limit:
+            raise Refused(413, "too_large", f"the body ({length} bytes) is larger than this route takes "
+                                            f"({limit} bytes)")
+        out.append(b"X-Forwarded-For: " + peer.encode())
+        return b"\r\n".join(out) + b"\r\n\r\n", length, chunked
+
+    async def _relay_exact(self, reader, up_writer, length: int) -> None:
+        left = length
+        while left > 0:
+            data = await asyncio.wait_for(reader.read(min(left, 65536)), self.limits.body_timeout_s)
+            if not data:
+                raise asyncio.IncompleteReadError(b"", left)
+            up_writer.write(data)
+            await up_writer.drain()
+            left -= len(data)
+
+    async def _relay_chunked(self, reader, up_writer, limit: int) -> None:
+        total, timeout = 0, self.limits.body_timeout_s
+        while True:
+            line = await asyncio.wait_for(reader.readuntil(b"\r\n"), timeout)
+            try:
+                size = int(line.split(b";", 1)[0].strip(), 16)
+            except ValueError:
+                raise Refused(400, "bad_request", "malformed chunk size") from None
+            total += size
+            if total > limit:
+                raise Refused(413, "too_large", f"the body is larger than this route takes ({limit} bytes)")
+            up_writer.write(line)
+            if size == 0:
+                while True:  # trailers, up to the empty line
+                    trailer = await asyncio.wait_for(reader.readuntil(b"\r\n"), timeout)
+                    up_writer.write(trailer)
+                    if trailer == b"\r\n":
+                        return
+            await self._relay_exact(reader, up_writer, size + 2)
+
+    async def _pump(self, src: asyncio.StreamReader, dst: asyncio.StreamWriter) -> None:
+        """Responses, relayed as they come; when waitress closes, the client's connection closes too."""
+        try:
+            while True:
+                data = await src.read(65536)
+                if not data:
+                    break
+                dst.write(data)
+                await dst.drain()
+        except (OSError, ssl.SSLError, asyncio.IncompleteReadError, RuntimeError):
+            pass
+        finally:
+            try:
+                dst.close()
+            except (OSError, RuntimeError):
+                pass
 
     def stop(self) -> None:
         def _close():
@@ -95,18 +336,24 @@ class TlsFront:
         self.thread.join(5)
 
 
-class TlsFrontProcess:
-    """The TLS front end in its own process: relaying bytes then never waits on the app's GIL (nor the app on it)."""
+TlsFront = Front  # the name before --http went through the front end too
 
-    def __init__(self, host: str, port: int, cert: Path, key: Path, upstream: Path):
+
+class FrontProcess:
+    """The front end in its own process: relaying bytes then never waits on the app's GIL (nor the app on it)."""
+
+    def __init__(self, host: str, port: int, cert: Path | None, key: Path | None, upstream: Path,
+                 limits: FrontLimits | None = None):
         import subprocess
         import sys
 
         root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
-        self.proc = subprocess.Popen([sys.executable, "-m", "server.app.httpserver", "front", host, str(port),
-                                      str(cert), str(key), str(upstream)], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True, env=env)
+        spec = json.dumps({"host": host, "port": port, "cert": str(cert) if cert else None,
+                           "key": str(key) if key else None, "upstream": str(upstream),
+                           "limits": asdict(limits or FrontLimits())})
+        self.proc = subprocess.Popen([sys.executable, "-m", "server.app.httpserver", "front", spec],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
 
     def start(self) -> int:
         line = self.proc.stdout.readline().strip()
@@ -125,18 +372,21 @@ class TlsFrontProcess:
             self.proc.kill()
 
 
-def _front_main(host: str, port: str, cert: str, key: str, upstream: str) -> int:
+def _front_main(spec_text: str) -> int:
     import sys
-    import threading
 
-    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
-    ctx.minimum_version = ssl.TLSVersion.TLSv1_2
-    ctx.load_cert_chain(cert, key)
-    front = TlsFront(host, int(port), ctx, Path(upstream))
+    spec = json.loads(spec_text)
+    host = spec["host"]
+    ctx = None
+    if spec["cert"]:
+        ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+        ctx.load_cert_chain(spec["cert"], spec["key"])
+    front = Front(host, int(spec["port"]), ctx, Path(spec["upstream"]), FrontLimits(**spec["limits"]))
     try:
         actual = front.start()
     except OSError as exc:
-        print(f"cannot listen on {host}:{port}: {exc.strerror or exc}", flush=True)
+        print(f"cannot listen on {host}:{spec['port']}: {exc.strerror or exc}", flush=True)
         return 1
     print(f"port {actual}", flush=True)
     signal.signal(signal.SIGTERM, lambda *_: sys.stdin.close())
@@ -159,31 +409,33 @@ def _front_main(host: str, port: str, cert: str, key: str, upstream: str) -> int
 
 
 def serve(app, host: str, port: int, *, tls_files=None, socket_dir: Path | None = None,
-          threads: int = 4, on_ready=None) -> None:
+          threads: int = 4, on_ready=None, limits: FrontLimits | None = None) -> None:
     """Run until SIGINT / SIGTERM. ``on_ready(port)`` is called once the listening port is known.
-    With ``tls_files`` (server.app.tls.TlsFiles) it serves HTTPS through a TLS front-end process."""
+    waitress serves a private unix socket; the front end process (TLS with ``tls_files``, a
+    server.app.tls.TlsFiles, else plain HTTP) faces the network and enforces ``limits``."""
     import sys
 
     from waitress import create_server
 
     # short GIL slices: a request thread waiting for the GIL behind another one costs latency, not throughput
     sys.setswitchinterval(float(os.environ.get("VANTAGE_SWITCH_INTERVAL", "0.0005")))
-    front = None
-    if tls_files is None:
-        server = create_server(app, host=host, port=port, threads=threads, channel_timeout=60, ident="vantage",
-                               connection_limit=200)
-        actual = server.effective_port
-    else:
-        sock = Path(socket_dir) / "waitress.sock"
-        sock.unlink(missing_ok=True)
-        server = create_server(app, unix_socket=str(sock), unix_socket_perms="600", url_scheme="https",
-                               threads=threads, channel_timeout=60, ident="vantage", connection_limit=200)
-        front = TlsFrontProcess(host, port, tls_files.cert, tls_files.key, sock)
-        try:
-            actual = front.start()
-        except OSError:
-            server.close()
-            raise
+    limits = limits or FrontLimits()
+    sock = Path(socket_dir) / "waitress.sock"
+    sock.unlink(missing_ok=True)
+    server = create_server(
+        app, unix_socket=str(sock), unix_socket_perms="600", url_scheme="https" if tls_files else "http",
+        threads=threads, channel_timeout=60, ident="vantage", connection_limit=limits.max_connections + 16,
+        max_request_body_size=limits.max_upload_bytes, max_request_header_size=limits.max_head_bytes + 1024,
+        # only the front end can reach the socket, and it sets X-Forwarded-For to the client's address
+        trusted_proxy="*", trusted_proxy_count=1, trusted_proxy_headers={"x-forwarded-for"},
+        clear_untrusted_proxy_headers=True)
+    front = FrontProcess(host, port, tls_files.cert if tls_files else None, tls_files.key if tls_files else None,
+                         sock, limits)
+    try:
+        actual = front.start()
+    except OSError:
+        server.close()
+        raise
 
     def _stop(signum, frame):
         raise KeyboardInterrupt
@@ -197,19 +449,17 @@ def serve(app, host: str, port: int, *, tls_files=None, socket_dir: Path | None 
         pass
     finally:
         signal.signal(signal.SIGTERM, previous)
-        if front is not None:
-            front.stop()
+        front.stop()
         server.close()
-        if tls_files is not None:
-            try:
-                os.unlink(Path(socket_dir) / "waitress.sock")
-            except FileNotFoundError:
-                pass
+        try:
+            os.unlink(sock)
+        except FileNotFoundError:
+            pass
 
 
 if __name__ == "__main__":
     import sys
 
-    if len(sys.argv) == 7 and sys.argv[1] == "front":
-        sys.exit(_front_main(*sys.argv[2:]))
-    sys.exit("usage: python -m server.app.httpserver front HOST PORT CERT KEY UPSTREAM_SOCKET")
+    if len(sys.argv) == 3 and sys.argv[1] == "front":
+        sys.exit(_front_main(sys.argv[2]))
+    sys.exit("usage: python -m server.app.httpserver front SPEC_JSON")

@@ -6,7 +6,9 @@ import json
 import logging
 import os
 import queue
+import re
 import shutil
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -15,10 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from server.app.db import is_busy, retry
 from server.app.storage import atomic_write_text
 
 log = logging.getLogger("vantage.jobs")
 RESTART_REASON = "interrupted by a server restart"
+ORPHAN_REASON = "the job's process is gone (its runner stopped); start the recommendation again"
 ACTIVE = ("queued", "running")
 # share of the whole job each pipeline stage takes (roughly, on a CPU): per-stage fractions -> one overall fraction
 STAGE_WEIGHTS = {"starting": 0.02, "poses": 0.13, "mpi": 0.3, "render": 0.2, "score": 0.15, "refine": 0.15,
@@ -36,41 +40,92 @@ def overall_fraction(stage: str, fraction: float, previous: float) -> float:
 
 
 class JobPool:
-    def __init__(self, vantage, workers: int = 1):
+    """Runner threads taking job ids from one queue, and a supervisor that keeps the pool honest.
+
+    Every state change is a database write retried with backoff (a lock held elsewhere delays a job, never
+    strands it); progress writes are best-effort. The supervisor (once a ``watchdog_s``) replaces a runner thread
+    that died, retries finishes that could not be written, fails any job marked ``running`` that no runner is
+    handling (its process is gone), and requeues a ``queued`` job that no queue holds.
+    """
+
+    def __init__(self, vantage, workers: int = 1, watchdog_s: float = 1.0):
         self.v = vantage
         self.workers = max(1, workers)
+        self.watchdog_s = watchdog_s
         self._queue: queue.Queue[str | None] = queue.Queue()
         self._threads: list[threading.Thread] = []
+        self._supervisor: threading.Thread | None = None
         self._procs: dict[str, subprocess.Popen] = {}
         self._cancel: set[str] = set()
+        self._active: set[str] = set()  # jobs a runner thread is handling now
+        self._queued: set[str] = set()  # jobs in self._queue that no runner took yet
+        self._unfinished: dict[str, dict] = {}  # final states that could not be written yet (retried)
+        self._paths: dict[str, tuple] = {}  # job -> (view names -> view ids), for errors a client can act on
         self._lock = threading.Lock()
         self._stopping = threading.Event()
+        self._spawned = 0
         self._mark_interrupted()
 
+    def _write(self, fn, what: str, deadline_s: float = 600.0):
+        def once():
+            with self.v.db.transaction() as conn:
+                return fn(conn)
+
+        return retry(once, deadline_s=deadline_s, what=what, stop=self._stopping)
+
     def _mark_interrupted(self) -> None:
-        with self.v.db.transaction() as conn:
-            conn.execute("UPDATE jobs SET state = 'failed', error = ?, finished = ? WHERE state IN ('queued', 'running')",
-                         (RESTART_REASON, time.time()))
+        self._write(lambda conn: conn.execute(
+            "UPDATE jobs SET state = 'failed', error = ?, finished = ? WHERE state IN ('queued', 'running')",
+            (RESTART_REASON, time.time())), "marking interrupted jobs")
 
     def start(self) -> None:
-        if self._threads:
-            return
-        for i in range(self.workers):
-            t = threading.Thread(target=self._loop, name=f"vantage-job-{i}", daemon=True)
+        with self._lock:
+            if self._stopping.is_set():
+                return
+            self._ensure_runners()
+            if self._supervisor is None:
+                self._supervisor = threading.Thread(target=self._supervise, name="vantage-job-supervisor",
+                                                    daemon=True)
+                self._supervisor.start()
+
+    def _ensure_runners(self) -> None:
+        """Replace dead runner threads (called with the lock held)."""
+        alive = [t for t in self._threads if t.is_alive()]
+        for dead in self._threads:
+            if not dead.is_alive():
+                log.error("job runner %s died; starting a new one", dead.name)
+        while len(alive) < self.workers:
+            t = threading.Thread(target=self._loop, name=f"vantage-job-{self._spawned}", daemon=True)
+            self._spawned += 1
             t.start()
-            self._threads.append(t)
+            alive.append(t)
+        self._threads = alive
 
     def submit(self, job_id: str) -> None:
         self.start()
+        with self._lock:
+            self._queued.add(job_id)
         self._queue.put(job_id)
 
+    def queued(self) -> int:
+        """Jobs waiting for a runner (all sessions): the bound on the queue is checked against this."""
+        return self.v.db.one("SELECT COUNT(*) AS n FROM jobs WHERE state = 'queued'")["n"]
+
     def cancel(self, job_id: str) -> None:
+        """A queued job is cancelled at once; a running one is told to stop (killed after the grace period).
+
+        A ``running`` job that no runner handles is failed by the supervisor within ``watchdog_s`` (as
+        cancelled, since it was asked to stop): an accepted cancel always ends the job.
+        """
         with self._lock:
             self._cancel.add(job_id)
-        with self.v.db.transaction() as conn:
+
+        def write(conn):
             conn.execute("UPDATE jobs SET cancel_requested = 1 WHERE id = ?", (job_id,))
             conn.execute("UPDATE jobs SET state = 'cancelled', finished = ? WHERE id = ? AND state = 'queued'",
                          (time.time(), job_id))
+
+        self._write(write, f"cancelling job {job_id}", deadline_s=20.0)
 
     def shutdown(self, timeout: float = 5.0) -> None:
         self._stopping.set()
@@ -88,6 +143,50 @@ class JobPool:
         for t in self._threads:
             t.join(timeout)
         self._threads.clear()
+        if self._supervisor is not None:
+            self._supervisor.join(timeout)
+
+    # ------------------------------------------------------------ supervision
+
+    def _supervise(self) -> None:
+        while not self._stopping.wait(self.watchdog_s):
+            try:
+                self.check()
+            except Exception:  # the supervisor itself must not die: log and look again next time
+                log.exception("job supervisor check failed")
+
+    def check(self) -> None:
+        """One supervision pass (see the class docstring); also runs the app's periodic upkeep."""
+        with self._lock:
+            self._ensure_runners()
+            unfinished = dict(self._unfinished)
+        for job_id, fields in unfinished.items():
+            try:
+                self._write_finish(job_id, fields, deadline_s=0)
+            except sqlite3.Error:
+                continue
+            with self._lock:
+                self._unfinished.pop(job_id, None)
+        rows = self.v.db.query("SELECT id, state, cancel_requested, created FROM jobs WHERE state IN ('queued','running')")
+        for row in rows:
+            with self._lock:
+                handled = row["id"] in self._active or row["id"] in self._unfinished
+                waiting = row["id"] in self._queued
+            if row["state"] == "running" and not handled:
+                if row["cancel_requested"]:
+                    state, reason = "cancelled", None
+                else:
+                    state, reason = "failed", ORPHAN_REASON
+                log.error("job %s was running with no runner behind it: marked %s", row["id"], state)
+                self._write(lambda conn, r=row: conn.execute(
+                    "UPDATE jobs SET state = ?, error = ?, finished = ? WHERE id = ? AND state = 'running'",
+                    (state, reason, time.time(), r["id"])), f"failing orphaned job {row['id']}", deadline_s=0)
+            elif row["state"] == "queued" and not handled and not waiting and time.time() - row["created"] > 5:
+                log.error("job %s was queued in no queue: queued again", row["id"])
+                self.submit(row["id"])
+        upkeep = getattr(self.v, "upkeep", None)
+        if upkeep is not None:
+            upkeep()
 
     # ------------------------------------------------------------ running one job
 
@@ -96,37 +195,78 @@ class JobPool:
             job_id = self._queue.get()
             if job_id is None:
                 return
+            with self._lock:
+                self._queued.discard(job_id)
+                self._active.add(job_id)
             try:
                 self._run(job_id)
             except Exception as exc:  # never let one job take the runner down
                 log.exception("job %s failed", job_id)
-                self._finish(job_id, "failed", f"{type(exc).__name__}: {exc}")
+                self._finish(job_id, "failed", self._client_message(job_id, f"{type(exc).__name__}: {exc}"))
+            finally:
+                with self._lock:
+                    self._active.discard(job_id)
+                    self._cancel.discard(job_id)
+                    self._paths.pop(job_id, None)
 
     def _update(self, job_id: str, **fields) -> None:
+        """A progress write: best-effort, a locked database only skips this one."""
         cols = ", ".join(f"{k} = ?" for k in fields)
-        with self.v.db.transaction() as conn:
-            conn.execute(f"UPDATE jobs SET {cols} WHERE id = ?", (*fields.values(), job_id))
+        try:
+            with self.v.db.transaction() as conn:
+                conn.execute(f"UPDATE jobs SET {cols} WHERE id = ?", (*fields.values(), job_id))
+        except sqlite3.OperationalError as exc:
+            if not is_busy(exc):
+                raise
+            log.warning("job %s: progress not written (%s)", job_id, exc)
 
-    def _finish(self, job_id: str, state: str, error: str | None = None) -> None:
-        fields = {"state": state, "error": error, "finished": time.time()}
+    def _write_finish(self, job_id: str, fields: dict, deadline_s: float = 600.0) -> None:
+        cols = ", ".join(f"{k} = ?" for k in fields)
+        self._write(lambda conn: conn.execute(f"UPDATE jobs SET {cols} WHERE id = ? AND state IN ('queued','running')",
+                                              (*fields.values(), job_id)), f"finishing job {job_id}", deadline_s)
+
+    def _finish(self, job_id: str, state: str, error: str | None = None, **extra) -> None:
+        """The job's final state, retried; if even that fails, the supervisor keeps retrying it."""
+        fields = {"state": state, "error": error, "finished": time.time(), **extra}
         if state == "done":
             fields["fraction"] = 1.0
             fields["stage"] = "done"
-        self._update(job_id, **fields)
+        try:
+            self._write_finish(job_id, fields)
+        except Exception:
+            log.exception("job %s: its final state (%s) could not be written; the supervisor retries it", job_id, state)
+            with self._lock:
+                self._unfinished[job_id] = fields
+
+    def _client_message(self, job_id: str, message: str) -> str:
+        """An error a user can act on: job-folder image names become view ids, server paths disappear."""
+        with self._lock:
+            names = self._paths.get(job_id, {})
+        return client_message(message, names, self.v.config["DATA_DIR"])
+
+    def _start_running(self, job_id: str) -> bool:
+        """queued -> running, unless the job was cancelled meanwhile (or another runner took it)."""
+        with self._lock:
+            if job_id in self._cancel:
+                return False
+        return self._write(lambda conn: conn.execute(
+            "UPDATE jobs SET state = 'running', started = ?, stage = 'preparing', fraction = 0"
+            " WHERE id = ? AND state = 'queued' AND cancel_requested = 0", (time.time(), job_id)).rowcount == 1,
+            f"starting job {job_id}")
 
     def _run(self, job_id: str) -> None:
         row = self.v.db.one("SELECT * FROM jobs WHERE id = ?", (job_id,))
-        if row is None or row["state"] != "queued" or row["cancel_requested"]:
+        if row is None or row["state"] != "queued" or row["cancel_requested"] or not self._start_running(job_id):
             return
         session_id = row["session_id"]
-        self._update(job_id, state="running", started=time.time(), stage="preparing", fraction=0.0)
         job_dir = self.v.storage.job_dir(session_id, job_id)
         try:
-            input_path = self._prepare_input(session_id, job_dir)
+            input_path = self._prepare_input(session_id, job_id, job_dir)
         except Exception as exc:
             from server.errors import VantageError
 
-            self._finish(job_id, "failed", str(exc) if isinstance(exc, VantageError) else f"{type(exc).__name__}: {exc}")
+            message = str(exc) if isinstance(exc, VantageError) else f"{type(exc).__name__}: {exc}"
+            self._finish(job_id, "failed", self._client_message(job_id, message))
             return
         out_dir = job_dir / "result"
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -156,11 +296,14 @@ class JobPool:
             messages.put(None)
 
         threading.Thread(target=read, daemon=True).start()
-        proc.stdin.write(json.dumps(spec) + "\n")
-        proc.stdin.flush()
         outcome, error, result, cancel_sent, last_write = None, None, None, 0.0, 0.0
         stage, fraction = "starting", 0.0
         try:
+            try:
+                proc.stdin.write(json.dumps(spec) + "\n")
+                proc.stdin.flush()
+            except OSError:
+                pass  # the child died at once: its EOF below says so
             while outcome is None:
                 with self._lock:
                     wants_cancel = job_id in self._cancel
@@ -180,10 +323,15 @@ class JobPool:
                 except queue.Empty:
                     continue
                 if message is None:
-                    proc.wait(5)
-                    outcome, error = "failed", f"the job's process exited unexpectedly (exit code {proc.returncode})"
+                    try:
+                        proc.wait(5)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                    outcome = "cancelled" if cancel_sent else "failed"
+                    error = None if cancel_sent else \
+                        f"the job's process exited unexpectedly (exit code {proc.returncode})"
                     break
-                kind = message[0]
+                kind = message[0] if isinstance(message, list) and message else None
                 if kind == "progress":
                     stage = str(message[1])[:80]
                     fraction = overall_fraction(stage, min(1.0, max(0.0, float(message[2]))), fraction)
@@ -209,7 +357,6 @@ class JobPool:
                 proc.wait(1)
             with self._lock:
                 self._procs.pop(job_id, None)
-                self._cancel.discard(job_id)
         if self._stopping.is_set() and outcome != "done":
             return  # left 'running': the next start marks it failed ("interrupted by a server restart")
         if outcome == "done":
@@ -219,16 +366,16 @@ class JobPool:
                     self._finish(job_id, "failed", "the pipeline wrote no result.json")
                     return
                 atomic_write_text(result_file, json.dumps(result))
-            with self.v.db.transaction() as conn:
-                conn.execute("UPDATE sessions SET result_job = ? WHERE id = ?", (job_id, session_id))
+            scrub_results(out_dir, job_dir, self.v.config["DATA_DIR"])
+            self._write(lambda conn: conn.execute("UPDATE sessions SET result_job = ? WHERE id = ?",
+                                                  (job_id, session_id)), f"publishing job {job_id}")
             self._finish(job_id, "done")
             self.v.refresh_id(session_id)
         else:
-            if outcome == "cancelled":
-                self._update(job_id, stage=stage, fraction=fraction)
-            self._finish(job_id, outcome or "failed", error)
+            extra = {"stage": stage, "fraction": fraction} if outcome == "cancelled" else {}
+            self._finish(job_id, outcome or "failed", self._client_message(job_id, error) if error else None, **extra)
 
-    def _prepare_input(self, session_id: str, job_dir) -> str:
+    def _prepare_input(self, session_id: str, job_id: str, job_dir) -> str:
         """The session's views as a scene folder (all posed: source "ar", metric) or a folder of photos."""
         from server.errors import VantageError
 
@@ -248,6 +395,8 @@ class JobPool:
             except OSError:
                 shutil.copyfile(src, dst)
             metas.append((dst, row, json.loads(row["meta_json"])))
+        with self._lock:
+            self._paths[job_id] = {dst.stem: row["id"] for dst, row, _ in metas}
         if not all("world_from_cam" in m for _, _, m in metas):
             return str(images)  # no AR poses: the pipeline computes them (structure from motion)
         write_ar_scene(input_dir, [(dst, row["width"], row["height"], meta) for dst, row, meta in metas])
@@ -280,3 +429,35 @@ def write_ar_scene(folder, items) -> None:
                           ar_world_from_cam=[float(x) for x in meta["world_from_cam"]]))
     write_scene(Scene(views, units="metric", source="ar", root=folder), folder)
 
+
+
+_VIEW_FILE = re.compile(r"""(?:[^\s'"]*/)?images/(view\d{4})\.[A-Za-z]+""")
+_ABS_PATH = re.compile(r"""(?<![\w.:])/(?:[^\s'"/:,;()]+/)+([^\s'"/:,;()]*)""")
+
+
+def client_message(message: str, names: dict[str, str], data_dir) -> str:
+    """``message`` with job-folder image names turned into ``view <id>`` and no absolute server path left."""
+    out = _VIEW_FILE.sub(lambda m: f"view {names[m.group(1)]}" if m.group(1) in names else "a view", message)
+    out = out.replace(str(data_dir), "")
+    return _ABS_PATH.sub(lambda m: m.group(1) or "", out)
+
+
+def scrub_results(out_dir: Path, job_dir: Path, data_dir) -> None:
+    """Make result.json and report.html name files relative to the result folder, never by a server path."""
+    prefixes = sorted({str(out_dir) + "/", str(job_dir) + "/", str(data_dir) + "/", str(out_dir), str(job_dir),
+                       str(data_dir)}, key=len, reverse=True)
+
+    def clean(text: str) -> str:
+        for prefix in prefixes:
+            text = text.replace(prefix, "")
+        return text
+
+    for name in ("result.json", "report.html"):
+        path = out_dir / name
+        try:
+            text = path.read_text()
+        except (OSError, UnicodeDecodeError):
+            continue
+        cleaned = clean(text)
+        if cleaned != text:
+            atomic_write_text(path, cleaned)

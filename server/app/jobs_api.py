@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 import time
 
-from flask import Blueprint, jsonify, request, send_file
+from flask import Blueprint, current_app, jsonify, request, send_file
 
 from server.app.core import authorize, service, session_row
 from server.app.errors import ApiError
@@ -37,8 +37,16 @@ def start_recommendation(session_id: str):
     authorize(session_id)
     options = _options(json_body(request))
     v = service()
+    full = v.storage.room_for(16 * 1024 * 1024)  # a job writes its input scene and results
+    if full:
+        raise ApiError(507, full, code="insufficient_storage")
     job_id = new_id()
+    limit = int(current_app.config["MAX_QUEUED_JOBS"])
     with v.db.transaction() as conn:
+        waiting = conn.execute("SELECT COUNT(*) FROM jobs WHERE state = 'queued'").fetchone()[0]
+        if waiting >= limit:  # one client's many sessions must not starve everyone else's
+            raise ApiError(503, f"{waiting} recommendation jobs are already waiting, the server's limit; try again "
+                                "in a minute", code="queue_full", headers={"Retry-After": "60"})
         running = conn.execute("SELECT id FROM jobs WHERE session_id = ? AND state IN ('queued','running')",
                                (session_id,)).fetchone()
         if running is not None:

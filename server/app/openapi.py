@@ -22,8 +22,11 @@ def json_content(schema: dict) -> dict:
 
 ERROR_TEXT = {400: "bad input (the message names the field)", 401: "no bearer token",
               404: "no such session (or another session's token), or no such item", 409: "conflict with the state",
-              413: "too large (image bytes, or the per-session view limit)", 415: "not multipart/form-data",
-              429: "rate limited (guidance)"}
+              413: "too large (image bytes, or the per-session view limit)",
+              415: "wrong Content-Type (uploads: multipart/form-data; POST /sessions: application/json)",
+              429: "rate limited (guidance per session; new sessions per client address), see Retry-After",
+              503: "the job queue is full or the database is busy, see Retry-After",
+              507: "the server's storage quota is reached or its disk is full"}
 
 
 def errors(*codes: int) -> dict:
@@ -200,7 +203,7 @@ PATHS = {
                                 auth=False, op_id="openapi")},
     "/sessions": {"post": op("Create a session (token, pairing URL, capture plan)",
                              {"201": {"description": "created", "content": json_content(ref("SessionCreated"))},
-                              **errors(400)}, body=json_content(ref("SessionCreate")), body_required=False,
+                              **errors(400, 415, 429)}, body=json_content(ref("SessionCreate")), body_required=False,
                              auth=False, op_id="createSession")},
     S: {"get": op("Session state: views, coverage, job, recommendation summary, final photo",
                   {"200": {"description": "state", "content": json_content(ref("SessionState"))}, **errors(401, 404)},
@@ -222,7 +225,7 @@ PATHS = {
                               {"201": {"description": "stored", "content": json_content(ref("ViewUploaded"))},
                                "200": {"description": "already stored (same idempotency_key)",
                                        "content": json_content(ref("ViewUploaded"))},
-                               **errors(400, 401, 404, 413, 415)}, body=UPLOAD, params=session_param(),
+                               **errors(400, 401, 404, 413, 415, 507)}, body=UPLOAD, params=session_param(),
                               op_id="uploadView")},
     S + "/views/{view_id}": {"delete": op("Delete a view",
                                           {"200": {"description": "deleted", "content": json_content(ref("ViewDeleted"))},
@@ -237,7 +240,7 @@ PATHS = {
                                                  params=session_param("view_id"), op_id="viewThumb")},
     S + "/final": {"post": op("Upload the final photo (multipart like views)",
                               {"201": {"description": "stored", "content": json_content(ref("Final"))},
-                               **errors(400, 401, 404, 413, 415)}, body=UPLOAD, params=session_param(),
+                               **errors(400, 401, 404, 413, 415, 507)}, body=UPLOAD, params=session_param(),
                               op_id="uploadFinal")},
     S + "/final/image": {"get": op("The final photo", {"200": {"description": "image", "content": {
         "image/jpeg": {"schema": {"type": "string", "format": "binary"}},
@@ -246,7 +249,7 @@ PATHS = {
     S + "/recommendation": {
         "post": op("Start the recommendation job (one at a time per session)",
                    {"202": {"description": "queued", "content": json_content(ref("JobStarted"))},
-                    **errors(400, 401, 404, 409)}, body=json_content(ref("RecommendationRequest")), body_required=False,
+                    **errors(400, 401, 404, 409, 503, 507)}, body=json_content(ref("RecommendationRequest")), body_required=False,
                    params=session_param(), op_id="startRecommendation"),
         "get": op("The latest result.json", {"200": {"description": "result", "content": json_content(ref("Result"))},
                                              **errors(401, 404)}, params=session_param(), op_id="getRecommendation")},

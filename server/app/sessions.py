@@ -10,7 +10,8 @@ import time
 from flask import Blueprint, Response, current_app, jsonify, request
 
 from server.app import plans
-from server.app.core import authorize, service, token_digest
+from server.app.core import authorize, client_address, service, token_digest
+from server.app.errors import ApiError
 from server.app.storage import new_id
 from server.app.validation import bad, json_body, rigid_column_major
 
@@ -56,7 +57,13 @@ def bearer_token() -> str:
 
 @bp.post("/sessions")
 def create_session():
-    doc = json_body(request)
+    """No token needed, so it is the door strangers knock on: JSON only (no cross-site form can post it) and
+    ``SESSIONS_PER_MINUTE`` per client address (429 with Retry-After beyond)."""
+    wait = service().session_limiter.take(client_address())
+    if wait > 0:
+        raise ApiError(429, f"more than {current_app.config['SESSIONS_PER_MINUTE']:g} new sessions a minute from "
+                            "this address; wait and try again", headers={"Retry-After": str(max(1, math.ceil(wait)))})
+    doc = json_body(request, require_json=True)
     options = plan_options(doc)
     start = rigid_column_major(doc["start_world_from_cam"], "start_world_from_cam") \
         if doc.get("start_world_from_cam") is not None else None
@@ -64,8 +71,10 @@ def create_session():
     session_id, token = new_id(), secrets.token_urlsafe(32)
     v = service()
     with v.db.transaction() as conn:
-        conn.execute("INSERT INTO sessions (id, token_sha256, created, plan_json, options_json) VALUES (?, ?, ?, ?, ?)",
-                     (session_id, token_digest(token), time.time(), plans.plan_to_json(plan), json.dumps(options)))
+        now = time.time()
+        conn.execute("INSERT INTO sessions (id, token_sha256, created, plan_json, options_json, last_used)"
+                     " VALUES (?, ?, ?, ?, ?, ?)",
+                     (session_id, token_digest(token), now, plans.plan_to_json(plan), json.dumps(options), now))
     v.storage.session_dir(session_id).mkdir(parents=True, exist_ok=True)
     body = {"id": session_id, "token": token, "pair_url": pair_url(session_id, token),
             "dashboard_url": f"{public_base()}/#session={session_id}&token={token}", "plan": plan.to_json()}
@@ -153,13 +162,7 @@ def get_session(session_id: str):
 @bp.delete("/sessions/<session_id>")
 def delete_session(session_id: str):
     authorize(session_id)
-    v = service()
-    for job in v.db.query("SELECT id FROM jobs WHERE session_id = ? AND state IN ('queued','running')", (session_id,)):
-        v.jobs.cancel(job["id"])
-    with v.db.transaction() as conn:
-        conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,))
-    v.forget(session_id)
-    v.storage.remove_tree(v.storage.session_dir(session_id))
+    service().delete_session(session_id)
     return jsonify({"deleted": session_id})
 
 

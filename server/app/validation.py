@@ -67,6 +67,31 @@ def projection(value, field: str = "projection") -> list[float]:
     return p
 
 
+MAX_FOCAL_FACTOR = 100.0  # a focal length above 100x the image size is a zoom no phone has: a broken matrix
+
+
+def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width: int, height: int, field: str) -> None:
+    """What the pipeline needs from a camera: finite, positive focal lengths and the principal point inside."""
+    values = {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise bad(field, f"gives {name} = {value} pixels for a {width}x{height} image; it must be finite")
+    for name, size in (("fx", width), ("fy", height)):
+        if not 0 < values[name] <= MAX_FOCAL_FACTOR * max(width, height):
+            raise bad(field, f"gives the focal length {name} = {values[name]:.4g} pixels for a {width}x{height} "
+                             f"image; it must be positive and at most {MAX_FOCAL_FACTOR:g} x the image size")
+    if not 0 <= cx <= width or not 0 <= cy <= height:
+        raise bad(field, f"puts the principal point at ({cx:.4g}, {cy:.4g}), outside the {width}x{height} image")
+
+
+def projection_intrinsics(p: list[float], width: int, height: int) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) from a column-major WebXR projection for a width x height image (DESIGN.md)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        fx, fy = np.float64(p[0]) * width / 2, np.float64(p[5]) * height / 2
+        cx, cy = (1 - np.float64(p[8])) * width / 2, (1 + np.float64(p[9])) * height / 2
+    return float(fx), float(fy), float(cx), float(cy)
+
+
 def parse_meta(text: str | None, require_pose: bool = False) -> dict:
     """The ``meta`` form field of an upload, validated; field names in errors match the API."""
     if text is None:
@@ -86,8 +111,12 @@ def parse_meta(text: str | None, require_pose: bool = False) -> dict:
         raise bad("world_from_cam", "is required (16 numbers, column-major)")
     if doc.get("projection") is not None:
         meta["projection"] = projection(doc["projection"])
+        check_intrinsics(*projection_intrinsics(meta["projection"], meta["width"], meta["height"]),
+                         meta["width"], meta["height"], "projection")
     if doc.get("K") is not None:
         meta["K"] = intrinsics_K(doc["K"])
+        K = meta["K"]
+        check_intrinsics(K[0][0], K[1][1], K[0][2], K[1][2], meta["width"], meta["height"], "K")
     if "world_from_cam" in meta and "projection" not in meta and "K" not in meta:
         raise bad("projection", "a posed view needs 'projection' (16 numbers) or 'K' (3x3)")
     ts = doc.get("timestamp")
@@ -103,8 +132,24 @@ def parse_meta(text: str | None, require_pose: bool = False) -> dict:
     return meta
 
 
-def decode_image(data: bytes, max_pixels: int) -> tuple[str, int, int]:
-    """(format, width, height) of a JPEG or PNG, fully decoded; anything else is a 400 naming the field."""
+ROTATING_ORIENTATIONS = {5, 6, 7, 8}  # EXIF orientations that swap width and height
+
+
+def exif_orientation(im) -> int:
+    try:
+        value = int(im.getexif().get(0x0112, 1))
+    except Exception:  # a malformed EXIF block: the decoders treat it as absent
+        return 1
+    return value if 1 <= value <= 8 else 1
+
+
+def decode_image(data: bytes, max_pixels: int, posed: bool = False) -> tuple[str, int, int]:
+    """(format, width, height) of a JPEG or PNG, fully decoded; anything else is a 400 naming the field.
+
+    The size is the one the pipeline sees: its decoder (OpenCV) applies the EXIF orientation, so a rotating
+    orientation swaps width and height here too. A posed view (``posed``) must carry upright pixels: its
+    projection describes the pixels as sent, which a rotation would no longer match.
+    """
     from PIL import Image
 
     if not data:
@@ -118,6 +163,12 @@ def decode_image(data: bytes, max_pixels: int) -> tuple[str, int, int]:
             if width * height > max_pixels:
                 raise bad("image", f"has {width}x{height} pixels, more than the limit of {max_pixels}")
             im.load()  # a truncated or corrupt file fails here
+            orientation = exif_orientation(im)
+        if orientation != 1 and posed:
+            raise bad("image", f"has EXIF orientation {orientation} (the pixels are stored rotated or mirrored); a "
+                               "view with a pose must be sent upright, as its projection describes it")
+        if orientation in ROTATING_ORIENTATIONS:
+            width, height = height, width
     except ApiError:
         raise
     except Image.DecompressionBombError:
@@ -130,16 +181,29 @@ def decode_image(data: bytes, max_pixels: int) -> tuple[str, int, int]:
 def thumbnail_jpeg(data: bytes, size: int = 240) -> bytes:
     from PIL import Image
 
+    from PIL import ImageOps
+
     with Image.open(io.BytesIO(data)) as im:
-        im = im.convert("RGB")
+        im = ImageOps.exif_transpose(im).convert("RGB")  # upright, as the pipeline sees it
         im.thumbnail((size, size))
         out = io.BytesIO()
         im.save(out, "JPEG", quality=80)
     return out.getvalue()
 
 
-def json_body(request) -> dict:
-    doc = request.get_json(silent=True)
+def json_body(request, require_json: bool = False) -> dict:
+    """The request's JSON object ({} for an empty body); malformed or too deeply nested JSON is a 400.
+
+    ``require_json``: only ``Content-Type: application/json`` is accepted (415 otherwise), so a cross-site form
+    or ``text/plain`` POST, which a browser sends without asking, cannot reach the route.
+    """
+    if require_json and request.mimetype != "application/json":
+        raise ApiError(415, "send the body as JSON with 'Content-Type: application/json' (an empty object {} "
+                            "is fine)", code="unsupported_media_type")
+    try:
+        doc = request.get_json(silent=True)
+    except RecursionError:
+        raise ApiError(400, "the body is nested too deeply to be a request", code="invalid_json") from None
     if doc is None and request.content_length:
         raise ApiError(400, "the body must be a JSON object (Content-Type: application/json)", code="invalid_json")
     if doc is None:

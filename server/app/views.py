@@ -31,8 +31,20 @@ def read_upload() -> tuple[bytes, str, int, int, dict]:
     if meta_text is None and "meta" in request.files:
         meta_text = request.files["meta"].stream.read(1 << 20).decode("utf-8", "replace")
     meta = parse_meta(meta_text)
-    fmt, width, height = decode_image(data, current_app.config["MAX_PIXELS"])
+    fmt, width, height = decode_image(data, current_app.config["MAX_PIXELS"], posed="world_from_cam" in meta)
     return data, fmt, width, height, meta
+
+
+def ensure_room(v, nbytes: int) -> None:
+    full = v.storage.room_for(nbytes)
+    if full:
+        raise ApiError(507, full, code="insufficient_storage")
+
+
+def session_gone(v, session_id: str) -> ApiError:
+    """The session was deleted while this request ran: no folder of it may stay behind."""
+    v.storage.remove_tree(v.storage.session_dir(session_id))
+    return ApiError(404, "no such session (it was deleted while this upload was in flight)")
 
 
 def _coverage(live) -> dict:
@@ -65,14 +77,19 @@ def upload_view(session_id: str):
         return duplicate(row)
     if count() >= max_views:
         raise ApiError(413, f"this session already has {max_views} views, the limit; delete some first")
+    ensure_room(v, len(data))
     view_id = new_id()
     ext = IMAGE_FORMATS[fmt][0]
     file_rel, thumb_rel = f"views/{view_id}.{ext}", f"thumbs/{view_id}.jpg"
-    atomic_write_bytes(v.storage.file(session_id, file_rel), data)
-    atomic_write_bytes(v.storage.file(session_id, thumb_rel), thumbnail_jpeg(data))
     stored = None
     try:
+        thumb = thumbnail_jpeg(data)
+        atomic_write_bytes(v.storage.file(session_id, file_rel), data)
+        atomic_write_bytes(v.storage.file(session_id, thumb_rel), thumb)
         with v.db.transaction() as conn:
+            if conn.execute("SELECT 1 FROM sessions WHERE id = ?", (session_id,)).fetchone() is None:
+                stored = "gone"
+                raise session_gone(v, session_id)
             again = existing()
             n = conn.execute("SELECT COUNT(*), COALESCE(MAX(seq), -1) FROM views WHERE session_id = ?",
                              (session_id,)).fetchone()
@@ -88,6 +105,10 @@ def upload_view(session_id: str):
         if stored is not True:
             v.storage.remove_file(session_id, file_rel)
             v.storage.remove_file(session_id, thumb_rel)
+            if stored == "gone" or v.db.one("SELECT 1 FROM sessions WHERE id = ?", (session_id,)) is None:
+                v.storage.remove_tree(v.storage.session_dir(session_id))
+    if stored is True:
+        v.storage.count(len(data) + len(thumb))
     if stored is None:
         raise ApiError(413, f"this session already has {max_views} views, the limit; delete some first")
     if stored is not True:
@@ -134,14 +155,27 @@ def upload_final(session_id: str):
     authorize(session_id)
     v = service()
     data, fmt, width, height, meta = read_upload()
+    ensure_room(v, len(data))
     ext = IMAGE_FORMATS[fmt][0]
     file_rel = f"final-{new_id()}.{ext}"
-    atomic_write_bytes(v.storage.file(session_id, file_rel), data)
     final = {"file": file_rel, "width": width, "height": height, "bytes": len(data), "created": time.time(),
              "sha256": hashlib.sha256(data).hexdigest(), **{k: meta[k] for k in ("world_from_cam", "timestamp") if k in meta}}
-    with v.db.transaction() as conn:
-        old = conn.execute("SELECT final_json FROM sessions WHERE id = ?", (session_id,)).fetchone()[0]
-        conn.execute("UPDATE sessions SET final_json = ? WHERE id = ?", (json.dumps(final), session_id))
+    written = False
+    try:
+        atomic_write_bytes(v.storage.file(session_id, file_rel), data)
+        with v.db.transaction() as conn:
+            row = conn.execute("SELECT final_json FROM sessions WHERE id = ?", (session_id,)).fetchone()
+            if row is None:
+                raise session_gone(v, session_id)
+            old = row[0]
+            conn.execute("UPDATE sessions SET final_json = ? WHERE id = ?", (json.dumps(final), session_id))
+            written = True
+    finally:
+        if not written:
+            v.storage.remove_file(session_id, file_rel)
+            if v.db.one("SELECT 1 FROM sessions WHERE id = ?", (session_id,)) is None:
+                v.storage.remove_tree(v.storage.session_dir(session_id))
+    v.storage.count(len(data))
     if old:
         v.storage.remove_file(session_id, json.loads(old)["file"])
     body = {k: final[k] for k in ("width", "height", "bytes", "created", "sha256")}

@@ -30,6 +30,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--public-url", default=None,
                         help="base URL the phone uses (default: this machine's LAN address and the port)")
     parser.add_argument("--no-session", action="store_true", help="do not create a session at start")
+    limits = parser.add_argument_group("limits for clients (docs/server.md, \"Limits\")")
+    limits.add_argument("--session-ttl", type=float, default=7 * 86400, metavar="SECONDS",
+                        help="delete a session unused for this long (default 604800: 7 days)")
+    limits.add_argument("--quota-gb", type=float, default=None,
+                        help="most the data folder may hold, in GB (default: no cap; the disk always keeps 10%% free)")
+    limits.add_argument("--sessions-per-minute", type=float, default=30,
+                        help="new sessions a minute per client address (default 30)")
+    limits.add_argument("--max-queued-jobs", type=int, default=16,
+                        help="recommendation jobs waiting at once, all sessions together (default 16)")
+    limits.add_argument("--max-client-connections", type=int, default=32,
+                        help="open connections per client address (default 32)")
+    limits.add_argument("--header-timeout", type=float, default=10.0, metavar="SECONDS",
+                        help="time a request head may take to arrive (default 10)")
+    parser.add_argument("--group", default=None,
+                        help="let this group read the data folder (umask 027, folder 2750); default: private to "
+                             "this user (umask 077, folder 0700, files 0600)")
 
 
 def _qr_text(url: str) -> str:
@@ -47,7 +63,7 @@ def _qr_text(url: str) -> str:
 
 def run(args) -> int:
     from server.app import create_app, default_data_dir
-    from server.app import httpserver, tls
+    from server.app import httpserver, storage, tls
 
     if not 0 <= args.port <= 65535:
         raise VantageError(f"--port must be 0..65535, got {args.port}")
@@ -64,8 +80,21 @@ def run(args) -> int:
     phone_host = host if host not in ("0.0.0.0", "::") else (lan[0] if lan else "127.0.0.1")
     if args.max_views < 1 or not args.max_image_mb > 0:
         raise VantageError("--max-views must be at least 1 and --max-image-mb positive")
+    if not args.session_ttl > 0 or (args.quota_gb is not None and not args.quota_gb > 0) \
+            or not args.sessions_per_minute > 0 or args.max_queued_jobs < 1 or args.max_client_connections < 1 \
+            or not args.header_timeout > 0:
+        raise VantageError("--session-ttl, --quota-gb, --sessions-per-minute, --max-queued-jobs, "
+                           "--max-client-connections and --header-timeout must be positive")
+    try:
+        storage.secure_data_dir(data, args.group)
+    except (ValueError, OSError) as exc:
+        raise VantageError(f"cannot set the data folder's permissions: {exc}") from None
     config = {"DATA_DIR": data, "JOB_WORKERS": args.workers, "MAX_VIEWS": args.max_views,
-              "MAX_IMAGE_BYTES": int(args.max_image_mb * 1024 * 1024)}
+              "MAX_IMAGE_BYTES": int(args.max_image_mb * 1024 * 1024), "SESSION_TTL_S": args.session_ttl,
+              "QUOTA_GB": args.quota_gb, "SESSIONS_PER_MINUTE": args.sessions_per_minute,
+              "MAX_QUEUED_JOBS": args.max_queued_jobs}
+    limits = httpserver.FrontLimits(header_timeout_s=args.header_timeout, per_client=args.max_client_connections,
+                                    max_upload_bytes=int(args.max_image_mb * 1024 * 1024) + 1024 * 1024)
     if args.aesthetic_model:
         model = Path(args.aesthetic_model).expanduser().resolve()
         if not model.is_file():
@@ -100,7 +129,7 @@ def run(args) -> int:
 
     try:
         httpserver.serve(app, host, args.port, tls_files=files, socket_dir=data, threads=args.threads,
-                         on_ready=ready)
+                         on_ready=ready, limits=limits)
     except OSError as exc:
         raise VantageError(f"cannot listen on {host}:{args.port}: {exc.strerror or exc}") from None
     finally:
