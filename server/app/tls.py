@@ -18,6 +18,11 @@ from server.app.storage import atomic_write_bytes
 
 CA_DAYS = 3650
 SERVER_DAYS = 397  # browsers reject longer-lived server certificates
+# what the local CA may vouch for (X.509 name constraints): a phone that trusts it trusts nothing on the internet,
+# and it still covers the server wherever it moves on a private network (so a new network needs no new trust)
+PERMITTED_NETWORKS = ("10.0.0.0/8", "172.16.0.0/12", "192.168.0.0/16", "127.0.0.0/8", "169.254.0.0/16",
+                      "100.64.0.0/10", "::1/128", "fc00::/7", "fe80::/10")
+PERMITTED_DOMAINS = ("localhost", "local")  # "local" permits every name under .local (mDNS)
 
 
 @dataclass
@@ -76,6 +81,39 @@ def _general_names(names: list[str]):
     return out
 
 
+def permitted_domains() -> list[str]:
+    """localhost, .local, and the machine's own single-label host name (what phones on a LAN reach it by)."""
+    out = list(PERMITTED_DOMAINS)
+    host = socket.gethostname().lower()
+    if host and "." not in host and host not in out and all(c.isalnum() or c == "-" for c in host):
+        out.append(host)
+    return out
+
+
+def name_constraints():
+    from cryptography import x509
+
+    subtrees = [x509.DNSName(d) for d in permitted_domains()]
+    subtrees += [x509.IPAddress(ipaddress.ip_network(n)) for n in PERMITTED_NETWORKS]
+    return x509.NameConstraints(permitted_subtrees=subtrees, excluded_subtrees=None)
+
+
+def allowed_by(ca_cert, name: str) -> bool:
+    """Whether ``ca_cert``'s name constraints (if any: a CA made before them has none) permit ``name``."""
+    from cryptography import x509
+
+    try:
+        nc = ca_cert.extensions.get_extension_for_class(x509.NameConstraints).value
+    except x509.ExtensionNotFound:
+        return True
+    permitted = nc.permitted_subtrees or []
+    if _is_ip(name):
+        ip = ipaddress.ip_address(name)
+        return any(isinstance(g, x509.IPAddress) and ip in g.value for g in permitted)
+    name = name.lower().rstrip(".")
+    return any(isinstance(g, x509.DNSName) and (name == g.value or name.endswith("." + g.value)) for g in permitted)
+
+
 def _write_key(path: Path, key) -> None:
     from cryptography.hazmat.primitives import serialization
 
@@ -122,12 +160,18 @@ def ensure_certificates(folder: Path, names: list[str] | None = None) -> TlsFile
                                                 data_encipherment=False, key_agreement=False, encipher_only=False,
                                                 decipher_only=False), critical=True)
                    .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+                   .add_extension(name_constraints(), critical=True)
                    .sign(ca_key, hashes.SHA256()))
         _write_key(ca_key_path, ca_key)
         atomic_write_bytes(files.cert.with_name("ca.crt"), ca_cert.public_bytes(serialization.Encoding.PEM))
         for stale in (files.cert, files.key):
             stale.unlink(missing_ok=True)
 
+    outside = [n for n in names if not allowed_by(ca_cert, n)]
+    if outside:
+        print(f"vantage: the local CA covers private addresses, localhost and .local names only; the certificate "
+              f"leaves out {', '.join(outside)} (use a private address or NAME.local)", file=sys.stderr)
+        names = [n for n in names if n not in outside]
     if files.cert.exists() and files.key.exists() and _covers(_load(files.cert), names, ca_cert, now):
         return files
     key = ec.generate_private_key(ec.SECP256R1())

@@ -35,6 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="delete a session unused for this long (default 604800: 7 days)")
     limits.add_argument("--quota-gb", type=float, default=None,
                         help="most the data folder may hold, in GB (default: no cap; the disk always keeps 10%% free)")
+    limits.add_argument("--min-free-percent", type=float, default=10.0,
+                        help="never fill the data folder's disk beyond this share of free space (default 10)")
     limits.add_argument("--sessions-per-minute", type=float, default=30,
                         help="new sessions a minute per client address (default 30)")
     limits.add_argument("--max-queued-jobs", type=int, default=16,
@@ -82,7 +84,7 @@ def run(args) -> int:
         raise VantageError("--max-views must be at least 1 and --max-image-mb positive")
     if not args.session_ttl > 0 or (args.quota_gb is not None and not args.quota_gb > 0) \
             or not args.sessions_per_minute > 0 or args.max_queued_jobs < 1 or args.max_client_connections < 1 \
-            or not args.header_timeout > 0:
+            or not args.header_timeout > 0 or not 0 <= args.min_free_percent < 100:
         raise VantageError("--session-ttl, --quota-gb, --sessions-per-minute, --max-queued-jobs, "
                            "--max-client-connections and --header-timeout must be positive")
     try:
@@ -92,7 +94,7 @@ def run(args) -> int:
     config = {"DATA_DIR": data, "JOB_WORKERS": args.workers, "MAX_VIEWS": args.max_views,
               "MAX_IMAGE_BYTES": int(args.max_image_mb * 1024 * 1024), "SESSION_TTL_S": args.session_ttl,
               "QUOTA_GB": args.quota_gb, "SESSIONS_PER_MINUTE": args.sessions_per_minute,
-              "MAX_QUEUED_JOBS": args.max_queued_jobs}
+              "MAX_QUEUED_JOBS": args.max_queued_jobs, "MIN_FREE_FRACTION": args.min_free_percent / 100}
     limits = httpserver.FrontLimits(header_timeout_s=args.header_timeout, per_client=args.max_client_connections,
                                     max_upload_bytes=int(args.max_image_mb * 1024 * 1024) + 1024 * 1024)
     if args.aesthetic_model:
