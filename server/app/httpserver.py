@@ -80,11 +80,13 @@ def error_bytes(status: int, code: str, message: str, retry_after: int | None = 
 
 
 class Connection:
-    """One client connection; ``idle`` while it waits between requests (the one a newcomer may close)."""
+    """One client connection; ``idle`` while it waits between requests: after one request at least, a keep-alive
+    connection a newcomer from the same address may close (a fresh one that sends nothing is no such thing)."""
 
     def __init__(self, writer: asyncio.StreamWriter):
         self.writer = writer
         self.idle = False
+        self.requests = 0
 
     def close(self) -> None:
         try:
@@ -135,7 +137,7 @@ class Front:
     def _admit(self, peer: str, conn: Connection) -> bool:
         mine = self._clients[peer]
         if len(mine) >= self.limits.per_client:
-            for other in [c for c in mine if c.idle][: len(mine) - self.limits.per_client + 1]:
+            for other in [c for c in mine if c.idle and c.requests][: len(mine) - self.limits.per_client + 1]:
                 other.close()  # an idle keep-alive connection: its browser opens a new one when it needs one
                 mine.remove(other)
                 self._total -= 1
@@ -205,6 +207,7 @@ class Front:
                 except asyncio.IncompleteReadError:
                     return
                 head, length, chunked = self._rewrite(first + rest, peer)
+                conn.requests += 1
                 if up_writer is None or up_writer.is_closing():
                     if pump is not None:
                         await pump

@@ -92,6 +92,8 @@ class Storage:
         if q.max_bytes is not None and self.used_bytes() + nbytes > q.max_bytes:
             return (f"the server's storage quota ({q.max_bytes / 1e9:.3g} GB for all sessions) is reached; "
                     "delete old sessions or raise --quota-gb")
+        if q.min_free_fraction <= 0:  # the disk check is off: a full disk is then an ENOSPC (still a 507)
+            return None
         try:
             disk = shutil.disk_usage(self.root)
         except OSError:

@@ -67,7 +67,7 @@ def projection(value, field: str = "projection") -> list[float]:
     return p
 
 
-MAX_FOCAL_FACTOR = 100.0  # a focal length above 100x the image size is a zoom no phone has: a broken matrix
+MAX_FOCAL_FACTOR = 100.0  # focal lengths beyond 1/100..100 x the image size are no lens: a broken matrix
 
 
 def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width: int, height: int, field: str) -> None:
@@ -76,10 +76,12 @@ def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width: int, hei
     for name, value in values.items():
         if not math.isfinite(value):
             raise bad(field, f"gives {name} = {value} pixels for a {width}x{height} image; it must be finite")
-    for name, size in (("fx", width), ("fy", height)):
-        if not 0 < values[name] <= MAX_FOCAL_FACTOR * max(width, height):
+    size = max(width, height)
+    for name in ("fx", "fy"):
+        if not size / MAX_FOCAL_FACTOR <= values[name] <= MAX_FOCAL_FACTOR * size:
             raise bad(field, f"gives the focal length {name} = {values[name]:.4g} pixels for a {width}x{height} "
-                             f"image; it must be positive and at most {MAX_FOCAL_FACTOR:g} x the image size")
+                             f"image; it must be positive, from 1/{MAX_FOCAL_FACTOR:g} to {MAX_FOCAL_FACTOR:g} x "
+                             "the image size")
     if not 0 <= cx <= width or not 0 <= cy <= height:
         raise bad(field, f"puts the principal point at ({cx:.4g}, {cy:.4g}), outside the {width}x{height} image")
 

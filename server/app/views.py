@@ -84,8 +84,14 @@ def upload_view(session_id: str):
     stored = None
     try:
         thumb = thumbnail_jpeg(data)
-        atomic_write_bytes(v.storage.file(session_id, file_rel), data)
-        atomic_write_bytes(v.storage.file(session_id, thumb_rel), thumb)
+        try:
+            atomic_write_bytes(v.storage.file(session_id, file_rel), data)
+            atomic_write_bytes(v.storage.file(session_id, thumb_rel), thumb)
+        except FileNotFoundError:  # a delete removed the folder while these were written?
+            if v.db.one("SELECT 1 FROM sessions WHERE id = ?", (session_id,)) is not None:
+                raise
+            stored = "gone"
+            raise session_gone(v, session_id) from None
         with v.db.transaction() as conn:
             if conn.execute("SELECT 1 FROM sessions WHERE id = ?", (session_id,)).fetchone() is None:
                 stored = "gone"
@@ -115,6 +121,8 @@ def upload_view(session_id: str):
         return duplicate(stored)
     v.refresh(live)
     row = v.db.one("SELECT * FROM views WHERE id = ?", (view_id,))
+    if row is None:  # stored, then its session was deleted before this answer
+        raise session_gone(v, session_id)
     body = {"id": view_id, "view": view_json(session_id, row), "coverage": _coverage(live), "view_count": count(),
             "duplicate": False}
     return jsonify(body), 201, {"Location": f"/api/v1/sessions/{session_id}/views/{view_id}/image"}
@@ -162,7 +170,12 @@ def upload_final(session_id: str):
              "sha256": hashlib.sha256(data).hexdigest(), **{k: meta[k] for k in ("world_from_cam", "timestamp") if k in meta}}
     written = False
     try:
-        atomic_write_bytes(v.storage.file(session_id, file_rel), data)
+        try:
+            atomic_write_bytes(v.storage.file(session_id, file_rel), data)
+        except FileNotFoundError:  # a delete removed the folder while it was written?
+            if v.db.one("SELECT 1 FROM sessions WHERE id = ?", (session_id,)) is not None:
+                raise
+            raise session_gone(v, session_id) from None
         with v.db.transaction() as conn:
             row = conn.execute("SELECT final_json FROM sessions WHERE id = ?", (session_id,)).fetchone()
             if row is None:
