@@ -2,11 +2,15 @@
 runs; latency percentiles of the guidance replies.
 
     python -m benchmarks.server_load --phones 10 --hz 30 --seconds 20 [--http] [--no-job] [--aesthetic-model PATH]
+                                     [--attackers N]
 
 Starts `vantage serve` on 127.0.0.1 (HTTPS with its own CA unless --http) with a fresh data dir, creates one session
 per phone, uploads synthetic basis views to one more session and keeps a recommendation job running on it for the
 whole measurement (restarting it when it ends). The phones are asyncio clients on keep-alive connections, each
-sending at a fixed rate. Prints one JSON object: p50_ms, p99_ms, errors, requests (and details); progress to stderr.
+sending at a fixed rate. With --attackers N, N slowloris connections (request heads trickled a byte a second) and
+N uploaders of endless chunked bodies (POST /api/v1/sessions, no token) run from their own loopback addresses
+(127.0.0.2 and up) all through the measurement, reconnecting whenever the server cuts them off.
+Prints one JSON object: p50_ms, p99_ms, errors, requests (and details); progress to stderr.
 """
 from __future__ import annotations
 
@@ -141,6 +145,77 @@ async def phone(index: int, host: str, port: int, ctx, sid: str, token: str, tar
     writer.close()
 
 
+async def slowloris(index: int, host: str, port: int, ctx, until: float, stats: dict) -> None:
+    """Half-sent request heads, a byte a second, from 127.0.0.(2 + index); reconnects when cut off."""
+    source = (f"127.0.0.{2 + index % 250}", 0)
+    while time.perf_counter() < until:
+        try:
+            reader, writer = await asyncio.open_connection(host, port, ssl=ctx, local_addr=source,
+                                                           server_hostname="127.0.0.1" if ctx else None)
+            stats["slowloris_connections"] += 1
+            writer.write(b"GET /api/v1/health HTTP/1.1\r\nHost: x\r\n")
+            while time.perf_counter() < until:
+                writer.write(b"X")
+                await writer.drain()
+                try:
+                    data = await asyncio.wait_for(reader.read(100), 1.0)
+                except asyncio.TimeoutError:
+                    continue
+                if data or reader.at_eof():
+                    stats["slowloris_cut"] += 1
+                    break
+            writer.close()
+        except (OSError, ssl.SSLError, asyncio.TimeoutError):
+            await asyncio.sleep(0.2)
+
+
+async def uploader(index: int, host: str, port: int, ctx, until: float, stats: dict) -> None:
+    """An endless chunked body to POST /api/v1/sessions from 127.0.0.(2 + index); reconnects when refused."""
+    source = (f"127.0.0.{2 + index % 250}", 0)
+    chunk = b"%x\r\n" % 65536 + b"0" * 65536 + b"\r\n"
+    while time.perf_counter() < until:
+        try:
+            reader, writer = await asyncio.open_connection(host, port, ssl=ctx, local_addr=source,
+                                                           server_hostname="127.0.0.1" if ctx else None)
+            writer.write(b"POST /api/v1/sessions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                         b"Transfer-Encoding: chunked\r\n\r\n")
+            answer = asyncio.ensure_future(reader.readline())
+            while time.perf_counter() < until and not answer.done() and not writer.transport.is_closing():
+                writer.write(chunk)
+                await writer.drain()
+                await asyncio.sleep(0)  # a refused upload must not spin: let the answer in
+                stats["upload_bytes"] += len(chunk)
+            try:
+                status = await asyncio.wait_for(answer, 5)
+                stats["upload_refusals"][status.split(b" ")[1].decode() if status.count(b" ") else "closed"] += 1
+            finally:
+                answer.cancel()
+            writer.close()
+        except (OSError, ssl.SSLError, asyncio.TimeoutError, IndexError):
+            stats["upload_refusals"]["reset"] += 1
+            await asyncio.sleep(0.05)
+
+
+def attack_main(args) -> int:
+    """The attackers' process: runs for --seconds against --attack-target, prints its counts as one JSON line."""
+    from collections import Counter
+
+    host, port = args.attack_target.rsplit(":", 1)
+    ctx = ssl.create_default_context(cafile=args.attack_ca) if args.attack_ca else None
+    stats = {"slowloris_connections": 0, "slowloris_cut": 0, "upload_bytes": 0, "upload_refusals": Counter()}
+
+    async def run():
+        until = time.perf_counter() + args.seconds
+        kinds = [{"slowloris": slowloris, "upload": uploader}[k] for k in args.attack_kinds.split(",")]
+        await asyncio.gather(*[f(i, host, int(port), ctx, until, stats) for i in range(args.attack_only)
+                               for f in kinds], return_exceptions=True)
+
+    asyncio.run(run())
+    stats["upload_refusals"] = dict(stats["upload_refusals"])
+    print(json.dumps(stats), flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--phones", type=int, default=10)
@@ -153,7 +228,15 @@ def main(argv=None) -> int:
                    help="first measure this long without a job, for comparison (reported as baseline_no_job)")
     p.add_argument("--job-views", type=int, default=12, help="basis views of the job's synthetic session")
     p.add_argument("--aesthetic-model", default=None, help="plug-in ONNX scorer for the job (default: bundled)")
+    p.add_argument("--attackers", type=int, default=0,
+                   help="N slowloris connections and N chunked-body uploaders while the phones stream")
+    p.add_argument("--attack-only", type=int, default=0, help=argparse.SUPPRESS)  # the attackers' own process
+    p.add_argument("--attack-target", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--attack-ca", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--attack-kinds", default="slowloris,upload", help="which attackers (default both)")
     args = p.parse_args(argv)
+    if args.attack_only:
+        return attack_main(args)
 
     from server.app.simphone import synthetic_uploads
 
@@ -179,16 +262,30 @@ def main(argv=None) -> int:
                 errors: list[str] = []
                 app_ms: list[float] = []
 
+                attack: dict = {}
+
                 async def run_all():
                     start_at = time.perf_counter() + 0.5
                     await asyncio.gather(*[phone(i, host, port, ctx, sid, tok, cell, args.hz, seconds, start_at,
                                                  latencies, errors, app_ms)
                                            for i, (sid, tok, cell) in enumerate(phones)])
 
+                attackers = None
+                if args.attackers:  # other machines in truth: a process of their own, not the phones' event loop
+                    attackers = subprocess.Popen(
+                        [sys.executable, "-m", "benchmarks.server_load", "--attack-only", str(args.attackers),
+                         "--attack-target", f"{host}:{port}", "--seconds", str(seconds + 2),
+                         "--attack-kinds", args.attack_kinds, *(["--attack-ca", str(ca)] if ca else [])],
+                        cwd=REPO, stdout=subprocess.PIPE, text=True)
+                    time.sleep(1.0)  # the attack is under way before the phones start
+
                 load_before = os.getloadavg()[0]
                 t0 = time.perf_counter()
                 asyncio.run(run_all())
                 wall = time.perf_counter() - t0
+                if attackers is not None:
+                    out, _ = attackers.communicate(timeout=60)
+                    attack.update(json.loads(out.strip().splitlines()[-1]))
                 for e in errors[:5]:
                     log(e)
                 lat = np.asarray(latencies) if latencies else np.asarray([float("nan")])
@@ -197,7 +294,8 @@ def main(argv=None) -> int:
                         "requests": len(latencies) + sum(1 for e in errors if "HTTP" not in e),
                         "max_ms": round(float(lat.max()), 2), "app_p50_ms": pct(app_ms, 50),
                         "app_p99_ms": pct(app_ms, 99), "achieved_rps": round(len(latencies) / wall, 1),
-                        "loadavg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)]}  # others' load
+                        "loadavg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # others' load
+                        **({"attackers": {"n": args.attackers, **attack}} if args.attackers else {})}
 
             baseline = None
             if args.baseline_seconds > 0:

@@ -6,10 +6,13 @@ library's ``ssl``) or, with ``--http``, without, and relays each request to wait
 head itself, which is what bounds what a stranger can hold (``FrontLimits``):
 
 - a request head must arrive within ``header_timeout_s`` of its first byte (408 otherwise: no slowloris);
-- at most ``per_client`` connections per client address; a new one first closes that client's connections
-  idling between requests (a school's phones behind one NAT keep working), else it is refused with 503;
+- at most ``per_client`` connections per client address (counted from the TCP accept, before TLS); a new one
+  first closes that client's connections idling between requests (a school's phones behind one NAT keep
+  working), else it is refused with 503; new connections beyond ``connects_per_s`` are closed unanswered;
 - a body larger than its route allows is refused with 413 before it is read (``Content-Length``) or as soon as
   it is exceeded (chunked): uploads ``max_upload_bytes``, every other route ``max_body_bytes``;
+- upload bodies flow at ``client_bytes_per_s`` per address (``total_bytes_per_s`` for all) after a burst (TCP
+  backpressure slows the sender); small bodies (guidance) are never held back;
 - ``X-Forwarded-For`` is set to the client's address (any copy the client sent is removed) and waitress trusts
   it, as only the front end can reach its socket: the app's ``request.remote_addr`` is the real client.
 """
@@ -45,8 +48,19 @@ class FrontLimits:
     per_client: int = 32
     max_connections: int = 1000  # all clients together
     max_upload_bytes: int = 26 * 1024 * 1024 + 64 * 1024  # an image upload (set from --max-image-mb)
-    max_body_bytes: int = 1024 * 1024  # every other route takes small JSON
+    max_body_bytes: int = 64 * 1024  # every other route takes small JSON (a guidance request is 0.5 kB)
+    connects_per_s: float = 20.0  # new connections per client address (bursts of connect_burst) ...
+    connect_burst: int = 64  # ... beyond, they are closed at once, before any TLS handshake
     max_head_bytes: int = 64 * 1024
+    # upload bodies (the only large ones; small bodies are never held back, so guidance never waits here) per
+    # client address: bursts of 32 MiB at full speed (a whole image), then 8 MB/s (a school's 30 phones behind
+    # one NAT uploading a view every 2 s use about 5) ...
+    client_bytes_per_s: float = 8e6
+    client_burst_bytes: int = 32 * 1024 * 1024
+    # ... and all clients together (more than phones on one Wi-Fi send): bytes pushed as fast as loopback allows,
+    # from many addresses, cannot take the front end's CPU from the phones' guidance
+    total_bytes_per_s: float = 32e6
+    total_burst_bytes: int = 64 * 1024 * 1024
 
 
 def _quiet_tls_errors(loop, context) -> None:
@@ -58,12 +72,20 @@ def _quiet_tls_errors(loop, context) -> None:
     loop.default_exception_handler(context)
 
 
+def _spend(bucket: list[float], n: int, now: float, rate: float, burst: float) -> float:
+    """Take ``n`` from a [tokens, last refill] bucket; the seconds until it is no longer overdrawn."""
+    bucket[0] = min(burst, bucket[0] + (now - bucket[1]) * rate) - n
+    bucket[1] = now
+    return -bucket[0] / rate if bucket[0] < 0 else 0.0
+
+
 class Refused(Exception):
     """A request the front end answers itself (status, message) and then closes the connection."""
 
-    def __init__(self, status: int, code: str, message: str, retry_after: int | None = None):
+    def __init__(self, status: int, code: str, message: str, retry_after: int | None = None, limit: int = 0):
         super().__init__(message)
         self.status, self.code, self.message, self.retry_after = status, code, message, retry_after
+        self.limit = limit  # the body limit a 413 was about
 
 
 REASONS = {400: "Bad Request", 408: "Request Timeout", 413: "Content Too Large", 431: "Request Header Fields Too Large",
@@ -77,6 +99,19 @@ def error_bytes(status: int, code: str, message: str, retry_after: int | None = 
     if retry_after is not None:
         head.append(f"Retry-After: {retry_after}")
     return ("\r\n".join(head) + "\r\n\r\n").encode() + body
+
+
+class _Buffer:
+    """A sink with a stream writer's write/drain that keeps what it gets (a small body read ahead)."""
+
+    def __init__(self):
+        self.data = bytearray()
+
+    def write(self, data: bytes) -> None:
+        self.data += data
+
+    async def drain(self) -> None:
+        return None
 
 
 class Connection:
@@ -108,6 +143,9 @@ class Front:
         self._server = None
         self._clients: dict[str, list[Connection]] = defaultdict(list)
         self._total = 0
+        self._bytes: dict[str, list[float]] = {}  # client -> [tokens, last refill] for body bytes
+        self._all_bytes = [float(self.limits.total_burst_bytes), 0.0]
+        self._connects: dict[str, list[float]] = {}  # client -> [tokens, last refill] for new connections
         self.thread = threading.Thread(target=self._run, name="vantage-front", daemon=True)
 
     def start(self) -> int:
@@ -121,9 +159,9 @@ class Front:
         asyncio.set_event_loop(self.loop)
         self.loop.set_exception_handler(_quiet_tls_errors)
         try:
-            tls = {"ssl": self.context, "ssl_handshake_timeout": self.limits.header_timeout_s} if self.context else {}
+            # TLS starts in _handle, after admission: a refused client costs no handshake
             self._server = self.loop.run_until_complete(asyncio.start_server(
-                self._handle, self.host, self.port, backlog=512, limit=self.limits.max_head_bytes, **tls))
+                self._handle, self.host, self.port, backlog=512, limit=self.limits.max_head_bytes))
             self.port = self._server.sockets[0].getsockname()[1]
         except BaseException as exc:  # report a bind failure to the starting thread
             self.error = exc
@@ -147,6 +185,21 @@ class Front:
         self._total += 1
         return True
 
+    async def _throttle(self, peer: str, n: int) -> None:
+        """Spend ``n`` body bytes of ``peer``'s and everyone's budget; wait while one is overdrawn (reading from
+        the connection pauses meanwhile, so TCP slows the sender)."""
+        lim, now = self.limits, self.loop.time()
+        bucket = self._bytes.get(peer)
+        if bucket is None:
+            bucket = self._bytes[peer] = [float(lim.client_burst_bytes), now]
+            if len(self._bytes) > 10_000:  # forget the addresses with full buckets
+                self._bytes = {k: b for k, b in self._bytes.items()
+                               if b[0] + (now - b[1]) * lim.client_bytes_per_s < lim.client_burst_bytes or k == peer}
+        wait = max(_spend(bucket, n, now, lim.client_bytes_per_s, lim.client_burst_bytes),
+                   _spend(self._all_bytes, n, now, lim.total_bytes_per_s, lim.total_burst_bytes))
+        if wait > 0:
+            await asyncio.sleep(wait)
+
     def _leave(self, peer: str, conn: Connection) -> None:
         mine = self._clients.get(peer)
         if mine is not None and conn in mine:
@@ -159,21 +212,60 @@ class Front:
         peername = writer.get_extra_info("peername")
         peer = peername[0] if isinstance(peername, tuple) else "unknown"
         conn = Connection(writer)
-        if not self._admit(peer, conn):
-            await self._refuse(writer, Refused(503, "too_many_connections",
-                                               f"more than {self.limits.per_client} connections from this address",
-                                               retry_after=5))
+        if not self._connect_allowed(peer):  # a flood of new connections: dropped before any TLS work
+            conn.close()
             return
+        admitted = self._admit(peer, conn)
         try:
+            if self.context is not None:
+                try:
+                    await writer.start_tls(self.context, ssl_handshake_timeout=self.limits.header_timeout_s)
+                except (OSError, ssl.SSLError, asyncio.TimeoutError, ConnectionError) as exc:
+                    log.info("TLS connection failed: %s", exc)
+                    return
+            if not admitted:
+                await self._refuse(writer, Refused(503, "too_many_connections", f"more than "
+                                                   f"{self.limits.per_client} connections from this address",
+                                                   retry_after=5))
+                return
             await self._serve(reader, writer, conn, peer)
         finally:
-            self._leave(peer, conn)
+            if admitted:
+                self._leave(peer, conn)
             conn.close()
 
-    async def _refuse(self, writer: asyncio.StreamWriter, refused: Refused) -> None:
+    def _connect_allowed(self, peer: str) -> bool:
+        """New connections per client address: ``connects_per_s``, bursts of ``connect_burst``."""
+        lim, now = self.limits, self.loop.time()
+        bucket = self._connects.get(peer)
+        if bucket is None:
+            bucket = self._connects[peer] = [float(lim.connect_burst), now]
+            if len(self._connects) > 10_000:
+                self._connects = {k: b for k, b in self._connects.items()
+                                  if b[0] + (now - b[1]) * lim.connects_per_s < lim.connect_burst or k == peer}
+        bucket[0] = min(float(lim.connect_burst), bucket[0] + (now - bucket[1]) * lim.connects_per_s)
+        bucket[1] = now
+        if bucket[0] < 1:
+            return False
+        bucket[0] -= 1
+        return True
+
+    async def _refuse(self, writer: asyncio.StreamWriter, refused: Refused,
+                      reader: asyncio.StreamReader | None = None) -> None:
+        """Answer ``refused`` and close. With ``reader``, a lingering close: what the client still sends is read
+        and dropped for a moment (2 s, 8 MiB at most), else closing on unread data would reset the connection
+        and the client might never see the answer."""
         try:
             writer.write(error_bytes(refused.status, refused.code, refused.message, refused.retry_after))
             await asyncio.wait_for(writer.drain(), 5)
+            if reader is not None:
+                loop = asyncio.get_running_loop()
+                end, budget = loop.time() + 0.25, 64 << 10
+                while budget > 0 and loop.time() < end:
+                    data = await asyncio.wait_for(reader.read(65536), max(0.01, end - loop.time()))
+                    if not data:
+                        break
+                    budget -= len(data)
         except (OSError, ssl.SSLError, asyncio.TimeoutError, RuntimeError):
             pass
         try:
@@ -208,27 +300,31 @@ class Front:
                     return
                 head, length, chunked = self._rewrite(first + rest, peer)
                 conn.requests += 1
-                if up_writer is None or up_writer.is_closing():
-                    if pump is not None:
-                        await pump
-                    try:
-                        up_reader, up_writer = await asyncio.open_unix_connection(self.upstream)
-                    except OSError:
-                        raise Refused(503, "unavailable", "the server is not accepting requests now",
-                                      retry_after=2) from None
-                    pump = asyncio.ensure_future(self._pump(up_reader, writer))
-                up_writer.write(head)
+                limit = self._limit_for(head)
+                if limit == lim.max_upload_bytes:  # an upload: streamed to waitress as it comes
+                    up_writer, pump = await self._upstream(up_writer, pump, writer)
+                    up_writer.write(head)
+                    sink = up_writer
+                else:  # small: read whole first, so a refused body never reaches waitress (nor its GIL)
+                    sink = _Buffer()
+                metered = peer if sink is up_writer else None  # only uploads spend the byte budgets
                 if chunked:
-                    await self._relay_chunked(reader, up_writer, self._limit_for(head))
+                    await self._relay_chunked(reader, sink, limit, metered)
                 elif length:
-                    await self._relay_exact(reader, up_writer, length)
+                    await self._relay_exact(reader, sink, length, metered)
+                if isinstance(sink, _Buffer):
+                    up_writer, pump = await self._upstream(up_writer, pump, writer)
+                    up_writer.write(head + bytes(sink.data))
                 await up_writer.drain()
         except Refused as refused:
             if up_writer is not None:
                 up_writer.close()
             if pump is not None:
                 pump.cancel()
-            await self._refuse(writer, refused)
+            # an over-long upload gets a lingering close, so the phone sees why; a JSON route's over-long body
+            # is no phone's doing and gets none (the lingering is what a flood of them would cost)
+            linger = refused.status == 413 and refused.limit == lim.max_upload_bytes
+            await self._refuse(writer, refused, reader if linger else None)
         except (OSError, ssl.SSLError, asyncio.IncompleteReadError, asyncio.TimeoutError, RuntimeError):
             pass
         finally:
@@ -243,9 +339,24 @@ class Front:
                 except (asyncio.TimeoutError, asyncio.CancelledError, OSError):
                     pump.cancel()
 
+    async def _upstream(self, up_writer, pump, writer):
+        """The connection to waitress (a new one once waitress closed the last) and its response pump."""
+        if up_writer is not None and not up_writer.is_closing():
+            return up_writer, pump
+        if pump is not None:
+            await pump
+        try:
+            up_reader, up_writer = await asyncio.open_unix_connection(self.upstream)
+        except OSError:
+            raise Refused(503, "unavailable", "the server is not accepting requests now", retry_after=2) from None
+        return up_writer, asyncio.ensure_future(self._pump(up_reader, writer))
+
     def _limit_for(self, head: bytes) -> int:
+        """Image uploads (with a token: a stranger's request without one is small) may be large; all else is not."""
         target = head.split(b" ", 2)[1] if head.count(b" ") >= 2 else b""
-        return self.limits.max_upload_bytes if UPLOAD_PATH.match(target) else self.limits.max_body_bytes
+        if UPLOAD_PATH.match(target) and b"\r\nauthorization:" in head.lower():
+            return self.limits.max_upload_bytes
+        return self.limits.max_body_bytes
 
     def _rewrite(self, head: bytes, peer: str) -> tuple[bytes, int, bool]:
         """The head to forward (front-end headers replaced) and how its body is framed: (head, length, chunked)."""
@@ -277,21 +388,23 @@ class Front:
         limit = self._limit_for(head)
         if length > limit:
             raise Refused(413, "too_large", f"the body ({length} bytes) is larger than this route takes "
-                                            f"({limit} bytes)")
+                                            f"({limit} bytes)", limit=limit)
         out.append(b"X-Forwarded-For: " + peer.encode())
         return b"\r\n".join(out) + b"\r\n\r\n", length, chunked
 
-    async def _relay_exact(self, reader, up_writer, length: int) -> None:
+    async def _relay_exact(self, reader, up_writer, length: int, peer: str | None) -> None:
         left = length
         while left > 0:
             data = await asyncio.wait_for(reader.read(min(left, 65536)), self.limits.body_timeout_s)
             if not data:
                 raise asyncio.IncompleteReadError(b"", left)
+            if peer is not None:
+                await self._throttle(peer, len(data))
             up_writer.write(data)
             await up_writer.drain()
             left -= len(data)
 
-    async def _relay_chunked(self, reader, up_writer, limit: int) -> None:
+    async def _relay_chunked(self, reader, up_writer, limit: int, peer: str | None) -> None:
         total, timeout = 0, self.limits.body_timeout_s
         while True:
             line = await asyncio.wait_for(reader.readuntil(b"\r\n"), timeout)
@@ -301,7 +414,8 @@ class Front:
                 raise Refused(400, "bad_request", "malformed chunk size") from None
             total += size
             if total > limit:
-                raise Refused(413, "too_large", f"the body is larger than this route takes ({limit} bytes)")
+                raise Refused(413, "too_large", f"the body is larger than this route takes ({limit} bytes)",
+                              limit=limit)
             up_writer.write(line)
             if size == 0:
                 while True:  # trailers, up to the empty line
@@ -309,7 +423,7 @@ class Front:
                     up_writer.write(trailer)
                     if trailer == b"\r\n":
                         return
-            await self._relay_exact(reader, up_writer, size + 2)
+            await self._relay_exact(reader, up_writer, size + 2, peer)
 
     async def _pump(self, src: asyncio.StreamReader, dst: asyncio.StreamWriter) -> None:
         """Responses, relayed as they come; when waitress closes, the client's connection closes too."""
