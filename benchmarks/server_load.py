@@ -230,6 +230,9 @@ def main(argv=None) -> int:
     p.add_argument("--aesthetic-model", default=None, help="plug-in ONNX scorer for the job (default: bundled)")
     p.add_argument("--attackers", type=int, default=0,
                    help="N slowloris connections and N chunked-body uploaders while the phones stream")
+    p.add_argument("--external", default=None, metavar="URL",
+                   help="measure a server already running the app at URL (e.g. gunicorn) instead of starting one")
+    p.add_argument("--external-ca", default=None, help="CA certificate for --external over HTTPS")
     p.add_argument("--attack-only", type=int, default=0, help=argparse.SUPPRESS)  # the attackers' own process
     p.add_argument("--attack-target", default=None, help=argparse.SUPPRESS)
     p.add_argument("--attack-ca", default=None, help=argparse.SUPPRESS)
@@ -245,9 +248,13 @@ def main(argv=None) -> int:
         extra = ["--threads", str(args.threads)] if args.threads else []
         if args.aesthetic_model:
             extra += ["--aesthetic-model", str(Path(args.aesthetic_model).resolve())]
-        proc, base, lines = start_server(tmp / "data", args.http, extra)
+        if args.external:  # another server running the same app (docs/server.md, "Which server")
+            proc, base, lines = None, args.external.rstrip("/"), []
+        else:
+            proc, base, lines = start_server(tmp / "data", args.http, extra)
         try:
-            ca = None if args.http else tmp / "data" / "tls" / "ca.crt"
+            ca = (Path(args.external_ca) if args.external_ca else None) if args.external else \
+                (None if args.http else tmp / "data" / "tls" / "ca.crt")
             http = Http(base, ca)
             host, port = "127.0.0.1", int(base.rsplit(":", 1)[1])
             phones = []
@@ -334,7 +341,8 @@ def main(argv=None) -> int:
             out = measure(args.seconds)
             stop.set()
             out.update({"phones": args.phones, "hz": args.hz, "seconds": args.seconds,
-                        "scheme": "http" if args.http else "https", "cpus": os.cpu_count(),
+                        "scheme": base.split(":", 1)[0], "server": args.external and "external" or "vantage serve",
+                        "cpus": os.cpu_count(),
                         "job": {"enabled": job["enabled"], "runs": job["runs"], "ended": job["states"],
                                 "stages_seen": sorted(job["stages"] - {""})}})
             if baseline is not None:
@@ -342,11 +350,12 @@ def main(argv=None) -> int:
             print(json.dumps(out))
             return 0
         finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            if proc is not None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
 
 
 if __name__ == "__main__":

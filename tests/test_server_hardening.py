@@ -329,15 +329,17 @@ def _chunked_flood(served: Serve, path: str, token: str | None, total: int, peak
 
 
 def test_chunked_100mb_bodies_refused_early(served):
+    """A 100 MB chunked upload is a 413 once past the image limit, with less than 30 MB spooled by waitress."""
     peak: list[int] = []
+    # a JSON route takes a small body with a Content-Length: a chunked one is refused at its head
     status, sent = _chunked_flood(served, "/api/v1/sessions", None, 100 << 20, peak)
-    assert status == 413 and sent < 30 << 20, (status, sent)
+    assert status == 411 and sent < 30 << 20, (status, sent)
     s = served.session()
     status, sent = _chunked_flood(served, f"/api/v1/sessions/{s['id']}/views", s["token"], 100 << 20, peak)
     assert status == 413 and sent < 40 << 20, (status, sent)  # what sat in socket buffers counts here too
     assert max(peak + [0]) < 30 << 20, peak
-    r = served.call("POST", "/api/v1/sessions", {}, headers={"Content-Length": str(200 << 20)}, raw=True)
-    assert r[0] in (201, 400, 413)  # a lying Content-Length header is no way around the limit either
+    r = served.call("POST", "/api/v1/sessions", {}, headers={"Content-Length": str(100 << 20)}, raw=True)
+    assert r[0] == 413  # refused on its Content-Length, before a byte of the body is read
     assert served.call("GET", "/api/v1/health")[0] == 200
 
 

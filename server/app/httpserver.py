@@ -10,7 +10,8 @@ head itself, which is what bounds what a stranger can hold (``FrontLimits``):
   first closes that client's connections idling between requests (a school's phones behind one NAT keep
   working), else it is refused with 503; new connections beyond ``connects_per_s`` are closed unanswered;
 - a body larger than its route allows is refused with 413 before it is read (``Content-Length``) or as soon as
-  it is exceeded (chunked): uploads ``max_upload_bytes``, every other route ``max_body_bytes``;
+  it is exceeded (chunked): uploads ``max_upload_bytes``, every other route ``max_body_bytes`` (small bodies
+  are read whole before waitress sees them; a chunked one there is a 411);
 - upload bodies flow at ``client_bytes_per_s`` per address (``total_bytes_per_s`` for all) after a burst (TCP
   backpressure slows the sender); small bodies (guidance) are never held back;
 - ``X-Forwarded-For`` is set to the client's address (any copy the client sent is removed) and waitress trusts
@@ -49,7 +50,7 @@ class FrontLimits:
     max_connections: int = 1000  # all clients together
     max_upload_bytes: int = 26 * 1024 * 1024 + 64 * 1024  # an image upload (set from --max-image-mb)
     max_body_bytes: int = 64 * 1024  # every other route takes small JSON (a guidance request is 0.5 kB)
-    connects_per_s: float = 20.0  # new connections per client address (bursts of connect_burst) ...
+    connects_per_s: float = 4.0  # new connections per client address (bursts of connect_burst) ...
     connect_burst: int = 64  # ... beyond, they are closed at once, before any TLS handshake
     max_head_bytes: int = 64 * 1024
     # upload bodies (the only large ones; small bodies are never held back, so guidance never waits here) per
@@ -88,7 +89,7 @@ class Refused(Exception):
         self.limit = limit  # the body limit a 413 was about
 
 
-REASONS = {400: "Bad Request", 408: "Request Timeout", 413: "Content Too Large", 431: "Request Header Fields Too Large",
+REASONS = {400: "Bad Request", 408: "Request Timeout", 411: "Length Required", 413: "Content Too Large", 431: "Request Header Fields Too Large",
            503: "Service Unavailable"}
 
 
@@ -386,6 +387,10 @@ class Front:
             raise Refused(400, "bad_request", "conflicting Content-Length / Transfer-Encoding")
         length = lengths.pop() if lengths else 0
         limit = self._limit_for(head)
+        if chunked and limit != self.limits.max_upload_bytes:
+            # browsers send small JSON with a Content-Length; refusing a chunked one at the head means a flood
+            # of endless bodies costs the front end no reading at all
+            raise Refused(411, "length_required", "send this request's body with a Content-Length (not chunked)")
         if length > limit:
             raise Refused(413, "too_large", f"the body ({length} bytes) is larger than this route takes "
                                             f"({limit} bytes)", limit=limit)
