@@ -282,8 +282,10 @@ class Front:
         try:
             while True:
                 conn.idle = True
+                # a fresh connection must start its request as fast as it must finish the head
+                wait = lim.idle_timeout_s if conn.requests else lim.header_timeout_s
                 try:
-                    first = await asyncio.wait_for(reader.read(1), lim.idle_timeout_s)
+                    first = await asyncio.wait_for(reader.read(1), wait)
                 except (asyncio.TimeoutError, OSError, ssl.SSLError):
                     return
                 conn.idle = False
@@ -329,16 +331,19 @@ class Front:
         except (OSError, ssl.SSLError, asyncio.IncompleteReadError, asyncio.TimeoutError, RuntimeError):
             pass
         finally:
+            if up_writer is not None and pump is not None and not pump.done():
+                # the client is done sending; its last response may still be on its way: half-close towards
+                # waitress (which then closes once it has answered) and let the pump finish
+                try:
+                    up_writer.write_eof()
+                    await asyncio.wait_for(asyncio.shield(pump), 30)
+                except (asyncio.TimeoutError, asyncio.CancelledError, OSError, RuntimeError):
+                    pump.cancel()
             if up_writer is not None:
                 try:
                     up_writer.close()
                 except (OSError, RuntimeError):
                     pass
-            if pump is not None and not pump.done():
-                try:
-                    await asyncio.wait_for(pump, 30)  # the last response may still be on its way
-                except (asyncio.TimeoutError, asyncio.CancelledError, OSError):
-                    pump.cancel()
 
     async def _upstream(self, up_writer, pump, writer):
         """The connection to waitress (a new one once waitress closed the last) and its response pump."""
@@ -456,9 +461,6 @@ class Front:
         if self.loop.is_running():
             self.loop.call_soon_threadsafe(_close)
         self.thread.join(5)
-
-
-TlsFront = Front  # the name before --http went through the front end too
 
 
 class FrontProcess:
