@@ -10,7 +10,7 @@ head itself, which is what bounds what a stranger can hold (``FrontLimits``):
   first closes that client's connections idling between requests (a school's phones behind one NAT keep
   working), else it is refused with 503; new connections beyond ``connects_per_s`` are closed unanswered;
 - a body larger than its route allows is refused with 413 before it is read (``Content-Length``) or as soon as
-  it is exceeded (chunked): uploads ``max_upload_bytes``, every other route ``max_body_bytes`` (small bodies
+  it is exceeded (chunked): uploads (multipart with a token) ``max_upload_bytes``, all else ``max_body_bytes`` (small bodies
   are read whole before waitress sees them; a chunked one there is a 411);
 - upload bodies flow at ``client_bytes_per_s`` per address (``total_bytes_per_s`` for all) after a burst (TCP
   backpressure slows the sender); small bodies (guidance) are never held back;
@@ -33,7 +33,7 @@ from pathlib import Path
 
 log = logging.getLogger("vantage.server")
 
-UPLOAD_PATH = re.compile(rb"^/api/v1/sessions/[0-9a-f]{32}/(?:views|final)(?:\?.*)?$")
+MULTIPART = re.compile(rb"\r\ncontent-type:[ \t]*multipart/form-data")  # in a lower-cased head
 # headers only the front end may set (compared lower-case, '_' as '-'; waitress drops names with '_' anyway)
 FRONT_HEADERS = {b"x-forwarded-for", b"x-forwarded-proto", b"x-forwarded-host", b"x-forwarded-port",
                  b"x-forwarded-by", b"forwarded", b"x-real-ip"}
@@ -358,9 +358,9 @@ class Front:
         return up_writer, asyncio.ensure_future(self._pump(up_reader, writer))
 
     def _limit_for(self, head: bytes) -> int:
-        """Image uploads (with a token: a stranger's request without one is small) may be large; all else is not."""
-        target = head.split(b" ", 2)[1] if head.count(b" ") >= 2 else b""
-        if UPLOAD_PATH.match(target) and b"\r\nauthorization:" in head.lower():
+        """Uploads (multipart with a token: a stranger's request has none) may be large; JSON and all else not."""
+        lower = head.lower()
+        if b"\r\nauthorization:" in lower and MULTIPART.search(lower):
             return self.limits.max_upload_bytes
         return self.limits.max_body_bytes
 
