@@ -73,7 +73,12 @@ def test_https_serve_with_generated_ca_and_restart(tmp_path):
         ca = data / "tls" / "ca.crt"
         assert served.base.startswith("https://127.0.0.1:")
         text = "".join(served.lines)
-        assert "Dashboard: https://localhost:" in text and "Pair a phone" in text and "/client/?session=" in text
+        assert "Pair a phone" in text and "/client/?session=" in text
+        # the dashboard and the pairing link name the same host (one origin, one certificate name)
+        dashboard = next(line for line in served.lines if line.startswith("Dashboard: "))
+        pairing = next(line.strip() for line in served.lines if "/client/?session=" in line)
+        assert dashboard.split()[1].split("/")[2] == pairing.split("/")[2] == served.base.split("/")[2]
+        assert "on this computer also https://localhost:" in text
         assert "█" in text or "▀" in text  # the terminal QR code
         # the server certificate verifies against the generated CA, for 127.0.0.1 and localhost
         session = requests.Session()

@@ -118,13 +118,17 @@ def run(args) -> int:
             created = app.test_client().post("/api/v1/sessions", json={})
             if created.status_code == 201:
                 doc = created.get_json()
-                print(f"Dashboard: {local}/#session={doc['id']}&token={doc['token']}")
+                # the dashboard on the pairing link's host: one origin, one certificate name, for both
+                fragment = f"#session={doc['id']}&token={doc['token']}"
+                print(f"Dashboard: {base}/{fragment}")
+                if local != base:
+                    print(f"  (on this computer also {local}/{fragment})")
                 print(f"Pair a phone (scan the code, or open the URL on the phone):\n  {doc['pair_url']}")
                 print(_qr_text(doc["pair_url"]))
             else:
-                print(f"Dashboard: {local}/  (could not create a session: {created.get_json()})")
+                print(f"Dashboard: {base}/  (could not create a session: {created.get_json()})")
         else:
-            print(f"Dashboard: {local}/")
+            print(f"Dashboard: {base}/")
         if files is not None:
             print(f"First time on a phone? Install the CA certificate from {base}/ca.crt", flush=True)
         sys.stdout.flush()

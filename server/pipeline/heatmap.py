@@ -145,6 +145,10 @@ def colour_bar(vmin: float, vmax: float, height: int, label: str = "overall scor
     return img
 
 
+STAR_NOTE = ("the star need not be the brightest cell: refinement searches between cells,",
+             "and the finalists are scored again under jitter, faithful renderings only")
+
+
 def legend(width: int) -> np.ndarray:
     img = np.full((26, width, 3), BG, np.uint8)
     x = 10
@@ -157,7 +161,11 @@ def legend(width: int) -> np.ndarray:
     x += 40 + w
     _hatch(img[5:21, x:x + 18])
     _text(img, "no valid candidate (coverage < 0.97)", (x + 24, 18), 0.4)
-    return img
+    # why the star may sit off the brightest cell: the heat-map shows the first pass, the star the decision
+    why = np.full((34, width, 3), BG, np.uint8)
+    for k, line in enumerate(STAR_NOTE):
+        _text(why, line, (10, 12 + 15 * k), 0.36)
+    return np.concatenate([img, why], axis=0)
 
 
 def heatmap_image(panels: list[Panel], cell: int = 56) -> np.ndarray:
