@@ -91,6 +91,14 @@ class Scene:
         """RGB uint8 image of view ``index``."""
         return load_rgb(self.image_path(index))
 
+    def load_pinhole_image(self, index: int) -> np.ndarray:
+        """RGB uint8 image of view ``index`` with its lens distortion undone (same K and size): what every step
+        that models the camera as a pinhole (MPIs, rendering, held-out comparisons) must read."""
+        from server.pipeline.lens import undistort
+
+        camera = self.views[index].camera
+        return undistort(self.load_image(index), camera.K, camera.distortion)
+
     def load_images(self) -> list[np.ndarray]:
         return [self.load_image(i) for i in range(len(self.views))]
 
@@ -189,6 +197,13 @@ def checked_distortion(value, where: str) -> dict:
     params = value["params"]
     if not all(isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) for p in params):
         raise SceneError(f"{where}: params must be finite numbers")
+    from server.errors import VantageError
+    from server.pipeline.lens import coefficients
+
+    try:
+        coefficients(value)  # a model the lens module cannot undo is refused here, not halfway through a job
+    except VantageError as exc:
+        raise SceneError(f"{where}: {exc}") from None
     return value
 
 
