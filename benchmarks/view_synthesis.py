@@ -4,6 +4,11 @@ basis view reprojected through one plane at the scene's mean depth.
 
     python -m benchmarks.view_synthesis --scene /work/shared/data/scenes/flower --images images_8 --planes 32
     python -m benchmarks.view_synthesis --synthetic
+    python -m benchmarks.view_synthesis --scene /work/shared/data/scenes/flower --images images_4 --mpi-size 640
+    python -m benchmarks.view_synthesis --scene /work/shared/data/scenes/fox --mpi-size 640      # transforms.json
+
+``--mpi-size`` builds the MPIs at the recommender's working resolution (long side in px; 0, the default, keeps the
+photos' own) while the held-out views are still rendered and compared at the photos' full resolution.
 
 Prints one JSON object on stdout; progress goes to stderr.
 """
@@ -33,6 +38,10 @@ def load_scene(path: str, images: str | None) -> Scene:
     folder = Path(path)
     if (folder / "scene.json").exists() or folder.suffix == ".json":
         return read_scene(folder)
+    if (folder / "transforms.json").exists():  # (no depth bounds: triangulated with the known poses, as recommend does)
+        from server.pipeline.recommend import load_input
+
+        return load_input(folder, images=images, show_progress=False)[0]
     from server.pipeline.importers.llff import read_llff
 
     return read_llff(folder, images=images)
@@ -81,6 +90,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--temperature", type=float, default=None)
     ap.add_argument("--no-hidden", action="store_true", help="disable the hidden-layer alphas (ablation)")
+    ap.add_argument("--mpi-size", type=int, default=0, metavar="PX",
+                    help="long side of the MPIs (default 0: the photos' resolution; the recommender uses 640)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -103,6 +114,7 @@ def main(argv=None) -> int:
         overrides["temperature"] = args.temperature
     if args.no_hidden:
         overrides["hidden_layers"] = False
+    overrides["max_side"] = max(0, int(args.mpi_size))
     params = MPIParams(**overrides)
     print(f"{label}: {len(basis.views)} basis views, {len(held)} held out; building MPIs ...", file=sys.stderr)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -155,6 +167,8 @@ def main(argv=None) -> int:
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
         "width": width, "height": height, "planes": args.planes, "neighbors": args.neighbors,
         "num_mpis": args.num_mpis, "basis_views": len(basis.views), "device": str(args.device or "auto"),
+        "mpi_size": list(mpis.size(0)), "cache_mb": round(sum(p.stat().st_size for p in Path(cache.name).rglob("*")
+                                                               if p.is_file()) / 2 ** 20, 1),
         "torch_threads": torch.get_num_threads(),
     }
     print(json.dumps(result))

@@ -18,6 +18,7 @@ COMMANDS = {
     "render": "render a novel view of a scene at a given pose",
     "score": "score images for aesthetics (rating, overall score, attributes)",
     "serve": "run the web server for the phone client and the dashboard",
+    "cache": "show or clear the cache of MPIs and poses (size-capped, least recently used evicted first)",
 }
 
 

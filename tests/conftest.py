@@ -26,3 +26,18 @@ def para_dir() -> Path:
     if not (PARA / "labels.csv").exists():
         pytest.skip(f"shared para-train data not found at {PARA}")
     return PARA
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _own_user_cache(tmp_path_factory):
+    """The tests' own user cache: the size cap evicts least-recently-used entries, and a test run must never evict
+    (or fill) the developer's ~/.cache/vantage."""
+    import os
+
+    before = os.environ.get("VANTAGE_CACHE_DIR")
+    os.environ["VANTAGE_CACHE_DIR"] = str(tmp_path_factory.mktemp("user-cache"))
+    yield
+    if before is None:
+        os.environ.pop("VANTAGE_CACHE_DIR", None)
+    else:
+        os.environ["VANTAGE_CACHE_DIR"] = before

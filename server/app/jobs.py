@@ -132,7 +132,8 @@ class JobPool:
         out_dir.mkdir(parents=True, exist_ok=True)
         cfg = self.v.config
         spec = {"function": cfg["RECOMMEND_FUNCTION"], "input": str(input_path), "out_dir": str(out_dir),
-                "options": {**cfg.get("RECOMMEND_OPTIONS", {}), **json.loads(row["options_json"] or "{}")},
+                "options": {**self._resource_options(session_id), **cfg.get("RECOMMEND_OPTIONS", {}),
+                            **json.loads(row["options_json"] or "{}")},
                 "nice": cfg.get("JOB_NICE", 19)}
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])  # the worker imports server.* even from a bare checkout
@@ -227,6 +228,14 @@ class JobPool:
             if outcome == "cancelled":
                 self._update(job_id, stage=stage, fraction=fraction)
             self._finish(job_id, outcome or "failed", error)
+
+    def _resource_options(self, session_id: str) -> dict:
+        """A job's cache lives in its session's folder (so it goes with the session) and its memory budget is the safe
+        share divided among the workers (``vantage serve --memory-gb`` overrides it through RECOMMEND_OPTIONS)."""
+        from server.pipeline.budget import default_memory_gb
+
+        return {"cache_dir": str(self.v.storage.session_dir(session_id) / "cache"),
+                "memory_gb": round(default_memory_gb(self.workers), 3)}
 
     def _prepare_input(self, session_id: str, job_dir) -> str:
         """The session's views as a scene folder (all posed: source "ar", metric) or a folder of photos."""

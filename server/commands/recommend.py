@@ -64,6 +64,20 @@ def candidate_config(args):
                            arc_span_deg=args.arc_span)
 
 
+def add_resource_arguments(parser, workers: bool = False) -> None:
+    """Memory, cache and working-resolution options (shared with `vantage demo` and `vantage serve`)."""
+    g = parser.add_argument_group("resources")
+    g.add_argument("--mpi-size", type=int, default=None, metavar="PX",
+                   help="long side the MPIs are built at (default 640, or 1.25x the largest rendering when that is more; "
+                        "0 = the photos' full resolution)")
+    g.add_argument("--memory-gb", type=float, default=None, metavar="GB",
+                   help="memory budget of a job (default: 50%% of the machine's memory or cgroup limit"
+                        + (", divided among --workers)" if workers else ")"))
+    g.add_argument("--cache-max-gb", type=float, default=None, metavar="GB",
+                   help="cap of the MPI/poses cache, least recently used evicted first (default $VANTAGE_CACHE_MAX_GB "
+                        "or 2)")
+
+
 def add_common_arguments(parser) -> None:
     parser.add_argument("--top-k", type=int, default=6, metavar="K", help="how many top views to report (default 6)")
     parser.add_argument("--scoring-width", type=int, default=256, metavar="PX",
@@ -73,6 +87,7 @@ def add_common_arguments(parser) -> None:
     parser.add_argument("--device", choices=("cpu", "cuda"), default=None,
                         help="where MPIs are built and rendered (default: cuda when available)")
     parser.add_argument("--no-synthesis", action="store_true", help="score the basis views only (no novel views)")
+    add_resource_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print the result summary as JSON on stdout")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
@@ -94,7 +109,8 @@ def recommend(args, input_path, out_dir, title=None) -> dict:
         input_path, out_dir, images=getattr(args, "images", None), top_k=args.top_k, no_synthesis=args.no_synthesis,
         device=args.device, aesthetic_model=args.aesthetic_model, scoring_width=args.scoring_width,
         candidates=candidate_config(args), planes=args.planes, refine_budget=args.refine_budget,
-        show_progress=not args.quiet, title=title)
+        show_progress=not args.quiet, title=title, mpi_size=args.mpi_size, memory_gb=args.memory_gb,
+        cache_max_gb=args.cache_max_gb, notify=lambda line: print(line, file=sys.stderr, flush=True))
 
 
 def print_result(doc: dict, out_dir, as_json: bool) -> None:
@@ -128,6 +144,12 @@ def print_result(doc: dict, out_dir, as_json: bool) -> None:
     print(f"{s['valid_candidates']} valid of {s['candidates']} candidates ({s['candidates_rendered']} fully rendered), "
           f"refinement gain {s['refine_gain']:+.4f}, "
           f"{s['total_seconds']:.1f} s", file=sys.stderr)
+    actual = (s.get("cost") or {}).get("actual")
+    if actual:
+        est = (s.get("cost") or {}).get("estimate") or {}
+        said = f" (estimated {est['seconds']:.0f} s, {est['memory_gb']:.1f} GB)" if est else ""
+        print(f"actual: {actual['seconds']:.0f} s, {actual['peak_rss_gb']:.1f} GB peak memory, "
+              f"{actual['cache_gb'] or 0:.1f} GB of cache{said}", file=sys.stderr)
     print(f"report: {(out_dir / 'report.html').resolve()}")
 
 

@@ -30,6 +30,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--public-url", default=None,
                         help="base URL the phone uses (default: this machine's LAN address and the port)")
     parser.add_argument("--no-session", action="store_true", help="do not create a session at start")
+    from server.commands.recommend import add_resource_arguments
+
+    add_resource_arguments(parser, workers=True)
+
+
+def resource_options(args) -> dict:
+    """Each job's memory budget (the safe share divided among the workers unless --memory-gb says), cache cap and
+    MPI size, as run_recommendation options; validated here so a bad value fails at start, not in every job."""
+    from server.pipeline.budget import MemoryBudget
+    from server.pipeline.cache import max_cache_bytes
+
+    budget = MemoryBudget.from_gb(args.memory_gb, workers=args.workers)
+    max_cache_bytes(args.cache_max_gb)
+    if args.mpi_size is not None and args.mpi_size < 0:
+        raise VantageError(f"--mpi-size must be 0 (full resolution) or a number of pixels, got {args.mpi_size}")
+    options = {"memory_gb": round(budget.gb, 3)}
+    if args.cache_max_gb is not None:
+        options["cache_max_gb"] = args.cache_max_gb
+    if args.mpi_size is not None:
+        options["mpi_size"] = args.mpi_size
+    return options
 
 
 def _qr_text(url: str) -> str:
@@ -66,11 +87,12 @@ def run(args) -> int:
         raise VantageError("--max-views must be at least 1 and --max-image-mb positive")
     config = {"DATA_DIR": data, "JOB_WORKERS": args.workers, "MAX_VIEWS": args.max_views,
               "MAX_IMAGE_BYTES": int(args.max_image_mb * 1024 * 1024)}
+    config["RECOMMEND_OPTIONS"] = {"show_progress": False, **resource_options(args)}
     if args.aesthetic_model:
         model = Path(args.aesthetic_model).expanduser().resolve()
         if not model.is_file():
             raise VantageError(f"--aesthetic-model {model} does not exist")
-        config["RECOMMEND_OPTIONS"] = {"show_progress": False, "aesthetic_model": str(model)}
+        config["RECOMMEND_OPTIONS"]["aesthetic_model"] = str(model)
     files = None
     if not args.http:
         names = tls.server_names([host] if host not in ("0.0.0.0", "::") else [])

@@ -18,8 +18,17 @@ no such weights can be had here, so Vantage follows the classical line of Soft3D
 4. **Hidden layers**: where a plane is hidden from the reference, its alpha comes from the agreement of the neighbours
    that see it (a second, visibility-weighted sweep) instead of the reference's (meaningless) match there.
 
-MPIs are cached on disk as uint8 RGBA ``.npy`` files (memory-mapped on load) in ``SCENE_DIR/.vantage-cache/mpi-<key>/``,
-keyed on the images' bytes, poses, intrinsics, bounds and parameters.
+**Working resolution.** MPIs are built at the resolution the renderings need, not the photos': ``MPIParams.max_side``
+caps the long side (the recommender's rule, ``working_max_side``: ``DEFAULT_MPI_SIZE`` = 640 px, or 1.25x the long side of
+the largest rendering the job makes when that is more); the photos are resized once (area filter) and K scaled with
+them. The plane sweep runs at a fixed pixel count (``cost_width``), so a phone's 1080x1920 frames cost what a 504x378
+LLFF image does. ``max_side = 0`` keeps the photos' own resolution.
+
+**Bounded memory.** MPIs are cached on disk as uint8 RGBA ``.npy`` files in ``<cache>/mpi-<key>/``, keyed on the images'
+bytes, poses, intrinsics, bounds and parameters. A cached set is streamed: an MPI (and its downsampled levels) is read
+on first use into a ``budget.ByteLRU`` with a byte budget (``MPISet.set_memory_budget``), so memory does not grow with
+the number of views. During the build only the small cost-resolution images and one view's planes are in memory (the
+depth distributions of pass 1 wait on disk for pass 2).
 """
 from __future__ import annotations
 
@@ -41,6 +50,7 @@ import torch
 import torch.nn.functional as F
 
 from server.errors import SceneError, VantageError
+from server.pipeline.budget import ByteLRU
 from server.pipeline.geometry import camera_center, viewing_direction
 from server.pipeline.homography import (_shift, corner_w, plane_homographies, resolve_device, use_torch_warps, warp_cv2,
                                         warp_torch)
@@ -49,6 +59,34 @@ from server.pipeline.scene import Scene
 ALGORITHM = "vantage-planesweep/1"
 CACHE_DIRNAME = ".vantage-cache"
 KEEP_CACHES = 3  # newest MPI sets kept per cache folder
+DEFAULT_MPI_SIZE = 640  # px, long side of the recommender's MPIs (candidates render at 256 px wide)
+RENDER_MARGIN = 1.25  # the MPIs' long side is at least this many times the largest rendering's
+DEFAULT_LRU_BYTES = 512 * 2 ** 20  # in-memory MPIs of a cached set until set_memory_budget says otherwise
+
+
+def working_max_side(photo_long_side: int, render_long_side: int, mpi_size: int | None = DEFAULT_MPI_SIZE) -> int:
+    """The long side MPIs are built at for a job: ``mpi_size`` (default 640 px), raised to ``RENDER_MARGIN`` times the
+    largest rendering the job makes, never above the photos' own; 0 (or ``mpi_size`` 0) means the photos' resolution."""
+    if mpi_size is not None and mpi_size < 0:
+        raise VantageError(f"--mpi-size must be 0 (full resolution) or a number of pixels, got {mpi_size}")
+    if mpi_size == 0:
+        return 0
+    side = max(int(mpi_size or DEFAULT_MPI_SIZE), int(math.ceil(RENDER_MARGIN * render_long_side)))
+    return 0 if side >= photo_long_side else side
+
+
+def working_size(width: int, height: int, max_side: int) -> tuple[int, int]:
+    """(w, h) of a ``width x height`` photo with its long side reduced to ``max_side`` (0: unchanged)."""
+    long_side = max(width, height)
+    if max_side <= 0 or long_side <= max_side:
+        return int(width), int(height)
+    s = max_side / long_side
+    return max(8, int(round(width * s))), max(8, int(round(height * s)))
+
+
+def mpi_bytes(width: int, height: int, planes: int) -> int:
+    """Bytes of one uint8 RGBA MPI."""
+    return int(width) * int(height) * int(planes) * 4
 
 
 @dataclass(frozen=True)
@@ -57,7 +95,10 @@ class MPIParams:
 
     planes: int = 32
     neighbors: int = 4
-    cost_width: int = 256  # plane-sweep resolution (the distribution is upsampled to full size)
+    max_side: int = 0  # long side of the MPIs in pixels (photos resized once); 0 = the photos' own resolution
+    # plane-sweep resolution: as many pixels as a cost_width x 3/4 cost_width image (an integer reduction of the
+    # working size); the distribution is upsampled to the working size
+    cost_width: int = 256
     window: int = 5  # box window of the cost aggregation, in cost-resolution pixels
     truncation: float = 0.08  # colour-difference cap (robust to outliers); 0.12 before the guided filter was on
     temperature: float = 0.03  # softmax temperature of the relative costs (0.05: -0.13 dB synthetic, -0.07 dB flower)
@@ -99,8 +140,21 @@ class MPISet:
         return int(self.depths.shape[1])
 
     def size(self, i: int) -> tuple[int, int]:
-        """(width, height) of MPI ``i``."""
-        return int(self.rgba[i].shape[2]), int(self.rgba[i].shape[1])
+        """(width, height) of MPI ``i`` (without loading a streamed one)."""
+        shape = self.rgba.shape(i) if isinstance(self.rgba, MPIPlanes) else self.rgba[i].shape
+        return int(shape[2]), int(shape[1])
+
+    def nbytes(self, i: int = 0) -> int:
+        w, h = self.size(i)
+        return mpi_bytes(w, h, self.planes)
+
+    def set_memory_budget(self, max_bytes: int) -> None:
+        """Bound the bytes of MPIs (and their levels) a streamed set holds in memory."""
+        if isinstance(self.rgba, MPIPlanes):
+            self.rgba.memory.max_bytes = int(max_bytes)
+
+    def memory_stats(self) -> dict | None:
+        return self.rgba.memory.stats() if isinstance(self.rgba, MPIPlanes) else None
 
     @property
     def centers(self) -> np.ndarray:
@@ -136,21 +190,61 @@ class MPISet:
         return out, K
 
 
+class MPIPlanes:
+    """The sequence of a cached set's MPIs, each read from its ``.npy`` file on first use into a ``ByteLRU`` that it
+    shares with the set's downsampled levels: only the recently used ones are in memory."""
+
+    def __init__(self, paths: list[Path], memory: ByteLRU):
+        self.paths = [Path(p) for p in paths]
+        self.memory = memory
+        self._shapes = []
+        for p in self.paths:  # the header only: a memory map touches no data
+            mapped = np.load(p, mmap_mode="r")
+            self._shapes.append(tuple(mapped.shape))
+            del mapped
+
+    def shape(self, i: int) -> tuple:
+        return tuple(self._shapes[i])
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        i = int(i)
+        key = ("planes", i)
+        value = self.memory.get(key)
+        if value is None:
+            value = np.load(self.paths[i])
+            value.flags.writeable = False
+            self.memory[key] = value
+        return value
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+
 # ---------------------------------------------------------------- public entry point
 
 
 def build_mpis(scene: Scene, planes: int = 32, neighbors: int = 4, device=None, cache_dir=None,
                progress: Callable[[float], None] | None = None, use_cache: bool = True,
-               params: MPIParams | None = None) -> MPISet:
+               params: MPIParams | None = None, max_side: int | None = None, images: list | None = None,
+               keep: int | None = KEEP_CACHES) -> MPISet:
     """One MPI per view of ``scene`` (cached on disk; rebuilt only when images, poses, intrinsics, bounds or
     parameters change). ``cache_dir`` defaults to ``SCENE_DIR/.vantage-cache`` (or a user cache folder when the scene
-    folder is read-only); ``use_cache=False`` builds in memory only. ``progress(fraction)`` is called as views finish."""
+    folder is read-only); ``use_cache=False`` builds in memory only. ``progress(fraction)`` is called as views finish.
+    ``max_side`` (else ``params.max_side``) is the working resolution's long side; ``images`` may give the photos
+    already loaded (at full or working size) so they are decoded once; ``keep`` MPI sets stay per cache folder
+    (None: all, a size-capped cache evicts them)."""
     if len(scene.views) < 2:
         raise SceneError("an MPI needs at least 2 posed views; capture more basis views")
     if planes < 2:
         raise VantageError(f"planes must be at least 2, got {planes}")
     params = params or MPIParams()
-    params = MPIParams(**{**params.to_json(), "planes": int(planes), "neighbors": int(neighbors)})
+    overrides = {"planes": int(planes), "neighbors": int(neighbors)}
+    if max_side is not None:
+        overrides["max_side"] = max(0, int(max_side))
+    params = MPIParams(**{**params.to_json(), **overrides})
     for i in range(len(scene.views)):
         scene.view_bounds(i)  # raises a SceneError without bounds
     key = scene_key(scene, params)
@@ -165,7 +259,7 @@ def build_mpis(scene: Scene, planes: int = 32, neighbors: int = 4, device=None, 
     t0 = time.perf_counter()
     device = resolve_device(device)
     with cpu_threads(device):
-        mpis = _build(scene, params, device, progress, folder, key)
+        mpis = _build(scene, params, device, progress, folder, key, images=images, keep=keep)
     mpis.build_seconds = time.perf_counter() - t0
     return mpis
 
@@ -245,8 +339,9 @@ def _cache_folder(scene: Scene, cache_dir) -> Path:
             return folder
     except OSError:
         pass
-    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "vantage"
-    return base / hashlib.sha1(str(Path(scene.root).resolve()).encode()).hexdigest()[:12]
+    from server.pipeline.cache import cache_root
+
+    return cache_root() / "scenes" / hashlib.sha1(str(Path(scene.root).resolve()).encode()).hexdigest()[:12]
 
 
 def load_mpis(folder: Path, key: str) -> MPISet | None:
@@ -258,14 +353,17 @@ def load_mpis(folder: Path, key: str) -> MPISet | None:
         meta = json.loads(meta_file.read_text())
         if meta.get("key") != key or meta.get("algorithm") != ALGORITHM:
             return None
-        rgba = [np.load(Path(folder) / f"view-{i:04d}.npy", mmap_mode="r") for i in range(len(meta["names"]))]
+        rgba = MPIPlanes([Path(folder) / f"view-{i:04d}.npy" for i in range(len(meta["names"]))],
+                         ByteLRU(DEFAULT_LRU_BYTES))
+        os.utime(folder)  # last used: the size-capped cache evicts the least recently used sets first
     except (OSError, ValueError, KeyError):
         return None
     return MPISet(rgba, np.asarray(meta["depths"]), np.asarray(meta["K"]), np.asarray(meta["cam_from_world"]),
-                  list(meta["names"]), meta["params"], key, Path(folder), meta.get("build_seconds", 0.0), True)
+                  list(meta["names"]), meta["params"], key, Path(folder), meta.get("build_seconds", 0.0), True,
+                  _levels=rgba.memory)
 
 
-def _finish_cache(tmp: Path, folder: Path, mpis: MPISet) -> MPISet:
+def _finish_cache(tmp: Path, folder: Path, mpis: MPISet, keep: int | None = KEEP_CACHES) -> MPISet:
     meta = {"format": "vantage.mpi/1", "algorithm": ALGORITHM, "key": mpis.key, "names": mpis.names,
             "depths": mpis.depths.tolist(), "K": mpis.K.tolist(), "cam_from_world": mpis.cam_from_world.tolist(),
             "params": mpis.params, "build_seconds": mpis.build_seconds}
@@ -277,11 +375,11 @@ def _finish_cache(tmp: Path, folder: Path, mpis: MPISet) -> MPISet:
     loaded = load_mpis(folder, mpis.key)
     if loaded is not None:
         loaded.from_cache = False  # built just now
-    # keep the newest few MPI sets of this folder
-    siblings = sorted((p for p in folder.parent.glob("mpi-*") if p.is_dir() and p != folder),
-                      key=lambda p: p.stat().st_mtime, reverse=True)
-    for old in siblings[KEEP_CACHES - 1:]:
-        shutil.rmtree(old, ignore_errors=True)
+    if keep is not None:  # keep the newest few MPI sets of this folder
+        siblings = sorted((p for p in folder.parent.glob("mpi-*") if p.is_dir() and p != folder),
+                          key=lambda p: p.stat().st_mtime, reverse=True)
+        for old in siblings[keep - 1:]:
+            shutil.rmtree(old, ignore_errors=True)
     return loaded if loaded is not None else mpis
 
 
@@ -389,16 +487,32 @@ def _robust_aggregate(costs: torch.Tensor) -> torch.Tensor:
     return torch.topk(costs, k, dim=0, largest=False).values.mean(0)
 
 
+def cost_factor(width: int, height: int, cost_width: int) -> int:
+    """Integer reduction from the working size to the plane-sweep size: about as many pixels as a
+    ``cost_width x 3/4 cost_width`` image (for a 4:3 image exactly ``round(width / cost_width)``)."""
+    return max(1, round(math.sqrt(width * height * 4 / 3) / cost_width))
+
+
+def working_images(scene: Scene, max_side: int, images: list | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+    """Every photo at the working size (RGB uint8, area filter; ``images`` may give them already loaded, at full or
+    working size) and the (V, 3, 3) intrinsics scaled with them."""
+    out, Ks = [], []
+    for i, view in enumerate(scene.views):
+        W, H = view.camera.width, view.camera.height
+        w, h = working_size(W, H, max_side)
+        img = images[i] if images is not None else scene.load_image(i)
+        if (img.shape[1], img.shape[0]) not in ((W, H), (w, h)):
+            raise SceneError(f"image {view.name!r} is {img.shape[1]}x{img.shape[0]} but the scene says {W}x{H}")
+        out.append(_resize(img, w, h))
+        Ks.append(_scaled_K(view.camera.K, w / W, h / H))
+    return out, np.stack(Ks)
+
+
 def _build(scene: Scene, params: MPIParams, device: torch.device, progress, folder: Path | None, key: str,
-           only=None) -> MPISet:
+           only=None, images: list | None = None, keep: int | None = KEEP_CACHES) -> MPISet:
     V, D = len(scene.views), params.planes
-    images = [scene.load_image(i) for i in range(V)]
-    for i, (img, view) in enumerate(zip(images, scene.views)):
-        if img.shape[1] != view.camera.width or img.shape[0] != view.camera.height:
-            raise SceneError(f"image {view.name!r} is {img.shape[1]}x{img.shape[0]} but the scene says "
-                             f"{view.camera.width}x{view.camera.height}")
+    work, Ks = working_images(scene, params.max_side, images)
     poses = np.stack([np.asarray(v.cam_from_world, float)[:3] for v in scene.views])
-    Ks = np.stack([np.asarray(v.camera.K, float) for v in scene.views])
     bounds = [scene.view_bounds(i) for i in range(V)]
     depths = np.stack([plane_depths(b.near, b.far, D) for b in bounds])
     disp_step = np.array([(1.0 / b.near - 1.0 / b.far) / max(D - 1, 1) for b in bounds])
@@ -413,18 +527,27 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
         if progress:
             progress(done / total_steps)
 
-    # images as float32 [0, 1] (full size) and at the cost resolution
-    full = [img.astype(np.float32) / 255.0 for img in images]
+    # images at the cost resolution (float32 [0, 1]); the working-size ones are converted one view at a time
     small, Ks_small = [], []
-    for i, img in enumerate(full):
+    for i, img in enumerate(work):
         H, W = img.shape[:2]
-        f = max(1, round(W / params.cost_width))
+        f = cost_factor(W, H, params.cost_width)
         w, h = max(8, W // f), max(8, H // f)
-        small.append(_resize(img, w, h))
+        small.append(_resize(img.astype(np.float32) / 255.0, w, h))
         Ks_small.append(_scaled_K(Ks[i], w / W, h / H))
+    spill = tempfile.TemporaryDirectory(prefix="vantage-mpi-")  # pass 1's distributions, until pass 2 takes them
+    try:
+        return _sweep_and_layers(scene, params, device, folder, key, only, keep, work, Ks, poses, depths, disp_step,
+                                 nbrs, small, Ks_small, tick, Path(spill.name))
+    finally:
+        spill.cleanup()
 
+
+def _sweep_and_layers(scene, params, device, folder, key, only, keep, work, Ks, poses, depths, disp_step, nbrs,
+                      small, Ks_small, tick, spill: Path) -> MPISet:
+    V = len(work)
     # ---- pass 1: plane sweep at the cost resolution -> depth distributions
-    dists: list[torch.Tensor] = []
+    dists: list[Path] = []  # spilled to disk: V distributions would not fit in memory for a long capture
     modes: list[np.ndarray] = []  # per view: disparity of the most likely plane, cost resolution
     for r in range(V):
         h, w = small[r].shape[:2]
@@ -443,7 +566,8 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
         if params.relative_cost:  # scale-free: relative to the pixel's mean cost over the planes
             cost = cost / (cost.mean(0, keepdim=True) + 1e-3)
         p = torch.softmax(-cost / params.temperature, dim=0)
-        dists.append(p)
+        dists.append(spill / f"p-{r:04d}.npy")
+        np.save(dists[-1], p.cpu().numpy())
         disp = (1.0 / torch.as_tensor(depths[r], dtype=torch.float32, device=device))[torch.argmax(p, dim=0)]
         modes.append(disp.cpu().numpy())
         tick()
@@ -459,13 +583,14 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
             if only is not None and r not in only:  # (tuning: build a subset)
                 rgba_out.append(None)
                 continue
-            alpha, vis_ref, nbr_col = _layers(r, small, modes, dists[r], poses, Ks_small, depths, disp_step, nbrs[r],
+            p = torch.from_numpy(np.load(dists[r])).to(device)
+            alpha, vis_ref, nbr_col = _layers(r, small, modes, p, poses, Ks_small, depths, disp_step, nbrs[r],
                                               params, device)
-            rgba_out.append(_full_rgba(full[r], alpha, vis_ref, nbr_col, r, tmp))
+            rgba_out.append(_full_rgba(work[r].astype(np.float32) / 255.0, alpha, vis_ref, nbr_col, r, tmp))
             tick()
         mpis = MPISet(rgba_out, depths, Ks, poses, [v.name for v in scene.views], params.to_json(), key)
         if tmp is not None:
-            mpis = _finish_cache(tmp, folder, mpis)
+            mpis = _finish_cache(tmp, folder, mpis, keep)
             tmp = None
         return mpis
     finally:

@@ -10,15 +10,19 @@ than the noise (``decision``), else the user keeps that photo. The photo score i
 written into ``OUT_DIR/.partial`` and moved into place at the end, ``result.json`` last, after stale outputs were
 removed first: an OUT_DIR with a ``result.json`` is always a complete one.
 
-Intermediate results are cached: MPIs by ``build_mpis`` (next to the scene, keyed on its content), poses computed from
-photos and triangulated bounds under the user cache folder (``$VANTAGE_CACHE_DIR`` or ``~/.cache/vantage``), so a
-re-run with another model or candidate set rebuilds neither.
+Intermediate results are cached under the user cache folder (``$VANTAGE_CACHE_DIR`` or ``~/.cache/vantage``, or
+``cache_dir``): MPIs by ``build_mpis`` (keyed on the scene's content), poses computed from photos and triangulated
+bounds, so a re-run with another model or candidate set rebuilds neither. The cache has a size cap (``cache``); the
+MPIs are built at a working resolution and streamed within a memory budget (``mpi``, ``budget``), and the job's cost
+is estimated before the heavy work (``cost``) and measured at its end (``summary.cost`` in result.json).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import resource
 import shutil
 import sys
 import time
@@ -46,6 +50,10 @@ PARTIAL = ".partial"
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
 MIN_VIEWS = 3
 PRECHECK_WIDTH = 64  # px: the coverage pre-check's rendering width
+# px: SIFT's image size when only depth bounds and sparse points are triangulated for known poses (phone AR poses,
+# transforms.json): percentiles of point depths need no 1600 px features, and on fox's 67 1080x1920 frames extraction
+# and matching were most of the job's time (structure from motion, which recovers poses, keeps its 1600)
+BOUNDS_MAX_SIZE = 1024
 TOP_MIN_DISTANCE = 0.1  # top-k: no two closer than this share of the capture's extent ...
 TOP_MIN_ANGLE_DEG = 5.0  # ... and turned less than this from each other
 FINALIST_CAPTURED = 2  # captured poses scored again under jitter (the best few by the first pass)
@@ -84,8 +92,10 @@ def _bar(total: int, desc: str, enabled: bool):
 
 
 def default_cache_dir(input_path: Path) -> Path:
-    """The user cache folder for poses/bounds computed from one input (keyed on its absolute path)."""
-    base = Path(os.environ.get("VANTAGE_CACHE_DIR") or Path.home() / ".cache" / "vantage")
+    """The user cache folder for poses/bounds/MPIs computed from one input (keyed on its absolute path)."""
+    from server.pipeline.cache import cache_root
+
+    base = cache_root()
     key = hashlib.sha1(str(Path(input_path).resolve()).encode()).hexdigest()[:16]
     return base / f"input-{key}"
 
@@ -173,11 +183,12 @@ def _triangulated(scene: Scene, out: Path, show_progress: bool) -> Scene:
     """Depth bounds (and points) for a scene that has poses only (e.g. phone AR poses), cached on the scene."""
     from server.pipeline.poses import triangulate_known_poses
 
-    stamp = hashlib.sha1(json.dumps(scene_to_json(scene), sort_keys=True).encode()).hexdigest()
+    stamp = hashlib.sha1(json.dumps({"scene": scene_to_json(scene), "max_size": BOUNDS_MAX_SIZE},
+                                    sort_keys=True).encode()).hexdigest()
     cached = _cached_scene(out, stamp, accept=_has_bounds)
     if cached is not None:
         return cached
-    result = triangulate_known_poses(scene, out)
+    result = triangulate_known_poses(scene, out, max_size=BOUNDS_MAX_SIZE)
     if not _has_bounds(result):
         raise VantageError("could not triangulate depth bounds from the photos; capture views with more overlap")
     write_scene(result, out)
@@ -193,6 +204,7 @@ def _cached_scene(out: Path, stamp: str, accept=lambda scene: True) -> Scene | N
         try:
             cached = read_scene(out)
             if accept(cached):
+                os.utime(out)  # last used, for the cache's LRU eviction
                 return cached
         except SceneError:
             pass
@@ -295,14 +307,23 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
                        candidates: CandidateConfig | None = None, planes: int = 32, refine_budget: int = 48,
                        refine_seeds: int = 3, cache_dir=None, show_progress: bool = True,
                        title: str | None = None, precheck_coverage: bool = True,
-                       viewpoint: ViewpointConfig | None = None, decision: DecisionConfig | None = None) -> dict:
+                       viewpoint: ViewpointConfig | None = None, decision: DecisionConfig | None = None,
+                       mpi_size: int | None = None, memory_gb: float | None = None, cache_max_gb: float | None = None,
+                       notify: Callable[[str], None] | None = None) -> dict:
     """Recommend the pose to shoot from for INPUT; writes OUT_DIR and returns the ``result.json`` document.
 
     ``progress(stage, fraction)`` is called often (stages poses, mpi, render, score, refine, report); ``cancel()``
     returning True aborts with ``server.errors.Cancelled``. See the module docstring for the outputs and caching.
     Candidates (the captured poses among them) are ranked by the viewpoint objective (``viewpoint``); the best move
     is recommended only when its gain over the best captured pose beats the noise (``decision``).
+
+    ``mpi_size``: the MPIs' long side (``mpi.working_max_side``; 0 = the photos' resolution); ``memory_gb``: the job's
+    memory budget (``budget.MemoryBudget``, default a safe share of the machine's); ``cache_max_gb``: the cache cap
+    (``cache.max_cache_bytes``); ``notify(line)`` receives the cost estimate and cache notices as they come.
     """
+    from server.pipeline import cache as cache_mod
+    from server.pipeline.budget import MemoryBudget
+
     t_start = time.perf_counter()
     stages = _Stages(progress, cancel)
     if int(top_k) < 1:
@@ -314,28 +335,68 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
     if not input_path.exists():
         raise VantageError(f"{input_path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
                            f"transforms.json) or a folder of photos")
+    budget = MemoryBudget.from_gb(memory_gb)
+    cap_bytes = cache_mod.max_cache_bytes(cache_max_gb)
+    if mpi_size is not None and int(mpi_size) < 0:
+        raise VantageError(f"--mpi-size must be 0 (the photos' resolution) or a number of pixels, got {mpi_size}")
     scorer = _load_scorer(aesthetic_model)  # a model that does not fit fails here, before any heavy work
+    job_cache = Path(cache_dir) if cache_dir is not None else default_cache_dir(input_path)
+    cache_root = Path(cache_dir) if cache_dir is not None else cache_mod.cache_root()
     staging = _prepare_out_dir(out_dir)
+    say = notify or (lambda line: None)
+    finished = False
     try:
-        doc, images_out = _run(input_path, stages, scorer, images=images, top_k=int(top_k), no_synthesis=no_synthesis,
-                               device=device, scoring_width=int(scoring_width), config=candidates, planes=planes,
-                               refine_budget=refine_budget, refine_seeds=refine_seeds, cache_dir=cache_dir,
-                               show_progress=show_progress, precheck_coverage=precheck_coverage,
-                               viewpoint=viewpoint or ViewpointConfig(), decision_config=decision or DecisionConfig())
+        with cache_mod.lease(cache_root, [job_cache]):  # no other job evicts what this one uses
+            doc, images_out = _run(input_path, stages, scorer, images=images, top_k=int(top_k),
+                                   no_synthesis=no_synthesis, device=device, scoring_width=int(scoring_width),
+                                   config=candidates, planes=planes, refine_budget=refine_budget,
+                                   refine_seeds=refine_seeds, cache_dir=job_cache, show_progress=show_progress,
+                                   precheck_coverage=precheck_coverage, viewpoint=viewpoint or ViewpointConfig(),
+                                   decision_config=decision or DecisionConfig(), mpi_size=mpi_size, budget=budget,
+                                   cache_root=cache_root, cap_bytes=cap_bytes, say=say)
         stages.check_cancel()
         t0 = time.perf_counter()
         stages.report("report", 0.0)
-        _write_outputs(staging, doc, images_out, stages, t0, t_start, title or f"Vantage: {input_path.name}")
+        _write_outputs(staging, doc, images_out, stages, t0, t_start, title or f"Vantage: {input_path.name}",
+                       job_cache)
         _publish(staging, out_dir)
         stages.report("report", 1.0)
+        finished = True
         return doc
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+        with contextlib.suppress(OSError):  # the cap holds again between jobs
+            evicted = cache_mod.enforce_cap(cache_root, cap_bytes)
+            if evicted.removed and finished:  # (a failed run says only why it failed)
+                say(f"cache: evicted {len(evicted.removed)} least recently used entries "
+                    f"({evicted.freed_bytes / cache_mod.GB:.2f} GB) to stay under {cap_bytes / cache_mod.GB:.1f} GB")
+
+
+def peak_rss_bytes() -> int:
+    """Peak resident memory of this process so far (Linux reports KiB)."""
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def load_photos(scene: Scene, scoring_size: tuple[int, int], max_side: int | None) -> tuple[list, list | None]:
+    """Every photo decoded once, kept only at the scoring size and at the MPIs' working size (a phone's full-size
+    frames would take 6 MB each); no working-size ones for ``max_side`` None."""
+    from server.pipeline.mpi import working_size
+
+    small, work = [], []
+    for i, view in enumerate(scene.views):
+        rgb = scene.load_image(i)
+        small.append(scoring_resize(rgb, *scoring_size))
+        if max_side is None:
+            continue
+        w, h = working_size(view.camera.width, view.camera.height, max_side)
+        work.append(rgb if (w, h) == (rgb.shape[1], rgb.shape[0]) else cv2.resize(rgb, (w, h),
+                                                                               interpolation=cv2.INTER_AREA))
+    return small, (work if max_side is not None else None)
 
 
 def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthesis, device, scoring_width, config,
-         planes, refine_budget, refine_seeds, cache_dir, show_progress, precheck_coverage, viewpoint, decision_config
-         ) -> tuple[dict, dict]:
+         planes, refine_budget, refine_seeds, cache_dir, show_progress, precheck_coverage, viewpoint, decision_config,
+         mpi_size, budget, cache_root, cap_bytes, say) -> tuple[dict, dict]:
     from server.pipeline.aesthetics.viewpoint import ViewpointObjective
     from server.pipeline.result import candidate_entry, package_versions, result_document
 
@@ -368,8 +429,11 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         return [Assessment(float(m), rating_from_overall(m), {}, extras={"spread": round(float(sp), 6)})
                 for m, sp in zip(s.mean, s.spread)]
 
-    basis_full = [scene.load_image(i) for i in range(len(scene.views))]
-    basis_small = [scoring_resize(rgb, sw, sh) for rgb in basis_full]
+    from server.pipeline.mpi import MPIParams, working_max_side, working_size
+
+    max_side = working_max_side(max(ref.width, ref.height), max(sw, sh),
+                                None if mpi_size is None else int(mpi_size))
+    basis_small, basis_work = load_photos(scene, (sw, sh), None if no_synthesis else max_side)
     geometry = make_candidates(basis_poses, near, far, config, fov_deg=field_of_view_deg(ref.K, ref.width, ref.height))
     versions = package_versions() | {"scorer": {"name": str(getattr(scorer, "name", "")),
                                                 "version": str(getattr(scorer, "version", ""))},
@@ -392,13 +456,14 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         samples: dict = {}
         reliability: dict = {}
         verdict = Decision(KEEP_PHOTO, 0.0, 0.0, 0.0)
-        best_rgb, kept_rgb = basis_full[best], basis_full[best]
+        best_rgb = kept_rgb = scene.load_image(best)
         n_rendered, n_skipped, refine_gain, grid_best, mpi_info = 0, 0, 0.0, best, None
+        estimate = None
         n_geometry = 0
     else:
         # ---- MPIs
         from server.pipeline.mpi import build_mpis
-        from server.pipeline.render import render_views
+        from server.pipeline.render import DEFAULT_NUM_MPIS, render_views
 
         t0 = time.perf_counter()
         stages.report("mpi", 0.0)
@@ -408,14 +473,22 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
             bar.update(max(0, int(round(fraction * len(scene.views))) - bar.n))
             stages.check_cancel()
 
-        # a scene folder keeps its MPIs beside it; an imported capture (maybe read-only shared data) or photos computed
-        # into the user cache keep them in the user cache
-        mpi_cache = None if how == "scene" else (Path(cache_dir) if cache_dir else default_cache_dir(input_path)) / "mpi"
-        mpis = build_mpis(scene, planes=planes, device=device, cache_dir=mpi_cache, progress=mpi_progress)
+        # every input's MPIs go to the (size-capped) cache, never into the user's own folders
+        mpi_cache = Path(cache_dir) / "mpi"
+        params = MPIParams(planes=int(planes), max_side=max_side)
+        estimate = _estimate(scene, ref, params, geometry, refine_budget, (sw, sh), budget, mpi_cache)
+        say(estimate["line"])
+        room = _make_room(cache_root, cap_bytes, 0 if estimate["job"]["mpis_cached"] else estimate["cache_bytes"], say)
+        mpis = build_mpis(scene, planes=planes, device=device, cache_dir=mpi_cache, progress=mpi_progress,
+                          params=params, images=basis_work, keep=None)
+        del basis_work  # the MPIs are built: the working-size photos are not needed again
         bar.close()
+        mpis.set_memory_budget(budget.mpi_cache_bytes(mpis.nbytes(0), DEFAULT_NUM_MPIS))
         stages.seconds["mpi"] = time.perf_counter() - t0
         stages.report("mpi", 1.0)
-        mpi_info = {"planes": mpis.planes, "from_cache": bool(mpis.from_cache), "key": mpis.key[:20]}
+        w_mpi, h_mpi = mpis.size(0)
+        mpi_info = {"planes": mpis.planes, "from_cache": bool(mpis.from_cache), "key": mpis.key[:20],
+                    "width": w_mpi, "height": h_mpi, "max_side": max_side, "cache_over_cap": room}
 
         def render(poses):  # the renderer fills the few uncovered pixels itself (push-pull), coverage reports them
             r = render_views(mpis, score_cam.K, poses, sw, sh, device=device)
@@ -466,9 +539,13 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         else:  # no captured pose rendered in full (cannot happen with own-pose coverage ~1; kept for safety)
             kept, verdict = best, Decision(MOVE, 0.0, 0.0, 0.0)
         t0 = time.perf_counter()
-        full = render_views(mpis, ref.K, pool.cam_from_world[[best, kept]], ref.width, ref.height, device=device).rgb
+        shown_cam = ref.scaled(*working_size(ref.width, ref.height, max_side))  # above the MPIs' size adds no detail
+        full = render_views(mpis, shown_cam.K, pool.cam_from_world[[best, kept]], shown_cam.width, shown_cam.height,
+                            device=device).rgb
         best_rgb, kept_rgb = full[0], full[1]
         stages.seconds["render"] += time.perf_counter() - t0
+        mpi_info["memory"] = mpis.memory_stats()
+        del mpis
 
     # ---- photo scores for the report (the full scorer: quality included), never for the decision
     t0 = time.perf_counter()
@@ -545,6 +622,8 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
                 "heights": np.round(geometry.arc_heights, 6).tolist(), "focus_depth": round(geometry.focus_depth, 6),
                 "subject_world": np.round(geometry.subject_world, 6).tolist()},
         "mpi": mpi_info,
+        "cost": {"estimate": estimate["estimate"] if estimate else None,
+                 "memory_budget_gb": round(budget.gb, 2)},
     }
     extra = {"decision": verdict.decision, "best_captured": kept_doc, "target": target, "why": because,
              "subject": subject.to_json()}
@@ -552,7 +631,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         extra["keep"] = kept_doc
     doc = result_document(best_doc, top_docs, cand_docs, best_basis, dict(stages.seconds), versions,
                           **extra, summary=summary_doc)
-    images_out = {"best": best_rgb, "best_basis": basis_full[kept_view], "kept_render": kept_rgb, "pool": pool,
+    images_out = {"best": best_rgb, "best_basis": scene.load_image(kept_view), "kept_render": kept_rgb, "pool": pool,
                   "geometry": geometry, "basis_poses": basis_poses, "top": top, "best_index": best,
                   "scene_summary": summary(scene)}
     return doc, images_out
@@ -687,7 +766,45 @@ def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int
     return panels
 
 
-def _write_outputs(staging: Path, doc: dict, data: dict, stages: _Stages, t0: float, t_start: float, title: str) -> None:
+def _make_room(root: Path, cap_bytes: int, need_bytes: int, say) -> bool:
+    """Make room for a job about to write ``need_bytes``; True (and a notice) when it alone needs more than the cap."""
+    from server.pipeline import cache as cache_mod
+
+    evicted = cache_mod.enforce_cap(root, cap_bytes, need_bytes)
+    if evicted.removed:
+        say(f"cache: evicted {len(evicted.removed)} least recently used entries ({evicted.freed_bytes / cache_mod.GB:.2f}"
+            f" GB) to make room")
+    if need_bytes > cap_bytes:
+        say(f"cache: this job alone needs about {need_bytes / cache_mod.GB:.1f} GB, more than the cap of "
+            f"{cap_bytes / cache_mod.GB:.1f} GB (--cache-max-gb); it runs, and the cap holds again once it is done")
+        return True
+    return False
+
+
+def _estimate(scene: Scene, ref, params, geometry, refine_budget: int, scoring: tuple[int, int], budget,
+              mpi_cache: Path) -> dict:
+    """The cost model's estimate for this job (``cost.estimate``), with the line shown to the user."""
+    from server.pipeline.cost import Job, describe, estimate
+    from server.pipeline.mpi import cost_factor, load_mpis, mpi_bytes, scene_key, working_size
+    from server.pipeline.render import DEFAULT_NUM_MPIS
+
+    w, h = working_size(ref.width, ref.height, params.max_side)
+    f = cost_factor(w, h, params.cost_width)
+    key = scene_key(scene, params)
+    cached = load_mpis(mpi_cache / f"mpi-{key[:20]}", key) is not None
+    job = Job(views=len(scene.views), photo_width=ref.width, photo_height=ref.height, mpi_width=w, mpi_height=h,
+              sweep_pixels=(w // f) * (h // f), planes=params.planes, neighbors=params.neighbors,
+              candidates=len(geometry) + len(scene.views) + refine_budget, render_width=scoring[0], render_height=scoring[1],
+              num_mpis=DEFAULT_NUM_MPIS, mpi_memory_bytes=budget.mpi_cache_bytes(mpi_bytes(w, h, params.planes),
+                                                                                 DEFAULT_NUM_MPIS),
+              mpis_cached=cached)
+    est = estimate(job)
+    return {"job": job.__dict__, "estimate": est.to_json(), "line": "estimate: " + describe(job, est),
+            "cache_bytes": int(est.cache_gb * 2 ** 30)}
+
+
+def _write_outputs(staging: Path, doc: dict, data: dict, stages: _Stages, t0: float, t_start: float, title: str,
+                   job_cache: Path | None = None) -> None:
     from server.pipeline.heatmap import contact_sheet, heatmap_image, write_png
     from server.pipeline.report import render_report
     from server.pipeline.result import write_json_atomic
@@ -712,4 +829,10 @@ def _write_outputs(staging: Path, doc: dict, data: dict, stages: _Stages, t0: fl
     stages.seconds["report"] = time.perf_counter() - t0
     doc["timings"]["report"] = round(stages.seconds["report"], 3)
     doc["summary"]["total_seconds"] = round(time.perf_counter() - t_start, 3)
+    from server.pipeline.cache import folder_bytes
+
+    cost = doc["summary"].setdefault("cost", {})
+    cost["actual"] = {"seconds": doc["summary"]["total_seconds"],
+                      "peak_rss_gb": round(peak_rss_bytes() / 2 ** 30, 2),
+                      "cache_gb": round(folder_bytes(job_cache) / 2 ** 30, 4) if job_cache is not None else None}
     write_json_atomic(staging / "result.json", doc)

@@ -107,9 +107,16 @@ def render_views(mpis: MPISet, K, cam_from_world, width: int, height: int, devic
     if use_torch_warps(device):
         _render_torch(mpis, Ks, poses, width, height, idx, weights, device, batch_size or 16, rgb, coverage)
     else:
-        for n in range(N):
+        for n in mpi_order(idx):  # poses that share MPIs one after the other: a streamed set loads each MPI ~once
             rgb[n], coverage[n] = _render_one_cpu(mpis, Ks[n], poses[n], width, height, idx[n], weights[n])
     return Rendering(rgb, coverage, idx)
+
+
+def mpi_order(idx: np.ndarray) -> np.ndarray:
+    """An order of the poses (rows of ``idx``, their nearest MPIs) in which consecutive poses share MPIs."""
+    if len(idx) == 0:
+        return np.zeros(0, int)
+    return np.lexsort(np.sort(idx, axis=1).T[::-1])
 
 
 def composite_over(colors: np.ndarray, alphas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,91 @@
+"""What a recommendation will cost, known before it is paid: a simple model of views x pixels x planes x candidates.
+
+    seconds = LOAD x photo megapixels                         (decode + one resize per photo)
+            + SWEEP x views x planes x (neighbours x sweep pixels + LAYER x MPI pixels)   (the MPI build)
+            + RENDER x candidates x planes x blended MPIs x rendered pixels              (warp + composite)
+            + SCORE x candidates + FIXED
+    memory  = BASE + the MPIs held in memory (all of them, or the LRU budget) + the candidates' thumbnails
+            + the build's working set (cost-resolution images and one view's planes)
+    cache   = views x planes x MPI pixels x 4 bytes (uint8 RGBA)
+
+The coefficients were fitted on this project's 2-core CPU machine (flower images_8, the synthetic scene at several
+sizes and fox; ``python -m benchmarks.recommend --sweep`` prints the model beside the measurements); on a busy or faster
+machine the seconds scale accordingly. Poses from structure from motion (a folder of photos) are not in the model.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+LOAD = 0.03  # s per photo megapixel
+SWEEP = 6.0e-8  # s per view x plane x neighbour x sweep pixel
+LAYER = 1.0  # an MPI pixel of pass 2 costs this many sweep pixel-neighbours
+RENDER = 1.1e-8  # s per candidate x plane x MPI x rendered pixel
+SCORE = 0.012  # s per candidate (the viewpoint objective, test-time shifts included)
+FIXED = 6.0  # s: model loading, the decision's jittered renderings, the report
+BASE_BYTES = 900 * 2 ** 20  # the interpreter with torch, onnxruntime and OpenCV loaded, and their working buffers
+GB = 1024 ** 3
+
+
+@dataclass(frozen=True)
+class Job:
+    """The sizes that set a recommendation's cost."""
+
+    views: int
+    photo_width: int
+    photo_height: int
+    mpi_width: int
+    mpi_height: int
+    sweep_pixels: int
+    planes: int
+    neighbors: int
+    candidates: int  # renderings at the scoring size, the refinement's included
+    render_width: int
+    render_height: int
+    num_mpis: int
+    mpi_memory_bytes: int  # the LRU budget for MPIs in memory
+    mpis_cached: bool = False
+
+
+@dataclass(frozen=True)
+class CostEstimate:
+    seconds: float
+    memory_gb: float
+    cache_gb: float
+    stage_seconds: dict
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["seconds"] = round(self.seconds, 1)
+        d["memory_gb"] = round(self.memory_gb, 3)
+        d["cache_gb"] = round(self.cache_gb, 4)
+        d["stage_seconds"] = {k: round(v, 1) for k, v in self.stage_seconds.items()}
+        return d
+
+
+def estimate(job: Job) -> CostEstimate:
+    mpi_pixels = job.mpi_width * job.mpi_height
+    one_mpi = mpi_pixels * job.planes * 4
+    render_pixels = job.render_width * job.render_height
+    stages = {
+        "load": LOAD * job.views * job.photo_width * job.photo_height / 1e6,
+        "mpi": 0.0 if job.mpis_cached else
+        SWEEP * job.views * job.planes * (job.neighbors * job.sweep_pixels + LAYER * mpi_pixels),
+        "render": RENDER * job.candidates * job.planes * job.num_mpis * render_pixels,
+        "score": SCORE * job.candidates,
+        "fixed": FIXED,
+    }
+    resident_mpis = min(job.views * one_mpi, max(job.mpi_memory_bytes, (job.num_mpis + 1) * one_mpi))
+    build = (job.views * job.sweep_pixels * 3 * 4  # the cost-resolution images
+             + 3 * job.neighbors * job.planes * job.sweep_pixels * 4 * 2  # the sweep's cost volumes
+             + job.planes * mpi_pixels * 4 * 4)  # one view's planes being upsampled
+    memory = (BASE_BYTES + resident_mpis + job.candidates * render_pixels * 3
+              + job.views * (mpi_pixels + render_pixels) * 3 + (0 if job.mpis_cached else build))
+    cache = job.views * one_mpi
+    return CostEstimate(sum(stages.values()), memory / GB, cache / GB, stages)
+
+
+def describe(job: Job, est: CostEstimate) -> str:
+    """One line for the user, e.g. "67 photos at 1080x1920: about 150 s, 2.1 GB of memory, 1.9 GB of cache"."""
+    built = "MPIs cached" if job.mpis_cached else f"MPIs at {job.mpi_width}x{job.mpi_height}"
+    return (f"{job.views} photos at {job.photo_width}x{job.photo_height} ({built}, {job.candidates} candidates): "
+            f"about {est.seconds:.0f} s, {est.memory_gb:.1f} GB of memory, {est.cache_gb:.1f} GB of cache")
