@@ -167,7 +167,9 @@ SCHEMAS = {
         "views": {"type": "array", "items": ref("View")}, "plan": ref("Plan"), "coverage": ref("Coverage"),
         "job": {"oneOf": [ref("Job"), {"type": "null"}]},
         "recommendation": {"oneOf": [ref("Recommendation"), {"type": "null"}]},
-        "final": {"type": ["object", "null"]}, "pair_url": {"type": "string"}, "limits": {"type": "object"}}},
+        "final": {"type": ["object", "null"]}, "pair_url": {"type": "string"}, "limits": {"type": "object"},
+        "estimate": {"type": ["object", "null"], "description": "the cost model's estimate of a recommendation on the "
+                     "session's views (seconds, memory_gb, cache_gb, text), before it starts"}}},
     "PlanAnchor": {"type": "object", "required": ["world_from_cam"], "properties": {
         "world_from_cam": M16, "subject_distance_m": {"type": "number", "minimum": 0.2, "maximum": 20},
         "side_m": {"type": "number", "minimum": 0.05, "maximum": 10},

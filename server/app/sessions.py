@@ -94,6 +94,26 @@ POSE_KEYS = ("name", "index", "kind", "cam_from_world", "K", "width", "height", 
              "overall", "rating", "coverage", "photo_overall")
 
 
+def job_estimate(views) -> dict | None:
+    """The cost model's estimate of a recommendation on these views (default settings), shown before it starts."""
+    if len(views) < 3:
+        return None
+    from collections import Counter
+
+    from server.errors import VantageError
+    from server.pipeline.cost import describe, estimate, job_for_photos
+
+    width, height = Counter((int(r["width"]), int(r["height"])) for r in views).most_common(1)[0][0]
+    try:
+        options = current_app.config["RECOMMEND_OPTIONS"]
+        job = job_for_photos(len(views), width, height, **{k: v for k, v in options.items()
+                                                           if k in ("mpi_size", "memory_gb", "planes", "scoring_width")})
+    except (VantageError, ValueError):
+        return None
+    est = estimate(job)
+    return {**est.to_json(), "text": describe(job, est)}
+
+
 def _pick(doc, keys) -> dict | None:
     return {k: doc[k] for k in keys if k in doc} if isinstance(doc, dict) else None
 
@@ -143,7 +163,7 @@ def get_session(session_id: str):
         "id": session_id, "created": row["created"], "view_count": len(views),
         "views": [view_json(session_id, r) for r in views],
         "plan": plans.plan_document(plan), "coverage": coverage, "job": job_json(job),
-        "recommendation": recommendation_summary(result), "final": final,
+        "recommendation": recommendation_summary(result), "final": final, "estimate": job_estimate(views),
         "pair_url": pair_url(session_id, bearer_token()),
         "limits": {"max_views": cfg["MAX_VIEWS"], "max_image_bytes": cfg["MAX_IMAGE_BYTES"],
                    "max_pixels": cfg["MAX_PIXELS"], "guidance_hz": cfg["GUIDANCE_HZ"]},

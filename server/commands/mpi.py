@@ -11,6 +11,16 @@ def add_arguments(parser) -> None:
     parser.add_argument("--neighbors", type=int, default=4, help="views swept against each reference (default 4)")
     parser.add_argument("--device", help="torch device (default: cuda when available, else cpu)")
     parser.add_argument("--cache-dir", metavar="DIR", help="where MPIs are cached (default SCENE_DIR/.vantage-cache)")
+    parser.add_argument("--mpi-size", type=int, default=None, metavar="PX",
+                        help="long side of the MPIs (default 640, as the recommender builds them; 0 = the photos' own)")
+
+
+def scene_max_side(scene, mpi_size, render_long_side: int = 0) -> int:
+    """The MPIs' long side for this scene by the recommender's rule (``mpi.working_max_side``)."""
+    from server.pipeline.mpi import working_max_side
+
+    photo_long = max(max(v.camera.width, v.camera.height) for v in scene.views)
+    return working_max_side(photo_long, render_long_side, mpi_size)
 
 
 def load_scene_arg(path: str, images: str | None = None):
@@ -36,12 +46,13 @@ def run(args) -> int:
     from server.pipeline.mpi import build_mpis
 
     scene = load_scene_arg(args.scene, args.images)
+    scene_max_side(scene, args.mpi_size)  # a bad --mpi-size fails before the progress bar
     with tqdm(total=100, desc="mpi", unit="%", bar_format="{l_bar}{bar}| {elapsed}") as bar:
         def progress(fraction: float) -> None:
             bar.update(round(100 * fraction) - bar.n)
 
         mpis = build_mpis(scene, planes=args.planes, neighbors=args.neighbors, device=args.device,
-                          cache_dir=args.cache_dir, progress=progress)
+                          cache_dir=args.cache_dir, progress=progress, max_side=scene_max_side(scene, args.mpi_size))
     how = "up to date (cached)" if mpis.from_cache else f"built in {mpis.build_seconds:.1f} s"
     w, h = mpis.size(0)
     print(f"{len(mpis)} MPIs x {mpis.planes} planes at {w}x{h}, {how}: {mpis.cache_path or 'not cached'}")

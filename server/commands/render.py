@@ -17,6 +17,9 @@ def add_arguments(parser) -> None:
                         help="nearest MPIs blended (default: the renderer's, 4)")
     parser.add_argument("--device", help="torch device (default: cuda when available, else cpu)")
     parser.add_argument("--cache-dir", metavar="DIR", help="where MPIs are cached (default SCENE_DIR/.vantage-cache)")
+    parser.add_argument("--mpi-size", type=int, default=None, metavar="PX",
+                        help="long side of the MPIs (default 640, or 1.25x the rendering's when that is more; 0 = the "
+                             "photos' own)")
 
 
 def read_pose_file(path: str):
@@ -49,14 +52,15 @@ def run(args) -> int:
     import cv2
     import numpy as np
 
-    from server.commands.mpi import load_scene_arg
+    from server.commands.mpi import load_scene_arg, scene_max_side
     from server.errors import VantageError
     from server.pipeline.mpi import build_mpis
     from server.pipeline.render import DEFAULT_NUM_MPIS, render_views
 
     K, width, height, cam_from_world = read_pose_file(args.pose)
     scene = load_scene_arg(args.scene, args.images)
-    mpis = build_mpis(scene, planes=args.planes, neighbors=args.neighbors, device=args.device, cache_dir=args.cache_dir)
+    mpis = build_mpis(scene, planes=args.planes, neighbors=args.neighbors, device=args.device, cache_dir=args.cache_dir,
+                      max_side=scene_max_side(scene, args.mpi_size, max(width, height)))
     out = render_views(mpis, K, cam_from_world, width, height, device=args.device,
                        num_mpis=args.num_mpis or DEFAULT_NUM_MPIS)
     if not cv2.imwrite(str(args.out), cv2.cvtColor(out.rgb[0], cv2.COLOR_RGB2BGR)):

@@ -89,3 +89,28 @@ def describe(job: Job, est: CostEstimate) -> str:
     built = "MPIs cached" if job.mpis_cached else f"MPIs at {job.mpi_width}x{job.mpi_height}"
     return (f"{job.views} photos at {job.photo_width}x{job.photo_height} ({built}, {job.candidates} candidates): "
             f"about {est.seconds:.0f} s, {est.memory_gb:.1f} GB of memory, {est.cache_gb:.1f} GB of cache")
+
+
+DEFAULT_CANDIDATES = 9 * 5 * 5 + 9 * 3  # the default grid with its 5 orientations and the arc (candidates.py)
+DEFAULT_REFINE = 48
+
+
+def job_for_photos(views: int, width: int, height: int, *, planes: int = 32, neighbors: int = 4,
+                   scoring_width: int = 256, mpi_size: int | None = None, memory_gb: float | None = None,
+                   candidates: int = DEFAULT_CANDIDATES, refine: int = DEFAULT_REFINE) -> Job:
+    """The Job a recommendation with default settings makes of ``views`` photos of ``width x height`` (what the
+    dashboard can estimate before the scene exists: the same rules as the recommender's)."""
+    from server.pipeline.budget import MemoryBudget
+    from server.pipeline.mpi import MPIParams, cost_factor, mpi_bytes, working_max_side, working_size
+    from server.pipeline.render import DEFAULT_NUM_MPIS
+
+    sw = int(scoring_width)
+    sh = max(1, int(round(sw * height / width)))
+    max_side = working_max_side(max(width, height), max(sw, sh), mpi_size)
+    w, h = working_size(width, height, max_side)
+    f = cost_factor(w, h, MPIParams().cost_width)
+    lru = MemoryBudget.from_gb(memory_gb).mpi_cache_bytes(mpi_bytes(w, h, planes), DEFAULT_NUM_MPIS)
+    return Job(views=int(views), photo_width=int(width), photo_height=int(height), mpi_width=w, mpi_height=h,
+               sweep_pixels=(w // f) * (h // f), planes=planes, neighbors=neighbors,
+               candidates=candidates + int(views) + refine, render_width=sw, render_height=sh,
+               num_mpis=DEFAULT_NUM_MPIS, mpi_memory_bytes=lru)

@@ -136,6 +136,7 @@ async function refresh() {
   renderPlan(doc.plan, doc.coverage);
   renderViews(doc.views);
   renderJob(doc.job);
+  $("job-estimate").textContent = doc.estimate ? `Estimate: ${doc.estimate.text}` : "";
   renderResult(doc);
 }
 
