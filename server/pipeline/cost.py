@@ -1,29 +1,45 @@
 """What a recommendation will cost, known before it is paid: a simple model of views x pixels x planes x candidates.
 
-    seconds = LOAD x photo megapixels                         (decode + one resize per photo)
-            + SWEEP x views x planes x (neighbours x sweep pixels + LAYER x MPI pixels)   (the MPI build)
-            + RENDER x candidates x planes x blended MPIs x rendered pixels              (warp + composite)
-            + SCORE x candidates + FIXED
-    memory  = BASE + the MPIs held in memory (all of them, or the LRU budget) + the candidates' thumbnails
-            + the build's working set (cost-resolution images and one view's planes)
-    cache   = views x planes x MPI pixels x 4 bytes (uint8 RGBA)
+    cpu seconds = LOAD x photo megapixels                        (decode + one resize per photo)
+                + SWEEP x views x planes x (neighbours x sweep pixels + LAYER x MPI pixels)   (the MPI build)
+                + RENDER x candidates x planes x blended MPIs x rendered pixels              (warp + composite)
+                + SCORE x candidates + FIXED
+    seconds     = cpu seconds / PARALLEL x busy,  busy = max(1, load average / cores) ** BUSY_EXPONENT
+    memory      = BASE + the MPIs held in memory (all of them, or the LRU budget) + the candidates' thumbnails
+                + the build's working set (cost-resolution images and one view's planes)
+    cache       = views x planes x MPI pixels x 4 bytes (uint8 RGBA)
 
-The coefficients were fitted on this project's 2-core CPU machine (flower images_8, the synthetic scene at several
-sizes and fox; ``python -m benchmarks.recommend --sweep`` prints the model beside the measurements); on a busy or faster
-machine the seconds scale accordingly. Poses from structure from motion (a folder of photos) are not in the model.
+It covers the job from the MPIs on (the estimate is made once the scene's poses and bounds are known; structure from
+motion or the triangulation of bounds come before it). The CPU coefficients were fitted on this project's 2-core
+machine to the measured CPU seconds of fox (67 x 1080x1920) and flower images_8 (34 x 504x378), split by their stage
+times: SWEEP came out at 5.4e-8 and 5.5e-8, RENDER at 1.4e-8 and 1.8e-8 (a candidate whose cheap coverage pre-check
+fails costs less, so the scene's share of those moves it). The wall-clock seconds assume torch and OpenCV keep
+PARALLEL cores busy on an otherwise idle machine, and scale with the load average the way fox and flower did at a load
+of 10-12 (wall = 2.0 x CPU). ``python -m benchmarks.recommend --sweep`` prints the model beside the measurements.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass
 
-LOAD = 0.03  # s per photo megapixel
-SWEEP = 6.0e-8  # s per view x plane x neighbour x sweep pixel
+LOAD = 0.03  # cpu s per photo megapixel
+SWEEP = 5.4e-8  # cpu s per view x plane x neighbour x sweep pixel
 LAYER = 1.0  # an MPI pixel of pass 2 costs this many sweep pixel-neighbours
-RENDER = 1.1e-8  # s per candidate x plane x MPI x rendered pixel
-SCORE = 0.012  # s per candidate (the viewpoint objective, test-time shifts included)
-FIXED = 6.0  # s: model loading, the decision's jittered renderings, the report
+RENDER = 1.55e-8  # cpu s per candidate x plane x MPI x rendered pixel
+SCORE = 0.025  # cpu s per candidate (the viewpoint objective with its test-time shifts; ~0.038 per full rendering)
+FIXED = 5.0  # cpu s: model loading, the report
+PARALLEL = 1.3  # cores kept busy on an idle 2-core machine
+BUSY_EXPONENT = 0.6
 BASE_BYTES = 900 * 2 ** 20  # the interpreter with torch, onnxruntime and OpenCV loaded, and their working buffers
 GB = 1024 ** 3
+
+
+def busy_factor(load: float | None = None, cores: int | None = None) -> float:
+    """How much slower than on an idle machine a job runs now (1 when the load average is below the cores)."""
+    cores = cores or os.cpu_count() or 1
+    if load is None:
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    return max(1.0, load / cores) ** BUSY_EXPONENT
 
 
 @dataclass(frozen=True)
@@ -48,21 +64,26 @@ class Job:
 
 @dataclass(frozen=True)
 class CostEstimate:
-    seconds: float
+    seconds: float  # wall clock, at the machine's load when estimated
+    cpu_seconds: float
     memory_gb: float
     cache_gb: float
-    stage_seconds: dict
+    stage_seconds: dict  # cpu seconds per stage
+    busy: float = 1.0
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["seconds"] = round(self.seconds, 1)
+        d["cpu_seconds"] = round(self.cpu_seconds, 1)
+        d["busy"] = round(self.busy, 2)
         d["memory_gb"] = round(self.memory_gb, 3)
         d["cache_gb"] = round(self.cache_gb, 4)
         d["stage_seconds"] = {k: round(v, 1) for k, v in self.stage_seconds.items()}
         return d
 
 
-def estimate(job: Job) -> CostEstimate:
+def estimate(job: Job, busy: float | None = None) -> CostEstimate:
+    """The job's cost; ``busy`` (default: from the load average now) scales the wall-clock seconds."""
     mpi_pixels = job.mpi_width * job.mpi_height
     one_mpi = mpi_pixels * job.planes * 4
     render_pixels = job.render_width * job.render_height
@@ -81,14 +102,17 @@ def estimate(job: Job) -> CostEstimate:
     memory = (BASE_BYTES + resident_mpis + job.candidates * render_pixels * 3
               + job.views * (mpi_pixels + render_pixels) * 3 + (0 if job.mpis_cached else build))
     cache = job.views * one_mpi
-    return CostEstimate(sum(stages.values()), memory / GB, cache / GB, stages)
+    busy = busy_factor() if busy is None else float(busy)
+    cpu = sum(stages.values())
+    return CostEstimate(cpu / PARALLEL * busy, cpu, memory / GB, cache / GB, stages, busy)
 
 
 def describe(job: Job, est: CostEstimate) -> str:
     """One line for the user, e.g. "67 photos at 1080x1920: about 150 s, 2.1 GB of memory, 1.9 GB of cache"."""
     built = "MPIs cached" if job.mpis_cached else f"MPIs at {job.mpi_width}x{job.mpi_height}"
+    busy = f" (the machine is busy: x{est.busy:.1f})" if est.busy > 1.05 else ""
     return (f"{job.views} photos at {job.photo_width}x{job.photo_height} ({built}, {job.candidates} candidates): "
-            f"about {est.seconds:.0f} s, {est.memory_gb:.1f} GB of memory, {est.cache_gb:.1f} GB of cache")
+            f"about {est.seconds:.0f} s{busy}, {est.memory_gb:.1f} GB of memory, {est.cache_gb:.1f} GB of cache")
 
 
 DEFAULT_CANDIDATES = 9 * 5 * 5 + 9 * 3  # the default grid with its 5 orientations and the arc (candidates.py)

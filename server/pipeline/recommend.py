@@ -833,6 +833,7 @@ def _write_outputs(staging: Path, doc: dict, data: dict, stages: _Stages, t0: fl
 
     cost = doc["summary"].setdefault("cost", {})
     cost["actual"] = {"seconds": doc["summary"]["total_seconds"],
+                      "seconds_after_poses": round(doc["summary"]["total_seconds"] - stages.seconds["poses"], 3),
                       "peak_rss_gb": round(peak_rss_bytes() / 2 ** 30, 2),
                       "cache_gb": round(folder_bytes(job_cache) / 2 ** 30, 4) if job_cache is not None else None}
     write_json_atomic(staging / "result.json", doc)
