@@ -98,3 +98,18 @@ def test_memory_budget():
     for bad in (0.1, float("nan"), -3):
         with pytest.raises(VantageError):
             MemoryBudget.from_gb(bad)
+
+
+def test_accelerator_path_streams_alike(tmp_path, monkeypatch):
+    """The torch (accelerator) path, forced on the CPU: batches in MPI order, a bounded device cache, same pixels."""
+    monkeypatch.setenv("VANTAGE_WARP", "torch")
+    scene, _ = plane_scene(tmp_path / "scene")
+    build_mpis(scene, planes=PLANES, cache_dir=tmp_path / "cache")
+    streamed = build_mpis(scene, planes=PLANES, cache_dir=tmp_path / "cache")
+    streamed.set_memory_budget(3 * streamed.nbytes(0))
+    unbounded = build_mpis(scene, planes=PLANES, use_cache=False)
+    poses = np.stack([translation_pose(x, y) for x in (0.3, -0.3, 0.0) for y in (0.2, -0.2)])
+    out = render_views(streamed, K, poses, 48, 36, num_mpis=2, batch_size=2)
+    ref = render_views(unbounded, K, poses, 48, 36, num_mpis=2, batch_size=6)
+    np.testing.assert_allclose(out.rgb.astype(int), ref.rgb.astype(int), atol=1)
+    np.testing.assert_allclose(out.coverage, ref.coverage, atol=1e-5)

@@ -17,9 +17,11 @@ import torch
 from server.errors import VantageError
 from server.pipeline.geometry import camera_center, viewing_direction
 from server.pipeline.homography import plane_homographies, resolve_device, use_torch_warps, warp_cv2, warp_torch
-from server.pipeline.mpi import MPISet, pose_distances
+from server.pipeline.budget import ByteLRU
+from server.pipeline.mpi import MPIPlanes, MPISet, pose_distances
 
 DEFAULT_NUM_MPIS = 4  # 3: -0.3 dB on held-out views, 20 % faster (measured)
+DEVICE_CACHE_BYTES = 2 * 2 ** 30  # MPIs kept on the accelerator for an in-memory (not streamed) set
 
 
 @dataclass
@@ -187,9 +189,13 @@ def fill_holes(rgb: np.ndarray, weight: np.ndarray, threshold: float = 0.5) -> n
 def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, batch_size, rgb, coverage):
     """Accelerator path: per MPI, all poses that use it warped together with ``grid_sample``."""
     N = len(poses)
-    cache: dict = {}
+    # the device copies of the MPIs (and levels) in use, bounded like the set's own memory; batches of poses that
+    # share MPIs, so each is copied to the device about once
+    memory = mpis.rgba.memory.max_bytes if isinstance(mpis.rgba, MPIPlanes) else DEVICE_CACHE_BYTES
+    cache = ByteLRU(memory)
+    order = mpi_order(idx)
     for start in range(0, N, batch_size):
-        sel = np.arange(start, min(N, start + batch_size))
+        sel = order[start:start + batch_size]
         num = torch.zeros((len(sel), 3, height, width), device=device)
         seen = torch.zeros((len(sel), height, width), device=device)
         den = torch.zeros((len(sel), height, width), device=device)
@@ -198,10 +204,12 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
             rows, slots = np.nonzero(idx[sel] == s)
             W_s, _ = mpis.size(s)
             factor = _level_factor(W_s, width)
-            if (s, factor) not in cache:
+            entry = cache.get((s, factor))
+            if entry is None:
                 rgba, K_s = mpis.level(s, factor)
-                cache[(s, factor)] = (torch.as_tensor(np.asarray(rgba), device=device).permute(0, 3, 1, 2), K_s)
-            planes, K_s = cache[(s, factor)]
+                entry = (torch.as_tensor(np.asarray(rgba), device=device).permute(0, 3, 1, 2), K_s)
+                cache[(s, factor)] = entry
+            planes, K_s = entry
             Hs = np.stack([plane_homographies(Ks[sel[r]], poses[sel[r]], K_s, mpis.cam_from_world[s],
                                               mpis.depths[s], plane_in="b") for r in rows])  # (n, D, 3, 3)
             Hs = torch.as_tensor(Hs, dtype=torch.float32, device=device)
