@@ -79,8 +79,11 @@ def sweep(args) -> dict:
             if args.mpi_size is not None:
                 cmd += ["--mpi-size", str(args.mpi_size)]
             print(f"sweep: running {' '.join(cmd[1:])}", file=sys.stderr)
-            out = subprocess.run(cmd, check=True, stdout=subprocess.PIPE, text=True).stdout
-            doc = json.loads(out.strip().splitlines()[-1])
+            proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+            if proc.returncode != 0:  # one failed point does not lose the others
+                rows.append({"photos": photos, "size": [width, height], "error": f"exit code {proc.returncode}"})
+                continue
+            doc = json.loads(proc.stdout.strip().splitlines()[-1])
             est = doc.get("estimate") or {}
             rows.append({"megapixels": round(width * height / 1e6, 2), "photos": photos, "size": [width, height],
                          "total_seconds": doc["total_seconds"], "cpu_seconds": doc["cpu_seconds"],
@@ -91,6 +94,7 @@ def sweep(args) -> dict:
                          "estimated_cache_mb": round(est["cache_gb"] * 1024) if est else None,
                          "mpi_size": doc.get("mpi_size"), "stage_seconds": doc["stage_seconds"],
                          "decision": doc["decision"], "load_average_1min": doc["load_average_1min"]})
+            print("sweep row: " + json.dumps(rows[-1]), file=sys.stderr, flush=True)
             shutil.rmtree(scene, ignore_errors=True)
     return {"sweep": rows, "cpus": os.cpu_count()}
 

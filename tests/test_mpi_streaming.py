@@ -113,3 +113,19 @@ def test_accelerator_path_streams_alike(tmp_path, monkeypatch):
     ref = render_views(unbounded, K, poses, 48, 36, num_mpis=2, batch_size=6)
     np.testing.assert_allclose(out.rgb.astype(int), ref.rgb.astype(int), atol=1)
     np.testing.assert_allclose(out.coverage, ref.coverage, atol=1e-5)
+
+
+def test_levels_do_not_push_full_size_mpis_into_memory(tmp_path):
+    """Renderings smaller than the MPIs use a downsampled level; computing it must not keep the full-size MPI, so
+    a budget that holds every level but not every MPI never recomputes a level."""
+    scene, _ = plane_scene(tmp_path / "scene")
+    build_mpis(scene, planes=PLANES, cache_dir=tmp_path / "cache")
+    streamed = build_mpis(scene, planes=PLANES, cache_dir=tmp_path / "cache")
+    level_bytes = mpi_bytes(W // 2, H // 2, PLANES)
+    streamed.set_memory_budget(int(9.5 * level_bytes))  # all 9 levels (and their K); full-size MPIs are 4x bigger
+    poses = np.stack([translation_pose(x, y) for x in (-0.3, 0.0, 0.3) for y in (-0.2, 0.2)])
+    for _ in range(3):
+        render_views(streamed, K, poses, W // 2, H // 2)
+    memory = streamed.rgba.memory
+    assert memory.misses <= 2 * 9  # each level computed once (a level miss and a source miss), whatever the passes
+    assert all(key[0] != "planes" for key in memory._items)

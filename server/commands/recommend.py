@@ -147,9 +147,11 @@ def print_result(doc: dict, out_dir, as_json: bool) -> None:
     actual = (s.get("cost") or {}).get("actual")
     if actual:
         est = (s.get("cost") or {}).get("estimate") or {}
-        said = f" (estimated {est['seconds']:.0f} s, {est['memory_gb']:.1f} GB)" if est else ""
-        print(f"actual: {actual['seconds']:.0f} s, {actual['peak_rss_gb']:.1f} GB peak memory, "
-              f"{actual['cache_gb'] or 0:.1f} GB of cache{said}", file=sys.stderr)
+        from server.pipeline.cost import size_text
+
+        said = f" (estimated {est['seconds']:.0f} s, {size_text(est['memory_gb'])})" if est else ""
+        print(f"actual: {actual['seconds']:.0f} s, {size_text(actual['peak_rss_gb'])} peak memory, "
+              f"{size_text(actual['cache_gb'] or 0)} of cache{said}", file=sys.stderr)
     print(f"report: {(out_dir / 'report.html').resolve()}")
 
 

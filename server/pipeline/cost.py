@@ -107,12 +107,17 @@ def estimate(job: Job, busy: float | None = None) -> CostEstimate:
     return CostEstimate(cpu / PARALLEL * busy, cpu, memory / GB, cache / GB, stages, busy)
 
 
+def size_text(gb: float) -> str:
+    """A size for people: GB, or MB below 0.1 GB."""
+    return f"{gb:.1f} GB" if gb >= 0.1 else f"{gb * 1024:.0f} MB"
+
+
 def describe(job: Job, est: CostEstimate) -> str:
     """One line for the user, e.g. "67 photos at 1080x1920: about 150 s, 2.1 GB of memory, 1.9 GB of cache"."""
     built = "MPIs cached" if job.mpis_cached else f"MPIs at {job.mpi_width}x{job.mpi_height}"
     busy = f" (the machine is busy: x{est.busy:.1f})" if est.busy > 1.05 else ""
     return (f"{job.views} photos at {job.photo_width}x{job.photo_height} ({built}, {job.candidates} candidates): "
-            f"about {est.seconds:.0f} s{busy}, {est.memory_gb:.1f} GB of memory, {est.cache_gb:.1f} GB of cache")
+            f"about {est.seconds:.0f} s{busy}, {size_text(est.memory_gb)} of memory, {size_text(est.cache_gb)} of cache")
 
 
 DEFAULT_CANDIDATES = 9 * 5 * 5 + 9 * 3  # the default grid with its 5 orientations and the arc (candidates.py)

@@ -171,7 +171,9 @@ class MPISet:
         cached = self._levels.get((i, factor))
         if cached is not None:
             return cached
-        rgba = np.asarray(self.rgba[i])
+        # a streamed set reads the source without keeping it: the renderings need the level, and full-size MPIs
+        # pushing the levels out of the LRU made every pass recompute them (time superlinear in the views)
+        rgba = self.rgba.source(i) if isinstance(self.rgba, MPIPlanes) else np.asarray(self.rgba[i])
         D, H, W, _ = rgba.shape
         w, h = max(1, W // factor), max(1, H // factor)
         out = np.empty((D, h, w, 4), np.uint8)
@@ -208,6 +210,11 @@ class MPIPlanes:
 
     def __len__(self) -> int:
         return len(self.paths)
+
+    def source(self, i: int) -> np.ndarray:
+        """MPI ``i`` from memory when it is there, else memory-mapped from its file (not kept in the LRU)."""
+        value = self.memory.get(("planes", int(i)))
+        return value if value is not None else np.load(self.paths[int(i)], mmap_mode="r")
 
     def __getitem__(self, i: int) -> np.ndarray:
         i = int(i)

@@ -478,6 +478,9 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         params = MPIParams(planes=int(planes), max_side=max_side)
         estimate = _estimate(scene, ref, params, geometry, refine_budget, (sw, sh), budget, mpi_cache)
         say(estimate["line"])
+        if estimate["estimate"]["memory_gb"] > budget.gb:
+            say(f"memory: the estimate is above the budget of {budget.gb:.1f} GB (--memory-gb): the MPIs held in memory "
+                f"are already at their minimum; a smaller --mpi-size or fewer photos would fit")
         room = _make_room(cache_root, cap_bytes, 0 if estimate["job"]["mpis_cached"] else estimate["cache_bytes"], say)
         mpis = build_mpis(scene, planes=planes, device=device, cache_dir=mpi_cache, progress=mpi_progress,
                           params=params, images=basis_work, keep=None)
