@@ -162,7 +162,9 @@ def main(argv: list[str] | None = None) -> int:
         "total_seconds": round(total, 2),
         "cpu_seconds": round(cpu_seconds() - c0, 2),
         "peak_rss_mb": peak_rss_mb(),
-        "cache_mb": folder_mb(cache if cache is not None else default_cache_dir(source)),
+        # the job's cache at its end (before the cap's between-jobs eviction), and what the eviction left
+        "cache_mb": round(float((cost.get("actual") or {}).get("cache_gb") or 0.0) * 1024, 1),
+        "cache_mb_after": folder_mb(cache if cache is not None else default_cache_dir(source)),
         "stage_seconds": {k: round(float(v), 2) for k, v in doc["timings"].items()},
         "seconds_after_poses": round(total - float(doc["timings"].get("poses", 0.0)), 2),
         "estimate": cost.get("estimate"), "memory_budget_gb": cost.get("memory_budget_gb"),
