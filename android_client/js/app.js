@@ -12,6 +12,9 @@ const params = new URLSearchParams(location.search);
 const FRAME_MAX = Math.max(64, Number(params.get("frame")) || 1280);
 const GUIDANCE_HZ = Math.min(30, Math.max(10, Number(params.get("hz")) || 15));
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+/** ``promise``, or an Error after ``ms`` (a camera or a network call must never leave the app waiting for ever). */
+const withTimeout = (promise, ms, what) => Promise.race([promise,
+  new Promise((_, reject) => setTimeout(() => reject(new Error(`${what} did not answer within ${Math.round(ms / 1000)} s`)), ms))]);
 
 const S = {
   mode: "intro", api: null, queue: null, plan: null, coverage: null, viewCount: 0, support: null,
@@ -19,7 +22,10 @@ const S = {
   autoBlockSeq: 0, guidanceSeq: 0, pending: { view: 0, final: 0 }, guiding: false, lastInstr: null,
   lastCaptureInstr: null, edge: new AlignmentEdge(), result: null, bestUrl: null, finalUrl: null,
   anchored: false, video: null, liveBusy: false, lastLive: 0,
+  arSession: null,  // the id of the current XR session: every pose sent carries it (its AR world)
+  reloc: null,  // while a new AR session finds where it is in the scene (relocalization)
 };
+const RELOC_STEP_M = 0.12;  // between relocalization photos: enough baseline to check the scale and agreement
 
 function setMode(mode) {
   S.mode = mode;
@@ -87,6 +93,7 @@ function renderProgress() {
     ? `${done.size} / ${total} plan views · ${S.viewCount} photos`
     : `${S.viewCount} photos`;
   $("find-best").disabled = S.viewCount === 0;
+  $("find-best").hidden = S.viewCount === 0;  // nothing to find yet: not a dimmed button to wonder about
   $("find-best").classList.toggle("ready", allPlanDone());
   const grid = $("grid");
   const cells = (S.plan && Array.isArray(S.plan.cells)) ? S.plan.cells : [];
@@ -145,22 +152,43 @@ async function boot() {
   window.addEventListener("online", () => S.queue.kick());
   S.queue.kick();
 
-  try {
-    const doc = await S.api.session();
+  // Offline (or the server down): say so, keep retrying, and go on by itself when the server answers again.
+  let doc = null;
+  const offline = li("", "bad");
+  while (!doc) {
+    try {
+      doc = await S.api.session();
+    } catch (err) {
+      if (err instanceof ApiError && (err.status === 401 || err.status === 404)) {
+        items.push(li("The pairing link is not valid any more: create a new session on the dashboard and scan its QR code.", "bad"));
+        checks.replaceChildren(...items);
+        return;
+      }
+      offline.textContent = `Offline: the server did not answer (${err.message}). Photos already taken wait on this phone ` +
+        "and upload when the network is back. Retrying…";
+      checks.replaceChildren(...items, offline);
+      $("retry").hidden = false;
+      await waitForRetry(3000);
+    }
+  }
+  $("retry").hidden = true;
+  checks.replaceChildren(...items);
+  {
     S.plan = doc.plan;
     S.coverage = doc.coverage;
     S.viewCount = doc.view_count || 0;
     S.anchored = S.viewCount > 0;
     $("session-line").textContent = `Session ${pairing.sessionId} · ${S.viewCount} photos so far`;
     if (doc.recommendation) S.result = doc.recommendation;
-  } catch (err) {
-    items.push(li(err instanceof ApiError && (err.status === 401 || err.status === 404)
-      ? "The pairing link is not valid any more: create a new session on the dashboard and scan its QR code."
-      : `The server did not answer (${err.message}). Check that the phone can reach it.`, "bad"));
-    checks.replaceChildren(...items);
-    return;
   }
-  $("start-ar").disabled = !support.ar;
+  S.phone = phoneId();
+  if (!(await claimPhone(false, items))) {
+    $("take-over").hidden = false;
+    $("take-over").addEventListener("click", async () => {
+      if (await claimPhone(true, items)) { $("take-over").hidden = true; $("start-ar").disabled = !support.ar; }
+    });
+  }
+  $("start-ar").disabled = !support.ar || !$("take-over").hidden;
   $("start-photo").hidden = !support.degraded;
   $("start-ar").addEventListener("click", () => startAR().catch((e) => fatal(`AR could not start: ${e.message}`)));
   $("start-photo").addEventListener("click", () => startPhoto().catch((e) => fatal(`The camera could not start: ${e.message}`)));
@@ -169,8 +197,53 @@ async function boot() {
   $("exit").addEventListener("click", () => exit());
   $("preview-toggle").addEventListener("click", () => { $("preview").hidden = !$("preview").hidden; });
   $("guide-back").addEventListener("click", () => startFinalGuidance().catch((e) => banner(`No guidance: ${e.message}`)));
+  $("see-report").addEventListener("click", () => openReport());
+  $("new-session").addEventListener("click", () => newSession());
+  $("reanchor-here").addEventListener("click", () => reanchor("first_photo"));
+  $("reanchor-restart").addEventListener("click", () => reanchor("restart"));
   $("error-retry").addEventListener("click", () => location.reload());
   renderProgress();
+}
+
+/** Resolves after ``ms``, or at once when the network comes back or the user taps Retry. */
+function waitForRetry(ms) {
+  return new Promise((resolve) => {
+    const done = () => { clearTimeout(timer); window.removeEventListener("online", done); $("retry").removeEventListener("click", done); resolve(); };
+    const timer = setTimeout(done, ms);
+    window.addEventListener("online", done);
+    $("retry").addEventListener("click", done);
+  });
+}
+
+/** This tab's phone id (kept across reloads): one phone guides a session at a time. */
+function phoneId() {
+  try {
+    const old = sessionStorage.getItem("vantage.phone");
+    if (old) return old;
+    const id = newArSessionId().replace(/^ar-/, "phone-");
+    sessionStorage.setItem("vantage.phone", id);
+    return id;
+  } catch {
+    return newArSessionId().replace(/^ar-/, "phone-");
+  }
+}
+
+async function claimPhone(takeOver, items) {
+  try {
+    await S.api.claimPhone(S.phone, takeOver);
+    $("checks").replaceChildren(...items);
+    return true;
+  } catch (err) {
+    const text = err instanceof ApiError && err.code === "another_phone_active"
+      ? "Another phone is guiding this session now. Take over to continue on this phone (the other one stops)."
+      : `Could not join the session: ${err.message}`;
+    const e = document.createElement("li");
+    e.textContent = text;
+    e.className = "bad";
+    e.id = "phone-busy";
+    $("checks").replaceChildren(...items, e);
+    return false;
+  }
 }
 
 function safeStorage() {
@@ -203,6 +276,17 @@ async function startAR() {
   const features = session.enabledFeatures ? Array.from(session.enabledFeatures) : null;
   const cameraAccess = features ? features.includes("camera-access") : false;
   const binding = cameraAccess && typeof XRWebGLBinding === "function" ? new XRWebGLBinding(session, gl) : null;
+  // A new XR session has a new world origin: the server registers it (the first one defines the scene frame)
+  // or asks for relocalization; its poses are never mixed in before that.
+  S.arSession = newArSessionId();
+  let reg;
+  try {
+    reg = await S.api.startArSession(S.arSession);
+  } catch (err) {
+    session.end().catch(() => {});
+    throw err;
+  }
+  S.anchored = !(reg.registered && reg.method === "origin" && S.viewCount === 0);
   S.xr = { session, gl, baseLayer, refSpace, binding, cameraAccess, ending: false };
   session.addEventListener("end", () => onXREnd());
   document.body.classList.add("in-ar");
@@ -215,9 +299,17 @@ async function startAR() {
   } else {
     banner("");
   }
-  S.result && S.result.best ? await enterFinal() : enterCapture();
   session.requestAnimationFrame(onXRFrame);
+  if (!reg.registered) enterRelocalize(reg);
+  else if (S.result && S.result.best) await enterFinal();
+  else enterCapture();
   startGuidance();
+}
+
+function newArSessionId() {
+  const b = new Uint8Array(8);
+  (globalThis.crypto || { getRandomValues: (a) => a.map(() => Math.floor(Math.random() * 256)) }).getRandomValues(b);
+  return "ar-" + Array.from(b, (x) => x.toString(16).padStart(2, "0")).join("");
 }
 
 function onXRFrame(t, frame) {
@@ -231,11 +323,11 @@ function onXRFrame(t, frame) {
     return;
   }
   const view = pose.views[0];
-  const snap = snapshotView(view, xr.baseLayer.getViewport(view));
+  const snap = { ...snapshotView(view, xr.baseLayer.getViewport(view)), ar_session: S.arSession };
   S.latest = snap;
   if (!S.anchored) {
     S.anchored = true;
-    S.api.anchorPlan(snap.world_from_cam).then((doc) => {
+    S.api.anchorPlan(snap.world_from_cam, S.arSession).then((doc) => {
       S.plan = doc.plan; S.coverage = doc.coverage; renderProgress();
     }).catch((e) => banner(`Could not anchor the capture plan: ${e.message}`));
   }
@@ -270,14 +362,16 @@ async function takeARPhoto(view, snap) {
       photo = { blob: await pixelsToJpeg(px), width: px.width, height: px.height, source: "xr-camera" };
     } else if (S.camera) {
       const size = frameSizeForViewport(snap.viewport, FRAME_MAX);
-      photo = { ...(await S.camera.frame(snap, size)), source: "test-camera" };
+      photo = { ...(await withTimeout(S.camera.frame(snap, size), 20000, "the camera")), source: "test-camera" };
     } else {
       throw new Error("no camera image in AR on this phone (camera-access was not granted)");
     }
     const meta = packViewMeta(snap, photo, { timestamp: Date.now() / 1000, idempotencyKey: newIdempotencyKey() });
-    await enqueuePhoto(req.kind, photo.blob, meta);
+    if (req.kind === "reloc") await sendRelocalizePhoto(photo, meta);
+    else await enqueuePhoto(req.kind, photo.blob, meta);
   } catch (err) {
     S.autoBlockSeq = S.guidanceSeq;
+    if (S.reloc) S.reloc.busy = false;
     banner(`Photo failed: ${err.message}`);
   } finally {
     S.captureBusy = false;
@@ -296,9 +390,9 @@ function flash() {
   o.animate([{ background: "rgba(255,255,255,0.7)" }, { background: "rgba(255,255,255,0)" }], { duration: 250 });
 }
 
-function requestCapture(reason) {
+function requestCapture(reason, kindOverride = null) {
   if (S.captureRequest || S.captureBusy) return;
-  const kind = S.mode === "final" || S.mode === "photo-final" ? "final" : "view";
+  const kind = kindOverride || (S.mode === "final" || S.mode === "photo-final" ? "final" : "view");
   S.autoBlockSeq = Infinity;  // no new auto capture until this one is on the server
   S.captureRequest = { kind, reason };
 }
@@ -328,6 +422,7 @@ function onUploadFailed(item, status, body) {
   S.autoBlockSeq = S.guidanceSeq;
   const msg = body && body.error ? body.error.message : `HTTP ${status}`;
   banner(`The server refused a photo: ${msg}`);
+  if (body && body.error && body.error.code === "ar_session_unregistered") relocalizeAgain();
 }
 
 // ---------- guidance ----------
@@ -339,6 +434,7 @@ function enterCapture() {
   $("job").hidden = true;
   $("result").hidden = true;
   $("decision").hidden = true;
+  $("reanchor").hidden = true;
   showInstruction(null);
 }
 
@@ -354,11 +450,20 @@ function startGuidance() {
         const seq = ++S.guidanceSeq;
         const sentAt = performance.now();
         try {
-          const instr = await S.api.guidance(guidanceBody(S.latest, mode));
+          const instr = await S.api.guidance({ ...guidanceBody(S.latest, mode), phone: S.phone });
           if (S.mode === mode || (mode === "final" && S.mode === "final")) onInstruction(instr, seq, sentAt, mode);
           interval = 1000 / GUIDANCE_HZ;
         } catch (err) {
           if (err instanceof ApiError && err.status === 429) interval = Math.min(1000, interval * 1.5);
+          else if (err instanceof ApiError && err.code === "ar_session_unregistered") relocalizeAgain();
+          else if (err instanceof ApiError && err.code === "another_phone_active") {
+            showMessage("Another phone took over this session", "hold", "⚠");
+            banner("Another phone is guiding this session now. Exit and take over to continue on this phone.");
+            interval = 2000;
+          } else if (!(err instanceof ApiError)) {
+            showMessage("Offline: photos wait on the phone and upload when the network is back", "hold", "⚠");
+            interval = Math.min(2000, interval * 1.5);
+          }
           else if (err instanceof ApiError && err.status === 409) showMessage(err.message, "hold", "⚠");
           else showMessage(`No guidance: ${err.message}`, "hold", "⚠");
         }
@@ -379,6 +484,139 @@ function onInstruction(instr, seq, sentAt, mode) {
   }
   showInstruction(instr, { seq, sentAt });
   if (instr && instr.capture && seq > S.autoBlockSeq && !S.pending.view && !S.pending.final) requestCapture("auto");
+}
+
+// ---------- a new AR session: relocalization (or, before 3 photos, an explicit re-anchoring) ----------
+
+function enterRelocalize(reg) {
+  setMode("relocalize");
+  S.edge = new AlignmentEdge();
+  for (const id of ["preview", "job", "result", "decision", "reanchor"]) $(id).hidden = true;
+  S.reloc = { arSession: S.arSession, busy: false, last: null, localized: 0, failures: 0 };
+  if (!(reg.relocalize && reg.relocalize.possible)) { showReanchor(reg); return; }
+  showMessage("New AR session: point the phone at the subject and hold still", "hold", "◎");
+  relocalizeLoop(S.reloc);
+}
+
+function relocalizeAgain() {
+  if (!S.xr || S.reloc || !(S.mode === "capture" || S.mode === "final")) return;
+  S.api.startArSession(S.arSession).then((reg) => (reg.registered ? null : enterRelocalize(reg)))
+    .catch((e) => banner(`Could not check the AR session: ${e.message}`));
+}
+
+const gap = (a, b) => Math.hypot(a[12] - b[12], a[13] - b[13], a[14] - b[14]);
+const turn = (a, b) => {
+  let tr = 0;
+  for (let i = 0; i < 3; i++) for (let k = 0; k < 3; k++) tr += a[i * 4 + k] * b[i * 4 + k];
+  return (Math.acos(Math.min(1, Math.max(-1, (tr - 1) / 2))) * 180) / Math.PI;
+};
+
+/** Takes a photo whenever the phone is steady; between localized photos, asks for a small step sideways. */
+async function relocalizeLoop(r) {
+  let prev = null;
+  let steadySince = performance.now();
+  while (S.reloc === r && S.mode === "relocalize") {
+    await sleep(150);
+    if (S.reloc !== r || S.mode !== "relocalize") break;
+    const cur = S.latest;
+    if (!cur || r.busy || S.captureRequest || S.captureBusy) continue;
+    const now = performance.now();
+    if (prev && (gap(prev.world_from_cam, cur.world_from_cam) > 0.005 || turn(prev.world_from_cam, cur.world_from_cam) > 0.5)) steadySince = now;
+    prev = cur;
+    if (r.last) {
+      const d = gap(r.last, cur.world_from_cam);
+      if (d < RELOC_STEP_M) {
+        const cm = Math.max(1, Math.round((RELOC_STEP_M + 0.03 - d) * 100));
+        showInstruction({ aligned: false, capture: false, position_error_m: cm / 100, angle_error_deg: 0,
+          steps: [{ action: "move_left", amount: cm, unit: "cm" }], text: `Move left ${cm} cm` }, { sentAt: now });
+        $("instruction-detail").textContent = "keep the subject in view: one more photo from a little aside";
+        steadySince = now;
+        continue;
+      }
+    }
+    if (now - steadySince < 500) {
+      showMessage(r.last ? "Hold still" : "Point the phone at the subject and hold still", "hold", "◎");
+      continue;
+    }
+    showMessage("Hold still: finding where the phone is…", "hold", "…");
+    r.busy = true;
+    requestCapture("auto", "reloc");  // taken on the next XR frame, sent by sendRelocalizePhoto
+  }
+}
+
+async function sendRelocalizePhoto(photo, meta) {
+  const r = S.reloc;
+  if (!r) { S.autoBlockSeq = S.guidanceSeq; return; }
+  flash();
+  try {
+    const reply = await withTimeout(S.api.relocalizePhoto(r.arSession, photo.blob, meta), 35000, "the server");
+    if (S.reloc !== r) return;
+    if (reply.registered) return relocalized(reply);
+    if (reply.photo && reply.photo.success) {
+      r.last = meta.world_from_cam;
+      r.localized += 1;
+      r.failures = 0;
+      banner(reply.message && r.localized > 1 ? `Not sure yet: ${reply.message}` : "", "info");
+    } else {
+      r.failures += 1;
+      banner(r.failures >= 3 ? "Still looking: point at the subject from near where you took the photos" : "", "info");
+    }
+  } catch (err) {
+    if (err instanceof ApiError && err.code === "relocalization_unavailable") {
+      showReanchor(await S.api.startArSession(r.arSession));
+    } else {
+      banner(`The photo could not be checked: ${err.message}`);
+      await sleep(1000);
+    }
+  } finally {
+    r.busy = false;
+    S.autoBlockSeq = S.guidanceSeq;  // (requestCapture blocked auto capture until this photo was answered)
+  }
+}
+
+function showReanchor(reg) {
+  const info = reg.relocalize || {};
+  const first = info.first_view;
+  const n = info.views || 0;
+  $("reanchor").hidden = false;
+  $("reanchor-here").hidden = !first;
+  $("reanchor-text").textContent = first
+    ? `New AR session, and only ${n} photo${n === 1 ? "" : "s"} so far: too few to find where the phone is. ` +
+      "Stand where you took photo 1, hold the phone as in the picture and tap “I'm there”, or start the grid again here."
+    : "New AR session: start the grid again here.";
+  showMessage(first ? "Go back to where you took photo 1" : "Start the grid again", "hold", "⟲");
+  if (first) {
+    S.api.blob(`/views/${encodeURIComponent(first.id)}/thumb.jpg`).then((b) => {
+      $("reanchor-img").src = URL.createObjectURL(b);
+      $("reanchor-img").hidden = false;
+    }).catch(() => {});
+  }
+}
+
+async function reanchor(how) {
+  if (!S.reloc || !S.latest) return;
+  try {
+    const reply = await S.api.reanchor(S.reloc.arSession, how, S.latest.world_from_cam);
+    if (how === "restart") {
+      S.plan = reply.plan;
+      S.coverage = reply.coverage;
+      S.viewCount = 0;
+      S.anchored = true;
+    }
+    relocalized(reply);
+  } catch (err) {
+    banner(`Could not re-anchor: ${err.message}`);
+  }
+}
+
+function relocalized(reply) {
+  S.reloc = null;
+  $("reanchor").hidden = true;
+  $("reanchor-img").hidden = true;
+  banner(reply.method === "relocalized" ? "Found: the phone knows where it is again" : "", "info");
+  renderProgress();
+  if (S.result && S.result.best) enterFinal().catch((e) => banner(`No guidance: ${e.message}`));
+  else enterCapture();
 }
 
 // ---------- recommendation ----------
@@ -408,7 +646,7 @@ async function findBest() {
     const job = await S.api.job(jobId);
     const pct = Math.round(100 * (job.fraction || 0));
     $("job-bar").style.width = `${pct}%`;
-    $("job-text").textContent = `Finding the best view: ${job.stage || job.state} ${pct}%`;
+    $("job-text").textContent = `Finding the best view: ${stageWords(job)} ${pct}%`;
     $("job").dataset.state = job.state;
     if (JOB_DONE.has(job.state)) break;
     if (JOB_FAILED.has(job.state)) throw new Error(job.error || `the job ${job.state}`);
@@ -416,6 +654,17 @@ async function findBest() {
   }
   S.result = await S.api.recommendation();
   await enterFinal();
+}
+
+/** What the server's job is doing, in the user's words (never the pipeline's stage names). */
+const STAGE_WORDS = {
+  poses: "placing your photos", mpi: "building the 3D scene", render: "trying viewpoints", score: "rating the views",
+  refine: "refining the best ones", decide: "deciding", report: "writing the report",
+};
+function stageWords(job) {
+  if (job.state === "queued") return "waiting to start,";
+  const stage = String(job.stage || "").split(/[\s:]/)[0];
+  return STAGE_WORDS[stage] || "working";
 }
 
 // ---------- the decision (issue 13): move to the recommended pose, or keep a photo already taken ----------
@@ -552,7 +801,30 @@ function finalDone(item, body) {
   $("result-final").nextElementSibling.textContent = isKeep(S.result) ? "Just taken" : "Your photo";
   $("result-text").textContent = `Final photo saved${how}.`;
   showMessage("Done! Your photo is saved", "aligned", "✓");
+  $("done-next").hidden = false;
   if (navigator.vibrate) navigator.vibrate(200);
+}
+
+async function openReport() {
+  try {
+    const blob = await S.api.blob("/recommendation/report.html");
+    window.open(URL.createObjectURL(blob), "_blank");
+  } catch (err) {
+    banner(`The report could not be opened: ${err.message}`);
+  }
+}
+
+/** A new session on the same server (the route needs no token), then its pairing page. */
+async function newSession() {
+  try {
+    const res = await fetch(`${S.api.apiBase}/sessions`, { method: "POST", headers: { "Content-Type": "application/json" }, body: "{}" });
+    const doc = await res.json();
+    if (!res.ok || !doc.pair_url) throw new Error((doc.error && doc.error.message) || `HTTP ${res.status}`);
+    exit();
+    location.href = doc.pair_url;
+  } catch (err) {
+    banner(`Could not start a new session: ${err.message}`);
+  }
 }
 
 // ---------- degraded photo mode (no AR poses) ----------
@@ -593,6 +865,8 @@ function onXREnd() {
   S.xr = null;
   S.latest = null;
   S.guiding = false;
+  S.reloc = null;
+  $("reanchor").hidden = true;
   document.body.classList.remove("in-ar");
   backToIntro();
   if (!intentional) $("session-line").textContent = "AR stopped (the phone ended the session). Tap Start AR capture to go on.";

@@ -5,6 +5,8 @@ at most once a second.
 """
 from __future__ import annotations
 
+import logging
+import sqlite3
 import time
 
 import numpy as np
@@ -13,9 +15,10 @@ from flask import Blueprint, current_app, jsonify, request
 from server.app import plans
 from server.app.core import LiveSession, authorize, service
 from server.app.errors import ApiError
-from server.app.validation import bad, json_body, rigid_column_major
+from server.app.validation import ar_session_id, bad, json_body, rigid_column_major
 
 bp = Blueprint("guidance", __name__, url_prefix="/api/v1")
+log = logging.getLogger("vantage.server")
 
 MODES = ("capture", "final")
 
@@ -64,9 +67,14 @@ def guidance(session_id: str):
     if doc.get("world_from_cam") is None:
         raise bad("world_from_cam", "is required (16 numbers, column-major)")
     from guidance.frames import matrix_from_column_major
+    from server.app.ar_sessions import scene_pose
+    from server.app.phones import check_phone, phone_id
 
-    current = matrix_from_column_major(rigid_column_major(doc["world_from_cam"]))
+    ar_session = ar_session_id(doc["ar_session"]) if doc.get("ar_session") is not None else None
+    current = matrix_from_column_major(scene_pose(live, ar_session, rigid_column_major(doc["world_from_cam"])))
+    phone = phone_id(doc["phone"]) if doc.get("phone") is not None else None
     with live.lock:
+        check_phone(live, phone)
         coverage = dict(live.coverage)
         if mode == "capture":
             if live.plan is None:
@@ -94,9 +102,11 @@ def guidance(session_id: str):
         if save:
             live.coach_saved = time.monotonic()
             state = plans.coach_to_state(live.coach)
-    if save:
-        v = service()
-        with v.db.transaction() as conn:
-            conn.execute("UPDATE sessions SET coach_state = ? WHERE id = ?", (state, session_id))
+    if save:  # best-effort: a full disk or a locked database must not cost the phone its instruction
+        try:
+            with service().db.transaction() as conn:
+                conn.execute("UPDATE sessions SET coach_state = ? WHERE id = ?", (state, session_id))
+        except (sqlite3.Error, OSError) as exc:
+            log.warning("session %s: coach state not saved (%s)", session_id, exc)
     out.update(mode=mode, target=target_key[1] if mode == "capture" else target_key[0], done=False, coverage=coverage)
     return jsonify(out)
