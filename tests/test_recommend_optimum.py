@@ -156,7 +156,8 @@ def test_rerun_with_other_candidates_reuses_the_mpis(run, tmp_path):
     doc = run_recommendation(run["scene"], out, aesthetic_model=run["model"], scoring_width=SCORING_WIDTH,
                              planes=PLANES, candidates=CandidateConfig(grid=(3, 3), offsets_deg=((0.0, 0.0), (4.0, 0.0)),
                                                                        arc=(3, 1)),
-                             top_k=2, refine_budget=8, show_progress=False)
+                             top_k=2, refine_budget=8, show_progress=False,
+                             cache_dir=run["root"] / "cache")  # the MPIs live in the job's cache, not beside the scene
     assert doc["summary"]["mpi"]["from_cache"] is True
     assert doc["timings"]["mpi"] < 5
     assert {c["kind"] for c in doc["candidates"]} == {"grid", "arc", "refine", "basis"}
