@@ -48,6 +48,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--group", default=None,
                         help="let this group read the data folder (umask 027, folder 2750); default: private to "
                              "this user (umask 077, folder 0700, files 0600)")
+    from server.commands.recommend import add_resource_arguments
+
+    add_resource_arguments(parser, workers=True)
+
+
+def resource_options(args) -> dict:
+    """Each job's memory budget (the safe share divided among the workers unless --memory-gb says), cache cap and
+    MPI size, as run_recommendation options; validated here so a bad value fails at start, not in every job."""
+    from server.pipeline.budget import MemoryBudget
+    from server.pipeline.cache import max_cache_bytes
+
+    budget = MemoryBudget.from_gb(args.memory_gb, workers=args.workers)
+    max_cache_bytes(args.cache_max_gb)
+    if args.mpi_size is not None and args.mpi_size < 0:
+        raise VantageError(f"--mpi-size must be 0 (full resolution) or a number of pixels, got {args.mpi_size}")
+    options = {"memory_gb": round(budget.gb, 3)}
+    if args.cache_max_gb is not None:
+        options["cache_max_gb"] = args.cache_max_gb
+    if args.mpi_size is not None:
+        options["mpi_size"] = args.mpi_size
+    return options
 
 
 def _qr_text(url: str) -> str:
@@ -97,11 +118,12 @@ def run(args) -> int:
               "MAX_QUEUED_JOBS": args.max_queued_jobs, "MIN_FREE_FRACTION": args.min_free_percent / 100}
     limits = httpserver.FrontLimits(header_timeout_s=args.header_timeout, per_client=args.max_client_connections,
                                     max_upload_bytes=int(args.max_image_mb * 1024 * 1024) + 1024 * 1024)
+    config["RECOMMEND_OPTIONS"] = {"show_progress": False, **resource_options(args)}
     if args.aesthetic_model:
         model = Path(args.aesthetic_model).expanduser().resolve()
         if not model.is_file():
             raise VantageError(f"--aesthetic-model {model} does not exist")
-        config["RECOMMEND_OPTIONS"] = {"show_progress": False, "aesthetic_model": str(model)}
+        config["RECOMMEND_OPTIONS"]["aesthetic_model"] = str(model)
     files = None
     if not args.http:
         names = tls.server_names([host] if host not in ("0.0.0.0", "::") else [])
