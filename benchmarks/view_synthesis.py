@@ -145,10 +145,10 @@ def main(argv=None) -> int:
     render_256 = (time.perf_counter() - t2) / (reps * len(views))
     render_256_cpu = (time.process_time() - c2) / (reps * len(views))
     depth = mean_depth(basis)
-    basis_images = basis.load_images()
+    basis_images = [basis.load_pinhole_image(i) for i in range(len(basis.views))]
     per_view, base = [], []
     for n, i in enumerate(held):
-        truth = scene.load_image(i)
+        truth = scene.load_pinhole_image(i)  # renderings are pinhole: compare like with like
         p, s = psnr(out.rgb[n], truth), ssim(out.rgb[n], truth)
         b = baseline_render(basis, basis_images, Ks[n], poses[n], width, height, depth)
         base.append(psnr(b, truth))

@@ -17,11 +17,12 @@ def pinhole_pattern() -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def distort(pinhole: np.ndarray, kind: str, coeffs: np.ndarray) -> np.ndarray:
+def distort(pinhole: np.ndarray, kind: str, coeffs: np.ndarray, K: np.ndarray = K) -> np.ndarray:
     """What a lens with ``coeffs`` makes of the pinhole image: each distorted pixel looks where its undistorted ray
     lands in the pinhole image (the forward model, independent of the code under test's remap tables)."""
     K_cv = K.copy()
     K_cv[:2, 2] -= 0.5
+    H, W = pinhole.shape[:2]
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     pts = np.stack([u.ravel(), v.ravel()], 1).reshape(-1, 1, 2)
     if kind == "fisheye":
@@ -77,3 +78,41 @@ def test_unsupported_or_short_models_say_what_to_do():
         coefficients({"model": "FOV", "params": [0.9]})
     with pytest.raises(VantageError, match="needs 4 distortion parameters, got 2"):
         coefficients({"model": "OPENCV", "params": [0.1, 0.2]})
+
+
+def test_mpis_from_distorted_photos_render_pinhole_views(tmp_path):
+    """The MPIs undo each photo's distortion: built from barrel-distorted photos that say so, a new view matches the
+    pinhole truth far better than MPIs built from the same photos while the distortion is ignored."""
+    from server.pipeline.image_metrics import psnr
+    from server.pipeline.mpi import build_mpis
+    from server.pipeline.render import render_views
+    from server.pipeline.scene import Camera, Scene, View, read_scene, write_scene
+    from tests.mpi_scenes import K as K_PLANE
+    from tests.mpi_scenes import PLANES, plane_scene, translation_pose
+
+    pinhole_scene, world = plane_scene(tmp_path / "scene")
+    lens = {"model": "SIMPLE_RADIAL", "params": [-0.2]}
+    coeffs = coefficients(lens)[1]
+    views = []
+    for i, view in enumerate(pinhole_scene.views):
+        path = pinhole_scene.image_path(i)
+        photo = distort(cv2.imread(str(path)), "perspective", coeffs, K_PLANE)
+        cv2.imwrite(str(path), photo)
+        cam = view.camera
+        views.append(View(view.name, Camera(cam.K, cam.width, cam.height, lens), view.cam_from_world, view.bounds))
+    write_scene(Scene(views, units="metric", source="synthetic", bounds=pinhole_scene.bounds, root=tmp_path / "scene"),
+                tmp_path / "scene")
+    distorted = read_scene(tmp_path / "scene")
+    assert distorted.views[0].camera.distortion == lens
+    ignored = Scene([View(v.name, Camera(v.camera.K, v.camera.width, v.camera.height), v.cam_from_world, v.bounds)
+                     for v in distorted.views], units="metric", source="synthetic", bounds=distorted.bounds,
+                    root=distorted.root)
+    pose = translation_pose(0.2, 0.2, 0.1)
+    w, h = distorted.views[0].camera.width, distorted.views[0].camera.height
+    truth, _ = world.render(K_PLANE, pose, w, h)
+    inner = np.s_[8:-8, 8:-8]
+    scores = {}
+    for name, scene in (("undone", distorted), ("ignored", ignored)):
+        mpis = build_mpis(scene, planes=PLANES, use_cache=False)
+        scores[name] = psnr(render_views(mpis, K_PLANE, pose, w, h).rgb[0][inner], truth[inner])
+    assert scores["undone"] > scores["ignored"] + 2.0, scores

@@ -249,7 +249,7 @@ def _triangulated_pair(a: MapView, b: MapView) -> tuple[np.ndarray, np.ndarray, 
 
 def map_from_scene(scene) -> LocalizationMap:
     """The map of a ``server.pipeline.scene.Scene`` (its views' images, K and cam_from_world)."""
-    return build_map([v.name for v in scene.views], [scene.load_image(i) for i in range(len(scene.views))],
+    return build_map([v.name for v in scene.views], [scene.load_pinhole_image(i) for i in range(len(scene.views))],
                      [v.camera.K for v in scene.views], [v.cam_from_world for v in scene.views])
 
 

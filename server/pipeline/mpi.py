@@ -298,10 +298,13 @@ def scene_key(scene: Scene, params: MPIParams) -> str:
     h.update(json.dumps({"algorithm": ALGORITHM, "params": params.to_json()}, sort_keys=True).encode())
     for i, view in enumerate(scene.views):
         b = scene.view_bounds(i)
-        h.update(json.dumps({"name": view.name, "w": view.camera.width, "h": view.camera.height,
-                             "K": (np.round(np.asarray(view.camera.K, float), 9) + 0.0).tolist(),  # no -0.0
-                             "pose": (np.round(np.asarray(view.cam_from_world, float)[:3], 9) + 0.0).tolist(),
-                             "bounds": [round(b.near, 9), round(b.far, 9)]}).encode())
+        item = {"name": view.name, "w": view.camera.width, "h": view.camera.height,
+                "K": (np.round(np.asarray(view.camera.K, float), 9) + 0.0).tolist(),  # no -0.0
+                "pose": (np.round(np.asarray(view.cam_from_world, float)[:3], 9) + 0.0).tolist(),
+                "bounds": [round(b.near, 9), round(b.far, 9)]}
+        if view.camera.distortion:  # the photos are undistorted before the sweep (pinhole scenes keep their keys)
+            item["distortion"] = view.camera.distortion
+        h.update(json.dumps(item).encode())
         path = scene.image_path(i)
         try:
             h.update(hashlib.sha1(path.read_bytes()).digest())
@@ -502,7 +505,10 @@ def cost_factor(width: int, height: int, cost_width: int) -> int:
 
 def working_images(scene: Scene, max_side: int, images: list | None = None) -> tuple[list[np.ndarray], np.ndarray]:
     """Every photo at the working size (RGB uint8, area filter; ``images`` may give them already loaded, at full or
-    working size) and the (V, 3, 3) intrinsics scaled with them."""
+    working size) with its lens distortion undone there (``server.pipeline.lens``: the sweep and the renderer are
+    pinhole), and the (V, 3, 3) intrinsics scaled with them."""
+    from server.pipeline.lens import undistort
+
     out, Ks = [], []
     for i, view in enumerate(scene.views):
         W, H = view.camera.width, view.camera.height
@@ -510,8 +516,9 @@ def working_images(scene: Scene, max_side: int, images: list | None = None) -> t
         img = images[i] if images is not None else scene.load_image(i)
         if (img.shape[1], img.shape[0]) not in ((W, H), (w, h)):
             raise SceneError(f"image {view.name!r} is {img.shape[1]}x{img.shape[0]} but the scene says {W}x{H}")
-        out.append(_resize(img, w, h))
-        Ks.append(_scaled_K(view.camera.K, w / W, h / H))
+        K = _scaled_K(view.camera.K, w / W, h / H)
+        out.append(undistort(_resize(img, w, h), K, view.camera.distortion))
+        Ks.append(K)
     return out, np.stack(Ks)
 
 
