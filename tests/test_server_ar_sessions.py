@@ -137,3 +137,42 @@ def test_before_three_views_the_plan_is_reanchored_explicitly(client):
     assert bad.status_code == 400
     assert client.post(f"{base}/ar-sessions", json={"ar_session": ""}, headers=auth).status_code == 400
     assert client.get(f"{base}/ar-sessions/nope", headers=auth).status_code == 404
+
+
+def test_a_relocalized_session_captures_closer_to_its_cell(client):
+    """A registered (not the first) AR session carries the registration's error: its photos are taken only within
+    ``REGISTRATION_ALLOWANCE_M`` less of the cell, so they still land within the tolerance in the scene frame."""
+    import time
+
+    from server.app.guidance_api import REGISTRATION_ALLOWANCE_M
+
+    s, auth, base = _session(client)
+    client.post(f"{base}/ar-sessions", json={"ar_session": "a"}, headers=auth)
+    cell0 = s["plan"]["cells"][0]["ar_world_from_cam"]
+    assert client.post(f"{base}/views", headers=auth, data=multipart(_photo(cell0), _meta(cell0, "a"))).status_code == 201
+    client.post(f"{base}/ar-sessions", json={"ar_session": "b"}, headers=auth)
+    here = _pose(0.4, 0.0, 0.1, 20.0)
+    r = client.post(f"{base}/ar-sessions/b/reanchor", json={"how": "first_photo", "world_from_cam": here}, headers=auth)
+    assert r.json["registered"]
+    scene_from_b = matrix_from_column_major(cell0) @ np.linalg.inv(matrix_from_column_major(here))
+    # 3.8 cm to the right of the next cell: inside 0.85 x 5 cm, outside that less the 1 cm allowance
+    off = matrix_from_column_major(s["plan"]["cells"][1]["ar_world_from_cam"])
+    off[:3, 3] += off[:3, 0] * 0.038
+    assert 0.85 * 0.05 - REGISTRATION_ALLOWANCE_M < 0.038 < 0.85 * 0.05
+
+    def held(ar_session, pose, seconds=1.5):
+        answers = []
+        t_end = time.time() + seconds
+        while time.time() < t_end:
+            g = client.post(f"{base}/guidance", json={"world_from_cam": column_major_from_matrix(pose),
+                                                      "ar_session": ar_session}, headers=auth)
+            assert g.status_code == 200, g.json
+            answers.append(g.json)
+            time.sleep(0.05)
+        return answers
+
+    from_b = held("b", np.linalg.inv(scene_from_b) @ off)
+    assert all(abs(a["position_error_m"] - 0.038) < 0.005 for a in from_b[5:])  # the same place in the scene frame
+    assert not any(a["capture"] for a in from_b)
+    from_a = held("a", off)
+    assert any(a["capture"] for a in from_a)

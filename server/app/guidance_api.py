@@ -55,6 +55,18 @@ def _done_instruction(text: str) -> dict:
             "velocity": {"linear_mps": [0.0, 0.0, 0.0], "angular_dps": [0.0, 0.0, 0.0], "frame": "camera"}}
 
 
+REGISTRATION_ALLOWANCE_M = 0.01  # how far off a relocalized session's scene_from_ar puts a pose (e2e: 0.5-0.9 cm)
+
+
+def relocalized(live: LiveSession, ar_session: str | None) -> bool:
+    """Whether poses of ``ar_session`` reach the scene through a registration (not the session that defined it)."""
+    if ar_session is None:
+        return False
+    with live.lock:
+        scene_from_ar = live.ar_frames.get(ar_session)
+    return scene_from_ar is not None and not np.allclose(np.asarray(scene_from_ar, dtype=np.float64), np.eye(4))
+
+
 @bp.post("/sessions/<session_id>/guidance")
 def guidance(session_id: str):
     live = authorize(session_id)
@@ -73,6 +85,7 @@ def guidance(session_id: str):
     ar_session = ar_session_id(doc["ar_session"]) if doc.get("ar_session") is not None else None
     current = matrix_from_column_major(scene_pose(live, ar_session, rigid_column_major(doc["world_from_cam"])))
     phone = phone_id(doc["phone"]) if doc.get("phone") is not None else None
+    from_registration = relocalized(live, ar_session)  # (takes the session's lock itself)
     with live.lock:
         check_phone(live, phone)
         coverage = dict(live.coverage)
@@ -95,6 +108,11 @@ def guidance(session_id: str):
             target = live.best_world_from_cam
         if live.coach is None:
             live.coach = plans.new_coach(cfg)
+        # a relocalized AR session's poses carry the registration's error too: its photos are taken closer to the
+        # target, so that they still land within the tolerance in the scene frame
+        base = live.coach.config["capture_fraction"]  # as configured; only this request's value changes
+        live.coach.capture_fraction = max(0.25 * base, base - REGISTRATION_ALLOWANCE_M / live.coach.tolerance_m) \
+            if from_registration else base
         # a new target (next cell, or the recommended pose) is noticed by the coach itself, which keeps its smoothing
         live.coach_mode, live.coach_target = mode, target_key
         out = plain(live.coach.update(current, target, time.time()))
