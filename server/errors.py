@@ -15,3 +15,9 @@ class Cancelled(VantageError):
     """A long job (e.g. a recommendation) was cancelled by its caller."""
 
     exit_code = 130
+
+
+class UnreliablePoses(VantageError):
+    """The camera poses failed the quality checks: a recommendation built on them would be built on wrong poses."""
+
+    exit_code = 3

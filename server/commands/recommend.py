@@ -83,6 +83,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("-o", "--out", required=True, metavar="OUT_DIR",
                         help="folder for result.json, heatmap.png, best.png, top.png and report.html")
     parser.add_argument("--images", metavar="NAME", help="image folder of the capture (e.g. images_8 for LLFF)")
+    parser.add_argument("--accept-unreliable-poses", action="store_true",
+                        help="recommend even when the camera poses fail their quality checks (default: stop with "
+                             "exit code 3)")
     add_common_arguments(parser)
     add_candidate_arguments(parser)
 
@@ -94,7 +97,8 @@ def recommend(args, input_path, out_dir, title=None) -> dict:
         input_path, out_dir, images=getattr(args, "images", None), top_k=args.top_k, no_synthesis=args.no_synthesis,
         device=args.device, aesthetic_model=args.aesthetic_model, scoring_width=args.scoring_width,
         candidates=candidate_config(args), planes=args.planes, refine_budget=args.refine_budget,
-        show_progress=not args.quiet, title=title)
+        show_progress=not args.quiet, title=title,
+        accept_unreliable_poses=getattr(args, "accept_unreliable_poses", False))
 
 
 def print_result(doc: dict, out_dir, as_json: bool) -> None:

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from server.errors import SceneError, VantageError
+from server.pipeline import sfm_quality
 from server.pipeline.aesthetics import Assessment, rating_from_overall
 from server.pipeline.aesthetics.viewpoint import ViewpointConfig
 from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, CandidateConfig, capture_extent,
@@ -107,9 +108,10 @@ def _has_bounds(scene: Scene) -> bool:
 
 
 def load_input(input_path, images: str | None = None, cache_dir: Path | None = None, device=None,
-               show_progress: bool = True) -> tuple[Scene, str]:
-    """The scene for INPUT (a scene folder / scene.json, an importable capture, or a folder of photos), with depth
-    bounds; and a word for how it was obtained ("scene" | "import" | "poses")."""
+               show_progress: bool = True, accept_unreliable_poses: bool = False) -> tuple[Scene, str]:
+    """The scene for INPUT (a scene folder / scene.json, an importable capture, a folder of photos or a video), with
+    depth bounds; and a word for how it was obtained ("scene" | "import" | "poses"). Poses that failed their quality
+    checks raise UnreliablePoses (exit code 3) unless ``accept_unreliable_poses``."""
     path = Path(input_path)
     if not path.exists():
         raise VantageError(f"{path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
@@ -141,6 +143,7 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
                                    f"views are needed (30-40 on a grid is best)")
             scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", device, show_progress)
             how = "poses"
+    sfm_quality.require_reliable(scene.extra, accept_unreliable_poses)
     if len(scene.views) < MIN_VIEWS:
         raise VantageError(f"only {len(scene.views)} usable (posed) view(s) in {path}; at least {MIN_VIEWS} are needed: "
                            f"capture more overlapping photos")
@@ -295,7 +298,8 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
                        candidates: CandidateConfig | None = None, planes: int = 32, refine_budget: int = 48,
                        refine_seeds: int = 3, cache_dir=None, show_progress: bool = True,
                        title: str | None = None, precheck_coverage: bool = True,
-                       viewpoint: ViewpointConfig | None = None, decision: DecisionConfig | None = None) -> dict:
+                       viewpoint: ViewpointConfig | None = None, decision: DecisionConfig | None = None,
+                       accept_unreliable_poses: bool = False) -> dict:
     """Recommend the pose to shoot from for INPUT; writes OUT_DIR and returns the ``result.json`` document.
 
     ``progress(stage, fraction)`` is called often (stages poses, mpi, render, score, refine, report); ``cancel()``
@@ -321,7 +325,8 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
                                device=device, scoring_width=int(scoring_width), config=candidates, planes=planes,
                                refine_budget=refine_budget, refine_seeds=refine_seeds, cache_dir=cache_dir,
                                show_progress=show_progress, precheck_coverage=precheck_coverage,
-                               viewpoint=viewpoint or ViewpointConfig(), decision_config=decision or DecisionConfig())
+                               viewpoint=viewpoint or ViewpointConfig(), decision_config=decision or DecisionConfig(),
+                               accept_unreliable_poses=accept_unreliable_poses)
         stages.check_cancel()
         t0 = time.perf_counter()
         stages.report("report", 0.0)
@@ -334,15 +339,16 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
 
 
 def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthesis, device, scoring_width, config,
-         planes, refine_budget, refine_seeds, cache_dir, show_progress, precheck_coverage, viewpoint, decision_config
-         ) -> tuple[dict, dict]:
+         planes, refine_budget, refine_seeds, cache_dir, show_progress, precheck_coverage, viewpoint, decision_config,
+         accept_unreliable_poses=False) -> tuple[dict, dict]:
     from server.pipeline.aesthetics.viewpoint import ViewpointObjective
     from server.pipeline.result import candidate_entry, package_versions, result_document
 
     # ---- poses
     t0 = time.perf_counter()
     stages.report("poses", 0.0)
-    scene, how = load_input(input_path, images=images, cache_dir=cache_dir, device=device, show_progress=show_progress)
+    scene, how = load_input(input_path, images=images, cache_dir=cache_dir, device=device, show_progress=show_progress,
+                            accept_unreliable_poses=accept_unreliable_poses)
     stages.seconds["poses"] = time.perf_counter() - t0
     stages.report("poses", 1.0)
     stages.check_cancel()

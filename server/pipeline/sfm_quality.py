@@ -129,3 +129,33 @@ def assess(names: list[str], cam_from_world: np.ndarray, total: int, mean_reproj
                                  f"{100 * q.ar_residual_rel:.1f}% of the capture's extent (over "
                                  f"{100 * MAX_AR_RESIDUAL_REL:.0f}%)")
     return q
+
+
+ADVICE = ("re-shoot slower (a steady sweep, no fast turns), add --focal-px if you know the focal length, or use the "
+          "phone app for AR poses; --accept-unreliable-poses runs anyway")
+
+
+def _frames_of(quality: dict, limit: int = 4) -> str:
+    """The frames the failed checks point at (jumps, view-graph outliers), named briefly."""
+    frames = [f"{j['from']} -> {j['to']}" for j in quality.get("neighbour_jumps") or []]
+    frames += [str(v) for v in quality.get("view_graph_outliers") or []]
+    if not frames:
+        return ""
+    more = f" and {len(frames) - limit} more" if len(frames) > limit else ""
+    return f" (frames {', '.join(frames[:limit])}{more})"
+
+
+def refusal_message(quality: dict) -> str:
+    """One line for a model that failed its checks: which check, on which frames, what to try."""
+    reasons = quality.get("reasons") or [quality.get("unreliable") or "the model failed its quality checks"]
+    return f"the camera poses are unreliable: {'; '.join(reasons)}{_frames_of(quality)}. Try: {ADVICE}"
+
+
+def require_reliable(extra: dict, accept_unreliable: bool = False) -> None:
+    """Raise UnreliablePoses (exit code 3) when a scene's ``poses_quality`` says unreliable, unless accepted."""
+    from server.errors import UnreliablePoses
+
+    quality = (extra or {}).get("poses_quality")
+    if quality is None or quality.get("reliable", True) or accept_unreliable:
+        return
+    raise UnreliablePoses(refusal_message(quality))
