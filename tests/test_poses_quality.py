@@ -96,3 +96,16 @@ def test_looks_ordered():
     assert not looks_ordered(["beach.jpg", "cat.png", "dog.jpg", "tree.jpg", "sky.jpg"])
     assert not looks_ordered(["a1.jpg", "b2.jpg", "c3.jpg", "d4.jpg"])
     assert not looks_ordered(["f1.jpg", "f2.jpg"])
+
+
+def test_a_gap_in_the_numbering_allows_a_larger_step():
+    """Frames deleted from a capture (fox: 0054 -> 0068) make a real large step, not a fold."""
+    n = 30
+    poses = [look_at(np.array([np.cos(a) * 2, 0.0, np.sin(a) * 2 - 3]), np.zeros(3))
+             for a in np.linspace(0.0, np.radians(150), n)]
+    keep = [i for i in range(n) if not 12 <= i < 22]  # ten frames deleted in the middle
+    names = [f"{i + 1:04d}.jpg" for i in keep]
+    q = _assess(names, np.stack([poses[i] for i in keep]))
+    assert q.reliable, q.reasons
+    renamed = [f"{k + 1:04d}.jpg" for k in range(len(keep))]  # the same step without a gap in the numbers: a jump
+    assert not _assess(renamed, np.stack([poses[i] for i in keep])).reliable

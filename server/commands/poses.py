@@ -8,7 +8,8 @@ HELP = "compute camera poses with pycolmap (or triangulate with known AR poses)"
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("images", nargs="?", metavar="IMAGES_DIR", help="folder of photos (SfM mode)")
+    parser.add_argument("images", nargs="?", metavar="IMAGES_DIR|VIDEO",
+                        help="folder of photos, or a video (.mp4 / .mov / .webm) whose frames are chosen (SfM mode)")
     parser.add_argument("-o", "--out", metavar="SCENE_DIR",
                         help="folder to write scene.json, the sparse model and colmap.log into "
                              "(required with IMAGES_DIR; with --scene it defaults to SCENE_DIR itself)")
@@ -56,13 +57,26 @@ def run(args) -> int:
     if args.refine:
         raise VantageError("--refine goes with --scene SCENE_DIR (known poses)")
     if not args.images or not args.out:
-        raise VantageError("give IMAGES_DIR and -o SCENE_DIR (or --scene SCENE_DIR for known poses)")
-    from server.pipeline.poses import ar_centres_of, estimate_poses
+        raise VantageError("give IMAGES_DIR (or a VIDEO) and -o SCENE_DIR (or --scene SCENE_DIR for known poses)")
+    from server.pipeline.poses import ar_centres_of, estimate_poses, estimate_poses_from_video
+    from server.pipeline.video import VIDEO_EXTENSIONS, is_video
 
-    ar = ar_centres_of(read_scene(args.ar_scene, check_images=False)) if args.ar_scene else None
-    scene = estimate_poses(args.images, args.out, max_size=args.max_size, mapper=args.mapper,
-                           focal_px=args.focal_px, seed=args.seed, matcher=args.matcher,
-                           ordered=True if args.ordered else None, repair=not args.no_repair, ar_centres=ar)
+    if is_video(args.images):
+        if args.ar_scene or args.matcher not in ("auto", "sequential"):
+            raise VantageError("a video is matched sequentially and has no AR poses: drop --ar-scene / --matcher")
+        scene = estimate_poses_from_video(args.images, args.out, max_size=args.max_size, mapper=args.mapper,
+                                          focal_px=args.focal_px, seed=args.seed, repair=not args.no_repair)
+        video = scene.extra["video"]
+        print(f"video: {len(video['chosen'])} of {video['frame_count']} frames chosen "
+              f"({', '.join(f'{n} {why}' for why, n in video['dropped_by_reason'].items()) or 'none dropped'})")
+    elif Path(args.images).is_file():
+        raise VantageError(f"{args.images} is neither a folder of photos nor a video "
+                           f"({', '.join(sorted(VIDEO_EXTENSIONS))})")
+    else:
+        ar = ar_centres_of(read_scene(args.ar_scene, check_images=False)) if args.ar_scene else None
+        scene = estimate_poses(args.images, args.out, max_size=args.max_size, mapper=args.mapper,
+                               focal_px=args.focal_px, seed=args.seed, matcher=args.matcher,
+                               ordered=True if args.ordered else None, repair=not args.no_repair, ar_centres=ar)
     print(f"{Path(args.out) / SCENE_FILE}: {summary(scene)}")
     quality = scene.extra.get("poses_quality", {})
     if scene.unregistered:

@@ -495,7 +495,8 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
     timings: dict[str, float] = {}
     try:
         t0 = time.perf_counter()
-        images = list_images(images_dir, stages, exclude=out)
+        inside_out = Path(images_dir).resolve().is_relative_to(out.resolve())  # e.g. a video's frames in OUT/frames
+        images = list_images(images_dir, stages, exclude=None if inside_out else out)
         timings["images"] = time.perf_counter() - t0
         n = len(images.names)
         if n < MIN_VIEWS:
@@ -657,6 +658,31 @@ def _scene_from_model(rec, images: ImageSet, out: Path, quality: sfm_quality.Qua
         extra["poses_quality"]["unreliable"] = "; ".join(quality.reasons)
     return Scene(views, units="up-to-scale", source="colmap", bounds=scene_bounds(views), root=out,
                  unregistered=unregistered, points_world=xyz, extra=extra)
+
+
+def estimate_poses_from_video(video, out_dir, max_size: int = 1600, mapper: str = "global",
+                              focal_px: float | None = None, seed: int = 0, progress: Progress | None = None, *,
+                              repair: bool = True, frame_choice=None) -> Scene:
+    """Structure from motion for a handheld video: frames chosen (sharp, with parallax, capped, in order; see
+    `server.pipeline.video`) into ``out_dir/frames``, then `estimate_poses` with sequential matching (neighbours,
+    quadratic steps and loop pairs: COLMAP's advice for video) and the neighbour-jump check of an ordered input.
+    ``scene.json`` gains ``"video"``: the file, its rotation metadata, the chosen frames and why the others were
+    dropped."""
+    from server.pipeline.video import FRAMES_DIR, choose_frames
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if progress is not None:
+        progress("video", 0.0)
+    frames = choose_frames(video, out / FRAMES_DIR, frame_choice)
+    if len(frames.names) < MIN_VIEWS:
+        raise VantageError(f"only {len(frames.names)} usable frame(s) in {video} (the others blurred or without "
+                           f"motion); sweep the phone slowly and steadily past the subject for 10-30 s")
+    scene = estimate_poses(out / FRAMES_DIR, out, max_size=max_size, mapper=mapper, focal_px=focal_px, seed=seed,
+                           progress=progress, matcher="sequential", ordered=True, repair=repair)
+    scene.extra["video"] = frames.record()
+    write_scene(scene, out)
+    return scene
 
 
 # ---------------------------------------------------------------- AR poses: residual and metric scale

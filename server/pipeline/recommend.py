@@ -131,18 +131,24 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
             scene = import_capture(path, format=fmt, images=images)
             how = "import"
         else:
-            if path.is_file():
-                raise VantageError(f"{path} is neither a scene.json nor a capture; give a folder")
-            folder = path / images if images else path
-            photos = _list_images(folder) or (_list_images(path / "images") if not images else [])
-            if not photos:
-                raise VantageError(f"no images found in {folder} (looked for {', '.join(sorted(IMAGE_EXTS))}); give a "
-                                   f"folder of photos, a scene folder or a capture")
-            if len(photos) < MIN_VIEWS:
-                raise VantageError(f"only {len(photos)} photo(s) in {photos[0].parent}; at least {MIN_VIEWS} overlapping "
-                                   f"views are needed (30-40 on a grid is best)")
-            scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", device, show_progress)
-            how = "poses"
+            from server.pipeline.video import is_video
+
+            if is_video(path):
+                scene = _poses_from_video(path, cache_dir / "poses", show_progress)
+                how = "poses"
+            elif path.is_file():
+                raise VantageError(f"{path} is neither a scene.json, a capture nor a video; give a folder or a video")
+            else:
+                folder = path / images if images else path
+                photos = _list_images(folder) or (_list_images(path / "images") if not images else [])
+                if not photos:
+                    raise VantageError(f"no images found in {folder} (looked for {', '.join(sorted(IMAGE_EXTS))}); give a "
+                                       f"folder of photos, a scene folder or a capture")
+                if len(photos) < MIN_VIEWS:
+                    raise VantageError(f"only {len(photos)} photo(s) in {photos[0].parent}; at least {MIN_VIEWS} overlapping "
+                                       f"views are needed (30-40 on a grid is best)")
+                scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", device, show_progress)
+                how = "poses"
     sfm_quality.require_reliable(scene.extra, accept_unreliable_poses)
     if len(scene.views) < MIN_VIEWS:
         raise VantageError(f"only {len(scene.views)} usable (posed) view(s) in {path}; at least {MIN_VIEWS} are needed: "
@@ -157,6 +163,19 @@ def _is_scene_json(path: Path) -> bool:
         return json.loads(path.read_text()).get("format", "").startswith("vantage.scene/")
     except (OSError, ValueError, AttributeError):
         return False
+
+
+def _poses_from_video(video: Path, out: Path, show_progress: bool) -> Scene:
+    """Structure from motion on a video's chosen frames, cached on the video's name, size and time."""
+    from server.pipeline.poses import estimate_poses_from_video
+
+    stamp = "video:" + _fingerprint([video])
+    cached = _cached_scene(out, stamp)
+    if cached is not None:
+        return cached
+    scene = estimate_poses_from_video(video, out)
+    (out / ".fingerprint").write_text(stamp)
+    return scene
 
 
 def _poses_from_photos(folder: Path, photos: list[Path], out: Path, device, show_progress: bool) -> Scene:

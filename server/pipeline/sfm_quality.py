@@ -21,6 +21,7 @@ MIN_POINTS_PER_VIEW = 60  # median 3D points seen by a registered view
 JUMP_FACTOR = 6.0  # a neighbour step this many times the median step is a jump ...
 MIN_JUMP_DEG = 15.0  # ... when it is also at least this large (orientation)
 MIN_JUMP_REL = 0.25  # ... or this fraction of the path's extent (position)
+GAP_FACTOR = 2.5  # a step over this many typical numbering steps (deleted frames) may be that much larger
 MAX_AR_RESIDUAL_REL = 0.05  # Sim(3) RMS residual to the AR centres / their extent
 
 
@@ -65,6 +66,26 @@ def _round(x: float, digits: int = 4) -> float:
     return float(round(float(x), digits)) if np.isfinite(x) else float("nan")
 
 
+def numbering_gaps(names: list[str]) -> np.ndarray:
+    """Per step between consecutive names, how many typical steps of the frame numbering it spans when that is
+    clearly more than one (frames deleted from a capture, e.g. fox's 0054 -> 0068), else 1: a step over missing
+    frames may turn and move that much further."""
+    import re
+
+    numbers = []
+    for name in names:
+        m = re.search(r"(\d+)\.[A-Za-z0-9]+$", name)
+        numbers.append(int(m.group(1)) if m else None)
+    ones = np.ones(max(len(names) - 1, 0))
+    if len(names) < 4 or any(n is None for n in numbers):
+        return ones
+    diffs = np.diff(np.asarray(numbers, dtype=np.float64))
+    if np.any(diffs <= 0):
+        return ones
+    ratio = diffs / float(np.median(diffs))
+    return np.where(ratio > GAP_FACTOR, ratio, 1.0)
+
+
 def neighbour_jumps(names: list[str], cam_from_world: np.ndarray) -> list[dict]:
     """Steps between consecutive views (in input order) whose orientation or position change is far larger than the
     typical step: a fold or a wrongly placed branch in an ordered capture (video frames, the capture plan's order)."""
@@ -76,10 +97,11 @@ def neighbour_jumps(names: list[str], cam_from_world: np.ndarray) -> list[dict]:
     turns = rotation_error_deg(poses[1:, :3, :3], poses[:-1, :3, :3])
     extent = float(np.max(np.linalg.norm(centres - centres.mean(0), axis=1))) * 2
     med_step, med_turn = float(np.median(steps)), float(np.median(turns))
+    gaps = numbering_gaps(names)
     jumps = []
     for i in range(len(steps)):
-        big_turn = turns[i] > max(JUMP_FACTOR * med_turn, MIN_JUMP_DEG)
-        big_step = steps[i] > max(JUMP_FACTOR * med_step, MIN_JUMP_REL * extent) and extent > 0
+        big_turn = turns[i] > gaps[i] * max(JUMP_FACTOR * med_turn, MIN_JUMP_DEG)
+        big_step = steps[i] > gaps[i] * max(JUMP_FACTOR * med_step, MIN_JUMP_REL * extent) and extent > 0
         if big_turn or big_step:
             jumps.append({"from": names[i], "to": names[i + 1], "turn_deg": _round(turns[i], 2),
                           "step_rel_median": _round(steps[i] / med_step, 2) if med_step > 0 else None})
