@@ -1,5 +1,6 @@
 """Model quality checks (server/pipeline/sfm_quality.py): each check fires on the defect it is for, and stays quiet
 on a clean model."""
+import cv2
 import numpy as np
 
 from guidance.align import random_rotation
@@ -109,3 +110,43 @@ def test_a_gap_in_the_numbering_allows_a_larger_step():
     assert q.reliable, q.reasons
     renamed = [f"{k + 1:04d}.jpg" for k in range(len(keep))]  # the same step without a gap in the numbers: a jump
     assert not _assess(renamed, np.stack([poses[i] for i in keep])).reliable
+
+
+def _pair_rays(cam_from_world_1, cam_from_world_2, n=200, seed=0):
+    """Normalised image coordinates of the same random 3D points in two cameras (true matches)."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform([-1, -1, 3], [1, 1, 5], (n, 3))
+    rays = []
+    for m in (cam_from_world_1, cam_from_world_2):
+        p = pts @ m[:3, :3].T + m[:3, 3]
+        rays.append(p[:, :2] / p[:, 2:])
+    return rays
+
+
+def test_view_graph_agreement_of_true_and_flipped_poses():
+    a = look_at(np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 4.0]))
+    b = look_at(np.array([0.3, 0.05, 0.0]), np.array([0.0, 0.0, 4.0]))
+    r1, r2 = _pair_rays(a, b)
+    assert sfm_quality.pair_agreement(a, b, r1, r2, focal_px=500.0) > 0.99
+    flipped = b.copy()
+    roll = np.array([[-1.0, 0, 0], [0, -1, 0], [0, 0, 1]])  # the view turned upside down (a 180 degree flip)
+    flipped[:3, :3] = roll @ b[:3, :3]
+    flipped[:3, 3] = roll @ b[:3, 3]
+    assert sfm_quality.pair_agreement(a, flipped, r1, r2, focal_px=500.0) < 0.1
+    tilted = b.copy()
+    axis = np.array([0.6, 0.8, 0.0])
+    tilted[:3, :3] = cv2.Rodrigues(np.radians(12.0) * axis)[0] @ b[:3, :3]
+    tilted[:3, 3] = -tilted[:3, :3] @ np.array([0.3, 0.05, 0.0])
+    assert sfm_quality.pair_agreement(a, tilted, r1, r2, focal_px=500.0) < 0.2  # 12 degrees off: contradicted
+    still = a.copy()  # no baseline: the rotation-only transfer explains the matches of a camera that only turned
+    r1, r2 = _pair_rays(a, still)
+    assert sfm_quality.pair_agreement(a, still, r1, r2, focal_px=500.0) > 0.99
+
+
+def test_view_graph_outliers_need_a_majority():
+    pairs = [("v1", "v2", 1.0), ("v2", "v3", 1.0), ("v1", "v3", 1.0), ("v3", "v4", 0.0), ("v2", "v4", 0.1),
+             ("v4", "v5", 0.9), ("v1", "v5", 1.0), ("v2", "v5", 0.0)]  # v2-v5: one false pair of two good views
+    assert sfm_quality.view_graph_outliers(pairs) == ["v4"]
+    names, poses = _path()
+    q = _assess(names, poses, pair_agreements=[(names[0], names[1], 0.0), (names[0], names[2], 0.1)])
+    assert not q.reliable and "view-graph" in q.reasons[0] and q.view_graph_outliers == [names[0]]

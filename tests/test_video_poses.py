@@ -45,3 +45,52 @@ def test_scene_json_keeps_its_contract(posed):
     assert all(v.name.startswith("frames/frame_") for v in posed.views)
     names = [v.name for v in posed.views]
     assert names == sorted(names)  # the video's order
+
+
+def _flip_view(rec, name):
+    """Turn one registered view upside down in place (a roll of 180 degrees about its optical axis, same centre):
+    the error a tile floor or a symmetric object makes."""
+    import pycolmap
+
+    image = next(img for img in rec.images.values() if img.name == name)
+    m = np.asarray(image.cam_from_world().matrix())
+    roll = np.diag([-1.0, -1.0, 1.0])
+    frame = rec.frames[image.frame_id]
+    frame.rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(roll @ m[:, :3]), roll @ m[:, 3])
+
+
+def test_view_graph_check_catches_a_flipped_view(sweep, posed):
+    """The real check on the real model and matches: quiet on the model as estimated, and it names a view that was
+    flipped, without needing the input order."""
+    import pycolmap
+
+    from server.pipeline.poses import model_quality
+
+    root, _ = sweep
+    scene_dir = root / "scene"
+    names = sorted(img.name for img in pycolmap.Reconstruction(str(scene_dir / "sparse" / "0")).images.values())
+    good = model_quality(pycolmap.Reconstruction(str(scene_dir / "sparse" / "0")), names, False,
+                         db_path=scene_dir / "database.db")
+    assert good.view_graph_pairs >= len(names) and good.view_graph_outliers == [] and good.reliable
+    rec = pycolmap.Reconstruction(str(scene_dir / "sparse" / "0"))
+    target = names[len(names) // 2]
+    _flip_view(rec, target)
+    bad = model_quality(rec, names, False, db_path=scene_dir / "database.db")
+    assert bad.view_graph_outliers == [target] and not bad.reliable
+    assert any("view-graph" in r for r in bad.reasons)
+
+
+def test_recommend_from_a_video(sweep, tmp_path, monkeypatch):
+    from recommend_fixtures import build_thirds_model
+
+    root, _ = sweep
+    monkeypatch.setenv("VANTAGE_CACHE_DIR", str(tmp_path / "cache"))
+    model = build_thirds_model(tmp_path / "thirds.onnx")
+    code = main(["recommend", str(root / "sweep.mp4"), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model),
+                 "--scoring-width", "96", "--planes", "6", "--grid", "3x2", "--yaw", "0", "--arc", "0x0",
+                 "--top-k", "1", "--refine-budget", "0", "--quiet"])
+    assert code == 0
+    result = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert result["format"].startswith("vantage.result/")
+    cached = read_scene(next((tmp_path / "cache").glob("input-*")) / "poses")
+    assert cached.extra["video"]["chosen"] and cached.extra["poses_quality"]["reliable"]

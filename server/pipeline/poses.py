@@ -40,6 +40,7 @@ DB_NAME = "database.db"
 MIN_IMAGE_SIDE = 32
 SEQUENTIAL_OVERLAP = 10  # neighbours each frame is matched with (plus quadratic ones: 2, 4, 8, ...)
 LOOP_KEYFRAMES = 20  # frames matched pairwise for loop closure in a long sequence
+SEQUENTIAL_MAX_FEATURES = 4096  # SIFT features per image when matching sequentially (COLMAP's default: 8192)
 
 Progress = Callable[[str, float], None]
 _FD_LOCK = threading.Lock()  # the log capture redirects the process's fd 1/2: one capture at a time
@@ -199,9 +200,10 @@ def _threads() -> int:
     return max(1, min(os.cpu_count() or 1, 8))
 
 
-def _extraction_options(max_size: int):
+def _extraction_options(max_size: int, max_features: int | None = None):
     """SIFT on the image downscaled to ``max_size`` (keypoints come back in full-resolution pixels). No upsampled
-    first octave: on flower it costs 3-4x the time for no gain in accuracy."""
+    first octave: on flower it costs 3-4x the time for no gain in accuracy. ``max_features`` caps the features
+    per image (COLMAP's default 8192 when None)."""
     import pycolmap
 
     extraction = pycolmap.FeatureExtractionOptions()
@@ -209,18 +211,20 @@ def _extraction_options(max_size: int):
     extraction.num_threads = _threads()
     extraction.use_gpu = False
     extraction.sift.first_octave = 0
+    if max_features is not None:
+        extraction.sift.max_num_features = int(max_features)
     return extraction
 
 
 def _extract(db: Path, images: ImageSet, max_size: int, focal_px: float | None, seed: int, stages: _Stages,
-             log: Path) -> None:
+             log: Path, max_features: int | None = None) -> None:
     import pycolmap
 
     same_size = len(set(images.sizes.values())) == 1
     mode = pycolmap.CameraMode.SINGLE if same_size else pycolmap.CameraMode.AUTO
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_RADIAL"
-    extraction = _extraction_options(max_size)
+    extraction = _extraction_options(max_size, max_features)
     stages.start("features", len(images.names), "extracting features")
     with colmap_log(log):
         pycolmap.Database.open(str(db)).close()
@@ -368,6 +372,17 @@ def _match(db: Path, n: int, strategy: str, seed: int, stages: _Stages, log: Pat
     return strategy
 
 
+def _calibrate_view_graph(db: Path, seed: int, log: Path) -> bool:
+    """Focal lengths of the database's cameras from the fundamental matrices of its verified pairs (GLOMAP's view
+    graph calibration), written back as priors with the re-estimated relative poses; False when it fails."""
+    import pycolmap
+
+    calibration = pycolmap.ViewGraphCalibrationOptions()
+    calibration.random_seed = seed
+    with colmap_log(log):
+        return bool(pycolmap.calibrate_view_graph(str(db), calibration))
+
+
 def _map(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: int, stages: _Stages, log: Path):
     """Run one mapper; returns the largest reconstruction or None."""
     import pycolmap
@@ -414,8 +429,52 @@ def _registered(rec) -> dict[str, object]:
     return {img.name: img for img in rec.images.values() if img.has_pose}
 
 
-def model_quality(rec, names: list[str], ordered: bool, ar_centres: dict | None = None) -> sfm_quality.Quality:
-    """The quality verdict of a pycolmap model over the input ``names`` (in input order)."""
+VIEW_GRAPH_MIN_INLIERS = 30  # pairs checked against the model need this many verified matches
+VIEW_GRAPH_MAX_MATCHES = 300  # matches per pair used for the check
+
+
+def pair_agreements(rec, db_path: Path) -> list[tuple[str, str, float]]:
+    """(name a, name b, share of their verified matches the model explains) for every verified pair of registered
+    views with enough inliers: the input of the view-graph check (`sfm_quality.view_graph_outliers`)."""
+    import pycolmap
+
+    reg = {img.image_id: img for img in rec.images.values() if img.has_pose}
+    by_name = {img.name: img for img in reg.values()}
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        db_names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, geoms = db.read_two_view_geometries()
+        rays: dict[str, np.ndarray] = {}
+        out = []
+        for pid, geom in zip(pair_ids, geoms):
+            matches = np.asarray(geom.inlier_matches)
+            if len(matches) < VIEW_GRAPH_MIN_INLIERS:
+                continue
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            na, nb = db_names.get(a), db_names.get(b)
+            if na not in by_name or nb not in by_name:
+                continue
+            for name, db_id in ((na, a), (nb, b)):
+                if name not in rays:
+                    img = by_name[name]
+                    keypoints = np.asarray(db.read_keypoints(db_id))[:, :2].astype(np.float64)
+                    rays[name] = np.asarray(rec.cameras[img.camera_id].cam_from_img(keypoints))
+            if len(matches) > VIEW_GRAPH_MAX_MATCHES:
+                matches = matches[np.linspace(0, len(matches) - 1, VIEW_GRAPH_MAX_MATCHES).astype(int)]
+            ia, ib = by_name[na], by_name[nb]
+            focal = float(rec.cameras[ia.camera_id].mean_focal_length())
+            share = sfm_quality.pair_agreement(_cam_from_world(ia), _cam_from_world(ib), rays[na][matches[:, 0]],
+                                               rays[nb][matches[:, 1]], focal)
+            out.append((na, nb, share))
+        return out
+    finally:
+        db.close()
+
+
+def model_quality(rec, names: list[str], ordered: bool, ar_centres: dict | None = None,
+                  db_path: Path | None = None) -> sfm_quality.Quality:
+    """The quality verdict of a pycolmap model over the input ``names`` (in input order); ``db_path`` (the
+    database it was mapped from) adds the view-graph check."""
     reg = _registered(rec)
     order = [n for n in names if n in reg]
     poses = np.stack([_cam_from_world(reg[n]) for n in order]) if order else np.zeros((0, 3, 4))
@@ -426,7 +485,8 @@ def model_quality(rec, names: list[str], ordered: bool, ar_centres: dict | None 
     n_points = rec.num_points3D()
     reproj = rec.compute_mean_reprojection_error() if n_points else float("inf")
     track = rec.compute_mean_track_length() if n_points else 0.0
-    return sfm_quality.assess(order, poses, len(names), reproj, track, ppv, n_points, ordered, ar)
+    agreements = pair_agreements(rec, db_path) if db_path is not None and order else None
+    return sfm_quality.assess(order, poses, len(names), reproj, track, ppv, n_points, ordered, ar, agreements)
 
 
 def _camera_of(cam) -> Camera:
@@ -510,7 +570,10 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
         if db.exists():
             db.unlink()
         t0 = time.perf_counter()
-        _extract(db, images, max_size, focal_px, seed, stages, log)
+        sequential = matcher == "sequential" or (matcher == "auto" and n > EXHAUSTIVE_MAX_IMAGES and not ar_centres)
+        # a frame matched with ~15 neighbours sharing most of its view needs fewer features (matching cost ~ n^2)
+        _extract(db, images, max_size, focal_px, seed, stages, log,
+                 max_features=SEQUENTIAL_MAX_FEATURES if sequential else None)
         timings["features"] = time.perf_counter() - t0
         focal_source = "given" if focal_px is not None else _focal_prior_source(db)
         t0 = time.perf_counter()
@@ -524,13 +587,22 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
         timings["matching"] = time.perf_counter() - t0
         if ordered is None:
             ordered = used_matcher == "sequential" or looks_ordered(images.names)
+        calibrated_first = False
+        if focal_source == "guess" and used_matcher == "sequential":
+            # video frames carry no EXIF and COLMAP's guess (1.2 x the longest side) is far off for a phone (fox:
+            # 2304 px for 1375): GLOMAP's first stage, focal lengths from the view graph's fundamental matrices
+            t1 = time.perf_counter()
+            calibrated_first = _calibrate_view_graph(db, seed, log)
+            timings["calibration"] = time.perf_counter() - t1
+            if calibrated_first:
+                focal_source = "view-graph calibration"
 
         attempts = []
         t0 = time.perf_counter()
 
         def attempt(label: str, db_path: Path, which: str):
             rec = _map(db_path, images.folder, work / label, which, n, seed, stages, log)
-            q = model_quality(rec, images.names, ordered, ar_centres) if rec is not None else None
+            q = model_quality(rec, images.names, ordered, ar_centres, db_path) if rec is not None else None
             attempts.append({"attempt": label, "mapper": which,
                              "registered": q.registered if q else 0,
                              "reliable": q.reliable if q else False,
@@ -560,7 +632,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
                 best = better(best, attempt("sequential-matching", seq_db, mapper))
             if bad(best) and not any(a["mapper"] == other for a in attempts):
                 best = better(best, attempt("other-mapper", db, other))
-            if bad(best) and focal_source == "guess" and best[0] is not None:  # no EXIF: refine the guess
+            if bad(best) and focal_source in ("guess", "view-graph calibration") and best[0] is not None:  # no EXIF: refine the guess
                 focal_db = work / "focal.db"
                 shutil.copy(db, focal_db)
                 _set_focal_prior(focal_db, {cam_id: float(cam.mean_focal_length())
@@ -569,10 +641,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
             if bad(best) and focal_source == "guess":  # focal lengths from the fundamental matrices
                 calib_db = work / "calibrated.db"
                 shutil.copy(db, calib_db)
-                calibration = pycolmap.ViewGraphCalibrationOptions()
-                calibration.random_seed = seed
-                with colmap_log(log):
-                    calibrated = pycolmap.calibrate_view_graph(str(calib_db), calibration)
+                calibrated = _calibrate_view_graph(calib_db, seed, log)
                 if calibrated:
                     best = better(best, attempt("view-graph-calibration", calib_db, "global"))
         timings["mapping"] = time.perf_counter() - t0

@@ -22,7 +22,11 @@ JUMP_FACTOR = 6.0  # a neighbour step this many times the median step is a jump 
 MIN_JUMP_DEG = 15.0  # ... when it is also at least this large (orientation)
 MIN_JUMP_REL = 0.25  # ... or this fraction of the path's extent (position)
 GAP_FACTOR = 2.5  # a step over this many typical numbering steps (deleted frames) may be that much larger
-MAX_AR_RESIDUAL_REL = 0.05  # Sim(3) RMS residual to the AR centres / their extent
+MAX_AR_RESIDUAL_REL = 0.05
+VIEW_GRAPH_MAX_PX = 4.0  # a verified match agrees with the model when its epipolar / rotation transfer error is below
+VIEW_GRAPH_PAIR_AGREES = 0.5  # a pair agrees when at least this share of its verified matches do
+VIEW_GRAPH_MIN_PAIRS = 2  # a view is judged on at least this many pairs ...
+VIEW_GRAPH_VIEW_AGREES = 0.5  # ... and is an outlier when fewer than this share of them agree  # Sim(3) RMS residual to the AR centres / their extent
 
 
 @dataclass
@@ -38,6 +42,8 @@ class Quality:
     points_per_view_min: int
     neighbour_jumps: list[dict] = field(default_factory=list)
     ar_residual_rel: float | None = None
+    view_graph_outliers: list[str] = field(default_factory=list)
+    view_graph_pairs: int = 0
     reasons: list[str] = field(default_factory=list)
 
     @property
@@ -59,6 +65,7 @@ class Quality:
                 "points_per_view_median": _round(self.points_per_view_median),
                 "points_per_view_min": int(self.points_per_view_min),
                 "neighbour_jumps": self.neighbour_jumps,
+                "view_graph_outliers": list(self.view_graph_outliers), "view_graph_pairs": int(self.view_graph_pairs),
                 "ar_residual_rel": None if self.ar_residual_rel is None else _round(self.ar_residual_rel)}
 
 
@@ -108,6 +115,46 @@ def neighbour_jumps(names: list[str], cam_from_world: np.ndarray) -> list[dict]:
     return jumps
 
 
+def pair_agreement(cam1_from_world: np.ndarray, cam2_from_world: np.ndarray, rays1: np.ndarray, rays2: np.ndarray,
+                   focal_px: float) -> float:
+    """Share of a pair's verified matches (normalised image coordinates, N x 2 each) that the model's relative pose
+    explains: Sampson error under the model's essential matrix, or, for a pair the model barely moves between, the
+    transfer error of the rotation alone, below VIEW_GRAPH_MAX_PX pixels (``focal_px`` converts)."""
+    R1, t1 = cam1_from_world[:3, :3], cam1_from_world[:3, 3]
+    R2, t2 = cam2_from_world[:3, :3], cam2_from_world[:3, 3]
+    R = R2 @ R1.T
+    t = t2 - R @ t1
+    x1 = np.column_stack([rays1, np.ones(len(rays1))])
+    x2 = np.column_stack([rays2, np.ones(len(rays2))])
+    rotated = x1 @ R.T
+    rotated = rotated[:, :2] / np.where(np.abs(rotated[:, 2:]) > 1e-12, rotated[:, 2:], 1e-12)
+    error = np.linalg.norm(rotated - rays2, axis=1) * focal_px  # pure-rotation transfer
+    norm = float(np.linalg.norm(t))
+    if norm > 1e-12:
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) / norm
+        E = tx @ R
+        Ex1, Etx2 = x1 @ E.T, x2 @ E
+        num = np.einsum("ij,ij->i", x2, Ex1) ** 2
+        den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+        sampson = np.sqrt(num / np.maximum(den, 1e-18)) * focal_px
+        error = np.minimum(error, sampson)
+    return float(np.mean(error < VIEW_GRAPH_MAX_PX)) if len(error) else 1.0
+
+
+def view_graph_outliers(pair_agreements: list[tuple[str, str, float]]) -> list[str]:
+    """Views whose verified matches mostly contradict the model: fewer than VIEW_GRAPH_VIEW_AGREES of their pairs
+    (at least VIEW_GRAPH_MIN_PAIRS) agree. A flipped or mirrored view (symmetric scene, repeating tiles) keeps the
+    true matches to its real neighbours, and the model's pose contradicts them; a false pair between two correct
+    views (a tile matched to another tile) is one pair among many for each."""
+    votes: dict[str, list[bool]] = {}
+    for a, b, share in pair_agreements:
+        ok = share >= VIEW_GRAPH_PAIR_AGREES
+        votes.setdefault(a, []).append(ok)
+        votes.setdefault(b, []).append(ok)
+    return sorted(name for name, v in votes.items()
+                  if len(v) >= VIEW_GRAPH_MIN_PAIRS and np.mean(v) < VIEW_GRAPH_VIEW_AGREES)
+
+
 def ar_residual(sfm_centres: np.ndarray, ar_centres: np.ndarray) -> float:
     """RMS residual of the Sim(3) fit of SfM centres onto AR centres, relative to the AR centres' extent."""
     fit = umeyama(sfm_centres, ar_centres)
@@ -117,7 +164,7 @@ def ar_residual(sfm_centres: np.ndarray, ar_centres: np.ndarray) -> float:
 
 def assess(names: list[str], cam_from_world: np.ndarray, total: int, mean_reprojection_error_px: float,
            mean_track_length: float, points_per_view: list[int], points: int, ordered: bool = False,
-           ar_centres: np.ndarray | None = None) -> Quality:
+           ar_centres: np.ndarray | None = None, pair_agreements: list | None = None) -> Quality:
     """Verdict on a model from its numbers; ``names`` / ``cam_from_world`` are the registered views in input order;
     ``ar_centres`` (same order, NaN rows where unknown) are the AR camera centres when the views carry AR poses."""
     ppv = np.asarray(points_per_view if len(points_per_view) else [0])
@@ -138,6 +185,13 @@ def assess(names: list[str], cam_from_world: np.ndarray, total: int, mean_reproj
             first = q.neighbour_jumps[0]
             q.reasons.append(f"{len(q.neighbour_jumps)} jump(s) between neighbouring views of the ordered input, "
                              f"first {first['from']} -> {first['to']} (a folded or misplaced branch)")
+    if pair_agreements:
+        q.view_graph_pairs = len(pair_agreements)
+        q.view_graph_outliers = view_graph_outliers(pair_agreements)
+        if q.view_graph_outliers:
+            q.reasons.append(f"{len(q.view_graph_outliers)} view(s) contradict their own verified feature matches "
+                             f"(view-graph check; a flipped or mirrored part of the model, typical of symmetric scenes "
+                             f"and repeating tiles), first {q.view_graph_outliers[0]}")
     if ar_centres is not None:
         ar = np.asarray(ar_centres, dtype=np.float64)
         known = np.all(np.isfinite(ar), axis=1)

@@ -99,6 +99,8 @@ class SyntheticWorld:
             else:
                 inside = (np.abs(a) <= plane.half_u) & (np.abs(b) <= plane.half_v)
             idx, a, b = idx[inside], a[inside], b[inside]
+            if not len(idx):  # the plane's infinite extension is hit, the patch itself is not
+                continue
             best_s[idx] = s[idx]  # (float32 depth; hit points below are recomputed in float64)
             rgb[idx] = _sample(plane, a, b)
         depth = best_s.reshape(height, width).astype(np.float32)
