@@ -150,3 +150,14 @@ def test_view_graph_outliers_need_a_majority():
     names, poses = _path()
     q = _assess(names, poses, pair_agreements=[(names[0], names[1], 0.0), (names[0], names[2], 0.1)])
     assert not q.reliable and "view-graph" in q.reasons[0] and q.view_graph_outliers == [names[0]]
+
+
+def test_view_graph_votes_are_weighted_by_inliers():
+    """Fox: a correct view with many weak false loop pairs (40 inliers) and fewer strong true ones (900) is fine; a
+    flipped view, whose strong pairs disagree, is not."""
+    strong_ok = [("v0", f"n{i}", 1.0, 900) for i in range(3)]
+    weak_bad = [("v0", f"far{i}", 0.0, 40) for i in range(4)]
+    assert "v0" not in sfm_quality.view_graph_outliers(strong_ok + weak_bad)
+    strong_bad = [("v0", f"n{i}", 0.0, 900) for i in range(3)]
+    weak_ok = [("v0", f"far{i}", 1.0, 40) for i in range(4)]
+    assert "v0" in sfm_quality.view_graph_outliers(strong_bad + weak_ok)

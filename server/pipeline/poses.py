@@ -433,9 +433,10 @@ VIEW_GRAPH_MIN_INLIERS = 30  # pairs checked against the model need this many ve
 VIEW_GRAPH_MAX_MATCHES = 300  # matches per pair used for the check
 
 
-def pair_agreements(rec, db_path: Path) -> list[tuple[str, str, float]]:
-    """(name a, name b, share of their verified matches the model explains) for every verified pair of registered
-    views with enough inliers: the input of the view-graph check (`sfm_quality.view_graph_outliers`)."""
+def pair_agreements(rec, db_path: Path) -> list[tuple[str, str, float, int]]:
+    """(name a, name b, share of their verified matches the model explains, inliers) for every verified pair of
+    registered views with enough inliers, not marked degenerate: the input of the view-graph check
+    (`sfm_quality.view_graph_outliers`)."""
     import pycolmap
 
     reg = {img.image_id: img for img in rec.images.values() if img.has_pose}
@@ -448,8 +449,8 @@ def pair_agreements(rec, db_path: Path) -> list[tuple[str, str, float]]:
         out = []
         for pid, geom in zip(pair_ids, geoms):
             matches = np.asarray(geom.inlier_matches)
-            if len(matches) < VIEW_GRAPH_MIN_INLIERS:
-                continue
+            if len(matches) < VIEW_GRAPH_MIN_INLIERS or geom.config == pycolmap.TwoViewGeometryConfiguration.DEGENERATE:
+                continue  # (view-graph calibration marks the pairs it found inconsistent degenerate)
             a, b = pycolmap.pair_id_to_image_pair(pid)
             na, nb = db_names.get(a), db_names.get(b)
             if na not in by_name or nb not in by_name:
@@ -465,7 +466,7 @@ def pair_agreements(rec, db_path: Path) -> list[tuple[str, str, float]]:
             focal = float(rec.cameras[ia.camera_id].mean_focal_length())
             share = sfm_quality.pair_agreement(_cam_from_world(ia), _cam_from_world(ib), rays[na][matches[:, 0]],
                                                rays[nb][matches[:, 1]], focal)
-            out.append((na, nb, share))
+            out.append((na, nb, share, len(geom.inlier_matches)))
         return out
     finally:
         db.close()

@@ -141,18 +141,26 @@ def pair_agreement(cam1_from_world: np.ndarray, cam2_from_world: np.ndarray, ray
     return float(np.mean(error < VIEW_GRAPH_MAX_PX)) if len(error) else 1.0
 
 
-def view_graph_outliers(pair_agreements: list[tuple[str, str, float]]) -> list[str]:
-    """Views whose verified matches mostly contradict the model: fewer than VIEW_GRAPH_VIEW_AGREES of their pairs
-    (at least VIEW_GRAPH_MIN_PAIRS) agree. A flipped or mirrored view (symmetric scene, repeating tiles) keeps the
-    true matches to its real neighbours, and the model's pose contradicts them; a false pair between two correct
-    views (a tile matched to another tile) is one pair among many for each."""
-    votes: dict[str, list[bool]] = {}
-    for a, b, share in pair_agreements:
+def view_graph_outliers(pair_agreements: list[tuple]) -> list[str]:
+    """Views whose verified matches mostly contradict the model: of their pairs (at least VIEW_GRAPH_MIN_PAIRS),
+    weighted by inlier count (a 4th element; 1 when absent), fewer than VIEW_GRAPH_VIEW_AGREES agree. A flipped or
+    mirrored view (symmetric scene, repeating tiles) keeps the many true matches to its real neighbours, and the
+    model's pose contradicts them; false pairs of a correct view (a tile matched to another tile, fox's far side
+    matched to its near side by the blind loop pairs) are weak ones, 30-60 inliers against hundreds."""
+    votes: dict[str, list[tuple[bool, float]]] = {}
+    for item in pair_agreements:
+        a, b, share = item[:3]
+        weight = float(item[3]) if len(item) > 3 else 1.0
         ok = share >= VIEW_GRAPH_PAIR_AGREES
-        votes.setdefault(a, []).append(ok)
-        votes.setdefault(b, []).append(ok)
+        votes.setdefault(a, []).append((ok, weight))
+        votes.setdefault(b, []).append((ok, weight))
+
+    def agreeing(v):
+        total = sum(w for _, w in v)
+        return sum(w for ok, w in v if ok) / total if total > 0 else 1.0
+
     return sorted(name for name, v in votes.items()
-                  if len(v) >= VIEW_GRAPH_MIN_PAIRS and np.mean(v) < VIEW_GRAPH_VIEW_AGREES)
+                  if len(v) >= VIEW_GRAPH_MIN_PAIRS and agreeing(v) < VIEW_GRAPH_VIEW_AGREES)
 
 
 def ar_residual(sfm_centres: np.ndarray, ar_centres: np.ndarray) -> float:
