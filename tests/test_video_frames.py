@@ -65,3 +65,17 @@ def test_bad_video_is_one_line(tmp_path, capsys):
     code = main(["poses", str(bad), "-o", str(tmp_path / "scene")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code != 0 and len(err) == 1 and "Traceback" not in err[0] and "video" in err[0]
+
+
+def test_webm_is_read(tmp_path):
+    """VP8 in WebM (what a browser's MediaRecorder makes), written and read by OpenCV's FFmpeg backend."""
+    path = tmp_path / "clip.webm"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"VP80"), 10, (96, 64))
+    if not writer.isOpened():
+        pytest.skip("this OpenCV build cannot write VP8")
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        writer.write(rng.integers(0, 255, (64, 96, 3), dtype=np.uint8))
+    writer.release()
+    info = probe(path)
+    assert (info.width, info.height) == (96, 64) and info.fps > 0

@@ -94,3 +94,17 @@ def test_recommend_from_a_video(sweep, tmp_path, monkeypatch):
     assert result["format"].startswith("vantage.result/")
     cached = read_scene(next((tmp_path / "cache").glob("input-*")) / "poses")
     assert cached.extra["video"]["chosen"] and cached.extra["poses_quality"]["reliable"]
+
+
+def test_a_wall_of_identical_tiles_is_refused(tmp_path, monkeypatch, capsys):
+    """A capture made to fail (every match ambiguous by a tile): no recommendation is built on it."""
+    from recommend_fixtures import build_thirds_model
+    from server.pipeline.synthetic_video import make_tile_wall_video
+
+    monkeypatch.setenv("VANTAGE_CACHE_DIR", str(tmp_path / "cache"))
+    video = make_tile_wall_video(tmp_path / "tiles.mp4")
+    model = build_thirds_model(tmp_path / "thirds.onnx")
+    code = main(["recommend", str(video.path), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code in (2, 3) and len(err) == 1 and "Traceback" not in err[0], err
+    assert not (tmp_path / "out" / "result.json").exists()

@@ -124,6 +124,24 @@ def _write_pyav(path: Path, frames_bgr: list[np.ndarray], fps: float, codec: str
             container.mux(packet)
 
 
+def make_tile_wall_video(path, frames: int = 40, width: int = 320, height: int = 240, fps: float = 15.0,
+                         seed: int = 0) -> HandheldVideo:
+    """A capture made to fail: the same handheld sweep in front of a wall of identical tiles and nothing else, so
+    every match is ambiguous by a tile. Vantage must refuse it, never pose it silently."""
+    from server.pipeline.synthetic import SyntheticWorld, TexturedPlane
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    wall = TexturedPlane("tiles", np.array([0.0, 0.0, 3.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), 6.0, 4.0,
+                         tile_texture(160, (12.0, 8.0), seed))
+    world = SyntheticWorld([wall], np.array([0.0, 0.0, 3.0]), seed)
+    K = default_K(width, height)
+    poses = handheld_poses(world, frames, seed=seed)
+    out = [cv2.cvtColor(world.render(K, m, width, height)[0], cv2.COLOR_RGB2BGR) for m in poses]
+    _write_opencv(path, out, fps)
+    return HandheldVideo(path, K, poses, width, height, fps, [])
+
+
 def make_handheld_video(path, seed: int = 0, frames: int = 90, width: int = 320, height: int = 240,
                         fps: float = 15.0, codec: str = "mp4v", rotation: int = 0, blur_every: int = 11,
                         reference_dir=None) -> HandheldVideo:
