@@ -4,7 +4,8 @@ A phone video has 30-60 frames a second; SfM wants 60-80 of them, each sharp, ea
 for parallax but close enough to share most features. Frames are decoded with OpenCV's FFmpeg backend, which applies
 the file's rotation metadata (``CAP_PROP_ORIENTATION_AUTO``, on by default in OpenCV 5; the angle is read from
 ``CAP_PROP_ORIENTATION_META`` and recorded). Two passes: the first measures every analysed frame (sharpness = variance
-of the Laplacian on a small grey copy; feature-track displacement by pyramidal Lucas-Kanade from the last kept frame),
+of the Laplacian on a small grey copy; feature-track displacement by pyramidal Lucas-Kanade from the last kept frame,
+its 80th percentile, since a sweep keeps the subject fixated and the tracks near its depth barely move),
 the second writes the chosen frames at full resolution. What was chosen and why each other analysed frame was dropped
 goes into ``scene.json`` (``"video"``).
 """
@@ -21,6 +22,7 @@ from server.errors import VantageError
 
 VIDEO_EXTENSIONS = {".mp4", ".mov", ".webm", ".m4v", ".mkv"}
 FRAMES_DIR = "frames"
+DISPLACEMENT_PERCENTILE = 80  # of the tracks' displacements since the last kept frame
 
 
 @dataclass
@@ -33,7 +35,7 @@ class FrameChoiceConfig:
     analysis_side: int = 480  # longest side of the grey copy that is measured
     blur_window_s: float = 0.5  # neighbours within +-this many seconds set the local sharpness
     min_relative_sharpness: float = 0.6  # a frame this much blurrier than its neighbours' median is dropped
-    min_displacement: float = 0.02  # median track displacement since the last kept frame before the next is kept
+    min_displacement: float = 0.02  # track displacement (80th percentile) since the last kept frame to keep the next
     min_tracked: float = 0.5  # keep a frame before fewer than this fraction of the tracks survive (overlap)
     jpeg_quality: int = 95
 
@@ -176,7 +178,10 @@ def _select(greys: list[np.ndarray], rel_sharp: np.ndarray, config: FrameChoiceC
             nxt, status, _ = cv2.calcOpticalFlowPyrLK(greys[i - 1], greys[i], current.astype(np.float32), None, **lk)
             good = status.reshape(-1).astype(bool)
             origin, current = origin[good], nxt.reshape(-1, 2)[good]
-        moved = float(np.median(np.linalg.norm(current - origin, axis=1))) / diag if len(current) else 1.0
+        # a high percentile, not the median: a hand-held sweep keeps the subject fixated, so the tracks near its
+        # depth barely move while the parallax shows in front of and behind it
+        moved = float(np.percentile(np.linalg.norm(current - origin, axis=1), DISPLACEMENT_PERCENTILE)) / diag \
+            if len(current) else 1.0
         tracked = len(current) / n0
         if not sharp[i]:
             reasons[i] = f"blurred (sharpness {rel_sharp[i]:.2f} of its neighbours')"
