@@ -161,3 +161,19 @@ def test_view_graph_votes_are_weighted_by_inliers():
     strong_bad = [("v0", f"n{i}", 0.0, 900) for i in range(3)]
     weak_ok = [("v0", f"far{i}", 1.0, 40) for i in range(4)]
     assert "v0" in sfm_quality.view_graph_outliers(strong_bad + weak_ok)
+
+
+def test_a_jump_the_matches_confirm_is_a_cut_not_a_fold():
+    """A video with frames cut out has a real large step between neighbours; its many verified matches, explained by
+    the model, confirm it. A fold's matches do not."""
+    names, poses = _path()
+    folded = poses.copy()
+    folded[12:, :, :3] = folded[12:, :, :3] @ random_rotation(np.random.default_rng(0)).T
+    step = (names[11], names[12])
+    agree = [(names[i], names[i + 1], 1.0, 500) for i in range(len(names) - 1) if (names[i], names[i + 1]) != step]
+    confirmed = _assess(names, folded, pair_agreements=agree + [(*step, 0.97, 400)])
+    assert confirmed.reliable and confirmed.confirmed_steps[0]["from"] == names[11]
+    weak = _assess(names, folded, pair_agreements=agree + [(*step, 0.97, 40)])  # too few matches to confirm
+    assert not weak.reliable and weak.neighbour_jumps[0]["from"] == names[11]
+    contradicted = _assess(names, folded, pair_agreements=agree + [(*step, 0.1, 400)])
+    assert not contradicted.reliable

@@ -26,7 +26,9 @@ MAX_AR_RESIDUAL_REL = 0.05
 VIEW_GRAPH_MAX_PX = 4.0  # a verified match agrees with the model when its epipolar / rotation transfer error is below
 VIEW_GRAPH_PAIR_AGREES = 0.5  # a pair agrees when at least this share of its verified matches do
 VIEW_GRAPH_MIN_PAIRS = 2  # a view is judged on at least this many pairs ...
-VIEW_GRAPH_VIEW_AGREES = 0.5  # ... and is an outlier when fewer than this share of them agree  # Sim(3) RMS residual to the AR centres / their extent
+VIEW_GRAPH_VIEW_AGREES = 0.5  # ... and is an outlier when fewer than this share of them agree
+CONFIRM_MIN_INLIERS = 100  # a neighbour jump whose pair has this many verified matches ...
+CONFIRM_SHARE = 0.9  # ... this share of them explained by the model is a real step (a cut), not a fold  # Sim(3) RMS residual to the AR centres / their extent
 
 
 @dataclass
@@ -44,6 +46,7 @@ class Quality:
     ar_residual_rel: float | None = None
     view_graph_outliers: list[str] = field(default_factory=list)
     view_graph_pairs: int = 0
+    confirmed_steps: list[dict] = field(default_factory=list)
     reasons: list[str] = field(default_factory=list)
 
     @property
@@ -66,6 +69,7 @@ class Quality:
                 "points_per_view_min": int(self.points_per_view_min),
                 "neighbour_jumps": self.neighbour_jumps,
                 "view_graph_outliers": list(self.view_graph_outliers), "view_graph_pairs": int(self.view_graph_pairs),
+                "confirmed_steps": self.confirmed_steps,
                 "ar_residual_rel": None if self.ar_residual_rel is None else _round(self.ar_residual_rel)}
 
 
@@ -141,6 +145,16 @@ def pair_agreement(cam1_from_world: np.ndarray, cam2_from_world: np.ndarray, ray
     return float(np.mean(error < VIEW_GRAPH_MAX_PX)) if len(error) else 1.0
 
 
+def confirmed_pairs(pair_agreements: list[tuple], outliers: list[str]) -> set[frozenset]:
+    """Pairs whose large step the matches confirm: at least CONFIRM_MIN_INLIERS verified matches, nearly all of
+    them (CONFIRM_SHARE) explained by the model, neither view an outlier. A cut in a video (frames deleted, a real
+    large step between neighbours) is such a pair; a fold is not (its matches contradict the folded pose)."""
+    bad = set(outliers)
+    return {frozenset(item[:2]) for item in pair_agreements
+            if len(item) > 3 and item[3] >= CONFIRM_MIN_INLIERS and item[2] >= CONFIRM_SHARE
+            and not bad & set(item[:2])}
+
+
 def view_graph_outliers(pair_agreements: list[tuple]) -> list[str]:
     """Views whose verified matches mostly contradict the model: of their pairs (at least VIEW_GRAPH_MIN_PAIRS),
     weighted by inlier count (a 4th element; 1 when absent), fewer than VIEW_GRAPH_VIEW_AGREES agree. A flipped or
@@ -187,12 +201,6 @@ def assess(names: list[str], cam_from_world: np.ndarray, total: int, mean_reproj
     if q.points_per_view_median < MIN_POINTS_PER_VIEW:
         q.reasons.append(f"a view sees {q.points_per_view_median:.0f} 3D points (median), fewer than "
                          f"{MIN_POINTS_PER_VIEW} (too little texture or overlap)")
-    if ordered:
-        q.neighbour_jumps = neighbour_jumps(names, cam_from_world)
-        if q.neighbour_jumps:
-            first = q.neighbour_jumps[0]
-            q.reasons.append(f"{len(q.neighbour_jumps)} jump(s) between neighbouring views of the ordered input, "
-                             f"first {first['from']} -> {first['to']} (a folded or misplaced branch)")
     if pair_agreements:
         q.view_graph_pairs = len(pair_agreements)
         q.view_graph_outliers = view_graph_outliers(pair_agreements)
@@ -200,6 +208,15 @@ def assess(names: list[str], cam_from_world: np.ndarray, total: int, mean_reproj
             q.reasons.append(f"{len(q.view_graph_outliers)} view(s) contradict their own verified feature matches "
                              f"(view-graph check; a flipped or mirrored part of the model, typical of symmetric scenes "
                              f"and repeating tiles), first {q.view_graph_outliers[0]}")
+    if ordered:
+        jumps = neighbour_jumps(names, cam_from_world)
+        confirmed = confirmed_pairs(pair_agreements or [], q.view_graph_outliers)
+        q.neighbour_jumps = [j for j in jumps if frozenset((j["from"], j["to"])) not in confirmed]
+        q.confirmed_steps = [j for j in jumps if frozenset((j["from"], j["to"])) in confirmed]
+        if q.neighbour_jumps:
+            first = q.neighbour_jumps[0]
+            q.reasons.append(f"{len(q.neighbour_jumps)} jump(s) between neighbouring views of the ordered input, "
+                             f"first {first['from']} -> {first['to']} (a folded or misplaced branch)")
     if ar_centres is not None:
         ar = np.asarray(ar_centres, dtype=np.float64)
         known = np.all(np.isfinite(ar), axis=1)

@@ -35,7 +35,7 @@ class FrameChoiceConfig:
     analysis_side: int = 480  # longest side of the grey copy that is measured
     blur_window_s: float = 0.5  # neighbours within +-this many seconds set the local sharpness
     min_relative_sharpness: float = 0.6  # a frame this much blurrier than its neighbours' median is dropped
-    min_displacement: float = 0.02  # track displacement (80th percentile) since the last kept frame to keep the next
+    min_displacement: float = 0.01  # track displacement (80th percentile) since the last kept frame to keep the next
     min_tracked: float = 0.5  # keep a frame before fewer than this fraction of the tracks survive (overlap)
     jpeg_quality: int = 95
 
