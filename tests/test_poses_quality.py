@@ -164,16 +164,20 @@ def test_view_graph_votes_are_weighted_by_inliers():
 
 
 def test_a_jump_the_matches_confirm_is_a_cut_not_a_fold():
-    """A video with frames cut out has a real large step between neighbours; its many verified matches, explained by
-    the model, confirm it. A fold's matches do not."""
+    """A video with frames cut out has a real large step between neighbours; the strong pairs bridging it, explained
+    by the model, confirm it. A fold's bridging pairs contradict it."""
     names, poses = _path()
     folded = poses.copy()
     folded[12:, :, :3] = folded[12:, :, :3] @ random_rotation(np.random.default_rng(0)).T
-    step = (names[11], names[12])
-    agree = [(names[i], names[i + 1], 1.0, 500) for i in range(len(names) - 1) if (names[i], names[i + 1]) != step]
-    confirmed = _assess(names, folded, pair_agreements=agree + [(*step, 0.97, 400)])
+    agree = [(names[i], names[i + 1], 1.0, 500) for i in range(len(names) - 1) if i != 11]
+    bridges = [(names[10], names[13], 0.97, 300), (names[8], names[16], 0.95, 150)]
+    confirmed = _assess(names, folded, pair_agreements=agree + bridges)
     assert confirmed.reliable and confirmed.confirmed_steps[0]["from"] == names[11]
-    weak = _assess(names, folded, pair_agreements=agree + [(*step, 0.97, 40)])  # too few matches to confirm
-    assert not weak.reliable and weak.neighbour_jumps[0]["from"] == names[11]
-    contradicted = _assess(names, folded, pair_agreements=agree + [(*step, 0.1, 400)])
-    assert not contradicted.reliable
+    weak = _assess(names, folded, pair_agreements=agree + [(a, b, s, 40) for a, b, s, _ in bridges])
+    assert not weak.reliable and weak.neighbour_jumps[0]["from"] == names[11]  # too few matches to confirm
+    one = _assess(names, folded, pair_agreements=agree + bridges[:1])
+    assert not one.reliable  # one pair is not enough
+    false_pair = (names[9], names[14], 0.96, 120)  # a tile matched to a tile, which the fold explains ...
+    contradicted = _assess(names, folded, pair_agreements=agree + [false_pair, (names[10], names[13], 0.05, 600),
+                                                                   (names[11], names[12], 0.0, 800)])
+    assert not contradicted.reliable  # ... outweighed by the true neighbours the fold contradicts

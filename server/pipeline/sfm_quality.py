@@ -27,8 +27,10 @@ VIEW_GRAPH_MAX_PX = 4.0  # a verified match agrees with the model when its epipo
 VIEW_GRAPH_PAIR_AGREES = 0.5  # a pair agrees when at least this share of its verified matches do
 VIEW_GRAPH_MIN_PAIRS = 2  # a view is judged on at least this many pairs ...
 VIEW_GRAPH_VIEW_AGREES = 0.5  # ... and is an outlier when fewer than this share of them agree
-CONFIRM_MIN_INLIERS = 100  # a neighbour jump whose pair has this many verified matches ...
-CONFIRM_SHARE = 0.9  # ... this share of them explained by the model is a real step (a cut), not a fold  # Sim(3) RMS residual to the AR centres / their extent
+CONFIRM_MIN_INLIERS = 100  # a neighbour jump bridged by pairs with this many verified matches ...
+CONFIRM_MIN_PAIRS = 2  # ... at least this many of them ...
+CONFIRM_SHARE = 0.9  # ... agreeing (this share of their matches explained by the model) ...
+CONFIRM_WEIGHT = 0.8  # ... for this share of their inliers, is a real step (a cut), not a fold  # Sim(3) RMS residual to the AR centres / their extent
 
 
 @dataclass
@@ -145,14 +147,31 @@ def pair_agreement(cam1_from_world: np.ndarray, cam2_from_world: np.ndarray, ray
     return float(np.mean(error < VIEW_GRAPH_MAX_PX)) if len(error) else 1.0
 
 
-def confirmed_pairs(pair_agreements: list[tuple], outliers: list[str]) -> set[frozenset]:
-    """Pairs whose large step the matches confirm: at least CONFIRM_MIN_INLIERS verified matches, nearly all of
-    them (CONFIRM_SHARE) explained by the model, neither view an outlier. A cut in a video (frames deleted, a real
-    large step between neighbours) is such a pair; a fold is not (its matches contradict the folded pose)."""
+def confirmed_steps(names: list[str], pair_agreements: list[tuple], outliers: list[str], steps: list[int]) -> set[int]:
+    """Which of ``steps`` (k: between names[k] and names[k + 1]) the matches confirm: the strong pairs bridging the
+    step (a <= k < b, at least CONFIRM_MIN_INLIERS verified matches, neither view an outlier), at least
+    CONFIRM_MIN_PAIRS of them, agree with the model (CONFIRM_SHARE of their matches explained) for CONFIRM_WEIGHT of
+    their inliers. A cut in a video (frames deleted: a real large step; fox's frames either side of it are 42 degrees
+    apart and share no match, but earlier and later ones do) is confirmed; a fold is not, since the true pairs
+    across it contradict the folded pose and outweigh the false ones that made it."""
+    index = {n: i for i, n in enumerate(names)}
     bad = set(outliers)
-    return {frozenset(item[:2]) for item in pair_agreements
-            if len(item) > 3 and item[3] >= CONFIRM_MIN_INLIERS and item[2] >= CONFIRM_SHARE
-            and not bad & set(item[:2])}
+    strong = []
+    for item in pair_agreements:
+        if len(item) < 4 or item[3] < CONFIRM_MIN_INLIERS or bad & set(item[:2]):
+            continue
+        if item[0] in index and item[1] in index:
+            a, b = sorted((index[item[0]], index[item[1]]))
+            strong.append((a, b, item[2] >= CONFIRM_SHARE, float(item[3])))
+    confirmed = set()
+    for k in steps:
+        if bad & {names[k], names[k + 1]}:
+            continue  # a step into a view the view graph rejects is never confirmed
+        bridging = [(ok, w) for a, b, ok, w in strong if a <= k < b]
+        total = sum(w for _, w in bridging)
+        if len(bridging) >= CONFIRM_MIN_PAIRS and sum(w for ok, w in bridging if ok) >= CONFIRM_WEIGHT * total:
+            confirmed.add(k)
+    return confirmed
 
 
 def view_graph_outliers(pair_agreements: list[tuple]) -> list[str]:
@@ -210,9 +229,11 @@ def assess(names: list[str], cam_from_world: np.ndarray, total: int, mean_reproj
                              f"and repeating tiles), first {q.view_graph_outliers[0]}")
     if ordered:
         jumps = neighbour_jumps(names, cam_from_world)
-        confirmed = confirmed_pairs(pair_agreements or [], q.view_graph_outliers)
-        q.neighbour_jumps = [j for j in jumps if frozenset((j["from"], j["to"])) not in confirmed]
-        q.confirmed_steps = [j for j in jumps if frozenset((j["from"], j["to"])) in confirmed]
+        step_of = {n: i for i, n in enumerate(names)}
+        confirmed = confirmed_steps(names, pair_agreements or [], q.view_graph_outliers,
+                                    [step_of[j["from"]] for j in jumps])
+        q.neighbour_jumps = [j for j in jumps if step_of[j["from"]] not in confirmed]
+        q.confirmed_steps = [j for j in jumps if step_of[j["from"]] in confirmed]
         if q.neighbour_jumps:
             first = q.neighbour_jumps[0]
             q.reasons.append(f"{len(q.neighbour_jumps)} jump(s) between neighbouring views of the ordered input, "
