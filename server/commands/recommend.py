@@ -98,6 +98,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("-o", "--out", required=True, metavar="OUT_DIR",
                         help="folder for result.json, heatmap.png, best.png, top.png and report.html")
     parser.add_argument("--images", metavar="NAME", help="image folder of the capture (e.g. images_8 for LLFF)")
+    parser.add_argument("--accept-unreliable-poses", action="store_true",
+                        help="recommend even when the camera poses fail their quality checks (default: stop with "
+                             "exit code 3)")
     add_common_arguments(parser)
     add_candidate_arguments(parser)
 
@@ -110,7 +113,8 @@ def recommend(args, input_path, out_dir, title=None) -> dict:
         device=args.device, aesthetic_model=args.aesthetic_model, scoring_width=args.scoring_width,
         candidates=candidate_config(args), planes=args.planes, refine_budget=args.refine_budget,
         show_progress=not args.quiet, title=title, mpi_size=args.mpi_size, memory_gb=args.memory_gb,
-        cache_max_gb=args.cache_max_gb, notify=lambda line: print(line, file=sys.stderr, flush=True))
+        cache_max_gb=args.cache_max_gb, notify=lambda line: print(line, file=sys.stderr, flush=True),
+        accept_unreliable_poses=getattr(args, "accept_unreliable_poses", False))
 
 
 def print_result(doc: dict, out_dir, as_json: bool) -> None:

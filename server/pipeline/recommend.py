@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from server.errors import SceneError, VantageError
+from server.pipeline import sfm_quality
 from server.pipeline.aesthetics import Assessment, rating_from_overall
 from server.pipeline.aesthetics.viewpoint import ViewpointConfig
 from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, CandidateConfig, capture_extent,
@@ -117,9 +118,10 @@ def _has_bounds(scene: Scene) -> bool:
 
 
 def load_input(input_path, images: str | None = None, cache_dir: Path | None = None, device=None,
-               show_progress: bool = True) -> tuple[Scene, str]:
-    """The scene for INPUT (a scene folder / scene.json, an importable capture, or a folder of photos), with depth
-    bounds; and a word for how it was obtained ("scene" | "import" | "poses")."""
+               show_progress: bool = True, accept_unreliable_poses: bool = False) -> tuple[Scene, str]:
+    """The scene for INPUT (a scene folder / scene.json, an importable capture, a folder of photos or a video), with
+    depth bounds; and a word for how it was obtained ("scene" | "import" | "poses"). Poses that failed their quality
+    checks raise UnreliablePoses (exit code 3) unless ``accept_unreliable_poses``."""
     path = Path(input_path)
     if not path.exists():
         raise VantageError(f"{path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
@@ -139,18 +141,25 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
             scene = import_capture(path, format=fmt, images=images)
             how = "import"
         else:
-            if path.is_file():
-                raise VantageError(f"{path} is neither a scene.json nor a capture; give a folder")
-            folder = path / images if images else path
-            photos = _list_images(folder) or (_list_images(path / "images") if not images else [])
-            if not photos:
-                raise VantageError(f"no images found in {folder} (looked for {', '.join(sorted(IMAGE_EXTS))}); give a "
-                                   f"folder of photos, a scene folder or a capture")
-            if len(photos) < MIN_VIEWS:
-                raise VantageError(f"only {len(photos)} photo(s) in {photos[0].parent}; at least {MIN_VIEWS} overlapping "
-                                   f"views are needed (30-40 on a grid is best)")
-            scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", device, show_progress)
-            how = "poses"
+            from server.pipeline.video import is_video
+
+            if is_video(path):
+                scene = _poses_from_video(path, cache_dir / "poses", show_progress)
+                how = "poses"
+            elif path.is_file():
+                raise VantageError(f"{path} is neither a scene.json, a capture nor a video; give a folder or a video")
+            else:
+                folder = path / images if images else path
+                photos = _list_images(folder) or (_list_images(path / "images") if not images else [])
+                if not photos:
+                    raise VantageError(f"no images found in {folder} (looked for {', '.join(sorted(IMAGE_EXTS))}); give a "
+                                       f"folder of photos, a scene folder or a capture")
+                if len(photos) < MIN_VIEWS:
+                    raise VantageError(f"only {len(photos)} photo(s) in {photos[0].parent}; at least {MIN_VIEWS} overlapping "
+                                       f"views are needed (30-40 on a grid is best)")
+                scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", device, show_progress)
+                how = "poses"
+    sfm_quality.require_reliable(scene.extra, accept_unreliable_poses)
     if len(scene.views) < MIN_VIEWS:
         raise VantageError(f"only {len(scene.views)} usable (posed) view(s) in {path}; at least {MIN_VIEWS} are needed: "
                            f"capture more overlapping photos")
@@ -164,6 +173,19 @@ def _is_scene_json(path: Path) -> bool:
         return json.loads(path.read_text()).get("format", "").startswith("vantage.scene/")
     except (OSError, ValueError, AttributeError):
         return False
+
+
+def _poses_from_video(video: Path, out: Path, show_progress: bool) -> Scene:
+    """Structure from motion on a video's chosen frames, cached on the video's name, size and time."""
+    from server.pipeline.poses import estimate_poses_from_video
+
+    stamp = "video:" + _fingerprint([video])
+    cached = _cached_scene(out, stamp)
+    if cached is not None:
+        return cached
+    scene = estimate_poses_from_video(video, out)
+    (out / ".fingerprint").write_text(stamp)
+    return scene
 
 
 def _poses_from_photos(folder: Path, photos: list[Path], out: Path, device, show_progress: bool) -> Scene:
@@ -309,7 +331,8 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
                        title: str | None = None, precheck_coverage: bool = True,
                        viewpoint: ViewpointConfig | None = None, decision: DecisionConfig | None = None,
                        mpi_size: int | None = None, memory_gb: float | None = None, cache_max_gb: float | None = None,
-                       notify: Callable[[str], None] | None = None) -> dict:
+                       notify: Callable[[str], None] | None = None,
+                       accept_unreliable_poses: bool = False) -> dict:
     """Recommend the pose to shoot from for INPUT; writes OUT_DIR and returns the ``result.json`` document.
 
     ``progress(stage, fraction)`` is called often (stages poses, mpi, render, score, refine, report); ``cancel()``
@@ -353,7 +376,8 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
                                    refine_seeds=refine_seeds, cache_dir=job_cache, show_progress=show_progress,
                                    precheck_coverage=precheck_coverage, viewpoint=viewpoint or ViewpointConfig(),
                                    decision_config=decision or DecisionConfig(), mpi_size=mpi_size, budget=budget,
-                                   cache_root=cache_root, cap_bytes=cap_bytes, say=say)
+                                   cache_root=cache_root, cap_bytes=cap_bytes, say=say,
+                                   accept_unreliable_poses=accept_unreliable_poses)
         stages.check_cancel()
         t0 = time.perf_counter()
         stages.report("report", 0.0)
@@ -396,14 +420,15 @@ def load_photos(scene: Scene, scoring_size: tuple[int, int], max_side: int | Non
 
 def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthesis, device, scoring_width, config,
          planes, refine_budget, refine_seeds, cache_dir, show_progress, precheck_coverage, viewpoint, decision_config,
-         mpi_size, budget, cache_root, cap_bytes, say) -> tuple[dict, dict]:
+         mpi_size, budget, cache_root, cap_bytes, say, accept_unreliable_poses=False) -> tuple[dict, dict]:
     from server.pipeline.aesthetics.viewpoint import ViewpointObjective
     from server.pipeline.result import candidate_entry, package_versions, result_document
 
     # ---- poses
     t0 = time.perf_counter()
     stages.report("poses", 0.0)
-    scene, how = load_input(input_path, images=images, cache_dir=cache_dir, device=device, show_progress=show_progress)
+    scene, how = load_input(input_path, images=images, cache_dir=cache_dir, device=device, show_progress=show_progress,
+                            accept_unreliable_poses=accept_unreliable_poses)
     stages.seconds["poses"] = time.perf_counter() - t0
     stages.report("poses", 1.0)
     stages.check_cancel()
