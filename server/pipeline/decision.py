@@ -57,8 +57,16 @@ def decide(move_samples: np.ndarray, kept_samples: np.ndarray, config: DecisionC
     return Decision(MOVE if gain > threshold else KEEP_PHOTO, gain, sigma, threshold)
 
 
+# attribute names as a sentence can say them ("it improves ... and ...")
+_PHRASES = {"no_middle": "keeping the subject off the centre", "edge_subject": "keeping the subject off the edges",
+            "empty_space": "the empty space", "golden_ratio": "the golden-ratio placement",
+            "rule_of_thirds": "the rule of thirds", "balancing_element": "the balance", "color_harmony": "colour harmony",
+            "vivid_color": "colour vividness", "object_emphasis": "the emphasis on the subject",
+            "depth_of_field": "the depth of field"}
+
+
 def _words(name: str) -> str:
-    return name.replace("_", " ")
+    return _PHRASES.get(name, name.replace("_", " "))
 
 
 def why(decision: Decision, move_attrs: dict, kept_attrs: dict, move_framing: dict | None,
