@@ -87,8 +87,8 @@ def test_mpis_from_distorted_photos_render_pinhole_views(tmp_path):
     from server.pipeline.mpi import build_mpis
     from server.pipeline.render import render_views
     from server.pipeline.scene import Camera, Scene, View, read_scene, write_scene
-    from tests.mpi_scenes import K as K_PLANE
     from tests.mpi_scenes import PLANES, plane_scene, translation_pose
+    from tests.mpi_scenes import K as K_PLANE
 
     pinhole_scene, world = plane_scene(tmp_path / "scene")
     lens = {"model": "SIMPLE_RADIAL", "params": [-0.2]}
