@@ -16,14 +16,16 @@ export class Api {
 
   url(path = "") { return `${this.apiBase}/sessions/${encodeURIComponent(this.sessionId)}${path}`; }
 
+  /** ``body``: a JSON value, a FormData (multipart, its own Content-Type) or undefined. */
   async request(method, path, body, { timeoutMs = 15000 } = {}) {
+    const json = body !== undefined && !(typeof FormData === "function" && body instanceof FormData);
     const ctrl = typeof AbortController === "function" ? new AbortController() : null;
     const timer = ctrl ? setTimeout(() => ctrl.abort(), timeoutMs) : null;
     try {
       const res = await this.fetchImpl(this.url(path), {
         method,
-        headers: { Authorization: `Bearer ${this.token}`, ...(body !== undefined ? { "Content-Type": "application/json" } : {}) },
-        body: body !== undefined ? JSON.stringify(body) : undefined,
+        headers: { Authorization: `Bearer ${this.token}`, ...(json ? { "Content-Type": "application/json" } : {}) },
+        body: json ? JSON.stringify(body) : body,
         signal: ctrl ? ctrl.signal : undefined,
         cache: "no-store",
       });
@@ -63,23 +65,7 @@ export class Api {
     const form = new FormData();
     form.append("meta", JSON.stringify(meta));
     form.append("image", blob, "relocalize.jpg");
-    const ctrl = typeof AbortController === "function" ? new AbortController() : null;
-    const timer = ctrl ? setTimeout(() => ctrl.abort(), timeoutMs) : null;
-    try {
-      const res = await this.fetchImpl(this.url(`/ar-sessions/${encodeURIComponent(arSession)}/photos`), {
-        method: "POST", headers: { Authorization: `Bearer ${this.token}` }, body: form, cache: "no-store",
-        signal: ctrl ? ctrl.signal : undefined,
-      });
-      let doc = null;
-      try { doc = await res.json(); } catch { doc = null; }
-      if (!res.ok) {
-        const err = (doc && doc.error) || {};
-        throw new ApiError(res.status, err.code || `http_${res.status}`, err.message || `HTTP ${res.status}`);
-      }
-      return doc;
-    } finally {
-      if (timer) clearTimeout(timer);
-    }
+    return this.request("POST", `/ar-sessions/${encodeURIComponent(arSession)}/photos`, form, { timeoutMs });
   }
   viewsUrl() { return this.url("/views"); }
   finalUrl() { return this.url("/final"); }

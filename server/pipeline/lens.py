@@ -59,10 +59,6 @@ def coefficients(distortion: dict | None) -> tuple[str, np.ndarray] | None:
     return kind, coeffs
 
 
-def is_distorted(distortion: dict | None) -> bool:
-    return coefficients(distortion) is not None
-
-
 def _maps(K: np.ndarray, kind: str, coeffs: np.ndarray, width: int, height: int):
     key = (np.asarray(K, np.float64).tobytes(), kind, coeffs.tobytes(), width, height)
     if key not in _MAPS:

@@ -179,24 +179,22 @@ def _poses_from_video(video: Path, out: Path, show_progress: bool) -> Scene:
     """Structure from motion on a video's chosen frames, cached on the video's name, size and time."""
     from server.pipeline.poses import estimate_poses_from_video
 
-    stamp = "video:" + _fingerprint([video])
-    cached = _cached_scene(out, stamp)
-    if cached is not None:
-        return cached
-    scene = estimate_poses_from_video(video, out)
-    (out / ".fingerprint").write_text(stamp)
-    return scene
+    return _cached_sfm(out, "video:" + _fingerprint([video]), lambda: estimate_poses_from_video(video, out))
 
 
 def _poses_from_photos(folder: Path, photos: list[Path], out: Path, device, show_progress: bool) -> Scene:
     """Structure from motion on a folder of photos, cached on the photos' names, sizes and times."""
     from server.pipeline.poses import estimate_poses
 
-    stamp = _fingerprint(photos)
+    return _cached_sfm(out, _fingerprint(photos), lambda: estimate_poses(folder, out))
+
+
+def _cached_sfm(out: Path, stamp: str, estimate) -> Scene:
+    """The scene in ``out`` when its fingerprint is ``stamp``, else ``estimate()``'s, fingerprinted."""
     cached = _cached_scene(out, stamp)
     if cached is not None:
         return cached
-    scene = estimate_poses(folder, out)
+    scene = estimate()
     (out / ".fingerprint").write_text(stamp)
     return scene
 
