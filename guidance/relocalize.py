@@ -24,6 +24,7 @@ MAX_TILT_DEG = 5.0  # a photo whose localized vertical is this far from the phon
 MIN_SCALE_BASELINE_M = 0.10
 MAX_SCALE_ERROR = 0.10
 MIN_PHOTOS = 2
+MAX_TWO_PHOTO_ERROR_M = 0.015  # two photos more than 3 cm apart in their estimates: a third one decides
 
 
 @dataclass
@@ -37,6 +38,8 @@ class Registration:
     angle_residual_deg: list[float] = field(default_factory=list)
     tilt_deg: list[float] = field(default_factory=list)
     scale: float | None = None  # AR -> scene, when the photos' baseline allows it
+    expected_error_m: float | None = None  # how far off the fitted shift is likely to be (the photos' spread and
+    #                                        their own localization uncertainty, whichever says more)
     reason: str = ""
 
     def to_json(self) -> dict:
@@ -44,7 +47,9 @@ class Registration:
                 "used": self.used, "centre_residual_m": [round(x, 4) for x in self.centre_residual_m],
                 "angle_residual_deg": [round(x, 3) for x in self.angle_residual_deg],
                 "tilt_deg": [round(x, 3) for x in self.tilt_deg],
-                "scale": None if self.scale is None else round(self.scale, 4), "reason": self.reason}
+                "scale": None if self.scale is None else round(self.scale, 4),
+                "expected_error_m": None if self.expected_error_m is None else round(self.expected_error_m, 4),
+                "reason": self.reason}
 
 
 def _inv(m: np.ndarray) -> np.ndarray:
@@ -74,13 +79,22 @@ def estimate(cam_from_scene: np.ndarray, ar_world_from_cam_gl: np.ndarray) -> np
     return _inv(cam_from_scene4) @ _inv(ar_from_cam_cv)
 
 
-def fit(cam_from_scene: list, ar_world_from_cam16: list, gravity: bool = True) -> Registration:
+def fit(cam_from_scene: list, ar_world_from_cam16: list, gravity: bool = True,
+        centre_std_m: list | None = None) -> Registration:
     """``scene_from_ar`` from photos localized in the scene (``cam_from_scene``, OpenCV 3x4) with their AR poses
     (16 numbers, column-major, as the phone sent them). Needs MIN_PHOTOS photos that agree; a photo that disagrees
-    with the others is dropped when the rest still agree."""
+    with the others is dropped when the rest still agree. ``centre_std_m`` (per photo, None where unknown): how far
+    off each localized centre is likely to be; better photos then count more, and the expected error includes it."""
     n = len(cam_from_scene)
     if n != len(ar_world_from_cam16):
         raise ValueError("one AR pose per localized photo")
+    std = None
+    if centre_std_m is not None:
+        if len(centre_std_m) != n:
+            raise ValueError("one centre uncertainty (or None) per localized photo")
+        known = [x for x in centre_std_m if x is not None and x > 0]
+        fill = max(known) if known else None
+        std = None if fill is None else np.array([x if x is not None and x > 0 else fill for x in centre_std_m])
     if n < MIN_PHOTOS:
         return Registration(False, None, reason=f"{n} photo(s) localized, {MIN_PHOTOS} needed")
     ar = [matrix_from_column_major(m) for m in ar_world_from_cam16]
@@ -89,14 +103,14 @@ def fit(cam_from_scene: list, ar_world_from_cam16: list, gravity: bool = True) -
     best = None
     subsets = [list(range(n))] + ([[k for k in range(n) if k != d] for d in range(n)] if n > MIN_PHOTOS else [])
     for used in subsets:
-        reg = _fit_subset(each, ar, cam_from_scene, used, tilt, gravity)
+        reg = _fit_subset(each, ar, cam_from_scene, used, tilt, gravity, std)
         if reg.ok:
             return reg
         best = best or reg
     return best
 
 
-def _fit_subset(each, ar, cam_from_scene, used, tilt, gravity) -> Registration:
+def _fit_subset(each, ar, cam_from_scene, used, tilt, gravity, std=None) -> Registration:
     M = sum(each[k][:3, :3] for k in used)
     U, _, Vt = np.linalg.svd(M)
     R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt  # chordal mean
@@ -104,7 +118,8 @@ def _fit_subset(each, ar, cam_from_scene, used, tilt, gravity) -> Registration:
         R = yaw_only(R)
     c_ar = np.stack([a[:3, 3] for a in ar])  # camera centres in the AR world
     c_scene = np.stack([_inv(_as4(c))[:3, 3] for c in cam_from_scene])
-    t = np.mean([c_scene[k] - R @ c_ar[k] for k in used], axis=0)
+    w = np.ones(len(used)) if std is None else 1.0 / np.maximum(std[used], 1e-4) ** 2
+    t = np.average([c_scene[k] - R @ c_ar[k] for k in used], axis=0, weights=w)
     scene_from_ar = np.eye(4)
     scene_from_ar[:3, :3], scene_from_ar[:3, 3] = R, t
     centre_res = [float(np.linalg.norm(R @ c_ar[k] + t - c_scene[k])) for k in range(len(ar))]
@@ -114,7 +129,11 @@ def _fit_subset(each, ar, cam_from_scene, used, tilt, gravity) -> Registration:
     b = c_scene[used] - c_scene[used].mean(0)
     if np.max(np.linalg.norm(a, axis=1)) * 2 >= MIN_SCALE_BASELINE_M:
         scale = float(np.sum(np.linalg.norm(b, axis=1)) / np.sum(np.linalg.norm(a, axis=1)))
-    reg = Registration(False, scene_from_ar, used, centre_res, angle_res, tilt, scale)
+    spread = expected_error(centre_res[k] for k in used)
+    if std is not None:  # the photos' own uncertainty, taken as shared (they see the same points from near one spot)
+        own = float(np.sum(w * std[used]) / np.sum(w))
+        spread = own if spread is None else max(spread, own)
+    reg = Registration(False, scene_from_ar, used, centre_res, angle_res, tilt, scale, spread)
     bad_tilt = [k for k in used if tilt[k] > MAX_TILT_DEG]
     if bad_tilt:
         reg.reason = f"photo {bad_tilt[0] + 1} is tilted {tilt[bad_tilt[0]]:.1f}° from the phone's gravity"
@@ -124,9 +143,22 @@ def _fit_subset(each, ar, cam_from_scene, used, tilt, gravity) -> Registration:
         reg.reason = f"the photos disagree by {max(angle_res[k] for k in used):.1f}°"
     elif scale is not None and abs(scale - 1) > MAX_SCALE_ERROR:
         reg.reason = f"the scene and the phone disagree on distances (scale {scale:.2f})"
+    elif len(used) == MIN_PHOTOS and reg.expected_error_m > MAX_TWO_PHOTO_ERROR_M:
+        reg.reason = (f"the photos place the phone only to within {100 * reg.expected_error_m:.1f} cm: one more photo, "
+                      "with the subject in the middle of the screen")
     else:
         reg.ok = True
     return reg
+
+
+def expected_error(centre_residuals_m) -> float | None:
+    """The standard error of the fitted shift: the photos' spread about their mean (sample variance, n - 1) over
+    the square root of their number. Two photos 4 cm apart give 2 cm. A bias every photo shares (the map's own
+    error) is not in it: callers add a floor."""
+    r = np.asarray(list(centre_residuals_m), dtype=np.float64)
+    if r.size < 2:
+        return None
+    return float(math.sqrt(np.sum(r ** 2) / ((r.size - 1) * r.size)))
 
 
 def _as4(m) -> np.ndarray:

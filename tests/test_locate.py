@@ -40,6 +40,23 @@ def test_a_new_photo_is_placed_where_it_was_taken(scene_and_map, tmp_path):
     centre_err = np.linalg.norm(camera_center(loc.cam_from_world) - camera_center(truth))
     assert centre_err < 0.03 and rotation_error_deg(loc.cam_from_world[:3, :3], truth[:3, :3]) < 0.5
     assert loc.inliers >= 30
+    # it says how far off it is likely to be: small here, and not far below the real error
+    assert loc.centre_std_m is not None and 0 < loc.centre_std_m < 0.03 and centre_err < 3 * loc.centre_std_m + 0.002
+
+
+def test_fewer_points_make_a_less_certain_centre(scene_and_map):
+    """The uncertainty follows the evidence: the same photo against a quarter of the map's points is less sure."""
+    _, _, world_map = scene_and_map
+    truth = _query_pose()
+    K = default_K(W, H)
+    rgb = make_world(0).render(K, truth, W, H, supersample=2)[0]
+    full = localize(world_map, rgb, K)
+    cropped = rgb.copy()
+    cropped[:, : W // 2] = 0  # half the photo blacked out: fewer matches, all on one side
+    cropped[: H // 2] = 0
+    part = localize(world_map, cropped, K, min_inliers=10)
+    assert full.success and part.success, (full.message, part.message)
+    assert part.inliers < full.inliers and part.centre_std_m > full.centre_std_m
 
 
 def test_a_photo_of_something_else_is_refused(scene_and_map):

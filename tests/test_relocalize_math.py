@@ -92,3 +92,40 @@ def test_first_photo_spot_maps_the_current_pose_onto_the_photo():
     scene_from_ar = first_photo_spot(scene_pose, here)
     np.testing.assert_allclose(matrix_from_column_major(to_scene(scene_from_ar, here)),
                                matrix_from_column_major(scene_pose), atol=1e-9)
+
+
+def test_the_fit_says_how_far_off_it_is_likely_to_be():
+    """The expected error is the photos' spread over the square root of their number: two photos whose estimates
+    are 2 cm apart give 1 cm; two 4 cm apart are not enough on their own, and a third decides."""
+    truth = _truth()
+    cams, ar = _photos(truth, [[0, 0, 0], [0.2, 0.05, 0.0], [-0.1, 0.0, 0.1]])
+    exact = fit(cams, ar)
+    assert exact.ok and exact.expected_error_m < 1e-9
+    near = [c.copy() for c in cams[:2]]
+    near[1][:, 3] -= near[1][:, :3] @ np.array([0.0, 0.0, 0.02])  # camera centre 2 cm off, across the baseline
+    reg = fit(near, ar[:2])
+    assert reg.ok and abs(reg.expected_error_m - 0.01) < 1e-6
+    apart = [c.copy() for c in cams]
+    apart[1][:, 3] -= apart[1][:, :3] @ np.array([0.0, 0.0, 0.04])
+    two = fit(apart[:2], ar[:2])
+    assert not two.ok and "one more photo" in two.reason and abs(two.expected_error_m - 0.02) < 1e-6
+    three = fit(apart, ar)
+    assert three.ok and len(three.used) == 3
+    assert 0.005 < three.expected_error_m < 0.02  # (the third photo halves the doubt)
+    np.testing.assert_allclose(three.scene_from_ar[:3, 3], truth[:3, 3], atol=0.03)
+
+
+def test_a_less_certain_photo_counts_less_and_its_doubt_is_kept():
+    """With per-photo uncertainties, the fit leans on the sure photo, and the expected error is never below the
+    photos' own uncertainty (two photos from one spot share their error)."""
+    truth = _truth()
+    cams, ar = _photos(truth, [[0, 0, 0], [0.2, 0.05, 0.0]])
+    cams = [c.copy() for c in cams]
+    cams[1][:, 3] -= cams[1][:, :3] @ np.array([0.0, 0.0, 0.02])  # the unsure photo is 2 cm off
+    reg = fit(cams, ar, centre_std_m=[0.002, 0.02])
+    assert reg.ok, reg.reason
+    assert np.linalg.norm(reg.scene_from_ar[:3, 3] - truth[:3, 3]) < 0.002  # (an equal mean would be 1 cm off)
+    assert reg.expected_error_m >= 0.002
+    unsure = fit([c.copy() for c in _photos(truth, [[0, 0, 0], [0.2, 0.05, 0.0]])[0]], ar, centre_std_m=[0.03, 0.03])
+    assert not unsure.ok and abs(unsure.expected_error_m - 0.03) < 1e-9 and "one more photo" in unsure.reason
+    assert fit(cams, ar, centre_std_m=[None, None]).expected_error_m == fit(cams, ar).expected_error_m

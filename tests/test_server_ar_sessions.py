@@ -93,6 +93,7 @@ def test_a_new_ar_session_is_relocalized_and_its_poses_converted(client):
     assert result.json["registered"] and result.json["method"] == "relocalized", result.json
     est = np.asarray(result.json["scene_from_ar"])
     assert np.linalg.norm(est[:3, 3] - truth[:3, 3]) < 0.03
+    assert 0 <= result.json["registration_error_m"] <= 0.015  # (two photos further apart would have asked for a third)
     assert math.degrees(math.acos(min(1, (np.trace(est[:3, :3].T @ truth[:3, :3]) - 1) / 2))) < 1.0
     # from now on the new session's poses are converted into the scene frame
     v = client.post(f"{base}/views", headers=auth, data=multipart(_photo(cells[0]), _meta(_ar_from_scene(truth, cells[0]), "second")))
@@ -176,3 +177,19 @@ def test_a_relocalized_session_captures_closer_to_its_cell(client):
     assert not any(a["capture"] for a in from_b)
     from_a = held("a", off)
     assert any(a["capture"] for a in from_a)
+
+
+def test_the_capture_margin_grows_with_the_registrations_expected_error():
+    """The first AR session needs no margin; a registered one at least REGISTRATION_ALLOWANCE_M, more when its
+    relocalization photos were less sure (a multiple of their expected error, stored with the registration)."""
+    from server.app.core import LiveSession
+    from server.app.guidance_api import REGISTRATION_ALLOWANCE_M, REGISTRATION_COVERAGE, registration_allowance
+
+    shifted = np.eye(4)
+    shifted[:3, 3] = [0.5, 0.0, 0.2]
+    live = LiveSession("s", "t", ar_frames={"first": np.eye(4), "tight": shifted, "loose": shifted, "by_eye": shifted},
+                       ar_frame_errors={"tight": 0.002, "loose": 0.018})
+    assert registration_allowance(live, None) == 0.0 and registration_allowance(live, "first") == 0.0
+    assert registration_allowance(live, "tight") == REGISTRATION_ALLOWANCE_M
+    assert registration_allowance(live, "by_eye") == REGISTRATION_ALLOWANCE_M
+    assert registration_allowance(live, "loose") == pytest.approx(REGISTRATION_COVERAGE * 0.018)

@@ -40,7 +40,11 @@ def test_sparse_points_near_the_centre_give_the_extent_and_a_given_subject_wins(
     near = TARGET + d / np.linalg.norm(d, axis=1, keepdims=True) * radius * rng.uniform(0, 0.95, (400, 1)) ** (1 / 3)
     far = rng.normal(0, 5, (500, 3)) + np.array([0, 0, 10])
     s = estimate_subject(converging(), K, W, H, 2.0, points_world=np.concatenate([near, far]))
-    assert len(s.points_world) >= 300 and np.linalg.norm(s.points_world - TARGET, axis=1).max() <= s.radius
+    assert s.source == "points" and len(s.points_world) >= 300
+    from_near = np.isin(s.points_world.view([("", float)] * 3), near.view([("", float)] * 3)).mean()
+    assert from_near >= 0.99  # the background behind the subject is left out (a straggler or two may stay)
+    assert np.linalg.norm(s.center_world - TARGET) < 0.1 * radius
+    assert np.linalg.norm(s.points_world - s.center_world, axis=1).max() <= s.radius
     # a sliver of points (SIFT found only one edge of the subject) says too little: the sphere is kept
     sliver = TARGET + rng.normal(0, 0.02 * radius, (200, 3))
     s = estimate_subject(converging(), K, W, H, 2.0, points_world=sliver)
@@ -98,3 +102,19 @@ def test_scene_json_subject_is_validated(tmp_path):
     for bad in ({"center": [0, 0], "radius": 1}, {"center": [0, 0, 1], "radius": -1}, {"radius": 1}, "here"):
         with pytest.raises(SceneError, match="subject"):
             scene_from_json(_doc(bad), tmp_path, check_images=False)
+
+
+def test_the_subject_is_what_the_views_aim_at_not_what_sits_at_their_edges():
+    """Close-ups that each aim at one part of a tall subject together give all of it; points that only ever sit at
+    the edges of the frames (the wall beside it) are not the subject."""
+    rng = np.random.default_rng(1)
+    top, bottom = TARGET + [0, -0.6, 0], TARGET + [0, 0.6, 0]  # (y down: the top is at -y)
+    cams = np.concatenate([converging(9, top), converging(9, bottom)])
+    subject = np.concatenate([top + rng.normal(0, 0.25, (300, 3)), bottom + rng.normal(0, 0.25, (300, 3))])
+    wall = TARGET + np.column_stack([rng.choice([-1, 1], 400) * rng.uniform(1.8, 2.4, 400),
+                                     rng.uniform(-1, 1, 400), rng.uniform(0.3, 0.5, 400)])
+    s = estimate_subject(cams, K, W, H, 2.0, points_world=np.concatenate([subject, wall]))
+    assert s.source == "points"
+    ys = s.points_world[:, 1]
+    assert ys.min() < top[1] - 0.1 and ys.max() > bottom[1] + 0.1  # both ends of the subject
+    assert np.abs(s.points_world[:, 0] - TARGET[0]).max() < 1.0  # and nothing of the wall at the sides

@@ -80,6 +80,7 @@ def _status(session_id: str, row, views=None) -> dict:
     photos = json.loads(row["photos_json"]) if row is not None else []
     out = {"ar_session": row["id"], "registered": row["registered"] is not None, "method": row["method"],
            "scene_from_ar": json.loads(row["scene_from_ar_json"]) if row["scene_from_ar_json"] else None,
+           "registration_error_m": row["registration_error_m"],
            "photos": len(photos), "localized": sum(1 for p in photos if p.get("success"))}
     if row["registered"] is None:
         first = views[0] if views else None
@@ -92,14 +93,15 @@ def _status(session_id: str, row, views=None) -> dict:
     return out
 
 
-def _register(session_id: str, ar_session: str, method: str, scene_from_ar: np.ndarray, photos=None) -> None:
+def _register(session_id: str, ar_session: str, method: str, scene_from_ar: np.ndarray, photos=None,
+              error_m: float | None = None) -> None:
     v = service()
     with v.db.transaction() as conn:
         conn.execute("INSERT OR IGNORE INTO ar_sessions (session_id, id, created) VALUES (?, ?, ?)",
                      (session_id, ar_session, time.time()))
-        conn.execute("UPDATE ar_sessions SET registered = ?, method = ?, scene_from_ar_json = ?"
+        conn.execute("UPDATE ar_sessions SET registered = ?, method = ?, scene_from_ar_json = ?, registration_error_m = ?"
                      + (", photos_json = ?" if photos is not None else "") + " WHERE session_id = ? AND id = ?",
-                     (time.time(), method, json.dumps(np.asarray(scene_from_ar).tolist()),
+                     (time.time(), method, json.dumps(np.asarray(scene_from_ar).tolist()), error_m,
                       *([json.dumps(photos)] if photos is not None else []), session_id, ar_session))
 
 
@@ -173,6 +175,7 @@ def relocalize_photo(session_id: str, ar_session: str):
     photo = {"success": bool(result.get("success")), "inliers": result.get("inliers", 0),
              "matches": result.get("matches", 0), "message": result.get("message", ""),
              "cam_from_world": result.get("cam_from_world"), "ar_world_from_cam": meta["world_from_cam"],
+             "centre_std_m": result.get("centre_std_m"),
              "seconds": round(seconds, 3)}
     with v.db.transaction() as conn:
         photos = json.loads(conn.execute("SELECT photos_json FROM ar_sessions WHERE session_id = ? AND id = ?",
@@ -181,9 +184,10 @@ def relocalize_photo(session_id: str, ar_session: str):
         conn.execute("UPDATE ar_sessions SET photos_json = ? WHERE session_id = ? AND id = ?",
                      (json.dumps(photos), session_id, ar_session))
     good = [p for p in photos if p["success"]][-FIT_PHOTOS:]
-    reg = fit([np.asarray(p["cam_from_world"]) for p in good], [p["ar_world_from_cam"] for p in good])
+    reg = fit([np.asarray(p["cam_from_world"]) for p in good], [p["ar_world_from_cam"] for p in good],
+              centre_std_m=[p.get("centre_std_m") for p in good])
     if reg.ok:
-        _register(session_id, ar_session, "relocalized", reg.scene_from_ar)
+        _register(session_id, ar_session, "relocalized", reg.scene_from_ar, error_m=reg.expected_error_m)
         v.refresh(live)
     out = _status(session_id, _row(session_id, ar_session), views)
     out.update(photo={k: photo[k] for k in ("success", "inliers", "matches", "message", "seconds")},

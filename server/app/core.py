@@ -70,6 +70,7 @@ class LiveSession:
     target_kind: str = "best"  # "best" (the recommended move) or "photo" (decision keep_photo: back to a photo)
     target_problem: str | None = None  # why the result's target cannot be guided to (a malformed pose), if so
     ar_frames: dict = field(default_factory=dict)  # AR session id -> scene_from_ar (4x4) of the registered ones
+    ar_frame_errors: dict = field(default_factory=dict)  # AR session id -> its registration's expected error (m)
     phone: str | None = None  # the phone that guides this session now (server/app/phones.py)
     phone_seen: float = 0.0
     coach: object | None = None  # guidance.coach.Coach (the active phone's)
@@ -172,15 +173,16 @@ class Vantage:
                  self.db.query("SELECT meta_json FROM views WHERE session_id = ? ORDER BY seq", (live.id,))]
         plan = plans.plan_from_json(row["plan_json"]) if row["plan_json"] else None
         coverage = plans.coverage(plan, [p for p in poses if p is not None])
-        frames = {r["id"]: np.asarray(json.loads(r["scene_from_ar_json"]), dtype=np.float64) for r in
-                  self.db.query("SELECT id, scene_from_ar_json FROM ar_sessions WHERE session_id = ? AND registered "
-                                "IS NOT NULL", (live.id,))}
+        registered = self.db.query("SELECT id, scene_from_ar_json, registration_error_m FROM ar_sessions WHERE "
+                                   "session_id = ? AND registered IS NOT NULL", (live.id,))
+        frames = {r["id"]: np.asarray(json.loads(r["scene_from_ar_json"]), dtype=np.float64) for r in registered}
+        frame_errors = {r["id"]: r["registration_error_m"] for r in registered if r["registration_error_m"] is not None}
         best, kind, problem = None, "best", None
         if row["result_job"]:
             best, kind, problem = guidance_target(self.result_document(live.id, row["result_job"]))
         with live.lock:
             live.plan, live.coverage, live.best_world_from_cam = plan, coverage, best
-            live.ar_frames = frames
+            live.ar_frames, live.ar_frame_errors = frames, frame_errors
             live.target_kind, live.target_problem = kind, problem
             if live.coach is None and row["coach_state"] and live.phone is None:  # (not a taken-over phone's)
                 live.coach = plans.coach_from_state(row["coach_state"], self.config)

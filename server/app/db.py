@@ -67,6 +67,7 @@ CREATE TABLE IF NOT EXISTS ar_sessions (
   registered REAL,
   method TEXT,
   scene_from_ar_json TEXT,
+  registration_error_m REAL,
   photos_json TEXT NOT NULL DEFAULT '[]',
   PRIMARY KEY (session_id, id)
 );
@@ -87,6 +88,9 @@ class Database:
         columns = {r["name"] for r in conn.execute("PRAGMA table_info(sessions)")}
         if "last_used" not in columns:  # a database from before session expiry
             conn.execute("ALTER TABLE sessions ADD COLUMN last_used REAL")
+        columns = {r["name"] for r in conn.execute("PRAGMA table_info(ar_sessions)")}
+        if "registration_error_m" not in columns:  # a database from before relocalization reported its error
+            conn.execute("ALTER TABLE ar_sessions ADD COLUMN registration_error_m REAL")
 
     def connect(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)

@@ -55,16 +55,23 @@ def _done_instruction(text: str) -> dict:
             "velocity": {"linear_mps": [0.0, 0.0, 0.0], "angular_dps": [0.0, 0.0, 0.0], "frame": "camera"}}
 
 
-REGISTRATION_ALLOWANCE_M = 0.01  # how far off a relocalized session's scene_from_ar puts a pose (e2e: 0.5-0.9 cm)
+REGISTRATION_ALLOWANCE_M = 0.01  # the least error a relocalized session's scene_from_ar is taken to have (e2e: 0.1-1.6 cm)
+REGISTRATION_COVERAGE = 2.0  # the allowance is this many times the registration's expected (RMS) error: in the e2e
+#                              runs the true error was 0.2-1.6x the expected one
 
 
-def relocalized(live: LiveSession, ar_session: str | None) -> bool:
-    """Whether poses of ``ar_session`` reach the scene through a registration (not the session that defined it)."""
+def registration_allowance(live: LiveSession, ar_session: str | None) -> float:
+    """How far off a pose of ``ar_session`` may be in the scene frame because of its registration: 0 for the
+    session that defined the frame; else REGISTRATION_COVERAGE times the fit's expected error (the relocalization
+    photos' spread and their own uncertainty), at least REGISTRATION_ALLOWANCE_M."""
     if ar_session is None:
-        return False
+        return 0.0
     with live.lock:
         scene_from_ar = live.ar_frames.get(ar_session)
-    return scene_from_ar is not None and not np.allclose(np.asarray(scene_from_ar, dtype=np.float64), np.eye(4))
+        error_m = live.ar_frame_errors.get(ar_session)
+    if scene_from_ar is None or np.allclose(np.asarray(scene_from_ar, dtype=np.float64), np.eye(4)):
+        return 0.0
+    return max(REGISTRATION_ALLOWANCE_M, REGISTRATION_COVERAGE * float(error_m or 0.0))
 
 
 @bp.post("/sessions/<session_id>/guidance")
@@ -85,7 +92,7 @@ def guidance(session_id: str):
     ar_session = ar_session_id(doc["ar_session"]) if doc.get("ar_session") is not None else None
     current = matrix_from_column_major(scene_pose(live, ar_session, rigid_column_major(doc["world_from_cam"])))
     phone = phone_id(doc["phone"]) if doc.get("phone") is not None else None
-    from_registration = relocalized(live, ar_session)  # (takes the session's lock itself)
+    allowance_m = registration_allowance(live, ar_session)  # (takes the session's lock itself)
     with live.lock:
         check_phone(live, phone)
         coverage = dict(live.coverage)
@@ -111,8 +118,7 @@ def guidance(session_id: str):
         # a relocalized AR session's poses carry the registration's error too: its photos are taken closer to the
         # target, so that they still land within the tolerance in the scene frame
         base = live.coach.config["capture_fraction"]  # as configured; only this request's value changes
-        live.coach.capture_fraction = max(0.25 * base, base - REGISTRATION_ALLOWANCE_M / live.coach.tolerance_m) \
-            if from_registration else base
+        live.coach.capture_fraction = max(0.25 * base, base - allowance_m / live.coach.tolerance_m)
         # a new target (next cell, or the recommended pose) is noticed by the coach itself, which keeps its smoothing
         live.coach_mode, live.coach_target = mode, target_key
         out = plain(live.coach.update(current, target, time.time()))

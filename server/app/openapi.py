@@ -81,7 +81,7 @@ TARGET = {**POSE, "description": "where the phone's final guidance leads: the re
           "properties": {**POSE["properties"], "kind": {"type": "string", "enum": ["move", "photo"]}}}
 SUBJECT = {"type": "object", "description": "the 3D subject the basis views look at",
            "properties": {"center": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
-                          "radius": {"type": "number"}, "source": {"type": "string", "enum": ["rays", "axis", "given"]},
+                          "radius": {"type": "number"}, "source": {"type": "string", "enum": ["points", "rays", "axis", "given"]},
                           "points": {"type": "integer"}}}
 FRAMING = {"type": "object", "description": "how the best move frames the subject (cuts: less than the named share "
                                             "of it inside the frame, or its centre near an edge)",

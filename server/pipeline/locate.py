@@ -59,11 +59,13 @@ class Localization:
     inliers: int
     matches: int
     message: str = ""
+    centre_std_m: float | None = None  # how far off the camera centre is likely to be (RMS, scene units)
 
     def to_json(self) -> dict:
         return {"success": self.success, "inliers": int(self.inliers), "matches": int(self.matches),
                 "cam_from_world": None if self.cam_from_world is None else np.asarray(self.cam_from_world).tolist(),
-                "message": self.message}
+                "message": self.message,
+                "centre_std_m": None if self.centre_std_m is None else round(float(self.centre_std_m), 5)}
 
 
 # ---------------------------------------------------------------- features
@@ -287,13 +289,34 @@ def localize(world_map: LocalizationMap, image_rgb: np.ndarray, K: np.ndarray, e
     options = pycolmap.AbsolutePoseEstimationOptions()
     options.ransac.max_error = _max_error_px(w, h)
     options.ransac.random_seed = seed
-    result = pycolmap.estimate_and_refine_absolute_pose(xy_all, xyz_all, camera, options)
+    result = pycolmap.estimate_and_refine_absolute_pose(xy_all, xyz_all, camera, options, return_covariance=True)
     if result is None:
         return Localization(False, None, 0, n, f"could not localize: {n} matches, no consistent pose")
     inliers = int(result["num_inliers"])
     if inliers < min_inliers:
         return Localization(False, None, inliers, n, f"could not localize: {n} matches, {inliers} consistent")
-    return Localization(True, np.asarray(result["cam_from_world"].matrix(), dtype=np.float64), inliers, n)
+    cam_from_world = np.asarray(result["cam_from_world"].matrix(), dtype=np.float64)
+    mask = np.asarray(result["inlier_mask"], dtype=bool)
+    std = centre_std(cam_from_world, result.get("covariance"), K, xy_all[mask], xyz_all[mask])
+    return Localization(True, cam_from_world, inliers, n, centre_std_m=std)
+
+
+def centre_std(cam_from_world: np.ndarray, covariance, K: np.ndarray, xy: np.ndarray, xyz: np.ndarray) -> float | None:
+    """The RMS error to expect of the camera centre: COLMAP's pose covariance (for 1 px of noise, tangent space
+    [rotation, translation] of cam_from_world) carried to the centre c = -R^T t and scaled by the inliers' actual
+    reprojection noise. With few or clustered points the turn and the sideways shift trade off; this says how much.
+    On the e2e's synthetic captures it tracks the true error to within a factor of about 2."""
+    if covariance is None:
+        return None
+    cov = np.asarray(covariance, dtype=np.float64)
+    if cov.shape != (6, 6) or not np.isfinite(cov).all() or len(xy) < 6:
+        return None
+    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+    t_cross = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    J = np.hstack([-R.T @ t_cross, -R.T])  # d(centre) / d[rotation, translation] for R' = exp(w) R, t' = t + dt
+    uv, _ = _project(K, cam_from_world, xyz)
+    noise_px = float(np.sqrt(np.mean(np.sum((uv - xy) ** 2, axis=1)) / 2))  # per axis
+    return float(np.sqrt(max(np.trace(J @ cov @ J.T), 0.0)) * max(noise_px, 0.1))
 
 
 # ---------------------------------------------------------------- a long-lived localizer (the server's worker process)

@@ -3,10 +3,13 @@
 A photographer who captures 30-40 views of something points every camera at it: the point the basis views' optical
 axes pass closest to is the subject's centre (least squares over the rays). A forward-facing capture, whose axes are
 nearly parallel, does not pin that point down along the axes; there the centre is taken on the mean viewing axis at
-the capture's focus depth. The subject's extent is the sparse 3D points around that centre (when the scene has them),
-or a sphere sized from how much of the basis frames a subject usually fills. Sparse points are kept only when they
-fill the sphere in every direction (its thinnest principal axis): SIFT finds few points on fur, skin or plain paint, and a sliver of points would make a
-large subject look small.
+the capture's focus depth. The subject's extent is the sparse 3D points the photographer aimed at (when the scene has enough of them): those in
+the middle of many basis frames (the central half of the frame in each direction, in at least a fifth of the
+views), not far from that centre. Close-ups of the ears and of the chin each aim at a part, and together they cover
+the whole head; the wallpaper beside it sits at the edges of the frames. Without such points the extent is a
+sphere sized from how much of the basis frames a subject usually fills. Points that cover too little of the
+subject's cross-section (SIFT finds few points on fur, skin or plain paint; a sliver would make a large subject
+look small) are not used either.
 
 Projected into any candidate camera, the subject says what no 2D aesthetic scorer can: whether the frame holds all of
 it, how big it is, where it sits. A candidate that *cuts* the subject (less than ``FramingConfig.min_inside`` of its
@@ -23,8 +26,12 @@ import numpy as np
 from server.pipeline.geometry import camera_center, project, viewing_direction
 
 SUBJECT_FILL = 0.5  # the subject's diameter as a fraction of the basis frames' short side, when no points say more
-MIN_POINTS = 30  # fewer sparse points near the centre than this: use the sphere
-MIN_POINT_SPREAD = 0.25  # points whose thinnest principal axis (std) is below this share of the radius say too little
+MIN_POINTS = 30  # fewer aimed-at sparse points than this: use the sphere
+MIN_POINT_SPREAD = 0.25  # points whose cross-section (2nd principal axis, std) is below this share of the sphere's
+#                          radius say too little
+CENTRAL_HALF = 0.25  # "in the middle of a frame": within this fraction of the frame from its centre, each direction
+MIN_CENTRAL_SHARE = 0.2  # aimed at: in the middle of at least this share of the basis views
+MAX_SEARCH_RADII = 4.0  # and within this many sphere radii of the rays' centre (a far background behind it is not it)
 SPHERE_SAMPLES = 200
 CONVERGENCE_MIN_ANGLE_DEG = 8.0  # axes spread less than this (forward-facing): the centre is on the mean axis
 
@@ -36,7 +43,7 @@ class Subject:
     center_world: np.ndarray  # (3,)
     points_world: np.ndarray  # (M, 3) samples of the subject's extent
     radius: float  # scene units
-    source: str  # "rays" | "axis" | "given"
+    source: str  # "points" (aimed-at sparse points) | "rays" | "axis" (a sphere there) | "given"
 
     def to_json(self) -> dict:
         return {"center": np.round(self.center_world, 6).tolist(), "radius": round(float(self.radius), 6),
@@ -99,15 +106,48 @@ def estimate_subject(cam_from_world: np.ndarray, K: np.ndarray, width: int, heig
         f = float(min(K[0, 0], K[1, 1]))
         radius = 0.5 * SUBJECT_FILL * min(width, height) / f * distance  # half the fill of the short side
     pts = None
-    if points_world is not None and len(points_world):
+    if points_world is not None and len(points_world) and source != "given":
+        pts = aimed_at_points(np.asarray(points_world, dtype=np.float64), m, K, width, height, center, radius)
+    elif points_world is not None and len(points_world):  # a given subject: the points inside it, when they fill it
         p = np.asarray(points_world, dtype=np.float64)
         near = p[np.linalg.norm(p - center, axis=1) <= radius]
-        thinnest = np.linalg.svd(near - near.mean(0), compute_uv=False)[-1] / np.sqrt(len(near)) if len(near) >= 3 else 0.0
-        if len(near) >= MIN_POINTS and thinnest >= MIN_POINT_SPREAD * radius:
+        if len(near) >= MIN_POINTS and _cross_section(near) >= MIN_POINT_SPREAD * radius:
             pts = near[:: max(1, len(near) // 2000)]
     if pts is None:
         pts = center + radius * fibonacci_sphere(SPHERE_SAMPLES)
+    elif source != "given":  # the aimed-at points say where the subject is better than where the axes cross
+        center, source = np.median(pts, axis=0), "points"
+        radius = float(np.linalg.norm(pts - center, axis=1).max())
     return Subject(center, pts, radius, source)
+
+
+def aimed_at_points(points_world: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray, width: int, height: int,
+                    center: np.ndarray, radius: float) -> np.ndarray | None:
+    """The sparse points in the middle of at least MIN_CENTRAL_SHARE of the basis frames and within MAX_SEARCH_RADII
+    sphere radii of ``center``, less stragglers more than twice as far from their median as 90% of them are
+    (subsampled to at most ~2000), or None when they are too few or too thin."""
+    p = points_world[np.linalg.norm(points_world - center, axis=1) <= MAX_SEARCH_RADII * radius]
+    if len(p) < MIN_POINTS:
+        return None
+    counts = np.zeros(len(p))
+    size = np.array([width, height], dtype=np.float64)
+    for pose in cam_from_world:
+        uv, z = project(K, pose, p)
+        counts += (z > 1e-6) & (np.abs(uv / size - 0.5) < CENTRAL_HALF).all(axis=1)
+    aimed = p[counts >= MIN_CENTRAL_SHARE * len(cam_from_world)]
+    if len(aimed) >= MIN_POINTS:  # a few stragglers far from the rest: background seen past the subject
+        d = np.linalg.norm(aimed - np.median(aimed, axis=0), axis=1)
+        aimed = aimed[d <= 2.0 * np.percentile(d, 90)]
+    if len(aimed) < MIN_POINTS or _cross_section(aimed) < MIN_POINT_SPREAD * radius:
+        return None
+    return aimed[:: max(1, len(aimed) // 2000)]
+
+
+def _cross_section(points: np.ndarray) -> float:
+    """The points' second principal axis (std): how wide the thinner side of their spread is."""
+    if len(points) < 3:
+        return 0.0
+    return float(np.linalg.svd(points - points.mean(0), compute_uv=False)[1] / np.sqrt(len(points)))
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:

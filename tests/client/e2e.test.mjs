@@ -498,7 +498,9 @@ test("a new AR session is relocalized: exit and re-enter, a reload mid-capture, 
     fs.rmSync(dataDir, { recursive: true, force: true });
   });
   await waitHttp(`${base}/api/v1/health`, server.proc);
-  await helper.ready;
+  const ready = await helper.ready;
+  // the subject in the person's (true AR) world: the synthetic world is y-down, z-forward (scene_helper.py)
+  const subjectAt = [ready.subject_world_syn[0], -ready.subject_world_syn[1], -ready.subject_world_syn[2]];
   const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
     body: JSON.stringify(PLAN) })).json();
   const auth = { Authorization: `Bearer ${created.token}` };
@@ -541,6 +543,11 @@ test("a new AR session is relocalized: exit and re-enter, a reload mid-capture, 
   }
   async function relocalize(label, leaveModes) {
     await page.waitForFunction(() => document.body.dataset.mode === "relocalize", null, { timeout: 20000 });
+    // the screen says "Point the phone at the subject and hold still": the person turns to it (from where they stand)
+    const d = [0, 1, 2].map((k) => subjectAt[k] - person.p[k]);
+    person.yaw = Math.atan2(-d[0], -d[2]);
+    person.pitch = Math.atan2(d[1], Math.hypot(d[0], d[2]));
+    await pushPose(page, person);
     await shot(`20-relocalize-${label}`);
     const t0 = Date.now();
     try {
@@ -589,8 +596,16 @@ test("a new AR session is relocalized: exit and re-enter, a reload mid-capture, 
     const o = origins[v.ar_session];
     assert.ok(o && v.ar_session_world_from_cam, `view ${v.id} from an AR session the test did not start`);
     const truePose = mul4(o, v.ar_session_world_from_cam);
-    const near = cells.map((c) => [dist3(c, truePose), rotationAngleDeg(c, truePose)]).sort((a, b) => a[0] - b[0])[0];
+    const near = cells.map((c) => [dist3(c, truePose), rotationAngleDeg(c, truePose), c]).sort((a, b) => a[0] - b[0])[0];
     worst.d = Math.max(worst.d, near[0]); worst.a = Math.max(worst.a, near[1]);
+    // where the miss comes from: the registration (the server's scene-frame pose vs the truth) or the phone's place
+    // when the photo was taken (the server's scene-frame pose vs the cell, what guidance saw)
+    const seen = v.world_from_cam;
+    const reg = await (await fetch(`${base}/api/v1/sessions/${created.id}/ar-sessions/${v.ar_session}`, { headers: auth })).json();
+    log(`view ${v.id.slice(0, 8)}: ${(near[0] * 100).toFixed(1)} cm / ${near[1].toFixed(2)} deg from its cell; registration off by `
+      + `${(dist3(seen, truePose) * 100).toFixed(1)} cm (expected ${(100 * (reg.registration_error_m ?? NaN)).toFixed(1)} cm; `
+      + `right/up/back ${[0, 1, 2].map((k) => (100 * [0, 1, 2].reduce((acc, j) => acc + truePose[4 * k + j] * (seen[12 + j] - truePose[12 + j]), 0)).toFixed(1)).join("/")}), `
+      + `guidance saw ${(dist3(near[2], seen) * 100).toFixed(1)} cm`);
     assert.ok(near[0] <= 0.05 && near[1] <= 3, `a photo after relocalization is ${(near[0] * 100).toFixed(1)} cm / ${near[1].toFixed(2)} deg from its cell`);
   }
   log(`photos after relocalization: at most ${(worst.d * 100).toFixed(1)} cm and ${worst.a.toFixed(2)} deg from their cells (original frame)`);
