@@ -118,3 +118,29 @@ def test_the_subject_is_what_the_views_aim_at_not_what_sits_at_their_edges():
     ys = s.points_world[:, 1]
     assert ys.min() < top[1] - 0.1 and ys.max() > bottom[1] + 0.1  # both ends of the subject
     assert np.abs(s.points_world[:, 0] - TARGET[0]).max() < 1.0  # and nothing of the wall at the sides
+
+
+def test_a_view_from_behind_faces_away_from_what_the_views_aimed_at():
+    """The subject's points (a face towards the basis cameras) carry normals; a camera behind it sees little of its
+    surface and faces away, one in front faces it, and the objective then treats the first like a cut."""
+    from server.pipeline.aesthetics.viewpoint import ViewpointConfig
+
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(800, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[:, 2] = -np.abs(d[:, 2])  # the half of a 0.5 m ball that faces the cameras (they are at z = 0, it at z = 4)
+    face = TARGET + 0.5 * d
+    s = estimate_subject(converging(), K, W, H, 2.0, points_world=face)
+    assert s.source == "points" and s.normals_world is not None and 0 < s.reference_facing <= 1
+    outward = np.sum(s.normals_world * (s.points_world - s.center_world), axis=1) > 0
+    assert outward.mean() > 0.9  # normals point out of the face, towards where it was seen from
+    front = look_at(np.array([0.1, -0.1, 0.5]), TARGET)
+    behind = look_at(TARGET + np.array([0.2, 0.0, 3.5]), TARGET)
+    f = frame_subject(s, K, W, H, np.stack([front, behind]))
+    assert f.facing[0] > 0.9 and f.facing[1] < 0.3
+    assert not f.faces_away[0] and f.faces_away[1] and f.rejected().tolist() == [False, True]
+    assert f.entry(1)["faces_away"] is True and "facing" in f.entry(0)
+    sphere = estimate_subject(converging(), K, W, H, 2.0)  # no points: no normals, nothing faces away
+    g = frame_subject(sphere, K, W, H, np.stack([front, behind]))
+    assert g.faces_away is None and g.rejected().tolist() == g.cuts.tolist()
+    assert ViewpointConfig().framing.min_facing == FramingConfig().min_facing

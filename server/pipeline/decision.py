@@ -82,6 +82,8 @@ def why(decision: Decision, move_attrs: dict, kept_attrs: dict, move_framing: di
     if move_framing and kept_framing:
         if kept_framing.get("cuts") and not move_framing.get("cuts"):
             reasons.append("it frames the whole subject, which your photo cuts")
+        if kept_framing.get("faces_away") and not move_framing.get("faces_away"):
+            reasons.append("it sees the subject from the side you aimed at, where your photo sees its back or top")
         dp = move_framing["placement"] - kept_framing["placement"]
         if abs(dp) >= 0.1:
             (reasons if dp > 0 else despite).append(

@@ -14,7 +14,7 @@ what a viewpoint changes and drops what the renderer changes:
   ``models/aesthetic.viewpoint.json`` belongs to its version (otherwise the model's score).
 * **subject term**: from the scene's 3D subject (``server.pipeline.subject``) projected into the candidate camera:
   ``subject_weight * placement`` (thirds or middle is good, edges are bad) and ``cut_penalty`` when the frame cuts the
-  subject, so a cut candidate never wins over one that frames it whole. It needs a pose, so photos without one get the
+  subject or faces away from it (sees its back or top), so such a candidate never wins over one that frames it whole. It needs a pose, so photos without one get the
   image term alone.
 
 Both are deterministic; the spread over the shifts is kept, so decisions can weigh a gain against noise. The settings
@@ -38,7 +38,7 @@ class ViewpointConfig:
     shift_px: float = 1.0  # test-time shifts: a shift_grid x shift_grid lattice over +-shift_px at the input size
     shift_grid: int = 3
     subject_weight: float = 0.02  # weight of the subject's placement ([-1, 1]) in the objective
-    cut_penalty: float = 1.0  # subtracted when the candidate cuts the subject: below every whole framing
+    cut_penalty: float = 1.0  # subtracted when the candidate cuts (or faces away from) the subject: below every whole framing
     framing: FramingConfig = field(default_factory=FramingConfig)
     # the image term's scorer: "head" = the viewpoint head (models/aesthetic.viewpoint.json: the model's score plus a
     # read-out trained to rank a photo's own framing above shifted / tilted / zoomed ones and to ignore rendering
@@ -130,4 +130,4 @@ class ViewpointObjective:
     def subject_term(self, framing: Framing) -> np.ndarray:
         """What the subject adds to each candidate's objective (N,)."""
         c = self.config
-        return c.subject_weight * framing.placement - c.cut_penalty * framing.cuts.astype(np.float64)
+        return c.subject_weight * framing.placement - c.cut_penalty * framing.rejected().astype(np.float64)
