@@ -10,7 +10,8 @@ features and every point it helped triangulate left out). ``--synthetic`` adds t
 capture of basis views at the phone's resolution, and query photos 0.5-1 m outside the grid, 10-20 degrees off the
 subject, 30 % brighter or darker. Prints one JSON object: success_rate, rot_err_deg_median, center_err_median (scene
 units; ``center_err_rel_depth_median`` as a fraction of the median scene depth; metres for the synthetic case),
-seconds_per_photo (wall, localization only), build_seconds, and the load average (the machine may be shared).
+seconds_per_photo (wall, localization only), build_seconds, error_over_predicted_median / _p90 (each centre error over
+the photo's own predicted uncertainty, ``centre_std_m``: about 1 means the uncertainty is honest), and the load average.
 """
 from __future__ import annotations
 
@@ -52,6 +53,11 @@ def _summary(rows: list[dict], seconds: list[float]) -> dict:
         out.update(rot_err_deg_median=round(float(np.median(rot)), 4), rot_err_deg_max=round(float(rot.max()), 4),
                    center_err_median=round(float(np.median(ctr)), 5), center_err_max=round(float(ctr.max()), 5),
                    inliers_median=int(np.median([r["inliers"] for r in ok])))
+        # how well each photo's own uncertainty (centre_std_m) predicts its error: error / predicted, median and 90 %
+        ratio = np.array([r["center_err"] / r["centre_std"] for r in ok if r.get("centre_std")])
+        if len(ratio):
+            out.update(error_over_predicted_median=round(float(np.median(ratio)), 3),
+                       error_over_predicted_p90=round(float(np.percentile(ratio, 90)), 3))
     return out
 
 
@@ -84,6 +90,7 @@ def run_capture(scene_path: str, images: str | None) -> dict:
             row = {"kind": kind, "name": scene.views[i].name, "success": loc.success, "inliers": loc.inliers}
             if loc.success:
                 row["rot_err_deg"], row["center_err"] = _errors(loc.cam_from_world, np.asarray(scene.views[i].cam_from_world))
+                row["centre_std"] = loc.centre_std_m
             rows.append(row)
             print(json.dumps(row), file=sys.stderr)
     out = _summary(rows, seconds)
@@ -149,6 +156,7 @@ def run_synthetic(n_views: int = 24, n_queries: int = 20, width: int = 1280, hei
                "matches": loc.matches}
         if loc.success:
             row["rot_err_deg"], row["center_err"] = _errors(loc.cam_from_world, ref)
+            row["centre_std"] = loc.centre_std_m
         rows.append(row)
         print(json.dumps(row), file=sys.stderr)
     out = _summary(rows, seconds)

@@ -71,11 +71,13 @@ def test_scene_views_get_the_subject_term_and_others_a_note(capsys, scene_dir, o
     rel = os.path.relpath(scene_dir / "images" / "view_002.png", tmp_path)
     assert not os.path.isabs(rel)
     doc = score_json(capsys, ["--scene", str(scene_dir), *views(scene_dir, 0, 6), rel, str(outsider)])
-    assert doc["scene"]["views"] == 8 and doc["scene"]["subject"]["source"] in ("rays", "axis", "given")
+    assert doc["scene"]["views"] == 8 and doc["scene"]["subject"]["source"] in ("points", "rays", "axis", "given")
+    with_normals = doc["scene"]["subject"]["source"] == "points"  # (aimed-at points: how much faces each camera)
     first, sixth, second, other = doc["images"]
     for e, index in ((first, 0), (sixth, 6), (second, 2)):
         assert e["view"] == {"name": f"images/view_{index:03d}.png", "index": index}
-        assert set(e["subject"]) == {"inside", "center", "size", "cuts", "placement"}
+        assert set(e["subject"]) == {"inside", "center", "size", "cuts", "placement"} | (
+            {"facing", "faces_away"} if with_normals else set())
         v = e["viewpoint"]
         assert set(v) == {"mean", "spread", "image", "subject"}
         assert abs(v["mean"] - (v["image"] + v["subject"])) <= 1e-6
