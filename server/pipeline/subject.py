@@ -153,7 +153,8 @@ def point_normals(points_world: np.ndarray, cam_from_world: np.ndarray, K: np.nd
     cameras that have the point in frame (the side it was seen from)."""
     p = np.asarray(points_world, dtype=np.float64)
     k = min(neighbours, len(p))
-    d2 = np.sum((p[:, None] - p[None]) ** 2, axis=2)
+    sq = np.sum(p ** 2, axis=1)
+    d2 = sq[:, None] + sq[None] - 2 * p @ p.T  # (M, M) without the (M, M, 3) differences
     nn = np.argpartition(d2, k - 1, axis=1)[:, :k]
     q = p[nn] - p[nn].mean(axis=1, keepdims=True)  # (M, k, 3)
     normals = np.linalg.eigh(np.einsum("mki,mkj->mij", q, q))[1][:, :, 0]  # smallest eigenvalue's vector
