@@ -28,6 +28,16 @@ _meta = {"world_from_cam": SESSION["plan"]["cells"][0]["ar_world_from_cam"], "wi
 VIEW = _client.post(f"/api/v1/sessions/{SESSION['id']}/views", headers=AUTH,
                     data=multipart(jpeg_bytes(noise_image()), _meta)).get_json()["id"]
 
+
+
+@schemathesis.serializer("video/mp4", "video/quicktime", "video/webm")
+def _video_body(ctx, value) -> bytes:
+    """PUT .../video takes the file itself as its body: whatever schemathesis makes, sent as raw bytes."""
+    from schemathesis.transport.serialization import serialize_binary
+
+    return serialize_binary(value)
+
+
 schema = schemathesis.openapi.from_wsgi("/api/v1/openapi.json", APP)
 
 

@@ -18,6 +18,8 @@ API_VERSION = "1.0.0"
 DEFAULTS = {
     "DATA_DIR": None,  # folder for the database, uploads, results and TLS files
     "MAX_IMAGE_BYTES": 25 * 1024 * 1024,
+    "MAX_VIDEO_BYTES": 300 * 1024 * 1024,  # PUT .../video only (vantage serve --max-video-mb)
+    "VIDEO_CHECK_TIMEOUT_S": 60.0,  # the child that decodes an uploaded video's first frames
     "MAX_VIEWS": 200,
     "MAX_PIXELS": 40_000_000,
     "GUIDANCE_HZ": 60.0,
@@ -61,19 +63,21 @@ def default_data_dir() -> Path:
 
 def create_app(config: dict | None = None) -> Flask:
     """A Flask app for ``config`` (keys as in ``DEFAULTS``); opens (or creates) the data dir's database."""
-    from server.app import ar_sessions, dashboard, errors, guidance_api, jobs_api, openapi, phones, sessions, views
+    from server.app import (ar_sessions, dashboard, errors, guidance_api, jobs_api, openapi, phones, sessions, videos,
+                            views)
     from server.app.core import Vantage
 
     app = Flask(__name__, static_folder="static", template_folder="templates")
     app.config.update(DEFAULTS)
     app.config.update(config or {})
     app.config["DATA_DIR"] = Path(app.config["DATA_DIR"] or default_data_dir()).resolve()
-    # the whole request may hold one image plus its metadata; anything larger is a 413 before it is read
+    # the whole request may hold one image plus its metadata; anything larger is a 413 before it is read (the
+    # video route alone sets its own, larger limit on its request)
     app.config["MAX_CONTENT_LENGTH"] = int(app.config["MAX_IMAGE_BYTES"]) + 1024 * 1024
     app.config["MAX_FORM_MEMORY_SIZE"] = 1024 * 1024
     app.json.sort_keys = False
     errors.register(app)
-    for module in (sessions, views, jobs_api, guidance_api, ar_sessions, phones, openapi, dashboard):
+    for module in (sessions, views, videos, jobs_api, guidance_api, ar_sessions, phones, openapi, dashboard):
         app.register_blueprint(module.bp)
 
     security = [("X-Content-Type-Options", "nosniff"), ("Referrer-Policy", "no-referrer"),

@@ -27,7 +27,8 @@ CREATE TABLE IF NOT EXISTS sessions (
   final_json TEXT,
   result_job TEXT,
   options_json TEXT NOT NULL DEFAULT '{}',
-  last_used REAL
+  last_used REAL,
+  video_json TEXT
 );
 CREATE TABLE IF NOT EXISTS views (
   id TEXT PRIMARY KEY,
@@ -57,7 +58,8 @@ CREATE TABLE IF NOT EXISTS jobs (
   started REAL,
   finished REAL,
   cancel_requested INTEGER NOT NULL DEFAULT 0,
-  options_json TEXT NOT NULL DEFAULT '{}'
+  options_json TEXT NOT NULL DEFAULT '{}',
+  input TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_by_session ON jobs (session_id, created);
 CREATE TABLE IF NOT EXISTS ar_sessions (
@@ -88,6 +90,10 @@ class Database:
         columns = {r["name"] for r in conn.execute("PRAGMA table_info(sessions)")}
         if "last_used" not in columns:  # a database from before session expiry
             conn.execute("ALTER TABLE sessions ADD COLUMN last_used REAL")
+        if "video_json" not in columns:  # a database from before video uploads
+            conn.execute("ALTER TABLE sessions ADD COLUMN video_json TEXT")
+        if "input" not in {r["name"] for r in conn.execute("PRAGMA table_info(jobs)")}:  # (NULL: the views)
+            conn.execute("ALTER TABLE jobs ADD COLUMN input TEXT")
         columns = {r["name"] for r in conn.execute("PRAGMA table_info(ar_sessions)")}
         if "registration_error_m" not in columns:  # a database from before relocalization reported its error
             conn.execute("ALTER TABLE ar_sessions ADD COLUMN registration_error_m REAL")

@@ -57,7 +57,9 @@ def register(app: Flask) -> None:
     def _http_error(exc: HTTPException):
         status = exc.code or 500
         message = exc.description or exc.name
-        if status == 413:
+        if status == 413 and request.path.endswith("/video"):
+            message = f"the request is too large (at most {app.config['MAX_VIDEO_BYTES']} bytes per video)"
+        elif status == 413:
             message = f"the request is too large (at most {app.config['MAX_IMAGE_BYTES']} bytes per image)"
         headers = {k: v for k, v in exc.get_headers() if k in ("Allow", "Retry-After", "WWW-Authenticate")}
         return error_response(status, CODES.get(status, "error"), message, headers)

@@ -10,8 +10,11 @@ head itself, which is what bounds what a stranger can hold (``FrontLimits``):
   first closes that client's connections idling between requests (a school's phones behind one NAT keep
   working), else it is refused with 503; new connections beyond ``connects_per_s`` are closed unanswered;
 - a body larger than its route allows is refused with 413 before it is read (``Content-Length``) or as soon as
-  it is exceeded (chunked): uploads (multipart with a token) ``max_upload_bytes``, all else ``max_body_bytes`` (small bodies
-  are read whole before waitress sees them; a chunked one there is a 411);
+  it is exceeded (chunked): uploads (multipart with a token) ``max_upload_bytes``, a session's video (``PUT
+  /api/v1/sessions/<id>/video`` with a token and a video Content-Type, else a 415 at its head) ``max_video_bytes``,
+  all else ``max_body_bytes`` (small bodies are read whole before waitress sees them; a chunked one there is a 411;
+  upload bodies are relayed as they come, 64 kB reads, and waitress spools each to a temp file: none is held in
+  memory);
 - upload bodies flow at ``client_bytes_per_s`` per address (``total_bytes_per_s`` for all) after a burst (TCP
   backpressure slows the sender); small bodies (guidance) are never held back;
 - ``X-Forwarded-For`` is set to the client's address (any copy the client sent is removed) and waitress trusts
@@ -34,6 +37,8 @@ from pathlib import Path
 log = logging.getLogger("vantage.server")
 
 MULTIPART = re.compile(rb"\r\ncontent-type:[ \t]*multipart/form-data")  # in a lower-cased head
+VIDEO_ROUTE = re.compile(rb"put /api/v1/sessions/[0-9a-f]{32}/video(?:\?[^ ]*)? http/1\.[01]\r\n")  # ditto
+VIDEO_TYPE = re.compile(rb"\r\ncontent-type:[ \t]*video/(?:mp4|quicktime|webm)[ \t]*(?:;[^\r]*)?\r\n")
 # headers only the front end may set (compared lower-case, '_' as '-'; waitress drops names with '_' anyway)
 FRONT_HEADERS = {b"x-forwarded-for", b"x-forwarded-proto", b"x-forwarded-host", b"x-forwarded-port",
                  b"x-forwarded-by", b"forwarded", b"x-real-ip"}
@@ -49,6 +54,7 @@ class FrontLimits:
     per_client: int = 32
     max_connections: int = 1000  # all clients together
     max_upload_bytes: int = 26 * 1024 * 1024 + 64 * 1024  # an image upload (set from --max-image-mb)
+    max_video_bytes: int = 300 * 1024 * 1024  # PUT .../video, the one route for a large body (--max-video-mb)
     max_body_bytes: int = 64 * 1024  # every other route takes small JSON (a guidance request is 0.5 kB)
     connects_per_s: float = 4.0  # new connections per client address (bursts of connect_burst) ...
     connect_burst: int = 64  # ... beyond, they are closed at once, before any TLS handshake
@@ -83,14 +89,14 @@ def _spend(bucket: list[float], n: int, now: float, rate: float, burst: float) -
 class Refused(Exception):
     """A request the front end answers itself (status, message) and then closes the connection."""
 
-    def __init__(self, status: int, code: str, message: str, retry_after: int | None = None, limit: int = 0):
+    def __init__(self, status: int, code: str, message: str, retry_after: int | None = None, linger: bool = False):
         super().__init__(message)
         self.status, self.code, self.message, self.retry_after = status, code, message, retry_after
-        self.limit = limit  # the body limit a 413 was about
+        self.linger = linger  # an upload refused at its body (a phone's doing): closed lingering, so it sees why
 
 
-REASONS = {400: "Bad Request", 408: "Request Timeout", 411: "Length Required", 413: "Content Too Large", 431: "Request Header Fields Too Large",
-           503: "Service Unavailable"}
+REASONS = {400: "Bad Request", 408: "Request Timeout", 411: "Length Required", 413: "Content Too Large",
+           415: "Unsupported Media Type", 431: "Request Header Fields Too Large", 503: "Service Unavailable"}
 
 
 def error_bytes(status: int, code: str, message: str, retry_after: int | None = None) -> bytes:
@@ -301,10 +307,9 @@ class Front:
                                                              f"{lim.max_head_bytes} bytes") from None
                 except asyncio.IncompleteReadError:
                     return
-                head, length, chunked = self._rewrite(first + rest, peer)
+                head, length, chunked, limit, streamed = self._rewrite(first + rest, peer)
                 conn.requests += 1
-                limit = self._limit_for(head)
-                if limit == lim.max_upload_bytes:  # an upload: streamed to waitress as it comes
+                if streamed:  # an upload: relayed to waitress as it comes
                     up_writer, pump = await self._upstream(up_writer, pump, writer)
                     up_writer.write(head)
                     sink = up_writer
@@ -326,8 +331,7 @@ class Front:
                 pump.cancel()
             # an over-long upload gets a lingering close, so the phone sees why; a JSON route's over-long body
             # is no phone's doing and gets none (the lingering is what a flood of them would cost)
-            linger = refused.status == 413 and refused.limit == lim.max_upload_bytes
-            await self._refuse(writer, refused, reader if linger else None)
+            await self._refuse(writer, refused, reader if refused.linger else None)
         except (OSError, ssl.SSLError, asyncio.IncompleteReadError, asyncio.TimeoutError, RuntimeError):
             pass
         finally:
@@ -357,15 +361,25 @@ class Front:
             raise Refused(503, "unavailable", "the server is not accepting requests now", retry_after=2) from None
         return up_writer, asyncio.ensure_future(self._pump(up_reader, writer))
 
-    def _limit_for(self, head: bytes) -> int:
-        """Uploads (multipart with a token: a stranger's request has none) may be large; JSON and all else not."""
+    def _limit_for(self, head: bytes) -> tuple[int, bool]:
+        """(body limit, streamed): uploads (multipart with a token: a stranger's request has none) may be large, a
+        session's video larger still; JSON and all else not, and those are read whole before waitress sees them."""
         lower = head.lower()
-        if b"\r\nauthorization:" in lower and MULTIPART.search(lower):
-            return self.limits.max_upload_bytes
-        return self.limits.max_body_bytes
+        if b"\r\nauthorization:" not in lower:
+            return self.limits.max_body_bytes, False
+        if VIDEO_ROUTE.match(lower):
+            if not VIDEO_TYPE.search(lower):  # refused at the head: a wrong type must not send 300 MB first
+                raise Refused(415, "unsupported_media_type", "send the video file itself as the request body with "
+                              "'Content-Type: video/mp4', 'video/quicktime' or 'video/webm' (not multipart/form-data)",
+                              linger=True)
+            return self.limits.max_video_bytes, True
+        if MULTIPART.search(lower):
+            return self.limits.max_upload_bytes, True
+        return self.limits.max_body_bytes, False
 
-    def _rewrite(self, head: bytes, peer: str) -> tuple[bytes, int, bool]:
-        """The head to forward (front-end headers replaced) and how its body is framed: (head, length, chunked)."""
+    def _rewrite(self, head: bytes, peer: str) -> tuple[bytes, int, bool, int, bool]:
+        """The head to forward (front-end headers replaced), how its body is framed and what it may be:
+        (head, length, chunked, limit, streamed)."""
         lines = head[:-4].split(b"\r\n")
         request_line, out = lines[0], [lines[0]]
         if request_line.count(b" ") != 2:
@@ -391,16 +405,16 @@ class Front:
         if len(lengths) > 1 or (lengths and chunked):
             raise Refused(400, "bad_request", "conflicting Content-Length / Transfer-Encoding")
         length = lengths.pop() if lengths else 0
-        limit = self._limit_for(head)
-        if chunked and limit != self.limits.max_upload_bytes:
+        limit, streamed = self._limit_for(head)
+        if chunked and not streamed:
             # browsers send small JSON with a Content-Length; refusing a chunked one at the head means a flood
             # of endless bodies costs the front end no reading at all
             raise Refused(411, "length_required", "send this request's body with a Content-Length (not chunked)")
         if length > limit:
             raise Refused(413, "too_large", f"the body ({length} bytes) is larger than this route takes "
-                                            f"({limit} bytes)", limit=limit)
+                                            f"({limit} bytes)", linger=streamed)
         out.append(b"X-Forwarded-For: " + peer.encode())
-        return b"\r\n".join(out) + b"\r\n\r\n", length, chunked
+        return b"\r\n".join(out) + b"\r\n\r\n", length, chunked, limit, streamed
 
     async def _relay_exact(self, reader, up_writer, length: int, peer: str | None) -> None:
         left = length
@@ -415,6 +429,7 @@ class Front:
             left -= len(data)
 
     async def _relay_chunked(self, reader, up_writer, limit: int, peer: str | None) -> None:
+        """(Only uploads are chunked here, so a limit passed is always an upload's: a lingering 413.)"""
         total, timeout = 0, self.limits.body_timeout_s
         while True:
             line = await asyncio.wait_for(reader.readuntil(b"\r\n"), timeout)
@@ -425,7 +440,7 @@ class Front:
             total += size
             if total > limit:
                 raise Refused(413, "too_large", f"the body is larger than this route takes ({limit} bytes)",
-                              limit=limit)
+                              linger=True)
             up_writer.write(line)
             if size == 0:
                 while True:  # trailers, up to the empty line
@@ -549,7 +564,8 @@ def serve(app, host: str, port: int, *, tls_files=None, socket_dir: Path | None 
     server = create_server(
         app, unix_socket=str(sock), unix_socket_perms="600", url_scheme="https" if tls_files else "http",
         threads=threads, channel_timeout=60, ident="vantage", connection_limit=limits.max_connections + 16,
-        max_request_body_size=limits.max_upload_bytes, max_request_header_size=limits.max_head_bytes + 1024,
+        max_request_body_size=max(limits.max_upload_bytes, limits.max_video_bytes),
+        max_request_header_size=limits.max_head_bytes + 1024,
         # only the front end can reach the socket, and it sets X-Forwarded-For to the client's address
         trusted_proxy="*", trusted_proxy_count=1, trusted_proxy_headers={"x-forwarded-for"},
         clear_untrusted_proxy_headers=True)

@@ -261,7 +261,10 @@ class JobPool:
         session_id = row["session_id"]
         job_dir = self.v.storage.job_dir(session_id, job_id)
         try:
-            input_path = self._prepare_input(session_id, job_id, job_dir)
+            if row["input"] == "video":
+                input_path = self._prepare_video(session_id, job_dir)
+            else:
+                input_path = self._prepare_input(session_id, job_id, job_dir)
         except Exception as exc:
             from server.errors import VantageError
 
@@ -383,6 +386,29 @@ class JobPool:
 
         return {"cache_dir": str(self.v.storage.session_dir(session_id) / "cache"),
                 "memory_gb": round(default_memory_gb(self.workers), 3)}
+
+    def _prepare_video(self, session_id: str, job_dir) -> str:
+        """The session's video, linked into the job's input folder: the pipeline chooses its frames and poses them
+        as `vantage recommend VIDEO` does (SfM cached in the session on the file's name, size and time, so a second
+        job on the same video skips it). The link keeps the job's input even if a new upload replaces the video."""
+        from server.errors import VantageError
+
+        row = self.v.db.one("SELECT video_json FROM sessions WHERE id = ?", (session_id,))
+        if row is None or not row["video_json"]:
+            raise VantageError("the session's video was deleted before the job started; upload it again")
+        src = self.v.storage.file(session_id, json.loads(row["video_json"])["file"])
+        input_dir = job_dir / "input"
+        shutil.rmtree(input_dir, ignore_errors=True)
+        input_dir.mkdir(parents=True)
+        dst = input_dir / f"video{src.suffix}"
+        try:
+            os.link(src, dst)
+        except FileNotFoundError:
+            raise VantageError("the session's video was replaced or deleted as the job started; start it again") \
+                from None
+        except OSError:
+            shutil.copy2(src, dst)  # (the same time stamp: the SfM cache still knows it)
+        return str(dst)
 
     def _prepare_input(self, session_id: str, job_id: str, job_dir) -> str:
         """The session's views as a scene folder (all posed: source "ar", metric) or a folder of photos."""

@@ -25,17 +25,47 @@ def _options(doc: dict) -> dict:
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 20:
             raise bad("top_k", "must be a whole number from 1 to 20")
         options["top_k"] = k
-    if doc.get("no_synthesis") is not None:
-        if not isinstance(doc["no_synthesis"], bool):
-            raise bad("no_synthesis", "must be true or false")
-        options["no_synthesis"] = doc["no_synthesis"]
+    for name in ("no_synthesis", "accept_unreliable_poses"):
+        if doc.get(name) is not None:
+            if not isinstance(doc[name], bool):
+                raise bad(name, "must be true or false")
+            options[name] = doc[name]
     return options
+
+
+INPUTS = ("views", "video")
+
+
+def choose_input(requested: str | None, views: int, has_video: bool) -> str:
+    """What the job runs on: the session's photos ("views") or its video. With both stored the client must say
+    which (409 otherwise): a phone's posed photos and a clip are different captures, and neither is silently
+    dropped; nothing is deleted either way."""
+    if requested == "video" and not has_video:
+        raise ApiError(409, "the session has no video; upload one with PUT .../video, or start with the photos",
+                       code="no_video")
+    if requested == "views" and not views:
+        raise ApiError(409, "the session has no views yet; capture some first", code="no_views")
+    if requested is not None:
+        return requested
+    if views and has_video:
+        raise ApiError(409, f"the session has {views} photo(s) and a video: say which to use, {{\"input\": \"video\"}} "
+                            f"or {{\"input\": \"views\"}} (or delete one)", code="input_ambiguous")
+    if has_video:
+        return "video"
+    if not views:
+        raise ApiError(409, "the session has no views yet; capture some first, or upload a video with PUT .../video",
+                       code="no_views")
+    return "views"
 
 
 @bp.post("/sessions/<session_id>/recommendation")
 def start_recommendation(session_id: str):
     authorize(session_id)
-    options = _options(json_body(request))
+    doc = json_body(request)
+    options = _options(doc)
+    requested = doc.get("input")
+    if requested is not None and requested not in INPUTS:
+        raise bad("input", "must be \"views\" (the photos) or \"video\"")
     v = service()
     full = v.storage.room_for(16 * 1024 * 1024)  # a job writes its input scene and results
     if full:
@@ -52,10 +82,12 @@ def start_recommendation(session_id: str):
         if running is not None:
             raise ApiError(409, f"a recommendation job is already running ({running[0]}); wait or cancel it",
                            code="job_running")
-        if conn.execute("SELECT COUNT(*) FROM views WHERE session_id = ?", (session_id,)).fetchone()[0] == 0:
-            raise ApiError(409, "the session has no views yet; capture some first", code="no_views")
-        conn.execute("INSERT INTO jobs (id, session_id, kind, state, created, options_json)"
-                     " VALUES (?, ?, 'recommendation', 'queued', ?, ?)", (job_id, session_id, time.time(), json.dumps(options)))
+        views = conn.execute("SELECT COUNT(*) FROM views WHERE session_id = ?", (session_id,)).fetchone()[0]
+        video = conn.execute("SELECT video_json FROM sessions WHERE id = ?", (session_id,)).fetchone()[0]
+        source = choose_input(requested, views, bool(video))
+        conn.execute("INSERT INTO jobs (id, session_id, kind, state, created, options_json, input)"
+                     " VALUES (?, ?, 'recommendation', 'queued', ?, ?, ?)",
+                     (job_id, session_id, time.time(), json.dumps(options), source))
     v.jobs.submit(job_id)
     row = v.db.one("SELECT * FROM jobs WHERE id = ?", (job_id,))
     return jsonify({"job_id": job_id, "job": job_json(row)}), 202, \

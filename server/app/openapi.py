@@ -23,8 +23,9 @@ def json_content(schema: dict) -> dict:
 
 ERROR_TEXT = {400: "bad input (the message names the field)", 401: "no bearer token",
               404: "no such session (or another session's token), or no such item", 409: "conflict with the state",
-              413: "too large (image bytes, or the per-session view limit)",
-              415: "wrong Content-Type (uploads: multipart/form-data; POST /sessions: application/json)",
+              413: "too large (image bytes, video bytes, or the per-session view limit)",
+              415: "wrong Content-Type (uploads: multipart/form-data; a video: video/mp4, video/quicktime or video/webm; "
+                   "POST /sessions: application/json)",
               429: "rate limited (guidance per session; new sessions per client address), see Retry-After",
               503: "the job queue is full or the database is busy, see Retry-After",
               507: "the server's storage quota is reached or its disk is full"}
@@ -60,6 +61,8 @@ UPLOAD = {"multipart/form-data": {
                "properties": {"image": {"type": "string", "format": "binary", "description": "JPEG or PNG"},
                               "meta": {"type": "string", "description": "a JSON object as in components/schemas/ViewMeta"}}},
     "encoding": {"image": {"contentType": "image/jpeg, image/png"}}}}
+
+VIDEO_BODY = {t: {"schema": {"type": "string", "format": "binary"}} for t in ("video/mp4", "video/quicktime", "video/webm")}
 
 M3x4 = {"type": "array", "items": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
         "minItems": 3, "maxItems": 3, "description": "cam_from_world, OpenCV convention (x right, y down, z forward)"}
@@ -150,11 +153,17 @@ SCHEMAS = {
         "state": {"type": "string", "enum": ["queued", "running", "done", "failed", "cancelled"]},
         "stage": {"type": "string"}, "fraction": {"type": "number", "minimum": 0, "maximum": 1},
         "error": {"type": ["string", "null"]}, "created": {"type": "number"}, "started": NULLABLE_NUMBER,
-        "finished": NULLABLE_NUMBER, "cancel_requested": {"type": "boolean"}}},
+        "finished": NULLABLE_NUMBER, "cancel_requested": {"type": "boolean"},
+        "input": {"type": "string", "enum": ["views", "video"], "description": "what the job runs on"}}},
     "JobStarted": {"type": "object", "required": ["job_id", "job"], "properties": {
         "job_id": {"type": "string"}, "job": ref("Job")}},
     "RecommendationRequest": {"type": "object", "properties": {
-        "top_k": {"type": "integer", "minimum": 1, "maximum": 20}, "no_synthesis": {"type": "boolean"}}},
+        "top_k": {"type": "integer", "minimum": 1, "maximum": 20}, "no_synthesis": {"type": "boolean"},
+        "input": {"type": "string", "enum": ["views", "video"],
+                  "description": "the photos or the video; needed only when the session has both (409 "
+                                 "input_ambiguous otherwise); default: whichever it has"},
+        "accept_unreliable_poses": {"type": "boolean", "description": "run even when the structure-from-motion "
+                                    "poses fail their quality checks (by default the job fails, saying which)"}}},
     "Result": {"type": "object", "description": "result.json (vantage.result/1, see DESIGN.md); decision, target, "
                                                 "keep, best_captured, why and subject are absent from older results",
                "properties": {"format": {"type": "string"}, "top": {"type": "array"}, **DECISION_FIELDS}},
@@ -169,12 +178,25 @@ SCHEMAS = {
     "Final": {"type": "object", "required": ["final"], "properties": {"final": {"type": "object", "properties": {
         "width": {"type": "integer"}, "height": {"type": "integer"}, "bytes": {"type": "integer"},
         "image_url": {"type": "string"}}}}},
+    "Video": {"type": "object", "description": "the session's video: size as displayed (rotation metadata applied), "
+                                               "frame count and duration from the container",
+              "properties": {"bytes": {"type": "integer"}, "sha256": {"type": "string"}, "created": {"type": "number"},
+                             "container": {"type": "string", "enum": ["mp4", "mov", "webm", "mkv"]},
+                             "content_type": {"type": "string"}, "width": {"type": "integer"},
+                             "height": {"type": "integer"}, "fps": {"type": "number"},
+                             "frame_count": {"type": "integer"}, "duration_s": {"type": "number"},
+                             "rotation_deg": {"type": "number"}, "codec": {"type": "string"}}},
+    "VideoUploaded": {"type": "object", "required": ["video", "replaced", "view_count"], "properties": {
+        "video": ref("Video"), "replaced": {"type": "boolean", "description": "an earlier video was replaced"},
+        "view_count": {"type": "integer"},
+        "note": {"type": ["string", "null"], "description": "when the session also has photos: how to choose"}}},
     "SessionState": {"type": "object", "required": ["id", "views", "coverage", "job", "recommendation"], "properties": {
         "id": {"type": "string"}, "created": {"type": "number"}, "view_count": {"type": "integer"},
         "views": {"type": "array", "items": ref("View")}, "plan": ref("Plan"), "coverage": ref("Coverage"),
         "job": {"oneOf": [ref("Job"), {"type": "null"}]},
         "recommendation": {"oneOf": [ref("Recommendation"), {"type": "null"}]},
         "final": {"type": ["object", "null"]}, "pair_url": {"type": "string"}, "limits": {"type": "object"},
+        "video": {"oneOf": [ref("Video"), {"type": "null"}]},
         "estimate": {"type": ["object", "null"], "description": "the cost model's estimate of a recommendation on the "
                      "session's views (seconds, memory_gb, cache_gb, text), before it starts"}}},
     "PlanAnchor": {"type": "object", "required": ["world_from_cam"], "properties": {
@@ -259,6 +281,17 @@ PATHS = {
     S + "/views/{view_id}/thumb.jpg": {"get": op("A small JPEG of the view", {"200": binary("image/jpeg", "thumbnail"),
                                                                               **errors(401, 404)},
                                                  params=session_param("view_id"), op_id="viewThumb")},
+    S + "/video": {
+        "put": op("Upload the session's video (the file itself as the body, streamed to disk; at most --max-video-mb, "
+                  "default 300 MB). A new one replaces the old only once it is stored and checked",
+                  {"201": {"description": "stored", "content": json_content(ref("VideoUploaded"))},
+                   "200": {"description": "stored, replacing the earlier video",
+                           "content": json_content(ref("VideoUploaded"))},
+                   **errors(400, 401, 404, 413, 415, 507)}, body=VIDEO_BODY, params=session_param(),
+                  op_id="uploadVideo"),
+        "delete": op("Delete the session's video", {"200": {"description": "deleted",
+                                                             "content": json_content({"type": "object"})},
+                                                    **errors(401, 404)}, params=session_param(), op_id="deleteVideo")},
     S + "/final": {"post": op("Upload the final photo (multipart like views)",
                               {"201": {"description": "stored", "content": json_content(ref("Final"))},
                                **errors(400, 401, 404, 413, 415, 507)}, body=UPLOAD, params=session_param(),

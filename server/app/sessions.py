@@ -95,7 +95,22 @@ def job_json(row) -> dict | None:
         return None
     return {"id": row["id"], "kind": row["kind"], "state": row["state"], "stage": row["stage"],
             "fraction": row["fraction"], "error": row["error"], "created": row["created"], "started": row["started"],
-            "finished": row["finished"], "cancel_requested": bool(row["cancel_requested"])}
+            "finished": row["finished"], "cancel_requested": bool(row["cancel_requested"]),
+            "input": row["input"] or "views"}
+
+
+VIDEO_KEYS = ("bytes", "sha256", "created", "container", "content_type", "width", "height", "fps", "frame_count",
+              "duration_s", "rotation_deg", "codec")
+
+
+def video_state(record) -> dict | None:
+    """The session's video as the API shows it (a JSON text or dict from sessions.video_json; None: no video).
+    Sizes are as displayed (the rotation metadata applied); frame count and duration are the container's."""
+    if not record:
+        return None
+    if isinstance(record, str):
+        record = json.loads(record)
+    return {k: record.get(k) for k in VIDEO_KEYS}
 
 
 BEST_KEYS = ("overall", "rating", "attributes", "coverage", "cam_from_world", "ar_world_from_cam", "width", "height",
@@ -175,9 +190,11 @@ def get_session(session_id: str):
         "views": [view_json(session_id, r) for r in views],
         "plan": plans.plan_document(plan), "coverage": coverage, "job": job_json(job),
         "recommendation": recommendation_summary(result), "final": final, "estimate": job_estimate(views),
+        "video": video_state(row["video_json"]),
         "pair_url": pair_url(session_id, bearer_token()),
         "limits": {"max_views": cfg["MAX_VIEWS"], "max_image_bytes": cfg["MAX_IMAGE_BYTES"],
-                   "max_pixels": cfg["MAX_PIXELS"], "guidance_hz": cfg["GUIDANCE_HZ"]},
+                   "max_video_bytes": cfg["MAX_VIDEO_BYTES"], "max_pixels": cfg["MAX_PIXELS"],
+                   "guidance_hz": cfg["GUIDANCE_HZ"]},
     })
 
 

@@ -55,6 +55,34 @@ def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def write_temp(folder: Path, chunks, prefix: str = ".upload-") -> tuple[Path, int, str]:
+    """Write ``chunks`` (an iterable of bytes) to a new temp file in ``folder`` (fsynced; renamed into place by the
+    caller once its content is checked): (path, bytes, sha256). A large upload is never held in memory; whatever
+    goes wrong (the iterable raising, e.g. past a size limit, or a full disk) leaves no file behind. A temp file
+    that a crash left is removed at the next start (``remove_orphans``: names ending ``.tmp``)."""
+    import hashlib
+
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=prefix, suffix=".tmp")
+    digest, size = hashlib.sha256(), 0
+    try:
+        with os.fdopen(fd, "wb") as f:
+            if FILE_MODE != 0o600:
+                os.fchmod(f.fileno(), FILE_MODE)
+            for chunk in chunks:
+                f.write(chunk)
+                digest.update(chunk)
+                size += len(chunk)
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return Path(tmp), size, digest.hexdigest()
+
+
 @dataclass
 class Quota:
     """How much the data folder may hold: at most ``max_bytes`` (None: no fixed cap) and never so much that less
@@ -66,7 +94,8 @@ class Quota:
 
 
 class Storage:
-    """Layout: DATA/sessions/<session>/{views,thumbs}/<view>.<ext>, final.<ext>, jobs/<job>/{input,result}."""
+    """Layout: DATA/sessions/<session>/{views,thumbs}/<view>.<ext>, final-<id>.<ext>, video-<id>.<ext>,
+    jobs/<job>/{input,result}."""
 
     def __init__(self, root: Path, quota: Quota | None = None):
         self.root = Path(root)
@@ -112,7 +141,7 @@ class Storage:
         """Remove what interrupted uploads left: temp files, files no row names, folders of deleted sessions."""
         removed = 0
         sessions = self.root / "sessions"
-        known = {r["id"]: r["final_json"] for r in db.query("SELECT id, final_json FROM sessions")}
+        known = {r["id"]: (r["final_json"], r["video_json"]) for r in db.query("SELECT id, final_json, video_json FROM sessions")}
         for folder in list(sessions.iterdir()) if sessions.is_dir() else []:
             if not folder.is_dir():
                 continue
@@ -123,18 +152,18 @@ class Storage:
                 continue
             named = {r["file"] for r in db.query("SELECT file, thumb FROM views WHERE session_id = ?", (folder.name,))}
             named |= {r["thumb"] for r in db.query("SELECT thumb FROM views WHERE session_id = ?", (folder.name,))}
-            final = known[folder.name]
-            if final:
-                import json
+            import json
 
-                named.add(json.loads(final).get("file"))
+            for record in known[folder.name]:  # the final photo, the video
+                if record:
+                    named.add(json.loads(record).get("file"))
             for sub in ("views", "thumbs", "."):
                 for path in (folder / sub).glob("*") if (folder / sub).is_dir() else []:
                     if not path.is_file():
                         continue
                     rel = path.name if sub == "." else f"{sub}/{path.name}"
                     stray = path.name.endswith(".tmp") or (sub != "." and rel not in named) or \
-                        (sub == "." and path.name.startswith("final-") and rel not in named)
+                        (sub == "." and path.name.startswith(("final-", "video-")) and rel not in named)
                     if stray:
                         path.unlink(missing_ok=True)
                         removed += 1

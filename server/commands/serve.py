@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="recommendation jobs run at once (default 1)")
     parser.add_argument("--max-views", type=int, default=200, help="views per session (default 200)")
     parser.add_argument("--max-image-mb", type=float, default=25, help="bytes per uploaded image, in MB (default 25)")
+    parser.add_argument("--max-video-mb", type=float, default=300,
+                        help="bytes of a session's uploaded video (PUT .../video), in MB (default 300)")
     parser.add_argument("--aesthetic-model", default=None, metavar="ONNX",
                         help="plug-in aesthetic model for recommendation jobs (default: the bundled one)")
     parser.add_argument("--public-url", default=None,
@@ -101,8 +103,8 @@ def run(args) -> int:
     scheme = "http" if args.http else "https"
     lan = tls.lan_addresses()
     phone_host = host if host not in ("0.0.0.0", "::") else (lan[0] if lan else "127.0.0.1")
-    if args.max_views < 1 or not args.max_image_mb > 0:
-        raise VantageError("--max-views must be at least 1 and --max-image-mb positive")
+    if args.max_views < 1 or not args.max_image_mb > 0 or not args.max_video_mb > 0:
+        raise VantageError("--max-views must be at least 1, and --max-image-mb and --max-video-mb positive")
     if not args.session_ttl > 0 or (args.quota_gb is not None and not args.quota_gb > 0) \
             or not args.sessions_per_minute > 0 or args.max_queued_jobs < 1 or args.max_client_connections < 1 \
             or not args.header_timeout > 0 or not 0 <= args.min_free_percent < 100:
@@ -113,11 +115,13 @@ def run(args) -> int:
     except (ValueError, OSError) as exc:
         raise VantageError(f"cannot set the data folder's permissions: {exc}") from None
     config = {"DATA_DIR": data, "JOB_WORKERS": args.workers, "MAX_VIEWS": args.max_views,
-              "MAX_IMAGE_BYTES": int(args.max_image_mb * 1024 * 1024), "SESSION_TTL_S": args.session_ttl,
+              "MAX_IMAGE_BYTES": int(args.max_image_mb * 1024 * 1024),
+              "MAX_VIDEO_BYTES": int(args.max_video_mb * 1024 * 1024), "SESSION_TTL_S": args.session_ttl,
               "QUOTA_GB": args.quota_gb, "SESSIONS_PER_MINUTE": args.sessions_per_minute,
               "MAX_QUEUED_JOBS": args.max_queued_jobs, "MIN_FREE_FRACTION": args.min_free_percent / 100}
     limits = httpserver.FrontLimits(header_timeout_s=args.header_timeout, per_client=args.max_client_connections,
-                                    max_upload_bytes=int(args.max_image_mb * 1024 * 1024) + 1024 * 1024)
+                                    max_upload_bytes=int(args.max_image_mb * 1024 * 1024) + 1024 * 1024,
+                                    max_video_bytes=int(args.max_video_mb * 1024 * 1024))
     config["RECOMMEND_OPTIONS"] = {"show_progress": False, **resource_options(args)}
     if args.aesthetic_model:
         model = Path(args.aesthetic_model).expanduser().resolve()

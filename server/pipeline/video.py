@@ -248,3 +248,52 @@ def choose_frames(video, out_folder, config: FrameChoiceConfig | None = None) ->
                for pos, reason in sorted(reasons.items())]
     info.path = os.path.abspath(path)
     return ChosenFrames(folder, names, info, chosen, dropped, stride, config)
+
+
+# ---------------------------------------------------------------- an uploaded file, checked before it is kept
+
+
+def check_upload(path, min_frames: int) -> dict:
+    """What the server records of an uploaded video, or why it cannot be used: ``{"ok": True, ...probe fields,
+    "duration_s", "frames_checked"}`` or ``{"ok": False, "problem": "undecodable" | "too_short", "frames": n}``.
+
+    Cheap on purpose (the upload request waits for it): the container's frame count and the first ``min_frames``
+    frames decoded, not the whole clip. Run in a child process by the server (``python -m server.pipeline.video
+    check FILE MIN_FRAMES``), so a decoder crash or hang on a hostile file costs that child, not the server."""
+    try:
+        info = probe(path)
+    except VantageError:
+        return {"ok": False, "problem": "undecodable", "frames": 0}
+    cap = _open(Path(path))
+    decoded = 0
+    try:
+        while decoded < min_frames and cap.grab():
+            decoded += 1
+    finally:
+        cap.release()
+    frames = info.frame_count if info.frame_count > 0 else decoded
+    if decoded < min_frames or frames < min_frames:
+        return {"ok": False, "problem": "too_short", "frames": min(decoded, frames)}
+    return {"ok": True, "width": info.width, "height": info.height, "fps": round(info.fps, 3), "frame_count": frames,
+            "duration_s": round(frames / info.fps, 3), "rotation_deg": info.rotation_deg, "codec": info.codec}
+
+
+def _main(argv: list[str]) -> int:
+    import json
+    import sys
+
+    if len(argv) != 3 or argv[0] != "check":
+        print("usage: python -m server.pipeline.video check FILE MIN_FRAMES", file=sys.stderr)
+        return 2
+    try:
+        os.nice(10)  # below the request threads: decoding must not slow the phones' guidance
+    except OSError:
+        pass
+    print(json.dumps(check_upload(argv[1], int(argv[2]))), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(_main(sys.argv[1:]))

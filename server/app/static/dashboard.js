@@ -135,6 +135,7 @@ async function refresh() {
   $("pair-link").href = doc.pair_url;
   renderPlan(doc.plan, doc.coverage);
   renderViews(doc.views);
+  renderVideo(doc.video, doc.view_count);
   renderJob(doc.job);
   $("job-estimate").textContent = doc.estimate ? `Estimate: ${doc.estimate.text}` : "";
   renderResult(doc);
@@ -181,6 +182,20 @@ function renderViews(views) {
     box.append(fig);
     blobUrl(v.thumb_url).then((url) => { img.src = url; }).catch(() => {});
   }
+}
+
+function renderVideo(video, viewCount) {
+  // a video uploaded with PUT .../video (issue 16); with photos too, a job must be told which to use
+  $("video-line").hidden = !video;
+  if (!video) return;
+  const mb = (video.bytes / 1e6).toFixed(1);
+  $("video-text").textContent = `Video: ${video.duration_s} s · ${video.frame_count} frames · ` +
+    `${video.width}×${video.height} · ${mb} MB` +
+    (viewCount ? " (the session has photos too: delete the video or the photos before Find the best view)" : "");
+}
+
+async function deleteVideo() {
+  try { await api("DELETE", `/sessions/${state.current.id}/video`); refresh(); } catch (e) { showError(e.message); }
 }
 
 function renderJob(job) {
@@ -327,6 +342,7 @@ $("new-session").addEventListener("submit", createSession);
 $("open-report").addEventListener("click", openReport);
 $("start-job").addEventListener("click", startJob);
 $("cancel-job").addEventListener("click", cancelJob);
+$("delete-video").addEventListener("click", deleteVideo);
 const initial = fromHash() || saved()[0] || null;
 renderList();
 select(initial);
