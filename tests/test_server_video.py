@@ -143,7 +143,8 @@ def test_bad_uploads_are_4xx_saying_what_to_do_and_change_nothing(app, clips):
     before = client.get(f"/api/v1/sessions/{s['id']}", headers=auth).get_json()
     files = session_files(app, s)
 
-    assert "MP4, MOV or WebM" in error_of(put_video(client, s, auth, b"hello, not a video " * 100), 400, "invalid_video")
+    not_a_video = put_video(client, s, auth, b"hello, not a video " * 100)
+    assert "MP4, MOV or WebM" in error_of(not_a_video, 400, "invalid_video")
     truncated = clips["sweep"][: len(clips["sweep"]) // 2]  # mp4v keeps its index at the end: nothing decodes
     assert "cannot be decoded" in error_of(put_video(client, s, auth, truncated), 400, "invalid_video")
     message = error_of(put_video(client, s, auth, clips["short"]), 400, "invalid_video")
@@ -200,6 +201,36 @@ def test_over_the_limit_is_413_and_leaves_nothing(tmp_path, clips):
         assert r.status_code == 201 and r.get_json()["video"]["bytes"] == len(under), r.get_json()
     finally:
         app.extensions["vantage"].close()
+
+
+class _DeletedMidway:
+    """A request body whose session is deleted (as DELETE /sessions/<id> does) once the upload has begun."""
+
+    def __init__(self, data: bytes, delete):
+        self.data, self.delete = io.BytesIO(data), delete
+
+    def read(self, n=-1):
+        if self.delete is not None and self.data.tell() > 0:
+            self.delete, delete = None, self.delete
+            delete()
+        return self.data.read(n)
+
+    def tell(self):
+        return self.data.tell()
+
+    def seek(self, *args):
+        return self.data.seek(*args)
+
+
+def test_a_session_deleted_during_its_upload_is_404_and_leaves_no_folder(app, clips):
+    client = app.test_client()
+    s, auth = new_session(client)
+    v = app.extensions["vantage"]
+    body = _DeletedMidway(padded_mp4(clips["sweep"], 3 << 20), lambda: v.delete_session(s["id"]))
+    r = client.put(f"/api/v1/sessions/{s['id']}/video", headers={**auth, **MP4}, input_stream=body,
+                   content_length=3 << 20)
+    error_of(r, 404)
+    assert not v.storage.session_dir(s["id"]).exists()
 
 
 def test_restart_keeps_the_video_and_removes_what_interrupted_uploads_left(tmp_path, clips):
@@ -260,7 +291,8 @@ def test_photos_and_a_video_need_a_choice(app, clips):
         job = wait_job(client, s, auth, r.get_json()["job_id"], timeout=60)  # (no pipeline here: fails at once)
         assert job["input"] == choice
         folder = app.extensions["vantage"].storage.job_dir(s["id"], job["id"]) / "input"
-        assert ((folder / "video.mp4").is_file()) == (choice == "video")
+        assert (folder / "images").is_dir() == (choice == "views")  # (a video's link goes when its job ends)
+        assert not list(folder.glob("video.*"))
     state = client.get(f"/api/v1/sessions/{s['id']}", headers=auth).get_json()
     assert state["view_count"] == 1 and state["video"] is not None  # neither input was dropped
 
@@ -293,9 +325,13 @@ def test_a_job_on_the_video_gives_a_result(tmp_path, clips, model):
 
 def test_an_unreliable_model_fails_the_job_with_the_clis_message(tmp_path, clips, model, capsys, monkeypatch):
     """The low-resolution sweep registers, but each view sees a handful of points: `vantage recommend` exits 3 with
-    one line, and the job fails with that same line, which GET session (what the dashboard shows) carries;
-    accept_unreliable_poses takes the job past the check."""
+    one line, and the job fails with that same line (the same words; pycolmap's threads may make its model see 9
+    or 11 points, so the numbers are compared with the job's own model), which GET session (what the dashboard
+    shows) carries; accept_unreliable_poses takes the job past the check."""
+    import re
+
     from server.cli import main
+    from server.pipeline.sfm_quality import refusal_message
 
     video = tmp_path / "lowres.mp4"
     video.write_bytes(clips["lowres"])
@@ -311,9 +347,12 @@ def test_an_unreliable_model_fails_the_job_with_the_clis_message(tmp_path, clips
         assert put_video(client, s, auth, clips["lowres"]).status_code == 201
         job_id = client.post(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth).get_json()["job_id"]
         job = wait_job(client, s, auth, job_id)
-        assert job["state"] == "failed" and job["error"] == cli_message, (job, cli_message)
+        model = json.loads((app.extensions["vantage"].storage.session_dir(s["id"]) / "cache" / "poses" /
+                            "scene.json").read_text())
+        assert job["state"] == "failed" and job["error"] == refusal_message(model["poses_quality"]), job
+        assert re.sub(r"\d+", "N", job["error"]) == re.sub(r"\d+", "N", cli_message), (job["error"], cli_message)
         assert cli_message.startswith("the camera poses are unreliable: ") and "re-shoot slower" in cli_message
-        assert client.get(f"/api/v1/sessions/{s['id']}", headers=auth).get_json()["job"]["error"] == cli_message
+        assert client.get(f"/api/v1/sessions/{s['id']}", headers=auth).get_json()["job"]["error"] == job["error"]
         assert client.get(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth).status_code == 404
         # accepted: past the poses (MPIs being built), then cancelled to keep the test short
         r = client.post(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth,
@@ -418,6 +457,7 @@ def test_the_front_end_gives_the_video_route_its_own_limit(tmp_path, clips):
         assert served.upload(s, image, {"width": 64, "height": 48})[0] == 413
         status, body = _send(served, s, MP4, None, 4 << 20)  # refused on its head alone
         assert status == 413 and body["error"]["code"] == "too_large", body
+        assert "--max-video-mb" in body["error"]["message"]
         big = b"\x00" * (4 << 20)
         status, body = _send(served, s, MP4, _pieces(big, 64 << 10), None)
         assert status == 413 and body["error"]["code"] == "too_large", body

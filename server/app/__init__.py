@@ -19,7 +19,7 @@ DEFAULTS = {
     "DATA_DIR": None,  # folder for the database, uploads, results and TLS files
     "MAX_IMAGE_BYTES": 25 * 1024 * 1024,
     "MAX_VIDEO_BYTES": 300 * 1024 * 1024,  # PUT .../video only (vantage serve --max-video-mb)
-    "VIDEO_CHECK_TIMEOUT_S": 60.0,  # the child that decodes an uploaded video's first frames
+    "VIDEO_CHECK_TIMEOUT_S": 20.0,  # the child that decodes an uploaded video's first frames (it holds a thread)
     "MAX_VIEWS": 200,
     "MAX_PIXELS": 40_000_000,
     "GUIDANCE_HZ": 60.0,

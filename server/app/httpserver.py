@@ -108,6 +108,17 @@ def error_bytes(status: int, code: str, message: str, retry_after: int | None = 
     return ("\r\n".join(head) + "\r\n\r\n").encode() + body
 
 
+def too_large(limit: int, kind: str, length: int | None = None) -> Refused:
+    """The 413 for a body over its route's limit; an upload's (a phone's doing) is closed lingering, so it sees why."""
+    size = f" ({length} bytes)" if length is not None else ""
+    if kind == "video":
+        message = (f"the video{size} is larger than this server's limit of {limit} bytes; trim or re-encode it, "
+                   f"or start the server with a larger --max-video-mb")
+    else:
+        message = f"the body{size} is larger than this route takes ({limit} bytes)"
+    return Refused(413, "too_large", message, linger=kind != "small")
+
+
 class _Buffer:
     """A sink with a stream writer's write/drain that keeps what it gets (a small body read ahead)."""
 
@@ -307,9 +318,9 @@ class Front:
                                                              f"{lim.max_head_bytes} bytes") from None
                 except asyncio.IncompleteReadError:
                     return
-                head, length, chunked, limit, streamed = self._rewrite(first + rest, peer)
+                head, length, chunked, limit, kind = self._rewrite(first + rest, peer)
                 conn.requests += 1
-                if streamed:  # an upload: relayed to waitress as it comes
+                if kind != "small":  # an upload: relayed to waitress as it comes
                     up_writer, pump = await self._upstream(up_writer, pump, writer)
                     up_writer.write(head)
                     sink = up_writer
@@ -317,7 +328,7 @@ class Front:
                     sink = _Buffer()
                 metered = peer if sink is up_writer else None  # only uploads spend the byte budgets
                 if chunked:
-                    await self._relay_chunked(reader, sink, limit, metered)
+                    await self._relay_chunked(reader, sink, limit, kind, metered)
                 elif length:
                     await self._relay_exact(reader, sink, length, metered)
                 if isinstance(sink, _Buffer):
@@ -361,25 +372,26 @@ class Front:
             raise Refused(503, "unavailable", "the server is not accepting requests now", retry_after=2) from None
         return up_writer, asyncio.ensure_future(self._pump(up_reader, writer))
 
-    def _limit_for(self, head: bytes) -> tuple[int, bool]:
-        """(body limit, streamed): uploads (multipart with a token: a stranger's request has none) may be large, a
-        session's video larger still; JSON and all else not, and those are read whole before waitress sees them."""
+    def _limit_for(self, head: bytes) -> tuple[int, str]:
+        """(body limit, kind): uploads (multipart with a token: a stranger's request has none) may be large, a
+        session's video larger still (kinds "upload", "video": streamed); JSON and all else not ("small": read
+        whole before waitress sees them)."""
         lower = head.lower()
         if b"\r\nauthorization:" not in lower:
-            return self.limits.max_body_bytes, False
+            return self.limits.max_body_bytes, "small"
         if VIDEO_ROUTE.match(lower):
             if not VIDEO_TYPE.search(lower):  # refused at the head: a wrong type must not send 300 MB first
                 raise Refused(415, "unsupported_media_type", "send the video file itself as the request body with "
                               "'Content-Type: video/mp4', 'video/quicktime' or 'video/webm' (not multipart/form-data)",
                               linger=True)
-            return self.limits.max_video_bytes, True
+            return self.limits.max_video_bytes, "video"
         if MULTIPART.search(lower):
-            return self.limits.max_upload_bytes, True
-        return self.limits.max_body_bytes, False
+            return self.limits.max_upload_bytes, "upload"
+        return self.limits.max_body_bytes, "small"
 
-    def _rewrite(self, head: bytes, peer: str) -> tuple[bytes, int, bool, int, bool]:
+    def _rewrite(self, head: bytes, peer: str) -> tuple[bytes, int, bool, int, str]:
         """The head to forward (front-end headers replaced), how its body is framed and what it may be:
-        (head, length, chunked, limit, streamed)."""
+        (head, length, chunked, limit, kind)."""
         lines = head[:-4].split(b"\r\n")
         request_line, out = lines[0], [lines[0]]
         if request_line.count(b" ") != 2:
@@ -405,16 +417,15 @@ class Front:
         if len(lengths) > 1 or (lengths and chunked):
             raise Refused(400, "bad_request", "conflicting Content-Length / Transfer-Encoding")
         length = lengths.pop() if lengths else 0
-        limit, streamed = self._limit_for(head)
-        if chunked and not streamed:
+        limit, kind = self._limit_for(head)
+        if chunked and kind == "small":
             # browsers send small JSON with a Content-Length; refusing a chunked one at the head means a flood
             # of endless bodies costs the front end no reading at all
             raise Refused(411, "length_required", "send this request's body with a Content-Length (not chunked)")
         if length > limit:
-            raise Refused(413, "too_large", f"the body ({length} bytes) is larger than this route takes "
-                                            f"({limit} bytes)", linger=streamed)
+            raise too_large(limit, kind, length)
         out.append(b"X-Forwarded-For: " + peer.encode())
-        return b"\r\n".join(out) + b"\r\n\r\n", length, chunked, limit, streamed
+        return b"\r\n".join(out) + b"\r\n\r\n", length, chunked, limit, kind
 
     async def _relay_exact(self, reader, up_writer, length: int, peer: str | None) -> None:
         left = length
@@ -428,8 +439,7 @@ class Front:
             await up_writer.drain()
             left -= len(data)
 
-    async def _relay_chunked(self, reader, up_writer, limit: int, peer: str | None) -> None:
-        """(Only uploads are chunked here, so a limit passed is always an upload's: a lingering 413.)"""
+    async def _relay_chunked(self, reader, up_writer, limit: int, kind: str, peer: str | None) -> None:
         total, timeout = 0, self.limits.body_timeout_s
         while True:
             line = await asyncio.wait_for(reader.readuntil(b"\r\n"), timeout)
@@ -439,8 +449,7 @@ class Front:
                 raise Refused(400, "bad_request", "malformed chunk size") from None
             total += size
             if total > limit:
-                raise Refused(413, "too_large", f"the body is larger than this route takes ({limit} bytes)",
-                              linger=True)
+                raise too_large(limit, kind)
             up_writer.write(line)
             if size == 0:
                 while True:  # trailers, up to the empty line

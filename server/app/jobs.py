@@ -361,6 +361,9 @@ class JobPool:
                 proc.wait(1)
             with self._lock:
                 self._procs.pop(job_id, None)
+            if row["input"] == "video":  # its link would keep a replaced or deleted video's bytes on disk
+                for link in (job_dir / "input").glob("video.*"):
+                    link.unlink(missing_ok=True)
         if self._stopping.is_set() and outcome != "done":
             return  # left 'running': the next start marks it failed ("interrupted by a server restart")
         if outcome == "done":
@@ -390,7 +393,8 @@ class JobPool:
     def _prepare_video(self, session_id: str, job_dir) -> str:
         """The session's video, linked into the job's input folder: the pipeline chooses its frames and poses them
         as `vantage recommend VIDEO` does (SfM cached in the session on the file's name, size and time, so a second
-        job on the same video skips it). The link keeps the job's input even if a new upload replaces the video."""
+        job on the same video skips it). The link keeps the job's input even if a new upload replaces the video while
+        it runs; it is removed when the job ends."""
         from server.errors import VantageError
 
         row = self.v.db.one("SELECT video_json FROM sessions WHERE id = ?", (session_id,))

@@ -62,7 +62,8 @@ UPLOAD = {"multipart/form-data": {
                               "meta": {"type": "string", "description": "a JSON object as in components/schemas/ViewMeta"}}},
     "encoding": {"image": {"contentType": "image/jpeg, image/png"}}}}
 
-VIDEO_BODY = {t: {"schema": {"type": "string", "format": "binary"}} for t in ("video/mp4", "video/quicktime", "video/webm")}
+VIDEO_BODY = {t: {"schema": {"type": "string", "format": "binary"}}
+              for t in ("video/mp4", "video/quicktime", "video/webm")}
 
 M3x4 = {"type": "array", "items": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
         "minItems": 3, "maxItems": 3, "description": "cam_from_world, OpenCV convention (x right, y down, z forward)"}

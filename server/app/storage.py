@@ -141,7 +141,8 @@ class Storage:
         """Remove what interrupted uploads left: temp files, files no row names, folders of deleted sessions."""
         removed = 0
         sessions = self.root / "sessions"
-        known = {r["id"]: (r["final_json"], r["video_json"]) for r in db.query("SELECT id, final_json, video_json FROM sessions")}
+        known = {r["id"]: (r["final_json"], r["video_json"])
+                 for r in db.query("SELECT id, final_json, video_json FROM sessions")}
         for folder in list(sessions.iterdir()) if sessions.is_dir() else []:
             if not folder.is_dir():
                 continue

@@ -125,8 +125,11 @@ def upload_video(session_id: str):
         raise session_gone(v, session_id) from None
     file_rel, written, old = None, False, None
     try:
-        with open(tmp, "rb") as f:
-            head = f.read(64)
+        try:
+            with open(tmp, "rb") as f:
+                head = f.read(64)
+        except FileNotFoundError:  # the session was deleted (its folder with this file) as the body came in
+            raise session_gone(v, session_id) from None
         if not head:
             raise ApiError(400, "video: the body is empty; send the video file itself as the body",
                            code="invalid_video")
@@ -137,7 +140,10 @@ def upload_video(session_id: str):
         file_rel = f"video-{new_id()}.{container}"
         record = {"file": file_rel, "bytes": size, "sha256": sha256, "created": time.time(), "container": container,
                   "content_type": request.mimetype, **facts}
-        os.replace(tmp, v.storage.file(session_id, file_rel))
+        try:
+            os.replace(tmp, v.storage.file(session_id, file_rel))
+        except FileNotFoundError:  # ... or while it was checked
+            raise session_gone(v, session_id) from None
         with v.db.transaction() as conn:
             row = conn.execute("SELECT video_json FROM sessions WHERE id = ?", (session_id,)).fetchone()
             if row is None:
