@@ -62,7 +62,8 @@ _PHRASES = {"no_middle": "keeping the subject off the centre", "edge_subject": "
             "empty_space": "the empty space", "golden_ratio": "the golden-ratio placement",
             "rule_of_thirds": "the rule of thirds", "balancing_element": "the balance", "color_harmony": "colour harmony",
             "vivid_color": "colour vividness", "object_emphasis": "the emphasis on the subject",
-            "depth_of_field": "the depth of field"}
+            "depth_of_field": "the depth of field", "content": "the content", "light": "the light",
+            "repetition": "the repeated patterns", "symmetry": "the symmetry", "motion_blur": "the sharpness"}
 
 
 def _words(name: str) -> str:
