@@ -34,20 +34,11 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Readers see the old file or the new one, never half of it; fsync so a crash keeps the data."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp, _, _ = write_temp(path.parent, [data], prefix=f".{path.name}.")
     try:
-        with os.fdopen(fd, "wb") as f:
-            if FILE_MODE != 0o600:
-                os.fchmod(f.fileno(), FILE_MODE)
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
+        tmp.unlink(missing_ok=True)
         raise
 
 
