@@ -72,17 +72,32 @@ def _bar(v) -> str:
             f'style="left:{left:.1f}%;width:{width:.1f}%"></span></div>')
 
 
+SUBJECT_ROWS = (("inside", "the 3D subject: share inside the frame"), ("placement", "the 3D subject: placement"),
+                ("facing", "the 3D subject: how much of it faces the camera"))
+
+
+def _row(label: str, b, a) -> str:
+    diff = "" if a is None or b is None else f'<span class="{"up" if a >= b else "down"}">{a - b:+.2f}</span>'
+    return (f"<tr><td>{_e(label)}</td><td class=num>{_fmt(b, 2)}</td><td>{_bar(b)}</td>"
+            f"<td class=num>{_fmt(a, 2)}</td><td>{_bar(a)}</td><td class=num>{diff}</td></tr>")
+
+
 def attribute_table(novel: dict, basis: dict) -> str:
-    """Rows of every attribute of the best novel view and the best basis view, with the difference."""
-    names = list(novel.get("attributes", {})) + [k for k in basis.get("attributes", {}) if k not in novel.get("attributes", {})]
+    """Rows of every attribute of the best novel view and the best basis view, with the difference; first the 3D
+    subject's framing (what the decision uses), then the image attributes, whose composition rows are about the
+    image's most salient region, which need not be the 3D subject (on fox it is often a rose on the wallpaper)."""
     rows = []
-    for name in names:
-        a = novel.get("attributes", {}).get(name)
-        b = basis.get("attributes", {}).get(name)
-        diff = "" if a is None or b is None else f'<span class="{"up" if a >= b else "down"}">{a - b:+.2f}</span>'
-        rows.append(f"<tr><td>{_e(name.replace('_', ' '))}</td><td class=num>{_fmt(b, 2)}</td><td>{_bar(b)}</td>"
-                    f"<td class=num>{_fmt(a, 2)}</td><td>{_bar(a)}</td><td class=num>{diff}</td></tr>")
-    if not rows:
+    ns, bs = novel.get("subject") or {}, basis.get("subject") or {}
+    for key, label in SUBJECT_ROWS:
+        if ns.get(key) is not None or bs.get(key) is not None:
+            rows.append(_row(label, bs.get(key), ns.get(key)))
+    attrs = list(novel.get("attributes", {})) + [k for k in basis.get("attributes", {}) if k not in novel.get("attributes", {})]
+    if rows and attrs:
+        rows.append('<tr><td colspan=6 class=muted>image attributes (the photo score; the composition ones follow the '
+                    'most salient region of the image)</td></tr>')
+    for name in attrs:
+        rows.append(_row(name.replace("_", " "), basis.get("attributes", {}).get(name), novel.get("attributes", {}).get(name)))
+    if not attrs:
         rows.append('<tr><td colspan=6 class=muted>this aesthetic model reports no named attributes</td></tr>')
     return ("<table><tr><th>attribute</th><th class=num>your photo (rendered)</th><th></th><th class=num>recommended</th><th></th>"
             "<th class=num>difference</th></tr>" + "".join(rows) + "</table>")
