@@ -19,6 +19,7 @@ COMMANDS = {
     "locate": "localize photos in a scene (their cam_from_world in the scene's frame)",
     "score": "score images for aesthetics (rating, overall score, attributes)",
     "serve": "run the web server for the phone client and the dashboard",
+    "worker": "run recommendation jobs from the queue of a `vantage serve --queue` (on any machine that reaches it)",
     "cache": "show or clear the cache of MPIs and poses (size-capped, least recently used evicted first)",
 }
 

@@ -41,6 +41,8 @@ DEFAULTS = {
     "QUOTA_GB": None,  # most the data folder may hold (None: no fixed cap) ...
     "MIN_FREE_FRACTION": 0.10,  # ... and it never fills its disk beyond 90%
     "WATCHDOG_S": 1.0,  # how often the job supervisor looks for dead runners and orphaned jobs
+    "QUEUE_URL": None,  # redis://... : jobs go to `vantage worker`s through the queue (server.app.backends)
+    "QUEUE_POLL_S": 0.5,  # how often the queue backend mirrors the jobs' progress from Redis into the jobs table
 }
 
 # the dashboard and the phone client load only their own files; tokens in their storage stay with them

@@ -98,10 +98,10 @@ class Vantage:
         self._live: dict[str, LiveSession] = {}
         self._live_lock = threading.Lock()
         self._upkept = 0.0
-        from server.app.jobs import JobPool
+        from server.app.backends import make_backend
         from server.app.relocalizer import Relocalizer
 
-        self.jobs = JobPool(self, workers=int(config["JOB_WORKERS"]), watchdog_s=float(config["WATCHDOG_S"]))
+        self.jobs = make_backend(self, config)  # the local pool, or the queue with `vantage serve --queue`
         self.relocalizer = Relocalizer()
         self.jobs.start()  # its supervisor also runs upkeep (session expiry)
 

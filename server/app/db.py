@@ -59,7 +59,11 @@ CREATE TABLE IF NOT EXISTS jobs (
   finished REAL,
   cancel_requested INTEGER NOT NULL DEFAULT 0,
   options_json TEXT NOT NULL DEFAULT '{}',
-  input TEXT
+  input TEXT,
+  backend TEXT,
+  worker TEXT,
+  attempts INTEGER NOT NULL DEFAULT 0,
+  note TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_by_session ON jobs (session_id, created);
 CREATE TABLE IF NOT EXISTS ar_sessions (
@@ -92,8 +96,13 @@ class Database:
             conn.execute("ALTER TABLE sessions ADD COLUMN last_used REAL")
         if "video_json" not in columns:  # a database from before video uploads
             conn.execute("ALTER TABLE sessions ADD COLUMN video_json TEXT")
-        if "input" not in {r["name"] for r in conn.execute("PRAGMA table_info(jobs)")}:  # (NULL: the views)
+        columns = {r["name"] for r in conn.execute("PRAGMA table_info(jobs)")}
+        if "input" not in columns:  # (NULL: the views)
             conn.execute("ALTER TABLE jobs ADD COLUMN input TEXT")
+        for name, decl in (("backend", "TEXT"), ("worker", "TEXT"), ("attempts", "INTEGER NOT NULL DEFAULT 0"),
+                           ("note", "TEXT")):  # a database from before the queue backend (NULL backend: local)
+            if name not in columns:
+                conn.execute(f"ALTER TABLE jobs ADD COLUMN {name} {decl}")
         columns = {r["name"] for r in conn.execute("PRAGMA table_info(ar_sessions)")}
         if "registration_error_m" not in columns:  # a database from before relocalization reported its error
             conn.execute("ALTER TABLE ar_sessions ADD COLUMN registration_error_m REAL")

@@ -48,6 +48,8 @@ class JobPool:
     handling (its process is gone), and requeues a ``queued`` job that no queue holds.
     """
 
+    name = "local"
+
     def __init__(self, vantage, workers: int = 1, watchdog_s: float = 1.0):
         self.v = vantage
         self.workers = max(1, workers)
@@ -100,6 +102,10 @@ class JobPool:
             t.start()
             alive.append(t)
         self._threads = alive
+
+    def ready(self) -> str | None:
+        """None: jobs can be accepted (the local pool always can)."""
+        return None
 
     def submit(self, job_id: str) -> None:
         self.start()
@@ -261,10 +267,9 @@ class JobPool:
         session_id = row["session_id"]
         job_dir = self.v.storage.job_dir(session_id, job_id)
         try:
-            if row["input"] == "video":
-                input_path = self._prepare_video(session_id, job_dir)
-            else:
-                input_path = self._prepare_input(session_id, job_id, job_dir)
+            input_path, names = prepare_input(self.v, session_id, job_id, row["input"])
+            with self._lock:
+                self._paths[job_id] = names
         except Exception as exc:
             from server.errors import VantageError
 
@@ -361,9 +366,8 @@ class JobPool:
                 proc.wait(1)
             with self._lock:
                 self._procs.pop(job_id, None)
-            if row["input"] == "video":  # its link would keep a replaced or deleted video's bytes on disk
-                for link in (job_dir / "input").glob("video.*"):
-                    link.unlink(missing_ok=True)
+            if row["input"] == "video":
+                drop_video_link(job_dir)
         if self._stopping.is_set() and outcome != "done":
             return  # left 'running': the next start marks it failed ("interrupted by a server restart")
         if outcome == "done":
@@ -390,56 +394,73 @@ class JobPool:
         return {"cache_dir": str(self.v.storage.session_dir(session_id) / "cache"),
                 "memory_gb": round(default_memory_gb(self.workers), 3)}
 
-    def _prepare_video(self, session_id: str, job_dir) -> str:
-        """The session's video, linked into the job's input folder: the pipeline chooses its frames and poses them
-        as `vantage recommend VIDEO` does (SfM cached in the session on the file's name, size and time, so a second
-        job on the same video skips it). The link keeps the job's input even if a new upload replaces the video while
-        it runs; it is removed when the job ends."""
-        from server.errors import VantageError
+def drop_video_link(job_dir: Path) -> None:
+    """A video job's link to the session's video goes when the job ends: it would keep a replaced or deleted
+    video's bytes on disk."""
+    for link in (Path(job_dir) / "input").glob("video.*"):
+        link.unlink(missing_ok=True)
 
-        row = self.v.db.one("SELECT video_json FROM sessions WHERE id = ?", (session_id,))
-        if row is None or not row["video_json"]:
-            raise VantageError("the session's video was deleted before the job started; upload it again")
-        src = self.v.storage.file(session_id, json.loads(row["video_json"])["file"])
-        input_dir = job_dir / "input"
-        shutil.rmtree(input_dir, ignore_errors=True)
-        input_dir.mkdir(parents=True)
-        dst = input_dir / f"video{src.suffix}"
+
+def prepare_input(v, session_id: str, job_id: str, kind: str | None) -> tuple[str, dict]:
+    """The job's input in its folder, from the session as it is now: (the path the pipeline gets, job-folder image
+    names -> view ids for errors a user can act on). Both backends call it; the queue backend at submit, so that a
+    worker on another machine needs only the data folder, never the database."""
+    job_dir = v.storage.job_dir(session_id, job_id)
+    if kind == "video":
+        return _prepare_video(v, session_id, job_dir), {}
+    return _prepare_views(v, session_id, job_dir)
+
+
+def _prepare_video(v, session_id: str, job_dir) -> str:
+    """The session's video, linked into the job's input folder: the pipeline chooses its frames and poses them
+    as `vantage recommend VIDEO` does (SfM cached in the session on the file's name, size and time, so a second
+    job on the same video skips it). The link keeps the job's input even if a new upload replaces the video while
+    it runs; it is removed when the job ends."""
+    from server.errors import VantageError
+
+    row = v.db.one("SELECT video_json FROM sessions WHERE id = ?", (session_id,))
+    if row is None or not row["video_json"]:
+        raise VantageError("the session's video was deleted before the job started; upload it again")
+    src = v.storage.file(session_id, json.loads(row["video_json"])["file"])
+    input_dir = job_dir / "input"
+    shutil.rmtree(input_dir, ignore_errors=True)
+    input_dir.mkdir(parents=True)
+    dst = input_dir / f"video{src.suffix}"
+    try:
+        os.link(src, dst)
+    except FileNotFoundError:
+        raise VantageError("the session's video was replaced or deleted as the job started; start it again") \
+            from None
+    except OSError:
+        shutil.copy2(src, dst)  # (the same time stamp: the SfM cache still knows it)
+    return str(dst)
+
+
+def _prepare_views(v, session_id: str, job_dir) -> tuple[str, dict]:
+    """The session's views as a scene folder (all posed: source "ar", metric) or a folder of photos."""
+    from server.errors import VantageError
+
+    rows = v.db.query("SELECT * FROM views WHERE session_id = ? ORDER BY seq", (session_id,))
+    if not rows:
+        raise VantageError("the session has no views; capture some first")
+    input_dir = job_dir / "input"
+    images = input_dir / "images"
+    shutil.rmtree(input_dir, ignore_errors=True)
+    images.mkdir(parents=True)
+    metas = []
+    for i, row in enumerate(rows):
+        src = v.storage.file(session_id, row["file"])
+        dst = images / f"view{i:04d}{src.suffix}"
         try:
             os.link(src, dst)
-        except FileNotFoundError:
-            raise VantageError("the session's video was replaced or deleted as the job started; start it again") \
-                from None
         except OSError:
-            shutil.copy2(src, dst)  # (the same time stamp: the SfM cache still knows it)
-        return str(dst)
-
-    def _prepare_input(self, session_id: str, job_id: str, job_dir) -> str:
-        """The session's views as a scene folder (all posed: source "ar", metric) or a folder of photos."""
-        from server.errors import VantageError
-
-        rows = self.v.db.query("SELECT * FROM views WHERE session_id = ? ORDER BY seq", (session_id,))
-        if not rows:
-            raise VantageError("the session has no views; capture some first")
-        input_dir = job_dir / "input"
-        images = input_dir / "images"
-        shutil.rmtree(input_dir, ignore_errors=True)
-        images.mkdir(parents=True)
-        metas = []
-        for i, row in enumerate(rows):
-            src = self.v.storage.file(session_id, row["file"])
-            dst = images / f"view{i:04d}{src.suffix}"
-            try:
-                os.link(src, dst)
-            except OSError:
-                shutil.copyfile(src, dst)
-            metas.append((dst, row, json.loads(row["meta_json"])))
-        with self._lock:
-            self._paths[job_id] = {dst.stem: row["id"] for dst, row, _ in metas}
-        if not all("world_from_cam" in m for _, _, m in metas):
-            return str(images)  # no AR poses: the pipeline computes them (structure from motion)
-        write_ar_scene(input_dir, [(dst, row["width"], row["height"], meta) for dst, row, meta in metas])
-        return str(input_dir)
+            shutil.copyfile(src, dst)
+        metas.append((dst, row, json.loads(row["meta_json"])))
+    names = {dst.stem: row["id"] for dst, row, _ in metas}
+    if not all("world_from_cam" in m for _, _, m in metas):
+        return str(images), names  # no AR poses: the pipeline computes them (structure from motion)
+    write_ar_scene(input_dir, [(dst, row["width"], row["height"], meta) for dst, row, meta in metas])
+    return str(input_dir), names
 
 
 def view_camera(meta: dict, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:

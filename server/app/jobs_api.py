@@ -6,6 +6,7 @@ import time
 
 from flask import Blueprint, current_app, jsonify, request, send_file
 
+from server.app.backends import QueueUnreachable
 from server.app.core import authorize, service, session_row
 from server.app.errors import ApiError
 from server.app.sessions import job_json
@@ -58,6 +59,11 @@ def choose_input(requested: str | None, views: int, has_video: bool) -> str:
     return "views"
 
 
+def _unreachable(why: str) -> ApiError:
+    return ApiError(503, f"the job queue is unreachable ({why}); nothing was started and nothing stored is lost: "
+                         "try again when it is back", code="queue_unreachable", headers={"Retry-After": "10"})
+
+
 @bp.post("/sessions/<session_id>/recommendation")
 def start_recommendation(session_id: str):
     authorize(session_id)
@@ -70,6 +76,9 @@ def start_recommendation(session_id: str):
     full = v.storage.room_for(16 * 1024 * 1024)  # a job writes its input scene and results
     if full:
         raise ApiError(507, full, code="insufficient_storage")
+    down = v.jobs.ready()
+    if down:
+        raise _unreachable(down)
     job_id = new_id()
     limit = int(current_app.config["MAX_QUEUED_JOBS"])
     with v.db.transaction() as conn:
@@ -85,10 +94,13 @@ def start_recommendation(session_id: str):
         views = conn.execute("SELECT COUNT(*) FROM views WHERE session_id = ?", (session_id,)).fetchone()[0]
         video = conn.execute("SELECT video_json FROM sessions WHERE id = ?", (session_id,)).fetchone()[0]
         source = choose_input(requested, views, bool(video))
-        conn.execute("INSERT INTO jobs (id, session_id, kind, state, created, options_json, input)"
-                     " VALUES (?, ?, 'recommendation', 'queued', ?, ?, ?)",
-                     (job_id, session_id, time.time(), json.dumps(options), source))
-    v.jobs.submit(job_id)
+        conn.execute("INSERT INTO jobs (id, session_id, kind, state, created, options_json, input, backend)"
+                     " VALUES (?, ?, 'recommendation', 'queued', ?, ?, ?, ?)",
+                     (job_id, session_id, time.time(), json.dumps(options), source, v.jobs.name))
+    try:
+        v.jobs.submit(job_id)
+    except QueueUnreachable as exc:  # (the job and its folder are gone again; nothing stored before is touched)
+        raise _unreachable(str(exc)) from None
     row = v.db.one("SELECT * FROM jobs WHERE id = ?", (job_id,))
     return jsonify({"job_id": job_id, "job": job_json(row)}), 202, \
         {"Location": f"/api/v1/sessions/{session_id}/jobs/{job_id}"}

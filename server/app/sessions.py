@@ -96,7 +96,8 @@ def job_json(row) -> dict | None:
     return {"id": row["id"], "kind": row["kind"], "state": row["state"], "stage": row["stage"],
             "fraction": row["fraction"], "error": row["error"], "created": row["created"], "started": row["started"],
             "finished": row["finished"], "cancel_requested": bool(row["cancel_requested"]),
-            "input": row["input"] or "views"}
+            "input": row["input"] or "views", "backend": row["backend"] or "local", "worker": row["worker"],
+            "attempts": row["attempts"], "note": row["note"]}
 
 
 VIDEO_KEYS = ("bytes", "sha256", "created", "container", "content_type", "width", "height", "fps", "frame_count",

@@ -1,8 +1,10 @@
 """What runs inside a job's own process: the pipeline, with progress and cancellation over pipes.
 
 ``python -m server.app.worker`` reads the job spec as the first line of stdin (JSON); a later line "cancel" asks
-it to stop. It writes one JSON message per line to the stdout it was given: ["progress", stage, fraction],
-["done", result], ["failed", message] or ["cancelled"]; anything the pipeline prints goes to stderr.
+it to stop (so does the end of stdin: the process that started it went away). It writes one JSON message per line
+to the stdout it was given: ["progress", stage, fraction], ["done", result], ["failed", message] (the pipeline
+explained why: the same input fails the same way), ["failed", message, "unexpected"] (an error that a retry may not
+meet) or ["cancelled"]; anything the pipeline prints goes to stderr.
 A separate, lower-priority process keeps the pipeline's CPU work from stalling the server's request threads.
 """
 from __future__ import annotations
@@ -34,7 +36,25 @@ def accepted_options(function, options: dict) -> dict:
     return {k: v for k, v in options.items() if k in params}
 
 
+def die_with_parent() -> None:
+    """Linux: SIGKILL this process when the one that started it dies (a SIGKILLed `vantage worker` leaves no
+    pipeline running on behind it; the end of stdin would stop it too, but only at the pipeline's next check)."""
+    parent = int(os.environ.get("VANTAGE_PARENT_PID", "0") or 0)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it died before the call above
+        os._exit(1)
+
+
 def main() -> int:
+    die_with_parent()
     out = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)  # the pipeline's prints must not corrupt the message stream
     sys.stdout = sys.stderr
@@ -89,7 +109,7 @@ def main() -> int:
             send("failed", str(exc))
         else:
             traceback.print_exc(file=sys.stderr)
-            send("failed", f"{type(exc).__name__}: {exc}")
+            send("failed", f"{type(exc).__name__}: {exc}", "unexpected")
         return 1
 
 

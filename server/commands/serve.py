@@ -22,7 +22,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="plain HTTP (for localhost, or a phone on USB with `adb reverse tcp:PORT tcp:PORT`)")
     parser.add_argument("--threads", type=int, default=4,
                         help="request threads (default 4: on a few cores more threads only queue on the GIL)")
-    parser.add_argument("--workers", type=int, default=1, help="recommendation jobs run at once (default 1)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="recommendation jobs run at once on this machine (default 1; not with --queue)")
+    parser.add_argument("--queue", default=None, metavar="URL",
+                        help="send recommendation jobs to `vantage worker`s through this Redis "
+                             "(redis://[:PASSWORD@]HOST:6379/0) instead of running them here")
     parser.add_argument("--max-views", type=int, default=200, help="views per session (default 200)")
     parser.add_argument("--max-image-mb", type=float, default=25, help="bytes per uploaded image, in MB (default 25)")
     parser.add_argument("--max-video-mb", type=float, default=300,
@@ -122,6 +126,10 @@ def run(args) -> int:
     limits = httpserver.FrontLimits(header_timeout_s=args.header_timeout, per_client=args.max_client_connections,
                                     max_upload_bytes=int(args.max_image_mb * 1024 * 1024) + 1024 * 1024,
                                     max_video_bytes=int(args.max_video_mb * 1024 * 1024))
+    if args.queue:
+        from server.app.taskqueue import check_url
+
+        config["QUEUE_URL"] = check_url(args.queue)
     config["RECOMMEND_OPTIONS"] = {"show_progress": False, **resource_options(args)}
     if args.aesthetic_model:
         model = Path(args.aesthetic_model).expanduser().resolve()
@@ -155,6 +163,13 @@ def run(args) -> int:
                 print(f"Dashboard: {base}/  (could not create a session: {created.get_json()})")
         else:
             print(f"Dashboard: {base}/")
+        if args.queue:
+            from server.app.taskqueue import redact
+
+            down = app.extensions["vantage"].jobs.ready()
+            print(f"Jobs go to the queue at {redact(args.queue)}: run `vantage worker --queue URL --data DIR` on "
+                  f"machines that share {data}" + (f" (warning: {down}; new jobs get 503 until it is reachable)"
+                                                   if down else ""), flush=True)
         if files is not None:
             print(f"First time on a phone? Install the CA certificate from {base}/ca.crt", flush=True)
         sys.stdout.flush()

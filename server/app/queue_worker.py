@@ -1,0 +1,272 @@
+"""One queued job on a `vantage worker`: claim it, run the pipeline in a child process, heartbeat, commit its end.
+
+The message is JSON and names ids, never code or paths outside the data folder: the function to run and the
+machine's resources are the worker's own settings. Each attempt writes into its own folder,
+``jobs/<job>/attempts/<token>/``; only the attempt that still holds the job may commit, and the server renames the
+committed folder to ``result/`` (so a killed run and its re-run never share a folder, and ``result/`` only ever
+appears whole).
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import re
+import secrets
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from server.app.claims import MAX_ATTEMPTS, JobClaims
+from server.app.jobs import overall_fraction, scrub_results
+from server.app.storage import atomic_write_text, is_id
+from server.app.taskqueue import MESSAGE_FORMAT, unreachable_errors
+
+log = logging.getLogger("vantage.worker")
+
+_INPUT = re.compile(r"input(/images|/video\.[A-Za-z0-9]{1,8})?")
+# options a message may carry, with their type and range; anything else is dropped (paths, models and memory are
+# the worker's own: a message must not point a worker at a file)
+OPTIONS = {"top_k": (int, 1, 20), "no_synthesis": (bool,), "accept_unreliable_poses": (bool,),
+           "mpi_size": (int, 0, 20000), "scoring_width": (int, 32, 4096), "planes": (int, 2, 256),
+           "refine_budget": (int, 0, 10000), "refine_seeds": (int, 0, 100), "show_progress": (bool,)}
+
+
+class BadMessage(ValueError):
+    """A message this worker will not run (malformed, or naming something outside the data folder)."""
+
+
+@dataclass
+class JobMessage:
+    job: str
+    session: str
+    input: str  # relative to the job folder
+    options: dict
+
+    @classmethod
+    def parse(cls, doc) -> "JobMessage":
+        if not isinstance(doc, dict) or doc.get("format") != MESSAGE_FORMAT:
+            raise BadMessage(f"not a {MESSAGE_FORMAT} message")
+        job, session, input_ = doc.get("job"), doc.get("session"), doc.get("input")
+        if not isinstance(job, str) or not is_id(job) or not isinstance(session, str) or not is_id(session):
+            raise BadMessage("job and session must be server ids")
+        if not isinstance(input_, str) or not _INPUT.fullmatch(input_):
+            raise BadMessage("input must be the job folder's input, input/images or input/video.EXT")
+        options = {}
+        for key, value in (doc.get("options") or {}).items() if isinstance(doc.get("options"), dict) else []:
+            rule = OPTIONS.get(key)
+            if rule is None:
+                continue
+            kind = rule[0]
+            if kind is bool and isinstance(value, bool):
+                options[key] = value
+            elif kind is int and isinstance(value, int) and not isinstance(value, bool) and rule[1] <= value <= rule[2]:
+                options[key] = value
+        return cls(job, session, input_, options)
+
+
+@dataclass
+class WorkerContext:
+    """What a worker brings to every job: its data folder, name, pipeline and resources."""
+
+    data: Path
+    name: str
+    claims: JobClaims
+    function: str = "server.pipeline.recommend:run_recommendation"
+    options: dict = field(default_factory=dict)  # the worker's own: aesthetic_model, memory_gb, device, ...
+    threads: int | None = None
+    lease_s: float = 30.0
+    nice: int = 10
+    cancel_grace_s: float = 10.0
+    max_attempts: int = MAX_ATTEMPTS
+    stopping: threading.Event = field(default_factory=threading.Event)
+
+    def job_dir(self, m: JobMessage) -> Path:
+        return self.data / "sessions" / m.session / "jobs" / m.job
+
+
+def _until_reachable(ctx: WorkerContext, what: str, fn):
+    """``fn()``, retried while Redis is unreachable (a job's claim and end must not be lost to an outage)."""
+    delay = 0.5
+    while True:
+        try:
+            return fn()
+        except unreachable_errors() as exc:
+            if ctx.stopping.is_set():
+                raise
+            log.warning("%s: the queue is unreachable (%s); retrying in %.0f s", what, exc, delay)
+            time.sleep(delay)
+            delay = min(10.0, delay * 2)
+
+
+def run_job(doc, ctx: WorkerContext) -> str:
+    """Run one delivery of a job. -> ``done``/``failed``/``cancelled`` (committed), ``retry`` (the caller queues
+    it again through Celery), or why it was dropped (``refused``, ``leased``, ``finished``, ``lost``, ...)."""
+    try:
+        m = JobMessage.parse(doc)
+    except BadMessage as exc:
+        log.error("refused a message: %s", exc)
+        return "refused"
+    token = secrets.token_hex(8)
+    claim = _until_reachable(ctx, f"claiming job {m.job}",
+                             lambda: ctx.claims.claim(m.job, ctx.name, token, ctx.lease_s, ctx.max_attempts))
+    if claim.outcome != "claimed":
+        log.info("job %s: not run here (%s)", m.job, {
+            "leased": "a re-delivered copy: another worker holds its lease", "finished": "it has already ended",
+            "unknown": "the server does not know it", "cancelled": "cancelled before it started",
+            "exhausted": f"failed after {ctx.max_attempts} attempts"}.get(claim.outcome, claim.outcome))
+        return claim.outcome
+    log.info("job %s: attempt %d of %d on %s", m.job, claim.attempt, ctx.max_attempts, ctx.name)
+    job_dir = ctx.job_dir(m)
+    attempt_dir = job_dir / "attempts" / token
+    outcome, error, unexpected = _run_child(m, ctx, token, job_dir, attempt_dir)
+    if outcome == "lost":
+        shutil.rmtree(attempt_dir, ignore_errors=True)
+        log.warning("job %s: another attempt took it over; this attempt's output is dropped", m.job)
+        return "lost"
+    if outcome == "done":
+        scrub_results(attempt_dir, job_dir, ctx.data)
+        committed = _until_reachable(ctx, f"finishing job {m.job}", lambda: ctx.claims.finish(
+            m.job, token, "done", result=f"attempts/{token}"))
+        if not committed:
+            shutil.rmtree(attempt_dir, ignore_errors=True)
+            return "lost"
+        log.info("job %s: done", m.job)
+        return "done"
+    shutil.rmtree(attempt_dir, ignore_errors=True)
+    if outcome == "failed" and unexpected:
+        result = _until_reachable(ctx, f"failing job {m.job}",
+                                  lambda: ctx.claims.fail_attempt(m.job, token, error, ctx.max_attempts))
+        log.warning("job %s: attempt %d failed (%s): %s", m.job, claim.attempt, error, result)
+        return result
+    _until_reachable(ctx, f"finishing job {m.job}", lambda: ctx.claims.finish(m.job, token, outcome, error=error))
+    log.info("job %s: %s%s", m.job, outcome, f" ({error})" if error else "")
+    return outcome
+
+
+def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, attempt_dir: Path):
+    """The pipeline in ``python -m server.app.worker`` with the heartbeat beside it. -> (outcome, error, unexpected)."""
+    attempt_dir.mkdir(parents=True, exist_ok=True)
+    spec = {"function": ctx.function, "input": str(job_dir / m.input), "out_dir": str(attempt_dir),
+            "options": {**m.options, "cache_dir": str(ctx.data / "sessions" / m.session / "cache"),
+                        "show_progress": False, **ctx.options},
+            "nice": ctx.nice}
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+    env["VANTAGE_PARENT_PID"] = str(os.getpid())
+    if ctx.threads:
+        env["OMP_NUM_THREADS"] = env["VANTAGE_THREADS"] = str(ctx.threads)
+    proc = subprocess.Popen([sys.executable, "-m", "server.app.worker"], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, env=env, cwd=str(job_dir))
+    messages: queue.Queue = queue.Queue()
+
+    def read() -> None:
+        for line in proc.stdout:
+            try:
+                messages.put(json.loads(line))
+            except json.JSONDecodeError:
+                pass
+        messages.put(None)
+
+    threading.Thread(target=read, daemon=True).start()
+    outcome, error, unexpected, result = None, None, False, None
+    stage, fraction, last_progress, last_beat, cancel_sent = "starting", 0.0, 0.0, time.monotonic(), 0.0
+    beat = max(0.5, ctx.lease_s / 4)
+
+    def send_cancel():
+        try:
+            proc.stdin.write("cancel\n")
+            proc.stdin.flush()
+        except OSError:
+            pass
+
+    try:
+        try:
+            proc.stdin.write(json.dumps(spec) + "\n")
+            proc.stdin.flush()
+        except OSError:
+            pass
+        while outcome is None:
+            now = time.monotonic()
+            if now - last_beat >= beat:
+                last_beat = now
+                try:
+                    held = ctx.claims.renew(m.job, token, ctx.lease_s)
+                except unreachable_errors() as exc:
+                    held = 0  # keep working: the commit waits for Redis; if another took over, it will not commit
+                    log.warning("job %s: heartbeat not sent (%s)", m.job, exc)
+                if held < 0:
+                    proc.kill()
+                    outcome = "lost"
+                    break
+                if held == 1 and not cancel_sent:
+                    send_cancel()
+                    cancel_sent = time.monotonic()
+            if ctx.stopping.is_set() and not cancel_sent:
+                send_cancel()
+                cancel_sent = time.monotonic()
+            if cancel_sent and time.monotonic() - cancel_sent > ctx.cancel_grace_s:
+                proc.kill()
+                outcome = "cancelled"
+                break
+            try:
+                message = messages.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if message is None:
+                try:
+                    proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                outcome = "cancelled" if cancel_sent else "failed"
+                if not cancel_sent:
+                    error, unexpected = f"the job's process exited unexpectedly (exit code {proc.returncode})", True
+                break
+            kind = message[0] if isinstance(message, list) and message else None
+            if kind == "progress":
+                stage = str(message[1])[:80]
+                fraction = overall_fraction(stage, min(1.0, max(0.0, float(message[2]))), fraction)
+                if time.monotonic() - last_progress > 0.25:
+                    last_progress = time.monotonic()
+                    try:
+                        ctx.claims.progress(m.job, token, stage, fraction)
+                    except unreachable_errors():
+                        pass  # progress is best-effort
+            elif kind == "done":
+                outcome, result = "done", message[1]
+            elif kind == "cancelled":
+                outcome = "cancelled"
+            elif kind == "failed":
+                outcome, error = "failed", str(message[1])
+                unexpected = len(message) > 2 and message[2] == "unexpected"
+    finally:
+        try:
+            proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(1)
+    if ctx.stopping.is_set() and outcome == "cancelled" and not _cancel_asked(ctx, m.job, token):
+        # the worker is being stopped, not the job: another worker runs it again
+        return "failed", f"the worker running it ({ctx.name}) was stopped", True
+    if outcome == "done" and not (attempt_dir / "result.json").exists():
+        if result is None:
+            return "failed", "the pipeline wrote no result.json", True
+        atomic_write_text(attempt_dir / "result.json", json.dumps(result))
+    return outcome, error, unexpected
+
+
+def _cancel_asked(ctx: WorkerContext, job_id: str, token: str) -> bool:
+    try:
+        return ctx.claims.renew(job_id, token, ctx.lease_s) == 1
+    except unreachable_errors():
+        return False
