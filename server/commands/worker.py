@@ -11,6 +11,7 @@ import os
 import socket
 import sys
 import threading
+import time
 from pathlib import Path
 
 from server.errors import VantageError
@@ -122,7 +123,8 @@ def run(args) -> int:
             ctx.claims.worker_alive(name)
         except unreachable_errors():
             pass
-        threading.Thread(target=beat, name="vantage-worker-beat", daemon=True).start()
+        if not any(t.name == "vantage-worker-beat" for t in threading.enumerate()):  # (once, even after a restart)
+            threading.Thread(target=beat, name="vantage-worker-beat", daemon=True).start()
         print(f"Vantage worker {name} ready: queue {redact(url)}, data {data}, {args.concurrency} job(s) at once, "
               f"{threads} thread(s) each, device {args.device or 'auto'}", flush=True)
 
@@ -134,9 +136,18 @@ def run(args) -> int:
         except unreachable_errors():
             pass
 
-    worker = app.Worker(hostname=f"vantage@{name}", pool="threads", concurrency=args.concurrency, queues=[QUEUE],
-                        without_gossip=True, without_mingle=True, without_heartbeat=True, quiet=True,
-                        loglevel="WARNING", optimization="fair")
-    worker.start()
+    while True:
+        worker = app.Worker(hostname=f"vantage@{name}", pool="threads", concurrency=args.concurrency,
+                            queues=[QUEUE], without_gossip=True, without_mingle=True, without_heartbeat=True,
+                            quiet=True, loglevel="WARNING", optimization="fair")
+        logging.getLogger("vantage").setLevel(logging.INFO)  # (Celery's logging setup lowers the root level)
+        worker.start()
+        if ctx.stopping.is_set() or not worker.exitcode:
+            break
+        # Celery stopped on its own: kombu decodes a message's envelope outside Celery's guard, so bytes in the queue
+        # that are not JSON stop the consumer (they run nothing). Whoever wrote them must not take the worker away.
+        logging.getLogger("vantage.worker").error("the queue consumer stopped (exit code %s); starting it again",
+                                                  worker.exitcode)
+        time.sleep(1.0)
     print(f"Vantage worker {name} stopped", flush=True)
     return int(worker.exitcode or 0)
