@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-python test-client client-setup
+.PHONY: setup demo test test-python test-client client-setup redis-setup
 
 setup: $(STAMP)
 
@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(VENV)/bin/vantage demo -o out/demo
 
-test: setup client-setup
+test: setup client-setup redis-setup
 	$(PY) -m pytest -q
 
 # The phone client's tests: Node (node --test), Debian's Chromium (never a browser download) and the npm packages.
@@ -29,3 +29,8 @@ client-setup:
 	    { apt-get update -qq && apt-get install -y -qq chromium $$(command -v npm >/dev/null 2>&1 || echo nodejs npm) >/dev/null; }; \
 	  [ -d node_modules ] && [ node_modules/.package-lock.json -nt package-lock.json ] || PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 npm ci --no-audit --no-fund --silent; \
 	fi
+
+# The queue backend's tests (tests/test_server_queue.py) start their own redis-server: Debian's, when missing.
+# Neither `make demo` nor `vantage serve` needs it.
+redis-setup:
+	@command -v redis-server >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq redis-server >/dev/null; }

@@ -27,7 +27,8 @@ ERROR_TEXT = {400: "bad input (the message names the field)", 401: "no bearer to
               415: "wrong Content-Type (uploads: multipart/form-data; a video: video/mp4, video/quicktime or video/webm; "
                    "POST /sessions: application/json)",
               429: "rate limited (guidance per session; new sessions per client address), see Retry-After",
-              503: "the job queue is full or the database is busy, see Retry-After",
+              503: "the job queue is full (queue_full), unreachable (queue_unreachable: `vantage serve --queue` cannot "
+                   "reach Redis) or the database is busy, see Retry-After",
               507: "the server's storage quota is reached or its disk is full"}
 
 
@@ -155,7 +156,13 @@ SCHEMAS = {
         "stage": {"type": "string"}, "fraction": {"type": "number", "minimum": 0, "maximum": 1},
         "error": {"type": ["string", "null"]}, "created": {"type": "number"}, "started": NULLABLE_NUMBER,
         "finished": NULLABLE_NUMBER, "cancel_requested": {"type": "boolean"},
-        "input": {"type": "string", "enum": ["views", "video"], "description": "what the job runs on"}}},
+        "input": {"type": "string", "enum": ["views", "video"], "description": "what the job runs on"},
+        "backend": {"type": "string", "enum": ["local", "queue"],
+                    "description": "where it runs: this server (local) or a `vantage worker` (queue)"},
+        "worker": {"type": ["string", "null"], "description": "the queue worker running (or that ran) it"},
+        "attempts": {"type": "integer", "description": "queue backend: attempts so far (at most 3)"},
+        "note": {"type": ["string", "null"], "description": "why a queued job waits (no worker has picked it up "
+                                                            "yet, the queue is unreachable, another worker takes it over)"}}},
     "JobStarted": {"type": "object", "required": ["job_id", "job"], "properties": {
         "job_id": {"type": "string"}, "job": ref("Job")}},
     "RecommendationRequest": {"type": "object", "properties": {

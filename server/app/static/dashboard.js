@@ -207,8 +207,11 @@ function renderJob(job) {
   status.className = "status";
   if (!job) { status.textContent = "Not started."; return; }
   $("progress-bar").style.width = `${Math.round((job.state === "done" ? 1 : job.fraction) * 100)}%`;
-  if (running) status.textContent = `${job.state === "queued" ? "Waiting" : job.stage || "Working"} · ${Math.round(job.fraction * 100)}%`;
-  else if (job.state === "done") status.textContent = "Done.";
+  // with `vantage serve --queue` (issue 20) a job says which worker runs it, or why none does yet
+  const where = job.worker ? ` · on worker ${job.worker}` : "";
+  const note = job.note ? ` · ${job.note}` : "";
+  if (running) status.textContent = `${job.state === "queued" ? "Waiting" : job.stage || "Working"} · ${Math.round(job.fraction * 100)}%${job.state === "running" ? where : ""}${note}`;
+  else if (job.state === "done") status.textContent = `Done.${job.worker ? ` (worker ${job.worker})` : ""}`;
   else if (job.state === "cancelled") status.textContent = "Cancelled.";
   else { status.textContent = `Failed: ${job.error || "unknown error"}`; status.className = "status bad"; }
   state.lastJob = job;
