@@ -208,7 +208,7 @@ def test_redis_stopped_mid_job_503_then_recovery(tmp_path, uploads, redis_server
         time.sleep(2)
         redis_server.start()
         ended = wait_state(served, a, job_a)
-        assert ended["state"] == "done", ended
+        assert ended["state"] == "done" and ended["attempts"] == 1, ended  # the same attempt went on
         assert_published_once(data, a, job_a)
         job_b = start_job(served, b)
         assert wait_state(served, b, job_b)["state"] == "done"

@@ -97,6 +97,7 @@ _CANCEL = """
 local state = redis.call('HGET', KEYS[1], 'state')
 if not state then return 'unknown' end
 redis.call('HSET', KEYS[1], 'cancel', '1')
+redis.call('EXPIRE', KEYS[1], ARGV[2])  -- (a job cancelled with its session has no one left to forget it)
 if state == 'queued' then
   redis.call('HSET', KEYS[1], 'state', 'cancelled', 'updated', ARGV[1], 'finished', ARGV[1])
   return 'cancelled'
@@ -200,7 +201,7 @@ class JobClaims:
 
     def cancel(self, job_id: str) -> str:
         """Asks the job to stop; a job no worker has claimed is cancelled at once. -> its state now."""
-        return self._cancel(keys=self.keys(job_id), args=[time.time()])
+        return self._cancel(keys=self.keys(job_id), args=[time.time(), FINISHED_TTL_S])
 
     def expire(self, job_id: str, max_attempts: int = MAX_ATTEMPTS) -> str:
         """A running job whose lease is gone (its worker stopped): queued again for another worker (``requeued``),

@@ -28,6 +28,9 @@ from server.app.taskqueue import MESSAGE_FORMAT, QUEUE, TASK, celery_app, redact
 log = logging.getLogger("vantage.jobs")
 _ATTEMPT = re.compile(r"attempts/[0-9a-f]{16}")
 NO_WORKER_NOTE = "no worker has picked it up yet"
+# after Redis comes back, a lease that ran out during the outage is left this long for its worker to renew (its
+# heartbeats are a quarter of a lease apart, 7.5 s by default) before the job is handed to another worker
+REACQUIRE_GRACE_S = 15.0
 
 
 class QueueBackend:
@@ -45,7 +48,9 @@ class QueueBackend:
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
+        self._sync_lock = threading.Lock()  # one relay pass at a time (the relay thread, a cancel's request thread)
         self._reachable: bool | None = None
+        self._back_since = float("-inf")  # when Redis was last reachable again after an outage
         self._mark_interrupted()
 
     def _write(self, fn, what: str, deadline_s: float = 30.0):
@@ -175,6 +180,10 @@ class QueueBackend:
 
     def sync(self, only: list[str] | None = None) -> None:
         """One relay pass over the active queue jobs (or ``only`` those)."""
+        with self._sync_lock:
+            self._sync(only)
+
+    def _sync(self, only: list[str] | None) -> None:
         rows = self.v.db.query("SELECT * FROM jobs WHERE state IN ('queued', 'running') AND backend = 'queue'")
         if only is not None:
             rows = [r for r in rows if r["id"] in only]
@@ -193,6 +202,7 @@ class QueueBackend:
             return
         if self._reachable is False:
             log.info("the queue (Redis at %s) is reachable again", redact(self.url))
+            self._back_since = time.monotonic()
         self._reachable = True
         for row in rows:
             try:
@@ -210,7 +220,7 @@ class QueueBackend:
         if row["cancel_requested"] and not st.cancel:
             self.claims.cancel(job_id)
             st = self.claims.snapshot([job_id])[job_id]
-        if st.state == "running" and not st.leased:
+        if st.state == "running" and not st.leased and time.monotonic() - self._back_since > REACQUIRE_GRACE_S:
             outcome = self.claims.expire(job_id, MAX_ATTEMPTS)
             if outcome == "requeued" and st.message:
                 self._send(st.message)  # (Celery may also deliver the old copy again: the claim keeps it to one)
@@ -220,7 +230,8 @@ class QueueBackend:
             self._finalize(row, st)
         elif st.state == "running":
             self._set(job_id, row=row, state="running", started=row["started"] or st.started or time.time(),
-                      stage=st.stage or "starting", fraction=max(row["fraction"], st.fraction), worker=st.worker,
+                      stage=(st.stage or "starting")[:80], fraction=max(row["fraction"], st.fraction),
+                      worker=st.worker[:80] if st.worker else None,
                       attempts=st.attempts, note=None)
         else:
             if st.attempts:
@@ -258,7 +269,7 @@ class QueueBackend:
         job_dir = self.v.storage.job_dir(session_id, job_id)
         if row["input"] == "video":
             drop_video_link(job_dir)
-        who = {"worker": st.worker, "attempts": st.attempts}
+        who = {"worker": st.worker[:80] if st.worker else None, "attempts": st.attempts}
         if st.state == "done":
             if not self._publish(job_dir, st.result):
                 self._finish(job_id, "failed", "the worker's result is not in the server's data folder (do the "
@@ -270,7 +281,7 @@ class QueueBackend:
                 self._finish(job_id, "done", **who)
                 self.v.refresh_id(session_id)
         else:
-            error = client_message(st.error, st.names or {}, self.v.config["DATA_DIR"]) if st.error else None
+            error = client_message(st.error[:2000], st.names or {}, self.v.config["DATA_DIR"]) if st.error else None
             extra = {"stage": st.stage or row["stage"], "fraction": max(row["fraction"], st.fraction)} \
                 if st.state == "cancelled" else {}
             self._finish(job_id, st.state, error, **who, **extra)
