@@ -219,6 +219,28 @@ def test_redis_stopped_mid_job_503_then_recovery(tmp_path, uploads, redis_server
         served.stop()
 
 
+def test_server_restart_mid_job_picks_the_job_up_again(tmp_path, uploads, redis_server):
+    """Queue jobs live on in Redis and on the workers: a restarted server mirrors the running job to its end (only
+    local-backend jobs are "interrupted by a server restart")."""
+    data = tmp_path / "data"
+    served = QServe(data, "--queue", redis_server.url)
+    worker = None
+    try:
+        worker = Worker(redis_server.url, data, "w1", "--lease-s", "6")
+        s = new_session(served, uploads)
+        job_id = start_job(served, s)
+        wait_for(lambda: job(served, s, job_id)["state"] == "running", 60, step=0.1)
+        served.stop()
+        served = QServe(data, "--queue", redis_server.url)
+        ended = wait_state(served, s, job_id)
+        assert ended["state"] == "done" and ended["attempts"] == 1 and ended["worker"] == "w1", ended
+        assert_published_once(data, s, job_id)
+    finally:
+        if worker is not None:
+            worker.stop()
+        served.stop()
+
+
 def test_three_failures_fail_with_the_last_reason_and_forged_messages_run_nothing(tmp_path, uploads, redis_server):
     """A job whose process dies each time is tried 3 times, then failed with the last reason. Messages that are
     not ours (pickled, an unregistered task, a path outside the data folder) run nothing, and the worker goes on."""
