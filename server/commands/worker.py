@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default=None, help="this worker's name on the dashboard (default HOST-PID)")
     parser.add_argument("--aesthetic-model", default=None, metavar="ONNX",
                         help="plug-in aesthetic model for the jobs (default: the bundled one)")
+    parser.add_argument("--nice", type=int, default=10,
+                        help="the jobs' CPU priority (default 10: below interactive work on a shared machine; 0 on a "
+                             "machine that only runs jobs)")
     parser.add_argument("--lease-s", type=float, default=30.0, metavar="SECONDS",
                         help="a job's lease: renewed every quarter of it while the job runs; a worker silent this "
                              "long has its job run again elsewhere (default 30)")
@@ -72,6 +75,8 @@ def run(args) -> int:
     url = check_url(args.queue)
     if args.concurrency < 1 or (args.threads is not None and args.threads < 1) or not args.lease_s >= 2:
         raise VantageError("--concurrency and --threads must be at least 1, and --lease-s at least 2")
+    if not 0 <= args.nice <= 19:
+        raise VantageError(f"--nice must be 0..19, got {args.nice}")
     data = Path(args.data).expanduser().resolve()
     if not (data / "sessions").is_dir():
         raise VantageError(f"--data {data} is not a Vantage data folder (no sessions/ in it): mount the server's "
@@ -92,7 +97,7 @@ def run(args) -> int:
     name = args.name or f"{socket.gethostname()}-{os.getpid()}"
     threads = args.threads or max(1, (os.cpu_count() or 1) // args.concurrency)
     ctx = WorkerContext(data=data, name=name, claims=JobClaims(client), function=args.pipeline, options=options,
-                        threads=threads, lease_s=args.lease_s)
+                        threads=threads, lease_s=args.lease_s, nice=args.nice)
     os.umask(0o077)  # as the server's files (vantage serve --group documents a shared group)
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s",
