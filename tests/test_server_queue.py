@@ -287,6 +287,27 @@ def test_three_failures_fail_with_the_last_reason_and_forged_messages_run_nothin
         served.stop()
 
 
+def test_a_worker_on_another_data_folder_says_so(tmp_path, uploads, redis_server):
+    """A worker whose --data is not the server's folder does not run the job on nothing: 3 attempts, then failed
+    with a reason that names the mistake."""
+    data, elsewhere = tmp_path / "data", tmp_path / "not-shared"
+    (elsewhere / "sessions").mkdir(parents=True)
+    served = QServe(data, "--queue", redis_server.url)
+    worker = None
+    try:
+        worker = Worker(redis_server.url, elsewhere, "w1")
+        s = new_session(served, uploads)
+        job_id = start_job(served, s)
+        ended = wait_state(served, s, job_id, timeout=60)
+        assert ended["state"] == "failed" and ended["attempts"] == 3, ended
+        assert "not in the data folder of worker w1" in ended["error"] and str(tmp_path) not in ended["error"]
+        assert not (elsewhere / "sessions" / s["id"]).exists()  # it wrote nothing there
+    finally:
+        if worker is not None:
+            worker.stop()
+        served.stop()
+
+
 # ---------------------------------------------------------------- the claim layer and the command line
 
 

@@ -51,6 +51,7 @@ class QueueBackend:
         self._sync_lock = threading.Lock()  # one relay pass at a time (the relay thread, a cancel's request thread)
         self._reachable: bool | None = None
         self._back_since = float("-inf")  # when Redis was last reachable again after an outage
+        self._submitting: set[str] = set()  # jobs whose row exists but whose submit has not told Redis yet
         self._mark_interrupted()
 
     def _write(self, fn, what: str, deadline_s: float = 30.0):
@@ -86,6 +87,15 @@ class QueueBackend:
     def submit(self, job_id: str) -> None:
         """Write the job's input and send its message; QueueUnreachable (the job row and folder removed) if Redis
         is away."""
+        with self._lock:
+            self._submitting.add(job_id)
+        try:
+            self._submit(job_id)
+        finally:
+            with self._lock:
+                self._submitting.discard(job_id)
+
+    def _submit(self, job_id: str) -> None:
         row = self.v.db.one("SELECT * FROM jobs WHERE id = ?", (job_id,))
         if row is None:
             return
@@ -215,7 +225,10 @@ class QueueBackend:
     def _sync_one(self, row, st, workers: list[str]) -> None:
         job_id = row["id"]
         if st is None:
-            self._resend(row)
+            with self._lock:
+                submitting = job_id in self._submitting
+            if not submitting and time.time() - row["created"] > 10:  # (not a job being submitted right now)
+                self._resend(row)
             return
         if row["cancel_requested"] and not st.cancel:
             self.claims.cancel(job_id)

@@ -123,6 +123,12 @@ def run_job(doc, ctx: WorkerContext) -> str:
         return claim.outcome
     log.info("job %s: attempt %d of %d on %s", m.job, claim.attempt, ctx.max_attempts, ctx.name)
     job_dir = ctx.job_dir(m)
+    if not (job_dir / m.input).exists():  # this worker's --data is not the server's folder: another worker may do
+        reason = (f"the job's input is not in the data folder of worker {ctx.name} (is its --data the server's data "
+                  "folder, shared?)")
+        log.error("job %s: %s", m.job, reason)
+        return _until_reachable(ctx, f"failing job {m.job}",
+                                lambda: ctx.claims.fail_attempt(m.job, token, reason, ctx.max_attempts))
     attempt_dir = job_dir / "attempts" / token
     outcome, error, unexpected = _run_child(m, ctx, token, job_dir, attempt_dir)
     if outcome == "lost":
