@@ -28,8 +28,8 @@ from server.app.taskqueue import MESSAGE_FORMAT, QUEUE, TASK, celery_app, redact
 log = logging.getLogger("vantage.jobs")
 _ATTEMPT = re.compile(r"attempts/[0-9a-f]{16}")
 NO_WORKER_NOTE = "no worker has picked it up yet"
-# after Redis comes back, a lease that ran out during the outage is left this long for its worker to renew (its
-# heartbeats are a quarter of a lease apart, 7.5 s by default) before the job is handed to another worker
+# after Redis comes back, a lease that ran out during the outage is left this long for its worker to renew (it
+# beats once a second) before the job is handed to another worker
 REACQUIRE_GRACE_S = 15.0
 
 

@@ -183,7 +183,7 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
     threading.Thread(target=read, daemon=True).start()
     outcome, error, unexpected, result = None, None, False, None
     stage, fraction, last_progress, last_beat, cancel_sent = "starting", 0.0, 0.0, time.monotonic(), 0.0
-    beat = max(0.5, ctx.lease_s / 4)
+    beat = min(1.0, ctx.lease_s / 4)  # the heartbeat also brings a cancel: at least once a second
 
     def send_cancel():
         try:

@@ -36,8 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the jobs' CPU priority (default 10: below interactive work on a shared machine; 0 on a "
                              "machine that only runs jobs)")
     parser.add_argument("--lease-s", type=float, default=30.0, metavar="SECONDS",
-                        help="a job's lease: renewed every quarter of it while the job runs; a worker silent this "
-                             "long has its job run again elsewhere (default 30)")
+                        help="a job's lease: renewed every second while the job runs; a worker silent this long "
+                             "has its job run again elsewhere (default 30)")
     parser.add_argument("--pipeline", default="server.pipeline.recommend:run_recommendation", metavar="MODULE:FUNC",
                         help=argparse.SUPPRESS)  # a plug-in pipeline (and the tests' failing one)
     from server.commands.recommend import add_resource_arguments
