@@ -10,6 +10,13 @@ basis view reprojected through one plane at the scene's mean depth.
 ``--mpi-size`` builds the MPIs at the recommender's working resolution (long side in px; 0, the default, keeps the
 photos' own) while the held-out views are still rendered and compared at the photos' full resolution.
 
+``--pose-noise C,R`` perturbs the basis poses before the build (seeded by ``--noise-seed``): every centre moves by C x
+the mean camera spacing, every orientation turns by R degrees (e.g. ``0.02,0.5``: phone AR drift). ``--refine`` then
+runs the known-pose refinement (`vantage poses --scene --refine`: bundle adjustment, kept only when its leave-out
+check says it helps). The held-out views keep their reference poses; the basis poses are first Sim(3)-aligned to the
+reference basis poses (the gauge of a refinement is free; BARF-style evaluation), and the JSON gains ``pose_noise``
+and ``refine`` records with the pose errors before and after.
+
 Prints one JSON object on stdout; progress goes to stderr.
 """
 from __future__ import annotations
@@ -26,7 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from server.pipeline.geometry import camera_center, viewing_direction
+from server.pipeline.geometry import (camera_center, mean_camera_spacing, perturb_poses, rotation_error_deg,
+                                      viewing_direction)
 from server.pipeline.homography import plane_homographies, warp_cv2
 from server.pipeline.image_metrics import psnr, ssim
 from server.pipeline.mpi import MPIParams, build_mpis, pose_distances
@@ -76,6 +84,75 @@ def baseline_render(basis: Scene, images: list[np.ndarray], K, pose, width, heig
     return warp_cv2(images[s], H, width, height)
 
 
+def pose_errors(poses: np.ndarray, reference: np.ndarray) -> dict:
+    """Median / max rotation error (deg) and median centre error (over the mean camera spacing) of ``poses`` against
+    ``reference`` after the best Sim(3) between them (orientations and centres, `guidance.align.align_poses`)."""
+    from guidance.align import align_poses
+
+    aligned = align_poses(poses, reference).transform_cam_from_world(poses)
+    rot = rotation_error_deg(aligned[:, :, :3], reference[:, :, :3])
+    centre = np.linalg.norm(camera_center(aligned) - camera_center(reference), axis=1)
+    spacing = mean_camera_spacing(camera_center(reference))
+    return {"rot_err_deg_median": round(float(np.median(rot)), 4), "rot_err_deg_max": round(float(np.max(rot)), 4),
+            "centre_err_rel_spacing_median": round(float(np.median(centre) / spacing), 4)}
+
+
+def with_poses(scene: Scene, poses: np.ndarray) -> Scene:
+    """A copy of ``scene`` (bounds, points, images unchanged) with these ``cam_from_world``."""
+    import copy
+
+    out = copy.copy(scene)
+    out.views = [copy.copy(v) for v in scene.views]
+    for v, m in zip(out.views, poses):
+        v.cam_from_world = np.asarray(m, np.float64)[:3].copy()
+    return out
+
+
+def noisy_basis(basis: Scene, noise: tuple[float, float] | None, refine: bool, seed: int,
+                max_size: int) -> tuple[Scene, dict]:
+    """The basis with perturbed (``noise`` = centre fraction of the spacing, degrees) and/or refined poses, aligned
+    back onto the reference basis poses; its depth bounds stay the reference's, so only the poses change."""
+    from guidance.align import align_poses
+    from server.pipeline.poses import triangulate_known_poses
+
+    reference = np.stack([np.asarray(v.cam_from_world)[:3] for v in basis.views])
+    record: dict = {}
+    poses = reference
+    if noise is not None:
+        spacing = mean_camera_spacing(camera_center(reference))
+        poses = perturb_poses(reference, noise[0] * spacing, noise[1], seed)
+        record["pose_noise"] = {"centre_frac_of_spacing": noise[0], "rot_deg": noise[1], "seed": seed,
+                                "spacing": round(spacing, 6), **pose_errors(poses, reference)}
+    if refine:
+        t0, c0 = time.perf_counter(), time.process_time()
+        with tempfile.TemporaryDirectory(prefix="vantage-vs-refine-") as work:
+            out = triangulate_known_poses(with_poses(basis, poses), work, refine=True, max_size=max_size)
+        info = out.extra["known_pose_triangulation"]
+        poses = np.stack([np.asarray(v.cam_from_world)[:3] for v in out.views])
+        record["refine"] = {"kept": bool(info.get("refined")), "reason": info.get("refinement", {}).get("reason"),
+                            "seconds": round(time.perf_counter() - t0, 2),
+                            "cpu_seconds": round(time.process_time() - c0, 2),
+                            "load_average_1min": round(os.getloadavg()[0], 2), **pose_errors(poses, reference),
+                            "record": info.get("refinement")}
+    if noise is None and not refine:
+        return basis, record
+    poses = align_poses(poses, reference).transform_cam_from_world(poses)
+    return with_poses(basis, poses), record
+
+
+def parse_noise(text: str | None) -> tuple[float, float] | None:
+    """``"0.02,0.5"`` -> (0.02, 0.5); None stays None; anything else is an argparse error."""
+    if text is None:
+        return None
+    try:
+        c, r = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--pose-noise wants CENTRE_FRACTION,DEGREES (e.g. 0.02,0.5), got {text!r}")
+    if not (c >= 0 and r >= 0 and np.isfinite(c) and np.isfinite(r)):
+        raise argparse.ArgumentTypeError(f"--pose-noise values must be finite and non-negative, got {text!r}")
+    return c, r
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", help="an LLFF capture folder or a scene folder (scene.json)")
@@ -92,6 +169,13 @@ def main(argv=None) -> int:
     ap.add_argument("--no-hidden", action="store_true", help="disable the hidden-layer alphas (ablation)")
     ap.add_argument("--mpi-size", type=int, default=0, metavar="PX",
                     help="long side of the MPIs (default 0: the photos' resolution; the recommender uses 640)")
+    ap.add_argument("--pose-noise", type=parse_noise, default=None, metavar="C,R",
+                    help="perturb the basis poses: centres by C x the mean camera spacing, rotations by R degrees")
+    ap.add_argument("--noise-seed", type=int, default=0, help="seed of --pose-noise (default 0)")
+    ap.add_argument("--refine", action="store_true",
+                    help="refine the (noisy) basis poses as `vantage poses --scene --refine` does before the build")
+    ap.add_argument("--refine-max-size", type=int, default=1600, metavar="PX",
+                    help="feature-extraction size of --refine (default 1600, as `vantage poses`)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -109,6 +193,7 @@ def main(argv=None) -> int:
     else:
         ap.error("give --scene DIR or --synthetic")
     basis, held = split(scene, args.every)
+    basis, pose_record = noisy_basis(basis, args.pose_noise, args.refine, args.noise_seed, args.refine_max_size)
     overrides = {}
     if args.temperature is not None:
         overrides["temperature"] = args.temperature
@@ -170,7 +255,7 @@ def main(argv=None) -> int:
         "mpi_size": list(mpis.size(0)), "cache_mb": round(sum(p.stat().st_size for p in Path(cache.name).rglob("*")
                                                                if p.is_file()) / 2 ** 20, 1),
         "torch_threads": torch.get_num_threads(),
-    }
+    } | pose_record
     print(json.dumps(result))
     del mpis, out
     cache.cleanup()

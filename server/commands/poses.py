@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 HELP = "compute camera poses with pycolmap (or triangulate with known AR poses)"
+LENS_HINT = 0.01  # a fitted radial term this large is worth telling (flower images_8: 0.024, ~4 px at the corners)
 
 
 def add_arguments(parser) -> None:
@@ -17,7 +18,8 @@ def add_arguments(parser) -> None:
                         help="known-pose mode: a scene whose views carry (AR) poses; match and triangulate with the "
                              "poses fixed to get metric points and depth bounds")
     parser.add_argument("--refine", action="store_true",
-                        help="with --scene: bundle-adjust from the AR poses and keep the originals beside the refined")
+                        help="with --scene: bundle-adjust from the AR poses; the refined poses are kept (originals "
+                             "beside them) only when leave-out renderings say they are better, else the originals stay")
     parser.add_argument("--max-size", type=int, default=1600, metavar="PX",
                         help="downscale images to this longest side for feature extraction (default 1600)")
     parser.add_argument("--mapper", choices=("global", "incremental"), default="global",
@@ -34,6 +36,24 @@ def add_arguments(parser) -> None:
                              "poses against them and make the result metric")
     parser.add_argument("--no-repair", action="store_true", help="do not retry a model that fails the quality checks")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0): the same seed, the same result")
+
+
+def refinement_line(info: dict) -> str:
+    """One line on the refinement: kept or rejected and why, and how far it moved the cameras (scene units)."""
+    ref = info["refinement"]
+    moved = ref.get("proposed", {})
+    units = moved.get("refined_shift_units", "")
+    units = "m" if units == "m" else "scene units"
+    move, turn = ("it moves", "turns") if ref.get("kept") else ("it would have moved", "turned")
+    shift = (f"; {move} the cameras by {moved['refined_shift_median']:.4g} {units} (median, "
+             f"{100 * (moved.get('refined_shift_rel_spacing_median') or 0):.1f}% of the camera spacing) and {turn} "
+             f"them by {moved['refined_turn_deg_median']:.3f} deg") if "refined_shift_median" in moved else ""
+    lens = ref.get("lens", {})
+    fitted = [p for params in lens.get("fitted_params", []) for p in params]
+    if lens.get("refined") and fitted and max(abs(p) for p in fitted) >= LENS_HINT:
+        shift += (f"; the photos look distorted ({lens['model']} {', '.join(f'{p:.4g}' for p in fitted)} fitted, "
+                  "scene.json gives no lens model)")
+    return f"pose refinement {ref['reason']}{shift}"
 
 
 def run(args) -> int:
@@ -53,6 +73,8 @@ def run(args) -> int:
         info = result.extra.get("known_pose_triangulation", {})
         print(f"{out / SCENE_FILE}: {summary(result)}; {info.get('points')} points, "
               f"reprojection {info.get('mean_reprojection_error_px')} px")
+        if "refinement" in info:
+            print(refinement_line(info))
         return 0
     if args.refine:
         raise VantageError("--refine goes with --scene SCENE_DIR (known poses)")

@@ -94,3 +94,27 @@ def rotation_about_axis(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     axis = axis / np.linalg.norm(axis)
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + np.sin(angle_rad) * K + (1 - np.cos(angle_rad)) * (K @ K)
+
+
+def mean_camera_spacing(centers: np.ndarray) -> float:
+    """Mean distance from each camera centre (N, 3) to its nearest other one: the capture's step between views."""
+    c = np.asarray(centers, dtype=np.float64)
+    if len(c) < 2:
+        return 0.0
+    d = np.linalg.norm(c[:, None] - c[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    return float(d.min(axis=1).mean())
+
+
+def perturb_poses(cam_from_world: np.ndarray, centre_shift: float, angle_deg: float, seed: int = 0) -> np.ndarray:
+    """Simulated pose noise (AR drift): every centre moved by ``centre_shift`` (world units) and every orientation
+    turned by ``angle_deg`` degrees, each about its own random direction / axis (seeded, so runs repeat); (N, 3, 4)."""
+    P = np.asarray(cam_from_world, dtype=np.float64)[..., :3, :]
+    rng = np.random.default_rng(seed)
+    out = np.empty_like(P)
+    for i, m in enumerate(P):
+        axis, step = rng.normal(size=3), rng.normal(size=3)
+        R = rotation_about_axis(axis, np.radians(angle_deg)) @ m[:, :3]
+        C = camera_center(m) + centre_shift * step / np.linalg.norm(step)
+        out[i] = np.c_[R, -R @ C]
+    return out

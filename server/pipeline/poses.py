@@ -8,7 +8,8 @@ incremental mapper, falling back to the other when fewer than 90% of the images 
 COLMAP's own log goes to ``OUT/colmap.log``; the terminal gets one progress bar per stage.
 
 `triangulate_known_poses` keeps the views' poses fixed (metric AR poses), matches features and triangulates points,
-giving metric depth bounds; ``refine=True`` adds a bundle adjustment and keeps the original poses beside the refined.
+giving metric depth bounds; ``refine=True`` adds a bundle adjustment, kept (the original poses beside the refined)
+only when leave-out renderings say it helps (`server.pipeline.refine_check`).
 """
 from __future__ import annotations
 
@@ -200,17 +201,17 @@ def _threads() -> int:
     return max(1, min(os.cpu_count() or 1, 8))
 
 
-def _extraction_options(max_size: int, max_features: int | None = None):
+def _extraction_options(max_size: int, max_features: int | None = None, upsample: bool = False):
     """SIFT on the image downscaled to ``max_size`` (keypoints come back in full-resolution pixels). No upsampled
-    first octave: on flower it costs 3-4x the time for no gain in accuracy. ``max_features`` caps the features
-    per image (COLMAP's default 8192 when None)."""
+    first octave (``upsample``: only for refining known poses from small photos): on flower's SfM it costs 3-4x the
+    time for no gain in accuracy. ``max_features`` caps the features per image (COLMAP's default 8192 when None)."""
     import pycolmap
 
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = int(max_size)
     extraction.num_threads = _threads()
     extraction.use_gpu = False
-    extraction.sift.first_octave = 0
+    extraction.sift.first_octave = -1 if upsample else 0
     if max_features is not None:
         extraction.sift.max_num_features = int(max_features)
     return extraction
@@ -806,18 +807,143 @@ def make_metric(scene: Scene, ar_centres: dict, seed: int = 0) -> Scene:
 
 # ---------------------------------------------------------------- known poses
 
+REFINE_ROUNDS = 2  # bundle adjustments, each after a fresh triangulation with the poses of the one before
+# the first of them triangulates with COLMAP's tolerances (4 px, 2 deg) widened this many times: 0.5 deg of AR noise
+# is ~6 px on fox at 1000 px, and views whose observations were all refused stayed uncorrected (fox: median 0.076 ->
+# 0.028 deg, max 0.50 -> 0.22 deg; flower unchanged)
+REFINE_FIRST_LOOSE = 5.0
+# no lens model in the scene: a one-term radial distortion is fitted along with the poses. On flower images_8
+# (k = 0.025 at 4032 px unmodelled), a pinhole adjustment of the exact poses lands 0.15 deg off at the same
+# reprojection error; with the radial term 0.03 deg (k found: 0.024)
+REFINE_FREE_RADIAL = True
+REFINE_CHECK = True  # keep a refinement only when the leave-out renderings say it helps (`refine_check`)
+# photos whose extraction size is below this get SIFT's upsampled first octave for a refinement: on flower images_8
+# (504 px) 3x the features, exact poses move 0.020 deg instead of 0.027 and held-out PSNR changes -0.04 dB, not -0.14
+REFINE_UPSAMPLE_BELOW = 1000
+
+
+def _colmap_camera(camera: Camera, camera_id: int, free_radial: bool):
+    """The pycolmap camera of a scene camera: its own lens model and parameters when the scene has one (held
+    fixed); else PINHOLE, or with ``free_radial`` a radial model starting at k = 0 that bundle adjustment fits
+    (SIMPLE_RADIAL; OPENCV when fx and fy differ)."""
+    import pycolmap
+
+    K = np.asarray(camera.K, dtype=np.float64)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if camera.distortion:
+        model = str(camera.distortion["model"]).upper()
+        extra = [float(p) for p in camera.distortion.get("params", [])]
+    elif free_radial:
+        model, extra = ("SIMPLE_RADIAL", [0.0]) if abs(fx - fy) <= 1e-6 * fx else ("OPENCV", [0.0] * 4)
+    else:
+        model, extra = "PINHOLE", []
+    try:
+        cam = pycolmap.Camera.create_from_model_name(camera_id, model, float(fx), int(camera.width),
+                                                     int(camera.height))
+    except Exception as exc:  # an unknown model name
+        raise VantageError(f"lens model {model} is not a COLMAP camera model ({exc})") from None
+    params = np.asarray(cam.params, dtype=np.float64)
+    focal, pp = list(cam.focal_length_idxs()), list(cam.principal_point_idxs())
+    extra_idx = list(cam.extra_params_idxs())
+    params[focal] = [fx, fy][:len(focal)] if len(focal) == 2 else [0.5 * (fx + fy)]
+    params[pp] = [cx, cy]
+    if len(extra) != len(extra_idx):
+        raise VantageError(f"lens model {model} has {len(extra_idx)} distortion parameters, the scene gives "
+                           f"{len(extra)}")
+    params[extra_idx] = extra
+    cam.params = params
+    return cam
+
+
+def _triangulate(rec, db: Path, root: Path, work: Path, seed: int, log: Path, loose: float = 1.0):
+    """Points from the model's poses and the database's matches (poses and intrinsics fixed); ``loose`` > 1 widens
+    COLMAP's reprojection and angle tolerances that many times (poses still off by their noise)."""
+    import pycolmap
+
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = _threads()
+    options.random_seed = seed
+    if loose != 1.0:
+        tri = options.triangulation
+        tri.create_max_angle_error *= loose
+        tri.continue_max_angle_error *= loose
+        tri.merge_max_reproj_error *= loose
+        tri.complete_max_reproj_error *= loose
+        options.mapper.filter_max_reproj_error *= loose
+    pycolmap.set_random_seed(seed)
+    tri_dir = work / "triangulated"
+    tri_dir.mkdir(exist_ok=True)
+    with colmap_log(log):
+        return pycolmap.triangulate_points(rec, str(db), str(root), str(tri_dir), clear_points=True,
+                                           options=options, refine_intrinsics=False)
+
+
+def _adjust(rec, free_lens: bool, log: Path) -> None:
+    """Bundle adjustment of poses and points (Cauchy loss); focal length and principal point fixed, the lens
+    distortion refined only when ``free_lens`` (no lens model was given)."""
+    import pycolmap
+
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = False
+    ba.refine_extra_params = bool(free_lens)
+    ba.refine_principal_point = False
+    ba.print_summary = False
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    with colmap_log(log):
+        pycolmap.bundle_adjustment(rec, ba)
+
+
+def _write_cameras(db: Path, rec) -> None:
+    """The model's cameras (refined lens) into the database, so the next triangulation uses them."""
+    import pycolmap
+
+    d = pycolmap.Database.open(str(db))
+    try:
+        for cam in rec.cameras.values():
+            d.update_camera(cam)
+    finally:
+        d.close()
+
+
+def _posed_views(scene: Scene, poses: np.ndarray, rec, names: list[str]) -> list[View]:
+    """The scene's views with these poses and per-view depth bounds from the model's points."""
+    by_name = {img.name: img for img in rec.images.values()}
+    xyz, seen = points_and_observations(rec)
+    return [View(v.name, v.camera, poses[i], _bounds(xyz, seen, by_name[names[i]].image_id, poses[i]),
+                 v.ar_world_from_cam, dict(v.extra)) for i, v in enumerate(scene.views)]
+
+
+def shift_record(before: np.ndarray, after: np.ndarray, units: str) -> dict:
+    """How far a refinement moved the cameras, in the scene's units (metres only for a metric scene), relative to
+    the mean camera spacing, and how far it turned them (degrees)."""
+    from server.pipeline.geometry import mean_camera_spacing, rotation_error_deg
+
+    shift = np.linalg.norm(camera_center(after) - camera_center(before), axis=1)
+    turn = rotation_error_deg(after[:, :, :3], before[:, :, :3])
+    spacing = mean_camera_spacing(camera_center(before))
+    return {"refined_shift_median": round(float(np.median(shift)), 6),
+            "refined_shift_max": round(float(np.max(shift)), 6),
+            "refined_shift_units": "m" if units == "metric" else "up-to-scale (scene units)",
+            "refined_shift_rel_spacing_median": round(float(np.median(shift) / spacing), 5) if spacing > 0 else None,
+            "refined_turn_deg_median": round(float(np.median(turn)), 5),
+            "refined_turn_deg_max": round(float(np.max(turn)), 5)}
+
 
 def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progress: Progress | None = None,
                             *, max_size: int = 1600, seed: int = 0, matcher: str = "auto") -> Scene:
     """Sparse points and depth bounds for a scene whose poses are known (the phone's metric AR poses): match
-    features, triangulate with the poses and intrinsics fixed. ``refine=True`` then runs bundle adjustment from
-    the AR poses, maps the result back onto the AR frame by a Sim(3) of the camera centres, and records the
-    original pose of each view in ``view.extra["ar_cam_from_world"]``. Returns a new Scene (units unchanged,
-    points_world filled, bounds set); COLMAP's log goes to ``work_dir/colmap.log``. Matching is exhaustive up to
-    60 views, else spatial (neighbours by the known positions); ``matcher`` forces one."""
-    import pycolmap
+    features, triangulate with the poses and intrinsics (and the lens model, when the scene has one) fixed.
 
-    from guidance.align import align_poses
+    ``refine=True`` then runs bundle adjustment from the given poses (twice, re-triangulating in between, with a
+    radial lens term when the scene has no lens model), maps the result back onto the given frame by a Sim(3) of
+    orientations and centres, and judges it by leave-out renderings (`server.pipeline.refine_check`): the refined
+    poses are kept only when they render the held-out views better by more than the measure's noise, otherwise the
+    given poses stay. Which happened and why is in ``extra["known_pose_triangulation"]["refinement"]``; a kept
+    refinement records each original pose in ``view.extra["ar_cam_from_world"]`` and the shift in the scene's units.
+    Returns a new Scene (units unchanged, points_world filled, bounds set); COLMAP's log goes to
+    ``work_dir/colmap.log``. Matching is exhaustive up to 60 views, else spatial (neighbours by the known
+    positions); ``matcher`` forces one."""
+    import pycolmap
 
     if len(scene.views) < 2:
         raise VantageError(f"known-pose triangulation needs at least 2 views, the scene has {len(scene.views)}")
@@ -836,17 +962,15 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
         db = work / DB_NAME
         if db.exists():
             db.unlink()
+        free_lens = bool(refine and REFINE_FREE_RADIAL and not any(v.camera.distortion for v in scene.views))
         rec = pycolmap.Reconstruction()
         cam_ids: dict[tuple, int] = {}
         for i, view in enumerate(scene.views):
             cam = view.camera
-            key = (cam.width, cam.height, tuple(np.round(np.asarray(cam.K).ravel(), 6)))
+            key = (cam.width, cam.height, tuple(np.round(np.asarray(cam.K).ravel(), 6)), repr(cam.distortion))
             if key not in cam_ids:
                 cam_ids[key] = len(cam_ids) + 1
-                K = cam.K
-                pc = pycolmap.Camera(model="PINHOLE", width=cam.width, height=cam.height,
-                                     params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=cam_ids[key])
-                rec.add_camera_with_trivial_rig(pc)
+                rec.add_camera_with_trivial_rig(_colmap_camera(cam, cam_ids[key], free_lens))
             image = pycolmap.Image(name=names[i], camera_id=cam_ids[key], image_id=i + 1)
             rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(view.cam_from_world)[:3]))
         # the database mirrors the model's cameras, rigs, frames and images (same ids); then features and matches
@@ -859,13 +983,16 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
             d.write_frame(rec.frames[frame_id], use_frame_id=True)
         for image_id in sorted(rec.images):
             d.write_image(rec.images[image_id], use_image_id=True)
-        centres = camera_center(np.stack([np.asarray(v.cam_from_world)[:3] for v in scene.views]))
+        given = np.stack([np.asarray(v.cam_from_world, dtype=np.float64)[:3] for v in scene.views])
+        centres = camera_center(given)
         n = len(scene.views)
         strategy = matcher if matcher != "auto" else ("exhaustive" if n <= EXHAUSTIVE_MAX_IMAGES else "spatial")
         d.close()
         if strategy == "spatial":
             _write_pose_priors(db, {Path(nm).name: c for nm, c in zip(names, centres)})
-        extraction = _extraction_options(max_size)
+        longest = max(max(v.camera.width, v.camera.height) for v in scene.views)
+        upsample = bool(refine and min(int(max_size), longest) < REFINE_UPSAMPLE_BELOW)
+        extraction = _extraction_options(max_size, upsample=upsample)
         stages.start("features", n, "extracting features")
         chunk = max(1, n // 10)
         for i in range(0, n, chunk):
@@ -874,51 +1001,26 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
                                           extraction_options=extraction, device=pycolmap.Device.cpu)
             stages.update(len(names[i:i + chunk]))
         _match(db, n, strategy, seed, stages, log)
-        stages.start("mapping", 2 if refine else 1, "triangulating (poses fixed)")
-        options = pycolmap.IncrementalPipelineOptions()
-        options.num_threads = _threads()
-        options.random_seed = seed
-        pycolmap.set_random_seed(seed)
-        tri_dir = work / "triangulated"
-        tri_dir.mkdir(exist_ok=True)
-        with colmap_log(log):
-            rec = pycolmap.triangulate_points(rec, str(db), str(root), str(tri_dir), clear_points=True,
-                                              options=options, refine_intrinsics=False)
+        steps = 1 + (REFINE_ROUNDS + int(REFINE_CHECK) if refine else 0)
+        stages.start("mapping", steps, "triangulating (poses fixed)" + (", refining" if refine else ""))
+        rec = _triangulate(rec, db, root, work, seed, log)
         stages.update()
         if rec.num_points3D() < 5:
             raise VantageError(f"triangulation with the known poses found {rec.num_points3D()} 3D points: the views "
                                "share too few feature matches or the poses do not fit the images; capture more "
                                "overlapping, textured views")
-        refined_sim = None
+        refinement = None
         if refine:
-            ba = pycolmap.BundleAdjustmentOptions()
-            ba.refine_focal_length = False
-            ba.refine_extra_params = False
-            ba.refine_principal_point = False
-            ba.print_summary = False
-            ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-            with colmap_log(log):
-                pycolmap.bundle_adjustment(rec, ba)
-            stages.update()
-            by_name = {img.name: img for img in rec.images.values()}
-            refined = np.stack([_cam_from_world(by_name[nm]) for nm in names])
-            # bundle adjustment's gauge drifts; map the refined model back onto the AR frame (metric), fitting
-            # orientations and centres together (centres of a forward-facing capture barely fix a rotation)
-            ar_poses = np.stack([np.asarray(v.cam_from_world)[:3] for v in scene.views])
-            refined_sim = align_poses(refined, ar_poses)
-            rec.transform(pycolmap.Sim3d(refined_sim.scale, pycolmap.Rotation3d(refined_sim.R), refined_sim.t))
+            rec, refinement = _refine(scene, rec, given, names, db, root, work, seed, log, free_lens, stages)
+            refinement["upsampled_features"] = upsample
+        kept = bool(refinement and refinement["kept"])
         stages.start("quality", 1, "writing the scene")
         by_name = {img.name: img for img in rec.images.values()}
-        xyz, seen = points_and_observations(rec)
-        views = []
-        for i, view in enumerate(scene.views):
-            img = by_name[names[i]]
-            cam_from_world = _cam_from_world(img) if refine else np.asarray(view.cam_from_world)[:3].copy()
-            extra = dict(view.extra)
-            if refine:
-                extra["ar_cam_from_world"] = np.asarray(view.cam_from_world)[:3].tolist()
-            views.append(View(view.name, view.camera, cam_from_world,
-                              _bounds(xyz, seen, img.image_id, cam_from_world), view.ar_world_from_cam, extra))
+        poses = np.stack([_cam_from_world(by_name[nm]) for nm in names]) if kept else given
+        views = _posed_views(scene, poses, rec, names)
+        if kept:
+            for view, original in zip(views, given):
+                view.extra["ar_cam_from_world"] = original.tolist()
         reproj = float(rec.compute_mean_reprojection_error())
         track = float(rec.compute_mean_track_length())
         empty = [v.name for v, nm in zip(scene.views, names) if by_name[nm].num_points3D == 0]
@@ -939,16 +1041,72 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
                    "views_without_points": empty}
         if reasons:
             quality["unreliable"] = "; ".join(reasons)
-        if refined_sim is not None:
-            shift = np.linalg.norm(camera_center(np.stack([v.cam_from_world for v in views])) - centres, axis=1)
-            quality["refined_shift_m_median"] = round(float(np.median(shift)), 5)
-            quality["refined_shift_m_max"] = round(float(np.max(shift)), 5)
-            quality["refine_sim3_scale"] = round(float(refined_sim.scale), 6)
+        if kept:
+            quality |= shift_record(given, poses, scene.units)
+        if refinement is not None:
+            quality["refinement"] = refinement
+        xyz, _ = points_and_observations(rec)
         out = Scene(views, units=scene.units, source=scene.source, bounds=scene_bounds(views), root=scene.root,
                     unregistered=list(scene.unregistered), points_world=xyz,
-                    extra=dict(scene.extra) | {"known_pose_triangulation": quality | {"refined": bool(refine),
+                    extra=dict(scene.extra) | {"known_pose_triangulation": quality | {"refined": kept,
                                                                                        "log": str(log)}})
         stages.update()
         return out
     finally:
         stages.close()
+
+
+def _refine(scene: Scene, rec, given: np.ndarray, names: list[str], db: Path, root: Path, work: Path, seed: int,
+            log: Path, free_lens: bool, stages: _Stages):
+    """Bundle adjustment from the given poses, mapped back onto their frame, then the leave-out check. Returns the
+    model to keep (the refined one, or the triangulation with the given poses) and the refinement record."""
+    import pycolmap
+
+    from guidance.align import align_poses
+    from server.pipeline.refine_check import check_refinement
+
+    t0 = time.perf_counter()
+    original = pycolmap.Reconstruction(rec)
+    for k in range(REFINE_ROUNDS):
+        # the first round triangulates with loose tolerances (the given poses are off by their noise), later ones
+        # with COLMAP's own: tracks that wrong poses split join again once the poses are better
+        _write_cameras(db, rec)
+        rec = _triangulate(rec, db, root, work, seed, log, loose=REFINE_FIRST_LOOSE if k == 0 else 1.0)
+        _adjust(rec, free_lens, log)
+        stages.update()
+    by_name = {img.name: img for img in rec.images.values()}
+    refined = np.stack([_cam_from_world(by_name[nm]) for nm in names])
+    # bundle adjustment's gauge drifts; map the refined model back onto the given frame (metric for AR poses),
+    # fitting orientations and centres together (centres of a forward-facing capture barely fix a rotation)
+    sim = align_poses(refined, given)
+    rec.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
+    refined = sim.transform_cam_from_world(refined)
+    record = {"rounds": REFINE_ROUNDS, "first_round_loose": REFINE_FIRST_LOOSE,
+              "sim3_scale": round(float(sim.scale), 6),
+              "proposed": shift_record(given, refined, scene.units), "lens": _lens_record(scene, rec, free_lens)}
+    adjust_seconds = time.perf_counter() - t0
+    if REFINE_CHECK:
+        views = _posed_views(scene, given, original, names)
+        before = Scene(views, scene.units, scene.source, scene_bounds(views), root=scene.root)
+        after = Scene([View(v.name, v.camera, p, v.bounds) for v, p in zip(views, refined)], scene.units,
+                      scene.source, before.bounds, root=scene.root)  # the same depth bounds: only the poses differ
+        try:
+            record = check_refinement(before, after).to_json() | record
+        except VantageError as exc:  # (e.g. no depth bounds): unjudged is not kept
+            record = {"kept": False, "reason": f"not checked ({exc}); the original poses are kept"} | record
+        stages.update()
+    else:
+        record = {"kept": True, "reason": "kept without a check (REFINE_CHECK off)"} | record
+    record["adjust_seconds"] = round(adjust_seconds, 2)
+    return (rec if record["kept"] else original), record
+
+
+def _lens_record(scene: Scene, rec, free_lens: bool) -> dict:
+    """What the adjustment assumed about the lens: the scene's model (fixed), pinhole, or the radial term it fitted
+    (not written into the scene: the photos are not undistorted by a guess)."""
+    if not free_lens:
+        models = sorted({str(v.camera.distortion["model"]) for v in scene.views if v.camera.distortion})
+        return {"model": models[0] if len(models) == 1 else models or "PINHOLE", "refined": False}
+    cams = list(rec.cameras.values())
+    return {"model": cams[0].model.name, "refined": True,
+            "fitted_params": [[round(float(c.params[i]), 6) for i in c.extra_params_idxs()] for c in cams]}
