@@ -133,6 +133,14 @@ class Database:
             raise
         conn.execute("COMMIT")
 
+    def write(self, fn, what: str, *, deadline_s: float = 600.0, stop: threading.Event | None = None):
+        """``fn(conn)`` in one transaction, retried (``retry``) while the database is locked elsewhere."""
+        def once():
+            with self.transaction() as conn:
+                return fn(conn)
+
+        return retry(once, deadline_s=deadline_s, what=what, stop=stop)
+
     def query(self, sql: str, params=()) -> list[sqlite3.Row]:
         return self.connect().execute(sql, params).fetchall()
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from server.app.db import is_busy, retry
+from server.app.db import is_busy
 from server.app.storage import atomic_write_text
 
 log = logging.getLogger("vantage.jobs")
@@ -69,11 +69,7 @@ class JobPool:
         self._mark_interrupted()
 
     def _write(self, fn, what: str, deadline_s: float = 600.0):
-        def once():
-            with self.v.db.transaction() as conn:
-                return fn(conn)
-
-        return retry(once, deadline_s=deadline_s, what=what, stop=self._stopping)
+        return self.v.db.write(fn, what, deadline_s=deadline_s, stop=self._stopping)
 
     def _mark_interrupted(self) -> None:
         self._write(lambda conn: conn.execute(

@@ -21,7 +21,6 @@ from pathlib import Path
 
 from server.app.backends import QueueUnreachable
 from server.app.claims import FINAL, MAX_ATTEMPTS, JobClaims
-from server.app.db import retry
 from server.app.jobs import RESTART_REASON, client_message, drop_video_link, prepare_input, scrub_results
 from server.app.taskqueue import MESSAGE_FORMAT, QUEUE, TASK, celery_app, redact, redis_client, unreachable_errors
 
@@ -55,11 +54,7 @@ class QueueBackend:
         self._mark_interrupted()
 
     def _write(self, fn, what: str, deadline_s: float = 30.0):
-        def once():
-            with self.v.db.transaction() as conn:
-                return fn(conn)
-
-        return retry(once, deadline_s=deadline_s, what=what, stop=self._stopping)
+        return self.v.db.write(fn, what, deadline_s=deadline_s, stop=self._stopping)
 
     def _mark_interrupted(self) -> None:
         """Jobs the local pool was running when the server stopped are gone; queued ones live on in Redis."""
@@ -208,7 +203,7 @@ class QueueBackend:
                             redact(self.url), _reason(exc))
             self._reachable = False
             for row in rows:
-                self._set(row["id"], note=f"the queue is unreachable; the job goes on when it is back", row=row)
+                self._set(row["id"], note="the queue is unreachable; the job goes on when it is back", row=row)
             return
         if self._reachable is False:
             log.info("the queue (Redis at %s) is reachable again", redact(self.url))
