@@ -90,10 +90,11 @@ def test_refinement_never_returns_worse_than_the_grid_best(run):
     assert 0 < s["refine_renders"] <= 48
     assert s["captured_candidates"] == 12
     assert s["candidates"] == len(doc["candidates"]) == 63 + 12 + s["refine_renders"]
-    assert s["candidates_rendered"] + s["coverage_prechecked_invalid"] == s["candidates"]
+    assert s["candidates_rendered"] + s["coverage_prechecked_invalid"] + s["beyond_reach"] == s["candidates"]
     skipped = [c for c in doc["candidates"] if not c["rendered"]]
-    assert len(skipped) == s["coverage_prechecked_invalid"]
-    assert all(c["overall"] is None and not c["valid"] and c["coverage"] < 0.97 for c in skipped)
+    assert len(skipped) == s["coverage_prechecked_invalid"] + s["beyond_reach"]
+    assert all(c["overall"] is None and not c["valid"] and (c["coverage"] < 0.97 or c["reach"] > 1) for c in skipped)
+    assert all(c["reach"] <= 1 for c in doc["candidates"] if c["valid"])
 
 
 def test_result_json_has_the_documented_shape(run):

@@ -163,3 +163,57 @@ def test_coverage_precheck_skips_hopeless_candidates_without_rendering():
     assert ev.skipped == left.sum() and ev.renders == len(pool) - left.sum()
     assert sum(checked) == len(pool) and pool.thumbs.shape[1:] == (4, 4, 3)
     assert pool.valid[found.best] and np.isclose(pool.overall[found.best], value(pool.cam_from_world[found.best]))
+
+
+def test_render_reach_is_llff_bound_and_the_ratio_measures_from_the_best_placed_camera():
+    from server.pipeline.candidates import reach_ratio, render_reach
+
+    reach = render_reach(np.array([2.0, 4.0]), np.array([400.0, 400.0]), 32)
+    assert np.allclose(reach, [32 * 2.0 / 400, 32 * 4.0 / 400])  # the nearest content moves at most D = 32 pixels
+    basis = np.stack([look_at(np.array([x, 0.0, 0.0]), np.array([x, 0.0, 1.0])) for x in (0.0, 1.0)])
+    at = lambda x: look_at(np.array([x, 0.0, 0.0]), np.array([x, 0.0, 1.0]))  # noqa: E731
+    ratio = reach_ratio(np.stack([at(0.0), at(0.08), at(0.5), at(1.0 + 0.32)]), basis, reach)
+    # from camera 0 (reach 0.16) 0.08 is half its reach; 0.5 is 3.1 of camera 0's reach but 1.6 of camera 1's (0.32)
+    assert np.allclose(ratio, [0.0, 0.5, 0.5 / 0.32, 1.0])
+    with pytest.raises(ValueError):
+        render_reach(np.array([0.0]), np.array([400.0]), 32)
+
+
+def test_candidates_beyond_reach_are_not_rendered_nor_ranked_even_where_they_would_score_best():
+    from server.pipeline.candidates import reach_ratio
+
+    basis = _basis()
+    cands = make_candidates(basis, 2.0, 6.0, CandidateConfig(grid=(9, 5), arc=(0, 0), margin=0.6))
+    render, score, value = _objective((0.75, 0.0), [0, 0, 1.0])  # the optimum lies far right of every camera
+    reach = np.full(len(basis), 0.2)
+    ev = Evaluator(render, score, batch_size=7, size=(4, 4), reach=lambda p: reach_ratio(p, basis, reach))
+    found = search(cands, ev, top_k=3, refine_budget=32)
+    pool = found.pool
+    far = reach_ratio(pool.cam_from_world, basis, reach) > 1
+    assert far[:found.n_candidates].any() and not pool.valid[far].any() and not pool.rendered[far].any()
+    assert ev.beyond_reach == far.sum() and ev.renders == len(pool) - far.sum()
+    assert pool.reach is not None and np.allclose(pool.reach > 1, far)
+    assert all(pool.valid[i] and pool.reach[i] <= 1 for i in found.top)
+    best_x = camera_center(pool.cam_from_world[found.best])[0]
+    assert best_x <= 0.4 + 0.2 + 1e-9  # within reach of the rightmost camera (x = 0.4), towards the optimum
+    assert best_x > 0.4  # ... and it does go there
+
+
+def test_a_capture_too_sparse_for_any_grid_candidate_is_refined_from_the_captured_poses():
+    from server.pipeline.candidates import reach_ratio
+
+    basis = _basis()
+    cands = make_candidates(basis, 2.0, 6.0, CandidateConfig(grid=(5, 4), arc=(0, 0), offsets_deg=((0.0, 0.0),)))
+    grid = cands.kind == "grid"
+    render, score, value = _objective((0.13, 0.0), [0.1, 0.0, 1.0])
+    reach = np.full(len(basis), 1e-3)  # every grid position is farther than that from every camera
+    from server.pipeline.candidates import with_captured
+
+    cands = with_captured(cands, basis)
+    assert (reach_ratio(cands.cam_from_world[:grid.sum()], basis, reach) > 1).all()
+    ev = Evaluator(render, score, batch_size=8, size=(4, 4), reach=lambda p: reach_ratio(p, basis, reach))
+    found = search(cands, ev, top_k=3, refine_budget=24, refine_step=5e-4)
+    pool = found.pool
+    assert found.top and all(pool.kind[i] == "refine" and pool.valid[i] for i in found.top)
+    assert (pool.reach[found.top] <= 1).all()  # turns in place and steps within the reach of a captured camera
+    assert pool.overall[found.best] >= pool.overall[found.grid_best]  # never worse than the best captured pose

@@ -46,6 +46,10 @@ class CandidateConfig:
     # centres' distance (the mean orientation for a forward-facing capture, turned towards the subject for a converging
     # one, so candidates stay inside the basis frusta); "mean" = the mean orientation everywhere (the thesis)
     orientation: str = "local"
+    # how far from its nearest captured camera a candidate may stand, as a multiple of that camera's render reach
+    # (``render_reach``: LLFF's sampling bound, the nearest content moving at most one plane's worth of pixels per
+    # plane); beyond it a rendering is extrapolated, not a view, and the candidate is not ranked. None = no limit
+    reach: float | None = 1.0
 
     @property
     def count(self) -> int:
@@ -305,6 +309,27 @@ def with_captured(candidates: CandidateSet, basis_cam_from_world: np.ndarray) ->
                         candidates.mean_cam_from_world, candidates.grid_x, candidates.grid_y, candidates.arc_angles_deg,
                         candidates.arc_heights, candidates.focus_depth, candidates.subject_world, candidates.step,
                         dict(candidates.extra, captured=n))
+
+
+def render_reach(near_depths: np.ndarray, focal_px: np.ndarray, planes: int) -> np.ndarray:
+    """(V,) how far each captured camera's MPI renders faithfully, scene units: LLFF's prescriptive bound (Mildenhall
+    et al. 2019) read the other way round. An MPI of D planes renders the views from which its nearest content moves
+    at most D pixels, i.e. from within ``D * z_near / f`` of its camera (``near_depths`` = each view's near bound,
+    ``focal_px`` = its focal length at the MPI's resolution)."""
+    near = np.asarray(near_depths, dtype=np.float64)
+    f = np.asarray(focal_px, dtype=np.float64)
+    if near.shape != f.shape or (near <= 0).any() or (f <= 0).any() or planes < 1:
+        raise ValueError("render_reach needs positive near depths and focal lengths, one each per view, and planes >= 1")
+    return planes * near / f
+
+
+def reach_ratio(cam_from_world: np.ndarray, basis_cam_from_world: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """(N,) each pose's distance to a captured camera over that camera's reach, at the camera it is best placed for:
+    <= 1 means some MPI renders the pose within LLFF's bound."""
+    c = camera_center(np.asarray(cam_from_world, dtype=np.float64)).reshape(-1, 3)
+    b = camera_center(np.asarray(basis_cam_from_world, dtype=np.float64)).reshape(-1, 3)
+    d = np.linalg.norm(c[:, None] - b[None], axis=-1)
+    return (d / np.asarray(reach, dtype=np.float64)[None]).min(axis=1)
 
 
 def capture_extent(basis_cam_from_world: np.ndarray) -> float:

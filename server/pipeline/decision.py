@@ -35,12 +35,15 @@ class Decision:
     sigma: float  # standard error of that difference
     threshold: float  # what the gain had to exceed
     unreliable: bool = False  # no move could be rendered faithfully (its MPIs disagree), whatever its gain
+    out_of_reach: bool = False  # no move stands within the renderer's reach of the captured cameras (nothing to weigh)
 
     def to_json(self) -> dict:
         doc = {"mean": round(float(self.gain), 6), "sigma": round(float(self.sigma), 6),
                "threshold": round(float(self.threshold), 6)}
         if self.unreliable:
             doc["unreliable"] = True
+        if self.out_of_reach:
+            doc["out_of_reach"] = True
         return doc
 
 
@@ -73,6 +76,10 @@ def _words(name: str) -> str:
 def why(decision: Decision, move_attrs: dict, kept_attrs: dict, move_framing: dict | None,
         kept_framing: dict | None, photo_label: str, offset_text: str = "") -> str:
     """One sentence for the report: what the move changes (attributes and the subject's framing), or why not."""
+    if decision.decision == KEEP_PHOTO and decision.out_of_reach:
+        return (f"{photo_label} is the best view found: no other viewpoint lies within the renderer's reach of your "
+                f"photos (your capture is sparser than the views it would need; take more photos, closer together, "
+                f"where you would like Vantage to look).")
     if decision.decision == KEEP_PHOTO and decision.unreliable:
         return (f"{photo_label} is already the best view found: no view the renderer shows faithfully beats it "
                 f"(the best-scoring moves are ghosted or smeared renderings).")

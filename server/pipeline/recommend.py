@@ -38,7 +38,8 @@ from server.pipeline import sfm_quality
 from server.pipeline.aesthetics import Assessment, rating_from_overall
 from server.pipeline.aesthetics.viewpoint import ViewpointConfig
 from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, CandidateConfig, capture_extent,
-                                        field_of_view_deg, focus_depth, make_candidates, with_captured)
+                                        field_of_view_deg, focus_depth, make_candidates, reach_ratio, render_reach,
+                                        with_captured)
 from server.pipeline.decision import KEEP_PHOTO, MOVE, Decision, DecisionConfig, decide, why
 from server.pipeline.result import basis_entry, pose_entry
 from server.pipeline.geometry import camera_center, rotation_error_deg
@@ -480,7 +481,8 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         reliability: dict = {}
         verdict = Decision(KEEP_PHOTO, 0.0, 0.0, 0.0)
         best_rgb = kept_rgb = scene.load_image(best)
-        n_rendered, n_skipped, refine_gain, grid_best, mpi_info = 0, 0, 0.0, best, None
+        n_rendered, n_skipped, n_beyond, refine_gain, grid_best, mpi_info = 0, 0, 0, 0.0, best, None
+        reach = None
         estimate = None
         n_geometry = 0
     else:
@@ -513,6 +515,11 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         stages.seconds["mpi"] = time.perf_counter() - t0
         stages.report("mpi", 1.0)
         w_mpi, h_mpi = mpis.size(0)
+        reach = None  # per captured camera: how far from it its MPI renders faithfully (LLFF's bound)
+        if config.reach is not None:
+            focal = [v.camera.K[0, 0] * mpis.size(i)[0] / v.camera.width for i, v in enumerate(scene.views)]
+            near_depths = [scene.view_bounds(i).near for i in range(len(scene.views))]
+            reach = float(config.reach) * render_reach(np.array(near_depths), np.array(focal), mpis.planes)
         mpi_info = {"planes": mpis.planes, "from_cache": bool(mpis.from_cache), "key": mpis.key[:20],
                     "width": w_mpi, "height": h_mpi, "max_side": max_side, "cache_over_cap": room}
 
@@ -530,12 +537,14 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         geometry = with_captured(geometry, basis_poses)  # the captured poses, rendered like any other candidate
         n_geometry = len(geometry)
         evaluator = Evaluator(render, score_view, batch_size=16, progress=stages.report, cancel=stages._cancel,
-                              precheck=precheck if precheck_coverage else None, size=(sw, sh), pose_term=pose_term)
+                              precheck=precheck if precheck_coverage else None, size=(sw, sh), pose_term=pose_term,
+                              reach=None if reach is None else (lambda poses: reach_ratio(poses, basis_poses, reach)))
         bar = _bar(len(geometry), "render+score", show_progress)
         try:
             found = search(geometry, evaluator, top_k=top_k, refine_seeds=refine_seeds, refine_budget=refine_budget,
                            bar=bar, refine_bar=lambda: (bar.close(), _bar(refine_budget, "refine", show_progress))[1],
-                           min_distance=min_distance, min_angle_deg=TOP_MIN_ANGLE_DEG)
+                           min_distance=min_distance, min_angle_deg=TOP_MIN_ANGLE_DEG,
+                           refine_step=None if reach is None else min(geometry.step / 2, 0.5 * float(np.median(reach))))
         finally:
             bar.close()
         stages.seconds["render"] += evaluator.seconds.get("render", 0.0)
@@ -543,7 +552,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         stages.seconds["refine"] += evaluator.seconds.get("refine", 0.0)
         pool, grid_best = found.pool, found.grid_best
         refine_gain = found.refine_gain
-        n_rendered, n_skipped = evaluator.renders, evaluator.skipped
+        n_rendered, n_skipped, n_beyond = evaluator.renders, evaluator.skipped, evaluator.beyond_reach
 
         # ---- the decision: reliable finalists scored again under jitter, the best move against the best captured pose
         t0 = time.perf_counter()
@@ -556,13 +565,18 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         stages.seconds["decide"] = time.perf_counter() - t0
         reliable = [i for i in moves if reliability[i]["reliable"]]
         top = sorted(reliable, key=lambda i: -stats[i][0]) or sorted(moves, key=lambda i: -stats[i][0])
-        best = top[0]
-        if len(captured):
+        if len(captured) and not top:  # no move within the renderer's reach: the best captured pose is the answer
+            kept = max((int(i) for i in captured), key=lambda i: stats[i][0])
+            best, top = kept, [kept]
+            verdict = Decision(KEEP_PHOTO, 0.0, 0.0, 0.0, out_of_reach=True)
+        elif len(captured):
+            best = top[0]
             kept = max((int(i) for i in captured), key=lambda i: stats[i][0])
             verdict = decide(samples[best], samples[kept], decision_config)
             if not reliable:  # nothing the renderer can show faithfully is worth walking to
                 verdict = Decision(KEEP_PHOTO, verdict.gain, verdict.sigma, verdict.threshold, unreliable=True)
         else:  # no captured pose rendered in full (cannot happen with own-pose coverage ~1; kept for safety)
+            best = top[0]
             kept, verdict = best, Decision(MOVE, 0.0, 0.0, 0.0)
         t0 = time.perf_counter()
         shown_cam = ref.scaled(*working_size(ref.width, ref.height, max_side))  # above the MPIs' size adds no detail
@@ -625,6 +639,7 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
                                  yaw_deg=round(float(pool.yaw_deg[i]), 4), pitch_deg=round(float(pool.pitch_deg[i]), 4),
                                  rating=None if pool.assessments[i] is None else int(pool.assessments[i].rating),
                                  rendered=pool.assessments[i] is not None,
+                                 reach=None if pool.reach is None else round(float(pool.reach[i]), 4),
                                  subject_term=None if pool.term is None else round(float(pool.term[i]), 6))
                  for i in range(len(pool))]
     grid_best_score = float(pool.overall[grid_best])
@@ -634,7 +649,11 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
         "input": str(input_path), "how": how, "scene": summary(scene), "views": len(scene.views),
         "units": scene.units, "no_synthesis": bool(no_synthesis),
         "candidates": int(len(pool)), "candidates_rendered": int(n_rendered),
-        "coverage_prechecked_invalid": int(n_skipped), "valid_candidates": int(pool.valid.sum()),
+        "coverage_prechecked_invalid": int(n_skipped), "beyond_reach": int(n_beyond),
+        "valid_candidates": int(pool.valid.sum()),
+        "reach": None if no_synthesis or reach is None else
+        {"factor": float(config.reach), "median": round(float(np.median(reach)), 6),
+         "min": round(float(reach.min()), 6), "max": round(float(reach.max()), 6)},
         "captured_candidates": int((pool.kind == KIND_BASIS).sum()),
         "offsets_deg": geometry.extra.get("offsets_deg"),
         "refine_renders": int(len(pool) - n_geometry) if not no_synthesis else 0,

@@ -2,8 +2,10 @@
 
 The search knows nothing about MPIs or models: it gets ``render(poses) -> (rgb, coverage)`` and
 ``score(images) -> [Assessment]`` callables, so it can be driven by the real renderer and scorer, or by anything else
-with the same shapes. A candidate is *valid* only when its rendering's mean coverage is at least ``MIN_COVERAGE``;
-invalid ones are kept (and reported) but never recommended. Refinement keeps the best pose seen, so its result is
+with the same shapes. A candidate is *valid* only when its rendering's mean coverage is at least ``MIN_COVERAGE``
+and it stands within the renderer's reach of a captured camera (``candidates.reach_ratio`` <= 1: beyond it a
+rendering is an extrapolation, so it is not rendered in full nor ranked); invalid ones are kept (and reported) but
+never recommended. Refinement keeps the best pose seen, so its result is
 never worse than the grid's best.
 """
 from __future__ import annotations
@@ -45,6 +47,7 @@ class Evaluated:
     pitch_deg: np.ndarray
     min_coverage: float = MIN_COVERAGE
     term: np.ndarray | None = None  # (N,) added to each image score: what the pose itself adds (the subject's framing)
+    reach: np.ndarray | None = None  # (N,) distance to a captured camera over its render reach; valid only where <= 1
 
     @property
     def overall(self) -> np.ndarray:
@@ -59,7 +62,11 @@ class Evaluated:
 
     @property
     def valid(self) -> np.ndarray:
-        return (self.coverage >= self.min_coverage) & self.rendered
+        return (self.coverage >= self.min_coverage) & self.rendered & self.within_reach
+
+    @property
+    def within_reach(self) -> np.ndarray:
+        return np.ones(len(self), bool) if self.reach is None else self.reach <= 1.0
 
     def __len__(self) -> int:
         return len(self.cam_from_world)
@@ -71,10 +78,15 @@ class Evaluated:
                          np.concatenate([self.cell, other.cell]), np.concatenate([self.yaw_deg, other.yaw_deg]),
                          np.concatenate([self.pitch_deg, other.pitch_deg]), self.min_coverage,
                          None if self.term is None and other.term is None else
-                         np.concatenate([self._terms(), other._terms()]))
+                         np.concatenate([self._terms(), other._terms()]),
+                         None if self.reach is None and other.reach is None else
+                         np.concatenate([self._reaches(), other._reaches()]))
 
     def _terms(self) -> np.ndarray:
         return np.zeros(len(self)) if self.term is None else self.term
+
+    def _reaches(self) -> np.ndarray:
+        return np.zeros(len(self)) if self.reach is None else self.reach
 
 
 @dataclass
@@ -83,7 +95,9 @@ class Evaluator:
 
     With ``precheck`` (poses -> mean coverage of a cheap low-resolution rendering), poses whose coverage is already
     below ``min_coverage - precheck_margin`` there are marked invalid without the full rendering and scoring; their
-    coverage is the pre-check's and their assessment None.
+    coverage is the pre-check's and their assessment None. With ``reach`` (poses -> ``candidates.reach_ratio``), poses
+    beyond the renderer's reach (ratio > 1) are not rendered in full either (the pre-check still measures their
+    coverage; without one it is NaN, not measured).
     """
 
     render: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # (B,3,4) -> rgb (B,h,w,3) uint8, coverage (B,h,w)
@@ -96,9 +110,11 @@ class Evaluator:
     precheck_margin: float = 0.02
     size: tuple[int, int] | None = None  # (width, height) of the renderings, for the thumbnails of skipped poses
     pose_term: Callable[[np.ndarray], np.ndarray] | None = None  # (B,3,4) -> (B,) added to the image scores
+    reach: Callable[[np.ndarray], np.ndarray] | None = None  # (B,3,4) -> (B,) reach ratio; > 1 is not rendered
     seconds: dict = field(default_factory=dict)
     renders: int = 0  # full renderings
     skipped: int = 0  # poses the pre-check made invalid
+    beyond_reach: int = 0  # poses not rendered because they stand beyond the renderer's reach (and were covered)
 
     def _tick(self, key: str, t0: float) -> None:
         self.seconds[key] = self.seconds.get(key, 0.0) + time.perf_counter() - t0
@@ -108,6 +124,12 @@ class Evaluator:
         if self.pose_term is None:
             return None
         return np.asarray(self.pose_term(np.asarray(poses, dtype=np.float64)), dtype=np.float64).reshape(len(poses))
+
+    def reach_of(self, poses: np.ndarray) -> np.ndarray | None:
+        """Each pose's reach ratio (None without a ``reach``): pure geometry, so no rendering."""
+        if self.reach is None:
+            return None
+        return np.asarray(self.reach(np.asarray(poses, dtype=np.float64)), dtype=np.float64).reshape(len(poses))
 
     def check_cancel(self) -> None:
         if self.cancel is not None and self.cancel():
@@ -133,6 +155,12 @@ class Evaluator:
                 coverage[idx] = low
                 keep = idx[low >= self.min_coverage - self.precheck_margin]
                 self.skipped += len(idx) - len(keep)
+            reach = self.reach_of(poses[keep]) if len(keep) else None
+            if reach is not None:
+                self.beyond_reach += int((reach > 1.0).sum())
+                if self.precheck is None:
+                    coverage[keep[reach > 1.0]] = np.nan  # not measured: no rendering at all
+                keep = keep[reach <= 1.0]
             if len(keep):
                 t0 = time.perf_counter()
                 rgb, cov = self.render(poses[keep])
@@ -162,7 +190,8 @@ def evaluate_candidates(candidates: CandidateSet, evaluator: Evaluator, bar=None
     coverage, assessments, rgb = evaluator(candidates.cam_from_world, "render", "score", stage="render", bar=bar)
     return Evaluated(candidates.cam_from_world.copy(), coverage, assessments, rgb, candidates.kind.copy(),
                      candidates.cell.copy(), candidates.yaw_deg.copy(), candidates.pitch_deg.copy(),
-                     evaluator.min_coverage, evaluator.term(candidates.cam_from_world))
+                     evaluator.min_coverage, evaluator.term(candidates.cam_from_world),
+                     evaluator.reach_of(candidates.cam_from_world))
 
 
 def _same_place(a: np.ndarray, b: np.ndarray, dist: float, angle_deg: float) -> bool:
@@ -224,7 +253,7 @@ def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: 
         n = len(poses)
         ev = Evaluated(poses, coverage, assessments, rgb, np.array([KIND_REFINE] * n), -np.ones((n, 2), int),
                        np.array([m[0] for m in moves], float), np.array([m[1] for m in moves], float),
-                       evaluator.min_coverage, evaluator.term(poses))
+                       evaluator.min_coverage, evaluator.term(poses), evaluator.reach_of(poses))
         out = ev if out is None else out.concat(ev)
         scores = np.where(ev.valid, ev.overall, -np.inf)
         owner = np.array(owner)
@@ -247,9 +276,9 @@ def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: 
 class SearchResult:
     pool: Evaluated  # the candidates first (in CandidateSet order), then the refinement renders
     n_candidates: int
-    best: int  # index into pool
-    grid_best: int  # the best valid candidate before refinement
-    top: list[int]
+    best: int  # index into pool (-1 when no move is valid)
+    grid_best: int  # the best valid candidate before refinement (a captured pose when no move was valid)
+    top: list[int]  # valid moves, best first; empty when none stands within reach and covered
     refine_gain: float  # best score after refinement minus the grid's best (>= 0)
 
     @property
@@ -259,35 +288,44 @@ class SearchResult:
 
 def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refine_seeds: int = 3,
            refine_rounds: int = 3, refine_budget: int = 48, refine_step_deg: float | None = None,
-           bar=None, refine_bar=None, min_distance: float | None = None, min_angle_deg: float = 2.5) -> SearchResult:
+           bar=None, refine_bar=None, min_distance: float | None = None, min_angle_deg: float = 2.5,
+           refine_step: float | None = None) -> SearchResult:
     """Render + score every candidate, refine around the best ``refine_seeds`` distinct ones, pick the top-k.
 
     Top-k are diverse: no two closer than ``min_distance`` (default half the grid step) with orientations within
     ``min_angle_deg``. Candidates of kind "basis" (the captured poses, rendered like any other) take part in the
-    ranking and seed refinement, but ``top`` lists moves only: they are what the decision weighs against them."""
+    ranking and seed refinement, but ``top`` lists moves only: they are what the decision weighs against them. When no
+    move is valid (all beyond the renderer's reach, say, for a capture much sparser than LLFF's rule), refinement
+    starts from the captured poses; if it finds none either, ``top`` is empty. ``refine_step`` (default half the grid
+    step) is the refinement's first move."""
     pool = evaluate_candidates(candidates, evaluator, bar=bar)
     n = len(pool)
     if not pool.valid.any():
         raise NoValidCandidate(
-            f"no candidate view is fully covered by the basis views (best coverage {pool.coverage.max():.3f} < "
+            f"no candidate view is fully covered by the basis views (best coverage {np.nanmax(pool.coverage):.3f} < "
             f"{evaluator.min_coverage}); capture more overlapping views, or use --margin 0 or --no-synthesis")
     min_distance = 0.5 * candidates.step if min_distance is None else float(min_distance)
     distinct = top_indices(pool, max(top_k, refine_seeds), min_distance, min_angle_deg)
     moves = candidates.kind != KIND_BASIS
-    if not (pool.valid & moves).any():
+    refining = refine_seeds > 0 and refine_budget > 0
+    # moves that are covered but stand beyond the renderer's reach: the capture is sparse, not the candidates wrong;
+    # refinement then looks near the captured poses (a move may still be found there)
+    sparse = (~(pool.coverage < pool.min_coverage) & ~pool.within_reach & moves).any()  # NaN: not measured
+    if not (pool.valid & moves).any() and not (refining and sparse):
         raise NoValidCandidate("no candidate view is fully covered by the basis views, except the captured poses "
                                "themselves; capture more overlapping views, or use --margin 0 or --no-synthesis")
-    grid_best = top_indices(pool, 1, min_distance, min_angle_deg, among=moves)[0]
+    grid_best = top_indices(pool, 1, min_distance, min_angle_deg, among=moves if (pool.valid & moves).any() else None)[0]
     if refine_step_deg is None:
         offsets = np.abs(np.concatenate([candidates.yaw_deg[candidates.kind == "grid"],
                                          candidates.pitch_deg[candidates.kind == "grid"]]))
         offsets = offsets[offsets > 0]
         refine_step_deg = float(offsets.min()) / 2 if len(offsets) else 2.5
     axes = candidates.mean_cam_from_world[:2, :3]  # world directions of the mean camera's x and y
-    if refine_seeds > 0 and refine_budget > 0:
+    if refining:
         rbar = refine_bar() if callable(refine_bar) else refine_bar  # a factory: the bar starts when refining does
+        first_step = candidates.step / 2 if refine_step is None else float(refine_step)
         try:
-            extra = refine(distinct[:refine_seeds], pool, evaluator, axes, candidates.step / 2, refine_step_deg,
+            extra = refine(distinct[:refine_seeds], pool, evaluator, axes, first_step, refine_step_deg,
                            refine_rounds, refine_budget, bar=rbar)
         finally:
             if rbar is not None and rbar is not refine_bar:
@@ -296,8 +334,10 @@ def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refin
     is_move = pool.kind != KIND_BASIS
     top = top_indices(pool, top_k, min_distance, min_angle_deg, among=is_move)
     scores = np.where(pool.valid & is_move, pool.overall, -np.inf)
+    if not top:
+        return SearchResult(pool, n, -1, grid_best, [], 0.0)
     best = int(np.argmax(scores))
     assert top[0] == best or scores[top[0]] == scores[best]
-    gain = float(scores[best] - scores[grid_best])
-    assert gain >= 0
+    gain = float(scores[best] - pool.overall[grid_best])
+    assert gain >= 0 or not is_move[grid_best]  # against a captured pose (no move valid before refining) it may be < 0
     return SearchResult(pool, n, top[0], grid_best, top, gain)
