@@ -160,7 +160,7 @@ def legend(width: int) -> np.ndarray:
     w, _ = _text(img, "recommended pose", (x + 22, 18), 0.4)
     x += 40 + w
     _hatch(img[5:21, x:x + 18])
-    _text(img, "no valid candidate (coverage < 0.97)", (x + 24, 18), 0.4)
+    _text(img, "no valid candidate (holes, or beyond the renderer's reach)", (x + 24, 18), 0.4)
     # why the star may sit off the brightest cell: the heat-map shows the first pass, the star the decision
     why = np.full((34, width, 3), BG, np.uint8)
     for k, line in enumerate(STAR_NOTE):

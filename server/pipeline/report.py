@@ -159,7 +159,7 @@ def render_report(doc: dict, *, heatmap: np.ndarray, best: np.ndarray, best_basi
  <div><b>{_fmt(b['overall'])}</b><span class=muted>best move, photo score ({b['rating']}/10)</span></div>
  <div><b>{_fmt(bb['overall'])}</b><span class=muted>photo {photo_no}, photo score ({bb['rating']}/10)</span></div>
  <div><b>{'–' if gain is None else f'{gain:+.4f}'}</b><span class=muted>gain from local refinement</span></div>
- <div><b>{s.get('valid_candidates', '–')} / {s.get('candidates', s.get('candidates_rendered', '–'))}</b><span class=muted>valid / all candidates ({s.get('candidates_rendered', '–')} fully rendered, {s.get('captured_candidates', 0)} of them your poses)</span></div>
+ <div><b>{s.get('valid_candidates', '–')} / {s.get('candidates', s.get('candidates_rendered', '–'))}</b><span class=muted>valid / all candidates ({s.get('candidates_rendered', '–')} fully rendered, {s.get('captured_candidates', 0)} of them your poses; {s.get('beyond_reach', 0)} beyond the renderer's reach of your photos, not ranked)</span></div>
  <div><b>{_fmt(total, 1)} s</b><span class=muted>total time</span></div>
 </div>
 
