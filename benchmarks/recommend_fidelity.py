@@ -138,6 +138,11 @@ def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
     resolution_offset = float(np.mean([f[-1] - np.mean(f[:shifts]) for f in finalists]))
     spread = float(truth.std())
     true_pick_rank = int((truth > truth[j]).sum()) + 1
+    # does the ranking follow distance to the captures (render_bias's distance_spearman), and does the truth?
+    captured = np.array([c["cam_from_world"] for c in doc["candidates"] if c["kind"] == "basis"])
+    dist = np.linalg.norm(camera_center(poses[is_move])[:, None] - camera_center(captured)[None], axis=-1).min(1)
+    dist_rendered = float(spearmanr(rendered[is_move], dist)[0]) if is_move.sum() > 2 else float("nan")
+    dist_true = float(spearmanr(truth[is_move], dist)[0]) if is_move.sum() > 2 else float("nan")
     return {
         "seed": seed, "capture_offset_m": np.round(offset[:2], 3).tolist(), "candidates": len(cands),
         "spearman": round(float(spearmanr(rendered, truth)[0]), 4), "regret": round(regret, 5),
@@ -149,7 +154,8 @@ def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
         "pick_distance_to_true_best": round(float(np.linalg.norm(camera_center(poses[j]) -
                                                                   camera_center(poses[int(np.argmax(truth))]))), 4),
         "recommend_seconds": doc["summary"]["total_seconds"], "seconds": round(time.perf_counter() - t0, 1),
-        "captured_views": doc["summary"]["views"], "_true_best_pose": poses[int(np.argmax(truth))].tolist(),
+        "captured_views": doc["summary"]["views"], "beyond_reach": doc["summary"].get("beyond_reach"),
+        "distance_spearman_rendered": round(dist_rendered, 4), "distance_spearman_true": round(dist_true, 4), "_true_best_pose": poses[int(np.argmax(truth))].tolist(),
         "_climbed": climb_truth(world, objective, K, sw, sh, poses[int(np.argmax(truth))], subject_terms(doc, objective, K, sw, sh)).tolist()
         if seed == KEEP_SEED else None,
     }

@@ -33,6 +33,9 @@ class Panel:
     best: tuple[float, float] | None = None  # axis coordinates of the best pose, drawn as a red star
     x_fmt: str = "{:+.2f}"
     y_fmt: str = "{:+.2f}"
+    # (M,) the captured poses' own (rendered) scores: their dots are filled with that colour (NaN: white); on a sparse
+    # capture, where few grid cells are within the renderer's reach, they are most of what the map can show
+    point_values: np.ndarray | None = None
 
 
 def colormap(values01: np.ndarray) -> np.ndarray:
@@ -116,11 +119,16 @@ def draw_panel(panel: Panel, vmin: float, vmax: float, cell: int = 56) -> np.nda
     def inside(px, py):  # markers are drawn only inside the plotting area
         return left <= px < left + cols * cell and top <= py < top + rows * cell
     if panel.points is not None:
-        for x, y in np.asarray(panel.points).reshape(-1, 2):
+        points = np.asarray(panel.points).reshape(-1, 2)
+        fill = (np.full(len(points), np.nan) if panel.point_values is None
+                else np.asarray(panel.point_values, dtype=np.float64).reshape(len(points)))
+        for (x, y), v in zip(points, fill):
             px, py = _axis_to_px(x, xs, left, cell), _axis_to_px(y, ys, top, cell)
             if inside(px, py):
-                cv2.circle(img, (int(round(px)), int(round(py))), 5, (0, 0, 0), -1, cv2.LINE_AA)
-                cv2.circle(img, (int(round(px)), int(round(py))), 3, (255, 255, 255), -1, cv2.LINE_AA)
+                colour = (255, 255, 255) if not np.isfinite(v) else tuple(int(c) for c in colormap((v - vmin) / span))
+                radius = 3 if not np.isfinite(v) else 5
+                cv2.circle(img, (int(round(px)), int(round(py))), radius + 2, (0, 0, 0), -1, cv2.LINE_AA)
+                cv2.circle(img, (int(round(px)), int(round(py))), radius, colour, -1, cv2.LINE_AA)
     if panel.best is not None:
         px, py = _axis_to_px(panel.best[0], xs, left, cell), _axis_to_px(panel.best[1], ys, top, cell)
         if inside(px, py):
@@ -154,7 +162,7 @@ def legend(width: int) -> np.ndarray:
     x = 10
     cv2.circle(img, (x + 5, 13), 5, (0, 0, 0), -1, cv2.LINE_AA)
     cv2.circle(img, (x + 5, 13), 3, (255, 255, 255), -1, cv2.LINE_AA)
-    w, _ = _text(img, "basis view", (x + 16, 18), 0.4)
+    w, _ = _text(img, "your photo's pose (filled: its rendering's score)", (x + 16, 18), 0.4)
     x += 30 + w
     _star(img, (x + 8, 13), 9, BEST)
     w, _ = _text(img, "recommended pose", (x + 22, 18), 0.4)
@@ -170,7 +178,9 @@ def legend(width: int) -> np.ndarray:
 
 def heatmap_image(panels: list[Panel], cell: int = 56) -> np.ndarray:
     """Panels side by side sharing one colour scale, a colour bar and a legend; RGB uint8."""
-    finite = np.concatenate([np.asarray(p.values, dtype=np.float64).ravel() for p in panels])
+    finite = np.concatenate([np.asarray(p.values, dtype=np.float64).ravel() for p in panels]
+                            + [np.asarray(p.point_values, dtype=np.float64).ravel() for p in panels
+                               if p.point_values is not None])
     finite = finite[np.isfinite(finite)]
     vmin, vmax = (float(finite.min()), float(finite.max())) if len(finite) else (0.0, 1.0)
     if vmax - vmin < 1e-6:

@@ -786,6 +786,9 @@ def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int
     basis_xy = geometry.grid_coordinates(basis_poses)
     panels = []
     kind = pool.kind
+    captured = np.nonzero(kind == KIND_BASIS)[0]  # the captured poses, in view order, as rendered and scored
+    captured_values = (np.where(pool.valid[captured], pool.overall[captured], np.nan)
+                       if len(captured) == len(basis_poses) else None)
     if (kind == KIND_GRID).any():
         values = np.full((ny, nx), np.nan)
         for i in np.nonzero((kind == KIND_GRID) & pool.valid)[0]:
@@ -793,7 +796,7 @@ def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int
             if not np.isfinite(values[r, c]) or pool.overall[i] > values[r, c]:
                 values[r, c] = pool.overall[i]
         panels.append(Panel(values, geometry.grid_x, geometry.grid_y, "score over the grid (mean camera frame)",
-                            "x (right)", "y (down)", basis_xy, best_xy))
+                            "x (right)", "y (down)", basis_xy, best_xy, point_values=captured_values))
     elif (kind == KIND_BASIS).any():  # --no-synthesis: the basis views binned onto the grid
         values = np.full((ny, nx), np.nan)
         for i in range(len(pool)):
