@@ -36,3 +36,12 @@ def test_why_names_the_photo_or_the_reasons():
     text = why(move, {"symmetry": 0.8}, {"symmetry": 0.1}, {"placement": 0.9, "size": 0.2, "cuts": False},
                {"placement": 0.1, "size": 0.2, "cuts": True}, "your photo 3", "(0.20m right of it)")
     assert "whole subject" in text and "symmetry" in text and "0.20m right" in text and "+0.100" in text
+
+
+def test_out_of_reach_keeps_the_photo_and_says_to_capture_closer_together():
+    from server.pipeline.decision import Decision
+
+    d = Decision(KEEP_PHOTO, 0.0, 0.0, 0.0, out_of_reach=True)
+    assert d.to_json()["out_of_reach"] is True and "unreliable" not in d.to_json()
+    text = why(d, {}, {}, None, None, "your photo 3 (a.jpg)")
+    assert text.startswith("your photo 3 (a.jpg) is the best view found") and "closer together" in text
