@@ -13,7 +13,7 @@ from guidance.align import align_poses
 from server.cli import main as cli_main
 from server.commands.poses import refinement_line
 from server.errors import VantageError
-from server.pipeline import poses as poses_module
+from server.pipeline import pose_refinement  # (owns the REFINE_* settings)
 from server.pipeline.geometry import (camera_center, mean_camera_spacing, perturb_poses, project, rotation_about_axis,
                                       rotation_error_deg)
 from server.pipeline.poses import shift_record, triangulate_known_poses
@@ -125,16 +125,16 @@ def test_a_lens_the_scene_does_not_know_is_fitted_not_absorbed_into_the_poses(tr
         path = scene.image_path(i)
         cv2.imwrite(str(path), _radially_distorted(cv2.imread(str(path)), view.camera.K, 0.05))
     T = np.stack([v.cam_from_world for v in scene.views])  # (as read back from scene.json)
-    monkeypatch.setattr(poses_module, "REFINE_UPSAMPLE_BELOW", 0)  # features at the photos' size: 3x faster here
-    monkeypatch.setattr(poses_module, "REFINE_FREE_RADIAL", False)
-    monkeypatch.setattr(poses_module, "REFINE_ROUNDS", 1)
+    monkeypatch.setattr(pose_refinement, "REFINE_UPSAMPLE_BELOW", 0)  # features at the photos' size: 3x faster here
+    monkeypatch.setattr(pose_refinement, "REFINE_FREE_RADIAL", False)
+    monkeypatch.setattr(pose_refinement, "REFINE_ROUNDS", 1)
     out = triangulate_known_poses(scene, tmp_path / "pinhole", refine=True)
     ref = out.extra["known_pose_triangulation"]["refinement"]
     assert ref["proposed"]["refined_turn_deg_median"] > 0.1  # the lens went into the poses
     assert ref["kept"] is False and ref["anchor_gain_db"] < -ref["anchor_allowed_loss_db"]  # far from the given poses
     assert np.array_equal(np.stack([v.cam_from_world for v in out.views]), T)
-    monkeypatch.setattr(poses_module, "REFINE_FREE_RADIAL", True)
-    monkeypatch.setattr(poses_module, "REFINE_ROUNDS", 2)
+    monkeypatch.setattr(pose_refinement, "REFINE_FREE_RADIAL", True)
+    monkeypatch.setattr(pose_refinement, "REFINE_ROUNDS", 2)
     out = triangulate_known_poses(scene, tmp_path / "radial", refine=True)
     ref = out.extra["known_pose_triangulation"]["refinement"]
     assert ref["lens"]["fitted_params"][0][0] == pytest.approx(0.05, rel=0.2)
