@@ -118,10 +118,13 @@ def _has_bounds(scene: Scene) -> bool:
 
 
 def load_input(input_path, images: str | None = None, cache_dir: Path | None = None, device=None,
-               show_progress: bool = True, accept_unreliable_poses: bool = False) -> tuple[Scene, str]:
+               show_progress: bool = True, accept_unreliable_poses: bool = False, *,
+               progress: Callable[[str, float], None] | None = None,
+               cancel: Callable[[], bool] | None = None) -> tuple[Scene, str]:
     """The scene for INPUT (a scene folder / scene.json, an importable capture, a folder of photos or a video), with
     depth bounds; and a word for how it was obtained ("scene" | "import" | "poses"). Poses that failed their quality
-    checks raise UnreliablePoses (exit code 3) unless ``accept_unreliable_poses``."""
+    checks raise UnreliablePoses (exit code 3) unless ``accept_unreliable_poses``. Structure from motion reports
+    ``progress("poses", fraction)`` and stops with Cancelled when ``cancel()`` says so."""
     path = Path(input_path)
     if not path.exists():
         raise VantageError(f"{path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
@@ -144,7 +147,7 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
             from server.pipeline.video import is_video
 
             if is_video(path):
-                scene = _poses_from_video(path, cache_dir / "poses", show_progress)
+                scene = _poses_from_video(path, cache_dir / "poses", show_progress, progress, cancel)
                 how = "poses"
             elif path.is_file():
                 raise VantageError(f"{path} is neither a scene.json, a capture nor a video; give a folder or a video")
@@ -157,7 +160,8 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
                 if len(photos) < MIN_VIEWS:
                     raise VantageError(f"only {len(photos)} photo(s) in {photos[0].parent}; at least {MIN_VIEWS} overlapping "
                                        f"views are needed (30-40 on a grid is best)")
-                scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", device, show_progress)
+                scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", device, show_progress,
+                                           progress, cancel)
                 how = "poses"
     sfm_quality.require_reliable(scene.extra, accept_unreliable_poses)
     if len(scene.views) < MIN_VIEWS:
@@ -175,18 +179,26 @@ def _is_scene_json(path: Path) -> bool:
         return False
 
 
-def _poses_from_video(video: Path, out: Path, show_progress: bool) -> Scene:
+def _sfm_progress(progress):
+    """SfM's (stage, fraction) as the recommendation's "poses" stage."""
+    return None if progress is None else (lambda _stage, fraction: progress("poses", fraction))
+
+
+def _poses_from_video(video: Path, out: Path, show_progress: bool, progress=None, cancel=None) -> Scene:
     """Structure from motion on a video's chosen frames, cached on the video's name, size and time."""
     from server.pipeline.poses import estimate_poses_from_video
 
-    return _cached_sfm(out, "video:" + _fingerprint([video]), lambda: estimate_poses_from_video(video, out))
+    return _cached_sfm(out, "video:" + _fingerprint([video]), lambda: estimate_poses_from_video(
+        video, out, progress=_sfm_progress(progress), cancel=cancel, show_progress=show_progress))
 
 
-def _poses_from_photos(folder: Path, photos: list[Path], out: Path, device, show_progress: bool) -> Scene:
+def _poses_from_photos(folder: Path, photos: list[Path], out: Path, device, show_progress: bool, progress=None,
+                       cancel=None) -> Scene:
     """Structure from motion on a folder of photos, cached on the photos' names, sizes and times."""
     from server.pipeline.poses import estimate_poses
 
-    return _cached_sfm(out, _fingerprint(photos), lambda: estimate_poses(folder, out))
+    return _cached_sfm(out, _fingerprint(photos), lambda: estimate_poses(
+        folder, out, progress=_sfm_progress(progress), cancel=cancel, show_progress=show_progress))
 
 
 def _cached_sfm(out: Path, stamp: str, estimate) -> Scene:
@@ -426,7 +438,8 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
     t0 = time.perf_counter()
     stages.report("poses", 0.0)
     scene, how = load_input(input_path, images=images, cache_dir=cache_dir, device=device, show_progress=show_progress,
-                            accept_unreliable_poses=accept_unreliable_poses)
+                            accept_unreliable_poses=accept_unreliable_poses, progress=stages.report,
+                            cancel=stages.check_cancel)
     stages.seconds["poses"] = time.perf_counter() - t0
     stages.report("poses", 1.0)
     stages.check_cancel()
