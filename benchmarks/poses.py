@@ -11,7 +11,8 @@ A video's chosen frames are matched to the reference by order: frame k of the vi
 
 Prints one JSON object on stdout (progress on stderr): registered, total, rot_err_deg_median / _max, center_err_rel_median
 (camera-centre error after a Sim(3) fit of the centres, / the diameter of the reference centres), seconds (wall),
-cpu_seconds (user + sys of this process: the contention-free cost), peak_rss_mb, and the load average.
+cpu_seconds (user + sys of this process and its children, pycolmap's included: the contention-free cost),
+peak_rss_mb (of this process or its largest child), and the load average.
 
 Rotation errors are measured after aligning the orientations with the best global rotation (the chordal mean of
 R_ref^T R_est): the rotation part of a Sim(3) fitted to camera centres alone is ill-conditioned for a forward-facing
@@ -33,8 +34,14 @@ import numpy as np
 
 
 def _cpu_seconds() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
+    """User + sys of this process and its finished children (pycolmap runs in a child process)."""
+    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF),
+                                                   resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
+def _peak_rss_mb() -> float:
+    """The larger peak resident memory of this process and of its largest finished child."""
+    return max(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024
 
 
 def compare(estimated, reference) -> dict:
@@ -137,7 +144,7 @@ def main(argv=None) -> int:
     else:
         result["error"] = error
     result.update({"seconds": round(seconds, 2), "cpu_seconds": round(cpu, 2),
-                   "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+                   "peak_rss_mb": round(_peak_rss_mb(), 1),
                    "load_average_1min": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count(),
                    "scene": "synthetic-video" if args.synthetic_video else str(source),
                    "images": folder.name if folder else None})
