@@ -5,11 +5,19 @@ from __future__ import annotations
 
 import time
 
+import pytest
+
 from process_tree import cmdline, descendants, pycolmap_children, wait_gone
+from recommend_fixtures import build_thirds_model
 from server.app.simphone import multipart, synthetic_uploads
-from test_server_jobs import make_app, model, new_session, wait_job  # noqa: F401  (model: the fixture)
+from test_server_jobs import make_app, new_session, wait_job
 
 CANCEL_WITHIN_S = 5.0
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    return str(build_thirds_model(tmp_path_factory.mktemp("model") / "thirds.onnx"))
 
 
 def _upload_unposed(client, s, auth, uploads):
@@ -24,6 +32,7 @@ def test_progress_moves_during_sfm_and_a_cancel_ends_the_job_at_once(tmp_path, m
     app = make_app(tmp_path / "data", model, CANCEL_GRACE_S=30)  # (a kill after the grace would not count)
     try:
         client = app.test_client()
+        before = set(descendants())  # (processes this test process had already, e.g. a resource tracker of its own)
         s, auth = new_session(client)
         _upload_unposed(client, s, auth, uploads)
         job_id = client.post(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth).get_json()["job_id"]
@@ -42,7 +51,8 @@ def test_progress_moves_during_sfm_and_a_cancel_ends_the_job_at_once(tmp_path, m
         else:
             raise AssertionError(f"SfM progress never moved twice: {seen}")
         assert seen == sorted(seen) and job["stage"] == "poses"
-        processes = descendants()  # the job's worker, its pycolmap child (and multiprocessing's resource tracker)
+        # the job's worker, its pycolmap child and the worker's multiprocessing resource tracker
+        processes = [p for p in descendants() if p not in before]
         assert any(p in processes for p in children)
 
         t0 = time.monotonic()
