@@ -10,7 +10,6 @@ import re
 import shutil
 import sqlite3
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -19,24 +18,13 @@ import numpy as np
 
 from server.app.db import is_busy
 from server.app.storage import atomic_write_text
+from server.app.supervisor import (CANCEL, GO_ON, STAGE_WEIGHTS, overall_fraction,  # noqa: F401  (re-exported)
+                                   start_pipeline_process, supervise)
 
 log = logging.getLogger("vantage.jobs")
 RESTART_REASON = "interrupted by a server restart"
 ORPHAN_REASON = "the job's process is gone (its runner stopped); start the recommendation again"
 ACTIVE = ("queued", "running")
-# share of the whole job each pipeline stage takes (roughly, on a CPU): per-stage fractions -> one overall fraction
-STAGE_WEIGHTS = {"starting": 0.02, "poses": 0.13, "mpi": 0.3, "render": 0.2, "score": 0.15, "refine": 0.15,
-                 "report": 0.05}
-
-
-def overall_fraction(stage: str, fraction: float, previous: float) -> float:
-    """Overall progress from the pipeline's (stage, fraction-of-stage); never goes backwards."""
-    names = list(STAGE_WEIGHTS)
-    if stage not in STAGE_WEIGHTS:
-        return previous
-    done = sum(STAGE_WEIGHTS[n] for n in names[: names.index(stage)])
-    total = sum(STAGE_WEIGHTS.values())
-    return max(previous, min(0.99, (done + STAGE_WEIGHTS[stage] * fraction) / total))
 
 
 class JobPool:
@@ -279,91 +267,26 @@ class JobPool:
                 "options": {**self._resource_options(session_id), **cfg.get("RECOMMEND_OPTIONS", {}),
                             **json.loads(row["options_json"] or "{}")},
                 "nice": cfg.get("JOB_NICE", 19)}
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])  # the worker imports server.* even from a bare checkout
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        if cfg.get("JOB_THREADS"):
-            env["OMP_NUM_THREADS"] = str(cfg["JOB_THREADS"])
+        threads = {"OMP_NUM_THREADS": str(cfg["JOB_THREADS"])} if cfg.get("JOB_THREADS") else {}
         with self._lock:
             if self._stopping.is_set():
                 return
-            proc = subprocess.Popen([sys.executable, "-m", "server.app.worker"], stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, text=True, env=env, cwd=str(job_dir))
+            proc = start_pipeline_process(job_dir, threads)
             self._procs[job_id] = proc
-        messages: queue.Queue = queue.Queue()
 
-        def read() -> None:
-            for line in proc.stdout:
-                try:
-                    messages.put(json.loads(line))
-                except json.JSONDecodeError:
-                    pass
-            messages.put(None)
+        def control():
+            with self._lock:
+                return CANCEL if job_id in self._cancel else GO_ON
 
-        threading.Thread(target=read, daemon=True).start()
-        outcome, error, result, cancel_sent, last_write = None, None, None, 0.0, 0.0
-        stage, fraction = "starting", 0.0
         try:
-            try:
-                proc.stdin.write(json.dumps(spec) + "\n")
-                proc.stdin.flush()
-            except OSError:
-                pass  # the child died at once: its EOF below says so
-            while outcome is None:
-                with self._lock:
-                    wants_cancel = job_id in self._cancel
-                if wants_cancel and not cancel_sent:
-                    try:
-                        proc.stdin.write("cancel\n")
-                        proc.stdin.flush()
-                    except OSError:
-                        pass
-                    cancel_sent = time.monotonic()
-                if cancel_sent and time.monotonic() - cancel_sent > cfg.get("CANCEL_GRACE_S", 10):
-                    proc.kill()
-                    outcome = "cancelled"
-                    break
-                try:
-                    message = messages.get(timeout=0.2)
-                except queue.Empty:
-                    continue
-                if message is None:
-                    try:
-                        proc.wait(5)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
-                    outcome = "cancelled" if cancel_sent else "failed"
-                    error = None if cancel_sent else \
-                        f"the job's process exited unexpectedly (exit code {proc.returncode})"
-                    break
-                kind = message[0] if isinstance(message, list) and message else None
-                if kind == "progress":
-                    stage = str(message[1])[:80]
-                    fraction = overall_fraction(stage, min(1.0, max(0.0, float(message[2]))), fraction)
-                    now = time.monotonic()
-                    if now - last_write > 0.25:
-                        last_write = now
-                        self._update(job_id, stage=stage, fraction=fraction)
-                elif kind == "done":
-                    outcome, result = "done", message[1]
-                elif kind == "cancelled":
-                    outcome = "cancelled"
-                elif kind == "failed":
-                    outcome, error = "failed", str(message[1])
+            end = supervise(proc, spec, control=control, grace_s=cfg.get("CANCEL_GRACE_S", 10),
+                            progress=lambda stage, fraction: self._update(job_id, stage=stage, fraction=fraction))
         finally:
-            try:
-                proc.stdin.close()
-            except OSError:
-                pass
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(1)
             with self._lock:
                 self._procs.pop(job_id, None)
             if row["input"] == "video":
                 drop_video_link(job_dir)
+        outcome, error, result = end.outcome, end.error, end.result
         if self._stopping.is_set() and outcome != "done":
             return  # left 'running': the next start marks it failed ("interrupted by a server restart")
         if outcome == "done":
@@ -379,7 +302,7 @@ class JobPool:
             self._finish(job_id, "done")
             self.v.refresh_id(session_id)
         else:
-            extra = {"stage": stage, "fraction": fraction} if outcome == "cancelled" else {}
+            extra = {"stage": end.stage, "fraction": end.fraction} if outcome == "cancelled" else {}
             self._finish(job_id, outcome or "failed", self._client_message(job_id, error) if error else None, **extra)
 
     def _resource_options(self, session_id: str) -> dict:

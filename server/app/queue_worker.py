@@ -11,20 +11,18 @@ from __future__ import annotations
 import json
 import logging
 import os
-import queue
 import re
 import secrets
 import shutil
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from server.app.claims import MAX_ATTEMPTS, JobClaims
-from server.app.jobs import overall_fraction, scrub_results
+from server.app.jobs import scrub_results
 from server.app.storage import atomic_write_text, is_id
+from server.app.supervisor import ABANDON, CANCEL, GO_ON, start_pipeline_process, supervise
 from server.app.taskqueue import MESSAGE_FORMAT, unreachable_errors
 
 log = logging.getLogger("vantage.worker")
@@ -162,105 +160,19 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
             "options": {**m.options, "cache_dir": str(ctx.data / "sessions" / m.session / "cache"),
                         "show_progress": False, **ctx.options},
             "nice": ctx.nice}
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-    env["VANTAGE_PARENT_PID"] = str(os.getpid())
+    env = {"VANTAGE_PARENT_PID": str(os.getpid())}
     if ctx.threads:
         env["OMP_NUM_THREADS"] = env["VANTAGE_THREADS"] = str(ctx.threads)
-    proc = subprocess.Popen([sys.executable, "-m", "server.app.worker"], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True, env=env, cwd=str(job_dir))
-    messages: queue.Queue = queue.Queue()
+    proc = start_pipeline_process(job_dir, env)
 
-    def read() -> None:
-        for line in proc.stdout:
-            try:
-                messages.put(json.loads(line))
-            except json.JSONDecodeError:
-                pass
-        messages.put(None)
+    def progress(stage: str, fraction: float) -> None:
+        try:
+            ctx.claims.progress(m.job, token, stage, fraction)
+        except unreachable_errors():
+            pass  # progress is best-effort
 
-    threading.Thread(target=read, daemon=True).start()
-    outcome, error, unexpected, result = None, None, False, None
-    stage, fraction, last_progress, last_beat, cancel_sent = "starting", 0.0, 0.0, time.monotonic(), 0.0
-    beat = min(1.0, ctx.lease_s / 4)  # the heartbeat also brings a cancel: at least once a second
-
-    def send_cancel():
-        try:
-            proc.stdin.write("cancel\n")
-            proc.stdin.flush()
-        except OSError:
-            pass
-
-    try:
-        try:
-            proc.stdin.write(json.dumps(spec) + "\n")
-            proc.stdin.flush()
-        except OSError:
-            pass
-        while outcome is None:
-            now = time.monotonic()
-            if now - last_beat >= beat:
-                last_beat = now
-                try:
-                    held = ctx.claims.renew(m.job, token, ctx.lease_s)
-                except unreachable_errors() as exc:
-                    held = 0  # keep working: the commit waits for Redis; if another took over, it will not commit
-                    log.warning("job %s: heartbeat not sent (%s)", m.job, exc)
-                if held < 0:
-                    proc.kill()
-                    outcome = "lost"
-                    break
-                if held == 1 and not cancel_sent:
-                    send_cancel()
-                    cancel_sent = time.monotonic()
-            if ctx.stopping.is_set() and not cancel_sent:
-                send_cancel()
-                cancel_sent = time.monotonic()
-            if cancel_sent and time.monotonic() - cancel_sent > ctx.cancel_grace_s:
-                proc.kill()
-                outcome = "cancelled"
-                break
-            try:
-                message = messages.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            if message is None:
-                try:
-                    proc.wait(5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                outcome = "cancelled" if cancel_sent else "failed"
-                if not cancel_sent:
-                    error, unexpected = f"the job's process exited unexpectedly (exit code {proc.returncode})", True
-                break
-            kind = message[0] if isinstance(message, list) and message else None
-            if kind == "progress":
-                stage = str(message[1])[:80]
-                fraction = overall_fraction(stage, min(1.0, max(0.0, float(message[2]))), fraction)
-                if time.monotonic() - last_progress > 0.25:
-                    last_progress = time.monotonic()
-                    try:
-                        ctx.claims.progress(m.job, token, stage, fraction)
-                    except unreachable_errors():
-                        pass  # progress is best-effort
-            elif kind == "done":
-                outcome, result = "done", message[1]
-            elif kind == "cancelled":
-                outcome = "cancelled"
-            elif kind == "failed":
-                outcome, error = "failed", str(message[1])
-                unexpected = len(message) > 2 and message[2] == "unexpected"
-    finally:
-        try:
-            proc.stdin.close()
-        except OSError:
-            pass
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(1)
+    end = supervise(proc, spec, control=_Heartbeat(m, ctx, token), progress=progress, grace_s=ctx.cancel_grace_s)
+    outcome, error, unexpected, result = end.outcome, end.error, end.unexpected, end.result
     if ctx.stopping.is_set() and outcome == "cancelled" and not _cancel_asked(ctx, m.job, token):
         # the worker is being stopped, not the job: another worker runs it again
         return "failed", f"the worker running it ({ctx.name}) was stopped", True
@@ -269,6 +181,35 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
             return "failed", "the pipeline wrote no result.json", True
         atomic_write_text(attempt_dir / "result.json", json.dumps(result))
     return outcome, error, unexpected
+
+
+class _Heartbeat:
+    """The queue's ``control`` hook for `supervise`: it renews the job's lease (at least once a second), and the
+    claim answers whether a cancel was asked (-> CANCEL) or another attempt holds the job now (-> ABANDON); a
+    stopping worker asks its job to stop too."""
+
+    def __init__(self, m: JobMessage, ctx: WorkerContext, token: str):
+        self.m, self.ctx, self.token = m, ctx, token
+        self.beat = min(1.0, ctx.lease_s / 4)  # the heartbeat also brings a cancel: at least once a second
+        self.last = time.monotonic()
+        self.cancel = False
+
+    def __call__(self) -> str | None:
+        now = time.monotonic()
+        if now - self.last >= self.beat:
+            self.last = now
+            try:
+                held = self.ctx.claims.renew(self.m.job, self.token, self.ctx.lease_s)
+            except unreachable_errors() as exc:
+                held = 0  # keep working: the commit waits for Redis; if another took over, it will not commit
+                log.warning("job %s: heartbeat not sent (%s)", self.m.job, exc)
+            if held < 0:
+                return ABANDON
+            if held == 1:
+                self.cancel = True
+        if self.ctx.stopping.is_set():
+            self.cancel = True
+        return CANCEL if self.cancel else GO_ON
 
 
 def _cancel_asked(ctx: WorkerContext, job_id: str, token: str) -> bool:
