@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-python test-client client-setup redis-setup
+.PHONY: setup demo test lint test-python test-client client-setup redis-setup
 
 setup: $(STAMP)
 
@@ -13,14 +13,19 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	# torch is pinned here (a CPU wheel lies on this machine's disk); the package metadata keeps torch>=2.3.
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,dev]'
 	touch $@
 
 demo: setup
 	$(VENV)/bin/vantage demo -o out/demo
 
-test: setup client-setup redis-setup
+test: setup lint client-setup redis-setup
 	$(PY) -m pytest -q
+
+# ruff (lint rules only: the formatter's check joins after the issue-19 merge) and mypy, both configured in pyproject.toml.
+lint: setup
+	$(PY) -m ruff check .
+	$(PY) -m mypy
 
 # The phone client's tests: Node (node --test), Debian's Chromium (never a browser download) and the npm packages.
 client-setup:
