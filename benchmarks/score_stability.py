@@ -20,6 +20,7 @@ Prints one JSON object on stdout; progress goes to stderr.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -63,7 +64,7 @@ def _key(value: float) -> str:
     return f"{value:g}"
 
 
-PERTURBATIONS = {**{f"shift_{_key(s)}": (lambda s: lambda im: shift(im, s))(s) for s in SHIFTS},
+PERTURBATIONS = {**{f"shift_{_key(s)}": functools.partial(shift, dx=s) for s in SHIFTS},
                  f"jpeg_q{JPEG_QUALITY}": jpeg, f"resize_{_key(RESIZE_FACTOR)}": rescale}
 
 

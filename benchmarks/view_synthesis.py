@@ -147,7 +147,8 @@ def parse_noise(text: str | None) -> tuple[float, float] | None:
     try:
         c, r = (float(x) for x in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--pose-noise wants CENTRE_FRACTION,DEGREES (e.g. 0.02,0.5), got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"--pose-noise wants CENTRE_FRACTION,DEGREES (e.g. 0.02,0.5), got {text!r}") from None
     if not (c >= 0 and r >= 0 and np.isfinite(c) and np.isfinite(r)):
         raise argparse.ArgumentTypeError(f"--pose-noise values must be finite and non-negative, got {text!r}")
     return c, r

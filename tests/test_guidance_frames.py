@@ -65,7 +65,8 @@ def test_phone_turned_90_degrees_left_by_hand():
     assert uv[0, 1] == pytest.approx(240)
 
 
-def test_webxr_and_cam_from_world_are_inverse(rng=np.random.default_rng(3)):
+def test_webxr_and_cam_from_world_are_inverse():
+    rng = np.random.default_rng(3)
     for _ in range(20):
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)

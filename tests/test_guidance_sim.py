@@ -63,7 +63,8 @@ def test_turning_pivots_about_the_body_behind_the_phone():
     for _ in range(20):
         dev.step(instr, 0.05)
     M = dev.true_world_from_cam
-    yaw = math.degrees(math.atan2(-(-M[0, 2]), -(-M[2, 2])))
+    forward = -M[:3, 2]  # OpenGL camera: -z forward
+    yaw = math.degrees(math.atan2(-forward[0], -forward[2]))
     assert yaw > 5.0  # turned left
     body = np.array([0.0, 0.0, 0.25])
     assert np.linalg.norm(M[:3, 3] - body) == pytest.approx(0.25, abs=1e-9)

@@ -67,8 +67,11 @@ def test_refine_moves_noisy_ar_poses_towards_the_truth_and_keeps_the_originals(t
     T = np.stack([v.cam_from_world for v in truth.views])
     N = np.stack([v.cam_from_world for v in noisy.views])
     F = np.stack([v.cam_from_world for v in out.views])
-    err = lambda P: (np.median(np.linalg.norm(camera_center(P) - camera_center(T), axis=1)),
-                     np.median(rotation_error_deg(P[:, :, :3], T[:, :, :3])))
+
+    def err(P):
+        return (np.median(np.linalg.norm(camera_center(P) - camera_center(T), axis=1)),
+                np.median(rotation_error_deg(P[:, :, :3], T[:, :, :3])))
+
     (cn, rn), (cf, rf) = err(N), err(F)
     assert cf < 0.7 * cn and rf < 0.5 * rn  # (in the noisy poses' frame: its gauge is off by the mean noise)
     aligned = align_poses(F, T).transform_cam_from_world(F)  # up to the gauge, the noise is gone

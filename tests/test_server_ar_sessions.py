@@ -68,7 +68,7 @@ def test_a_new_ar_session_is_relocalized_and_its_poses_converted(client):
     r = client.post(f"{base}/ar-sessions", json={"ar_session": "first"}, headers=auth)
     assert r.status_code == 201 and r.json["registered"] and r.json["method"] == "origin"
     cells = [c["ar_world_from_cam"] for c in s["plan"]["cells"]]
-    for i, cell in enumerate(cells):
+    for cell in cells:
         up = client.post(f"{base}/views", headers=auth, data=multipart(_photo(cell), _meta(cell, "first")))
         assert up.status_code == 201, up.json
     # a new AR session: its origin is where the phone stands now, 0.75 m aside and turned 15 degrees

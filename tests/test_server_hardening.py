@@ -12,7 +12,6 @@ import shlex
 import shutil
 import signal
 import socket
-import sqlite3
 import ssl
 import subprocess
 import sys
@@ -258,7 +257,7 @@ def test_queued_job_bound_503_and_cancel_of_queued_jobs(tmp_path):
     try:
         uploads = synthetic_uploads(tmp_path / "synthetic", n_views=6, width=96, height=72)
         jobs = []
-        for i in range(4):
+        for _ in range(4):
             s = served.session()
             for image, meta in uploads:
                 assert served.upload(s, image, meta)[0] == 201
@@ -268,11 +267,11 @@ def test_queued_job_bound_503_and_cancel_of_queued_jobs(tmp_path):
         assert statuses[:3] == [202, 202, 202] and statuses[3] == 503, statuses  # 1 running + 2 queued, then full
         s, _, headers, doc = jobs[3]
         assert doc["error"]["code"] == "queue_full" and int(headers["Retry-After"]) > 0
-        for s, status, _, doc in jobs[:3]:
+        for s, _, _, doc in jobs[:3]:
             r = served.call("POST", f"/api/v1/sessions/{s['id']}/jobs/{doc['job_id']}/cancel", {}, s["token"])
             assert r[0] in (202, 409)
         for s, _, _, doc in jobs[:3]:
-            assert wait_for(lambda: _job(served, s, doc["job_id"])["state"] in ("cancelled", "done", "failed"), 60)
+            assert wait_for(lambda s=s, doc=doc: _job(served, s, doc["job_id"])["state"] in ("cancelled", "done", "failed"), 60)
     finally:
         served.stop()
 
@@ -513,7 +512,8 @@ def test_delete_during_uploads_is_404_and_leaves_no_folder(served):
     for delay in (0.0, 0.05, 0.1, 0.2, 0.3):
         s = served.session()
         results = []
-        threads = [threading.Thread(target=lambda: results.append(served.upload(s, image, unposed_meta(2400, 1800))))
+        threads = [threading.Thread(target=lambda s=s, results=results: results.append(
+                       served.upload(s, image, unposed_meta(2400, 1800))))
                    for _ in range(3)]
         for t in threads:
             t.start()

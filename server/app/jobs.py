@@ -180,7 +180,7 @@ class JobPool:
                 else:
                     state, reason = "failed", ORPHAN_REASON
                 log.error("job %s was running with no runner behind it: marked %s", row["id"], state)
-                self._write(lambda conn, r=row: conn.execute(
+                self._write(lambda conn, r=row, state=state, reason=reason: conn.execute(
                     "UPDATE jobs SET state = ?, error = ?, finished = ? WHERE id = ? AND state = 'running'",
                     (state, reason, time.time(), r["id"])), f"failing orphaned job {row['id']}", deadline_s=0)
             elif row["state"] == "queued" and not handled and not waiting and time.time() - row["created"] > 5:

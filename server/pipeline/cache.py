@@ -188,7 +188,7 @@ def clear(root: Path) -> Eviction:
     """Remove every unleased entry (and any empty folders left behind)."""
     result = enforce_cap(root, -1)
     root = Path(root)
-    for dirpath, dirnames, filenames in sorted(os.walk(root), key=lambda t: -len(t[0])) if root.is_dir() else []:
+    for dirpath, _dirnames, _filenames in sorted(os.walk(root), key=lambda t: -len(t[0])) if root.is_dir() else []:
         path = Path(dirpath)
         if path != root and LEASES not in path.parts and not any(path.iterdir()):
             with contextlib.suppress(OSError):

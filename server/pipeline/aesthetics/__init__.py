@@ -101,7 +101,7 @@ class Scorer:
         extras = self._extras(raw)
         analysed = self._analyse_all(imgs) if attributes else [None] * len(imgs)
         out = []
-        for i, img in enumerate(imgs):
+        for i in range(len(imgs)):
             attrs, kind, contrib, overall = {}, None, None, float(unit[i])
             if attributes:
                 attrs, kind = analysed[i]

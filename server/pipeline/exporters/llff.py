@@ -27,7 +27,7 @@ def poses_bounds_array(scene: Scene) -> np.ndarray:
     full = scene.extra.get("llff") if isinstance(scene.extra.get("llff"), dict) else None
     rows = []
     lossy = []
-    for i, view in enumerate(scene.views):
+    for view in scene.views:
         cam = view.camera
         w, h = cam.width, cam.height
         W, H = (int(full["full_width"]), int(full["full_height"])) if full else (w, h)
