@@ -1,9 +1,10 @@
 """Aesthetics benchmark: rank correlation of the scorer with human scores, and its throughput.
 
-    python -m benchmarks.aesthetics --labels models/para_val_split.csv --root ../shared/data/para-train [--aesthetic-model PATH]
+    python -m benchmarks.aesthetics --labels models/para_val_split.csv --root ../shared/data/para-train
+    [--aesthetic-model PATH]
 
-CSV columns: image,score (paths relative to --root). Prints one JSON object: n, srcc, plcc (of `overall`), model_srcc (the
-learned score alone), images_per_second (the full scorer, model + attributes, batch 32 at the model's input size),
+CSV columns: image,score (paths relative to --root). Prints one JSON object: n, srcc, plcc (of `overall`), model_srcc
+(the learned score alone), images_per_second (the full scorer, model + attributes, batch 32 at the model's input size),
 model_images_per_second (the model alone, same batch), model, attributes_only_srcc (the best single named attribute) and
 attributes_srcc (each attribute). Progress goes to stderr.
 """

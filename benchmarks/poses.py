@@ -9,9 +9,9 @@ transforms.json (e.g. fox) or a scene folder; or from a video against a referenc
 A video's chosen frames are matched to the reference by order: frame k of the video is the k-th reference view
 (sorted by name), so the reference holds one view per video frame.
 
-Prints one JSON object on stdout (progress on stderr): registered, total, rot_err_deg_median / _max, center_err_rel_median
-(camera-centre error after a Sim(3) fit of the centres, / the diameter of the reference centres), seconds (wall),
-cpu_seconds (user + sys of this process: the contention-free cost), peak_rss_mb, and the load average.
+Prints one JSON object on stdout (progress on stderr): registered, total, rot_err_deg_median / _max,
+center_err_rel_median (camera-centre error after a Sim(3) fit of the centres, / the diameter of the reference centres),
+seconds (wall), cpu_seconds (user + sys of this process: the contention-free cost), peak_rss_mb, and the load average.
 
 Rotation errors are measured after aligning the orientations with the best global rotation (the chordal mean of
 R_ref^T R_est): the rotation part of a Sim(3) fitted to camera centres alone is ill-conditioned for a forward-facing
@@ -121,7 +121,8 @@ def main(argv=None) -> int:
             scene, error = None, str(exc)
         seconds, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
     result = {"registered": len(scene.views) if scene else 0,
-              "total": len(scene.extra["video"]["chosen"]) if scene and scene.extra.get("video") else len(reference.views)}
+              "total": (len(scene.extra["video"]["chosen"]) if scene and scene.extra.get("video")
+                        else len(reference.views))}
     if scene is not None:
         result.update(compare(scene, reference))
         quality = scene.extra.get("poses_quality", {})

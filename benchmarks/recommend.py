@@ -104,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--scene", help="a scene folder, a capture (LLFF, COLMAP, transforms.json) or a folder of photos")
     src.add_argument("--sweep", action="store_true", help="the scaling table on the synthetic scene (child processes)")
-    src.add_argument("--synthetic", action="store_true", help="the bundled synthetic scene (as `vantage demo` makes it)")
+    src.add_argument("--synthetic", action="store_true",
+                     help="the bundled synthetic scene (as `vantage demo` makes it)")
     parser.add_argument("--images", help="image folder of the capture (e.g. images_8)")
     parser.add_argument("--from-photos", action="store_true",
                         help="ignore the capture's poses: compute them from the photos in --images (SfM)")
@@ -117,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--top-k", type=int, default=6)
     parser.add_argument("--views", type=int, default=24, help="--synthetic: basis views (default 24)")
     parser.add_argument("--width", type=int, default=384, help="--synthetic: image width (default 384)")
-    parser.add_argument("--mpi-size", type=int, default=None, help="MPIs' long side (default the recommender's; 0: full)")
+    parser.add_argument("--mpi-size", type=int, default=None,
+                        help="MPIs' long side (default the recommender's; 0: full)")
     parser.add_argument("--memory-gb", type=float, default=None, help="the job's memory budget (default: safe share)")
     parser.add_argument("--sweep-mp", type=float, nargs="*", default=list(SWEEP_MP), metavar="MP",
                         help=f"--sweep: megapixels per photo, at {SWEEP_PHOTOS[0]} photos (default {SWEEP_MP})")

@@ -110,7 +110,8 @@ def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
 
     t0 = time.perf_counter()
     tag = f"{seed}" if cam_from_worlds is None else f"{seed}-keep"
-    world, offset = make_seed_scene(work / f"scene-{tag}", seed, args.views, args.width, cam_from_worlds=cam_from_worlds)
+    world, offset = make_seed_scene(work / f"scene-{tag}", seed, args.views, args.width,
+                                    cam_from_worlds=cam_from_worlds)
     doc = run_recommendation(work / f"scene-{tag}", work / f"out-{tag}", scoring_width=args.scoring_width,
                              cache_dir=work / f"cache-{tag}", show_progress=not args.quiet)
     s = doc["summary"]
@@ -150,7 +151,8 @@ def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
                                                                   camera_center(poses[int(np.argmax(truth))]))), 4),
         "recommend_seconds": doc["summary"]["total_seconds"], "seconds": round(time.perf_counter() - t0, 1),
         "captured_views": doc["summary"]["views"], "_true_best_pose": poses[int(np.argmax(truth))].tolist(),
-        "_climbed": climb_truth(world, objective, K, sw, sh, poses[int(np.argmax(truth))], subject_terms(doc, objective, K, sw, sh)).tolist()
+        "_climbed": climb_truth(world, objective, K, sw, sh, poses[int(np.argmax(truth))],
+                                subject_terms(doc, objective, K, sw, sh)).tolist()
         if seed == KEEP_SEED else None,
     }
 

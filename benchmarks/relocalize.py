@@ -89,7 +89,8 @@ def run_capture(scene_path: str, images: str | None) -> dict:
             world_map._indexes.pop(exclude, None) if exclude is not None else None
             row = {"kind": kind, "name": scene.views[i].name, "success": loc.success, "inliers": loc.inliers}
             if loc.success:
-                row["rot_err_deg"], row["center_err"] = _errors(loc.cam_from_world, np.asarray(scene.views[i].cam_from_world))
+                row["rot_err_deg"], row["center_err"] = _errors(loc.cam_from_world,
+                                                                np.asarray(scene.views[i].cam_from_world))
                 row["centre_std"] = loc.centre_std_m
             rows.append(row)
             print(json.dumps(row), file=sys.stderr)
@@ -214,13 +215,17 @@ def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 15.0, sessio
                     for q in queries[:3]:
                         rgb = world.render(K, q, w, h, supersample=2)[0]
                         meta = phone_meta(q, K, w, h)
-                        meta["world_from_cam"] = column_major_from_matrix(np.linalg.inv(T) @ matrix_from_column_major(meta["world_from_cam"]))
+                        meta["world_from_cam"] = column_major_from_matrix(
+                            np.linalg.inv(T) @ matrix_from_column_major(meta["world_from_cam"]))
                         meta["ar_session"] = ar
                         jpeg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
                         boundary = "relocb0undary"
-                        body = b"".join([f"--{boundary}\r\nContent-Disposition: form-data; name=\"meta\"\r\n\r\n{json.dumps(meta)}\r\n".encode(),
-                                         f"--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"r.jpg\"\r\n"
-                                         f"Content-Type: image/jpeg\r\n\r\n".encode() + jpeg + b"\r\n", f"--{boundary}--\r\n".encode()])
+                        body = b"".join([f"--{boundary}\r\nContent-Disposition: form-data; "
+                                         f"name=\"meta\"\r\n\r\n{json.dumps(meta)}\r\n".encode(),
+                                         f"--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; "
+                                         "filename=\"r.jpg\"\r\n"
+                                         f"Content-Type: image/jpeg\r\n\r\n".encode() + jpeg + b"\r\n",
+                                         f"--{boundary}--\r\n".encode()])
                         t0 = time.perf_counter()
                         status, doc = http.call("POST", f"/api/v1/sessions/{js['id']}/ar-sessions/{ar}/photos", body,
                                                 js["token"], f"multipart/form-data; boundary={boundary}")
@@ -277,7 +282,8 @@ def main(argv=None) -> int:
     parser.add_argument("--images", default=None, help="image folder inside the capture (e.g. images_8)")
     parser.add_argument("--synthetic", action="store_true", help="add the phone-scale synthetic case")
     parser.add_argument("--server", action="store_true",
-                        help="relocalize through a real server while a recommendation job runs and phones stream guidance")
+                        help="relocalize through a real server while a recommendation job runs and phones stream "
+                             "guidance")
     parser.add_argument("--views", type=int, default=24)
     parser.add_argument("--queries", type=int, default=20)
     args = parser.parse_args(argv)

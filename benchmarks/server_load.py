@@ -88,7 +88,8 @@ class Http:
 
     def upload(self, sid: str, token: str, image: bytes, meta: dict):
         boundary = "vantageboundary7d1f"
-        parts = [f"--{boundary}\r\nContent-Disposition: form-data; name=\"meta\"\r\n\r\n{json.dumps(meta)}\r\n".encode(),
+        parts = [f"--{boundary}\r\nContent-Disposition: form-data; name=\"meta\"\r\n\r\n"
+                 f"{json.dumps(meta)}\r\n".encode(),
                  f"--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"v.jpg\"\r\n"
                  f"Content-Type: image/jpeg\r\n\r\n".encode() + image + b"\r\n", f"--{boundary}--\r\n".encode()]
         return self.call("POST", f"/api/v1/sessions/{sid}/views", b"".join(parts), token,
@@ -325,7 +326,8 @@ def main(argv=None) -> int:
                             return
                         job["runs"] += 1
                         while not stop.is_set():
-                            _, j = http.call("GET", f"/api/v1/sessions/{js['id']}/jobs/{r['job_id']}", None, js["token"])
+                            _, j = http.call("GET", f"/api/v1/sessions/{js['id']}/jobs/{r['job_id']}", None,
+                                             js["token"])
                             job["stages"].add(j["stage"])
                             if j["state"] not in ("queued", "running"):
                                 job["states"].append(j["state"] if j["state"] != "failed" else f"failed: {j['error']}")

@@ -81,7 +81,8 @@ def cam_from_world_from_webxr(world_from_cam16) -> np.ndarray:
 
 
 def webxr_from_cam_from_world(cam_from_world) -> list[float]:
-    """16 column-major numbers of the OpenGL-style ``world_from_cam`` (what WebXR reports) of an OpenCV ``cam_from_world``."""
+    """16 column-major numbers of the OpenGL-style ``world_from_cam`` (what WebXR reports) of an OpenCV
+    ``cam_from_world``."""
     world_from_cam_cv = _invert_rigid4(as_matrix4(cam_from_world))
     return column_major_from_matrix(world_from_cam_cv @ GL_FROM_CV)
 
@@ -92,7 +93,8 @@ def world_from_cam_gl_from_cam_from_world(cam_from_world) -> np.ndarray:
 
 
 def K_from_projection(projection16, width: float, height: float) -> np.ndarray:
-    """Pixel intrinsics K (origin at the top-left pixel's corner) of a WebXR projection matrix and a width x height image.
+    """Pixel intrinsics K (origin at the top-left pixel's corner) of a WebXR projection matrix and a width x height
+    image.
 
     ``fx = P[0] w/2, fy = P[5] h/2, cx = (1 - P[8]) w/2, cy = (1 + P[9]) h/2`` with P indexed column-major as sent;
     the sign of cy follows from NDC y pointing up while pixel rows grow downwards.

@@ -1,8 +1,8 @@
 """The basis-view capture plan: how many views, where, facing which way, in which order, and which are done.
 
-LLFF's prescriptive sampling bound ``W / sqrt(N) <= 80 z_min / S`` (W: render width in pixels, z_min: closest scene depth,
-S: side of the view space, both in metres) gives ``N = ceil((W S / (80 z_min))^2)`` views; W=480, z_min=2, S=2 -> 36.
-The views lie on a rows x cols grid in the vertical plane through the starting camera, facing the subject (which
+LLFF's prescriptive sampling bound ``W / sqrt(N) <= 80 z_min / S`` (W: render width in pixels, z_min: closest scene
+depth, S: side of the view space, both in metres) gives ``N = ceil((W S / (80 z_min))^2)`` views; W=480, z_min=2, S=2 ->
+36. The views lie on a rows x cols grid in the vertical plane through the starting camera, facing the subject (which
 is ``subject_distance_m`` ahead along the starting view), levelled by gravity (no roll), visited in a serpentine.
 All poses are the phone's ``world_from_cam`` (OpenGL camera, y-up gravity world, metres).
 """
@@ -148,7 +148,8 @@ def make_plan(start_world_from_cam, subject_distance_m: float = 2.0, side_m: flo
     subject distance) and ``side_m`` give the view count (``n_views`` overrides it). The grid spans ``side_m``
     horizontally and ``height_m`` vertically (default ``min(side_m, 1.0)``: a person cannot reach 2 m of height),
     centred on the starting camera, with as many columns per row as the aspect asks (rows x cols >= N: a few extra
-    cells when N does not fill a rectangle); cells sit at the centres of equal sub-rectangles. ``done_radius_m`` defaults to 40% of the smaller cell spacing.
+    cells when N does not fill a rectangle); cells sit at the centres of equal sub-rectangles. ``done_radius_m``
+    defaults to 40% of the smaller cell spacing.
     """
     start = as_matrix4(start_world_from_cam)
     if not subject_distance_m > 0:

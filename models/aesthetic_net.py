@@ -1,10 +1,11 @@
 """A compact CNN for image aesthetics, trained from scratch on PARA (no pretrained weights exist here).
 
-Why this shape: aesthetics is mostly global (composition, colour, light) with a strong low-level quality part (blur, noise,
-exposure). So the network is a small depthwise-separable pyramid (MobileNet-style, cheap on a 2-core CPU) whose head pools
-at several scales: global average + global max of the last stage (content / salient parts), a 2x2 average grid of the last
-stage (coarse layout: where things are, for composition), and the global average and standard deviation of an early stage
-(low-level statistics: sharpness, noise, contrast). Two regression heads: aesthetic mean and quality mean (both 1..5).
+Why this shape: aesthetics is mostly global (composition, colour, light) with a strong low-level quality part (blur,
+noise, exposure). So the network is a small depthwise-separable pyramid (MobileNet-style, cheap on a 2-core CPU) whose
+head pools at several scales: global average + global max of the last stage (content / salient parts), a 2x2 average
+grid of the last stage (coarse layout: where things are, for composition), and the global average and standard deviation
+of an early stage (low-level statistics: sharpness, noise, contrast). Two regression heads: aesthetic mean and quality
+mean (both 1..5).
 """
 from __future__ import annotations
 

@@ -57,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     runs = [load_run(w) for w in args.workdirs]
     sizes = {r[1]["size"] for r in runs}
     if len(sizes) != 1:
-        print(f"error: the runs have different input sizes {sorted(sizes)}; an ensemble needs one size", file=sys.stderr)
+        print(f"error: the runs have different input sizes {sorted(sizes)}; an ensemble needs one size",
+              file=sys.stderr)
         return 2
     size = sizes.pop()
     model = MeanOfNets([r[0] for r in runs], flip=args.flip).eval()

@@ -2,12 +2,13 @@
 
     python -m models.fit_blend --data ../shared/data/para-train --model models/aesthetic.onnx
 
-overall = model_score + bias[c] + sum_k w[c, k] * attribute_k, with c the content type (portrait / landscape / architecture /
-other, decided from the image). Weights: ridge regression of the residual (human score - model score, both on [0, 1]) on the
-attributes; each content type's weights are shrunk towards the weights fitted on all images (ridge towards them), so a rare
-type cannot run off. The blend is judged by session-grouped 6-fold cross-validation inside the validation split (fit on 5/6 of
-the sessions, predict the rest) and kept only if the out-of-fold SRCC beats the model alone by at least 0.002; the decision
-and the numbers are written to <model>.blend.json beside the model (the scorer reads it).
+overall = model_score + bias[c] + sum_k w[c, k] * attribute_k, with c the content type (portrait / landscape /
+architecture / other, decided from the image). Weights: ridge regression of the residual (human score - model score,
+both on [0, 1]) on the attributes; each content type's weights are shrunk towards the weights fitted on all images
+(ridge towards them), so a rare type cannot run off. The blend is judged by session-grouped 6-fold cross-validation
+inside the validation split (fit on 5/6 of the sessions, predict the rest) and kept only if the out-of-fold SRCC beats
+the model alone by at least 0.002; the decision and the numbers are written to <model>.blend.json beside the model (the
+scorer reads it).
 """
 from __future__ import annotations
 
@@ -129,9 +130,11 @@ def main(argv: list[str] | None = None) -> int:
         "format": "vantage.aesthetic_blend/1", "model_version": scorer.model.contract.version, "kept": bool(kept),
         "rule": f"kept only if the session-grouped 6-fold out-of-fold SRCC beats the model alone by >= {MIN_GAIN}",
         "val_n": len(m), "val_srcc_model": round(s_model, 4), "val_srcc_blend_oof": round(s_blend, 4),
-        "val_plcc_model": round(float(pearsonr(m, y)[0]), 4), "val_plcc_blend_oof": round(float(pearsonr(oof, y)[0]), 4),
+        "val_plcc_model": round(float(pearsonr(m, y)[0]), 4),
+           "val_plcc_blend_oof": round(float(pearsonr(oof, y)[0]), 4),
         "content_counts": per_type, "attribute_srcc": attr_srcc,
-        "weights": {c: {"bias": round(float(v[0]), 5), **{k: round(float(v[j + 1]), 5) for j, k in enumerate(attr_names)}}
+        "weights": {c: {"bias": round(float(v[0]), 5),
+                        **{k: round(float(v[j + 1]), 5) for j, k in enumerate(attr_names)}}
                     for c, v in w.items()},
     }
     out = Path(args.model).with_name(Path(args.model).stem + ".blend.json")

@@ -2,12 +2,12 @@
 
     python -m models.fit_naturalness --data ../shared/data/para-train --out models/aesthetic.naturalness.json
 
-Features: server/pipeline/aesthetics/naturalness.py (BRISQUE + exposure / colour / sharpness statistics) of each photo at
-the attributes' working size. Read-out: standardisation, MLP F-64-64-1 (GELU), smooth-L1 on the aesthetic mean, AdamW,
-seeded. PARA has few badly noisy or dark photos, so a read-out fitted on it alone learns "more high frequencies = sharper =
-better" and rewards noise; as for the CNN (RankIQA-style), a random degradation of some training photos (blur, a black
-block, under-exposure, sensor noise: train_aesthetic.degrade) must score lower than the photo (a pairwise hinge).
-Only training-split photos are used to fit; the validation SRCC is printed for the record, never used to choose.
+Features: server/pipeline/aesthetics/naturalness.py (BRISQUE + exposure / colour / sharpness statistics) of each photo
+at the attributes' working size. Read-out: standardisation, MLP F-64-64-1 (GELU), smooth-L1 on the aesthetic mean,
+AdamW, seeded. PARA has few badly noisy or dark photos, so a read-out fitted on it alone learns "more high frequencies =
+sharper = better" and rewards noise; as for the CNN (RankIQA-style), a random degradation of some training photos (blur,
+a black block, under-exposure, sensor noise: train_aesthetic.degrade) must score lower than the photo (a pairwise
+hinge). Only training-split photos are used to fit; the validation SRCC is printed for the record, never used to choose.
 """
 from __future__ import annotations
 
@@ -92,7 +92,8 @@ def fit_readout(X: np.ndarray, y: np.ndarray, seed: int = 0, hidden: int = 64, e
     return {
         "format": FORMAT, "features": list(FEATURE_NAMES),
         "feature_mean": mean.tolist(), "feature_std": std.tolist(),
-        "layers": [[m.weight.detach().double().numpy().tolist(), m.bias.detach().double().numpy().tolist()] for m in linears],
+        "layers": [[m.weight.detach().double().numpy().tolist(),
+                    m.bias.detach().double().numpy().tolist()] for m in linears],
         "centre": float(np.median(pred)), "spread": float(pred.std()),
     }
 
@@ -116,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     labels = read_labels(args.data)
     images = build_cache(args.data, Path(args.cache), 160, labels)
     n = len(labels.images) if not args.limit else min(args.limit, len(labels.images))
-    feats = features_of(images[:n], Path(args.cache).with_name(Path(args.cache).stem + "_nss.npy") if not args.limit else None)
+    feats = features_of(images[:n],
+                        Path(args.cache).with_name(Path(args.cache).stem + "_nss.npy") if not args.limit else None)
     y = np.asarray(labels.aesthetic[:n], np.float64)
     train_idx, val_idx = split_indices(labels.images[:n])
     if len(train_idx) < 8:

@@ -1,4 +1,5 @@
-"""Fit the viewpoint head (``models/aesthetic.viewpoint.json``) on PARA's training split: composition the model can feel.
+"""Fit the viewpoint head (``models/aesthetic.viewpoint.json``) on PARA's training split: composition the model can
+feel.
 
     python -m models.fit_viewpoint_head --data ../shared/data/para-train [--limit 8000]
 
@@ -8,8 +9,8 @@ in the decoded cache, ``models.para_data``):
 
 * **original**: the centred crop keeping 85 % of each side (136 px);
 * **perturbed** framings of the same crop size: *shift* (8-15 % of the crop side in a random direction, clamped to the
-  photo: at 160 px at most 12 px per axis, so 8-12.5 % in practice), *rotate* (4-8 degrees either way, the crop inside the
-  rotated photo: no black corners), *zoom* (a 65-75 % crop around a random off-centre point);
+  photo: at 160 px at most 12 px per axis, so 8-12.5 % in practice), *rotate* (4-8 degrees either way, the crop inside
+  the rotated photo: no black corners), *zoom* (a 65-75 % crop around a random off-centre point);
 * **degraded** copies of the original crop (MPI-like): *ghost* (0.5/0.5 blend with itself shifted 2-4 px), *blur*
   (Gaussian, sigma 1-2 px), *stretch* (the outer 10 % of one side replaced by its edge row/column repeated).
 
@@ -97,7 +98,8 @@ def rotated_crop(img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray,
     return rot[o : o + c, o : o + c], a
 
 
-def zoomed_crop(img: np.ndarray, rng: np.random.Generator, min_offset: float = 0.05) -> tuple[np.ndarray, tuple[int, int, int]]:
+def zoomed_crop(img: np.ndarray, rng: np.random.Generator,
+                min_offset: float = 0.05) -> tuple[np.ndarray, tuple[int, int, int]]:
     """A crop of 65-75 % of the photo's side around a random point at least `min_offset` of the side off the centre.
     Returns (crop, (y0, x0, side))."""
     s = img.shape[0]
@@ -125,7 +127,8 @@ def blurred(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def stretched(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The outer 10 % of one side (random) replaced by its inner edge row / column repeated (an MPI's stretched border)."""
+    """The outer 10 % of one side (random) replaced by its inner edge row / column repeated (an MPI's stretched
+    border)."""
     out = crop.copy()
     h, w = crop.shape[:2]
     side = int(rng.integers(0, 4))
@@ -194,7 +197,8 @@ def photo_features(images: np.ndarray, idx: np.ndarray, fx: FeatureExtractor, se
     for b in tqdm(range(0, len(todo), chunk), desc="framings + features", unit="chunk", file=sys.stderr,
                   mininterval=10, disable=len(todo) == 0):
         rows = todo[b : b + chunk]
-        batch = np.concatenate([framings(np.asarray(images[i]), np.random.default_rng([seed, int(i)]), blur) for i in rows])
+        batch = np.concatenate([framings(np.asarray(images[i]), np.random.default_rng([seed, int(i)]), blur)
+                                for i in rows])
         f = fx.features(batch).reshape(len(rows), k, d)
         f16[rows] = f[..., : d - nout].astype(np.float16)
         o32[rows] = f[..., d - nout :]
@@ -391,7 +395,7 @@ def readout_doc(head, fx: FeatureExtractor, meta: dict) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # argparse re-flows the first paragraph
     ap.add_argument("--data", required=True, help="PARA folder with labels.csv and images/")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / HEAD_FILE))
     ap.add_argument("--model", default=str(Path(__file__).resolve().parent / "aesthetic.onnx"))
@@ -402,7 +406,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--epochs", type=int, default=15)
     ap.add_argument("--lr", type=float, default=1e-4)
-    ap.add_argument("--input-blur", type=float, default=1.0, help="blur at the model's input (ViewpointConfig.blur_sigma)")
+    ap.add_argument("--input-blur", type=float, default=1.0,
+                    help="blur at the model's input (ViewpointConfig.blur_sigma)")
     ap.add_argument("--grid", default="0,1,3,10;1,10;0",
                     help="w_rank values; w_inv values; hidden widths (0 = linear), ';'-separated lists")
     ap.add_argument("--features", choices=("all", "no-low-level"), default="all",
@@ -422,7 +427,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.val_limit and args.val_limit < len(val_idx):
         val_idx = np.sort(rng.choice(val_idx, args.val_limit, replace=False))
     # the held-out part of the training photos, by whole sessions (a second hash of the session names)
-    held = np.array([is_val_session(session_of(labels.images[i]), seed=1000 + args.seed, fraction=0.2) for i in train_idx])
+    held = np.array([is_val_session(session_of(labels.images[i]), seed=1000 + args.seed, fraction=0.2)
+                     for i in train_idx])
     if held.all() or not held.any():
         held = np.arange(len(train_idx)) % 5 == 0
     fit_idx, hold_idx = train_idx[~held], train_idx[held]
@@ -457,14 +463,16 @@ def main(argv: list[str] | None = None) -> int:
                     args.seed, lr=args.lr, median=median, columns=columns)
     val_head = evaluate(predict(head, f_val), y_val, median)
     val_model = evaluate(f_val[..., fx.score_index].astype(np.float64), y_val, median)
-    chosen = {"features": args.features, "hidden": best["hidden"], "w_rank": best["w_rank"], "w_inv": best["w_inv"], "w_reg": 1.0,
+    chosen = {"features": args.features, "hidden": best["hidden"], "w_rank": best["w_rank"], "w_inv": best["w_inv"],
+              "w_reg": 1.0,
               "margin": 0.1, "tau": 0.05, "epochs": args.epochs, "lr": args.lr, "weight_decay": 0.05,
               "rule": f"max held-out pairwise accuracy with SRCC >= model - {SRCC_SLACK} and artefact change / spread "
                       "<= the model's"}
     doc = readout_doc(head, fx, {
         "fitted_on": f"PARA training split: {len(train_idx)} photos (seed {args.seed}), weights chosen on "
                      f"{len(hold_idx)} held-out training photos, refitted on all {len(train_idx)}",
-        "pipeline": PIPELINE, "input_blur_sigma": args.input_blur, "common_side": int(round(ZOOM[0] * images.shape[1])), "seed": args.seed, "chosen": chosen,
+        "pipeline": PIPELINE, "input_blur_sigma": args.input_blur, "common_side": int(round(ZOOM[0] * images.shape[1])),
+        "seed": args.seed, "chosen": chosen,
         "median": median, "held_out_model": base_hold, "held_out_best": best["held_out"],
         "val_head": val_head, "val_model": val_model,
     })

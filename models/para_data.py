@@ -1,7 +1,7 @@
 """PARA data for the aesthetics model: a decoded uint8 cache and a fixed, seeded validation split by PARA session.
 
-PARA photos come in sessions (`images/<session>/<name>.jpg`); photos of one session were rated together and often share a
-shooter and a subject, so the split holds out whole sessions: a validation image never has a sibling in training.
+PARA photos come in sessions (`images/<session>/<name>.jpg`); photos of one session were rated together and often share
+a shooter and a subject, so the split holds out whole sessions: a validation image never has a sibling in training.
 The split is a pure function of the session names and the seed (sha256 of "seed:session"), so it is reproducible without
 storing a file; `models/para_val_split.csv` records it anyway for the benchmark.
 """
@@ -55,7 +55,8 @@ def is_val_session(session: str, seed: int = SPLIT_SEED, fraction: float = VAL_F
     return int.from_bytes(h[:8], "big") / 2**64 < fraction
 
 
-def split_indices(images: list[str], seed: int = SPLIT_SEED, fraction: float = VAL_FRACTION) -> tuple[np.ndarray, np.ndarray]:
+def split_indices(images: list[str], seed: int = SPLIT_SEED,
+                  fraction: float = VAL_FRACTION) -> tuple[np.ndarray, np.ndarray]:
     """(train indices, validation indices) for a list of image paths, whole sessions on one side."""
     val = np.array([is_val_session(session_of(p), seed, fraction) for p in images], bool)
     return np.flatnonzero(~val), np.flatnonzero(val)
@@ -74,7 +75,8 @@ def decode(path: str | Path, size: int) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def build_cache(data_dir: str | Path, cache_path: str | Path, size: int = 160, labels: Labels | None = None) -> np.ndarray:
+def build_cache(data_dir: str | Path, cache_path: str | Path, size: int = 160,
+                labels: Labels | None = None) -> np.ndarray:
     """Decode every labelled image once into a (N, size, size, 3) uint8 .npy (memory-mapped on later loads)."""
     from tqdm import tqdm
 

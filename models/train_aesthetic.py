@@ -5,8 +5,9 @@
 Seeded and resumable (`--resume` continues from the last epoch checkpoint in --workdir). Losses:
 - regression (smooth L1) of the aesthetic mean and the quality mean;
 - an in-batch pairwise ranking loss (logistic, on every pair whose labels differ), because SRCC is the metric;
-- a RankIQA-style auxiliary ranking (Liu et al., ICCV 2017): a few images of every batch get a random synthetic degradation
-  (blur, a blacked-out block, under-exposure, noise) and the model is asked to score the degraded copy lower than the original.
+- a RankIQA-style auxiliary ranking (Liu et al., ICCV 2017): a few images of every batch get a random synthetic
+  degradation (blur, a blacked-out block, under-exposure, noise) and the model is asked to score the degraded copy lower
+  than the original.
 Augmentation: horizontal flips, and with `--crop-min F < 1` a mild random crop (each side keeps F..100 % of the 160-px
 photo, then resized to the model size; always a down-scale, so sharpness is not changed). Colour jitter is never used:
 colour and light are what raters judge.
@@ -92,7 +93,8 @@ def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def degrade(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """A random strong degradation of each image (N, 3, S, S) in [0, 1]; varied so that no single test setting is taught."""
+    """A random strong degradation of each image (N, 3, S, S) in [0, 1]; varied so that no single test setting is
+    taught."""
     out = x.clone()
     n, _, h, w = x.shape
     kinds = torch.randint(0, 4, (n,), generator=gen)
@@ -118,7 +120,8 @@ def degrade(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return out.contiguous(memory_format=torch.channels_last)
 
 
-def pairwise_rank_loss(pred: torch.Tensor, target: torch.Tensor, scale: float = 0.25, min_gap: float = 0.05) -> torch.Tensor:
+def pairwise_rank_loss(pred: torch.Tensor, target: torch.Tensor, scale: float = 0.25,
+                       min_gap: float = 0.05) -> torch.Tensor:
     """Logistic loss on every pair (i, j) with target_i - target_j > min_gap: softplus(-(pred_i - pred_j) / scale)."""
     dt = target[:, None] - target[None, :]
     dp = pred[:, None] - pred[None, :]
@@ -223,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2,
                     help="torch threads; on a crowded machine 1 is several times faster than 2 (no thread barriers)")
     ap.add_argument("--time-budget-min", type=float, default=0,
-                    help="wall-clock budget: the LR schedule runs on max(step fraction, time fraction) and training stops "
+                    help="wall-clock budget: the LR schedule runs on max(step fraction, time fraction) and training "
+                         "stops "
                          "when either reaches 1, so a slow shared machine still ends with an annealed model (0 = none)")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (for tests)")
@@ -383,7 +387,8 @@ def _export(model, args, history, param_count, seconds, final: bool, weights: st
         "vantage.val_plcc": h.get("ema_plcc", ""),
         "vantage.params": param_count,
         "vantage.train_seconds": round(seconds),
-        "vantage.train_machine": f"{platform.machine()} {os.cpu_count()} cpu, torch {torch.__version__}, {args.threads} threads",
+        "vantage.train_machine": f"{platform.machine()} {os.cpu_count()} cpu, torch {torch.__version__}, "
+                                 f"{args.threads} threads",
         "vantage.data": "PARA (Yang et al., CVPR 2022), OPPO research-only licence",
     }
     if weights != "ema":

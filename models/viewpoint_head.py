@@ -1,17 +1,18 @@
 """The viewpoint head: a small read-out on the bundled model's frozen features that "feels" composition (issue #13).
 
-The bundled ONNX model is an ensemble of two CNNs, each run on the image and its mirror (``models/ensemble.py``), and the
-torch checkpoints are not bundled. So the head is learned on the features the ONNX graph already computes:
+The bundled ONNX model is an ensemble of two CNNs, each run on the image and its mirror (``models/ensemble.py``), and
+the torch checkpoints are not bundled. So the head is learned on the features the ONNX graph already computes:
 
 * ``FeatureExtractor`` adds intermediate tensors of the graph as extra outputs (graph surgery in memory, nothing is
   written to disk) and returns, per image, one (D,) float32 vector: for each member net, the pooled feature vector (the
   input of its ``head.0`` Gemm: global mean / max, 2x2 grid, early-stage statistics; 2144 + 2680 values) and its
-  penultimate activation (the ReLU after ``head.0``; 256 each), each averaged over the two mirror views, then the model's
-  own outputs (aesthetic mean, quality mean on 1..5). The mirror average keeps the model's left-right invariance.
+  penultimate activation (the ReLU after ``head.0``; 256 each), each averaged over the two mirror views, then the
+  model's own outputs (aesthetic mean, quality mean on 1..5). The mirror average keeps the model's left-right
+  invariance.
 * ``ViewpointHead`` is the numpy read-out of ``models/aesthetic.viewpoint.json`` (fitted by
   ``python -m models.fit_viewpoint_head``): ``score = features[:, base_index] + g(standardised features)`` with ``g``
-  linear or a one-hidden-layer MLP, so the head is the model's aesthetic score (1..5) plus a learned correction that ranks
-  a photo's own framing above shifted, tilted and zoomed framings and ignores rendering artefacts.
+  linear or a one-hidden-layer MLP, so the head is the model's aesthetic score (1..5) plus a learned correction that
+  ranks a photo's own framing above shifted, tilted and zoomed framings and ignores rendering artefacts.
 
 The surgery needs no ``onnx`` package at run time (it appends ``GraphProto.output`` entries in the protobuf wire format;
 ``onnx`` is an optional dependency); the fitting script and the tests use ``onnx`` to find and check the tensors.
@@ -57,9 +58,9 @@ def _read_varint(buf: bytes, i: int) -> tuple[int, int]:
 
 
 def with_extra_outputs(model_bytes: bytes, names: list[str]) -> bytes:
-    """A serialised ModelProto with `names` appended to its graph's outputs (ValueInfoProto with a name only: onnxruntime
-    infers type and shape). Edits the protobuf wire format directly: ModelProto.graph is field 7, GraphProto.output field
-    12, ValueInfoProto.name field 1; repeated fields may be appended anywhere in a message."""
+    """A serialised ModelProto with `names` appended to its graph's outputs (ValueInfoProto with a name only:
+    onnxruntime infers type and shape). Edits the protobuf wire format directly: ModelProto.graph is field 7,
+    GraphProto.output field 12, ValueInfoProto.name field 1; repeated fields may be appended anywhere in a message."""
     i, n = 0, len(model_bytes)
     while i < n:
         start = i
@@ -87,8 +88,8 @@ def with_extra_outputs(model_bytes: bytes, names: list[str]) -> bytes:
 
 def find_feature_tensors(model_path: str | Path) -> tuple[list[list[str]], list[list[str]]]:
     """(pooled, penultimate) tensor names per member net, one name per view, found by inspecting the graph (needs the
-    `onnx` package): a member's ``head.0`` is a Gemm (or MatMul) on its ``nets.K.head.0.weight``; its input is the pooled
-    vector, the ReLU on its output the penultimate activation. Views of one member share the weight."""
+    `onnx` package): a member's ``head.0`` is a Gemm (or MatMul) on its ``nets.K.head.0.weight``; its input is the
+    pooled vector, the ReLU on its output the penultimate activation. Views of one member share the weight."""
     import onnx
 
     graph = onnx.load(str(model_path), load_external_data=False).graph
@@ -227,7 +228,8 @@ def default_head_path() -> Path | None:
 
 
 def read_head(path: str | Path, model_version: str) -> ViewpointHead | None:
-    """The read-out at `path` when it is one and belongs to `model_version`; else None (the caller uses the model score)."""
+    """The read-out at `path` when it is one and belongs to `model_version`; else None (the caller uses the model
+    score)."""
     p = Path(path)
     if not p.is_file():
         return None
@@ -250,7 +252,8 @@ class HeadScorer:
 
 
 @lru_cache(maxsize=4)
-def _head_scorer(model_path: str, head_path: str, mtime_ns: int, model_version: str, threads: int | None) -> HeadScorer | None:
+def _head_scorer(model_path: str, head_path: str, mtime_ns: int, model_version: str,
+                 threads: int | None) -> HeadScorer | None:
     head = read_head(head_path, model_version)
     if head is None:
         return None

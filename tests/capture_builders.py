@@ -1,4 +1,5 @@
-"""Small synthetic captures in the on-disk formats of other tools (LLFF, COLMAP, transforms.json), for the importer tests."""
+"""Small synthetic captures in the on-disk formats of other tools (LLFF, COLMAP, transforms.json), for the importer
+tests."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -108,7 +109,8 @@ def write_colmap_project(folder: Path, binary: bool = True, n_images: int = 6, s
 
 
 def write_transforms_capture(folder: Path, n: int = 4, size=(40, 30), seed: int = 0, **top) -> tuple[dict, list]:
-    """``folder/transforms.json`` (nerfstudio style, OpenGL camera-to-world) and ``folder/images``; returns (doc, poses)."""
+    """``folder/transforms.json`` (nerfstudio style, OpenGL camera-to-world) and ``folder/images``; returns (doc,
+    poses)."""
     import json
 
     cams = grid_cam_from_worlds(n, seed)

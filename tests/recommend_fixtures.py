@@ -57,7 +57,8 @@ def basis_poses(cols: int = 4, rows: int = 3, side: float = 0.8, height: float =
     poses = []
     for r in range(rows):
         for c in range(cols):
-            centre = np.array([(c / (cols - 1) - 0.5) * side + offset[0], (r / (rows - 1) - 0.5) * height + offset[1], 0.0])
+            centre = np.array([(c / (cols - 1) - 0.5) * side + offset[0], (r / (rows - 1) - 0.5) * height + offset[1],
+                               0.0])
             poses.append(look_at(centre, centre + np.array([0.0, 0.0, 1.0])))
     return poses
 
@@ -134,7 +135,8 @@ def build_thirds_model(path: Path, metadata: dict | None = None) -> Path:
     ]
     for c in ("cx", "cy"):
         for t in ("t1", "t2"):
-            nodes += [helper.make_node("Sub", [c, t], [f"{c}_{t}"]), helper.make_node("Mul", [f"{c}_{t}", f"{c}_{t}"], [f"{c}_{t}_2"])]
+            nodes += [helper.make_node("Sub", [c, t], [f"{c}_{t}"]),
+                      helper.make_node("Mul", [f"{c}_{t}", f"{c}_{t}"], [f"{c}_{t}_2"])]
         nodes.append(helper.make_node("Min", [f"{c}_t1_2", f"{c}_t2_2"], [f"{c}_d2"]))
     nodes += [
         helper.make_node("Add", ["cx_d2", "cy_d2"], ["d2"]),
@@ -142,7 +144,8 @@ def build_thirds_model(path: Path, metadata: dict | None = None) -> Path:
         helper.make_node("Exp", ["logit"], ["score4"]),
         helper.make_node("Reshape", ["score4", "shape_out"], ["score"]),
     ]
-    graph = helper.make_graph(nodes, "thirds", [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, n, n])],
+    graph = helper.make_graph(nodes, "thirds",
+                              [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, n, n])],
                               [helper.make_tensor_value_info("score", TensorProto.FLOAT, ["N", 1])], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="vantage tests")
     meta = {"vantage.contract": "1", "vantage.name": "test-thirds", "vantage.version": "1",

@@ -1,4 +1,5 @@
-"""The plug-in contract: real ONNX models built here with onnx.helper, run with onnxruntime; misfits raise VantageError."""
+"""The plug-in contract: real ONNX models built here with onnx.helper, run with onnxruntime; misfits raise
+VantageError."""
 import subprocess
 import sys
 
@@ -13,7 +14,8 @@ from server.errors import VantageError  # noqa: E402
 from server.pipeline.aesthetics import ModelContractError, load_scorer  # noqa: E402
 
 GOOD_META = {"vantage.input_size": "32,32", "vantage.color_order": "RGB", "vantage.output_kind": "score",
-             "vantage.score_range": "0,1", "vantage.mean": "0,0,0", "vantage.std": "1,1,1", "vantage.name": "mean-brightness"}
+             "vantage.score_range": "0,1", "vantage.mean": "0,0,0", "vantage.std": "1,1,1",
+             "vantage.name": "mean-brightness"}
 
 
 def _mean_model(path, meta, shape=("N", 3, 32, 32), out_shape=("N", 1)):
@@ -109,7 +111,8 @@ def test_misfit_models_raise_vantage_error(tmp_path, change, shape, message):
         axes = helper.make_tensor("axes", TensorProto.INT64, [2], [1, 2])
         graph = helper.make_graph([helper.make_node("ReduceMean", ["image", "axes"], ["score"], keepdims=0)], "r3",
                                   [helper.make_tensor_value_info("image", TensorProto.FLOAT, list(shape))],
-                                  [helper.make_tensor_value_info("score", TensorProto.FLOAT, ["N"])], initializer=[axes])
+                                  [helper.make_tensor_value_info("score", TensorProto.FLOAT, ["N"])],
+                                  initializer=[axes])
         _save(graph, axes_model, meta)
         path = axes_model
     else:
@@ -146,7 +149,8 @@ def test_cli_score_json_and_errors(tmp_path, capsys):
     dark, bright = _images()
     cv2.imwrite(str(tmp_path / "dark.png"), dark)
     cv2.imwrite(str(tmp_path / "bright.png"), bright)
-    rc = cli_main(["score", str(tmp_path / "dark.png"), str(tmp_path / "bright.png"), "--json", "--aesthetic-model", str(model)])
+    rc = cli_main(["score", str(tmp_path / "dark.png"), str(tmp_path / "bright.png"), "--json", "--aesthetic-model",
+                   str(model)])
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["format"] == "vantage.scores/1" and len(doc["images"]) == 2

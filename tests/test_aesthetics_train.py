@@ -102,7 +102,8 @@ def test_ensemble_export_averages_runs(tmp_path):
 
     other = tmp_path / "run_other"
     assert train_main(["--data", str(data), "--workdir", str(other), "--out", str(tmp_path / "o.onnx"), "--size", "48",
-                       "--batch", "8", "--epochs", "1", "--max-steps", "1", "--threads", "1", "--degrade-per-batch", "0"]) == 0
+                       "--batch", "8", "--epochs", "1", "--max-steps", "1", "--threads", "1", "--degrade-per-batch",
+                       "0"]) == 0
     assert ensemble_main(["--workdirs", str(works[0]), str(other), "--out", str(tmp_path / "bad.onnx")]) == 2
 
 

@@ -76,7 +76,8 @@ def test_flower_colmap_and_llff_give_the_same_camera_centres(flower_dir, tmp_pat
 
 
 def test_synthetic_scene_survives_both_exporters(tmp_path):
-    """A metric synthetic scene -> COLMAP text -> scene and -> LLFF -> scene keeps poses, intrinsics and (LLFF) bounds."""
+    """A metric synthetic scene -> COLMAP text -> scene and -> LLFF -> scene keeps poses, intrinsics and (LLFF)
+    bounds."""
     from server.pipeline.scene import read_scene
     from server.pipeline.synthetic import make_scene
 

@@ -57,7 +57,8 @@ def test_cli_import_prints_one_line_summary(tmp_path, capsys, fmt):
         write_colmap_project(tmp_path / "cap", binary=False)
     else:
         write_transforms_capture(tmp_path / "cap", n=5)
-    args = ["import", str(tmp_path / "cap"), "-o", str(tmp_path / "scene")] + (["--images", "images_4"] if fmt == "llff" else [])
+    args = (["import", str(tmp_path / "cap"), "-o", str(tmp_path / "scene")]
+            + (["--images", "images_4"] if fmt == "llff" else []))
     assert main(args) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1 and f"source {fmt}" in out[0] and "up-to-scale" in out[0]
@@ -66,7 +67,8 @@ def test_cli_import_prints_one_line_summary(tmp_path, capsys, fmt):
 
 
 def _capture_errors(tmp_path):
-    """(name, argv) of inputs that must fail cleanly: missing file, malformed JSON / npy, count mismatch, empty folder."""
+    """(name, argv) of inputs that must fail cleanly: missing file, malformed JSON / npy, count mismatch, empty
+    folder."""
     cases = []
     cases.append(("missing path", ["import", str(tmp_path / "nowhere"), "-o", str(tmp_path / "o1")]))
     (tmp_path / "empty").mkdir()
@@ -81,16 +83,20 @@ def _capture_errors(tmp_path):
     cases.append(("malformed npy", ["import", str(badnpy), "-o", str(tmp_path / "o4")]))
     write_llff_capture(tmp_path / "count", n=4, factors=(4,))
     (tmp_path / "count" / "images_4" / "img000.png").unlink()
-    cases.append(("pose count", ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o5"), "--images", "images_4"]))
+    cases.append(("pose count",
+                  ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o5"), "--images", "images_4"]))
     (tmp_path / "count" / "images_9").mkdir()
-    cases.append(("empty image folder", ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o6"), "--images", "images_9"]))
+    cases.append(("empty image folder",
+                  ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o6"), "--images", "images_9"]))
     write_transforms_capture(tmp_path / "tcount", n=3)
     (tmp_path / "tcount" / "images" / "frame_00002.png").unlink()
     cases.append(("transforms image missing", ["import", str(tmp_path / "tcount"), "-o", str(tmp_path / "o7")]))
     write_colmap_project(tmp_path / "col")
     (tmp_path / "col" / "sparse" / "0" / "images.bin").unlink()
-    cases.append(("incomplete colmap", ["import", str(tmp_path / "col"), "-o", str(tmp_path / "o8"), "--format", "colmap"]))
-    cases.append(("wrong format", ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o9"), "--format", "transforms"]))
+    cases.append(("incomplete colmap",
+                  ["import", str(tmp_path / "col"), "-o", str(tmp_path / "o8"), "--format", "colmap"]))
+    cases.append(("wrong format",
+                  ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o9"), "--format", "transforms"]))
     return cases
 
 

@@ -93,8 +93,8 @@ def test_memory_budget():
     assert budget.gb == 8
     assert budget.mpi_cache_bytes(30 * 2 ** 20, 4) == 2 ** 30  # capped at 1 GiB
     assert MemoryBudget.from_gb(1).mpi_cache_bytes(400 * 2 ** 20, 4) == 5 * 400 * 2 ** 20  # one rendering's + 1
-    assert MemoryBudget.from_gb(None, workers=4).total_bytes * 4 == pytest.approx(MemoryBudget.from_gb(None).total_bytes,
-                                                                                 rel=1e-6)
+    assert MemoryBudget.from_gb(None, workers=4).total_bytes * 4 == pytest.approx(
+        MemoryBudget.from_gb(None).total_bytes, rel=1e-6)
     for bad in (0.1, float("nan"), -3):
         with pytest.raises(VantageError):
             MemoryBudget.from_gb(bad)

@@ -53,7 +53,8 @@ def test_triangulated_points_are_metric_and_on_the_surfaces(truth, tmp_path):
     assert out.bounds.near == pytest.approx(truth.bounds.near, rel=0.25)
     assert out.bounds.far == pytest.approx(truth.bounds.far, rel=0.25)
     info = out.extra["known_pose_triangulation"]
-    assert info["reliable"] is True and info["mean_reprojection_error_px"] < 1.0 and (tmp_path / "work" / "colmap.log").stat().st_size > 0
+    assert info["reliable"] is True and info["mean_reprojection_error_px"] < 1.0
+    assert (tmp_path / "work" / "colmap.log").stat().st_size > 0
 
 
 def test_refine_moves_noisy_ar_poses_towards_the_truth_and_keeps_the_originals(truth, tmp_path):

@@ -89,7 +89,8 @@ def test_small_demo_says_where_the_report_is(capsys, tmp_path, model):
     assert printed["report"] == str(out / "report.html")
     assert (out / "report.html").is_file() and (out / "result.json").is_file()
     assert (out / "scene" / "scene.json").is_file()
-    assert 4 * 3 + 3 + 9 < printed["candidates"] <= 4 * 3 + 3 + 9 + 8  # grid + arc + the 9 captured poses + some refinement
+    # grid + arc + the 9 captured poses + some refinement
+    assert 4 * 3 + 3 + 9 < printed["candidates"] <= 4 * 3 + 3 + 9 + 8
     assert printed["candidates_rendered"] <= printed["candidates"]
 
 

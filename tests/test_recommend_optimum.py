@@ -154,7 +154,8 @@ def test_images_and_report_are_complete(run):
 def test_rerun_with_other_candidates_reuses_the_mpis(run, tmp_path):
     out = tmp_path / "rerun"
     doc = run_recommendation(run["scene"], out, aesthetic_model=run["model"], scoring_width=SCORING_WIDTH,
-                             planes=PLANES, candidates=CandidateConfig(grid=(3, 3), offsets_deg=((0.0, 0.0), (4.0, 0.0)),
+                             planes=PLANES,
+                             candidates=CandidateConfig(grid=(3, 3), offsets_deg=((0.0, 0.0), (4.0, 0.0)),
                                                                        arc=(3, 1)),
                              top_k=2, refine_budget=8, show_progress=False,
                              cache_dir=run["root"] / "cache")  # the MPIs live in the job's cache, not beside the scene

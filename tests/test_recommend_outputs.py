@@ -106,9 +106,12 @@ def test_report_is_self_contained_and_compares_attributes():
     assert "WebXR" in html  # the AR pose is shown
     assert "no named attributes" in attribute_table({"attributes": {}}, {"attributes": {}})
     # the 3D subject's framing comes first (it is what decides), apart from the 2D image attributes
-    table = attribute_table({"attributes": {"rule_of_thirds": 0.2}, "subject": {"inside": 1.0, "placement": 0.9, "facing": 0.95}},
-                            {"attributes": {"rule_of_thirds": 0.1}, "subject": {"inside": 0.8, "placement": 0.1, "facing": 0.5}})
-    assert table.index("the 3D subject: share inside") < table.index("most salient region") < table.index("rule of thirds")
+    table = attribute_table({"attributes": {"rule_of_thirds": 0.2},
+                             "subject": {"inside": 1.0, "placement": 0.9, "facing": 0.95}},
+                            {"attributes": {"rule_of_thirds": 0.1},
+                             "subject": {"inside": 0.8, "placement": 0.1, "facing": 0.5}})
+    assert (table.index("the 3D subject: share inside") < table.index("most salient region")
+            < table.index("rule of thirds"))
     assert "+0.45" in table and "+0.80" in table  # facing and placement differences
 
 

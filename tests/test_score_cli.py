@@ -1,5 +1,6 @@
 """`vantage score IMAGE... --json [--scene SCENE]` (issue 13): the viewpoint objective of every image, and for views of
-a scene the subject term at their pose (mean = image + subject); bad --scene input gives one line and a non-zero exit."""
+a scene the subject term at their pose (mean = image + subject); bad --scene input gives one line and a non-zero
+exit."""
 from __future__ import annotations
 
 import json

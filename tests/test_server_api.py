@@ -325,7 +325,8 @@ def test_final_photo(client):
     assert_error(upload(client, s, b"junk", route="final"), 400)
 
 
-# ---------------------------------------------------------------- jobs (routes; the pipeline itself in test_server_jobs)
+# ---------------------------------------------------------------- jobs (routes; the pipeline itself in
+# test_server_jobs)
 
 
 def test_recommendation_routes_before_any_result(client):

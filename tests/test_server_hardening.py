@@ -271,7 +271,8 @@ def test_queued_job_bound_503_and_cancel_of_queued_jobs(tmp_path):
             r = served.call("POST", f"/api/v1/sessions/{s['id']}/jobs/{doc['job_id']}/cancel", {}, s["token"])
             assert r[0] in (202, 409)
         for s, _, _, doc in jobs[:3]:
-            assert wait_for(lambda s=s, doc=doc: _job(served, s, doc["job_id"])["state"] in ("cancelled", "done", "failed"), 60)
+            assert wait_for(lambda s=s, doc=doc: _job(served, s, doc["job_id"])["state"]
+                            in ("cancelled", "done", "failed"), 60)
     finally:
         served.stop()
 

@@ -123,7 +123,8 @@ def test_final_mode_guides_to_the_recommended_pose(done):
     assert out["position_error_m"] == pytest.approx(np.linalg.norm(M_best[:3, 3] - M_start[:3, 3]), abs=0.02)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 5:
-        out = client.post(url, headers=auth, json={"world_from_cam": best["ar_world_from_cam"], "mode": "final"}).get_json()
+        out = client.post(url, headers=auth,
+                          json={"world_from_cam": best["ar_world_from_cam"], "mode": "final"}).get_json()
         if out["capture"]:
             break
         time.sleep(0.05)

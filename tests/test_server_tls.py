@@ -21,7 +21,8 @@ def test_ca_and_server_certificate(tmp_path):
     assert san.get_values_for_type(x509.DNSName) == ["localhost"]
     assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1", "192.168.0.7"]
     assert (cert.not_valid_after_utc - cert.not_valid_before_utc).days <= 398
-    assert x509.oid.ExtendedKeyUsageOID.SERVER_AUTH in cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    usage = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    assert x509.oid.ExtendedKeyUsageOID.SERVER_AUTH in usage
     assert os.stat(files.key).st_mode & 0o077 == 0 and os.stat(tmp_path / "tls" / "ca.key").st_mode & 0o077 == 0
     assert isinstance(server_context(files), ssl.SSLContext)
 

@@ -14,7 +14,8 @@ TARGET = np.array([0.3, -0.2, 4.0])
 
 
 def converging(n=9, target=TARGET):
-    return np.stack([look_at(np.array([x, y, 0.0]), target) for x in np.linspace(-1, 1, 3) for y in np.linspace(-0.6, 0.6, 3)][:n])
+    return np.stack([look_at(np.array([x, y, 0.0]), target)
+                     for x in np.linspace(-1, 1, 3) for y in np.linspace(-0.6, 0.6, 3)][:n])
 
 
 def test_converging_axes_meet_at_the_subject():
@@ -83,7 +84,8 @@ def test_cameras_that_cut_the_subject_are_flagged(why):
         assert frame_subject(s, K, W, H, pose[None]).center_xy[0][0] == pytest.approx(0.02, abs=1e-3)
     f = frame_subject(s, K, W, H, pose[None])
     assert f.cuts[0]
-    assert not frame_subject(s, K, W, H, pose[None], FramingConfig(min_inside=0.0, edge_margin=0.0)).cuts[0] or why == "behind"
+    assert not frame_subject(s, K, W, H, pose[None],
+                             FramingConfig(min_inside=0.0, edge_margin=0.0)).cuts[0] or why == "behind"
 
 
 def test_placement_prefers_thirds_and_middle_to_edges():

@@ -99,7 +99,8 @@ def _register(session_id: str, ar_session: str, method: str, scene_from_ar: np.n
     with v.db.transaction() as conn:
         conn.execute("INSERT OR IGNORE INTO ar_sessions (session_id, id, created) VALUES (?, ?, ?)",
                      (session_id, ar_session, time.time()))
-        conn.execute("UPDATE ar_sessions SET registered = ?, method = ?, scene_from_ar_json = ?, registration_error_m = ?"
+        conn.execute("UPDATE ar_sessions SET registered = ?, method = ?, scene_from_ar_json = ?, registration_error_m "
+                     "= ?"
                      + (", photos_json = ?" if photos is not None else "") + " WHERE session_id = ? AND id = ?",
                      (time.time(), method, json.dumps(np.asarray(scene_from_ar).tolist()), error_m,
                       *([json.dumps(photos)] if photos is not None else []), session_id, ar_session))

@@ -13,7 +13,8 @@ from server.errors import VantageError
 log = logging.getLogger("vantage.server")
 
 CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed",
-         406: "not_acceptable", 409: "conflict", 411: "length_required", 413: "too_large", 415: "unsupported_media_type",
+         406: "not_acceptable", 409: "conflict", 411: "length_required", 413: "too_large",
+         415: "unsupported_media_type",
          429: "rate_limited", 431: "headers_too_large", 500: "internal_error", 503: "unavailable",
          507: "insufficient_storage"}
 FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT}

@@ -55,7 +55,8 @@ def _done_instruction(text: str) -> dict:
             "velocity": {"linear_mps": [0.0, 0.0, 0.0], "angular_dps": [0.0, 0.0, 0.0], "frame": "camera"}}
 
 
-REGISTRATION_ALLOWANCE_M = 0.01  # the least error a relocalized session's scene_from_ar is taken to have (e2e: 0.1-1.6 cm)
+# the least error a relocalized session's scene_from_ar is taken to have (e2e: 0.1-1.6 cm)
+REGISTRATION_ALLOWANCE_M = 0.01
 REGISTRATION_COVERAGE = 2.0  # the allowance is this many times the registration's expected (RMS) error: in the e2e
 #                              runs the true error was 0.2-1.6x the expected one
 

@@ -169,7 +169,8 @@ class JobPool:
                 continue
             with self._lock:
                 self._unfinished.pop(job_id, None)
-        rows = self.v.db.query("SELECT id, state, cancel_requested, created FROM jobs WHERE state IN ('queued','running')")
+        rows = self.v.db.query("SELECT id, state, cancel_requested, created FROM jobs WHERE state IN "
+                               "('queued','running')")
         for row in rows:
             with self._lock:
                 handled = row["id"] in self._active or row["id"] in self._unfinished

@@ -10,7 +10,8 @@ M16 = {"type": "array", "items": {"type": "number"}, "minItems": 16, "maxItems":
 M3x3 = {"type": "array", "items": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
         "minItems": 3, "maxItems": 3}
 NULLABLE_NUMBER = {"type": ["number", "null"]}
-AR_SESSION = {"type": "string", "minLength": 1, "maxLength": 64, "description": "the id the phone gave its AR (WebXR) session"}
+AR_SESSION = {"type": "string", "minLength": 1, "maxLength": 64,
+              "description": "the id the phone gave its AR (WebXR) session"}
 
 
 def ref(name: str) -> dict:
@@ -24,7 +25,8 @@ def json_content(schema: dict) -> dict:
 ERROR_TEXT = {400: "bad input (the message names the field)", 401: "no bearer token",
               404: "no such session (or another session's token), or no such item", 409: "conflict with the state",
               413: "too large (image bytes, video bytes, or the per-session view limit)",
-              415: "wrong Content-Type (uploads: multipart/form-data; a video: video/mp4, video/quicktime or video/webm; "
+              415: "wrong Content-Type (uploads: multipart/form-data; a video: video/mp4, video/quicktime or "
+                   "video/webm; "
                    "POST /sessions: application/json)",
               429: "rate limited (guidance per session; new sessions per client address), see Retry-After",
               503: "the job queue is full (queue_full), unreachable (queue_unreachable: `vantage serve --queue` cannot "
@@ -60,7 +62,8 @@ def op(summary: str, responses: dict, *, body: dict | None = None, body_required
 UPLOAD = {"multipart/form-data": {
     "schema": {"type": "object", "required": ["image", "meta"],
                "properties": {"image": {"type": "string", "format": "binary", "description": "JPEG or PNG"},
-                              "meta": {"type": "string", "description": "a JSON object as in components/schemas/ViewMeta"}}},
+                              "meta": {"type": "string",
+                                       "description": "a JSON object as in components/schemas/ViewMeta"}}},
     "encoding": {"image": {"contentType": "image/jpeg, image/png"}}}}
 
 VIDEO_BODY = {t: {"schema": {"type": "string", "format": "binary"}}
@@ -86,7 +89,8 @@ TARGET = {**POSE, "description": "where the phone's final guidance leads: the re
           "properties": {**POSE["properties"], "kind": {"type": "string", "enum": ["move", "photo"]}}}
 SUBJECT = {"type": "object", "description": "the 3D subject the basis views look at",
            "properties": {"center": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
-                          "radius": {"type": "number"}, "source": {"type": "string", "enum": ["points", "rays", "axis", "given"]},
+                          "radius": {"type": "number"},
+                          "source": {"type": "string", "enum": ["points", "rays", "axis", "given"]},
                           "points": {"type": "integer"}}}
 FRAMING = {"type": "object", "description": "how the best move frames the subject (cuts: less than the named share "
                                             "of it inside the frame, or its centre near an edge)",
@@ -122,7 +126,8 @@ SCHEMAS = {
     "Coverage": {"type": "object", "required": ["done", "total", "next"], "properties": {
         "done": {"type": "array", "items": {"type": "integer"}}, "total": {"type": "integer"},
         "next": {"type": ["integer", "null"]}}},
-    "Plan": {"type": ["object", "null"], "description": "guidance.plan.CapturePlan.to_json(): cells with world_from_cam"},
+    "Plan": {"type": ["object", "null"],
+             "description": "guidance.plan.CapturePlan.to_json(): cells with world_from_cam"},
     "SessionCreate": {"type": "object", "properties": {
         "subject_distance_m": {"type": "number", "minimum": 0.2, "maximum": 20},
         "side_m": {"type": "number", "minimum": 0.05, "maximum": 10},
@@ -145,7 +150,8 @@ SCHEMAS = {
                            "description": "in the scene frame (the first AR session's world)"},
         "ar_session": {"type": ["string", "null"]},
         "image_url": {"type": "string"}, "thumb_url": {"type": "string"}}},
-    "ViewUploaded": {"type": "object", "required": ["id", "view", "coverage", "view_count", "duplicate"], "properties": {
+    "ViewUploaded": {"type": "object", "required": ["id", "view", "coverage", "view_count", "duplicate"],
+                     "properties": {
         "id": {"type": "string"}, "view": ref("View"), "coverage": ref("Coverage"),
         "view_count": {"type": "integer"}, "duplicate": {"type": "boolean"}}},
     "ViewDeleted": {"type": "object", "required": ["deleted", "coverage", "view_count"], "properties": {
@@ -162,7 +168,8 @@ SCHEMAS = {
         "worker": {"type": ["string", "null"], "description": "the queue worker running (or that ran) it"},
         "attempts": {"type": "integer", "description": "queue backend: attempts so far (at most 3)"},
         "note": {"type": ["string", "null"], "description": "why a queued job waits (no worker has picked it up "
-                                                            "yet, the queue is unreachable, another worker takes it over)"}}},
+                                                            "yet, the queue is unreachable, another worker takes it "
+                                                            "over)"}}},
     "JobStarted": {"type": "object", "required": ["job_id", "job"], "properties": {
         "job_id": {"type": "string"}, "job": ref("Job")}},
     "RecommendationRequest": {"type": "object", "properties": {
@@ -217,7 +224,8 @@ SCHEMAS = {
         "plan": ref("Plan"), "coverage": ref("Coverage")}},
     "GuidanceRequest": {"type": "object", "required": ["world_from_cam"], "properties": {
         "world_from_cam": M16, "mode": {"type": "string", "enum": ["capture", "final"]}, "ar_session": AR_SESSION,
-        "phone": {"type": "string", "minLength": 1, "maxLength": 64, "description": "the phone's id (one guides at a time)"}}},
+        "phone": {"type": "string", "minLength": 1, "maxLength": 64,
+                  "description": "the phone's id (one guides at a time)"}}},
     "PhoneClaim": {"type": "object", "required": ["phone"], "properties": {
         "phone": {"type": "string", "minLength": 1, "maxLength": 64}, "take_over": {"type": "boolean"}}},
     "ArSessionStart": {"type": "object", "required": ["ar_session"], "properties": {"ar_session": AR_SESSION}},
@@ -279,7 +287,8 @@ PATHS = {
                                **errors(400, 401, 404, 413, 415, 507)}, body=UPLOAD, params=session_param(),
                               op_id="uploadView")},
     S + "/views/{view_id}": {"delete": op("Delete a view",
-                                          {"200": {"description": "deleted", "content": json_content(ref("ViewDeleted"))},
+                                          {"200": {"description": "deleted",
+                                                   "content": json_content(ref("ViewDeleted"))},
                                            **errors(401, 404)}, params=session_param("view_id"), op_id="deleteView")},
     S + "/views/{view_id}/image": {"get": op("The view's image as uploaded",
                                              {"200": {"description": "image", "content": {
@@ -311,7 +320,8 @@ PATHS = {
     S + "/recommendation": {
         "post": op("Start the recommendation job (one at a time per session)",
                    {"202": {"description": "queued", "content": json_content(ref("JobStarted"))},
-                    **errors(400, 401, 404, 409, 503, 507)}, body=json_content(ref("RecommendationRequest")), body_required=False,
+                    **errors(400, 401, 404, 409, 503, 507)}, body=json_content(ref("RecommendationRequest")),
+                   body_required=False,
                    params=session_param(), op_id="startRecommendation"),
         "get": op("The latest result.json", {"200": {"description": "result", "content": json_content(ref("Result"))},
                                              **errors(401, 404)}, params=session_param(), op_id="getRecommendation")},

@@ -2,8 +2,8 @@
 
 The recommendation runs in its own lowest-priority process; localizing a photo (SIFT, matching, RANSAC) is a second
 CPU-bound task that must neither wait for that job nor hold the request threads' GIL or their CPU, so it runs in one
-long-lived process of its own, niced between the two and on one OpenCV thread, which keeps each session's map (features of the basis views, triangulated points) between
-requests (server/pipeline/locate.py: ``localize_request``).
+long-lived process of its own, niced between the two and on one OpenCV thread, which keeps each session's map (features
+of the basis views, triangulated points) between requests (server/pipeline/locate.py: ``localize_request``).
 """
 from __future__ import annotations
 

@@ -87,7 +87,8 @@ def view_json(session_id: str, row) -> dict:
     return {"id": row["id"], "seq": row["seq"], "width": row["width"], "height": row["height"], "bytes": row["bytes"],
             "sha256": row["sha256"], "created": row["created"], "timestamp": meta.get("timestamp"),
             "world_from_cam": meta.get("world_from_cam"), "ar_session": meta.get("ar_session"),
-            "ar_session_world_from_cam": meta.get("ar_session_world_from_cam"), "image_url": f"{base}/image", "thumb_url": f"{base}/thumb.jpg"}
+            "ar_session_world_from_cam": meta.get("ar_session_world_from_cam"), "image_url": f"{base}/image",
+            "thumb_url": f"{base}/thumb.jpg"}
 
 
 def job_json(row) -> dict | None:
@@ -133,7 +134,8 @@ def job_estimate(views) -> dict | None:
     try:
         options = current_app.config["RECOMMEND_OPTIONS"]
         job = job_for_photos(len(views), width, height, **{k: v for k, v in options.items()
-                                                           if k in ("mpi_size", "memory_gb", "planes", "scoring_width")})
+                                                           if k in ("mpi_size", "memory_gb", "planes",
+                                                                    "scoring_width")})
     except (VantageError, ValueError):
         return None
     est = estimate(job)
@@ -160,7 +162,8 @@ def recommendation_summary(result: dict | None) -> dict | None:
                                      if k in best}}
     top = result.get("top") if isinstance(result.get("top"), list) else []
     return {"best": _pick(best, BEST_KEYS),
-            "top": [{k: t.get(k) for k in ("overall", "rating", "coverage") if k in t} for t in top if isinstance(t, dict)],
+            "top": [{k: t.get(k) for k in ("overall", "rating", "coverage") if k in t}
+                    for t in top if isinstance(t, dict)],
             "best_basis": result.get("best_basis"), "timings": result.get("timings"),
             "candidates": len(result.get("candidates", []) or []),
             "decision": decision, "target": target,
@@ -180,7 +183,8 @@ def get_session(session_id: str):
     result = v.result_document(session_id, row["result_job"]) if row["result_job"] else None
     final = json.loads(row["final_json"]) if row["final_json"] else None
     if final:
-        final = {k: final[k] for k in ("width", "height", "bytes", "created", "world_from_cam", "timestamp", "ar_session",
+        final = {k: final[k] for k in ("width", "height", "bytes", "created", "world_from_cam", "timestamp",
+                                       "ar_session",
                                           "ar_session_world_from_cam") if k in final}
         final["image_url"] = f"/api/v1/sessions/{session_id}/final/image"
     with live.lock:

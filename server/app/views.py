@@ -124,7 +124,8 @@ def upload_view(session_id: str):
             n = conn.execute("SELECT COUNT(*), COALESCE(MAX(seq), -1) FROM views WHERE session_id = ?",
                              (session_id,)).fetchone()
             if again is None and n[0] < max_views:
-                conn.execute("INSERT INTO views (id, session_id, seq, idempotency_key, created, file, thumb, width, height,"
+                conn.execute("INSERT INTO views (id, session_id, seq, idempotency_key, created, file, thumb, width, "
+                             "height,"
                              " bytes, sha256, meta_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                              (view_id, session_id, n[1] + 1, key, time.time(), file_rel, thumb_rel, width, height,
                               len(data), hashlib.sha256(data).hexdigest(), json.dumps(meta)))
@@ -195,7 +196,8 @@ def upload_final(session_id: str):
     file_rel = f"final-{new_id()}.{ext}"
     final = {"file": file_rel, "width": width, "height": height, "bytes": len(data), "created": time.time(),
              "sha256": hashlib.sha256(data).hexdigest(),
-             **{k: meta[k] for k in ("world_from_cam", "timestamp", "ar_session", "ar_session_world_from_cam") if k in meta}}
+             **{k: meta[k] for k in ("world_from_cam", "timestamp", "ar_session",
+                                     "ar_session_world_from_cam") if k in meta}}
     written = False
     try:
         try:

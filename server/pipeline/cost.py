@@ -117,7 +117,8 @@ def describe(job: Job, est: CostEstimate) -> str:
     built = "MPIs cached" if job.mpis_cached else f"MPIs at {job.mpi_width}x{job.mpi_height}"
     busy = f" (the machine is busy: x{est.busy:.1f})" if est.busy > 1.05 else ""
     return (f"{job.views} photos at {job.photo_width}x{job.photo_height} ({built}, {job.candidates} candidates): "
-            f"about {est.seconds:.0f} s{busy}, {size_text(est.memory_gb)} of memory, {size_text(est.cache_gb)} of cache")
+            f"about {est.seconds:.0f} s{busy}, {size_text(est.memory_gb)} of memory, "
+            f"{size_text(est.cache_gb)} of cache")
 
 
 DEFAULT_CANDIDATES = 9 * 5 * 5 + 9 * 3  # the default grid with its 5 orientations and the arc (candidates.py)

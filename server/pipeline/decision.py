@@ -2,10 +2,10 @@
 
 Each finalist (the best moves and the best captured poses, all rendered the same way) is scored several times under
 small jitter: sub-pixel shifts of the principal point and a second resolution, each rendering supersampled (rendered
-larger and area-downsampled, so resampling adds less noise). A finalist then has a mean and a spread. The comparison is paired: jitter sample j of the move is compared with jitter sample j of the captured pose
-(a second resolution lowers every score alike, which is no reason to doubt a gain), and the gain is recommended only
-when its mean over the samples exceeds both ``min_gain`` and ``z`` standard errors. Otherwise the user's own photo is
-the answer.
+larger and area-downsampled, so resampling adds less noise). A finalist then has a mean and a spread. The comparison is
+paired: jitter sample j of the move is compared with jitter sample j of the captured pose (a second resolution lowers
+every score alike, which is no reason to doubt a gain), and the gain is recommended only when its mean over the samples
+exceeds both ``min_gain`` and ``z`` standard errors. Otherwise the user's own photo is the answer.
 """
 from __future__ import annotations
 
@@ -60,7 +60,8 @@ def decide(move_samples: np.ndarray, kept_samples: np.ndarray, config: DecisionC
 # attribute names as a sentence can say them ("it improves ... and ...")
 _PHRASES = {"no_middle": "keeping the subject off the centre", "edge_subject": "keeping the subject off the edges",
             "empty_space": "the empty space", "golden_ratio": "the golden-ratio placement",
-            "rule_of_thirds": "the rule of thirds", "balancing_element": "the balance", "color_harmony": "colour harmony",
+            "rule_of_thirds": "the rule of thirds", "balancing_element": "the balance",
+            "color_harmony": "colour harmony",
             "vivid_color": "colour vividness", "object_emphasis": "the emphasis on the subject",
             "depth_of_field": "the depth of field", "content": "the content", "light": "the light",
             "repetition": "the repeated patterns", "symmetry": "the symmetry", "motion_blur": "the sharpness"}

@@ -21,7 +21,8 @@ BEST = (230, 40, 40)
 
 @dataclass
 class Panel:
-    """One heat-map: ``values[row, col]`` (NaN = no valid candidate) on axis coordinates ``xs`` (cols), ``ys`` (rows)."""
+    """One heat-map: ``values[row, col]`` (NaN = no valid candidate) on axis coordinates ``xs`` (cols), ``ys``
+    (rows)."""
 
     values: np.ndarray
     xs: np.ndarray
@@ -191,7 +192,8 @@ def contact_sheet(images: list[np.ndarray], captions: list[str], columns: int = 
     tiles = []
     for im, cap in zip(images, captions):
         h = int(round(im.shape[0] * tile_width / im.shape[1]))
-        t = cv2.resize(im, (tile_width, h), interpolation=cv2.INTER_AREA if im.shape[1] > tile_width else cv2.INTER_LINEAR)
+        t = cv2.resize(im, (tile_width, h),
+                       interpolation=cv2.INTER_AREA if im.shape[1] > tile_width else cv2.INTER_LINEAR)
         strip = np.full((24, tile_width, 3), BG, np.uint8)
         _text(strip, cap, (6, 17), 0.45)
         tiles.append(np.concatenate([t, strip], axis=0))

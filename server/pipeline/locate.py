@@ -89,7 +89,8 @@ def extract(image_rgb: np.ndarray) -> Features:
     grey = cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_RGB2GRAY)
     scale = min(1.0, MAX_SIDE / max(grey.shape))
     if scale < 1.0:
-        grey = cv2.resize(grey, (round(grey.shape[1] * scale), round(grey.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+        grey = cv2.resize(grey, (round(grey.shape[1] * scale), round(grey.shape[0] * scale)),
+                          interpolation=cv2.INTER_AREA)
     kps, desc = _sift().detectAndCompute(grey, None)
     if desc is None or len(kps) == 0:
         return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
@@ -148,7 +149,8 @@ def triangulate_pair(K_a, cam_from_world_a, xy_a, K_b, cam_from_world_b, xy_b,
     ray_b = xyz - _center(cam_from_world_b)
     cos = np.sum(ray_a * ray_b, axis=1) / (np.linalg.norm(ray_a, axis=1) * np.linalg.norm(ray_b, axis=1) + 1e-12)
     keep = (np.isfinite(xyz).all(axis=1) & (z_a > 0) & (z_b > 0)
-            & (np.linalg.norm(uv_a - xy_a, axis=1) < max_reproj_px) & (np.linalg.norm(uv_b - xy_b, axis=1) < max_reproj_px)
+            & (np.linalg.norm(uv_a - xy_a, axis=1) < max_reproj_px)
+            & (np.linalg.norm(uv_b - xy_b, axis=1) < max_reproj_px)
             & (cos < np.cos(np.radians(min_angle_deg))))
     return xyz, keep
 
@@ -201,7 +203,8 @@ class LocalizationMap:
         return self._indexes[exclude]
 
     def view_points(self, i: int, exclude: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(keypoint indices, xyz) of view ``i``: the mean of its keypoints' estimates, leaving out pairs with ``exclude``."""
+        """(keypoint indices, xyz) of view ``i``: the mean of its keypoints' estimates, leaving out pairs with
+        ``exclude``."""
         parts = [(kp, xyz) for kp, xyz, other in self.views[i].estimates if other != exclude]
         if not parts:
             return np.zeros(0, int), np.zeros((0, 3))

@@ -6,7 +6,8 @@ no such weights can be had here, so Vantage follows the classical line of Soft3D
 
 1. **Plane sweep** (at a reduced "cost" resolution, ~256 px wide): the k nearest views are warped onto every plane of
    the reference view by the plane homography; the per-plane cost is the truncated colour difference to the reference,
-   averaged over a box window, and aggregated over the *best half* of the neighbours (robust to occlusion in the others).
+   averaged over a box window, and aggregated over the *best half* of the neighbours (robust to occlusion in the
+   others).
 2. **Soft depth**: each pixel's costs are divided by their mean over the planes (scale-free: a flat, textureless cost
    stays uncertain, a sharp minimum becomes confident), then ``p_d = softmax(-cost_d / T)``; the alphas
    ``alpha_d = p_d / sum_{d' <= d} p_d'`` (back to front) make the "over" composite at the reference pose weigh plane
@@ -19,8 +20,8 @@ no such weights can be had here, so Vantage follows the classical line of Soft3D
    that see it (a second, visibility-weighted sweep) instead of the reference's (meaningless) match there.
 
 **Working resolution.** MPIs are built at the resolution the renderings need, not the photos': ``MPIParams.max_side``
-caps the long side (the recommender's rule, ``working_max_side``: ``DEFAULT_MPI_SIZE`` = 640 px, or 1.25x the long side of
-the largest rendering the job makes when that is more); the photos are resized once (area filter) and K scaled with
+caps the long side (the recommender's rule, ``working_max_side``: ``DEFAULT_MPI_SIZE`` = 640 px, or 1.25x the long side
+of the largest rendering the job makes when that is more); the photos are resized once (area filter) and K scaled with
 them. The plane sweep runs at a fixed pixel count (``cost_width``), so a phone's 1080x1920 frames cost what a 504x378
 LLFF image does. ``max_side = 0`` keeps the photos' own resolution.
 

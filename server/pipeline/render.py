@@ -252,7 +252,8 @@ def mpi_disagreement(mpis: MPISet, K, cam_from_world, width: int, height: int,
         renders, covered = [], []
         for j in idx[n]:
             rgb, cov = _render_one_cpu(mpis, Ks[n], poses[n], width, height, np.array([j]), np.array([1.0]))
-            renders.append(cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), blur_px) if blur_px > 0 else rgb.astype(np.float32))
+            renders.append(cv2.GaussianBlur(rgb.astype(np.float32), (0, 0),
+                                            blur_px) if blur_px > 0 else rgb.astype(np.float32))
             covered.append(cov > 0.5)
         stack = np.stack(renders)
         both = np.stack(covered).all(0)

@@ -91,23 +91,25 @@ def attribute_table(novel: dict, basis: dict) -> str:
     for key, label in SUBJECT_ROWS:
         if ns.get(key) is not None or bs.get(key) is not None:
             rows.append(_row(label, bs.get(key), ns.get(key)))
-    attrs = list(novel.get("attributes", {})) + [k for k in basis.get("attributes", {}) if k not in novel.get("attributes", {})]
+    novel_attrs, basis_attrs = novel.get("attributes", {}), basis.get("attributes", {})
+    attrs = list(novel_attrs) + [k for k in basis_attrs if k not in novel_attrs]
     if rows and attrs:
         rows.append('<tr><td colspan=6 class=muted>image attributes (the photo score; the composition ones follow the '
                     'most salient region of the image)</td></tr>')
     for name in attrs:
-        rows.append(_row(name.replace("_", " "), basis.get("attributes", {}).get(name), novel.get("attributes", {}).get(name)))
+        rows.append(_row(name.replace("_", " "), basis_attrs.get(name), novel_attrs.get(name)))
     if not attrs:
         rows.append('<tr><td colspan=6 class=muted>this aesthetic model reports no named attributes</td></tr>')
-    return ("<table><tr><th>attribute</th><th class=num>your photo (rendered)</th><th></th><th class=num>recommended</th><th></th>"
-            "<th class=num>difference</th></tr>" + "".join(rows) + "</table>")
+    return ("<table><tr><th>attribute</th><th class=num>your photo (rendered)</th><th></th>"
+            "<th class=num>recommended</th><th></th><th class=num>difference</th></tr>" + "".join(rows) + "</table>")
 
 
 def _pose_text(entry: dict) -> str:
     m = np.asarray(entry["cam_from_world"], dtype=np.float64)
     centre = -m[:, :3].T @ m[:, 3]
     forward = m[2, :3]
-    return f"centre ({centre[0]:+.3f}, {centre[1]:+.3f}, {centre[2]:+.3f}), looking ({forward[0]:+.2f}, {forward[1]:+.2f}, {forward[2]:+.2f})"
+    return (f"centre ({centre[0]:+.3f}, {centre[1]:+.3f}, {centre[2]:+.3f}), "
+            f"looking ({forward[0]:+.2f}, {forward[1]:+.2f}, {forward[2]:+.2f})")
 
 
 def render_report(doc: dict, *, heatmap: np.ndarray, best: np.ndarray, best_basis: np.ndarray, top: np.ndarray,
@@ -128,7 +130,8 @@ def render_report(doc: dict, *, heatmap: np.ndarray, best: np.ndarray, best_basi
     top_rows = "".join(
         f"<tr><td>#{i + 1}</td><td class=num>{_fmt((t.get('viewpoint') or {}).get('mean'))}</td>"
         f"<td class=num>{_fmt(t['overall'])}</td><td class=num>{t['rating']}/10</td>"
-        f"<td>{_e(_kind(t))}</td><td class=num>{_fmt(t.get('coverage'), 3)}</td><td><code>{_e(_pose_text(t))}</code></td></tr>"
+        f"<td>{_e(_kind(t))}</td><td class=num>{_fmt(t.get('coverage'), 3)}</td>"
+        f"<td><code>{_e(_pose_text(t))}</code></td></tr>"
         for i, t in enumerate(doc.get("top", [])))
     ar = ""
     target = doc.get("target") or b
@@ -199,4 +202,4 @@ camera frame (x right, y down, as seen from behind the cameras); hatched cells h
 <div class="card"><table>{timing_rows}<tr><th>total</th><th class=num>{_fmt(total, 2)} s</th></tr></table>
 <p class=muted>{versions}</p></div>
 </main></body></html>
-"""
+"""  # noqa: E501 (the page's template: its lines are the page's lines)

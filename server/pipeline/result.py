@@ -35,7 +35,8 @@ def _attributes(attrs: dict | None) -> dict:
 
 def pose_entry(cam_from_world, K, width: int, height: int, assessment, coverage: float,
                ar_world_from_cam: list[float] | None = None, **extra) -> dict:
-    """A ``best`` / ``top`` entry: pose + camera + score + attributes (+ the AR pose when the scene has a phone frame)."""
+    """A ``best`` / ``top`` entry: pose + camera + score + attributes (+ the AR pose when the scene has a phone
+    frame)."""
     entry = {"cam_from_world": _matrix(np.asarray(cam_from_world)[:3]), "K": _matrix(K), "width": int(width),
              "height": int(height), "overall": _num(assessment.overall), "rating": int(assessment.rating),
              "attributes": _attributes(assessment.attributes), "coverage": _num(coverage, 4)}

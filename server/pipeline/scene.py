@@ -192,7 +192,8 @@ def checked_bounds(value, where: str) -> Bounds:
 
 def checked_distortion(value, where: str) -> dict:
     """``{"model": name, "params": [finite numbers]}`` (COLMAP camera model names and parameter order)."""
-    if not isinstance(value, dict) or not isinstance(value.get("model"), str) or not isinstance(value.get("params"), list):
+    if (not isinstance(value, dict) or not isinstance(value.get("model"), str)
+            or not isinstance(value.get("params"), list)):
         raise SceneError(f"{where} must be {{\"model\": \"OPENCV\", \"params\": [k1, k2, p1, p2]}}")
     params = value["params"]
     if not all(isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) for p in params):

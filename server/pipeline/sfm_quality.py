@@ -22,7 +22,7 @@ JUMP_FACTOR = 6.0  # a neighbour step this many times the median step is a jump 
 MIN_JUMP_DEG = 15.0  # ... when it is also at least this large (orientation)
 MIN_JUMP_REL = 0.25  # ... or this fraction of the path's extent (position)
 GAP_FACTOR = 2.5  # a step over this many typical numbering steps (deleted frames) may be that much larger
-MAX_AR_RESIDUAL_REL = 0.05
+MAX_AR_RESIDUAL_REL = 0.05  # Sim(3) RMS residual to the AR centres / their extent
 VIEW_GRAPH_MAX_PX = 4.0  # a verified match agrees with the model when its epipolar / rotation transfer error is below
 VIEW_GRAPH_PAIR_AGREES = 0.5  # a pair agrees when at least this share of its verified matches do
 VIEW_GRAPH_MIN_PAIRS = 2  # a view is judged on at least this many pairs ...
@@ -30,7 +30,7 @@ VIEW_GRAPH_VIEW_AGREES = 0.5  # ... and is an outlier when fewer than this share
 CONFIRM_MIN_INLIERS = 100  # a neighbour jump bridged by pairs with this many verified matches ...
 CONFIRM_MIN_PAIRS = 2  # ... at least this many of them ...
 CONFIRM_SHARE = 0.9  # ... agreeing (this share of their matches explained by the model) ...
-CONFIRM_WEIGHT = 0.8  # ... for this share of their inliers, is a real step (a cut), not a fold  # Sim(3) RMS residual to the AR centres / their extent
+CONFIRM_WEIGHT = 0.8  # ... for this share of their inliers, is a real step (a cut), not a fold
 
 
 @dataclass

@@ -3,10 +3,10 @@
 A photographer who captures 30-40 views of something points every camera at it: the point the basis views' optical
 axes pass closest to is the subject's centre (least squares over the rays). A forward-facing capture, whose axes are
 nearly parallel, does not pin that point down along the axes; there the centre is taken on the mean viewing axis at
-the capture's focus depth. The subject's extent is the sparse 3D points the photographer aimed at (when the scene has enough of them): those in
-the middle of many basis frames (the central half of the frame in each direction, in at least a fifth of the
-views), not far from that centre. Close-ups of the ears and of the chin each aim at a part, and together they cover
-the whole head; the wallpaper beside it sits at the edges of the frames. Without such points the extent is a
+the capture's focus depth. The subject's extent is the sparse 3D points the photographer aimed at (when the scene has
+enough of them): those in the middle of many basis frames (the central half of the frame in each direction, in at least
+a fifth of the views), not far from that centre. Close-ups of the ears and of the chin each aim at a part, and together
+they cover the whole head; the wallpaper beside it sits at the edges of the frames. Without such points the extent is a
 sphere sized from how much of the basis frames a subject usually fills. Points that cover too little of the
 subject's cross-section (SIFT finds few points on fur, skin or plain paint; a sliver would make a large subject
 look small) are not used either.
@@ -15,8 +15,8 @@ Projected into any candidate camera, the subject says what no 2D aesthetic score
 it, how big it is, where it sits, and how much of its surface faces the camera (each aimed-at point's normal, from
 its neighbours, against the direction to the camera: a rough self-occlusion test). A view of the back or the top of
 a head sees little of what the photographer aimed at; such a candidate (facing below ``FramingConfig.min_facing`` of
-the best captured view's) *faces away*. A candidate that *cuts* the subject (less than ``FramingConfig.min_inside`` of its
-projected extent inside the frame, or its centre within ``edge_margin`` of an edge) never wins over one that frames
+the best captured view's) *faces away*. A candidate that *cuts* the subject (less than ``FramingConfig.min_inside`` of
+its projected extent inside the frame, or its centre within ``edge_margin`` of an edge) never wins over one that frames
 it whole. A scene may also name its subject (``scene.json``'s optional top-level ``"subject": {"center": [x, y, z],
 "radius": r}``, e.g. from a tap on the phone); that overrides the estimate.
 """

@@ -186,7 +186,8 @@ def _flower_texture(rng: np.random.Generator, size_px: int = 480) -> np.ndarray:
 
 @functools.lru_cache(maxsize=4)
 def make_world(seed: int = 0) -> SyntheticWorld:
-    """The demo world (cached: treat it as read-only): a backdrop, a ground plane, a slanted wall, a few objects and a flower subject."""
+    """The demo world (cached: treat it as read-only): a backdrop, a ground plane, a slanted wall, a few objects and a
+    flower subject."""
     rng = np.random.default_rng(seed)
     x, y, z = np.eye(3)
     planes = []
@@ -251,7 +252,8 @@ def basis_poses(world: SyntheticWorld, n_views: int = 36, side_m: float = 0.8, a
                 break
             cx = (c / max(cols - 1, 1) - 0.5) * side_m
             cy = (r / max(rows - 1, 1) - 0.5) * side_m * aspect
-            centre = np.array([cx, cy, 0.0]) + np.asarray(capture_center, float) + rng.normal(0, jitter_m, 3) * (jitter_m > 0)
+            centre = (np.array([cx, cy, 0.0]) + np.asarray(capture_center, float)
+                      + rng.normal(0, jitter_m, 3) * (jitter_m > 0))
             poses.append(look_at(centre, world.subject_point))
     return poses
 
@@ -280,7 +282,8 @@ def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, heigh
         views.append(View(name, Camera(K.copy(), width, height), cam_from_world, bounds))
         rows, cols = np.nonzero(finite)
         pick = rng.choice(len(rows), size=max(1, points // n_views), replace=False)
-        samples.append(backproject(K, cam_from_world, cols[pick] + 0.5, rows[pick] + 0.5, depth[rows[pick], cols[pick]]))
+        samples.append(backproject(K, cam_from_world, cols[pick] + 0.5, rows[pick] + 0.5,
+                                   depth[rows[pick], cols[pick]]))
     scene = Scene(views, units="metric", source="synthetic",
                   bounds=Bounds(min(v.bounds.near for v in views), max(v.bounds.far for v in views)),
                   root=folder, points_world=np.concatenate(samples),

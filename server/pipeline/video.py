@@ -113,7 +113,8 @@ def probe(path) -> VideoInfo:
 def _grey(frame: np.ndarray, side: int) -> np.ndarray:
     h, w = frame.shape[:2]
     scale = min(1.0, side / max(h, w))
-    small = cv2.resize(frame, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA) if scale < 1 else frame
+    small = cv2.resize(frame, (round(w * scale), round(h * scale)),
+                       interpolation=cv2.INTER_AREA) if scale < 1 else frame
     return cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
 
 
@@ -191,7 +192,8 @@ def _select(greys: list[np.ndarray], rel_sharp: np.ndarray, config: FrameChoiceC
             origin = corners(greys[i])
             current, n0 = origin.copy(), max(len(origin), 1)
         else:
-            reasons[i] = f"too little parallax since the last kept frame (tracks moved {100 * moved:.1f}% of the diagonal)"
+            reasons[i] = (f"too little parallax since the last kept frame (tracks moved {100 * moved:.1f}% of the "
+                          "diagonal)")
     return kept, reasons
 
 

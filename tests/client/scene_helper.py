@@ -4,7 +4,8 @@ Reads one JSON request per line on stdin and answers one JSON line on stdout:
   {"op": "render", "world_from_cam": [16], "projection": [16], "width": w, "height": h} -> {"jpeg": base64}
   {"op": "cam_from_world", "world_from_cam": [16]} -> {"cam_from_world": 3x4 (OpenCV, AR world)}
   {"op": "K", "projection": [16], "width": w, "height": h} -> {"K": 3x3}
-  {"op": "compare", "jpeg": base64, "world_from_cam", "projection", "width", "height"} -> {"psnr": dB against a fresh render}
+  {"op": "compare", "jpeg": base64, "world_from_cam", "projection", "width", "height"} -> {"psnr": dB against a fresh
+  render}
 The phone's AR world is y-up (OpenGL); the synthetic world is OpenCV-like (y down, z forward), so the two differ by
 SYN_FROM_AR = diag(1, -1, -1): a phone that starts at the AR origin looking down -z sees the synthetic scene from its
 origin looking down +z, as the synthetic basis cameras do. Poses are converted with guidance.frames, the project's one
@@ -51,7 +52,8 @@ def main() -> int:
                 w, h = int(req["width"]), int(req["height"])
                 K = np.asarray(K_from_projection(req["projection"], w, h), dtype=np.float64)
                 rgb, _ = world.render(K, cam_from_synthetic(req["world_from_cam"]), w, h)
-                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, args.quality])
+                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                                       [cv2.IMWRITE_JPEG_QUALITY, args.quality])
                 out = {"jpeg": base64.b64encode(buf.tobytes()).decode("ascii")}
             elif op == "compare":
                 w, h = int(req["width"]), int(req["height"])
@@ -59,7 +61,8 @@ def main() -> int:
                 rgb, _ = world.render(K, cam_from_synthetic(req["world_from_cam"]), w, h)
                 data = np.frombuffer(base64.b64decode(req["jpeg"]), dtype=np.uint8)
                 got = cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-                mse = float(np.mean((got.astype(np.float64) - rgb.astype(np.float64)) ** 2)) if got.shape == rgb.shape else float("inf")
+                mse = (float(np.mean((got.astype(np.float64) - rgb.astype(np.float64)) ** 2))
+                       if got.shape == rgb.shape else float("inf"))
                 out = {"psnr": 99.0 if mse == 0 else (10 * np.log10(255.0 ** 2 / mse) if np.isfinite(mse) else 0.0)}
             elif op == "cam_from_world":
                 out = {"cam_from_world": np.asarray(cam_from_world_from_webxr(req["world_from_cam"]))[:3].tolist()}

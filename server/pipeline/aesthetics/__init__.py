@@ -1,12 +1,13 @@
-"""Aesthetics: a learned ONNX score (the bundled model is trained here on PARA) plus named attributes from classical estimators.
+"""Aesthetics: a learned ONNX score (the bundled model is trained here on PARA) plus named attributes from classical
+estimators.
 
     scorer = load_scorer()                       # bundled model; load_scorer("my.onnx") for a plug-in model
     [a] = scorer.score([rgb_uint8])
     a.overall, a.rating, a.attributes, a.contributions
 
-`overall` is in [0, 1] (the model's score over its declared range, optionally blended with the attributes by content type),
-`rating` is the thesis's 1..10 scale, `attributes` maps names to [-1, 1] (negative = hurts). `contributions` says how much each
-attribute moved `overall` when a content-adaptive blend is in use, else None.
+`overall` is in [0, 1] (the model's score over its declared range, optionally blended with the attributes by content
+type), `rating` is the thesis's 1..10 scale, `attributes` maps names to [-1, 1] (negative = hurts). `contributions` says
+how much each attribute moved `overall` when a content-adaptive blend is in use, else None.
 """
 from __future__ import annotations
 
@@ -61,7 +62,8 @@ def _as_rgb(img) -> np.ndarray:
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=2)
     if a.ndim != 3 or a.shape[2] not in (3, 4) or min(a.shape[:2]) < 8:
-        raise VantageError(f"an image to score must be an RGB array of shape (H, W, 3), H and W >= 8; got shape {a.shape}")
+        raise VantageError("an image to score must be an RGB array of shape (H, W, 3), H and W >= 8; got shape "
+                           f"{a.shape}")
     if a.dtype != np.uint8:
         if np.issubdtype(a.dtype, np.floating) and a.size and float(np.nanmax(a)) <= 1.0:
             a = a * 255.0
@@ -95,7 +97,8 @@ class Scorer:
         imgs = [_as_rgb(i) for i in images]
         if not imgs:
             return []
-        # The model first, then the attributes: onnxruntime's threads spin, so running both at once was slower (81 vs 93/s).
+        # The model first, then the attributes: onnxruntime's threads spin, so running both at once was slower (81 vs
+        # 93/s).
         raw = self.model.raw(imgs, batch_size)
         unit = self.model.to_unit(raw)
         extras = self._extras(raw)

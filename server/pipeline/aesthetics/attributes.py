@@ -1,9 +1,10 @@
 """Named aesthetic attributes from classical estimators, each in [-1, 1] (negative = hurts the photograph).
 
 The names follow AADB (Kong et al., ECCV 2016), whose 11 attributes the thesis reports, plus the composition rules robot
-photographers use (golden ratio / spiral, no-middle, empty space <= 2/3, no subject at the edges). Every estimator is a pure
-function of the image; they share one `Analysis` (grey, Lab, HSV, saliency and sharpness maps, the main subject, faces)
-computed once at a small working size, so scoring many candidate views stays cheap. See docs/aesthetics.md for the table.
+photographers use (golden ratio / spiral, no-middle, empty space <= 2/3, no subject at the edges). Every estimator is a
+pure function of the image; they share one `Analysis` (grey, Lab, HSV, saliency and sharpness maps, the main subject,
+faces) computed once at a small working size, so scoring many candidate views stays cheap. See docs/aesthetics.md for
+the table.
 """
 from __future__ import annotations
 
@@ -104,8 +105,9 @@ def working_image(rgb: np.ndarray, size: int = WORK_SIZE) -> np.ndarray:
 
 
 def saliency_map(rgb: np.ndarray, lab: np.ndarray) -> np.ndarray:
-    """Mean of two classical saliency maps, each scaled to [0, 1]: frequency-tuned colour contrast (Achanta et al., CVPR 2009:
-    distance of the blurred Lab image from its mean colour) and OpenCV's spectral residual (Hou & Zhang, CVPR 2007)."""
+    """Mean of two classical saliency maps, each scaled to [0, 1]: frequency-tuned colour contrast (Achanta et al., CVPR
+    2009: distance of the blurred Lab image from its mean colour) and OpenCV's spectral residual (Hou & Zhang, CVPR
+    2007)."""
     blur = cv2.GaussianBlur(lab, (0, 0), 2.0)
     ft = np.linalg.norm(blur - lab.reshape(-1, 3).mean(0), axis=2)
     with _SPECTRAL_RESIDUALS.borrow() as saliency:
@@ -183,7 +185,8 @@ def analyse(rgb: np.ndarray) -> Analysis:
 
 
 def balancing_element(a: Analysis) -> float:
-    """Visual balance: saliency mass of the left vs the right half and of the top vs bottom (mirror-weighted). 1 = balanced."""
+    """Visual balance: saliency mass of the left vs the right half and of the top vs bottom (mirror-weighted). 1 =
+    balanced."""
     if not a.subject.found:
         return 0.0
     s = a.saliency + 1e-6
@@ -203,8 +206,8 @@ HUE_TEMPLATES = {
 
 @lru_cache(maxsize=1)
 def _template_costs() -> np.ndarray:
-    """(templates * 72 rotations, 72 hue bins): arc distance (deg) from each 5-degree hue bin to the nearest sector of each
-    rotated template; the harmony cost of a hue histogram is then one matrix product."""
+    """(templates * 72 rotations, 72 hue bins): arc distance (deg) from each 5-degree hue bin to the nearest sector of
+    each rotated template; the harmony cost of a hue histogram is then one matrix product."""
     centres = np.arange(72) * 5.0 + 2.5
     rows = []
     for sectors in HUE_TEMPLATES.values():
@@ -219,9 +222,9 @@ def _template_costs() -> np.ndarray:
 
 
 def color_harmony(a: Analysis) -> float:
-    """Hue-template harmony after Cohen-Or et al. 2006: the smallest saturation-weighted mean distance of the hue histogram to
-    any template (i, V, L, I, T, Y, X) at its best rotation (5-degree steps); 0 deg -> +1, >= 30 deg -> -1. Greyish images
-    (little saturation) are 0 (no opinion)."""
+    """Hue-template harmony after Cohen-Or et al. 2006: the smallest saturation-weighted mean distance of the hue
+    histogram to any template (i, V, L, I, T, Y, X) at its best rotation (5-degree steps); 0 deg -> +1, >= 30 deg -> -1.
+    Greyish images (little saturation) are 0 (no opinion)."""
     w = (a.hsv[..., 1] * a.hsv[..., 2]).ravel()
     if w.mean() < 0.05:
         return 0.0
@@ -241,8 +244,9 @@ def content(a: Analysis) -> float:
 
 
 def depth_of_field(a: Analysis) -> float:
-    """Shallow depth of field isolating a subject: ratio of sharpness inside the sharpest region (top 15 % of the sharpness
-    map) to the rest, in log10; needs something sharp. A uniformly sharp or uniformly soft image is about 0 or negative."""
+    """Shallow depth of field isolating a subject: ratio of sharpness inside the sharpest region (top 15 % of the
+    sharpness map) to the rest, in log10; needs something sharp. A uniformly sharp or uniformly soft image is about 0 or
+    negative."""
     s = a.sharpness[::3, ::3].ravel()  # the map is a 9x9 box average: subsampling loses nothing
     if s.max() < 1e-5:
         return -1.0
@@ -266,8 +270,9 @@ def light(a: Analysis) -> float:
 
 
 def motion_blur(a: Analysis) -> float:
-    """Unwanted blur, especially directional: image sharpness (90th percentile of local Laplacian energy) and the coherence of
-    the global structure tensor (motion blur smears along one direction). +1 = crisp, -1 = strongly (motion-)blurred."""
+    """Unwanted blur, especially directional: image sharpness (90th percentile of local Laplacian energy) and the
+    coherence of the global structure tensor (motion blur smears along one direction). +1 = crisp, -1 = strongly
+    (motion-)blurred."""
     sharp = float(np.quantile(a.sharpness[::3, ::3], 0.9))
     blurriness = 1.0 - math.tanh(sharp / 0.02)  # PARA photos: 0.02..0.16 sharp, ~0.002 after a 2.5 px blur
     gx, gy = a.gx, a.gy
@@ -277,8 +282,8 @@ def motion_blur(a: Analysis) -> float:
 
 
 def object_emphasis(a: Analysis) -> float:
-    """Emphasis on one object: saliency concentration (the share of saliency mass in the top 10 % of pixels) and the subject's
-    contrast to its surroundings."""
+    """Emphasis on one object: saliency concentration (the share of saliency mass in the top 10 % of pixels) and the
+    subject's contrast to its surroundings."""
     s = np.sort(a.saliency.ravel())[::-1]
     top = float(s[: max(1, len(s) // 10)].sum() / (s.sum() + 1e-6))  # 0.1 = uniform, ~0.5+ = concentrated
     return _clip(2.0 * min(1.0, max(0.0, top - 0.12) / 0.33) - 1.0)
@@ -313,7 +318,8 @@ def _point_score(subject: Subject, points, lines, sigma: float = 0.09) -> float:
 
 
 def rule_of_thirds(a: Analysis) -> float:
-    """Main subject near a third-line intersection (1) or on a third line (0); far from both (e.g. dead centre) -> -1."""
+    """Main subject near a third-line intersection (1) or on a third line (0); far from both (e.g. dead centre) ->
+    -1."""
     if not a.subject.found:
         return 0.0
     t = (1 / 3, 2 / 3)
@@ -321,7 +327,8 @@ def rule_of_thirds(a: Analysis) -> float:
 
 
 def symmetry(a: Analysis) -> float:
-    """Left-right mirror symmetry: normalised cross-correlation of the (lightly blurred) grey image with its mirror image."""
+    """Left-right mirror symmetry: normalised cross-correlation of the (lightly blurred) grey image with its mirror
+    image."""
     g = cv2.GaussianBlur(a.grey, (0, 0), 1.5)
     g = g - g.mean()
     m = g[:, ::-1]
@@ -330,7 +337,8 @@ def symmetry(a: Analysis) -> float:
 
 
 def colourfulness(rgb: np.ndarray) -> float:
-    """Hasler & Suesstrunk (2003) colourfulness M: 0 grey, ~33 moderately, ~59 quite, ~82 highly, ~109 extremely colourful."""
+    """Hasler & Suesstrunk (2003) colourfulness M: 0 grey, ~33 moderately, ~59 quite, ~82 highly, ~109 extremely
+    colourful."""
     f = rgb.astype(np.float32)
     rg = f[..., 0] - f[..., 1]
     yb = 0.5 * (f[..., 0] + f[..., 1]) - f[..., 2]
@@ -338,7 +346,8 @@ def colourfulness(rgb: np.ndarray) -> float:
 
 
 def vivid_color(a: Analysis) -> float:
-    """Vivid colour from Hasler-Suesstrunk colourfulness: M = 33 (moderate) -> 0, greyscale -> -1, M >= 80 -> about +1."""
+    """Vivid colour from Hasler-Suesstrunk colourfulness: M = 33 (moderate) -> 0, greyscale -> -1, M >= 80 -> about
+    +1."""
     return _clip(math.tanh((colourfulness(a.rgb) - 33.0) / 25.0) * 1.05)
 
 
@@ -346,8 +355,8 @@ def vivid_color(a: Analysis) -> float:
 
 
 def golden_ratio(a: Analysis) -> float:
-    """Subject at a golden-section intersection (1/phi^2, 1/phi) or at a pole of the golden spiral (0.276 / 0.724: the limit
-    of a golden rectangle's square subdivision, fitted to the frame) -> 1; far from all of them -> -1."""
+    """Subject at a golden-section intersection (1/phi^2, 1/phi) or at a pole of the golden spiral (0.276 / 0.724: the
+    limit of a golden rectangle's square subdivision, fitted to the frame) -> 1; far from all of them -> -1."""
     if not a.subject.found:
         return 0.0
     g = (1 - 1 / PHI, 1 / PHI)
@@ -357,7 +366,8 @@ def golden_ratio(a: Analysis) -> float:
 
 
 def no_middle(a: Analysis) -> float:
-    """Do not put the subject, or a strong horizon, dead in the middle: -1 at the centre, +1 from 1/6 of the frame away."""
+    """Do not put the subject, or a strong horizon, dead in the middle: -1 at the centre, +1 from 1/6 of the frame
+    away."""
     if not a.subject.found:
         return 0.0
     d = max(abs(a.subject.cx - 0.5), abs(a.subject.cy - 0.5))
@@ -371,7 +381,8 @@ def no_middle(a: Analysis) -> float:
 
 
 def empty_space(a: Analysis) -> float:
-    """Empty space (low texture and low saliency) should take no more than 2/3 of the frame: <= 2/3 -> +1, all empty -> -1."""
+    """Empty space (low texture and low saliency) should take no more than 2/3 of the frame: <= 2/3 -> +1, all empty ->
+    -1."""
     texture = a.sharpness < max(2e-4, float(np.median(a.sharpness[::3, ::3])) * 0.25)
     empty = float((texture & (a.saliency < 0.25)).mean())
     return 1.0 if empty <= 2 / 3 else _clip(1.0 - 2.0 * (empty - 2 / 3) / (1 / 3))
@@ -429,7 +440,8 @@ def content_type(a: Analysis) -> str:
             return "architecture"
     hue, sat, val = a.hsv[..., 0], a.hsv[..., 1], a.hsv[..., 2]
     top = slice(0, h // 3)
-    sky = ((hue[top] > 180) & (hue[top] < 250) & (sat[top] > 0.15) & (val[top] > 0.35)) | ((sat[top] < 0.12) & (val[top] > 0.75))
+    sky = (((hue[top] > 180) & (hue[top] < 250) & (sat[top] > 0.15) & (val[top] > 0.35))
+           | ((sat[top] < 0.12) & (val[top] > 0.75)))
     green = (hue > 60) & (hue < 170) & (sat > 0.2) & (val > 0.15)
     if float(sky.mean()) > 0.35 or float(green.mean()) > 0.3:
         return "landscape"

@@ -26,7 +26,8 @@ class OnnxAestheticModel:
         try:
             self.session = ort.InferenceSession(str(self.path), sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types for unreadable / invalid models
-            raise ModelContractError(f"{self.path.name} is not a loadable ONNX model ({str(exc).splitlines()[0][:160]})") from None
+            first_line = str(exc).splitlines()[0][:160]
+            raise ModelContractError(f"{self.path.name} is not a loadable ONNX model ({first_line})") from None
         self.contract: ModelContract = read_contract(self.session, self.path)
         self.outputs = [o.name for o in self.session.get_outputs()]
 
@@ -58,7 +59,8 @@ class OnnxAestheticModel:
         return np.concatenate(out) if out else np.zeros((0, 1), np.float32)
 
     def to_unit(self, raw: np.ndarray) -> np.ndarray:
-        """Map raw outputs to a score in [0, 1]: a score column over its declared range, or a distribution's mean rating."""
+        """Map raw outputs to a score in [0, 1]: a score column over its declared range, or a distribution's mean
+        rating."""
         c = self.contract
         if c.output_kind == "distribution":
             if raw.shape[1] != 10:

@@ -1,13 +1,13 @@
 """The `naturalness` attribute: technical quality read from natural-scene statistics, BRISQUE-style.
 
-Why: PARA's raters punish blur, noise, poor exposure and flat colour above all (its aesthetic and quality means correlate
-0.98), and a from-scratch CNN at 128 px sees those only coarsely. Natural-scene statistics (Mittal, Moorthy & Bovik,
-"No-Reference Image Quality Assessment in the Spatial Domain", IEEE TIP 2012: generalised-Gaussian fits of mean-subtracted
-contrast-normalised coefficients and of their neighbour products, at two scales) measure exactly those distortions.
-OpenCV computes the 36 BRISQUE features (`cv2.quality.QualityBRISQUE_computeFeatures`); we add global exposure, contrast,
-colour and sharpness statistics. The read-out is a small MLP fitted on PARA's *training* split (`models/fit_naturalness.py`),
-as BRISQUE's own read-out is a regressor fitted on human scores; its weights live in `models/aesthetic.naturalness.json`.
-The validation split never sees it until the blend is judged.
+Why: PARA's raters punish blur, noise, poor exposure and flat colour above all (its aesthetic and quality means
+correlate 0.98), and a from-scratch CNN at 128 px sees those only coarsely. Natural-scene statistics (Mittal, Moorthy &
+Bovik, "No-Reference Image Quality Assessment in the Spatial Domain", IEEE TIP 2012: generalised-Gaussian fits of
+mean-subtracted contrast-normalised coefficients and of their neighbour products, at two scales) measure exactly those
+distortions. OpenCV computes the 36 BRISQUE features (`cv2.quality.QualityBRISQUE_computeFeatures`); we add global
+exposure, contrast, colour and sharpness statistics. The read-out is a small MLP fitted on PARA's *training* split
+(`models/fit_naturalness.py`), as BRISQUE's own read-out is a regressor fitted on human scores; its weights live in
+`models/aesthetic.naturalness.json`. The validation split never sees it until the blend is judged.
 """
 from __future__ import annotations
 
@@ -62,10 +62,11 @@ def nss_features(rgb_u8: np.ndarray, analysis: Analysis | None = None) -> np.nda
 def sharpness_and_noise(g: np.ndarray, lap: np.ndarray, dynamic_range: float, grid: int = 8) -> list[float]:
     """Where the photo is sharp, how noisy it is, how much tonal range it uses.
 
-    Sharpness: log Laplacian energy of each cell of a grid x grid partition, its quantiles and maximum (a sharp subject on
-    a soft background is fine; all-soft is not) and centre-vs-rest ratio. Noise: Immerkaer's fast estimate (a Laplacian-
-    difference kernel that cancels image structure up to second order, Immerkaer 1996) over the flattest half of the
-    pixels. Dynamic range: the 1st-99th luminance percentile span. Coarse contrast: RMS contrast of a 16x16 thumbnail."""
+    Sharpness: log Laplacian energy of each cell of a grid x grid partition, its quantiles and maximum (a sharp subject
+    on a soft background is fine; all-soft is not) and centre-vs-rest ratio. Noise: Immerkaer's fast estimate (a
+    Laplacian-difference kernel that cancels image structure up to second order, Immerkaer 1996) over the flattest half
+    of the pixels. Dynamic range: the 1st-99th luminance percentile span. Coarse contrast: RMS contrast of a 16x16
+    thumbnail."""
     h, w = g.shape
     ch, cw = max(1, h // grid), max(1, w // grid)
     cells = (lap[: ch * grid, : cw * grid] ** 2).reshape(grid, ch, grid, cw).mean(axis=(1, 3))

@@ -14,8 +14,8 @@ what a viewpoint changes and drops what the renderer changes:
   ``models/aesthetic.viewpoint.json`` belongs to its version (otherwise the model's score).
 * **subject term**: from the scene's 3D subject (``server.pipeline.subject``) projected into the candidate camera:
   ``subject_weight * placement`` (thirds or middle is good, edges are bad) and ``cut_penalty`` when the frame cuts the
-  subject or faces away from it (sees its back or top), so such a candidate never wins over one that frames it whole. It needs a pose, so photos without one get the
-  image term alone.
+  subject or faces away from it (sees its back or top), so such a candidate never wins over one that frames it whole. It
+  needs a pose, so photos without one get the image term alone.
 
 Both are deterministic; the spread over the shifts is kept, so decisions can weigh a gain against noise. The settings
 were chosen on the fox capture's photos (``benchmarks.score_stability`` reports them on flower).
@@ -34,11 +34,13 @@ from server.pipeline.subject import Framing, FramingConfig
 class ViewpointConfig:
     """The viewpoint objective's settings (see the module docstring)."""
 
-    blur_sigma: float = 1.5  # Gaussian blur at the model's input size, pixels (chosen on fox: 1.0 left a 0.012 photo-render gap)
+    # Gaussian blur at the model's input size, pixels (chosen on fox: 1.0 left a 0.012 photo-render gap)
+    blur_sigma: float = 1.5
     shift_px: float = 1.0  # test-time shifts: a shift_grid x shift_grid lattice over +-shift_px at the input size
     shift_grid: int = 3
     subject_weight: float = 0.02  # weight of the subject's placement ([-1, 1]) in the objective
-    cut_penalty: float = 1.0  # subtracted when the candidate cuts (or faces away from) the subject: below every whole framing
+    # subtracted when the candidate cuts (or faces away from) the subject: below every whole framing
+    cut_penalty: float = 1.0
     framing: FramingConfig = field(default_factory=FramingConfig)
     # the image term's scorer: "head" = the viewpoint head (models/aesthetic.viewpoint.json: the model's score plus a
     # read-out trained to rank a photo's own framing above shifted / tilted / zoomed ones and to ignore rendering
@@ -71,7 +73,8 @@ class ViewpointObjective:
 
     @property
     def image_model(self) -> str:
-        """What the image term uses: "head" or "model" (a plug-in model, or no read-out for this model, gives "model")."""
+        """What the image term uses: "head" or "model" (a plug-in model, or no read-out for this model, gives
+        "model")."""
         return "head" if self.head is not None else "model"
 
     @property
@@ -87,7 +90,8 @@ class ViewpointObjective:
         interp = cv2.INTER_AREA if a.shape[0] > h else cv2.INTER_LINEAR
         side = self.head.head.common_side if self.head is not None else 0
         if 0 < side < min(h, w):  # the head's common resolution (as in its training): area down, then up
-            x = cv2.resize(cv2.resize(a, (side, side), interpolation=cv2.INTER_AREA), (w, h), interpolation=cv2.INTER_LINEAR)
+            x = cv2.resize(cv2.resize(a, (side, side), interpolation=cv2.INTER_AREA), (w, h),
+                           interpolation=cv2.INTER_LINEAR)
         else:
             x = cv2.resize(a, (w, h), interpolation=interp)
         x = x.astype(np.float32)

@@ -1,7 +1,8 @@
 """Importers: every supported capture format becomes the same :class:`server.pipeline.scene.Scene`.
 
 Formats: ``transforms`` (nerfstudio / instant-ngp ``transforms.json``), ``llff`` (``poses_bounds.npy`` + ``images*/``),
-``colmap`` (a sparse model, binary or text). Detection prefers them in that order (LLFF captures also hold a COLMAP model).
+``colmap`` (a sparse model, binary or text). Detection prefers them in that order (LLFF captures also hold a COLMAP
+model).
 """
 from __future__ import annotations
 
@@ -32,7 +33,8 @@ def detect_format(path: str | os.PathLike) -> str:
             return "llff"
         if path.stem in ("cameras", "images", "points3D", "rigs", "frames") and path.suffix in (".bin", ".txt"):
             return "colmap"
-        raise SceneError(f"{path} is not a capture file: give a transforms.json, a poses_bounds.npy or a COLMAP model folder")
+        raise SceneError(f"{path} is not a capture file: give a transforms.json, a poses_bounds.npy or a COLMAP model "
+                         "folder")
     if (path / TRANSFORMS).is_file():
         return "transforms"
     if (path / POSES_BOUNDS).is_file():
@@ -79,7 +81,8 @@ def import_capture(path: str | os.PathLike, format: str | None = None, images: s
 
 
 def copy_images(scene: Scene, folder: Path) -> Scene:
-    """Copy every image into ``folder`` (keeping sub-folders of the names, or numbering clashes) and re-root the scene."""
+    """Copy every image into ``folder`` (keeping sub-folders of the names, or numbering clashes) and re-root the
+    scene."""
     from tqdm import tqdm
 
     folder.mkdir(parents=True, exist_ok=True)

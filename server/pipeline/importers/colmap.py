@@ -190,7 +190,8 @@ def read_points3D(path: str | Path) -> np.ndarray:
     if path.suffix == ".bin":
         return read_points3D_binary(path)
     try:
-        rows = [line.split()[1:4] for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")]
+        rows = [line.split()[1:4] for line in path.read_text().splitlines()
+                if line.strip() and not line.startswith("#")]
         return np.array(rows, dtype=np.float64).reshape(-1, 3)
     except (OSError, ValueError, UnicodeDecodeError):
         raise SceneError(f"{path} is not a readable COLMAP points3D.txt") from None

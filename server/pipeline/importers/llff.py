@@ -1,9 +1,9 @@
 """LLFF ``poses_bounds.npy`` importer.
 
 The file holds one row of 17 numbers per image (images sorted by file name): a 3x5 matrix ``[R | t | hwf]`` flattened
-row-major, where ``[R | t]`` is camera-to-world with camera axes [down, right, back] and ``hwf`` = (height, width, focal)
-at the full resolution of the capture, then the view's near and far depth. The world frame is COLMAP's (LLFF writes the
-file from a COLMAP model), so the capture's ``sparse/0/points3D.bin`` lies in the same frame.
+row-major, where ``[R | t]`` is camera-to-world with camera axes [down, right, back] and ``hwf`` = (height, width,
+focal) at the full resolution of the capture, then the view's near and far depth. The world frame is COLMAP's (LLFF
+writes the file from a COLMAP model), so the capture's ``sparse/0/points3D.bin`` lies in the same frame.
 """
 from __future__ import annotations
 
@@ -49,7 +49,8 @@ def load_poses_bounds(path: Path) -> np.ndarray:
     if data.ndim == 1 and data.size == 17:
         data = data[None]
     if data.ndim != 2 or data.shape[1] != 17 or data.shape[0] == 0:
-        raise SceneError(f"{path} must hold an N x 17 array (3x5 pose+hwf and near, far per image), got shape {list(data.shape)}")
+        raise SceneError(f"{path} must hold an N x 17 array (3x5 pose+hwf and near, far per image), got shape "
+                         f"{list(data.shape)}")
     try:
         data = data.astype(np.float64)
     except (TypeError, ValueError):
@@ -114,7 +115,8 @@ def read_llff(capture_dir: str | os.PathLike, images: str | os.PathLike | None =
         K = np.array([[f * sx, 0.0, w / 2.0], [0.0, f * sy, h / 2.0], [0.0, 0.0, 1.0]])
         near, far = near_far[i]
         if not 0 < near < far:
-            raise SceneError(f"{file}: image {name!r}: bounds must satisfy 0 < near < far, got near={near:g}, far={far:g}")
+            raise SceneError(f"{file}: image {name!r}: bounds must satisfy 0 < near < far, got near={near:g}, "
+                             f"far={far:g}")
         views.append(View(name, Camera(K, int(w), int(h)), cam_from_world, Bounds(float(near), float(far))))
 
     scene = Scene(views, units="up-to-scale", source="llff",

@@ -3,8 +3,8 @@
 Each frame's ``transform_matrix`` is camera-to-world in OpenGL axes (x right, y up, z back); the OpenCV pose is
 ``cam_from_world = inverse(transform_matrix @ diag(1, -1, -1, 1))``. Intrinsics ``fl_x, fl_y, cx, cy, w, h`` are read
 from the top level and may be overridden per frame; without ``fl_x`` the field of view ``camera_angle_x`` (and
-``camera_angle_y``) gives it (the NeRF-synthetic files). Distortion ``k1, k2, p1, p2`` (and ``k3``, ``k4``) is kept in the
-scene as a COLMAP camera model: OPENCV [k1, k2, p1, p2], FULL_OPENCV when k3/k4 are set, OPENCV_FISHEYE [k1..k4] for
+``camera_angle_y``) gives it (the NeRF-synthetic files). Distortion ``k1, k2, p1, p2`` (and ``k3``, ``k4``) is kept in
+the scene as a COLMAP camera model: OPENCV [k1, k2, p1, p2], FULL_OPENCV when k3/k4 are set, OPENCV_FISHEYE [k1..k4] for
 ``camera_model: OPENCV_FISHEYE``. Poses are up to scale (instant-ngp's ``scale``/``offset`` are applied by that tool at
 load time and are not part of the file's world).
 """
@@ -143,7 +143,8 @@ def _camera(fields: dict, image: Path, at: str) -> Camera:
 
 
 def _distortion(fields: dict, at: str) -> dict | None:
-    k = {key: _number(fields[key], f"{at}: {key}") if key in fields else 0.0 for key in ("k1", "k2", "k3", "k4", "p1", "p2")}
+    k = {key: _number(fields[key], f"{at}: {key}") if key in fields else 0.0
+         for key in ("k1", "k2", "k3", "k4", "p1", "p2")}
     model = str(fields.get("camera_model", "OPENCV")).upper()
     if model == "OPENCV_FISHEYE":
         return {"model": "OPENCV_FISHEYE", "params": [k["k1"], k["k2"], k["k3"], k["k4"]]}
