@@ -154,8 +154,8 @@ def align_poses(src_cam_from_world: np.ndarray, dst_cam_from_world: np.ndarray, 
     B = np.asarray(dst_cam_from_world, dtype=np.float64)
     if A.ndim != 3 or A.shape[1:] not in ((3, 4), (4, 4)) or A.shape[0] != B.shape[0] or len(A) < 2:
         raise ValueError(f"need two equal stacks of at least 2 poses (N, 3, 4), got {A.shape} and {B.shape}")
-    # cam_from_world_dst = cam_from_world_src @ world_src_from_world_dst, so R_dst_i = R_src_i Q^T -> Q ~ R_dst_i^T
-    # R_src_i
+    # cam_from_world_dst = cam_from_world_src @ world_src_from_world_dst, so R_dst_i = R_src_i Q^T
+    # -> Q ~ R_dst_i^T R_src_i
     M = np.einsum("nji,njk->ik", B[:, :3, :3], A[:, :3, :3])
     U, _, Vt = np.linalg.svd(M)
     Q = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt

@@ -1,11 +1,3 @@
-"""Bundled model files (ONNX) with their model cards, and the scripts that train / export them."""
-from importlib import resources
-from pathlib import Path
-
-
-def bundled_path(name: str) -> Path:
-    """Path of a bundled model file, from a checkout or an installed wheel alike."""
-    path = Path(str(resources.files(__name__).joinpath(name)))
-    if not path.exists():
-        raise FileNotFoundError(f"bundled model file {name!r} is missing from {path.parent}; reinstall vantage")
-    return path
+"""The scripts that train and export the aesthetics model and its read-outs, with the model card. They import the
+pipeline; the files they produce are the pipeline's package data (``server/pipeline/aesthetics/models/``, found through
+``server.pipeline.aesthetics.resources``)."""

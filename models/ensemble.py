@@ -1,6 +1,6 @@
 """Export several trained runs as one ONNX model that averages them (and, optionally, each net's mirror-image view).
 
-    python -m models.ensemble --workdirs RUN_A RUN_B --out models/aesthetic.onnx [--flip]
+    python -m models.ensemble --workdirs RUN_A RUN_B --out server/pipeline/aesthetics/models/aesthetic.onnx [--flip]
 
 Why: independently trained from-scratch nets make partly independent mistakes, so their mean ranks photos better than
 either; averaging inside one graph keeps the plug-in contract (one file, one input, one (N, 2) output) unchanged.
@@ -49,7 +49,7 @@ def load_run(workdir: str | Path, weights: str = "ema") -> tuple[nn.Module, dict
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workdirs", nargs="+", required=True, help="training run folders (each with last.pt)")
-    ap.add_argument("--out", default="models/aesthetic.onnx")
+    ap.add_argument("--out", default="server/pipeline/aesthetics/models/aesthetic.onnx")
     ap.add_argument("--flip", action="store_true", help="also average each net over the mirrored image")
     ap.add_argument("--version", default=None, help="vantage.version to write (default: derived from the runs)")
     args = ap.parse_args(argv)

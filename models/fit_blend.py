@@ -1,6 +1,6 @@
 """Fit the content-adaptive blend of the learned score with the named attributes, on the validation split only.
 
-    python -m models.fit_blend --data ../shared/data/para-train --model models/aesthetic.onnx
+    python -m models.fit_blend --data ../shared/data/para-train --model server/pipeline/aesthetics/models/aesthetic.onnx
 
 overall = model_score + bias[c] + sum_k w[c, k] * attribute_k, with c the content type (portrait / landscape /
 architecture / other, decided from the image). Weights: ridge regression of the residual (human score - model score,
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True)
-    ap.add_argument("--model", default="models/aesthetic.onnx")
+    ap.add_argument("--model", default="server/pipeline/aesthetics/models/aesthetic.onnx")
     ap.add_argument("--split", default=str(SPLIT_CSV))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cache", default=str(Path.home() / ".cache" / "vantage" / "val_attributes.npz"),

@@ -1,6 +1,7 @@
 """Fit the `naturalness` read-out (natural-scene statistics -> PARA mean score) on PARA's training split.
 
-    python -m models.fit_naturalness --data ../shared/data/para-train --out models/aesthetic.naturalness.json
+    python -m models.fit_naturalness --data ../shared/data/para-train --out
+    server/pipeline/aesthetics/models/aesthetic.naturalness.json
 
 Features: server/pipeline/aesthetics/naturalness.py (BRISQUE + exposure / colour / sharpness statistics) of each photo
 at the attributes' working size. Read-out: standardisation, MLP F-64-64-1 (GELU), smooth-L1 on the aesthetic mean,
@@ -105,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="PARA folder with labels.csv and images/")
-    ap.add_argument("--out", default="models/aesthetic.naturalness.json")
+    ap.add_argument("--out", default="server/pipeline/aesthetics/models/aesthetic.naturalness.json")
     ap.add_argument("--cache", default=str(DEFAULT_CACHE),
                     help="decoded 160-px uint8 image cache (the one models.para_data writes)")
     ap.add_argument("--seed", type=int, default=0)

@@ -1,5 +1,5 @@
-"""Fit the viewpoint head (``models/aesthetic.viewpoint.json``) on PARA's training split: composition the model can
-feel.
+"""Fit the viewpoint head (``server/pipeline/aesthetics/models/aesthetic.viewpoint.json``) on PARA's training split:
+composition the model can feel.
 
     python -m models.fit_viewpoint_head --data ../shared/data/para-train [--limit 8000]
 
@@ -17,8 +17,8 @@ in the decoded cache, ``models.para_data``):
 Every crop goes through one common resolution, the smallest crop's side (104 px, INTER_AREA down), then to the model's
 128 px and the viewpoint objective's blur (``--input-blur``, ViewpointConfig.blur_sigma): no framing has more detail
 than another, so sharpness is no cue, and the head sees what the objective feeds it. Features: the frozen ensemble's
-pooled + penultimate vectors and its outputs (``models.viewpoint_head.FeatureExtractor``), cached on disk per photo
-(``--cache-dir``), so re-runs are cheap.
+pooled + penultimate vectors and its outputs (``server.pipeline.aesthetics.viewpoint_head.FeatureExtractor``), cached on
+disk per photo (``--cache-dir``), so re-runs are cheap.
 
 The head: ``score = model score + g(standardised features)``, ``g`` linear or a one-hidden-layer MLP (zero at start:
 the head starts as the model). Losses: (a) a logistic pairwise ranking ``original > perturbed`` with margin, weighted by
@@ -41,7 +41,8 @@ import cv2
 import numpy as np
 
 from models.para_data import DEFAULT_CACHE, build_cache, is_val_session, read_labels, session_of, split_indices
-from models.viewpoint_head import FORMAT, HEAD_FILE, FeatureExtractor
+from server.pipeline.aesthetics.resources import model_dir
+from server.pipeline.aesthetics.viewpoint_head import FORMAT, HEAD_FILE, FeatureExtractor
 
 PIPELINE = "crops-v1"  # change when a framing / degradation / preprocessing step changes (invalidates the cache)
 FRAMINGS = ("shift", "rotate", "zoom")
@@ -397,8 +398,8 @@ def readout_doc(head, fx: FeatureExtractor, meta: dict) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # argparse re-flows the first paragraph
     ap.add_argument("--data", required=True, help="PARA folder with labels.csv and images/")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / HEAD_FILE))
-    ap.add_argument("--model", default=str(Path(__file__).resolve().parent / "aesthetic.onnx"))
+    ap.add_argument("--out", default=str(model_dir() / HEAD_FILE))
+    ap.add_argument("--model", default=str(model_dir() / "aesthetic.onnx"))
     ap.add_argument("--para-cache", default=str(DEFAULT_CACHE), help="decoded 160-px cache (models.para_data)")
     ap.add_argument("--cache-dir", default=str(DEFAULT_CACHE_DIR), help="feature cache folder ('' = none)")
     ap.add_argument("--limit", type=int, default=8000, help="training photos to use (0 = all of the training split)")

@@ -1,6 +1,7 @@
 """Train the bundled aesthetics model on PARA and export it to ONNX.
 
-    python -m models.train_aesthetic --data ../shared/data/para-train --out models/aesthetic.onnx
+    python -m models.train_aesthetic --data ../shared/data/para-train --out
+    server/pipeline/aesthetics/models/aesthetic.onnx
 
 Seeded and resumable (`--resume` continues from the last epoch checkpoint in --workdir). Losses:
 - regression (smooth L1) of the aesthetic mean and the quality mean;
@@ -207,7 +208,7 @@ def load_data(args) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, n
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="PARA folder with labels.csv and images/ (required unless --export-only)")
-    ap.add_argument("--out", default="models/aesthetic.onnx", help="ONNX file to write")
+    ap.add_argument("--out", default="server/pipeline/aesthetics/models/aesthetic.onnx", help="ONNX file to write")
     ap.add_argument("--workdir", default=str(Path.home() / ".cache" / "vantage" / "aesthetic_run"),
                     help="checkpoints, decoded image cache and history (outside the repository)")
     ap.add_argument("--cache", default=None, help="decoded uint8 cache (.npy); default <workdir>/images160.npy")

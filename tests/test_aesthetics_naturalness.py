@@ -62,7 +62,7 @@ def test_readout_refuses_other_features():
 
 
 def test_bundled_readout_is_used_and_stays_in_range():
-    assert load_readout() is not None, "models/aesthetic.naturalness.json is bundled"
+    assert load_readout() is not None, "server/pipeline/aesthetics/models/aesthetic.naturalness.json is bundled"
     for seed in range(4):
         img = _photo(seed)
         for v in (img, cv2.GaussianBlur(img, (0, 0), 4), np.zeros_like(img), np.full_like(img, 255)):

@@ -13,13 +13,13 @@ def test_wheel_finds_its_bundled_files_when_installed(tmp_path):
                     str(tmp_path / "wheel"), str(REPO)], check=True, capture_output=True)
     wheel = next((tmp_path / "wheel").glob("vantage-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
-    assert "models/aesthetic.onnx" in names
+    assert "server/pipeline/aesthetics/models/aesthetic.onnx" in names
     assert "android_client/index.html" in names and "android_client/manifest.webmanifest" in names
     assert "server/app/templates/dashboard.html" in names
     target = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(target)  # what pip puts in site-packages, without touching this venv
-    code = ("import models, server.app.dashboard as d, pathlib, sys;"
-            "p = models.bundled_path('aesthetic.onnx'); assert str(p).startswith(sys.argv[1]), p;"
+    code = ("import server.pipeline.aesthetics.resources as r, server.app.dashboard as d, pathlib, sys;"
+            "p = r.bundled_path('aesthetic.onnx'); assert str(p).startswith(sys.argv[1]), p;"
             "c = pathlib.Path(d.__file__).resolve().parents[2] / 'android_client';"
             "assert (c / 'index.html').is_file(), c; print(p)")
     env = {**os.environ, "PYTHONPATH": str(target)}

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-import models.viewpoint_head as vh
-from models import bundled_path
+import server.pipeline.aesthetics.viewpoint_head as vh
 from models.fit_viewpoint_head import (
     KINDS, Head, blurred, crop_side, framings, ghosted, low_level_columns, original_crop, readout_doc, rotated_crop,
     shifted_crop, stretched, zoomed_crop,
@@ -20,6 +19,7 @@ from models.fit_viewpoint_head import (
 from models.fit_viewpoint_head import main as fit_main
 from models.para_data import is_val_session
 from server.pipeline.aesthetics.model import OnnxAestheticModel
+from server.pipeline.aesthetics.resources import bundled_path
 from server.pipeline.aesthetics.viewpoint import ViewpointConfig, ViewpointObjective
 
 MODEL = bundled_path("aesthetic.onnx")

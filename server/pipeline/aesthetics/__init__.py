@@ -25,6 +25,7 @@ from server.errors import VantageError
 from server.pipeline.aesthetics.attributes import ATTRIBUTES, analyse, compute_attributes, content_type
 from server.pipeline.aesthetics.contract import ModelContract, ModelContractError
 from server.pipeline.aesthetics.model import OnnxAestheticModel
+from server.pipeline.aesthetics.resources import bundled_path
 
 __all__ = [
     "ATTRIBUTES", "Assessment", "ModelContract", "ModelContractError", "Scorer", "load_scorer", "rating_from_overall",
@@ -192,8 +193,6 @@ def load_scorer(model_path: str | Path | None = None, threads: int | None = None
 
     A content-adaptive blend is used when `<model>.blend.json` sits beside the model and says it was kept."""
     if model_path is None:
-        from models import bundled_path
-
         try:
             path = bundled_path(BUNDLED_MODEL)
         except FileNotFoundError as exc:

@@ -7,7 +7,8 @@ mean-subtracted contrast-normalised coefficients and of their neighbour products
 distortions. OpenCV computes the 36 BRISQUE features (`cv2.quality.QualityBRISQUE_computeFeatures`); we add global
 exposure, contrast, colour and sharpness statistics. The read-out is a small MLP fitted on PARA's *training* split
 (`models/fit_naturalness.py`), as BRISQUE's own read-out is a regressor fitted on human scores; its weights live in
-`models/aesthetic.naturalness.json`. The validation split never sees it until the blend is judged.
+`server/pipeline/aesthetics/models/aesthetic.naturalness.json`. The validation split never sees it until the blend is
+judged.
 """
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from server.pipeline.aesthetics.attributes import Analysis, colourfulness
+from server.pipeline.aesthetics.analysis import Analysis, colourfulness
+from server.pipeline.aesthetics.resources import bundled_path
 
 NATURALNESS_FILE = "aesthetic.naturalness.json"
 FORMAT = "vantage.naturalness/1"
@@ -121,8 +123,6 @@ def _gelu(x: np.ndarray) -> np.ndarray:
 def load_readout(path: str | None = None) -> NaturalnessReadout | None:
     """The bundled read-out (or the one at `path`); None when there is none, so the attribute is simply absent."""
     if path is None:
-        from models import bundled_path
-
         try:
             path = str(bundled_path(NATURALNESS_FILE))
         except FileNotFoundError:

@@ -8,10 +8,10 @@ what a viewpoint changes and drops what the renderer changes:
 * **image term**: the same learned model, on the image squashed to the model's input, lightly blurred (``blur_sigma``
   pixels there, where MPI ghosting and sub-pixel resampling vanish) and averaged over a small grid of shifts (test-time
   averaging: one 1-pixel shift moved the raw model by as much as the spread between photos). No quality terms.
-  With ``image_model="head"`` the score of each view is the viewpoint head's instead (``models/viewpoint_head.py``:
-  the model's score plus a read-out of its frozen features trained on PARA to rank a photo's own framing above shifted,
+  With ``image_model="head"`` the score of each view is the viewpoint head's instead (``viewpoint_head.py``: the
+  model's score plus a read-out of its frozen features trained on PARA to rank a photo's own framing above shifted,
   tilted and zoomed ones and to ignore ghosting, blur and stretched borders); only for the bundled model, and only when
-  ``models/aesthetic.viewpoint.json`` belongs to its version (otherwise the model's score).
+  the bundled ``aesthetic.viewpoint.json`` (``resources.py``) belongs to its version (otherwise the model's score).
 * **subject term**: from the scene's 3D subject (``server.pipeline.subject``) projected into the candidate camera:
   ``subject_weight * placement`` (thirds or middle is good, edges are bad) and ``cut_penalty`` when the frame cuts the
   subject or faces away from it (sees its back or top), so such a candidate never wins over one that frames it whole. It
@@ -42,8 +42,8 @@ class ViewpointConfig:
     # subtracted when the candidate cuts (or faces away from) the subject: below every whole framing
     cut_penalty: float = 1.0
     framing: FramingConfig = field(default_factory=FramingConfig)
-    # the image term's scorer: "head" = the viewpoint head (models/aesthetic.viewpoint.json: the model's score plus a
-    # read-out trained to rank a photo's own framing above shifted / tilted / zoomed ones and to ignore rendering
+    # the image term's scorer: "head" = the viewpoint head (the bundled aesthetic.viewpoint.json: the model's score plus
+    # a read-out trained to rank a photo's own framing above shifted / tilted / zoomed ones and to ignore rendering
     # artefacts), used when the objective's model is the bundled one and the read-out belongs to its version;
     # otherwise (and with "model") the model's score
     image_model: str = "model"
@@ -65,9 +65,9 @@ class ViewpointObjective:
         self.config = config or ViewpointConfig()
         if self.config.image_model not in ("head", "model"):
             raise ValueError(f"ViewpointConfig.image_model must be 'head' or 'model', not {self.config.image_model!r}")
-        self.head = None  # models.viewpoint_head.HeadScorer when the head is in use
+        self.head = None  # viewpoint_head.HeadScorer when the head is in use
         if self.config.image_model == "head":
-            from models.viewpoint_head import head_scorer_for
+            from server.pipeline.aesthetics.viewpoint_head import head_scorer_for
 
             self.head = head_scorer_for(model)
 

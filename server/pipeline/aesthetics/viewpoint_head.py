@@ -9,7 +9,7 @@ the torch checkpoints are not bundled. So the head is learned on the features th
   penultimate activation (the ReLU after ``head.0``; 256 each), each averaged over the two mirror views, then the
   model's own outputs (aesthetic mean, quality mean on 1..5). The mirror average keeps the model's left-right
   invariance.
-* ``ViewpointHead`` is the numpy read-out of ``models/aesthetic.viewpoint.json`` (fitted by
+* ``ViewpointHead`` is the numpy read-out of ``server/pipeline/aesthetics/models/aesthetic.viewpoint.json`` (fitted by
   ``python -m models.fit_viewpoint_head``): ``score = features[:, base_index] + g(standardised features)`` with ``g``
   linear or a one-hidden-layer MLP, so the head is the model's aesthetic score (1..5) plus a learned correction that
   ranks a photo's own framing above shifted, tilted and zoomed framings and ignores rendering artefacts.
@@ -26,6 +26,8 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+
+from server.pipeline.aesthetics.resources import bundled_path
 
 FORMAT = "vantage.viewpoint_head/1"
 HEAD_FILE = "aesthetic.viewpoint.json"  # beside the bundled aesthetic.onnx
@@ -219,8 +221,6 @@ class ViewpointHead:
 
 def default_head_path() -> Path | None:
     """The bundled read-out's path, None when it is not there."""
-    from models import bundled_path
-
     try:
         return bundled_path(HEAD_FILE)
     except FileNotFoundError:
@@ -266,8 +266,6 @@ def _head_scorer(model_path: str, head_path: str, mtime_ns: int, model_version: 
 def head_scorer_for(model, head_path: str | Path | None = None) -> HeadScorer | None:
     """The head for an OnnxAestheticModel when it is the bundled model and a read-out for its version exists, else None.
     `head_path` defaults to the bundled read-out (``default_head_path()``)."""
-    from models import bundled_path
-
     try:
         bundled = bundled_path("aesthetic.onnx").resolve()
     except FileNotFoundError:
