@@ -22,7 +22,8 @@ from tqdm import tqdm
 
 from guidance.coach import ACTION_AXIS, OPPOSITE, Coach, pose_error
 from guidance.plan import make_plan
-from guidance.sim import SimulatedDevice, random_rotation, rodrigues
+from guidance.rotations import random_small_rotation, rotation_about_axis
+from guidance.sim import SimulatedDevice
 
 TOL_M, TOL_DEG, LIMIT_S = 0.05, 3.0, 60.0
 
@@ -30,8 +31,8 @@ TOL_M, TOL_DEG, LIMIT_S = 0.05, 3.0, 60.0
 def random_target(rng: np.random.Generator) -> np.ndarray:
     """A level phone pose at standing height with any heading and a moderate elevation."""
     M = np.eye(4)
-    R = rodrigues((0.0, 1.0, 0.0), rng.uniform(-math.pi, math.pi)) @ rodrigues((1.0, 0.0, 0.0),
-                                                                              math.radians(rng.uniform(-20, 20)))
+    R = (rotation_about_axis((0.0, 1.0, 0.0), rng.uniform(-math.pi, math.pi))
+         @ rotation_about_axis((1.0, 0.0, 0.0), math.radians(rng.uniform(-20, 20))))
     M[:3, :3] = R
     M[:3, 3] = [rng.uniform(-2, 2), rng.uniform(1.2, 1.6), rng.uniform(-2, 2)]
     return M
@@ -47,7 +48,7 @@ def random_start(rng: np.random.Generator, target: np.ndarray) -> np.ndarray:
             break
     M = target.copy()
     M[:3, 3] += d
-    M[:3, :3] = target[:3, :3] @ random_rotation(rng, 30.0)
+    M[:3, :3] = target[:3, :3] @ random_small_rotation(rng, 30.0)
     return M
 
 

@@ -105,7 +105,7 @@ def climb_truth(world, objective, K: np.ndarray, width: int, height: int, start:
 def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
     from server.pipeline.aesthetics import load_scorer
     from server.pipeline.aesthetics.viewpoint import ViewpointObjective
-    from server.pipeline.geometry import camera_center
+    from server.pipeline.geometry import camera_center, scale_intrinsics
     from server.pipeline.recommend import run_recommendation
 
     t0 = time.perf_counter()
@@ -116,9 +116,8 @@ def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
                              cache_dir=work / f"cache-{tag}", show_progress=not args.quiet)
     s = doc["summary"]
     sw, sh = s["scoring"]["width"], s["scoring"]["height"]
-    K = np.asarray(doc["best"]["K"], dtype=np.float64).copy()
-    K[0] *= sw / doc["best"]["width"]
-    K[1] *= sh / doc["best"]["height"]
+    K = scale_intrinsics(np.asarray(doc["best"]["K"], dtype=np.float64), sw / doc["best"]["width"],
+                         sh / doc["best"]["height"])
     objective = ViewpointObjective(load_scorer().model)
     cands = [c for c in doc["candidates"] if c["valid"]]
     poses = np.array([c["cam_from_world"] for c in cands])

@@ -29,8 +29,10 @@ import time
 import uuid
 from pathlib import Path
 
+from server.pipeline.threads import child_thread_env
+
 REPO = Path(__file__).resolve().parents[1]
-ENV = {"VANTAGE_THREADS": "1", "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+ENV = {**child_thread_env(1), "PYTHONUNBUFFERED": "1"}
 
 
 def free_port() -> int:

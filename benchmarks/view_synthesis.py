@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from server.pipeline.geometry import (camera_center, mean_camera_spacing, perturb_poses, rotation_error_deg,
-                                      viewing_direction)
+                                      scale_intrinsics, viewing_direction)
 from server.pipeline.homography import plane_homographies, warp_cv2
 from server.pipeline.image_metrics import psnr, ssim
 from server.pipeline.mpi import MPIParams, build_mpis, pose_distances
@@ -221,8 +221,7 @@ def main(argv=None) -> int:
     render_cpu = (time.process_time() - c1) / len(views)
     # candidate-scoring speed: the recommendation renders at ~256 px width (a downsampled MPI level)
     s = 256.0 / width
-    K_small = Ks.copy()
-    K_small[:, :2] *= s
+    K_small = scale_intrinsics(Ks, s)
     reps = 4
     render_views(mpis, K_small, poses, 256, round(height * s), device=args.device, num_mpis=args.num_mpis)  # levels
     t2, c2 = time.perf_counter(), time.process_time()

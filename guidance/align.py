@@ -136,15 +136,6 @@ def ransac_umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True, th
     return sim
 
 
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """A uniformly random rotation (QR of a Gaussian matrix, sign-fixed); for tests and simulations."""
-    Q, Rm = np.linalg.qr(rng.normal(size=(3, 3)))
-    Q = Q @ np.diag(np.sign(np.diag(Rm)))
-    if np.linalg.det(Q) < 0:
-        Q[:, 0] = -Q[:, 0]
-    return Q
-
-
 def align_poses(src_cam_from_world: np.ndarray, dst_cam_from_world: np.ndarray, with_scale: bool = True) -> Sim3:
     """Sim(3) ``dst_from_src`` between two sets of poses of the same cameras, using orientations as well as centres:
     the rotation is the chordal mean of the per-camera rotations (well conditioned even when the centres lie nearly

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from guidance.frames import as_matrix4, column_major_from_matrix, matrix_from_column_major
+from guidance.rotations import look_rotation
 
 PLAN_FORMAT = "vantage.plan/1"
 
@@ -45,15 +46,9 @@ def serpentine(rows: int, cols: int) -> list[tuple[int, int]]:
 def levelled_look_at(center, subject, up=(0.0, 1.0, 0.0)) -> np.ndarray:
     """Phone-convention (OpenGL) ``world_from_cam`` 4x4 at ``center`` looking at ``subject`` with no roll."""
     c = np.asarray(center, dtype=np.float64)
-    f = np.asarray(subject, dtype=np.float64) - c
-    f /= np.linalg.norm(f)
-    r = np.cross(f, np.asarray(up, dtype=np.float64))
-    if np.linalg.norm(r) < 1e-9:  # looking straight up or down: any horizontal right will do
-        r = np.array([1.0, 0.0, 0.0])
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
+    right, _, forward = look_rotation(np.asarray(subject, dtype=np.float64) - c, up)  # OpenCV camera axes
     M = np.eye(4)
-    M[:3, 0], M[:3, 1], M[:3, 2], M[:3, 3] = r, u, -f, c
+    M[:3, 0], M[:3, 1], M[:3, 2], M[:3, 3] = right, np.cross(right, forward), -forward, c  # OpenGL: y up, -z forward
     return M
 
 

@@ -18,28 +18,12 @@ import numpy as np
 
 from guidance.coach import ACTION_AXIS, _attitude
 from guidance.frames import as_matrix4
+from guidance.rotations import rotation_about_axis
 
 _MOVES = {"move_right": ("right", 1.0), "move_left": ("right", -1.0), "move_up": ("up", 1.0),
           "move_down": ("up", -1.0), "move_forward": ("forward", 1.0), "move_back": ("forward", -1.0)}
 _ROTS = {"turn_left": (0, 1.0), "turn_right": (0, -1.0), "tilt_up": (1, 1.0), "tilt_down": (1, -1.0),
          "roll_left": (2, 1.0), "roll_right": (2, -1.0)}
-
-
-def rodrigues(axis, angle_rad: float) -> np.ndarray:
-    """Rotation matrix about ``axis`` (any length) by ``angle_rad``."""
-    a = np.asarray(axis, dtype=np.float64)
-    n = np.linalg.norm(a)
-    if n < 1e-15 or angle_rad == 0.0:
-        return np.eye(3)
-    x, y, z = a / n
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return np.eye(3) + math.sin(angle_rad) * K + (1.0 - math.cos(angle_rad)) * (K @ K)
-
-
-def random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
-    """A rotation about a uniformly random axis by an angle uniform in [0, max_deg]."""
-    axis = rng.normal(size=3)
-    return rodrigues(axis, math.radians(rng.uniform(0.0, max_deg)))
 
 
 class SimulatedDevice:
@@ -89,7 +73,7 @@ class SimulatedDevice:
         M = self._pose.copy()
         tr = self._tremor
         M[:3, 3] += tr[:3]
-        M[:3, :3] = rodrigues(tr[3:], math.radians(float(np.linalg.norm(tr[3:])))) @ M[:3, :3]
+        M[:3, :3] = rotation_about_axis(tr[3:], math.radians(float(np.linalg.norm(tr[3:])))) @ M[:3, :3]
         return M
 
     def reported_world_from_cam(self) -> np.ndarray:
@@ -97,7 +81,7 @@ class SimulatedDevice:
         M = self.true_world_from_cam
         out = np.eye(4)
         jr = self.rng.normal(size=3) * (math.radians(self.jitter_deg) / math.sqrt(3.0))
-        Rj = rodrigues(jr, float(np.linalg.norm(jr)))
+        Rj = rotation_about_axis(jr, float(np.linalg.norm(jr)))
         out[:3, :3] = Rj @ self._drift_R @ M[:3, :3]
         out[:3, 3] = self._drift_R @ M[:3, 3] + self._drift_p + self.rng.normal(size=3) * (self.jitter_m / math.sqrt(3))
         return out
@@ -123,7 +107,7 @@ class SimulatedDevice:
         # tracker drift: a random walk in position and orientation
         self._drift_p += rng.normal(size=3) * self.drift_m * math.sqrt(dt) / math.sqrt(3.0)
         w = rng.normal(size=3) * math.radians(self.drift_deg) * math.sqrt(dt) / math.sqrt(3.0)
-        self._drift_R = rodrigues(w, float(np.linalg.norm(w))) @ self._drift_R
+        self._drift_R = rotation_about_axis(w, float(np.linalg.norm(w))) @ self._drift_R
 
     def _person(self, instruction, dt: float) -> None:
         if instruction is not None:
@@ -166,14 +150,14 @@ class SimulatedDevice:
         turn, tilt, roll = np.radians(self._rates * dt)
         hx, hz, *_ = _attitude(P[:3, :3].ravel().tolist())
         if turn:
-            Ry = rodrigues((0.0, 1.0, 0.0), float(turn))
+            Ry = rotation_about_axis((0.0, 1.0, 0.0), float(turn))
             pivot = P[:3, 3] - self.pivot_m * np.array([hx, 0.0, hz])
             P[:3, 3] = pivot + Ry @ (P[:3, 3] - pivot)
             P[:3, :3] = Ry @ P[:3, :3]
         if tilt:
-            P[:3, :3] = rodrigues((-hz, 0.0, hx), float(tilt)) @ P[:3, :3]
+            P[:3, :3] = rotation_about_axis((-hz, 0.0, hx), float(tilt)) @ P[:3, :3]
         if roll:
-            P[:3, :3] = rodrigues(P[:3, 2], float(roll)) @ P[:3, :3]
+            P[:3, :3] = rotation_about_axis(P[:3, 2], float(roll)) @ P[:3, :3]
 
     def _robot(self, instruction, dt: float) -> None:
         """Integrate the velocity set-point (OpenCV camera frame) with a first-order actuator lag."""
@@ -191,5 +175,5 @@ class SimulatedDevice:
         P[:3, 3] += R_cv @ self._vel * dt
         self.path_m += float(np.linalg.norm(self._vel)) * dt
         w = np.radians(self._rates) * dt
-        R_cv = R_cv @ rodrigues(w, float(np.linalg.norm(w)))
+        R_cv = R_cv @ rotation_about_axis(w, float(np.linalg.norm(w)))
         P[:3, :3] = R_cv * np.array([1.0, -1.0, -1.0])

@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from guidance.align import Sim3, random_rotation, ransac_umeyama, umeyama
+from guidance.align import Sim3, ransac_umeyama, umeyama
+from guidance.rotations import random_rotation
 
 
 def _random_sim3(rng):

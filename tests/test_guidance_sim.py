@@ -7,7 +7,8 @@ import pytest
 
 from benchmarks.guidance import Flips, guide, random_start, random_target
 from guidance.coach import Coach, pose_error
-from guidance.sim import SimulatedDevice, rodrigues
+from guidance.rotations import rotation_about_axis
+from guidance.sim import SimulatedDevice
 
 
 def test_same_seed_same_run():
@@ -96,7 +97,7 @@ def test_robot_reaches_the_target_with_the_velocity_setpoint(i):
 
 
 def test_rodrigues_is_a_rotation():
-    R = rodrigues([1.0, 2.0, 3.0], 0.7)
+    R = rotation_about_axis([1.0, 2.0, 3.0], 0.7)
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
     assert np.linalg.det(R) == pytest.approx(1.0)
 

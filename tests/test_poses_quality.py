@@ -3,7 +3,7 @@ on a clean model."""
 import cv2
 import numpy as np
 
-from guidance.align import random_rotation
+from guidance.rotations import random_rotation
 from server.pipeline import sfm_quality
 from server.pipeline.geometry import look_at
 

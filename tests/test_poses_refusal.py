@@ -4,7 +4,7 @@ unless --accept-unreliable-poses; reliable poses go through. The verdict comes f
 import numpy as np
 import pytest
 
-from guidance.align import random_rotation
+from guidance.rotations import random_rotation
 from recommend_fixtures import build_thirds_model, make_scene
 from server.cli import main
 from server.pipeline import sfm_quality

@@ -19,6 +19,7 @@ import numpy as np
 
 from server.app.db import is_busy
 from server.app.storage import atomic_write_text
+from server.pipeline.threads import child_thread_env
 
 log = logging.getLogger("vantage.jobs")
 RESTART_REASON = "interrupted by a server restart"
@@ -284,7 +285,7 @@ class JobPool:
         root = str(Path(__file__).resolve().parents[2])  # the worker imports server.* even from a bare checkout
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
         if cfg.get("JOB_THREADS"):
-            env["OMP_NUM_THREADS"] = str(cfg["JOB_THREADS"])
+            env.update(child_thread_env(int(cfg["JOB_THREADS"])))
         with self._lock:
             if self._stopping.is_set():
                 return
@@ -463,15 +464,14 @@ def _prepare_views(v, session_id: str, job_dir) -> tuple[str, dict]:
 def view_camera(meta: dict, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """(K for the stored image size, cam_from_world in OpenCV) from what the phone sent."""
     from guidance.frames import K_from_projection, cam_from_world_from_webxr
+    from server.pipeline.geometry import scale_intrinsics
 
     mw, mh = meta["width"], meta["height"]
     if "K" in meta:
         K = np.asarray(meta["K"], dtype=np.float64)
     else:
         K = np.asarray(K_from_projection(meta["projection"], mw, mh), dtype=np.float64)
-    K = K.copy()
-    K[0] *= width / mw
-    K[1] *= height / mh
+    K = scale_intrinsics(K, width / mw, height / mh)
     K[2] = [0.0, 0.0, 1.0]
     return K, np.asarray(cam_from_world_from_webxr(meta["world_from_cam"]), dtype=np.float64)[:3]
 

@@ -26,6 +26,7 @@ from server.app.claims import MAX_ATTEMPTS, JobClaims
 from server.app.jobs import overall_fraction, scrub_results
 from server.app.storage import atomic_write_text, is_id
 from server.app.taskqueue import MESSAGE_FORMAT, unreachable_errors
+from server.pipeline.threads import child_thread_env
 
 log = logging.getLogger("vantage.worker")
 
@@ -167,7 +168,7 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
     env["VANTAGE_PARENT_PID"] = str(os.getpid())
     if ctx.threads:
-        env["OMP_NUM_THREADS"] = env["VANTAGE_THREADS"] = str(ctx.threads)
+        env.update(child_thread_env(ctx.threads))
     proc = subprocess.Popen([sys.executable, "-m", "server.app.worker"], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True, env=env, cwd=str(job_dir))
     messages: queue.Queue = queue.Queue()

@@ -6,6 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 
+# The rotation and look-at helpers are shared with guidance/ (which may not import server/): one copy, there.
+from guidance.rotations import look_at as look_at
+from guidance.rotations import rotation_about_axis
+
 
 def to_4x4(cam_from_world: np.ndarray) -> np.ndarray:
     """Homogeneous 4x4 of a 3x4 (or 4x4) rigid transform; works on stacks (..., 3|4, 4)."""
@@ -75,25 +79,15 @@ def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def look_at(center: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, -1.0, 0.0)) -> np.ndarray:
-    """``cam_from_world`` 3x4 of a camera at ``center`` looking at ``target``; ``up`` is the world direction that
-    should appear up in the image (default -y, since OpenCV's y points down)."""
-    center = np.asarray(center, dtype=np.float64)
-    z = np.asarray(target, dtype=np.float64) - center
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, dtype=np.float64))  # right = forward x up, since down x forward = right
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return np.concatenate([R, (-R @ center)[:, None]], axis=1)
-
-
-def rotation_about_axis(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    """Rodrigues rotation matrix for a unit-less axis and an angle in radians."""
-    axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle_rad) * K + (1 - np.cos(angle_rad)) * (K @ K)
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float | None = None) -> np.ndarray:
+    """``K`` (3x3, or a stack (..., 3, 3)) for the image resized by ``sx`` across and ``sy`` down (default ``sx``): its
+    first two rows scale (fx, skew, cx and fy, cy: the pixel origin is the top-left pixel's corner, so no half-pixel
+    shift). A new array; a float ``K`` keeps its dtype, anything else becomes float64."""
+    K = np.asarray(K)
+    out = np.array(K, dtype=K.dtype if np.issubdtype(K.dtype, np.floating) else np.float64)
+    out[..., 0, :] *= sx
+    out[..., 1, :] *= sx if sy is None else sy
+    return out
 
 
 def mean_camera_spacing(centers: np.ndarray) -> float:

@@ -52,10 +52,11 @@ import torch.nn.functional as F
 
 from server.errors import SceneError, VantageError
 from server.pipeline.budget import ByteLRU
-from server.pipeline.geometry import camera_center, viewing_direction
+from server.pipeline.geometry import camera_center, scale_intrinsics, viewing_direction
 from server.pipeline.homography import (_shift, corner_w, plane_homographies, resolve_device, use_torch_warps, warp_cv2,
                                         warp_torch)
 from server.pipeline.scene import Scene
+from server.pipeline.threads import step_threads
 
 ALGORITHM = "vantage-planesweep/1"
 CACHE_DIRNAME = ".vantage-cache"
@@ -186,9 +187,7 @@ class MPISet:
             s[..., :3] = np.where(a > 0.5, s[..., :3] * 255.0 / np.maximum(a, 1e-6),
                                   cv2.resize(rgba[d, ..., :3], (w, h), interpolation=cv2.INTER_AREA))
             out[d] = np.clip(s + 0.5, 0, 255).astype(np.uint8)
-        K = self.K[i].copy()
-        K[0] *= w / W
-        K[1] *= h / H
+        K = scale_intrinsics(self.K[i], w / W, h / H)
         self._levels[(i, factor)] = (out, K)
         return out, K
 
@@ -274,19 +273,12 @@ def build_mpis(scene: Scene, planes: int = 32, neighbors: int = 4, device=None, 
 
 @contextlib.contextmanager
 def cpu_threads(device: torch.device):
-    """torch's CPU thread count for a heavy step: ``VANTAGE_THREADS`` if set, else all cores, but one thread when the
-    machine is already oversubscribed (OpenMP workers spinning against other processes cost 2-4x, measured)."""
+    """torch's CPU thread count for a heavy step (``threads.step_threads``), restored afterwards."""
     if torch.device(device).type != "cpu":
         yield
         return
     before = torch.get_num_threads()
-    env = os.environ.get("VANTAGE_THREADS")
-    n = os.cpu_count() or 1
-    if env and env.isdigit() and int(env) > 0:
-        n = int(env)
-    elif hasattr(os, "getloadavg") and os.getloadavg()[0] > n:
-        n = 1
-    torch.set_num_threads(n)
+    torch.set_num_threads(step_threads())
     try:
         yield
     finally:
@@ -403,13 +395,6 @@ def _resize(image: np.ndarray, w: int, h: int) -> np.ndarray:
     return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
 
 
-def _scaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    K = np.array(K, dtype=np.float64)
-    K[0] *= sx
-    K[1] *= sy
-    return K
-
-
 def _warp_planes(src: np.ndarray | torch.Tensor, H: np.ndarray, w: int, h: int, device: torch.device) -> torch.Tensor:
     """(D, h, w, C) float32 tensor: ``src`` (H, W, C) sampled through each of the homographies (dst -> src)."""
     if use_torch_warps(device):
@@ -517,7 +502,7 @@ def working_images(scene: Scene, max_side: int, images: list | None = None) -> t
         img = images[i] if images is not None else scene.load_image(i)
         if (img.shape[1], img.shape[0]) not in ((W, H), (w, h)):
             raise SceneError(f"image {view.name!r} is {img.shape[1]}x{img.shape[0]} but the scene says {W}x{H}")
-        K = _scaled_K(view.camera.K, w / W, h / H)
+        K = scale_intrinsics(view.camera.K, w / W, h / H)
         out.append(undistort(_resize(img, w, h), K, view.camera.distortion))
         Ks.append(K)
     return out, np.stack(Ks)
@@ -549,7 +534,7 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
         f = cost_factor(W, H, params.cost_width)
         w, h = max(8, W // f), max(8, H // f)
         small.append(_resize(img.astype(np.float32) / 255.0, w, h))
-        Ks_small.append(_scaled_K(Ks[i], w / W, h / H))
+        Ks_small.append(scale_intrinsics(Ks[i], w / W, h / H))
     spill = tempfile.TemporaryDirectory(prefix="vantage-mpi-")  # pass 1's distributions, until pass 2 takes them
     try:
         return _sweep_and_layers(scene, params, device, folder, key, only, keep, work, Ks, poses, depths, disp_step,

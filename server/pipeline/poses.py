@@ -29,9 +29,9 @@ import numpy as np
 from server.errors import VantageError
 from server.pipeline import sfm_quality
 from server.pipeline.geometry import camera_center
+from server.pipeline.image_files import IMAGE_EXTENSIONS, list_files
 from server.pipeline.scene import Bounds, Camera, Scene, View, depth_bounds_from_points, write_scene
 
-IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 EXHAUSTIVE_MAX_IMAGES = 60  # above this, sequential (or spatial) matching
 REGISTERED_FALLBACK = 0.9  # try the other mapper below this registered fraction
 MIN_VIEWS = 3
@@ -151,10 +151,7 @@ def list_images(images_dir: str | os.PathLike, stages: _Stages | None = None, ex
     folder = Path(images_dir)
     if not folder.is_dir():
         raise VantageError(f"image folder {folder} does not exist; give a folder of photos")
-    skip = Path(exclude).resolve() if exclude is not None else None
-    files = sorted(p for p in folder.rglob("*") if p.is_file() and not any(part.startswith(".")
-                   for part in p.relative_to(folder).parts)
-                   and not (skip is not None and p.resolve().is_relative_to(skip)))
+    files = list_files(folder, exclude=exclude)
     if stages:
         stages.start("images", len(files), "checking images")
     names, sizes, skipped, seen = [], {}, [], {}

@@ -42,13 +42,13 @@ from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, Candida
 from server.pipeline.decision import KEEP_PHOTO, MOVE, Decision, DecisionConfig, decide, why
 from server.pipeline.result import basis_entry, pose_entry
 from server.pipeline.geometry import camera_center, rotation_error_deg
+from server.pipeline.image_files import IMAGE_EXTENSIONS, list_images
 from server.pipeline.scene import Scene, read_scene, scene_file, scene_to_json, summary, write_scene
 from server.pipeline.search import MIN_COVERAGE, Evaluated, Evaluator, search, top_indices
 from server.pipeline.subject import estimate_subject, frame_subject
 
 OUTPUTS = ("result.json", "report.html", "heatmap.png", "best.png", "top.png")  # result.json first: cleared first
 PARTIAL = ".partial"
-IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
 MIN_VIEWS = 3
 PRECHECK_WIDTH = 64  # px: the coverage pre-check's rendering width
 # px: SIFT's image size when only depth bounds and sparse points are triangulated for known poses (phone AR poses,
@@ -101,10 +101,6 @@ def default_cache_dir(input_path: Path) -> Path:
     return base / f"input-{key}"
 
 
-def _list_images(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS) if folder.is_dir() else []
-
-
 def _fingerprint(files: list[Path]) -> str:
     h = hashlib.sha1()
     for f in files:
@@ -150,14 +146,16 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
                 raise VantageError(f"{path} is neither a scene.json, a capture nor a video; give a folder or a video")
             else:
                 folder = path / images if images else path
-                photos = _list_images(folder) or (_list_images(path / "images") if not images else [])
+                if not images and not list_images(folder, recursive=False) and list_images(path / "images"):
+                    folder = path / "images"  # a capture folder with its photos in images/
+                photos = list_images(folder)  # in sub-folders too, as `vantage poses` takes them
                 if not photos:
-                    raise VantageError(f"no images found in {folder} (looked for {', '.join(sorted(IMAGE_EXTS))}); give a "
+                    raise VantageError(f"no images found in {folder} (looked for {', '.join(sorted(IMAGE_EXTENSIONS))}); give a "
                                        f"folder of photos, a scene folder or a capture")
                 if len(photos) < MIN_VIEWS:
-                    raise VantageError(f"only {len(photos)} photo(s) in {photos[0].parent}; at least {MIN_VIEWS} overlapping "
+                    raise VantageError(f"only {len(photos)} photo(s) in {folder}; at least {MIN_VIEWS} overlapping "
                                        f"views are needed (30-40 on a grid is best)")
-                scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", device, show_progress)
+                scene = _poses_from_photos(folder, photos, cache_dir / "poses", device, show_progress)
                 how = "poses"
     sfm_quality.require_reliable(scene.extra, accept_unreliable_poses)
     if len(scene.views) < MIN_VIEWS:

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from server.errors import SceneError
-from server.pipeline.geometry import camera_center, orthonormalize
+from server.pipeline.geometry import camera_center, orthonormalize, scale_intrinsics
 
 SCENE_FORMAT = "vantage.scene/1"
 SCENE_FILE = "scene.json"
@@ -47,10 +47,7 @@ class Camera:
 
     def scaled(self, width: int, height: int) -> "Camera":
         """The same camera for an image resized to ``width x height``."""
-        sx, sy = width / self.width, height / self.height
-        K = self.K.copy()
-        K[0] *= sx
-        K[1] *= sy
+        K = scale_intrinsics(self.K, width / self.width, height / self.height)
         return Camera(K, int(width), int(height), self.distortion)
 
 

@@ -9,6 +9,19 @@ import numpy as np
 from server.pipeline.aesthetics.contract import ModelContract, ModelContractError, read_contract
 
 
+def session_options(threads: int | None = None):
+    """onnxruntime options for scoring: ``threads`` intra-op threads (one inter-op thread) when given, else
+    onnxruntime's default; full graph optimisation."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = int(threads)
+        opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return opts
+
+
 class OnnxAestheticModel:
     """Preprocesses RGB uint8 images per the model's contract, runs them in batches, returns scores in [0, 1]."""
 
@@ -18,11 +31,7 @@ class OnnxAestheticModel:
         self.path = Path(path)
         if not self.path.is_file():
             raise ModelContractError(f"aesthetics model {self.path} does not exist; pass the path of an .onnx file")
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = int(threads)
-            opts.inter_op_num_threads = 1
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts = session_options(threads)
         try:
             self.session = ort.InferenceSession(str(self.path), sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types for unreadable / invalid models

@@ -121,7 +121,7 @@ class FeatureExtractor:
     def __init__(self, model_path: str | Path, groups: list[list[str]] | None = None, threads: int | None = None):
         import onnxruntime as ort
 
-        from server.pipeline.aesthetics.model import OnnxAestheticModel
+        from server.pipeline.aesthetics.model import OnnxAestheticModel, session_options
 
         self.model_path = Path(model_path)
         if groups is None:
@@ -130,11 +130,7 @@ class FeatureExtractor:
         self.groups = [list(g) for g in groups]
         self.model = OnnxAestheticModel(self.model_path, threads=threads)  # contract + preprocessing
         names = [n for g in self.groups for n in g]
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = int(threads)
-            opts.inter_op_num_threads = 1
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts = session_options(threads)
         data = with_extra_outputs(self.model_path.read_bytes(), names)
         self.session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
         self.outputs = [self.model.outputs[0]] + names

@@ -5,12 +5,7 @@ import os
 from pathlib import Path
 
 from server.errors import SceneError
-
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
-
-
-def is_image_file(path: Path) -> bool:
-    return path.is_file() and path.suffix.lower() in IMAGE_EXTENSIONS and not path.name.startswith(".")
+from server.pipeline import image_files
 
 
 def list_images(folder: Path) -> list[Path]:
@@ -18,7 +13,7 @@ def list_images(folder: Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise SceneError(f"image folder {folder} does not exist")
-    return sorted((p for p in folder.iterdir() if is_image_file(p)), key=lambda p: p.name)
+    return image_files.list_images(folder, recursive=False)
 
 
 def resolve_folder(base: Path, name: str | os.PathLike | None) -> Path | None:

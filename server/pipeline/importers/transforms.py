@@ -18,7 +18,8 @@ import numpy as np
 
 from server.errors import SceneError
 from server.pipeline.geometry import invert_rigid
-from server.pipeline.importers.common import IMAGE_EXTENSIONS, resolve_folder, scale_factor
+from server.pipeline.image_files import IMAGE_EXTENSIONS, list_images
+from server.pipeline.importers.common import resolve_folder, scale_factor
 from server.pipeline.scene import Camera, Scene, View, checked_rotation, image_size, read_json_file
 
 TRANSFORMS = "transforms.json"
@@ -75,7 +76,7 @@ def read_transforms(path: str | os.PathLike, images_dir: str | os.PathLike | Non
     if folder is not None and not folder.is_dir():
         raise SceneError(f"image folder {folder} does not exist")
     if folder is not None:
-        listed = [p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS]
+        listed = list_images(folder, recursive=False)
         if not listed:
             raise SceneError(f"image folder {folder} holds no images")
         if len(listed) != len(frames):
