@@ -13,7 +13,7 @@ from pathlib import Path
 
 from flask import Flask, g, request
 
-API_VERSION = "1.0.0"
+from server.app.version import API_VERSION as API_VERSION
 
 DEFAULTS = {
     "DATA_DIR": None,  # folder for the database, uploads, results and TLS files

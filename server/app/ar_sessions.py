@@ -148,7 +148,7 @@ def relocalize_photo(session_id: str, ar_session: str):
     localized photos agree on one ``scene_from_ar``."""
     from guidance.relocalize import fit
     from server.app.jobs import view_camera
-    from server.app.views import read_upload
+    from server.app.uploads import read_upload
 
     live = authorize(session_id)
     v = service()

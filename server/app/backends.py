@@ -6,13 +6,10 @@ redis://...`): each job goes to a Celery queue on Redis and runs on whichever `v
 
 Both answer the same calls, so the API, the jobs table and the dashboard do not care which one runs:
 ``name``, ``start()``, ``ready() -> None | why not``, ``submit(job_id)`` (the row is inserted, queued),
-``cancel(job_id)``, ``queued() -> int``, ``check()`` (one supervision pass), ``shutdown()``.
+``cancel(job_id)``, ``queued() -> int``, ``check()`` (one supervision pass), ``shutdown()``; ``submit`` raises
+``server.app.errors.QueueUnreachable`` when the queue cannot take the job now.
 """
 from __future__ import annotations
-
-
-class QueueUnreachable(RuntimeError):
-    """The queue backend cannot reach Redis now (the API answers 503 ``queue_unreachable``)."""
 
 
 def make_backend(vantage, config: dict):

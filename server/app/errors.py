@@ -26,6 +26,10 @@ def storage_full() -> "ApiError":
     return ApiError(507, FULL_MESSAGE, code="insufficient_storage")
 
 
+class QueueUnreachable(RuntimeError):
+    """The queue backend cannot reach Redis now (the API answers 503 ``queue_unreachable``)."""
+
+
 class ApiError(Exception):
     """Raised by a handler; turned into the JSON error body."""
 

@@ -6,9 +6,8 @@ import time
 
 from flask import Blueprint, current_app, jsonify, request, send_file
 
-from server.app.backends import QueueUnreachable
 from server.app.core import authorize, service, session_row
-from server.app.errors import ApiError
+from server.app.errors import ApiError, QueueUnreachable
 from server.app.sessions import job_json
 from server.app.storage import new_id
 from server.app.validation import bad, json_body

@@ -19,7 +19,7 @@ import threading
 import time
 from pathlib import Path
 
-from server.app.backends import QueueUnreachable
+from server.app.errors import QueueUnreachable
 from server.app.claims import FINAL, MAX_ATTEMPTS, JobClaims
 from server.app.jobs import RESTART_REASON, client_message, drop_video_link, prepare_input, scrub_results
 from server.app.taskqueue import MESSAGE_FORMAT, QUEUE, TASK, celery_app, redact, redis_client, unreachable_errors

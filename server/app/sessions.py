@@ -264,7 +264,7 @@ def pair_png(session_id: str):
 
 @bp.get("/health")
 def health():
-    from server.app import API_VERSION
+    from server.app.version import API_VERSION
 
     return jsonify({"ok": True, "api": API_VERSION})
 

@@ -5,34 +5,16 @@ import hashlib
 import json
 import time
 
-from flask import Blueprint, current_app, jsonify, request, send_file
+from flask import Blueprint, current_app, jsonify, send_file
 
 from server.app.core import authorize, service, session_row
 from server.app.errors import ApiError
 from server.app.sessions import view_json
 from server.app.storage import atomic_write_bytes, new_id
-from server.app.validation import IMAGE_FORMATS, decode_image, parse_meta, thumbnail_jpeg
+from server.app.uploads import read_upload
+from server.app.validation import IMAGE_FORMATS, thumbnail_jpeg
 
 bp = Blueprint("views", __name__, url_prefix="/api/v1")
-
-
-def read_upload() -> tuple[bytes, str, int, int, dict]:
-    """(bytes, format, width, height, meta) of a multipart upload, validated."""
-    limit = current_app.config["MAX_IMAGE_BYTES"]
-    if not (request.mimetype or "").startswith("multipart/form-data"):
-        raise ApiError(415, "send multipart/form-data with an 'image' file and a 'meta' JSON field")
-    file = request.files.get("image")
-    if file is None:
-        raise ApiError(400, "image: the file field 'image' is missing", code="invalid_image")
-    data = file.stream.read(limit + 1)
-    if len(data) > limit:
-        raise ApiError(413, f"image: larger than the limit of {limit} bytes")
-    meta_text = request.form.get("meta")
-    if meta_text is None and "meta" in request.files:
-        meta_text = request.files["meta"].stream.read(1 << 20).decode("utf-8", "replace")
-    meta = parse_meta(meta_text)
-    fmt, width, height = decode_image(data, current_app.config["MAX_PIXELS"], posed="world_from_cam" in meta)
-    return data, fmt, width, height, meta
 
 
 def to_scene_frame(live, meta: dict) -> dict:
