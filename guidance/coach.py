@@ -195,8 +195,8 @@ def _pose_error(cp, cq, cr, tp, tq, tr, free_roll: bool, target_attitude=None) -
     vn = math.sqrt(rel[1] * rel[1] + rel[2] * rel[2] + rel[3] * rel[3])
     angle = 2.0 * math.atan2(vn, rel[0])
     if vn > 1e-12:
-        k = angle * _DEG / vn
-        angular = (rel[1] * k, -rel[2] * k, -rel[3] * k)
+        scale = angle * _DEG / vn
+        angular = (rel[1] * scale, -rel[2] * scale, -rel[3] * scale)
     else:
         angular = (0.0, 0.0, 0.0)
     linear = (
@@ -275,7 +275,7 @@ def _ordered_axes_values(ev: dict, thr_m: float, thr_deg: float, coarse_m: float
         v = ev[ax]
         if abs(v) > thr_deg:
             rot.append((abs(v), ax))
-    out = []
+    out: list[str] = []
     for group in (coarse, rot, fine):
         # by size, compared at 1 mm / 0.001 deg so float noise cannot swap two equal errors; ties in a fixed axis order
         group.sort(key=lambda item: (-round(item[0], 3), _AXIS_ORDER.index(item[1])))
@@ -381,6 +381,33 @@ class Coach:
     - A new target (different matrix) starts over, keeping the smoothing.
     """
 
+    # the configuration, set from __init__'s arguments (and kept in ``self.config`` for to_state)
+    tolerance_m: float
+    tolerance_deg: float
+    hold_seconds: float
+    hysteresis: float
+    coarse_m: float
+    free_roll: bool
+    min_cutoff_hz: float
+    beta_position: float
+    beta_rotation: float
+    derivative_cutoff_hz: float
+    steady_fraction: float
+    finish_fraction: float
+    lead_seconds: float
+    velocity_cutoff_hz: float
+    axis_share: float
+    capture_fraction: float
+    speed_noise_mps: float
+    rate_noise_dps: float
+    min_lead_seconds: float
+    max_lead_seconds: float
+    lead_learning: float
+    gain_linear: float
+    max_linear_mps: float
+    gain_angular: float
+    max_angular_dps: float
+
     def __init__(self, tolerance_m: float = 0.05, tolerance_deg: float = 3.0, hold_seconds: float = 0.5, *,
                  hysteresis: float = 1.5, coarse_m: float = 0.15, free_roll: bool = True,
                  min_cutoff_hz: float = 1.0, beta_position: float = 4.0, beta_rotation: float = 4.0,
@@ -409,7 +436,7 @@ class Coach:
         for k, v in self.config.items():
             setattr(self, k, v)
         self._s = _CoachState()
-        self._target_cache = None  # parsed target, recomputed when the target changes (not part of the state)
+        self._target_cache: tuple | None = None  # parsed target, recomputed when the target changes (not part of the state)
         self._speeds = {ax: 0.0 for ax in AXES}  # this update's speed along each axis (scratch)
 
     # -- state ---------------------------------------------------------------------------------------------------------
@@ -605,6 +632,7 @@ class Coach:
             moved = dist > r_m or 2.0 * math.acos(dot) * _DEG > r_deg
         if moved:
             s.steady_since, s.anchor_pos, s.anchor_quat = t, list(fp), list(fq)
+        assert s.steady_since is not None  # set just above when it was not
         held = t - s.steady_since
         if held >= self.hold_seconds:
             if not within:

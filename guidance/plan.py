@@ -36,7 +36,7 @@ def grid_shape(n_views: int, aspect: float = 1.0) -> tuple[int, int]:
 
 def serpentine(rows: int, cols: int) -> list[tuple[int, int]]:
     """(row, col) visiting order: row 0 left to right, row 1 right to left, ... (no long walks back)."""
-    order = []
+    order: list[tuple[int, int]] = []
     for r in range(rows):
         cs = range(cols) if r % 2 == 0 else range(cols - 1, -1, -1)
         order.extend((r, c) for c in cs)

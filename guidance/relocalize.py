@@ -107,6 +107,7 @@ def fit(cam_from_scene: list, ar_world_from_cam16: list, gravity: bool = True,
         if reg.ok:
             return reg
         best = best or reg
+    assert best is not None  # subsets is never empty
     return best
 
 
@@ -143,7 +144,7 @@ def _fit_subset(each, ar, cam_from_scene, used, tilt, gravity, std=None) -> Regi
         reg.reason = f"the photos disagree by {max(angle_res[k] for k in used):.1f}°"
     elif scale is not None and abs(scale - 1) > MAX_SCALE_ERROR:
         reg.reason = f"the scene and the phone disagree on distances (scale {scale:.2f})"
-    elif len(used) == MIN_PHOTOS and reg.expected_error_m > MAX_TWO_PHOTO_ERROR_M:
+    elif len(used) == MIN_PHOTOS and reg.expected_error_m is not None and reg.expected_error_m > MAX_TWO_PHOTO_ERROR_M:
         reg.reason = (f"the photos place the phone only to within {100 * reg.expected_error_m:.1f} cm: one more photo, "
                       "with the subject in the middle of the screen")
     else:

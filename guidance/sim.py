@@ -57,8 +57,8 @@ class SimulatedDevice:
         self._vel = np.zeros(3)  # world linear velocity (m/s)
         self._rates = np.zeros(3)  # turn, tilt, roll rates (deg/s) / robot: camera angular velocity (deg/s)
         self._seen: deque = deque()  # (time shown, instruction)
-        self._current = None  # instruction being acted on
-        self._axis = None
+        self._current: dict | None = None  # instruction being acted on
+        self._axis: str | None = None
         self._scale = 1.0
         self._dir_err = 0.0
         self._tremor = np.zeros(6)
@@ -119,6 +119,7 @@ class SimulatedDevice:
         step = self._current["steps"][0] if self._current and self._current.get("steps") else None
         action = step["action"] if step else "hold"
         if action in ACTION_AXIS:
+            assert step is not None  # "hold" (no step) moves no axis
             axis = ACTION_AXIS[action]
             if axis != self._axis:  # a new movement: new misjudgement and direction error
                 self._axis = axis
