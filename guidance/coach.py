@@ -436,7 +436,8 @@ class Coach:
         for k, v in self.config.items():
             setattr(self, k, v)
         self._s = _CoachState()
-        self._target_cache: tuple | None = None  # parsed target, recomputed when the target changes (not part of the state)
+        # parsed target, recomputed when the target changes (not part of the state)
+        self._target_cache: tuple | None = None
         self._speeds = {ax: 0.0 for ax in AXES}  # this update's speed along each axis (scratch)
 
     # -- state ---------------------------------------------------------------------------------------------------------

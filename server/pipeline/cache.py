@@ -117,7 +117,7 @@ def _alive(pid: int) -> bool:
 
 def leased_paths(root: Path) -> list[Path]:
     """Folders leased by running processes (stale leases are removed)."""
-    out = []
+    out: list[Path] = []
     folder = Path(root) / LEASES
     for lease in folder.glob("*.json") if folder.is_dir() else []:
         try:

@@ -80,7 +80,8 @@ def why(decision: Decision, move_attrs: dict, kept_attrs: dict, move_framing: di
     if decision.decision == KEEP_PHOTO:
         return (f"{photo_label} is already the best view found: the best move scores {decision.gain:+.3f} "
                 f"± {decision.sigma:.3f}, within the noise (it had to beat {decision.threshold:.3f}).")
-    reasons, despite = [], []
+    reasons: list[str] = []
+    despite: list[str] = []
     if move_framing and kept_framing:
         if kept_framing.get("cuts") and not move_framing.get("cuts"):
             reasons.append("it frames the whole subject, which your photo cuts")

@@ -186,15 +186,15 @@ class LocalizationMap:
         """(descriptors, xyz, FLANN matcher) of every triangulated keypoint of every view (leaving out ``exclude``),
         built once and kept: queries match against all views at once."""
         if exclude not in self._indexes:
-            desc, xyz = [], []
+            descs, xyzs = [], []
             for i, view in enumerate(self.views):
                 if i == exclude:
                     continue
                 kp, pts = self.view_points(i, exclude)
-                desc.append(view.features.desc[kp])
-                xyz.append(pts)
-            desc = np.concatenate(desc) if desc else np.zeros((0, 128), np.float32)
-            xyz = np.concatenate(xyz) if xyz else np.zeros((0, 3))
+                descs.append(view.features.desc[kp])
+                xyzs.append(pts)
+            desc = np.concatenate(descs) if descs else np.zeros((0, 128), np.float32)
+            xyz = np.concatenate(xyzs) if xyzs else np.zeros((0, 3))
             matcher = _flann()
             if len(desc) >= 2:
                 matcher.add([desc])
@@ -216,7 +216,7 @@ class LocalizationMap:
         return keys, sums / np.bincount(inverse, minlength=len(keys))[:, None]
 
 
-def build_map(names: list[str], images: list[np.ndarray], Ks: list[np.ndarray], cam_from_worlds: list[np.ndarray],
+def build_map(names: list[str], images: list, Ks: list[np.ndarray], cam_from_worlds: list[np.ndarray],
               features: list[Features] | None = None, pair_cache: dict | None = None,
               keys: list[str] | None = None) -> LocalizationMap:
     """Features of every basis view (or the given ones), matched with each view's nearest views and triangulated
@@ -230,11 +230,11 @@ def build_map(names: list[str], images: list[np.ndarray], Ks: list[np.ndarray], 
     for i, j in neighbour_pairs([v.cam_from_world for v in views]):
         a, b = views[i], views[j]
         key = (keys[i], keys[j]) if pair_cache is not None and keys is not None else None
-        if key is not None and key in pair_cache:
+        if key is not None and pair_cache is not None and key in pair_cache:
             kp_a, kp_b, xyz = pair_cache[key]
         else:
             kp_a, kp_b, xyz = _triangulated_pair(a, b)
-            if key is not None:
+            if key is not None and pair_cache is not None:
                 pair_cache[key] = (kp_a, kp_b, xyz)
         if len(xyz):
             a.estimates.append((kp_a, xyz, j))

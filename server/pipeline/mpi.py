@@ -122,7 +122,7 @@ class MPISet:
     """Per basis view: ``rgba[i]`` (D, H, W, 4) uint8 straight (non-premultiplied) colour and alpha, plane 0 farthest;
     ``depths[i]`` (D,) plane depths back to front; ``K[i]``; ``cam_from_world[i]`` 3x4."""
 
-    rgba: list[np.ndarray]
+    rgba: list[np.ndarray] | MPIPlanes  # a cached set reads its planes on first use
     depths: np.ndarray  # (V, D)
     K: np.ndarray  # (V, 3, 3)
     cam_from_world: np.ndarray  # (V, 3, 4)
@@ -132,7 +132,7 @@ class MPISet:
     cache_path: Path | None = None
     build_seconds: float = 0.0
     from_cache: bool = False
-    _levels: dict = field(default_factory=dict, repr=False)
+    _levels: dict | ByteLRU = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         return len(self.rgba)
@@ -403,10 +403,10 @@ def _warp_planes(src: np.ndarray | torch.Tensor, H: np.ndarray, w: int, h: int, 
         out = warp_torch(s, torch.as_tensor(H, device=device), w, h)
         return out.permute(0, 2, 3, 1)
     src = np.ascontiguousarray(src, dtype=np.float32)
-    out = np.empty((len(H), h, w, src.shape[2]), np.float32)
+    warped = np.empty((len(H), h, w, src.shape[2]), np.float32)
     for d, Hd in enumerate(H):
-        out[d] = warp_cv2(src, Hd, w, h)
-    return torch.from_numpy(out)
+        warped[d] = warp_cv2(src, Hd, w, h)
+    return torch.from_numpy(warped)
 
 
 def _box(x: torch.Tensor, k: int) -> torch.Tensor:
@@ -573,7 +573,7 @@ def _sweep_and_layers(scene, params, device, folder, key, only, keep, work, Ks, 
         tick()
 
     # ---- pass 2: visibility-weighted neighbour colours and hidden layers (cost resolution), full-size RGBA
-    rgba_out: list[np.ndarray] = []
+    rgba_out: list = []  # (None for a view left out by ``only``)
     tmp = None
     if folder is not None:
         folder.parent.mkdir(parents=True, exist_ok=True)

@@ -171,7 +171,7 @@ def fill_holes(rgb: np.ndarray, weight: np.ndarray, threshold: float = 0.5) -> n
     w = np.where(weight >= threshold, 1.0, weight / threshold).astype(np.float32)
     if w.min() >= 1.0 or w.max() <= 0.0:
         return rgb if w.max() > 0 else np.zeros_like(rgb)
-    levels = [(rgb.astype(np.float32) * w[..., None], w)]
+    levels: list[tuple[np.ndarray, np.ndarray]] = [(rgb.astype(np.float32) * w[..., None], w)]
     while max(levels[-1][1].shape) > 1 and levels[-1][1].min() < 1e-3:  # until every cell has seen colour
         c, ww = levels[-1]
         size = (max(1, c.shape[1] // 2), max(1, c.shape[0] // 2))
@@ -210,9 +210,9 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
                 entry = (torch.as_tensor(np.asarray(rgba), device=device).permute(0, 3, 1, 2), K_s)
                 cache[(s, factor)] = entry
             planes, K_s = entry
-            Hs = np.stack([plane_homographies(Ks[sel[r]], poses[sel[r]], K_s, mpis.cam_from_world[s],
-                                              mpis.depths[s], plane_in="b") for r in rows])  # (n, D, 3, 3)
-            Hs = torch.as_tensor(Hs, dtype=torch.float32, device=device)
+            Hs = torch.as_tensor(np.stack([plane_homographies(Ks[sel[r]], poses[sel[r]], K_s, mpis.cam_from_world[s],
+                                                              mpis.depths[s], plane_in="b") for r in rows]),
+                                 dtype=torch.float32, device=device)  # (n, D, 3, 3)
             acc = torch.zeros((len(rows), 4, height, width), device=device)
             for d in range(planes.shape[0]):
                 src = planes[d].float().div_(255.0)[None].expand(len(rows), -1, -1, -1)

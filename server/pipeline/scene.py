@@ -11,6 +11,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -335,7 +336,7 @@ def scene_to_json(scene: Scene, folder: Path | None = None) -> dict:
             item["ar_world_from_cam"] = [float(x) for x in view.ar_world_from_cam]
         item.update(view.extra)
         images.append(item)
-    doc = {"format": SCENE_FORMAT, "units": scene.units, "source": scene.source}
+    doc: dict[str, Any] = {"format": SCENE_FORMAT, "units": scene.units, "source": scene.source}
     if scene.bounds is not None:
         doc["bounds"] = scene.bounds.to_json()
     doc["images"] = images
@@ -381,7 +382,7 @@ def summary(scene: Scene) -> str:
     return f"{len(scene.views)} images{extra}, {scene.units}, {bounds}, source {scene.source}"
 
 
-def depth_bounds_from_points(points_world: np.ndarray, cam_from_world: np.ndarray,
+def depth_bounds_from_points(points_world: np.ndarray | None, cam_from_world: np.ndarray,
                              low: float = 0.1, high: float = 99.9) -> Bounds | None:
     """LLFF-style robust depth bounds of the points in front of a camera (percentiles of their z)."""
     if points_world is None or len(points_world) == 0:

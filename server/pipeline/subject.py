@@ -86,7 +86,7 @@ class Framing:
         out = {"inside": round(float(self.inside[i]), 4), "center": np.round(self.center_xy[i], 4).tolist(),
                "size": round(float(self.size[i]), 4), "cuts": bool(self.cuts[i]),
                "placement": round(float(self.placement[i]), 4)}
-        if self.facing is not None:
+        if self.facing is not None and self.faces_away is not None:  # (set together)
             out.update(facing=round(float(self.facing[i]), 4), faces_away=bool(self.faces_away[i]))
         return out
 

@@ -72,7 +72,8 @@ class SyntheticWorld:
         Kinv = np.linalg.inv(K)
         u = (np.arange(width, dtype=np.float64) + 0.5)[None, :]  # pixel centres
         v = (np.arange(height, dtype=np.float64) + 0.5)[:, None]
-        rays_cam = np.empty((height, width, 3))  # K^-1 [u, v, 1]: z = 1, so a ray's parameter is the camera depth
+        # K^-1 [u, v, 1]: z = 1, so a ray's parameter is the camera depth
+        rays_cam: np.ndarray = np.empty((height, width, 3))
         rays_cam[..., 0] = Kinv[0, 0] * u + Kinv[0, 1] * v + Kinv[0, 2]
         rays_cam[..., 1] = Kinv[1, 1] * v + Kinv[1, 2] + 0.0 * u
         rays_cam[..., 2] = 1.0
@@ -244,7 +245,7 @@ def basis_poses(world: SyntheticWorld, n_views: int = 36, side_m: float = 0.8, a
     each looking at the subject: the capture plan of DESIGN.md."""
     rows, cols = grid_shape(n_views, aspect)
     rng = np.random.default_rng(seed)
-    poses = []
+    poses: list[np.ndarray] = []
     for r in range(rows):
         order = range(cols) if r % 2 == 0 else reversed(range(cols))
         for c in order:
@@ -269,7 +270,9 @@ def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, heigh
     world = make_world(seed)
     K = default_K(width, height)
     rng = np.random.default_rng(seed + 1)
-    views, samples = [], []
+    views: list[View] = []
+    samples: list[np.ndarray] = []
+    view_bounds: list[Bounds] = []
     poses = cam_from_worlds if cam_from_worlds is not None else basis_poses(world, n_views, side_m,
                                                                             capture_center=capture_center)
     n_views = len(poses)
@@ -280,12 +283,13 @@ def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, heigh
         finite = np.isfinite(depth)
         bounds = Bounds(float(depth[finite].min()) * 0.95, float(depth[finite].max()) * 1.05)
         views.append(View(name, Camera(K.copy(), width, height), cam_from_world, bounds))
+        view_bounds.append(bounds)
         rows, cols = np.nonzero(finite)
         pick = rng.choice(len(rows), size=max(1, points // n_views), replace=False)
         samples.append(backproject(K, cam_from_world, cols[pick] + 0.5, rows[pick] + 0.5,
                                    depth[rows[pick], cols[pick]]))
     scene = Scene(views, units="metric", source="synthetic",
-                  bounds=Bounds(min(v.bounds.near for v in views), max(v.bounds.far for v in views)),
+                  bounds=Bounds(min(b.near for b in view_bounds), max(b.far for b in view_bounds)),
                   root=folder, points_world=np.concatenate(samples),
                   extra={"synthetic": {"seed": seed, "subject_point": world.subject_point.tolist(),
                                        "supersample": supersample}})

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -88,16 +89,16 @@ def handheld_poses(world, frames: int, sweep_m: float = 1.0, seed: int = 0) -> n
 def _motion_blur(rgb: np.ndarray, length: int, angle_deg: float) -> np.ndarray:
     if length <= 1:
         return rgb
-    k = np.zeros((length, length), np.float32)
+    k: np.ndarray = np.zeros((length, length), np.float32)
     k[length // 2, :] = 1.0
     rot = cv2.getRotationMatrix2D(((length - 1) / 2, (length - 1) / 2), angle_deg, 1.0)
     k = cv2.warpAffine(k, rot, (length, length))
-    return cv2.filter2D(rgb, -1, k / max(float(k.sum()), 1e-9))
+    return cv2.filter2D(rgb, -1, (k / max(float(k.sum()), 1e-9)).astype(np.float32))
 
 
 def _write_opencv(path: Path, frames_bgr: list[np.ndarray], fps: float) -> None:
     h, w = frames_bgr[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))  # type: ignore[attr-defined]
     if not writer.isOpened():
         raise RuntimeError(f"OpenCV cannot write {path}")
     for f in frames_bgr:
@@ -112,7 +113,8 @@ def _write_pyav(path: Path, frames_bgr: list[np.ndarray], fps: float, codec: str
     stored = [np.ascontiguousarray(np.rot90(f, k=-rotation // 90)) for f in frames_bgr]  # what the sensor wrote
     h, w = stored[0].shape[:2]
     with av.open(str(path), "w") as container:
-        stream = container.add_stream({"h264": "libx264", "hevc": "libx265"}[codec], rate=int(round(fps)))
+        stream = cast("av.video.stream.VideoStream",
+                      container.add_stream({"h264": "libx264", "hevc": "libx265"}[codec], rate=int(round(fps))))
         stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
         stream.options = {"crf": "18"}
         if rotation:

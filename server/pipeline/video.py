@@ -176,7 +176,8 @@ def _select(greys: list[np.ndarray], rel_sharp: np.ndarray, config: FrameChoiceC
     n0 = max(len(origin), 1)
     for i in range(first + 1, len(greys)):
         if len(current):
-            nxt, status, _ = cv2.calcOpticalFlowPyrLK(greys[i - 1], greys[i], current.astype(np.float32), None, **lk)
+            nxt, status, _ = cv2.calcOpticalFlowPyrLK(greys[i - 1], greys[i], current.astype(np.float32),
+                                                      None, **lk)  # type: ignore[call-overload]  # (None: no guess)
             good = status.reshape(-1).astype(bool)
             origin, current = origin[good], nxt.reshape(-1, 2)[good]
         # a high percentile, not the median: a hand-held sweep keeps the subject fixated, so the tracks near its

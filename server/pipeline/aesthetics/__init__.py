@@ -103,7 +103,7 @@ class Scorer:
         raw = self.model.raw(imgs, batch_size)
         unit = self.model.to_unit(raw)
         extras = self._extras(raw)
-        analysed = self._analyse_all(imgs) if attributes else [None] * len(imgs)
+        analysed: list = self._analyse_all(imgs) if attributes else [None] * len(imgs)
         out = []
         for i in range(len(imgs)):
             attrs, kind, contrib, overall = {}, None, None, float(unit[i])
@@ -148,6 +148,7 @@ class Scorer:
                 for j, n in enumerate(names) if j != c.score_index}
 
     def _blend(self, unit: float, attrs: dict[str, float], kind: str) -> tuple[float, dict[str, float]]:
+        assert self.blend is not None  # (called only with a blend)
         weights = self.blend["weights"].get(kind) or self.blend["weights"]["all"]
         contrib = {k: round(float(w) * float(attrs.get(k, 0.0)), 4) for k, w in weights.items() if k != "bias"}
         overall = unit + float(weights.get("bias", 0.0)) + sum(contrib.values())

@@ -37,7 +37,7 @@ class _Borrowed:
 
 def _load_face_cascade() -> cv2.CascadeClassifier:
     # OpenCV 5 (opencv-contrib-python) still ships the Haar cascades as package data under cv2.data.haarcascades.
-    path = cv2.data.haarcascades + "haarcascade_frontalface_default.xml"
+    path = cv2.data.haarcascades + "haarcascade_frontalface_default.xml"  # type: ignore[attr-defined]
     cascade = cv2.CascadeClassifier(path)
     if cascade.empty():
         raise RuntimeError(f"cannot load the face cascade {path}")
@@ -45,7 +45,7 @@ def _load_face_cascade() -> cv2.CascadeClassifier:
 
 
 _FACE_CASCADES = _Borrowed(_load_face_cascade)
-_SPECTRAL_RESIDUALS = _Borrowed(cv2.saliency.StaticSaliencySpectralResidual_create)
+_SPECTRAL_RESIDUALS = _Borrowed(cv2.saliency.StaticSaliencySpectralResidual_create)  # type: ignore[attr-defined]
 
 
 @dataclass

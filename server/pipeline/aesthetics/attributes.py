@@ -57,7 +57,7 @@ def balancing_element(a: Analysis) -> float:
 
 
 # Cohen-Or et al. (SIGGRAPH 2006) hue templates: (sector centre offset deg, width deg) lists, after Matsuda.
-HUE_TEMPLATES = {
+HUE_TEMPLATES: dict[str, list[tuple[float, float]]] = {
     "i": [(0, 18)], "V": [(0, 93.6)], "L": [(0, 18), (90, 79.2)], "I": [(0, 18), (180, 18)],
     "T": [(0, 180)], "Y": [(0, 93.6), (180, 18)], "X": [(0, 93.6), (180, 93.6)],
 }
@@ -135,6 +135,7 @@ def motion_blur(a: Analysis) -> float:
     sharp = float(np.quantile(a.sharpness[::3, ::3], 0.9))
     blurriness = 1.0 - math.tanh(sharp / 0.02)  # PARA photos: 0.02..0.16 sharp, ~0.002 after a 2.5 px blur
     gx, gy = a.gx, a.gy
+    assert gx is not None and gy is not None  # analyse() computes them
     jxx, jyy, jxy = float((gx * gx).mean()), float((gy * gy).mean()), float((gx * gy).mean())
     coherence = math.sqrt((jxx - jyy) ** 2 + 4 * jxy**2) / (jxx + jyy + 1e-9)
     return _clip(1.0 - 2.0 * blurriness * (0.6 + 0.4 * coherence))
@@ -279,6 +280,7 @@ def content_type(a: Analysis) -> str:
     h, w = a.grey.shape
     if any(fw * fh >= 0.01 * h * w for _, _, fw, fh in a.faces):
         return "portrait"
+    assert a.gx is not None and a.gy is not None  # analyse() computes them
     mag = np.hypot(a.gx, a.gy)
     strong = mag > max(0.25, 0.5 * float(np.quantile(mag[::2, ::2], 0.9)))
     if strong.mean() > 0.03:

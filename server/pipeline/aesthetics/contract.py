@@ -45,8 +45,8 @@ class ModelContract:
     layout: str
     color_order: str
     scale: float
-    mean: tuple[float, float, float]
-    std: tuple[float, float, float]
+    mean: tuple[float, ...]  # three numbers (checked when read)
+    std: tuple[float, ...]
     output_kind: str
     score_range: tuple[float, float]
     score_index: int

@@ -38,8 +38,8 @@ def nss_features(rgb_u8: np.ndarray, analysis: Analysis | None = None) -> np.nda
     the read-out was fitted at that scale, and NSS statistics depend on scale). With the attributes' `Analysis` of the
     same image, its grey image and gradients are reused instead of recomputed (they are the same arrays)."""
     rgb = np.ascontiguousarray(rgb_u8)
-    brisque = np.asarray(cv2.quality.QualityBRISQUE_computeFeatures(rgb), np.float64).ravel()
-    if analysis is not None:
+    brisque = np.asarray(cv2.quality.QualityBRISQUE_computeFeatures(rgb), np.float64).ravel()  # type: ignore[attr-defined]
+    if analysis is not None and analysis.gx is not None and analysis.gy is not None:
         g, gx, gy = analysis.grey, analysis.gx, analysis.gy
     else:
         g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0

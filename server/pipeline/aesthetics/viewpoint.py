@@ -102,7 +102,7 @@ class ViewpointObjective:
         out = []
         for dy in steps:
             for dx in steps:
-                m = np.float32([[1, 0, dx], [0, 1, dy]])
+                m = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
                 v = x if dx == 0 and dy == 0 else cv2.warpAffine(x, m, (w, h), flags=cv2.INTER_LINEAR,
                                                                  borderMode=cv2.BORDER_REFLECT)
                 out.append(np.clip(v + 0.5, 0, 255).astype(np.uint8))

@@ -103,6 +103,7 @@ def read_colmap(model_dir: str | os.PathLike, images_dir: str | os.PathLike | No
     if not posed:
         raise SceneError(f"the COLMAP model in {model} has no posed images")
 
+    folder: Path | None
     if images_dir is not None:
         folder = resolve_folder(project_dir(model), images_dir)
         if not folder.is_dir():

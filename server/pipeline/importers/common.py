@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import overload
 
 from server.errors import SceneError
 from server.pipeline import image_files
@@ -16,6 +17,10 @@ def list_images(folder: Path) -> list[Path]:
     return image_files.list_images(folder, recursive=False)
 
 
+@overload
+def resolve_folder(base: Path, name: None) -> None: ...
+@overload
+def resolve_folder(base: Path, name: str | os.PathLike) -> Path: ...
 def resolve_folder(base: Path, name: str | os.PathLike | None) -> Path | None:
     """``name`` as given (absolute, or relative to the working directory) or relative to ``base``."""
     if name is None:
