@@ -77,7 +77,7 @@ def create_app(config: dict | None = None) -> Flask:
     # video route alone sets its own, larger limit on its request)
     app.config["MAX_CONTENT_LENGTH"] = int(app.config["MAX_IMAGE_BYTES"]) + 1024 * 1024
     app.config["MAX_FORM_MEMORY_SIZE"] = 1024 * 1024
-    app.json.sort_keys = False
+    app.json.sort_keys = False  # type: ignore[attr-defined]  # (the default provider has it)
     errors.register(app)
     for module in (sessions, views, videos, jobs_api, guidance_api, ar_sessions, phones, openapi, dashboard):
         app.register_blueprint(module.bp)

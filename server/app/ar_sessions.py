@@ -188,6 +188,7 @@ def relocalize_photo(session_id: str, ar_session: str):
     reg = fit([np.asarray(p["cam_from_world"]) for p in good], [p["ar_world_from_cam"] for p in good],
               centre_std_m=[p.get("centre_std_m") for p in good])
     if reg.ok:
+        assert reg.scene_from_ar is not None  # (a registration that is ok has one)
         _register(session_id, ar_session, "relocalized", reg.scene_from_ar, error_m=reg.expected_error_m)
         v.refresh(live)
     out = _status(session_id, _row(session_id, ar_session), views)
@@ -226,7 +227,7 @@ def reanchor(session_id: str, ar_session: str):
     if len(views) >= MIN_VIEWS_TO_LOCALIZE:
         raise ApiError(409, f"this session already has {len(views)} photos: relocalize instead of discarding them",
                        code="relocalization_possible")
-    row = v.db.one("SELECT options_json FROM sessions WHERE id = ?", (session_id,))
+    row = v.db.first("SELECT options_json FROM sessions WHERE id = ?", (session_id,))
     plan = plans.make_plan(here, json.loads(row["options_json"]))
     rows = v.db.query("SELECT id, file, thumb FROM views WHERE session_id = ?", (session_id,))
     with v.db.transaction() as conn:

@@ -8,6 +8,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from flask import current_app, request
@@ -15,6 +16,9 @@ from flask import current_app, request
 from server.app.db import Database
 from server.app.errors import ApiError
 from server.app.storage import Quota, Storage, is_id
+
+if TYPE_CHECKING:
+    from guidance.coach import Coach
 
 log = logging.getLogger("vantage.server")
 
@@ -73,7 +77,7 @@ class LiveSession:
     ar_frame_errors: dict = field(default_factory=dict)  # AR session id -> its registration's expected error (m)
     phone: str | None = None  # the phone that guides this session now (server/app/phones.py)
     phone_seen: float = 0.0
-    coach: object | None = None  # guidance.coach.Coach (the active phone's)
+    coach: Coach | None = None  # the active phone's
     coach_mode: str | None = None
     coach_target: object = None
     coach_saved: float = 0.0
@@ -230,7 +234,9 @@ def guidance_target(result: dict | None) -> tuple[np.ndarray | None, str, str | 
     """
     if not isinstance(result, dict):
         return None, "best", None
-    best = result.get("best") if isinstance(result.get("best"), dict) else {}
+    best = result.get("best")
+    if not isinstance(best, dict):
+        best = {}
     best_ar = best.get("ar_world_from_cam")
     target = result.get("target")
     if not isinstance(target, dict):

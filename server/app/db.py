@@ -147,6 +147,13 @@ class Database:
     def one(self, sql: str, params=()) -> sqlite3.Row | None:
         return self.connect().execute(sql, params).fetchone()
 
+    def first(self, sql: str, params=()) -> sqlite3.Row:
+        """The row of a query that always has one (a COUNT, or a row the caller has just checked exists)."""
+        row = self.one(sql, params)
+        if row is None:
+            raise LookupError(f"no row for {sql!r}")
+        return row
+
     def execute(self, sql: str, params=()) -> int:
         return self.connect().execute(sql, params).rowcount
 

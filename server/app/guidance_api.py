@@ -104,7 +104,7 @@ def guidance(session_id: str):
                 out = _done_instruction("All planned views are captured: find the best view")
                 out.update(mode=mode, target=None, done=True, coverage=coverage)
                 return jsonify(out)
-            target_key = ("cell", coverage["next"])
+            target_key: tuple = ("cell", coverage["next"])
             target = plans.cell_world_from_cam(live.plan, coverage["next"])
         else:
             if live.target_problem:

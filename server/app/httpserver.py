@@ -158,7 +158,7 @@ class Front:
         self.loop = asyncio.new_event_loop()
         self.ready = threading.Event()
         self.error: BaseException | None = None
-        self._server = None
+        self._server: asyncio.Server | None = None
         self._clients: dict[str, list[Connection]] = defaultdict(list)
         self._total = 0
         self._bytes: dict[str, list[float]] = {}  # client -> [tokens, last refill] for body bytes
@@ -178,9 +178,10 @@ class Front:
         self.loop.set_exception_handler(_quiet_tls_errors)
         try:
             # TLS starts in _handle, after admission: a refused client costs no handshake
-            self._server = self.loop.run_until_complete(asyncio.start_server(
+            server = self.loop.run_until_complete(asyncio.start_server(
                 self._handle, self.host, self.port, backlog=512, limit=self.limits.max_head_bytes))
-            self.port = self._server.sockets[0].getsockname()[1]
+            self._server = server
+            self.port = server.sockets[0].getsockname()[1]
         except BaseException as exc:  # report a bind failure to the starting thread
             self.error = exc
             self.ready.set()
@@ -334,6 +335,7 @@ class Front:
                 if isinstance(sink, _Buffer):
                     up_writer, pump = await self._upstream(up_writer, pump, writer)
                     up_writer.write(head + bytes(sink.data))
+                assert up_writer is not None  # (either branch opened it)
                 await up_writer.drain()
         except Refused as refused:
             if up_writer is not None:
@@ -504,6 +506,7 @@ class FrontProcess:
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
 
     def start(self) -> int:
+        assert self.proc.stdout is not None  # (a pipe)
         line = self.proc.stdout.readline().strip()
         if not line.startswith("port "):
             self.proc.wait(5)
@@ -514,6 +517,7 @@ class FrontProcess:
         import subprocess
 
         try:
+            assert self.proc.stdin is not None  # (a pipe)
             self.proc.stdin.close()  # the front end exits when its stdin closes (also if this process dies)
             self.proc.wait(5)
         except (OSError, subprocess.TimeoutExpired):
@@ -563,11 +567,13 @@ def serve(app, host: str, port: int, *, tls_files=None, socket_dir: Path | None 
     server.app.tls.TlsFiles, else plain HTTP) faces the network and enforces ``limits``."""
     import sys
 
-    from waitress import create_server
+    from waitress.server import create_server
 
     # short GIL slices: a request thread waiting for the GIL behind another one costs latency, not throughput
     sys.setswitchinterval(float(os.environ.get("VANTAGE_SWITCH_INTERVAL", "0.0005")))
     limits = limits or FrontLimits()
+    if socket_dir is None:
+        raise ValueError("serve() needs a socket_dir for waitress's unix socket")
     sock = Path(socket_dir) / "waitress.sock"
     sock.unlink(missing_ok=True)
     server = create_server(

@@ -63,7 +63,7 @@ class JobPool:
         self._active: set[str] = set()  # jobs a runner thread is handling now
         self._queued: set[str] = set()  # jobs in self._queue that no runner took yet
         self._unfinished: dict[str, dict] = {}  # final states that could not be written yet (retried)
-        self._paths: dict[str, tuple] = {}  # job -> (view names -> view ids), for errors a client can act on
+        self._paths: dict[str, dict] = {}  # job -> (view names -> view ids), for errors a client can act on
         self._lock = threading.Lock()
         self._stopping = threading.Event()
         self._spawned = 0
@@ -292,10 +292,12 @@ class JobPool:
             proc = subprocess.Popen([sys.executable, "-m", "server.app.worker"], stdin=subprocess.PIPE,
                                     stdout=subprocess.PIPE, text=True, env=env, cwd=str(job_dir))
             self._procs[job_id] = proc
+        stdin, stdout = proc.stdin, proc.stdout
+        assert stdin is not None and stdout is not None  # (pipes)
         messages: queue.Queue = queue.Queue()
 
         def read() -> None:
-            for line in proc.stdout:
+            for line in stdout:
                 try:
                     messages.put(json.loads(line))
                 except json.JSONDecodeError:
@@ -307,8 +309,8 @@ class JobPool:
         stage, fraction = "starting", 0.0
         try:
             try:
-                proc.stdin.write(json.dumps(spec) + "\n")
-                proc.stdin.flush()
+                stdin.write(json.dumps(spec) + "\n")
+                stdin.flush()
             except OSError:
                 pass  # the child died at once: its EOF below says so
             while outcome is None:
@@ -316,8 +318,8 @@ class JobPool:
                     wants_cancel = job_id in self._cancel
                 if wants_cancel and not cancel_sent:
                     try:
-                        proc.stdin.write("cancel\n")
-                        proc.stdin.flush()
+                        stdin.write("cancel\n")
+                        stdin.flush()
                     except OSError:
                         pass
                     cancel_sent = time.monotonic()
@@ -354,7 +356,7 @@ class JobPool:
                     outcome, error = "failed", str(message[1])
         finally:
             try:
-                proc.stdin.close()
+                stdin.close()
             except OSError:
                 pass
             try:

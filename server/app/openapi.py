@@ -1,6 +1,8 @@
 """The OpenAPI 3 document of ``/api/v1`` (kept true by tests/test_server_openapi.py)."""
 from __future__ import annotations
 
+from typing import Any
+
 from flask import Blueprint, jsonify
 
 bp = Blueprint("openapi", __name__, url_prefix="/api/v1")
@@ -74,6 +76,7 @@ M3x4 = {"type": "array", "items": {"type": "array", "items": {"type": "number"},
 VIEWPOINT = {"type": "object", "description": "the viewpoint objective (the decision's score): mean and spread under "
                                              "small jitter", "properties": {"mean": {"type": "number"},
                                                                             "spread": {"type": "number"}}}
+POSE: dict[str, Any]  # (a JSON schema: mixed values)
 POSE = {"type": "object", "description": "a camera pose of the scene: a captured photo (name, index: its 0-based "
                                          "position among the scene's views) or the recommended move",
         "properties": {"name": {"type": "string"}, "index": {"type": "integer", "minimum": 0},
@@ -109,6 +112,7 @@ BEST = {"type": "object", "description": "the best move found (a rendering), wit
 DECISION = {"type": "string", "enum": ["move", "keep_photo"],
             "description": "move: go to the recommended pose; keep_photo: the user's photo (keep) is already the best "
                            "view found, the best move does not beat the noise (older results: move)"}
+DECISION_FIELDS: dict[str, Any]
 DECISION_FIELDS = {"decision": DECISION, "best": BEST, "best_captured": POSE,
                    "keep": {**POSE, "description": "the kept photo (present only with decision keep_photo)"},
                    "target": TARGET, "why": {"type": "string", "description": "one sentence saying why"},

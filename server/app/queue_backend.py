@@ -99,8 +99,8 @@ class QueueBackend:
         except Exception as exc:
             from server.errors import VantageError
 
-            message = str(exc) if isinstance(exc, VantageError) else f"{type(exc).__name__}: {exc}"
-            self._finish(job_id, "failed", client_message(message, {}, self.v.config["DATA_DIR"]))
+            error = str(exc) if isinstance(exc, VantageError) else f"{type(exc).__name__}: {exc}"
+            self._finish(job_id, "failed", client_message(error, {}, self.v.config["DATA_DIR"]))
             return
         message = self._message(row, input_path)
         try:

@@ -33,7 +33,7 @@ log = logging.getLogger("vantage.worker")
 _INPUT = re.compile(r"input(/images|/video\.[A-Za-z0-9]{1,8})?")
 # options a message may carry, with their type and range; anything else is dropped (paths, models and memory are
 # the worker's own: a message must not point a worker at a file)
-OPTIONS = {"top_k": (int, 1, 20), "no_synthesis": (bool,), "accept_unreliable_poses": (bool,),
+OPTIONS: dict[str, tuple] = {"top_k": (int, 1, 20), "no_synthesis": (bool,), "accept_unreliable_poses": (bool,),
            "mpi_size": (int, 0, 20000), "scoring_width": (int, 32, 4096), "planes": (int, 2, 256),
            "refine_budget": (int, 0, 10000), "refine_seeds": (int, 0, 100), "show_progress": (bool,)}
 
@@ -58,7 +58,7 @@ class JobMessage:
             raise BadMessage("job and session must be server ids")
         if not isinstance(input_, str) or not _INPUT.fullmatch(input_):
             raise BadMessage("input must be the job folder's input, input/images or input/video.EXT")
-        options = {}
+        options: dict[str, bool | int] = {}
         for key, value in (doc.get("options") or {}).items() if isinstance(doc.get("options"), dict) else []:
             rule = OPTIONS.get(key)
             if rule is None:
@@ -171,10 +171,12 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
         env.update(child_thread_env(ctx.threads))
     proc = subprocess.Popen([sys.executable, "-m", "server.app.worker"], stdin=subprocess.PIPE,
                             stdout=subprocess.PIPE, text=True, env=env, cwd=str(job_dir))
+    stdin, stdout = proc.stdin, proc.stdout
+    assert stdin is not None and stdout is not None  # (pipes)
     messages: queue.Queue = queue.Queue()
 
     def read() -> None:
-        for line in proc.stdout:
+        for line in stdout:
             try:
                 messages.put(json.loads(line))
             except json.JSONDecodeError:
@@ -188,15 +190,15 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
 
     def send_cancel():
         try:
-            proc.stdin.write("cancel\n")
-            proc.stdin.flush()
+            stdin.write("cancel\n")
+            stdin.flush()
         except OSError:
             pass
 
     try:
         try:
-            proc.stdin.write(json.dumps(spec) + "\n")
-            proc.stdin.flush()
+            stdin.write(json.dumps(spec) + "\n")
+            stdin.flush()
         except OSError:
             pass
         while outcome is None:
@@ -254,7 +256,7 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
                 unexpected = len(message) > 2 and message[2] == "unexpected"
     finally:
         try:
-            proc.stdin.close()
+            stdin.close()
         except OSError:
             pass
         try:

@@ -154,13 +154,17 @@ def recommendation_summary(result: dict | None) -> dict | None:
     """
     if not isinstance(result, dict) or not result:
         return None
-    best = result.get("best") if isinstance(result.get("best"), dict) else {}
+    best = result.get("best")
+    if not isinstance(best, dict):
+        best = {}
     decision = result.get("decision") if result.get("decision") in ("move", "keep_photo") else "move"
     target = _pick(result.get("target"), POSE_KEYS)
     if target is None:  # a result from before decisions: guidance goes to the best move
         target = {"kind": "move", **{k: best[k] for k in ("cam_from_world", "K", "width", "height", "ar_world_from_cam")
                                      if k in best}}
-    top = result.get("top") if isinstance(result.get("top"), list) else []
+    top = result.get("top")
+    if not isinstance(top, list):
+        top = []
     return {"best": _pick(best, BEST_KEYS),
             "top": [{k: t.get(k) for k in ("overall", "rating", "coverage") if k in t}
                     for t in top if isinstance(t, dict)],
@@ -177,7 +181,7 @@ def recommendation_summary(result: dict | None) -> dict | None:
 def get_session(session_id: str):
     live = authorize(session_id)
     v = service()
-    row = v.db.one("SELECT * FROM sessions WHERE id = ?", (session_id,))
+    row = v.db.first("SELECT * FROM sessions WHERE id = ?", (session_id,))  # (authorize() found it)
     views = v.db.query("SELECT * FROM views WHERE session_id = ? ORDER BY seq", (session_id,))
     job = v.db.one("SELECT * FROM jobs WHERE session_id = ? ORDER BY created DESC, rowid DESC LIMIT 1", (session_id,))
     result = v.result_document(session_id, row["result_job"]) if row["result_job"] else None
@@ -222,7 +226,7 @@ def anchor_plan(session_id: str):
     ar_session = ar_session_id(doc["ar_session"]) if doc.get("ar_session") is not None else None
     start = scene_pose(live, ar_session, rigid_column_major(doc["world_from_cam"]))
     v = service()
-    row = v.db.one("SELECT options_json FROM sessions WHERE id = ?", (session_id,))
+    row = v.db.first("SELECT options_json FROM sessions WHERE id = ?", (session_id,))
     options = json.loads(row["options_json"])
     options.update(plan_options(doc))
     plan = plans.make_plan(start, options)

@@ -49,7 +49,7 @@ def lan_addresses() -> list[str]:
                 s.close()
     try:
         for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET):
-            found.append(info[4][0])
+            found.append(str(info[4][0]))
     except OSError:
         pass
     out = []
@@ -72,7 +72,7 @@ def server_names(extra: list[str] | None = None) -> list[str]:
 def _general_names(names: list[str]):
     from cryptography import x509
 
-    out = []
+    out: list[x509.GeneralName] = []
     for n in names:
         try:
             out.append(x509.IPAddress(ipaddress.ip_address(n)))
@@ -109,7 +109,8 @@ def allowed_by(ca_cert, name: str) -> bool:
     permitted = nc.permitted_subtrees or []
     if _is_ip(name):
         ip = ipaddress.ip_address(name)
-        return any(isinstance(g, x509.IPAddress) and ip in g.value for g in permitted)
+        return any(isinstance(g, x509.IPAddress) and ip in g.value  # type: ignore[operator]  # (networks here)
+                   for g in permitted)
     name = name.lower().rstrip(".")
     return any(isinstance(g, x509.DNSName) and (name == g.value or name.endswith("." + g.value)) for g in permitted)
 
@@ -182,8 +183,9 @@ def ensure_certificates(folder: Path, names: list[str] | None = None) -> TlsFile
             .add_extension(x509.SubjectAlternativeName(_general_names(names)), critical=False)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
             .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
-            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
-            .sign(ca_key, hashes.SHA256()))
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(
+                ca_key.public_key()), critical=False)  # type: ignore[arg-type]  # (the CA key is the EC key written here)
+            .sign(ca_key, hashes.SHA256()))  # type: ignore[arg-type]
     _write_key(files.key, key)
     atomic_write_bytes(files.cert, cert.public_bytes(serialization.Encoding.PEM))
     return files

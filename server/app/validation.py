@@ -195,10 +195,10 @@ def thumbnail_jpeg(data: bytes, size: int = 240) -> bytes:
     from PIL import ImageOps
 
     with Image.open(io.BytesIO(data)) as im:
-        im = ImageOps.exif_transpose(im).convert("RGB")  # upright, as the pipeline sees it
-        im.thumbnail((size, size))
+        upright = ImageOps.exif_transpose(im).convert("RGB")  # upright, as the pipeline sees it
+        upright.thumbnail((size, size))
         out = io.BytesIO()
-        im.save(out, "JPEG", quality=80)
+        upright.save(out, "JPEG", quality=80)
     return out.getvalue()
 
 

@@ -161,7 +161,7 @@ def upload_video(session_id: str):
     v.storage.count(size - (old["bytes"] if old else 0))
     if old:
         v.storage.remove_file(session_id, old["file"])
-    views = v.db.one("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
+    views = v.db.first("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
     note = None
     if views:
         note = (f"the session also has {views} photo(s): start the recommendation with {{\"input\": \"video\"}} or "

@@ -75,7 +75,7 @@ def upload_view(session_id: str):
                         "view_count": count(), "duplicate": True}), 200
 
     def count() -> int:
-        return v.db.one("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
+        return v.db.first("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
 
     row = existing()
     if row is not None:
@@ -87,7 +87,7 @@ def upload_view(session_id: str):
     view_id = new_id()
     ext = IMAGE_FORMATS[fmt][0]
     file_rel, thumb_rel = f"views/{view_id}.{ext}", f"thumbs/{view_id}.jpg"
-    stored = None
+    stored: object = None  # None, "gone", True (stored now) or the row stored before (same idempotency key)
     try:
         thumb = thumbnail_jpeg(data)
         try:
@@ -147,7 +147,7 @@ def delete_view(session_id: str, view_id: str):
     v.storage.remove_file(session_id, row["file"])
     v.storage.remove_file(session_id, row["thumb"])
     v.refresh(live)
-    count = v.db.one("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
+    count = v.db.first("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
     return jsonify({"deleted": row["id"], "coverage": _coverage(live), "view_count": count})
 
 
