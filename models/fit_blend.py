@@ -52,9 +52,17 @@ def predict(weights: dict, X: np.ndarray, kinds: np.ndarray) -> np.ndarray:
     return out
 
 
+def _read_rgb(path: Path) -> np.ndarray:
+    import cv2
+
+    bgr = cv2.imread(str(path))
+    if bgr is None:
+        raise FileNotFoundError(f"cannot read the image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def _val_attributes(data: Path, names: list[str], cache: Path | None) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Attributes and content type of every validation image (model-independent, so cached between fits)."""
-    import cv2
     from tqdm import tqdm
 
     from server.pipeline.aesthetics.attributes import ATTRIBUTES, analyse, compute_attributes, content_type
@@ -63,15 +71,17 @@ def _val_attributes(data: Path, names: list[str], cache: Path | None) -> tuple[l
         z = np.load(cache, allow_pickle=False)
         if list(z["names"]) == names and list(z["attr_names"]) == list(ATTRIBUTES):
             return list(z["attr_names"]), z["feats"], z["kinds"]
-    feats, kinds, attr_names = [], [], None
+    rows: list[list[float]] = []
+    kind_names: list[str] = []
+    attr_names: list[str] = []
     for n in tqdm(names, desc="attributes", file=sys.stderr, mininterval=5):
-        img = cv2.cvtColor(cv2.imread(str(data / n)), cv2.COLOR_BGR2RGB)
+        img = _read_rgb(data / n)
         a = analyse(img)
         attrs = compute_attributes(img, a)
         attr_names = attr_names or list(attrs)
-        feats.append([attrs[k] for k in attr_names])
-        kinds.append(content_type(a))
-    feats, kinds = np.asarray(feats, np.float32), np.asarray(kinds)
+        rows.append([attrs[k] for k in attr_names])
+        kind_names.append(content_type(a))
+    feats, kinds = np.asarray(rows, np.float32), np.asarray(kind_names)
     if cache:
         cache.parent.mkdir(parents=True, exist_ok=True)
         np.savez(cache, names=np.asarray(names), attr_names=np.asarray(attr_names), feats=feats, kinds=kinds)
@@ -79,7 +89,6 @@ def _val_attributes(data: Path, names: list[str], cache: Path | None) -> tuple[l
 
 
 def main(argv: list[str] | None = None) -> int:
-    import cv2
     from scipy.stats import pearsonr, spearmanr
 
     from server.pipeline.aesthetics import load_scorer
@@ -99,11 +108,11 @@ def main(argv: list[str] | None = None) -> int:
     data = Path(args.data)
     attr_names, feats, kinds = _val_attributes(data, names, Path(args.cache) if args.cache else None)
     scorer = load_scorer(args.model, threads=args.threads, use_blend=False)
-    raw = []
+    batches = []
     for i in range(0, len(names), 128):
-        imgs = [cv2.cvtColor(cv2.imread(str(data / n)), cv2.COLOR_BGR2RGB) for n in names[i : i + 128]]
-        raw.append(scorer.model.raw(imgs, 64))
-    raw = np.concatenate(raw)
+        imgs = [_read_rgb(data / n) for n in names[i : i + 128]]
+        batches.append(scorer.model.raw(imgs, 64))
+    raw = np.concatenate(batches)
     m = scorer.model.to_unit(raw).astype(np.float64)
     extras = scorer._extras(raw)
     if "quality" in extras:  # the learned quality head, as the scorer reports it

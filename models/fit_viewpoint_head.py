@@ -116,7 +116,7 @@ def zoomed_crop(img: np.ndarray, rng: np.random.Generator,
 def ghosted(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A 0.5 / 0.5 blend with itself shifted 2-4 px in a random direction (MPI ghosting)."""
     d, t = rng.uniform(2, 4), rng.uniform(0, 2 * np.pi)
-    m = np.float32([[1, 0, d * np.cos(t)], [0, 1, d * np.sin(t)]])
+    m = np.array([[1, 0, d * np.cos(t)], [0, 1, d * np.sin(t)]], np.float32)
     h, w = crop.shape[:2]
     moved = cv2.warpAffine(crop, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     return ((crop.astype(np.float32) + moved.astype(np.float32)) * 0.5 + 0.5).astype(np.uint8)
@@ -182,6 +182,9 @@ def photo_features(images: np.ndarray, idx: np.ndarray, fx: FeatureExtractor, se
 
     n_all, k, d = len(images), len(KINDS), fx.dim
     nout = fx.n_outputs
+    f16: np.ndarray
+    o32: np.ndarray
+    done: np.ndarray
     if cache_dir is not None:
         cache_dir.mkdir(parents=True, exist_ok=True)
         paths = [cache_dir / f"{key}.{p}.npy" for p in ("feat16", "out32", "done")]
@@ -205,14 +208,19 @@ def photo_features(images: np.ndarray, idx: np.ndarray, fx: FeatureExtractor, se
         o32[rows] = f[..., d - nout :]
         done[rows] = True
         if cache_dir is not None and (b // chunk) % 8 == 7:
-            f16.flush(), o32.flush(), done.flush()
+            _flush(f16, o32, done)
     if cache_dir is not None:
-        f16.flush(), o32.flush(), done.flush()
+        _flush(f16, o32, done)
     idx = np.asarray(idx, int)
     return np.concatenate([np.asarray(f16[idx], np.float32), np.asarray(o32[idx], np.float32)], axis=2)
 
 
 # --- the head ------------------------------------------------------------------------------------------------------
+
+def _flush(*memmaps) -> None:
+    for m in memmaps:
+        m.flush()
+
 
 class Head:
     """torch module: score = features[:, base] + g(clip((features - mean) / std, -clip, clip)); g linear or an MLP
@@ -265,7 +273,7 @@ def fit_head(feats: np.ndarray, y: np.ndarray, base_index: int, w_rank: float, w
 
     torch.manual_seed(seed)
     mean, std = standardisation(feats)
-    head = Head(feats.shape[2], base_index, mean, std, hidden, clip, columns)
+    head: nn.Module = Head(feats.shape[2], base_index, mean, std, hidden, clip, columns)  # type: ignore[assignment]
     opt = torch.optim.AdamW(head.parameters(), lr, weight_decay=weight_decay)
     ft = torch.from_numpy(np.ascontiguousarray(feats, np.float32))
     yt = torch.tensor(y, dtype=torch.float32)
@@ -360,7 +368,8 @@ def low_level_columns(model_path: str | Path, fx: FeatureExtractor) -> np.ndarra
     width = {v.name: v.type.tensor_type.shape.dim[1].dim_value for v in m.graph.value_info
              if len(v.type.tensor_type.shape.dim) == 2}
     producer = {o: n for n in m.graph.node for o in n.output}
-    cols, off = [], 0
+    cols: list = []
+    off = 0
     for group, w in zip(fx.groups, fx.widths):
         node = producer.get(group[0])
         if node is not None and node.op_type == "Concat":

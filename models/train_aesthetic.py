@@ -78,7 +78,7 @@ def random_crops(src_u8: torch.Tensor, size: int, crop_min: float, gen: torch.Ge
     cy = (1 - fy) * (2 * torch.rand(n, generator=gen) - 1)
     theta = torch.zeros(n, 2, 3)
     theta[:, 0, 0], theta[:, 0, 2], theta[:, 1, 1], theta[:, 1, 2] = fx, cx, fy, cy
-    grid = F.affine_grid(theta, (n, 3, size, size), align_corners=False)
+    grid = F.affine_grid(theta, [n, 3, size, size], align_corners=False)
     out = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
     return out.clamp_(0, 1).contiguous(memory_format=torch.channels_last)
 
@@ -252,12 +252,13 @@ def main(argv: list[str] | None = None) -> int:
 
     images, source, y, train_idx, val_idx = load_data(args)
     # into memory (a writable copy): random crops read every training photo each epoch
-    source = torch.from_numpy(np.array(source)) if args.crop_min < 1.0 else None
+    crop_source = torch.from_numpy(np.array(source)) if args.crop_min < 1.0 else None
+    del source  # (only the copy is read)
     y_t = torch.from_numpy(y)
     val_images = images[torch.from_numpy(val_idx)]
     print(f"train {len(train_idx)} val {len(val_idx)} size {args.size}", file=sys.stderr)
 
-    model = AestheticNet(args.width).to(memory_format=torch.channels_last)
+    model = AestheticNet(args.width).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     ema = torch.optim.swa_utils.AveragedModel(
         model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(0.998), use_buffers=True
     )
@@ -304,10 +305,10 @@ def main(argv: list[str] | None = None) -> int:
         for b in bar:
             idx = perm[b * args.batch : (b + 1) * args.batch]
             x = to_input(images[idx])
-            if args.crop_min < 1.0:
+            if crop_source is not None:  # (crop_min < 1)
                 crop = torch.rand(len(idx), generator=gen) < args.crop_prob
                 if crop.any():
-                    x[crop] = random_crops(source[idx[crop]], args.size, args.crop_min, gen)
+                    x[crop] = random_crops(crop_source[idx[crop]], args.size, args.crop_min, gen)
             flip = torch.rand(len(idx), generator=gen) < 0.5
             x[flip] = x[flip].flip(3)
             target = y_t[idx]
