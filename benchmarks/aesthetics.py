@@ -73,7 +73,9 @@ def main(argv: list[str] | None = None) -> int:
         names, target = names[: args.limit], target[: args.limit]
     root = Path(args.root)
     scorer = load_scorer(args.aesthetic_model, threads=args.threads)
-    overall, model_only, attrs = [], [], {k: [] for k in ATTRIBUTES}
+    overall: list[float] = []
+    model_only: list = []  # (model_score: None for a plug-in model without one)
+    attrs: dict[str, list[float]] = {k: [] for k in ATTRIBUTES}
     bs = args.batch_size
     for i in tqdm(range(0, len(names), bs), desc="score", unit="batch", file=sys.stderr):
         imgs = [load_rgb(root / n) for n in names[i : i + bs]]
@@ -91,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
 
     srcc, plcc = corr(overall)
     attr_srcc = {k: round(corr(v)[0], 4) for k, v in attrs.items()}
-    best = max(attr_srcc, key=attr_srcc.get)
+    best = max(attr_srcc, key=lambda k: attr_srcc[k])
 
     h, w = scorer.input_size
     sample = [cv2.resize(load_rgb(root / n), (w, h), interpolation=cv2.INTER_AREA) for n in names[:bs]]

@@ -138,7 +138,7 @@ def run_plan(trials: int, seed: int, rate_hz: float) -> dict:
         n = len(plan.cells)
         device = SimulatedDevice(start, seed=int(rng.integers(2**31)))
         coach = Coach(tolerance_m=TOL_M, tolerance_deg=TOL_DEG)
-        captured = []
+        captured: list = []
         good = 0
         t0 = device.t
         while True:

@@ -120,7 +120,7 @@ def main(argv=None) -> int:
         except VantageError as exc:
             scene, error = None, str(exc)
         seconds, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
-    result = {"registered": len(scene.views) if scene else 0,
+    result: dict = {"registered": len(scene.views) if scene else 0,
               "total": (len(scene.extra["video"]["chosen"]) if scene and scene.extra.get("video")
                         else len(reference.views))}
     if scene is not None:

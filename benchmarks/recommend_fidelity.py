@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for seed in seeds:
             row = run_seed(seed, Path(tmp), args)
-            passes = []
+            passes: list = []
             while seed == KEEP_SEED and row["true_gain"] > args.tolerance and len(passes) < KEEP_PASSES:
                 # the capture taken again around the climbed true best, until the truth says no move gains
                 passes.append({k: row[k] for k in ("true_gain", "regret", "decision", "decision_right")})

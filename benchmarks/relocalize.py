@@ -88,7 +88,7 @@ def run_capture(scene_path: str, images: str | None) -> dict:
             seconds.append(time.perf_counter() - t)
             world_map._indexes.pop(exclude, None) if exclude is not None else None
             row = {"kind": kind, "name": scene.views[i].name, "success": loc.success, "inliers": loc.inliers}
-            if loc.success:
+            if loc.success and loc.cam_from_world is not None:
                 row["rot_err_deg"], row["center_err"] = _errors(loc.cam_from_world,
                                                                 np.asarray(scene.views[i].cam_from_world))
                 row["centre_std"] = loc.centre_std_m
@@ -155,7 +155,7 @@ def run_synthetic(n_views: int = 24, n_queries: int = 20, width: int = 1280, hei
         seconds.append(time.perf_counter() - t)
         row = {"kind": "synthetic", "query": k, "brightness": gain, "success": loc.success, "inliers": loc.inliers,
                "matches": loc.matches}
-        if loc.success:
+        if loc.success and loc.cam_from_world is not None:
             row["rot_err_deg"], row["center_err"] = _errors(loc.cam_from_world, ref)
             row["centre_std"] = loc.centre_std_m
         rows.append(row)
@@ -181,8 +181,8 @@ def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 15.0, sessio
     from server.pipeline.synthetic import basis_poses, default_K, make_world
 
     w, h = 240, 180
-    with tempfile.TemporaryDirectory(prefix="vantage-reloc-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="vantage-reloc-") as tmp_name:
+        tmp = Path(tmp_name)
         proc, base, lines = start_server(tmp / "data", True, [])
         try:
             http = Http(base, None)
@@ -247,9 +247,11 @@ def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 15.0, sessio
                                                  errors, []) for i, (sid, tok, cell) in enumerate(guiding)])
                 asyncio.run(run_all())
 
-            base_lat, base_err = [], []
+            base_lat: list[float] = []
+            base_err: list[float] = []
             guide(base_lat, base_err)  # the same job, no relocalization: the paired baseline on this (shared) machine
-            latencies, errors = [], []
+            latencies: list[float] = []
+            errors: list[float] = []
             worker = threading.Thread(target=relocalize, daemon=True)
             worker.start()
             guide(latencies, errors)

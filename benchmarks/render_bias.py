@@ -66,7 +66,7 @@ def distance_spearman(candidates: list[dict], captured_centers: np.ndarray) -> d
     overall = np.array([float(c["overall"]) for c in use])
     dist = nearest_distance(camera_centers([c["cam_from_world"] for c in use]), captured_centers)
     rho = spearman(overall, dist)
-    out = {"distance_spearman": None if rho is None else round(rho, 4), "distance_candidates": len(use),
+    out: dict = {"distance_spearman": None if rho is None else round(rho, 4), "distance_candidates": len(use),
            "distance_median": round(float(np.median(dist)), 6)}
     # where the correlation comes from: the same Spearman over the candidates within k capture spacings (the median
     # distance between neighbouring captured cameras) of a capture; context only, the target is on all candidates

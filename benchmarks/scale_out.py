@@ -47,8 +47,14 @@ class Proc:
     def __init__(self, cmd: list[str], env: dict | None = None):
         self.proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, **ENV, **(env or {})},
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.cmd = cmd
         self.lines: list[str] = []
-        threading.Thread(target=lambda: [self.lines.append(x) for x in self.proc.stdout], daemon=True).start()
+        threading.Thread(target=self._collect, daemon=True).start()
+
+    def _collect(self) -> None:
+        assert self.proc.stdout is not None  # (a pipe)
+        for line in self.proc.stdout:
+            self.lines.append(line)
 
     def wait_for(self, pattern: str, timeout: float = 90) -> re.Match:
         deadline = time.monotonic() + timeout
@@ -131,6 +137,7 @@ def run(uploads, jobs: int, options: dict, root: Path, workers: int = 0, redis_u
     procs = []
     try:
         for i in range(workers):
+            assert redis_url is not None  # (workers need the queue)
             w = Proc([sys.executable, "-m", "server", "worker", "--queue", redis_url, "--data", str(data), "--name",
                       f"w{i + 1}", "--concurrency", "1", "--threads", "1", "--lease-s", "6"])
             procs.append(w)
@@ -173,7 +180,7 @@ def run(uploads, jobs: int, options: dict, root: Path, workers: int = 0, redis_u
                "by_worker": {w: sum(1 for j in done if j["worker"] == w) for w in sorted({j["worker"] for j in done
                                                                                          if j["worker"]})}}
         if kill:
-            out["killed_worker"] = killed.proc.args[killed.proc.args.index("--name") + 1] if killed else None
+            out["killed_worker"] = killed.cmd[killed.cmd.index("--name") + 1] if killed else None
             out["attempts"] = sorted(j["attempts"] for j in states.values())
         return out
     finally:

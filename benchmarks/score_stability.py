@@ -25,6 +25,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -41,7 +42,7 @@ RESIZE_FACTOR = 0.95
 def shift(rgb: np.ndarray, dx: float, dy: float = 0.0) -> np.ndarray:
     """``rgb`` moved by (dx, dy) pixels (content moves right / down), bilinear, reflected borders."""
     h, w = rgb.shape[:2]
-    m = np.float32([[1, 0, dx], [0, 1, dy]])
+    m = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
     return cv2.warpAffine(rgb, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
@@ -50,7 +51,10 @@ def jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:
     ok, data = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
-    return cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    decoded = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if decoded is None:
+        raise RuntimeError("JPEG decoding failed")
+    return cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
 
 
 def rescale(rgb: np.ndarray, factor: float = RESIZE_FACTOR) -> np.ndarray:
@@ -64,7 +68,7 @@ def _key(value: float) -> str:
     return f"{value:g}"
 
 
-PERTURBATIONS = {**{f"shift_{_key(s)}": functools.partial(shift, dx=s) for s in SHIFTS},
+PERTURBATIONS: dict[str, Callable] = {**{f"shift_{_key(s)}": functools.partial(shift, dx=s) for s in SHIFTS},
                  f"jpeg_q{JPEG_QUALITY}": jpeg, f"resize_{_key(RESIZE_FACTOR)}": rescale}
 
 
@@ -170,8 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     scorer = load_scorer(args.aesthetic_model)
     objective = ViewpointObjective(scorer.model, ViewpointConfig())
 
-    variants = {"original": lambda im: im, **PERTURBATIONS}
-    small = {name: [] for name in variants}
+    variants: dict[str, Callable] = {"original": lambda im: im, **PERTURBATIONS}
+    small: dict[str, list] = {name: [] for name in variants}
     for rgb in tqdm(photos, desc="perturb", file=sys.stderr):
         for name, fn in variants.items():
             small[name].append(to_scoring_width(fn(rgb), args.scoring_width))

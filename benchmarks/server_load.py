@@ -43,6 +43,7 @@ def start_server(data: Path, http: bool, extra: list[str]) -> tuple[subprocess.P
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
     lines, base = [], None
+    assert proc.stdout is not None  # (a pipe)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and base is None:
         line = proc.stdout.readline()
@@ -203,7 +204,7 @@ def attack_main(args) -> int:
 
     host, port = args.attack_target.rsplit(":", 1)
     ctx = ssl.create_default_context(cafile=args.attack_ca) if args.attack_ca else None
-    stats = {"slowloris_connections": 0, "slowloris_cut": 0, "upload_bytes": 0, "upload_refusals": Counter()}
+    stats: dict = {"slowloris_connections": 0, "slowloris_cut": 0, "upload_bytes": 0, "upload_refusals": Counter()}
 
     async def run():
         until = time.perf_counter() + args.seconds
@@ -244,11 +245,13 @@ def main(argv=None) -> int:
 
     from server.app.simphone import synthetic_uploads
 
-    with tempfile.TemporaryDirectory(prefix="vantage-load-") as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory(prefix="vantage-load-") as tmp_name:
+        tmp = Path(tmp_name)
         extra = ["--threads", str(args.threads)] if args.threads else []
         if args.aesthetic_model:
             extra += ["--aesthetic-model", str(Path(args.aesthetic_model).resolve())]
+        proc: subprocess.Popen | None
+        lines: list[str]
         if args.external:  # another server running the same app (docs/server.md, "Which server")
             proc, base, lines = None, args.external.rstrip("/"), []
         else:
@@ -309,7 +312,7 @@ def main(argv=None) -> int:
             if args.baseline_seconds > 0:
                 log(f"baseline without a job: {args.phones} phones x {args.hz:g} Hz for {args.baseline_seconds:g} s")
                 baseline = measure(args.baseline_seconds)
-            job = {"enabled": not args.no_job, "runs": 0, "states": [], "stages": set()}
+            job: dict = {"enabled": not args.no_job, "runs": 0, "states": [], "stages": set()}
             stop = threading.Event()
             if not args.no_job:
                 log(f"rendering {args.job_views} synthetic views for the job's session")

@@ -80,7 +80,7 @@ def baseline_render(basis: Scene, images: list[np.ndarray], K, pose, width, heig
     d = pose_distances(camera_center(pose[None]), viewing_direction(pose[None]), camera_center(poses),
                        viewing_direction(poses), depth)[0]
     s = int(np.argmin(d))
-    H = plane_homographies(K, pose, basis.views[s].camera.K, poses[s], [depth], plane_in="b")[0]
+    H = plane_homographies(K, pose, basis.views[s].camera.K, poses[s], np.array([depth]), plane_in="b")[0]
     return warp_cv2(images[s], H, width, height)
 
 
@@ -231,7 +231,8 @@ def main(argv=None) -> int:
     render_256_cpu = (time.process_time() - c2) / (reps * len(views))
     depth = mean_depth(basis)
     basis_images = [basis.load_pinhole_image(i) for i in range(len(basis.views))]
-    per_view, base = [], []
+    per_view: list[dict] = []
+    base: list[float] = []
     for n, i in enumerate(held):
         truth = scene.load_pinhole_image(i)  # renderings are pinhole: compare like with like
         p, s = psnr(out.rgb[n], truth), ssim(out.rgb[n], truth)
