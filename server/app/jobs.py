@@ -10,7 +10,6 @@ import re
 import shutil
 import sqlite3
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 
 from server.app.db import is_busy
 from server.app.storage import atomic_write_text
+from server.app.worker_process import WorkerProcess
 from server.pipeline.threads import child_thread_env
 
 log = logging.getLogger("vantage.jobs")
@@ -281,64 +281,35 @@ class JobPool:
                 "options": {**self._resource_options(session_id), **cfg.get("RECOMMEND_OPTIONS", {}),
                             **json.loads(row["options_json"] or "{}")},
                 "nice": cfg.get("JOB_NICE", 19)}
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])  # the worker imports server.* even from a bare checkout
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        if cfg.get("JOB_THREADS"):
-            env.update(child_thread_env(int(cfg["JOB_THREADS"])))
+        env = child_thread_env(int(cfg["JOB_THREADS"])) if cfg.get("JOB_THREADS") else {}
         with self._lock:
             if self._stopping.is_set():
                 return
-            proc = subprocess.Popen([sys.executable, "-m", "server.app.worker"], stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, text=True, env=env, cwd=str(job_dir))
-            self._procs[job_id] = proc
-        stdin, stdout = proc.stdin, proc.stdout
-        assert stdin is not None and stdout is not None  # (pipes)
-        messages: queue.Queue = queue.Queue()
-
-        def read() -> None:
-            for line in stdout:
-                try:
-                    messages.put(json.loads(line))
-                except json.JSONDecodeError:
-                    pass
-            messages.put(None)
-
-        threading.Thread(target=read, daemon=True).start()
+            child = WorkerProcess(job_dir, env)
+            self._procs[job_id] = child.proc
         outcome, error, result, cancel_sent, last_write = None, None, None, 0.0, 0.0
         stage, fraction = "starting", 0.0
         try:
-            try:
-                stdin.write(json.dumps(spec) + "\n")
-                stdin.flush()
-            except OSError:
-                pass  # the child died at once: its EOF below says so
+            child.send_spec(spec)
             while outcome is None:
                 with self._lock:
                     wants_cancel = job_id in self._cancel
                 if wants_cancel and not cancel_sent:
-                    try:
-                        stdin.write("cancel\n")
-                        stdin.flush()
-                    except OSError:
-                        pass
+                    child.cancel()
                     cancel_sent = time.monotonic()
                 if cancel_sent and time.monotonic() - cancel_sent > cfg.get("CANCEL_GRACE_S", 10):
-                    proc.kill()
+                    child.kill()
                     outcome = "cancelled"
                     break
                 try:
-                    message = messages.get(timeout=0.2)
+                    message = child.messages.get(timeout=0.2)
                 except queue.Empty:
                     continue
                 if message is None:
-                    try:
-                        proc.wait(5)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
+                    child.reap()
                     outcome = "cancelled" if cancel_sent else "failed"
                     error = None if cancel_sent else \
-                        f"the job's process exited unexpectedly (exit code {proc.returncode})"
+                        f"the job's process exited unexpectedly (exit code {child.returncode})"
                     break
                 kind = message[0] if isinstance(message, list) and message else None
                 if kind == "progress":
@@ -355,15 +326,7 @@ class JobPool:
                 elif kind == "failed":
                     outcome, error = "failed", str(message[1])
         finally:
-            try:
-                stdin.close()
-            except OSError:
-                pass
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(1)
+            child.close()
             with self._lock:
                 self._procs.pop(job_id, None)
             if row["input"] == "video":

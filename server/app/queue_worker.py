@@ -15,8 +15,6 @@ import queue
 import re
 import secrets
 import shutil
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -26,6 +24,7 @@ from server.app.claims import MAX_ATTEMPTS, JobClaims
 from server.app.jobs import overall_fraction, scrub_results
 from server.app.storage import atomic_write_text, is_id
 from server.app.taskqueue import MESSAGE_FORMAT, unreachable_errors
+from server.app.worker_process import WorkerProcess
 from server.pipeline.threads import child_thread_env
 
 log = logging.getLogger("vantage.worker")
@@ -163,44 +162,13 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
             "options": {**m.options, "cache_dir": str(ctx.data / "sessions" / m.session / "cache"),
                         "show_progress": False, **ctx.options},
             "nice": ctx.nice}
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-    env["VANTAGE_PARENT_PID"] = str(os.getpid())
-    if ctx.threads:
-        env.update(child_thread_env(ctx.threads))
-    proc = subprocess.Popen([sys.executable, "-m", "server.app.worker"], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True, env=env, cwd=str(job_dir))
-    stdin, stdout = proc.stdin, proc.stdout
-    assert stdin is not None and stdout is not None  # (pipes)
-    messages: queue.Queue = queue.Queue()
-
-    def read() -> None:
-        for line in stdout:
-            try:
-                messages.put(json.loads(line))
-            except json.JSONDecodeError:
-                pass
-        messages.put(None)
-
-    threading.Thread(target=read, daemon=True).start()
+    env = {"VANTAGE_PARENT_PID": str(os.getpid()), **(child_thread_env(ctx.threads) if ctx.threads else {})}
+    child = WorkerProcess(job_dir, env)
     outcome, error, unexpected, result = None, None, False, None
     stage, fraction, last_progress, last_beat, cancel_sent = "starting", 0.0, 0.0, time.monotonic(), 0.0
     beat = min(1.0, ctx.lease_s / 4)  # the heartbeat also brings a cancel: at least once a second
-
-    def send_cancel():
-        try:
-            stdin.write("cancel\n")
-            stdin.flush()
-        except OSError:
-            pass
-
     try:
-        try:
-            stdin.write(json.dumps(spec) + "\n")
-            stdin.flush()
-        except OSError:
-            pass
+        child.send_spec(spec)
         while outcome is None:
             now = time.monotonic()
             if now - last_beat >= beat:
@@ -211,31 +179,28 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
                     held = 0  # keep working: the commit waits for Redis; if another took over, it will not commit
                     log.warning("job %s: heartbeat not sent (%s)", m.job, exc)
                 if held < 0:
-                    proc.kill()
+                    child.kill()
                     outcome = "lost"
                     break
                 if held == 1 and not cancel_sent:
-                    send_cancel()
+                    child.cancel()
                     cancel_sent = time.monotonic()
             if ctx.stopping.is_set() and not cancel_sent:
-                send_cancel()
+                child.cancel()
                 cancel_sent = time.monotonic()
             if cancel_sent and time.monotonic() - cancel_sent > ctx.cancel_grace_s:
-                proc.kill()
+                child.kill()
                 outcome = "cancelled"
                 break
             try:
-                message = messages.get(timeout=0.2)
+                message = child.messages.get(timeout=0.2)
             except queue.Empty:
                 continue
             if message is None:
-                try:
-                    proc.wait(5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+                child.reap()
                 outcome = "cancelled" if cancel_sent else "failed"
                 if not cancel_sent:
-                    error, unexpected = f"the job's process exited unexpectedly (exit code {proc.returncode})", True
+                    error, unexpected = f"the job's process exited unexpectedly (exit code {child.returncode})", True
                 break
             kind = message[0] if isinstance(message, list) and message else None
             if kind == "progress":
@@ -255,15 +220,7 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
                 outcome, error = "failed", str(message[1])
                 unexpected = len(message) > 2 and message[2] == "unexpected"
     finally:
-        try:
-            stdin.close()
-        except OSError:
-            pass
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(1)
+        child.close()
     if ctx.stopping.is_set() and outcome == "cancelled" and not _cancel_asked(ctx, m.job, token):
         # the worker is being stopped, not the job: another worker runs it again
         return "failed", f"the worker running it ({ctx.name}) was stopped", True
