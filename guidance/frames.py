@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 
+from guidance.rotations import invert_rigid
+
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 """Maps OpenCV camera coordinates to OpenGL camera coordinates (and back: it is its own inverse)."""
 
@@ -56,14 +58,6 @@ def as_matrix4(M) -> np.ndarray:
     return _finite(m, "matrix")
 
 
-def _invert_rigid4(a_from_b: np.ndarray) -> np.ndarray:
-    R, t = a_from_b[:3, :3], a_from_b[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
-
-
 def cv_from_gl_world_from_cam(world_from_cam_gl) -> np.ndarray:
     """OpenCV-style ``world_from_cam`` 4x4 of an OpenGL-style one (same centre, y and z axes flipped)."""
     return as_matrix4(world_from_cam_gl) @ GL_FROM_CV
@@ -77,19 +71,19 @@ def gl_from_cv_world_from_cam(world_from_cam_cv) -> np.ndarray:
 def cam_from_world_from_webxr(world_from_cam16) -> np.ndarray:
     """Canonical OpenCV ``cam_from_world`` 3x4 of a WebXR / ARCore viewer pose (16 column-major numbers, or 4x4)."""
     world_from_cam_cv = cv_from_gl_world_from_cam(world_from_cam16)
-    return _invert_rigid4(world_from_cam_cv)[:3].copy()
+    return invert_rigid(world_from_cam_cv)[:3].copy()
 
 
 def webxr_from_cam_from_world(cam_from_world) -> list[float]:
     """16 column-major numbers of the OpenGL-style ``world_from_cam`` (what WebXR reports) of an OpenCV
     ``cam_from_world``."""
-    world_from_cam_cv = _invert_rigid4(as_matrix4(cam_from_world))
+    world_from_cam_cv = invert_rigid(as_matrix4(cam_from_world))
     return column_major_from_matrix(world_from_cam_cv @ GL_FROM_CV)
 
 
 def world_from_cam_gl_from_cam_from_world(cam_from_world) -> np.ndarray:
     """OpenGL-style ``world_from_cam`` 4x4 of an OpenCV ``cam_from_world`` (3x4 or 4x4)."""
-    return _invert_rigid4(as_matrix4(cam_from_world)) @ GL_FROM_CV
+    return invert_rigid(as_matrix4(cam_from_world)) @ GL_FROM_CV
 
 
 def K_from_projection(projection16, width: float, height: float) -> np.ndarray:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from guidance.frames import matrix_from_column_major
+from guidance.rotations import invert_rigid
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 MAX_CENTRE_DISAGREEMENT_M = 0.05
@@ -52,13 +53,6 @@ class Registration:
                 "reason": self.reason}
 
 
-def _inv(m: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = m[:3, :3].T
-    out[:3, 3] = -m[:3, :3].T @ m[:3, 3]
-    return out
-
-
 def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     c = (np.trace(Ra.T @ Rb) - 1) / 2
     return math.degrees(math.acos(min(1.0, max(-1.0, c))))
@@ -76,7 +70,7 @@ def estimate(cam_from_scene: np.ndarray, ar_world_from_cam_gl: np.ndarray) -> np
     cam_from_scene4 = np.eye(4)
     cam_from_scene4[:3] = np.asarray(cam_from_scene, dtype=np.float64)[:3]
     ar_from_cam_cv = np.asarray(ar_world_from_cam_gl, dtype=np.float64) @ GL_FROM_CV
-    return _inv(cam_from_scene4) @ _inv(ar_from_cam_cv)
+    return invert_rigid(cam_from_scene4) @ invert_rigid(ar_from_cam_cv)
 
 
 def fit(cam_from_scene: list, ar_world_from_cam16: list, gravity: bool = True,
@@ -118,7 +112,7 @@ def _fit_subset(each, ar, cam_from_scene, used, tilt, gravity, std=None) -> Regi
     if gravity:
         R = yaw_only(R)
     c_ar = np.stack([a[:3, 3] for a in ar])  # camera centres in the AR world
-    c_scene = np.stack([_inv(_as4(c))[:3, 3] for c in cam_from_scene])
+    c_scene = np.stack([invert_rigid(_as4(c))[:3, 3] for c in cam_from_scene])
     w = np.ones(len(used)) if std is None else 1.0 / np.maximum(std[used], 1e-4) ** 2
     t = np.average([c_scene[k] - R @ c_ar[k] for k in used], axis=0, weights=w)
     scene_from_ar = np.eye(4)
@@ -174,7 +168,7 @@ def first_photo_spot(scene_world_from_cam16: list, ar_world_from_cam16: list) ->
     same camera; only the turn about the vertical is kept from their orientations."""
     S = matrix_from_column_major(scene_world_from_cam16)
     A = matrix_from_column_major(ar_world_from_cam16)
-    est = S @ _inv(A)
+    est = S @ invert_rigid(A)
     out = np.eye(4)
     out[:3, :3] = yaw_only(est[:3, :3])
     out[:3, 3] = S[:3, 3] - out[:3, :3] @ A[:3, 3]

@@ -1,5 +1,5 @@
-"""Rotations and camera frames, the pure helpers both sides use: the simulated device and the coach here, the pipeline
-through ``server.pipeline.geometry`` (which re-exports them).
+"""Rotations, rigid inverses and camera frames, the pure helpers both sides use: guidance's frames, simulated device
+and relocalization here, the pipeline through ``server.pipeline.geometry`` (which re-exports them).
 
 They live in ``guidance/`` because this is the package of pure pose mathematics that the pipeline already imports
 (``guidance.align``, ``guidance.frames``) and that may import nothing from ``server/``; a new top-level package for
@@ -10,6 +10,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+
+def invert_rigid(a_from_b: np.ndarray) -> np.ndarray:
+    """``b_from_a`` of a rigid ``a_from_b`` (3x4 or 4x4, stacks allowed); keeps the input's row count."""
+    m = np.asarray(a_from_b, dtype=np.float64)
+    R, t = m[..., :3, :3], m[..., :3, 3]
+    Rt = np.swapaxes(R, -1, -2)
+    out = np.zeros_like(m)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    if m.shape[-2] == 4:
+        out[..., 3, 3] = 1.0
+    return out
 
 
 def rotation_about_axis(axis, angle_rad: float) -> np.ndarray:

@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-# The rotation and look-at helpers are shared with guidance/ (which may not import server/): one copy, there.
+# The rotation, rigid-inverse and look-at helpers are shared with guidance/ (which may not import server/): one copy,
+# there.
+from guidance.rotations import invert_rigid as invert_rigid
 from guidance.rotations import look_at as look_at
 from guidance.rotations import rotation_about_axis
 
@@ -19,19 +21,6 @@ def to_4x4(cam_from_world: np.ndarray) -> np.ndarray:
     out = np.zeros(m.shape[:-2] + (4, 4))
     out[..., :3, :] = m
     out[..., 3, 3] = 1.0
-    return out
-
-
-def invert_rigid(a_from_b: np.ndarray) -> np.ndarray:
-    """``b_from_a`` of a rigid ``a_from_b`` (3x4 or 4x4, stacks allowed); keeps the input's row count."""
-    m = np.asarray(a_from_b, dtype=np.float64)
-    R, t = m[..., :3, :3], m[..., :3, 3]
-    Rt = np.swapaxes(R, -1, -2)
-    out = np.zeros_like(m)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
-    if m.shape[-2] == 4:
-        out[..., 3, 3] = 1.0
     return out
 
 
