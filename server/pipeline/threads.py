@@ -30,6 +30,24 @@ def step_threads() -> int:
     return n
 
 
+def sfm_threads() -> int:
+    """pycolmap's thread count for SIFT and matching: all cores, at most 8 (more gained nothing)."""
+    # TODO(issue19 merge): server/pipeline/poses.py ``_threads()`` is this policy; switch it over
+    return max(1, min(os.cpu_count() or 1, 8))
+
+
+def analysis_workers(threads: int | None = None) -> int:
+    """Worker processes for the attribute estimators: ``threads`` when given, else the cores, at most 4."""
+    return threads or min(4, os.cpu_count() or 1)
+
+
+def worker_threads(concurrency: int, threads: int | None = None) -> int:
+    """CPU threads of each job a ``vantage worker`` runs ``concurrency`` of at once: ``threads`` when given, else an
+    equal share of the cores."""
+    # TODO(issue19 merge): server/commands/worker.py computes this inline; switch it over
+    return threads or max(1, (os.cpu_count() or 1) // concurrency)
+
+
 def child_thread_env(threads: int) -> dict[str, str]:
     """The environment entries that give a child process ``threads`` CPU threads."""
     return {"OMP_NUM_THREADS": str(threads), THREADS_ENV: str(threads)}

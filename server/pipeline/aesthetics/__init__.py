@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import os
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
@@ -26,6 +25,7 @@ from server.pipeline.aesthetics.attributes import ATTRIBUTES, analyse, compute_a
 from server.pipeline.aesthetics.contract import ModelContract, ModelContractError
 from server.pipeline.aesthetics.model import OnnxAestheticModel
 from server.pipeline.aesthetics.resources import bundled_path
+from server.pipeline.threads import analysis_workers
 
 __all__ = [
     "ATTRIBUTES", "Assessment", "ModelContract", "ModelContractError", "Scorer", "load_scorer", "rating_from_overall",
@@ -123,7 +123,7 @@ class Scorer:
     def _analyse_all(self, imgs: list[np.ndarray]) -> list[tuple[dict, str]]:
         """Attributes and content type per image; a batch is split over worker processes, one chunk each. The
         estimators are many small numpy steps that hold the GIL: threads gained ~15 % on 2 cores, processes ~2x."""
-        workers = self.threads or min(4, os.cpu_count() or 1)
+        workers = analysis_workers(self.threads)
         if workers <= 1 or len(imgs) < 8:
             return [_analyse_one(i) for i in imgs]
         chunk = -(-len(imgs) // workers)
