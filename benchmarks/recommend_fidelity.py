@@ -105,19 +105,19 @@ def climb_truth(world, objective, K: np.ndarray, width: int, height: int, start:
 def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
     from server.pipeline.aesthetics import load_scorer
     from server.pipeline.aesthetics.viewpoint import ViewpointObjective
-    from server.pipeline.geometry import camera_center
+    from server.pipeline.geometry import camera_center, scale_intrinsics
     from server.pipeline.recommend import run_recommendation
 
     t0 = time.perf_counter()
     tag = f"{seed}" if cam_from_worlds is None else f"{seed}-keep"
-    world, offset = make_seed_scene(work / f"scene-{tag}", seed, args.views, args.width, cam_from_worlds=cam_from_worlds)
+    world, offset = make_seed_scene(work / f"scene-{tag}", seed, args.views, args.width,
+                                    cam_from_worlds=cam_from_worlds)
     doc = run_recommendation(work / f"scene-{tag}", work / f"out-{tag}", scoring_width=args.scoring_width,
                              cache_dir=work / f"cache-{tag}", show_progress=not args.quiet)
     s = doc["summary"]
     sw, sh = s["scoring"]["width"], s["scoring"]["height"]
-    K = np.asarray(doc["best"]["K"], dtype=np.float64).copy()
-    K[0] *= sw / doc["best"]["width"]
-    K[1] *= sh / doc["best"]["height"]
+    K = scale_intrinsics(np.asarray(doc["best"]["K"], dtype=np.float64), sw / doc["best"]["width"],
+                         sh / doc["best"]["height"])
     objective = ViewpointObjective(load_scorer().model)
     cands = [c for c in doc["candidates"] if c["valid"]]
     poses = np.array([c["cam_from_world"] for c in cands])
@@ -155,8 +155,10 @@ def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
                                                                   camera_center(poses[int(np.argmax(truth))]))), 4),
         "recommend_seconds": doc["summary"]["total_seconds"], "seconds": round(time.perf_counter() - t0, 1),
         "captured_views": doc["summary"]["views"], "beyond_reach": doc["summary"].get("beyond_reach"),
-        "distance_spearman_rendered": round(dist_rendered, 4), "distance_spearman_true": round(dist_true, 4), "_true_best_pose": poses[int(np.argmax(truth))].tolist(),
-        "_climbed": climb_truth(world, objective, K, sw, sh, poses[int(np.argmax(truth))], subject_terms(doc, objective, K, sw, sh)).tolist()
+        "distance_spearman_rendered": round(dist_rendered, 4), "distance_spearman_true": round(dist_true, 4),
+        "_true_best_pose": poses[int(np.argmax(truth))].tolist(),
+        "_climbed": climb_truth(world, objective, K, sw, sh, poses[int(np.argmax(truth))],
+                                subject_terms(doc, objective, K, sw, sh)).tolist()
         if seed == KEEP_SEED else None,
     }
 
@@ -191,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for seed in seeds:
             row = run_seed(seed, Path(tmp), args)
-            passes = []
+            passes: list = []
             while seed == KEEP_SEED and row["true_gain"] > args.tolerance and len(passes) < KEEP_PASSES:
                 # the capture taken again around the climbed true best, until the truth says no move gains
                 passes.append({k: row[k] for k in ("true_gain", "regret", "decision", "decision_right")})

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from server.pipeline.geometry import (camera_center, mean_camera_spacing, perturb_poses, rotation_error_deg,
-                                      viewing_direction)
+                                      scale_intrinsics, viewing_direction)
 from server.pipeline.homography import plane_homographies, warp_cv2
 from server.pipeline.image_metrics import psnr, ssim
 from server.pipeline.mpi import MPIParams, build_mpis, pose_distances
@@ -80,7 +80,7 @@ def baseline_render(basis: Scene, images: list[np.ndarray], K, pose, width, heig
     d = pose_distances(camera_center(pose[None]), viewing_direction(pose[None]), camera_center(poses),
                        viewing_direction(poses), depth)[0]
     s = int(np.argmin(d))
-    H = plane_homographies(K, pose, basis.views[s].camera.K, poses[s], [depth], plane_in="b")[0]
+    H = plane_homographies(K, pose, basis.views[s].camera.K, poses[s], np.array([depth]), plane_in="b")[0]
     return warp_cv2(images[s], H, width, height)
 
 
@@ -147,7 +147,8 @@ def parse_noise(text: str | None) -> tuple[float, float] | None:
     try:
         c, r = (float(x) for x in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--pose-noise wants CENTRE_FRACTION,DEGREES (e.g. 0.02,0.5), got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"--pose-noise wants CENTRE_FRACTION,DEGREES (e.g. 0.02,0.5), got {text!r}") from None
     if not (c >= 0 and r >= 0 and np.isfinite(c) and np.isfinite(r)):
         raise argparse.ArgumentTypeError(f"--pose-noise values must be finite and non-negative, got {text!r}")
     return c, r
@@ -220,8 +221,7 @@ def main(argv=None) -> int:
     render_cpu = (time.process_time() - c1) / len(views)
     # candidate-scoring speed: the recommendation renders at ~256 px width (a downsampled MPI level)
     s = 256.0 / width
-    K_small = Ks.copy()
-    K_small[:, :2] *= s
+    K_small = scale_intrinsics(Ks, s)
     reps = 4
     render_views(mpis, K_small, poses, 256, round(height * s), device=args.device, num_mpis=args.num_mpis)  # levels
     t2, c2 = time.perf_counter(), time.process_time()
@@ -231,7 +231,8 @@ def main(argv=None) -> int:
     render_256_cpu = (time.process_time() - c2) / (reps * len(views))
     depth = mean_depth(basis)
     basis_images = [basis.load_pinhole_image(i) for i in range(len(basis.views))]
-    per_view, base = [], []
+    per_view: list[dict] = []
+    base: list[float] = []
     for n, i in enumerate(held):
         truth = scene.load_pinhole_image(i)  # renderings are pinhole: compare like with like
         p, s = psnr(out.rgb[n], truth), ssim(out.rgb[n], truth)

@@ -1,13 +1,14 @@
 """Fit the content-adaptive blend of the learned score with the named attributes, on the validation split only.
 
-    python -m models.fit_blend --data ../shared/data/para-train --model models/aesthetic.onnx
+    python -m models.fit_blend --data ../shared/data/para-train --model server/pipeline/aesthetics/models/aesthetic.onnx
 
-overall = model_score + bias[c] + sum_k w[c, k] * attribute_k, with c the content type (portrait / landscape / architecture /
-other, decided from the image). Weights: ridge regression of the residual (human score - model score, both on [0, 1]) on the
-attributes; each content type's weights are shrunk towards the weights fitted on all images (ridge towards them), so a rare
-type cannot run off. The blend is judged by session-grouped 6-fold cross-validation inside the validation split (fit on 5/6 of
-the sessions, predict the rest) and kept only if the out-of-fold SRCC beats the model alone by at least 0.002; the decision
-and the numbers are written to <model>.blend.json beside the model (the scorer reads it).
+overall = model_score + bias[c] + sum_k w[c, k] * attribute_k, with c the content type (portrait / landscape /
+architecture / other, decided from the image). Weights: ridge regression of the residual (human score - model score,
+both on [0, 1]) on the attributes; each content type's weights are shrunk towards the weights fitted on all images
+(ridge towards them), so a rare type cannot run off. The blend is judged by session-grouped 6-fold cross-validation
+inside the validation split (fit on 5/6 of the sessions, predict the rest) and kept only if the out-of-fold SRCC beats
+the model alone by at least 0.002; the decision and the numbers are written to <model>.blend.json beside the model (the
+scorer reads it).
 """
 from __future__ import annotations
 
@@ -51,9 +52,17 @@ def predict(weights: dict, X: np.ndarray, kinds: np.ndarray) -> np.ndarray:
     return out
 
 
+def _read_rgb(path: Path) -> np.ndarray:
+    import cv2
+
+    bgr = cv2.imread(str(path))
+    if bgr is None:
+        raise FileNotFoundError(f"cannot read the image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def _val_attributes(data: Path, names: list[str], cache: Path | None) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Attributes and content type of every validation image (model-independent, so cached between fits)."""
-    import cv2
     from tqdm import tqdm
 
     from server.pipeline.aesthetics.attributes import ATTRIBUTES, analyse, compute_attributes, content_type
@@ -62,15 +71,17 @@ def _val_attributes(data: Path, names: list[str], cache: Path | None) -> tuple[l
         z = np.load(cache, allow_pickle=False)
         if list(z["names"]) == names and list(z["attr_names"]) == list(ATTRIBUTES):
             return list(z["attr_names"]), z["feats"], z["kinds"]
-    feats, kinds, attr_names = [], [], None
+    rows: list[list[float]] = []
+    kind_names: list[str] = []
+    attr_names: list[str] = []
     for n in tqdm(names, desc="attributes", file=sys.stderr, mininterval=5):
-        img = cv2.cvtColor(cv2.imread(str(data / n)), cv2.COLOR_BGR2RGB)
+        img = _read_rgb(data / n)
         a = analyse(img)
         attrs = compute_attributes(img, a)
         attr_names = attr_names or list(attrs)
-        feats.append([attrs[k] for k in attr_names])
-        kinds.append(content_type(a))
-    feats, kinds = np.asarray(feats, np.float32), np.asarray(kinds)
+        rows.append([attrs[k] for k in attr_names])
+        kind_names.append(content_type(a))
+    feats, kinds = np.asarray(rows, np.float32), np.asarray(kind_names)
     if cache:
         cache.parent.mkdir(parents=True, exist_ok=True)
         np.savez(cache, names=np.asarray(names), attr_names=np.asarray(attr_names), feats=feats, kinds=kinds)
@@ -78,14 +89,13 @@ def _val_attributes(data: Path, names: list[str], cache: Path | None) -> tuple[l
 
 
 def main(argv: list[str] | None = None) -> int:
-    import cv2
     from scipy.stats import pearsonr, spearmanr
 
     from server.pipeline.aesthetics import load_scorer
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True)
-    ap.add_argument("--model", default="models/aesthetic.onnx")
+    ap.add_argument("--model", default="server/pipeline/aesthetics/models/aesthetic.onnx")
     ap.add_argument("--split", default=str(SPLIT_CSV))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cache", default=str(Path.home() / ".cache" / "vantage" / "val_attributes.npz"),
@@ -98,11 +108,11 @@ def main(argv: list[str] | None = None) -> int:
     data = Path(args.data)
     attr_names, feats, kinds = _val_attributes(data, names, Path(args.cache) if args.cache else None)
     scorer = load_scorer(args.model, threads=args.threads, use_blend=False)
-    raw = []
+    batches = []
     for i in range(0, len(names), 128):
-        imgs = [cv2.cvtColor(cv2.imread(str(data / n)), cv2.COLOR_BGR2RGB) for n in names[i : i + 128]]
-        raw.append(scorer.model.raw(imgs, 64))
-    raw = np.concatenate(raw)
+        imgs = [_read_rgb(data / n) for n in names[i : i + 128]]
+        batches.append(scorer.model.raw(imgs, 64))
+    raw = np.concatenate(batches)
     m = scorer.model.to_unit(raw).astype(np.float64)
     extras = scorer._extras(raw)
     if "quality" in extras:  # the learned quality head, as the scorer reports it
@@ -129,9 +139,11 @@ def main(argv: list[str] | None = None) -> int:
         "format": "vantage.aesthetic_blend/1", "model_version": scorer.model.contract.version, "kept": bool(kept),
         "rule": f"kept only if the session-grouped 6-fold out-of-fold SRCC beats the model alone by >= {MIN_GAIN}",
         "val_n": len(m), "val_srcc_model": round(s_model, 4), "val_srcc_blend_oof": round(s_blend, 4),
-        "val_plcc_model": round(float(pearsonr(m, y)[0]), 4), "val_plcc_blend_oof": round(float(pearsonr(oof, y)[0]), 4),
+        "val_plcc_model": round(float(pearsonr(m, y)[0]), 4),
+           "val_plcc_blend_oof": round(float(pearsonr(oof, y)[0]), 4),
         "content_counts": per_type, "attribute_srcc": attr_srcc,
-        "weights": {c: {"bias": round(float(v[0]), 5), **{k: round(float(v[j + 1]), 5) for j, k in enumerate(attr_names)}}
+        "weights": {c: {"bias": round(float(v[0]), 5),
+                        **{k: round(float(v[j + 1]), 5) for j, k in enumerate(attr_names)}}
                     for c, v in w.items()},
     }
     out = Path(args.model).with_name(Path(args.model).stem + ".blend.json")

@@ -1,4 +1,5 @@
-"""Fit the viewpoint head (``models/aesthetic.viewpoint.json``) on PARA's training split: composition the model can feel.
+"""Fit the viewpoint head (``server/pipeline/aesthetics/models/aesthetic.viewpoint.json``) on PARA's training split:
+composition the model can feel.
 
     python -m models.fit_viewpoint_head --data ../shared/data/para-train [--limit 8000]
 
@@ -8,16 +9,16 @@ in the decoded cache, ``models.para_data``):
 
 * **original**: the centred crop keeping 85 % of each side (136 px);
 * **perturbed** framings of the same crop size: *shift* (8-15 % of the crop side in a random direction, clamped to the
-  photo: at 160 px at most 12 px per axis, so 8-12.5 % in practice), *rotate* (4-8 degrees either way, the crop inside the
-  rotated photo: no black corners), *zoom* (a 65-75 % crop around a random off-centre point);
+  photo: at 160 px at most 12 px per axis, so 8-12.5 % in practice), *rotate* (4-8 degrees either way, the crop inside
+  the rotated photo: no black corners), *zoom* (a 65-75 % crop around a random off-centre point);
 * **degraded** copies of the original crop (MPI-like): *ghost* (0.5/0.5 blend with itself shifted 2-4 px), *blur*
   (Gaussian, sigma 1-2 px), *stretch* (the outer 10 % of one side replaced by its edge row/column repeated).
 
 Every crop goes through one common resolution, the smallest crop's side (104 px, INTER_AREA down), then to the model's
 128 px and the viewpoint objective's blur (``--input-blur``, ViewpointConfig.blur_sigma): no framing has more detail
 than another, so sharpness is no cue, and the head sees what the objective feeds it. Features: the frozen ensemble's
-pooled + penultimate vectors and its outputs (``models.viewpoint_head.FeatureExtractor``), cached on disk per photo
-(``--cache-dir``), so re-runs are cheap.
+pooled + penultimate vectors and its outputs (``server.pipeline.aesthetics.viewpoint_head.FeatureExtractor``), cached on
+disk per photo (``--cache-dir``), so re-runs are cheap.
 
 The head: ``score = model score + g(standardised features)``, ``g`` linear or a one-hidden-layer MLP (zero at start:
 the head starts as the model). Losses: (a) a logistic pairwise ranking ``original > perturbed`` with margin, weighted by
@@ -40,7 +41,8 @@ import cv2
 import numpy as np
 
 from models.para_data import DEFAULT_CACHE, build_cache, is_val_session, read_labels, session_of, split_indices
-from models.viewpoint_head import FORMAT, HEAD_FILE, FeatureExtractor
+from server.pipeline.aesthetics.resources import model_dir
+from server.pipeline.aesthetics.viewpoint_head import FORMAT, HEAD_FILE, FeatureExtractor
 
 PIPELINE = "crops-v1"  # change when a framing / degradation / preprocessing step changes (invalidates the cache)
 FRAMINGS = ("shift", "rotate", "zoom")
@@ -97,7 +99,8 @@ def rotated_crop(img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray,
     return rot[o : o + c, o : o + c], a
 
 
-def zoomed_crop(img: np.ndarray, rng: np.random.Generator, min_offset: float = 0.05) -> tuple[np.ndarray, tuple[int, int, int]]:
+def zoomed_crop(img: np.ndarray, rng: np.random.Generator,
+                min_offset: float = 0.05) -> tuple[np.ndarray, tuple[int, int, int]]:
     """A crop of 65-75 % of the photo's side around a random point at least `min_offset` of the side off the centre.
     Returns (crop, (y0, x0, side))."""
     s = img.shape[0]
@@ -113,7 +116,7 @@ def zoomed_crop(img: np.ndarray, rng: np.random.Generator, min_offset: float = 0
 def ghosted(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A 0.5 / 0.5 blend with itself shifted 2-4 px in a random direction (MPI ghosting)."""
     d, t = rng.uniform(2, 4), rng.uniform(0, 2 * np.pi)
-    m = np.float32([[1, 0, d * np.cos(t)], [0, 1, d * np.sin(t)]])
+    m = np.array([[1, 0, d * np.cos(t)], [0, 1, d * np.sin(t)]], np.float32)
     h, w = crop.shape[:2]
     moved = cv2.warpAffine(crop, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     return ((crop.astype(np.float32) + moved.astype(np.float32)) * 0.5 + 0.5).astype(np.uint8)
@@ -125,7 +128,8 @@ def blurred(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def stretched(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """The outer 10 % of one side (random) replaced by its inner edge row / column repeated (an MPI's stretched border)."""
+    """The outer 10 % of one side (random) replaced by its inner edge row / column repeated (an MPI's stretched
+    border)."""
     out = crop.copy()
     h, w = crop.shape[:2]
     side = int(rng.integers(0, 4))
@@ -178,6 +182,9 @@ def photo_features(images: np.ndarray, idx: np.ndarray, fx: FeatureExtractor, se
 
     n_all, k, d = len(images), len(KINDS), fx.dim
     nout = fx.n_outputs
+    f16: np.ndarray
+    o32: np.ndarray
+    done: np.ndarray
     if cache_dir is not None:
         cache_dir.mkdir(parents=True, exist_ok=True)
         paths = [cache_dir / f"{key}.{p}.npy" for p in ("feat16", "out32", "done")]
@@ -194,20 +201,26 @@ def photo_features(images: np.ndarray, idx: np.ndarray, fx: FeatureExtractor, se
     for b in tqdm(range(0, len(todo), chunk), desc="framings + features", unit="chunk", file=sys.stderr,
                   mininterval=10, disable=len(todo) == 0):
         rows = todo[b : b + chunk]
-        batch = np.concatenate([framings(np.asarray(images[i]), np.random.default_rng([seed, int(i)]), blur) for i in rows])
+        batch = np.concatenate([framings(np.asarray(images[i]), np.random.default_rng([seed, int(i)]), blur)
+                                for i in rows])
         f = fx.features(batch).reshape(len(rows), k, d)
         f16[rows] = f[..., : d - nout].astype(np.float16)
         o32[rows] = f[..., d - nout :]
         done[rows] = True
         if cache_dir is not None and (b // chunk) % 8 == 7:
-            f16.flush(), o32.flush(), done.flush()
+            _flush(f16, o32, done)
     if cache_dir is not None:
-        f16.flush(), o32.flush(), done.flush()
+        _flush(f16, o32, done)
     idx = np.asarray(idx, int)
     return np.concatenate([np.asarray(f16[idx], np.float32), np.asarray(o32[idx], np.float32)], axis=2)
 
 
 # --- the head ------------------------------------------------------------------------------------------------------
+
+def _flush(*memmaps) -> None:
+    for m in memmaps:
+        m.flush()
+
 
 class Head:
     """torch module: score = features[:, base] + g(clip((features - mean) / std, -clip, clip)); g linear or an MLP
@@ -260,7 +273,7 @@ def fit_head(feats: np.ndarray, y: np.ndarray, base_index: int, w_rank: float, w
 
     torch.manual_seed(seed)
     mean, std = standardisation(feats)
-    head = Head(feats.shape[2], base_index, mean, std, hidden, clip, columns)
+    head: nn.Module = Head(feats.shape[2], base_index, mean, std, hidden, clip, columns)  # type: ignore[assignment]
     opt = torch.optim.AdamW(head.parameters(), lr, weight_decay=weight_decay)
     ft = torch.from_numpy(np.ascontiguousarray(feats, np.float32))
     yt = torch.tensor(y, dtype=torch.float32)
@@ -355,7 +368,8 @@ def low_level_columns(model_path: str | Path, fx: FeatureExtractor) -> np.ndarra
     width = {v.name: v.type.tensor_type.shape.dim[1].dim_value for v in m.graph.value_info
              if len(v.type.tensor_type.shape.dim) == 2}
     producer = {o: n for n in m.graph.node for o in n.output}
-    cols, off = [], 0
+    cols: list = []
+    off = 0
     for group, w in zip(fx.groups, fx.widths):
         node = producer.get(group[0])
         if node is not None and node.op_type == "Concat":
@@ -391,10 +405,10 @@ def readout_doc(head, fx: FeatureExtractor, meta: dict) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])  # argparse re-flows the first paragraph
     ap.add_argument("--data", required=True, help="PARA folder with labels.csv and images/")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / HEAD_FILE))
-    ap.add_argument("--model", default=str(Path(__file__).resolve().parent / "aesthetic.onnx"))
+    ap.add_argument("--out", default=str(model_dir() / HEAD_FILE))
+    ap.add_argument("--model", default=str(model_dir() / "aesthetic.onnx"))
     ap.add_argument("--para-cache", default=str(DEFAULT_CACHE), help="decoded 160-px cache (models.para_data)")
     ap.add_argument("--cache-dir", default=str(DEFAULT_CACHE_DIR), help="feature cache folder ('' = none)")
     ap.add_argument("--limit", type=int, default=8000, help="training photos to use (0 = all of the training split)")
@@ -402,7 +416,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--epochs", type=int, default=15)
     ap.add_argument("--lr", type=float, default=1e-4)
-    ap.add_argument("--input-blur", type=float, default=1.0, help="blur at the model's input (ViewpointConfig.blur_sigma)")
+    ap.add_argument("--input-blur", type=float, default=1.0,
+                    help="blur at the model's input (ViewpointConfig.blur_sigma)")
     ap.add_argument("--grid", default="0,1,3,10;1,10;0",
                     help="w_rank values; w_inv values; hidden widths (0 = linear), ';'-separated lists")
     ap.add_argument("--features", choices=("all", "no-low-level"), default="all",
@@ -422,7 +437,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.val_limit and args.val_limit < len(val_idx):
         val_idx = np.sort(rng.choice(val_idx, args.val_limit, replace=False))
     # the held-out part of the training photos, by whole sessions (a second hash of the session names)
-    held = np.array([is_val_session(session_of(labels.images[i]), seed=1000 + args.seed, fraction=0.2) for i in train_idx])
+    held = np.array([is_val_session(session_of(labels.images[i]), seed=1000 + args.seed, fraction=0.2)
+                     for i in train_idx])
     if held.all() or not held.any():
         held = np.arange(len(train_idx)) % 5 == 0
     fit_idx, hold_idx = train_idx[~held], train_idx[held]
@@ -457,14 +473,16 @@ def main(argv: list[str] | None = None) -> int:
                     args.seed, lr=args.lr, median=median, columns=columns)
     val_head = evaluate(predict(head, f_val), y_val, median)
     val_model = evaluate(f_val[..., fx.score_index].astype(np.float64), y_val, median)
-    chosen = {"features": args.features, "hidden": best["hidden"], "w_rank": best["w_rank"], "w_inv": best["w_inv"], "w_reg": 1.0,
+    chosen = {"features": args.features, "hidden": best["hidden"], "w_rank": best["w_rank"], "w_inv": best["w_inv"],
+              "w_reg": 1.0,
               "margin": 0.1, "tau": 0.05, "epochs": args.epochs, "lr": args.lr, "weight_decay": 0.05,
               "rule": f"max held-out pairwise accuracy with SRCC >= model - {SRCC_SLACK} and artefact change / spread "
                       "<= the model's"}
     doc = readout_doc(head, fx, {
         "fitted_on": f"PARA training split: {len(train_idx)} photos (seed {args.seed}), weights chosen on "
                      f"{len(hold_idx)} held-out training photos, refitted on all {len(train_idx)}",
-        "pipeline": PIPELINE, "input_blur_sigma": args.input_blur, "common_side": int(round(ZOOM[0] * images.shape[1])), "seed": args.seed, "chosen": chosen,
+        "pipeline": PIPELINE, "input_blur_sigma": args.input_blur, "common_side": int(round(ZOOM[0] * images.shape[1])),
+        "seed": args.seed, "chosen": chosen,
         "median": median, "held_out_model": base_hold, "held_out_best": best["held_out"],
         "val_head": val_head, "val_model": val_model,
     })

@@ -1,12 +1,14 @@
 """Train the bundled aesthetics model on PARA and export it to ONNX.
 
-    python -m models.train_aesthetic --data ../shared/data/para-train --out models/aesthetic.onnx
+    python -m models.train_aesthetic --data ../shared/data/para-train --out
+    server/pipeline/aesthetics/models/aesthetic.onnx
 
 Seeded and resumable (`--resume` continues from the last epoch checkpoint in --workdir). Losses:
 - regression (smooth L1) of the aesthetic mean and the quality mean;
 - an in-batch pairwise ranking loss (logistic, on every pair whose labels differ), because SRCC is the metric;
-- a RankIQA-style auxiliary ranking (Liu et al., ICCV 2017): a few images of every batch get a random synthetic degradation
-  (blur, a blacked-out block, under-exposure, noise) and the model is asked to score the degraded copy lower than the original.
+- a RankIQA-style auxiliary ranking (Liu et al., ICCV 2017): a few images of every batch get a random synthetic
+  degradation (blur, a blacked-out block, under-exposure, noise) and the model is asked to score the degraded copy lower
+  than the original.
 Augmentation: horizontal flips, and with `--crop-min F < 1` a mild random crop (each side keeps F..100 % of the 160-px
 photo, then resized to the model size; always a down-scale, so sharpness is not changed). Colour jitter is never used:
 colour and light are what raters judge.
@@ -76,7 +78,7 @@ def random_crops(src_u8: torch.Tensor, size: int, crop_min: float, gen: torch.Ge
     cy = (1 - fy) * (2 * torch.rand(n, generator=gen) - 1)
     theta = torch.zeros(n, 2, 3)
     theta[:, 0, 0], theta[:, 0, 2], theta[:, 1, 1], theta[:, 1, 2] = fx, cx, fy, cy
-    grid = F.affine_grid(theta, (n, 3, size, size), align_corners=False)
+    grid = F.affine_grid(theta, [n, 3, size, size], align_corners=False)
     out = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
     return out.clamp_(0, 1).contiguous(memory_format=torch.channels_last)
 
@@ -92,7 +94,8 @@ def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def degrade(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """A random strong degradation of each image (N, 3, S, S) in [0, 1]; varied so that no single test setting is taught."""
+    """A random strong degradation of each image (N, 3, S, S) in [0, 1]; varied so that no single test setting is
+    taught."""
     out = x.clone()
     n, _, h, w = x.shape
     kinds = torch.randint(0, 4, (n,), generator=gen)
@@ -118,7 +121,8 @@ def degrade(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return out.contiguous(memory_format=torch.channels_last)
 
 
-def pairwise_rank_loss(pred: torch.Tensor, target: torch.Tensor, scale: float = 0.25, min_gap: float = 0.05) -> torch.Tensor:
+def pairwise_rank_loss(pred: torch.Tensor, target: torch.Tensor, scale: float = 0.25,
+                       min_gap: float = 0.05) -> torch.Tensor:
     """Logistic loss on every pair (i, j) with target_i - target_j > min_gap: softplus(-(pred_i - pred_j) / scale)."""
     dt = target[:, None] - target[None, :]
     dp = pred[:, None] - pred[None, :]
@@ -204,7 +208,7 @@ def load_data(args) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray, n
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="PARA folder with labels.csv and images/ (required unless --export-only)")
-    ap.add_argument("--out", default="models/aesthetic.onnx", help="ONNX file to write")
+    ap.add_argument("--out", default="server/pipeline/aesthetics/models/aesthetic.onnx", help="ONNX file to write")
     ap.add_argument("--workdir", default=str(Path.home() / ".cache" / "vantage" / "aesthetic_run"),
                     help="checkpoints, decoded image cache and history (outside the repository)")
     ap.add_argument("--cache", default=None, help="decoded uint8 cache (.npy); default <workdir>/images160.npy")
@@ -223,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2,
                     help="torch threads; on a crowded machine 1 is several times faster than 2 (no thread barriers)")
     ap.add_argument("--time-budget-min", type=float, default=0,
-                    help="wall-clock budget: the LR schedule runs on max(step fraction, time fraction) and training stops "
+                    help="wall-clock budget: the LR schedule runs on max(step fraction, time fraction) and training "
+                         "stops "
                          "when either reaches 1, so a slow shared machine still ends with an annealed model (0 = none)")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (for tests)")
@@ -247,12 +252,13 @@ def main(argv: list[str] | None = None) -> int:
 
     images, source, y, train_idx, val_idx = load_data(args)
     # into memory (a writable copy): random crops read every training photo each epoch
-    source = torch.from_numpy(np.array(source)) if args.crop_min < 1.0 else None
+    crop_source = torch.from_numpy(np.array(source)) if args.crop_min < 1.0 else None
+    del source  # (only the copy is read)
     y_t = torch.from_numpy(y)
     val_images = images[torch.from_numpy(val_idx)]
     print(f"train {len(train_idx)} val {len(val_idx)} size {args.size}", file=sys.stderr)
 
-    model = AestheticNet(args.width).to(memory_format=torch.channels_last)
+    model = AestheticNet(args.width).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     ema = torch.optim.swa_utils.AveragedModel(
         model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(0.998), use_buffers=True
     )
@@ -299,10 +305,10 @@ def main(argv: list[str] | None = None) -> int:
         for b in bar:
             idx = perm[b * args.batch : (b + 1) * args.batch]
             x = to_input(images[idx])
-            if args.crop_min < 1.0:
+            if crop_source is not None:  # (crop_min < 1)
                 crop = torch.rand(len(idx), generator=gen) < args.crop_prob
                 if crop.any():
-                    x[crop] = random_crops(source[idx[crop]], args.size, args.crop_min, gen)
+                    x[crop] = random_crops(crop_source[idx[crop]], args.size, args.crop_min, gen)
             flip = torch.rand(len(idx), generator=gen) < 0.5
             x[flip] = x[flip].flip(3)
             target = y_t[idx]
@@ -383,7 +389,8 @@ def _export(model, args, history, param_count, seconds, final: bool, weights: st
         "vantage.val_plcc": h.get("ema_plcc", ""),
         "vantage.params": param_count,
         "vantage.train_seconds": round(seconds),
-        "vantage.train_machine": f"{platform.machine()} {os.cpu_count()} cpu, torch {torch.__version__}, {args.threads} threads",
+        "vantage.train_machine": f"{platform.machine()} {os.cpu_count()} cpu, torch {torch.__version__}, "
+                                 f"{args.threads} threads",
         "vantage.data": "PARA (Yang et al., CVPR 2022), OPPO research-only licence",
     }
     if weights != "ema":

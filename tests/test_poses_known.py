@@ -53,7 +53,8 @@ def test_triangulated_points_are_metric_and_on_the_surfaces(truth, tmp_path):
     assert out.bounds.near == pytest.approx(truth.bounds.near, rel=0.25)
     assert out.bounds.far == pytest.approx(truth.bounds.far, rel=0.25)
     info = out.extra["known_pose_triangulation"]
-    assert info["reliable"] is True and info["mean_reprojection_error_px"] < 1.0 and (tmp_path / "work" / "colmap.log").stat().st_size > 0
+    assert info["reliable"] is True and info["mean_reprojection_error_px"] < 1.0
+    assert (tmp_path / "work" / "colmap.log").stat().st_size > 0
 
 
 def test_refine_moves_noisy_ar_poses_towards_the_truth_and_keeps_the_originals(truth, tmp_path):
@@ -67,8 +68,11 @@ def test_refine_moves_noisy_ar_poses_towards_the_truth_and_keeps_the_originals(t
     T = np.stack([v.cam_from_world for v in truth.views])
     N = np.stack([v.cam_from_world for v in noisy.views])
     F = np.stack([v.cam_from_world for v in out.views])
-    err = lambda P: (np.median(np.linalg.norm(camera_center(P) - camera_center(T), axis=1)),
-                     np.median(rotation_error_deg(P[:, :, :3], T[:, :, :3])))
+
+    def err(P):
+        return (np.median(np.linalg.norm(camera_center(P) - camera_center(T), axis=1)),
+                np.median(rotation_error_deg(P[:, :, :3], T[:, :, :3])))
+
     (cn, rn), (cf, rf) = err(N), err(F)
     assert cf < 0.7 * cn and rf < 0.5 * rn  # (in the noisy poses' frame: its gauge is off by the mean noise)
     aligned = align_poses(F, T).transform_cam_from_world(F)  # up to the gauge, the noise is gone

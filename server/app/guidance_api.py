@@ -55,7 +55,8 @@ def _done_instruction(text: str) -> dict:
             "velocity": {"linear_mps": [0.0, 0.0, 0.0], "angular_dps": [0.0, 0.0, 0.0], "frame": "camera"}}
 
 
-REGISTRATION_ALLOWANCE_M = 0.01  # the least error a relocalized session's scene_from_ar is taken to have (e2e: 0.1-1.6 cm)
+# the least error a relocalized session's scene_from_ar is taken to have (e2e: 0.1-1.6 cm)
+REGISTRATION_ALLOWANCE_M = 0.01
 REGISTRATION_COVERAGE = 2.0  # the allowance is this many times the registration's expected (RMS) error: in the e2e
 #                              runs the true error was 0.2-1.6x the expected one
 
@@ -103,7 +104,7 @@ def guidance(session_id: str):
                 out = _done_instruction("All planned views are captured: find the best view")
                 out.update(mode=mode, target=None, done=True, coverage=coverage)
                 return jsonify(out)
-            target_key = ("cell", coverage["next"])
+            target_key: tuple = ("cell", coverage["next"])
             target = plans.cell_world_from_cam(live.plan, coverage["next"])
         else:
             if live.target_problem:

@@ -18,6 +18,7 @@ import numpy as np
 
 from server.app.db import is_busy
 from server.app.storage import atomic_write_text
+from server.pipeline.threads import child_thread_env
 from server.app.supervisor import (CANCEL, GO_ON, STAGE_WEIGHTS, overall_fraction,  # noqa: F401  (re-exported)
                                    start_pipeline_process, supervise)
 
@@ -157,7 +158,8 @@ class JobPool:
                 continue
             with self._lock:
                 self._unfinished.pop(job_id, None)
-        rows = self.v.db.query("SELECT id, state, cancel_requested, created FROM jobs WHERE state IN ('queued','running')")
+        rows = self.v.db.query(
+            "SELECT id, state, cancel_requested, created FROM jobs WHERE state IN ('queued','running')")
         for row in rows:
             with self._lock:
                 handled = row["id"] in self._active or row["id"] in self._unfinished
@@ -168,9 +170,9 @@ class JobPool:
                 else:
                     state, reason = "failed", ORPHAN_REASON
                 log.error("job %s was running with no runner behind it: marked %s", row["id"], state)
-                self._write(lambda conn, r=row: conn.execute(
+                self._write(lambda conn, r=row, st=state, why=reason: conn.execute(
                     "UPDATE jobs SET state = ?, error = ?, finished = ? WHERE id = ? AND state = 'running'",
-                    (state, reason, time.time(), r["id"])), f"failing orphaned job {row['id']}", deadline_s=0)
+                    (st, why, time.time(), r["id"])), f"failing orphaned job {row['id']}", deadline_s=0)
             elif row["state"] == "queued" and not handled and not waiting and time.time() - row["created"] > 5:
                 log.error("job %s was queued in no queue: queued again", row["id"])
                 self.submit(row["id"])
@@ -267,7 +269,7 @@ class JobPool:
                 "options": {**self._resource_options(session_id), **cfg.get("RECOMMEND_OPTIONS", {}),
                             **json.loads(row["options_json"] or "{}")},
                 "nice": cfg.get("JOB_NICE", 19)}
-        threads = {"OMP_NUM_THREADS": str(cfg["JOB_THREADS"])} if cfg.get("JOB_THREADS") else {}
+        threads = child_thread_env(int(cfg["JOB_THREADS"])) if cfg.get("JOB_THREADS") else {}
         with self._lock:
             if self._stopping.is_set():
                 return

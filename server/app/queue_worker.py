@@ -22,6 +22,7 @@ from pathlib import Path
 from server.app.claims import MAX_ATTEMPTS, JobClaims
 from server.app.jobs import scrub_results
 from server.app.storage import atomic_write_text, is_id
+from server.pipeline.threads import child_thread_env
 from server.app.supervisor import ABANDON, CANCEL, GO_ON, start_pipeline_process, supervise
 from server.app.taskqueue import MESSAGE_FORMAT, unreachable_errors
 
@@ -162,7 +163,7 @@ def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, att
             "nice": ctx.nice}
     env = {"VANTAGE_PARENT_PID": str(os.getpid())}
     if ctx.threads:
-        env["OMP_NUM_THREADS"] = env["VANTAGE_THREADS"] = str(ctx.threads)
+        env.update(child_thread_env(ctx.threads))
     proc = start_pipeline_process(job_dir, env)
 
     def progress(stage: str, fraction: float) -> None:

@@ -95,7 +95,9 @@ def run(args) -> int:
     except Exception as exc:  # a wrong password, a server that is not Redis
         raise VantageError(f"the queue at {redact(url)} refused: {str(exc).splitlines()[0]}") from None
     name = args.name or f"{socket.gethostname()}-{os.getpid()}"
-    threads = args.threads or max(1, (os.cpu_count() or 1) // args.concurrency)
+    from server.pipeline.threads import worker_threads
+
+    threads = worker_threads(args.concurrency, args.threads)
     ctx = WorkerContext(data=data, name=name, claims=JobClaims(client), function=args.pipeline, options=options,
                         threads=threads, lease_s=args.lease_s, nice=args.nice)
     os.umask(0o077)  # as the server's files (vantage serve --group documents a shared group)

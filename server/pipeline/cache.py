@@ -117,7 +117,7 @@ def _alive(pid: int) -> bool:
 
 def leased_paths(root: Path) -> list[Path]:
     """Folders leased by running processes (stale leases are removed)."""
-    out = []
+    out: list[Path] = []
     folder = Path(root) / LEASES
     for lease in folder.glob("*.json") if folder.is_dir() else []:
         try:
@@ -188,7 +188,7 @@ def clear(root: Path) -> Eviction:
     """Remove every unleased entry (and any empty folders left behind)."""
     result = enforce_cap(root, -1)
     root = Path(root)
-    for dirpath, dirnames, filenames in sorted(os.walk(root), key=lambda t: -len(t[0])) if root.is_dir() else []:
+    for dirpath, _dirnames, _filenames in sorted(os.walk(root), key=lambda t: -len(t[0])) if root.is_dir() else []:
         path = Path(dirpath)
         if path != root and LEASES not in path.parts and not any(path.iterdir()):
             with contextlib.suppress(OSError):

@@ -53,8 +53,10 @@ def database(path: Path):
 
 
 def threads() -> int:
-    """Threads for pycolmap's CPU work: the machine's cores, at most 8."""
-    return max(1, min(os.cpu_count() or 1, 8))
+    """Threads for pycolmap's CPU work (``threads.sfm_threads``: the machine's cores, at most 8)."""
+    from server.pipeline.threads import sfm_threads
+
+    return sfm_threads()
 
 
 def extraction_options(max_size: int, max_features: int | None = None, upsample: bool = False):

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from server.errors import VantageError
+from server.pipeline.image_files import IMAGE_EXTENSIONS, is_image_name, list_files
 
-IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+__all__ = ["IMAGE_EXTENSIONS", "MIN_IMAGE_SIDE", "ImageSet", "list_images"]
 MIN_IMAGE_SIDE = 32
 
 
@@ -33,10 +34,7 @@ def list_images(images_dir: str | os.PathLike, stages=None, exclude=None) -> Ima
     folder = Path(images_dir)
     if not folder.is_dir():
         raise VantageError(f"image folder {folder} does not exist; give a folder of photos")
-    skip = Path(exclude).resolve() if exclude is not None else None
-    files = sorted(p for p in folder.rglob("*") if p.is_file() and not any(part.startswith(".")
-                   for part in p.relative_to(folder).parts)
-                   and not (skip is not None and p.resolve().is_relative_to(skip)))
+    files = list_files(folder, exclude=exclude)
     if stages:
         stages.start("images", len(files), "checking images")
     names, sizes, skipped, seen = [], {}, [], {}
@@ -44,7 +42,7 @@ def list_images(images_dir: str | os.PathLike, stages=None, exclude=None) -> Ima
         name = path.relative_to(folder).as_posix()
         if stages:
             stages.update()
-        if path.suffix.lower() not in IMAGE_EXTENSIONS:
+        if not is_image_name(path):
             skipped.append({"name": name, "reason": "not an image file"})
             continue
         try:

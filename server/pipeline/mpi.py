@@ -6,7 +6,8 @@ no such weights can be had here, so Vantage follows the classical line of Soft3D
 
 1. **Plane sweep** (at a reduced "cost" resolution, ~256 px wide): the k nearest views are warped onto every plane of
    the reference view by the plane homography; the per-plane cost is the truncated colour difference to the reference,
-   averaged over a box window, and aggregated over the *best half* of the neighbours (robust to occlusion in the others).
+   averaged over a box window, and aggregated over the *best half* of the neighbours (robust to occlusion in the
+   others).
 2. **Soft depth**: each pixel's costs are divided by their mean over the planes (scale-free: a flat, textureless cost
    stays uncertain, a sharp minimum becomes confident), then ``p_d = softmax(-cost_d / T)``; the alphas
    ``alpha_d = p_d / sum_{d' <= d} p_d'`` (back to front) make the "over" composite at the reference pose weigh plane
@@ -19,8 +20,8 @@ no such weights can be had here, so Vantage follows the classical line of Soft3D
    that see it (a second, visibility-weighted sweep) instead of the reference's (meaningless) match there.
 
 **Working resolution.** MPIs are built at the resolution the renderings need, not the photos': ``MPIParams.max_side``
-caps the long side (the recommender's rule, ``working_max_side``: ``DEFAULT_MPI_SIZE`` = 640 px, or 1.25x the long side of
-the largest rendering the job makes when that is more); the photos are resized once (area filter) and K scaled with
+caps the long side (the recommender's rule, ``working_max_side``: ``DEFAULT_MPI_SIZE`` = 640 px, or 1.25x the long side
+of the largest rendering the job makes when that is more); the photos are resized once (area filter) and K scaled with
 them. The plane sweep runs at a fixed pixel count (``cost_width``), so a phone's 1080x1920 frames cost what a 504x378
 LLFF image does. ``max_side = 0`` keeps the photos' own resolution.
 
@@ -51,10 +52,11 @@ import torch.nn.functional as F
 
 from server.errors import SceneError, VantageError
 from server.pipeline.budget import ByteLRU
-from server.pipeline.geometry import camera_center, viewing_direction
+from server.pipeline.geometry import camera_center, scale_intrinsics, viewing_direction
 from server.pipeline.homography import (_shift, corner_w, plane_homographies, resolve_device, use_torch_warps, warp_cv2,
                                         warp_torch)
 from server.pipeline.scene import Scene
+from server.pipeline.threads import step_threads
 
 ALGORITHM = "vantage-planesweep/1"
 CACHE_DIRNAME = ".vantage-cache"
@@ -120,7 +122,7 @@ class MPISet:
     """Per basis view: ``rgba[i]`` (D, H, W, 4) uint8 straight (non-premultiplied) colour and alpha, plane 0 farthest;
     ``depths[i]`` (D,) plane depths back to front; ``K[i]``; ``cam_from_world[i]`` 3x4."""
 
-    rgba: list[np.ndarray]
+    rgba: list[np.ndarray] | MPIPlanes  # a cached set reads its planes on first use
     depths: np.ndarray  # (V, D)
     K: np.ndarray  # (V, 3, 3)
     cam_from_world: np.ndarray  # (V, 3, 4)
@@ -130,7 +132,7 @@ class MPISet:
     cache_path: Path | None = None
     build_seconds: float = 0.0
     from_cache: bool = False
-    _levels: dict = field(default_factory=dict, repr=False)
+    _levels: dict | ByteLRU = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         return len(self.rgba)
@@ -185,9 +187,7 @@ class MPISet:
             s[..., :3] = np.where(a > 0.5, s[..., :3] * 255.0 / np.maximum(a, 1e-6),
                                   cv2.resize(rgba[d, ..., :3], (w, h), interpolation=cv2.INTER_AREA))
             out[d] = np.clip(s + 0.5, 0, 255).astype(np.uint8)
-        K = self.K[i].copy()
-        K[0] *= w / W
-        K[1] *= h / H
+        K = scale_intrinsics(self.K[i], w / W, h / H)
         self._levels[(i, factor)] = (out, K)
         return out, K
 
@@ -273,19 +273,12 @@ def build_mpis(scene: Scene, planes: int = 32, neighbors: int = 4, device=None, 
 
 @contextlib.contextmanager
 def cpu_threads(device: torch.device):
-    """torch's CPU thread count for a heavy step: ``VANTAGE_THREADS`` if set, else all cores, but one thread when the
-    machine is already oversubscribed (OpenMP workers spinning against other processes cost 2-4x, measured)."""
+    """torch's CPU thread count for a heavy step (``threads.step_threads``), restored afterwards."""
     if torch.device(device).type != "cpu":
         yield
         return
     before = torch.get_num_threads()
-    env = os.environ.get("VANTAGE_THREADS")
-    n = os.cpu_count() or 1
-    if env and env.isdigit() and int(env) > 0:
-        n = int(env)
-    elif hasattr(os, "getloadavg") and os.getloadavg()[0] > n:
-        n = 1
-    torch.set_num_threads(n)
+    torch.set_num_threads(step_threads())
     try:
         yield
     finally:
@@ -402,13 +395,6 @@ def _resize(image: np.ndarray, w: int, h: int) -> np.ndarray:
     return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
 
 
-def _scaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    K = np.array(K, dtype=np.float64)
-    K[0] *= sx
-    K[1] *= sy
-    return K
-
-
 def _warp_planes(src: np.ndarray | torch.Tensor, H: np.ndarray, w: int, h: int, device: torch.device) -> torch.Tensor:
     """(D, h, w, C) float32 tensor: ``src`` (H, W, C) sampled through each of the homographies (dst -> src)."""
     if use_torch_warps(device):
@@ -417,10 +403,10 @@ def _warp_planes(src: np.ndarray | torch.Tensor, H: np.ndarray, w: int, h: int, 
         out = warp_torch(s, torch.as_tensor(H, device=device), w, h)
         return out.permute(0, 2, 3, 1)
     src = np.ascontiguousarray(src, dtype=np.float32)
-    out = np.empty((len(H), h, w, src.shape[2]), np.float32)
+    warped = np.empty((len(H), h, w, src.shape[2]), np.float32)
     for d, Hd in enumerate(H):
-        out[d] = warp_cv2(src, Hd, w, h)
-    return torch.from_numpy(out)
+        warped[d] = warp_cv2(src, Hd, w, h)
+    return torch.from_numpy(warped)
 
 
 def _box(x: torch.Tensor, k: int) -> torch.Tensor:
@@ -516,7 +502,7 @@ def working_images(scene: Scene, max_side: int, images: list | None = None) -> t
         img = images[i] if images is not None else scene.load_image(i)
         if (img.shape[1], img.shape[0]) not in ((W, H), (w, h)):
             raise SceneError(f"image {view.name!r} is {img.shape[1]}x{img.shape[0]} but the scene says {W}x{H}")
-        K = _scaled_K(view.camera.K, w / W, h / H)
+        K = scale_intrinsics(view.camera.K, w / W, h / H)
         out.append(undistort(_resize(img, w, h), K, view.camera.distortion))
         Ks.append(K)
     return out, np.stack(Ks)
@@ -548,7 +534,7 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
         f = cost_factor(W, H, params.cost_width)
         w, h = max(8, W // f), max(8, H // f)
         small.append(_resize(img.astype(np.float32) / 255.0, w, h))
-        Ks_small.append(_scaled_K(Ks[i], w / W, h / H))
+        Ks_small.append(scale_intrinsics(Ks[i], w / W, h / H))
     spill = tempfile.TemporaryDirectory(prefix="vantage-mpi-")  # pass 1's distributions, until pass 2 takes them
     try:
         return _sweep_and_layers(scene, params, device, folder, key, only, keep, work, Ks, poses, depths, disp_step,
@@ -587,7 +573,7 @@ def _sweep_and_layers(scene, params, device, folder, key, only, keep, work, Ks, 
         tick()
 
     # ---- pass 2: visibility-weighted neighbour colours and hidden layers (cost resolution), full-size RGBA
-    rgba_out: list[np.ndarray] = []
+    rgba_out: list = []  # (None for a view left out by ``only``)
     tmp = None
     if folder is not None:
         folder.parent.mkdir(parents=True, exist_ok=True)

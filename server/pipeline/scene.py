@@ -11,11 +11,12 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from server.errors import SceneError
-from server.pipeline.geometry import camera_center, orthonormalize
+from server.pipeline.geometry import camera_center, orthonormalize, scale_intrinsics
 
 SCENE_FORMAT = "vantage.scene/1"
 SCENE_FILE = "scene.json"
@@ -47,10 +48,7 @@ class Camera:
 
     def scaled(self, width: int, height: int) -> "Camera":
         """The same camera for an image resized to ``width x height``."""
-        sx, sy = width / self.width, height / self.height
-        K = self.K.copy()
-        K[0] *= sx
-        K[1] *= sy
+        K = scale_intrinsics(self.K, width / self.width, height / self.height)
         return Camera(K, int(width), int(height), self.distortion)
 
 
@@ -192,7 +190,8 @@ def checked_bounds(value, where: str) -> Bounds:
 
 def checked_distortion(value, where: str) -> dict:
     """``{"model": name, "params": [finite numbers]}`` (COLMAP camera model names and parameter order)."""
-    if not isinstance(value, dict) or not isinstance(value.get("model"), str) or not isinstance(value.get("params"), list):
+    if (not isinstance(value, dict) or not isinstance(value.get("model"), str)
+            or not isinstance(value.get("params"), list)):
         raise SceneError(f"{where} must be {{\"model\": \"OPENCV\", \"params\": [k1, k2, p1, p2]}}")
     params = value["params"]
     if not all(isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) for p in params):
@@ -337,7 +336,7 @@ def scene_to_json(scene: Scene, folder: Path | None = None) -> dict:
             item["ar_world_from_cam"] = [float(x) for x in view.ar_world_from_cam]
         item.update(view.extra)
         images.append(item)
-    doc = {"format": SCENE_FORMAT, "units": scene.units, "source": scene.source}
+    doc: dict[str, Any] = {"format": SCENE_FORMAT, "units": scene.units, "source": scene.source}
     if scene.bounds is not None:
         doc["bounds"] = scene.bounds.to_json()
     doc["images"] = images
@@ -383,7 +382,7 @@ def summary(scene: Scene) -> str:
     return f"{len(scene.views)} images{extra}, {scene.units}, {bounds}, source {scene.source}"
 
 
-def depth_bounds_from_points(points_world: np.ndarray, cam_from_world: np.ndarray,
+def depth_bounds_from_points(points_world: np.ndarray | None, cam_from_world: np.ndarray,
                              low: float = 0.1, high: float = 99.9) -> Bounds | None:
     """LLFF-style robust depth bounds of the points in front of a camera (percentiles of their z)."""
     if points_world is None or len(points_world) == 0:

@@ -1,22 +1,26 @@
 """Named aesthetic attributes from classical estimators, each in [-1, 1] (negative = hurts the photograph).
 
 The names follow AADB (Kong et al., ECCV 2016), whose 11 attributes the thesis reports, plus the composition rules robot
-photographers use (golden ratio / spiral, no-middle, empty space <= 2/3, no subject at the edges). Every estimator is a pure
-function of the image; they share one `Analysis` (grey, Lab, HSV, saliency and sharpness maps, the main subject, faces)
-computed once at a small working size, so scoring many candidate views stays cheap. See docs/aesthetics.md for the table.
+photographers use (golden ratio / spiral, no-middle, empty space <= 2/3, no subject at the edges). Every estimator is a
+pure function of the image; they share one `Analysis` (grey, Lab, HSV, saliency and sharpness maps, the main subject,
+faces) computed once at a small working size, so scoring many candidate views stays cheap. See docs/aesthetics.md for
+the table.
 """
 from __future__ import annotations
 
 import math
-import queue
-from contextlib import contextmanager
-from dataclasses import dataclass, field
 from functools import lru_cache
 
 import cv2
 import numpy as np
 
-WORK_SIZE = 160  # long side of the working image, pixels
+# The shared analysis lives in analysis.py (naturalness needs it too); these names stay importable from here.
+from server.pipeline.aesthetics.analysis import WORK_SIZE as WORK_SIZE
+from server.pipeline.aesthetics.analysis import Analysis, Subject, analyse, colourfulness
+from server.pipeline.aesthetics.analysis import detect_faces as detect_faces
+from server.pipeline.aesthetics.analysis import working_image as working_image
+from server.pipeline.aesthetics.naturalness import naturalness
+
 PHI = (1 + 5**0.5) / 2
 
 AADB_ATTRIBUTES = (
@@ -36,154 +40,12 @@ def _gauss(d: float, sigma: float) -> float:
     return math.exp(-0.5 * (d / sigma) ** 2)
 
 
-class _Borrowed:
-    """OpenCV detectors keep scratch state between calls and are not thread-safe (a shared CascadeClassifier fails
-    with 'getScaleData' assertions under the scorer's thread pool), so each caller borrows one of its own."""
-
-    def __init__(self, make):
-        self._make, self._free = make, queue.SimpleQueue()
-
-    @contextmanager
-    def borrow(self):
-        try:
-            obj = self._free.get_nowait()
-        except queue.Empty:
-            obj = self._make()
-        try:
-            yield obj
-        finally:
-            self._free.put(obj)
-
-
-def _load_face_cascade() -> cv2.CascadeClassifier:
-    # OpenCV 5 (opencv-contrib-python) still ships the Haar cascades as package data under cv2.data.haarcascades.
-    path = cv2.data.haarcascades + "haarcascade_frontalface_default.xml"
-    cascade = cv2.CascadeClassifier(path)
-    if cascade.empty():
-        raise RuntimeError(f"cannot load the face cascade {path}")
-    return cascade
-
-
-_FACE_CASCADES = _Borrowed(_load_face_cascade)
-_SPECTRAL_RESIDUALS = _Borrowed(cv2.saliency.StaticSaliencySpectralResidual_create)
-
-
-@dataclass
-class Subject:
-    """The main subject: saliency-weighted centroid (x, y in [0, 1] of the frame), its bounding box and mask."""
-
-    cx: float
-    cy: float
-    box: tuple[float, float, float, float]  # x0, y0, x1, y1 in [0, 1]
-    mask: np.ndarray  # bool, working size
-    strength: float  # mean saliency inside / outside the mask, >= 1
-    found: bool = True  # False for a featureless image: composition rules then say 0 (no opinion)
-
-
-@dataclass
-class Analysis:
-    rgb: np.ndarray  # working-size RGB uint8
-    grey: np.ndarray  # float32 in [0, 1]
-    lab: np.ndarray  # float32, L in 0..100
-    hsv: np.ndarray  # float32, H in degrees 0..360, S and V in [0, 1]
-    saliency: np.ndarray  # float32 in [0, 1]
-    sharpness: np.ndarray  # float32 per-pixel local Laplacian energy
-    subject: Subject
-    faces: list = field(default_factory=list)  # (x, y, w, h) in working pixels
-    gx: np.ndarray | None = None  # Sobel gradients of grey
-    gy: np.ndarray | None = None
-
-
-def working_image(rgb: np.ndarray, size: int = WORK_SIZE) -> np.ndarray:
-    h, w = rgb.shape[:2]
-    s = size / max(h, w)
-    if abs(s - 1) < 1e-3:
-        return np.ascontiguousarray(rgb)
-    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
-    return cv2.resize(rgb, (max(8, round(w * s)), max(8, round(h * s))), interpolation=interp)
-
-
-def saliency_map(rgb: np.ndarray, lab: np.ndarray) -> np.ndarray:
-    """Mean of two classical saliency maps, each scaled to [0, 1]: frequency-tuned colour contrast (Achanta et al., CVPR 2009:
-    distance of the blurred Lab image from its mean colour) and OpenCV's spectral residual (Hou & Zhang, CVPR 2007)."""
-    blur = cv2.GaussianBlur(lab, (0, 0), 2.0)
-    ft = np.linalg.norm(blur - lab.reshape(-1, 3).mean(0), axis=2)
-    with _SPECTRAL_RESIDUALS.borrow() as saliency:
-        ok, sr = saliency.computeSaliency(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    sr = cv2.GaussianBlur(sr.astype(np.float32), (0, 0), 3.0) if ok else np.zeros_like(ft)
-    if float(lab[..., 0].std()) < 1.0 and float(np.linalg.norm(lab[..., 1:].std((0, 1)))) < 1.0:
-        return np.zeros(ft.shape, np.float32)  # featureless: no saliency at all
-    maps = []
-    for m in (ft, sr):
-        m = m.astype(np.float32)
-        rng = float(m.max() - m.min())
-        maps.append((m - m.min()) / rng if rng > 1e-6 else np.zeros_like(m))
-    return 0.6 * maps[0] + 0.4 * maps[1]
-
-
-def find_subject(sal: np.ndarray, faces: list) -> Subject:
-    """The largest salient blob (saliency above mean + 1 std), or the biggest face when there is one."""
-    h, w = sal.shape
-    mask = np.zeros((h, w), bool)
-    if not faces and float(sal.max() - sal.min()) < 1e-3:
-        return Subject(0.5, 0.5, (0.0, 0.0, 1.0, 1.0), mask, 1.0, found=False)
-    if faces:
-        x, y, fw, fh = max(faces, key=lambda f: f[2] * f[3])
-        mask[y : y + fh, x : x + fw] = True
-    else:
-        thr = sal.mean() + sal.std()
-        binary = (sal > thr).astype(np.uint8)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
-        if n > 1:
-            # biggest by saliency mass, not by area
-            masses = np.bincount(labels.ravel(), weights=sal.ravel(), minlength=n)[1:]
-            mask = labels == (1 + int(np.argmax(masses)))
-        else:
-            mask = sal >= np.quantile(sal, 0.9)
-    wts = sal * mask + 1e-6 * mask
-    ys, xs = np.mgrid[0:h, 0:w]
-    total = float(wts.sum()) or 1.0
-    cx = float((wts * (xs + 0.5)).sum() / total) / w
-    cy = float((wts * (ys + 0.5)).sum() / total) / h
-    yy, xx = np.nonzero(mask)
-    box = (xx.min() / w, yy.min() / h, (xx.max() + 1) / w, (yy.max() + 1) / h) if len(xx) else (0.0, 0.0, 1.0, 1.0)
-    inside = float(sal[mask].mean()) if mask.any() else 0.0
-    outside = float(sal[~mask].mean()) if (~mask).any() else 0.0
-    return Subject(cx, cy, box, mask, (inside + 1e-3) / (outside + 1e-3))
-
-
-def detect_faces(grey_u8: np.ndarray) -> list:
-    """Frontal faces (Viola-Jones Haar cascade) of at least 24 px / 15 % of the short side at the working size."""
-    min_side = max(24, int(0.15 * min(grey_u8.shape)))  # 24 px: the cascade's window
-    with _FACE_CASCADES.borrow() as cascade:
-        faces = cascade.detectMultiScale(grey_u8, scaleFactor=1.3, minNeighbors=4, minSize=(min_side, min_side))
-    return [tuple(int(v) for v in f) for f in (faces if len(faces) else [])]
-
-
-def analyse(rgb: np.ndarray) -> Analysis:
-    """Shared intermediate maps for all estimators, at WORK_SIZE."""
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise ValueError("attributes need an RGB uint8 image of shape (H, W, 3)")
-    small = working_image(rgb)
-    f = small.astype(np.float32) / 255.0
-    grey_u8 = cv2.cvtColor(small, cv2.COLOR_RGB2GRAY)
-    grey = grey_u8.astype(np.float32) / 255.0
-    lab = cv2.cvtColor(f, cv2.COLOR_RGB2Lab)
-    hsv = cv2.cvtColor(f, cv2.COLOR_RGB2HSV)
-    lap = cv2.Laplacian(cv2.GaussianBlur(grey, (0, 0), 0.8), cv2.CV_32F, ksize=3)
-    sharp = cv2.blur(lap * lap, (9, 9))
-    faces = detect_faces(grey_u8)
-    sal = saliency_map(small, lab)
-    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
-    return Analysis(small, grey, lab, hsv, sal, sharp, find_subject(sal, faces), faces, gx, gy)
-
-
 # ---------------------------------------------------------------- AADB attributes
 
 
 def balancing_element(a: Analysis) -> float:
-    """Visual balance: saliency mass of the left vs the right half and of the top vs bottom (mirror-weighted). 1 = balanced."""
+    """Visual balance: saliency mass of the left vs the right half and of the top vs bottom (mirror-weighted). 1 =
+    balanced."""
     if not a.subject.found:
         return 0.0
     s = a.saliency + 1e-6
@@ -195,7 +57,7 @@ def balancing_element(a: Analysis) -> float:
 
 
 # Cohen-Or et al. (SIGGRAPH 2006) hue templates: (sector centre offset deg, width deg) lists, after Matsuda.
-HUE_TEMPLATES = {
+HUE_TEMPLATES: dict[str, list[tuple[float, float]]] = {
     "i": [(0, 18)], "V": [(0, 93.6)], "L": [(0, 18), (90, 79.2)], "I": [(0, 18), (180, 18)],
     "T": [(0, 180)], "Y": [(0, 93.6), (180, 18)], "X": [(0, 93.6), (180, 93.6)],
 }
@@ -203,8 +65,8 @@ HUE_TEMPLATES = {
 
 @lru_cache(maxsize=1)
 def _template_costs() -> np.ndarray:
-    """(templates * 72 rotations, 72 hue bins): arc distance (deg) from each 5-degree hue bin to the nearest sector of each
-    rotated template; the harmony cost of a hue histogram is then one matrix product."""
+    """(templates * 72 rotations, 72 hue bins): arc distance (deg) from each 5-degree hue bin to the nearest sector of
+    each rotated template; the harmony cost of a hue histogram is then one matrix product."""
     centres = np.arange(72) * 5.0 + 2.5
     rows = []
     for sectors in HUE_TEMPLATES.values():
@@ -219,9 +81,9 @@ def _template_costs() -> np.ndarray:
 
 
 def color_harmony(a: Analysis) -> float:
-    """Hue-template harmony after Cohen-Or et al. 2006: the smallest saturation-weighted mean distance of the hue histogram to
-    any template (i, V, L, I, T, Y, X) at its best rotation (5-degree steps); 0 deg -> +1, >= 30 deg -> -1. Greyish images
-    (little saturation) are 0 (no opinion)."""
+    """Hue-template harmony after Cohen-Or et al. 2006: the smallest saturation-weighted mean distance of the hue
+    histogram to any template (i, V, L, I, T, Y, X) at its best rotation (5-degree steps); 0 deg -> +1, >= 30 deg -> -1.
+    Greyish images (little saturation) are 0 (no opinion)."""
     w = (a.hsv[..., 1] * a.hsv[..., 2]).ravel()
     if w.mean() < 0.05:
         return 0.0
@@ -241,8 +103,9 @@ def content(a: Analysis) -> float:
 
 
 def depth_of_field(a: Analysis) -> float:
-    """Shallow depth of field isolating a subject: ratio of sharpness inside the sharpest region (top 15 % of the sharpness
-    map) to the rest, in log10; needs something sharp. A uniformly sharp or uniformly soft image is about 0 or negative."""
+    """Shallow depth of field isolating a subject: ratio of sharpness inside the sharpest region (top 15 % of the
+    sharpness map) to the rest, in log10; needs something sharp. A uniformly sharp or uniformly soft image is about 0 or
+    negative."""
     s = a.sharpness[::3, ::3].ravel()  # the map is a 9x9 box average: subsampling loses nothing
     if s.max() < 1e-5:
         return -1.0
@@ -266,19 +129,21 @@ def light(a: Analysis) -> float:
 
 
 def motion_blur(a: Analysis) -> float:
-    """Unwanted blur, especially directional: image sharpness (90th percentile of local Laplacian energy) and the coherence of
-    the global structure tensor (motion blur smears along one direction). +1 = crisp, -1 = strongly (motion-)blurred."""
+    """Unwanted blur, especially directional: image sharpness (90th percentile of local Laplacian energy) and the
+    coherence of the global structure tensor (motion blur smears along one direction). +1 = crisp, -1 = strongly
+    (motion-)blurred."""
     sharp = float(np.quantile(a.sharpness[::3, ::3], 0.9))
     blurriness = 1.0 - math.tanh(sharp / 0.02)  # PARA photos: 0.02..0.16 sharp, ~0.002 after a 2.5 px blur
     gx, gy = a.gx, a.gy
+    assert gx is not None and gy is not None  # analyse() computes them
     jxx, jyy, jxy = float((gx * gx).mean()), float((gy * gy).mean()), float((gx * gy).mean())
     coherence = math.sqrt((jxx - jyy) ** 2 + 4 * jxy**2) / (jxx + jyy + 1e-9)
     return _clip(1.0 - 2.0 * blurriness * (0.6 + 0.4 * coherence))
 
 
 def object_emphasis(a: Analysis) -> float:
-    """Emphasis on one object: saliency concentration (the share of saliency mass in the top 10 % of pixels) and the subject's
-    contrast to its surroundings."""
+    """Emphasis on one object: saliency concentration (the share of saliency mass in the top 10 % of pixels) and the
+    subject's contrast to its surroundings."""
     s = np.sort(a.saliency.ravel())[::-1]
     top = float(s[: max(1, len(s) // 10)].sum() / (s.sum() + 1e-6))  # 0.1 = uniform, ~0.5+ = concentrated
     return _clip(2.0 * min(1.0, max(0.0, top - 0.12) / 0.33) - 1.0)
@@ -313,7 +178,8 @@ def _point_score(subject: Subject, points, lines, sigma: float = 0.09) -> float:
 
 
 def rule_of_thirds(a: Analysis) -> float:
-    """Main subject near a third-line intersection (1) or on a third line (0); far from both (e.g. dead centre) -> -1."""
+    """Main subject near a third-line intersection (1) or on a third line (0); far from both (e.g. dead centre) ->
+    -1."""
     if not a.subject.found:
         return 0.0
     t = (1 / 3, 2 / 3)
@@ -321,7 +187,8 @@ def rule_of_thirds(a: Analysis) -> float:
 
 
 def symmetry(a: Analysis) -> float:
-    """Left-right mirror symmetry: normalised cross-correlation of the (lightly blurred) grey image with its mirror image."""
+    """Left-right mirror symmetry: normalised cross-correlation of the (lightly blurred) grey image with its mirror
+    image."""
     g = cv2.GaussianBlur(a.grey, (0, 0), 1.5)
     g = g - g.mean()
     m = g[:, ::-1]
@@ -329,16 +196,9 @@ def symmetry(a: Analysis) -> float:
     return _clip(float((g * m).sum()) / den) if den > 1e-9 else 1.0
 
 
-def colourfulness(rgb: np.ndarray) -> float:
-    """Hasler & Suesstrunk (2003) colourfulness M: 0 grey, ~33 moderately, ~59 quite, ~82 highly, ~109 extremely colourful."""
-    f = rgb.astype(np.float32)
-    rg = f[..., 0] - f[..., 1]
-    yb = 0.5 * (f[..., 0] + f[..., 1]) - f[..., 2]
-    return float(np.hypot(rg.std(), yb.std()) + 0.3 * np.hypot(rg.mean(), yb.mean()))
-
-
 def vivid_color(a: Analysis) -> float:
-    """Vivid colour from Hasler-Suesstrunk colourfulness: M = 33 (moderate) -> 0, greyscale -> -1, M >= 80 -> about +1."""
+    """Vivid colour from Hasler-Suesstrunk colourfulness: M = 33 (moderate) -> 0, greyscale -> -1, M >= 80 -> about
+    +1."""
     return _clip(math.tanh((colourfulness(a.rgb) - 33.0) / 25.0) * 1.05)
 
 
@@ -346,8 +206,8 @@ def vivid_color(a: Analysis) -> float:
 
 
 def golden_ratio(a: Analysis) -> float:
-    """Subject at a golden-section intersection (1/phi^2, 1/phi) or at a pole of the golden spiral (0.276 / 0.724: the limit
-    of a golden rectangle's square subdivision, fitted to the frame) -> 1; far from all of them -> -1."""
+    """Subject at a golden-section intersection (1/phi^2, 1/phi) or at a pole of the golden spiral (0.276 / 0.724: the
+    limit of a golden rectangle's square subdivision, fitted to the frame) -> 1; far from all of them -> -1."""
     if not a.subject.found:
         return 0.0
     g = (1 - 1 / PHI, 1 / PHI)
@@ -357,7 +217,8 @@ def golden_ratio(a: Analysis) -> float:
 
 
 def no_middle(a: Analysis) -> float:
-    """Do not put the subject, or a strong horizon, dead in the middle: -1 at the centre, +1 from 1/6 of the frame away."""
+    """Do not put the subject, or a strong horizon, dead in the middle: -1 at the centre, +1 from 1/6 of the frame
+    away."""
     if not a.subject.found:
         return 0.0
     d = max(abs(a.subject.cx - 0.5), abs(a.subject.cy - 0.5))
@@ -371,7 +232,8 @@ def no_middle(a: Analysis) -> float:
 
 
 def empty_space(a: Analysis) -> float:
-    """Empty space (low texture and low saliency) should take no more than 2/3 of the frame: <= 2/3 -> +1, all empty -> -1."""
+    """Empty space (low texture and low saliency) should take no more than 2/3 of the frame: <= 2/3 -> +1, all empty ->
+    -1."""
     texture = a.sharpness < max(2e-4, float(np.median(a.sharpness[::3, ::3])) * 0.25)
     empty = float((texture & (a.saliency < 0.25)).mean())
     return 1.0 if empty <= 2 / 3 else _clip(1.0 - 2.0 * (empty - 2 / 3) / (1 / 3))
@@ -404,8 +266,6 @@ ESTIMATORS = {
 def compute_attributes(rgb: np.ndarray, analysis: Analysis | None = None) -> dict[str, float]:
     """All named attributes of an RGB uint8 image, each in [-1, 1]."""
     a = analysis or analyse(rgb)
-    from server.pipeline.aesthetics.naturalness import naturalness  # here: naturalness builds on this module
-
     out = {name: round(_clip(fn(a)), 4) for name, fn in ESTIMATORS.items()}
     nat = naturalness(a)  # None only when the bundled read-out file is missing
     if nat is not None:
@@ -420,6 +280,7 @@ def content_type(a: Analysis) -> str:
     h, w = a.grey.shape
     if any(fw * fh >= 0.01 * h * w for _, _, fw, fh in a.faces):
         return "portrait"
+    assert a.gx is not None and a.gy is not None  # analyse() computes them
     mag = np.hypot(a.gx, a.gy)
     strong = mag > max(0.25, 0.5 * float(np.quantile(mag[::2, ::2], 0.9)))
     if strong.mean() > 0.03:
@@ -429,7 +290,8 @@ def content_type(a: Analysis) -> str:
             return "architecture"
     hue, sat, val = a.hsv[..., 0], a.hsv[..., 1], a.hsv[..., 2]
     top = slice(0, h // 3)
-    sky = ((hue[top] > 180) & (hue[top] < 250) & (sat[top] > 0.15) & (val[top] > 0.35)) | ((sat[top] < 0.12) & (val[top] > 0.75))
+    sky = (((hue[top] > 180) & (hue[top] < 250) & (sat[top] > 0.15) & (val[top] > 0.35))
+           | ((sat[top] < 0.12) & (val[top] > 0.75)))
     green = (hue > 60) & (hue < 170) & (sat > 0.2) & (val > 0.15)
     if float(sky.mean()) > 0.35 or float(green.mean()) > 0.3:
         return "landscape"

@@ -1,13 +1,14 @@
 """The `naturalness` attribute: technical quality read from natural-scene statistics, BRISQUE-style.
 
-Why: PARA's raters punish blur, noise, poor exposure and flat colour above all (its aesthetic and quality means correlate
-0.98), and a from-scratch CNN at 128 px sees those only coarsely. Natural-scene statistics (Mittal, Moorthy & Bovik,
-"No-Reference Image Quality Assessment in the Spatial Domain", IEEE TIP 2012: generalised-Gaussian fits of mean-subtracted
-contrast-normalised coefficients and of their neighbour products, at two scales) measure exactly those distortions.
-OpenCV computes the 36 BRISQUE features (`cv2.quality.QualityBRISQUE_computeFeatures`); we add global exposure, contrast,
-colour and sharpness statistics. The read-out is a small MLP fitted on PARA's *training* split (`models/fit_naturalness.py`),
-as BRISQUE's own read-out is a regressor fitted on human scores; its weights live in `models/aesthetic.naturalness.json`.
-The validation split never sees it until the blend is judged.
+Why: PARA's raters punish blur, noise, poor exposure and flat colour above all (its aesthetic and quality means
+correlate 0.98), and a from-scratch CNN at 128 px sees those only coarsely. Natural-scene statistics (Mittal, Moorthy &
+Bovik, "No-Reference Image Quality Assessment in the Spatial Domain", IEEE TIP 2012: generalised-Gaussian fits of
+mean-subtracted contrast-normalised coefficients and of their neighbour products, at two scales) measure exactly those
+distortions. OpenCV computes the 36 BRISQUE features (`cv2.quality.QualityBRISQUE_computeFeatures`); we add global
+exposure, contrast, colour and sharpness statistics. The read-out is a small MLP fitted on PARA's *training* split
+(`models/fit_naturalness.py`), as BRISQUE's own read-out is a regressor fitted on human scores; its weights live in
+`server/pipeline/aesthetics/models/aesthetic.naturalness.json`. The validation split never sees it until the blend is
+judged.
 """
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from server.pipeline.aesthetics.attributes import Analysis, colourfulness
+from server.pipeline.aesthetics.analysis import Analysis, colourfulness
+from server.pipeline.aesthetics.resources import bundled_path
 
 NATURALNESS_FILE = "aesthetic.naturalness.json"
 FORMAT = "vantage.naturalness/1"
@@ -36,8 +38,8 @@ def nss_features(rgb_u8: np.ndarray, analysis: Analysis | None = None) -> np.nda
     the read-out was fitted at that scale, and NSS statistics depend on scale). With the attributes' `Analysis` of the
     same image, its grey image and gradients are reused instead of recomputed (they are the same arrays)."""
     rgb = np.ascontiguousarray(rgb_u8)
-    brisque = np.asarray(cv2.quality.QualityBRISQUE_computeFeatures(rgb), np.float64).ravel()
-    if analysis is not None:
+    brisque = np.asarray(cv2.quality.QualityBRISQUE_computeFeatures(rgb), np.float64).ravel()  # type: ignore[attr-defined]
+    if analysis is not None and analysis.gx is not None and analysis.gy is not None:
         g, gx, gy = analysis.grey, analysis.gx, analysis.gy
     else:
         g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
@@ -62,10 +64,11 @@ def nss_features(rgb_u8: np.ndarray, analysis: Analysis | None = None) -> np.nda
 def sharpness_and_noise(g: np.ndarray, lap: np.ndarray, dynamic_range: float, grid: int = 8) -> list[float]:
     """Where the photo is sharp, how noisy it is, how much tonal range it uses.
 
-    Sharpness: log Laplacian energy of each cell of a grid x grid partition, its quantiles and maximum (a sharp subject on
-    a soft background is fine; all-soft is not) and centre-vs-rest ratio. Noise: Immerkaer's fast estimate (a Laplacian-
-    difference kernel that cancels image structure up to second order, Immerkaer 1996) over the flattest half of the
-    pixels. Dynamic range: the 1st-99th luminance percentile span. Coarse contrast: RMS contrast of a 16x16 thumbnail."""
+    Sharpness: log Laplacian energy of each cell of a grid x grid partition, its quantiles and maximum (a sharp subject
+    on a soft background is fine; all-soft is not) and centre-vs-rest ratio. Noise: Immerkaer's fast estimate (a
+    Laplacian-difference kernel that cancels image structure up to second order, Immerkaer 1996) over the flattest half
+    of the pixels. Dynamic range: the 1st-99th luminance percentile span. Coarse contrast: RMS contrast of a 16x16
+    thumbnail."""
     h, w = g.shape
     ch, cw = max(1, h // grid), max(1, w // grid)
     cells = (lap[: ch * grid, : cw * grid] ** 2).reshape(grid, ch, grid, cw).mean(axis=(1, 3))
@@ -120,8 +123,6 @@ def _gelu(x: np.ndarray) -> np.ndarray:
 def load_readout(path: str | None = None) -> NaturalnessReadout | None:
     """The bundled read-out (or the one at `path`); None when there is none, so the attribute is simply absent."""
     if path is None:
-        from models import bundled_path
-
         try:
             path = str(bundled_path(NATURALNESS_FILE))
         except FileNotFoundError:

@@ -103,6 +103,7 @@ def read_colmap(model_dir: str | os.PathLike, images_dir: str | os.PathLike | No
     if not posed:
         raise SceneError(f"the COLMAP model in {model} has no posed images")
 
+    folder: Path | None
     if images_dir is not None:
         folder = resolve_folder(project_dir(model), images_dir)
         if not folder.is_dir():
@@ -190,7 +191,8 @@ def read_points3D(path: str | Path) -> np.ndarray:
     if path.suffix == ".bin":
         return read_points3D_binary(path)
     try:
-        rows = [line.split()[1:4] for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")]
+        rows = [line.split()[1:4] for line in path.read_text().splitlines()
+                if line.strip() and not line.startswith("#")]
         return np.array(rows, dtype=np.float64).reshape(-1, 3)
     except (OSError, ValueError, UnicodeDecodeError):
         raise SceneError(f"{path} is not a readable COLMAP points3D.txt") from None

@@ -3,14 +3,10 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import overload
 
 from server.errors import SceneError
-
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp")
-
-
-def is_image_file(path: Path) -> bool:
-    return path.is_file() and path.suffix.lower() in IMAGE_EXTENSIONS and not path.name.startswith(".")
+from server.pipeline import image_files
 
 
 def list_images(folder: Path) -> list[Path]:
@@ -18,9 +14,13 @@ def list_images(folder: Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise SceneError(f"image folder {folder} does not exist")
-    return sorted((p for p in folder.iterdir() if is_image_file(p)), key=lambda p: p.name)
+    return image_files.list_images(folder, recursive=False)
 
 
+@overload
+def resolve_folder(base: Path, name: None) -> None: ...
+@overload
+def resolve_folder(base: Path, name: str | os.PathLike) -> Path: ...
 def resolve_folder(base: Path, name: str | os.PathLike | None) -> Path | None:
     """``name`` as given (absolute, or relative to the working directory) or relative to ``base``."""
     if name is None:
