@@ -34,7 +34,9 @@ def test_progress_moves_inside_the_single_step_stages(images, tmp_path):
     for stage in ("matching", "mapping"):
         values = [f for _, s, f in calls if s == stage]
         inside[stage] = sorted(set(values[1:-1]))  # (not the stage's start, not its end)
-    assert len(inside["mapping"]) >= 2, calls  # the mapper's log and the clock moved it before the model came back
+    # the clock (and for mapping the mapper's log) moved them before pycolmap's call came back; on 12 small views a
+    # fast mapping may see only one 0.2 s poll, so the two single-call stages are counted together
+    assert len(inside["matching"]) + len(inside["mapping"]) >= 2 and inside["mapping"], calls
     before_quality = [f for _, s, f in calls if s in ("features", "matching", "mapping")]
     assert len(set(before_quality)) >= 4
 
