@@ -217,3 +217,17 @@ def test_a_capture_too_sparse_for_any_grid_candidate_is_refined_from_the_capture
     assert found.top and all(pool.kind[i] == "refine" and pool.valid[i] for i in found.top)
     assert (pool.reach[found.top] <= 1).all()  # turns in place and steps within the reach of a captured camera
     assert pool.overall[found.best] >= pool.overall[found.grid_best]  # never worse than the best captured pose
+
+
+def test_without_refinement_a_capture_too_sparse_for_any_candidate_gives_no_move_rather_than_an_error():
+    from server.pipeline.candidates import reach_ratio, with_captured
+
+    basis = _basis()
+    cands = with_captured(make_candidates(basis, 2.0, 6.0, CandidateConfig(grid=(3, 2), arc=(0, 0),
+                                                                           offsets_deg=((0.0, 0.0),))), basis)
+    render, score, _ = _objective((0.1, 0.0), [0, 0, 1.0])
+    reach = np.full(len(basis), 1e-3)
+    found = search(cands, Evaluator(render, score, size=(4, 4), reach=lambda p: reach_ratio(p, basis, reach)),
+                   top_k=2, refine_budget=0)
+    assert found.top == [] and found.best == -1 and found.pool.valid[found.grid_best]
+    assert found.pool.kind[found.grid_best] == "basis"

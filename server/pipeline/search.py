@@ -309,9 +309,10 @@ def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refin
     moves = candidates.kind != KIND_BASIS
     refining = refine_seeds > 0 and refine_budget > 0
     # moves that are covered but stand beyond the renderer's reach: the capture is sparse, not the candidates wrong;
-    # refinement then looks near the captured poses (a move may still be found there)
+    # refinement then looks near the captured poses (a move may still be found there; if none is, ``top`` is empty
+    # and the caller keeps the best captured pose)
     sparse = (~(pool.coverage < pool.min_coverage) & ~pool.within_reach & moves).any()  # NaN: not measured
-    if not (pool.valid & moves).any() and not (refining and sparse):
+    if not (pool.valid & moves).any() and not sparse:
         raise NoValidCandidate("no candidate view is fully covered by the basis views, except the captured poses "
                                "themselves; capture more overlapping views, or use --margin 0 or --no-synthesis")
     grid_best = top_indices(pool, 1, min_distance, min_angle_deg, among=moves if (pool.valid & moves).any() else None)[0]
