@@ -56,7 +56,7 @@ class Flips:
     """Counts reversals of the primary instruction: the primary action is the opposite of the last primary
     action on the same axis."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.last: dict[str, str] = {}
         self.count = 0
 

@@ -51,7 +51,7 @@ class JobPool:
         self._active: set[str] = set()  # jobs a runner thread is handling now
         self._queued: set[str] = set()  # jobs in self._queue that no runner took yet
         self._unfinished: dict[str, dict] = {}  # final states that could not be written yet (retried)
-        self._paths: dict[str, tuple] = {}  # job -> (view names -> view ids), for errors a client can act on
+        self._paths: dict[str, dict[str, str]] = {}  # job -> (view names -> view ids), for errors a client can act on
         self._lock = threading.Lock()
         self._stopping = threading.Event()
         self._spawned = 0
@@ -322,7 +322,7 @@ def drop_video_link(job_dir: Path) -> None:
         link.unlink(missing_ok=True)
 
 
-def prepare_input(v, session_id: str, job_id: str, kind: str | None) -> tuple[str, dict]:
+def prepare_input(v, session_id: str, job_id: str, kind: str | None) -> tuple[str, dict[str, str]]:
     """The job's input in its folder, from the session as it is now: (the path the pipeline gets, job-folder image
     names -> view ids for errors a user can act on). Both backends call it; the queue backend at submit, so that a
     worker on another machine needs only the data folder, never the database."""
@@ -357,7 +357,7 @@ def _prepare_video(v, session_id: str, job_dir) -> str:
     return str(dst)
 
 
-def _prepare_views(v, session_id: str, job_dir) -> tuple[str, dict]:
+def _prepare_views(v, session_id: str, job_dir) -> tuple[str, dict[str, str]]:
     """The session's views as a scene folder (all posed: source "ar", metric) or a folder of photos."""
     from server.errors import VantageError
 

@@ -31,9 +31,10 @@ log = logging.getLogger("vantage.worker")
 _INPUT = re.compile(r"input(/images|/video\.[A-Za-z0-9]{1,8})?")
 # options a message may carry, with their type and range; anything else is dropped (paths, models and memory are
 # the worker's own: a message must not point a worker at a file)
-OPTIONS = {"top_k": (int, 1, 20), "no_synthesis": (bool,), "accept_unreliable_poses": (bool,),
-           "mpi_size": (int, 0, 20000), "scoring_width": (int, 32, 4096), "planes": (int, 2, 256),
-           "refine_budget": (int, 0, 10000), "refine_seeds": (int, 0, 100), "show_progress": (bool,)}
+OPTIONS: dict[str, tuple[type[bool]] | tuple[type[int], int, int]] = {
+    "top_k": (int, 1, 20), "no_synthesis": (bool,), "accept_unreliable_poses": (bool,),
+    "mpi_size": (int, 0, 20000), "scoring_width": (int, 32, 4096), "planes": (int, 2, 256),
+    "refine_budget": (int, 0, 10000), "refine_seeds": (int, 0, 100), "show_progress": (bool,)}
 
 
 class BadMessage(ValueError):
@@ -56,15 +57,15 @@ class JobMessage:
             raise BadMessage("job and session must be server ids")
         if not isinstance(input_, str) or not _INPUT.fullmatch(input_):
             raise BadMessage("input must be the job folder's input, input/images or input/video.EXT")
-        options = {}
+        options: dict[str, bool | int] = {}
         for key, value in (doc.get("options") or {}).items() if isinstance(doc.get("options"), dict) else []:
             rule = OPTIONS.get(key)
             if rule is None:
                 continue
-            kind = rule[0]
-            if kind is bool and isinstance(value, bool):
-                options[key] = value
-            elif kind is int and isinstance(value, int) and not isinstance(value, bool) and rule[1] <= value <= rule[2]:
+            if len(rule) == 1:  # a flag
+                if isinstance(value, bool):
+                    options[key] = value
+            elif isinstance(value, int) and not isinstance(value, bool) and rule[1] <= value <= rule[2]:
                 options[key] = value
         return cls(job, session, input_, options)
 

@@ -19,7 +19,7 @@ NICE = 8  # below the request threads (guidance stays fast), above the recommend
 
 
 class Relocalizer:
-    def __init__(self):
+    def __init__(self) -> None:
         self._pool: ProcessPoolExecutor | None = None
         self._lock = threading.Lock()
 

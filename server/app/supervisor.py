@@ -19,7 +19,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import IO, Callable
 
 # share of the whole job each pipeline stage takes (roughly, on a CPU): per-stage fractions -> one overall fraction
 STAGE_WEIGHTS = {"starting": 0.02, "poses": 0.13, "mpi": 0.3, "render": 0.2, "score": 0.15, "refine": 0.15,
@@ -70,11 +70,12 @@ def supervise(proc: subprocess.Popen, spec: dict, *, control: Callable[[], str |
               progress: Callable[[str, float], None], grace_s: float) -> Ending:
     """Run the job ``spec`` in ``proc`` (from `start_pipeline_process`) to its end; the process has exited (or
     was killed) when this returns."""
-    messages = _messages(proc)
+    stdin, stdout = _pipes(proc)
+    messages = _messages(stdout)
     end = Ending()
     cancel_sent, last_write = 0.0, 0.0
     try:
-        _send(proc, json.dumps(spec))
+        _send(stdin, json.dumps(spec))
         while end.outcome is None:
             wish = control()
             if wish == ABANDON:
@@ -82,7 +83,7 @@ def supervise(proc: subprocess.Popen, spec: dict, *, control: Callable[[], str |
                 end.outcome = "lost"
                 break
             if wish == CANCEL and not cancel_sent:
-                _send(proc, "cancel")
+                _send(stdin, "cancel")
                 cancel_sent = time.monotonic()
             if cancel_sent and time.monotonic() - cancel_sent > grace_s:
                 proc.kill()
@@ -117,19 +118,27 @@ def supervise(proc: subprocess.Popen, spec: dict, *, control: Callable[[], str |
                 end.unexpected = len(message) > 2 and message[2] == "unexpected"
     finally:
         try:
-            proc.stdin.close()
+            stdin.close()
         except OSError:
             pass
         _wait_or_kill(proc)
     return end
 
 
-def _messages(proc: subprocess.Popen) -> queue.Queue:
-    """The process's JSON lines as they come (None at its end), read by a thread."""
+def _pipes(proc: subprocess.Popen) -> tuple[IO[str], IO[str]]:
+    """The process's (stdin, stdout); both must be pipes (`start_pipeline_process` makes them so)."""
+    if proc.stdin is None or proc.stdout is None:
+        raise ValueError("supervise() needs a process started with stdin=PIPE and stdout=PIPE "
+                         "(start_pipeline_process)")
+    return proc.stdin, proc.stdout
+
+
+def _messages(stdout: IO[str]) -> queue.Queue:
+    """The process's JSON lines (from its ``stdout``) as they come (None at its end), read by a thread."""
     messages: queue.Queue = queue.Queue()
 
     def read() -> None:
-        for line in proc.stdout:
+        for line in stdout:
             try:
                 messages.put(json.loads(line))
             except json.JSONDecodeError:
@@ -140,10 +149,11 @@ def _messages(proc: subprocess.Popen) -> queue.Queue:
     return messages
 
 
-def _send(proc: subprocess.Popen, line: str) -> None:
+def _send(stdin: IO[str], line: str) -> None:
+    """One line to the process's ``stdin``."""
     try:
-        proc.stdin.write(line + "\n")
-        proc.stdin.flush()
+        stdin.write(line + "\n")
+        stdin.flush()
     except OSError:
         pass  # the process died: the end of its stdout says so
 

@@ -43,6 +43,9 @@ def make_metric(scene: Scene, ar_centres: dict, seed: int = 0) -> Scene:
         record["applied"] = False
         record["reason"] = str(exc)
         return scene
+    if sim.inliers is None:  # (a robust fit always marks its inliers)
+        raise RuntimeError("ransac_umeyama returned a Sim(3) without its inlier mask")
+    inliers = int(sim.inliers.sum())
     for view in scene.views:
         view.cam_from_world = sim.transform_cam_from_world(view.cam_from_world)
         if view.bounds is not None:
@@ -52,6 +55,6 @@ def make_metric(scene: Scene, ar_centres: dict, seed: int = 0) -> Scene:
     scene.bounds = scene_bounds(scene.views)
     scene.units = "metric"
     record.update({"applied": True, "scale": float(sim.scale), "rms_m": float(sim.rms),
-                   "inliers": int(sim.inliers.sum()), "views_with_ar": len(pairs),
+                   "inliers": inliers, "views_with_ar": len(pairs),
                    "note": "sparse/0 stays in the SfM frame; scene.json and points3D.npy are in the AR frame"})
     return scene

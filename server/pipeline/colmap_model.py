@@ -3,6 +3,7 @@ quality verdict (`server.pipeline.sfm_quality`) with its view-graph check agains
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -10,20 +11,23 @@ from server.pipeline import sfm_quality
 from server.pipeline.colmap_util import database
 from server.pipeline.scene import Bounds, Camera, View, depth_bounds_from_points
 
+if TYPE_CHECKING:  # (imported where used: pycolmap is a heavy import)
+    import pycolmap
+
 VIEW_GRAPH_MIN_INLIERS = 30  # pairs checked against the model need this many verified matches
 VIEW_GRAPH_MAX_MATCHES = 300  # matches per pair used for the check
 
 
-def cam_from_world(image) -> np.ndarray:
+def cam_from_world(image: pycolmap.Image) -> np.ndarray:
     return np.asarray(image.cam_from_world().matrix(), dtype=np.float64)
 
 
-def registered(rec) -> dict[str, object]:
+def registered(rec: pycolmap.Reconstruction) -> dict[str, pycolmap.Image]:
     """{name: image} of the model's images that have a pose."""
     return {img.name: img for img in rec.images.values() if img.has_pose}
 
 
-def camera_of(cam) -> Camera:
+def camera_of(cam: pycolmap.Camera) -> Camera:
     """A scene Camera (pinhole K, distortion kept as COLMAP's model + params) from a pycolmap camera."""
     K = np.asarray(cam.calibration_matrix(), dtype=np.float64)
     model = cam.model_name if hasattr(cam, "model_name") else str(cam.model).split(".")[-1]
@@ -32,7 +36,7 @@ def camera_of(cam) -> Camera:
     return Camera(K, int(cam.width), int(cam.height), distortion)
 
 
-def points_and_observations(rec) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+def points_and_observations(rec: pycolmap.Reconstruction) -> tuple[np.ndarray, dict[int, np.ndarray]]:
     """All 3D points (N, 3) and, per image id, the indices of the points it observes."""
     ids = list(rec.points3D.keys())
     if not ids:
@@ -59,7 +63,7 @@ def scene_bounds(views: list[View]) -> Bounds | None:
     return Bounds(min(b.near for b in known), max(b.far for b in known))
 
 
-def posed_views(scene, poses: np.ndarray, rec, names: list[str]) -> list[View]:
+def posed_views(scene, poses: np.ndarray, rec: pycolmap.Reconstruction, names: list[str]) -> list[View]:
     """The scene's views with these poses and per-view depth bounds from the model's points (``names``: each view's
     image name in the model)."""
     by_name = {img.name: img for img in rec.images.values()}
@@ -68,7 +72,7 @@ def posed_views(scene, poses: np.ndarray, rec, names: list[str]) -> list[View]:
                  v.ar_world_from_cam, dict(v.extra)) for i, v in enumerate(scene.views)]
 
 
-def pair_agreements(rec, db_path: Path) -> list[tuple[str, str, float, int]]:
+def pair_agreements(rec: pycolmap.Reconstruction, db_path: Path) -> list[tuple[str, str, float, int]]:
     """(name a, name b, share of their verified matches the model explains, inliers) for every verified pair of
     registered views with enough inliers, not marked degenerate: the input of the view-graph check
     (`sfm_quality.view_graph_outliers`)."""
@@ -87,7 +91,7 @@ def pair_agreements(rec, db_path: Path) -> list[tuple[str, str, float, int]]:
                 continue  # (view-graph calibration marks the pairs it found inconsistent degenerate)
             a, b = pycolmap.pair_id_to_image_pair(pid)
             na, nb = db_names.get(a), db_names.get(b)
-            if na not in by_name or nb not in by_name:
+            if na is None or nb is None or na not in by_name or nb not in by_name:
                 continue
             for name, db_id in ((na, a), (nb, b)):
                 if name not in rays:
@@ -104,7 +108,7 @@ def pair_agreements(rec, db_path: Path) -> list[tuple[str, str, float, int]]:
         return out
 
 
-def model_quality(rec, names: list[str], ordered: bool, ar_centres: dict | None = None,
+def model_quality(rec: pycolmap.Reconstruction, names: list[str], ordered: bool, ar_centres: dict | None = None,
                   db_path: Path | None = None) -> sfm_quality.Quality:
     """The quality verdict of a pycolmap model over the input ``names`` (in input order); ``db_path`` (the
     database it was mapped from) adds the view-graph check."""

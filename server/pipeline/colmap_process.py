@@ -24,18 +24,19 @@ import threading
 import traceback
 import types
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Final
 
 from server.errors import Cancelled, VantageError
 
 POLL_S = 0.2  # how often the parent looks at the child, the log and cancel()
 STOP_GRACE_S = 2.0  # after SIGTERM, SIGKILL
 EXIT_WAIT_S = 10.0  # a child that sent its result exits within this (else it is stopped)
-CONTEXT = "spawn"
+CONTEXT: Final = "spawn"
 _START_LOCK = threading.Lock()
 
 # (regex on a line of COLMAP's log, fraction of the stage: a number or a function of the match) per stage
-Markers = dict[str, list[tuple[str, object]]]
+MarkerFraction = float | Callable[[re.Match[str]], float]
+Markers = dict[str, list[tuple[str, MarkerFraction]]]
 
 
 class Relay:

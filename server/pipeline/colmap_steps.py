@@ -161,10 +161,10 @@ def match(db: Path, n: int, strategy: str, seed: int, stages, log: Path, loops: 
             if loops:
                 _match_loop_pairs(db, matching, verification)
         elif strategy == "spatial":
-            pairing = pycolmap.SpatialPairingOptions()
-            pairing.ignore_z = False  # AR positions are 3D
-            pairing.max_num_neighbors = min(50, max(10, n // 2))
-            pycolmap.match_spatial(str(db), matching_options=matching, pairing_options=pairing,
+            spatial = pycolmap.SpatialPairingOptions()
+            spatial.ignore_z = False  # AR positions are 3D
+            spatial.max_num_neighbors = min(50, max(10, n // 2))
+            pycolmap.match_spatial(str(db), matching_options=matching, pairing_options=spatial,
                                    verification_options=verification, device=pycolmap.Device.cpu)
         else:
             raise ValueError(f"unknown matching strategy {strategy!r}")

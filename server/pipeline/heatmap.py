@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 BG = (255, 255, 255)
@@ -39,8 +40,8 @@ class Panel:
     point_values: np.ndarray | None = None
 
 
-def colormap(values01: np.ndarray) -> np.ndarray:
-    """RGB uint8 (..., 3) of values in [0, 1] through OpenCV's viridis map."""
+def colormap(values01: ArrayLike) -> np.ndarray:
+    """RGB uint8 (..., 3) of values (an array or one number) in [0, 1] through OpenCV's viridis map."""
     v = np.clip(np.nan_to_num(np.asarray(values01, dtype=np.float64)), 0, 1)
     lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_VIRIDIS)[:, 0, ::-1]
     return lut[np.round(v * 255).astype(int)]

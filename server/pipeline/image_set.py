@@ -37,7 +37,10 @@ def list_images(images_dir: str | os.PathLike, stages=None, exclude=None) -> Ima
     files = list_files(folder, exclude=exclude)
     if stages:
         stages.start("images", len(files), "checking images")
-    names, sizes, skipped, seen = [], {}, [], {}
+    names: list[str] = []
+    sizes: dict[str, tuple[int, int]] = {}
+    skipped: list[dict] = []
+    seen: dict[str, str] = {}  # pixel digest -> the first image with these pixels
     for path in files:
         name = path.relative_to(folder).as_posix()
         if stages:

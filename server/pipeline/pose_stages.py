@@ -13,7 +13,10 @@ import math
 import os
 import sys
 import time
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 Progress = Callable[[str, float], None]
 
@@ -25,6 +28,18 @@ class Stages:
     CAP = 0.95  # a time-based estimate claims at most this share of the step it waits for
     DEFAULT_STAGE_S = 10.0  # expected seconds of a stage nobody gave an estimate for
     MIN_STEP = 1e-3  # a tick reports only when the overall fraction moved at least this much
+    # set by start() and _new_window() (the current stage and the estimate's window)
+    total: int
+    count: int
+    expected_s: float | None
+    t_stage: float
+    last_step: int
+    _base: float
+    _next: float
+    _low: float
+    _high: float
+    _t_low: float
+    current: float
 
     def __init__(self, progress: Progress | None, weights: dict | None = None, show: bool = True,
                  clock: Callable[[], float] = time.monotonic):
@@ -32,7 +47,7 @@ class Stages:
         self.weights = weights or self.WEIGHTS
         self.clock = clock
         self.done = 0.0
-        self.bar = None
+        self.bar: tqdm | None = None
         self.stage: str | None = None
         self.reported = 0.0
         self.term = None
@@ -100,7 +115,8 @@ class Stages:
             self.bar.n = self.total
             self.bar.refresh()
             self.bar.close()
-            self.done += self.weights.get(self.stage, 0.0)
+            if self.stage is not None:  # (always: start() made the bar)
+                self.done += self.weights.get(self.stage, 0.0)
             self.bar = None
 
     def close(self) -> None:

@@ -14,7 +14,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -32,6 +32,9 @@ from server.pipeline.pose_stages import Progress, Stages
 from server.pipeline.scene import Scene, View, write_scene
 from server.pipeline.sfm_repair import (GLOBAL_MAPPER_MARKERS, MAPPERS, MAPPING_SHARE_OF_MATCHING, Attempt, Mapping,
                                         map_with_repairs)
+
+if TYPE_CHECKING:  # (imported where used: pycolmap is a heavy import)
+    import pycolmap
 
 MIN_VIEWS = 3
 
@@ -122,8 +125,9 @@ def reconstruct(job: SfmJob, stages) -> Scene:
     job.timings["mapping"] = time.perf_counter() - t0
     if best.rec is None:
         raise VantageError(_failure_message(db, images, 0))
-    if best.quality.registered < MIN_VIEWS or best.quality.registered < n / 2:
-        raise VantageError(_failure_message(db, images, best.quality.registered, best.rec))
+    rec, quality = best.model()
+    if quality.registered < MIN_VIEWS or quality.registered < n / 2:
+        raise VantageError(_failure_message(db, images, quality.registered, rec))
     stages.start("quality", 1, "writing the scene")
     scene = _write_outputs(job, best, mapping.attempts, matcher, focal_source)
     stages.update()
@@ -167,14 +171,14 @@ def _features_and_matches(job: SfmJob, db: Path, work: Path, stages, log: Path) 
 def _write_outputs(job: SfmJob, best: Attempt, attempts: list, matcher: str, focal_source: str) -> Scene:
     """scene.json (metric when AR centres were given), points3D.npy and sparse/0; the work folder goes."""
     out = job.out
-    scene = _scene_from_model(best.rec, job.images, out, best.quality, attempts, matcher, job.max_size, job.seed,
-                              job.timings)
+    rec, quality = best.model()
+    scene = _scene_from_model(rec, job.images, out, quality, attempts, matcher, job.max_size, job.seed, job.timings)
     scene.extra["colmap"].update({"mapper": best.mapper, "kept_attempt": best.label, "focal_prior": focal_source})
     sparse = out / "sparse" / "0"
     if sparse.exists():
         shutil.rmtree(sparse)
     sparse.mkdir(parents=True)
-    best.rec.write(str(sparse))
+    rec.write(str(sparse))
     shutil.rmtree(out / "work", ignore_errors=True)
     if job.ar_centres:
         scene = make_metric(scene, job.ar_centres, job.seed)
@@ -212,8 +216,8 @@ def _failure_message(db: Path, images: ImageSet, registered_count: int, rec=None
             f"incremental")
 
 
-def _scene_from_model(rec, images: ImageSet, out: Path, quality: sfm_quality.Quality, attempts: list,
-                      matcher: str, max_size: int, seed: int, timings: dict) -> Scene:
+def _scene_from_model(rec: pycolmap.Reconstruction, images: ImageSet, out: Path, quality: sfm_quality.Quality,
+                      attempts: list, matcher: str, max_size: int, seed: int, timings: dict) -> Scene:
     reg = registered(rec)
     xyz, seen = points_and_observations(rec)
     views = []
@@ -226,7 +230,7 @@ def _scene_from_model(rec, images: ImageSet, out: Path, quality: sfm_quality.Qua
         views.append(View(rel, camera_of(rec.cameras[img.camera_id]), pose, view_bounds(xyz, seen, img.image_id, pose)))
     unregistered = [Path(os.path.relpath((images.folder / n).resolve(), out.resolve())).as_posix()
                     for n in images.names if n not in reg]
-    extra = {"poses_quality": quality.to_json() | {"attempts": attempts},
+    extra: dict = {"poses_quality": quality.to_json() | {"attempts": attempts},
              "colmap": {"matcher": matcher, "max_size": int(max_size), "seed": int(seed), "log": LOG_NAME,
                         "sparse": "sparse/0", "timings_s": {k: round(v, 2) for k, v in timings.items()}}}
     if images.skipped:

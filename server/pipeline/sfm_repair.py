@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 from server.errors import VantageError
 from server.pipeline import sfm_quality
@@ -13,13 +13,18 @@ from server.pipeline.colmap_model import model_quality
 from server.pipeline.colmap_steps import calibrate_view_graph, clear_matches, match, set_focal_prior
 from server.pipeline.colmap_util import colmap_log, threads
 
+if TYPE_CHECKING:  # (imported where used: pycolmap is a heavy import)
+    import pycolmap
+
+    from server.pipeline.colmap_process import MarkerFraction
+
 REGISTERED_FALLBACK = 0.9  # try the other mapper below this registered fraction
 MAPPERS = ("global", "incremental")
 MAPPING_SHARE_OF_MATCHING = 0.8  # mapping takes about this much of matching's time (flower: 8.6 s vs 10.9 s)
 
 # where GLOMAP's log says it is (fractions of one mapping; flower images_8: global positioning is half the time,
 # bundle adjustment a quarter, retriangulation the rest): the progress hints of the "mapping" stage
-GLOBAL_MAPPER_MARKERS = [
+GLOBAL_MAPPER_MARKERS: list[tuple[str, MarkerFraction]] = [
     (r"=== Running rotation averaging ===", 0.01),
     (r"=== Running track establishment ===", 0.02),
     (r"=== Running global positioning ===", 0.03),
@@ -32,10 +37,16 @@ GLOBAL_MAPPER_MARKERS = [
 
 
 class Attempt(NamedTuple):
-    rec: object  # the largest pycolmap reconstruction, or None
-    quality: sfm_quality.Quality | None
+    rec: pycolmap.Reconstruction | None  # the largest reconstruction, or None
+    quality: sfm_quality.Quality | None  # (None exactly when rec is None)
     label: str
     mapper: str
+
+    def model(self) -> tuple[pycolmap.Reconstruction, sfm_quality.Quality]:
+        """(the reconstruction, its quality) of an attempt that made a model; asking one without a model is a bug."""
+        if self.rec is None or self.quality is None:
+            raise ValueError(f"mapping attempt {self.label!r} made no model")
+        return self.rec, self.quality
 
 
 @dataclass
@@ -107,7 +118,7 @@ def map_with_repairs(mapping: Mapping, db: Path, mapper: str, matcher: str, foca
 
 
 def map_images(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: int, stages, log: Path,
-               expected_s: float | None = None):
+               expected_s: float | None = None) -> pycolmap.Reconstruction | None:
     """Run one mapper; returns the largest reconstruction or None."""
     import pycolmap
 
@@ -118,22 +129,22 @@ def map_images(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: 
     stages.start("mapping", n if mapper == "incremental" else 1, f"mapping ({mapper})", expected_s=expected_s)
     with colmap_log(log):
         if mapper == "global":
-            options = pycolmap.GlobalPipelineOptions()
-            options.num_threads = threads()
-            options.random_seed = seed
+            global_options = pycolmap.GlobalPipelineOptions()
+            global_options.num_threads = threads()
+            global_options.random_seed = seed
             # bounded track set for global positioning (10x faster); retriangulation restores all points
-            options.mapper.track_required_tracks_per_view = 300
-            options.mapper.keep_max_num_tracks = max(3000, 100 * n)
-            options.mapper.global_positioning.use_gpu = False
-            options.mapper.bundle_adjustment.ceres.use_gpu = False
-            recs = pycolmap.global_mapping(str(db), str(image_dir), str(out), options)
+            global_options.mapper.track_required_tracks_per_view = 300
+            global_options.mapper.keep_max_num_tracks = max(3000, 100 * n)
+            global_options.mapper.global_positioning.use_gpu = False
+            global_options.mapper.bundle_adjustment.ceres.use_gpu = False
+            recs = pycolmap.global_mapping(str(db), str(image_dir), str(out), global_options)
         elif mapper == "incremental":
-            options = pycolmap.IncrementalPipelineOptions()
-            options.num_threads = threads()
-            options.random_seed = seed
-            options.mapper.init_min_tri_angle = 4.0  # forward-facing captures have small baselines
-            options.min_model_size = 3
-            recs = pycolmap.incremental_mapping(str(db), str(image_dir), str(out), options,
+            incremental_options = pycolmap.IncrementalPipelineOptions()
+            incremental_options.num_threads = threads()
+            incremental_options.random_seed = seed
+            incremental_options.mapper.init_min_tri_angle = 4.0  # forward-facing captures have small baselines
+            incremental_options.min_model_size = 3
+            recs = pycolmap.incremental_mapping(str(db), str(image_dir), str(out), incremental_options,
                                                 next_image_callback=lambda: stages.update())
         else:
             raise VantageError(f"unknown mapper {mapper!r}; use one of {', '.join(MAPPERS)}")

@@ -211,5 +211,6 @@ def colmap_camera(camera: Camera, camera_id: int, free_radial: bool):
         raise VantageError(f"lens model {model} has {len(extra_idx)} distortion parameters, the scene gives "
                            f"{len(extra)}")
     params[extra_idx] = extra
-    cam.params = params
+    # pycolmap's stub types the setter as Sequence[float]; pybind11 takes the float64 array as it is
+    cam.params = params  # type: ignore[assignment]
     return cam
