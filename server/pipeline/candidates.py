@@ -23,7 +23,8 @@ KIND_REFINE = "refine"
 KIND_BASIS = "basis"
 
 DEFAULT_GRID = (9, 5)  # positions along the mean camera's x and y
-DEFAULT_OFFSETS_DEG = ((0.0, 0.0), (-6.0, 0.0), (6.0, 0.0), (0.0, -5.0), (0.0, 5.0))  # (yaw, pitch), when no camera is known
+# (yaw, pitch), when no camera is known
+DEFAULT_OFFSETS_DEG = ((0.0, 0.0), (-6.0, 0.0), (6.0, 0.0), (0.0, -5.0), (0.0, 5.0))
 AUTO_FOV_FRACTION = 0.03  # automatic offsets: this much of the field of view ...
 AUTO_SPREAD_FRACTION = 0.5  # ... plus this much of the basis orientations' spread around the mean
 AUTO_RANGE_DEG = (1.0, 10.0)
@@ -264,7 +265,8 @@ def make_candidates(basis_cam_from_world: np.ndarray, near: float, far: float,
     angles = np.zeros(0)
     heights = np.zeros(0)
     if na > 0 and nh > 0:
-        # the arc lies in the mean camera's x-z plane, around the subject, at the subject's distance from the mean camera
+        # the arc lies in the mean camera's x-z plane, around the subject, at the subject's distance from the mean
+        # camera
         radius = float(np.linalg.norm(subject_local[[0, 2]]))
         rel = local - subject_local
         seen = np.degrees(np.arctan2(rel[:, 0], -rel[:, 2]))  # angle of each basis centre as seen from the subject
@@ -319,7 +321,8 @@ def render_reach(near_depths: np.ndarray, focal_px: np.ndarray, planes: int) -> 
     near = np.asarray(near_depths, dtype=np.float64)
     f = np.asarray(focal_px, dtype=np.float64)
     if near.shape != f.shape or (near <= 0).any() or (f <= 0).any() or planes < 1:
-        raise ValueError("render_reach needs positive near depths and focal lengths, one each per view, and planes >= 1")
+        raise ValueError("render_reach needs positive near depths and focal lengths, one each per view, and "
+                         "planes >= 1")
     return planes * near / f
 
 

@@ -195,7 +195,7 @@ def evaluate_candidates(candidates: CandidateSet, evaluator: Evaluator, bar=None
 
 
 def _same_place(a: np.ndarray, b: np.ndarray, dist: float, angle_deg: float) -> bool:
-    return (np.linalg.norm(camera_center(a) - camera_center(b)) < dist
+    return (bool(np.linalg.norm(camera_center(a) - camera_center(b)) < dist)
             and float(rotation_error_deg(a[:3, :3], b[:3, :3])) < angle_deg)
 
 
@@ -208,7 +208,8 @@ def top_indices(pool: Evaluated, k: int, min_distance: float, min_angle_deg: flo
     for i in np.argsort(-scores, kind="stable"):
         if not np.isfinite(scores[i]) or len(chosen) >= k:
             break
-        if any(_same_place(pool.cam_from_world[i], pool.cam_from_world[j], min_distance, min_angle_deg) for j in chosen):
+        if any(_same_place(pool.cam_from_world[i], pool.cam_from_world[j], min_distance, min_angle_deg)
+               for j in chosen):
             continue
         chosen.append(int(i))
     return chosen
@@ -236,18 +237,20 @@ def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: 
         active = active[:max(0, (budget - used) // per_seed)]
         if not active:
             break
-        poses, owner, moves = [], [], []
+        tried: list[np.ndarray] = []  # the neighbours' poses, their seed (index in active) and move
+        owners: list[int] = []
+        moves: list[tuple[float, float]] = []
         for si, s in enumerate(active):
             for axis in (axes_world[0], axes_world[1]):
                 for sign in (1, -1):
-                    poses.append(moved(s.pose, sign * s.step * axis))
-                    owner.append(si)
+                    tried.append(moved(s.pose, sign * s.step * axis))
+                    owners.append(si)
                     moves.append((0.0, 0.0))
             for yaw, pitch in ((s.step_deg, 0), (-s.step_deg, 0), (0, s.step_deg), (0, -s.step_deg)):
-                poses.append(turned(s.pose, yaw, pitch))
-                owner.append(si)
+                tried.append(turned(s.pose, yaw, pitch))
+                owners.append(si)
                 moves.append((yaw, pitch))
-        poses = np.stack(poses)
+        poses = np.stack(tried)
         coverage, assessments, rgb = evaluator(poses, "refine", "refine", stage="refine", bar=bar)
         used += len(poses)
         n = len(poses)
@@ -256,7 +259,7 @@ def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: 
                        evaluator.min_coverage, evaluator.term(poses), evaluator.reach_of(poses))
         out = ev if out is None else out.concat(ev)
         scores = np.where(ev.valid, ev.overall, -np.inf)
-        owner = np.array(owner)
+        owner = np.array(owners)
         for si, s in enumerate(active):
             mine = np.nonzero(owner == si)[0]
             j = mine[np.argmax(scores[mine])]
@@ -314,7 +317,8 @@ def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refin
     if not (pool.valid & moves).any() and not (refining and sparse):
         raise NoValidCandidate("no candidate view is fully covered by the basis views, except the captured poses "
                                "themselves; capture more overlapping views, or use --margin 0 or --no-synthesis")
-    grid_best = top_indices(pool, 1, min_distance, min_angle_deg, among=moves if (pool.valid & moves).any() else None)[0]
+    grid_best = top_indices(pool, 1, min_distance, min_angle_deg,
+                            among=moves if (pool.valid & moves).any() else None)[0]
     if refine_step_deg is None:
         offsets = np.abs(np.concatenate([candidates.yaw_deg[candidates.kind == "grid"],
                                          candidates.pitch_deg[candidates.kind == "grid"]]))
