@@ -231,8 +231,8 @@ def _scene_from_model(rec: pycolmap.Reconstruction, images: ImageSet, out: Path,
     unregistered = [Path(os.path.relpath((images.folder / n).resolve(), out.resolve())).as_posix()
                     for n in images.names if n not in reg]
     extra: dict = {"poses_quality": quality.to_json() | {"attempts": attempts},
-             "colmap": {"matcher": matcher, "max_size": int(max_size), "seed": int(seed), "log": LOG_NAME,
-                        "sparse": "sparse/0", "timings_s": {k: round(v, 2) for k, v in timings.items()}}}
+                   "colmap": {"matcher": matcher, "max_size": int(max_size), "seed": int(seed), "log": LOG_NAME,
+                              "sparse": "sparse/0", "timings_s": {k: round(v, 2) for k, v in timings.items()}}}
     if images.skipped:
         extra["skipped"] = images.skipped
     if not quality.reliable:
