@@ -29,6 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from server.pipeline.config import default_of
+
 
 def peak_rss_mb() -> float:
     """Peak resident memory of this process (and of any finished children), MB."""
@@ -112,9 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warm", action="store_true", help="reuse cached MPIs/poses (default: a fresh cache, cold)")
     parser.add_argument("--aesthetic-model", help="plug-in ONNX model (default: the bundled one)")
     parser.add_argument("--device", choices=("cpu", "cuda"), default=None)
-    parser.add_argument("--scoring-width", type=int, default=256)
-    parser.add_argument("--planes", type=int, default=32)
-    parser.add_argument("--top-k", type=int, default=6)
+    parser.add_argument("--scoring-width", type=int, default=default_of("scoring.width"))
+    parser.add_argument("--planes", type=int, default=default_of("mpi.planes"))
+    parser.add_argument("--top-k", type=int, default=default_of("search.top_k"))
     parser.add_argument("--views", type=int, default=24, help="--synthetic: basis views (default 24)")
     parser.add_argument("--width", type=int, default=384, help="--synthetic: image width (default 384)")
     parser.add_argument("--mpi-size", type=int, default=None, help="MPIs' long side (default the recommender's; 0: full)")

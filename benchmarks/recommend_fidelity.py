@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import spearmanr
 
+from server.pipeline.config import default_of
+
 TARGETS = {"spearman_min": 0.95, "regret_max": 0.005, "decisions_right": "all", "jitter_over_spread_max": 0.25}
 
 
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="0,1,2,3,4", help="comma-separated seeds (default 0,1,2,3,4)")
     parser.add_argument("--views", type=int, default=24, help="basis views per scene (default 24, as the demo)")
     parser.add_argument("--width", type=int, default=384, help="basis image width (default 384, as the demo)")
-    parser.add_argument("--scoring-width", type=int, default=256)
+    parser.add_argument("--scoring-width", type=int, default=default_of("scoring.width"))
     parser.add_argument("--tolerance", type=float, default=0.005, help="what 'within the true best' means")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)

@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from server.pipeline.config import default_of
+
 SPACINGS = (1.0, 1.5, 2.0)  # distance_spearman_within_spacings: candidates within k capture spacings
 TARGETS = {"abs_mean_gap_max": 0.01, "spearman_min": 0.8, "abs_distance_spearman_max": 0.15}
 
@@ -96,8 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", required=True, help="a scene folder (scene.json) or a capture (LLFF, COLMAP, ...)")
     ap.add_argument("--images", default=None, help="image folder of the capture, e.g. images_8")
     ap.add_argument("--folds", type=int, default=8, help="leave-out folds: fold k holds out views i %% FOLDS == k")
-    ap.add_argument("--planes", type=int, default=32)
-    ap.add_argument("--scoring-width", type=int, default=256)
+    ap.add_argument("--planes", type=int, default=default_of("mpi.planes"))
+    ap.add_argument("--scoring-width", type=int, default=default_of("scoring.width"))
     ap.add_argument("--device", choices=("cpu", "cuda"), default=None)
     ap.add_argument("--aesthetic-model", default=None, help="plug-in ONNX model (default: the bundled one)")
     ap.add_argument("--no-recommend", action="store_true", help="skip the recommendation (no distance_spearman)")

@@ -28,6 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from server.pipeline.config import default_of
+
 TARGETS = {"spearman_min": 0.9, "change_over_spread_max": 0.25}
 SHIFTS = (0.5, 1.0, 2.0)
 JPEG_QUALITY = 90
@@ -154,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", required=True,
                     help="a scene folder (scene.json), a capture (LLFF, COLMAP, transforms.json) or a folder of images")
     ap.add_argument("--images", default=None, help="image folder of the capture, e.g. images_8")
-    ap.add_argument("--scoring-width", type=int, default=256, help="width the images are scored at (the recommender's)")
+    ap.add_argument("--scoring-width", type=int, default=default_of("scoring.width"),
+                    help="width the images are scored at (the recommender's)")
     ap.add_argument("--aesthetic-model", default=None, help="plug-in ONNX model (default: the bundled one)")
     args = ap.parse_args(argv)
 

@@ -35,6 +35,7 @@ import torch
 
 from server.pipeline.geometry import (camera_center, mean_camera_spacing, perturb_poses, rotation_error_deg,
                                       viewing_direction)
+from server.pipeline.config import default_of
 from server.pipeline.homography import plane_homographies, warp_cv2
 from server.pipeline.image_metrics import psnr, ssim
 from server.pipeline.mpi import MPIParams, build_mpis, pose_distances
@@ -159,8 +160,8 @@ def main(argv=None) -> int:
     ap.add_argument("--images", default=None, help="LLFF image folder, e.g. images_8 or images_4")
     ap.add_argument("--synthetic", action="store_true", help="use the synthetic generator's scene instead")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--planes", type=int, default=32)
-    ap.add_argument("--neighbors", type=int, default=4)
+    ap.add_argument("--planes", type=int, default=default_of("mpi.planes"))
+    ap.add_argument("--neighbors", type=int, default=default_of("mpi.neighbors"))
     ap.add_argument("--num-mpis", type=int, default=DEFAULT_NUM_MPIS, help="MPIs blended per rendered view")
     ap.add_argument("--every", type=int, default=8, help="hold out views 0, EVERY, 2*EVERY, ...")
     ap.add_argument("--device", default=None)

@@ -7,8 +7,10 @@ HELP = "build or refresh the multi-plane images of a scene"
 def add_arguments(parser) -> None:
     parser.add_argument("scene", metavar="SCENE_DIR", help="folder with a scene.json (or an importable capture)")
     parser.add_argument("--images", metavar="NAME", help="image folder of a capture (e.g. images_8 for LLFF)")
-    parser.add_argument("--planes", type=int, default=32, help="planes per MPI (default 32)")
-    parser.add_argument("--neighbors", type=int, default=4, help="views swept against each reference (default 4)")
+    from server.pipeline.config import add_arguments
+
+    add_arguments(parser, ("planes", "neighbors"), helps={"planes": "planes per MPI (default {default})"},
+                  grouped=False)
     parser.add_argument("--device", help="torch device (default: cuda when available, else cpu)")
     parser.add_argument("--cache-dir", metavar="DIR", help="where MPIs are cached (default SCENE_DIR/.vantage-cache)")
     parser.add_argument("--mpi-size", type=int, default=None, metavar="PX",

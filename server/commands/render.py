@@ -11,8 +11,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("-o", "--out", required=True, metavar="OUT.png", help="image to write")
     parser.add_argument("--coverage", metavar="COVERAGE.png", help="also write the coverage map (white = covered)")
     parser.add_argument("--images", metavar="NAME", help="image folder of a capture (e.g. images_8 for LLFF)")
-    parser.add_argument("--planes", type=int, default=32, help="planes per MPI (default 32)")
-    parser.add_argument("--neighbors", type=int, default=4, help="views swept against each reference (default 4)")
+    from server.pipeline.config import add_arguments
+
+    add_arguments(parser, ("planes", "neighbors"), helps={"planes": "planes per MPI (default {default})"},
+                  grouped=False)
     parser.add_argument("--num-mpis", type=int, default=None,
                         help="nearest MPIs blended (default: the renderer's, 4)")
     parser.add_argument("--device", help="torch device (default: cuda when available, else cpu)")

@@ -30,7 +30,7 @@ AUTO_RANGE_DEG = (1.0, 10.0)
 DEFAULT_ARC = (9, 3)  # angles x heights
 
 
-@dataclass
+@dataclass(frozen=True)
 class CandidateConfig:
     """How many candidates, and where. The defaults give 9*5*5 + 9*3 = 252 candidates."""
 

@@ -22,6 +22,9 @@ from __future__ import annotations
 import os
 from dataclasses import asdict, dataclass
 
+from server.pipeline.candidates import CandidateConfig
+from server.pipeline.config import ScoringConfig, SearchConfig
+
 LOAD = 0.03  # cpu s per photo megapixel
 SWEEP = 5.4e-8  # cpu s per view x plane x neighbour x sweep pixel
 LAYER = 1.0  # an MPI pixel of pass 2 costs this many sweep pixel-neighbours
@@ -120,20 +123,23 @@ def describe(job: Job, est: CostEstimate) -> str:
             f"about {est.seconds:.0f} s{busy}, {size_text(est.memory_gb)} of memory, {size_text(est.cache_gb)} of cache")
 
 
-DEFAULT_CANDIDATES = 9 * 5 * 5 + 9 * 3  # the default grid with its 5 orientations and the arc (candidates.py)
-DEFAULT_REFINE = 48
+DEFAULT_CANDIDATES = CandidateConfig().count  # the default grid with its 5 orientations and the arc
+DEFAULT_REFINE = SearchConfig.refine_budget
 
 
-def job_for_photos(views: int, width: int, height: int, *, planes: int = 32, neighbors: int = 4,
-                   scoring_width: int = 256, mpi_size: int | None = None, memory_gb: float | None = None,
+def job_for_photos(views: int, width: int, height: int, *, planes: int | None = None, neighbors: int | None = None,
+                   scoring_width: int | None = None, mpi_size: int | None = None, memory_gb: float | None = None,
                    candidates: int = DEFAULT_CANDIDATES, refine: int = DEFAULT_REFINE) -> Job:
     """The Job a recommendation with default settings makes of ``views`` photos of ``width x height`` (what the
-    dashboard can estimate before the scene exists: the same rules as the recommender's)."""
+    dashboard can estimate before the scene exists: the same rules as the recommender's). ``planes``,
+    ``neighbors`` and ``scoring_width`` default to the configuration tree's."""
     from server.pipeline.budget import MemoryBudget
     from server.pipeline.mpi import MPIParams, cost_factor, mpi_bytes, working_max_side, working_size
     from server.pipeline.render import DEFAULT_NUM_MPIS
 
-    sw = int(scoring_width)
+    planes = MPIParams.planes if planes is None else planes
+    neighbors = MPIParams.neighbors if neighbors is None else neighbors
+    sw = int(ScoringConfig.width if scoring_width is None else scoring_width)
     sh = max(1, int(round(sw * height / width)))
     max_side = working_max_side(max(width, height), max(sw, sh), mpi_size)
     w, h = working_size(width, height, max_side)

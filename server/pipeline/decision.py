@@ -17,7 +17,7 @@ MOVE = "move"
 KEEP_PHOTO = "keep_photo"
 
 
-@dataclass
+@dataclass(frozen=True)
 class DecisionConfig:
     min_gain: float = 0.005  # a gain smaller than this is not worth walking for, however certain
     z: float = 2.0  # the gain must exceed this many standard errors of the difference of the two means

@@ -33,6 +33,7 @@ depth distributions of pass 1 wait on disk for pass 2).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import math
@@ -51,6 +52,7 @@ import torch.nn.functional as F
 
 from server.errors import SceneError, VantageError
 from server.pipeline.budget import ByteLRU
+from server.pipeline.config import MPIParams  # noqa: F401  (the tree's node, re-exported: mpi.MPIParams)
 from server.pipeline.geometry import camera_center, viewing_direction
 from server.pipeline.homography import (_shift, corner_w, plane_homographies, resolve_device, use_torch_warps, warp_cv2,
                                         warp_torch)
@@ -87,32 +89,6 @@ def working_size(width: int, height: int, max_side: int) -> tuple[int, int]:
 def mpi_bytes(width: int, height: int, planes: int) -> int:
     """Bytes of one uint8 RGBA MPI."""
     return int(width) * int(height) * int(planes) * 4
-
-
-@dataclass(frozen=True)
-class MPIParams:
-    """Everything that changes the MPIs (part of the cache key)."""
-
-    planes: int = 32
-    neighbors: int = 4
-    max_side: int = 0  # long side of the MPIs in pixels (photos resized once); 0 = the photos' own resolution
-    # plane-sweep resolution: as many pixels as a cost_width x 3/4 cost_width image (an integer reduction of the
-    # working size); the distribution is upsampled to the working size
-    cost_width: int = 256
-    window: int = 5  # box window of the cost aggregation, in cost-resolution pixels
-    truncation: float = 0.08  # colour-difference cap (robust to outliers); 0.12 before the guided filter was on
-    temperature: float = 0.03  # softmax temperature of the relative costs (0.05: -0.13 dB synthetic, -0.07 dB flower)
-    hidden_layers: bool = True
-    relative_cost: bool = True  # divide each pixel's costs by their mean over the planes before the softmax
-    visible_at: float = 0.25  # transmittance from the reference above which a plane is taken as seen by it
-    # > 0: edge-aware smoothing of the aggregated cost (guided filter, the reference as guide). With truncation 0.08 and
-    # 4 MPIs per rendering (render.DEFAULT_NUM_MPIS): synthetic 30.94 -> 32.02 dB, flower images_8 26.78 -> 26.84 dB
-    # (measured); alone (eps 0.01, truncation 0.12, 3 MPIs) it helped only the synthetic scene
-    guided_eps: float = 0.005
-    guided_radius: int = 4
-
-    def to_json(self) -> dict:
-        return dict(self.__dict__)
 
 
 @dataclass
@@ -233,25 +209,25 @@ class MPIPlanes:
 # ---------------------------------------------------------------- public entry point
 
 
-def build_mpis(scene: Scene, planes: int = 32, neighbors: int = 4, device=None, cache_dir=None,
+def build_mpis(scene: Scene, planes: int | None = None, neighbors: int | None = None, device=None, cache_dir=None,
                progress: Callable[[float], None] | None = None, use_cache: bool = True,
                params: MPIParams | None = None, max_side: int | None = None, images: list | None = None,
                keep: int | None = KEEP_CACHES) -> MPISet:
     """One MPI per view of ``scene`` (cached on disk; rebuilt only when images, poses, intrinsics, bounds or
-    parameters change). ``cache_dir`` defaults to ``SCENE_DIR/.vantage-cache`` (or a user cache folder when the scene
-    folder is read-only); ``use_cache=False`` builds in memory only. ``progress(fraction)`` is called as views finish.
-    ``max_side`` (else ``params.max_side``) is the working resolution's long side; ``images`` may give the photos
-    already loaded (at full or working size) so they are decoded once; ``keep`` MPI sets stay per cache folder
-    (None: all, a size-capped cache evicts them)."""
+    parameters change). ``params`` (default ``MPIParams()``) says how; ``planes``, ``neighbors`` and ``max_side``,
+    when given, override its fields. ``cache_dir`` defaults to ``SCENE_DIR/.vantage-cache`` (or a user cache folder
+    when the scene folder is read-only); ``use_cache=False`` builds in memory only. ``progress(fraction)`` is called
+    as views finish. ``images`` may give the photos already loaded (at full or working size) so they are decoded
+    once; ``keep`` MPI sets stay per cache folder (None: all, a size-capped cache evicts them)."""
     if len(scene.views) < 2:
         raise SceneError("an MPI needs at least 2 posed views; capture more basis views")
-    if planes < 2:
-        raise VantageError(f"planes must be at least 2, got {planes}")
     params = params or MPIParams()
-    overrides = {"planes": int(planes), "neighbors": int(neighbors)}
-    if max_side is not None:
-        overrides["max_side"] = max(0, int(max_side))
-    params = MPIParams(**{**params.to_json(), **overrides})
+    params = dataclasses.replace(
+        params, planes=int(params.planes if planes is None else planes),
+        neighbors=int(params.neighbors if neighbors is None else neighbors),
+        max_side=params.max_side if max_side is None else max(0, int(max_side)))
+    if params.planes < 2:
+        raise VantageError(f"planes must be at least 2, got {params.planes}")
     for i in range(len(scene.views)):
         scene.view_bounds(i)  # raises a SceneError without bounds
     key = scene_key(scene, params)

@@ -384,9 +384,15 @@ def _calibrate_view_graph(db: Path, seed: int, log: Path) -> bool:
         return bool(pycolmap.calibrate_view_graph(str(db), calibration))
 
 
-def _map(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: int, stages: _Stages, log: Path):
-    """Run one mapper; returns the largest reconstruction or None."""
+def _map(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: int, stages: _Stages, log: Path,
+         pycolmap_options=None):
+    """Run one mapper; returns the largest reconstruction or None. ``pycolmap_options`` {call: {option: value}}
+    overrides the configuration tree's (``config.PYCOLMAP_OPTIONS``)."""
     import pycolmap
+
+    from server.pipeline.config import PYCOLMAP_OPTIONS, merge_options, set_options
+
+    conf = merge_options(PYCOLMAP_OPTIONS, pycolmap_options)
 
     if out.exists():
         shutil.rmtree(out)
@@ -398,18 +404,14 @@ def _map(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: int, s
             options = pycolmap.GlobalPipelineOptions()
             options.num_threads = _threads()
             options.random_seed = seed
-            # bounded track set for global positioning (10x faster); retriangulation restores all points
-            options.mapper.track_required_tracks_per_view = 300
-            options.mapper.keep_max_num_tracks = max(3000, 100 * n)
-            options.mapper.global_positioning.use_gpu = False
-            options.mapper.bundle_adjustment.ceres.use_gpu = False
+            options.mapper.keep_max_num_tracks = max(3000, 100 * n)  # scales with the views (an override wins)
+            set_options(options, conf.get("global_mapping", {}), "global_mapping")
             recs = pycolmap.global_mapping(str(db), str(image_dir), str(out), options)
         elif mapper == "incremental":
             options = pycolmap.IncrementalPipelineOptions()
             options.num_threads = _threads()
             options.random_seed = seed
-            options.mapper.init_min_tri_angle = 4.0  # forward-facing captures have small baselines
-            options.min_model_size = 3
+            set_options(options, conf.get("incremental_mapping", {}), "incremental_mapping")
             recs = pycolmap.incremental_mapping(str(db), str(image_dir), str(out), options,
                                                 next_image_callback=lambda: stages.update())
         else:
@@ -531,7 +533,8 @@ def scene_bounds(views: list[View]) -> Bounds | None:
 
 def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "global", focal_px: float | None = None,
                    seed: int = 0, progress: Progress | None = None, *, matcher: str = "auto",
-                   ordered: bool | None = None, repair: bool = True, ar_centres: dict | None = None) -> Scene:
+                   ordered: bool | None = None, repair: bool = True, ar_centres: dict | None = None,
+                   pycolmap_options=None) -> Scene:
     """Structure from motion for the photos in ``images_dir``; writes ``out_dir/scene.json`` (units up-to-scale,
     source colmap, per-view and scene depth bounds), ``points3D.npy``, the sparse model ``out_dir/sparse/0`` and
     ``out_dir/colmap.log``, and returns the scene.
@@ -539,7 +542,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
     ``mapper`` "global" (GLOMAP) or "incremental"; the other one is tried when fewer than 90% register.
     ``matcher`` "auto" | "exhaustive" | "sequential" | "spatial". ``ordered`` says the names are in capture order
     (video frames, the capture plan's order): neighbour jumps are then checked; None = ordered when sequential
-    matching is used or the names are one numbered sequence (`looks_ordered`). ``ar_centres`` {name: AR camera centre} adds the Sim(3) residual check. Raises VantageError,
+    matching is used or the names are one numbered sequence (`looks_ordered`). ``ar_centres`` {name: AR camera centre} adds the Sim(3) residual check. ``pycolmap_options`` {call: {option: value}} overrides the mappers' options (``config.PosesConfig``). Raises VantageError,
     saying why and what to try, when fewer than 3 views or fewer than half of the images register."""
     import pycolmap  # noqa: F401  (fail early with a clear import error)
 
@@ -603,7 +606,7 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
         t0 = time.perf_counter()
 
         def attempt(label: str, db_path: Path, which: str):
-            rec = _map(db_path, images.folder, work / label, which, n, seed, stages, log)
+            rec = _map(db_path, images.folder, work / label, which, n, seed, stages, log, pycolmap_options)
             q = model_quality(rec, images.names, ordered, ar_centres, db_path) if rec is not None else None
             attempts.append({"attempt": label, "mapper": which,
                              "registered": q.registered if q else 0,
@@ -733,7 +736,7 @@ def _scene_from_model(rec, images: ImageSet, out: Path, quality: sfm_quality.Qua
 
 def estimate_poses_from_video(video, out_dir, max_size: int = 1600, mapper: str = "global",
                               focal_px: float | None = None, seed: int = 0, progress: Progress | None = None, *,
-                              repair: bool = True, frame_choice=None) -> Scene:
+                              repair: bool = True, frame_choice=None, pycolmap_options=None) -> Scene:
     """Structure from motion for a handheld video: frames chosen (sharp, with parallax, capped, in order; see
     `server.pipeline.video`) into ``out_dir/frames``, then `estimate_poses` with sequential matching (neighbours,
     quadratic steps and loop pairs: COLMAP's advice for video) and the neighbour-jump check of an ordered input.
@@ -750,7 +753,8 @@ def estimate_poses_from_video(video, out_dir, max_size: int = 1600, mapper: str 
         raise VantageError(f"only {len(frames.names)} usable frame(s) in {video} (the others blurred or without "
                            f"motion); sweep the phone slowly and steadily past the subject for 10-30 s")
     scene = estimate_poses(out / FRAMES_DIR, out, max_size=max_size, mapper=mapper, focal_px=focal_px, seed=seed,
-                           progress=progress, matcher="sequential", ordered=True, repair=repair)
+                           progress=progress, matcher="sequential", ordered=True, repair=repair,
+                           pycolmap_options=pycolmap_options)
     scene.extra["video"] = frames.record()
     write_scene(scene, out)
     return scene

@@ -19,16 +19,16 @@ is estimated before the heavy work (``cost``) and measured at its end (``summary
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import os
 import resource
 import shutil
-import sys
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -36,9 +36,10 @@ import numpy as np
 from server.errors import SceneError, VantageError
 from server.pipeline import sfm_quality
 from server.pipeline.aesthetics import Assessment, rating_from_overall
-from server.pipeline.aesthetics.viewpoint import ViewpointConfig
-from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, CandidateConfig, capture_extent,
+from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, CandidateSet, capture_extent,
                                         field_of_view_deg, focus_depth, make_candidates, with_captured)
+from server.pipeline.config import CacheConfig, PosesConfig, RecommendConfig, ScoringConfig, SearchConfig
+from server.pipeline.context import ProgressBar, RunContext
 from server.pipeline.decision import KEEP_PHOTO, MOVE, Decision, DecisionConfig, decide, why
 from server.pipeline.result import basis_entry, pose_entry
 from server.pipeline.geometry import camera_center, rotation_error_deg
@@ -50,46 +51,19 @@ OUTPUTS = ("result.json", "report.html", "heatmap.png", "best.png", "top.png")  
 PARTIAL = ".partial"
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
 MIN_VIEWS = 3
-PRECHECK_WIDTH = 64  # px: the coverage pre-check's rendering width
-# px: SIFT's image size when only depth bounds and sparse points are triangulated for known poses (phone AR poses,
-# transforms.json): percentiles of point depths need no 1600 px features, and on fox's 67 1080x1920 frames extraction
-# and matching were most of the job's time (structure from motion, which recovers poses, keeps its 1600)
-BOUNDS_MAX_SIZE = 1024
-TOP_MIN_DISTANCE = 0.1  # top-k: no two closer than this share of the capture's extent ...
-TOP_MIN_ANGLE_DEG = 5.0  # ... and turned less than this from each other
-FINALIST_CAPTURED = 2  # captured poses scored again under jitter (the best few by the first pass)
-RELIABILITY_FACTOR = 2.5  # a move's MPIs may disagree this many times more than at the best captured pose (fox)
-RELIABILITY_FLOOR = 1.0  # grey levels: below this any disagreement is noise
-RELIABILITY_CANDIDATES = 2  # check this many times top-k moves, keep the top-k reliable ones
-RELIABILITY_WIDTH = 64  # px: the single-MPI renderings that measure the disagreement (64 and 128 separate alike on fox)
+# the defaults below are the configuration tree's (server.pipeline.config), named here for older callers
+PRECHECK_WIDTH = SearchConfig.precheck_width
+BOUNDS_MAX_SIZE = PosesConfig.bounds_max_size
+TOP_MIN_DISTANCE = SearchConfig.top_min_distance
+TOP_MIN_ANGLE_DEG = SearchConfig.top_min_angle_deg
+FINALIST_CAPTURED = ScoringConfig.finalist_captured
+RELIABILITY_FACTOR = ScoringConfig.reliability_factor
+RELIABILITY_FLOOR = ScoringConfig.reliability_floor
+RELIABILITY_CANDIDATES = ScoringConfig.reliability_candidates
+RELIABILITY_WIDTH = ScoringConfig.reliability_width
 
 
 # ---------------------------------------------------------------- helpers
-
-
-class _Stages:
-    """Seconds per stage, and the progress callback (which must never break the run)."""
-
-    def __init__(self, progress: Callable[[str, float], None] | None, cancel: Callable[[], bool] | None):
-        self.seconds = {"poses": 0.0, "mpi": 0.0, "render": 0.0, "score": 0.0, "refine": 0.0, "report": 0.0}
-        self._progress = progress
-        self._cancel = cancel
-
-    def report(self, stage: str, fraction: float) -> None:
-        if self._progress is not None:
-            self._progress(stage, float(min(max(fraction, 0.0), 1.0)))
-
-    def check_cancel(self) -> None:
-        if self._cancel is not None and self._cancel():
-            from server.errors import Cancelled
-
-            raise Cancelled("the recommendation was cancelled")
-
-
-def _bar(total: int, desc: str, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="view", leave=False, file=sys.stderr, disable=not enabled)
 
 
 def default_cache_dir(input_path: Path) -> Path:
@@ -118,10 +92,15 @@ def _has_bounds(scene: Scene) -> bool:
 
 
 def load_input(input_path, images: str | None = None, cache_dir: Path | None = None, device=None,
-               show_progress: bool = True, accept_unreliable_poses: bool = False) -> tuple[Scene, str]:
+               show_progress: bool = True, accept_unreliable_poses: bool = False, *,
+               context: RunContext | None = None, poses: PosesConfig | None = None) -> tuple[Scene, str]:
     """The scene for INPUT (a scene folder / scene.json, an importable capture, a folder of photos or a video), with
     depth bounds; and a word for how it was obtained ("scene" | "import" | "poses"). Poses that failed their quality
-    checks raise UnreliablePoses (exit code 3) unless ``accept_unreliable_poses``."""
+    checks raise UnreliablePoses (exit code 3) unless ``accept_unreliable_poses``. Structure from motion reports
+    its progress as the context's "poses" stage; ``poses`` gives the pycolmap options and the known-pose bounds'
+    image size (``show_progress`` is kept for older callers: bars are the caller's, see ``context.ProgressBar``)."""
+    context = context or RunContext()
+    poses = poses or PosesConfig()
     path = Path(input_path)
     if not path.exists():
         raise VantageError(f"{path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
@@ -144,7 +123,7 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
             from server.pipeline.video import is_video
 
             if is_video(path):
-                scene = _poses_from_video(path, cache_dir / "poses", show_progress)
+                scene = _poses_from_video(path, cache_dir / "poses", context, poses)
                 how = "poses"
             elif path.is_file():
                 raise VantageError(f"{path} is neither a scene.json, a capture nor a video; give a folder or a video")
@@ -157,14 +136,14 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
                 if len(photos) < MIN_VIEWS:
                     raise VantageError(f"only {len(photos)} photo(s) in {photos[0].parent}; at least {MIN_VIEWS} overlapping "
                                        f"views are needed (30-40 on a grid is best)")
-                scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", device, show_progress)
+                scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", context, poses)
                 how = "poses"
     sfm_quality.require_reliable(scene.extra, accept_unreliable_poses)
     if len(scene.views) < MIN_VIEWS:
         raise VantageError(f"only {len(scene.views)} usable (posed) view(s) in {path}; at least {MIN_VIEWS} are needed: "
                            f"capture more overlapping photos")
     if not _has_bounds(scene):
-        scene = _triangulated(scene, cache_dir / "triangulated", show_progress)
+        scene = _triangulated(scene, cache_dir / "triangulated", poses.bounds_max_size)
     return scene, how
 
 
@@ -175,18 +154,21 @@ def _is_scene_json(path: Path) -> bool:
         return False
 
 
-def _poses_from_video(video: Path, out: Path, show_progress: bool) -> Scene:
+def _poses_from_video(video: Path, out: Path, context: RunContext, poses: PosesConfig) -> Scene:
     """Structure from motion on a video's chosen frames, cached on the video's name, size and time."""
     from server.pipeline.poses import estimate_poses_from_video
 
-    return _cached_sfm(out, "video:" + _fingerprint([video]), lambda: estimate_poses_from_video(video, out))
+    return _cached_sfm(out, "video:" + _fingerprint([video]), lambda: estimate_poses_from_video(
+        video, out, progress=context.progress_for("poses"), pycolmap_options=poses.pycolmap_options()))
 
 
-def _poses_from_photos(folder: Path, photos: list[Path], out: Path, device, show_progress: bool) -> Scene:
+def _poses_from_photos(folder: Path, photos: list[Path], out: Path, context: RunContext, poses: PosesConfig) -> Scene:
     """Structure from motion on a folder of photos, cached on the photos' names, sizes and times."""
     from server.pipeline.poses import estimate_poses
 
-    return _cached_sfm(out, _fingerprint(photos), lambda: estimate_poses(folder, out))
+    # (issue 19b gives estimate_poses a cancel= callable: pass cancel=context.cancelled here once it has one)
+    return _cached_sfm(out, _fingerprint(photos), lambda: estimate_poses(
+        folder, out, progress=context.progress_for("poses"), pycolmap_options=poses.pycolmap_options()))
 
 
 def _cached_sfm(out: Path, stamp: str, estimate) -> Scene:
@@ -199,16 +181,16 @@ def _cached_sfm(out: Path, stamp: str, estimate) -> Scene:
     return scene
 
 
-def _triangulated(scene: Scene, out: Path, show_progress: bool) -> Scene:
+def _triangulated(scene: Scene, out: Path, max_size: int) -> Scene:
     """Depth bounds (and points) for a scene that has poses only (e.g. phone AR poses), cached on the scene."""
     from server.pipeline.poses import triangulate_known_poses
 
-    stamp = hashlib.sha1(json.dumps({"scene": scene_to_json(scene), "max_size": BOUNDS_MAX_SIZE},
+    stamp = hashlib.sha1(json.dumps({"scene": scene_to_json(scene), "max_size": max_size},
                                     sort_keys=True).encode()).hexdigest()
     cached = _cached_scene(out, stamp, accept=_has_bounds)
     if cached is not None:
         return cached
-    result = triangulate_known_poses(scene, out, max_size=BOUNDS_MAX_SIZE)
+    result = triangulate_known_poses(scene, out, max_size=max_size)
     if not _has_bounds(result):
         raise VantageError("could not triangulate depth bounds from the photos; capture views with more overlap")
     write_scene(result, out)
@@ -322,67 +304,85 @@ def _load_scorer(aesthetic_model):
 # ---------------------------------------------------------------- main entry point
 
 
-def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesis=False, device=None,
-                       aesthetic_model=None, scoring_width=256, progress=None, cancel=None,
-                       candidates: CandidateConfig | None = None, planes: int = 32, refine_budget: int = 48,
-                       refine_seeds: int = 3, cache_dir=None, show_progress: bool = True,
-                       title: str | None = None, precheck_coverage: bool = True,
-                       viewpoint: ViewpointConfig | None = None, decision: DecisionConfig | None = None,
-                       mpi_size: int | None = None, memory_gb: float | None = None, cache_max_gb: float | None = None,
-                       notify: Callable[[str], None] | None = None,
-                       accept_unreliable_poses: bool = False) -> dict:
+def run_recommendation(input_path, out_dir, config: RecommendConfig | None = None, context: RunContext | None = None,
+                       **options) -> dict:
     """Recommend the pose to shoot from for INPUT; writes OUT_DIR and returns the ``result.json`` document.
 
-    ``progress(stage, fraction)`` is called often (stages poses, mpi, render, score, refine, report); ``cancel()``
-    returning True aborts with ``server.errors.Cancelled``. See the module docstring for the outputs and caching.
-    Candidates (the captured poses among them) are ranked by the viewpoint objective (``viewpoint``); the best move
-    is recommended only when its gain over the best captured pose beats the noise (``decision``).
+    ``config`` (``server.pipeline.config.RecommendConfig``, default: every default) says how; ``context``
+    (``server.pipeline.context.RunContext``) carries progress (stages poses, mpi, render, refine, score, report),
+    cancellation (``server.errors.Cancelled``) and the logger. See the module docstring for the outputs and caching.
+    Candidates (the captured poses among them) are ranked by the viewpoint objective (``config.scoring.viewpoint``);
+    the best move is recommended only when its gain over the best captured pose beats the noise
+    (``config.scoring.decision``).
 
-    ``mpi_size``: the MPIs' long side (``mpi.working_max_side``; 0 = the photos' resolution); ``memory_gb``: the job's
-    memory budget (``budget.MemoryBudget``, default a safe share of the machine's); ``cache_max_gb``: the cache cap
-    (``cache.max_cache_bytes``); ``notify(line)`` receives the cost estimate and cache notices as they come.
+    Compatibility: the keyword options of the earlier signature (``top_k=``, ``planes=``, ``refine_budget=``,
+    ``candidates=``, ... : the flat names of ``config.OPTIONS``) are applied over ``config``; ``progress=``,
+    ``cancel=``, ``notify=`` and ``show_progress=`` (default True: a progress bar on stderr) make the context when
+    none is given. An unknown keyword raises ``config.UnknownOption`` (a TypeError) naming it.
     """
+    config, context, bar = _compat(config, context, options)
+    try:
+        return _recommend(Path(input_path), Path(out_dir), config, context)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _compat(config: RecommendConfig | None, context: RunContext | None, options: dict):
+    """(config, context, the bar to close) from the earlier keyword options (see run_recommendation)."""
+    from server.pipeline.config import from_options
+
+    progress, cancel = options.pop("progress", None), options.pop("cancel", None)
+    notify, show_progress = options.pop("notify", None), options.pop("show_progress", None)
+    config = from_options(options, config)
+    bar = None
+    if context is None:
+        sinks = []
+        if show_progress is None or show_progress:
+            bar = ProgressBar()
+            sinks.append(bar)
+        context = RunContext(progress, cancel, notify=notify, sinks=sinks)
+    elif progress is not None or cancel is not None or notify is not None:
+        raise TypeError("give progress, cancel and notify to the RunContext, not beside it")
+    return config, context, bar
+
+
+def _recommend(input_path: Path, out_dir: Path, config: RecommendConfig, context: RunContext) -> dict:
+    """The recommendation as a list of steps (hloc's pipelines read the same way)."""
     from server.pipeline import cache as cache_mod
     from server.pipeline.budget import MemoryBudget
 
     t_start = time.perf_counter()
-    stages = _Stages(progress, cancel)
-    if int(top_k) < 1:
-        raise VantageError(f"--top-k must be at least 1, got {top_k}")
-    if int(scoring_width) < 32:
-        raise VantageError(f"the scoring width must be at least 32 px, got {scoring_width}")
-    out_dir = Path(out_dir)
-    input_path = Path(input_path)
-    if not input_path.exists():
-        raise VantageError(f"{input_path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
-                           f"transforms.json) or a folder of photos")
-    budget = MemoryBudget.from_gb(memory_gb)
-    cap_bytes = cache_mod.max_cache_bytes(cache_max_gb)
-    if mpi_size is not None and int(mpi_size) < 0:
-        raise VantageError(f"--mpi-size must be 0 (the photos' resolution) or a number of pixels, got {mpi_size}")
-    scorer = _load_scorer(aesthetic_model)  # a model that does not fit fails here, before any heavy work
-    job_cache = Path(cache_dir) if cache_dir is not None else default_cache_dir(input_path)
-    cache_root = Path(cache_dir) if cache_dir is not None else cache_mod.cache_root()
+    seconds = {"poses": 0.0, "mpi": 0.0, "render": 0.0, "score": 0.0, "refine": 0.0, "report": 0.0}
+    check_config(config, input_path)
+    budget = MemoryBudget.from_gb(config.resources.memory_gb)
+    cap_bytes = cache_mod.max_cache_bytes(config.cache.max_gb)
+    scorer = _load_scorer(config.scoring.aesthetic_model)  # a model that does not fit fails here, before heavy work
+    job_cache, cache_root = cache_folders(input_path, config.cache)
     staging = _prepare_out_dir(out_dir)
-    say = notify or (lambda line: None)
     finished = False
     try:
         with cache_mod.lease(cache_root, [job_cache]):  # no other job evicts what this one uses
-            doc, images_out = _run(input_path, stages, scorer, images=images, top_k=int(top_k),
-                                   no_synthesis=no_synthesis, device=device, scoring_width=int(scoring_width),
-                                   config=candidates, planes=planes, refine_budget=refine_budget,
-                                   refine_seeds=refine_seeds, cache_dir=job_cache, show_progress=show_progress,
-                                   precheck_coverage=precheck_coverage, viewpoint=viewpoint or ViewpointConfig(),
-                                   decision_config=decision or DecisionConfig(), mpi_size=mpi_size, budget=budget,
-                                   cache_root=cache_root, cap_bytes=cap_bytes, say=say,
-                                   accept_unreliable_poses=accept_unreliable_poses)
-        stages.check_cancel()
+            scene, how = load_scene(input_path, config, context, job_cache, seconds)
+            plan = plan_run(scene, how, scorer, config)
+            if config.no_synthesis:
+                outcome = score_photos(plan, config, context, seconds)
+            else:
+                mpis, mpi_info, estimate = build_scene_mpis(plan, config, context, budget, job_cache, cache_root,
+                                                            cap_bytes, seconds)
+                found = search_candidates(plan, mpis, config, context, seconds)
+                outcome = decide_move(plan, found, mpis, mpi_info, estimate, config, context, seconds)
+                del mpis
+            shown = score_for_report(plan, outcome, scorer, context, seconds)
+            doc, images_out = result_document_of(input_path, plan, outcome, shown, config, budget, seconds)
+        context.check_cancel()
         t0 = time.perf_counter()
-        stages.report("report", 0.0)
-        _write_outputs(staging, doc, images_out, stages, t0, t_start, title or f"Vantage: {input_path.name}",
-                       job_cache)
+        context.report("report", 0.0)
+        _write_outputs(staging, doc, images_out, context, seconds, t0, t_start,
+                       config.title or f"Vantage: {input_path.name}", job_cache)
         _publish(staging, out_dir)
-        stages.report("report", 1.0)
+        context.report("report", 1.0)
+        context.log.info("recommendation: %s, written to %s", doc.get("decision"), out_dir)
         finished = True
         return doc
     finally:
@@ -390,8 +390,9 @@ def run_recommendation(input_path, out_dir, *, images=None, top_k=6, no_synthesi
         with contextlib.suppress(OSError):  # the cap holds again between jobs
             evicted = cache_mod.enforce_cap(cache_root, cap_bytes)
             if evicted.removed and finished:  # (a failed run says only why it failed)
-                say(f"cache: evicted {len(evicted.removed)} least recently used entries "
-                    f"({evicted.freed_bytes / cache_mod.GB:.2f} GB) to stay under {cap_bytes / cache_mod.GB:.1f} GB")
+                context.notify(f"cache: evicted {len(evicted.removed)} least recently used entries "
+                               f"({evicted.freed_bytes / cache_mod.GB:.2f} GB) to stay under "
+                               f"{cap_bytes / cache_mod.GB:.1f} GB")
 
 
 def peak_rss_bytes() -> int:
@@ -416,173 +417,308 @@ def load_photos(scene: Scene, scoring_size: tuple[int, int], max_side: int | Non
     return small, (work if max_side is not None else None)
 
 
-def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthesis, device, scoring_width, config,
-         planes, refine_budget, refine_seeds, cache_dir, show_progress, precheck_coverage, viewpoint, decision_config,
-         mpi_size, budget, cache_root, cap_bytes, say, accept_unreliable_poses=False) -> tuple[dict, dict]:
-    from server.pipeline.aesthetics.viewpoint import ViewpointObjective
-    from server.pipeline.result import candidate_entry, package_versions, result_document
+# ---------------------------------------------------------------- the steps
 
-    # ---- poses
+
+def check_config(config: RecommendConfig, input_path: Path) -> None:
+    """What can be checked before any work: a bad option or a missing input fails here."""
+    if int(config.search.top_k) < 1:
+        raise VantageError(f"--top-k must be at least 1, got {config.search.top_k}")
+    if int(config.scoring.width) < 32:
+        raise VantageError(f"the scoring width must be at least 32 px, got {config.scoring.width}")
+    if not input_path.exists():
+        raise VantageError(f"{input_path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
+                           f"transforms.json) or a folder of photos")
+    mpi_size = config.resources.mpi_size
+    if mpi_size is not None and int(mpi_size) < 0:
+        raise VantageError(f"--mpi-size must be 0 (the photos' resolution) or a number of pixels, got {mpi_size}")
+
+
+def cache_folders(input_path: Path, cache: CacheConfig) -> tuple[Path, Path]:
+    """(this input's cache folder, the cache root whose cap applies): ``cache.dir`` for both, else the user cache."""
+    from server.pipeline import cache as cache_mod
+
+    if cache.dir is not None:
+        return Path(cache.dir), Path(cache.dir)
+    return default_cache_dir(input_path), cache_mod.cache_root()
+
+
+def load_scene(input_path: Path, config: RecommendConfig, context: RunContext, cache_dir: Path,
+               seconds: dict) -> tuple[Scene, str]:
+    """Step 1: the scene with poses and depth bounds (``load_input``)."""
     t0 = time.perf_counter()
-    stages.report("poses", 0.0)
-    scene, how = load_input(input_path, images=images, cache_dir=cache_dir, device=device, show_progress=show_progress,
-                            accept_unreliable_poses=accept_unreliable_poses)
-    stages.seconds["poses"] = time.perf_counter() - t0
-    stages.report("poses", 1.0)
-    stages.check_cancel()
+    context.report("poses", 0.0)
+    scene, how = load_input(input_path, images=config.images, cache_dir=cache_dir, device=config.device,
+                            accept_unreliable_poses=config.poses.accept_unreliable, context=context,
+                            poses=config.poses)
+    seconds["poses"] = time.perf_counter() - t0
+    context.report("poses", 1.0)
+    context.log.info("scene: %d views (%s, %s)", len(scene.views), how, scene.units)
+    context.check_cancel()
+    return scene, how
 
-    ref = reference_camera(scene)
-    sw = int(scoring_width)
-    sh = max(1, int(round(sw * ref.height / ref.width)))
-    score_cam = ref.scaled(sw, sh)
-    config = config or CandidateConfig()
-    near, far = scene_depth_range(scene)
-    basis_poses = np.stack([v.cam_from_world for v in scene.views])
-    objective = ViewpointObjective(scorer.model, viewpoint)
-    subject = scene_subject(scene)
 
-    def framing(poses, cam=score_cam):
-        return frame_subject(subject, cam.K, cam.width, cam.height, poses, objective.config.framing)
+@dataclass
+class Plan:
+    """What the later steps need to know of the scene: its reference camera, the scoring size, the objective and the
+    subject, the photos at the sizes the steps use, and the candidates."""
 
-    def pose_term(poses):  # the subject's framing: pure geometry, the same for a photo and a rendering at one pose
-        return objective.subject_term(framing(poses))
+    scene: Scene
+    how: str
+    ref: object  # the reference camera (``reference_camera``)
+    sw: int  # scoring size
+    sh: int
+    score_cam: object
+    basis_poses: np.ndarray
+    objective: object  # ViewpointObjective
+    subject: object
+    max_side: int  # the MPIs' long side
+    basis_small: list  # the photos at the scoring size
+    basis_work: list | None  # ... at the MPIs' working size (None without synthesis; dropped once the MPIs exist)
+    geometry: CandidateSet
+    versions: dict
+    extent: float
+    min_distance: float
 
-    def score_view(images_):  # the image term of the viewpoint objective, with its spread over test-time shifts
-        s = objective.image_scores(images_)
+    def framing(self, poses, cam=None):
+        cam = cam or self.score_cam
+        return frame_subject(self.subject, cam.K, cam.width, cam.height, poses, self.objective.config.framing)
+
+    def pose_term(self, poses):  # the subject's framing: pure geometry, the same for a photo and a rendering at a pose
+        return self.objective.subject_term(self.framing(poses))
+
+    def score_view(self, images_):  # the image term of the viewpoint objective, with its spread over test-time shifts
+        s = self.objective.image_scores(images_)
         return [Assessment(float(m), rating_from_overall(m), {}, extras={"spread": round(float(sp), 6)})
                 for m, sp in zip(s.mean, s.spread)]
 
-    from server.pipeline.mpi import MPIParams, working_max_side, working_size
 
-    max_side = working_max_side(max(ref.width, ref.height), max(sw, sh),
-                                None if mpi_size is None else int(mpi_size))
-    basis_small, basis_work = load_photos(scene, (sw, sh), None if no_synthesis else max_side)
-    geometry = make_candidates(basis_poses, near, far, config, fov_deg=field_of_view_deg(ref.K, ref.width, ref.height))
+def plan_run(scene: Scene, how: str, scorer, config: RecommendConfig) -> Plan:
+    """Step 2: cameras, sizes, the objective, the subject, the photos and the candidate set."""
+    from server.pipeline.aesthetics.viewpoint import ViewpointObjective
+    from server.pipeline.mpi import working_max_side
+    from server.pipeline.result import package_versions
+
+    ref = reference_camera(scene)
+    sw = int(config.scoring.width)
+    sh = max(1, int(round(sw * ref.height / ref.width)))
+    near, far = scene_depth_range(scene)
+    basis_poses = np.stack([v.cam_from_world for v in scene.views])
+    objective = ViewpointObjective(scorer.model, config.scoring.viewpoint)
+    subject = scene_subject(scene)
+    mpi_size = config.resources.mpi_size
+    max_side = working_max_side(max(ref.width, ref.height), max(sw, sh), None if mpi_size is None else int(mpi_size))
+    basis_small, basis_work = load_photos(scene, (sw, sh), None if config.no_synthesis else max_side)
+    geometry = make_candidates(basis_poses, near, far, config.candidates,
+                               fov_deg=field_of_view_deg(ref.K, ref.width, ref.height))
     versions = package_versions() | {"scorer": {"name": str(getattr(scorer, "name", "")),
                                                 "version": str(getattr(scorer, "version", ""))},
                                      "viewpoint_objective": objective.name}
     extent = capture_extent(basis_poses)
-    min_distance = max(TOP_MIN_DISTANCE * extent, 0.5 * geometry.step if extent == 0 else 0.0)
-    photo_scores: dict = {}  # pool index -> the photo score (full scorer) of what the report shows
+    min_distance = max(config.search.top_min_distance * extent, 0.5 * geometry.step if extent == 0 else 0.0)
+    return Plan(scene, how, ref, sw, sh, ref.scaled(sw, sh), basis_poses, objective, subject, max_side, basis_small,
+                basis_work, geometry, versions, extent, min_distance)
 
-    if no_synthesis:
-        # no renderings: the photos themselves are the candidates, compared with each other (like with like)
-        t0 = time.perf_counter()
-        n = len(basis_poses)
-        pool = Evaluated(basis_poses.copy(), np.ones(n), score_view(basis_small), np.stack(basis_small),
-                         np.array([KIND_BASIS] * n), -np.ones((n, 2), int), np.zeros(n), np.zeros(n),
-                         term=pose_term(basis_poses))
-        stages.seconds["score"] += time.perf_counter() - t0
-        top = top_indices(pool, top_k, min_distance, TOP_MIN_ANGLE_DEG)
-        best = kept = top[0]
-        stats = {i: (float(pool.overall[i]), float(pool.assessments[i].extras["spread"])) for i in top}
-        samples: dict = {}
-        reliability: dict = {}
-        verdict = Decision(KEEP_PHOTO, 0.0, 0.0, 0.0)
-        best_rgb = kept_rgb = scene.load_image(best)
-        n_rendered, n_skipped, refine_gain, grid_best, mpi_info = 0, 0, 0.0, best, None
-        estimate = None
-        n_geometry = 0
-    else:
-        # ---- MPIs
-        from server.pipeline.mpi import build_mpis
-        from server.pipeline.render import DEFAULT_NUM_MPIS, render_views
 
-        t0 = time.perf_counter()
-        stages.report("mpi", 0.0)
-        bar = _bar(len(scene.views), "mpi", show_progress)
-        def mpi_progress(fraction: float) -> None:
-            stages.report("mpi", fraction)
-            bar.update(max(0, int(round(fraction * len(scene.views))) - bar.n))
-            stages.check_cancel()
+@dataclass
+class Outcome:
+    """What the search and the decision found: the evaluated pool, the top-k, the best move, the kept captured pose
+    and the verdict, with what the result document reports about them."""
 
-        # every input's MPIs go to the (size-capped) cache, never into the user's own folders
-        mpi_cache = Path(cache_dir) / "mpi"
-        params = MPIParams(planes=int(planes), max_side=max_side)
-        estimate = _estimate(scene, ref, params, geometry, refine_budget, (sw, sh), budget, mpi_cache)
-        say(estimate["line"])
-        if estimate["estimate"]["memory_gb"] > budget.gb:
-            say(f"memory: the estimate is above the budget of {budget.gb:.1f} GB (--memory-gb): the MPIs held in memory "
-                f"are already at their minimum; a smaller --mpi-size or fewer photos would fit")
-        room = _make_room(cache_root, cap_bytes, 0 if estimate["job"]["mpis_cached"] else estimate["cache_bytes"], say)
-        mpis = build_mpis(scene, planes=planes, device=device, cache_dir=mpi_cache, progress=mpi_progress,
-                          params=params, images=basis_work, keep=None)
-        del basis_work  # the MPIs are built: the working-size photos are not needed again
-        bar.close()
-        mpis.set_memory_budget(budget.mpi_cache_bytes(mpis.nbytes(0), DEFAULT_NUM_MPIS))
-        stages.seconds["mpi"] = time.perf_counter() - t0
-        stages.report("mpi", 1.0)
-        w_mpi, h_mpi = mpis.size(0)
-        mpi_info = {"planes": mpis.planes, "from_cache": bool(mpis.from_cache), "key": mpis.key[:20],
-                    "width": w_mpi, "height": h_mpi, "max_side": max_side, "cache_over_cap": room}
+    pool: Evaluated
+    geometry: CandidateSet  # the candidates as searched (with the captured poses, when synthesised)
+    n_geometry: int  # candidates before refinement (0 without synthesis: every candidate is a view)
+    top: list
+    best: int
+    kept: int
+    stats: dict  # pool index -> (mean, spread) of the viewpoint objective
+    samples: dict  # pool index -> its jitter samples
+    reliability: dict
+    verdict: Decision
+    best_rgb: np.ndarray
+    kept_rgb: np.ndarray
+    n_rendered: int = 0
+    n_skipped: int = 0
+    refine_gain: float = 0.0
+    grid_best: int = 0
+    mpi_info: dict | None = None
+    estimate: dict | None = None
 
-        def render(poses):  # the renderer fills the few uncovered pixels itself (push-pull), coverage reports them
-            r = render_views(mpis, score_cam.K, poses, sw, sh, device=device)
-            return r.rgb, r.coverage
 
-        lw = min(sw, PRECHECK_WIDTH)
-        lh = max(1, int(round(lw * ref.height / ref.width)))
-        low_K = ref.scaled(lw, lh).K
-
-        def precheck(poses):  # coverage is geometry: a small rendering measures it for ~5% of the cost
-            return render_views(mpis, low_K, poses, lw, lh, device=device).coverage.reshape(len(poses), -1).mean(1)
-
-        geometry = with_captured(geometry, basis_poses)  # the captured poses, rendered like any other candidate
-        n_geometry = len(geometry)
-        evaluator = Evaluator(render, score_view, batch_size=16, progress=stages.report, cancel=stages._cancel,
-                              precheck=precheck if precheck_coverage else None, size=(sw, sh), pose_term=pose_term)
-        bar = _bar(len(geometry), "render+score", show_progress)
-        try:
-            found = search(geometry, evaluator, top_k=top_k, refine_seeds=refine_seeds, refine_budget=refine_budget,
-                           bar=bar, refine_bar=lambda: (bar.close(), _bar(refine_budget, "refine", show_progress))[1],
-                           min_distance=min_distance, min_angle_deg=TOP_MIN_ANGLE_DEG)
-        finally:
-            bar.close()
-        stages.seconds["render"] += evaluator.seconds.get("render", 0.0)
-        stages.seconds["score"] += evaluator.seconds.get("score", 0.0)
-        stages.seconds["refine"] += evaluator.seconds.get("refine", 0.0)
-        pool, grid_best = found.pool, found.grid_best
-        refine_gain = found.refine_gain
-        n_rendered, n_skipped = evaluator.renders, evaluator.skipped
-
-        # ---- the decision: reliable finalists scored again under jitter, the best move against the best captured pose
-        t0 = time.perf_counter()
-        captured = np.nonzero((pool.kind == KIND_BASIS) & pool.rendered)[0]
-        captured = captured[np.argsort(-pool.overall[captured], kind="stable")][:FINALIST_CAPTURED]
-        moves, reliability = _reliable_moves(pool, mpis, ref, captured, top_k, min_distance, device)
-        finalists = moves + [int(i) for i in captured]
-        samples = _jittered(finalists, pool, mpis, ref, sw, sh, objective, decision_config, device)
-        stats = {i: (float(v.mean()), float(v.std(ddof=1))) for i, v in samples.items()}
-        stages.seconds["decide"] = time.perf_counter() - t0
-        reliable = [i for i in moves if reliability[i]["reliable"]]
-        top = sorted(reliable, key=lambda i: -stats[i][0]) or sorted(moves, key=lambda i: -stats[i][0])
-        best = top[0]
-        if len(captured):
-            kept = max((int(i) for i in captured), key=lambda i: stats[i][0])
-            verdict = decide(samples[best], samples[kept], decision_config)
-            if not reliable:  # nothing the renderer can show faithfully is worth walking to
-                verdict = Decision(KEEP_PHOTO, verdict.gain, verdict.sigma, verdict.threshold, unreliable=True)
-        else:  # no captured pose rendered in full (cannot happen with own-pose coverage ~1; kept for safety)
-            kept, verdict = best, Decision(MOVE, 0.0, 0.0, 0.0)
-        t0 = time.perf_counter()
-        shown_cam = ref.scaled(*working_size(ref.width, ref.height, max_side))  # above the MPIs' size adds no detail
-        full = render_views(mpis, shown_cam.K, pool.cam_from_world[[best, kept]], shown_cam.width, shown_cam.height,
-                            device=device).rgb
-        best_rgb, kept_rgb = full[0], full[1]
-        stages.seconds["render"] += time.perf_counter() - t0
-        mpi_info["memory"] = mpis.memory_stats()
-        del mpis
-
-    # ---- photo scores for the report (the full scorer: quality included), never for the decision
+def score_photos(plan: Plan, config: RecommendConfig, context: RunContext, seconds: dict) -> Outcome:
+    """Step 3 without synthesis: the photos themselves are the candidates, compared with each other (like with
+    like); the best one is kept."""
     t0 = time.perf_counter()
-    kept_view = _view_index(pool, kept, n_geometry, scene)
-    shown = list(dict.fromkeys(top + [kept]))
-    *rendered_scores, photo_assessment = scorer.score([pool.thumbs[i] for i in shown] + [basis_small[kept_view]])
-    photo_scores.update(zip(shown, rendered_scores))
-    stages.seconds["score"] += time.perf_counter() - t0
+    context.report("score", 0.0)
+    n = len(plan.basis_poses)
+    pool = Evaluated(plan.basis_poses.copy(), np.ones(n), plan.score_view(plan.basis_small), np.stack(plan.basis_small),
+                     np.array([KIND_BASIS] * n), -np.ones((n, 2), int), np.zeros(n), np.zeros(n),
+                     term=plan.pose_term(plan.basis_poses))
+    seconds["score"] += time.perf_counter() - t0
+    top = top_indices(pool, int(config.search.top_k), plan.min_distance, config.search.top_min_angle_deg)
+    best = top[0]
+    stats = {i: (float(pool.overall[i]), float(pool.assessments[i].extras["spread"])) for i in top}
+    rgb = plan.scene.load_image(best)
+    return Outcome(pool, plan.geometry, 0, top, best, best, stats, {}, {}, Decision(KEEP_PHOTO, 0.0, 0.0, 0.0), rgb,
+                   rgb, grid_best=best)
 
-    frame_entries = framing(pool.cam_from_world[shown])
-    framed = {i: frame_entries.entry(j) for j, i in enumerate(shown)}
+
+def build_scene_mpis(plan: Plan, config: RecommendConfig, context: RunContext, budget, job_cache: Path,
+                     cache_root: Path, cap_bytes: int, seconds: dict):
+    """Step 3: the cost estimate, room in the cache, and one MPI per view (``mpi.build_mpis``, cached).
+    -> (mpis, what result.json says of them, the estimate)."""
+    from server.pipeline.mpi import build_mpis
+    from server.pipeline.render import DEFAULT_NUM_MPIS
+
+    scene = plan.scene
+    t0 = time.perf_counter()
+    context.report("mpi", 0.0)
+
+    def mpi_progress(fraction: float) -> None:
+        context.report("mpi", fraction)
+        context.check_cancel()
+
+    # every input's MPIs go to the (size-capped) cache, never into the user's own folders
+    mpi_cache = Path(job_cache) / "mpi"
+    params = dataclasses.replace(config.mpi, planes=int(config.mpi.planes), max_side=plan.max_side)
+    estimate = _estimate(scene, plan.ref, params, plan.geometry, config.search.refine_budget, (plan.sw, plan.sh),
+                         budget, mpi_cache)
+    context.notify(estimate["line"])
+    if estimate["estimate"]["memory_gb"] > budget.gb:
+        context.notify(f"memory: the estimate is above the budget of {budget.gb:.1f} GB (--memory-gb): the MPIs held "
+                       f"in memory are already at their minimum; a smaller --mpi-size or fewer photos would fit")
+    room = _make_room(cache_root, cap_bytes, 0 if estimate["job"]["mpis_cached"] else estimate["cache_bytes"],
+                      context.notify)
+    mpis = build_mpis(scene, device=config.device, cache_dir=mpi_cache, progress=mpi_progress, params=params,
+                      images=plan.basis_work, keep=None)
+    plan.basis_work = None  # the MPIs are built: the working-size photos are not needed again
+    mpis.set_memory_budget(budget.mpi_cache_bytes(mpis.nbytes(0), DEFAULT_NUM_MPIS))
+    seconds["mpi"] = time.perf_counter() - t0
+    context.report("mpi", 1.0)
+    w_mpi, h_mpi = mpis.size(0)
+    context.log.info("mpis: %d x %d planes at %dx%d (%s)", len(mpis), mpis.planes, w_mpi, h_mpi,
+                     "cached" if mpis.from_cache else "built")
+    mpi_info = {"planes": mpis.planes, "from_cache": bool(mpis.from_cache), "key": mpis.key[:20],
+                "width": w_mpi, "height": h_mpi, "max_side": plan.max_side, "cache_over_cap": room}
+    context.check_cancel()
+    return mpis, mpi_info, estimate
+
+
+@dataclass
+class Found:
+    """The search's result: the pool of evaluated candidates and how it was found."""
+
+    pool: Evaluated
+    geometry: CandidateSet  # with the captured poses
+    grid_best: int
+    refine_gain: float
+    n_rendered: int
+    n_skipped: int
+
+
+def search_candidates(plan: Plan, mpis, config: RecommendConfig, context: RunContext, seconds: dict) -> Found:
+    """Step 4: every candidate (the captured poses among them) rendered and scored, then refined around the best
+    (``search.search``)."""
+    from server.pipeline.render import render_views
+
+    ref, sw, sh, device = plan.ref, plan.sw, plan.sh, config.device
+    score_cam = plan.score_cam
+
+    def render(poses):  # the renderer fills the few uncovered pixels itself (push-pull), coverage reports them
+        r = render_views(mpis, score_cam.K, poses, sw, sh, device=device)
+        return r.rgb, r.coverage
+
+    lw = min(sw, config.search.precheck_width)
+    lh = max(1, int(round(lw * ref.height / ref.width)))
+    low_K = ref.scaled(lw, lh).K
+
+    def precheck(poses):  # coverage is geometry: a small rendering measures it for ~5% of the cost
+        return render_views(mpis, low_K, poses, lw, lh, device=device).coverage.reshape(len(poses), -1).mean(1)
+
+    geometry = with_captured(plan.geometry, plan.basis_poses)  # the captured poses, rendered like any other candidate
+    evaluator = Evaluator(render, plan.score_view, batch_size=config.search.batch_size, progress=context.report,
+                          cancel=context.cancelled, precheck=precheck if config.search.precheck_coverage else None,
+                          size=(sw, sh), pose_term=plan.pose_term)
+    found = search(geometry, evaluator, top_k=int(config.search.top_k), refine_seeds=config.search.refine_seeds,
+                   refine_budget=config.search.refine_budget, min_distance=plan.min_distance,
+                   min_angle_deg=config.search.top_min_angle_deg)
+    seconds["render"] += evaluator.seconds.get("render", 0.0)
+    seconds["score"] += evaluator.seconds.get("score", 0.0)
+    seconds["refine"] += evaluator.seconds.get("refine", 0.0)
+    context.log.info("search: %d candidates, %d rendered, %d pre-checked out, refinement gain %+.4f",
+                     len(found.pool), evaluator.renders, evaluator.skipped, found.refine_gain)
+    context.check_cancel()
+    return Found(found.pool, geometry, found.grid_best, found.refine_gain, evaluator.renders, evaluator.skipped)
+
+
+def decide_move(plan: Plan, found: Found, mpis, mpi_info: dict, estimate: dict, config: RecommendConfig,
+                context: RunContext, seconds: dict) -> Outcome:
+    """Step 5: reliable finalists scored again under jitter, the best move against the best captured pose
+    (``decision.decide``), and the two shown renderings."""
+    from server.pipeline.mpi import working_size
+    from server.pipeline.render import render_views
+
+    pool, ref, scoring = found.pool, plan.ref, config.scoring
+    t0 = time.perf_counter()
+    context.report("score", 0.0)
+    captured = np.nonzero((pool.kind == KIND_BASIS) & pool.rendered)[0]
+    captured = captured[np.argsort(-pool.overall[captured], kind="stable")][:scoring.finalist_captured]
+    top_k = int(config.search.top_k)
+    moves, reliability = _reliable_moves(pool, mpis, ref, captured, top_k, plan.min_distance, config)
+    finalists = moves + [int(i) for i in captured]
+    context.report("score", 0.25)
+    samples = _jittered(finalists, pool, mpis, ref, plan.sw, plan.sh, plan.objective, scoring.decision, config.device)
+    stats = {i: (float(v.mean()), float(v.std(ddof=1))) for i, v in samples.items()}
+    seconds["decide"] = time.perf_counter() - t0
+    reliable = [i for i in moves if reliability[i]["reliable"]]
+    top = sorted(reliable, key=lambda i: -stats[i][0]) or sorted(moves, key=lambda i: -stats[i][0])
+    best = top[0]
+    if len(captured):
+        kept = max((int(i) for i in captured), key=lambda i: stats[i][0])
+        verdict = decide(samples[best], samples[kept], scoring.decision)
+        if not reliable:  # nothing the renderer can show faithfully is worth walking to
+            verdict = Decision(KEEP_PHOTO, verdict.gain, verdict.sigma, verdict.threshold, unreliable=True)
+    else:  # no captured pose rendered in full (cannot happen with own-pose coverage ~1; kept for safety)
+        kept, verdict = best, Decision(MOVE, 0.0, 0.0, 0.0)
+    context.report("score", 0.75)
+    t0 = time.perf_counter()
+    shown_cam = ref.scaled(*working_size(ref.width, ref.height, plan.max_side))  # above the MPIs' size: no detail
+    full = render_views(mpis, shown_cam.K, pool.cam_from_world[[best, kept]], shown_cam.width, shown_cam.height,
+                        device=config.device).rgb
+    seconds["render"] += time.perf_counter() - t0
+    mpi_info["memory"] = mpis.memory_stats()
+    context.log.info("decision: %s (gain %+.4f, threshold %.4f)", verdict.decision, verdict.gain, verdict.threshold)
+    return Outcome(pool, found.geometry, len(found.geometry), top, best, kept, stats, samples, reliability, verdict,
+                   full[0], full[1], found.n_rendered, found.n_skipped, found.refine_gain, found.grid_best, mpi_info,
+                   estimate)
+
+
+def score_for_report(plan: Plan, outcome: Outcome, scorer, context: RunContext, seconds: dict) -> dict:
+    """Step 6: the photo scores (the full scorer, quality included) of what the report shows, never for the
+    decision. -> {"kept_view", "shown", "photo_scores": pool index -> Assessment, "photo": the kept photo's}."""
+    t0 = time.perf_counter()
+    pool, kept = outcome.pool, outcome.kept
+    kept_view = _view_index(pool, kept, outcome.n_geometry, plan.scene)
+    shown = list(dict.fromkeys(outcome.top + [kept]))
+    *rendered_scores, photo_assessment = scorer.score([pool.thumbs[i] for i in shown] + [plan.basis_small[kept_view]])
+    seconds["score"] += time.perf_counter() - t0
+    context.report("score", 1.0)
+    return {"kept_view": kept_view, "shown": shown, "photo_scores": dict(zip(shown, rendered_scores)),
+            "photo": photo_assessment}
+
+
+def result_document_of(input_path: Path, plan: Plan, outcome: Outcome, shown: dict, config: RecommendConfig,
+                       budget, seconds: dict) -> tuple[dict, dict]:
+    """Step 7: the ``result.json`` document (``vantage.result/1``) and what the images and the report need."""
+    from server.pipeline.result import candidate_entry, result_document
+
+    scene, pool, ref = plan.scene, outcome.pool, plan.ref
+    best, kept, top = outcome.best, outcome.kept, outcome.top
+    stats, samples, reliability, verdict = outcome.stats, outcome.samples, outcome.reliability, outcome.verdict
+    kept_view, photo_scores, photo_assessment = shown["kept_view"], shown["photo_scores"], shown["photo"]
+    n_geometry, geometry = outcome.n_geometry, outcome.geometry
+    frame_entries = plan.framing(pool.cam_from_world[shown["shown"]])
+    framed = {i: frame_entries.entry(j) for j, i in enumerate(shown["shown"])}
 
     def viewpoint_doc(i: int) -> dict:
         mean, spread = stats.get(i, (float(pool.overall[i]), 0.0))
@@ -619,7 +755,8 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
     target.update({k: target_src[k] for k in ("cam_from_world", "K", "width", "height", "ar_world_from_cam")
                    if k in target_src})
     because = why(verdict, best_doc["attributes"], photo_scores[kept].attributes, framed.get(best), framed.get(kept),
-                  photo_label, _offset_text(pool.cam_from_world[kept], pool.cam_from_world[best], scene.units, extent))
+                  photo_label, _offset_text(pool.cam_from_world[kept], pool.cam_from_world[best], scene.units,
+                                            plan.extent))
     cand_docs = [candidate_entry(pool.cam_from_world[i], pool.overall[i], pool.coverage[i], pool.valid[i],
                                  None if pool.cell[i][0] < 0 else pool.cell[i], kind=str(pool.kind[i]),
                                  yaw_deg=round(float(pool.yaw_deg[i]), 4), pitch_deg=round(float(pool.pitch_deg[i]), 4),
@@ -627,38 +764,41 @@ def _run(input_path: Path, stages: _Stages, scorer, *, images, top_k, no_synthes
                                  rendered=pool.assessments[i] is not None,
                                  subject_term=None if pool.term is None else round(float(pool.term[i]), 6))
                  for i in range(len(pool))]
-    grid_best_score = float(pool.overall[grid_best])
+    grid_best_score = float(pool.overall[outcome.grid_best])
     best_basis = basis_entry(kept_doc["name"], photo_assessment, index=kept_view,
                              rendering_overall=round(float(photo_scores[kept].overall), 6))
+    no_synthesis = config.no_synthesis
+    estimate = outcome.estimate
     summary_doc = {
-        "input": str(input_path), "how": how, "scene": summary(scene), "views": len(scene.views),
+        "input": str(input_path), "how": plan.how, "scene": summary(scene), "views": len(scene.views),
         "units": scene.units, "no_synthesis": bool(no_synthesis),
-        "candidates": int(len(pool)), "candidates_rendered": int(n_rendered),
-        "coverage_prechecked_invalid": int(n_skipped), "valid_candidates": int(pool.valid.sum()),
+        "candidates": int(len(pool)), "candidates_rendered": int(outcome.n_rendered),
+        "coverage_prechecked_invalid": int(outcome.n_skipped), "valid_candidates": int(pool.valid.sum()),
         "captured_candidates": int((pool.kind == KIND_BASIS).sum()),
         "offsets_deg": geometry.extra.get("offsets_deg"),
         "refine_renders": int(len(pool) - n_geometry) if not no_synthesis else 0,
-        "refine_gain": round(float(refine_gain), 6), "grid_best_overall": round(grid_best_score, 6),
-        "min_coverage": MIN_COVERAGE, "scoring": {"width": sw, "height": sh},
-        "objective": "viewpoint", "diversity": {"min_distance": round(min_distance, 6), "min_angle_deg": TOP_MIN_ANGLE_DEG},
+        "refine_gain": round(float(outcome.refine_gain), 6), "grid_best_overall": round(grid_best_score, 6),
+        "min_coverage": MIN_COVERAGE, "scoring": {"width": plan.sw, "height": plan.sh},
+        "objective": "viewpoint", "diversity": {"min_distance": round(plan.min_distance, 6),
+                                                "min_angle_deg": config.search.top_min_angle_deg},
         "mean_cam_from_world": np.round(geometry.mean_cam_from_world, 9).tolist(),
         "grid": {"x": np.round(geometry.grid_x, 6).tolist(), "y": np.round(geometry.grid_y, 6).tolist(),
                  "step": round(geometry.step, 6)},
         "arc": {"angles_deg": np.round(geometry.arc_angles_deg, 4).tolist(),
                 "heights": np.round(geometry.arc_heights, 6).tolist(), "focus_depth": round(geometry.focus_depth, 6),
                 "subject_world": np.round(geometry.subject_world, 6).tolist()},
-        "mpi": mpi_info,
+        "mpi": outcome.mpi_info,
         "cost": {"estimate": estimate["estimate"] if estimate else None,
                  "memory_budget_gb": round(budget.gb, 2)},
     }
     extra = {"decision": verdict.decision, "best_captured": kept_doc, "target": target, "why": because,
-             "subject": subject.to_json()}
+             "subject": plan.subject.to_json()}
     if verdict.decision == KEEP_PHOTO:
         extra["keep"] = kept_doc
-    doc = result_document(best_doc, top_docs, cand_docs, best_basis, dict(stages.seconds), versions,
+    doc = result_document(best_doc, top_docs, cand_docs, best_basis, dict(seconds), plan.versions,
                           **extra, summary=summary_doc)
-    images_out = {"best": best_rgb, "best_basis": scene.load_image(kept_view), "kept_render": kept_rgb, "pool": pool,
-                  "geometry": geometry, "basis_poses": basis_poses, "top": top, "best_index": best,
+    images_out = {"best": outcome.best_rgb, "best_basis": scene.load_image(kept_view), "kept_render": outcome.kept_rgb,
+                  "pool": pool, "geometry": geometry, "basis_poses": plan.basis_poses, "top": top, "best_index": best,
                   "scene_summary": summary(scene)}
     return doc, images_out
 
@@ -687,21 +827,22 @@ def _view_index(pool: Evaluated, i: int, n_geometry: int, scene: Scene) -> int:
 
 
 def _reliable_moves(pool: Evaluated, mpis, ref, captured: np.ndarray, top_k: int, min_distance: float,
-                    device) -> tuple[list[int], dict[int, dict]]:
+                    config: RecommendConfig) -> tuple[list[int], dict[int, dict]]:
     """Up to ``top_k`` diverse moves that the renderer shows faithfully, best first by the first pass, with every
     checked candidate's reliability. A move is reliable when the MPIs its rendering blends agree
-    (``render.mpi_disagreement``) within ``RELIABILITY_FACTOR`` times their agreement at the best captured pose: a
-    ghosted or smeared rendering can score well and still show nothing a camera would see there."""
+    (``render.mpi_disagreement``) within ``scoring.reliability_factor`` times their agreement at the best captured
+    pose: a ghosted or smeared rendering can score well and still show nothing a camera would see there."""
     from server.pipeline.render import mpi_disagreement
 
-    checked = top_indices(pool, RELIABILITY_CANDIDATES * top_k, min_distance, TOP_MIN_ANGLE_DEG,
+    scoring = config.scoring
+    checked = top_indices(pool, scoring.reliability_candidates * top_k, min_distance, config.search.top_min_angle_deg,
                           among=pool.kind != KIND_BASIS)
-    w = RELIABILITY_WIDTH
+    w = scoring.reliability_width
     cam = ref.scaled(w, max(1, int(round(w * ref.height / ref.width))))
     reference = [int(captured[0])] if len(captured) else []
     values = mpi_disagreement(mpis, cam.K, pool.cam_from_world[checked + reference], cam.width, cam.height)
-    limit = RELIABILITY_FACTOR * float(values[-1]) if reference and np.isfinite(values[-1]) else np.inf
-    limit = max(limit, RELIABILITY_FLOOR)
+    limit = scoring.reliability_factor * float(values[-1]) if reference and np.isfinite(values[-1]) else np.inf
+    limit = max(limit, scoring.reliability_floor)
     info = {int(i): {"disagreement": round(float(v), 3), "limit": round(float(limit), 3),
                      "reliable": bool(np.isfinite(v) and v <= limit)} for i, v in zip(checked, values)}
     reliable = [i for i in checked if info[i]["reliable"]][:top_k]
@@ -835,8 +976,9 @@ def _estimate(scene: Scene, ref, params, geometry, refine_budget: int, scoring: 
             "cache_bytes": int(est.cache_gb * 2 ** 30)}
 
 
-def _write_outputs(staging: Path, doc: dict, data: dict, stages: _Stages, t0: float, t_start: float, title: str,
-                   job_cache: Path | None = None) -> None:
+def _write_outputs(staging: Path, doc: dict, data: dict, context: RunContext, seconds: dict, t0: float,
+                   t_start: float, title: str, job_cache: Path | None = None) -> None:
+    """Step 8: heat-map, contact sheet, best view, report and result.json, into the staging folder."""
     from server.pipeline.heatmap import contact_sheet, heatmap_image, write_png
     from server.pipeline.report import render_report
     from server.pipeline.result import write_json_atomic
@@ -851,21 +993,21 @@ def _write_outputs(staging: Path, doc: dict, data: dict, stages: _Stages, t0: fl
     write_png(staging / "heatmap.png", heat)
     write_png(staging / "top.png", sheet)
     write_png(staging / "best.png", data["best"])
-    stages.report("report", 0.5)
-    stages.seconds["report"] = time.perf_counter() - t0
-    doc["timings"] = {k: round(float(v), 3) for k, v in stages.seconds.items()}
+    context.report("report", 0.5)
+    seconds["report"] = time.perf_counter() - t0
+    doc["timings"] = {k: round(float(v), 3) for k, v in seconds.items()}
     doc["summary"]["total_seconds"] = round(time.perf_counter() - t_start, 3)
     html = render_report(doc, heatmap=heat, best=data["best"], best_basis=data["best_basis"], top=sheet, title=title,
                          scene_summary=data["scene_summary"], kept_render=data["kept_render"])
     (staging / "report.html").write_text(html, encoding="utf-8")
-    stages.seconds["report"] = time.perf_counter() - t0
-    doc["timings"]["report"] = round(stages.seconds["report"], 3)
+    seconds["report"] = time.perf_counter() - t0
+    doc["timings"]["report"] = round(seconds["report"], 3)
     doc["summary"]["total_seconds"] = round(time.perf_counter() - t_start, 3)
     from server.pipeline.cache import folder_bytes
 
     cost = doc["summary"].setdefault("cost", {})
     cost["actual"] = {"seconds": doc["summary"]["total_seconds"],
-                      "seconds_after_poses": round(doc["summary"]["total_seconds"] - stages.seconds["poses"], 3),
+                      "seconds_after_poses": round(doc["summary"]["total_seconds"] - seconds["poses"], 3),
                       "peak_rss_gb": round(peak_rss_bytes() / 2 ** 30, 2),
                       "cache_gb": round(folder_bytes(job_cache) / 2 ** 30, 4) if job_cache is not None else None}
     write_json_atomic(staging / "result.json", doc)

@@ -16,6 +16,7 @@ import numpy as np
 
 from server.errors import VantageError
 from server.pipeline.candidates import KIND_BASIS, KIND_REFINE, CandidateSet, moved, turned
+from server.pipeline.config import SearchConfig  # (the defaults below are the configuration tree's)
 from server.pipeline.geometry import camera_center, rotation_error_deg
 
 MIN_COVERAGE = 0.97
@@ -194,7 +195,7 @@ class _Seed:
 
 
 def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: np.ndarray, step: float,
-           step_deg: float, rounds: int = 3, budget: int = 48, bar=None) -> Evaluated:
+           step_deg: float, rounds: int = 3, budget: int = SearchConfig.refine_budget, bar=None) -> Evaluated:
     """Local pattern search around ``pool[seeds]``: each round tries +-step along two world axes (the mean camera's x
     and y) and +-step_deg of yaw and pitch at every seed, moves a seed to its best valid improving neighbour, and halves
     its steps where none improves. At most ``budget`` extra renders; returns what it rendered (kind "refine")."""
@@ -257,8 +258,9 @@ class SearchResult:
         return len(self.pool) - self.n_candidates
 
 
-def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = 6, refine_seeds: int = 3,
-           refine_rounds: int = 3, refine_budget: int = 48, refine_step_deg: float | None = None,
+def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = SearchConfig.top_k,
+           refine_seeds: int = SearchConfig.refine_seeds, refine_rounds: int = 3,
+           refine_budget: int = SearchConfig.refine_budget, refine_step_deg: float | None = None,
            bar=None, refine_bar=None, min_distance: float | None = None, min_angle_deg: float = 2.5) -> SearchResult:
     """Render + score every candidate, refine around the best ``refine_seeds`` distinct ones, pick the top-k.
 

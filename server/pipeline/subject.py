@@ -59,7 +59,7 @@ class Subject:
         return out
 
 
-@dataclass
+@dataclass(frozen=True)
 class FramingConfig:
     """When a candidate cuts the subject, and how much the subject's placement counts in the viewpoint objective."""
 

@@ -30,7 +30,7 @@ import numpy as np
 from server.pipeline.subject import Framing, FramingConfig
 
 
-@dataclass
+@dataclass(frozen=True)
 class ViewpointConfig:
     """The viewpoint objective's settings (see the module docstring)."""
 
