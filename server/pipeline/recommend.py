@@ -37,7 +37,8 @@ from server.errors import SceneError, VantageError
 from server.pipeline import sfm_quality
 from server.pipeline.aesthetics import Assessment, rating_from_overall
 from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, CandidateSet, capture_extent,
-                                        field_of_view_deg, focus_depth, make_candidates, with_captured)
+                                        field_of_view_deg, focus_depth, make_candidates, reach_ratio, render_reach,
+                                        with_captured)
 from server.pipeline.config import CacheConfig, PosesConfig, RecommendConfig, ScoringConfig, SearchConfig
 from server.pipeline.context import ProgressBar, RunContext
 from server.pipeline.decision import KEEP_PHOTO, MOVE, Decision, DecisionConfig, decide, why
@@ -539,6 +540,8 @@ class Outcome:
     kept_rgb: np.ndarray
     n_rendered: int = 0
     n_skipped: int = 0
+    n_beyond: int = 0  # candidates beyond the renderer's reach (not rendered in full)
+    reach: np.ndarray | None = None  # per captured camera: how far from it its MPI renders faithfully
     refine_gain: float = 0.0
     grid_best: int = 0
     mpi_info: dict | None = None
@@ -614,15 +617,22 @@ class Found:
     refine_gain: float
     n_rendered: int
     n_skipped: int
+    n_beyond: int
+    reach: np.ndarray | None
 
 
 def search_candidates(plan: Plan, mpis, config: RecommendConfig, context: RunContext, seconds: dict) -> Found:
-    """Step 4: every candidate (the captured poses among them) rendered and scored, then refined around the best
-    (``search.search``)."""
+    """Step 4: every candidate (the captured poses among them) within the renderer's reach rendered and scored, then
+    refined around the best (``search.search``)."""
     from server.pipeline.render import render_views
 
-    ref, sw, sh, device = plan.ref, plan.sw, plan.sh, config.device
+    ref, sw, sh, device, scene = plan.ref, plan.sw, plan.sh, config.device, plan.scene
     score_cam = plan.score_cam
+    reach = None  # per captured camera: how far from it its MPI renders faithfully (LLFF's bound)
+    if config.candidates.reach is not None:
+        focal = [v.camera.K[0, 0] * mpis.size(i)[0] / v.camera.width for i, v in enumerate(scene.views)]
+        near_depths = [scene.view_bounds(i).near for i in range(len(scene.views))]
+        reach = float(config.candidates.reach) * render_reach(np.array(near_depths), np.array(focal), mpis.planes)
 
     def render(poses):  # the renderer fills the few uncovered pixels itself (push-pull), coverage reports them
         r = render_views(mpis, score_cam.K, poses, sw, sh, device=device)
@@ -638,17 +648,20 @@ def search_candidates(plan: Plan, mpis, config: RecommendConfig, context: RunCon
     geometry = with_captured(plan.geometry, plan.basis_poses)  # the captured poses, rendered like any other candidate
     evaluator = Evaluator(render, plan.score_view, batch_size=config.search.batch_size, progress=context.report,
                           cancel=context.cancelled, precheck=precheck if config.search.precheck_coverage else None,
-                          size=(sw, sh), pose_term=plan.pose_term)
+                          size=(sw, sh), pose_term=plan.pose_term,
+                          reach=None if reach is None else (lambda poses: reach_ratio(poses, plan.basis_poses, reach)))
     found = search(geometry, evaluator, top_k=int(config.search.top_k), refine_seeds=config.search.refine_seeds,
                    refine_budget=config.search.refine_budget, min_distance=plan.min_distance,
-                   min_angle_deg=config.search.top_min_angle_deg)
+                   min_angle_deg=config.search.top_min_angle_deg,
+                   refine_step=None if reach is None else min(geometry.step / 2, 0.5 * float(np.median(reach))))
     seconds["render"] += evaluator.seconds.get("render", 0.0)
     seconds["score"] += evaluator.seconds.get("score", 0.0)
     seconds["refine"] += evaluator.seconds.get("refine", 0.0)
-    context.log.info("search: %d candidates, %d rendered, %d pre-checked out, refinement gain %+.4f",
-                     len(found.pool), evaluator.renders, evaluator.skipped, found.refine_gain)
+    context.log.info("search: %d candidates, %d rendered, %d pre-checked out, %d beyond reach, refinement gain %+.4f",
+                     len(found.pool), evaluator.renders, evaluator.skipped, evaluator.beyond_reach, found.refine_gain)
     context.check_cancel()
-    return Found(found.pool, geometry, found.grid_best, found.refine_gain, evaluator.renders, evaluator.skipped)
+    return Found(found.pool, geometry, found.grid_best, found.refine_gain, evaluator.renders, evaluator.skipped,
+                 evaluator.beyond_reach, reach)
 
 
 def decide_move(plan: Plan, found: Found, mpis, mpi_info: dict, estimate: dict, config: RecommendConfig,
@@ -672,13 +685,18 @@ def decide_move(plan: Plan, found: Found, mpis, mpi_info: dict, estimate: dict, 
     seconds["decide"] = time.perf_counter() - t0
     reliable = [i for i in moves if reliability[i]["reliable"]]
     top = sorted(reliable, key=lambda i: -stats[i][0]) or sorted(moves, key=lambda i: -stats[i][0])
-    best = top[0]
-    if len(captured):
+    if len(captured) and not top:  # no move within the renderer's reach: the best captured pose is the answer
+        kept = max((int(i) for i in captured), key=lambda i: stats[i][0])
+        best, top = kept, [kept]
+        verdict = Decision(KEEP_PHOTO, 0.0, 0.0, 0.0, out_of_reach=True)
+    elif len(captured):
+        best = top[0]
         kept = max((int(i) for i in captured), key=lambda i: stats[i][0])
         verdict = decide(samples[best], samples[kept], scoring.decision)
         if not reliable:  # nothing the renderer can show faithfully is worth walking to
             verdict = Decision(KEEP_PHOTO, verdict.gain, verdict.sigma, verdict.threshold, unreliable=True)
     else:  # no captured pose rendered in full (cannot happen with own-pose coverage ~1; kept for safety)
+        best = top[0]
         kept, verdict = best, Decision(MOVE, 0.0, 0.0, 0.0)
     context.report("score", 0.75)
     t0 = time.perf_counter()
@@ -689,8 +707,8 @@ def decide_move(plan: Plan, found: Found, mpis, mpi_info: dict, estimate: dict, 
     mpi_info["memory"] = mpis.memory_stats()
     context.log.info("decision: %s (gain %+.4f, threshold %.4f)", verdict.decision, verdict.gain, verdict.threshold)
     return Outcome(pool, found.geometry, len(found.geometry), top, best, kept, stats, samples, reliability, verdict,
-                   full[0], full[1], found.n_rendered, found.n_skipped, found.refine_gain, found.grid_best, mpi_info,
-                   estimate)
+                   full[0], full[1], found.n_rendered, found.n_skipped, found.n_beyond, found.reach,
+                   found.refine_gain, found.grid_best, mpi_info, estimate)
 
 
 def score_for_report(plan: Plan, outcome: Outcome, scorer, context: RunContext, seconds: dict) -> dict:
@@ -762,18 +780,23 @@ def result_document_of(input_path: Path, plan: Plan, outcome: Outcome, shown: di
                                  yaw_deg=round(float(pool.yaw_deg[i]), 4), pitch_deg=round(float(pool.pitch_deg[i]), 4),
                                  rating=None if pool.assessments[i] is None else int(pool.assessments[i].rating),
                                  rendered=pool.assessments[i] is not None,
+                                 reach=None if pool.reach is None else round(float(pool.reach[i]), 4),
                                  subject_term=None if pool.term is None else round(float(pool.term[i]), 6))
                  for i in range(len(pool))]
     grid_best_score = float(pool.overall[outcome.grid_best])
     best_basis = basis_entry(kept_doc["name"], photo_assessment, index=kept_view,
                              rendering_overall=round(float(photo_scores[kept].overall), 6))
     no_synthesis = config.no_synthesis
-    estimate = outcome.estimate
+    estimate, reach = outcome.estimate, outcome.reach
     summary_doc = {
         "input": str(input_path), "how": plan.how, "scene": summary(scene), "views": len(scene.views),
         "units": scene.units, "no_synthesis": bool(no_synthesis),
         "candidates": int(len(pool)), "candidates_rendered": int(outcome.n_rendered),
-        "coverage_prechecked_invalid": int(outcome.n_skipped), "valid_candidates": int(pool.valid.sum()),
+        "coverage_prechecked_invalid": int(outcome.n_skipped), "beyond_reach": int(outcome.n_beyond),
+        "valid_candidates": int(pool.valid.sum()),
+        "reach": None if no_synthesis or reach is None else
+        {"factor": float(config.candidates.reach), "median": round(float(np.median(reach)), 6),
+         "min": round(float(reach.min()), 6), "max": round(float(reach.max()), 6)},
         "captured_candidates": int((pool.kind == KIND_BASIS).sum()),
         "offsets_deg": geometry.extra.get("offsets_deg"),
         "refine_renders": int(len(pool) - n_geometry) if not no_synthesis else 0,
