@@ -196,11 +196,37 @@ def test_unposed_views_go_to_the_pipeline_as_photos(tmp_path, model, done):
         app.extensions["vantage"].close()
 
 
-def test_worker_passes_only_the_options_the_pipeline_takes():
+def test_an_unknown_job_option_is_a_400_naming_it(tmp_path, model, done):
+    """Job options are checked against the configuration tree (server.pipeline.config.job_options): an option that
+    does not exist, or one only the server may set, is a 400 naming it, and no job is created."""
+    app = make_app(tmp_path / "data", model, RECOMMEND_FUNCTION="vantage_no_pipeline:run")
+    try:
+        client = app.test_client()
+        s, auth = new_session(client)
+        upload_all(client, s, auth, done["uploads"][:3])
+        url = f"/api/v1/sessions/{s['id']}/recommendation"
+        for body, name in [({"top_k": 3, "plnaes": 16}, "plnaes"), ({"planes": 16}, "planes"),
+                           ({"aesthetic_model": "/etc/passwd"}, "aesthetic_model")]:
+            r = client.post(url, headers=auth, json=body)
+            assert r.status_code == 400, (body, r.get_json())
+            error = r.get_json()["error"]
+            assert error["code"] == "unknown_option" and repr(name) in error["message"], error
+            assert "top_k" in error["message"] and "input" in error["message"]  # it says what a job takes
+        r = client.post(url, headers=auth, json={"top_k": 0})
+        assert r.status_code == 400 and r.get_json()["error"]["code"] == "invalid_top_k"
+        assert app.extensions["vantage"].db.one("SELECT COUNT(*) AS n FROM jobs")["n"] == 0
+        assert client.post(url, headers=auth, json={"top_k": 3, "input": "views"}).status_code == 202
+    finally:
+        app.extensions["vantage"].close()
+
+
+def test_the_job_process_refuses_an_unknown_option_the_same_way():
     from server.app.worker import accepted_options
+    from server.pipeline.config import UnknownOption
 
     def pipeline(input_path, out_dir, *, top_k=6, progress=None, cancel=None):
         return {}
 
-    assert accepted_options(pipeline, {"top_k": 3, "show_progress": False}) == {"top_k": 3}
-    assert accepted_options(lambda a, b, **kw: None, {"x": 1}) == {"x": 1}
+    assert accepted_options(pipeline, {"top_k": 3, "show_progress": False}) == {"top_k": 3, "show_progress": False}
+    with pytest.raises(UnknownOption, match="'x'"):
+        accepted_options(lambda a, b, **kw: None, {"x": 1})

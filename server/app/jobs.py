@@ -19,24 +19,19 @@ import numpy as np
 
 from server.app.db import is_busy
 from server.app.storage import atomic_write_text
+from server.pipeline.context import STAGE_WEIGHTS  # noqa: F401  (the pipeline's one stage list and its weights)
+from server.pipeline.context import overall_fraction as context_overall_fraction
 
 log = logging.getLogger("vantage.jobs")
 RESTART_REASON = "interrupted by a server restart"
 ORPHAN_REASON = "the job's process is gone (its runner stopped); start the recommendation again"
 ACTIVE = ("queued", "running")
-# share of the whole job each pipeline stage takes (roughly, on a CPU): per-stage fractions -> one overall fraction
-STAGE_WEIGHTS = {"starting": 0.02, "poses": 0.13, "mpi": 0.3, "render": 0.2, "score": 0.15, "refine": 0.15,
-                 "report": 0.05}
 
 
 def overall_fraction(stage: str, fraction: float, previous: float) -> float:
-    """Overall progress from the pipeline's (stage, fraction-of-stage); never goes backwards."""
-    names = list(STAGE_WEIGHTS)
-    if stage not in STAGE_WEIGHTS:
-        return previous
-    done = sum(STAGE_WEIGHTS[n] for n in names[: names.index(stage)])
-    total = sum(STAGE_WEIGHTS.values())
-    return max(previous, min(0.99, (done + STAGE_WEIGHTS[stage] * fraction) / total))
+    """Overall progress from the pipeline's (stage, fraction-of-stage) (``context.overall_fraction``); never goes
+    backwards, and stays below 1 until the job is done."""
+    return max(previous, min(0.99, context_overall_fraction(stage, fraction, previous)))
 
 
 class JobPool:

@@ -20,18 +20,17 @@ RESULT_FILES = {"heatmap.png": "image/png", "best.png": "image/png", "top.png": 
 
 
 def _options(doc: dict) -> dict:
-    options = {}
-    if doc.get("top_k") is not None:
-        k = doc["top_k"]
-        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 20:
-            raise bad("top_k", "must be a whole number from 1 to 20")
-        options["top_k"] = k
-    for name in ("no_synthesis", "accept_unreliable_poses"):
-        if doc.get(name) is not None:
-            if not isinstance(doc[name], bool):
-                raise bad(name, "must be true or false")
-            options[name] = doc[name]
-    return options
+    """The job options of a POST .../recommendation body (``input`` aside), checked against the configuration tree
+    by the one validation every job path uses (``config.job_options``): an option a client may not set, or one that
+    does not exist, is a 400 naming it (``unknown_option``), a bad value a 400 ``invalid_<option>``."""
+    from server.pipeline.config import CLIENT, InvalidOption, UnknownOption, job_options
+
+    try:
+        return job_options({k: v for k, v in doc.items() if k != "input"}, CLIENT, also=("input",))
+    except UnknownOption as exc:
+        raise ApiError(400, str(exc), code="unknown_option") from None
+    except InvalidOption as exc:
+        raise bad(exc.name, exc.reason) from None
 
 
 INPUTS = ("views", "video")

@@ -21,7 +21,8 @@ def json_content(schema: dict) -> dict:
     return {"application/json": {"schema": schema}}
 
 
-ERROR_TEXT = {400: "bad input (the message names the field)", 401: "no bearer token",
+ERROR_TEXT = {400: "bad input (the message names the field; an unknown job option is unknown_option)",
+              401: "no bearer token",
               404: "no such session (or another session's token), or no such item", 409: "conflict with the state",
               413: "too large (image bytes, video bytes, or the per-session view limit)",
               415: "wrong Content-Type (uploads: multipart/form-data; a video: video/mp4, video/quicktime or video/webm; "
@@ -111,6 +112,26 @@ DECISION_FIELDS = {"decision": DECISION, "best": BEST, "best_captured": POSE,
                    "subject": SUBJECT}
 
 
+def recommendation_request() -> dict:
+    """POST .../recommendation's body: the job options a client may set, derived from the configuration tree
+    (``server.pipeline.config.json_schema``: types and ranges), and ``input``. Anything else is a 400
+    ``unknown_option`` naming it."""
+    from server.pipeline.config import CLIENT, json_schema
+
+    described = {
+        "no_synthesis": "score the captured photos only (no novel views)",
+        "accept_unreliable_poses": "run even when the structure-from-motion poses fail their quality checks (by "
+                                   "default the job fails, saying which)",
+        "top_k": "how many top views the result lists"}
+    properties = {name: {**schema, **({"description": described[name]} if name in described else {})}
+                  for name, schema in json_schema(CLIENT).items()}
+    properties["input"] = {"type": "string", "enum": ["views", "video"],
+                           "description": "the photos or the video; needed only when the session has both (409 "
+                                          "input_ambiguous otherwise); default: whichever it has"}
+    return {"type": "object", "additionalProperties": False, "properties": properties,
+            "description": "job options (others are a 400 unknown_option naming the option)"}
+
+
 def nullable(schema: dict) -> dict:
     return {"oneOf": [schema, {"type": "null"}]}
 
@@ -165,13 +186,7 @@ SCHEMAS = {
                                                             "yet, the queue is unreachable, another worker takes it over)"}}},
     "JobStarted": {"type": "object", "required": ["job_id", "job"], "properties": {
         "job_id": {"type": "string"}, "job": ref("Job")}},
-    "RecommendationRequest": {"type": "object", "properties": {
-        "top_k": {"type": "integer", "minimum": 1, "maximum": 20}, "no_synthesis": {"type": "boolean"},
-        "input": {"type": "string", "enum": ["views", "video"],
-                  "description": "the photos or the video; needed only when the session has both (409 "
-                                 "input_ambiguous otherwise); default: whichever it has"},
-        "accept_unreliable_poses": {"type": "boolean", "description": "run even when the structure-from-motion "
-                                    "poses fail their quality checks (by default the job fails, saying which)"}}},
+    "RecommendationRequest": recommendation_request(),
     "Result": {"type": "object", "description": "result.json (vantage.result/1, see DESIGN.md); decision, target, "
                                                 "keep, best_captured, why and subject are absent from older results",
                "properties": {"format": {"type": "string"}, "top": {"type": "array"}, **DECISION_FIELDS}},

@@ -26,15 +26,11 @@ from server.app.claims import MAX_ATTEMPTS, JobClaims
 from server.app.jobs import overall_fraction, scrub_results
 from server.app.storage import atomic_write_text, is_id
 from server.app.taskqueue import MESSAGE_FORMAT, unreachable_errors
+from server.errors import VantageError
 
 log = logging.getLogger("vantage.worker")
 
 _INPUT = re.compile(r"input(/images|/video\.[A-Za-z0-9]{1,8})?")
-# options a message may carry, with their type and range; anything else is dropped (paths, models and memory are
-# the worker's own: a message must not point a worker at a file)
-OPTIONS = {"top_k": (int, 1, 20), "no_synthesis": (bool,), "accept_unreliable_poses": (bool,),
-           "mpi_size": (int, 0, 20000), "scoring_width": (int, 32, 4096), "planes": (int, 2, 256),
-           "refine_budget": (int, 0, 10000), "refine_seeds": (int, 0, 100), "show_progress": (bool,)}
 
 
 class BadMessage(ValueError):
@@ -47,9 +43,15 @@ class JobMessage:
     session: str
     input: str  # relative to the job folder
     options: dict
+    bad_options: str | None = None  # why the options were refused (the job fails with it: nothing is dropped)
 
     @classmethod
     def parse(cls, doc) -> "JobMessage":
+        """The message's ids, input and options. The options are checked by the one validation every job path uses
+        (``config.job_options`` at the queue's scope: plain values only; paths, models and memory are the worker's
+        own): an unknown or out-of-range option fails the job, naming it."""
+        from server.pipeline.config import QUEUE, job_options
+
         if not isinstance(doc, dict) or doc.get("format") != MESSAGE_FORMAT:
             raise BadMessage(f"not a {MESSAGE_FORMAT} message")
         job, session, input_ = doc.get("job"), doc.get("session"), doc.get("input")
@@ -57,17 +59,10 @@ class JobMessage:
             raise BadMessage("job and session must be server ids")
         if not isinstance(input_, str) or not _INPUT.fullmatch(input_):
             raise BadMessage("input must be the job folder's input, input/images or input/video.EXT")
-        options = {}
-        for key, value in (doc.get("options") or {}).items() if isinstance(doc.get("options"), dict) else []:
-            rule = OPTIONS.get(key)
-            if rule is None:
-                continue
-            kind = rule[0]
-            if kind is bool and isinstance(value, bool):
-                options[key] = value
-            elif kind is int and isinstance(value, int) and not isinstance(value, bool) and rule[1] <= value <= rule[2]:
-                options[key] = value
-        return cls(job, session, input_, options)
+        try:
+            return cls(job, session, input_, job_options(doc.get("options") or {}, QUEUE))
+        except VantageError as exc:
+            return cls(job, session, input_, {}, bad_options=str(exc))
 
 
 @dataclass
@@ -122,6 +117,11 @@ def run_job(doc, ctx: WorkerContext) -> str:
             "exhausted": f"failed after {ctx.max_attempts} attempts"}.get(claim.outcome, claim.outcome))
         return claim.outcome
     log.info("job %s: attempt %d of %d on %s", m.job, claim.attempt, ctx.max_attempts, ctx.name)
+    if m.bad_options is not None:  # the same message fails the same way on every worker: no retry
+        log.error("job %s: %s", m.job, m.bad_options)
+        _until_reachable(ctx, f"failing job {m.job}",
+                         lambda: ctx.claims.finish(m.job, token, "failed", error=m.bad_options))
+        return "failed"
     job_dir = ctx.job_dir(m)
     if not (job_dir / m.input).exists():  # this worker's --data is not the server's folder: another worker may do
         reason = (f"the job's input is not in the data folder of worker {ctx.name} (is its --data the server's data "

@@ -24,16 +24,12 @@ def load_callable(dotted: str):
 
 
 def accepted_options(function, options: dict) -> dict:
-    """The options ``function`` takes (others are dropped with a note): the server's defaults never break a job."""
-    import inspect
+    """The job's options, checked against the configuration tree (``config.job_options``, the server's scope: the
+    process was given its paths and models by the server or the worker itself): an unknown option is an error naming
+    it, never dropped. ``function`` (the pipeline, or a plug-in one) takes them as keyword arguments."""
+    from server.pipeline.config import SERVER, job_options
 
-    params = inspect.signature(function).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return dict(options)
-    dropped = sorted(set(options) - set(params))
-    if dropped:
-        print(f"vantage job: ignoring options the pipeline does not take: {dropped}", file=sys.stderr)
-    return {k: v for k, v in options.items() if k in params}
+    return job_options(options, SERVER)
 
 
 def die_with_parent() -> None:
@@ -94,7 +90,7 @@ def main() -> int:
         except (ImportError, AttributeError) as exc:
             send("failed", f"the recommendation pipeline is not available in this build ({exc})")
             return 1
-        options = accepted_options(function, spec.get("options", {}))
+        options = accepted_options(function, spec.get("options", {}))  # (a VantageError naming a bad one)
         progress("starting", 0.0)
         result = function(spec["input"], spec["out_dir"], progress=progress, cancel=cancelled.is_set, **options)
         if cancelled.is_set():

@@ -567,8 +567,6 @@ def json_schema(scope: str) -> dict:
             schema["minimum"] = lo
         if hi is not None:
             schema["maximum"] = hi
-        if opt.help:
-            schema["description"] = opt.help.replace("{default}", str(opt.default)).replace("%%", "%")
         out[name] = schema
     return out
 
