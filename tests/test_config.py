@@ -9,8 +9,9 @@ import pytest
 
 from server.errors import Cancelled, VantageError
 from server.pipeline import config as conf
-from server.pipeline.config import (CLIENT, QUEUE, SERVER, InvalidOption, MPIParams, PosesConfig, RecommendConfig,
-                                    SearchConfig, UnknownOption, job_options)
+from server.pipeline import options as opts
+from server.pipeline.config import MPIParams, PosesConfig, RecommendConfig, SearchConfig
+from server.pipeline.options import CLIENT, QUEUE, SERVER, InvalidOption, UnknownOption, job_options
 from server.pipeline.context import STAGES, RunContext, overall_fraction
 
 
@@ -48,27 +49,27 @@ def test_each_default_is_written_once(monkeypatch):
     planes = MPIParams().planes
     for command in ("recommend", "demo", "mpi", "render"):
         assert _subparser(command).get_default("planes") == planes
-    assert conf.option("planes").default == planes == RecommendConfig().mpi.planes == conf.default_of("mpi.planes")
+    assert opts.option("planes").default == planes == RecommendConfig().mpi.planes == conf.default_of("mpi.planes")
     assert cost.job_for_photos(34, 504, 378).planes == planes
     assert _subparser("mpi").get_default("neighbors") == MPIParams().neighbors
     assert mpi.MPIParams is MPIParams  # re-exported, not a copy
 
     budget = SearchConfig().refine_budget
-    assert _subparser("recommend").get_default("refine_budget") == budget == conf.option("refine_budget").default
+    assert _subparser("recommend").get_default("refine_budget") == budget == opts.option("refine_budget").default
     assert inspect.signature(search.search).parameters["refine_budget"].default == budget
     assert inspect.signature(search.refine).parameters["budget"].default == budget
     assert cost.DEFAULT_REFINE == budget
     assert _subparser("recommend").get_default("top_k") == SearchConfig().top_k
     assert inspect.signature(search.search).parameters["top_k"].default == SearchConfig().top_k
     assert _subparser("recommend").get_default("scoring_width") == conf.ScoringConfig().width
-    assert _subparser("recommend").get_default("grid") == conf.pair_text(RecommendConfig().candidates.grid)
+    assert _subparser("recommend").get_default("grid") == opts.pair_text(RecommendConfig().candidates.grid)
     assert recommend.BOUNDS_MAX_SIZE == PosesConfig().bounds_max_size
     assert recommend.TOP_MIN_ANGLE_DEG == SearchConfig().top_min_angle_deg
 
     # derived, not copied: the flags and the job option read the field itself
     monkeypatch.setattr(dataclasses.fields(MPIParams)[0], "default", 17)
     assert dataclasses.fields(MPIParams)[0].name == "planes"
-    assert conf.option("planes").default == 17
+    assert opts.option("planes").default == 17
     for command in ("recommend", "mpi", "render"):
         assert _subparser(command).get_default("planes") == 17
     assert "MPI planes per basis view (default 17)" in _subparser("recommend").format_help()
@@ -87,19 +88,19 @@ def test_flags_make_the_tree():
     parser = _subparser("recommend")
     args = parser.parse_args(["scene", "-o", "out", "--planes", "16", "--refine-budget", "5", "--top-k", "2",
                               "--grid", "4x3", "--yaw", "2", "--arc", "0x0", "--mpi-size", "320", "--no-synthesis"])
-    config = conf.from_args(args)
+    config = opts.from_args(args)
     assert config.mpi.planes == 16 and config.search.refine_budget == 5 and config.search.top_k == 2
     assert config.candidates.grid == (4, 3) and config.candidates.offsets_deg == ((0.0, 0.0), (-2.0, 0.0), (2.0, 0.0))
     assert config.resources.mpi_size == 320 and config.no_synthesis and config.mpi.neighbors == MPIParams.neighbors
-    assert conf.from_args(parser.parse_args(["scene", "-o", "out"])) == RecommendConfig()
+    assert opts.from_args(parser.parse_args(["scene", "-o", "out"])) == RecommendConfig()
 
 
 def test_keyword_options_make_the_tree_and_an_unknown_one_is_an_error(tmp_path):
-    config = conf.from_options({"planes": 16, "top_k": 2, "candidates": None, "cache_dir": "/c"})
+    config = opts.from_options({"planes": 16, "top_k": 2, "candidates": None, "cache_dir": "/c"})
     assert config.mpi.planes == 16 and config.search.top_k == 2 and config.cache.dir == "/c"
     assert config.candidates == RecommendConfig().candidates
     with pytest.raises(UnknownOption, match="plnaes"):
-        conf.from_options({"plnaes": 16})
+        opts.from_options({"plnaes": 16})
     from server.pipeline.recommend import run_recommendation
 
     with pytest.raises(TypeError, match="plnaes"):  # before any work: nothing is written

@@ -197,7 +197,7 @@ def test_unposed_views_go_to_the_pipeline_as_photos(tmp_path, model, done):
 
 
 def test_an_unknown_job_option_is_a_400_naming_it(tmp_path, model, done):
-    """Job options are checked against the configuration tree (server.pipeline.config.job_options): an option that
+    """Job options are checked against the configuration tree (server.pipeline.options.job_options): an option that
     does not exist, or one only the server may set, is a 400 naming it, and no job is created."""
     app = make_app(tmp_path / "data", model, RECOMMEND_FUNCTION="vantage_no_pipeline:run")
     try:
@@ -222,7 +222,7 @@ def test_an_unknown_job_option_is_a_400_naming_it(tmp_path, model, done):
 
 def test_the_job_process_refuses_an_unknown_option_the_same_way():
     from server.app.worker import accepted_options
-    from server.pipeline.config import UnknownOption
+    from server.pipeline.options import UnknownOption
 
     def pipeline(input_path, out_dir, *, top_k=6, progress=None, cancel=None):
         return {}

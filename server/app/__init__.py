@@ -29,7 +29,7 @@ DEFAULTS = {
     "JOB_THREADS": None,
     "CANCEL_GRACE_S": 10.0,
     "RECOMMEND_FUNCTION": "server.pipeline.recommend:run_recommendation",
-    "RECOMMEND_OPTIONS": {"show_progress": False},  # job options for run_recommendation (config.OPTIONS)
+    "RECOMMEND_OPTIONS": {"show_progress": False},  # job options for run_recommendation (options.OPTIONS)
     "COACH_OPTIONS": {},
     "PUBLIC_URL": None,  # base URL the phone reaches (pairing links); default: the request's host
     "CLIENT_DIR": None,  # the phone client's folder; default: android_client/ of the checkout
@@ -73,7 +73,7 @@ def create_app(config: dict | None = None) -> Flask:
     app.config.update(DEFAULTS)
     app.config.update(config or {})
     app.config["DATA_DIR"] = Path(app.config["DATA_DIR"] or default_data_dir()).resolve()
-    from server.pipeline.config import SERVER, job_options
+    from server.pipeline.options import SERVER, job_options
 
     job_options(app.config["RECOMMEND_OPTIONS"], SERVER)  # an unknown or bad job option fails at start, naming it
     # the whole request may hold one image plus its metadata; anything larger is a 413 before it is read (the

@@ -21,9 +21,9 @@ RESULT_FILES = {"heatmap.png": "image/png", "best.png": "image/png", "top.png": 
 
 def _options(doc: dict) -> dict:
     """The job options of a POST .../recommendation body (``input`` aside), checked against the configuration tree
-    by the one validation every job path uses (``config.job_options``): an option a client may not set, or one that
+    by the one validation every job path uses (``options.job_options``): an option a client may not set, or one that
     does not exist, is a 400 naming it (``unknown_option``), a bad value a 400 ``invalid_<option>``."""
-    from server.pipeline.config import CLIENT, InvalidOption, UnknownOption, job_options
+    from server.pipeline.options import CLIENT, InvalidOption, UnknownOption, job_options
 
     try:
         return job_options({k: v for k, v in doc.items() if k != "input"}, CLIENT, also=("input",))

@@ -114,9 +114,9 @@ DECISION_FIELDS = {"decision": DECISION, "best": BEST, "best_captured": POSE,
 
 def recommendation_request() -> dict:
     """POST .../recommendation's body: the job options a client may set, derived from the configuration tree
-    (``server.pipeline.config.json_schema``: types and ranges), and ``input``. Anything else is a 400
+    (``server.pipeline.options.json_schema``: types and ranges), and ``input``. Anything else is a 400
     ``unknown_option`` naming it."""
-    from server.pipeline.config import CLIENT, json_schema
+    from server.pipeline.options import CLIENT, json_schema
 
     described = {
         "no_synthesis": "score the captured photos only (no novel views)",

@@ -144,10 +144,10 @@ class QueueBackend:
 
     def _message(self, row, input_path: str) -> dict:
         job_dir = self.v.storage.job_dir(row["session_id"], row["id"])
-        from server.pipeline.config import QUEUE, job_option_names
+        from server.pipeline.options import QUEUE, job_option_names
 
         # the server's own options that travel (plain values: a message never names a path or a model; the worker
-        # brings its own), then the client's; the worker checks them with the same config.job_options
+        # brings its own), then the client's; the worker checks them with the same options.job_options
         travels = set(job_option_names(QUEUE))
         options = {**{k: v for k, v in self.v.config.get("RECOMMEND_OPTIONS", {}).items() if k in travels},
                    **json.loads(row["options_json"] or "{}")}

@@ -48,9 +48,9 @@ class JobMessage:
     @classmethod
     def parse(cls, doc) -> "JobMessage":
         """The message's ids, input and options. The options are checked by the one validation every job path uses
-        (``config.job_options`` at the queue's scope: plain values only; paths, models and memory are the worker's
+        (``options.job_options`` at the queue's scope: plain values only; paths, models and memory are the worker's
         own): an unknown or out-of-range option fails the job, naming it."""
-        from server.pipeline.config import QUEUE, job_options
+        from server.pipeline.options import QUEUE, job_options
 
         if not isinstance(doc, dict) or doc.get("format") != MESSAGE_FORMAT:
             raise BadMessage(f"not a {MESSAGE_FORMAT} message")

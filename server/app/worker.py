@@ -24,10 +24,10 @@ def load_callable(dotted: str):
 
 
 def accepted_options(function, options: dict) -> dict:
-    """The job's options, checked against the configuration tree (``config.job_options``, the server's scope: the
+    """The job's options, checked against the configuration tree (``options.job_options``, the server's scope: the
     process was given its paths and models by the server or the worker itself): an unknown option is an error naming
     it, never dropped. ``function`` (the pipeline, or a plug-in one) takes them as keyword arguments."""
-    from server.pipeline.config import SERVER, job_options
+    from server.pipeline.options import SERVER, job_options
 
     return job_options(options, SERVER)
 

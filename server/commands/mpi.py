@@ -7,7 +7,7 @@ HELP = "build or refresh the multi-plane images of a scene"
 def add_arguments(parser) -> None:
     parser.add_argument("scene", metavar="SCENE_DIR", help="folder with a scene.json (or an importable capture)")
     parser.add_argument("--images", metavar="NAME", help="image folder of a capture (e.g. images_8 for LLFF)")
-    from server.pipeline.config import add_arguments
+    from server.pipeline.options import add_arguments
 
     add_arguments(parser, ("planes", "neighbors"), helps={"planes": "planes per MPI (default {default})"},
                   grouped=False)

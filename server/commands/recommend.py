@@ -12,14 +12,14 @@ HELP = "recommend the best pose to shoot from for a scene, a capture or a folder
 
 def add_candidate_arguments(parser) -> None:
     """Options for the candidate set (shared with `vantage demo`); names, defaults and help from the tree."""
-    from server.pipeline.config import add_arguments
+    from server.pipeline.options import add_arguments
 
     add_arguments(parser, ("grid", "margin", "yaw", "pitch", "arc", "arc_span", "refine_budget", "planes"))
 
 
 def candidate_config(args):
-    """The CandidateConfig of the candidate flags (``config.candidate_config``)."""
-    from server.pipeline.config import candidate_config as make
+    """The CandidateConfig of the candidate flags (``options.candidate_config``)."""
+    from server.pipeline.options import candidate_config as make
 
     config = make(args.grid, args.margin, args.yaw, args.pitch, args.arc, args.arc_span)
     if args.refine_budget < 0:
@@ -29,13 +29,13 @@ def candidate_config(args):
 
 def add_resource_arguments(parser, workers: bool = False) -> None:
     """Memory, cache and working-resolution options (shared with `vantage demo`, `serve` and `worker`)."""
-    from server.pipeline.config import add_arguments
+    from server.pipeline.options import add_arguments
 
     add_arguments(parser, ("mpi_size", "memory_gb", "cache_max_gb"), workers=workers)
 
 
 def add_common_arguments(parser) -> None:
-    from server.pipeline.config import add_arguments
+    from server.pipeline.options import add_arguments
 
     add_arguments(parser, ("top_k", "scoring_width", "aesthetic_model", "device", "no_synthesis"))
     add_resource_arguments(parser)
@@ -44,7 +44,7 @@ def add_common_arguments(parser) -> None:
 
 
 def add_arguments(parser) -> None:
-    from server.pipeline.config import add_arguments as add_options
+    from server.pipeline.options import add_arguments as add_options
 
     parser.add_argument("input", metavar="INPUT",
                         help="a scene folder (scene.json), a capture (COLMAP, LLFF, transforms.json) or a folder of photos")
@@ -56,10 +56,10 @@ def add_arguments(parser) -> None:
 
 
 def config_of(args, title=None):
-    """The configuration tree of the parsed flags (``config.from_args``)."""
+    """The configuration tree of the parsed flags (``options.from_args``)."""
     import dataclasses
 
-    from server.pipeline.config import from_args
+    from server.pipeline.options import from_args
 
     candidate_config(args)  # (--refine-budget's check, with the candidate flags' own)
     config = from_args(args)

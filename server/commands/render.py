@@ -11,7 +11,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("-o", "--out", required=True, metavar="OUT.png", help="image to write")
     parser.add_argument("--coverage", metavar="COVERAGE.png", help="also write the coverage map (white = covered)")
     parser.add_argument("--images", metavar="NAME", help="image folder of a capture (e.g. images_8 for LLFF)")
-    from server.pipeline.config import add_arguments
+    from server.pipeline.options import add_arguments
 
     add_arguments(parser, ("planes", "neighbors"), helps={"planes": "planes per MPI (default {default})"},
                   grouped=False)

@@ -317,9 +317,9 @@ def run_recommendation(input_path, out_dir, config: RecommendConfig | None = Non
     (``config.scoring.decision``).
 
     Compatibility: the keyword options of the earlier signature (``top_k=``, ``planes=``, ``refine_budget=``,
-    ``candidates=``, ... : the flat names of ``config.OPTIONS``) are applied over ``config``; ``progress=``,
+    ``candidates=``, ... : the flat names of ``options.OPTIONS``) are applied over ``config``; ``progress=``,
     ``cancel=``, ``notify=`` and ``show_progress=`` (default True: a progress bar on stderr) make the context when
-    none is given. An unknown keyword raises ``config.UnknownOption`` (a TypeError) naming it.
+    none is given. An unknown keyword raises ``options.UnknownOption`` (a TypeError) naming it.
     """
     config, context, bar = _compat(config, context, options)
     try:
@@ -331,7 +331,7 @@ def run_recommendation(input_path, out_dir, config: RecommendConfig | None = Non
 
 def _compat(config: RecommendConfig | None, context: RunContext | None, options: dict):
     """(config, context, the bar to close) from the earlier keyword options (see run_recommendation)."""
-    from server.pipeline.config import from_options
+    from server.pipeline.options import from_options
 
     progress, cancel = options.pop("progress", None), options.pop("cancel", None)
     notify, show_progress = options.pop("notify", None), options.pop("show_progress", None)
