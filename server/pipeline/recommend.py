@@ -5,13 +5,17 @@ Every candidate, the captured poses among them, is rendered the same way and ran
 are scored again under jitter and the best move is recommended only when it beats the best captured pose by more
 than the noise (``decision``), else the user keeps that photo. The photo score is computed for the report only.
 
-``run_recommendation`` is what ``vantage recommend``, ``vantage demo`` and the server's jobs call. Outputs in OUT_DIR:
+``run_recommendation(input, out, config, context)`` is what ``vantage recommend``, ``vantage demo`` and the server's
+jobs call: ``config`` is the configuration tree (``server.pipeline.config``, every default in one place), ``context``
+the run context (``server.pipeline.context``: weighted progress, cancellation, the logger); the run is a list of step
+calls (``check_config``, ``load_scene``, ``plan_run``, ``build_scene_mpis``, ``search_candidates``, ``decide_move``,
+``score_for_report``, ``result_document_of``, ``_write_outputs``; docs/architecture.md). Outputs in OUT_DIR:
 ``result.json`` (``vantage.result/1``), ``heatmap.png``, ``best.png``, ``top.png`` and ``report.html``. They are
 written into ``OUT_DIR/.partial`` and moved into place at the end, ``result.json`` last, after stale outputs were
 removed first: an OUT_DIR with a ``result.json`` is always a complete one.
 
 Intermediate results are cached under the user cache folder (``$VANTAGE_CACHE_DIR`` or ``~/.cache/vantage``, or
-``cache_dir``): MPIs by ``build_mpis`` (keyed on the scene's content), poses computed from photos and triangulated
+``config.cache.dir``): MPIs by ``build_mpis`` (keyed on the scene's content), poses computed from photos and triangulated
 bounds, so a re-run with another model or candidate set rebuilds neither. The cache has a size cap (``cache``); the
 MPIs are built at a working resolution and streamed within a memory budget (``mpi``, ``budget``), and the job's cost
 is estimated before the heavy work (``cost``) and measured at its end (``summary.cost`` in result.json).
