@@ -25,10 +25,14 @@ from __future__ import annotations
 import dataclasses
 import types
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 from server.errors import VantageError
 from server.pipeline.candidates import CandidateConfig
+
+if TYPE_CHECKING:  # (imported when a config is made: viewpoint imports cv2)
+    from server.pipeline.aesthetics.viewpoint import ViewpointConfig
+    from server.pipeline.decision import DecisionConfig
 
 # ---------------------------------------------------------------- the tree
 
@@ -169,8 +173,8 @@ class ScoringConfig:
 
     width: int = 256  # px: candidates are rendered and scored at this width
     aesthetic_model: str | None = None  # a plug-in ONNX model (docs/aesthetics.md); None = the bundled one
-    viewpoint: "ViewpointConfig" = field(default_factory=_viewpoint_config)  # noqa: F821 (the objective)
-    decision: "DecisionConfig" = field(default_factory=_decision_config)  # noqa: F821 (move vs keep_photo)
+    viewpoint: ViewpointConfig = field(default_factory=_viewpoint_config)  # the objective
+    decision: DecisionConfig = field(default_factory=_decision_config)  # move vs keep_photo
     finalist_captured: int = 2  # captured poses scored again under jitter (the best few by the first pass)
     reliability_factor: float = 2.5  # a move's MPIs may disagree this many times more than at the best captured pose
     reliability_floor: float = 1.0  # grey levels: below this any disagreement is noise
@@ -216,8 +220,9 @@ class RecommendConfig:
         return value
 
 
-def _replaced(node, parts: list[str], value):
-    if not dataclasses.is_dataclass(node) or parts[0] not in {f.name for f in dataclasses.fields(node)}:
+def _replaced(node: Any, parts: list[str], value):
+    is_node = dataclasses.is_dataclass(node) and not isinstance(node, type)
+    if not is_node or parts[0] not in {f.name for f in dataclasses.fields(node)}:
         raise UnknownOption(".".join(parts))
     if len(parts) == 1:
         return dataclasses.replace(node, **{parts[0]: value})
@@ -230,9 +235,12 @@ def default_of(path: str):
     *parents, leaf = path.split(".")
     for part in parents:
         f = _field(node, part)
-        node = f.default_factory if f.default is dataclasses.MISSING else type(f.default)
+        node = f.default_factory if f.default is dataclasses.MISSING else type(f.default)  # (a node's class)
     f = _field(node, leaf)
-    return f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    factory: Any = f.default_factory
+    return factory()
 
 
 def _field(cls, name: str) -> dataclasses.Field:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import sys
 import threading
-from typing import Callable
+from typing import Any, Callable
 
 from server.errors import Cancelled
 
@@ -127,7 +127,7 @@ class ProgressBar:
     def __init__(self, file=None, enabled: bool = True):
         self.file = file
         self.enabled = enabled
-        self.bar = None
+        self.bar: Any = None  # a tqdm bar once there is progress to show
 
     def __call__(self, stage: str, fraction: float, overall: float) -> None:
         if not self.enabled:

@@ -256,7 +256,8 @@ def add_arguments(parser, names, *, helps: Mapping[str, str] | None = None, work
         default = opt.default
         text = (helps or {}).get(name, opt.help)
         shown = pair_text(default) if opt.kind == "pair" else default
-        text = text.replace("{default}", str(shown)).replace("{workers}", ", divided among --workers)" if workers else ")")
+        text = text.replace("{default}", str(shown))
+        text = text.replace("{workers}", ", divided among --workers)" if workers else ")")
         kwargs: dict[str, Any] = {"dest": name, "help": text}
         if opt.kind is bool:
             if default:
@@ -300,14 +301,14 @@ def candidate_config(grid: str, margin: float, yaw: float | None, pitch: float |
     """The CandidateConfig of the candidate flags (``--yaw``/``--pitch`` make the orientation offsets)."""
     if (yaw or 0) < 0 or (pitch or 0) < 0 or margin < 0:
         raise VantageError("--yaw, --pitch and --margin must not be negative")
-    offsets = None  # automatic
+    offsets: tuple[tuple[float, float], ...] | None = None  # automatic
     if yaw is not None or pitch is not None:
-        offsets = [(0.0, 0.0)]
+        pairs = [(0.0, 0.0)]
         if yaw:
-            offsets += [(-yaw, 0.0), (yaw, 0.0)]
+            pairs += [(-yaw, 0.0), (yaw, 0.0)]
         if pitch:
-            offsets += [(0.0, -pitch), (0.0, pitch)]
-        offsets = tuple(offsets)
+            pairs += [(0.0, -pitch), (0.0, pitch)]
+        offsets = tuple(pairs)
     grid_nm = pair(grid, "--grid")
     if min(grid_nm) < 1:
         raise VantageError("--grid needs at least 1x1 positions")
@@ -323,7 +324,8 @@ def json_schema(scope: str) -> dict:
     out = {}
     for name in job_option_names(scope):
         opt = BY_NAME[name]
-        schema: dict[str, Any] = {"type": {bool: "boolean", int: "integer", float: "number"}.get(opt.kind, "string")}
+        types: dict[Any, str] = {bool: "boolean", int: "integer", float: "number"}
+        schema: dict[str, Any] = {"type": types.get(opt.kind, "string")}
         lo, hi = opt.bounds or (None, None)
         if lo is not None:
             schema["minimum"] = lo

@@ -33,6 +33,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -48,9 +49,12 @@ from server.pipeline.context import ProgressBar, RunContext
 from server.pipeline.decision import KEEP_PHOTO, MOVE, Decision, DecisionConfig, decide, why
 from server.pipeline.result import basis_entry, pose_entry
 from server.pipeline.geometry import camera_center, rotation_error_deg
-from server.pipeline.scene import Scene, read_scene, scene_file, scene_to_json, summary, write_scene
+from server.pipeline.scene import Camera, Scene, read_scene, scene_file, scene_to_json, summary, write_scene
 from server.pipeline.search import MIN_COVERAGE, Evaluated, Evaluator, search, top_indices
-from server.pipeline.subject import estimate_subject, frame_subject
+from server.pipeline.subject import Subject, estimate_subject, frame_subject
+
+if TYPE_CHECKING:
+    from server.pipeline.aesthetics.viewpoint import ViewpointObjective
 
 OUTPUTS = ("result.json", "report.html", "heatmap.png", "best.png", "top.png")  # result.json first: cleared first
 PARTIAL = ".partial"
@@ -342,7 +346,7 @@ def _compat(config: RecommendConfig | None, context: RunContext | None, options:
     config = from_options(options, config)
     bar = None
     if context is None:
-        sinks = []
+        sinks: list = []
         if show_progress is None or show_progress:
             bar = ProgressBar()
             sinks.append(bar)
@@ -470,13 +474,13 @@ class Plan:
 
     scene: Scene
     how: str
-    ref: object  # the reference camera (``reference_camera``)
+    ref: Camera  # the reference camera (``reference_camera``)
     sw: int  # scoring size
     sh: int
-    score_cam: object
+    score_cam: Camera
     basis_poses: np.ndarray
-    objective: object  # ViewpointObjective
-    subject: object
+    objective: ViewpointObjective
+    subject: Subject
     max_side: int  # the MPIs' long side
     basis_small: list  # the photos at the scoring size
     basis_work: list | None  # ... at the MPIs' working size (None without synthesis; dropped once the MPIs exist)
@@ -799,7 +803,7 @@ def result_document_of(input_path: Path, plan: Plan, outcome: Outcome, shown: di
         "coverage_prechecked_invalid": int(outcome.n_skipped), "beyond_reach": int(outcome.n_beyond),
         "valid_candidates": int(pool.valid.sum()),
         "reach": None if no_synthesis or reach is None else
-        {"factor": float(config.candidates.reach), "median": round(float(np.median(reach)), 6),
+        {"factor": float(config.candidates.reach or 0.0), "median": round(float(np.median(reach)), 6),
          "min": round(float(reach.min()), 6), "max": round(float(reach.max()), 6)},
         "captured_candidates": int((pool.kind == KIND_BASIS).sum()),
         "offsets_deg": geometry.extra.get("offsets_deg"),
