@@ -271,3 +271,35 @@ def test_a_run_reports_monotone_weighted_progress_and_stops_when_cancelled(small
         run_recommendation(scene, tmp_path / "cancelled", config, RunContext(lambda s, f: calls.append((s, f)), cancel))
     assert not (tmp_path / "cancelled" / "result.json").exists()
     assert not any(stage in ("render", "report") for stage, _ in calls)
+
+
+def test_structure_from_motion_reports_progress_as_the_poses_stage(small, tmp_path, monkeypatch):
+    """A folder of photos goes to estimate_poses with the context's ``progress_for("poses")`` and the tree's pycolmap
+    options: its steps move the run's bar (a server job on unposed photos no longer shows a frozen one)."""
+    import shutil
+
+    from recommend_fixtures import make_scene
+    from server.pipeline import poses
+    from server.pipeline.recommend import load_input
+
+    scene_dir, _ = small
+    photos = tmp_path / "photos"
+    shutil.copytree(scene_dir / "images", photos)
+    got = {}
+
+    def fake_estimate_poses(folder, out, progress=None, pycolmap_options=None, **_):
+        got["options"] = pycolmap_options
+        for step, f in [("images", 0.03), ("features", 0.33), ("matching", 0.63), ("mapping", 0.93), ("done", 1.0)]:
+            progress(step, f)
+        return make_scene(out)
+
+    monkeypatch.setattr(poses, "estimate_poses", fake_estimate_poses)
+    seen = []
+    context = RunContext(sinks=[lambda stage, f, overall: seen.append((stage, f, overall))])
+    tree = PosesConfig(pycolmap={"global_mapping": {"mapper.track_required_tracks_per_view": 200}})
+    scene, how = load_input(photos, cache_dir=tmp_path / "cache", context=context, poses=tree)
+    assert how == "poses" and len(scene.views) == 12
+    assert [s for s, _, _ in seen] == ["poses"] * 5 and [f for _, f, _ in seen] == [0.03, 0.33, 0.63, 0.93, 1.0]
+    assert [o for _, _, o in seen] == sorted(o for _, _, o in seen) and seen[-1][2] == overall_fraction("poses", 1.0)
+    assert got["options"]["global_mapping"]["mapper.track_required_tracks_per_view"] == 200
+    assert got["options"]["incremental_mapping"] == dict(conf.PYCOLMAP_OPTIONS["incremental_mapping"])
