@@ -87,6 +87,9 @@ def run(args) -> int:
         if not torch.cuda.is_available():
             raise VantageError("--device cuda: no CUDA device is available on this machine")
     options = _options(args)
+    from server.pipeline.options import SERVER, job_options
+
+    job_options(options, SERVER)  # the job options every job gets: checked once here, as each job's process does
     client = redis_client(url)
     try:
         client.ping()
