@@ -1,8 +1,8 @@
 """The basis-view capture plan: how many views, where, facing which way, in which order, and which are done.
 
-LLFF's prescriptive sampling bound ``W / sqrt(N) <= 80 z_min / S`` (W: render width in pixels, z_min: closest scene depth,
-S: side of the view space, both in metres) gives ``N = ceil((W S / (80 z_min))^2)`` views; W=480, z_min=2, S=2 -> 36.
-The views lie on a rows x cols grid in the vertical plane through the starting camera, facing the subject (which
+LLFF's prescriptive sampling bound ``W / sqrt(N) <= 80 z_min / S`` (W: render width in pixels, z_min: closest scene
+depth, S: side of the view space, both in metres) gives ``N = ceil((W S / (80 z_min))^2)`` views; W=480, z_min=2, S=2 ->
+36. The views lie on a rows x cols grid in the vertical plane through the starting camera, facing the subject (which
 is ``subject_distance_m`` ahead along the starting view), levelled by gravity (no roll), visited in a serpentine.
 All poses are the phone's ``world_from_cam`` (OpenGL camera, y-up gravity world, metres).
 """
@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from guidance.frames import as_matrix4, column_major_from_matrix, matrix_from_column_major
+from guidance.rotations import look_rotation
 
 PLAN_FORMAT = "vantage.plan/1"
 
@@ -35,7 +36,7 @@ def grid_shape(n_views: int, aspect: float = 1.0) -> tuple[int, int]:
 
 def serpentine(rows: int, cols: int) -> list[tuple[int, int]]:
     """(row, col) visiting order: row 0 left to right, row 1 right to left, ... (no long walks back)."""
-    order = []
+    order: list[tuple[int, int]] = []
     for r in range(rows):
         cs = range(cols) if r % 2 == 0 else range(cols - 1, -1, -1)
         order.extend((r, c) for c in cs)
@@ -45,15 +46,9 @@ def serpentine(rows: int, cols: int) -> list[tuple[int, int]]:
 def levelled_look_at(center, subject, up=(0.0, 1.0, 0.0)) -> np.ndarray:
     """Phone-convention (OpenGL) ``world_from_cam`` 4x4 at ``center`` looking at ``subject`` with no roll."""
     c = np.asarray(center, dtype=np.float64)
-    f = np.asarray(subject, dtype=np.float64) - c
-    f /= np.linalg.norm(f)
-    r = np.cross(f, np.asarray(up, dtype=np.float64))
-    if np.linalg.norm(r) < 1e-9:  # looking straight up or down: any horizontal right will do
-        r = np.array([1.0, 0.0, 0.0])
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
+    right, _, forward = look_rotation(np.asarray(subject, dtype=np.float64) - c, up)  # OpenCV camera axes
     M = np.eye(4)
-    M[:3, 0], M[:3, 1], M[:3, 2], M[:3, 3] = r, u, -f, c
+    M[:3, 0], M[:3, 1], M[:3, 2], M[:3, 3] = right, np.cross(right, forward), -forward, c  # OpenGL: y up, -z forward
     return M
 
 
@@ -148,7 +143,8 @@ def make_plan(start_world_from_cam, subject_distance_m: float = 2.0, side_m: flo
     subject distance) and ``side_m`` give the view count (``n_views`` overrides it). The grid spans ``side_m``
     horizontally and ``height_m`` vertically (default ``min(side_m, 1.0)``: a person cannot reach 2 m of height),
     centred on the starting camera, with as many columns per row as the aspect asks (rows x cols >= N: a few extra
-    cells when N does not fill a rectangle); cells sit at the centres of equal sub-rectangles. ``done_radius_m`` defaults to 40% of the smaller cell spacing.
+    cells when N does not fill a rectangle); cells sit at the centres of equal sub-rectangles. ``done_radius_m``
+    defaults to 40% of the smaller cell spacing.
     """
     start = as_matrix4(start_world_from_cam)
     if not subject_distance_m > 0:

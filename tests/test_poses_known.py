@@ -13,7 +13,7 @@ from guidance.align import align_poses
 from server.cli import main as cli_main
 from server.commands.poses import refinement_line
 from server.errors import VantageError
-from server.pipeline import poses as poses_module
+from server.pipeline import pose_refinement  # (owns the REFINE_* settings)
 from server.pipeline.geometry import (camera_center, mean_camera_spacing, perturb_poses, project, rotation_about_axis,
                                       rotation_error_deg)
 from server.pipeline.poses import shift_record, triangulate_known_poses
@@ -53,7 +53,8 @@ def test_triangulated_points_are_metric_and_on_the_surfaces(truth, tmp_path):
     assert out.bounds.near == pytest.approx(truth.bounds.near, rel=0.25)
     assert out.bounds.far == pytest.approx(truth.bounds.far, rel=0.25)
     info = out.extra["known_pose_triangulation"]
-    assert info["reliable"] is True and info["mean_reprojection_error_px"] < 1.0 and (tmp_path / "work" / "colmap.log").stat().st_size > 0
+    assert info["reliable"] is True and info["mean_reprojection_error_px"] < 1.0
+    assert (tmp_path / "work" / "colmap.log").stat().st_size > 0
 
 
 def test_refine_moves_noisy_ar_poses_towards_the_truth_and_keeps_the_originals(truth, tmp_path):
@@ -67,8 +68,11 @@ def test_refine_moves_noisy_ar_poses_towards_the_truth_and_keeps_the_originals(t
     T = np.stack([v.cam_from_world for v in truth.views])
     N = np.stack([v.cam_from_world for v in noisy.views])
     F = np.stack([v.cam_from_world for v in out.views])
-    err = lambda P: (np.median(np.linalg.norm(camera_center(P) - camera_center(T), axis=1)),
-                     np.median(rotation_error_deg(P[:, :, :3], T[:, :, :3])))
+
+    def err(P):
+        return (np.median(np.linalg.norm(camera_center(P) - camera_center(T), axis=1)),
+                np.median(rotation_error_deg(P[:, :, :3], T[:, :, :3])))
+
     (cn, rn), (cf, rf) = err(N), err(F)
     assert cf < 0.7 * cn and rf < 0.5 * rn  # (in the noisy poses' frame: its gauge is off by the mean noise)
     aligned = align_poses(F, T).transform_cam_from_world(F)  # up to the gauge, the noise is gone
@@ -125,16 +129,16 @@ def test_a_lens_the_scene_does_not_know_is_fitted_not_absorbed_into_the_poses(tr
         path = scene.image_path(i)
         cv2.imwrite(str(path), _radially_distorted(cv2.imread(str(path)), view.camera.K, 0.05))
     T = np.stack([v.cam_from_world for v in scene.views])  # (as read back from scene.json)
-    monkeypatch.setattr(poses_module, "REFINE_UPSAMPLE_BELOW", 0)  # features at the photos' size: 3x faster here
-    monkeypatch.setattr(poses_module, "REFINE_FREE_RADIAL", False)
-    monkeypatch.setattr(poses_module, "REFINE_ROUNDS", 1)
+    monkeypatch.setattr(pose_refinement, "REFINE_UPSAMPLE_BELOW", 0)  # features at the photos' size: 3x faster here
+    monkeypatch.setattr(pose_refinement, "REFINE_FREE_RADIAL", False)
+    monkeypatch.setattr(pose_refinement, "REFINE_ROUNDS", 1)
     out = triangulate_known_poses(scene, tmp_path / "pinhole", refine=True)
     ref = out.extra["known_pose_triangulation"]["refinement"]
     assert ref["proposed"]["refined_turn_deg_median"] > 0.1  # the lens went into the poses
     assert ref["kept"] is False and ref["anchor_gain_db"] < -ref["anchor_allowed_loss_db"]  # far from the given poses
     assert np.array_equal(np.stack([v.cam_from_world for v in out.views]), T)
-    monkeypatch.setattr(poses_module, "REFINE_FREE_RADIAL", True)
-    monkeypatch.setattr(poses_module, "REFINE_ROUNDS", 2)
+    monkeypatch.setattr(pose_refinement, "REFINE_FREE_RADIAL", True)
+    monkeypatch.setattr(pose_refinement, "REFINE_ROUNDS", 2)
     out = triangulate_known_poses(scene, tmp_path / "radial", refine=True)
     ref = out.extra["known_pose_triangulation"]["refinement"]
     assert ref["lens"]["fitted_params"][0][0] == pytest.approx(0.05, rel=0.2)

@@ -19,7 +19,7 @@ import threading
 import time
 from pathlib import Path
 
-from server.app.backends import QueueUnreachable
+from server.app.errors import QueueUnreachable
 from server.app.claims import FINAL, MAX_ATTEMPTS, JobClaims
 from server.app.jobs import RESTART_REASON, client_message, drop_video_link, prepare_input, scrub_results
 from server.app.taskqueue import MESSAGE_FORMAT, QUEUE, TASK, celery_app, redact, redis_client, unreachable_errors
@@ -99,8 +99,8 @@ class QueueBackend:
         except Exception as exc:
             from server.errors import VantageError
 
-            message = str(exc) if isinstance(exc, VantageError) else f"{type(exc).__name__}: {exc}"
-            self._finish(job_id, "failed", client_message(message, {}, self.v.config["DATA_DIR"]))
+            error = str(exc) if isinstance(exc, VantageError) else f"{type(exc).__name__}: {exc}"
+            self._finish(job_id, "failed", client_message(error, {}, self.v.config["DATA_DIR"]))
             return
         message = self._message(row, input_path)
         try:

@@ -87,7 +87,8 @@ def view_json(session_id: str, row) -> dict:
     return {"id": row["id"], "seq": row["seq"], "width": row["width"], "height": row["height"], "bytes": row["bytes"],
             "sha256": row["sha256"], "created": row["created"], "timestamp": meta.get("timestamp"),
             "world_from_cam": meta.get("world_from_cam"), "ar_session": meta.get("ar_session"),
-            "ar_session_world_from_cam": meta.get("ar_session_world_from_cam"), "image_url": f"{base}/image", "thumb_url": f"{base}/thumb.jpg"}
+            "ar_session_world_from_cam": meta.get("ar_session_world_from_cam"), "image_url": f"{base}/image",
+            "thumb_url": f"{base}/thumb.jpg"}
 
 
 def job_json(row) -> dict | None:
@@ -133,7 +134,8 @@ def job_estimate(views) -> dict | None:
     try:
         options = current_app.config["RECOMMEND_OPTIONS"]
         job = job_for_photos(len(views), width, height, **{k: v for k, v in options.items()
-                                                           if k in ("mpi_size", "memory_gb", "planes", "scoring_width")})
+                                                           if k in ("mpi_size", "memory_gb", "planes",
+                                                                    "scoring_width")})
     except (VantageError, ValueError):
         return None
     est = estimate(job)
@@ -152,15 +154,20 @@ def recommendation_summary(result: dict | None) -> dict | None:
     """
     if not isinstance(result, dict) or not result:
         return None
-    best = result.get("best") if isinstance(result.get("best"), dict) else {}
+    best = result.get("best")
+    if not isinstance(best, dict):
+        best = {}
     decision = result.get("decision") if result.get("decision") in ("move", "keep_photo") else "move"
     target = _pick(result.get("target"), POSE_KEYS)
     if target is None:  # a result from before decisions: guidance goes to the best move
         target = {"kind": "move", **{k: best[k] for k in ("cam_from_world", "K", "width", "height", "ar_world_from_cam")
                                      if k in best}}
-    top = result.get("top") if isinstance(result.get("top"), list) else []
+    top = result.get("top")
+    if not isinstance(top, list):
+        top = []
     return {"best": _pick(best, BEST_KEYS),
-            "top": [{k: t.get(k) for k in ("overall", "rating", "coverage") if k in t} for t in top if isinstance(t, dict)],
+            "top": [{k: t.get(k) for k in ("overall", "rating", "coverage") if k in t}
+                    for t in top if isinstance(t, dict)],
             "best_basis": result.get("best_basis"), "timings": result.get("timings"),
             "candidates": len(result.get("candidates", []) or []),
             "decision": decision, "target": target,
@@ -174,13 +181,14 @@ def recommendation_summary(result: dict | None) -> dict | None:
 def get_session(session_id: str):
     live = authorize(session_id)
     v = service()
-    row = v.db.one("SELECT * FROM sessions WHERE id = ?", (session_id,))
+    row = v.db.first("SELECT * FROM sessions WHERE id = ?", (session_id,))  # (authorize() found it)
     views = v.db.query("SELECT * FROM views WHERE session_id = ? ORDER BY seq", (session_id,))
     job = v.db.one("SELECT * FROM jobs WHERE session_id = ? ORDER BY created DESC, rowid DESC LIMIT 1", (session_id,))
     result = v.result_document(session_id, row["result_job"]) if row["result_job"] else None
     final = json.loads(row["final_json"]) if row["final_json"] else None
     if final:
-        final = {k: final[k] for k in ("width", "height", "bytes", "created", "world_from_cam", "timestamp", "ar_session",
+        final = {k: final[k] for k in ("width", "height", "bytes", "created", "world_from_cam", "timestamp",
+                                       "ar_session",
                                           "ar_session_world_from_cam") if k in final}
         final["image_url"] = f"/api/v1/sessions/{session_id}/final/image"
     with live.lock:
@@ -218,7 +226,7 @@ def anchor_plan(session_id: str):
     ar_session = ar_session_id(doc["ar_session"]) if doc.get("ar_session") is not None else None
     start = scene_pose(live, ar_session, rigid_column_major(doc["world_from_cam"]))
     v = service()
-    row = v.db.one("SELECT options_json FROM sessions WHERE id = ?", (session_id,))
+    row = v.db.first("SELECT options_json FROM sessions WHERE id = ?", (session_id,))
     options = json.loads(row["options_json"])
     options.update(plan_options(doc))
     plan = plans.make_plan(start, options)
@@ -260,7 +268,7 @@ def pair_png(session_id: str):
 
 @bp.get("/health")
 def health():
-    from server.app import API_VERSION
+    from server.app.version import API_VERSION
 
     return jsonify({"ok": True, "api": API_VERSION})
 

@@ -5,34 +5,16 @@ import hashlib
 import json
 import time
 
-from flask import Blueprint, current_app, jsonify, request, send_file
+from flask import Blueprint, current_app, jsonify, send_file
 
 from server.app.core import authorize, service, session_row
 from server.app.errors import ApiError
 from server.app.sessions import view_json
 from server.app.storage import atomic_write_bytes, new_id
-from server.app.validation import IMAGE_FORMATS, decode_image, parse_meta, thumbnail_jpeg
+from server.app.uploads import read_upload
+from server.app.validation import IMAGE_FORMATS, thumbnail_jpeg
 
 bp = Blueprint("views", __name__, url_prefix="/api/v1")
-
-
-def read_upload() -> tuple[bytes, str, int, int, dict]:
-    """(bytes, format, width, height, meta) of a multipart upload, validated."""
-    limit = current_app.config["MAX_IMAGE_BYTES"]
-    if not (request.mimetype or "").startswith("multipart/form-data"):
-        raise ApiError(415, "send multipart/form-data with an 'image' file and a 'meta' JSON field")
-    file = request.files.get("image")
-    if file is None:
-        raise ApiError(400, "image: the file field 'image' is missing", code="invalid_image")
-    data = file.stream.read(limit + 1)
-    if len(data) > limit:
-        raise ApiError(413, f"image: larger than the limit of {limit} bytes")
-    meta_text = request.form.get("meta")
-    if meta_text is None and "meta" in request.files:
-        meta_text = request.files["meta"].stream.read(1 << 20).decode("utf-8", "replace")
-    meta = parse_meta(meta_text)
-    fmt, width, height = decode_image(data, current_app.config["MAX_PIXELS"], posed="world_from_cam" in meta)
-    return data, fmt, width, height, meta
 
 
 def to_scene_frame(live, meta: dict) -> dict:
@@ -93,7 +75,7 @@ def upload_view(session_id: str):
                         "view_count": count(), "duplicate": True}), 200
 
     def count() -> int:
-        return v.db.one("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
+        return v.db.first("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
 
     row = existing()
     if row is not None:
@@ -105,7 +87,7 @@ def upload_view(session_id: str):
     view_id = new_id()
     ext = IMAGE_FORMATS[fmt][0]
     file_rel, thumb_rel = f"views/{view_id}.{ext}", f"thumbs/{view_id}.jpg"
-    stored = None
+    stored: object = None  # None, "gone", True (stored now) or the row stored before (same idempotency key)
     try:
         thumb = thumbnail_jpeg(data)
         try:
@@ -124,7 +106,8 @@ def upload_view(session_id: str):
             n = conn.execute("SELECT COUNT(*), COALESCE(MAX(seq), -1) FROM views WHERE session_id = ?",
                              (session_id,)).fetchone()
             if again is None and n[0] < max_views:
-                conn.execute("INSERT INTO views (id, session_id, seq, idempotency_key, created, file, thumb, width, height,"
+                conn.execute("INSERT INTO views (id, session_id, seq, idempotency_key, created, file, thumb, width, "
+                             "height,"
                              " bytes, sha256, meta_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                              (view_id, session_id, n[1] + 1, key, time.time(), file_rel, thumb_rel, width, height,
                               len(data), hashlib.sha256(data).hexdigest(), json.dumps(meta)))
@@ -164,7 +147,7 @@ def delete_view(session_id: str, view_id: str):
     v.storage.remove_file(session_id, row["file"])
     v.storage.remove_file(session_id, row["thumb"])
     v.refresh(live)
-    count = v.db.one("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
+    count = v.db.first("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
     return jsonify({"deleted": row["id"], "coverage": _coverage(live), "view_count": count})
 
 
@@ -195,7 +178,8 @@ def upload_final(session_id: str):
     file_rel = f"final-{new_id()}.{ext}"
     final = {"file": file_rel, "width": width, "height": height, "bytes": len(data), "created": time.time(),
              "sha256": hashlib.sha256(data).hexdigest(),
-             **{k: meta[k] for k in ("world_from_cam", "timestamp", "ar_session", "ar_session_world_from_cam") if k in meta}}
+             **{k: meta[k] for k in ("world_from_cam", "timestamp", "ar_session",
+                                     "ar_session_world_from_cam") if k in meta}}
     written = False
     try:
         try:

@@ -70,10 +70,9 @@ def run(args) -> int:
         if fixed_K is not None:
             K = fixed_K
         else:
-            K = np.asarray(cam0.K, dtype=np.float64).copy()
-            K[0] *= w / cam0.width
-            K[1] *= h / cam0.height
-            K[2] = [0, 0, 1]
+            from server.pipeline.geometry import scale_intrinsics
+
+            K = scale_intrinsics(np.asarray(cam0.K, dtype=np.float64), w / cam0.width, h / cam0.height)
         loc = localize(world_map, img, K)
         rows.append({"image": path, "width": w, "height": h, **loc.to_json()})
     if args.json:

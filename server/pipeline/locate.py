@@ -89,7 +89,8 @@ def extract(image_rgb: np.ndarray) -> Features:
     grey = cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_RGB2GRAY)
     scale = min(1.0, MAX_SIDE / max(grey.shape))
     if scale < 1.0:
-        grey = cv2.resize(grey, (round(grey.shape[1] * scale), round(grey.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+        grey = cv2.resize(grey, (round(grey.shape[1] * scale), round(grey.shape[0] * scale)),
+                          interpolation=cv2.INTER_AREA)
     kps, desc = _sift().detectAndCompute(grey, None)
     if desc is None or len(kps) == 0:
         return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
@@ -148,7 +149,8 @@ def triangulate_pair(K_a, cam_from_world_a, xy_a, K_b, cam_from_world_b, xy_b,
     ray_b = xyz - _center(cam_from_world_b)
     cos = np.sum(ray_a * ray_b, axis=1) / (np.linalg.norm(ray_a, axis=1) * np.linalg.norm(ray_b, axis=1) + 1e-12)
     keep = (np.isfinite(xyz).all(axis=1) & (z_a > 0) & (z_b > 0)
-            & (np.linalg.norm(uv_a - xy_a, axis=1) < max_reproj_px) & (np.linalg.norm(uv_b - xy_b, axis=1) < max_reproj_px)
+            & (np.linalg.norm(uv_a - xy_a, axis=1) < max_reproj_px)
+            & (np.linalg.norm(uv_b - xy_b, axis=1) < max_reproj_px)
             & (cos < np.cos(np.radians(min_angle_deg))))
     return xyz, keep
 
@@ -184,15 +186,15 @@ class LocalizationMap:
         """(descriptors, xyz, FLANN matcher) of every triangulated keypoint of every view (leaving out ``exclude``),
         built once and kept: queries match against all views at once."""
         if exclude not in self._indexes:
-            desc, xyz = [], []
+            descs, xyzs = [], []
             for i, view in enumerate(self.views):
                 if i == exclude:
                     continue
                 kp, pts = self.view_points(i, exclude)
-                desc.append(view.features.desc[kp])
-                xyz.append(pts)
-            desc = np.concatenate(desc) if desc else np.zeros((0, 128), np.float32)
-            xyz = np.concatenate(xyz) if xyz else np.zeros((0, 3))
+                descs.append(view.features.desc[kp])
+                xyzs.append(pts)
+            desc = np.concatenate(descs) if descs else np.zeros((0, 128), np.float32)
+            xyz = np.concatenate(xyzs) if xyzs else np.zeros((0, 3))
             matcher = _flann()
             if len(desc) >= 2:
                 matcher.add([desc])
@@ -201,7 +203,8 @@ class LocalizationMap:
         return self._indexes[exclude]
 
     def view_points(self, i: int, exclude: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(keypoint indices, xyz) of view ``i``: the mean of its keypoints' estimates, leaving out pairs with ``exclude``."""
+        """(keypoint indices, xyz) of view ``i``: the mean of its keypoints' estimates, leaving out pairs with
+        ``exclude``."""
         parts = [(kp, xyz) for kp, xyz, other in self.views[i].estimates if other != exclude]
         if not parts:
             return np.zeros(0, int), np.zeros((0, 3))
@@ -213,7 +216,7 @@ class LocalizationMap:
         return keys, sums / np.bincount(inverse, minlength=len(keys))[:, None]
 
 
-def build_map(names: list[str], images: list[np.ndarray], Ks: list[np.ndarray], cam_from_worlds: list[np.ndarray],
+def build_map(names: list[str], images: list, Ks: list[np.ndarray], cam_from_worlds: list[np.ndarray],
               features: list[Features] | None = None, pair_cache: dict | None = None,
               keys: list[str] | None = None) -> LocalizationMap:
     """Features of every basis view (or the given ones), matched with each view's nearest views and triangulated
@@ -227,11 +230,11 @@ def build_map(names: list[str], images: list[np.ndarray], Ks: list[np.ndarray], 
     for i, j in neighbour_pairs([v.cam_from_world for v in views]):
         a, b = views[i], views[j]
         key = (keys[i], keys[j]) if pair_cache is not None and keys is not None else None
-        if key is not None and key in pair_cache:
+        if key is not None and pair_cache is not None and key in pair_cache:
             kp_a, kp_b, xyz = pair_cache[key]
         else:
             kp_a, kp_b, xyz = _triangulated_pair(a, b)
-            if key is not None:
+            if key is not None and pair_cache is not None:
                 pair_cache[key] = (kp_a, kp_b, xyz)
         if len(xyz):
             a.estimates.append((kp_a, xyz, j))

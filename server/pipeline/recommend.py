@@ -33,7 +33,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import cv2
 import numpy as np
@@ -49,6 +49,7 @@ from server.pipeline.context import ProgressBar, RunContext
 from server.pipeline.decision import KEEP_PHOTO, MOVE, Decision, DecisionConfig, decide, why
 from server.pipeline.result import basis_entry, pose_entry
 from server.pipeline.geometry import camera_center, rotation_error_deg
+from server.pipeline.image_files import IMAGE_EXTENSIONS, list_images
 from server.pipeline.scene import Camera, Scene, read_scene, scene_file, scene_to_json, summary, write_scene
 from server.pipeline.search import MIN_COVERAGE, Evaluated, Evaluator, search, top_indices
 from server.pipeline.subject import Subject, estimate_subject, frame_subject
@@ -58,7 +59,6 @@ if TYPE_CHECKING:
 
 OUTPUTS = ("result.json", "report.html", "heatmap.png", "best.png", "top.png")  # result.json first: cleared first
 PARTIAL = ".partial"
-IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
 MIN_VIEWS = 3
 # the defaults below are the configuration tree's (server.pipeline.config), named here for older callers
 PRECHECK_WIDTH = SearchConfig.precheck_width
@@ -84,10 +84,6 @@ def default_cache_dir(input_path: Path) -> Path:
     return base / f"input-{key}"
 
 
-def _list_images(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS) if folder.is_dir() else []
-
-
 def _fingerprint(files: list[Path]) -> str:
     h = hashlib.sha1()
     for f in files:
@@ -102,13 +98,15 @@ def _has_bounds(scene: Scene) -> bool:
 
 def load_input(input_path, images: str | None = None, cache_dir: Path | None = None, device=None,
                show_progress: bool = True, accept_unreliable_poses: bool = False, *,
+               progress: Callable[[str, float], None] | None = None, cancel: Callable[[], bool] | None = None,
                context: RunContext | None = None, poses: PosesConfig | None = None) -> tuple[Scene, str]:
     """The scene for INPUT (a scene folder / scene.json, an importable capture, a folder of photos or a video), with
     depth bounds; and a word for how it was obtained ("scene" | "import" | "poses"). Poses that failed their quality
     checks raise UnreliablePoses (exit code 3) unless ``accept_unreliable_poses``. Structure from motion reports
-    its progress as the context's "poses" stage; ``poses`` gives the pycolmap options and the known-pose bounds'
-    image size (``show_progress`` is kept for older callers: bars are the caller's, see ``context.ProgressBar``)."""
-    context = context or RunContext()
+    its progress as the "poses" stage of ``context`` (default: one made of ``progress`` and ``cancel``, as
+    ``progress("poses", fraction)``) and stops with Cancelled when it says so; ``poses`` gives the pycolmap options
+    and the known-pose bounds' image size; ``show_progress``: SfM's own bars on the terminal."""
+    context = context or RunContext(progress, cancel)
     poses = poses or PosesConfig()
     path = Path(input_path)
     if not path.exists():
@@ -132,20 +130,22 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
             from server.pipeline.video import is_video
 
             if is_video(path):
-                scene = _poses_from_video(path, cache_dir / "poses", context, poses)
+                scene = _poses_from_video(path, cache_dir / "poses", context, poses, show_progress)
                 how = "poses"
             elif path.is_file():
                 raise VantageError(f"{path} is neither a scene.json, a capture nor a video; give a folder or a video")
             else:
                 folder = path / images if images else path
-                photos = _list_images(folder) or (_list_images(path / "images") if not images else [])
+                if not images and not list_images(folder, recursive=False) and list_images(path / "images"):
+                    folder = path / "images"  # a capture folder with its photos in images/
+                photos = list_images(folder)  # in sub-folders too, as `vantage poses` takes them
                 if not photos:
-                    raise VantageError(f"no images found in {folder} (looked for {', '.join(sorted(IMAGE_EXTS))}); give a "
+                    raise VantageError(f"no images found in {folder} (looked for {', '.join(sorted(IMAGE_EXTENSIONS))}); give a "
                                        f"folder of photos, a scene folder or a capture")
                 if len(photos) < MIN_VIEWS:
-                    raise VantageError(f"only {len(photos)} photo(s) in {photos[0].parent}; at least {MIN_VIEWS} overlapping "
+                    raise VantageError(f"only {len(photos)} photo(s) in {folder}; at least {MIN_VIEWS} overlapping "
                                        f"views are needed (30-40 on a grid is best)")
-                scene = _poses_from_photos(photos[0].parent, photos, cache_dir / "poses", context, poses)
+                scene = _poses_from_photos(folder, photos, cache_dir / "poses", context, poses, show_progress)
                 how = "poses"
     sfm_quality.require_reliable(scene.extra, accept_unreliable_poses)
     if len(scene.views) < MIN_VIEWS:
@@ -163,21 +163,25 @@ def _is_scene_json(path: Path) -> bool:
         return False
 
 
-def _poses_from_video(video: Path, out: Path, context: RunContext, poses: PosesConfig) -> Scene:
-    """Structure from motion on a video's chosen frames, cached on the video's name, size and time."""
+def _poses_from_video(video: Path, out: Path, context: RunContext, poses: PosesConfig, show_progress: bool) -> Scene:
+    """Structure from motion on a video's chosen frames, cached on the video's name, size and time: its progress is
+    the context's "poses" stage, and the context's cancel stops it."""
     from server.pipeline.poses import estimate_poses_from_video
 
     return _cached_sfm(out, "video:" + _fingerprint([video]), lambda: estimate_poses_from_video(
-        video, out, progress=context.progress_for("poses"), pycolmap_options=poses.pycolmap_options()))
+        video, out, progress=context.progress_for("poses"), cancel=context.cancelled, show_progress=show_progress,
+        pycolmap_options=poses.pycolmap_options()))
 
 
-def _poses_from_photos(folder: Path, photos: list[Path], out: Path, context: RunContext, poses: PosesConfig) -> Scene:
-    """Structure from motion on a folder of photos, cached on the photos' names, sizes and times."""
+def _poses_from_photos(folder: Path, photos: list[Path], out: Path, context: RunContext, poses: PosesConfig,
+                       show_progress: bool) -> Scene:
+    """Structure from motion on a folder of photos, cached on the photos' names, sizes and times: its progress is
+    the context's "poses" stage, and the context's cancel stops it."""
     from server.pipeline.poses import estimate_poses
 
-    # (issue 19b gives estimate_poses a cancel= callable: pass cancel=context.cancelled here once it has one)
     return _cached_sfm(out, _fingerprint(photos), lambda: estimate_poses(
-        folder, out, progress=context.progress_for("poses"), pycolmap_options=poses.pycolmap_options()))
+        folder, out, progress=context.progress_for("poses"), cancel=context.cancelled, show_progress=show_progress,
+        pycolmap_options=poses.pycolmap_options()))
 
 
 def _cached_sfm(out: Path, stamp: str, estimate) -> Scene:
@@ -457,9 +461,10 @@ def load_scene(input_path: Path, config: RecommendConfig, context: RunContext, c
     """Step 1: the scene with poses and depth bounds (``load_input``)."""
     t0 = time.perf_counter()
     context.report("poses", 0.0)
+    # (show_progress False: the context's sinks show SfM's progress as the "poses" stage; no second set of bars)
     scene, how = load_input(input_path, images=config.images, cache_dir=cache_dir, device=config.device,
-                            accept_unreliable_poses=config.poses.accept_unreliable, context=context,
-                            poses=config.poses)
+                            show_progress=False, accept_unreliable_poses=config.poses.accept_unreliable,
+                            context=context, poses=config.poses)
     seconds["poses"] = time.perf_counter() - t0
     context.report("poses", 1.0)
     context.log.info("scene: %d views (%s, %s)", len(scene.views), how, scene.units)

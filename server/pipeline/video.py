@@ -113,7 +113,8 @@ def probe(path) -> VideoInfo:
 def _grey(frame: np.ndarray, side: int) -> np.ndarray:
     h, w = frame.shape[:2]
     scale = min(1.0, side / max(h, w))
-    small = cv2.resize(frame, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA) if scale < 1 else frame
+    small = cv2.resize(frame, (round(w * scale), round(h * scale)),
+                       interpolation=cv2.INTER_AREA) if scale < 1 else frame
     return cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
 
 
@@ -175,7 +176,8 @@ def _select(greys: list[np.ndarray], rel_sharp: np.ndarray, config: FrameChoiceC
     n0 = max(len(origin), 1)
     for i in range(first + 1, len(greys)):
         if len(current):
-            nxt, status, _ = cv2.calcOpticalFlowPyrLK(greys[i - 1], greys[i], current.astype(np.float32), None, **lk)
+            nxt, status, _ = cv2.calcOpticalFlowPyrLK(greys[i - 1], greys[i], current.astype(np.float32),
+                                                      None, **lk)  # type: ignore[call-overload]  # (None: no guess)
             good = status.reshape(-1).astype(bool)
             origin, current = origin[good], nxt.reshape(-1, 2)[good]
         # a high percentile, not the median: a hand-held sweep keeps the subject fixated, so the tracks near its
@@ -191,7 +193,8 @@ def _select(greys: list[np.ndarray], rel_sharp: np.ndarray, config: FrameChoiceC
             origin = corners(greys[i])
             current, n0 = origin.copy(), max(len(origin), 1)
         else:
-            reasons[i] = f"too little parallax since the last kept frame (tracks moved {100 * moved:.1f}% of the diagonal)"
+            reasons[i] = (f"too little parallax since the last kept frame (tracks moved {100 * moved:.1f}% of the "
+                          "diagonal)")
     return kept, reasons
 
 

@@ -1,18 +1,18 @@
-"""Aesthetics: a learned ONNX score (the bundled model is trained here on PARA) plus named attributes from classical estimators.
+"""Aesthetics: a learned ONNX score (the bundled model is trained here on PARA) plus named attributes from classical
+estimators.
 
     scorer = load_scorer()                       # bundled model; load_scorer("my.onnx") for a plug-in model
     [a] = scorer.score([rgb_uint8])
     a.overall, a.rating, a.attributes, a.contributions
 
-`overall` is in [0, 1] (the model's score over its declared range, optionally blended with the attributes by content type),
-`rating` is the thesis's 1..10 scale, `attributes` maps names to [-1, 1] (negative = hurts). `contributions` says how much each
-attribute moved `overall` when a content-adaptive blend is in use, else None.
+`overall` is in [0, 1] (the model's score over its declared range, optionally blended with the attributes by content
+type), `rating` is the thesis's 1..10 scale, `attributes` maps names to [-1, 1] (negative = hurts). `contributions` says
+how much each attribute moved `overall` when a content-adaptive blend is in use, else None.
 """
 from __future__ import annotations
 
 import json
 import multiprocessing
-import os
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
@@ -24,6 +24,8 @@ from server.errors import VantageError
 from server.pipeline.aesthetics.attributes import ATTRIBUTES, analyse, compute_attributes, content_type
 from server.pipeline.aesthetics.contract import ModelContract, ModelContractError
 from server.pipeline.aesthetics.model import OnnxAestheticModel
+from server.pipeline.aesthetics.resources import bundled_path
+from server.pipeline.threads import analysis_workers
 
 __all__ = [
     "ATTRIBUTES", "Assessment", "ModelContract", "ModelContractError", "Scorer", "load_scorer", "rating_from_overall",
@@ -61,7 +63,8 @@ def _as_rgb(img) -> np.ndarray:
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=2)
     if a.ndim != 3 or a.shape[2] not in (3, 4) or min(a.shape[:2]) < 8:
-        raise VantageError(f"an image to score must be an RGB array of shape (H, W, 3), H and W >= 8; got shape {a.shape}")
+        raise VantageError("an image to score must be an RGB array of shape (H, W, 3), H and W >= 8; got shape "
+                           f"{a.shape}")
     if a.dtype != np.uint8:
         if np.issubdtype(a.dtype, np.floating) and a.size and float(np.nanmax(a)) <= 1.0:
             a = a * 255.0
@@ -95,13 +98,14 @@ class Scorer:
         imgs = [_as_rgb(i) for i in images]
         if not imgs:
             return []
-        # The model first, then the attributes: onnxruntime's threads spin, so running both at once was slower (81 vs 93/s).
+        # The model first, then the attributes: onnxruntime's threads spin, so running both at once was slower (81 vs
+        # 93/s).
         raw = self.model.raw(imgs, batch_size)
         unit = self.model.to_unit(raw)
         extras = self._extras(raw)
-        analysed = self._analyse_all(imgs) if attributes else [None] * len(imgs)
+        analysed: list = self._analyse_all(imgs) if attributes else [None] * len(imgs)
         out = []
-        for i, img in enumerate(imgs):
+        for i in range(len(imgs)):
             attrs, kind, contrib, overall = {}, None, None, float(unit[i])
             if attributes:
                 attrs, kind = analysed[i]
@@ -119,7 +123,7 @@ class Scorer:
     def _analyse_all(self, imgs: list[np.ndarray]) -> list[tuple[dict, str]]:
         """Attributes and content type per image; a batch is split over worker processes, one chunk each. The
         estimators are many small numpy steps that hold the GIL: threads gained ~15 % on 2 cores, processes ~2x."""
-        workers = self.threads or min(4, os.cpu_count() or 1)
+        workers = analysis_workers(self.threads)
         if workers <= 1 or len(imgs) < 8:
             return [_analyse_one(i) for i in imgs]
         chunk = -(-len(imgs) // workers)
@@ -144,6 +148,7 @@ class Scorer:
                 for j, n in enumerate(names) if j != c.score_index}
 
     def _blend(self, unit: float, attrs: dict[str, float], kind: str) -> tuple[float, dict[str, float]]:
+        assert self.blend is not None  # (called only with a blend)
         weights = self.blend["weights"].get(kind) or self.blend["weights"]["all"]
         contrib = {k: round(float(w) * float(attrs.get(k, 0.0)), 4) for k, w in weights.items() if k != "bias"}
         overall = unit + float(weights.get("bias", 0.0)) + sum(contrib.values())
@@ -189,8 +194,6 @@ def load_scorer(model_path: str | Path | None = None, threads: int | None = None
 
     A content-adaptive blend is used when `<model>.blend.json` sits beside the model and says it was kept."""
     if model_path is None:
-        from models import bundled_path
-
         try:
             path = bundled_path(BUNDLED_MODEL)
         except FileNotFoundError as exc:

@@ -1,17 +1,18 @@
 """The viewpoint head: a small read-out on the bundled model's frozen features that "feels" composition (issue #13).
 
-The bundled ONNX model is an ensemble of two CNNs, each run on the image and its mirror (``models/ensemble.py``), and the
-torch checkpoints are not bundled. So the head is learned on the features the ONNX graph already computes:
+The bundled ONNX model is an ensemble of two CNNs, each run on the image and its mirror (``models/ensemble.py``), and
+the torch checkpoints are not bundled. So the head is learned on the features the ONNX graph already computes:
 
 * ``FeatureExtractor`` adds intermediate tensors of the graph as extra outputs (graph surgery in memory, nothing is
   written to disk) and returns, per image, one (D,) float32 vector: for each member net, the pooled feature vector (the
   input of its ``head.0`` Gemm: global mean / max, 2x2 grid, early-stage statistics; 2144 + 2680 values) and its
-  penultimate activation (the ReLU after ``head.0``; 256 each), each averaged over the two mirror views, then the model's
-  own outputs (aesthetic mean, quality mean on 1..5). The mirror average keeps the model's left-right invariance.
-* ``ViewpointHead`` is the numpy read-out of ``models/aesthetic.viewpoint.json`` (fitted by
+  penultimate activation (the ReLU after ``head.0``; 256 each), each averaged over the two mirror views, then the
+  model's own outputs (aesthetic mean, quality mean on 1..5). The mirror average keeps the model's left-right
+  invariance.
+* ``ViewpointHead`` is the numpy read-out of ``server/pipeline/aesthetics/models/aesthetic.viewpoint.json`` (fitted by
   ``python -m models.fit_viewpoint_head``): ``score = features[:, base_index] + g(standardised features)`` with ``g``
-  linear or a one-hidden-layer MLP, so the head is the model's aesthetic score (1..5) plus a learned correction that ranks
-  a photo's own framing above shifted, tilted and zoomed framings and ignores rendering artefacts.
+  linear or a one-hidden-layer MLP, so the head is the model's aesthetic score (1..5) plus a learned correction that
+  ranks a photo's own framing above shifted, tilted and zoomed framings and ignores rendering artefacts.
 
 The surgery needs no ``onnx`` package at run time (it appends ``GraphProto.output`` entries in the protobuf wire format;
 ``onnx`` is an optional dependency); the fitting script and the tests use ``onnx`` to find and check the tensors.
@@ -25,6 +26,8 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+
+from server.pipeline.aesthetics.resources import bundled_path
 
 FORMAT = "vantage.viewpoint_head/1"
 HEAD_FILE = "aesthetic.viewpoint.json"  # beside the bundled aesthetic.onnx
@@ -57,9 +60,9 @@ def _read_varint(buf: bytes, i: int) -> tuple[int, int]:
 
 
 def with_extra_outputs(model_bytes: bytes, names: list[str]) -> bytes:
-    """A serialised ModelProto with `names` appended to its graph's outputs (ValueInfoProto with a name only: onnxruntime
-    infers type and shape). Edits the protobuf wire format directly: ModelProto.graph is field 7, GraphProto.output field
-    12, ValueInfoProto.name field 1; repeated fields may be appended anywhere in a message."""
+    """A serialised ModelProto with `names` appended to its graph's outputs (ValueInfoProto with a name only:
+    onnxruntime infers type and shape). Edits the protobuf wire format directly: ModelProto.graph is field 7,
+    GraphProto.output field 12, ValueInfoProto.name field 1; repeated fields may be appended anywhere in a message."""
     i, n = 0, len(model_bytes)
     while i < n:
         start = i
@@ -87,8 +90,8 @@ def with_extra_outputs(model_bytes: bytes, names: list[str]) -> bytes:
 
 def find_feature_tensors(model_path: str | Path) -> tuple[list[list[str]], list[list[str]]]:
     """(pooled, penultimate) tensor names per member net, one name per view, found by inspecting the graph (needs the
-    `onnx` package): a member's ``head.0`` is a Gemm (or MatMul) on its ``nets.K.head.0.weight``; its input is the pooled
-    vector, the ReLU on its output the penultimate activation. Views of one member share the weight."""
+    `onnx` package): a member's ``head.0`` is a Gemm (or MatMul) on its ``nets.K.head.0.weight``; its input is the
+    pooled vector, the ReLU on its output the penultimate activation. Views of one member share the weight."""
     import onnx
 
     graph = onnx.load(str(model_path), load_external_data=False).graph
@@ -118,7 +121,7 @@ class FeatureExtractor:
     def __init__(self, model_path: str | Path, groups: list[list[str]] | None = None, threads: int | None = None):
         import onnxruntime as ort
 
-        from server.pipeline.aesthetics.model import OnnxAestheticModel
+        from server.pipeline.aesthetics.model import OnnxAestheticModel, session_options
 
         self.model_path = Path(model_path)
         if groups is None:
@@ -127,11 +130,7 @@ class FeatureExtractor:
         self.groups = [list(g) for g in groups]
         self.model = OnnxAestheticModel(self.model_path, threads=threads)  # contract + preprocessing
         names = [n for g in self.groups for n in g]
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = int(threads)
-            opts.inter_op_num_threads = 1
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts = session_options(threads)
         data = with_extra_outputs(self.model_path.read_bytes(), names)
         self.session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
         self.outputs = [self.model.outputs[0]] + names
@@ -218,8 +217,6 @@ class ViewpointHead:
 
 def default_head_path() -> Path | None:
     """The bundled read-out's path, None when it is not there."""
-    from models import bundled_path
-
     try:
         return bundled_path(HEAD_FILE)
     except FileNotFoundError:
@@ -227,7 +224,8 @@ def default_head_path() -> Path | None:
 
 
 def read_head(path: str | Path, model_version: str) -> ViewpointHead | None:
-    """The read-out at `path` when it is one and belongs to `model_version`; else None (the caller uses the model score)."""
+    """The read-out at `path` when it is one and belongs to `model_version`; else None (the caller uses the model
+    score)."""
     p = Path(path)
     if not p.is_file():
         return None
@@ -250,7 +248,8 @@ class HeadScorer:
 
 
 @lru_cache(maxsize=4)
-def _head_scorer(model_path: str, head_path: str, mtime_ns: int, model_version: str, threads: int | None) -> HeadScorer | None:
+def _head_scorer(model_path: str, head_path: str, mtime_ns: int, model_version: str,
+                 threads: int | None) -> HeadScorer | None:
     head = read_head(head_path, model_version)
     if head is None:
         return None
@@ -263,8 +262,6 @@ def _head_scorer(model_path: str, head_path: str, mtime_ns: int, model_version: 
 def head_scorer_for(model, head_path: str | Path | None = None) -> HeadScorer | None:
     """The head for an OnnxAestheticModel when it is the bundled model and a read-out for its version exists, else None.
     `head_path` defaults to the bundled read-out (``default_head_path()``)."""
-    from models import bundled_path
-
     try:
         bundled = bundled_path("aesthetic.onnx").resolve()
     except FileNotFoundError:
