@@ -47,7 +47,8 @@ def add_arguments(parser) -> None:
     from server.pipeline.options import add_arguments as add_options
 
     parser.add_argument("input", metavar="INPUT",
-                        help="a scene folder (scene.json), a capture (COLMAP, LLFF, transforms.json) or a folder of photos")
+                        help="a scene folder (scene.json), a capture (COLMAP, LLFF, transforms.json) or a folder of "
+                             "photos")
     parser.add_argument("-o", "--out", required=True, metavar="OUT_DIR",
                         help="folder for result.json, heatmap.png, best.png, top.png and report.html")
     add_options(parser, ("images", "accept_unreliable_poses"))
@@ -105,7 +106,8 @@ def print_result(doc: dict, out_dir, as_json: bool) -> None:
               f"guidance leads back to its pose")
     else:
         print(f"move: {b['kind']} view at camera centre ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}), "
-              f"{g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f} over your photo {bb.get('index', 0) + 1} ({bb['name']})")
+              f"{g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f} over your photo {bb.get('index', 0) + 1} "
+              f"({bb['name']})")
     if doc.get("why"):
         print(doc["why"])
     print(f"{s['valid_candidates']} valid of {s['candidates']} candidates ({s['candidates_rendered']} fully rendered), "

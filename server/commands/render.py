@@ -47,7 +47,8 @@ def read_pose_file(path: str):
     for name, value in (("width", width), ("height", height)):
         if isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= 16384:
             raise VantageError(f"{path}: {name} must be a whole number of pixels (1..16384), got {value!r}")
-    return (checked_K(doc["K"], f"{path}: K"), width, height, checked_pose(doc["cam_from_world"], f"{path}: cam_from_world"))
+    return (checked_K(doc["K"], f"{path}: K"), width, height,
+            checked_pose(doc["cam_from_world"], f"{path}: cam_from_world"))
 
 
 def run(args) -> int:

@@ -49,7 +49,8 @@ def _options(args) -> dict:
     from server.pipeline.budget import MemoryBudget
     from server.pipeline.cache import max_cache_bytes
 
-    options = {"memory_gb": round(MemoryBudget.from_gb(args.memory_gb, workers=args.concurrency).gb, 3)}
+    options: dict[str, object] = {"memory_gb": round(MemoryBudget.from_gb(args.memory_gb, workers=args.concurrency).gb,
+                                                     3)}
     max_cache_bytes(args.cache_max_gb)
     if args.cache_max_gb is not None:
         options["cache_max_gb"] = args.cache_max_gb

@@ -9,7 +9,8 @@
   process (`server.pipeline.colmap_process`), so progress moves during its long calls and ``cancel()`` stops it.
 - `server.pipeline.triangulation`: `triangulate_known_poses` keeps the views' poses fixed (metric AR poses), matches
   features and triangulates points, giving metric depth bounds; ``refine=True`` adds a bundle adjustment
-  (`server.pipeline.pose_refinement`), kept only when leave-out renderings say it helps (`server.pipeline.refine_check`).
+  (`server.pipeline.pose_refinement`), kept only when leave-out renderings say it helps
+  (`server.pipeline.refine_check`).
 - `server.pipeline.ar_alignment`: the Sim(3) that makes an SfM scene metric in the phone's AR frame.
 - `server.pipeline.image_set` (the input photos), `server.pipeline.colmap_steps` (extraction, priors, matching),
   `server.pipeline.colmap_model` (model -> numbers, quality), `server.pipeline.colmap_util` (log capture, databases,

@@ -15,10 +15,11 @@ written into ``OUT_DIR/.partial`` and moved into place at the end, ``result.json
 removed first: an OUT_DIR with a ``result.json`` is always a complete one.
 
 Intermediate results are cached under the user cache folder (``$VANTAGE_CACHE_DIR`` or ``~/.cache/vantage``, or
-``config.cache.dir``): MPIs by ``build_mpis`` (keyed on the scene's content), poses computed from photos and triangulated
-bounds, so a re-run with another model or candidate set rebuilds neither. The cache has a size cap (``cache``); the
-MPIs are built at a working resolution and streamed within a memory budget (``mpi``, ``budget``), and the job's cost
-is estimated before the heavy work (``cost``) and measured at its end (``summary.cost`` in result.json).
+``config.cache.dir``): MPIs by ``build_mpis`` (keyed on the scene's content), poses computed from photos and
+triangulated bounds, so a re-run with another model or candidate set rebuilds neither. The cache has a size cap
+(``cache``); the MPIs are built at a working resolution and streamed within a memory budget (``mpi``, ``budget``), and
+the job's cost is estimated before the heavy work (``cost``) and measured at its end (``summary.cost`` in
+result.json).
 """
 from __future__ import annotations
 
@@ -114,7 +115,8 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
                            f"transforms.json) or a folder of photos")
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(path)
     how = "scene"
-    if scene_file(path).is_file() and scene_file(path).name == "scene.json" or (path.is_file() and _is_scene_json(path)):
+    is_scene = scene_file(path).is_file() and scene_file(path).name == "scene.json"
+    if is_scene or (path.is_file() and _is_scene_json(path)):
         scene = read_scene(path)
     else:
         from server.pipeline.importers import detect_format, import_capture
@@ -140,8 +142,9 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
                     folder = path / "images"  # a capture folder with its photos in images/
                 photos = list_images(folder)  # in sub-folders too, as `vantage poses` takes them
                 if not photos:
-                    raise VantageError(f"no images found in {folder} (looked for {', '.join(sorted(IMAGE_EXTENSIONS))}); give a "
-                                       f"folder of photos, a scene folder or a capture")
+                    raise VantageError(f"no images found in {folder} (looked for "
+                                       f"{', '.join(sorted(IMAGE_EXTENSIONS))}); give a folder of photos, a scene "
+                                       f"folder or a capture")
                 if len(photos) < MIN_VIEWS:
                     raise VantageError(f"only {len(photos)} photo(s) in {folder}; at least {MIN_VIEWS} overlapping "
                                        f"views are needed (30-40 on a grid is best)")
@@ -149,8 +152,8 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
                 how = "poses"
     sfm_quality.require_reliable(scene.extra, accept_unreliable_poses)
     if len(scene.views) < MIN_VIEWS:
-        raise VantageError(f"only {len(scene.views)} usable (posed) view(s) in {path}; at least {MIN_VIEWS} are needed: "
-                           f"capture more overlapping photos")
+        raise VantageError(f"only {len(scene.views)} usable (posed) view(s) in {path}; at least {MIN_VIEWS} are "
+                           f"needed: capture more overlapping photos")
     if not _has_bounds(scene):
         scene = _triangulated(scene, cache_dir / "triangulated", poses.bounds_max_size)
     return scene, how
@@ -255,7 +258,8 @@ def scene_subject(scene: Scene):
 
 def ar_pose(scene: Scene, cam_from_world: np.ndarray) -> list[float] | None:
     """The pose in the phone's AR frame (WebXR ``world_from_cam``, 16 column-major numbers) when the scene has AR poses:
-    directly when the scene frame is the AR frame, else through a Sim(3) fit of the scene's camera centres to the AR ones."""
+    directly when the scene frame is the AR frame, else through a Sim(3) fit of the scene's camera centres to the AR
+    ones."""
     have = [i for i, v in enumerate(scene.views) if v.ar_world_from_cam is not None]
     if not have:
         return None
@@ -288,7 +292,8 @@ def _prepare_out_dir(out_dir: Path) -> Path:
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir()
     except OSError as exc:
-        raise VantageError(f"cannot write to {out_dir}: {exc.strerror or exc}; give a writable folder with -o") from None
+        raise VantageError(f"cannot write to {out_dir}: {exc.strerror or exc}; give a writable folder with -o") \
+            from None
     return staging
 
 
@@ -310,7 +315,8 @@ def _load_scorer(aesthetic_model):
     from server.pipeline.aesthetics import load_scorer
 
     if aesthetic_model is not None and not Path(aesthetic_model).is_file():
-        raise VantageError(f"aesthetic model {aesthetic_model} does not exist; give an .onnx file (see docs/aesthetics.md)")
+        raise VantageError(f"aesthetic model {aesthetic_model} does not exist; give an .onnx file (see "
+                           f"docs/aesthetics.md)")
     return load_scorer(aesthetic_model)
 
 
@@ -764,12 +770,13 @@ def result_document_of(input_path: Path, plan: Plan, outcome: Outcome, shown: di
         """A best/top entry: novel views carry the reference camera (best.png's), captured photos their own."""
         view = _view_index(pool, i, n_geometry, scene) if pool.kind[i] == KIND_BASIS else None
         cam = scene.views[view].camera if view is not None else ref
-        extra = {"name": scene.views[view].name} if view is not None else {}
+        extra: dict = {"name": scene.views[view].name} if view is not None else {}
         if i in reliability:
             extra["reliability"] = dict(reliability[i])
-        return pose_entry(pool.cam_from_world[i], cam.K, cam.width, cam.height, photo_scores.get(i, pool.assessments[i]),
-                          float(pool.coverage[i]), ar_pose(scene, pool.cam_from_world[i]), kind=str(pool.kind[i]),
-                          index=int(i), viewpoint=viewpoint_doc(i), subject=framed.get(i), **extra)
+        return pose_entry(pool.cam_from_world[i], cam.K, cam.width, cam.height,
+                          photo_scores.get(i, pool.assessments[i]), float(pool.coverage[i]),
+                          ar_pose(scene, pool.cam_from_world[i]), kind=str(pool.kind[i]), index=int(i),
+                          viewpoint=viewpoint_doc(i), subject=framed.get(i), **extra)
 
     best_doc = entry(best)
     best_doc["gain"] = verdict.to_json()
@@ -778,6 +785,7 @@ def result_document_of(input_path: Path, plan: Plan, outcome: Outcome, shown: di
     kept_doc.update(name=_photo_name(scene, kept_view, input_path), index=int(kept_view),
                     photo_overall=round(photo_assessment.overall, 6))
     photo_label = f"your photo {kept_view + 1} ({Path(scene.views[kept_view].name).name})"
+    target: dict
     if verdict.decision == KEEP_PHOTO:
         target = {"kind": "photo", "name": kept_doc["name"], "index": kept_doc["index"]}
         target_src = kept_doc
@@ -949,8 +957,8 @@ def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int
                        if len(captured) == len(basis_poses) else None)
     if (kind == KIND_GRID).any():
         values = np.full((ny, nx), np.nan)
-        for i in np.nonzero((kind == KIND_GRID) & pool.valid)[0]:
-            r, c = pool.cell[i]
+        for i in map(int, np.nonzero((kind == KIND_GRID) & pool.valid)[0]):
+            r, c = int(pool.cell[i][0]), int(pool.cell[i][1])
             if not np.isfinite(values[r, c]) or pool.overall[i] > values[r, c]:
                 values[r, c] = pool.overall[i]
         panels.append(Panel(values, geometry.grid_x, geometry.grid_y, "score over the grid (mean camera frame)",
@@ -967,12 +975,13 @@ def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int
     if (kind == KIND_ARC).any():
         nh, na = len(geometry.arc_heights), len(geometry.arc_angles_deg)
         values = np.full((nh, na), np.nan)
-        for i in np.nonzero((kind == KIND_ARC) & pool.valid)[0]:
-            r, c = pool.cell[i]
+        for i in map(int, np.nonzero((kind == KIND_ARC) & pool.valid)[0]):
+            r, c = int(pool.cell[i][0]), int(pool.cell[i][1])
             values[r, c] = pool.overall[i]
         arc_best = None
         if pool.kind[best] == KIND_ARC:
-            arc_best = (float(geometry.arc_angles_deg[pool.cell[best][1]]), float(geometry.arc_heights[pool.cell[best][0]]))
+            arc_best = (float(geometry.arc_angles_deg[pool.cell[best][1]]),
+                        float(geometry.arc_heights[pool.cell[best][0]]))
         panels.append(Panel(values, geometry.arc_angles_deg, geometry.arc_heights, "semi-cylinder around the subject",
                             "angle around the subject (deg)", "height", None, arc_best, x_fmt="{:+.1f}"))
     return panels
@@ -984,8 +993,8 @@ def _make_room(root: Path, cap_bytes: int, need_bytes: int, say) -> bool:
 
     evicted = cache_mod.enforce_cap(root, cap_bytes, need_bytes)
     if evicted.removed:
-        say(f"cache: evicted {len(evicted.removed)} least recently used entries ({evicted.freed_bytes / cache_mod.GB:.2f}"
-            f" GB) to make room")
+        say(f"cache: evicted {len(evicted.removed)} least recently used entries "
+            f"({evicted.freed_bytes / cache_mod.GB:.2f} GB) to make room")
     if need_bytes > cap_bytes:
         say(f"cache: this job alone needs about {need_bytes / cache_mod.GB:.1f} GB, more than the cap of "
             f"{cap_bytes / cache_mod.GB:.1f} GB (--cache-max-gb); it runs, and the cap holds again once it is done")
@@ -1006,7 +1015,8 @@ def _estimate(scene: Scene, ref, params, geometry, refine_budget: int, scoring: 
     cached = load_mpis(mpi_cache / f"mpi-{key[:20]}", key) is not None
     job = Job(views=len(scene.views), photo_width=ref.width, photo_height=ref.height, mpi_width=w, mpi_height=h,
               sweep_pixels=(w // f) * (h // f), planes=params.planes, neighbors=params.neighbors,
-              candidates=len(geometry) + len(scene.views) + refine_budget, render_width=scoring[0], render_height=scoring[1],
+              candidates=len(geometry) + len(scene.views) + refine_budget, render_width=scoring[0],
+              render_height=scoring[1],
               num_mpis=DEFAULT_NUM_MPIS, mpi_memory_bytes=budget.mpi_cache_bytes(mpi_bytes(w, h, params.planes),
                                                                                  DEFAULT_NUM_MPIS),
               mpis_cached=cached)
@@ -1026,8 +1036,8 @@ def _write_outputs(staging: Path, doc: dict, data: dict, context: RunContext, se
     heat = heatmap_image(heatmap_panels(pool, geometry, data["basis_poses"], data["best_index"]))
     from server.pipeline.report import KIND_WORDS
 
-    captions = [f"#{r + 1}  {pool.overall[i]:.3f}  {pool.assessments[i].rating}/10  {KIND_WORDS.get(pool.kind[i], pool.kind[i])}"
-                for r, i in enumerate(data["top"])]
+    captions = [f"#{r + 1}  {pool.overall[i]:.3f}  {pool.assessments[i].rating}/10  "
+                f"{KIND_WORDS.get(pool.kind[i], pool.kind[i])}" for r, i in enumerate(data["top"])]
     sheet = contact_sheet([pool.thumbs[i] for i in data["top"]], captions)
     write_png(staging / "heatmap.png", heat)
     write_png(staging / "top.png", sheet)

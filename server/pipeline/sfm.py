@@ -51,12 +51,14 @@ class SfmJob:
     repair: bool
     ar_centres: dict | None
     timings: dict
+    pycolmap_options: dict | None = None  # {call: {option: value}} over config.PYCOLMAP_OPTIONS
 
 
 def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "global", focal_px: float | None = None,
                    seed: int = 0, progress: Progress | None = None, *, matcher: str = "auto",
                    ordered: bool | None = None, repair: bool = True, ar_centres: dict | None = None,
-                   cancel: Callable[[], bool] | None = None, show_progress: bool = True) -> Scene:
+                   cancel: Callable[[], bool] | None = None, show_progress: bool = True,
+                   pycolmap_options: dict | None = None) -> Scene:
     """Structure from motion for the photos in ``images_dir``; writes ``out_dir/scene.json`` (units up-to-scale,
     source colmap, per-view and scene depth bounds), ``points3D.npy``, the sparse model ``out_dir/sparse/0`` and
     ``out_dir/colmap.log``, and returns the scene.
@@ -67,7 +69,8 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
     matching is used or the names are one numbered sequence (`looks_ordered`). ``ar_centres`` {name: AR camera
     centre} adds the Sim(3) residual check. ``progress(stage, fraction)`` moves while pycolmap works (stages images,
     features, matching, mapping, quality, done); ``cancel()`` returning True (or raising Cancelled) stops the run
-    within ~0.2 s with `server.errors.Cancelled`; ``show_progress`` False: no progress bars. Raises VantageError,
+    within ~0.2 s with `server.errors.Cancelled`; ``show_progress`` False: no progress bars. ``pycolmap_options``
+    {call: {option: value}} overrides the mappers' options (``config.PosesConfig``). Raises VantageError,
     saying why and what to try, when fewer than 3 views or fewer than half of the images register."""
     import pycolmap  # noqa: F401  (fail early with a clear import error)
 
@@ -92,8 +95,9 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
                 raise VantageError(f"{images.folder} holds {len(images.names)} usable image(s)"
                                    f"{describe_skipped(images.skipped)}; at least {MIN_VIEWS} overlapping photos of "
                                    f"the scene are needed")
+            overrides = {call: dict(opts) for call, opts in (pycolmap_options or {}).items()}  # (plain: pickled)
             job = SfmJob(images, out, int(max_size), mapper, focal_px, seed, matcher, ordered, repair, ar_centres,
-                         timings)
+                         timings, overrides or None)
             return child.run(job, stages=stages, cancel=cancel, log=log, markers={"mapping": GLOBAL_MAPPER_MARKERS})
     except (RuntimeError, ValueError) as exc:  # pycolmap raises these for a failed check inside COLMAP
         raise VantageError(f"COLMAP failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
@@ -116,7 +120,8 @@ def reconstruct(job: SfmJob, stages) -> Scene:
     n = len(images.names)
     t0 = time.perf_counter()
     mapping = Mapping(images.folder, images.names, work, job.seed, ordered, job.ar_centres, stages, log,
-                      expected_s=MAPPING_SHARE_OF_MATCHING * job.timings["matching"])
+                      expected_s=MAPPING_SHARE_OF_MATCHING * job.timings["matching"],
+                      pycolmap_options=job.pycolmap_options)
     best = map_with_repairs(mapping, db, job.mapper, matcher, focal_source, job.repair,
                             seconds_per_image=job.timings["features"] / n)
     job.timings["mapping"] = time.perf_counter() - t0
@@ -240,7 +245,7 @@ def _scene_from_model(rec, images: ImageSet, out: Path, quality: sfm_quality.Qua
 def estimate_poses_from_video(video, out_dir, max_size: int = 1600, mapper: str = "global",
                               focal_px: float | None = None, seed: int = 0, progress: Progress | None = None, *,
                               repair: bool = True, frame_choice=None, cancel: Callable[[], bool] | None = None,
-                              show_progress: bool = True) -> Scene:
+                              show_progress: bool = True, pycolmap_options: dict | None = None) -> Scene:
     """Structure from motion for a handheld video: frames chosen (sharp, with parallax, capped, in order; see
     `server.pipeline.video`) into ``out_dir/frames``, then `estimate_poses` with sequential matching (neighbours,
     quadratic steps and loop pairs: COLMAP's advice for video) and the neighbour-jump check of an ordered input.
@@ -260,7 +265,7 @@ def estimate_poses_from_video(video, out_dir, max_size: int = 1600, mapper: str 
                            f"motion); sweep the phone slowly and steadily past the subject for 10-30 s")
     scene = estimate_poses(out / FRAMES_DIR, out, max_size=max_size, mapper=mapper, focal_px=focal_px, seed=seed,
                            progress=progress, matcher="sequential", ordered=True, repair=repair, cancel=cancel,
-                           show_progress=show_progress)
+                           show_progress=show_progress, pycolmap_options=pycolmap_options)
     scene.extra["video"] = frames.record()
     write_scene(scene, out)
     return scene

@@ -52,10 +52,11 @@ class Mapping:
     log: Path
     expected_s: float | None = None  # one mapping's expected seconds (progress estimate)
     attempts: list[dict] = field(default_factory=list)
+    pycolmap_options: dict | None = None  # {call: {option: value}} over config.PYCOLMAP_OPTIONS
 
     def attempt(self, label: str, db_path: Path, mapper: str) -> Attempt:
         rec = map_images(db_path, self.folder, self.work / label, mapper, len(self.names), self.seed, self.stages,
-                         self.log, self.expected_s)
+                         self.log, self.expected_s, self.pycolmap_options)
         q = model_quality(rec, self.names, self.ordered, self.ar_centres, db_path) if rec is not None else None
         self.attempts.append({"attempt": label, "mapper": mapper,
                               "registered": q.registered if q else 0,
@@ -107,9 +108,14 @@ def map_with_repairs(mapping: Mapping, db: Path, mapper: str, matcher: str, foca
 
 
 def map_images(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: int, stages, log: Path,
-               expected_s: float | None = None):
-    """Run one mapper; returns the largest reconstruction or None."""
+               expected_s: float | None = None, pycolmap_options: dict | None = None):
+    """Run one mapper; returns the largest reconstruction or None. The mappers' options are the configuration
+    tree's (``config.PYCOLMAP_OPTIONS``, hloc-style), with ``pycolmap_options`` {call: {option: value}} over them."""
     import pycolmap
+
+    from server.pipeline.config import PYCOLMAP_OPTIONS, merge_options, set_options
+
+    conf = merge_options(PYCOLMAP_OPTIONS, pycolmap_options)
 
     if out.exists():
         shutil.rmtree(out)
@@ -121,18 +127,14 @@ def map_images(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: 
             options = pycolmap.GlobalPipelineOptions()
             options.num_threads = threads()
             options.random_seed = seed
-            # bounded track set for global positioning (10x faster); retriangulation restores all points
-            options.mapper.track_required_tracks_per_view = 300
-            options.mapper.keep_max_num_tracks = max(3000, 100 * n)
-            options.mapper.global_positioning.use_gpu = False
-            options.mapper.bundle_adjustment.ceres.use_gpu = False
+            options.mapper.keep_max_num_tracks = max(3000, 100 * n)  # scales with the views (an override wins)
+            set_options(options, conf.get("global_mapping", {}), "global_mapping")
             recs = pycolmap.global_mapping(str(db), str(image_dir), str(out), options)
         elif mapper == "incremental":
             options = pycolmap.IncrementalPipelineOptions()
             options.num_threads = threads()
             options.random_seed = seed
-            options.mapper.init_min_tri_angle = 4.0  # forward-facing captures have small baselines
-            options.min_model_size = 3
+            set_options(options, conf.get("incremental_mapping", {}), "incremental_mapping")
             recs = pycolmap.incremental_mapping(str(db), str(image_dir), str(out), options,
                                                 next_image_callback=lambda: stages.update())
         else:
