@@ -28,7 +28,7 @@ class _Reached(Exception):
 @pytest.fixture
 def sfm_inputs(monkeypatch):
     """load_input's structure-from-motion step replaced by one that reports its folder and photos."""
-    def reached(folder, photos, out, device, show_progress):
+    def reached(folder, photos, *_, **__):  # (the step's other arguments: where SfM writes, its context)
         raise _Reached(folder, photos)
 
     monkeypatch.setattr(recommend_module, "_poses_from_photos", reached)
