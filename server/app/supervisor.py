@@ -21,9 +21,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Callable
 
-# share of the whole job each pipeline stage takes (roughly, on a CPU): per-stage fractions -> one overall fraction
-STAGE_WEIGHTS = {"starting": 0.02, "poses": 0.13, "mpi": 0.3, "render": 0.2, "score": 0.15, "refine": 0.15,
-                 "report": 0.05}
+from server.pipeline.context import STAGES
+from server.pipeline.context import overall_fraction as context_overall_fraction
+
+# the pipeline's one stage list and its weights (server.pipeline.context.STAGES; the CLI's bar uses the same)
+STAGE_WEIGHTS = dict(STAGES)
 PROGRESS_EVERY_S = 0.25
 POLL_S = 0.2
 EXIT_WAIT_S = 5.0
@@ -35,13 +37,9 @@ ABANDON = "abandon"  # kill it now: the job is no longer this process's (outcome
 
 
 def overall_fraction(stage: str, fraction: float, previous: float) -> float:
-    """Overall progress from the pipeline's (stage, fraction-of-stage); never goes backwards."""
-    names = list(STAGE_WEIGHTS)
-    if stage not in STAGE_WEIGHTS:
-        return previous
-    done = sum(STAGE_WEIGHTS[n] for n in names[: names.index(stage)])
-    total = sum(STAGE_WEIGHTS.values())
-    return max(previous, min(0.99, (done + STAGE_WEIGHTS[stage] * fraction) / total))
+    """Overall progress from the pipeline's (stage, fraction-of-stage) (``context.overall_fraction``); never goes
+    backwards, and stays below 1 until the job is done."""
+    return max(previous, min(0.99, context_overall_fraction(stage, fraction, previous)))
 
 
 @dataclass

@@ -57,18 +57,19 @@ def load_scene(path: str):
 
 def match_views(scene, paths: list[str]) -> list[int | None]:
     """The scene view each image is (by resolved path, else by a file name only one view has), or None."""
-    by_path, by_name = {}, {}
+    by_path: dict[str, int] = {}
+    by_name: dict[str, list[int]] = {}
     for i in range(len(scene.views)):
         file = scene.image_path(i)
         by_path.setdefault(str(file.resolve()), i)
         by_name.setdefault(file.name, []).append(i)
-    out = []
+    out: list[int | None] = []
     for p in paths:
-        i = by_path.get(str(Path(p).resolve()))
-        if i is None:
+        found = by_path.get(str(Path(p).resolve()))
+        if found is None:
             same = by_name.get(Path(p).name, [])
-            i = same[0] if len(same) == 1 else None
-        out.append(i)
+            found = same[0] if len(same) == 1 else None
+        out.append(found)
     return out
 
 
@@ -117,24 +118,25 @@ def run(args) -> int:
             else:
                 framing, term = subject.at_view(i)
                 term = round(term, 6)
-                entry["view"] = {"name": scene.views[i].name, "index": i}
+                entry["view"] = {"name": subject.scene.views[i].name, "index": i}
                 entry["subject"] = framing
                 entry["viewpoint"] = {"mean": round(image_term + term, 6), "spread": spread, "image": image_term,
                                       "subject": term}
         entries.append(entry)
 
     if args.json:
-        doc = {"format": "vantage.scores/1", "model": scorer.name, "version": scorer.version,
+        doc: dict[str, object] = {"format": "vantage.scores/1", "model": scorer.name, "version": scorer.version,
                "viewpoint_objective": objective.name, "images": entries}
         if subject is not None:
-            doc["scene"] = {"path": str(args.scene), "views": len(scene.views), "subject": subject.subject.to_json()}
+            doc["scene"] = {"path": str(args.scene), "views": len(subject.scene.views),
+                            "subject": subject.subject.to_json()}
         print(json.dumps(doc, indent=1))
         return 0
     print(f"model: {scorer.name} ({scorer.version})")
     print(f"viewpoint objective: {objective.name}")
     if subject is not None:
         s = subject.subject
-        print(f"scene: {args.scene} ({len(scene.views)} views); subject from {s.source}, radius {s.radius:.3g}")
+        print(f"scene: {args.scene} ({len(subject.scene.views)} views); subject from {s.source}, radius {s.radius:.3g}")
     for path, a, entry in zip(args.images, results, entries):
         v = entry["viewpoint"]
         print(f"\n{path}\n  rating {a.rating}/10   overall {a.overall:.3f}   content {a.content}")

@@ -49,7 +49,8 @@ def _options(args) -> dict:
     from server.pipeline.budget import MemoryBudget
     from server.pipeline.cache import max_cache_bytes
 
-    options = {"memory_gb": round(MemoryBudget.from_gb(args.memory_gb, workers=args.concurrency).gb, 3)}
+    options: dict[str, object] = {"memory_gb": round(MemoryBudget.from_gb(args.memory_gb, workers=args.concurrency).gb,
+                                                     3)}
     max_cache_bytes(args.cache_max_gb)
     if args.cache_max_gb is not None:
         options["cache_max_gb"] = args.cache_max_gb
@@ -87,6 +88,9 @@ def run(args) -> int:
         if not torch.cuda.is_available():
             raise VantageError("--device cuda: no CUDA device is available on this machine")
     options = _options(args)
+    from server.pipeline.options import SERVER, job_options
+
+    job_options(options, SERVER)  # the job options every job gets: checked once here, as each job's process does
     client = redis_client(url)
     try:
         client.ping()

@@ -63,10 +63,11 @@ class Mapping:
     log: Path
     expected_s: float | None = None  # one mapping's expected seconds (progress estimate)
     attempts: list[dict] = field(default_factory=list)
+    pycolmap_options: dict | None = None  # {call: {option: value}} over config.PYCOLMAP_OPTIONS
 
     def attempt(self, label: str, db_path: Path, mapper: str) -> Attempt:
         rec = map_images(db_path, self.folder, self.work / label, mapper, len(self.names), self.seed, self.stages,
-                         self.log, self.expected_s)
+                         self.log, self.expected_s, self.pycolmap_options)
         q = model_quality(rec, self.names, self.ordered, self.ar_centres, db_path) if rec is not None else None
         self.attempts.append({"attempt": label, "mapper": mapper,
                               "registered": q.registered if q else 0,
@@ -118,9 +119,15 @@ def map_with_repairs(mapping: Mapping, db: Path, mapper: str, matcher: str, foca
 
 
 def map_images(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: int, stages, log: Path,
-               expected_s: float | None = None) -> pycolmap.Reconstruction | None:
-    """Run one mapper; returns the largest reconstruction or None."""
+               expected_s: float | None = None,
+               pycolmap_options: dict | None = None) -> pycolmap.Reconstruction | None:
+    """Run one mapper; returns the largest reconstruction or None. The mappers' options are the configuration
+    tree's (``config.PYCOLMAP_OPTIONS``, hloc-style), with ``pycolmap_options`` {call: {option: value}} over them."""
     import pycolmap
+
+    from server.pipeline.config import PYCOLMAP_OPTIONS, merge_options, set_options
+
+    conf = merge_options(PYCOLMAP_OPTIONS, pycolmap_options)
 
     if out.exists():
         shutil.rmtree(out)
@@ -132,18 +139,14 @@ def map_images(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: 
             global_options = pycolmap.GlobalPipelineOptions()
             global_options.num_threads = threads()
             global_options.random_seed = seed
-            # bounded track set for global positioning (10x faster); retriangulation restores all points
-            global_options.mapper.track_required_tracks_per_view = 300
-            global_options.mapper.keep_max_num_tracks = max(3000, 100 * n)
-            global_options.mapper.global_positioning.use_gpu = False
-            global_options.mapper.bundle_adjustment.ceres.use_gpu = False
+            global_options.mapper.keep_max_num_tracks = max(3000, 100 * n)  # scales with the views (an override wins)
+            set_options(global_options, conf.get("global_mapping", {}), "global_mapping")
             recs = pycolmap.global_mapping(str(db), str(image_dir), str(out), global_options)
         elif mapper == "incremental":
             incremental_options = pycolmap.IncrementalPipelineOptions()
             incremental_options.num_threads = threads()
             incremental_options.random_seed = seed
-            incremental_options.mapper.init_min_tri_angle = 4.0  # forward-facing captures have small baselines
-            incremental_options.min_model_size = 3
+            set_options(incremental_options, conf.get("incremental_mapping", {}), "incremental_mapping")
             recs = pycolmap.incremental_mapping(str(db), str(image_dir), str(out), incremental_options,
                                                 next_image_callback=lambda: stages.update())
         else:
