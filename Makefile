@@ -22,9 +22,10 @@ demo: setup
 test: setup lint client-setup redis-setup
 	$(PY) -m pytest -q
 
-# ruff (lint rules only: the formatter's check joins after the issue-19 merge) and mypy, both configured in pyproject.toml.
+# ruff (lint rules and the formatter's check) and mypy, all configured in pyproject.toml.
 lint: setup
 	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
 	$(PY) -m mypy
 
 # The phone client's tests: Node (node --test), Debian's Chromium (never a browser download) and the npm packages.

@@ -8,6 +8,7 @@ CSV columns: image,score (paths relative to --root). Prints one JSON object: n, 
 model_images_per_second (the model alone, same batch), model, attributes_only_srcc (the best single named attribute) and
 attributes_srcc (each attribute). Progress goes to stderr.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -103,13 +104,25 @@ def main(argv: list[str] | None = None) -> int:
     ips_full = throughput(lambda b: scorer.score(b, batch_size=bs), sample, bs)
     ips_model = throughput(lambda b: scorer.model_scores(b, batch_size=bs), sample, bs)
     model_path = Path(args.aesthetic_model) if args.aesthetic_model else scorer.model.path
-    print(json.dumps({
-        "n": len(names), "srcc": round(srcc, 4), "plcc": round(plcc, 4), "model_srcc": round(corr(model_only)[0], 4),
-        "images_per_second": round(ips_full, 1), "model_images_per_second": round(ips_model, 1),
-        "model": f"{scorer.name} {scorer.version}", "model_file": model_path.name,
-        "model_mb": round(model_path.stat().st_size / 2**20, 2), "input_size": [h, w],
-        "attributes_only_srcc": attr_srcc[best], "best_attribute": best, "attributes_srcc": attr_srcc,
-    }))
+    print(
+        json.dumps(
+            {
+                "n": len(names),
+                "srcc": round(srcc, 4),
+                "plcc": round(plcc, 4),
+                "model_srcc": round(corr(model_only)[0], 4),
+                "images_per_second": round(ips_full, 1),
+                "model_images_per_second": round(ips_model, 1),
+                "model": f"{scorer.name} {scorer.version}",
+                "model_file": model_path.name,
+                "model_mb": round(model_path.stat().st_size / 2**20, 2),
+                "input_size": [h, w],
+                "attributes_only_srcc": attr_srcc[best],
+                "best_attribute": best,
+                "attributes_srcc": attr_srcc,
+            }
+        )
+    )
     return 0
 
 

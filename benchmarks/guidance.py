@@ -8,6 +8,7 @@ drift (guidance/sim.py), coach updates at ``--rate`` Hz. Success: captured withi
 *true* pose within 5 cm and 3 degrees. A second run walks a 36-view capture plan cell by cell.
 Prints one JSON object on stdout; progress goes to stderr.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,8 +32,9 @@ TOL_M, TOL_DEG, LIMIT_S = 0.05, 3.0, 60.0
 def random_target(rng: np.random.Generator) -> np.ndarray:
     """A level phone pose at standing height with any heading and a moderate elevation."""
     M = np.eye(4)
-    R = (rotation_about_axis((0.0, 1.0, 0.0), rng.uniform(-math.pi, math.pi))
-         @ rotation_about_axis((1.0, 0.0, 0.0), math.radians(rng.uniform(-20, 20))))
+    R = rotation_about_axis((0.0, 1.0, 0.0), rng.uniform(-math.pi, math.pi)) @ rotation_about_axis(
+        (1.0, 0.0, 0.0), math.radians(rng.uniform(-20, 20))
+    )
     M[:3, :3] = R
     M[:3, 3] = [rng.uniform(-2, 2), rng.uniform(1.2, 1.6), rng.uniform(-2, 2)]
     return M
@@ -70,8 +72,15 @@ class Flips:
         self.last[ax] = a
 
 
-def guide(device: SimulatedDevice, coach: Coach, target: np.ndarray, dt: float, limit_s: float, timings: list,
-          flips: Flips | None = None) -> tuple[bool, float]:
+def guide(
+    device: SimulatedDevice,
+    coach: Coach,
+    target: np.ndarray,
+    dt: float,
+    limit_s: float,
+    timings: list,
+    flips: Flips | None = None,
+) -> tuple[bool, float]:
     """Run the loop until the coach says capture (True, seconds) or time runs out (False, limit)."""
     t0 = device.t
     reported = device.reported_world_from_cam()

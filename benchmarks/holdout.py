@@ -7,6 +7,7 @@ resized to the same size the way the recommender resizes photos (INTER_AREA when
 
 Used by ``benchmarks.render_bias`` (and meant for calibration scripts that pair photos with their renderings).
 """
+
 from __future__ import annotations
 
 import sys
@@ -40,12 +41,28 @@ def fold_split(n_views: int, folds: int, k: int) -> tuple[list[int], list[int]]:
 
 def subscene(scene: Scene, indices: list[int]) -> Scene:
     """The scene restricted to ``indices`` (sparse points and bounds kept; the MPIs only see these views)."""
-    return Scene([scene.views[i] for i in indices], scene.units, scene.source, scene.bounds, scene.root, [],
-                 scene.points_world, {})
+    return Scene(
+        [scene.views[i] for i in indices],
+        scene.units,
+        scene.source,
+        scene.bounds,
+        scene.root,
+        [],
+        scene.points_world,
+        {},
+    )
 
 
-def holdout_renderings(scene: Scene, folds: int, planes: int, width: int, cache_dir, device=None,
-                       progress: Callable[[str], None] | None = None, with_coverage: bool = False):
+def holdout_renderings(
+    scene: Scene,
+    folds: int,
+    planes: int,
+    width: int,
+    cache_dir,
+    device=None,
+    progress: Callable[[str], None] | None = None,
+    with_coverage: bool = False,
+):
     """Leave-fold-out renderings of every view of ``scene``.
 
     Returns ``(photos_small, renders, poses)``, in view order: each photo resized to the scoring size
@@ -76,8 +93,7 @@ def holdout_renderings(scene: Scene, folds: int, planes: int, width: int, cache_
         if not held:
             continue
         say(f"fold {k + 1}/{folds}: {len(held)} held out, MPIs from {len(basis)} views ...")
-        mpis = build_mpis(subscene(scene, basis), planes=planes, device=device,
-                          cache_dir=Path(cache_dir) / f"fold{k}")
+        mpis = build_mpis(subscene(scene, basis), planes=planes, device=device, cache_dir=Path(cache_dir) / f"fold{k}")
         out = render_views(mpis, K, poses[held], sw, sh, device=device)
         for j, i in enumerate(held):
             renders[i] = np.ascontiguousarray(out.rgb[j])

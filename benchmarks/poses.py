@@ -19,6 +19,7 @@ R_ref^T R_est): the rotation part of a Sim(3) fitted to camera centres alone is 
 capture (centres nearly on a plane, a few cm apart), and its noise would otherwise dominate the number.
 ``rot_err_deg_median_centre_fit`` reports the rotation error under the centre-only Sim(3) as well.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,8 +36,10 @@ import numpy as np
 
 def _cpu_seconds() -> float:
     """User + sys of this process and its finished children (pycolmap runs in a child process)."""
-    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF),
-                                                   resource.getrusage(resource.RUSAGE_CHILDREN)))
+    return sum(
+        r.ru_utime + r.ru_stime
+        for r in (resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN))
+    )
 
 
 def _peak_rss_mb() -> float:
@@ -54,8 +57,11 @@ def compare(estimated, reference) -> dict:
         ordered = sorted(reference.views, key=lambda v: v.name)
         ref = {str(k): v.cam_from_world for k, v in enumerate(ordered)}
         frame_of = {c["name"]: str(c["frame"]) for c in video["chosen"]}
-        est = {frame_of[Path(v.name).parent.name + "/" + Path(v.name).name]: v.cam_from_world
-               for v in estimated.views if Path(v.name).parent.name + "/" + Path(v.name).name in frame_of}
+        est = {
+            frame_of[Path(v.name).parent.name + "/" + Path(v.name).name]: v.cam_from_world
+            for v in estimated.views
+            if Path(v.name).parent.name + "/" + Path(v.name).name in frame_of
+        }
     else:
         ref = {Path(v.name).stem: v.cam_from_world for v in reference.views}
         est = {Path(v.name).stem: v.cam_from_world for v in estimated.views}
@@ -74,11 +80,14 @@ def compare(estimated, reference) -> dict:
     Q = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
     rot = rotation_error_deg(P_est[:, :3, :3] @ Q, P_ref[:, :3, :3])
     rot_centre_fit = rotation_error_deg(P_est[:, :3, :3] @ sim.R.T, P_ref[:, :3, :3])
-    return {"compared": len(common),
-            "rot_err_deg_median": round(float(np.median(rot)), 4), "rot_err_deg_max": round(float(rot.max()), 4),
-            "center_err_rel_median": round(float(np.median(centre_err)), 5),
-            "center_err_rel_max": round(float(centre_err.max()), 5),
-            "rot_err_deg_median_centre_fit": round(float(np.median(rot_centre_fit)), 4)}
+    return {
+        "compared": len(common),
+        "rot_err_deg_median": round(float(np.median(rot)), 4),
+        "rot_err_deg_max": round(float(rot.max()), 4),
+        "center_err_rel_median": round(float(np.median(centre_err)), 5),
+        "center_err_rel_max": round(float(centre_err.max()), 5),
+        "rot_err_deg_median_centre_fit": round(float(np.median(rot_centre_fit)), 4),
+    }
 
 
 def main(argv=None) -> int:
@@ -87,8 +96,11 @@ def main(argv=None) -> int:
     parser.add_argument("--images", default=None, help="image folder inside it, e.g. images_8")
     parser.add_argument("--video", help="run from this video instead (needs --reference)")
     parser.add_argument("--reference", help="with --video: a capture of the video's frames with reference poses")
-    parser.add_argument("--synthetic-video", action="store_true",
-                        help="make the synthetic handheld video (tile floor, shake, blur) and run from it")
+    parser.add_argument(
+        "--synthetic-video",
+        action="store_true",
+        help="make the synthetic handheld video (tile floor, shake, blur) and run from it",
+    )
     parser.add_argument("--mapper", default="global", choices=["global", "incremental"])
     parser.add_argument("--max-size", type=int, default=1600)
     parser.add_argument("--seed", type=int, default=0)
@@ -119,17 +131,19 @@ def main(argv=None) -> int:
         t0, c0 = time.perf_counter(), _cpu_seconds()
         try:
             if args.video:
-                scene = estimate_poses_from_video(args.video, out, max_size=args.max_size, mapper=args.mapper,
-                                                  seed=args.seed)
+                scene = estimate_poses_from_video(
+                    args.video, out, max_size=args.max_size, mapper=args.mapper, seed=args.seed
+                )
             else:
                 scene = estimate_poses(folder, out, max_size=args.max_size, mapper=args.mapper, seed=args.seed)
             error = None
         except VantageError as exc:
             scene, error = None, str(exc)
         seconds, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
-    result: dict = {"registered": len(scene.views) if scene else 0,
-              "total": (len(scene.extra["video"]["chosen"]) if scene and scene.extra.get("video")
-                        else len(reference.views))}
+    result: dict = {
+        "registered": len(scene.views) if scene else 0,
+        "total": (len(scene.extra["video"]["chosen"]) if scene and scene.extra.get("video") else len(reference.views)),
+    }
     if scene is not None:
         result.update(compare(scene, reference))
         quality = scene.extra.get("poses_quality", {})
@@ -144,11 +158,17 @@ def main(argv=None) -> int:
             result["video_dropped_by_reason"] = scene.extra["video"]["dropped_by_reason"]
     else:
         result["error"] = error
-    result.update({"seconds": round(seconds, 2), "cpu_seconds": round(cpu, 2),
-                   "peak_rss_mb": round(_peak_rss_mb(), 1),
-                   "load_average_1min": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count(),
-                   "scene": "synthetic-video" if args.synthetic_video else str(source),
-                   "images": folder.name if folder else None})
+    result.update(
+        {
+            "seconds": round(seconds, 2),
+            "cpu_seconds": round(cpu, 2),
+            "peak_rss_mb": round(_peak_rss_mb(), 1),
+            "load_average_1min": round(os.getloadavg()[0], 2),
+            "cpu_count": os.cpu_count(),
+            "scene": "synthetic-video" if args.synthetic_video else str(source),
+            "images": folder.name if folder else None,
+        }
+    )
     print(json.dumps(result))
     return 0 if scene is not None else 1
 

@@ -17,6 +17,7 @@ objective), the load average, and context.
 process and every run is a child process of its own, so each ``peak_rss_mb`` is the pipeline's alone; it prints
 ``{"sweep": [rows]}`` with the measured and the estimated seconds / memory / cache per row.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,7 +50,7 @@ def cpu_seconds() -> float:
 def folder_mb(path: Path) -> float:
     from server.pipeline.cache import folder_bytes
 
-    return round(folder_bytes(path) / 2 ** 20, 1) if Path(path).exists() else 0.0
+    return round(folder_bytes(path) / 2**20, 1) if Path(path).exists() else 0.0
 
 
 SWEEP_MP = (0.2, 0.5, 2.0, 8.0)
@@ -73,8 +74,10 @@ def sweep(args) -> dict:
         for mp, photos in points:
             width, height = _size_for(mp)
             scene = Path(tmp) / f"scene-{width}x{photos}"
-            code = ("import sys; from server.pipeline.synthetic import make_scene; "
-                    f"make_scene(sys.argv[1], n_views={photos}, width={width}, height={height}, supersample=1)")
+            code = (
+                "import sys; from server.pipeline.synthetic import make_scene; "
+                f"make_scene(sys.argv[1], n_views={photos}, width={width}, height={height}, supersample=1)"
+            )
             print(f"sweep: making {photos} photos at {width}x{height} ...", file=sys.stderr)
             subprocess.run([sys.executable, "-c", code, str(scene)], check=True)
             cmd = [sys.executable, "-m", "benchmarks.recommend", "--scene", str(scene)]
@@ -87,15 +90,26 @@ def sweep(args) -> dict:
                 continue
             doc = json.loads(proc.stdout.strip().splitlines()[-1])
             est = doc.get("estimate") or {}
-            rows.append({"megapixels": round(width * height / 1e6, 2), "photos": photos, "size": [width, height],
-                         "total_seconds": doc["total_seconds"], "cpu_seconds": doc["cpu_seconds"],
-                         "peak_rss_mb": doc["peak_rss_mb"], "cache_mb": doc["cache_mb"],
-                         "seconds_after_poses": doc.get("seconds_after_poses"),
-                         "estimated_seconds": est.get("seconds"), "estimated_cpu_seconds": est.get("cpu_seconds"),
-                         "estimated_memory_mb": round(est["memory_gb"] * 1024) if est else None,
-                         "estimated_cache_mb": round(est["cache_gb"] * 1024) if est else None,
-                         "mpi_size": doc.get("mpi_size"), "stage_seconds": doc["stage_seconds"],
-                         "decision": doc["decision"], "load_average_1min": doc["load_average_1min"]})
+            rows.append(
+                {
+                    "megapixels": round(width * height / 1e6, 2),
+                    "photos": photos,
+                    "size": [width, height],
+                    "total_seconds": doc["total_seconds"],
+                    "cpu_seconds": doc["cpu_seconds"],
+                    "peak_rss_mb": doc["peak_rss_mb"],
+                    "cache_mb": doc["cache_mb"],
+                    "seconds_after_poses": doc.get("seconds_after_poses"),
+                    "estimated_seconds": est.get("seconds"),
+                    "estimated_cpu_seconds": est.get("cpu_seconds"),
+                    "estimated_memory_mb": round(est["memory_gb"] * 1024) if est else None,
+                    "estimated_cache_mb": round(est["cache_gb"] * 1024) if est else None,
+                    "mpi_size": doc.get("mpi_size"),
+                    "stage_seconds": doc["stage_seconds"],
+                    "decision": doc["decision"],
+                    "load_average_1min": doc["load_average_1min"],
+                }
+            )
             print("sweep row: " + json.dumps(rows[-1]), file=sys.stderr, flush=True)
             shutil.rmtree(scene, ignore_errors=True)
     return {"sweep": rows, "cpus": os.cpu_count()}
@@ -106,11 +120,15 @@ def main(argv: list[str] | None = None) -> int:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--scene", help="a scene folder, a capture (LLFF, COLMAP, transforms.json) or a folder of photos")
     src.add_argument("--sweep", action="store_true", help="the scaling table on the synthetic scene (child processes)")
-    src.add_argument("--synthetic", action="store_true",
-                     help="the bundled synthetic scene (as `vantage demo` makes it)")
+    src.add_argument(
+        "--synthetic", action="store_true", help="the bundled synthetic scene (as `vantage demo` makes it)"
+    )
     parser.add_argument("--images", help="image folder of the capture (e.g. images_8)")
-    parser.add_argument("--from-photos", action="store_true",
-                        help="ignore the capture's poses: compute them from the photos in --images (SfM)")
+    parser.add_argument(
+        "--from-photos",
+        action="store_true",
+        help="ignore the capture's poses: compute them from the photos in --images (SfM)",
+    )
     parser.add_argument("--out", help="output folder (default: a temporary one)")
     parser.add_argument("--warm", action="store_true", help="reuse cached MPIs/poses (default: a fresh cache, cold)")
     parser.add_argument("--aesthetic-model", help="plug-in ONNX model (default: the bundled one)")
@@ -120,13 +138,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--top-k", type=int, default=default_of("search.top_k"))
     parser.add_argument("--views", type=int, default=24, help="--synthetic: basis views (default 24)")
     parser.add_argument("--width", type=int, default=384, help="--synthetic: image width (default 384)")
-    parser.add_argument("--mpi-size", type=int, default=None,
-                        help="MPIs' long side (default the recommender's; 0: full)")
+    parser.add_argument(
+        "--mpi-size", type=int, default=None, help="MPIs' long side (default the recommender's; 0: full)"
+    )
     parser.add_argument("--memory-gb", type=float, default=None, help="the job's memory budget (default: safe share)")
-    parser.add_argument("--sweep-mp", type=float, nargs="*", default=list(SWEEP_MP), metavar="MP",
-                        help=f"--sweep: megapixels per photo, at {SWEEP_PHOTOS[0]} photos (default {SWEEP_MP})")
-    parser.add_argument("--sweep-photos", type=int, nargs="*", default=list(SWEEP_PHOTOS), metavar="N",
-                        help=f"--sweep: numbers of photos, at 0.5 MP (default {SWEEP_PHOTOS})")
+    parser.add_argument(
+        "--sweep-mp",
+        type=float,
+        nargs="*",
+        default=list(SWEEP_MP),
+        metavar="MP",
+        help=f"--sweep: megapixels per photo, at {SWEEP_PHOTOS[0]} photos (default {SWEEP_MP})",
+    )
+    parser.add_argument(
+        "--sweep-photos",
+        type=int,
+        nargs="*",
+        default=list(SWEEP_PHOTOS),
+        metavar="N",
+        help=f"--sweep: numbers of photos, at 0.5 MP (default {SWEEP_PHOTOS})",
+    )
     args = parser.parse_args(argv)
     if args.sweep:
         print(json.dumps(sweep(args)))
@@ -155,10 +186,21 @@ def main(argv: list[str] | None = None) -> int:
     if cache is not None:
         os.environ.setdefault("VANTAGE_CACHE_DIR", str(work / "user-cache"))
     t0, c0 = time.perf_counter(), cpu_seconds()
-    doc = run_recommendation(source, out, images=images, top_k=args.top_k, device=args.device,
-                             aesthetic_model=args.aesthetic_model, scoring_width=args.scoring_width, planes=args.planes,
-                             cache_dir=cache, show_progress=True, mpi_size=args.mpi_size, memory_gb=args.memory_gb,
-                             notify=lambda line: print(line, file=sys.stderr, flush=True))
+    doc = run_recommendation(
+        source,
+        out,
+        images=images,
+        top_k=args.top_k,
+        device=args.device,
+        aesthetic_model=args.aesthetic_model,
+        scoring_width=args.scoring_width,
+        planes=args.planes,
+        cache_dir=cache,
+        show_progress=True,
+        mpi_size=args.mpi_size,
+        memory_gb=args.memory_gb,
+        notify=lambda line: print(line, file=sys.stderr, flush=True),
+    )
     total = time.perf_counter() - t0
     s = doc["summary"]
     cost = s.get("cost") or {}
@@ -171,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
         "cache_mb_after": folder_mb(cache if cache is not None else default_cache_dir(source)),
         "stage_seconds": {k: round(float(v), 2) for k, v in doc["timings"].items()},
         "seconds_after_poses": round(total - float(doc["timings"].get("poses", 0.0)), 2),
-        "estimate": cost.get("estimate"), "memory_budget_gb": cost.get("memory_budget_gb"),
+        "estimate": cost.get("estimate"),
+        "memory_budget_gb": cost.get("memory_budget_gb"),
         "mpi_size": [(s.get("mpi") or {}).get("width"), (s.get("mpi") or {}).get("height")],
         "mpi_memory": (s.get("mpi") or {}).get("memory"),
         "load_average_1min": round(os.getloadavg()[0], 2),
@@ -182,18 +225,27 @@ def main(argv: list[str] | None = None) -> int:
         "best_score": doc["best"]["overall"],
         "best_basis_score": doc["best_basis"]["overall"],
         "refine_gain": s["refine_gain"],
-        "decision": doc.get("decision"), "gain": doc["best"].get("gain"),
+        "decision": doc.get("decision"),
+        "gain": doc["best"].get("gain"),
         "best_viewpoint": doc["best"].get("viewpoint", {}).get("mean"),
-        "best_captured": {"name": doc.get("best_captured", {}).get("name"),
-                          "viewpoint": doc.get("best_captured", {}).get("viewpoint", {}).get("mean")},
+        "best_captured": {
+            "name": doc.get("best_captured", {}).get("name"),
+            "viewpoint": doc.get("best_captured", {}).get("viewpoint", {}).get("mean"),
+        },
         "captured_candidates": s.get("captured_candidates"),
         "grid_candidates": s["candidates"] - s["refine_renders"],
         "offsets_deg": s.get("offsets_deg"),
         "views": s["views"],
-        "input": str(source), "how": s["how"], "mpi_from_cache": (s.get("mpi") or {}).get("from_cache"),
-        "scoring": s["scoring"], "best_size": [doc["best"]["width"], doc["best"]["height"]],
-        "scorer": doc["versions"].get("scorer"), "setup_seconds": round(setup_seconds, 2),
-        "device": args.device or "auto", "cpus": os.cpu_count(), "out": str(out) if args.out else None,
+        "input": str(source),
+        "how": s["how"],
+        "mpi_from_cache": (s.get("mpi") or {}).get("from_cache"),
+        "scoring": s["scoring"],
+        "best_size": [doc["best"]["width"], doc["best"]["height"]],
+        "scorer": doc["versions"].get("scorer"),
+        "setup_seconds": round(setup_seconds, 2),
+        "device": args.device or "auto",
+        "cpus": os.cpu_count(),
+        "out": str(out) if args.out else None,
     }
     print(json.dumps(result))
     tmp.cleanup()

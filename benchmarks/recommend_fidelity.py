@@ -17,6 +17,7 @@ climbs from there to a local optimum of the true objective, and the capture is t
 cameras with that pose's orientation, centred on it; this is repeated (at most 3 times) while the truth still finds a
 move that gains more than the tolerance. keep_photo (or a move within the tolerance) is then the right answer.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,13 +53,22 @@ def make_seed_scene(folder: Path, seed: int, n_views: int, width: int, side_m: f
     from server.pipeline import synthetic
 
     offset = capture_offset(seed, side_m)
-    synthetic.make_scene(folder, seed=seed, n_views=n_views, width=width, height=int(round(width * 3 / 4)),
-                         side_m=side_m, capture_center=offset, cam_from_worlds=cam_from_worlds)
+    synthetic.make_scene(
+        folder,
+        seed=seed,
+        n_views=n_views,
+        width=width,
+        height=int(round(width * 3 / 4)),
+        side_m=side_m,
+        capture_center=offset,
+        cam_from_worlds=cam_from_worlds,
+    )
     return synthetic.make_world(seed), offset
 
 
-def true_objective(world, objective, K: np.ndarray, width: int, height: int, poses: np.ndarray,
-                   terms: np.ndarray) -> np.ndarray:
+def true_objective(
+    world, objective, K: np.ndarray, width: int, height: int, poses: np.ndarray, terms: np.ndarray
+) -> np.ndarray:
     """The objective on exact renderings (2x2 supersampled, as the basis photos were made)."""
     images = [world.render(K, p, width, height, supersample=2)[0] for p in poses]
     return objective.image_scores(images).mean + terms
@@ -77,8 +87,18 @@ def capture_around(cam_from_world: np.ndarray, n: int = KEEP_GRID, step: float =
     return out
 
 
-def climb_truth(world, objective, K: np.ndarray, width: int, height: int, start: np.ndarray, subject_term,
-                step_m: float = 0.04, step_deg: float = 2.0, rounds: int = 5) -> np.ndarray:
+def climb_truth(
+    world,
+    objective,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    start: np.ndarray,
+    subject_term,
+    step_m: float = 0.04,
+    step_deg: float = 2.0,
+    rounds: int = 5,
+) -> np.ndarray:
     """A local pattern search of the true objective (exact renderer) from ``start``: moves along the camera's x and y
     and turns in yaw and pitch, halving the steps where nothing improves."""
     from server.pipeline.candidates import turned
@@ -112,14 +132,21 @@ def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
 
     t0 = time.perf_counter()
     tag = f"{seed}" if cam_from_worlds is None else f"{seed}-keep"
-    world, offset = make_seed_scene(work / f"scene-{tag}", seed, args.views, args.width,
-                                    cam_from_worlds=cam_from_worlds)
-    doc = run_recommendation(work / f"scene-{tag}", work / f"out-{tag}", scoring_width=args.scoring_width,
-                             cache_dir=work / f"cache-{tag}", show_progress=not args.quiet)
+    world, offset = make_seed_scene(
+        work / f"scene-{tag}", seed, args.views, args.width, cam_from_worlds=cam_from_worlds
+    )
+    doc = run_recommendation(
+        work / f"scene-{tag}",
+        work / f"out-{tag}",
+        scoring_width=args.scoring_width,
+        cache_dir=work / f"cache-{tag}",
+        show_progress=not args.quiet,
+    )
     s = doc["summary"]
     sw, sh = s["scoring"]["width"], s["scoring"]["height"]
-    K = scale_intrinsics(np.asarray(doc["best"]["K"], dtype=np.float64), sw / doc["best"]["width"],
-                         sh / doc["best"]["height"])
+    K = scale_intrinsics(
+        np.asarray(doc["best"]["K"], dtype=np.float64), sw / doc["best"]["width"], sh / doc["best"]["height"]
+    )
     objective = ViewpointObjective(load_scorer().model)
     cands = [c for c in doc["candidates"] if c["valid"]]
     poses = np.array([c["cam_from_world"] for c in cands])
@@ -146,22 +173,37 @@ def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:
     dist_rendered = float(spearmanr(rendered[is_move], dist)[0]) if is_move.sum() > 2 else float("nan")
     dist_true = float(spearmanr(truth[is_move], dist)[0]) if is_move.sum() > 2 else float("nan")
     return {
-        "seed": seed, "capture_offset_m": np.round(offset[:2], 3).tolist(), "candidates": len(cands),
-        "spearman": round(float(spearmanr(rendered, truth)[0]), 4), "regret": round(regret, 5),
-        "decision": doc["decision"], "gain": doc["best"]["gain"], "true_gain": round(true_gain, 5),
-        "decision_right": bool(right), "true_rank_of_pick": true_pick_rank,
+        "seed": seed,
+        "capture_offset_m": np.round(offset[:2], 3).tolist(),
+        "candidates": len(cands),
+        "spearman": round(float(spearmanr(rendered, truth)[0]), 4),
+        "regret": round(regret, 5),
+        "decision": doc["decision"],
+        "gain": doc["best"]["gain"],
+        "true_gain": round(true_gain, 5),
+        "decision_right": bool(right),
+        "true_rank_of_pick": true_pick_rank,
         "true_best_kind": cands[int(np.argmax(truth))]["kind"],
-        "jitter": round(jitter, 5), "true_spread": round(spread, 5), "jitter_over_spread": round(jitter / spread, 4),
-        "jitter_with_resolution": round(jitter_all, 5), "second_resolution_offset": round(resolution_offset, 5),
-        "pick_distance_to_true_best": round(float(np.linalg.norm(camera_center(poses[j]) -
-                                                                  camera_center(poses[int(np.argmax(truth))]))), 4),
-        "recommend_seconds": doc["summary"]["total_seconds"], "seconds": round(time.perf_counter() - t0, 1),
-        "captured_views": doc["summary"]["views"], "beyond_reach": doc["summary"].get("beyond_reach"),
-        "distance_spearman_rendered": round(dist_rendered, 4), "distance_spearman_true": round(dist_true, 4),
+        "jitter": round(jitter, 5),
+        "true_spread": round(spread, 5),
+        "jitter_over_spread": round(jitter / spread, 4),
+        "jitter_with_resolution": round(jitter_all, 5),
+        "second_resolution_offset": round(resolution_offset, 5),
+        "pick_distance_to_true_best": round(
+            float(np.linalg.norm(camera_center(poses[j]) - camera_center(poses[int(np.argmax(truth))]))), 4
+        ),
+        "recommend_seconds": doc["summary"]["total_seconds"],
+        "seconds": round(time.perf_counter() - t0, 1),
+        "captured_views": doc["summary"]["views"],
+        "beyond_reach": doc["summary"].get("beyond_reach"),
+        "distance_spearman_rendered": round(dist_rendered, 4),
+        "distance_spearman_true": round(dist_true, 4),
         "_true_best_pose": poses[int(np.argmax(truth))].tolist(),
-        "_climbed": climb_truth(world, objective, K, sw, sh, poses[int(np.argmax(truth))],
-                                subject_terms(doc, objective, K, sw, sh)).tolist()
-        if seed == KEEP_SEED else None,
+        "_climbed": climb_truth(
+            world, objective, K, sw, sh, poses[int(np.argmax(truth))], subject_terms(doc, objective, K, sw, sh)
+        ).tolist()
+        if seed == KEEP_SEED
+        else None,
     }
 
 
@@ -206,15 +248,27 @@ def main(argv: list[str] | None = None) -> int:
             row.pop("_climbed")
             rows.append(row)
             print(json.dumps(rows[-1]), file=sys.stderr)
-    worst = {"spearman_min": min(r["spearman"] for r in rows), "regret_max": max(r["regret"] for r in rows),
-             "decisions_right": sum(r["decision_right"] for r in rows),
-             "jitter_over_spread_max": max(r["jitter_over_spread"] for r in rows)}
-    out = {"seeds": seeds, "per_seed": rows, **worst, "of": len(rows),
-           "keep_photo_seeds_in_truth": [r["seed"] for r in rows if r["true_gain"] <= args.tolerance],
-           "targets": TARGETS,
-           "meets_targets": bool(worst["spearman_min"] >= 0.95 and worst["regret_max"] <= 0.005
-                                 and worst["decisions_right"] == len(rows) and worst["jitter_over_spread_max"] <= 0.25),
-           "seconds": round(time.perf_counter() - t0, 1)}
+    worst = {
+        "spearman_min": min(r["spearman"] for r in rows),
+        "regret_max": max(r["regret"] for r in rows),
+        "decisions_right": sum(r["decision_right"] for r in rows),
+        "jitter_over_spread_max": max(r["jitter_over_spread"] for r in rows),
+    }
+    out = {
+        "seeds": seeds,
+        "per_seed": rows,
+        **worst,
+        "of": len(rows),
+        "keep_photo_seeds_in_truth": [r["seed"] for r in rows if r["true_gain"] <= args.tolerance],
+        "targets": TARGETS,
+        "meets_targets": bool(
+            worst["spearman_min"] >= 0.95
+            and worst["regret_max"] <= 0.005
+            and worst["decisions_right"] == len(rows)
+            and worst["jitter_over_spread_max"] <= 0.25
+        ),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
     print(json.dumps(out, indent=1))
     return 0
 

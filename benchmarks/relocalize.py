@@ -13,6 +13,7 @@ units; ``center_err_rel_depth_median`` as a fraction of the median scene depth; 
 seconds_per_photo (wall, localization only), build_seconds, error_over_predicted_median / _p90 (each centre error over
 the photo's own predicted uncertainty, ``centre_std_m``: about 1 means the uncertainty is honest), and the load average.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,19 +46,28 @@ def _median_depth(world_map) -> float:
 
 def _summary(rows: list[dict], seconds: list[float]) -> dict:
     ok = [r for r in rows if r["success"]]
-    out = {"photos": len(rows), "success_rate": round(len(ok) / max(1, len(rows)), 4),
-           "seconds_per_photo": round(float(np.mean(seconds)), 3) if seconds else None}
+    out = {
+        "photos": len(rows),
+        "success_rate": round(len(ok) / max(1, len(rows)), 4),
+        "seconds_per_photo": round(float(np.mean(seconds)), 3) if seconds else None,
+    }
     if ok:
         rot = np.array([r["rot_err_deg"] for r in ok])
         ctr = np.array([r["center_err"] for r in ok])
-        out.update(rot_err_deg_median=round(float(np.median(rot)), 4), rot_err_deg_max=round(float(rot.max()), 4),
-                   center_err_median=round(float(np.median(ctr)), 5), center_err_max=round(float(ctr.max()), 5),
-                   inliers_median=int(np.median([r["inliers"] for r in ok])))
+        out.update(
+            rot_err_deg_median=round(float(np.median(rot)), 4),
+            rot_err_deg_max=round(float(rot.max()), 4),
+            center_err_median=round(float(np.median(ctr)), 5),
+            center_err_max=round(float(ctr.max()), 5),
+            inliers_median=int(np.median([r["inliers"] for r in ok])),
+        )
         # how well each photo's own uncertainty (centre_std_m) predicts its error: error / predicted, median and 90 %
         ratio = np.array([r["center_err"] / r["centre_std"] for r in ok if r.get("centre_std")])
         if len(ratio):
-            out.update(error_over_predicted_median=round(float(np.median(ratio)), 3),
-                       error_over_predicted_p90=round(float(np.percentile(ratio, 90)), 3))
+            out.update(
+                error_over_predicted_median=round(float(np.median(ratio)), 3),
+                error_over_predicted_p90=round(float(np.percentile(ratio, 90)), 3),
+            )
     return out
 
 
@@ -73,9 +83,13 @@ def run_capture(scene_path: str, images: str | None) -> dict:
     imgs = {i: scene.load_image(i) for i in range(n)}
     t0 = time.perf_counter()
     feats = {i: extract(imgs[i]) for i in range(n)}
-    world_map = build_map([scene.views[i].name for i in train], [imgs[i] for i in train],
-                          [scene.views[i].camera.K for i in train], [scene.views[i].cam_from_world for i in train],
-                          features=[feats[i] for i in train])
+    world_map = build_map(
+        [scene.views[i].name for i in train],
+        [imgs[i] for i in train],
+        [scene.views[i].camera.K for i in train],
+        [scene.views[i].cam_from_world for i in train],
+        features=[feats[i] for i in train],
+    )
     build_s = time.perf_counter() - t0
     depth = _median_depth(world_map)
     rows, seconds = [], []
@@ -89,16 +103,23 @@ def run_capture(scene_path: str, images: str | None) -> dict:
             world_map._indexes.pop(exclude, None) if exclude is not None else None
             row = {"kind": kind, "name": scene.views[i].name, "success": loc.success, "inliers": loc.inliers}
             if loc.success and loc.cam_from_world is not None:
-                row["rot_err_deg"], row["center_err"] = _errors(loc.cam_from_world,
-                                                                np.asarray(scene.views[i].cam_from_world))
+                row["rot_err_deg"], row["center_err"] = _errors(
+                    loc.cam_from_world, np.asarray(scene.views[i].cam_from_world)
+                )
                 row["centre_std"] = loc.centre_std_m
             rows.append(row)
             print(json.dumps(row), file=sys.stderr)
     out = _summary(rows, seconds)
-    out.update(scene=str(scene_path), images=images, basis_views=len(train), map_observations=world_map.points,
-               build_seconds=round(build_s, 2), median_scene_depth=round(depth, 4),
-               held_out=_summary([r for r in rows if r["kind"] == "held_out"], []),
-               leave_one_out=_summary([r for r in rows if r["kind"] == "leave_one_out"], []))
+    out.update(
+        scene=str(scene_path),
+        images=images,
+        basis_views=len(train),
+        map_observations=world_map.points,
+        build_seconds=round(build_s, 2),
+        median_scene_depth=round(depth, 4),
+        held_out=_summary([r for r in rows if r["kind"] == "held_out"], []),
+        leave_one_out=_summary([r for r in rows if r["kind"] == "leave_one_out"], []),
+    )
     if "center_err_median" in out:
         out["center_err_rel_depth_median"] = round(out["center_err_median"] / depth, 5)
     # (seconds_per_photo includes the query's own feature extraction; build_seconds is the once-per-scene cost)
@@ -153,16 +174,28 @@ def run_synthetic(n_views: int = 24, n_queries: int = 20, width: int = 1280, hei
         t = time.perf_counter()
         loc = localize(world_map, img, K)
         seconds.append(time.perf_counter() - t)
-        row = {"kind": "synthetic", "query": k, "brightness": gain, "success": loc.success, "inliers": loc.inliers,
-               "matches": loc.matches}
+        row = {
+            "kind": "synthetic",
+            "query": k,
+            "brightness": gain,
+            "success": loc.success,
+            "inliers": loc.inliers,
+            "matches": loc.matches,
+        }
         if loc.success and loc.cam_from_world is not None:
             row["rot_err_deg"], row["center_err"] = _errors(loc.cam_from_world, ref)
             row["centre_std"] = loc.centre_std_m
         rows.append(row)
         print(json.dumps(row), file=sys.stderr)
     out = _summary(rows, seconds)
-    out.update(basis_views=n_views, width=width, height=height, map_observations=world_map.points,
-               build_seconds=round(build_s, 2), units="metres")
+    out.update(
+        basis_views=n_views,
+        width=width,
+        height=height,
+        map_observations=world_map.points,
+        build_seconds=round(build_s, 2),
+        units="metres",
+    )
     return out
 
 
@@ -216,22 +249,38 @@ def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 15.0, sessio
                         rgb = world.render(K, q, w, h, supersample=2)[0]
                         meta = phone_meta(q, K, w, h)
                         meta["world_from_cam"] = column_major_from_matrix(
-                            np.linalg.inv(T) @ matrix_from_column_major(meta["world_from_cam"]))
+                            np.linalg.inv(T) @ matrix_from_column_major(meta["world_from_cam"])
+                        )
                         meta["ar_session"] = ar
                         jpeg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
                         boundary = "relocb0undary"
-                        body = b"".join([f"--{boundary}\r\nContent-Disposition: form-data; "
-                                         f"name=\"meta\"\r\n\r\n{json.dumps(meta)}\r\n".encode(),
-                                         f"--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; "
-                                         "filename=\"r.jpg\"\r\n"
-                                         f"Content-Type: image/jpeg\r\n\r\n".encode() + jpeg + b"\r\n",
-                                         f"--{boundary}--\r\n".encode()])
+                        body = b"".join(
+                            [
+                                f"--{boundary}\r\nContent-Disposition: form-data; "
+                                f'name="meta"\r\n\r\n{json.dumps(meta)}\r\n'.encode(),
+                                f'--{boundary}\r\nContent-Disposition: form-data; name="image"; '
+                                'filename="r.jpg"\r\n'
+                                f"Content-Type: image/jpeg\r\n\r\n".encode()
+                                + jpeg
+                                + b"\r\n",
+                                f"--{boundary}--\r\n".encode(),
+                            ]
+                        )
                         t0 = time.perf_counter()
-                        status, doc = http.call("POST", f"/api/v1/sessions/{js['id']}/ar-sessions/{ar}/photos", body,
-                                                js["token"], f"multipart/form-data; boundary={boundary}")
-                        row = {"ar_session": ar, "status": status, "seconds": round(time.perf_counter() - t0, 3),
-                               "success": bool(doc and doc.get("photo", {}).get("success")),
-                               "registered": bool(doc and doc.get("registered"))}
+                        status, doc = http.call(
+                            "POST",
+                            f"/api/v1/sessions/{js['id']}/ar-sessions/{ar}/photos",
+                            body,
+                            js["token"],
+                            f"multipart/form-data; boundary={boundary}",
+                        )
+                        row = {
+                            "ar_session": ar,
+                            "status": status,
+                            "seconds": round(time.perf_counter() - t0, 3),
+                            "success": bool(doc and doc.get("photo", {}).get("success")),
+                            "registered": bool(doc and doc.get("registered")),
+                        }
                         if row["registered"]:
                             est = np.asarray(doc["scene_from_ar"])
                             row["centre_err_m"] = round(float(np.linalg.norm(est[:3, 3] - T[:3, 3])), 4)
@@ -243,8 +292,13 @@ def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 15.0, sessio
             def guide(latencies, errors):
                 async def run_all():
                     start_at = time.perf_counter() + 0.5
-                    await asyncio.gather(*[phone(i, host, port, None, sid, tok, cell, hz, seconds, start_at, latencies,
-                                                 errors, []) for i, (sid, tok, cell) in enumerate(guiding)])
+                    await asyncio.gather(
+                        *[
+                            phone(i, host, port, None, sid, tok, cell, hz, seconds, start_at, latencies, errors, [])
+                            for i, (sid, tok, cell) in enumerate(guiding)
+                        ]
+                    )
+
                 asyncio.run(run_all())
 
             base_lat: list[float] = []
@@ -260,16 +314,24 @@ def run_server(phones: int = 10, hz: float = 30.0, seconds: float = 15.0, sessio
             _, job = http.call("GET", f"/api/v1/sessions/{js['id']}/jobs/{r['job_id']}", None, js["token"])
             lat = np.asarray(latencies) if latencies else np.asarray([float("nan")])
             secs = [x["seconds"] for x in rows]
-            return {"relocalization_photos": len(rows), "registered_sessions": sum(x["registered"] for x in rows),
-                    "seconds_per_photo_max": max(secs) if secs else None,
-                    "seconds_per_photo_median": float(np.median(secs)) if secs else None,
-                    "centre_err_m_max": max((x.get("centre_err_m", 0) for x in rows), default=None),
-                    "guidance_p50_ms": round(float(np.percentile(lat, 50)), 2),
-                    "guidance_p99_ms": round(float(np.percentile(lat, 99)), 2), "guidance_errors": len(errors),
-                    "guidance_requests": len(latencies), "phones": phones, "hz": hz,
-                    "baseline_guidance_p99_ms": round(float(np.percentile(base_lat, 99)), 2) if base_lat else None,
-                    "baseline_guidance_p50_ms": round(float(np.percentile(base_lat, 50)), 2) if base_lat else None,
-                    "job_state_at_end": job.get("state"), "job_stage_at_end": job.get("stage"), "photo_size": [w, h]}
+            return {
+                "relocalization_photos": len(rows),
+                "registered_sessions": sum(x["registered"] for x in rows),
+                "seconds_per_photo_max": max(secs) if secs else None,
+                "seconds_per_photo_median": float(np.median(secs)) if secs else None,
+                "centre_err_m_max": max((x.get("centre_err_m", 0) for x in rows), default=None),
+                "guidance_p50_ms": round(float(np.percentile(lat, 50)), 2),
+                "guidance_p99_ms": round(float(np.percentile(lat, 99)), 2),
+                "guidance_errors": len(errors),
+                "guidance_requests": len(latencies),
+                "phones": phones,
+                "hz": hz,
+                "baseline_guidance_p99_ms": round(float(np.percentile(base_lat, 99)), 2) if base_lat else None,
+                "baseline_guidance_p50_ms": round(float(np.percentile(base_lat, 50)), 2) if base_lat else None,
+                "job_state_at_end": job.get("state"),
+                "job_stage_at_end": job.get("stage"),
+                "photo_size": [w, h],
+            }
         finally:
             proc.send_signal(signal.SIGTERM)
             try:
@@ -283,9 +345,11 @@ def main(argv=None) -> int:
     parser.add_argument("--scene", help="a capture with reference poses (LLFF folder, COLMAP model, scene.json)")
     parser.add_argument("--images", default=None, help="image folder inside the capture (e.g. images_8)")
     parser.add_argument("--synthetic", action="store_true", help="add the phone-scale synthetic case")
-    parser.add_argument("--server", action="store_true",
-                        help="relocalize through a real server while a recommendation job runs and phones stream "
-                             "guidance")
+    parser.add_argument(
+        "--server",
+        action="store_true",
+        help="relocalize through a real server while a recommendation job runs and phones stream guidance",
+    )
     parser.add_argument("--views", type=int, default=24)
     parser.add_argument("--queries", type=int, default=20)
     args = parser.parse_args(argv)
@@ -297,8 +361,13 @@ def main(argv=None) -> int:
             print(f"relocalize: {args.scene} does not exist", file=sys.stderr)
             return 2
         out["capture"] = run_capture(args.scene, args.images)
-        for key in ("success_rate", "rot_err_deg_median", "center_err_median", "center_err_rel_depth_median",
-                    "seconds_per_photo"):
+        for key in (
+            "success_rate",
+            "rot_err_deg_median",
+            "center_err_median",
+            "center_err_rel_depth_median",
+            "seconds_per_photo",
+        ):
             out[key] = out["capture"].get(key)
     if args.synthetic:
         out["synthetic"] = run_synthetic(args.views, args.queries)

@@ -26,6 +26,7 @@ Targets (issue #13): ``|mean_gap| <= 0.01``, ``spearman_photo_vs_render >= 0.8``
 Prints one JSON object on stdout; progress goes to stderr. Nothing is written beside the scene (MPIs and the
 recommendation go to temporary folders).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,8 +69,11 @@ def distance_spearman(candidates: list[dict], captured_centers: np.ndarray) -> d
     overall = np.array([float(c["overall"]) for c in use])
     dist = nearest_distance(camera_centers([c["cam_from_world"] for c in use]), captured_centers)
     rho = spearman(overall, dist)
-    out: dict = {"distance_spearman": None if rho is None else round(rho, 4), "distance_candidates": len(use),
-           "distance_median": round(float(np.median(dist)), 6)}
+    out: dict = {
+        "distance_spearman": None if rho is None else round(rho, 4),
+        "distance_candidates": len(use),
+        "distance_median": round(float(np.median(dist)), 6),
+    }
     # where the correlation comes from: the same Spearman over the candidates within k capture spacings (the median
     # distance between neighbouring captured cameras) of a capture; context only, the target is on all candidates
     if len(captured_centers) > 1:
@@ -86,15 +90,22 @@ def distance_spearman(candidates: list[dict], captured_centers: np.ndarray) -> d
         image = spearman(overall - term, dist)
         cut = term < -0.5 * ViewpointConfig().cut_penalty  # the placement part is a few hundredths at most
         whole = spearman(overall[~cut], dist[~cut]) if (~cut).sum() >= 3 else None
-        out.update({"distance_spearman_image_term": None if image is None else round(image, 4),
-                    "distance_spearman_uncut": None if whole is None else round(whole, 4),
-                    "distance_candidates_cut": int(cut.sum())})
+        out.update(
+            {
+                "distance_spearman_image_term": None if image is None else round(image, 4),
+                "distance_spearman_uncut": None if whole is None else round(whole, 4),
+                "distance_candidates_cut": int(cut.sum()),
+            }
+        )
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.render_bias", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.render_bias",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--scene", required=True, help="a scene folder (scene.json) or a capture (LLFF, COLMAP, ...)")
     ap.add_argument("--images", default=None, help="image folder of the capture, e.g. images_8")
     ap.add_argument("--folds", type=int, default=8, help="leave-out folds: fold k holds out views i %% FOLDS == k")
@@ -117,13 +128,20 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(tmp.name)
     os.environ.setdefault("VANTAGE_CACHE_DIR", str(work / "user-cache"))
     try:
-        scene, how = load_input(Path(args.scene), images=args.images, cache_dir=work / "load-cache",
-                                show_progress=True)
-        print(f"{len(scene.views)} views ({how}); leave-out in {args.folds} folds, {args.planes} planes ...",
-              file=sys.stderr)
-        photos, renders, poses, coverage = holdout_renderings(scene, args.folds, args.planes, args.scoring_width,
-                                                              work / "holdout-mpi", device=args.device,
-                                                              with_coverage=True)
+        scene, how = load_input(Path(args.scene), images=args.images, cache_dir=work / "load-cache", show_progress=True)
+        print(
+            f"{len(scene.views)} views ({how}); leave-out in {args.folds} folds, {args.planes} planes ...",
+            file=sys.stderr,
+        )
+        photos, renders, poses, coverage = holdout_renderings(
+            scene,
+            args.folds,
+            args.planes,
+            args.scoring_width,
+            work / "holdout-mpi",
+            device=args.device,
+            with_coverage=True,
+        )
         holdout_seconds = time.perf_counter() - t0
         print("scoring photos and renderings ...", file=sys.stderr)
         scorer = load_scorer(args.aesthetic_model)
@@ -137,8 +155,12 @@ def main(argv: list[str] | None = None) -> int:
         vp_spread = float(np.std(vp_photo))
         ps_spread = float(np.std(ps_photo))
         result = {
-            "n": len(photos), "scene": str(args.scene), "images": args.images, "folds": args.folds,
-            "planes": args.planes, "scoring_width": args.scoring_width,
+            "n": len(photos),
+            "scene": str(args.scene),
+            "images": args.images,
+            "folds": args.folds,
+            "planes": args.planes,
+            "scoring_width": args.scoring_width,
             "mean_gap": round(float(gap.mean()), 6),
             "spearman_photo_vs_render": _r(spearman(vp_photo, vp_render)),
             "spread": round(vp_spread, 6),
@@ -157,17 +179,22 @@ def main(argv: list[str] | None = None) -> int:
         else:
             result.update(_distance(args, work, scene))
         ok_gap = abs(result["mean_gap"]) <= TARGETS["abs_mean_gap_max"]
-        ok_sp = result["spearman_photo_vs_render"] is not None and \
-            result["spearman_photo_vs_render"] >= TARGETS["spearman_min"]
+        ok_sp = (
+            result["spearman_photo_vs_render"] is not None
+            and result["spearman_photo_vs_render"] >= TARGETS["spearman_min"]
+        )
         ds = result.get("distance_spearman")
         ok_dist = None if ds is None else abs(ds) <= TARGETS["abs_distance_spearman_max"]
-        result.update({
-            "targets": dict(TARGETS),
-            "meets": {"abs_mean_gap": ok_gap, "spearman": ok_sp, "abs_distance_spearman": ok_dist},
-            "viewpoint_meets_targets": bool(ok_gap and ok_sp and ok_dist) if ok_dist is not None else None,
-            "objective": objective.name, "scorer": str(getattr(scorer, "name", "")),
-            "seconds": round(time.perf_counter() - t0, 2),
-        })
+        result.update(
+            {
+                "targets": dict(TARGETS),
+                "meets": {"abs_mean_gap": ok_gap, "spearman": ok_sp, "abs_distance_spearman": ok_dist},
+                "viewpoint_meets_targets": bool(ok_gap and ok_sp and ok_dist) if ok_dist is not None else None,
+                "objective": objective.name,
+                "scorer": str(getattr(scorer, "name", "")),
+                "seconds": round(time.perf_counter() - t0, 2),
+            }
+        )
     finally:
         tmp.cleanup()
     print(json.dumps(result))
@@ -186,18 +213,31 @@ def _distance(args, work: Path, scene) -> dict:
     t = time.perf_counter()
     out = work / "out"
     try:
-        run_recommendation(Path(args.scene), out, images=args.images, device=args.device,
-                           aesthetic_model=args.aesthetic_model, scoring_width=args.scoring_width, planes=args.planes,
-                           cache_dir=work / "cache", show_progress=True)
+        run_recommendation(
+            Path(args.scene),
+            out,
+            images=args.images,
+            device=args.device,
+            aesthetic_model=args.aesthetic_model,
+            scoring_width=args.scoring_width,
+            planes=args.planes,
+            cache_dir=work / "cache",
+            show_progress=True,
+        )
         doc = json.loads((out / "result.json").read_text())
     except Exception as exc:  # noqa: BLE001 - the rest of the benchmark stands on its own
         print(f"recommendation failed: {type(exc).__name__}: {exc}", file=sys.stderr)
         return {"distance_spearman": None, "distance_note": f"recommendation failed: {type(exc).__name__}: {exc}"}
     cands = doc.get("candidates", [])
     res = distance_spearman(cands, scene.centers)
-    res.update({"candidates_basis": sum(1 for c in cands if c.get("kind") == "basis"),
-                "candidates_with_kind": sum(1 for c in cands if "kind" in c),
-                "decision": doc.get("decision"), "recommend_seconds": round(time.perf_counter() - t, 2)})
+    res.update(
+        {
+            "candidates_basis": sum(1 for c in cands if c.get("kind") == "basis"),
+            "candidates_with_kind": sum(1 for c in cands if "kind" in c),
+            "decision": doc.get("decision"),
+            "recommend_seconds": round(time.perf_counter() - t, 2),
+        }
+    )
     return res
 
 

@@ -11,6 +11,7 @@ per job, then starts every job at once and times until the last ends. Prints one
 1-minute load average (the machine may be shared: other work weighs on every number). ``--kill`` adds a run with
 the most workers in which one worker is SIGKILLed in the middle of a job.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,8 +46,14 @@ class Proc:
     """A child process whose output is collected; ``wait_for(text)`` until a line has it."""
 
     def __init__(self, cmd: list[str], env: dict | None = None):
-        self.proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, **ENV, **(env or {})},
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(
+            cmd,
+            cwd=REPO,
+            env={**os.environ, **ENV, **(env or {})},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.cmd = cmd
         self.lines: list[str] = []
         threading.Thread(target=self._collect, daemon=True).start()
@@ -111,25 +118,54 @@ class Client:
         assert status == 201, s
         for image, meta in uploads:
             b = uuid.uuid4().hex
-            body = (f"--{b}\r\nContent-Disposition: form-data; name=\"meta\"\r\n\r\n{json.dumps(meta)}\r\n"
-                    f"--{b}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"v.jpg\"\r\n"
-                    f"Content-Type: image/jpeg\r\n\r\n").encode() + image + f"\r\n--{b}--\r\n".encode()
-            status, doc = self.call("POST", f"/api/v1/sessions/{s['id']}/views", body, s["token"],
-                                    {"Content-Type": f"multipart/form-data; boundary={b}"})
+            body = (
+                (
+                    f'--{b}\r\nContent-Disposition: form-data; name="meta"\r\n\r\n{json.dumps(meta)}\r\n'
+                    f'--{b}\r\nContent-Disposition: form-data; name="image"; filename="v.jpg"\r\n'
+                    f"Content-Type: image/jpeg\r\n\r\n"
+                ).encode()
+                + image
+                + f"\r\n--{b}--\r\n".encode()
+            )
+            status, doc = self.call(
+                "POST",
+                f"/api/v1/sessions/{s['id']}/views",
+                body,
+                s["token"],
+                {"Content-Type": f"multipart/form-data; boundary={b}"},
+            )
             assert status == 201, doc
         return s
 
 
 def serve(data: Path, *extra: str) -> tuple[Proc, Client]:
-    p = Proc([sys.executable, "-m", "server", "serve", "--http", "--host", "127.0.0.1", "--port", "0", "--data",
-              str(data), "--no-session", "--max-queued-jobs", "64", *extra])
+    p = Proc(
+        [
+            sys.executable,
+            "-m",
+            "server",
+            "serve",
+            "--http",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "0",
+            "--data",
+            str(data),
+            "--no-session",
+            "--max-queued-jobs",
+            "64",
+            *extra,
+        ]
+    )
     port = int(p.wait_for(r"listening on http://127\.0\.0\.1:(\d+)").group(1))
     p.wait_for(r"^Dashboard")
     return p, Client(port)
 
 
-def run(uploads, jobs: int, options: dict, root: Path, workers: int = 0, redis_url: str | None = None,
-        kill: bool = False) -> dict:
+def run(
+    uploads, jobs: int, options: dict, root: Path, workers: int = 0, redis_url: str | None = None, kill: bool = False
+) -> dict:
     """One measured run: ``workers`` queue workers (0: the local backend with --workers 2)."""
     data = root / f"data-{workers}-{'kill' if kill else 'plain'}"
     extra = ["--queue", redis_url] if workers else ["--workers", "2"]
@@ -138,8 +174,26 @@ def run(uploads, jobs: int, options: dict, root: Path, workers: int = 0, redis_u
     try:
         for i in range(workers):
             assert redis_url is not None  # (workers need the queue)
-            w = Proc([sys.executable, "-m", "server", "worker", "--queue", redis_url, "--data", str(data), "--name",
-                      f"w{i + 1}", "--concurrency", "1", "--threads", "1", "--lease-s", "6"])
+            w = Proc(
+                [
+                    sys.executable,
+                    "-m",
+                    "server",
+                    "worker",
+                    "--queue",
+                    redis_url,
+                    "--data",
+                    str(data),
+                    "--name",
+                    f"w{i + 1}",
+                    "--concurrency",
+                    "1",
+                    "--threads",
+                    "1",
+                    "--lease-s",
+                    "6",
+                ]
+            )
             procs.append(w)
         for w in procs:
             w.wait_for(r"Vantage worker w\d+ ready")
@@ -163,8 +217,9 @@ def run(uploads, jobs: int, options: dict, root: Path, workers: int = 0, redis_u
                     victim = procs[int(running[0]["worker"][1:]) - 1]
                     victim.stop(signal.SIGKILL)
                     killed = victim
-            if all(j["state"] in ("done", "failed", "cancelled") for j in states.values()) and \
-                    len(states) == len(started):
+            if all(j["state"] in ("done", "failed", "cancelled") for j in states.values()) and len(states) == len(
+                started
+            ):
                 break
             if time.monotonic() - t0 > 1800:
                 break
@@ -175,10 +230,16 @@ def run(uploads, jobs: int, options: dict, root: Path, workers: int = 0, redis_u
             duplicates = sum(max(0, sum(w.count(rf"job {job_id}: done") for w in procs) - 1) for _, job_id in started)
         else:
             duplicates = 0
-        out = {"seconds": round(seconds, 2), "jobs_completed": len(done), "duplicates": duplicates,
-               "lost": len(started) - len(done), "errors": sorted({j["error"] for j in states.values() if j["error"]}),
-               "by_worker": {w: sum(1 for j in done if j["worker"] == w) for w in sorted({j["worker"] for j in done
-                                                                                         if j["worker"]})}}
+        out = {
+            "seconds": round(seconds, 2),
+            "jobs_completed": len(done),
+            "duplicates": duplicates,
+            "lost": len(started) - len(done),
+            "errors": sorted({j["error"] for j in states.values() if j["error"]}),
+            "by_worker": {
+                w: sum(1 for j in done if j["worker"] == w) for w in sorted({j["worker"] for j in done if j["worker"]})
+            },
+        }
         if kill:
             out["killed_worker"] = killed.cmd[killed.cmd.index("--name") + 1] if killed else None
             out["attempts"] = sorted(j["attempts"] for j in states.values())
@@ -211,18 +272,36 @@ def main(argv=None) -> int:
     uploads = synthetic_uploads(root / "scene", n_views=args.views, width=width, height=height)
     options = {} if args.synthesis else {"no_synthesis": True}
     port = free_port()
-    redis = Proc(["redis-server", "--port", str(port), "--bind", "127.0.0.1", "--dir", str(root), "--save", "",
-                  "--appendonly", "yes"])
+    redis = Proc(
+        [
+            "redis-server",
+            "--port",
+            str(port),
+            "--bind",
+            "127.0.0.1",
+            "--dir",
+            str(root),
+            "--save",
+            "",
+            "--appendonly",
+            "yes",
+        ]
+    )
     load_before = os.getloadavg()
-    out = {"jobs": args.jobs, "job": {"views": args.views, "size": args.size, **options},
-           "cores": os.cpu_count(), "load_average_before": [round(x, 2) for x in load_before]}
+    out = {
+        "jobs": args.jobs,
+        "job": {"views": args.views, "size": args.size, **options},
+        "cores": os.cpu_count(),
+        "load_average_before": [round(x, 2) for x in load_before],
+    }
     try:
         redis.wait_for(r"Ready to accept connections", 20)
         url = f"redis://127.0.0.1:{port}/0"
         runs = {n: run(uploads, args.jobs, options, root, workers=n, redis_url=url) for n in counts}
         local = None if args.no_local else run(uploads, args.jobs, options, root, workers=0)
-        killed = run(uploads, args.jobs, options, root, workers=max(counts), redis_url=url, kill=True) \
-            if args.kill else None
+        killed = (
+            run(uploads, args.jobs, options, root, workers=max(counts), redis_url=url, kill=True) if args.kill else None
+        )
     finally:
         redis.stop()
         shutil.rmtree(root, ignore_errors=True)
@@ -238,8 +317,9 @@ def main(argv=None) -> int:
         out["queue_vs_local"] = round(runs[hi]["seconds"] / local["seconds"], 3) if hi == 2 else None
     if killed is not None:
         out["killed_run"] = killed
-    errors = sorted({e for r in [*runs.values(), *([local] if local else []), *([killed] if killed else [])]
-                     for e in r["errors"]})
+    errors = sorted(
+        {e for r in [*runs.values(), *([local] if local else []), *([killed] if killed else [])] for e in r["errors"]}
+    )
     if errors:
         out["errors"] = errors
     out["load_average_after"] = [round(x, 2) for x in os.getloadavg()]

@@ -17,6 +17,7 @@ Spearman >= 0.9 for every perturbation and mean change <= 1/4 of the spread.
 
 Prints one JSON object on stdout; progress goes to stderr.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -70,8 +71,11 @@ def _key(value: float) -> str:
     return f"{value:g}"
 
 
-PERTURBATIONS: dict[str, Callable] = {**{f"shift_{_key(s)}": functools.partial(shift, dx=s) for s in SHIFTS},
-                 f"jpeg_q{JPEG_QUALITY}": jpeg, f"resize_{_key(RESIZE_FACTOR)}": rescale}
+PERTURBATIONS: dict[str, Callable] = {
+    **{f"shift_{_key(s)}": functools.partial(shift, dx=s) for s in SHIFTS},
+    f"jpeg_q{JPEG_QUALITY}": jpeg,
+    f"resize_{_key(RESIZE_FACTOR)}": rescale,
+}
 
 
 # ---------------------------------------------------------------- inputs
@@ -134,35 +138,54 @@ def stability(original: np.ndarray, perturbed: dict[str, np.ndarray]) -> dict:
     out: dict = {"spread": _round(spread), "mean": _round(float(np.mean(original)))}
     for name, values in perturbed.items():
         change = float(np.mean(np.abs(np.asarray(values) - original)))
-        out[name] = {"spearman": _round(spearman(original, values), 4), "mean_abs_change": _round(change),
-                     "change_over_spread": _round(change / spread if spread > 0 else float("inf"), 4)}
+        out[name] = {
+            "spearman": _round(spearman(original, values), 4),
+            "mean_abs_change": _round(change),
+            "change_over_spread": _round(change / spread if spread > 0 else float("inf"), 4),
+        }
     return out
 
 
 def meets(stats: dict, names) -> bool:
-    return all(stats[n]["spearman"] is not None and stats[n]["spearman"] >= TARGETS["spearman_min"]
-               and stats[n]["change_over_spread"] is not None
-               and stats[n]["change_over_spread"] <= TARGETS["change_over_spread_max"] for n in names)
+    return all(
+        stats[n]["spearman"] is not None
+        and stats[n]["spearman"] >= TARGETS["spearman_min"]
+        and stats[n]["change_over_spread"] is not None
+        and stats[n]["change_over_spread"] <= TARGETS["change_over_spread_max"]
+        for n in names
+    )
 
 
 def worst(stats: dict, names) -> dict:
     sp = [stats[n]["spearman"] for n in names]
     cs = [stats[n]["change_over_spread"] for n in names]
-    return {"spearman_min": None if any(s is None for s in sp) else min(sp),
-            "change_over_spread_max": None if any(c is None for c in cs) else max(cs)}
+    return {
+        "spearman_min": None if any(s is None for s in sp) else min(sp),
+        "change_over_spread_max": None if any(c is None for c in cs) else max(cs),
+    }
 
 
 # ---------------------------------------------------------------- main
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.score_stability", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scene", required=True,
-                    help="a scene folder (scene.json), a capture (LLFF, COLMAP, transforms.json) or a folder of images")
+    ap = argparse.ArgumentParser(
+        prog="python -m benchmarks.score_stability",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument(
+        "--scene",
+        required=True,
+        help="a scene folder (scene.json), a capture (LLFF, COLMAP, transforms.json) or a folder of images",
+    )
     ap.add_argument("--images", default=None, help="image folder of the capture, e.g. images_8")
-    ap.add_argument("--scoring-width", type=int, default=default_of("scoring.width"),
-                    help="width the images are scored at (the recommender's)")
+    ap.add_argument(
+        "--scoring-width",
+        type=int,
+        default=default_of("scoring.width"),
+        help="width the images are scored at (the recommender's)",
+    )
     ap.add_argument("--aesthetic-model", default=None, help="plug-in ONNX model (default: the bundled one)")
     args = ap.parse_args(argv)
 
@@ -191,14 +214,20 @@ def main(argv: list[str] | None = None) -> int:
     vp = stability(viewpoint["original"], {n: viewpoint[n] for n in perturbations})
     ph = stability(photo["original"], {n: photo[n] for n in perturbations})
     result = {
-        "n": len(photos), "scene": str(args.scene), "images": args.images, "scoring_width": args.scoring_width,
+        "n": len(photos),
+        "scene": str(args.scene),
+        "images": args.images,
+        "scoring_width": args.scoring_width,
         "perturbations": perturbations,
-        "viewpoint": vp, "photo": ph,
-        "viewpoint_worst": worst(vp, perturbations), "photo_worst": worst(ph, perturbations),
+        "viewpoint": vp,
+        "photo": ph,
+        "viewpoint_worst": worst(vp, perturbations),
+        "photo_worst": worst(ph, perturbations),
         "targets": dict(TARGETS),
         "viewpoint_meets_targets": meets(vp, perturbations),
         "photo_meets_targets": meets(ph, perturbations),
-        "objective": objective.name, "scorer": str(getattr(scorer, "name", "")),
+        "objective": objective.name,
+        "scorer": str(getattr(scorer, "name", "")),
         "seconds": round(time.perf_counter() - t0, 2),
     }
     print(json.dumps(result))

@@ -12,6 +12,7 @@ N uploaders of endless chunked bodies (POST /api/v1/sessions, no token) run from
 (127.0.0.2 and up) all through the measurement, reconnecting whenever the server cuts them off.
 Prints one JSON object: p50_ms, p99_ms, errors, requests (and details); progress to stderr.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,10 +39,29 @@ def log(msg: str) -> None:
 
 
 def start_server(data: Path, http: bool, extra: list[str]) -> tuple[subprocess.Popen, str, list[str]]:
-    cmd = [sys.executable, "-m", "server", "serve", "--host", "127.0.0.1", "--port", "0", "--data", str(data),
-           "--no-session", *(["--http"] if http else []), *extra]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    cmd = [
+        sys.executable,
+        "-m",
+        "server",
+        "serve",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        "0",
+        "--data",
+        str(data),
+        "--no-session",
+        *(["--http"] if http else []),
+        *extra,
+    ]
+    proc = subprocess.Popen(
+        cmd,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
     lines, base = [], None
     assert proc.stdout is not None  # (a pipe)
     deadline = time.monotonic() + 60
@@ -89,17 +109,34 @@ class Http:
 
     def upload(self, sid: str, token: str, image: bytes, meta: dict):
         boundary = "vantageboundary7d1f"
-        parts = [f"--{boundary}\r\nContent-Disposition: form-data; name=\"meta\"\r\n\r\n"
-                 f"{json.dumps(meta)}\r\n".encode(),
-                 f"--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"v.jpg\"\r\n"
-                 f"Content-Type: image/jpeg\r\n\r\n".encode() + image + b"\r\n", f"--{boundary}--\r\n".encode()]
-        return self.call("POST", f"/api/v1/sessions/{sid}/views", b"".join(parts), token,
-                         f"multipart/form-data; boundary={boundary}")
+        parts = [
+            f'--{boundary}\r\nContent-Disposition: form-data; name="meta"\r\n\r\n{json.dumps(meta)}\r\n'.encode(),
+            f'--{boundary}\r\nContent-Disposition: form-data; name="image"; filename="v.jpg"\r\n'
+            f"Content-Type: image/jpeg\r\n\r\n".encode()
+            + image
+            + b"\r\n",
+            f"--{boundary}--\r\n".encode(),
+        ]
+        return self.call(
+            "POST", f"/api/v1/sessions/{sid}/views", b"".join(parts), token, f"multipart/form-data; boundary={boundary}"
+        )
 
 
-async def phone(index: int, host: str, port: int, ctx, sid: str, token: str, target16: list[float], hz: float,
-                seconds: float, start_at: float, latencies: list[float], errors: list[str],
-                app_ms: list[float]) -> None:
+async def phone(
+    index: int,
+    host: str,
+    port: int,
+    ctx,
+    sid: str,
+    token: str,
+    target16: list[float],
+    hz: float,
+    seconds: float,
+    start_at: float,
+    latencies: list[float],
+    errors: list[str],
+    app_ms: list[float],
+) -> None:
     """One phone: a keep-alive connection, a pose wandering around a plan cell, a request every 1/hz seconds."""
     rng = np.random.default_rng(index)
     reader, writer = await asyncio.open_connection(host, port, ssl=ctx, server_hostname="127.0.0.1" if ctx else None)
@@ -112,9 +149,11 @@ async def phone(index: int, host: str, port: int, ctx, sid: str, token: str, tar
         P = M.copy()
         P[:3, 3] += 0.3 * np.sin(0.5 * i / hz + index) * np.array([1.0, 0.2, 0.1]) + rng.normal(0, 0.002, 3)
         body = json.dumps({"world_from_cam": P.T.ravel().tolist(), "mode": "capture"}).encode()
-        head = (f"POST /api/v1/sessions/{sid}/guidance HTTP/1.1\r\nHost: {host}:{port}\r\n"
-                f"Authorization: Bearer {token}\r\nContent-Type: application/json\r\n"
-                f"Content-Length: {len(body)}\r\n\r\n").encode()
+        head = (
+            f"POST /api/v1/sessions/{sid}/guidance HTTP/1.1\r\nHost: {host}:{port}\r\n"
+            f"Authorization: Bearer {token}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n"
+        ).encode()
         t0 = time.perf_counter()
         try:
             writer.write(head + body)
@@ -136,8 +175,9 @@ async def phone(index: int, host: str, port: int, ctx, sid: str, token: str, tar
                 errors.append(f"phone {index}: HTTP {status} {payload[:120]!r}")
         except (OSError, asyncio.TimeoutError, asyncio.IncompleteReadError, ValueError, IndexError) as exc:
             errors.append(f"phone {index}: {type(exc).__name__}: {exc}")
-            reader, writer = await asyncio.open_connection(host, port, ssl=ctx,
-                                                           server_hostname="127.0.0.1" if ctx else None)
+            reader, writer = await asyncio.open_connection(
+                host, port, ssl=ctx, server_hostname="127.0.0.1" if ctx else None
+            )
         t_next += period
         delay = t_next - time.perf_counter()
         if delay > 0:
@@ -152,8 +192,9 @@ async def slowloris(index: int, host: str, port: int, ctx, until: float, stats: 
     source = (f"127.0.0.{2 + index % 250}", 0)
     while time.perf_counter() < until:
         try:
-            reader, writer = await asyncio.open_connection(host, port, ssl=ctx, local_addr=source,
-                                                           server_hostname="127.0.0.1" if ctx else None)
+            reader, writer = await asyncio.open_connection(
+                host, port, ssl=ctx, local_addr=source, server_hostname="127.0.0.1" if ctx else None
+            )
             stats["slowloris_connections"] += 1
             writer.write(b"GET /api/v1/health HTTP/1.1\r\nHost: x\r\n")
             while time.perf_counter() < until:
@@ -177,10 +218,13 @@ async def uploader(index: int, host: str, port: int, ctx, until: float, stats: d
     chunk = b"%x\r\n" % 65536 + b"0" * 65536 + b"\r\n"
     while time.perf_counter() < until:
         try:
-            reader, writer = await asyncio.open_connection(host, port, ssl=ctx, local_addr=source,
-                                                           server_hostname="127.0.0.1" if ctx else None)
-            writer.write(b"POST /api/v1/sessions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-                         b"Transfer-Encoding: chunked\r\n\r\n")
+            reader, writer = await asyncio.open_connection(
+                host, port, ssl=ctx, local_addr=source, server_hostname="127.0.0.1" if ctx else None
+            )
+            writer.write(
+                b"POST /api/v1/sessions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                b"Transfer-Encoding: chunked\r\n\r\n"
+            )
             answer = asyncio.ensure_future(reader.readline())
             while time.perf_counter() < until and not answer.done() and not writer.transport.is_closing():
                 writer.write(chunk)
@@ -209,8 +253,10 @@ def attack_main(args) -> int:
     async def run():
         until = time.perf_counter() + args.seconds
         kinds = [{"slowloris": slowloris, "upload": uploader}[k] for k in args.attack_kinds.split(",")]
-        await asyncio.gather(*[f(i, host, int(port), ctx, until, stats) for i in range(args.attack_only)
-                               for f in kinds], return_exceptions=True)
+        await asyncio.gather(
+            *[f(i, host, int(port), ctx, until, stats) for i in range(args.attack_only) for f in kinds],
+            return_exceptions=True,
+        )
 
     asyncio.run(run())
     stats["upload_refusals"] = dict(stats["upload_refusals"])
@@ -226,14 +272,26 @@ def main(argv=None) -> int:
     p.add_argument("--http", action="store_true", help="plain HTTP instead of HTTPS")
     p.add_argument("--threads", type=int, default=None, help="the server's request threads (default: serve's)")
     p.add_argument("--no-job", action="store_true", help="no recommendation job during the measurement")
-    p.add_argument("--baseline-seconds", type=float, default=0.0,
-                   help="first measure this long without a job, for comparison (reported as baseline_no_job)")
+    p.add_argument(
+        "--baseline-seconds",
+        type=float,
+        default=0.0,
+        help="first measure this long without a job, for comparison (reported as baseline_no_job)",
+    )
     p.add_argument("--job-views", type=int, default=12, help="basis views of the job's synthetic session")
     p.add_argument("--aesthetic-model", default=None, help="plug-in ONNX scorer for the job (default: bundled)")
-    p.add_argument("--attackers", type=int, default=0,
-                   help="N slowloris connections and N chunked-body uploaders while the phones stream")
-    p.add_argument("--external", default=None, metavar="URL",
-                   help="measure a server already running the app at URL (e.g. gunicorn) instead of starting one")
+    p.add_argument(
+        "--attackers",
+        type=int,
+        default=0,
+        help="N slowloris connections and N chunked-body uploaders while the phones stream",
+    )
+    p.add_argument(
+        "--external",
+        default=None,
+        metavar="URL",
+        help="measure a server already running the app at URL (e.g. gunicorn) instead of starting one",
+    )
     p.add_argument("--external-ca", default=None, help="CA certificate for --external over HTTPS")
     p.add_argument("--attack-only", type=int, default=0, help=argparse.SUPPRESS)  # the attackers' own process
     p.add_argument("--attack-target", default=None, help=argparse.SUPPRESS)
@@ -257,8 +315,11 @@ def main(argv=None) -> int:
         else:
             proc, base, lines = start_server(tmp / "data", args.http, extra)
         try:
-            ca = (Path(args.external_ca) if args.external_ca else None) if args.external else \
-                (None if args.http else tmp / "data" / "tls" / "ca.crt")
+            ca = (
+                (Path(args.external_ca) if args.external_ca else None)
+                if args.external
+                else (None if args.http else tmp / "data" / "tls" / "ca.crt")
+            )
             http = Http(base, ca)
             host, port = "127.0.0.1", int(base.rsplit(":", 1)[1])
             phones = []
@@ -277,17 +338,48 @@ def main(argv=None) -> int:
 
                 async def run_all():
                     start_at = time.perf_counter() + 0.5
-                    await asyncio.gather(*[phone(i, host, port, ctx, sid, tok, cell, args.hz, seconds, start_at,
-                                                 latencies, errors, app_ms)
-                                           for i, (sid, tok, cell) in enumerate(phones)])
+                    await asyncio.gather(
+                        *[
+                            phone(
+                                i,
+                                host,
+                                port,
+                                ctx,
+                                sid,
+                                tok,
+                                cell,
+                                args.hz,
+                                seconds,
+                                start_at,
+                                latencies,
+                                errors,
+                                app_ms,
+                            )
+                            for i, (sid, tok, cell) in enumerate(phones)
+                        ]
+                    )
 
                 attackers = None
                 if args.attackers:  # other machines in truth: a process of their own, not the phones' event loop
                     attackers = subprocess.Popen(
-                        [sys.executable, "-m", "benchmarks.server_load", "--attack-only", str(args.attackers),
-                         "--attack-target", f"{host}:{port}", "--seconds", str(seconds + 2),
-                         "--attack-kinds", args.attack_kinds, *(["--attack-ca", str(ca)] if ca else [])],
-                        cwd=REPO, stdout=subprocess.PIPE, text=True)
+                        [
+                            sys.executable,
+                            "-m",
+                            "benchmarks.server_load",
+                            "--attack-only",
+                            str(args.attackers),
+                            "--attack-target",
+                            f"{host}:{port}",
+                            "--seconds",
+                            str(seconds + 2),
+                            "--attack-kinds",
+                            args.attack_kinds,
+                            *(["--attack-ca", str(ca)] if ca else []),
+                        ],
+                        cwd=REPO,
+                        stdout=subprocess.PIPE,
+                        text=True,
+                    )
                     time.sleep(1.0)  # the attack is under way before the phones start
 
                 load_before = os.getloadavg()[0]
@@ -301,12 +393,18 @@ def main(argv=None) -> int:
                     log(e)
                 lat = np.asarray(latencies) if latencies else np.asarray([float("nan")])
                 pct = lambda a, q: round(float(np.percentile(a, q)), 2) if len(a) else None  # noqa: E731
-                return {"p50_ms": pct(lat, 50), "p99_ms": pct(lat, 99), "errors": len(errors),
-                        "requests": len(latencies) + sum(1 for e in errors if "HTTP" not in e),
-                        "max_ms": round(float(lat.max()), 2), "app_p50_ms": pct(app_ms, 50),
-                        "app_p99_ms": pct(app_ms, 99), "achieved_rps": round(len(latencies) / wall, 1),
-                        "loadavg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # others' load
-                        **({"attackers": {"n": args.attackers, **attack}} if args.attackers else {})}
+                return {
+                    "p50_ms": pct(lat, 50),
+                    "p99_ms": pct(lat, 99),
+                    "errors": len(errors),
+                    "requests": len(latencies) + sum(1 for e in errors if "HTTP" not in e),
+                    "max_ms": round(float(lat.max()), 2),
+                    "app_p50_ms": pct(app_ms, 50),
+                    "app_p99_ms": pct(app_ms, 99),
+                    "achieved_rps": round(len(latencies) / wall, 1),
+                    "loadavg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],  # others' load
+                    **({"attackers": {"n": args.attackers, **attack}} if args.attackers else {}),
+                }
 
             baseline = None
             if args.baseline_seconds > 0:
@@ -329,8 +427,9 @@ def main(argv=None) -> int:
                             return
                         job["runs"] += 1
                         while not stop.is_set():
-                            _, j = http.call("GET", f"/api/v1/sessions/{js['id']}/jobs/{r['job_id']}", None,
-                                             js["token"])
+                            _, j = http.call(
+                                "GET", f"/api/v1/sessions/{js['id']}/jobs/{r['job_id']}", None, js["token"]
+                            )
                             job["stages"].add(j["stage"])
                             if j["state"] not in ("queued", "running"):
                                 job["states"].append(j["state"] if j["state"] != "failed" else f"failed: {j['error']}")
@@ -341,15 +440,28 @@ def main(argv=None) -> int:
 
                 threading.Thread(target=keep_job_running, daemon=True).start()
                 time.sleep(8)  # let the job get past its start-up into the pipeline's heavy stages
-            log(f"{args.phones} phones x {args.hz:g} Hz for {args.seconds:g} s against {base}"
-                + (" while a recommendation job runs" if not args.no_job else ""))
+            log(
+                f"{args.phones} phones x {args.hz:g} Hz for {args.seconds:g} s against {base}"
+                + (" while a recommendation job runs" if not args.no_job else "")
+            )
             out = measure(args.seconds)
             stop.set()
-            out.update({"phones": args.phones, "hz": args.hz, "seconds": args.seconds,
-                        "scheme": base.split(":", 1)[0], "server": args.external and "external" or "vantage serve",
-                        "cpus": os.cpu_count(),
-                        "job": {"enabled": job["enabled"], "runs": job["runs"], "ended": job["states"],
-                                "stages_seen": sorted(job["stages"] - {""})}})
+            out.update(
+                {
+                    "phones": args.phones,
+                    "hz": args.hz,
+                    "seconds": args.seconds,
+                    "scheme": base.split(":", 1)[0],
+                    "server": args.external and "external" or "vantage serve",
+                    "cpus": os.cpu_count(),
+                    "job": {
+                        "enabled": job["enabled"],
+                        "runs": job["runs"],
+                        "ended": job["states"],
+                        "stages_seen": sorted(job["stages"] - {""}),
+                    },
+                }
+            )
             if baseline is not None:
                 out["baseline_no_job"] = baseline
             print(json.dumps(out))

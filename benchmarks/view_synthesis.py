@@ -19,6 +19,7 @@ and ``refine`` records with the pose errors before and after.
 
 Prints one JSON object on stdout; progress goes to stderr.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,8 +34,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from server.pipeline.geometry import (camera_center, mean_camera_spacing, perturb_poses, rotation_error_deg,
-                                      scale_intrinsics, viewing_direction)
+from server.pipeline.geometry import (
+    camera_center,
+    mean_camera_spacing,
+    perturb_poses,
+    rotation_error_deg,
+    scale_intrinsics,
+    viewing_direction,
+)
 from server.pipeline.config import default_of
 from server.pipeline.homography import plane_homographies, warp_cv2
 from server.pipeline.image_metrics import psnr, ssim
@@ -78,8 +85,9 @@ def mean_depth(scene: Scene) -> float:
 
 def baseline_render(basis: Scene, images: list[np.ndarray], K, pose, width, height, depth: float) -> np.ndarray:
     poses = np.stack([np.asarray(v.cam_from_world)[:3] for v in basis.views])
-    d = pose_distances(camera_center(pose[None]), viewing_direction(pose[None]), camera_center(poses),
-                       viewing_direction(poses), depth)[0]
+    d = pose_distances(
+        camera_center(pose[None]), viewing_direction(pose[None]), camera_center(poses), viewing_direction(poses), depth
+    )[0]
     s = int(np.argmin(d))
     H = plane_homographies(K, pose, basis.views[s].camera.K, poses[s], np.array([depth]), plane_in="b")[0]
     return warp_cv2(images[s], H, width, height)
@@ -94,8 +102,11 @@ def pose_errors(poses: np.ndarray, reference: np.ndarray) -> dict:
     rot = rotation_error_deg(aligned[:, :, :3], reference[:, :, :3])
     centre = np.linalg.norm(camera_center(aligned) - camera_center(reference), axis=1)
     spacing = mean_camera_spacing(camera_center(reference))
-    return {"rot_err_deg_median": round(float(np.median(rot)), 4), "rot_err_deg_max": round(float(np.max(rot)), 4),
-            "centre_err_rel_spacing_median": round(float(np.median(centre) / spacing), 4)}
+    return {
+        "rot_err_deg_median": round(float(np.median(rot)), 4),
+        "rot_err_deg_max": round(float(np.max(rot)), 4),
+        "centre_err_rel_spacing_median": round(float(np.median(centre) / spacing), 4),
+    }
 
 
 def with_poses(scene: Scene, poses: np.ndarray) -> Scene:
@@ -109,8 +120,9 @@ def with_poses(scene: Scene, poses: np.ndarray) -> Scene:
     return out
 
 
-def noisy_basis(basis: Scene, noise: tuple[float, float] | None, refine: bool, seed: int,
-                max_size: int) -> tuple[Scene, dict]:
+def noisy_basis(
+    basis: Scene, noise: tuple[float, float] | None, refine: bool, seed: int, max_size: int
+) -> tuple[Scene, dict]:
     """The basis with perturbed (``noise`` = centre fraction of the spacing, degrees) and/or refined poses, aligned
     back onto the reference basis poses; its depth bounds stay the reference's, so only the poses change."""
     from guidance.align import align_poses
@@ -122,19 +134,28 @@ def noisy_basis(basis: Scene, noise: tuple[float, float] | None, refine: bool, s
     if noise is not None:
         spacing = mean_camera_spacing(camera_center(reference))
         poses = perturb_poses(reference, noise[0] * spacing, noise[1], seed)
-        record["pose_noise"] = {"centre_frac_of_spacing": noise[0], "rot_deg": noise[1], "seed": seed,
-                                "spacing": round(spacing, 6), **pose_errors(poses, reference)}
+        record["pose_noise"] = {
+            "centre_frac_of_spacing": noise[0],
+            "rot_deg": noise[1],
+            "seed": seed,
+            "spacing": round(spacing, 6),
+            **pose_errors(poses, reference),
+        }
     if refine:
         t0, c0 = time.perf_counter(), time.process_time()
         with tempfile.TemporaryDirectory(prefix="vantage-vs-refine-") as work:
             out = triangulate_known_poses(with_poses(basis, poses), work, refine=True, max_size=max_size)
         info = out.extra["known_pose_triangulation"]
         poses = np.stack([np.asarray(v.cam_from_world)[:3] for v in out.views])
-        record["refine"] = {"kept": bool(info.get("refined")), "reason": info.get("refinement", {}).get("reason"),
-                            "seconds": round(time.perf_counter() - t0, 2),
-                            "cpu_seconds": round(time.process_time() - c0, 2),
-                            "load_average_1min": round(os.getloadavg()[0], 2), **pose_errors(poses, reference),
-                            "record": info.get("refinement")}
+        record["refine"] = {
+            "kept": bool(info.get("refined")),
+            "reason": info.get("refinement", {}).get("reason"),
+            "seconds": round(time.perf_counter() - t0, 2),
+            "cpu_seconds": round(time.process_time() - c0, 2),
+            "load_average_1min": round(os.getloadavg()[0], 2),
+            **pose_errors(poses, reference),
+            "record": info.get("refinement"),
+        }
     if noise is None and not refine:
         return basis, record
     poses = align_poses(poses, reference).transform_cam_from_world(poses)
@@ -149,7 +170,8 @@ def parse_noise(text: str | None) -> tuple[float, float] | None:
         c, r = (float(x) for x in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"--pose-noise wants CENTRE_FRACTION,DEGREES (e.g. 0.02,0.5), got {text!r}") from None
+            f"--pose-noise wants CENTRE_FRACTION,DEGREES (e.g. 0.02,0.5), got {text!r}"
+        ) from None
     if not (c >= 0 and r >= 0 and np.isfinite(c) and np.isfinite(r)):
         raise argparse.ArgumentTypeError(f"--pose-noise values must be finite and non-negative, got {text!r}")
     return c, r
@@ -169,15 +191,33 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--temperature", type=float, default=None)
     ap.add_argument("--no-hidden", action="store_true", help="disable the hidden-layer alphas (ablation)")
-    ap.add_argument("--mpi-size", type=int, default=0, metavar="PX",
-                    help="long side of the MPIs (default 0: the photos' resolution; the recommender uses 640)")
-    ap.add_argument("--pose-noise", type=parse_noise, default=None, metavar="C,R",
-                    help="perturb the basis poses: centres by C x the mean camera spacing, rotations by R degrees")
+    ap.add_argument(
+        "--mpi-size",
+        type=int,
+        default=0,
+        metavar="PX",
+        help="long side of the MPIs (default 0: the photos' resolution; the recommender uses 640)",
+    )
+    ap.add_argument(
+        "--pose-noise",
+        type=parse_noise,
+        default=None,
+        metavar="C,R",
+        help="perturb the basis poses: centres by C x the mean camera spacing, rotations by R degrees",
+    )
     ap.add_argument("--noise-seed", type=int, default=0, help="seed of --pose-noise (default 0)")
-    ap.add_argument("--refine", action="store_true",
-                    help="refine the (noisy) basis poses as `vantage poses --scene --refine` does before the build")
-    ap.add_argument("--refine-max-size", type=int, default=1600, metavar="PX",
-                    help="feature-extraction size of --refine (default 1600, as `vantage poses`)")
+    ap.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine the (noisy) basis poses as `vantage poses --scene --refine` does before the build",
+    )
+    ap.add_argument(
+        "--refine-max-size",
+        type=int,
+        default=1600,
+        metavar="PX",
+        help="feature-extraction size of --refine (default 1600, as `vantage poses`)",
+    )
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -206,8 +246,15 @@ def main(argv=None) -> int:
     print(f"{label}: {len(basis.views)} basis views, {len(held)} held out; building MPIs ...", file=sys.stderr)
     t0, c0 = time.perf_counter(), time.process_time()
     cache = tempfile.TemporaryDirectory(prefix="vantage-vs-cache-")  # fresh: the build is always measured
-    mpis = build_mpis(basis, planes=args.planes, neighbors=args.neighbors, device=args.device, cache_dir=cache.name,
-                      params=params, progress=lambda f: print(f"\r  mpi {100 * f:5.1f}%", end="", file=sys.stderr))
+    mpis = build_mpis(
+        basis,
+        planes=args.planes,
+        neighbors=args.neighbors,
+        device=args.device,
+        cache_dir=cache.name,
+        params=params,
+        progress=lambda f: print(f"\r  mpi {100 * f:5.1f}%", end="", file=sys.stderr),
+    )
     build_seconds = time.perf_counter() - t0
     build_cpu = time.process_time() - c0
     print(f"\n  built in {build_seconds:.1f} s; rendering ...", file=sys.stderr)
@@ -226,8 +273,15 @@ def main(argv=None) -> int:
     reps = 4
     render_views(mpis, K_small, poses, 256, round(height * s), device=args.device, num_mpis=args.num_mpis)  # levels
     t2, c2 = time.perf_counter(), time.process_time()
-    render_views(mpis, np.tile(K_small, (reps, 1, 1)), np.tile(poses, (reps, 1, 1)), 256, round(height * s),
-                 device=args.device, num_mpis=args.num_mpis)
+    render_views(
+        mpis,
+        np.tile(K_small, (reps, 1, 1)),
+        np.tile(poses, (reps, 1, 1)),
+        256,
+        round(height * s),
+        device=args.device,
+        num_mpis=args.num_mpis,
+    )
     render_256 = (time.perf_counter() - t2) / (reps * len(views))
     render_256_cpu = (time.process_time() - c2) / (reps * len(views))
     depth = mean_depth(basis)
@@ -239,23 +293,40 @@ def main(argv=None) -> int:
         p, s = psnr(out.rgb[n], truth), ssim(out.rgb[n], truth)
         b = baseline_render(basis, basis_images, Ks[n], poses[n], width, height, depth)
         base.append(psnr(b, truth))
-        per_view.append({"name": scene.views[i].name, "psnr": round(p, 3), "ssim": round(s, 4),
-                         "baseline_psnr": round(base[-1], 3), "coverage": round(float(out.coverage[n].mean()), 4)})
+        per_view.append(
+            {
+                "name": scene.views[i].name,
+                "psnr": round(p, 3),
+                "ssim": round(s, 4),
+                "baseline_psnr": round(base[-1], 3),
+                "coverage": round(float(out.coverage[n].mean()), 4),
+            }
+        )
         print(f"  {scene.views[i].name}: {p:.2f} dB, ssim {s:.3f} (baseline {base[-1]:.2f} dB)", file=sys.stderr)
     result = {
-        "scene": label, "psnr_mean": round(float(np.mean([v["psnr"] for v in per_view])), 3),
-        "ssim_mean": round(float(np.mean([v["ssim"] for v in per_view])), 4), "per_view": per_view,
-        "baseline_psnr_mean": round(float(np.mean(base)), 3), "build_seconds": round(build_seconds, 2),
+        "scene": label,
+        "psnr_mean": round(float(np.mean([v["psnr"] for v in per_view])), 3),
+        "ssim_mean": round(float(np.mean([v["ssim"] for v in per_view])), 4),
+        "per_view": per_view,
+        "baseline_psnr_mean": round(float(np.mean(base)), 3),
+        "build_seconds": round(build_seconds, 2),
         "render_seconds_per_view": round(render_seconds, 4),
         "render_seconds_per_view_at_256px": round(render_256, 4),
         "render_cpu_seconds_per_view_at_256px": round(render_256_cpu, 4),
-        "build_cpu_seconds": round(build_cpu, 2), "render_cpu_seconds_per_view": round(render_cpu, 4),
-        "load_average_1min": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count(),
+        "build_cpu_seconds": round(build_cpu, 2),
+        "render_cpu_seconds_per_view": round(render_cpu, 4),
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "cpu_count": os.cpu_count(),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
-        "width": width, "height": height, "planes": args.planes, "neighbors": args.neighbors,
-        "num_mpis": args.num_mpis, "basis_views": len(basis.views), "device": str(args.device or "auto"),
-        "mpi_size": list(mpis.size(0)), "cache_mb": round(sum(p.stat().st_size for p in Path(cache.name).rglob("*")
-                                                               if p.is_file()) / 2 ** 20, 1),
+        "width": width,
+        "height": height,
+        "planes": args.planes,
+        "neighbors": args.neighbors,
+        "num_mpis": args.num_mpis,
+        "basis_views": len(basis.views),
+        "device": str(args.device or "auto"),
+        "mpi_size": list(mpis.size(0)),
+        "cache_mb": round(sum(p.stat().st_size for p in Path(cache.name).rglob("*") if p.is_file()) / 2**20, 1),
         "torch_threads": torch.get_num_threads(),
     } | pose_record
     print(json.dumps(result))

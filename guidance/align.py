@@ -3,6 +3,7 @@
 Pure numpy, no I/O. ``dst ~ scale * R @ src + t``. Used to make an up-to-scale SfM scene metric (and in the phone's
 world frame) from the AR poses of the same views, and to measure how well two pose sets agree (the RMS residual).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -92,13 +93,20 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> Sim3:
     t = mu_d - scale * R @ mu_s
     sim = Sim3(scale, R, t)
     res = _residuals(sim, src, dst)
-    sim.rms = float(np.sqrt(np.mean(res ** 2)))
+    sim.rms = float(np.sqrt(np.mean(res**2)))
     sim.inliers = np.ones(len(src), bool)
     return sim
 
 
-def ransac_umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True, threshold: float | None = None,
-                   iterations: int = 500, seed: int = 0, min_inliers: int = 3) -> Sim3:
+def ransac_umeyama(
+    src: np.ndarray,
+    dst: np.ndarray,
+    with_scale: bool = True,
+    threshold: float | None = None,
+    iterations: int = 500,
+    seed: int = 0,
+    min_inliers: int = 3,
+) -> Sim3:
     """Robust Sim(3): RANSAC over minimal 3-point samples, then a least-squares refit on the inliers.
 
     ``threshold`` is the inlier distance in ``dst`` units (default: 5% of the median distance of ``dst`` from its

@@ -18,6 +18,7 @@ Directions are what a person means, and do not depend on how the phone is held (
 coarse-to-fine ordering that finishes one movement before starting the next, and serialisable state. The hot path is
 plain-float Python (no numpy per call beyond reading the input), so an update costs tens of microseconds.
 """
+
 from __future__ import annotations
 
 import math
@@ -44,9 +45,18 @@ ACTION_AXIS = {a: ax for ax, pair in _ACTIONS.items() for a in pair}
 ACTIONS = tuple(a for pair in _ACTIONS.values() for a in pair) + ("hold", "capture")
 
 _WORDS = {
-    "move_left": "Move left", "move_right": "Move right", "move_up": "Move up", "move_down": "Move down",
-    "move_forward": "Move forward", "move_back": "Move back", "turn_left": "Turn left", "turn_right": "Turn right",
-    "tilt_up": "Tilt up", "tilt_down": "Tilt down", "roll_left": "Roll left", "roll_right": "Roll right",
+    "move_left": "Move left",
+    "move_right": "Move right",
+    "move_up": "Move up",
+    "move_down": "Move down",
+    "move_forward": "Move forward",
+    "move_back": "Move back",
+    "turn_left": "Turn left",
+    "turn_right": "Turn right",
+    "tilt_up": "Tilt up",
+    "tilt_down": "Tilt down",
+    "roll_left": "Roll left",
+    "roll_right": "Roll right",
 }
 _TRANSLATION = ("right", "up", "forward")
 _AXIS_ORDER = _TRANSLATION + ("turn", "tilt", "roll")
@@ -93,9 +103,15 @@ def _quat_from_rot(r) -> tuple[float, float, float, float]:
 def _rot_from_quat(q) -> tuple[float, ...]:
     w, x, y, z = q
     return (
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - w * z),
+        2 * (x * z + w * y),
+        2 * (x * y + w * z),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - w * x),
+        2 * (x * z - w * y),
+        2 * (y * z + w * x),
+        1 - 2 * (x * x + y * y),
     )
 
 
@@ -168,8 +184,14 @@ class PoseError:
     attitude: tuple = (0.0, 0.0, 0.0)  # current yaw, pitch, roll (radians)
 
     def axis(self, name: str) -> float:
-        return {"right": self.right_m, "up": self.up_m, "forward": self.forward_m,
-                "turn": self.turn_deg, "tilt": self.tilt_deg, "roll": self.roll_deg}[name]
+        return {
+            "right": self.right_m,
+            "up": self.up_m,
+            "forward": self.forward_m,
+            "turn": self.turn_deg,
+            "tilt": self.tilt_deg,
+            "roll": self.roll_deg,
+        }[name]
 
 
 def _pose_error(cp, cq, cr, tp, tq, tr, free_roll: bool, target_attitude=None) -> PoseError:
@@ -204,8 +226,20 @@ def _pose_error(cp, cq, cr, tp, tq, tr, free_roll: bool, target_attitude=None) -
         -(cr[1] * dx + cr[4] * dy + cr[7] * dz),
         -(cr[2] * dx + cr[5] * dy + cr[8] * dz),
     )
-    return PoseError(right, dy, forward, turn, tilt, roll, math.sqrt(dx * dx + dy * dy + dz * dz), angle * _DEG,
-                     linear, angular, (hx, hz), (yaw_c, pitch_c, roll_c))
+    return PoseError(
+        right,
+        dy,
+        forward,
+        turn,
+        tilt,
+        roll,
+        math.sqrt(dx * dx + dy * dy + dz * dz),
+        angle * _DEG,
+        linear,
+        angular,
+        (hx, hz),
+        (yaw_c, pitch_c, roll_c),
+    )
 
 
 def pose_error(current, target, free_roll: bool = True) -> PoseError:
@@ -238,8 +272,13 @@ def step_text(step: dict) -> str:
     return f"{_WORDS[a]} {step['amount']}{sep}{unit}"
 
 
-def velocity_setpoint(err: PoseError, gain_linear: float = 1.0, max_linear_mps: float = 0.5,
-                      gain_angular: float = 1.0, max_angular_dps: float = 45.0) -> dict:
+def velocity_setpoint(
+    err: PoseError,
+    gain_linear: float = 1.0,
+    max_linear_mps: float = 0.5,
+    gain_angular: float = 1.0,
+    max_angular_dps: float = 45.0,
+) -> dict:
     """Proportional, saturated velocity towards the target in the current OpenCV camera frame (x right, y down,
     z forward): ``linear_mps`` in m/s, ``angular_dps`` a rotation-rate vector in deg/s."""
     lx, ly, lz = (gain_linear * v for v in err.linear_cam)
@@ -252,8 +291,11 @@ def velocity_setpoint(err: PoseError, gain_linear: float = 1.0, max_linear_mps: 
     if n > max_angular_dps:
         s = max_angular_dps / n
         wx, wy, wz = wx * s, wy * s, wz * s
-    return {"linear_mps": [round(lx, 4) + 0.0, round(ly, 4) + 0.0, round(lz, 4) + 0.0],
-            "angular_dps": [round(wx, 3) + 0.0, round(wy, 3) + 0.0, round(wz, 3) + 0.0], "frame": "camera"}
+    return {
+        "linear_mps": [round(lx, 4) + 0.0, round(ly, 4) + 0.0, round(lz, 4) + 0.0],
+        "angular_dps": [round(wx, 3) + 0.0, round(wy, 3) + 0.0, round(wz, 3) + 0.0],
+        "frame": "camera",
+    }
 
 
 def _ordered_axes(err: PoseError, thr_m: float, thr_deg: float, coarse_m: float) -> list[str]:
@@ -304,8 +346,15 @@ def _instruction(err: PoseError, aligned: bool, capture: bool, steps: list[dict]
     }
 
 
-def instruct(current, target, tolerance_m: float = 0.05, tolerance_deg: float = 3.0, *, free_roll: bool = True,
-             coarse_m: float = 0.15) -> dict:
+def instruct(
+    current,
+    target,
+    tolerance_m: float = 0.05,
+    tolerance_deg: float = 3.0,
+    *,
+    free_roll: bool = True,
+    coarse_m: float = 0.15,
+) -> dict:
     """The Instruction (DESIGN.md) that takes the phone at ``current`` to ``target`` (both phone world_from_cam).
 
     Stateless: within tolerance it answers ``capture``; otherwise every axis off by more than its share of the
@@ -408,30 +457,63 @@ class Coach:
     gain_angular: float
     max_angular_dps: float
 
-    def __init__(self, tolerance_m: float = 0.05, tolerance_deg: float = 3.0, hold_seconds: float = 0.5, *,
-                 hysteresis: float = 1.5, coarse_m: float = 0.15, free_roll: bool = True,
-                 min_cutoff_hz: float = 1.0, beta_position: float = 4.0, beta_rotation: float = 4.0,
-                 derivative_cutoff_hz: float = 1.0, steady_fraction: float = 0.25, finish_fraction: float = 0.5,
-                 lead_seconds: float = 0.5, velocity_cutoff_hz: float = 2.0, axis_share: float = 1.0 / _SQRT3,
-                 capture_fraction: float = 0.85, speed_noise_mps: float = 0.02, rate_noise_dps: float = 0.7,
-                 min_lead_seconds: float = 0.3, max_lead_seconds: float = 1.2, lead_learning: float = 0.5,
-                 gain_linear: float = 1.0, max_linear_mps: float = 0.5, gain_angular: float = 1.0,
-                 max_angular_dps: float = 45.0):
+    def __init__(
+        self,
+        tolerance_m: float = 0.05,
+        tolerance_deg: float = 3.0,
+        hold_seconds: float = 0.5,
+        *,
+        hysteresis: float = 1.5,
+        coarse_m: float = 0.15,
+        free_roll: bool = True,
+        min_cutoff_hz: float = 1.0,
+        beta_position: float = 4.0,
+        beta_rotation: float = 4.0,
+        derivative_cutoff_hz: float = 1.0,
+        steady_fraction: float = 0.25,
+        finish_fraction: float = 0.5,
+        lead_seconds: float = 0.5,
+        velocity_cutoff_hz: float = 2.0,
+        axis_share: float = 1.0 / _SQRT3,
+        capture_fraction: float = 0.85,
+        speed_noise_mps: float = 0.02,
+        rate_noise_dps: float = 0.7,
+        min_lead_seconds: float = 0.3,
+        max_lead_seconds: float = 1.2,
+        lead_learning: float = 0.5,
+        gain_linear: float = 1.0,
+        max_linear_mps: float = 0.5,
+        gain_angular: float = 1.0,
+        max_angular_dps: float = 45.0,
+    ):
         if tolerance_m <= 0 or tolerance_deg <= 0 or hold_seconds < 0 or hysteresis < 1.0:
             raise ValueError("tolerances must be positive, hold_seconds >= 0 and hysteresis >= 1")
         self.config = dict(
-            tolerance_m=float(tolerance_m), tolerance_deg=float(tolerance_deg), hold_seconds=float(hold_seconds),
-            hysteresis=float(hysteresis), coarse_m=float(coarse_m), free_roll=bool(free_roll),
-            min_cutoff_hz=float(min_cutoff_hz), beta_position=float(beta_position),
-            beta_rotation=float(beta_rotation), derivative_cutoff_hz=float(derivative_cutoff_hz),
-            steady_fraction=float(steady_fraction), finish_fraction=float(finish_fraction),
-            lead_seconds=float(lead_seconds), velocity_cutoff_hz=float(velocity_cutoff_hz),
-            axis_share=float(axis_share), capture_fraction=float(capture_fraction),
-            speed_noise_mps=float(speed_noise_mps), rate_noise_dps=float(rate_noise_dps),
-            min_lead_seconds=float(min_lead_seconds), max_lead_seconds=float(max_lead_seconds),
+            tolerance_m=float(tolerance_m),
+            tolerance_deg=float(tolerance_deg),
+            hold_seconds=float(hold_seconds),
+            hysteresis=float(hysteresis),
+            coarse_m=float(coarse_m),
+            free_roll=bool(free_roll),
+            min_cutoff_hz=float(min_cutoff_hz),
+            beta_position=float(beta_position),
+            beta_rotation=float(beta_rotation),
+            derivative_cutoff_hz=float(derivative_cutoff_hz),
+            steady_fraction=float(steady_fraction),
+            finish_fraction=float(finish_fraction),
+            lead_seconds=float(lead_seconds),
+            velocity_cutoff_hz=float(velocity_cutoff_hz),
+            axis_share=float(axis_share),
+            capture_fraction=float(capture_fraction),
+            speed_noise_mps=float(speed_noise_mps),
+            rate_noise_dps=float(rate_noise_dps),
+            min_lead_seconds=float(min_lead_seconds),
+            max_lead_seconds=float(max_lead_seconds),
             lead_learning=float(lead_learning),
-            gain_linear=float(gain_linear), max_linear_mps=float(max_linear_mps),
-            gain_angular=float(gain_angular), max_angular_dps=float(max_angular_dps),
+            gain_linear=float(gain_linear),
+            max_linear_mps=float(max_linear_mps),
+            gain_angular=float(gain_angular),
+            max_angular_dps=float(max_angular_dps),
         )
         for k, v in self.config.items():
             setattr(self, k, v)
@@ -514,16 +596,21 @@ class Coach:
         s.prev_pos, s.prev_att = list(fp), att
         hx, hz = err.heading
         v, r = s.vel, s.rates
-        sp = {"right": -hz * v[0] + hx * v[2], "up": v[1], "forward": hx * v[0] + hz * v[2],
-              "turn": r[0], "tilt": r[1], "roll": r[2]}
+        sp = {
+            "right": -hz * v[0] + hx * v[2],
+            "up": v[1],
+            "forward": hx * v[0] + hz * v[2],
+            "turn": r[0],
+            "tilt": r[1],
+            "roll": r[2],
+        }
         if s.lead is None:
             s.lead = self.lead_seconds
         # learn this person's reaction: after the primary movement changed, the time until its speed halved
         if s.pending is not None:
             ax, t0, v0 = s.pending
             if sp[ax] * (1.0 if v0 > 0 else -1.0) <= 0.5 * abs(v0):
-                s.lead += self.lead_learning * (min(self.max_lead_seconds, max(self.min_lead_seconds, t - t0))
-                                                - s.lead)
+                s.lead += self.lead_learning * (min(self.max_lead_seconds, max(self.min_lead_seconds, t - t0)) - s.lead)
                 s.pending = None
             elif t - t0 > 2.0:
                 s.pending = None
@@ -603,8 +690,9 @@ class Coach:
         axes = _ordered_axes_values(ev, thr_m, thr_deg, self.coarse_m)
         # an axis corrected once is reopened only beyond the hysteresis band (no flip-flopping around zero)
         if s.done:
-            axes = [ax for ax in axes if ax not in s.done
-                    or abs(ev[ax]) > h * (thr_m if ax in _TRANSLATION else thr_deg)]
+            axes = [
+                ax for ax in axes if ax not in s.done or abs(ev[ax]) > h * (thr_m if ax in _TRANSLATION else thr_deg)
+            ]
         # finish the movement in progress before starting another
         if s.primary is not None:
             if s.primary in axes:

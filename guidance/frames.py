@@ -10,6 +10,7 @@ a phone held in landscape reports a frame rolled by 90 degrees about the view ax
 independent of that roll (see guidance/coach.py); ``rotate_about_view_axis`` converts between the sensor-oriented
 and the display-oriented frames when a caller has one and needs the other.
 """
+
 from __future__ import annotations
 
 import math

@@ -6,6 +6,7 @@ depth, S: side of the view space, both in metres) gives ``N = ceil((W S / (80 z_
 is ``subject_distance_m`` ahead along the starting view), levelled by gravity (no roll), visited in a serpentine.
 All poses are the phone's ``world_from_cam`` (OpenGL camera, y-up gravity world, metres).
 """
+
 from __future__ import annotations
 
 import math
@@ -62,9 +63,13 @@ class PlanCell:
     world_from_cam: np.ndarray  # 4x4, phone (OpenGL) convention
 
     def to_json(self) -> dict:
-        return {"index": self.index, "row": self.row, "col": self.col,
-                "world_from_cam": self.world_from_cam.tolist(),
-                "ar_world_from_cam": column_major_from_matrix(self.world_from_cam)}
+        return {
+            "index": self.index,
+            "row": self.row,
+            "col": self.col,
+            "world_from_cam": self.world_from_cam.tolist(),
+            "ar_world_from_cam": column_major_from_matrix(self.world_from_cam),
+        }
 
 
 @dataclass
@@ -108,10 +113,15 @@ class CapturePlan:
     def to_json(self) -> dict:
         return {
             "format": PLAN_FORMAT,
-            "n_views": self.n_views, "rows": self.rows, "cols": self.cols,
-            "side_m": self.side_m, "height_m": self.height_m,
-            "width_px": self.width_px, "z_min_m": self.z_min_m,
-            "done_radius_m": self.done_radius_m, "done_angle_deg": self.done_angle_deg,
+            "n_views": self.n_views,
+            "rows": self.rows,
+            "cols": self.cols,
+            "side_m": self.side_m,
+            "height_m": self.height_m,
+            "width_px": self.width_px,
+            "z_min_m": self.z_min_m,
+            "done_radius_m": self.done_radius_m,
+            "done_angle_deg": self.done_angle_deg,
             "subject_world": [float(v) for v in self.subject_world],
             "start_ar_world_from_cam": column_major_from_matrix(self.start_world_from_cam),
             "cells": [c.to_json() for c in self.cells],
@@ -121,22 +131,40 @@ class CapturePlan:
     def from_json(cls, doc: dict) -> "CapturePlan":
         if not isinstance(doc, dict) or doc.get("format") != PLAN_FORMAT:
             raise ValueError(f"not a {PLAN_FORMAT} document; pass what CapturePlan.to_json() returned")
-        cells = [PlanCell(int(c["index"]), int(c["row"]), int(c["col"]),
-                          np.asarray(c["world_from_cam"], dtype=np.float64)) for c in doc["cells"]]
+        cells = [
+            PlanCell(int(c["index"]), int(c["row"]), int(c["col"]), np.asarray(c["world_from_cam"], dtype=np.float64))
+            for c in doc["cells"]
+        ]
         return cls(
-            n_views=int(doc["n_views"]), rows=int(doc["rows"]), cols=int(doc["cols"]),
-            side_m=float(doc["side_m"]), height_m=float(doc["height_m"]),
+            n_views=int(doc["n_views"]),
+            rows=int(doc["rows"]),
+            cols=int(doc["cols"]),
+            side_m=float(doc["side_m"]),
+            height_m=float(doc["height_m"]),
             subject_world=np.asarray(doc["subject_world"], dtype=np.float64),
             start_world_from_cam=matrix_from_column_major(doc["start_ar_world_from_cam"]),
-            cells=cells, width_px=int(doc["width_px"]), z_min_m=float(doc["z_min_m"]),
-            done_radius_m=float(doc["done_radius_m"]), done_angle_deg=float(doc["done_angle_deg"]),
+            cells=cells,
+            width_px=int(doc["width_px"]),
+            z_min_m=float(doc["z_min_m"]),
+            done_radius_m=float(doc["done_radius_m"]),
+            done_angle_deg=float(doc["done_angle_deg"]),
         )
 
 
-def make_plan(start_world_from_cam, subject_distance_m: float = 2.0, side_m: float = 2.0, width_px: int = 480, *,
-              z_min_m: float | None = None, height_m: float | None = None, n_views: int | None = None,
-              min_views: int = 4, max_views: int = 100, done_radius_m: float | None = None,
-              done_angle_deg: float = 10.0) -> CapturePlan:
+def make_plan(
+    start_world_from_cam,
+    subject_distance_m: float = 2.0,
+    side_m: float = 2.0,
+    width_px: int = 480,
+    *,
+    z_min_m: float | None = None,
+    height_m: float | None = None,
+    n_views: int | None = None,
+    min_views: int = 4,
+    max_views: int = 100,
+    done_radius_m: float | None = None,
+    done_angle_deg: float = 10.0,
+) -> CapturePlan:
     """Capture plan from the phone's starting pose (4x4 or 16 column-major numbers, phone convention).
 
     The subject is ``subject_distance_m`` along the starting view; ``z_min_m`` (closest scene depth, default the
@@ -174,6 +202,17 @@ def make_plan(start_world_from_cam, subject_distance_m: float = 2.0, side_m: flo
         center = c0 + x * right + y * up
         cells.append(PlanCell(i, r, c, levelled_look_at(center, subject)))
     radius = float(done_radius_m) if done_radius_m is not None else 0.4 * min(dx, dy)
-    return CapturePlan(n_views=n, rows=rows, cols=cols, side_m=float(side_m), height_m=height,
-                       subject_world=subject, start_world_from_cam=start, cells=cells, width_px=int(width_px),
-                       z_min_m=z_min, done_radius_m=radius, done_angle_deg=float(done_angle_deg))
+    return CapturePlan(
+        n_views=n,
+        rows=rows,
+        cols=cols,
+        side_m=float(side_m),
+        height_m=height,
+        subject_world=subject,
+        start_world_from_cam=start,
+        cells=cells,
+        width_px=int(width_px),
+        z_min_m=z_min,
+        done_radius_m=radius,
+        done_angle_deg=float(done_angle_deg),
+    )

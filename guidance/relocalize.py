@@ -8,6 +8,7 @@ transform is a turn about the vertical plus a shift: the rotation is projected o
 gravity is better than a photo's tilt estimate), and the scale between the two worlds, observable once the photos
 are apart, must be near 1.
 """
+
 from __future__ import annotations
 
 import math
@@ -44,13 +45,17 @@ class Registration:
     reason: str = ""
 
     def to_json(self) -> dict:
-        return {"ok": self.ok, "scene_from_ar": None if self.scene_from_ar is None else self.scene_from_ar.tolist(),
-                "used": self.used, "centre_residual_m": [round(x, 4) for x in self.centre_residual_m],
-                "angle_residual_deg": [round(x, 3) for x in self.angle_residual_deg],
-                "tilt_deg": [round(x, 3) for x in self.tilt_deg],
-                "scale": None if self.scale is None else round(self.scale, 4),
-                "expected_error_m": None if self.expected_error_m is None else round(self.expected_error_m, 4),
-                "reason": self.reason}
+        return {
+            "ok": self.ok,
+            "scene_from_ar": None if self.scene_from_ar is None else self.scene_from_ar.tolist(),
+            "used": self.used,
+            "centre_residual_m": [round(x, 4) for x in self.centre_residual_m],
+            "angle_residual_deg": [round(x, 3) for x in self.angle_residual_deg],
+            "tilt_deg": [round(x, 3) for x in self.tilt_deg],
+            "scale": None if self.scale is None else round(self.scale, 4),
+            "expected_error_m": None if self.expected_error_m is None else round(self.expected_error_m, 4),
+            "reason": self.reason,
+        }
 
 
 def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -73,8 +78,9 @@ def estimate(cam_from_scene: np.ndarray, ar_world_from_cam_gl: np.ndarray) -> np
     return invert_rigid(cam_from_scene4) @ invert_rigid(ar_from_cam_cv)
 
 
-def fit(cam_from_scene: list, ar_world_from_cam16: list, gravity: bool = True,
-        centre_std_m: list | None = None) -> Registration:
+def fit(
+    cam_from_scene: list, ar_world_from_cam16: list, gravity: bool = True, centre_std_m: list | None = None
+) -> Registration:
     """``scene_from_ar`` from photos localized in the scene (``cam_from_scene``, OpenCV 3x4) with their AR poses
     (16 numbers, column-major, as the phone sent them). Needs MIN_PHOTOS photos that agree; a photo that disagrees
     with the others is dropped when the rest still agree. ``centre_std_m`` (per photo, None where unknown): how far
@@ -139,8 +145,10 @@ def _fit_subset(each, ar, cam_from_scene, used, tilt, gravity, std=None) -> Regi
     elif scale is not None and abs(scale - 1) > MAX_SCALE_ERROR:
         reg.reason = f"the scene and the phone disagree on distances (scale {scale:.2f})"
     elif len(used) == MIN_PHOTOS and reg.expected_error_m is not None and reg.expected_error_m > MAX_TWO_PHOTO_ERROR_M:
-        reg.reason = (f"the photos place the phone only to within {100 * reg.expected_error_m:.1f} cm: one more photo, "
-                      "with the subject in the middle of the screen")
+        reg.reason = (
+            f"the photos place the phone only to within {100 * reg.expected_error_m:.1f} cm: one more photo, "
+            "with the subject in the middle of the screen"
+        )
     else:
         reg.ok = True
     return reg
@@ -153,7 +161,7 @@ def expected_error(centre_residuals_m) -> float | None:
     r = np.asarray(list(centre_residuals_m), dtype=np.float64)
     if r.size < 2:
         return None
-    return float(math.sqrt(np.sum(r ** 2) / ((r.size - 1) * r.size)))
+    return float(math.sqrt(np.sum(r**2) / ((r.size - 1) * r.size)))
 
 
 def _as4(m) -> np.ndarray:

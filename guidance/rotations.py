@@ -5,6 +5,7 @@ They live in ``guidance/`` because this is the package of pure pose mathematics 
 (``guidance.align``, ``guidance.frames``) and that may import nothing from ``server/``; a new top-level package for
 a handful of functions would be one more thing to install and to explain.
 """
+
 from __future__ import annotations
 
 import math

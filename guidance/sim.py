@@ -9,6 +9,7 @@ tracker reports the pose with white jitter (about 1 cm and 0.3 degrees RMS) and 
 
 Poses are the phone's ``world_from_cam`` 4x4 (OpenGL camera, y-up world, metres).
 """
+
 from __future__ import annotations
 
 import math
@@ -20,10 +21,22 @@ from guidance.coach import ACTION_AXIS, _attitude
 from guidance.frames import as_matrix4
 from guidance.rotations import rotation_about_axis
 
-_MOVES = {"move_right": ("right", 1.0), "move_left": ("right", -1.0), "move_up": ("up", 1.0),
-          "move_down": ("up", -1.0), "move_forward": ("forward", 1.0), "move_back": ("forward", -1.0)}
-_ROTS = {"turn_left": (0, 1.0), "turn_right": (0, -1.0), "tilt_up": (1, 1.0), "tilt_down": (1, -1.0),
-         "roll_left": (2, 1.0), "roll_right": (2, -1.0)}
+_MOVES = {
+    "move_right": ("right", 1.0),
+    "move_left": ("right", -1.0),
+    "move_up": ("up", 1.0),
+    "move_down": ("up", -1.0),
+    "move_forward": ("forward", 1.0),
+    "move_back": ("forward", -1.0),
+}
+_ROTS = {
+    "turn_left": (0, 1.0),
+    "turn_right": (0, -1.0),
+    "tilt_up": (1, 1.0),
+    "tilt_down": (1, -1.0),
+    "roll_left": (2, 1.0),
+    "roll_right": (2, -1.0),
+}
 
 
 class SimulatedDevice:
@@ -33,13 +46,27 @@ class SimulatedDevice:
     returns the pose the AR tracker reports afterwards; ``true_world_from_cam`` is where the phone really is.
     """
 
-    def __init__(self, start_world_from_cam, seed: int = 0, *, mode: str = "person",
-                 reaction_s: float | None = None, gain: float | None = None,
-                 max_speed_mps: float = 0.6, max_rate_dps: float = 60.0, response_s: float = 0.15,
-                 distance_misjudgement: float = 0.25, direction_error_deg: float = 8.0, pivot_m: float = 0.25,
-                 tremor_m: float = 0.002, tremor_deg: float = 0.1,
-                 jitter_m: float = 0.01, jitter_deg: float = 0.3,
-                 drift_m_per_sqrt_s: float = 0.002, drift_deg_per_sqrt_s: float = 0.03):
+    def __init__(
+        self,
+        start_world_from_cam,
+        seed: int = 0,
+        *,
+        mode: str = "person",
+        reaction_s: float | None = None,
+        gain: float | None = None,
+        max_speed_mps: float = 0.6,
+        max_rate_dps: float = 60.0,
+        response_s: float = 0.15,
+        distance_misjudgement: float = 0.25,
+        direction_error_deg: float = 8.0,
+        pivot_m: float = 0.25,
+        tremor_m: float = 0.002,
+        tremor_deg: float = 0.1,
+        jitter_m: float = 0.01,
+        jitter_deg: float = 0.3,
+        drift_m_per_sqrt_s: float = 0.002,
+        drift_deg_per_sqrt_s: float = 0.03,
+    ):
         if mode not in ("person", "robot"):
             raise ValueError('mode must be "person" or "robot"')
         self.rng = np.random.default_rng(seed)

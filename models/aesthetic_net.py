@@ -7,6 +7,7 @@ grid of the last stage (coarse layout: where things are, for composition), and t
 of an early stage (low-level statistics: sharpness, noise, contrast). Two regression heads: aesthetic mean and quality
 mean (both 1..5).
 """
+
 from __future__ import annotations
 
 import torch

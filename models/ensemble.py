@@ -6,6 +6,7 @@ Why: independently trained from-scratch nets make partly independent mistakes, s
 either; averaging inside one graph keeps the plug-in contract (one file, one input, one (N, 2) output) unchanged.
 All runs must share the input size. `--flip` also scores the left-right mirror (raters' scores do not depend on it).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,7 +41,7 @@ def load_run(workdir: str | Path, weights: str = "ema") -> tuple[nn.Module, dict
     ck = torch.load(Path(workdir) / "last.pt", weights_only=False)
     net = AestheticNet(ck["args"]["width"])
     if weights == "ema":
-        net.load_state_dict({k[len("module."):]: v for k, v in ck["ema"].items() if k.startswith("module.")})
+        net.load_state_dict({k[len("module.") :]: v for k, v in ck["ema"].items() if k.startswith("module.")})
     else:
         net.load_state_dict(ck["model"])
     return net.eval(), ck["args"], ck["history"]
@@ -57,8 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     runs = [load_run(w) for w in args.workdirs]
     sizes = {r[1]["size"] for r in runs}
     if len(sizes) != 1:
-        print(f"error: the runs have different input sizes {sorted(sizes)}; an ensemble needs one size",
-              file=sys.stderr)
+        print(
+            f"error: the runs have different input sizes {sorted(sizes)}; an ensemble needs one size", file=sys.stderr
+        )
         return 2
     size = sizes.pop()
     model = MeanOfNets([r[0] for r in runs], flip=args.flip).eval()
@@ -73,13 +75,24 @@ def main(argv: list[str] | None = None) -> int:
         "vantage.version": version,
         "vantage.params": params,
         "vantage.train_seconds": round(seconds),
-        "vantage.members": ";".join(json.dumps({k: r[1][k] for k in ("size", "width", "seed", "crop_min")
-                                                if k in r[1]}) for r in runs),
+        "vantage.members": ";".join(
+            json.dumps({k: r[1][k] for k in ("size", "width", "seed", "crop_min") if k in r[1]}) for r in runs
+        ),
         "vantage.data": "PARA (Yang et al., CVPR 2022), OPPO research-only licence",
     }
     out = export_onnx(model, args.out, size, meta)
-    print(json.dumps({"onnx": str(out), "version": version, "params": params, "members": len(runs),
-                      "flip": args.flip, "mb": round(out.stat().st_size / 2**20, 2)}))
+    print(
+        json.dumps(
+            {
+                "onnx": str(out),
+                "version": version,
+                "params": params,
+                "members": len(runs),
+                "flip": args.flip,
+                "mb": round(out.stat().st_size / 2**20, 2),
+            }
+        )
+    )
     return 0
 
 

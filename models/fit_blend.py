@@ -10,6 +10,7 @@ inside the validation split (fit on 5/6 of the sessions, predict the rest) and k
 the model alone by at least 0.002; the decision and the numbers are written to <model>.blend.json beside the model (the
 scorer reads it).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -98,8 +99,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="server/pipeline/aesthetics/models/aesthetic.onnx")
     ap.add_argument("--split", default=str(SPLIT_CSV))
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--cache", default=str(Path.home() / ".cache" / "vantage" / "val_attributes.npz"),
-                    help="cache of the validation attributes (they do not depend on the model)")
+    ap.add_argument(
+        "--cache",
+        default=str(Path.home() / ".cache" / "vantage" / "val_attributes.npz"),
+        help="cache of the validation attributes (they do not depend on the model)",
+    )
     args = ap.parse_args(argv)
 
     rows = list(csv.DictReader(open(args.split, newline="")))
@@ -136,15 +140,21 @@ def main(argv: list[str] | None = None) -> int:
     per_type = {c: int((kinds == c).sum()) for c in CONTENT_TYPES}
     attr_srcc = {k: round(float(spearmanr(X[:, j + 1], y)[0]), 4) for j, k in enumerate(attr_names)}
     doc = {
-        "format": "vantage.aesthetic_blend/1", "model_version": scorer.model.contract.version, "kept": bool(kept),
+        "format": "vantage.aesthetic_blend/1",
+        "model_version": scorer.model.contract.version,
+        "kept": bool(kept),
         "rule": f"kept only if the session-grouped 6-fold out-of-fold SRCC beats the model alone by >= {MIN_GAIN}",
-        "val_n": len(m), "val_srcc_model": round(s_model, 4), "val_srcc_blend_oof": round(s_blend, 4),
+        "val_n": len(m),
+        "val_srcc_model": round(s_model, 4),
+        "val_srcc_blend_oof": round(s_blend, 4),
         "val_plcc_model": round(float(pearsonr(m, y)[0]), 4),
-           "val_plcc_blend_oof": round(float(pearsonr(oof, y)[0]), 4),
-        "content_counts": per_type, "attribute_srcc": attr_srcc,
-        "weights": {c: {"bias": round(float(v[0]), 5),
-                        **{k: round(float(v[j + 1]), 5) for j, k in enumerate(attr_names)}}
-                    for c, v in w.items()},
+        "val_plcc_blend_oof": round(float(pearsonr(oof, y)[0]), 4),
+        "content_counts": per_type,
+        "attribute_srcc": attr_srcc,
+        "weights": {
+            c: {"bias": round(float(v[0]), 5), **{k: round(float(v[j + 1]), 5) for j, k in enumerate(attr_names)}}
+            for c, v in w.items()
+        },
     }
     out = Path(args.model).with_name(Path(args.model).stem + ".blend.json")
     out.write_text(json.dumps(doc, indent=1) + "\n")

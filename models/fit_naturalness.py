@@ -10,6 +10,7 @@ sharper = better" and rewards noise; as for the CNN (RankIQA-style), a random de
 a black block, under-exposure, sensor noise: train_aesthetic.degrade) must score lower than the photo (a pairwise
 hinge). Only training-split photos are used to fit; the validation SRCC is printed for the record, never used to choose.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,8 +58,15 @@ def degraded_features(images: np.ndarray, seed: int = 0) -> np.ndarray:
     return out
 
 
-def fit_readout(X: np.ndarray, y: np.ndarray, seed: int = 0, hidden: int = 64, epochs: int = 60,
-                weight_decay: float = 1e-2, pairs: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+def fit_readout(
+    X: np.ndarray,
+    y: np.ndarray,
+    seed: int = 0,
+    hidden: int = 64,
+    epochs: int = 60,
+    weight_decay: float = 1e-2,
+    pairs: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict:
     """Train the MLP on (X, y) and return the read-out document (weights as lists, for a JSON file).
 
     pairs = (features of photos, features of their degraded copies): each copy must score >= 0.3 below its photo."""
@@ -69,8 +77,9 @@ def fit_readout(X: np.ndarray, y: np.ndarray, seed: int = 0, hidden: int = 64, e
     mean, std = X.mean(0), X.std(0) + 1e-6
     xt = torch.tensor((X - mean) / std, dtype=torch.float32)
     yt = torch.tensor(y, dtype=torch.float32)
-    net = nn.Sequential(nn.Linear(X.shape[1], hidden), nn.GELU("tanh"), nn.Linear(hidden, hidden), nn.GELU("tanh"),
-                        nn.Linear(hidden, 1))
+    net = nn.Sequential(
+        nn.Linear(X.shape[1], hidden), nn.GELU("tanh"), nn.Linear(hidden, hidden), nn.GELU("tanh"), nn.Linear(hidden, 1)
+    )
     opt = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=weight_decay)
     gen = torch.Generator().manual_seed(seed)
     if pairs is not None:
@@ -91,11 +100,15 @@ def fit_readout(X: np.ndarray, y: np.ndarray, seed: int = 0, hidden: int = 64, e
         pred = net(xt)[:, 0].numpy().astype(np.float64)
     linears = [m for m in net if isinstance(m, nn.Linear)]
     return {
-        "format": FORMAT, "features": list(FEATURE_NAMES),
-        "feature_mean": mean.tolist(), "feature_std": std.tolist(),
-        "layers": [[m.weight.detach().double().numpy().tolist(),
-                    m.bias.detach().double().numpy().tolist()] for m in linears],
-        "centre": float(np.median(pred)), "spread": float(pred.std()),
+        "format": FORMAT,
+        "features": list(FEATURE_NAMES),
+        "feature_mean": mean.tolist(),
+        "feature_std": std.tolist(),
+        "layers": [
+            [m.weight.detach().double().numpy().tolist(), m.bias.detach().double().numpy().tolist()] for m in linears
+        ],
+        "centre": float(np.median(pred)),
+        "spread": float(pred.std()),
     }
 
 
@@ -107,8 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="PARA folder with labels.csv and images/")
     ap.add_argument("--out", default="server/pipeline/aesthetics/models/aesthetic.naturalness.json")
-    ap.add_argument("--cache", default=str(DEFAULT_CACHE),
-                    help="decoded 160-px uint8 image cache (the one models.para_data writes)")
+    ap.add_argument(
+        "--cache", default=str(DEFAULT_CACHE), help="decoded 160-px uint8 image cache (the one models.para_data writes)"
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--degraded", type=int, default=4000, help="training photos that get a degraded copy (0 = none)")
@@ -118,8 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     labels = read_labels(args.data)
     images = build_cache(args.data, Path(args.cache), 160, labels)
     n = len(labels.images) if not args.limit else min(args.limit, len(labels.images))
-    feats = features_of(images[:n],
-                        Path(args.cache).with_name(Path(args.cache).stem + "_nss.npy") if not args.limit else None)
+    feats = features_of(
+        images[:n], Path(args.cache).with_name(Path(args.cache).stem + "_nss.npy") if not args.limit else None
+    )
     y = np.asarray(labels.aesthetic[:n], np.float64)
     train_idx, val_idx = split_indices(labels.images[:n])
     if len(train_idx) < 8:
@@ -137,9 +152,14 @@ def main(argv: list[str] | None = None) -> int:
     readout = NaturalnessReadout(doc)
     s_train = float(spearmanr(readout.predict_mean(feats[train_idx]), y[train_idx])[0])
     s_val = float(spearmanr(readout.predict_mean(feats[val_idx]), y[val_idx])[0]) if len(val_idx) > 2 else float("nan")
-    doc.update({"fitted_on": f"PARA training split ({len(train_idx)} photos, {args.degraded} with a degraded copy), "
-                             f"seed {args.seed}, {args.epochs} epochs",
-                "train_srcc": round(s_train, 4), "val_srcc": round(s_val, 4)})
+    doc.update(
+        {
+            "fitted_on": f"PARA training split ({len(train_idx)} photos, {args.degraded} with a degraded copy), "
+            f"seed {args.seed}, {args.epochs} epochs",
+            "train_srcc": round(s_train, 4),
+            "val_srcc": round(s_val, 4),
+        }
+    )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc) + "\n")
     print(json.dumps({"out": args.out, "train_srcc": doc["train_srcc"], "val_srcc": doc["val_srcc"]}))

@@ -27,6 +27,7 @@ h(degraded))^2``; (c) smooth-L1 regression of the aesthetic mean on the original
 weights and the head's form are chosen on a held-out part of the TRAINING split (whole sessions); the validation split
 (``models/para_val_split.csv``) is only reported. Seeded; prints one JSON summary.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,6 +58,7 @@ DEFAULT_CACHE_DIR = Path.home() / ".cache" / "vantage" / "viewpoint_head"
 
 
 # --- framings and degradations (pure functions of an image and a numpy Generator) --------------------------------
+
 
 def crop_side(size: int) -> int:
     return int(round(KEEP * size))
@@ -99,8 +101,9 @@ def rotated_crop(img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray,
     return rot[o : o + c, o : o + c], a
 
 
-def zoomed_crop(img: np.ndarray, rng: np.random.Generator,
-                min_offset: float = 0.05) -> tuple[np.ndarray, tuple[int, int, int]]:
+def zoomed_crop(
+    img: np.ndarray, rng: np.random.Generator, min_offset: float = 0.05
+) -> tuple[np.ndarray, tuple[int, int, int]]:
     """A crop of 65-75 % of the photo's side around a random point at least `min_offset` of the side off the centre.
     Returns (crop, (y0, x0, side))."""
     s = img.shape[0]
@@ -160,12 +163,20 @@ def framings(img: np.ndarray, rng: np.random.Generator, blur: float) -> np.ndarr
     s = img.shape[0]
     common = int(round(ZOOM[0] * s))
     orig = original_crop(img)
-    crops = [orig, shifted_crop(img, rng)[0], rotated_crop(img, rng)[0], zoomed_crop(img, rng)[0],
-             ghosted(orig, rng), blurred(orig, rng), stretched(orig, rng)]
+    crops = [
+        orig,
+        shifted_crop(img, rng)[0],
+        rotated_crop(img, rng)[0],
+        zoomed_crop(img, rng)[0],
+        ghosted(orig, rng),
+        blurred(orig, rng),
+        stretched(orig, rng),
+    ]
     return np.stack([to_input(c, common, blur) for c in crops])
 
 
 # --- features, cached per photo ----------------------------------------------------------------------------------
+
 
 def cache_key(version: str, labels_csv: Path, n: int, seed: int, blur: float, dim: int) -> str:
     h = hashlib.sha256(json.dumps([PIPELINE, version, n, seed, blur, dim]).encode())
@@ -173,8 +184,9 @@ def cache_key(version: str, labels_csv: Path, n: int, seed: int, blur: float, di
     return h.hexdigest()[:16]
 
 
-def photo_features(images: np.ndarray, idx: np.ndarray, fx: FeatureExtractor, seed: int, blur: float,
-                   cache_dir: Path | None, key: str) -> np.ndarray:
+def photo_features(
+    images: np.ndarray, idx: np.ndarray, fx: FeatureExtractor, seed: int, blur: float, cache_dir: Path | None, key: str
+) -> np.ndarray:
     """(len(idx), len(KINDS), D) float32 features of every framing of the photos `idx` (rows of `images`).
     On disk: a float16 memmap of the features and a float32 one of the model's outputs (precision matters there), per
     photo of the data set, with a mask of what is done."""
@@ -198,11 +210,18 @@ def photo_features(images: np.ndarray, idx: np.ndarray, fx: FeatureExtractor, se
         done = np.zeros(n_all, bool)
     todo = np.asarray([i for i in idx if not done[i]], int)
     chunk = 128
-    for b in tqdm(range(0, len(todo), chunk), desc="framings + features", unit="chunk", file=sys.stderr,
-                  mininterval=10, disable=len(todo) == 0):
+    for b in tqdm(
+        range(0, len(todo), chunk),
+        desc="framings + features",
+        unit="chunk",
+        file=sys.stderr,
+        mininterval=10,
+        disable=len(todo) == 0,
+    ):
         rows = todo[b : b + chunk]
-        batch = np.concatenate([framings(np.asarray(images[i]), np.random.default_rng([seed, int(i)]), blur)
-                                for i in rows])
+        batch = np.concatenate(
+            [framings(np.asarray(images[i]), np.random.default_rng([seed, int(i)]), blur) for i in rows]
+        )
         f = fx.features(batch).reshape(len(rows), k, d)
         f16[rows] = f[..., : d - nout].astype(np.float16)
         o32[rows] = f[..., d - nout :]
@@ -217,6 +236,7 @@ def photo_features(images: np.ndarray, idx: np.ndarray, fx: FeatureExtractor, se
 
 # --- the head ------------------------------------------------------------------------------------------------------
 
+
 def _flush(*memmaps) -> None:
     for m in memmaps:
         m.flush()
@@ -227,8 +247,16 @@ class Head:
     D-H-1 (GELU). The clip bounds the standardised features: many of the pooled ones are almost constant (ReLUs that
     rarely fire), so an unclipped rare activation is hundreds of standard deviations."""
 
-    def __new__(cls, dim: int, base_index: int, mean: np.ndarray, std: np.ndarray, hidden: int = 0, clip: float = 5.0,
-                columns: np.ndarray | None = None):
+    def __new__(
+        cls,
+        dim: int,
+        base_index: int,
+        mean: np.ndarray,
+        std: np.ndarray,
+        hidden: int = 0,
+        clip: float = 5.0,
+        columns: np.ndarray | None = None,
+    ):
         import torch
         from torch import nn
 
@@ -263,10 +291,24 @@ def standardisation(feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, std
 
 
-def fit_head(feats: np.ndarray, y: np.ndarray, base_index: int, w_rank: float, w_inv: float, hidden: int = 0,
-             epochs: int = 15, seed: int = 0, weight_decay: float = 0.05, lr: float = 1e-4, margin: float = 0.1,
-             tau: float = 0.05, median: float | None = None, batch: int = 256, clip: float = 5.0,
-             columns: np.ndarray | None = None):
+def fit_head(
+    feats: np.ndarray,
+    y: np.ndarray,
+    base_index: int,
+    w_rank: float,
+    w_inv: float,
+    hidden: int = 0,
+    epochs: int = 15,
+    seed: int = 0,
+    weight_decay: float = 0.05,
+    lr: float = 1e-4,
+    margin: float = 0.1,
+    tau: float = 0.05,
+    median: float | None = None,
+    batch: int = 256,
+    clip: float = 5.0,
+    columns: np.ndarray | None = None,
+):
     """Train a head on (n, len(KINDS), D) features and the photos' aesthetic means; returns the torch module."""
     import torch
     from torch import nn
@@ -317,8 +359,10 @@ def evaluate(s: np.ndarray, y: np.ndarray, median: float) -> dict:
         return {}
     good = y >= median
     spread = float(s[:, 0].std())
-    out = {"srcc": round(float(spearmanr(s[:, 0], y)[0]), 4) if len(y) > 2 else float("nan"),
-           "spread": round(spread, 4)}
+    out = {
+        "srcc": round(float(spearmanr(s[:, 0], y)[0]), 4) if len(y) > 2 else float("nan"),
+        "spread": round(spread, 4),
+    }
     for j, k in enumerate(FRAMINGS, start=1):
         win = s[:, 0] > s[:, j]
         out[f"acc_{k}"] = round(float(win[good].mean()), 4) if good.any() else float("nan")
@@ -339,8 +383,11 @@ def choose(rows: list[dict], base: dict) -> dict:
     """The held-out rule: among settings whose SRCC is within SRCC_SLACK of the model's and whose artefact change
     relative to the spread is no larger than the model's, the best mean pairwise accuracy; with none, the best accuracy
     minus the excess artefact change."""
-    ok = [r for r in rows if r["held_out"]["srcc"] >= base["srcc"] - SRCC_SLACK
-          and r["held_out"]["inv_rel"] <= base["inv_rel"]]
+    ok = [
+        r
+        for r in rows
+        if r["held_out"]["srcc"] >= base["srcc"] - SRCC_SLACK and r["held_out"]["inv_rel"] <= base["inv_rel"]
+    ]
     if ok:
         return max(ok, key=lambda r: r["held_out"]["acc_mean"])
     return max(rows, key=lambda r: r["held_out"]["acc_mean"] - max(0.0, r["held_out"]["inv_rel"] - base["inv_rel"]))
@@ -365,8 +412,11 @@ def low_level_columns(model_path: str | Path, fx: FeatureExtractor) -> np.ndarra
     import onnx
 
     m = onnx.shape_inference.infer_shapes(onnx.load(str(model_path)))
-    width = {v.name: v.type.tensor_type.shape.dim[1].dim_value for v in m.graph.value_info
-             if len(v.type.tensor_type.shape.dim) == 2}
+    width = {
+        v.name: v.type.tensor_type.shape.dim[1].dim_value
+        for v in m.graph.value_info
+        if len(v.type.tensor_type.shape.dim) == 2
+    }
     producer = {o: n for n in m.graph.node for o in n.output}
     cols: list = []
     off = 0
@@ -395,11 +445,20 @@ def readout_doc(head, fx: FeatureExtractor, meta: dict) -> dict:
 
     linears = [m for m in head.g if isinstance(m, nn.Linear)]
     return {
-        "format": FORMAT, "model_version": fx.version, "feature_groups": fx.groups, "feature_dim": fx.dim,
-        "base_index": fx.score_index, "score_range": [1.0, 5.0],
-        "head": {"kind": "mlp" if len(linears) > 1 else "linear",
-                 "columns": _ranges(head.cols.numpy()), "clip": head.clip, "mean": arr(head.mean), "std": arr(head.std),
-                 "layers": [[arr(m.weight), arr(m.bias)] for m in linears]},
+        "format": FORMAT,
+        "model_version": fx.version,
+        "feature_groups": fx.groups,
+        "feature_dim": fx.dim,
+        "base_index": fx.score_index,
+        "score_range": [1.0, 5.0],
+        "head": {
+            "kind": "mlp" if len(linears) > 1 else "linear",
+            "columns": _ranges(head.cols.numpy()),
+            "clip": head.clip,
+            "mean": arr(head.mean),
+            "std": arr(head.std),
+            "layers": [[arr(m.weight), arr(m.bias)] for m in linears],
+        },
         **meta,
     }
 
@@ -416,12 +475,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--epochs", type=int, default=15)
     ap.add_argument("--lr", type=float, default=1e-4)
-    ap.add_argument("--input-blur", type=float, default=1.0,
-                    help="blur at the model's input (ViewpointConfig.blur_sigma)")
-    ap.add_argument("--grid", default="0,1,3,10;1,10;0",
-                    help="w_rank values; w_inv values; hidden widths (0 = linear), ';'-separated lists")
-    ap.add_argument("--features", choices=("all", "no-low-level"), default="all",
-                    help="what the correction reads: every feature, or all but the early-stage statistics")
+    ap.add_argument(
+        "--input-blur", type=float, default=1.0, help="blur at the model's input (ViewpointConfig.blur_sigma)"
+    )
+    ap.add_argument(
+        "--grid",
+        default="0,1,3,10;1,10;0",
+        help="w_rank values; w_inv values; hidden widths (0 = linear), ';'-separated lists",
+    )
+    ap.add_argument(
+        "--features",
+        choices=("all", "no-low-level"),
+        default="all",
+        help="what the correction reads: every feature, or all but the early-stage statistics",
+    )
     ap.add_argument("--threads", type=int, default=None)
     args = ap.parse_args(argv)
     t0 = time.time()
@@ -437,8 +504,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.val_limit and args.val_limit < len(val_idx):
         val_idx = np.sort(rng.choice(val_idx, args.val_limit, replace=False))
     # the held-out part of the training photos, by whole sessions (a second hash of the session names)
-    held = np.array([is_val_session(session_of(labels.images[i]), seed=1000 + args.seed, fraction=0.2)
-                     for i in train_idx])
+    held = np.array(
+        [is_val_session(session_of(labels.images[i]), seed=1000 + args.seed, fraction=0.2) for i in train_idx]
+    )
     if held.all() or not held.any():
         held = np.arange(len(train_idx)) % 5 == 0
     fit_idx, hold_idx = train_idx[~held], train_idx[held]
@@ -462,39 +530,93 @@ def main(argv: list[str] | None = None) -> int:
     for hidden in hiddens:
         for w_rank in w_ranks:
             for w_inv in w_invs:
-                head = fit_head(f_fit, y_fit, fx.score_index, w_rank, w_inv, int(hidden), args.epochs, args.seed,
-                                lr=args.lr, median=median, columns=columns)
-                r = {"hidden": int(hidden), "w_rank": w_rank, "w_inv": w_inv,
-                     "held_out": evaluate(predict(head, f_hold), y_hold, median)}
+                head = fit_head(
+                    f_fit,
+                    y_fit,
+                    fx.score_index,
+                    w_rank,
+                    w_inv,
+                    int(hidden),
+                    args.epochs,
+                    args.seed,
+                    lr=args.lr,
+                    median=median,
+                    columns=columns,
+                )
+                r = {
+                    "hidden": int(hidden),
+                    "w_rank": w_rank,
+                    "w_inv": w_inv,
+                    "held_out": evaluate(predict(head, f_hold), y_hold, median),
+                }
                 rows.append(r)
                 print(json.dumps(r), file=sys.stderr, flush=True)
     best = choose(rows, base_hold)
-    head = fit_head(f_train, y_train, fx.score_index, best["w_rank"], best["w_inv"], best["hidden"], args.epochs,
-                    args.seed, lr=args.lr, median=median, columns=columns)
+    head = fit_head(
+        f_train,
+        y_train,
+        fx.score_index,
+        best["w_rank"],
+        best["w_inv"],
+        best["hidden"],
+        args.epochs,
+        args.seed,
+        lr=args.lr,
+        median=median,
+        columns=columns,
+    )
     val_head = evaluate(predict(head, f_val), y_val, median)
     val_model = evaluate(f_val[..., fx.score_index].astype(np.float64), y_val, median)
-    chosen = {"features": args.features, "hidden": best["hidden"], "w_rank": best["w_rank"], "w_inv": best["w_inv"],
-              "w_reg": 1.0,
-              "margin": 0.1, "tau": 0.05, "epochs": args.epochs, "lr": args.lr, "weight_decay": 0.05,
-              "rule": f"max held-out pairwise accuracy with SRCC >= model - {SRCC_SLACK} and artefact change / spread "
-                      "<= the model's"}
-    doc = readout_doc(head, fx, {
-        "fitted_on": f"PARA training split: {len(train_idx)} photos (seed {args.seed}), weights chosen on "
-                     f"{len(hold_idx)} held-out training photos, refitted on all {len(train_idx)}",
-        "pipeline": PIPELINE, "input_blur_sigma": args.input_blur, "common_side": int(round(ZOOM[0] * images.shape[1])),
-        "seed": args.seed, "chosen": chosen,
-        "median": median, "held_out_model": base_hold, "held_out_best": best["held_out"],
-        "val_head": val_head, "val_model": val_model,
-    })
+    chosen = {
+        "features": args.features,
+        "hidden": best["hidden"],
+        "w_rank": best["w_rank"],
+        "w_inv": best["w_inv"],
+        "w_reg": 1.0,
+        "margin": 0.1,
+        "tau": 0.05,
+        "epochs": args.epochs,
+        "lr": args.lr,
+        "weight_decay": 0.05,
+        "rule": f"max held-out pairwise accuracy with SRCC >= model - {SRCC_SLACK} and artefact change / spread "
+        "<= the model's",
+    }
+    doc = readout_doc(
+        head,
+        fx,
+        {
+            "fitted_on": f"PARA training split: {len(train_idx)} photos (seed {args.seed}), weights chosen on "
+            f"{len(hold_idx)} held-out training photos, refitted on all {len(train_idx)}",
+            "pipeline": PIPELINE,
+            "input_blur_sigma": args.input_blur,
+            "common_side": int(round(ZOOM[0] * images.shape[1])),
+            "seed": args.seed,
+            "chosen": chosen,
+            "median": median,
+            "held_out_model": base_hold,
+            "held_out_best": best["held_out"],
+            "val_head": val_head,
+            "val_model": val_model,
+        },
+    )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
-    print(json.dumps({
-        "out": str(out), "model_version": fx.version, "train_photos": len(train_idx), "held_out_photos": len(hold_idx),
-        "val_photos": len(val_idx), "chosen": chosen, "held_out": {"model": base_hold, "head": best["held_out"]},
-        "val": {"model": val_model, "head": val_head}, "seconds": {"features": round(t_feat, 1),
-                                                                   "total": round(time.time() - t0, 1)},
-    }))
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "model_version": fx.version,
+                "train_photos": len(train_idx),
+                "held_out_photos": len(hold_idx),
+                "val_photos": len(val_idx),
+                "chosen": chosen,
+                "held_out": {"model": base_hold, "head": best["held_out"]},
+                "val": {"model": val_model, "head": val_head},
+                "seconds": {"features": round(t_feat, 1), "total": round(time.time() - t0, 1)},
+            }
+        )
+    )
     return 0
 
 

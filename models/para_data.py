@@ -5,6 +5,7 @@ a shooter and a subject, so the split holds out whole sessions: a validation ima
 The split is a pure function of the session names and the seed (sha256 of "seed:session"), so it is reproducible without
 storing a file; `models/para_val_split.csv` records it anyway for the benchmark.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -55,8 +56,9 @@ def is_val_session(session: str, seed: int = SPLIT_SEED, fraction: float = VAL_F
     return int.from_bytes(h[:8], "big") / 2**64 < fraction
 
 
-def split_indices(images: list[str], seed: int = SPLIT_SEED,
-                  fraction: float = VAL_FRACTION) -> tuple[np.ndarray, np.ndarray]:
+def split_indices(
+    images: list[str], seed: int = SPLIT_SEED, fraction: float = VAL_FRACTION
+) -> tuple[np.ndarray, np.ndarray]:
     """(train indices, validation indices) for a list of image paths, whole sessions on one side."""
     val = np.array([is_val_session(session_of(p), seed, fraction) for p in images], bool)
     return np.flatnonzero(~val), np.flatnonzero(val)
@@ -75,8 +77,9 @@ def decode(path: str | Path, size: int) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def build_cache(data_dir: str | Path, cache_path: str | Path, size: int = 160,
-                labels: Labels | None = None) -> np.ndarray:
+def build_cache(
+    data_dir: str | Path, cache_path: str | Path, size: int = 160, labels: Labels | None = None
+) -> np.ndarray:
     """Decode every labelled image once into a (N, size, size, 3) uint8 .npy (memory-mapped on later loads)."""
     from tqdm import tqdm
 
@@ -119,8 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     labels = read_labels(args.data)
     tr, va = split_indices(labels.images)
-    print(f"{len(labels.images)} images, {len(tr)} train, {len(va)} val, "
-          f"{len({session_of(labels.images[i]) for i in va})} val sessions")
+    print(
+        f"{len(labels.images)} images, {len(tr)} train, {len(va)} val, "
+        f"{len({session_of(labels.images[i]) for i in va})} val sessions"
+    )
     write_split_csv(args.data)
     build_cache(args.data, args.cache, args.size, labels)
     return 0

@@ -13,6 +13,7 @@ Augmentation: horizontal flips, and with `--crop-min F < 1` a mild random crop (
 photo, then resized to the model size; always a down-scale, so sharpness is not changed). Colour jitter is never used:
 colour and light are what raters judge.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -121,8 +122,9 @@ def degrade(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return out.contiguous(memory_format=torch.channels_last)
 
 
-def pairwise_rank_loss(pred: torch.Tensor, target: torch.Tensor, scale: float = 0.25,
-                       min_gap: float = 0.05) -> torch.Tensor:
+def pairwise_rank_loss(
+    pred: torch.Tensor, target: torch.Tensor, scale: float = 0.25, min_gap: float = 0.05
+) -> torch.Tensor:
     """Logistic loss on every pair (i, j) with target_i - target_j > min_gap: softplus(-(pred_i - pred_j) / scale)."""
     dt = target[:, None] - target[None, :]
     dp = pred[:, None] - pred[None, :]
@@ -154,8 +156,14 @@ def export_onnx(model: torch.nn.Module, path: str | Path, size: int, extra_meta:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter: exact, and fine for a plain CNN
         torch.onnx.export(
-            model, (dummy,), str(path), input_names=["image"], output_names=["scores"], opset_version=17,
-            dynamic_axes={"image": {0: "batch"}, "scores": {0: "batch"}}, dynamo=False,
+            model,
+            (dummy,),
+            str(path),
+            input_names=["image"],
+            output_names=["scores"],
+            opset_version=17,
+            dynamic_axes={"image": {0: "batch"}, "scores": {0: "batch"}},
+            dynamo=False,
         )
     proto = onnx.load(str(path))
     meta = {
@@ -209,8 +217,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="PARA folder with labels.csv and images/ (required unless --export-only)")
     ap.add_argument("--out", default="server/pipeline/aesthetics/models/aesthetic.onnx", help="ONNX file to write")
-    ap.add_argument("--workdir", default=str(Path.home() / ".cache" / "vantage" / "aesthetic_run"),
-                    help="checkpoints, decoded image cache and history (outside the repository)")
+    ap.add_argument(
+        "--workdir",
+        default=str(Path.home() / ".cache" / "vantage" / "aesthetic_run"),
+        help="checkpoints, decoded image cache and history (outside the repository)",
+    )
     ap.add_argument("--cache", default=None, help="decoded uint8 cache (.npy); default <workdir>/images160.npy")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--epochs", type=int, default=12)
@@ -220,16 +231,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rank-weight", type=float, default=1.0)
     ap.add_argument("--degrade-per-batch", type=int, default=8)
     ap.add_argument("--width", type=float, default=1.0)
-    ap.add_argument("--crop-min", type=float, default=1.0,
-                    help="random-crop augmentation: each side keeps at least this fraction of the photo (1 = no crops)")
+    ap.add_argument(
+        "--crop-min",
+        type=float,
+        default=1.0,
+        help="random-crop augmentation: each side keeps at least this fraction of the photo (1 = no crops)",
+    )
     ap.add_argument("--crop-prob", type=float, default=0.75, help="share of each batch that gets a random crop")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2,
-                    help="torch threads; on a crowded machine 1 is several times faster than 2 (no thread barriers)")
-    ap.add_argument("--time-budget-min", type=float, default=0,
-                    help="wall-clock budget: the LR schedule runs on max(step fraction, time fraction) and training "
-                         "stops "
-                         "when either reaches 1, so a slow shared machine still ends with an annealed model (0 = none)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=2,
+        help="torch threads; on a crowded machine 1 is several times faster than 2 (no thread barriers)",
+    )
+    ap.add_argument(
+        "--time-budget-min",
+        type=float,
+        default=0,
+        help="wall-clock budget: the LR schedule runs on max(step fraction, time fraction) and training "
+        "stops "
+        "when either reaches 1, so a slow shared machine still ends with an annealed model (0 = none)",
+    )
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (for tests)")
     ap.add_argument("--limit", type=int, default=0, help="use only this many training images (for tests)")
@@ -272,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
             return args.lr * (0.04 + 0.96 * progress / 0.05)
         q = min(1.0, (progress - 0.05) / 0.95)
         return args.lr * (1e-3 + (1 - 1e-3) * 0.5 * (1 + math.cos(math.pi * q)))
+
     gen = torch.Generator().manual_seed(args.seed + 1)
     start_epoch, history, step = 0, [], 0
     last = workdir / "last.pt"
@@ -337,8 +361,13 @@ def main(argv: list[str] | None = None) -> int:
                 break
         bar.close()
         seconds = time.time() - t0
-        rec = {"epoch": epoch + 1, "seconds": round(seconds, 1), "loss": round(run_loss, 4), "step": step,
-               "progress": round(progress, 4)}
+        rec = {
+            "epoch": epoch + 1,
+            "seconds": round(seconds, 1),
+            "loss": round(run_loss, 4),
+            "step": step,
+            "progress": round(progress, 4),
+        }
         for tag, m in (("ema", ema.module),):  # the EMA weights are what gets exported
             pv = predict(m, val_images)
             s_a, p_a = srcc_plcc(pv[:, 0], y[val_idx, 0])
@@ -346,8 +375,16 @@ def main(argv: list[str] | None = None) -> int:
             rec.update({f"{tag}_srcc": round(s_a, 4), f"{tag}_plcc": round(p_a, 4), f"{tag}_q_srcc": round(s_q, 4)})
         history.append(rec)
         print(json.dumps(rec), file=sys.stderr, flush=True)
-        ck = {"model": model.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(),
-              "gen": gen.get_state(), "epoch": epoch, "history": history, "step": step, "args": vars(args)}
+        ck = {
+            "model": model.state_dict(),
+            "ema": ema.state_dict(),
+            "opt": opt.state_dict(),
+            "gen": gen.get_state(),
+            "epoch": epoch,
+            "history": history,
+            "step": step,
+            "args": vars(args),
+        }
         torch.save(ck, workdir / "last.tmp.pt")
         os.replace(workdir / "last.tmp.pt", last)
         torch.save(ema.module.state_dict(), workdir / f"ema_epoch{epoch + 1}.pt")
@@ -368,14 +405,15 @@ def export_checkpoint(args) -> int:
     targs = argparse.Namespace(**{**ck["args"], "out": args.out, "workdir": args.workdir})
     model = AestheticNet(targs.width)
     if args.weights == "ema":
-        model.load_state_dict({k[len("module."):]: v for k, v in ck["ema"].items() if k.startswith("module.")})
+        model.load_state_dict({k[len("module.") :]: v for k, v in ck["ema"].items() if k.startswith("module.")})
     else:
         model.load_state_dict(ck["model"])
     history = ck["history"]
     done = history[-1].get("progress", 0) >= 1.0 or len(history) >= targs.epochs
     param_count = sum(p.numel() for p in model.parameters())
-    out = _export(model, targs, history, param_count, sum(h.get("seconds", 0) for h in history), final=done,
-                  weights=args.weights)
+    out = _export(
+        model, targs, history, param_count, sum(h.get("seconds", 0) for h in history), final=done, weights=args.weights
+    )
     print(json.dumps({"onnx": str(out), "weights": args.weights, "epoch": history[-1]["epoch"] if history else 0}))
     return 0
 
@@ -384,13 +422,13 @@ def _export(model, args, history, param_count, seconds, final: bool, weights: st
     h = history[-1] if history else {}
     meta = {
         "vantage.version": f"{MODEL_NAME}-e{h.get('epoch', 0)}{'' if weights == 'ema' else '-raw'}"
-                           f"{'' if final else '-interim'}",
+        f"{'' if final else '-interim'}",
         "vantage.val_srcc": h.get("ema_srcc", ""),
         "vantage.val_plcc": h.get("ema_plcc", ""),
         "vantage.params": param_count,
         "vantage.train_seconds": round(seconds),
         "vantage.train_machine": f"{platform.machine()} {os.cpu_count()} cpu, torch {torch.__version__}, "
-                                 f"{args.threads} threads",
+        f"{args.threads} threads",
         "vantage.data": "PARA (Yang et al., CVPR 2022), OPPO research-only licence",
     }
     if weights != "ema":

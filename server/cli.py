@@ -1,4 +1,5 @@
 """The `vantage` command line: a thin dispatcher over ``server.commands.<name>`` modules."""
+
 from __future__ import annotations
 
 import argparse

@@ -1,5 +1,6 @@
 """Small synthetic captures in the on-disk formats of other tools (LLFF, COLMAP, transforms.json), for the importer
 tests."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -30,8 +31,9 @@ def write_png(path: Path, width: int, height: int, seed: int = 0) -> Path:
     return path
 
 
-def write_llff_capture(folder: Path, n: int = 6, full=(160, 120), factors=(1, 4), focal: float = 150.0,
-                       seed: int = 0) -> tuple[np.ndarray, list[np.ndarray]]:
+def write_llff_capture(
+    folder: Path, n: int = 6, full=(160, 120), factors=(1, 4), focal: float = 150.0, seed: int = 0
+) -> tuple[np.ndarray, list[np.ndarray]]:
     """``folder/poses_bounds.npy`` and ``images`` / ``images_F`` folders; returns the array and the true poses."""
     cams = grid_cam_from_worlds(n, seed)
     W, H = full
@@ -39,8 +41,16 @@ def write_llff_capture(folder: Path, n: int = 6, full=(160, 120), factors=(1, 4)
     rows = []
     for m in cams:
         world_from_cam = invert_rigid(m)
-        llff = np.concatenate([world_from_cam[:, 1:2], world_from_cam[:, 0:1], -world_from_cam[:, 2:3],
-                               world_from_cam[:, 3:4], np.array([[H], [W], [focal]])], axis=1)
+        llff = np.concatenate(
+            [
+                world_from_cam[:, 1:2],
+                world_from_cam[:, 0:1],
+                -world_from_cam[:, 2:3],
+                world_from_cam[:, 3:4],
+                np.array([[H], [W], [focal]]),
+            ],
+            axis=1,
+        )
         near = 2.0 + rng.uniform(0, 0.5)
         rows.append(np.concatenate([llff.ravel(), [near, near * 3 + rng.uniform(0, 1)]]))
     data = np.stack(rows)
@@ -59,9 +69,11 @@ def subject_points(n: int = 200, seed: int = 0) -> np.ndarray:
     return np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-0.8, 0.8, n), rng.uniform(3, 6, n)])
 
 
-COLMAP_CAMERAS = [("PINHOLE", [60.0, 62.0, 32.0, 24.0]),
-                  ("SIMPLE_RADIAL", [61.0, 31.5, 24.5, 0.01]),
-                  ("OPENCV", [59.0, 60.5, 32.2, 23.9, 0.02, -0.003, 0.001, -0.0005])]
+COLMAP_CAMERAS = [
+    ("PINHOLE", [60.0, 62.0, 32.0, 24.0]),
+    ("SIMPLE_RADIAL", [61.0, 31.5, 24.5, 0.01]),
+    ("OPENCV", [59.0, 60.5, 32.2, 23.9, 0.02, -0.003, 0.001, -0.0005]),
+]
 
 
 def make_reconstruction(n_images: int = 6, size=(64, 48), seed: int = 0):

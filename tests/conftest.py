@@ -1,4 +1,5 @@
 """Shared fixtures. Tests that need ../shared/data skip with a reason when it is absent."""
+
 from pathlib import Path
 
 import pytest

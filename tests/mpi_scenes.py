@@ -1,4 +1,5 @@
 """Small scenes for the MPI / render tests: a single textured fronto-parallel plane with exact views."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -20,9 +21,9 @@ def texture(seed: int = 0, size=(600, 450)) -> np.ndarray:
     rng = np.random.default_rng(seed)
     out = np.zeros((size[1], size[0], 3), np.float32)
     for o in range(5):
-        cells = 4 * 2 ** o
+        cells = 4 * 2**o
         grid = rng.random((cells * 3 // 4 + 1, cells + 1, 3)).astype(np.float32)
-        out += cv2.resize(grid, size, interpolation=cv2.INTER_CUBIC) * 0.6 ** o
+        out += cv2.resize(grid, size, interpolation=cv2.INTER_CUBIC) * 0.6**o
     out = (out - out.min()) / np.ptp(out)
     return (out * 230 + 10).astype(np.uint8)
 

@@ -1,4 +1,5 @@
 """The processes below this one (Linux /proc), for tests that check a job leaves none behind."""
+
 from __future__ import annotations
 
 import os
@@ -12,7 +13,7 @@ def _stat(pid: int) -> tuple[int, str] | None:
         text = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return None
-    fields = text[text.rindex(")") + 2:].split()
+    fields = text[text.rindex(")") + 2 :].split()
     return int(fields[1]), fields[0]
 
 

@@ -1,5 +1,6 @@
 """Helpers for the queue tests: a real redis-server on a free loopback port in a temp folder, `vantage worker`
 subprocesses, and plug-in pipelines that misbehave on purpose (run by the workers with --pipeline)."""
+
 from __future__ import annotations
 
 import os
@@ -42,9 +43,25 @@ class RedisServer:
         return f"redis://{auth}127.0.0.1:{self.port}/0"
 
     def start(self) -> None:
-        cmd = [self.exe, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.folder),
-               "--appendonly", "yes", "--appendfsync", "always", "--save", "", "--protected-mode", "yes",
-               "--logfile", str(self.folder / "redis.log")]
+        cmd = [
+            self.exe,
+            "--port",
+            str(self.port),
+            "--bind",
+            "127.0.0.1",
+            "--dir",
+            str(self.folder),
+            "--appendonly",
+            "yes",
+            "--appendfsync",
+            "always",
+            "--save",
+            "",
+            "--protected-mode",
+            "yes",
+            "--logfile",
+            str(self.folder / "redis.log"),
+        ]
         if self.password:
             cmd += ["--requirepass", self.password]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -74,13 +91,30 @@ class Worker:
 
     def __init__(self, url: str, data: Path, name: str, *extra: str, env: dict | None = None):
         self.name = name
-        cmd = [sys.executable, "-m", "server", "worker", "--queue", url, "--data", str(data), "--name", name,
-               "--threads", "1", *extra]
-        full_env = {**os.environ, "PYTHONUNBUFFERED": "1",
-                    "PYTHONPATH": os.pathsep.join([str(REPO), str(TESTS), os.environ.get("PYTHONPATH", "")]),
-                    **(env or {})}
-        self.proc = subprocess.Popen(cmd, cwd=REPO, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True)
+        cmd = [
+            sys.executable,
+            "-m",
+            "server",
+            "worker",
+            "--queue",
+            url,
+            "--data",
+            str(data),
+            "--name",
+            name,
+            "--threads",
+            "1",
+            *extra,
+        ]
+        full_env = {
+            **os.environ,
+            "PYTHONUNBUFFERED": "1",
+            "PYTHONPATH": os.pathsep.join([str(REPO), str(TESTS), os.environ.get("PYTHONPATH", "")]),
+            **(env or {}),
+        }
+        self.proc = subprocess.Popen(
+            cmd, cwd=REPO, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
         self.lines: list[str] = []
         ready = threading.Event()
 

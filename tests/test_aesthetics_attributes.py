@@ -1,10 +1,15 @@
 """Attribute estimators behave on constructed images, and every output stays in [-1, 1]."""
+
 import cv2
 import numpy as np
 import pytest
 
 from server.pipeline.aesthetics.attributes import (
-    ATTRIBUTES, analyse, colourfulness, compute_attributes, content_type,
+    ATTRIBUTES,
+    analyse,
+    colourfulness,
+    compute_attributes,
+    content_type,
 )
 
 

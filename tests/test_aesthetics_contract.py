@@ -1,5 +1,6 @@
 """The plug-in contract: real ONNX models built here with onnx.helper, run with onnxruntime; misfits raise
 VantageError."""
+
 import subprocess
 import sys
 
@@ -13,20 +14,32 @@ from server.cli import main as cli_main  # noqa: E402
 from server.errors import VantageError  # noqa: E402
 from server.pipeline.aesthetics import ModelContractError, load_scorer  # noqa: E402
 
-GOOD_META = {"vantage.input_size": "32,32", "vantage.color_order": "RGB", "vantage.output_kind": "score",
-             "vantage.score_range": "0,1", "vantage.mean": "0,0,0", "vantage.std": "1,1,1",
-             "vantage.name": "mean-brightness"}
+GOOD_META = {
+    "vantage.input_size": "32,32",
+    "vantage.color_order": "RGB",
+    "vantage.output_kind": "score",
+    "vantage.score_range": "0,1",
+    "vantage.mean": "0,0,0",
+    "vantage.std": "1,1,1",
+    "vantage.name": "mean-brightness",
+}
 
 
 def _mean_model(path, meta, shape=("N", 3, 32, 32), out_shape=("N", 1)):
     """score = mean pixel value (after the contract's scaling): brighter images score higher."""
     axes = helper.make_tensor("axes", TensorProto.INT64, [3], [1, 2, 3])
-    nodes = [helper.make_node("ReduceMean", ["image", "axes"], ["m"], keepdims=1),
-             helper.make_node("Reshape", ["m", "shape"], ["score"])]
+    nodes = [
+        helper.make_node("ReduceMean", ["image", "axes"], ["m"], keepdims=1),
+        helper.make_node("Reshape", ["m", "shape"], ["score"]),
+    ]
     shp = helper.make_tensor("shape", TensorProto.INT64, [2], [-1, 1])
     graph = helper.make_graph(
-        nodes, "mean", [helper.make_tensor_value_info("image", TensorProto.FLOAT, list(shape))],
-        [helper.make_tensor_value_info("score", TensorProto.FLOAT, list(out_shape))], initializer=[axes, shp])
+        nodes,
+        "mean",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, list(shape))],
+        [helper.make_tensor_value_info("score", TensorProto.FLOAT, list(out_shape))],
+        initializer=[axes, shp],
+    )
     _save(graph, path, meta)
     return path
 
@@ -36,14 +49,19 @@ def _distribution_model(path, meta):
     w = np.linspace(-3, 3, 10, dtype=np.float32).reshape(1, 10)
     axes = helper.make_tensor("axes", TensorProto.INT64, [3], [1, 2, 3])
     shp = helper.make_tensor("shape", TensorProto.INT64, [2], [-1, 1])
-    nodes = [helper.make_node("ReduceMean", ["image", "axes"], ["m"], keepdims=1),
-             helper.make_node("Reshape", ["m", "shape"], ["m2"]),
-             helper.make_node("MatMul", ["m2", "w"], ["logits"]),
-             helper.make_node("Softmax", ["logits"], ["dist"], axis=1)]
+    nodes = [
+        helper.make_node("ReduceMean", ["image", "axes"], ["m"], keepdims=1),
+        helper.make_node("Reshape", ["m", "shape"], ["m2"]),
+        helper.make_node("MatMul", ["m2", "w"], ["logits"]),
+        helper.make_node("Softmax", ["logits"], ["dist"], axis=1),
+    ]
     graph = helper.make_graph(
-        nodes, "dist", [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, 32, 32])],
+        nodes,
+        "dist",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, 32, 32])],
         [helper.make_tensor_value_info("dist", TensorProto.FLOAT, ["N", 10])],
-        initializer=[axes, shp, helper.make_tensor("w", TensorProto.FLOAT, [1, 10], (w * 4).ravel().tolist())])
+        initializer=[axes, shp, helper.make_tensor("w", TensorProto.FLOAT, [1, 10], (w * 4).ravel().tolist())],
+    )
     _save(graph, path, meta)
     return path
 
@@ -92,27 +110,33 @@ def test_bgr_nhwc_contract(tmp_path):
     assert s[1] > s[0]
 
 
-@pytest.mark.parametrize("change, shape, message", [
-    ({"vantage.input_size": None}, ("N", 3, 32, 32), "vantage.input_size is missing"),
-    ({"vantage.output_kind": "logits"}, ("N", 3, 32, 32), "output_kind must be one of"),
-    ({"vantage.output_kind": None}, ("N", 3, 32, 32), "output_kind must be one of"),
-    ({"vantage.color_order": None}, ("N", 3, 32, 32), "color_order"),
-    ({"vantage.input_size": "64,64"}, ("N", 3, 32, 32), "does not match"),
-    ({}, ("N", 3, 32), "rank 3"),
-    ({"vantage.score_range": None}, ("N", 3, 32, 32), "score_range"),
-    ({"vantage.score_range": "5,1"}, ("N", 3, 32, 32), "lo < hi"),
-    ({"vantage.mean": "0.5,0.5"}, ("N", 3, 32, 32), "needs 3 numbers"),
-])
+@pytest.mark.parametrize(
+    "change, shape, message",
+    [
+        ({"vantage.input_size": None}, ("N", 3, 32, 32), "vantage.input_size is missing"),
+        ({"vantage.output_kind": "logits"}, ("N", 3, 32, 32), "output_kind must be one of"),
+        ({"vantage.output_kind": None}, ("N", 3, 32, 32), "output_kind must be one of"),
+        ({"vantage.color_order": None}, ("N", 3, 32, 32), "color_order"),
+        ({"vantage.input_size": "64,64"}, ("N", 3, 32, 32), "does not match"),
+        ({}, ("N", 3, 32), "rank 3"),
+        ({"vantage.score_range": None}, ("N", 3, 32, 32), "score_range"),
+        ({"vantage.score_range": "5,1"}, ("N", 3, 32, 32), "lo < hi"),
+        ({"vantage.mean": "0.5,0.5"}, ("N", 3, 32, 32), "needs 3 numbers"),
+    ],
+)
 def test_misfit_models_raise_vantage_error(tmp_path, change, shape, message):
     meta = {k: v for k, v in (GOOD_META | change).items() if v is not None}
     if len(shape) == 3:
         # a rank-3 input: build a model whose reduction still makes sense
         axes_model = tmp_path / "bad.onnx"
         axes = helper.make_tensor("axes", TensorProto.INT64, [2], [1, 2])
-        graph = helper.make_graph([helper.make_node("ReduceMean", ["image", "axes"], ["score"], keepdims=0)], "r3",
-                                  [helper.make_tensor_value_info("image", TensorProto.FLOAT, list(shape))],
-                                  [helper.make_tensor_value_info("score", TensorProto.FLOAT, ["N"])],
-                                  initializer=[axes])
+        graph = helper.make_graph(
+            [helper.make_node("ReduceMean", ["image", "axes"], ["score"], keepdims=0)],
+            "r3",
+            [helper.make_tensor_value_info("image", TensorProto.FLOAT, list(shape))],
+            [helper.make_tensor_value_info("score", TensorProto.FLOAT, ["N"])],
+            initializer=[axes],
+        )
         _save(graph, axes_model, meta)
         path = axes_model
     else:
@@ -149,8 +173,9 @@ def test_cli_score_json_and_errors(tmp_path, capsys):
     dark, bright = _images()
     cv2.imwrite(str(tmp_path / "dark.png"), dark)
     cv2.imwrite(str(tmp_path / "bright.png"), bright)
-    rc = cli_main(["score", str(tmp_path / "dark.png"), str(tmp_path / "bright.png"), "--json", "--aesthetic-model",
-                   str(model)])
+    rc = cli_main(
+        ["score", str(tmp_path / "dark.png"), str(tmp_path / "bright.png"), "--json", "--aesthetic-model", str(model)]
+    )
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["format"] == "vantage.scores/1" and len(doc["images"]) == 2
@@ -160,8 +185,19 @@ def test_cli_score_json_and_errors(tmp_path, capsys):
     assert "rating" in capsys.readouterr().out
     # misfits: a clear one-line error, no traceback
     (tmp_path / "bad.onnx").write_bytes(b"x")
-    proc = subprocess.run([sys.executable, "-m", "server", "score", str(tmp_path / "dark.png"), "--aesthetic-model",
-                           str(tmp_path / "bad.onnx")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "server",
+            "score",
+            str(tmp_path / "dark.png"),
+            "--aesthetic-model",
+            str(tmp_path / "bad.onnx"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode != 0 and "Traceback" not in proc.stderr and "not a loadable ONNX model" in proc.stderr
     assert cli_main(["score", str(tmp_path / "nothere.jpg"), "--aesthetic-model", str(model)]) != 0
     (tmp_path / "notimage.jpg").write_text("hello")

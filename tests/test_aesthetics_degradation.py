@@ -1,5 +1,6 @@
 """The bundled model on real photos: degrading an image (strong blur, 30 % blacked out, heavy under-exposure) lowers its
 score for at least 90 % of 50 fixed validation images; also: the bundled scorer's outputs stay in range."""
+
 import csv
 
 import cv2
@@ -45,8 +46,10 @@ def _under_expose(img, stops=3.0):
 def test_degradation_lowers_score(para_dir, scorer, name):
     images = _val_images(para_dir)
     assert len(images) == 50
-    degraded = [_blur(im) if name == "blur" else _black_block(im, i) if name == "black_block" else _under_expose(im)
-                for i, im in enumerate(images)]
+    degraded = [
+        _blur(im) if name == "blur" else _black_block(im, i) if name == "black_block" else _under_expose(im)
+        for i, im in enumerate(images)
+    ]
     before = np.array([a.overall for a in scorer.score(images)])
     after = np.array([a.overall for a in scorer.score(degraded)])
     share = float((after < before).mean())
@@ -55,8 +58,10 @@ def test_degradation_lowers_score(para_dir, scorer, name):
 
 def test_bundled_outputs_in_range(scorer):
     rng = np.random.default_rng(0)
-    imgs = [rng.integers(0, 256, (int(rng.integers(16, 300)), int(rng.integers(16, 300)), 3), dtype=np.uint8)
-            for _ in range(5)] + [np.zeros((64, 64, 3), np.uint8), np.full((90, 120, 3), 255, np.uint8)]
+    imgs = [
+        rng.integers(0, 256, (int(rng.integers(16, 300)), int(rng.integers(16, 300)), 3), dtype=np.uint8)
+        for _ in range(5)
+    ] + [np.zeros((64, 64, 3), np.uint8), np.full((90, 120, 3), 255, np.uint8)]
     for a in scorer.score(imgs, batch_size=3):
         assert 0.0 <= a.overall <= 1.0 and 1 <= a.rating <= 10 and 0.0 <= a.model_score <= 1.0
         assert all(-1.0 <= v <= 1.0 for v in a.attributes.values())

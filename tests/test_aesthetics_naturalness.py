@@ -1,5 +1,6 @@
 """The `naturalness` attribute: its features are finite, its numpy read-out equals the torch MLP it was trained as, the
 bundled read-out matches the features, it stays in [-1, 1], and strong distortions of real photos lower it."""
+
 import csv
 import json
 
@@ -40,8 +41,13 @@ def test_numpy_readout_equals_the_torch_mlp():
     y = 3 + X[:, 0] - 0.5 * X[:, 1] ** 2 + 0.1 * rng.normal(0, 1, 300)
     doc = fit_readout(X, y, seed=0, epochs=3)
     readout = NaturalnessReadout(json.loads(json.dumps(doc)))
-    net = torch.nn.Sequential(torch.nn.Linear(X.shape[1], 64), torch.nn.GELU("tanh"), torch.nn.Linear(64, 64),
-                              torch.nn.GELU("tanh"), torch.nn.Linear(64, 1)).double()
+    net = torch.nn.Sequential(
+        torch.nn.Linear(X.shape[1], 64),
+        torch.nn.GELU("tanh"),
+        torch.nn.Linear(64, 64),
+        torch.nn.GELU("tanh"),
+        torch.nn.Linear(64, 1),
+    ).double()
     linears = [m for m in net if isinstance(m, torch.nn.Linear)]
     for m, (w, b) in zip(linears, doc["layers"]):
         m.weight.data = torch.tensor(w, dtype=torch.float64)
@@ -79,7 +85,7 @@ def test_distortions_lower_naturalness_of_real_photos(para_dir):
         base = compute_attributes(img)["naturalness"]
         h, w = img.shape[:2]
         block = img.copy()
-        block[: int(0.5477 * h), w - int(0.5477 * w):] = 0
+        block[: int(0.5477 * h), w - int(0.5477 * w) :] = 0
         bad = {
             "blur": cv2.GaussianBlur(img, (0, 0), 3),
             "noise": np.clip(img + np.random.default_rng(i).normal(0, 25, img.shape), 0, 255).astype(np.uint8),
@@ -108,7 +114,22 @@ def test_fit_script_runs_on_a_few_images(tmp_path):
         w.writerow(["image", "aesthetic_mean", "quality_mean"])
         w.writerows(rows)
     out = tmp_path / "nat.json"
-    assert fit_main(["--data", str(data), "--out", str(out), "--cache", str(tmp_path / "c160.npy"), "--epochs", "2",
-                     "--limit", "24"]) == 0
+    assert (
+        fit_main(
+            [
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--cache",
+                str(tmp_path / "c160.npy"),
+                "--epochs",
+                "2",
+                "--limit",
+                "24",
+            ]
+        )
+        == 0
+    )
     readout = NaturalnessReadout(json.loads(out.read_text()))
     assert np.isfinite(readout.predict_mean(nss_features(_photo(99))[None])).all()

@@ -1,5 +1,6 @@
 """The training script runs end to end on a few self-made images: train a couple of steps, export ONNX, load it with
 onnxruntime and through the plug-in contract, and torch and onnxruntime agree to 1e-4. CI never trains for real."""
+
 import csv
 
 import cv2
@@ -38,10 +39,30 @@ def test_train_export_and_onnxruntime_agree(tmp_path):
     data, work = tmp_path / "para", tmp_path / "run"
     _make_para_like(data)
     out = tmp_path / "tiny.onnx"
-    rc = train_main([
-        "--data", str(data), "--workdir", str(work), "--out", str(out), "--size", "64", "--batch", "8",
-        "--epochs", "1", "--max-steps", "2", "--threads", "1", "--degrade-per-batch", "2", "--seed", "0",
-    ])
+    rc = train_main(
+        [
+            "--data",
+            str(data),
+            "--workdir",
+            str(work),
+            "--out",
+            str(out),
+            "--size",
+            "64",
+            "--batch",
+            "8",
+            "--epochs",
+            "1",
+            "--max-steps",
+            "2",
+            "--threads",
+            "1",
+            "--degrade-per-batch",
+            "2",
+            "--seed",
+            "0",
+        ]
+    )
     assert rc == 0 and out.exists() and (work / "last.pt").exists()
     assert out.stat().st_size < 25 * 2**20
 
@@ -66,8 +87,26 @@ def test_train_export_and_onnxruntime_agree(tmp_path):
 def test_resume_continues_from_checkpoint(tmp_path):
     data, work = tmp_path / "para", tmp_path / "run"
     _make_para_like(data, n=24)
-    args = ["--data", str(data), "--workdir", str(work), "--out", str(tmp_path / "m.onnx"), "--size", "64",
-            "--batch", "8", "--epochs", "2", "--max-steps", "1", "--threads", "1", "--degrade-per-batch", "0"]
+    args = [
+        "--data",
+        str(data),
+        "--workdir",
+        str(work),
+        "--out",
+        str(tmp_path / "m.onnx"),
+        "--size",
+        "64",
+        "--batch",
+        "8",
+        "--epochs",
+        "2",
+        "--max-steps",
+        "1",
+        "--threads",
+        "1",
+        "--degrade-per-batch",
+        "0",
+    ]
     assert train_main(args) == 0
     first = torch.load(work / "last.pt", weights_only=False)
     assert first["epoch"] == 0
@@ -85,9 +124,37 @@ def test_ensemble_export_averages_runs(tmp_path):
     works = []
     for seed, width in ((0, "1.0"), (1, "0.5")):
         work = tmp_path / f"run{seed}"
-        assert train_main(["--data", str(data), "--workdir", str(work), "--out", str(tmp_path / f"m{seed}.onnx"),
-                           "--size", "64", "--batch", "8", "--epochs", "1", "--max-steps", "2", "--threads", "1",
-                           "--degrade-per-batch", "0", "--width", width, "--seed", str(seed), "--crop-min", "0.8"]) == 0
+        assert (
+            train_main(
+                [
+                    "--data",
+                    str(data),
+                    "--workdir",
+                    str(work),
+                    "--out",
+                    str(tmp_path / f"m{seed}.onnx"),
+                    "--size",
+                    "64",
+                    "--batch",
+                    "8",
+                    "--epochs",
+                    "1",
+                    "--max-steps",
+                    "2",
+                    "--threads",
+                    "1",
+                    "--degrade-per-batch",
+                    "0",
+                    "--width",
+                    width,
+                    "--seed",
+                    str(seed),
+                    "--crop-min",
+                    "0.8",
+                ]
+            )
+            == 0
+        )
         works.append(work)
     out = tmp_path / "ens.onnx"
     assert ensemble_main(["--workdirs", *map(str, works), "--out", str(out), "--flip"]) == 0
@@ -101,9 +168,31 @@ def test_ensemble_export_averages_runs(tmp_path):
     assert scorer.input_size == (64, 64) and "ens2f" in scorer.version
 
     other = tmp_path / "run_other"
-    assert train_main(["--data", str(data), "--workdir", str(other), "--out", str(tmp_path / "o.onnx"), "--size", "48",
-                       "--batch", "8", "--epochs", "1", "--max-steps", "1", "--threads", "1", "--degrade-per-batch",
-                       "0"]) == 0
+    assert (
+        train_main(
+            [
+                "--data",
+                str(data),
+                "--workdir",
+                str(other),
+                "--out",
+                str(tmp_path / "o.onnx"),
+                "--size",
+                "48",
+                "--batch",
+                "8",
+                "--epochs",
+                "1",
+                "--max-steps",
+                "1",
+                "--threads",
+                "1",
+                "--degrade-per-batch",
+                "0",
+            ]
+        )
+        == 0
+    )
     assert ensemble_main(["--workdirs", str(works[0]), str(other), "--out", str(tmp_path / "bad.onnx")]) == 2
 
 

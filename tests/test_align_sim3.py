@@ -1,4 +1,5 @@
 """Sim(3) alignment (guidance/align.py): exact recovery, robustness to outliers, pose transforms."""
+
 import numpy as np
 import pytest
 

@@ -1,4 +1,5 @@
 """The viewpoint benchmarks (score_stability, render_bias's held-out renderings) on small synthetic data."""
+
 from __future__ import annotations
 
 import json
@@ -108,8 +109,9 @@ def test_holdout_renderings_one_per_view_without_leaking(synthetic_scene, tmp_pa
     monkeypatch.setattr(mpi, "build_mpis", spy)
     scene = synthetic_scene
     folds = 3
-    photos, renders, poses, coverage = holdout.holdout_renderings(scene, folds, 8, 128, tmp_path / "cache",
-                                                                  with_coverage=True)
+    photos, renders, poses, coverage = holdout.holdout_renderings(
+        scene, folds, 8, 128, tmp_path / "cache", with_coverage=True
+    )
     n = len(scene.views)
     assert len(photos) == len(renders) == n and poses.shape == (n, 3, 4) and coverage.shape == (n,)
     for i, view in enumerate(scene.views):
@@ -136,18 +138,29 @@ def test_holdout_rejects_too_few_views(synthetic_scene, tmp_path):
 
 def test_camera_centres_and_distance():
     R = np.eye(3)
-    poses = np.stack([np.hstack([R, -R @ np.array([[1.0], [2.0], [3.0]])]),
-                      np.hstack([R, np.zeros((3, 1))])])
+    poses = np.stack([np.hstack([R, -R @ np.array([[1.0], [2.0], [3.0]])]), np.hstack([R, np.zeros((3, 1))])])
     assert np.allclose(camera_centers(poses), [[1, 2, 3], [0, 0, 0]])
     d = nearest_distance(np.array([[0.0, 0, 1], [1, 2, 3]]), camera_centers(poses))
     assert np.allclose(d, [1.0, 0.0])
     # overall falling with distance: strongly negative; basis and invalid candidates are left out
-    cands = [{"cam_from_world": np.hstack([R, -np.array([[x], [0.0], [0.0]])]).tolist(), "overall": 1 - x,
-              "valid": True, "kind": "grid"} for x in (0.1, 0.2, 0.3, 0.4)]
-    cands += [{"cam_from_world": np.hstack([R, np.zeros((3, 1))]).tolist(), "overall": 5.0, "valid": True,
-               "kind": "basis"},
-              {"cam_from_world": np.hstack([R, -np.array([[9.0], [0], [0]])]).tolist(), "overall": 9.0,
-               "valid": False, "kind": "grid"}]
+    cands = [
+        {
+            "cam_from_world": np.hstack([R, -np.array([[x], [0.0], [0.0]])]).tolist(),
+            "overall": 1 - x,
+            "valid": True,
+            "kind": "grid",
+        }
+        for x in (0.1, 0.2, 0.3, 0.4)
+    ]
+    cands += [
+        {"cam_from_world": np.hstack([R, np.zeros((3, 1))]).tolist(), "overall": 5.0, "valid": True, "kind": "basis"},
+        {
+            "cam_from_world": np.hstack([R, -np.array([[9.0], [0], [0]])]).tolist(),
+            "overall": 9.0,
+            "valid": False,
+            "kind": "grid",
+        },
+    ]
     res = distance_spearman(cands, np.zeros((1, 3)))
     assert res["distance_spearman"] == pytest.approx(-1.0) and res["distance_candidates"] == 4
     assert "distance_spearman_image_term" not in res  # no subject terms given
@@ -164,7 +177,6 @@ def test_camera_centres_and_distance():
     assert res["distance_candidates_cut"] == 2 and res["distance_spearman_uncut"] is None  # 2 uncut: too few
 
 
-
 def test_distance_spearman_within_spacings_tells_extrapolation_apart():
     """Scores flat near the captures and falling only far outside them: the whole set correlates strongly with
     distance, the candidates within one capture spacing do not."""
@@ -176,14 +188,22 @@ def test_distance_spearman_within_spacings_tells_extrapolation_apart():
     xs = np.concatenate([np.ones(20), 2.0 + far])  # above the middle capture, and beyond the last one
     ys = np.concatenate([near, np.zeros(20)])
     score = np.concatenate([rng.permutation(np.linspace(0.5, 0.6, 20)), 0.4 - 0.05 * far])
-    cands = [{"cam_from_world": np.hstack([R, -np.array([[x], [y], [0.0]])]).tolist(), "overall": float(v),
-              "valid": True, "kind": "grid"} for x, y, v in zip(xs, ys, score)]
+    cands = [
+        {
+            "cam_from_world": np.hstack([R, -np.array([[x], [y], [0.0]])]).tolist(),
+            "overall": float(v),
+            "valid": True,
+            "kind": "grid",
+        }
+        for x, y, v in zip(xs, ys, score)
+    ]
     res = distance_spearman(cands, captured)
     assert res["capture_spacing"] == pytest.approx(1.0)
     assert res["distance_spearman"] < -0.8
     within = res["distance_spearman_within_spacings"]
     assert within["1"]["candidates"] == 20 and abs(within["1"]["spearman"]) < 0.5
     assert within["2"]["candidates"] == 20  # the far ones start beyond two spacings
+
 
 def test_score_stability_main_prints_one_json(synthetic_scene, tmp_path, capsys):
     import cv2
@@ -206,8 +226,9 @@ def test_score_stability_main_prints_one_json(synthetic_scene, tmp_path, capsys)
             assert set(entry) == {"spearman", "mean_abs_change", "change_over_spread"}
             assert entry["mean_abs_change"] >= 0
             assert -1 <= entry["spearman"] <= 1
-            assert entry["change_over_spread"] == pytest.approx(entry["mean_abs_change"] / doc[score]["spread"],
-                                                                rel=1e-2, abs=1e-4)
+            assert entry["change_over_spread"] == pytest.approx(
+                entry["mean_abs_change"] / doc[score]["spread"], rel=1e-2, abs=1e-4
+            )
     assert doc["targets"] == {"spearman_min": 0.9, "change_over_spread_max": 0.25}
     assert isinstance(doc["viewpoint_meets_targets"], bool)
     assert doc["seconds"] > 0

@@ -1,5 +1,6 @@
 """The size-capped cache: least recently used entries go first, a running job's leased entries never, and
 `vantage cache {info,clear}` report and empty it."""
+
 import json
 import os
 import subprocess
@@ -12,7 +13,7 @@ from server.cli import main
 from server.errors import VantageError
 from server.pipeline import cache
 
-MB = 2 ** 20
+MB = 2**20
 
 
 def entry(root, rel, mb, age_s):

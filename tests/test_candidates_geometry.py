@@ -1,9 +1,21 @@
 """Candidate poses: the mean camera frame, the grid, the semi-cylinder, orientation offsets (pure geometry)."""
+
 import numpy as np
 import pytest
 
-from server.pipeline.candidates import (KIND_ARC, KIND_GRID, CandidateConfig, focus_depth, make_candidates,
-                                        mean_camera, mean_rotation, moved, offset_rotation, positions_in_frame, turned)
+from server.pipeline.candidates import (
+    KIND_ARC,
+    KIND_GRID,
+    CandidateConfig,
+    focus_depth,
+    make_candidates,
+    mean_camera,
+    mean_rotation,
+    moved,
+    offset_rotation,
+    positions_in_frame,
+    turned,
+)
 from server.pipeline.geometry import camera_center, look_at, project, rotation_about_axis, viewing_direction
 
 
@@ -64,8 +76,11 @@ def test_grid_spans_basis_extent_with_margin_in_mean_plane():
     # the (0, 0) offset keeps the mean orientation; the cell index is where the position is on the grid
     zero = grid & (cands.yaw_deg == 0) & (cands.pitch_deg == 0)
     assert zero.sum() == nx * ny
-    np.testing.assert_allclose(cands.cam_from_world[zero][:, :, :3],
-                               np.broadcast_to(cands.mean_cam_from_world[:, :3], (nx * ny, 3, 3)), atol=1e-9)
+    np.testing.assert_allclose(
+        cands.cam_from_world[zero][:, :, :3],
+        np.broadcast_to(cands.mean_cam_from_world[:, :3], (nx * ny, 3, 3)),
+        atol=1e-9,
+    )
     xy = cands.grid_coordinates(cands.cam_from_world[grid])
     np.testing.assert_allclose(xy[:, 0], cands.grid_x[cands.cell[grid][:, 1]], atol=1e-9)
     np.testing.assert_allclose(xy[:, 1], cands.grid_y[cands.cell[grid][:, 0]], atol=1e-9)
@@ -107,8 +122,9 @@ def test_arc_looks_at_subject_at_constant_radius():
 def test_default_arc_follows_basis_angular_extent():
     basis = _forward_facing(spacing=0.2, depth=3.0)
     cands = make_candidates(basis, near=2.0, far=6.0)
-    rel = positions_in_frame(cands.mean_cam_from_world, camera_center(basis)) - \
-        positions_in_frame(cands.mean_cam_from_world, cands.subject_world)
+    rel = positions_in_frame(cands.mean_cam_from_world, camera_center(basis)) - positions_in_frame(
+        cands.mean_cam_from_world, cands.subject_world
+    )
     seen = np.degrees(np.arctan2(rel[:, 0], -rel[:, 2]))
     assert cands.arc_angles_deg.min() < seen.min() and cands.arc_angles_deg.max() > seen.max()
     assert cands.arc_angles_deg.max() - cands.arc_angles_deg.min() < 60
@@ -143,8 +159,13 @@ def test_automatic_offsets_follow_the_field_of_view_and_the_orientation_spread()
 
     fov = field_of_view_deg(np.array([[400.0, 0, 250], [0, 400.0, 190], [0, 0, 1]]), 500, 380)
     assert fov[0] == pytest.approx(2 * np.degrees(np.arctan(250 / 400)))
-    parallel = np.stack([look_at(np.array([x, y, 0.0]), np.array([x, y, 1.0]))
-                         for x in np.linspace(-1, 1, 4) for y in np.linspace(-0.5, 0.5, 3)])
+    parallel = np.stack(
+        [
+            look_at(np.array([x, y, 0.0]), np.array([x, y, 1.0]))
+            for x in np.linspace(-1, 1, 4)
+            for y in np.linspace(-0.5, 0.5, 3)
+        ]
+    )
     converging = _forward_facing(spacing=0.3, depth=2.0)
     small = auto_offsets(parallel, fov)
     large = auto_offsets(converging, fov)
@@ -161,15 +182,21 @@ def test_local_orientation_follows_the_basis_views():
     from server.pipeline.geometry import rotation_error_deg
 
     basis = _forward_facing(n_x=5, n_y=3, spacing=0.25, depth=2.0)  # converging on the subject
-    cands = make_candidates(basis, 1.5, 8.0, CandidateConfig(grid=(5, 3), margin=0.0, offsets_deg=((0.0, 0.0),),
-                                                             arc=(0, 0)))
+    cands = make_candidates(
+        basis, 1.5, 8.0, CandidateConfig(grid=(5, 3), margin=0.0, offsets_deg=((0.0, 0.0),), arc=(0, 0))
+    )
     # with no margin the grid positions sit on the (jittered) basis centres: the orientation is close to theirs
     for pose in cands.cam_from_world:
         nearest = basis[np.argmin(np.linalg.norm(camera_center(basis) - camera_center(pose), axis=1))]
         assert rotation_error_deg(pose[:, :3], nearest[:, :3]) < 4.0
     mean_err = rotation_error_deg(cands.cam_from_world[:, :, :3], cands.mean_cam_from_world[:, :3]).max()
     assert mean_err > 6.0  # the corners turn towards the subject, unlike the mean orientation
-    parallel = np.stack([look_at(np.array([x, y, 0.0]), np.array([x, y, 1.0]))
-                         for x in np.linspace(-1, 1, 4) for y in np.linspace(-0.5, 0.5, 3)])
+    parallel = np.stack(
+        [
+            look_at(np.array([x, y, 0.0]), np.array([x, y, 1.0]))
+            for x in np.linspace(-1, 1, 4)
+            for y in np.linspace(-0.5, 0.5, 3)
+        ]
+    )
     flat = make_candidates(parallel, 1.0, 5.0, CandidateConfig(grid=(4, 3), offsets_deg=((0.0, 0.0),), arc=(0, 0)))
     assert rotation_error_deg(flat.cam_from_world[:, :, :3], np.eye(3)).max() < 1e-6

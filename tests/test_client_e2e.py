@@ -6,6 +6,7 @@
 
 `make client-setup` (run by `make test` and so by .ci/run) installs Chromium (Debian) and the npm packages.
 """
+
 from __future__ import annotations
 
 import os
@@ -25,8 +26,14 @@ NODE = shutil.which("node")
 
 def _run_node(files, timeout):
     env = dict(os.environ, VANTAGE_PYTHON=sys.executable)
-    proc = subprocess.run([NODE, "--test", "--test-reporter=spec", *map(str, files)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(
+        [NODE, "--test", "--test-reporter=spec", *map(str, files)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     out = proc.stdout + proc.stderr
     print(out[-20000:])
     return proc.returncode, out

@@ -1,5 +1,6 @@
 """Issue 19c: one configuration tree (every default written once; CLI flags and job options derived from it) and one
 run context (weighted, monotone progress over one stage list; cancellation)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -77,17 +78,57 @@ def test_each_default_is_written_once(monkeypatch):
 
 def test_the_cli_keeps_every_flag():
     text = _subparser("recommend").format_help()
-    for flag in ("--images", "--accept-unreliable-poses", "--top-k", "--scoring-width", "--aesthetic-model", "--device",
-                 "--no-synthesis", "--mpi-size", "--memory-gb", "--cache-max-gb", "--json", "--quiet", "--grid",
-                 "--margin", "--yaw", "--pitch", "--arc", "--arc-span", "--refine-budget", "--planes", "-o"):
+    for flag in (
+        "--images",
+        "--accept-unreliable-poses",
+        "--top-k",
+        "--scoring-width",
+        "--aesthetic-model",
+        "--device",
+        "--no-synthesis",
+        "--mpi-size",
+        "--memory-gb",
+        "--cache-max-gb",
+        "--json",
+        "--quiet",
+        "--grid",
+        "--margin",
+        "--yaw",
+        "--pitch",
+        "--arc",
+        "--arc-span",
+        "--refine-budget",
+        "--planes",
+        "-o",
+    ):
         assert flag in text, flag
     assert "MPI planes per basis view (default 32)" in text and "(default 48; 0 for none)" in text
 
 
 def test_flags_make_the_tree():
     parser = _subparser("recommend")
-    args = parser.parse_args(["scene", "-o", "out", "--planes", "16", "--refine-budget", "5", "--top-k", "2",
-                              "--grid", "4x3", "--yaw", "2", "--arc", "0x0", "--mpi-size", "320", "--no-synthesis"])
+    args = parser.parse_args(
+        [
+            "scene",
+            "-o",
+            "out",
+            "--planes",
+            "16",
+            "--refine-budget",
+            "5",
+            "--top-k",
+            "2",
+            "--grid",
+            "4x3",
+            "--yaw",
+            "2",
+            "--arc",
+            "0x0",
+            "--mpi-size",
+            "320",
+            "--no-synthesis",
+        ]
+    )
     config = opts.from_args(args)
     assert config.mpi.planes == 16 and config.search.refine_budget == 5 and config.search.top_k == 2
     assert config.candidates.grid == (4, 3) and config.candidates.offsets_deg == ((0.0, 0.0), (-2.0, 0.0), (2.0, 0.0))
@@ -109,18 +150,31 @@ def test_keyword_options_make_the_tree_and_an_unknown_one_is_an_error(tmp_path):
 
 
 def test_job_options_by_scope():
-    assert job_options({"top_k": 3, "no_synthesis": True, "accept_unreliable_poses": False}, CLIENT) == \
-        {"top_k": 3, "no_synthesis": True, "accept_unreliable_poses": False}
+    assert job_options({"top_k": 3, "no_synthesis": True, "accept_unreliable_poses": False}, CLIENT) == {
+        "top_k": 3,
+        "no_synthesis": True,
+        "accept_unreliable_poses": False,
+    }
     assert job_options({"top_k": None}, CLIENT) == {}  # a client's null: the default
-    for scope, refused in [(CLIENT, "planes"), (CLIENT, "aesthetic_model"), (QUEUE, "aesthetic_model"),
-                           (QUEUE, "cache_dir"), (SERVER, "images"), (SERVER, "nope")]:
+    for scope, refused in [
+        (CLIENT, "planes"),
+        (CLIENT, "aesthetic_model"),
+        (QUEUE, "aesthetic_model"),
+        (QUEUE, "cache_dir"),
+        (SERVER, "images"),
+        (SERVER, "nope"),
+    ]:
         with pytest.raises(UnknownOption) as err:
             job_options({refused: 1}, scope)
         assert err.value.name == refused and repr(refused) in str(err.value)
     assert job_options({"planes": 16, "show_progress": False}, QUEUE) == {"planes": 16, "show_progress": False}
     assert job_options({"aesthetic_model": "/m.onnx", "memory_gb": 2.5, "mpi_size": None}, SERVER)["memory_gb"] == 2.5
-    for bad, reason in [({"top_k": 21}, "from 1 to 20"), ({"top_k": True}, "whole number"),
-                        ({"no_synthesis": "yes"}, "true or false"), ({"planes": 1}, "from 2 to 256")]:
+    for bad, reason in [
+        ({"top_k": 21}, "from 1 to 20"),
+        ({"top_k": True}, "whole number"),
+        ({"no_synthesis": "yes"}, "true or false"),
+        ({"planes": 1}, "from 2 to 256"),
+    ]:
         with pytest.raises(InvalidOption, match=reason):
             job_options(bad, QUEUE)
 
@@ -129,8 +183,13 @@ def test_a_queue_message_with_an_unknown_option_fails_its_job_naming_it():
     from server.app.queue_worker import JobMessage, run_job
     from server.app.taskqueue import MESSAGE_FORMAT
 
-    doc = {"format": MESSAGE_FORMAT, "job": "a" * 32, "session": "b" * 32, "input": "input",
-           "options": {"top_k": 3, "aesthetic_model": "/etc/passwd"}}
+    doc = {
+        "format": MESSAGE_FORMAT,
+        "job": "a" * 32,
+        "session": "b" * 32,
+        "input": "input",
+        "options": {"top_k": 3, "aesthetic_model": "/etc/passwd"},
+    }
     m = JobMessage.parse(doc)
     assert m.options == {} and "'aesthetic_model'" in m.bad_options
     assert JobMessage.parse({**doc, "options": {"top_k": 3, "planes": 8}}).options == {"top_k": 3, "planes": 8}
@@ -192,8 +251,9 @@ def test_build_mpis_honours_mpi_params_planes_16(tmp_path):
 
 def test_progress_is_weighted_and_monotone_across_stages():
     seen, calls = [], []
-    context = RunContext(progress=lambda stage, f: calls.append((stage, f)),
-                         sinks=[lambda stage, f, overall: seen.append(overall)])
+    context = RunContext(
+        progress=lambda stage, f: calls.append((stage, f)), sinks=[lambda stage, f, overall: seen.append(overall)]
+    )
     total = sum(w for _, w in STAGES)
     done = 0.0
     for name, weight in STAGES:
@@ -247,10 +307,13 @@ def test_a_run_reports_monotone_weighted_progress_and_stops_when_cancelled(small
     from server.pipeline.recommend import run_recommendation
 
     scene, model = small
-    config = RecommendConfig(candidates=CandidateConfig(grid=(3, 2), offsets_deg=((0.0, 0.0),), arc=(0, 0)),
-                             mpi=MPIParams(planes=6), search=SearchConfig(top_k=2, refine_budget=2),
-                             scoring=conf.ScoringConfig(width=64, aesthetic_model=model),
-                             cache=conf.CacheConfig(dir=str(tmp_path / "cache")))
+    config = RecommendConfig(
+        candidates=CandidateConfig(grid=(3, 2), offsets_deg=((0.0, 0.0),), arc=(0, 0)),
+        mpi=MPIParams(planes=6),
+        search=SearchConfig(top_k=2, refine_budget=2),
+        scoring=conf.ScoringConfig(width=64, aesthetic_model=model),
+        cache=conf.CacheConfig(dir=str(tmp_path / "cache")),
+    )
     seen = []
     context = RunContext(sinks=[lambda stage, f, overall: seen.append((stage, overall))])
     doc = run_recommendation(scene, tmp_path / "out", config, context)

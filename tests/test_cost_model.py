@@ -1,5 +1,6 @@
 """The cost model: the recommender's rules applied to a capture's size, time growing with views and candidates, memory
 bounded by the working resolution and the LRU rather than by the photos' megapixels."""
+
 import pytest
 
 from server.pipeline.cost import busy_factor, describe, estimate, job_for_photos
@@ -31,14 +32,14 @@ def test_estimate_grows_with_views_and_not_with_megapixels_beyond_the_working_si
 def test_memory_is_bounded_by_the_lru_beyond_it():
     many = estimate(job_for_photos(400, 1080, 1920, memory_gb=4), busy=1.0)
     few = estimate(job_for_photos(100, 1080, 1920, memory_gb=4), busy=1.0)
-    three_hundred_mpis = 300 * 360 * 640 * 32 * 4 / 2 ** 30  # 8.2 GB
+    three_hundred_mpis = 300 * 360 * 640 * 32 * 4 / 2**30  # 8.2 GB
     # 300 more views add their small photos, thumbnails and sweep images (~2 MB each), not their MPIs
     assert many.memory_gb - few.memory_gb < 0.1 * three_hundred_mpis
     assert many.cache_gb == pytest.approx(4 * few.cache_gb)
 
 
 def test_busy_machine_and_the_line_shown():
-    assert busy_factor(0.5, 2) == 1.0 and busy_factor(10.0, 2) == pytest.approx(5 ** 0.6)
+    assert busy_factor(0.5, 2) == 1.0 and busy_factor(10.0, 2) == pytest.approx(5**0.6)
     job = job_for_photos(67, 1080, 1920)
     idle, busy = estimate(job, busy=1.0), estimate(job, busy=2.0)
     assert busy.seconds == pytest.approx(2 * idle.seconds) and busy.cpu_seconds == idle.cpu_seconds

@@ -1,4 +1,5 @@
 """Move or keep the photo: the gain must beat both a minimum and the paired jitter noise."""
+
 import numpy as np
 import pytest
 
@@ -33,8 +34,15 @@ def test_why_names_the_photo_or_the_reasons():
     keep = decide(np.array([0.5, 0.5]), np.array([0.5, 0.5]))
     assert "your photo 3" in why(keep, {}, {}, None, None, "your photo 3")
     move = decide(np.array([0.6, 0.6]), np.array([0.5, 0.5]))
-    text = why(move, {"symmetry": 0.8}, {"symmetry": 0.1}, {"placement": 0.9, "size": 0.2, "cuts": False},
-               {"placement": 0.1, "size": 0.2, "cuts": True}, "your photo 3", "(0.20m right of it)")
+    text = why(
+        move,
+        {"symmetry": 0.8},
+        {"symmetry": 0.1},
+        {"placement": 0.9, "size": 0.2, "cuts": False},
+        {"placement": 0.1, "size": 0.2, "cuts": True},
+        "your photo 3",
+        "(0.20m right of it)",
+    )
     assert "whole subject" in text and "symmetry" in text and "0.20m right" in text and "+0.100" in text
 
 

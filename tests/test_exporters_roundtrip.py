@@ -1,4 +1,5 @@
 """Exporters: LLFF and COLMAP text, what they keep, what they warn about, and the flower COLMAP-vs-LLFF check."""
+
 import warnings
 
 import numpy as np
@@ -61,8 +62,9 @@ def test_flower_colmap_and_llff_give_the_same_camera_centres(flower_dir, tmp_pat
     like any COLMAP model, and comparing camera centres (and intrinsics, and the re-exported LLFF file)."""
     llff = import_capture(flower_dir, images="images_8", out_dir=tmp_path / "llff_scene")
     image_root = write_colmap_text(llff, tmp_path / "flower_colmap" / "sparse" / "0")
-    colmap = import_capture(tmp_path / "flower_colmap", format="colmap", images=str(image_root),
-                            out_dir=tmp_path / "colmap_scene")
+    colmap = import_capture(
+        tmp_path / "flower_colmap", format="colmap", images=str(image_root), out_dir=tmp_path / "colmap_scene"
+    )
     assert colmap.source == "colmap" and len(colmap.views) == 34
     assert [v.name for v in colmap.views] == [v.name for v in llff.views]
     scale = np.abs(llff.centers - llff.centers.mean(0)).max()

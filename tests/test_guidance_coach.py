@@ -1,5 +1,6 @@
 """The coach: direction conventions, portrait/landscape invariance, the stateful policy (hysteresis, hold, capture,
 coarse-to-fine), the velocity set-point and the serialisable state. Property tests use hypothesis."""
+
 import json
 import math
 
@@ -43,8 +44,14 @@ def apply_step(M, step, fraction=1.0):
     a, amount = step["action"], step["amount"] * fraction
     right, up, fwd = person_axes(M)
     out = M.copy()
-    moves = {"move_right": right, "move_left": -right, "move_up": up, "move_down": -up,
-             "move_forward": fwd, "move_back": -fwd}
+    moves = {
+        "move_right": right,
+        "move_left": -right,
+        "move_up": up,
+        "move_down": -up,
+        "move_forward": fwd,
+        "move_back": -fwd,
+    }
     if a in moves:
         out[:3, 3] += moves[a] * amount / 100.0
         return out
@@ -74,19 +81,30 @@ def test_target_turned_10_degrees_left_about_gravity_is_turn_left_10():
     assert instruct(pose(), pose(yaw=-10.0))["steps"][0]["action"] == "turn_right"
 
 
-@pytest.mark.parametrize("center,action", [
-    ((-0.3, 1.5, 0.0), "move_left"), ((0.0, 1.8, 0.0), "move_up"), ((0.0, 1.2, 0.0), "move_down"),
-    ((0.0, 1.5, -0.3), "move_forward"), ((0.0, 1.5, 0.3), "move_back"),
-])
+@pytest.mark.parametrize(
+    "center,action",
+    [
+        ((-0.3, 1.5, 0.0), "move_left"),
+        ((0.0, 1.8, 0.0), "move_up"),
+        ((0.0, 1.2, 0.0), "move_down"),
+        ((0.0, 1.5, -0.3), "move_forward"),
+        ((0.0, 1.5, 0.3), "move_back"),
+    ],
+)
 def test_translation_directions_for_a_level_phone(center, action):
     out = instruct(pose(), pose(center=center))
     assert out["steps"] == [{"action": action, "amount": 30, "unit": "cm"}]
 
 
-@pytest.mark.parametrize("target,action", [
-    (dict(pitch=12.0), "tilt_up"), (dict(pitch=-12.0), "tilt_down"),
-    (dict(roll=12.0), "roll_left"), (dict(roll=-12.0), "roll_right"),
-])
+@pytest.mark.parametrize(
+    "target,action",
+    [
+        (dict(pitch=12.0), "tilt_up"),
+        (dict(pitch=-12.0), "tilt_down"),
+        (dict(roll=12.0), "roll_left"),
+        (dict(roll=-12.0), "roll_right"),
+    ],
+)
 def test_rotation_directions(target, action):
     out = instruct(pose(), pose(**target))
     assert out["steps"] == [{"action": action, "amount": 12, "unit": "deg"}]
@@ -141,8 +159,12 @@ def test_invalid_poses_raise_value_error():
 
 poses = st.builds(
     lambda yaw, pitch, roll, x, y, z: pose(yaw, pitch, roll, (x, y, z)),
-    st.floats(-180, 180), st.floats(-60, 60), st.floats(-30, 30),
-    st.floats(-2, 2), st.floats(0.5, 2.5), st.floats(-2, 2),
+    st.floats(-180, 180),
+    st.floats(-60, 60),
+    st.floats(-30, 30),
+    st.floats(-2, 2),
+    st.floats(0.5, 2.5),
+    st.floats(-2, 2),
 )
 
 
@@ -172,8 +194,13 @@ def test_landscape_gets_the_same_directions_as_portrait():
     portrait = instruct(current, target)
     for deg in (90.0, -90.0, 180.0):
         _same_steps(instruct(rotate_about_view_axis(current, deg), target), portrait)
-    assert [s["action"] for s in portrait["steps"]] == ["move_forward", "move_right", "move_down", "turn_left",
-                                                        "tilt_up"]
+    assert [s["action"] for s in portrait["steps"]] == [
+        "move_forward",
+        "move_right",
+        "move_down",
+        "turn_left",
+        "tilt_up",
+    ]
 
 
 @settings(max_examples=150, deadline=None)
@@ -306,8 +333,11 @@ def test_coarse_to_fine_order():
     out = instruct(pose(), target)
     assert [s["action"] for s in out["steps"]] == ["move_right", "turn_left", "move_forward"]
     coach = Coach()
-    assert [s["action"] for s in coach.update(pose(), target, 0.0)["steps"]] == ["move_right", "turn_left",
-                                                                                 "move_forward"]
+    assert [s["action"] for s in coach.update(pose(), target, 0.0)["steps"]] == [
+        "move_right",
+        "turn_left",
+        "move_forward",
+    ]
 
 
 def test_coach_finishes_one_movement_before_starting_another():

@@ -1,5 +1,6 @@
 """Frame conventions between WebXR / ARCore (OpenGL world_from_cam, column-major) and OpenCV cam_from_world,
 checked against hand-worked numbers and against an independent OpenGL projection pipeline."""
+
 import math
 
 import numpy as np
@@ -71,9 +72,13 @@ def test_webxr_and_cam_from_world_are_inverse():
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         w, x, y, z = q
-        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        R = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+            ]
+        )
         M = np.eye(4)
         M[:3, :3], M[:3, 3] = R, rng.normal(size=3)
         m16 = column_major_from_matrix(M)

@@ -1,4 +1,5 @@
 """The basis-view capture plan: LLFF's view-count formula, the grid facing the subject, serpentine order, coverage."""
+
 import json
 import math
 
@@ -24,8 +25,9 @@ def test_formula_worked_example_is_36():
     assert basis_view_count(480, 2.0, 2.0) == 36
 
 
-@pytest.mark.parametrize("W,z,S",
-                         [(480, 2.0, 2.0), (504, 1.3, 1.0), (640, 3.0, 1.5), (256, 1.0, 1.0), (1008, 2.5, 1.2)])
+@pytest.mark.parametrize(
+    "W,z,S", [(480, 2.0, 2.0), (504, 1.3, 1.0), (640, 3.0, 1.5), (256, 1.0, 1.0), (1008, 2.5, 1.2)]
+)
 def test_count_is_the_smallest_n_meeting_the_llff_bound(W, z, S):
     n = basis_view_count(W, z, S, min_views=1, max_views=10_000)
     assert W / math.sqrt(n) <= 80 * z / S + 1e-9

@@ -1,5 +1,6 @@
 """The simulated device: deterministic for a seed, realistic tracking noise, and the coach gets it to the target
 (as a person following the steps, and as a robot following the velocity set-point)."""
+
 import math
 
 import numpy as np
@@ -28,8 +29,9 @@ def test_same_seed_same_run():
 
 
 def test_tracking_jitter_is_about_1_cm_and_0_3_degrees():
-    dev = SimulatedDevice(np.eye(4), seed=0, tremor_m=0.0, tremor_deg=0.0, drift_m_per_sqrt_s=0.0,
-                          drift_deg_per_sqrt_s=0.0)
+    dev = SimulatedDevice(
+        np.eye(4), seed=0, tremor_m=0.0, tremor_deg=0.0, drift_m_per_sqrt_s=0.0, drift_deg_per_sqrt_s=0.0
+    )
     reports = [dev.reported_world_from_cam() for _ in range(2000)]
     pos = np.stack([r[:3, 3] for r in reports])
     ang = [math.degrees(math.acos(min(1.0, (np.trace(r[:3, :3]) - 1) / 2))) for r in reports]
@@ -46,8 +48,16 @@ def test_drift_is_slow():
 
 
 def test_person_follows_a_move_instruction_after_a_delay():
-    dev = SimulatedDevice(np.eye(4), seed=0, reaction_s=0.3, jitter_m=0.0, jitter_deg=0.0, tremor_m=0.0,
-                          tremor_deg=0.0, direction_error_deg=0.0)
+    dev = SimulatedDevice(
+        np.eye(4),
+        seed=0,
+        reaction_s=0.3,
+        jitter_m=0.0,
+        jitter_deg=0.0,
+        tremor_m=0.0,
+        tremor_deg=0.0,
+        direction_error_deg=0.0,
+    )
     instr = {"steps": [{"action": "move_right", "amount": 50, "unit": "cm"}]}
     for _ in range(5):  # 0.25 s: not yet reacting
         dev.step(instr, 0.05)

@@ -1,5 +1,6 @@
 """One definition of which files are photos (server/pipeline/image_files.py), shared by the importers, `vantage poses`
 and `vantage recommend`: a folder of photos in nested sub-folders that `poses` accepts, `recommend` accepts too."""
+
 import shutil
 
 import pytest
@@ -28,6 +29,7 @@ class _Reached(Exception):
 @pytest.fixture
 def sfm_inputs(monkeypatch):
     """load_input's structure-from-motion step replaced by one that reports its folder and photos."""
+
     def reached(folder, photos, *_, **__):  # (the step's other arguments: where SfM writes, its context)
         raise _Reached(folder, photos)
 

@@ -10,6 +10,7 @@ run). Dynamic imports (``importlib``, ``python -m`` child processes) are not see
 Checked: no cycle; ``guidance`` imports nothing from ``server``; ``server.pipeline`` imports neither ``server.app``
 nor ``models`` (``models`` holds the training scripts and imports the pipeline).
 """
+
 from __future__ import annotations
 
 import ast
@@ -48,6 +49,7 @@ def _type_checking_only(tree: ast.AST) -> set[int]:
 
 def _imports_of(name: str, path: Path, modules: dict[str, Path], packages) -> dict[str, int]:
     """{imported project module: line of the first such import} of one module."""
+
     def resolve(dotted: str) -> str | None:
         while dotted and dotted not in modules:
             dotted = dotted.rpartition(".")[0]
@@ -69,8 +71,10 @@ def _imports_of(name: str, path: Path, modules: dict[str, Path], packages) -> di
             else:
                 target = node.module or ""
             if target.split(".")[0] in packages:
-                found += [(f"{target}.{a.name}" if f"{target}.{a.name}" in modules else resolve(target), node.lineno)
-                          for a in node.names]
+                found += [
+                    (f"{target}.{a.name}" if f"{target}.{a.name}" in modules else resolve(target), node.lineno)
+                    for a in node.names
+                ]
     edges: dict[str, int] = {}
     for target, line in sorted(found, key=lambda t: t[1]):
         if target is not None and target != name:
@@ -151,7 +155,7 @@ def _cycle_through(graph: dict[str, dict[str, int]], component: set[str], start:
 
 
 def _describe(graph: dict[str, dict[str, int]], root: Path, cycle: list[str]) -> str:
-    """"import cycle: a -> b (a's file:line), b -> a (b's file:line)"."""
+    """ "import cycle: a -> b (a's file:line), b -> a (b's file:line)"."""
     modules = project_modules(root)
     steps = [f"{a} -> {b} ({modules[a].relative_to(root).as_posix()}:{graph[a][b]})" for a, b in zip(cycle, cycle[1:])]
     return "import cycle: " + ", ".join(steps)
@@ -171,8 +175,13 @@ def _violations(graph, importer_prefix: str, forbidden: tuple[str, ...]) -> list
     def within(module: str, prefix: str) -> bool:
         return module == prefix or module.startswith(prefix + ".")
 
-    return [f"{a} imports {b} (line {line})" for a, edges in sorted(graph.items()) if within(a, importer_prefix)
-            for b, line in sorted(edges.items()) if any(within(b, f) for f in forbidden)]
+    return [
+        f"{a} imports {b} (line {line})"
+        for a, edges in sorted(graph.items())
+        if within(a, importer_prefix)
+        for b, line in sorted(edges.items())
+        if any(within(b, f) for f in forbidden)
+    ]
 
 
 def test_guidance_imports_nothing_from_server(graph):
@@ -193,8 +202,9 @@ def test_the_checker_sees_cycles_and_late_imports(tmp_path):
     (pkg / "__init__.py").write_text("")
     (pkg / "a.py").write_text("from server.pipeline import b\n")
     (pkg / "b.py").write_text("def f():\n    from . import a\n    return a\n")
-    (pkg / "c.py").write_text("from typing import TYPE_CHECKING\n"
-                              "if TYPE_CHECKING:\n    from server.pipeline import a\n")
+    (pkg / "c.py").write_text(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from server.pipeline import a\n"
+    )
     g = import_graph(tmp_path, ("server",))
     assert g["server.pipeline.b"] == {"server.pipeline.a": 2} and g["server.pipeline.c"] == {}
     assert find_cycles(g) == [["server.pipeline.a", "server.pipeline.b", "server.pipeline.a"]]

@@ -1,4 +1,5 @@
 """`vantage import` / `vantage export`: format detection, one-line summaries, clear one-line errors and exit codes."""
+
 import json
 import os
 import subprocess
@@ -57,8 +58,9 @@ def test_cli_import_prints_one_line_summary(tmp_path, capsys, fmt):
         write_colmap_project(tmp_path / "cap", binary=False)
     else:
         write_transforms_capture(tmp_path / "cap", n=5)
-    args = (["import", str(tmp_path / "cap"), "-o", str(tmp_path / "scene")]
-            + (["--images", "images_4"] if fmt == "llff" else []))
+    args = ["import", str(tmp_path / "cap"), "-o", str(tmp_path / "scene")] + (
+        ["--images", "images_4"] if fmt == "llff" else []
+    )
     assert main(args) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1 and f"source {fmt}" in out[0] and "up-to-scale" in out[0]
@@ -83,20 +85,24 @@ def _capture_errors(tmp_path):
     cases.append(("malformed npy", ["import", str(badnpy), "-o", str(tmp_path / "o4")]))
     write_llff_capture(tmp_path / "count", n=4, factors=(4,))
     (tmp_path / "count" / "images_4" / "img000.png").unlink()
-    cases.append(("pose count",
-                  ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o5"), "--images", "images_4"]))
+    cases.append(
+        ("pose count", ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o5"), "--images", "images_4"])
+    )
     (tmp_path / "count" / "images_9").mkdir()
-    cases.append(("empty image folder",
-                  ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o6"), "--images", "images_9"]))
+    cases.append(
+        ("empty image folder", ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o6"), "--images", "images_9"])
+    )
     write_transforms_capture(tmp_path / "tcount", n=3)
     (tmp_path / "tcount" / "images" / "frame_00002.png").unlink()
     cases.append(("transforms image missing", ["import", str(tmp_path / "tcount"), "-o", str(tmp_path / "o7")]))
     write_colmap_project(tmp_path / "col")
     (tmp_path / "col" / "sparse" / "0" / "images.bin").unlink()
-    cases.append(("incomplete colmap",
-                  ["import", str(tmp_path / "col"), "-o", str(tmp_path / "o8"), "--format", "colmap"]))
-    cases.append(("wrong format",
-                  ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o9"), "--format", "transforms"]))
+    cases.append(
+        ("incomplete colmap", ["import", str(tmp_path / "col"), "-o", str(tmp_path / "o8"), "--format", "colmap"])
+    )
+    cases.append(
+        ("wrong format", ["import", str(tmp_path / "count"), "-o", str(tmp_path / "o9"), "--format", "transforms"])
+    )
     return cases
 
 
@@ -117,8 +123,13 @@ def test_cli_import_subprocess_has_no_traceback(tmp_path):
     (bad / "transforms.json").write_text('{"frames": 3}')
     exe = Path(sys.executable).with_name("vantage")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "server"]
-    proc = subprocess.run(cmd + ["import", str(bad), "-o", str(tmp_path / "out")], capture_output=True, text=True,
-                          timeout=60, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    proc = subprocess.run(
+        cmd + ["import", str(bad), "-o", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
     assert proc.returncode != 0
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().count("\n") == 0 and "'frames' must be a non-empty list" in proc.stderr
@@ -133,8 +144,19 @@ def test_cli_export_both_formats(tmp_path, capsys):
     out = capsys.readouterr()
     assert "COLMAP text model of 4 images" in out.out
     assert "distortion" not in out.err
-    assert main(["import", str(tmp_path / "colmap"), "-o", str(tmp_path / "again"),
-                 "--images", str(tmp_path / "cap" / "images_4")]) == 0
+    assert (
+        main(
+            [
+                "import",
+                str(tmp_path / "colmap"),
+                "-o",
+                str(tmp_path / "again"),
+                "--images",
+                str(tmp_path / "cap" / "images_4"),
+            ]
+        )
+        == 0
+    )
     a, b = read_scene(tmp_path / "scene"), read_scene(tmp_path / "again")
     assert np.abs(a.centers - b.centers).max() < 1e-12
     assert main(["export", str(tmp_path / "nope"), "--format", "llff", "-o", str(tmp_path / "x")]) != 0

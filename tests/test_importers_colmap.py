@@ -1,4 +1,5 @@
 """COLMAP sparse model import (binary and text, through pycolmap) and the COLMAP text round trip."""
+
 import numpy as np
 import pycolmap
 import pytest
@@ -24,8 +25,10 @@ def test_colmap_import(tmp_path, binary):
         model_name, params = COLMAP_CAMERAS[i % 3]
         K = view.camera.K
         if model_name == "SIMPLE_RADIAL":
-            assert K[0, 0] == K[1, 1] == params[0] and view.camera.distortion == {"model": "SIMPLE_RADIAL",
-                                                                                  "params": [0.01]}
+            assert K[0, 0] == K[1, 1] == params[0] and view.camera.distortion == {
+                "model": "SIMPLE_RADIAL",
+                "params": [0.01],
+            }
         elif model_name == "OPENCV":
             assert [K[0, 0], K[1, 1], K[0, 2], K[1, 2]] == params[:4]
             assert view.camera.distortion == {"model": "OPENCV", "params": params[4:]}

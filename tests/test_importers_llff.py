@@ -1,5 +1,6 @@
 """LLFF poses_bounds.npy import (exact axis conversion, intrinsics scaling, bounds) and LLFF -> scene -> LLFF round
 trip."""
+
 import numpy as np
 import pytest
 

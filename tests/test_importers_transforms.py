@@ -1,4 +1,5 @@
 """nerfstudio / instant-ngp transforms.json import: OpenGL camera-to-world, intrinsics, overrides, distortion kept."""
+
 import json
 import math
 
@@ -46,9 +47,21 @@ def test_transforms_per_frame_overrides_and_fov_fallback(tmp_path):
 
 
 def test_transforms_fisheye_and_scaled_images(tmp_path):
-    write_transforms_capture(tmp_path, size=(40, 30), camera_model="OPENCV_FISHEYE", k1=0.1, k2=0.01, k3=0.001,
-                             k4=0.0001,
-                             w=80, h=60, fl_x=70.0, fl_y=70.0, cx=40.0, cy=30.0)  # images at half the stored size
+    write_transforms_capture(
+        tmp_path,
+        size=(40, 30),
+        camera_model="OPENCV_FISHEYE",
+        k1=0.1,
+        k2=0.01,
+        k3=0.001,
+        k4=0.0001,
+        w=80,
+        h=60,
+        fl_x=70.0,
+        fl_y=70.0,
+        cx=40.0,
+        cy=30.0,
+    )  # images at half the stored size
     scene = read_transforms(tmp_path)
     assert scene.views[0].camera.distortion == {"model": "OPENCV_FISHEYE", "params": [0.1, 0.01, 0.001, 0.0001]}
     assert scene.views[0].camera.K[0, 0] == 35.0 and scene.views[0].camera.width == 40

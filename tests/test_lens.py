@@ -1,4 +1,5 @@
 """Lens distortion is undone once per photo: a distorted photo of straight lines comes back as the pinhole photo."""
+
 import cv2
 import numpy as np
 import pytest
@@ -33,11 +34,14 @@ def distort(pinhole: np.ndarray, kind: str, coeffs: np.ndarray, K: np.ndarray = 
     return cv2.remap(pinhole, und[..., 0], und[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
-@pytest.mark.parametrize("distortion, kind", [
-    ({"model": "OPENCV", "params": [0.058, -0.080, 0.001, -0.0005]}, "perspective"),  # fox's k1, k2 and a little p
-    ({"model": "SIMPLE_RADIAL", "params": [-0.12]}, "perspective"),
-    ({"model": "OPENCV_FISHEYE", "params": [0.05, 0.01, 0.0, 0.0]}, "fisheye"),
-])
+@pytest.mark.parametrize(
+    "distortion, kind",
+    [
+        ({"model": "OPENCV", "params": [0.058, -0.080, 0.001, -0.0005]}, "perspective"),  # fox's k1, k2 and a little p
+        ({"model": "SIMPLE_RADIAL", "params": [-0.12]}, "perspective"),
+        ({"model": "OPENCV_FISHEYE", "params": [0.05, 0.01, 0.0, 0.0]}, "fisheye"),
+    ],
+)
 def test_undistort_recovers_the_pinhole_photo(distortion, kind):
     pinhole = pinhole_pattern()
     found = coefficients(distortion)
@@ -100,13 +104,22 @@ def test_mpis_from_distorted_photos_render_pinhole_views(tmp_path):
         cv2.imwrite(str(path), photo)
         cam = view.camera
         views.append(View(view.name, Camera(cam.K, cam.width, cam.height, lens), view.cam_from_world, view.bounds))
-    write_scene(Scene(views, units="metric", source="synthetic", bounds=pinhole_scene.bounds, root=tmp_path / "scene"),
-                tmp_path / "scene")
+    write_scene(
+        Scene(views, units="metric", source="synthetic", bounds=pinhole_scene.bounds, root=tmp_path / "scene"),
+        tmp_path / "scene",
+    )
     distorted = read_scene(tmp_path / "scene")
     assert distorted.views[0].camera.distortion == lens
-    ignored = Scene([View(v.name, Camera(v.camera.K, v.camera.width, v.camera.height), v.cam_from_world, v.bounds)
-                     for v in distorted.views], units="metric", source="synthetic", bounds=distorted.bounds,
-                    root=distorted.root)
+    ignored = Scene(
+        [
+            View(v.name, Camera(v.camera.K, v.camera.width, v.camera.height), v.cam_from_world, v.bounds)
+            for v in distorted.views
+        ],
+        units="metric",
+        source="synthetic",
+        bounds=distorted.bounds,
+        root=distorted.root,
+    )
     pose = translation_pose(0.2, 0.2, 0.1)
     w, h = distorted.views[0].camera.width, distorted.views[0].camera.height
     truth, _ = world.render(K_PLANE, pose, w, h)

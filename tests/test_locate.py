@@ -1,5 +1,6 @@
 """Localization against a scene with known poses (server/pipeline/locate.py, `vantage locate`): a photo from a
 pose nobody captured is placed where it was taken; a photo of something else is refused with its match count."""
+
 import json
 import subprocess
 import sys
@@ -69,8 +70,14 @@ def test_a_photo_of_something_else_is_refused(scene_and_map):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "server", "locate", *map(str, args)], cwd=ROOT, capture_output=True,
-                          text=True, timeout=300, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    return subprocess.run(
+        [sys.executable, "-m", "server", "locate", *map(str, args)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
+    )
 
 
 def test_vantage_locate_prints_the_pose_in_the_scene_frame(scene_and_map, tmp_path):

@@ -1,4 +1,5 @@
 """The MPI cache: reused while nothing changes, rebuilt when a pose, an image or a parameter changes."""
+
 import json
 
 import cv2

@@ -1,12 +1,13 @@
 """Working resolution and streamed MPIs: built at the job's resolution from photos resized once, read back within a
 byte budget, rendering exactly what the unbounded set renders."""
+
 import numpy as np
 import pytest
 
 from server.errors import VantageError
 from server.pipeline.budget import ByteLRU, MemoryBudget
 from server.pipeline.image_metrics import psnr
-from server.pipeline.mpi import (MPIPlanes, build_mpis, cost_factor, mpi_bytes, working_max_side, working_size)
+from server.pipeline.mpi import MPIPlanes, build_mpis, cost_factor, mpi_bytes, working_max_side, working_size
 from server.pipeline.render import mpi_order, render_views
 from tests.mpi_scenes import H, K, PLANES, W, plane_scene, translation_pose
 
@@ -61,7 +62,7 @@ def test_cached_mpis_stream_within_the_byte_budget(tmp_path):
     np.testing.assert_array_equal(out.rgb, ref.rgb)
     np.testing.assert_array_equal(out.coverage, ref.coverage)
     stats = streamed.memory_stats()
-    assert stats["peak_mb"] * 2 ** 20 <= 3 * one + 1 and stats["misses"] >= 1
+    assert stats["peak_mb"] * 2**20 <= 3 * one + 1 and stats["misses"] >= 1
     assert streamed.rgba.memory.bytes <= 3 * one
     assert expected.rgb.shape == (len(poses), 36, 48, 3)
 
@@ -91,10 +92,11 @@ def test_byte_lru_evicts_least_recently_used_and_skips_oversized():
 def test_memory_budget():
     budget = MemoryBudget.from_gb(8)
     assert budget.gb == 8
-    assert budget.mpi_cache_bytes(30 * 2 ** 20, 4) == 2 ** 30  # capped at 1 GiB
-    assert MemoryBudget.from_gb(1).mpi_cache_bytes(400 * 2 ** 20, 4) == 5 * 400 * 2 ** 20  # one rendering's + 1
+    assert budget.mpi_cache_bytes(30 * 2**20, 4) == 2**30  # capped at 1 GiB
+    assert MemoryBudget.from_gb(1).mpi_cache_bytes(400 * 2**20, 4) == 5 * 400 * 2**20  # one rendering's + 1
     assert MemoryBudget.from_gb(None, workers=4).total_bytes * 4 == pytest.approx(
-        MemoryBudget.from_gb(None).total_bytes, rel=1e-6)
+        MemoryBudget.from_gb(None).total_bytes, rel=1e-6
+    )
     for bad in (0.1, float("nan"), -3):
         with pytest.raises(VantageError):
             MemoryBudget.from_gb(bad)

@@ -1,5 +1,6 @@
 """Bad input to `vantage poses`: each case gives a clear outcome (skipped and listed, or a one-line error that
 says why and what to try), never a crash or a traceback."""
+
 import json
 import shutil
 

@@ -1,6 +1,7 @@
 """Known-pose path (phone AR poses): triangulate with the poses fixed -> metric points and depth bounds;
 --refine bundle-adjusts from noisy poses towards the truth and keeps the originals, and is rejected (the given poses
 stay) when leave-out renderings do not show it helps: exact poses, or a lens absorbed into the poses."""
+
 import copy
 import json
 import shutil
@@ -14,8 +15,14 @@ from server.cli import main as cli_main
 from server.commands.poses import refinement_line
 from server.errors import VantageError
 from server.pipeline import pose_refinement  # (owns the REFINE_* settings)
-from server.pipeline.geometry import (camera_center, mean_camera_spacing, perturb_poses, project, rotation_about_axis,
-                                      rotation_error_deg)
+from server.pipeline.geometry import (
+    camera_center,
+    mean_camera_spacing,
+    perturb_poses,
+    project,
+    rotation_about_axis,
+    rotation_error_deg,
+)
 from server.pipeline.poses import shift_record, triangulate_known_poses
 from server.pipeline.refine_check import check_refinement, probe_indices
 from server.pipeline.scene import read_scene
@@ -70,8 +77,10 @@ def test_refine_moves_noisy_ar_poses_towards_the_truth_and_keeps_the_originals(t
     F = np.stack([v.cam_from_world for v in out.views])
 
     def err(P):
-        return (np.median(np.linalg.norm(camera_center(P) - camera_center(T), axis=1)),
-                np.median(rotation_error_deg(P[:, :, :3], T[:, :, :3])))
+        return (
+            np.median(np.linalg.norm(camera_center(P) - camera_center(T), axis=1)),
+            np.median(rotation_error_deg(P[:, :, :3], T[:, :, :3])),
+        )
 
     (cn, rn), (cf, rf) = err(N), err(F)
     assert cf < 0.7 * cn and rf < 0.5 * rn  # (in the noisy poses' frame: its gauge is off by the mean noise)
@@ -181,8 +190,9 @@ def test_the_refined_shift_is_in_the_scene_units(units, expected):
     after[:, 0, 3] -= 0.02  # every centre 0.02 units further along x
     rec = shift_record(before, after, units)
     assert rec["refined_shift_units"] == expected
-    assert rec["refined_shift_median"] == pytest.approx(0.02) and rec["refined_shift_rel_spacing_median"] == \
-        pytest.approx(0.02)
+    assert rec["refined_shift_median"] == pytest.approx(0.02) and rec[
+        "refined_shift_rel_spacing_median"
+    ] == pytest.approx(0.02)
     assert rec["refined_turn_deg_max"] == pytest.approx(0.0, abs=1e-6)
     assert not any(k.startswith("refined_shift_m_") for k in rec)
 

@@ -1,6 +1,7 @@
 """Structure from motion in its child process: progress moves while pycolmap works (time-based estimate, GLOMAP's
 log), a cancel stops it at once with Cancelled and leaves no process behind, a child that dies or fails is reported
 here; and the progress estimate itself (`pose_stages.Stages`) on a fake clock."""
+
 from __future__ import annotations
 
 import os
@@ -25,8 +26,13 @@ def test_progress_moves_inside_the_single_step_stages(images, tmp_path):
     """Matching and global mapping are one pycolmap call each: their fraction still moves while they run."""
     calls = []
     t0 = time.monotonic()
-    scene = estimate_poses(images, tmp_path / "out", seed=0, show_progress=False,
-                           progress=lambda stage, f: calls.append((time.monotonic() - t0, stage, f)))
+    scene = estimate_poses(
+        images,
+        tmp_path / "out",
+        seed=0,
+        show_progress=False,
+        progress=lambda stage, f: calls.append((time.monotonic() - t0, stage, f)),
+    )
     assert len(scene.views) == 12
     fractions = [f for _, _, f in calls]
     assert fractions == sorted(fractions)
@@ -51,8 +57,9 @@ def test_a_cancel_stops_sfm_at_once_and_leaves_no_process(images, tmp_path, when
 
     before = set(descendants())
     with pytest.raises(Cancelled):
-        estimate_poses(images, tmp_path / "out", seed=0, show_progress=False, progress=progress,
-                       cancel=lambda: bool(fired))
+        estimate_poses(
+            images, tmp_path / "out", seed=0, show_progress=False, progress=progress, cancel=lambda: bool(fired)
+        )
     assert fired and time.monotonic() - fired[0] < 2.0
     assert pycolmap_children() == []  # the child was terminated and reaped, not left to run on
     # (multiprocessing's resource tracker, one per process that ever started a child, may stay: it is no SfM)

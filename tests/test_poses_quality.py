@@ -1,5 +1,6 @@
 """Model quality checks (server/pipeline/sfm_quality.py): each check fires on the defect it is for, and stays quiet
 on a clean model."""
+
 import cv2
 import numpy as np
 
@@ -11,14 +12,19 @@ from server.pipeline.geometry import look_at
 def _path(n=20):
     """An ordered capture: cameras along a smooth arc, all looking at the origin region."""
     names = [f"frame_{i:03d}.jpg" for i in range(n)]
-    poses = [look_at(np.array([np.cos(a) * 2, 0.0, np.sin(a) * 2 - 3]), np.zeros(3))
-             for a in np.linspace(1.2, 1.9, n)]
+    poses = [look_at(np.array([np.cos(a) * 2, 0.0, np.sin(a) * 2 - 3]), np.zeros(3)) for a in np.linspace(1.2, 1.9, n)]
     return names, np.stack(poses)
 
 
 def _assess(names, poses, **kw):
-    args = dict(total=len(names), mean_reprojection_error_px=0.6, mean_track_length=6.0,
-                points_per_view=[500] * len(names), points=3000, ordered=True)
+    args = dict(
+        total=len(names),
+        mean_reprojection_error_px=0.6,
+        mean_track_length=6.0,
+        points_per_view=[500] * len(names),
+        points=3000,
+        ordered=True,
+    )
     args.update(kw)
     return sfm_quality.assess(names, poses, **args)
 
@@ -102,8 +108,10 @@ def test_looks_ordered():
 def test_a_gap_in_the_numbering_allows_a_larger_step():
     """Frames deleted from a capture (fox: 0054 -> 0068) make a real large step, not a fold."""
     n = 30
-    poses = [look_at(np.array([np.cos(a) * 2, 0.0, np.sin(a) * 2 - 3]), np.zeros(3))
-             for a in np.linspace(0.0, np.radians(150), n)]
+    poses = [
+        look_at(np.array([np.cos(a) * 2, 0.0, np.sin(a) * 2 - 3]), np.zeros(3))
+        for a in np.linspace(0.0, np.radians(150), n)
+    ]
     keep = [i for i in range(n) if not 12 <= i < 22]  # ten frames deleted in the middle
     names = [f"{i + 1:04d}.jpg" for i in keep]
     q = _assess(names, np.stack([poses[i] for i in keep]))
@@ -144,8 +152,16 @@ def test_view_graph_agreement_of_true_and_flipped_poses():
 
 
 def test_view_graph_outliers_need_a_majority():
-    pairs = [("v1", "v2", 1.0), ("v2", "v3", 1.0), ("v1", "v3", 1.0), ("v3", "v4", 0.0), ("v2", "v4", 0.1),
-             ("v4", "v5", 0.9), ("v1", "v5", 1.0), ("v2", "v5", 0.0)]  # v2-v5: one false pair of two good views
+    pairs = [
+        ("v1", "v2", 1.0),
+        ("v2", "v3", 1.0),
+        ("v1", "v3", 1.0),
+        ("v3", "v4", 0.0),
+        ("v2", "v4", 0.1),
+        ("v4", "v5", 0.9),
+        ("v1", "v5", 1.0),
+        ("v2", "v5", 0.0),
+    ]  # v2-v5: one false pair of two good views
     assert sfm_quality.view_graph_outliers(pairs) == ["v4"]
     names, poses = _path()
     q = _assess(names, poses, pair_agreements=[(names[0], names[1], 0.0), (names[0], names[2], 0.1)])
@@ -178,6 +194,9 @@ def test_a_jump_the_matches_confirm_is_a_cut_not_a_fold():
     one = _assess(names, folded, pair_agreements=agree + bridges[:1])
     assert not one.reliable  # one pair is not enough
     false_pair = (names[9], names[14], 0.96, 120)  # a tile matched to a tile, which the fold explains ...
-    contradicted = _assess(names, folded, pair_agreements=agree + [false_pair, (names[10], names[13], 0.05, 600),
-                                                                   (names[11], names[12], 0.0, 800)])
+    contradicted = _assess(
+        names,
+        folded,
+        pair_agreements=agree + [false_pair, (names[10], names[13], 0.05, 600), (names[11], names[12], 0.0, 800)],
+    )
     assert not contradicted.reliable  # ... outweighed by the true neighbours the fold contradicts

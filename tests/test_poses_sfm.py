@@ -1,5 +1,6 @@
 """Structure from motion on the synthetic scene (real pycolmap): poses recovered to the benchmark's tolerances
 after a Sim(3), outputs written, repeatable with a seed, AR alignment makes it metric, and the CLI."""
+
 import json
 import shutil
 
@@ -34,7 +35,13 @@ def test_progress_reports_every_stage_monotonically(sfm):
     calls = sfm[0].extra["_progress_calls"]
     stages = [s for s, _ in calls]
     assert [s for i, s in enumerate(stages) if i == 0 or stages[i - 1] != s] == [
-        "images", "features", "matching", "mapping", "quality", "done"]
+        "images",
+        "features",
+        "matching",
+        "mapping",
+        "quality",
+        "done",
+    ]
     fractions = [f for _, f in calls]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0 and 0 <= fractions[0] < 0.05
 
@@ -103,8 +110,13 @@ def test_ar_centres_make_the_scene_metric_and_a_mismatch_is_flagged(truth, tmp_p
     assert quality["reliable"] is False and "AR poses" in quality["unreliable"]
     # every repair was tried (sequential matching for an ordered input, the other mapper, a focal from the first
     # pass) and none could fix poses that disagree with the AR poses; the model is reported, not passed on silently
-    assert [a["attempt"] for a in quality["attempts"]] == ["first", "sequential-matching", "other-mapper",
-                                                          "focal-from-first-pass", "view-graph-calibration"]
+    assert [a["attempt"] for a in quality["attempts"]] == [
+        "first",
+        "sequential-matching",
+        "other-mapper",
+        "focal-from-first-pass",
+        "view-graph-calibration",
+    ]
     doc = json.loads((tmp_path / "mismatch" / "scene.json").read_text())
     assert doc["poses_quality"]["reliable"] is False and doc["poses_quality"]["reasons"]
 
@@ -145,8 +157,9 @@ def test_exif_focal_prior_is_used(truth, tmp_path):
         exif = Image.Exif()
         exif[0x010F], exif[0x0110] = "Vantage", "Synthetic"
         exif.get_ifd(0x8769)[0xA405] = 32  # 35 mm equivalent focal length
-        Image.open(truth.root / view.name).save(folder / (view.name.split("/")[-1][:-4] + ".jpg"), exif=exif,
-                                                quality=95)
+        Image.open(truth.root / view.name).save(
+            folder / (view.name.split("/")[-1][:-4] + ".jpg"), exif=exif, quality=95
+        )
     scene = estimate_poses(folder, tmp_path / "out", seed=0)
     assert scene.extra["colmap"]["focal_prior"] == "exif"
     assert len(scene.views) == N_VIEWS

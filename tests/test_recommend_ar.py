@@ -1,5 +1,6 @@
 """A phone-style scene (AR poses, no depth bounds): triangulated with the known poses first (real pycolmap), and the
 best pose is also given in the phone's AR frame (WebXR world_from_cam, column-major)."""
+
 import json
 from pathlib import Path
 
@@ -26,9 +27,16 @@ def _ar_scene(folder: Path) -> Path:
 def test_ar_scene_is_triangulated_and_the_best_pose_comes_in_the_ar_frame(tmp_path):
     scene = _ar_scene(tmp_path / "scene")
     model = build_thirds_model(tmp_path / "thirds.onnx")
-    kwargs = dict(aesthetic_model=model, scoring_width=96, planes=8, top_k=3, refine_budget=8, show_progress=False,
-                  candidates=CandidateConfig(grid=(4, 3), offsets_deg=((0.0, 0.0),), arc=(0, 0)),
-                  cache_dir=tmp_path / "cache")
+    kwargs = dict(
+        aesthetic_model=model,
+        scoring_width=96,
+        planes=8,
+        top_k=3,
+        refine_budget=8,
+        show_progress=False,
+        candidates=CandidateConfig(grid=(4, 3), offsets_deg=((0.0, 0.0),), arc=(0, 0)),
+        cache_dir=tmp_path / "cache",
+    )
     doc = run_recommendation(scene, tmp_path / "out", **kwargs)
     assert "metric" in doc["summary"]["scene"] and "near" in doc["summary"]["scene"]  # bounds came from triangulation
     assert (tmp_path / "cache" / "triangulated" / "scene.json").is_file()

@@ -1,4 +1,5 @@
 """`vantage recommend` / `vantage demo` on the command line: bad input gives one clear line and a non-zero exit."""
+
 import json
 
 import cv2
@@ -24,16 +25,22 @@ def _fails(capsys, argv, pattern):
 
 
 def test_missing_input(capsys, tmp_path, model):
-    _fails(capsys, ["recommend", str(tmp_path / "nope"), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model)],
-           "does not exist")
+    _fails(
+        capsys,
+        ["recommend", str(tmp_path / "nope"), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model)],
+        "does not exist",
+    )
     assert not (tmp_path / "out").exists()
 
 
 def test_folder_without_images(capsys, tmp_path, model):
     (tmp_path / "empty").mkdir()
     (tmp_path / "empty" / "notes.txt").write_text("hello")
-    _fails(capsys, ["recommend", str(tmp_path / "empty"), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model)],
-           "no images found")
+    _fails(
+        capsys,
+        ["recommend", str(tmp_path / "empty"), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model)],
+        "no images found",
+    )
 
 
 def test_too_few_photos(capsys, tmp_path, model):
@@ -41,8 +48,9 @@ def test_too_few_photos(capsys, tmp_path, model):
     folder.mkdir()
     for i in range(2):
         cv2.imwrite(str(folder / f"{i}.jpg"), np.full((40, 60, 3), 100, np.uint8))
-    _fails(capsys, ["recommend", str(folder), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model)],
-           "at least 3")
+    _fails(
+        capsys, ["recommend", str(folder), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model)], "at least 3"
+    )
 
 
 def test_scene_with_too_few_views(capsys, tmp_path, model):
@@ -51,39 +59,81 @@ def test_scene_with_too_few_views(capsys, tmp_path, model):
     doc = json.loads((scene_dir / "scene.json").read_text())
     doc["images"] = doc["images"][:2]
     (scene_dir / "scene.json").write_text(json.dumps(doc))
-    _fails(capsys, ["recommend", str(scene_dir), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model)],
-           "at least 3")
+    _fails(
+        capsys,
+        ["recommend", str(scene_dir), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model)],
+        "at least 3",
+    )
 
 
 def test_aesthetic_model_that_does_not_fit(capsys, tmp_path):
     scene_dir = tmp_path / "scene"
     make_scene(scene_dir)
     bad = build_thirds_model(tmp_path / "bad.onnx", metadata={"vantage.output_kind": "banana"})
-    _fails(capsys, ["recommend", str(scene_dir), "-o", str(tmp_path / "out"), "--aesthetic-model", str(bad)],
-           "output_kind")
-    _fails(capsys, ["recommend", str(scene_dir), "-o", str(tmp_path / "out"), "--aesthetic-model",
-                    str(tmp_path / "missing.onnx")], "does not exist")
+    _fails(
+        capsys, ["recommend", str(scene_dir), "-o", str(tmp_path / "out"), "--aesthetic-model", str(bad)], "output_kind"
+    )
+    _fails(
+        capsys,
+        ["recommend", str(scene_dir), "-o", str(tmp_path / "out"), "--aesthetic-model", str(tmp_path / "missing.onnx")],
+        "does not exist",
+    )
     (tmp_path / "junk.onnx").write_bytes(b"not a model")
-    _fails(capsys, ["recommend", str(scene_dir), "-o", str(tmp_path / "out"), "--aesthetic-model",
-                    str(tmp_path / "junk.onnx")], "junk.onnx")
+    _fails(
+        capsys,
+        ["recommend", str(scene_dir), "-o", str(tmp_path / "out"), "--aesthetic-model", str(tmp_path / "junk.onnx")],
+        "junk.onnx",
+    )
     assert not (tmp_path / "out" / "result.json").exists()
 
 
 def test_bad_options(capsys, tmp_path, model):
     scene_dir = tmp_path / "scene"
     make_scene(scene_dir)
-    _fails(capsys, ["recommend", str(scene_dir), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model),
-                    "--grid", "nine"], "--grid")
+    _fails(
+        capsys,
+        ["recommend", str(scene_dir), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model), "--grid", "nine"],
+        "--grid",
+    )
     (tmp_path / "file").write_text("x")
-    _fails(capsys, ["recommend", str(scene_dir), "-o", str(tmp_path / "file"), "--aesthetic-model", str(model)],
-           "not a folder")
+    _fails(
+        capsys,
+        ["recommend", str(scene_dir), "-o", str(tmp_path / "file"), "--aesthetic-model", str(model)],
+        "not a folder",
+    )
 
 
 def test_small_demo_says_where_the_report_is(capsys, tmp_path, model):
     out = tmp_path / "demo"
-    code = main(["demo", "-o", str(out), "--views", "9", "--width", "160", "--planes", "8", "--grid", "4x3",
-                 "--yaw", "0", "--pitch", "0", "--arc", "3x1", "--refine-budget", "8", "--scoring-width", "96",
-                 "--aesthetic-model", str(model), "--quiet", "--json"])
+    code = main(
+        [
+            "demo",
+            "-o",
+            str(out),
+            "--views",
+            "9",
+            "--width",
+            "160",
+            "--planes",
+            "8",
+            "--grid",
+            "4x3",
+            "--yaw",
+            "0",
+            "--pitch",
+            "0",
+            "--arc",
+            "3x1",
+            "--refine-budget",
+            "8",
+            "--scoring-width",
+            "96",
+            "--aesthetic-model",
+            str(model),
+            "--quiet",
+            "--json",
+        ]
+    )
     assert code == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["report"] == str(out / "report.html")

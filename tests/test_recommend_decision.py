@@ -1,6 +1,7 @@
 """The decision end to end, with the known-optimum scene and the thirds plug-in scorer: when a captured photo already
 stands at the optimum the answer is to keep it (and guidance leads back to it); a candidate that cuts the scene's
 subject never ranks above one that frames it whole."""
+
 import json
 
 import numpy as np
@@ -20,9 +21,18 @@ def model(tmp_path_factory):
 
 def _run(root, model, **scene_kwargs):
     make_scene(root / "scene", **scene_kwargs)
-    return run_recommendation(root / "scene", root / "out", aesthetic_model=model, scoring_width=128, planes=12,
-                              candidates=CONFIG, top_k=3, refine_budget=16, show_progress=False,
-                              cache_dir=root / "cache")
+    return run_recommendation(
+        root / "scene",
+        root / "out",
+        aesthetic_model=model,
+        scoring_width=128,
+        planes=12,
+        candidates=CONFIG,
+        top_k=3,
+        refine_budget=16,
+        show_progress=False,
+        cache_dir=root / "cache",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -89,9 +99,33 @@ def test_the_cli_says_which_photo_to_keep(kept, model, capsys):
     from server.cli import main
 
     root, _ = kept
-    code = main(["recommend", str(root / "scene"), "-o", str(root / "cli"), "--aesthetic-model", str(model),
-                 "--scoring-width", "128", "--planes", "12", "--grid", "7x5", "--yaw", "8", "--pitch", "0",
-                 "--arc", "0x0", "--top-k", "3", "--refine-budget", "16", "--quiet"])
+    code = main(
+        [
+            "recommend",
+            str(root / "scene"),
+            "-o",
+            str(root / "cli"),
+            "--aesthetic-model",
+            str(model),
+            "--scoring-width",
+            "128",
+            "--planes",
+            "12",
+            "--grid",
+            "7x5",
+            "--yaw",
+            "8",
+            "--pitch",
+            "0",
+            "--arc",
+            "0x0",
+            "--top-k",
+            "3",
+            "--refine-budget",
+            "16",
+            "--quiet",
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 0
     assert "keep your photo 7 (images/view_06.png): it is already the best view found" in out

@@ -2,6 +2,7 @@
 (through the real plug-in contract, onnxruntime, the real MPIs and renderer): the recommended pose is within one grid
 step of the true optimum, refinement never returns a worse score than the grid's best, and the outputs are complete.
 """
+
 import json
 import re
 
@@ -27,9 +28,18 @@ def run(tmp_path_factory):
     make_scene(scene_dir)
     model = build_thirds_model(root / "thirds.onnx")
     stages = []
-    doc = run_recommendation(scene_dir, root / "out", aesthetic_model=model, scoring_width=SCORING_WIDTH,
-                             planes=PLANES, candidates=CONFIG, top_k=4, show_progress=False,
-                             progress=lambda stage, f: stages.append((stage, f)), cache_dir=root / "cache")
+    doc = run_recommendation(
+        scene_dir,
+        root / "out",
+        aesthetic_model=model,
+        scoring_width=SCORING_WIDTH,
+        planes=PLANES,
+        candidates=CONFIG,
+        top_k=4,
+        show_progress=False,
+        progress=lambda stage, f: stages.append((stage, f)),
+        cache_dir=root / "cache",
+    )
     return {"root": root, "scene": scene_dir, "model": model, "doc": doc, "out": root / "out", "stages": stages}
 
 
@@ -154,17 +164,25 @@ def test_images_and_report_are_complete(run):
 
 def test_rerun_with_other_candidates_reuses_the_mpis(run, tmp_path):
     out = tmp_path / "rerun"
-    doc = run_recommendation(run["scene"], out, aesthetic_model=run["model"], scoring_width=SCORING_WIDTH,
-                             planes=PLANES,
-                             candidates=CandidateConfig(grid=(3, 3), offsets_deg=((0.0, 0.0), (4.0, 0.0)),
-                                                                       arc=(3, 1)),
-                             top_k=2, refine_budget=8, show_progress=False,
-                             cache_dir=run["root"] / "cache")  # the MPIs live in the job's cache, not beside the scene
+    doc = run_recommendation(
+        run["scene"],
+        out,
+        aesthetic_model=run["model"],
+        scoring_width=SCORING_WIDTH,
+        planes=PLANES,
+        candidates=CandidateConfig(grid=(3, 3), offsets_deg=((0.0, 0.0), (4.0, 0.0)), arc=(3, 1)),
+        top_k=2,
+        refine_budget=8,
+        show_progress=False,
+        cache_dir=run["root"] / "cache",
+    )  # the MPIs live in the job's cache, not beside the scene
     assert doc["summary"]["mpi"]["from_cache"] is True
     assert doc["timings"]["mpi"] < 5
     assert {c["kind"] for c in doc["candidates"]} == {"grid", "arc", "refine", "basis"}
-    assert json.loads((out / "result.json").read_text())["summary"]["candidates_rendered"] == \
-        doc["summary"]["candidates_rendered"]
+    assert (
+        json.loads((out / "result.json").read_text())["summary"]["candidates_rendered"]
+        == doc["summary"]["candidates_rendered"]
+    )
 
 
 def test_cancelled_run_leaves_no_complete_looking_out_dir(run, tmp_path):
@@ -181,15 +199,30 @@ def test_cancelled_run_leaves_no_complete_looking_out_dir(run, tmp_path):
         return len(calls) > 4
 
     with pytest.raises(Cancelled):
-        run_recommendation(run["scene"], out, aesthetic_model=run["model"], scoring_width=SCORING_WIDTH,
-                           planes=PLANES, candidates=CONFIG, show_progress=False, cancel=cancel)
+        run_recommendation(
+            run["scene"],
+            out,
+            aesthetic_model=run["model"],
+            scoring_width=SCORING_WIDTH,
+            planes=PLANES,
+            candidates=CONFIG,
+            show_progress=False,
+            cancel=cancel,
+        )
     assert not (out / "result.json").exists() and not (out / "report.html").exists()
     assert not (out / PARTIAL).exists()
 
 
 def test_no_synthesis_scores_the_basis_views_only(run, tmp_path):
-    doc = run_recommendation(run["scene"], tmp_path / "basis", aesthetic_model=run["model"], no_synthesis=True,
-                             scoring_width=SCORING_WIDTH, top_k=3, show_progress=False)
+    doc = run_recommendation(
+        run["scene"],
+        tmp_path / "basis",
+        aesthetic_model=run["model"],
+        no_synthesis=True,
+        scoring_width=SCORING_WIDTH,
+        top_k=3,
+        show_progress=False,
+    )
     assert {c["kind"] for c in doc["candidates"]} == {"basis"} and len(doc["candidates"]) == 12
     assert doc["best"]["name"] == doc["best_basis"]["name"] == doc["keep"]["name"]
     assert doc["decision"] == "keep_photo" and doc["target"]["kind"] == "photo"
@@ -202,6 +235,13 @@ def test_no_valid_candidate_is_a_clear_error(run, tmp_path):
 
     turned_away = CandidateConfig(grid=(2, 2), offsets_deg=((35.0, 0.0),), arc=(0, 0))
     with pytest.raises(VantageError, match="no candidate view is fully covered"):
-        run_recommendation(run["scene"], tmp_path / "x", aesthetic_model=run["model"], scoring_width=64,
-                           planes=PLANES, candidates=turned_away, show_progress=False)
+        run_recommendation(
+            run["scene"],
+            tmp_path / "x",
+            aesthetic_model=run["model"],
+            scoring_width=64,
+            planes=PLANES,
+            candidates=turned_away,
+            show_progress=False,
+        )
     assert not (tmp_path / "x" / "result.json").exists()

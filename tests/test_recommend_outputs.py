@@ -1,4 +1,5 @@
 """Heat-map, contact sheet, result.json and report.html from synthetic numbers; the AR-frame pose."""
+
 import json
 from dataclasses import dataclass
 
@@ -7,8 +8,14 @@ import pytest
 
 from server.pipeline.heatmap import HATCH_BG, HATCH_INK, Panel, colormap, contact_sheet, draw_panel, heatmap_image
 from server.pipeline.report import attribute_table, render_report
-from server.pipeline.result import (RESULT_FORMAT, candidate_entry, pose_entry, read_result, result_document,
-                                    write_json_atomic)
+from server.pipeline.result import (
+    RESULT_FORMAT,
+    candidate_entry,
+    pose_entry,
+    read_result,
+    result_document,
+    write_json_atomic,
+)
 
 
 @dataclass
@@ -21,8 +28,16 @@ class _A:
 
 def _panel(values, best=(0.0, 0.0)):
     ny, nx = values.shape
-    return Panel(values, np.linspace(-1, 1, nx), np.linspace(-0.5, 0.5, ny), "t", "x", "y",
-                 np.array([[-0.5, 0.0], [0.5, 0.25]]), best)
+    return Panel(
+        values,
+        np.linspace(-1, 1, nx),
+        np.linspace(-0.5, 0.5, ny),
+        "t",
+        "x",
+        "y",
+        np.array([[-0.5, 0.0], [0.5, 0.25]]),
+        best,
+    )
 
 
 def test_heatmap_hatches_invalid_cells_and_colours_valid_ones():
@@ -31,7 +46,7 @@ def test_heatmap_hatches_invalid_cells_and_colours_valid_ones():
     cell = 40
     img = draw_panel(_panel(values, best=None), 0.2, 0.8, cell=cell)
     left, top = 64, 34
-    tile = img[top + cell:top + 2 * cell, left + 2 * cell:left + 3 * cell].reshape(-1, 3)
+    tile = img[top + cell : top + 2 * cell, left + 2 * cell : left + 3 * cell].reshape(-1, 3)
     colours = {tuple(c) for c in tile}
     assert tuple(HATCH_BG) in colours and len(colours) > 2  # hatching: background plus line pixels
     assert np.abs(tile.astype(int) - np.array(HATCH_INK)).sum(1).min() < 60
@@ -75,11 +90,20 @@ def _doc():
     a = _A(0.71, 7, {"rule_of_thirds": 0.4, "light": -0.2})
     b = _A(0.6, 6, {"rule_of_thirds": -0.1, "light": 0.1})
     best = pose_entry(pose, K, 160, 120, a, 0.99, [1.0] * 16, kind="grid")
-    cands = [candidate_entry(pose, 0.71, 0.99, True, (1, 2), kind="grid"),
-             candidate_entry(pose, float("nan"), 0.5, False, None, kind="arc")]
+    cands = [
+        candidate_entry(pose, 0.71, 0.99, True, (1, 2), kind="grid"),
+        candidate_entry(pose, float("nan"), 0.5, False, None, kind="arc"),
+    ]
     basis = {"name": "images/a.png", "overall": 0.6, "rating": 6, "attributes": b.attributes}
-    return result_document(best, [best], cands, basis, {"poses": 1.0, "mpi": 2.0}, {"numpy": np.__version__},
-                           summary={"refine_gain": 0.01, "valid_candidates": 1, "candidates_rendered": 2})
+    return result_document(
+        best,
+        [best],
+        cands,
+        basis,
+        {"poses": 1.0, "mpi": 2.0},
+        {"numpy": np.__version__},
+        summary={"refine_gain": 0.01, "valid_candidates": 1, "candidates_rendered": 2},
+    )
 
 
 def test_result_document_follows_design_md(tmp_path):
@@ -106,12 +130,13 @@ def test_report_is_self_contained_and_compares_attributes():
     assert "WebXR" in html  # the AR pose is shown
     assert "no named attributes" in attribute_table({"attributes": {}}, {"attributes": {}})
     # the 3D subject's framing comes first (it is what decides), apart from the 2D image attributes
-    table = attribute_table({"attributes": {"rule_of_thirds": 0.2},
-                             "subject": {"inside": 1.0, "placement": 0.9, "facing": 0.95}},
-                            {"attributes": {"rule_of_thirds": 0.1},
-                             "subject": {"inside": 0.8, "placement": 0.1, "facing": 0.5}})
-    assert (table.index("the 3D subject: share inside") < table.index("most salient region")
-            < table.index("rule of thirds"))
+    table = attribute_table(
+        {"attributes": {"rule_of_thirds": 0.2}, "subject": {"inside": 1.0, "placement": 0.9, "facing": 0.95}},
+        {"attributes": {"rule_of_thirds": 0.1}, "subject": {"inside": 0.8, "placement": 0.1, "facing": 0.5}},
+    )
+    assert (
+        table.index("the 3D subject: share inside") < table.index("most salient region") < table.index("rule of thirds")
+    )
     assert "+0.45" in table and "+0.80" in table  # facing and placement differences
 
 
@@ -124,8 +149,11 @@ def test_ar_pose_in_the_same_frame_and_through_a_sim3():
     K = np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
     poses = [look_at(np.array([x, y, 0.0]), np.array([0.0, 0.0, 3.0])) for x in (-0.3, 0.3) for y in (-0.2, 0.2)]
     target = look_at(np.array([0.1, -0.1, 0.2]), np.array([0.0, 0.0, 3.0]))
-    same = Scene([View(f"{i}.png", Camera(K, 100, 80), p, None, webxr_from_cam_from_world(p))
-                  for i, p in enumerate(poses)], units="metric", source="ar")
+    same = Scene(
+        [View(f"{i}.png", Camera(K, 100, 80), p, None, webxr_from_cam_from_world(p)) for i, p in enumerate(poses)],
+        units="metric",
+        source="ar",
+    )
     np.testing.assert_allclose(cam_from_world_from_webxr(ar_pose(same, target)), target, atol=1e-9)
     # an SfM scene (other frame, other scale) whose views also carry their AR poses
     R, s, t = rotation_about_axis(np.array([0.2, 1.0, -0.3]), 0.7), 2.5, np.array([1.0, -2.0, 0.5])
@@ -136,9 +164,14 @@ def test_ar_pose_in_the_same_frame_and_through_a_sim3():
         m[:, 3] = s * p[:, 3] - m[:, :3] @ t
         return m
 
-    sfm = Scene([View(f"{i}.png", Camera(K, 100, 80), to_sfm(p), None, webxr_from_cam_from_world(p))
-                 for i, p in enumerate(poses)], units="up-to-scale", source="colmap")
+    sfm = Scene(
+        [
+            View(f"{i}.png", Camera(K, 100, 80), to_sfm(p), None, webxr_from_cam_from_world(p))
+            for i, p in enumerate(poses)
+        ],
+        units="up-to-scale",
+        source="colmap",
+    )
     np.testing.assert_allclose(cam_from_world_from_webxr(ar_pose(sfm, to_sfm(target))), target, atol=1e-6)
     none = Scene([View("a.png", Camera(K, 100, 80), poses[0])])
     assert ar_pose(none, target) is None
-

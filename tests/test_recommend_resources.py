@@ -1,5 +1,6 @@
 """The recommender within its resources: MPIs at the working resolution, the cost estimate before and the actual
 figures after, the cache cap between jobs."""
+
 import cv2
 import pytest
 
@@ -21,8 +22,19 @@ def setup(tmp_path_factory):
 def run(setup, out, **kw):
     scene, model, _ = setup
     lines = []
-    doc = run_recommendation(scene, out, aesthetic_model=model, scoring_width=64, planes=6, top_k=2, refine_budget=2,
-                             show_progress=False, candidates=CANDIDATES, notify=lines.append, **kw)
+    doc = run_recommendation(
+        scene,
+        out,
+        aesthetic_model=model,
+        scoring_width=64,
+        planes=6,
+        top_k=2,
+        refine_budget=2,
+        show_progress=False,
+        candidates=CANDIDATES,
+        notify=lines.append,
+        **kw,
+    )
     return doc, lines
 
 

@@ -1,4 +1,5 @@
 """The search on analytic objectives (no rendering): validity, top-k, and refinement that never gets worse."""
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,8 +19,13 @@ class _Assessment:
 
 
 def _basis():
-    return np.stack([look_at(np.array([x, y, 0.0]), np.array([x, y, 1.0]))
-                     for y in np.linspace(-0.3, 0.3, 3) for x in np.linspace(-0.4, 0.4, 4)])
+    return np.stack(
+        [
+            look_at(np.array([x, y, 0.0]), np.array([x, y, 1.0]))
+            for y in np.linspace(-0.3, 0.3, 3)
+            for x in np.linspace(-0.4, 0.4, 4)
+        ]
+    )
 
 
 def _objective(target_xy, target_dir, coverage_fn=None):
@@ -30,8 +36,10 @@ def _objective(target_xy, target_dir, coverage_fn=None):
     def value(pose):
         c = camera_center(pose)
         d = viewing_direction(pose)
-        return float(np.exp(-((c[0] - target_xy[0]) ** 2 + (c[1] - target_xy[1]) ** 2) / 0.1)
-                     * np.exp(-(1 - d @ target_dir) * 40))
+        return float(
+            np.exp(-((c[0] - target_xy[0]) ** 2 + (c[1] - target_xy[1]) ** 2) / 0.1)
+            * np.exp(-(1 - d @ target_dir) * 40)
+        )
 
     def render(poses):
         rgb = np.zeros((len(poses), 4, 4, 3), np.uint8)
@@ -47,8 +55,8 @@ def _objective(target_xy, target_dir, coverage_fn=None):
     render.values = []
 
     def score(images):
-        out = [_Assessment(v) for v in render.values[:len(images)]]
-        del render.values[:len(images)]
+        out = [_Assessment(v) for v in render.values[: len(images)]]
+        del render.values[: len(images)]
         return out
 
     return render, score, value
@@ -62,7 +70,7 @@ def test_refinement_never_worse_and_improves_an_off_grid_optimum():
     found = search(cands, ev, top_k=4, refine_seeds=2, refine_budget=48)
     scores = found.pool.overall
     assert found.refine_gain >= 0
-    assert scores[found.best] >= scores[:found.n_candidates].max()
+    assert scores[found.best] >= scores[: found.n_candidates].max()
     assert found.refine_gain > 0.01  # the grid's best is not the optimum, refinement moves towards it
     assert 0 < found.refine_renders <= 48
     assert ev.renders == len(cands) + found.refine_renders
@@ -76,6 +84,7 @@ def test_refinement_never_worse_and_improves_an_off_grid_optimum():
 def test_refinement_is_never_worse_than_grid_best_on_rugged_objectives(seed):
     rng = np.random.default_rng(seed)
     cands = make_candidates(_basis(), 2.0, 6.0, CandidateConfig(grid=(4, 3), arc=(3, 1)))
+
     def render(poses):
         cov = rng.choice([0.5, 0.99, 1.0], size=len(poses)).astype(np.float32)  # some candidates have holes
         return np.zeros((len(poses), 2, 2, 3), np.uint8), np.broadcast_to(cov[:, None, None], (len(poses), 2, 2))
@@ -85,7 +94,7 @@ def test_refinement_is_never_worse_than_grid_best_on_rugged_objectives(seed):
 
     found = search(cands, Evaluator(render, score, batch_size=5), top_k=3, refine_budget=24)
     valid = found.pool.valid
-    grid_scores = np.where(valid[:found.n_candidates], found.pool.overall[:found.n_candidates], -np.inf)
+    grid_scores = np.where(valid[: found.n_candidates], found.pool.overall[: found.n_candidates], -np.inf)
     assert found.pool.overall[found.best] >= grid_scores.max()
     assert valid[found.best]
     assert found.refine_gain == pytest.approx(found.pool.overall[found.best] - grid_scores.max())
@@ -93,15 +102,16 @@ def test_refinement_is_never_worse_than_grid_best_on_rugged_objectives(seed):
 
 def test_invalid_candidates_are_kept_but_never_recommended():
     cands = make_candidates(_basis(), 2.0, 6.0, CandidateConfig(grid=(5, 4), arc=(0, 0)))
-    render, score, _ = _objective((0.0, 0.0), [0, 0, 1.0],
-                                  coverage_fn=lambda p: 0.5 if abs(camera_center(p)[0]) < 0.2 else 1.0)
+    render, score, _ = _objective(
+        (0.0, 0.0), [0, 0, 1.0], coverage_fn=lambda p: 0.5 if abs(camera_center(p)[0]) < 0.2 else 1.0
+    )
     found = search(cands, Evaluator(render, score), top_k=3, refine_budget=16)
     pool = found.pool
-    assert (~pool.valid[:found.n_candidates]).sum() > 0
+    assert (~pool.valid[: found.n_candidates]).sum() > 0
     assert pool.valid[found.best]
     assert all(pool.valid[i] for i in found.top)
     # the true optimum (x = 0) is hidden by holes: the best is the best *valid* pose
-    assert pool.overall[found.best] < pool.overall[:found.n_candidates].max()
+    assert pool.overall[found.best] < pool.overall[: found.n_candidates].max()
     assert pool.coverage[found.best] >= MIN_COVERAGE
 
 
@@ -124,8 +134,9 @@ def test_top_k_skips_near_duplicates():
     for i in range(len(top)):
         for j in range(i):
             same_place = np.linalg.norm(centres[i] - centres[j]) < 0.5 * cands.step
-            assert not same_place or not np.allclose(found.pool.cam_from_world[top[i]][:, :3],
-                                                     found.pool.cam_from_world[top[j]][:, :3], atol=1e-3)
+            assert not same_place or not np.allclose(
+                found.pool.cam_from_world[top[i]][:, :3], found.pool.cam_from_world[top[j]][:, :3], atol=1e-3
+            )
     assert top_indices(found.pool, 0, 0.1) == []
 
 
@@ -190,7 +201,7 @@ def test_candidates_beyond_reach_are_not_rendered_nor_ranked_even_where_they_wou
     found = search(cands, ev, top_k=3, refine_budget=32)
     pool = found.pool
     far = reach_ratio(pool.cam_from_world, basis, reach) > 1
-    assert far[:found.n_candidates].any() and not pool.valid[far].any() and not pool.rendered[far].any()
+    assert far[: found.n_candidates].any() and not pool.valid[far].any() and not pool.rendered[far].any()
     assert ev.beyond_reach == far.sum() and ev.renders == len(pool) - far.sum()
     assert pool.reach is not None and np.allclose(pool.reach > 1, far)
     assert all(pool.valid[i] and pool.reach[i] <= 1 for i in found.top)
@@ -210,7 +221,7 @@ def test_a_capture_too_sparse_for_any_grid_candidate_is_refined_from_the_capture
     from server.pipeline.candidates import with_captured
 
     cands = with_captured(cands, basis)
-    assert (reach_ratio(cands.cam_from_world[:grid.sum()], basis, reach) > 1).all()
+    assert (reach_ratio(cands.cam_from_world[: grid.sum()], basis, reach) > 1).all()
     ev = Evaluator(render, score, batch_size=8, size=(4, 4), reach=lambda p: reach_ratio(p, basis, reach))
     found = search(cands, ev, top_k=3, refine_budget=24, refine_step=5e-4)
     pool = found.pool
@@ -223,11 +234,16 @@ def test_without_refinement_a_capture_too_sparse_for_any_candidate_gives_no_move
     from server.pipeline.candidates import reach_ratio, with_captured
 
     basis = _basis()
-    cands = with_captured(make_candidates(basis, 2.0, 6.0, CandidateConfig(grid=(3, 2), arc=(0, 0),
-                                                                           offsets_deg=((0.0, 0.0),))), basis)
+    cands = with_captured(
+        make_candidates(basis, 2.0, 6.0, CandidateConfig(grid=(3, 2), arc=(0, 0), offsets_deg=((0.0, 0.0),))), basis
+    )
     render, score, _ = _objective((0.1, 0.0), [0, 0, 1.0])
     reach = np.full(len(basis), 1e-3)
-    found = search(cands, Evaluator(render, score, size=(4, 4), reach=lambda p: reach_ratio(p, basis, reach)),
-                   top_k=2, refine_budget=0)
+    found = search(
+        cands,
+        Evaluator(render, score, size=(4, 4), reach=lambda p: reach_ratio(p, basis, reach)),
+        top_k=2,
+        refine_budget=0,
+    )
     assert found.top == [] and found.best == -1 and found.pool.valid[found.grid_best]
     assert found.pool.kind[found.grid_best] == "basis"

@@ -1,5 +1,6 @@
 """scene_from_ar of a new AR session from localized photos (guidance/relocalize.py): exact on exact data,
 robust to one bad photo of three, and honest when the photos disagree or the scale is off."""
+
 import math
 
 import numpy as np
@@ -90,8 +91,9 @@ def test_first_photo_spot_maps_the_current_pose_onto_the_photo():
     scene_pose = _gl_pose([0.3, 0.1, -0.2], 20)
     here = _gl_pose([1.0, 0.0, 0.5], -10)
     scene_from_ar = first_photo_spot(scene_pose, here)
-    np.testing.assert_allclose(matrix_from_column_major(to_scene(scene_from_ar, here)),
-                               matrix_from_column_major(scene_pose), atol=1e-9)
+    np.testing.assert_allclose(
+        matrix_from_column_major(to_scene(scene_from_ar, here)), matrix_from_column_major(scene_pose), atol=1e-9
+    )
 
 
 def test_the_fit_says_how_far_off_it_is_likely_to_be():

@@ -1,4 +1,5 @@
 """`vantage mpi` and `vantage render` end to end on a tiny scene, and their errors for bad input."""
+
 import json
 
 import cv2
@@ -16,11 +17,27 @@ def test_mpi_and_render_commands(tmp_path, capsys):
     assert main(["mpi", str(tmp_path / "scene"), "--planes", "9"]) == 0
     assert "cached" in capsys.readouterr().out
     pose = translation_pose(0.05, 0.02, 0.05)
-    (tmp_path / "pose.json").write_text(json.dumps({"K": K.tolist(), "width": W, "height": H,
-                                                     "cam_from_world": pose.tolist()}))
+    (tmp_path / "pose.json").write_text(
+        json.dumps({"K": K.tolist(), "width": W, "height": H, "cam_from_world": pose.tolist()})
+    )
     out = tmp_path / "out.png"
-    assert main(["render", str(tmp_path / "scene"), "--pose", str(tmp_path / "pose.json"), "-o", str(out),
-                 "--planes", "9", "--coverage", str(tmp_path / "cov.png")]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(tmp_path / "scene"),
+                "--pose",
+                str(tmp_path / "pose.json"),
+                "-o",
+                str(out),
+                "--planes",
+                "9",
+                "--coverage",
+                str(tmp_path / "cov.png"),
+            ]
+        )
+        == 0
+    )
     image = cv2.cvtColor(cv2.imread(str(out)), cv2.COLOR_BGR2RGB)
     truth, _ = world.render(K, pose, W, H)
     assert psnr(image, truth) > 35

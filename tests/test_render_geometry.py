@@ -1,4 +1,5 @@
 """Plane homographies (Eq. 4.2), the two warp back-ends, and back-to-front compositing with known alphas."""
+
 import numpy as np
 import pytest
 import torch
@@ -55,8 +56,13 @@ def test_cv2_and_torch_warps_agree():
     b = look_at([0.2, 0.1, 0.0], [0.0, 0.0, 4.0])
     H = plane_homographies(K, a, K, b, [3.0, 5.0], plane_in="a")
     ref = np.stack([warp_cv2(img, h, 64, 48) for h in H])
-    got = warp_torch(torch.from_numpy(img).permute(2, 0, 1)[None].expand(2, -1, -1, -1).contiguous(),
-                     torch.from_numpy(H), 64, 48).permute(0, 2, 3, 1).numpy()
+    got = (
+        warp_torch(
+            torch.from_numpy(img).permute(2, 0, 1)[None].expand(2, -1, -1, -1).contiguous(), torch.from_numpy(H), 64, 48
+        )
+        .permute(0, 2, 3, 1)
+        .numpy()
+    )
     inner = np.s_[:, 4:-4, 4:-4]  # borders differ by the back-ends' edge handling only
     assert np.abs(ref[inner] - got[inner]).mean() < 2e-3
 
@@ -67,7 +73,7 @@ def test_alphas_make_composite_weights_equal_the_distribution():
     p /= p.sum(0, keepdims=True)
     alpha = alphas_from_distribution(torch.from_numpy(p)).numpy()
     D = len(p)
-    weights = np.stack([alpha[d] * np.prod(1 - alpha[d + 1:], axis=0) for d in range(D)])
+    weights = np.stack([alpha[d] * np.prod(1 - alpha[d + 1 :], axis=0) for d in range(D)])
     np.testing.assert_allclose(weights, p, atol=1e-9)
     np.testing.assert_allclose(alpha[0], 1.0)  # the back plane is opaque
 

@@ -1,4 +1,5 @@
 """How much the MPIs a rendering blends disagree: low where the renderer is faithful, high where it ghosts."""
+
 import numpy as np
 import pytest
 

@@ -1,5 +1,6 @@
 """MPIs of small exact scenes: a textured plane renders like the perfect single-plane MPI, a basis pose reproduces
 its view, coverage drops to 0 where no MPI sees."""
+
 import copy
 
 import numpy as np
@@ -75,6 +76,7 @@ def test_batched_low_resolution_rendering_matches_single_calls(plane):
     # and it still looks like the scene
     small_truth = render_views(mpis, Ks, scene.views[4].cam_from_world, W // 2, H // 2).rgb[0]
     import cv2
+
     assert psnr(small_truth, cv2.resize(scene.load_image(4), (W // 2, H // 2), interpolation=cv2.INTER_AREA)) > 32
 
 

@@ -1,4 +1,5 @@
 """scene.json validation: each bad input gives an error that names the image and the field."""
+
 import json
 
 import numpy as np
@@ -15,11 +16,23 @@ def _doc(tmp_path, n=2):
     images = []
     for i, m in enumerate(cams):
         write_png(tmp_path / "images" / f"v{i}.png", 40, 30)
-        images.append({"name": f"images/v{i}.png", "width": 40, "height": 30,
-                       "K": [[30.0, 0, 20], [0, 30.0, 15], [0, 0, 1]], "cam_from_world": m.tolist(),
-                       "bounds": {"near": 2.0, "far": 8.0}})
-    return {"format": "vantage.scene/1", "units": "up-to-scale", "source": "synthetic",
-            "bounds": {"near": 2.0, "far": 8.0}, "images": images}
+        images.append(
+            {
+                "name": f"images/v{i}.png",
+                "width": 40,
+                "height": 30,
+                "K": [[30.0, 0, 20], [0, 30.0, 15], [0, 0, 1]],
+                "cam_from_world": m.tolist(),
+                "bounds": {"near": 2.0, "far": 8.0},
+            }
+        )
+    return {
+        "format": "vantage.scene/1",
+        "units": "up-to-scale",
+        "source": "synthetic",
+        "bounds": {"near": 2.0, "far": 8.0},
+        "images": images,
+    }
 
 
 def _write(tmp_path, doc):
@@ -40,12 +53,15 @@ def test_missing_image_file(tmp_path):
         read_scene(_write(tmp_path, doc))
 
 
-@pytest.mark.parametrize("field,path,value", [
-    ("cam_from_world", ("cam_from_world", 0, 3), float("nan")),
-    ("K", ("K", 0, 0), float("inf")),
-    ("width", ("width",), float("nan")),
-    ("bounds", ("bounds", "far"), float("inf")),
-])
+@pytest.mark.parametrize(
+    "field,path,value",
+    [
+        ("cam_from_world", ("cam_from_world", 0, 3), float("nan")),
+        ("K", ("K", 0, 0), float("inf")),
+        ("width", ("width",), float("nan")),
+        ("bounds", ("bounds", "far"), float("inf")),
+    ],
+)
 def test_non_finite_number(tmp_path, field, path, value):
     doc = _doc(tmp_path)
     target = doc["images"][1]
@@ -85,15 +101,20 @@ def test_wrong_image_size(tmp_path):
         read_scene(_write(tmp_path, doc))
 
 
-@pytest.mark.parametrize("mutate,match", [
-    (lambda d: d["images"][0].pop("K"), r"image 'images/v0.png': field 'K' is missing"),
-    (lambda d: d["images"][0].update(K=[[1, 0], [0, 1]]), r"image 'images/v0.png': K must be 3x3"),
-    (lambda d: d["images"][0].update(distortion={"model": "OPENCV", "params": [float("nan"), 0, 0, 0]}),
-     r"image 'images/v0.png': distortion: params must be finite"),
-    (lambda d: d["images"][0].update(ar_world_from_cam=["a"] * 16), r"image 'images/v0.png': ar_world_from_cam"),
-    (lambda d: d.update(format="vantage.scene/9"), r"format must be 'vantage.scene/1'"),
-    (lambda d: d.update(images=[]), r"'images' must be a non-empty list"),
-])
+@pytest.mark.parametrize(
+    "mutate,match",
+    [
+        (lambda d: d["images"][0].pop("K"), r"image 'images/v0.png': field 'K' is missing"),
+        (lambda d: d["images"][0].update(K=[[1, 0], [0, 1]]), r"image 'images/v0.png': K must be 3x3"),
+        (
+            lambda d: d["images"][0].update(distortion={"model": "OPENCV", "params": [float("nan"), 0, 0, 0]}),
+            r"image 'images/v0.png': distortion: params must be finite",
+        ),
+        (lambda d: d["images"][0].update(ar_world_from_cam=["a"] * 16), r"image 'images/v0.png': ar_world_from_cam"),
+        (lambda d: d.update(format="vantage.scene/9"), r"format must be 'vantage.scene/1'"),
+        (lambda d: d.update(images=[]), r"'images' must be a non-empty list"),
+    ],
+)
 def test_other_malformed_fields(tmp_path, mutate, match):
     doc = _doc(tmp_path)
     mutate(doc)

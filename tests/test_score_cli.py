@@ -1,6 +1,7 @@
 """`vantage score IMAGE... --json [--scene SCENE]` (issue 13): the viewpoint objective of every image, and for views of
 a scene the subject term at their pose (mean = image + subject); bad --scene input gives one line and a non-zero
 exit."""
+
 from __future__ import annotations
 
 import json
@@ -78,7 +79,8 @@ def test_scene_views_get_the_subject_term_and_others_a_note(capsys, scene_dir, o
     for e, index in ((first, 0), (sixth, 6), (second, 2)):
         assert e["view"] == {"name": f"images/view_{index:03d}.png", "index": index}
         assert set(e["subject"]) == {"inside", "center", "size", "cuts", "placement"} | (
-            {"facing", "faces_away"} if with_normals else set())
+            {"facing", "faces_away"} if with_normals else set()
+        )
         v = e["viewpoint"]
         assert set(v) == {"mean", "spread", "image", "subject"}
         assert abs(v["mean"] - (v["image"] + v["subject"])) <= 1e-6
@@ -98,9 +100,15 @@ def test_subject_term_is_the_objectives_at_the_views_pose(capsys, scene_dir):
     scene, _ = load_input(scene_dir, show_progress=False)
     objective = ViewpointObjective(load_scorer().model)
     ref = reference_camera(scene)
-    subject = estimate_subject(np.stack([v.cam_from_world for v in scene.views]), ref.K, ref.width, ref.height,
-                               focus_depth(*scene_depth_range(scene)), points_world=scene.points_world,
-                               given=scene.extra.get("subject"))
+    subject = estimate_subject(
+        np.stack([v.cam_from_world for v in scene.views]),
+        ref.K,
+        ref.width,
+        ref.height,
+        focus_depth(*scene_depth_range(scene)),
+        points_world=scene.points_world,
+        given=scene.extra.get("subject"),
+    )
     view = scene.views[4]
     framing = frame_subject(subject, view.camera.K, view.camera.width, view.camera.height, view.cam_from_world[None])
     e = doc["images"][0]

@@ -1,4 +1,5 @@
 """API tests with Flask's test client: every route and every error of issue 8 (real SQLite, real files)."""
+
 from __future__ import annotations
 
 import io
@@ -43,8 +44,13 @@ def cell_pose(session, index=0):
 
 
 def meta_for(session, index=0, **extra):
-    meta = {"world_from_cam": cell_pose(session, index), "projection": PROJ, "width": 64, "height": 48,
-            "timestamp": 1.5}
+    meta = {
+        "world_from_cam": cell_pose(session, index),
+        "projection": PROJ,
+        "width": 64,
+        "height": 48,
+        "timestamp": 1.5,
+    }
     meta.update(extra)
     return meta
 
@@ -52,8 +58,7 @@ def meta_for(session, index=0, **extra):
 def upload(client, session, image=None, meta=None, route="views"):
     image = image if image is not None else jpeg_bytes(noise_image())
     meta = meta if meta is not None else meta_for(session)
-    return client.post(f"/api/v1/sessions/{session['id']}/{route}", headers=auth(session),
-                       data=multipart(image, meta))
+    return client.post(f"/api/v1/sessions/{session['id']}/{route}", headers=auth(session), data=multipart(image, meta))
 
 
 def assert_error(response, status, code=None, mentions=None):
@@ -93,11 +98,16 @@ def test_create_session_from_a_start_pose_anchors_the_plan(client):
     assert np.allclose(centers.mean(axis=0), start[:3, 3], atol=1e-6)
 
 
-@pytest.mark.parametrize("body, field", [
-    ({"subject_distance_m": -1}, "subject_distance_m"), ({"side_m": "wide"}, "side_m"),
-    ({"n_views": 1000}, "n_views"), ({"width_px": 3.5}, "width_px"),
-    ({"start_world_from_cam": [1, 2, 3]}, "start_world_from_cam"),
-])
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({"subject_distance_m": -1}, "subject_distance_m"),
+        ({"side_m": "wide"}, "side_m"),
+        ({"n_views": 1000}, "n_views"),
+        ({"width_px": 3.5}, "width_px"),
+        ({"start_world_from_cam": [1, 2, 3]}, "start_world_from_cam"),
+    ],
+)
 def test_create_session_rejects_bad_options(client, body, field):
     assert_error(client.post("/api/v1/sessions", json=body), 400, mentions=field)
 
@@ -115,9 +125,18 @@ def test_routes_need_the_bearer_token(client):
     r = client.get(f"/api/v1/sessions/{sid}", headers={"Authorization": "Basic abc"})
     assert_error(r, 401)
     assert r.headers["WWW-Authenticate"].startswith("Bearer")
-    for method, path in [("get", "/pair.svg"), ("get", "/pair.png"), ("post", "/views"), ("post", "/final"),
-                         ("post", "/recommendation"), ("get", "/recommendation"), ("post", "/guidance"),
-                         ("post", "/plan"), ("delete", ""), ("get", "/recommendation/best.png")]:
+    for method, path in [
+        ("get", "/pair.svg"),
+        ("get", "/pair.png"),
+        ("post", "/views"),
+        ("post", "/final"),
+        ("post", "/recommendation"),
+        ("get", "/recommendation"),
+        ("post", "/guidance"),
+        ("post", "/plan"),
+        ("delete", ""),
+        ("get", "/recommendation/best.png"),
+    ]:
         assert_error(getattr(client, method)(f"/api/v1/sessions/{sid}{path}"), 401)
 
 
@@ -149,14 +168,18 @@ def test_plan_can_be_reanchored_at_the_phone_pose(client):
     s = new_session(client)
     start = np.eye(4)
     start[:3, 3] = [0.0, 1.5, 0.0]
-    r = client.post(f"/api/v1/sessions/{s['id']}/plan", headers=auth(s),
-                    json={"world_from_cam": start.T.ravel().tolist(), "n_views": 6})
+    r = client.post(
+        f"/api/v1/sessions/{s['id']}/plan",
+        headers=auth(s),
+        json={"world_from_cam": start.T.ravel().tolist(), "n_views": 6},
+    )
     assert r.status_code == 200
     assert len(r.json["plan"]["cells"]) >= 6 and r.json["coverage"]["next"] == 0
     state = client.get(f"/api/v1/sessions/{s['id']}", headers=auth(s)).json
     assert state["plan"] == r.json["plan"]
-    assert_error(client.post(f"/api/v1/sessions/{s['id']}/plan", headers=auth(s), json={}), 400,
-                 mentions="world_from_cam")
+    assert_error(
+        client.post(f"/api/v1/sessions/{s['id']}/plan", headers=auth(s), json={}), 400, mentions="world_from_cam"
+    )
 
 
 def test_delete_session_removes_it(client, app):
@@ -228,20 +251,26 @@ def _scaled(pose16, factor):
     return M.T.ravel().tolist()
 
 
-@pytest.mark.parametrize("change, field", [
-    ({"world_from_cam": [1.0] * 15}, "world_from_cam"),
-    ({"world_from_cam": [float("nan")] + [0.0] * 15}, "world_from_cam"),
-    ({"world_from_cam": "identity"}, "world_from_cam"),
-    ("scale", "world_from_cam"),
-    ("transposed", "world_from_cam"),
-    ({"width": 0}, "width"), ({"height": -4}, "height"), ({"width": 64.5}, "width"), ({"width": True}, "width"),
-    ({"projection": None}, "projection"),
-    ({"projection": [0.0] * 16}, "projection"),
-    ({"K": [[1, 0], [0, 1]], "projection": None}, "K"),
-    ({"K": [[-5, 0, 1], [0, 5, 1], [0, 0, 1]], "projection": None}, "K"),
-    ({"timestamp": "yesterday"}, "timestamp"),
-    ({"idempotency_key": "k" * 500}, "idempotency_key"),
-])
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"world_from_cam": [1.0] * 15}, "world_from_cam"),
+        ({"world_from_cam": [float("nan")] + [0.0] * 15}, "world_from_cam"),
+        ({"world_from_cam": "identity"}, "world_from_cam"),
+        ("scale", "world_from_cam"),
+        ("transposed", "world_from_cam"),
+        ({"width": 0}, "width"),
+        ({"height": -4}, "height"),
+        ({"width": 64.5}, "width"),
+        ({"width": True}, "width"),
+        ({"projection": None}, "projection"),
+        ({"projection": [0.0] * 16}, "projection"),
+        ({"K": [[1, 0], [0, 1]], "projection": None}, "K"),
+        ({"K": [[-5, 0, 1], [0, 5, 1], [0, 0, 1]], "projection": None}, "K"),
+        ({"timestamp": "yesterday"}, "timestamp"),
+        ({"idempotency_key": "k" * 500}, "idempotency_key"),
+    ],
+)
 def test_bad_metadata_is_a_400_naming_the_field(client, change, field):
     s = new_session(client)
     meta = meta_for(s)
@@ -269,14 +298,30 @@ def test_bad_multipart_and_meta(client):
     s = new_session(client)
     url = f"/api/v1/sessions/{s['id']}/views"
     assert_error(client.post(url, headers=auth(s), json={"image": "x"}), 415)
-    assert_error(client.post(url, headers=auth(s), data={"meta": json.dumps(meta_for(s))},
-                             content_type="multipart/form-data"), 400, mentions="image")
-    assert_error(client.post(url, headers=auth(s), data={"image": (io.BytesIO(jpeg_bytes(noise_image())), "a.jpg")}),
-                 400, mentions="meta")
-    assert_error(client.post(url, headers=auth(s), data={"image": (io.BytesIO(jpeg_bytes(noise_image())), "a.jpg"),
-                                                          "meta": "{not json"}), 400, mentions="meta")
-    assert_error(client.post(url, headers=auth(s), data={"image": (io.BytesIO(jpeg_bytes(noise_image())), "a.jpg"),
-                                                          "meta": "[1, 2]"}), 400, mentions="meta")
+    assert_error(
+        client.post(url, headers=auth(s), data={"meta": json.dumps(meta_for(s))}, content_type="multipart/form-data"),
+        400,
+        mentions="image",
+    )
+    assert_error(
+        client.post(url, headers=auth(s), data={"image": (io.BytesIO(jpeg_bytes(noise_image())), "a.jpg")}),
+        400,
+        mentions="meta",
+    )
+    assert_error(
+        client.post(
+            url, headers=auth(s), data={"image": (io.BytesIO(jpeg_bytes(noise_image())), "a.jpg"), "meta": "{not json"}
+        ),
+        400,
+        mentions="meta",
+    )
+    assert_error(
+        client.post(
+            url, headers=auth(s), data={"image": (io.BytesIO(jpeg_bytes(noise_image())), "a.jpg"), "meta": "[1, 2]"}
+        ),
+        400,
+        mentions="meta",
+    )
 
 
 def test_images_are_validated_by_decoding(client):
@@ -297,8 +342,11 @@ def test_limits(tmp_path):
         big = png_bytes(noise_image(90, 90))  # noise does not compress: > 20 kB
         assert len(big) > 20_000
         assert_error(upload(client, s, image=big), 413, "too_large")
-        huge = client.post(f"/api/v1/sessions/{s['id']}/views", headers=auth(s),
-                           data={"image": (io.BytesIO(b"0" * 2_000_000), "a.jpg"), "meta": "{}"})
+        huge = client.post(
+            f"/api/v1/sessions/{s['id']}/views",
+            headers=auth(s),
+            data={"image": (io.BytesIO(b"0" * 2_000_000), "a.jpg"), "meta": "{}"},
+        )
         assert_error(huge, 413)
         many_pixels = jpeg_bytes(np.zeros((120, 120, 3), np.uint8))
         assert_error(upload(client, s, image=many_pixels), 400, mentions="pixels")
@@ -375,8 +423,9 @@ def test_guidance_when_the_plan_is_done(client):
     s = new_session(client, n_views=4)
     for i in range(len(s["plan"]["cells"])):
         assert upload(client, s, meta=meta_for(s, i)).status_code == 201
-    out = client.post(f"/api/v1/sessions/{s['id']}/guidance", headers=auth(s),
-                      json={"world_from_cam": cell_pose(s, 0)}).json
+    out = client.post(
+        f"/api/v1/sessions/{s['id']}/guidance", headers=auth(s), json={"world_from_cam": cell_pose(s, 0)}
+    ).json
     assert out["done"] is True and out["target"] is None and out["coverage"]["next"] is None
 
 
@@ -384,11 +433,17 @@ def test_guidance_errors(client):
     s = new_session(client)
     url = f"/api/v1/sessions/{s['id']}/guidance"
     assert_error(client.post(url, headers=auth(s), json={}), 400, mentions="world_from_cam")
-    assert_error(client.post(url, headers=auth(s), json={"world_from_cam": cell_pose(s), "mode": "sideways"}), 400,
-                 mentions="mode")
+    assert_error(
+        client.post(url, headers=auth(s), json={"world_from_cam": cell_pose(s), "mode": "sideways"}),
+        400,
+        mentions="mode",
+    )
     assert_error(client.post(url, headers=auth(s), json={"world_from_cam": [0] * 16}), 400, mentions="world_from_cam")
-    assert_error(client.post(url, headers=auth(s), json={"world_from_cam": cell_pose(s), "mode": "final"}), 409,
-                 "no_recommendation")
+    assert_error(
+        client.post(url, headers=auth(s), json={"world_from_cam": cell_pose(s), "mode": "final"}),
+        409,
+        "no_recommendation",
+    )
     assert_error(client.post(url, headers=auth(s), data="nope", content_type="application/json"), 400)
 
 
@@ -397,18 +452,30 @@ def test_guidance_is_rate_limited_per_session(tmp_path):
     try:
         client = app.test_client()
         a, b = new_session(client), new_session(client)
-        codes = [client.post(f"/api/v1/sessions/{a['id']}/guidance", headers=auth(a),
-                             json={"world_from_cam": cell_pose(a)}).status_code for _ in range(12)]
+        codes = [
+            client.post(
+                f"/api/v1/sessions/{a['id']}/guidance", headers=auth(a), json={"world_from_cam": cell_pose(a)}
+            ).status_code
+            for _ in range(12)
+        ]
         assert codes[:5] == [200] * 5 and 429 in codes
         r = client.post(f"/api/v1/sessions/{a['id']}/guidance", headers=auth(a), json={"world_from_cam": cell_pose(a)})
         assert_error(r, 429, "rate_limited")
         assert int(r.headers["Retry-After"]) >= 1
         # another session has its own budget
-        assert client.post(f"/api/v1/sessions/{b['id']}/guidance", headers=auth(b),
-                           json={"world_from_cam": cell_pose(b)}).status_code == 200
+        assert (
+            client.post(
+                f"/api/v1/sessions/{b['id']}/guidance", headers=auth(b), json={"world_from_cam": cell_pose(b)}
+            ).status_code
+            == 200
+        )
         time.sleep(0.3)  # 20 Hz refills 6 requests in 0.3 s
-        assert client.post(f"/api/v1/sessions/{a['id']}/guidance", headers=auth(a),
-                           json={"world_from_cam": cell_pose(a)}).status_code == 200
+        assert (
+            client.post(
+                f"/api/v1/sessions/{a['id']}/guidance", headers=auth(a), json={"world_from_cam": cell_pose(a)}
+            ).status_code
+            == 200
+        )
     finally:
         app.extensions["vantage"].close()
 
@@ -438,8 +505,10 @@ def test_cors_is_off(client):
     headers = {**auth(s), "Origin": "https://evil.example"}
     r = client.get(f"/api/v1/sessions/{s['id']}", headers=headers)
     assert r.status_code == 200 and "Access-Control-Allow-Origin" not in r.headers
-    pre = client.options(f"/api/v1/sessions/{s['id']}/views", headers={
-        "Origin": "https://evil.example", "Access-Control-Request-Method": "POST"})
+    pre = client.options(
+        f"/api/v1/sessions/{s['id']}/views",
+        headers={"Origin": "https://evil.example", "Access-Control-Request-Method": "POST"},
+    )
     assert "Access-Control-Allow-Origin" not in pre.headers
     assert r.headers["X-Content-Type-Options"] == "nosniff" and r.headers["Cache-Control"] == "private, no-store"
 

@@ -1,5 +1,6 @@
 """AR sessions and relocalization through the API (Flask test client, real SQLite, the real localizer process):
 a second AR session's poses are refused until it is registered, then converted into the first session's frame."""
+
 from __future__ import annotations
 
 import math
@@ -80,15 +81,17 @@ def test_a_new_ar_session_is_relocalized_and_its_poses_converted(client):
     assert g.status_code == 409 and g.json["error"]["code"] == "ar_session_unregistered"
     v = client.post(f"{base}/views", headers=auth, data=multipart(_photo(cells[4]), _meta(here, "second")))
     assert v.status_code == 409 and v.json["error"]["code"] == "ar_session_unregistered"
-    assert client.get(base, headers=auth).json["view_count"] == len(cells), \
+    assert client.get(base, headers=auth).json["view_count"] == len(cells), (
         "nothing stored from the unregistered session"
+    )
     # relocalization photos from two spots near the grid's middle, in the new session's world
     spots = [_pose(0.1, 0.0, 0.2, -6.0), _pose(-0.15, 0.05, 0.15, 4.0)]
     result = None
     for scene16 in spots:
         ar16 = _ar_from_scene(truth, scene16)
-        result = client.post(f"{base}/ar-sessions/second/photos", headers=auth,
-                             data=multipart(_photo(scene16), _meta(ar16, "second")))
+        result = client.post(
+            f"{base}/ar-sessions/second/photos", headers=auth, data=multipart(_photo(scene16), _meta(ar16, "second"))
+        )
         assert result.status_code == 200, result.json
         assert result.json["photo"]["success"], result.json
     assert result.json["registered"] and result.json["method"] == "relocalized", result.json
@@ -97,15 +100,20 @@ def test_a_new_ar_session_is_relocalized_and_its_poses_converted(client):
     assert 0 <= result.json["registration_error_m"] <= 0.015  # (two photos further apart would have asked for a third)
     assert math.degrees(math.acos(min(1, (np.trace(est[:3, :3].T @ truth[:3, :3]) - 1) / 2))) < 1.0
     # from now on the new session's poses are converted into the scene frame
-    v = client.post(f"{base}/views", headers=auth,
-                    data=multipart(_photo(cells[0]), _meta(_ar_from_scene(truth, cells[0]), "second")))
+    v = client.post(
+        f"{base}/views",
+        headers=auth,
+        data=multipart(_photo(cells[0]), _meta(_ar_from_scene(truth, cells[0]), "second")),
+    )
     assert v.status_code == 201, v.json
     stored = matrix_from_column_major(v.json["view"]["world_from_cam"])
     assert np.linalg.norm(stored[:3, 3] - matrix_from_column_major(cells[0])[:3, 3]) < 0.03
     assert v.json["view"]["ar_session"] == "second"
-    g = client.post(f"{base}/guidance",
-                    json={"world_from_cam": _ar_from_scene(truth, cells[0]), "ar_session": "second"},
-                    headers=auth)
+    g = client.post(
+        f"{base}/guidance",
+        json={"world_from_cam": _ar_from_scene(truth, cells[0]), "ar_session": "second"},
+        headers=auth,
+    )
     assert g.status_code == 200 and g.json["position_error_m"] < 1.0
     # an unlabelled pose could be from either world now
     g = client.post(f"{base}/guidance", json={"world_from_cam": cells[0]}, headers=auth)
@@ -120,8 +128,9 @@ def test_before_three_views_the_plan_is_reanchored_explicitly(client):
     r = client.post(f"{base}/ar-sessions", json={"ar_session": "b"}, headers=auth)
     assert not r.json["registered"] and not r.json["relocalize"]["possible"]
     assert r.json["relocalize"]["first_view"]["world_from_cam"] == cell
-    p = client.post(f"{base}/ar-sessions/b/photos", headers=auth,
-                    data=multipart(_photo(cell), _meta(_pose(0, 0, 0), "b")))
+    p = client.post(
+        f"{base}/ar-sessions/b/photos", headers=auth, data=multipart(_photo(cell), _meta(_pose(0, 0, 0), "b"))
+    )
     assert p.status_code == 409 and p.json["error"]["code"] == "relocalization_unavailable"
     # standing where the first photo was taken: that pose is the first photo's pose
     here = _pose(0.4, 0.0, 0.1, 20.0)
@@ -154,8 +163,9 @@ def test_a_relocalized_session_captures_closer_to_its_cell(client):
     s, auth, base = _session(client)
     client.post(f"{base}/ar-sessions", json={"ar_session": "a"}, headers=auth)
     cell0 = s["plan"]["cells"][0]["ar_world_from_cam"]
-    assert client.post(f"{base}/views", headers=auth,
-                       data=multipart(_photo(cell0), _meta(cell0, "a"))).status_code == 201
+    assert (
+        client.post(f"{base}/views", headers=auth, data=multipart(_photo(cell0), _meta(cell0, "a"))).status_code == 201
+    )
     client.post(f"{base}/ar-sessions", json={"ar_session": "b"}, headers=auth)
     here = _pose(0.4, 0.0, 0.1, 20.0)
     r = client.post(f"{base}/ar-sessions/b/reanchor", json={"how": "first_photo", "world_from_cam": here}, headers=auth)
@@ -170,8 +180,11 @@ def test_a_relocalized_session_captures_closer_to_its_cell(client):
         answers = []
         t_end = time.time() + seconds
         while time.time() < t_end:
-            g = client.post(f"{base}/guidance", json={"world_from_cam": column_major_from_matrix(pose),
-                                                      "ar_session": ar_session}, headers=auth)
+            g = client.post(
+                f"{base}/guidance",
+                json={"world_from_cam": column_major_from_matrix(pose), "ar_session": ar_session},
+                headers=auth,
+            )
             assert g.status_code == 200, g.json
             answers.append(g.json)
             time.sleep(0.05)
@@ -192,8 +205,12 @@ def test_the_capture_margin_grows_with_the_registrations_expected_error():
 
     shifted = np.eye(4)
     shifted[:3, 3] = [0.5, 0.0, 0.2]
-    live = LiveSession("s", "t", ar_frames={"first": np.eye(4), "tight": shifted, "loose": shifted, "by_eye": shifted},
-                       ar_frame_errors={"tight": 0.002, "loose": 0.018})
+    live = LiveSession(
+        "s",
+        "t",
+        ar_frames={"first": np.eye(4), "tight": shifted, "loose": shifted, "by_eye": shifted},
+        ar_frame_errors={"tight": 0.002, "loose": 0.018},
+    )
     assert registration_allowance(live, None) == 0.0 and registration_allowance(live, "first") == 0.0
     assert registration_allowance(live, "tight") == REGISTRATION_ALLOWANCE_M
     assert registration_allowance(live, "by_eye") == REGISTRATION_ALLOWANCE_M

@@ -1,6 +1,7 @@
 """Issue 13 on the server: a result with ``"decision": "keep_photo"`` guides the phone back to the kept photo's pose
 (``target``), not to ``best``; older results without a target still guide to ``best``; the session summary carries
 the decision, the kept photo and the target; a malformed target gives a clear JSON error, never a 500."""
+
 from __future__ import annotations
 
 import json
@@ -59,8 +60,11 @@ def finish_job(app, s, result: dict | str) -> str:
     job_id = new_id()
     now = time.time()
     with v.db.transaction() as conn:
-        conn.execute("INSERT INTO jobs (id, session_id, kind, state, stage, fraction, created, started, finished)"
-                     " VALUES (?, ?, 'recommendation', 'done', 'done', 1.0, ?, ?, ?)", (job_id, s["id"], now, now, now))
+        conn.execute(
+            "INSERT INTO jobs (id, session_id, kind, state, stage, fraction, created, started, finished)"
+            " VALUES (?, ?, 'recommendation', 'done', 'done', 1.0, ?, ?, ?)",
+            (job_id, s["id"], now, now, now),
+        )
     out = v.storage.job_dir(s["id"], job_id) / "result"
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").write_text(result if isinstance(result, str) else json.dumps(result))
@@ -84,27 +88,43 @@ def pose_entry(ar, name=None, index=None, **extra) -> dict:
 
 
 def best_entry(ar) -> dict:
-    return {"overall": 0.51, "rating": 6, "coverage": 1.0, "attributes": {"rule_of_thirds": 0.2},
-            "cam_from_world": POSE, "K": K, "width": 160, "height": 120, "ar_world_from_cam": ar,
-            "viewpoint": {"mean": 0.61, "spread": 0.004}, "gain": {"mean": 0.004, "sigma": 0.006},
-            "subject": {"inside": 1.0, "center": [0.4, 0.5], "size": 0.2, "cuts": False, "placement": 0.8}}
+    return {
+        "overall": 0.51,
+        "rating": 6,
+        "coverage": 1.0,
+        "attributes": {"rule_of_thirds": 0.2},
+        "cam_from_world": POSE,
+        "K": K,
+        "width": 160,
+        "height": 120,
+        "ar_world_from_cam": ar,
+        "viewpoint": {"mean": 0.61, "spread": 0.004},
+        "gain": {"mean": 0.004, "sigma": 0.006},
+        "subject": {"inside": 1.0, "center": [0.4, 0.5], "size": 0.2, "cuts": False, "placement": 0.8},
+    }
 
 
 def keep_result(best_ar, keep_ar) -> dict:
     kept = pose_entry(keep_ar, "images/view0003.jpg", 3, viewpoint={"mean": 0.607, "spread": 0.003})
-    return {"format": "vantage.result/1", "decision": "keep_photo", "best": best_entry(best_ar),
-            "best_captured": kept, "keep": kept,
-            "target": {"kind": "photo", **{k: v for k, v in kept.items() if k not in ("index", "viewpoint")}},
-            "why": "No move beats photo 4 by more than the scorer's noise (+0.004 ± 0.006).",
-            "subject": {"center": [0.0, 0.0, 2.0], "radius": 0.3, "source": "rays", "points": 200},
-            "top": [{"overall": 0.51, "rating": 6, "coverage": 1.0}] * 3,
-            "candidates": [{"overall": 0.4, "cam_from_world": POSE, "coverage": 1.0} for _ in range(300)],
-            "best_basis": {"name": "images/view0003.jpg", "overall": 0.55, "rating": 6}}
+    return {
+        "format": "vantage.result/1",
+        "decision": "keep_photo",
+        "best": best_entry(best_ar),
+        "best_captured": kept,
+        "keep": kept,
+        "target": {"kind": "photo", **{k: v for k, v in kept.items() if k not in ("index", "viewpoint")}},
+        "why": "No move beats photo 4 by more than the scorer's noise (+0.004 ± 0.006).",
+        "subject": {"center": [0.0, 0.0, 2.0], "radius": 0.3, "source": "rays", "points": 200},
+        "top": [{"overall": 0.51, "rating": 6, "coverage": 1.0}] * 3,
+        "candidates": [{"overall": 0.4, "cam_from_world": POSE, "coverage": 1.0} for _ in range(300)],
+        "best_basis": {"name": "images/view0003.jpg", "overall": 0.55, "rating": 6},
+    }
 
 
 def guide(client, s, auth, M: np.ndarray):
-    return client.post(f"/api/v1/sessions/{s['id']}/guidance", headers=auth,
-                       json={"world_from_cam": column_major(M), "mode": "final"})
+    return client.post(
+        f"/api/v1/sessions/{s['id']}/guidance", headers=auth, json={"world_from_cam": column_major(M), "mode": "final"}
+    )
 
 
 def hold_until_capture(client, s, auth, M: np.ndarray, seconds=5.0) -> dict:
@@ -157,9 +177,14 @@ def test_move_decision_guides_to_the_target(app, client):
     s, auth = new_session(client)
     start = cell_matrix(s, 0)
     best = shifted(start, dy=0.25)
-    doc = {"format": "vantage.result/1", "decision": "move", "best": best_entry(column_major(best)),
-           "target": {"kind": "move", **pose_entry(column_major(best))},
-           "best_captured": pose_entry(column_major(start), "images/view0000.jpg", 0), "why": "The move frames it."}
+    doc = {
+        "format": "vantage.result/1",
+        "decision": "move",
+        "best": best_entry(column_major(best)),
+        "target": {"kind": "move", **pose_entry(column_major(best))},
+        "best_captured": pose_entry(column_major(start), "images/view0000.jpg", 0),
+        "why": "The move frames it.",
+    }
     finish_job(app, s, doc)
     out = guide(client, s, auth, start).json
     assert out["target"] == "best" and out["position_error_m"] == pytest.approx(0.25, abs=0.01)
@@ -170,9 +195,16 @@ def test_old_result_without_target_still_guides_to_best(app, client):
     s, auth = new_session(client)
     start = cell_matrix(s, 0)
     best = shifted(start, dx=0.4)
-    finish_job(app, s, {"format": "vantage.result/1", "best": {"overall": 0.5, "rating": 6,
-                                                               "ar_world_from_cam": column_major(best)},
-                        "top": [], "candidates": []})
+    finish_job(
+        app,
+        s,
+        {
+            "format": "vantage.result/1",
+            "best": {"overall": 0.5, "rating": 6, "ar_world_from_cam": column_major(best)},
+            "top": [],
+            "candidates": [],
+        },
+    )
     out = guide(client, s, auth, start).json
     assert out["target"] == "best" and out["position_error_m"] == pytest.approx(0.4, abs=0.01)
     assert out["steps"][0]["action"] == "move_right"
@@ -228,8 +260,18 @@ def test_dashboard_script_knows_the_decision(client):
 # ---------------------------------------------------------------- bad results
 
 
-@pytest.mark.parametrize("bad_ar", [[1, 2, 3], [0] * 16, ["a"] * 16, "nope", {"m": 1}, [True] * 16,
-                                    [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 1e9, 0, 0, 1]])
+@pytest.mark.parametrize(
+    "bad_ar",
+    [
+        [1, 2, 3],
+        [0] * 16,
+        ["a"] * 16,
+        "nope",
+        {"m": 1},
+        [True] * 16,
+        [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 1e9, 0, 0, 1],
+    ],
+)
 def test_malformed_target_is_a_clear_json_error(app, client, bad_ar):
     s, auth = new_session(client)
     start = cell_matrix(s, 0)
@@ -252,18 +294,30 @@ def test_malformed_target_of_a_move_falls_back_to_best(app, client):
     s, auth = new_session(client)
     start = cell_matrix(s, 0)
     best = shifted(start, dx=0.2)
-    finish_job(app, s, {"format": "vantage.result/1", "decision": "move", "best": best_entry(column_major(best)),
-                        "target": {"kind": "move", "ar_world_from_cam": [1, 2]}})
+    finish_job(
+        app,
+        s,
+        {
+            "format": "vantage.result/1",
+            "decision": "move",
+            "best": best_entry(column_major(best)),
+            "target": {"kind": "move", "ar_world_from_cam": [1, 2]},
+        },
+    )
     out = guide(client, s, auth, start)
     assert out.status_code == 200 and out.json["target"] == "best"
     assert out.json["position_error_m"] == pytest.approx(0.2, abs=0.01)
 
 
-@pytest.mark.parametrize("doc", [
-    {"format": "vantage.result/1", "best": [1, 2], "target": "photo", "decision": 7, "keep": "x", "why": 3},
-    {"format": "vantage.result/1", "decision": "keep_photo", "best": {}, "target": None, "top": "none"},
-    "[1, 2, 3]", "{not json",
-])
+@pytest.mark.parametrize(
+    "doc",
+    [
+        {"format": "vantage.result/1", "best": [1, 2], "target": "photo", "decision": 7, "keep": "x", "why": 3},
+        {"format": "vantage.result/1", "decision": "keep_photo", "best": {}, "target": None, "top": "none"},
+        "[1, 2, 3]",
+        "{not json",
+    ],
+)
 def test_garbage_results_never_give_a_500(app, client, doc):
     s, auth = new_session(client)
     finish_job(app, s, doc)

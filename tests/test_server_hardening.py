@@ -1,6 +1,7 @@
 """Issue 18: the server against hostile or careless clients, each check against a real `vantage serve` on loopback
 (HTTPS and --http). Attackers bind their own loopback addresses (127.0.0.2 and up) so per-client limits can tell
 them from the phone at 127.0.0.1. Every wait is bounded."""
+
 from __future__ import annotations
 
 import http.client
@@ -31,15 +32,35 @@ REPO = Path(__file__).resolve().parents[1]
 class Serve:
     """`vantage serve` on 127.0.0.1 (port 0) in a child process; ``prefix`` wraps the command (e.g. unshare)."""
 
-    def __init__(self, data: Path, *extra: str, http_only: bool = True, env: dict | None = None,
-                 prefix: list[str] | None = None):
+    def __init__(
+        self, data: Path, *extra: str, http_only: bool = True, env: dict | None = None, prefix: list[str] | None = None
+    ):
         self.data, self.https = Path(data), not http_only
-        cmd = [sys.executable, "-m", "server", "serve", "--host", "127.0.0.1", "--port", "0", "--data", str(data),
-               "--no-session", *(["--http"] if http_only else []), *extra]
+        cmd = [
+            sys.executable,
+            "-m",
+            "server",
+            "serve",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "0",
+            "--data",
+            str(data),
+            "--no-session",
+            *(["--http"] if http_only else []),
+            *extra,
+        ]
         if prefix:  # the last item of prefix is the start of a shell script that ends by running the server
             cmd = [*prefix[:-1], prefix[-1] + " " + " ".join(shlex.quote(str(c)) for c in cmd)]
-        self.proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(
+            cmd,
+            cwd=REPO,
+            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.lines: list[str] = []
         self.port = None
         deadline = time.monotonic() + 60
@@ -61,12 +82,21 @@ class Serve:
 
     def conn(self, source: str = "127.0.0.1", timeout: float = 30) -> http.client.HTTPConnection:
         if self.https:
-            return http.client.HTTPSConnection("127.0.0.1", self.port, context=self.ctx, timeout=timeout,
-                                               source_address=(source, 0))
+            return http.client.HTTPSConnection(
+                "127.0.0.1", self.port, context=self.ctx, timeout=timeout, source_address=(source, 0)
+            )
         return http.client.HTTPConnection("127.0.0.1", self.port, timeout=timeout, source_address=(source, 0))
 
-    def call(self, method: str, path: str, body=None, token: str | None = None, source: str = "127.0.0.1",
-             headers: dict | None = None, raw: bool = False):
+    def call(
+        self,
+        method: str,
+        path: str,
+        body=None,
+        token: str | None = None,
+        source: str = "127.0.0.1",
+        headers: dict | None = None,
+        raw: bool = False,
+    ):
         """(status, headers, JSON body or bytes)."""
         c = self.conn(source)
         h = dict(headers or {})
@@ -90,11 +120,22 @@ class Serve:
 
     def upload(self, s: dict, image: bytes, meta: dict, route: str = "views"):
         boundary = uuid.uuid4().hex
-        body = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"meta\"\r\n\r\n{json.dumps(meta)}\r\n"
-                f"--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"v.jpg\"\r\n"
-                f"Content-Type: image/jpeg\r\n\r\n").encode() + image + f"\r\n--{boundary}--\r\n".encode()
-        return self.call("POST", f"/api/v1/sessions/{s['id']}/{route}", body, s["token"],
-                         headers={"Content-Type": f"multipart/form-data; boundary={boundary}"})
+        body = (
+            (
+                f'--{boundary}\r\nContent-Disposition: form-data; name="meta"\r\n\r\n{json.dumps(meta)}\r\n'
+                f'--{boundary}\r\nContent-Disposition: form-data; name="image"; filename="v.jpg"\r\n'
+                f"Content-Type: image/jpeg\r\n\r\n"
+            ).encode()
+            + image
+            + f"\r\n--{boundary}--\r\n".encode()
+        )
+        return self.call(
+            "POST",
+            f"/api/v1/sessions/{s['id']}/{route}",
+            body,
+            s["token"],
+            headers={"Content-Type": f"multipart/form-data; boundary={boundary}"},
+        )
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -152,28 +193,42 @@ def test_database_locked_past_busy_timeout_does_not_stop_the_pool(tmp_path):
                 assert served.upload(s, image, meta)[0] == 201
             sessions.append(s)
         a, b = sessions
-        status, _, started = served.call("POST", f"/api/v1/sessions/{a['id']}/recommendation",
-                                         {"no_synthesis": True}, a["token"])
+        status, _, started = served.call(
+            "POST", f"/api/v1/sessions/{a['id']}/recommendation", {"no_synthesis": True}, a["token"]
+        )
         assert status == 202, started
-        locker = subprocess.Popen([sys.executable, "-c", (
-            "import sqlite3, sys, time\n"
-            "c = sqlite3.connect(sys.argv[1], timeout=30, isolation_level=None)\n"
-            "c.execute('BEGIN EXCLUSIVE'); print('locked', flush=True); time.sleep(4); c.execute('COMMIT')\n"),
-            str(tmp_path / "data" / "vantage.sqlite3")], stdout=subprocess.PIPE, text=True)
+        locker = subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                (
+                    "import sqlite3, sys, time\n"
+                    "c = sqlite3.connect(sys.argv[1], timeout=30, isolation_level=None)\n"
+                    "c.execute('BEGIN EXCLUSIVE'); print('locked', flush=True); time.sleep(4); c.execute('COMMIT')\n"
+                ),
+                str(tmp_path / "data" / "vantage.sqlite3"),
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         assert locker.stdout.readline().strip() == "locked"
         locker.wait(30)
-        first = wait_for(lambda: (j := _job(served, a, started["job_id"]))["state"] not in ("queued", "running")
-                         and j, 180)
+        first = wait_for(
+            lambda: (j := _job(served, a, started["job_id"]))["state"] not in ("queued", "running") and j, 180
+        )
         assert first["state"] in ("done", "failed"), first
-        status, _, second = served.call("POST", f"/api/v1/sessions/{b['id']}/recommendation",
-                                        {"no_synthesis": True}, b["token"])
+        status, _, second = served.call(
+            "POST", f"/api/v1/sessions/{b['id']}/recommendation", {"no_synthesis": True}, b["token"]
+        )
         assert status == 202, second
-        done = wait_for(lambda: (j := _job(served, b, second["job_id"]))["state"] not in ("queued", "running")
-                        and j, 180)
+        done = wait_for(
+            lambda: (j := _job(served, b, second["job_id"]))["state"] not in ("queued", "running") and j, 180
+        )
         assert done["state"] == "done", done
         _, _, result = served.call("GET", f"/api/v1/sessions/{b['id']}/recommendation", token=b["token"], raw=True)
-        _, _, report = served.call("GET", f"/api/v1/sessions/{b['id']}/recommendation/report.html",
-                                   token=b["token"], raw=True)
+        _, _, report = served.call(
+            "GET", f"/api/v1/sessions/{b['id']}/recommendation/report.html", token=b["token"], raw=True
+        )
         for text in (result, report):
             assert str(tmp_path).encode() not in text and b"/sessions/" not in text
         log = "".join(served.lines)
@@ -190,21 +245,28 @@ def test_supervisor_fails_orphans_replaces_dead_runners_and_cancel_always_ends(t
     from server.app.jobs import ORPHAN_REASON
     from server.app.simphone import multipart
 
-    app = create_app({"DATA_DIR": tmp_path / "data", "WATCHDOG_S": 0.2,
-                      "RECOMMEND_FUNCTION": "vantage_no_pipeline:run"})  # jobs fail at once: no pipeline here
+    app = create_app(
+        {"DATA_DIR": tmp_path / "data", "WATCHDOG_S": 0.2, "RECOMMEND_FUNCTION": "vantage_no_pipeline:run"}
+    )  # jobs fail at once: no pipeline here
     client = app.test_client()
     s = client.post("/api/v1/sessions", json={}).get_json()
     auth = {"Authorization": f"Bearer {s['token']}"}
-    assert client.post(f"/api/v1/sessions/{s['id']}/views", headers=auth,
-                       data=multipart(jpeg_bytes(noise_image()), unposed_meta())).status_code == 201
+    assert (
+        client.post(
+            f"/api/v1/sessions/{s['id']}/views", headers=auth, data=multipart(jpeg_bytes(noise_image()), unposed_meta())
+        ).status_code
+        == 201
+    )
     v = app.extensions["vantage"]
 
     def fake_job(cancel_requested=0):
         job_id = uuid.uuid4().hex
         with v.db.transaction() as conn:
-            conn.execute("INSERT INTO jobs (id, session_id, kind, state, created, started, cancel_requested)"
-                         " VALUES (?, ?, 'recommendation', 'running', ?, ?, ?)",
-                         (job_id, s["id"], time.time(), time.time(), cancel_requested))
+            conn.execute(
+                "INSERT INTO jobs (id, session_id, kind, state, created, started, cancel_requested)"
+                " VALUES (?, ?, 'recommendation', 'running', ?, ?, ?)",
+                (job_id, s["id"], time.time(), time.time(), cancel_requested),
+            )
         return job_id
 
     def state(job_id):
@@ -245,8 +307,10 @@ def test_supervisor_fails_orphans_replaces_dead_runners_and_cancel_always_ends(t
 def test_job_errors_name_the_view_not_a_server_path():
     from server.app.jobs import client_message
 
-    message = ("/srv/vantage/sessions/ab/jobs/cd/input/scene.json: image 'images/view0004.jpg' is 120x160 but the "
-               "scene says 160x120; see /srv/vantage/sessions/ab/jobs/cd/result/log.txt")
+    message = (
+        "/srv/vantage/sessions/ab/jobs/cd/input/scene.json: image 'images/view0004.jpg' is 120x160 but the "
+        "scene says 160x120; see /srv/vantage/sessions/ab/jobs/cd/result/log.txt"
+    )
     out = client_message(message, {"view0004": "f" * 32}, "/srv/vantage")
     assert f"view {'f' * 32}" in out and "/srv" not in out and "images/" not in out
     assert "is 120x160 but the scene says 160x120" in out
@@ -271,8 +335,9 @@ def test_queued_job_bound_503_and_cancel_of_queued_jobs(tmp_path):
             r = served.call("POST", f"/api/v1/sessions/{s['id']}/jobs/{doc['job_id']}/cancel", {}, s["token"])
             assert r[0] in (202, 409)
         for s, _, _, doc in jobs[:3]:
-            assert wait_for(lambda s=s, doc=doc: _job(served, s, doc["job_id"])["state"]
-                            in ("cancelled", "done", "failed"), 60)
+            assert wait_for(
+                lambda s=s, doc=doc: _job(served, s, doc["job_id"])["state"] in ("cancelled", "done", "failed"), 60
+            )
     finally:
         served.stop()
 
@@ -289,7 +354,8 @@ def _spooled_bytes(pid: int) -> int:
         except OSError:
             continue
         if (st.st_mode & 0o170000) == 0o100000 and not os.readlink(f"/proc/{pid}/fd/{fd}").endswith(
-                ("sqlite3", "sqlite3-wal", "sqlite3-shm")):
+            ("sqlite3", "sqlite3-wal", "sqlite3-shm")
+        ):
             total += st.st_size
     return total
 
@@ -299,9 +365,12 @@ def _chunked_flood(served: Serve, path: str, token: str | None, total: int, peak
     sock = socket.create_connection(("127.0.0.1", served.port), timeout=30, source_address=("127.0.0.2", 0))
     if served.ctx:
         sock = served.ctx.wrap_socket(sock, server_hostname="127.0.0.1")
-    head = (f"POST {path} HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n"
-            f"Content-Type: {'application/json' if token is None else 'multipart/form-data; boundary=b'}\r\n"
-            + (f"Authorization: Bearer {token}\r\n" if token else "") + "\r\n").encode()
+    head = (
+        f"POST {path} HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n"
+        f"Content-Type: {'application/json' if token is None else 'multipart/form-data; boundary=b'}\r\n"
+        + (f"Authorization: Bearer {token}\r\n" if token else "")
+        + "\r\n"
+    ).encode()
     sock.sendall(head)
     chunk = b"%x\r\n" % 65536 + b"0" * 65536 + b"\r\n"
     sent = 0
@@ -382,13 +451,19 @@ def test_idle_and_slow_connections_do_not_lock_out_the_phone(tmp_path, scheme):
 
 
 def test_session_rate_limit_per_client_and_no_cross_site_posts(served):
-    for content_type, body in (("text/plain", b"{}"), ("application/x-www-form-urlencoded", b"a=1"),
-                               ("multipart/form-data; boundary=x", b"--x--\r\n")):
-        status, _, doc = served.call("POST", "/api/v1/sessions", body, headers={"Content-Type": content_type},
-                                     source="127.0.0.3")
+    for content_type, body in (
+        ("text/plain", b"{}"),
+        ("application/x-www-form-urlencoded", b"a=1"),
+        ("multipart/form-data; boundary=x", b"--x--\r\n"),
+    ):
+        status, _, doc = served.call(
+            "POST", "/api/v1/sessions", body, headers={"Content-Type": content_type}, source="127.0.0.3"
+        )
         assert status == 415 and doc["error"]["code"] == "unsupported_media_type"
-    statuses = [served.call("POST", "/api/v1/sessions", {}, source="127.0.0.4",
-                            headers={"X-Forwarded-For": f"10.0.0.{i}"})[0] for i in range(31)]
+    statuses = [
+        served.call("POST", "/api/v1/sessions", {}, source="127.0.0.4", headers={"X-Forwarded-For": f"10.0.0.{i}"})[0]
+        for i in range(31)
+    ]
     assert statuses[:30] == [201] * 30 and statuses[30] == 429, statuses
     status, headers, doc = served.call("POST", "/api/v1/sessions", {}, source="127.0.0.4")
     assert status == 429 and int(headers["Retry-After"]) >= 1 and doc["error"]["code"] == "rate_limited"
@@ -409,11 +484,19 @@ def test_quota_reached_507_and_nothing_stored_is_lost(tmp_path):
         assert status == 507 and doc["error"]["code"] == "insufficient_storage", (status, doc)
         assert 3 <= len(stored) < 40
         for view_id, image in stored:
-            st, _, data = served.call("GET", f"/api/v1/sessions/{s['id']}/views/{view_id}/image", token=s["token"],
-                                      raw=True)
+            st, _, data = served.call(
+                "GET", f"/api/v1/sessions/{s['id']}/views/{view_id}/image", token=s["token"], raw=True
+            )
             assert st == 200 and data == image
-        assert served.call("POST", f"/api/v1/sessions/{s['id']}/guidance",
-                           {"world_from_cam": np.eye(4).ravel().tolist()}, s["token"])[0] == 200
+        assert (
+            served.call(
+                "POST",
+                f"/api/v1/sessions/{s['id']}/guidance",
+                {"world_from_cam": np.eye(4).ravel().tolist()},
+                s["token"],
+            )[0]
+            == 200
+        )
     finally:
         served.stop()
 
@@ -429,8 +512,7 @@ def test_sessions_expire_after_ttl_and_their_files_go(tmp_path):
         while time.monotonic() < deadline:  # one session is used all along, the other not at all
             assert served.call("GET", f"/api/v1/sessions/{used['id']}", token=used["token"])[0] == 200
             time.sleep(0.5)
-        assert wait_for(lambda: served.call("GET", f"/api/v1/sessions/{idle['id']}", token=idle["token"])[0] == 404,
-                        6)
+        assert wait_for(lambda: served.call("GET", f"/api/v1/sessions/{idle['id']}", token=idle["token"])[0] == 404, 6)
         assert not folder.exists()
         assert served.call("GET", f"/api/v1/sessions/{used['id']}", token=used["token"])[0] == 200
     finally:
@@ -461,8 +543,9 @@ def test_exif_rotated_jpeg_stored_as_the_pipeline_reads_it(served, tmp_path):
     path.write_bytes(rotated)
     h, w = load_rgb(path).shape[:2]  # what the pipeline's decoder makes of it
     assert (doc["view"]["width"], doc["view"]["height"]) == (w, h) == (120, 160)
-    st, _, thumb = served.call("GET", f"/api/v1/sessions/{s['id']}/views/{doc['id']}/thumb.jpg", token=s["token"],
-                               raw=True)
+    st, _, thumb = served.call(
+        "GET", f"/api/v1/sessions/{s['id']}/views/{doc['id']}/thumb.jpg", token=s["token"], raw=True
+    )
     from PIL import Image
 
     assert st == 200 and Image.open(io.BytesIO(thumb)).size[0] < Image.open(io.BytesIO(thumb)).size[1]
@@ -473,18 +556,25 @@ def test_exif_rotated_jpeg_stored_as_the_pipeline_reads_it(served, tmp_path):
     assert status == 400 and doc["error"]["message"].startswith("image:") and "orientation" in doc["error"]["message"]
 
 
-@pytest.mark.parametrize("field,value,mentions", [
-    ("projection", lambda p: [1e308, *p[1:]], "fx"),
-    ("projection", lambda p: [*p[:8], 5.0, *p[9:]], "principal point"),
-    ("projection", lambda p: [*p[:5], 1e-12, *p[6:]], "fy"),
-])
+@pytest.mark.parametrize(
+    "field,value,mentions",
+    [
+        ("projection", lambda p: [1e308, *p[1:]], "fx"),
+        ("projection", lambda p: [*p[:8], 5.0, *p[9:]], "principal point"),
+        ("projection", lambda p: [*p[:5], 1e-12, *p[6:]], "fy"),
+    ],
+)
 def test_bad_intrinsics_400_naming_the_field(served, field, value, mentions):
     from guidance.frames import projection_from_K
 
     s = served.session()
     K = np.array([[150.0, 0, 80], [0, 150, 60], [0, 0, 1]])
-    meta = {"world_from_cam": s["plan"]["cells"][0]["ar_world_from_cam"], "width": 160, "height": 120,
-            "projection": value(list(projection_from_K(K, 160, 120)))}
+    meta = {
+        "world_from_cam": s["plan"]["cells"][0]["ar_world_from_cam"],
+        "width": 160,
+        "height": 120,
+        "projection": value(list(projection_from_K(K, 160, 120))),
+    }
     status, _, doc = served.upload(s, jpeg_bytes(noise_image(160, 120)), meta)
     assert status == 400 and doc["error"]["message"].startswith(f"{field}:") and mentions in doc["error"]["message"]
     bad_k = {**meta, "K": [[150, 0, 500], [0, 150, 60], [0, 0, 1]]}
@@ -500,8 +590,12 @@ def test_bad_intrinsics_400_naming_the_field(served, field, value, mentions):
 def test_deeply_nested_json_is_400_on_every_json_route(served):
     s = served.session()
     deep = ("[" * 5000 + "]" * 5000).encode()
-    routes = ["/api/v1/sessions", f"/api/v1/sessions/{s['id']}/plan", f"/api/v1/sessions/{s['id']}/guidance",
-              f"/api/v1/sessions/{s['id']}/recommendation"]
+    routes = [
+        "/api/v1/sessions",
+        f"/api/v1/sessions/{s['id']}/plan",
+        f"/api/v1/sessions/{s['id']}/guidance",
+        f"/api/v1/sessions/{s['id']}/recommendation",
+    ]
     for route in routes:
         status, _, doc = served.call("POST", route, deep, s["token"], headers={"Content-Type": "application/json"})
         assert status == 400 and doc["error"]["code"] == "invalid_json", (route, status, doc)
@@ -513,9 +607,12 @@ def test_delete_during_uploads_is_404_and_leaves_no_folder(served):
     for delay in (0.0, 0.05, 0.1, 0.2, 0.3):
         s = served.session()
         results = []
-        threads = [threading.Thread(target=lambda s=s, results=results: results.append(
-                       served.upload(s, image, unposed_meta(2400, 1800))))
-                   for _ in range(3)]
+        threads = [
+            threading.Thread(
+                target=lambda s=s, results=results: results.append(served.upload(s, image, unposed_meta(2400, 1800)))
+            )
+            for _ in range(3)
+        ]
         for t in threads:
             t.start()
         time.sleep(delay)
@@ -538,9 +635,13 @@ def test_orphan_files_removed_at_start(tmp_path):
     finally:
         served.stop()
     folder = data / "sessions" / s["id"]
-    strays = [folder / "views" / f"{uuid.uuid4().hex}.jpg", folder / "thumbs" / f"{uuid.uuid4().hex}.jpg",
-              folder / "views" / f".{doc['id']}.jpg.abc.tmp", folder / f"final-{uuid.uuid4().hex}.jpg",
-              data / "sessions" / uuid.uuid4().hex / "views" / "x.jpg"]
+    strays = [
+        folder / "views" / f"{uuid.uuid4().hex}.jpg",
+        folder / "thumbs" / f"{uuid.uuid4().hex}.jpg",
+        folder / "views" / f".{doc['id']}.jpg.abc.tmp",
+        folder / f"final-{uuid.uuid4().hex}.jpg",
+        data / "sessions" / uuid.uuid4().hex / "views" / "x.jpg",
+    ]
     for path in strays:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(b"left by a kill -9")
@@ -548,8 +649,7 @@ def test_orphan_files_removed_at_start(tmp_path):
     try:
         assert not any(p.exists() for p in strays)
         assert not strays[-1].parent.parent.exists()
-        st, _, _ = served.call("GET", f"/api/v1/sessions/{s['id']}/views/{doc['id']}/image", token=s["token"],
-                               raw=True)
+        st, _, _ = served.call("GET", f"/api/v1/sessions/{s['id']}/views/{doc['id']}/image", token=s["token"], raw=True)
         assert st == 200
     finally:
         served.stop()
@@ -558,8 +658,12 @@ def test_orphan_files_removed_at_start(tmp_path):
 def _unshare_ok() -> bool:
     if not shutil.which("unshare"):
         return False
-    return subprocess.run(["unshare", "-r", "-m", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /mnt"],
-                          capture_output=True).returncode == 0
+    return (
+        subprocess.run(
+            ["unshare", "-r", "-m", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /mnt"], capture_output=True
+        ).returncode
+        == 0
+    )
 
 
 @pytest.mark.skipif(not _unshare_ok(), reason="needs unshare -r -m to mount a small tmpfs")
@@ -567,8 +671,12 @@ def test_disk_full_is_507_and_guidance_still_answers(tmp_path):
     """The data folder on a 4 MB tmpfs (a private mount namespace): uploads until the disk is really full."""
     mount = tmp_path / "small"
     mount.mkdir()
-    served = Serve(mount / "data", "--min-free-percent", "0",
-                   prefix=["unshare", "-r", "-m", "sh", "-c", f"mount -t tmpfs -o size=4m tmpfs {mount} && exec"])
+    served = Serve(
+        mount / "data",
+        "--min-free-percent",
+        "0",
+        prefix=["unshare", "-r", "-m", "sh", "-c", f"mount -t tmpfs -o size=4m tmpfs {mount} && exec"],
+    )
     try:
         s = served.session()
         status, doc, stored = 201, None, []
@@ -582,8 +690,9 @@ def test_disk_full_is_507_and_guidance_still_answers(tmp_path):
         assert "disk is full" in doc["error"]["message"] and "/" not in doc["error"]["message"].split("disk")[0]
         pose = np.eye(4).ravel().tolist()
         for _ in range(3):  # the coach's state write fails on the full disk; the phone still gets its instruction
-            status, _, doc = served.call("POST", f"/api/v1/sessions/{s['id']}/guidance", {"world_from_cam": pose},
-                                         s["token"])
+            status, _, doc = served.call(
+                "POST", f"/api/v1/sessions/{s['id']}/guidance", {"world_from_cam": pose}, s["token"]
+            )
             assert status == 200 and "steps" in doc, doc
             time.sleep(0.6)
         st, _, state = served.call("GET", f"/api/v1/sessions/{s['id']}", token=s["token"])
@@ -600,9 +709,13 @@ def test_headers_and_permissions(served):
     status, _, doc = served.upload(s, jpeg_bytes(noise_image()), unposed_meta())
     assert status == 201
     token = s["token"]
-    for path in (f"/api/v1/sessions/{s['id']}/views/{doc['id']}/thumb.jpg",
-                 f"/api/v1/sessions/{s['id']}/views/{doc['id']}/image", f"/api/v1/sessions/{s['id']}/pair.svg",
-                 f"/api/v1/sessions/{s['id']}/pair.png", f"/api/v1/sessions/{s['id']}"):
+    for path in (
+        f"/api/v1/sessions/{s['id']}/views/{doc['id']}/thumb.jpg",
+        f"/api/v1/sessions/{s['id']}/views/{doc['id']}/image",
+        f"/api/v1/sessions/{s['id']}/pair.svg",
+        f"/api/v1/sessions/{s['id']}/pair.png",
+        f"/api/v1/sessions/{s['id']}",
+    ):
         st, headers, _ = served.call("GET", path, token=token, raw=True)
         assert st == 200 and headers["Cache-Control"] == "private, no-store" and "Expires" not in headers, path
     for path in ("/", "/client/"):

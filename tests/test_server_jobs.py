@@ -1,6 +1,7 @@
 """Recommendation jobs through the API with the real pipeline (run_recommendation in a worker process, a plug-in
 ONNX scorer, real MPIs): the scene the server writes from phone uploads, progress, results, final-mode guidance,
 409 while running, cancellation, and a job interrupted by a restart."""
+
 from __future__ import annotations
 
 import time
@@ -63,8 +64,18 @@ def done(tmp_path_factory, model):
     again = client.post(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth)
     seen = []
     job = wait_job(client, s, auth, job_id, seen=seen)
-    yield {"app": app, "client": client, "s": s, "auth": auth, "job": job, "job_id": job_id, "seen": seen,
-           "again": again, "uploads": uploads, "root": root}
+    yield {
+        "app": app,
+        "client": client,
+        "s": s,
+        "auth": auth,
+        "job": job,
+        "job_id": job_id,
+        "seen": seen,
+        "again": again,
+        "uploads": uploads,
+        "root": root,
+    }
     app.extensions["vantage"].close()
 
 
@@ -99,8 +110,12 @@ def test_results_are_served(done):
     doc = client.get(base, headers=auth).get_json()
     assert doc["format"] == "vantage.result/1" and len(doc["top"]) == 3
     assert len(doc["best"]["ar_world_from_cam"]) == 16
-    for name, mimetype in [("heatmap.png", "image/png"), ("best.png", "image/png"), ("top.png", "image/png"),
-                           ("report.html", "text/html")]:
+    for name, mimetype in [
+        ("heatmap.png", "image/png"),
+        ("best.png", "image/png"),
+        ("top.png", "image/png"),
+        ("report.html", "text/html"),
+    ]:
         r = client.get(f"{base}/{name}", headers=auth)
         assert r.status_code == 200 and r.mimetype == mimetype and len(r.data) > 100
     state = client.get(f"/api/v1/sessions/{s['id']}", headers=auth).get_json()
@@ -123,8 +138,9 @@ def test_final_mode_guides_to_the_recommended_pose(done):
     assert out["position_error_m"] == pytest.approx(np.linalg.norm(M_best[:3, 3] - M_start[:3, 3]), abs=0.02)
     t0 = time.monotonic()
     while time.monotonic() - t0 < 5:
-        out = client.post(url, headers=auth,
-                          json={"world_from_cam": best["ar_world_from_cam"], "mode": "final"}).get_json()
+        out = client.post(
+            url, headers=auth, json={"world_from_cam": best["ar_world_from_cam"], "mode": "final"}
+        ).get_json()
         if out["capture"]:
             break
         time.sleep(0.05)
@@ -158,9 +174,11 @@ def test_a_job_interrupted_by_a_restart_is_failed_and_can_run_again(tmp_path, mo
     upload_all(client, s, auth, done["uploads"][:3])
     v = app.extensions["vantage"]
     with v.db.transaction() as conn:  # as a server that died mid-job leaves it
-        conn.execute("INSERT INTO jobs (id, session_id, kind, state, stage, fraction, created, started)"
-                     " VALUES (?, ?, 'recommendation', 'running', 'mpi', 0.4, ?, ?)",
-                     ("f" * 32, s["id"], time.time(), time.time()))
+        conn.execute(
+            "INSERT INTO jobs (id, session_id, kind, state, stage, fraction, created, started)"
+            " VALUES (?, ?, 'recommendation', 'running', 'mpi', 0.4, ?, ?)",
+            ("f" * 32, s["id"], time.time(), time.time()),
+        )
     app.extensions["vantage"].close()
 
     app = make_app(data, model, RECOMMEND_FUNCTION="vantage_no_pipeline:run")
@@ -186,8 +204,10 @@ def test_unposed_views_go_to_the_pipeline_as_photos(tmp_path, model, done):
         s, auth = new_session(client)
         for image, meta in done["uploads"][:3]:
             meta = {"width": meta["width"], "height": meta["height"]}
-            assert client.post(f"/api/v1/sessions/{s['id']}/views", headers=auth,
-                               data=multipart(image, meta)).status_code == 201
+            assert (
+                client.post(f"/api/v1/sessions/{s['id']}/views", headers=auth, data=multipart(image, meta)).status_code
+                == 201
+            )
         job_id = client.post(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth).get_json()["job_id"]
         wait_job(client, s, auth, job_id, timeout=60)
         folder = app.extensions["vantage"].storage.job_dir(s["id"], job_id) / "input"
@@ -206,8 +226,11 @@ def test_an_unknown_job_option_is_a_400_naming_it(tmp_path, model, done):
         s, auth = new_session(client)
         upload_all(client, s, auth, done["uploads"][:3])
         url = f"/api/v1/sessions/{s['id']}/recommendation"
-        for body, name in [({"top_k": 3, "plnaes": 16}, "plnaes"), ({"planes": 16}, "planes"),
-                           ({"aesthetic_model": "/etc/passwd"}, "aesthetic_model")]:
+        for body, name in [
+            ({"top_k": 3, "plnaes": 16}, "plnaes"),
+            ({"planes": 16}, "planes"),
+            ({"aesthetic_model": "/etc/passwd"}, "aesthetic_model"),
+        ]:
             r = client.post(url, headers=auth, json=body)
             assert r.status_code == 400, (body, r.get_json())
             error = r.get_json()["error"]

@@ -1,6 +1,7 @@
 """A server job on unposed phone photos runs structure from motion: its progress moves in the jobs table while
 pycolmap works, and a cancel during SfM ends the job as cancelled within seconds, with no process left behind
 (the job's worker and its pycolmap child both end; nothing is SIGKILLed after the grace period)."""
+
 from __future__ import annotations
 
 import time

@@ -1,5 +1,6 @@
 """The real server: `vantage serve` as a subprocess on 127.0.0.1 over HTTPS, checked with the CA it generated;
 persistence across a restart; 8 concurrent clients x 40 uploads (over HTTPS too) lose nothing."""
+
 from __future__ import annotations
 
 import hashlib
@@ -28,9 +29,26 @@ class Served:
 
     def __init__(self, data: Path, *extra: str):
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen([sys.executable, "-m", "server", "serve", "--host", "127.0.0.1", "--port", "0",
-                                      "--data", str(data), *extra], cwd=REPO, env=env, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "server",
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                "0",
+                "--data",
+                str(data),
+                *extra,
+            ],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         self.lines: list[str] = []
         self.base = None
         deadline = time.monotonic() + 60
@@ -42,9 +60,12 @@ class Served:
             m = re.search(r"listening on (https?://127\.0\.0\.1:\d+)", line)
             if m:
                 self.base = m.group(1)
-            if self.base and ("--http" not in extra and "ca.crt" in line  # HTTPS: the CA line comes last
-                              or "--http" in extra and ("/client/?session=" in line
-                                                        or "--no-session" in extra and line.startswith("Dashboard"))):
+            if self.base and (
+                "--http" not in extra
+                and "ca.crt" in line  # HTTPS: the CA line comes last
+                or "--http" in extra
+                and ("/client/?session=" in line or "--no-session" in extra and line.startswith("Dashboard"))
+            ):
                 break
         if self.base is None:
             self.stop()
@@ -91,8 +112,7 @@ def test_https_serve_with_generated_ca_and_restart(tmp_path):
         with pytest.raises(requests.exceptions.SSLError):
             requests.get(served.base + "/api/v1/health", timeout=10, verify=True)
         assert session.get(served.base + "/ca.crt", timeout=10).content == ca.read_bytes()
-        cert = x509.load_pem_x509_certificate(
-            ssl.get_server_certificate(("127.0.0.1", int(port))).encode())
+        cert = x509.load_pem_x509_certificate(ssl.get_server_certificate(("127.0.0.1", int(port))).encode())
         names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
         assert "localhost" in names.get_values_for_type(x509.DNSName)
         assert "127.0.0.1" in [str(a) for a in names.get_values_for_type(x509.IPAddress)]
@@ -103,13 +123,27 @@ def test_https_serve_with_generated_ca_and_restart(tmp_path):
         assert s["pair_url"].startswith(served.base + "/client/?session=")  # what the phone must reach
         auth = {"Authorization": f"Bearer {s['token']}"}
         image = jpeg_bytes(noise_image(64, 48, seed=1))
-        meta = {"world_from_cam": s["plan"]["cells"][0]["ar_world_from_cam"], "width": 64, "height": 48,
-                "K": [[50, 0, 32], [0, 50, 24], [0, 0, 1]], "idempotency_key": "a"}
-        r = session.post(f"{served.base}/api/v1/sessions/{s['id']}/views", headers=auth, timeout=10,
-                         files={"image": ("a.jpg", image, "image/jpeg")}, data={"meta": json.dumps(meta)})
+        meta = {
+            "world_from_cam": s["plan"]["cells"][0]["ar_world_from_cam"],
+            "width": 64,
+            "height": 48,
+            "K": [[50, 0, 32], [0, 50, 24], [0, 0, 1]],
+            "idempotency_key": "a",
+        }
+        r = session.post(
+            f"{served.base}/api/v1/sessions/{s['id']}/views",
+            headers=auth,
+            timeout=10,
+            files={"image": ("a.jpg", image, "image/jpeg")},
+            data={"meta": json.dumps(meta)},
+        )
         assert r.status_code == 201, r.text
-        g = session.post(f"{served.base}/api/v1/sessions/{s['id']}/guidance", headers=auth, timeout=10,
-                         json={"world_from_cam": meta["world_from_cam"]})
+        g = session.post(
+            f"{served.base}/api/v1/sessions/{s['id']}/guidance",
+            headers=auth,
+            timeout=10,
+            json={"world_from_cam": meta["world_from_cam"]},
+        )
         assert g.status_code == 200 and g.json()["target"] == 1
         page = session.get(served.base + "/", timeout=10)
         assert page.status_code == 200 and "Vantage" in page.text
@@ -156,11 +190,21 @@ def test_eight_concurrent_clients_upload_forty_views_each_and_lose_nothing(tmp_p
             for i in range(40):
                 image = jpeg_bytes(noise_image(32, 24, seed=1000 * p + i))
                 key = f"phone{p}-view{i}"
-                meta = {"world_from_cam": pose, "width": 32, "height": 24, "K": [[30, 0, 16], [0, 30, 12], [0, 0, 1]],
-                        "idempotency_key": key}
+                meta = {
+                    "world_from_cam": pose,
+                    "width": 32,
+                    "height": 24,
+                    "K": [[30, 0, 16], [0, 30, 12], [0, 0, 1]],
+                    "idempotency_key": key,
+                }
                 for attempt in range(2 if i % 10 == 0 else 1):  # some retries, as a flaky phone would
-                    r = http.post(f"{base}/api/v1/sessions/{created['id']}/views", headers=auth, timeout=30,
-                                  files={"image": ("v.jpg", image, "image/jpeg")}, data={"meta": json.dumps(meta)})
+                    r = http.post(
+                        f"{base}/api/v1/sessions/{created['id']}/views",
+                        headers=auth,
+                        timeout=30,
+                        files={"image": ("v.jpg", image, "image/jpeg")},
+                        data={"meta": json.dumps(meta)},
+                    )
                     if r.status_code not in (200, 201) or r.json()["duplicate"] != (attempt == 1):
                         with lock:
                             errors.append(f"{key}: {r.status_code} {r.text[:100]}")
@@ -199,10 +243,21 @@ def test_plain_http_mode(tmp_path):
         served.stop()
 
 
-@pytest.mark.parametrize("args, message", [(["--port", "70000"], "--port"), (["--threads", "0"], "--threads"),
-                                           (["--aesthetic-model", "/nonexistent.onnx"], "does not exist")])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--port", "70000"], "--port"),
+        (["--threads", "0"], "--threads"),
+        (["--aesthetic-model", "/nonexistent.onnx"], "does not exist"),
+    ],
+)
 def test_bad_arguments_are_one_line_errors(tmp_path, args, message):
-    proc = subprocess.run([sys.executable, "-m", "server", "serve", "--http", "--data", str(tmp_path), *args],
-                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "server", "serve", "--http", "--data", str(tmp_path), *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert message in proc.stderr and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

@@ -1,5 +1,6 @@
 """The OpenAPI document is true: every /api/v1 route is in it and vice versa, and a bounded, deterministic
 schemathesis run against the app (through WSGI, no network) finds no 5xx and no undocumented response."""
+
 from __future__ import annotations
 
 import collections
@@ -18,16 +19,27 @@ from server.app.simphone import jpeg_bytes, multipart, noise_image
 EXAMPLES_PER_OPERATION = 5  # plus the coverage phase: about 500 calls in all
 
 _DATA = tempfile.TemporaryDirectory(prefix="vantage-schemathesis-")
-APP = create_app({"DATA_DIR": _DATA.name, "GUIDANCE_HZ": 1000, "GUIDANCE_BURST": 1000, "SESSIONS_PER_MINUTE": 1e6,
-                  "RECOMMEND_FUNCTION": "vantage_no_pipeline:run"})  # jobs end at once: HTTP only here
+APP = create_app(
+    {
+        "DATA_DIR": _DATA.name,
+        "GUIDANCE_HZ": 1000,
+        "GUIDANCE_BURST": 1000,
+        "SESSIONS_PER_MINUTE": 1e6,
+        "RECOMMEND_FUNCTION": "vantage_no_pipeline:run",
+    }
+)  # jobs end at once: HTTP only here
 _client = APP.test_client()
 SESSION = _client.post("/api/v1/sessions", json={"n_views": 4}).get_json()
 AUTH = {"Authorization": f"Bearer {SESSION['token']}"}
-_meta = {"world_from_cam": SESSION["plan"]["cells"][0]["ar_world_from_cam"], "width": 64, "height": 48,
-         "K": [[50, 0, 32], [0, 50, 24], [0, 0, 1]]}
-VIEW = _client.post(f"/api/v1/sessions/{SESSION['id']}/views", headers=AUTH,
-                    data=multipart(jpeg_bytes(noise_image()), _meta)).get_json()["id"]
-
+_meta = {
+    "world_from_cam": SESSION["plan"]["cells"][0]["ar_world_from_cam"],
+    "width": 64,
+    "height": 48,
+    "K": [[50, 0, 32], [0, 50, 24], [0, 0, 1]],
+}
+VIEW = _client.post(
+    f"/api/v1/sessions/{SESSION['id']}/views", headers=AUTH, data=multipart(jpeg_bytes(noise_image()), _meta)
+).get_json()["id"]
 
 
 @schemathesis.serializer("video/mp4", "video/quicktime", "video/webm")
@@ -46,7 +58,7 @@ def flask_routes() -> set[tuple[str, str]]:
     for rule in APP.url_map.iter_rules():
         if not rule.rule.startswith("/api/v1/"):
             continue
-        path = re.sub(r"<(?:[^:<>]+:)?([^<>]+)>", r"{\1}", rule.rule[len("/api/v1"):])
+        path = re.sub(r"<(?:[^:<>]+:)?([^<>]+)>", r"{\1}", rule.rule[len("/api/v1") :])
         for method in rule.methods - {"HEAD", "OPTIONS"}:
             out.add((method.lower(), path))
     return out
@@ -79,13 +91,22 @@ def test_document_is_valid_openapi_and_operation_ids_are_unique():
 
 
 CALLS: dict[tuple[str, str], list[int]] = collections.defaultdict(list)
-CHECKS = [st_checks.not_a_server_error, oa_checks.status_code_conformance, oa_checks.content_type_conformance,
-          oa_checks.response_schema_conformance]
+CHECKS = [
+    st_checks.not_a_server_error,
+    oa_checks.status_code_conformance,
+    oa_checks.content_type_conformance,
+    oa_checks.response_schema_conformance,
+]
 
 
 @schema.parametrize()
-@settings(max_examples=EXAMPLES_PER_OPERATION, derandomize=True, deadline=None, database=None,
-          suppress_health_check=list(HealthCheck))
+@settings(
+    max_examples=EXAMPLES_PER_OPERATION,
+    derandomize=True,
+    deadline=None,
+    database=None,
+    suppress_health_check=list(HealthCheck),
+)
 def test_schemathesis_finds_no_server_error(case):
     if "session_id" in (case.path_parameters or {}):
         if case.method.upper() == "DELETE" and case.path == "/sessions/{session_id}":
@@ -117,12 +138,16 @@ def test_schemathesis_ran_a_bounded_but_real_number_of_examples():
     reached = {op for op, codes in CALLS.items() if any(200 <= c < 300 for c in codes)}
     # (random 16-number matrices are almost never rigid, so guidance and plan mostly see 400s here; their happy
     # paths are in test_server_api.py)
-    for op in [("POST", "/sessions"), ("GET", "/sessions/{session_id}"), ("GET", "/sessions/{session_id}/pair.svg"),
-               ("GET", "/sessions/{session_id}/views/{view_id}/image"), ("DELETE", "/sessions/{session_id}")]:
+    for op in [
+        ("POST", "/sessions"),
+        ("GET", "/sessions/{session_id}"),
+        ("GET", "/sessions/{session_id}/pair.svg"),
+        ("GET", "/sessions/{session_id}/views/{view_id}/image"),
+        ("DELETE", "/sessions/{session_id}"),
+    ]:
         assert op in reached, (op, CALLS.get(op))
 
 
 def teardown_module():
     APP.extensions["vantage"].close()
     _DATA.cleanup()
-

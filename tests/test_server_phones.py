@@ -1,5 +1,6 @@
 """One phone guides a session at a time (Flask test client): a second phone is refused until it takes over, and
 then gets its own, fresh guidance state."""
+
 from server.app import create_app
 
 
@@ -27,8 +28,10 @@ def test_a_second_phone_is_told_and_may_take_over(tmp_path):
         b = client.post(f"{base}/phone", json={"phone": "B", "take_over": True}, headers=auth)
         assert b.status_code == 200 and b.json["active"]
         assert live.coach is None, "the new phone starts with fresh guidance state"
-        assert client.post(f"{base}/guidance", json={"world_from_cam": cell, "phone": "B"},
-                           headers=auth).status_code == 200
+        assert (
+            client.post(f"{base}/guidance", json={"world_from_cam": cell, "phone": "B"}, headers=auth).status_code
+            == 200
+        )
         assert live.coach is not coach_a
         g = client.post(f"{base}/guidance", json={"world_from_cam": cell, "phone": "A"}, headers=auth)
         assert g.status_code == 409, "the phone that was taken over from is told so"

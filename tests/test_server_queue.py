@@ -1,6 +1,7 @@
 """Issue 20: recommendation jobs on the queue backend, with a real redis-server (started here on a free loopback port
 in a temp folder), a real `vantage serve --queue` and real `vantage worker` subprocesses, on the smallest synthetic
 sessions the pipeline accepts (6 posed views, 96x72, no novel views). No mock of Redis or of the queue."""
+
 from __future__ import annotations
 
 import http.client
@@ -17,8 +18,10 @@ from queue_fixtures import REPO, RedisServer, Worker
 from server.app.simphone import synthetic_uploads
 from test_server_hardening import Serve, wait_for
 
-pytestmark = pytest.mark.skipif(shutil.which("redis-server") is None,
-                                reason="redis-server not found (Debian: apt-get install redis-server; .ci/run does)")
+pytestmark = pytest.mark.skipif(
+    shutil.which("redis-server") is None,
+    reason="redis-server not found (Debian: apt-get install redis-server; .ci/run does)",
+)
 JOB = {"no_synthesis": True}
 ENDED = ("done", "failed", "cancelled")
 
@@ -136,8 +139,9 @@ def test_sigkill_mid_job_completes_on_the_other_worker_once(tmp_path, uploads, r
         workers = {name: Worker(redis_server.url, data, name, "--lease-s", "4") for name in ("w1", "w2")}
         s = new_session(served, uploads)
         job_id = start_job(served, s)
-        running = wait_for(lambda: (j := job(served, s, job_id))["state"] == "running" and j["fraction"] > 0 and j,
-                           60, step=0.1)
+        running = wait_for(
+            lambda: (j := job(served, s, job_id))["state"] == "running" and j["fraction"] > 0 and j, 60, step=0.1
+        )
         victim = workers[running["worker"]]
         other = workers["w2" if victim.name == "w1" else "w1"]
         victim.kill()
@@ -164,8 +168,9 @@ def test_no_worker_then_cancel_a_queued_and_a_running_job(tmp_path, uploads, red
     try:
         a, b = new_session(served, uploads), new_session(served, uploads)
         job_a, job_b = start_job(served, a), start_job(served, b)
-        waiting = wait_for(lambda: "no worker is connected" in (job(served, a, job_a)["note"] or "")
-                           and job(served, a, job_a), 10)
+        waiting = wait_for(
+            lambda: "no worker is connected" in (job(served, a, job_a)["note"] or "") and job(served, a, job_a), 10
+        )
         assert waiting["state"] == "queued" and waiting["note"].startswith("no worker has picked it up yet")
         time.sleep(2)
         assert job(served, b, job_b)["state"] == "queued"
@@ -266,9 +271,19 @@ def test_three_failures_fail_with_the_last_reason_and_forged_messages_run_nothin
         app = celery_app(redis_server.url)
         app.send_task("os.system", args=[f"touch {marker}"], queue=QUEUE)  # a task no worker registers
         app.send_task(TASK, args=[f"touch {marker}"], queue=QUEUE, serializer="pickle")  # refused: not JSON
-        app.send_task(TASK, args=[{"format": "vantage.job/1", "job": "a" * 32, "session": "b" * 32,
-                                   "input": "../../../../etc", "options": {"aesthetic_model": "/etc/passwd"}}],
-                      queue=QUEUE)
+        app.send_task(
+            TASK,
+            args=[
+                {
+                    "format": "vantage.job/1",
+                    "job": "a" * 32,
+                    "session": "b" * 32,
+                    "input": "../../../../etc",
+                    "options": {"aesthetic_model": "/etc/passwd"},
+                }
+            ],
+            queue=QUEUE,
+        )
         client = redis_py.Redis.from_url(redis_server.url)
         client.lpush(QUEUE, pickle.dumps({"not": "a celery message"}))
         wait_for(lambda: worker.count("refused a message") >= 1, 20)
@@ -338,17 +353,21 @@ def test_claim_layer_exactly_once(redis_server):
 
 
 def _cli(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "server", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "server", *args], cwd=REPO, capture_output=True, text=True, timeout=timeout
+    )
 
 
-@pytest.mark.parametrize("args, says", [
-    (["worker", "--queue", "http://x", "--data", "."], "must be a Redis URL"),
-    (["worker", "--queue", "redis://:topsecret@127.0.0.1:1/0", "--data", "{data}"], "cannot reach the queue"),
-    (["worker", "--queue", "redis://127.0.0.1:1/0", "--data", "/nonexistent"], "not a Vantage data folder"),
-    (["worker", "--queue", "redis://127.0.0.1:1/0", "--data", "{data}", "--concurrency", "0"], "at least 1"),
-    (["serve", "--queue", "redis://127.0.0.1:6379/zero", "--http"], "must be a number"),
-])
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["worker", "--queue", "http://x", "--data", "."], "must be a Redis URL"),
+        (["worker", "--queue", "redis://:topsecret@127.0.0.1:1/0", "--data", "{data}"], "cannot reach the queue"),
+        (["worker", "--queue", "redis://127.0.0.1:1/0", "--data", "/nonexistent"], "not a Vantage data folder"),
+        (["worker", "--queue", "redis://127.0.0.1:1/0", "--data", "{data}", "--concurrency", "0"], "at least 1"),
+        (["serve", "--queue", "redis://127.0.0.1:6379/zero", "--http"], "must be a number"),
+    ],
+)
 def test_cli_bad_input_is_one_line(tmp_path, args, says):
     (tmp_path / "sessions").mkdir()
     r = _cli(*[a.replace("{data}", str(tmp_path)) for a in args])

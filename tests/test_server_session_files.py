@@ -1,5 +1,6 @@
 """A session's job files (its inputs, results and the cache of its MPIs and triangulated points) live in the
 session's folder and go with the session; each job gets its share of the machine's memory."""
+
 from __future__ import annotations
 
 import time
@@ -16,15 +17,18 @@ FAST = {"planes": 6, "scoring_width": 64, "refine_budget": 4, "top_k": 2, "show_
 def test_a_sessions_job_files_are_removed_with_it(tmp_path):
     model = str(build_thirds_model(tmp_path / "thirds.onnx"))
     uploads = synthetic_uploads(tmp_path / "synthetic", n_views=5, width=96, height=72)
-    app = create_app({"DATA_DIR": tmp_path / "data", "RECOMMEND_OPTIONS": {**FAST, "aesthetic_model": model},
-                      "JOB_WORKERS": 2})
+    app = create_app(
+        {"DATA_DIR": tmp_path / "data", "RECOMMEND_OPTIONS": {**FAST, "aesthetic_model": model}, "JOB_WORKERS": 2}
+    )
     try:
         client = app.test_client()
         s = client.post("/api/v1/sessions", json={"n_views": 4}).get_json()
         auth = {"Authorization": f"Bearer {s['token']}"}
         for image, meta in uploads:
-            assert client.post(f"/api/v1/sessions/{s['id']}/views", headers=auth,
-                               data=multipart(image, meta)).status_code == 201
+            assert (
+                client.post(f"/api/v1/sessions/{s['id']}/views", headers=auth, data=multipart(image, meta)).status_code
+                == 201
+            )
         doc = client.get(f"/api/v1/sessions/{s['id']}", headers=auth).get_json()
         assert doc["estimate"]["text"].startswith("5 photos at 96x72") and doc["estimate"]["seconds"] > 0
         v = app.extensions["vantage"]

@@ -1,4 +1,5 @@
 """The local CA and server certificate: constraints a phone accepts, reuse, and re-issue when names change."""
+
 from __future__ import annotations
 
 import os
@@ -35,8 +36,11 @@ def test_certificates_are_reused_and_reissued_when_names_change(tmp_path):
     moved = ensure_certificates(tmp_path, ["localhost", "127.0.0.1", "10.1.2.4"])  # a new LAN address
     assert moved.ca_cert.read_bytes() == ca_bytes  # the phone keeps trusting the same CA
     assert moved.cert.read_bytes() != cert_bytes
-    san = x509.load_pem_x509_certificate(moved.cert.read_bytes()).extensions.get_extension_for_class(
-        x509.SubjectAlternativeName).value
+    san = (
+        x509.load_pem_x509_certificate(moved.cert.read_bytes())
+        .extensions.get_extension_for_class(x509.SubjectAlternativeName)
+        .value
+    )
     assert "10.1.2.4" in [str(a) for a in san.get_values_for_type(x509.IPAddress)]
 
 
@@ -50,16 +54,20 @@ def test_ca_name_constraints_cover_private_networks_only(tmp_path):
     certificate (a client would reject it), and a client checking the constraints accepts the loopback server."""
     from server.app.tls import PERMITTED_NETWORKS
 
-    files = ensure_certificates(tmp_path, ["localhost", "127.0.0.1", "vantage.local", "192.168.1.20", "8.8.8.8",
-                                           "example.com"])
+    files = ensure_certificates(
+        tmp_path, ["localhost", "127.0.0.1", "vantage.local", "192.168.1.20", "8.8.8.8", "example.com"]
+    )
     ca = x509.load_pem_x509_certificate(files.ca_cert.read_bytes())
     ext = ca.extensions.get_extension_for_class(x509.NameConstraints)
     assert ext.critical
     permitted = ext.value.permitted_subtrees
     assert {"localhost", "local"} <= {g.value for g in permitted if isinstance(g, x509.DNSName)}
     assert {str(g.value) for g in permitted if isinstance(g, x509.IPAddress)} == set(PERMITTED_NETWORKS)
-    san = x509.load_pem_x509_certificate(files.cert.read_bytes()).extensions.get_extension_for_class(
-        x509.SubjectAlternativeName).value
+    san = (
+        x509.load_pem_x509_certificate(files.cert.read_bytes())
+        .extensions.get_extension_for_class(x509.SubjectAlternativeName)
+        .value
+    )
     assert set(san.get_values_for_type(x509.DNSName)) == {"localhost", "vantage.local"}
     assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1", "192.168.1.20"]
     # OpenSSL enforces the constraints when it verifies the chain: a real handshake on loopback succeeds

@@ -3,6 +3,7 @@
 Real Flask app (test client) or a real `vantage serve` (front end + waitress), real SQLite, real synthetic videos
 made by the project's own fixture code (server/pipeline/synthetic_video.py), the real pipeline in the job's worker.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -137,8 +138,11 @@ def test_bad_uploads_are_4xx_saying_what_to_do_and_change_nothing(app, clips):
     client = app.test_client()
     s, auth = new_session(client)
     assert put_video(client, s, auth, clips["sweep"]).status_code == 201
-    view = client.post(f"/api/v1/sessions/{s['id']}/views", headers=auth,
-                       data=multipart(jpeg_bytes(noise_image()), {"width": 64, "height": 48}))
+    view = client.post(
+        f"/api/v1/sessions/{s['id']}/views",
+        headers=auth,
+        data=multipart(jpeg_bytes(noise_image()), {"width": 64, "height": 48}),
+    )
     assert view.status_code == 201
     before = client.get(f"/api/v1/sessions/{s['id']}", headers=auth).get_json()
     files = session_files(app, s)
@@ -152,8 +156,9 @@ def test_bad_uploads_are_4xx_saying_what_to_do_and_change_nothing(app, clips):
     assert "empty" in error_of(put_video(client, s, auth, b""), 400, "invalid_video")
     for headers in ({"Content-Type": "image/jpeg"}, {}):
         assert "Content-Type: video/mp4" in error_of(put_video(client, s, auth, clips["sweep"], headers=headers), 415)
-    form = client.put(f"/api/v1/sessions/{s['id']}/video", headers=auth,
-                      data={"video": (io.BytesIO(clips["sweep"]), "v.mp4")})
+    form = client.put(
+        f"/api/v1/sessions/{s['id']}/video", headers=auth, data={"video": (io.BytesIO(clips["sweep"]), "v.mp4")}
+    )
     assert "not multipart" in error_of(form, 415)
     assert error_of(client.put(f"/api/v1/sessions/{s['id']}/video", data=clips["sweep"], headers=MP4), 401)
 
@@ -190,9 +195,12 @@ def test_over_the_limit_is_413_and_leaves_nothing(tmp_path, clips):
         over = padded_mp4(clips["sweep"], limit + 1)
         message = error_of(put_video(client, s, auth, over), 413, "too_large")
         assert f"limit of {limit} bytes" in message and "--max-video-mb" in message
-        streamed = client.put(f"/api/v1/sessions/{s['id']}/video", headers={**auth, **MP4},
-                              input_stream=io.BytesIO(over),
-                              environ_overrides={"wsgi.input_terminated": True})  # no Content-Length
+        streamed = client.put(
+            f"/api/v1/sessions/{s['id']}/video",
+            headers={**auth, **MP4},
+            input_stream=io.BytesIO(over),
+            environ_overrides={"wsgi.input_terminated": True},
+        )  # no Content-Length
         assert "--max-video-mb" in error_of(streamed, 413, "too_large")
         assert session_files(app, s) == []
         # under the video limit, above the app-wide one (an image and its form: 1 MiB + 1000 bytes): stored
@@ -227,8 +235,9 @@ def test_a_session_deleted_during_its_upload_is_404_and_leaves_no_folder(app, cl
     s, auth = new_session(client)
     v = app.extensions["vantage"]
     body = _DeletedMidway(padded_mp4(clips["sweep"], 3 << 20), lambda: v.delete_session(s["id"]))
-    r = client.put(f"/api/v1/sessions/{s['id']}/video", headers={**auth, **MP4}, input_stream=body,
-                   content_length=3 << 20)
+    r = client.put(
+        f"/api/v1/sessions/{s['id']}/video", headers={**auth, **MP4}, input_stream=body, content_length=3 << 20
+    )
     error_of(r, 404)
     assert not v.storage.session_dir(s["id"]).exists()
 
@@ -246,8 +255,9 @@ def test_restart_keeps_the_video_and_removes_what_interrupted_uploads_left(tmp_p
     app = create_app({"DATA_DIR": tmp_path / "data"})
     try:
         assert session_files(app, s) == [kept]
-        assert app.test_client().get(f"/api/v1/sessions/{s['id']}", headers=auth).get_json()["video"]["bytes"] == \
-            len(clips["sweep"])
+        assert app.test_client().get(f"/api/v1/sessions/{s['id']}", headers=auth).get_json()["video"]["bytes"] == len(
+            clips["sweep"]
+        )
     finally:
         app.extensions["vantage"].close()
 
@@ -276,15 +286,24 @@ def test_photos_and_a_video_need_a_choice(app, clips):
     start = f"/api/v1/sessions/{s['id']}/recommendation"
     assert "upload a video" in error_of(client.post(start, headers=auth), 409, "no_views")
     error_of(client.post(start, headers=auth, json={"input": "video"}), 409, "no_video")
-    assert client.post(f"/api/v1/sessions/{s['id']}/views", headers=auth,
-                       data=multipart(jpeg_bytes(noise_image()), {"width": 64, "height": 48})).status_code == 201
+    assert (
+        client.post(
+            f"/api/v1/sessions/{s['id']}/views",
+            headers=auth,
+            data=multipart(jpeg_bytes(noise_image()), {"width": 64, "height": 48}),
+        ).status_code
+        == 201
+    )
     note = put_video(client, s, auth, clips["sweep"]).get_json()["note"]
     assert '{"input": "video"}' in note and '{"input": "views"}' in note
     message = error_of(client.post(start, headers=auth, json={}), 409, "input_ambiguous")
     assert "1 photo(s) and a video" in message and '{"input": "video"}' in message
     error_of(client.post(start, headers=auth, json={"input": "both"}), 400, "invalid_input")
-    error_of(client.post(start, headers=auth, json={"input": "video", "accept_unreliable_poses": "yes"}), 400,
-             "invalid_accept_unreliable_poses")
+    error_of(
+        client.post(start, headers=auth, json={"input": "video", "accept_unreliable_poses": "yes"}),
+        400,
+        "invalid_accept_unreliable_poses",
+    )
     for choice in ("video", "views"):
         r = client.post(start, headers=auth, json={"input": choice})
         assert r.status_code == 202 and r.get_json()["job"]["input"] == choice
@@ -339,7 +358,7 @@ def test_an_unreliable_model_fails_the_job_with_the_clis_message(tmp_path, clips
     code = main(["recommend", str(video), "-o", str(tmp_path / "out"), "--aesthetic-model", model, "--quiet"])
     [line] = [x for x in capsys.readouterr().err.splitlines() if x.startswith("vantage recommend: error: ")]
     assert code == 3
-    cli_message = line[len("vantage recommend: error: "):]
+    cli_message = line[len("vantage recommend: error: ") :]
     app = create_app({"DATA_DIR": tmp_path / "data", "RECOMMEND_OPTIONS": {**FAST, "aesthetic_model": model}})
     try:
         client = app.test_client()
@@ -347,16 +366,18 @@ def test_an_unreliable_model_fails_the_job_with_the_clis_message(tmp_path, clips
         assert put_video(client, s, auth, clips["lowres"]).status_code == 201
         job_id = client.post(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth).get_json()["job_id"]
         job = wait_job(client, s, auth, job_id)
-        model = json.loads((app.extensions["vantage"].storage.session_dir(s["id"]) / "cache" / "poses" /
-                            "scene.json").read_text())
+        model = json.loads(
+            (app.extensions["vantage"].storage.session_dir(s["id"]) / "cache" / "poses" / "scene.json").read_text()
+        )
         assert job["state"] == "failed" and job["error"] == refusal_message(model["poses_quality"]), job
         assert re.sub(r"\d+", "N", job["error"]) == re.sub(r"\d+", "N", cli_message), (job["error"], cli_message)
         assert cli_message.startswith("the camera poses are unreliable: ") and "re-shoot slower" in cli_message
         assert client.get(f"/api/v1/sessions/{s['id']}", headers=auth).get_json()["job"]["error"] == job["error"]
         assert client.get(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth).status_code == 404
         # accepted: past the poses (MPIs being built), then cancelled to keep the test short
-        r = client.post(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth,
-                        json={"accept_unreliable_poses": True})
+        r = client.post(
+            f"/api/v1/sessions/{s['id']}/recommendation", headers=auth, json={"accept_unreliable_poses": True}
+        )
         past = ("done", "failed", "cancelled", "mpi", "render", "score", "refine", "report")
         job = wait_job(client, s, auth, r.get_json()["job_id"], until=past)
         assert job["state"] in ("running", "done") and job["error"] is None, job
@@ -373,9 +394,13 @@ def _send(served, s: dict, headers: dict, body_chunks, length: int | None) -> tu
     """PUT a body chunk by chunk (chunked when ``length`` is None; only the head when ``body_chunks`` is None:
     an answer then comes from the head alone); (status, JSON answer)."""
     sock = socket.create_connection(("127.0.0.1", served.port), timeout=60)
-    head = [f"PUT /api/v1/sessions/{s['id']}/video HTTP/1.1", "Host: x", f"Authorization: Bearer {s['token']}",
-            *(f"{k}: {v}" for k, v in headers.items()),
-            f"Content-Length: {length}" if length is not None else "Transfer-Encoding: chunked"]
+    head = [
+        f"PUT /api/v1/sessions/{s['id']}/video HTTP/1.1",
+        "Host: x",
+        f"Authorization: Bearer {s['token']}",
+        *(f"{k}: {v}" for k, v in headers.items()),
+        f"Content-Length: {length}" if length is not None else "Transfer-Encoding: chunked",
+    ]
     sock.sendall(("\r\n".join(head) + "\r\n\r\n").encode())
     try:
         for chunk in body_chunks or ():
@@ -408,7 +433,7 @@ def _length(data: bytes) -> int:
 
 def _pieces(data: bytes, size: int = 1 << 20):
     for i in range(0, len(data), size):
-        yield data[i:i + size]
+        yield data[i : i + size]
 
 
 def _peak_rss(pid: int) -> int:

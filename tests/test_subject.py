@@ -1,12 +1,12 @@
 """The subject from geometry: where the basis views' axes converge, and how any camera frames it."""
+
 import numpy as np
 import pytest
 
 from server.errors import SceneError
 from server.pipeline.geometry import look_at
 from server.pipeline.scene import scene_from_json
-from server.pipeline.subject import (FramingConfig, estimate_subject, frame_subject, placement_score,
-                                     ray_convergence)
+from server.pipeline.subject import FramingConfig, estimate_subject, frame_subject, placement_score, ray_convergence
 
 W, H = 160, 120
 K = np.array([[144.0, 0, 80], [0, 144.0, 60], [0, 0, 1]])
@@ -14,8 +14,9 @@ TARGET = np.array([0.3, -0.2, 4.0])
 
 
 def converging(n=9, target=TARGET):
-    return np.stack([look_at(np.array([x, y, 0.0]), target)
-                     for x in np.linspace(-1, 1, 3) for y in np.linspace(-0.6, 0.6, 3)][:n])
+    return np.stack(
+        [look_at(np.array([x, y, 0.0]), target) for x in np.linspace(-1, 1, 3) for y in np.linspace(-0.6, 0.6, 3)][:n]
+    )
 
 
 def test_converging_axes_meet_at_the_subject():
@@ -84,8 +85,10 @@ def test_cameras_that_cut_the_subject_are_flagged(why):
         assert frame_subject(s, K, W, H, pose[None]).center_xy[0][0] == pytest.approx(0.02, abs=1e-3)
     f = frame_subject(s, K, W, H, pose[None])
     assert f.cuts[0]
-    assert not frame_subject(s, K, W, H, pose[None],
-                             FramingConfig(min_inside=0.0, edge_margin=0.0)).cuts[0] or why == "behind"
+    assert (
+        not frame_subject(s, K, W, H, pose[None], FramingConfig(min_inside=0.0, edge_margin=0.0)).cuts[0]
+        or why == "behind"
+    )
 
 
 def test_placement_prefers_thirds_and_middle_to_edges():
@@ -94,8 +97,13 @@ def test_placement_prefers_thirds_and_middle_to_edges():
 
 
 def _doc(subject):
-    return {"format": "vantage.scene/1", "images": [{"name": "a.png", "width": 4, "height": 3, "K": K.tolist(),
-                                                    "cam_from_world": np.eye(3, 4).tolist()}], "subject": subject}
+    return {
+        "format": "vantage.scene/1",
+        "images": [
+            {"name": "a.png", "width": 4, "height": 3, "K": K.tolist(), "cam_from_world": np.eye(3, 4).tolist()}
+        ],
+        "subject": subject,
+    }
 
 
 def test_scene_json_subject_is_validated(tmp_path):
@@ -113,8 +121,9 @@ def test_the_subject_is_what_the_views_aim_at_not_what_sits_at_their_edges():
     top, bottom = TARGET + [0, -0.6, 0], TARGET + [0, 0.6, 0]  # (y down: the top is at -y)
     cams = np.concatenate([converging(9, top), converging(9, bottom)])
     subject = np.concatenate([top + rng.normal(0, 0.25, (300, 3)), bottom + rng.normal(0, 0.25, (300, 3))])
-    wall = TARGET + np.column_stack([rng.choice([-1, 1], 400) * rng.uniform(1.8, 2.4, 400),
-                                     rng.uniform(-1, 1, 400), rng.uniform(0.3, 0.5, 400)])
+    wall = TARGET + np.column_stack(
+        [rng.choice([-1, 1], 400) * rng.uniform(1.8, 2.4, 400), rng.uniform(-1, 1, 400), rng.uniform(0.3, 0.5, 400)]
+    )
     s = estimate_subject(cams, K, W, H, 2.0, points_world=np.concatenate([subject, wall]))
     assert s.source == "points"
     ys = s.points_world[:, 1]

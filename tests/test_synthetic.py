@@ -1,4 +1,5 @@
 """The synthetic scene generator: exact, deterministic, and consistent with the scene model's projection."""
+
 import numpy as np
 
 from server.pipeline.geometry import camera_center, project
@@ -24,7 +25,7 @@ def test_a_known_point_renders_at_its_projection():
     K = default_K(200, 150)
     cam_from_world = basis_poses(world, 9)[0]
     rgb, depth = world.render(K, cam_from_world, 200, 150)
-    (u, v), = project(K, cam_from_world, world.subject_point[None])[0]
+    ((u, v),) = project(K, cam_from_world, world.subject_point[None])[0]
     pixel = rgb[int(v), int(u)]
     assert pixel[0] < 130 and pixel[2] < 40  # the dark brown centre, not the yellow petals or the background
     xyz = backproject(K, cam_from_world, np.array([u]), np.array([v]), np.array([depth[int(v), int(u)]]))
@@ -58,8 +59,10 @@ def test_a_plane_whose_extension_is_hit_but_not_its_patch_is_skipped():
     (this raised OpenCV's -215 !_map1.empty() in the texture lookup)."""
     from server.pipeline.geometry import look_at
     from server.pipeline.synthetic import SyntheticWorld, TexturedPlane
-    patch = TexturedPlane("patch", np.array([0.0, 0.0, 5.0]), np.eye(3)[0], np.eye(3)[1], 0.05, 0.05,
-                          np.full((8, 8, 3), 200, np.uint8))
+
+    patch = TexturedPlane(
+        "patch", np.array([0.0, 0.0, 5.0]), np.eye(3)[0], np.eye(3)[1], 0.05, 0.05, np.full((8, 8, 3), 200, np.uint8)
+    )
     world = SyntheticWorld([patch], np.array([0.0, 0.0, 5.0]))
     K = default_K(412, 915)
     cam_from_world = look_at(np.array([3.0, 0.0, 0.0]), np.array([3.0, 0.0, 5.0]))  # looks at the plane, 3 m aside
@@ -71,6 +74,7 @@ def test_the_demo_world_renders_from_any_pose_of_a_phone_plan():
     """A portrait 412 x 915 camera over a 3.5 m x 2 m plan around the subject, turned up to 40 degrees off it:
     every pose renders (planes out of view are skipped)."""
     from server.pipeline.geometry import look_at
+
     world = make_world(0)
     K = default_K(412, 915) * np.array([[0.25, 1, 0.25], [1, 0.25, 0.25], [1, 1, 1]])  # the same view, 4x fewer pixels
     w, h = 103, 229

@@ -1,5 +1,6 @@
 """Frames chosen from a handheld video (server/pipeline/video.py), on synthetic videos the project writes itself:
 blurred frames dropped, order kept, the sweep covered, the cap held, rotation metadata applied, bad files refused."""
+
 import json
 
 import cv2
@@ -48,8 +49,16 @@ def test_relative_sharpness_flags_the_outlier():
 
 def test_rotation_metadata_is_applied(tmp_path):
     pytest.importorskip("av", reason="PyAV writes the H.264 file with a rotation tag, as a phone does")
-    portrait = make_handheld_video(tmp_path / "phone.mp4", frames=12, width=120, height=160, codec="h264",
-                                   rotation=90, blur_every=0, reference_dir=tmp_path / "truth")
+    portrait = make_handheld_video(
+        tmp_path / "phone.mp4",
+        frames=12,
+        width=120,
+        height=160,
+        codec="h264",
+        rotation=90,
+        blur_every=0,
+        reference_dir=tmp_path / "truth",
+    )
     info = probe(portrait.path)
     assert info.rotation_deg in (90.0, 270.0) and info.codec.lower() in ("h264", "avc1")
     assert (info.width, info.height) == (120, 160)  # displayed portrait, though stored landscape

@@ -1,5 +1,6 @@
 """`vantage poses VIDEO` and `vantage recommend VIDEO` on the synthetic handheld video (tile floor, shake, blur):
 real decoding, real frame choice, real pycolmap; poses checked against the video's true poses."""
+
 import json
 
 import numpy as np
@@ -69,8 +70,9 @@ def test_view_graph_check_catches_a_flipped_view(sweep, posed):
     root, _ = sweep
     scene_dir = root / "scene"
     names = sorted(img.name for img in pycolmap.Reconstruction(str(scene_dir / "sparse" / "0")).images.values())
-    good = model_quality(pycolmap.Reconstruction(str(scene_dir / "sparse" / "0")), names, False,
-                         db_path=scene_dir / "database.db")
+    good = model_quality(
+        pycolmap.Reconstruction(str(scene_dir / "sparse" / "0")), names, False, db_path=scene_dir / "database.db"
+    )
     assert good.view_graph_pairs >= len(names) and good.view_graph_outliers == [] and good.reliable
     rec = pycolmap.Reconstruction(str(scene_dir / "sparse" / "0"))
     target = names[len(names) // 2]
@@ -86,9 +88,31 @@ def test_recommend_from_a_video(sweep, tmp_path, monkeypatch):
     root, _ = sweep
     monkeypatch.setenv("VANTAGE_CACHE_DIR", str(tmp_path / "cache"))
     model = build_thirds_model(tmp_path / "thirds.onnx")
-    code = main(["recommend", str(root / "sweep.mp4"), "-o", str(tmp_path / "out"), "--aesthetic-model", str(model),
-                 "--scoring-width", "96", "--planes", "6", "--grid", "3x2", "--yaw", "0", "--arc", "0x0",
-                 "--top-k", "1", "--refine-budget", "0", "--quiet"])
+    code = main(
+        [
+            "recommend",
+            str(root / "sweep.mp4"),
+            "-o",
+            str(tmp_path / "out"),
+            "--aesthetic-model",
+            str(model),
+            "--scoring-width",
+            "96",
+            "--planes",
+            "6",
+            "--grid",
+            "3x2",
+            "--yaw",
+            "0",
+            "--arc",
+            "0x0",
+            "--top-k",
+            "1",
+            "--refine-budget",
+            "0",
+            "--quiet",
+        ]
+    )
     assert code == 0
     result = json.loads((tmp_path / "out" / "result.json").read_text())
     assert result["format"].startswith("vantage.result/")

@@ -2,6 +2,7 @@
 numpy read-out against the torch head it was trained as, the geometry of the training framings and degradations, the
 version check (a read-out of another model version is ignored, the objective falls back to the model score), and the
 fitting script end to end on a small synthetic PARA-like folder."""
+
 import csv
 import json
 import math
@@ -13,8 +14,19 @@ import torch
 
 import server.pipeline.aesthetics.viewpoint_head as vh
 from models.fit_viewpoint_head import (
-    KINDS, Head, blurred, crop_side, framings, ghosted, low_level_columns, original_crop, readout_doc, rotated_crop,
-    shifted_crop, stretched, zoomed_crop,
+    KINDS,
+    Head,
+    blurred,
+    crop_side,
+    framings,
+    ghosted,
+    low_level_columns,
+    original_crop,
+    readout_doc,
+    rotated_crop,
+    shifted_crop,
+    stretched,
+    zoomed_crop,
 )
 from models.fit_viewpoint_head import main as fit_main
 from models.para_data import is_val_session
@@ -30,8 +42,9 @@ def _texture(seed: int, size: int = 160) -> np.ndarray:
     rng = np.random.default_rng(seed)
     img = np.zeros((size, size, 3), np.float32)
     for cells, amp in ((4, 70), (12, 35), (40, 20)):
-        img += amp * cv2.resize(rng.normal(0, 1, (cells, cells, 3)).astype(np.float32), (size, size),
-                                interpolation=cv2.INTER_CUBIC)
+        img += amp * cv2.resize(
+            rng.normal(0, 1, (cells, cells, 3)).astype(np.float32), (size, size), interpolation=cv2.INTER_CUBIC
+        )
     for _ in range(4):
         x0, y0 = (int(v) for v in rng.integers(0, size - 40, 2))
         cv2.rectangle(img, (x0, y0), (x0 + 40, y0 + 25), rng.uniform(-90, 90, 3).tolist(), -1)
@@ -247,8 +260,24 @@ def test_fitting_script_end_to_end(tmp_path, fx, capsys):
     with open(data / "labels.csv", "w", newline="") as f:
         csv.writer(f).writerows([["image", "aesthetic_mean", "quality_mean"]] + rows)
     out = tmp_path / "head.json"
-    args = ["--data", str(data), "--out", str(out), "--para-cache", str(tmp_path / "c.npy"), "--cache-dir",
-            str(tmp_path / "feat"), "--limit", "30", "--epochs", "1", "--grid", "0,1;1;0,4", "--threads", "2"]
+    args = [
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--para-cache",
+        str(tmp_path / "c.npy"),
+        "--cache-dir",
+        str(tmp_path / "feat"),
+        "--limit",
+        "30",
+        "--epochs",
+        "1",
+        "--grid",
+        "0,1;1;0,4",
+        "--threads",
+        "2",
+    ]
     assert fit_main(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["train_photos"] == 30 and summary["val_photos"] == 6

@@ -1,5 +1,6 @@
 """The viewpoint objective's image term: blurred and shift-averaged, so it moves less than the raw model under
 shifts; unclipped, so images below the model's range still rank; a plug-in model works through the same contract."""
+
 import cv2
 import numpy as np
 import pytest
@@ -19,8 +20,13 @@ def images():
 
 
 def shifted(img, dx):
-    return cv2.warpAffine(img, np.float32([[1, 0, dx], [0, 1, 0]]), (img.shape[1], img.shape[0]),
-                          flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return cv2.warpAffine(
+        img,
+        np.float32([[1, 0, dx], [0, 1, 0]]),
+        (img.shape[1], img.shape[0]),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    )
 
 
 def test_the_image_term_moves_less_under_a_shift_than_the_raw_model(images):

@@ -3,6 +3,7 @@
 ``create_app(config)`` -> Flask app; the JSON API lives under ``/api/v1`` (OpenAPI document at
 ``/api/v1/openapi.json``), the dashboard at ``/``, the phone client at ``/client/``.
 """
+
 from __future__ import annotations
 
 import atexit
@@ -46,9 +47,11 @@ DEFAULTS = {
 }
 
 # the dashboard and the phone client load only their own files; tokens in their storage stay with them
-CONTENT_SECURITY_POLICY = ("default-src 'self'; img-src 'self' blob: data:; media-src 'self' blob:; "
-                           "connect-src 'self'; script-src 'self'; style-src 'self'; object-src 'none'; "
-                           "base-uri 'none'; form-action 'self'; frame-ancestors 'self'")
+CONTENT_SECURITY_POLICY = (
+    "default-src 'self'; img-src 'self' blob: data:; media-src 'self' blob:; "
+    "connect-src 'self'; script-src 'self'; style-src 'self'; object-src 'none'; "
+    "base-uri 'none'; form-action 'self'; frame-ancestors 'self'"
+)
 HSTS = "max-age=31536000"
 
 
@@ -65,8 +68,18 @@ def default_data_dir() -> Path:
 
 def create_app(config: dict | None = None) -> Flask:
     """A Flask app for ``config`` (keys as in ``DEFAULTS``); opens (or creates) the data dir's database."""
-    from server.app import (ar_sessions, dashboard, errors, guidance_api, jobs_api, openapi, phones, sessions, videos,
-                            views)
+    from server.app import (
+        ar_sessions,
+        dashboard,
+        errors,
+        guidance_api,
+        jobs_api,
+        openapi,
+        phones,
+        sessions,
+        videos,
+        views,
+    )
     from server.app.core import Vantage
 
     app = Flask(__name__, static_folder="static", template_folder="templates")
@@ -85,8 +98,11 @@ def create_app(config: dict | None = None) -> Flask:
     for module in (sessions, views, videos, jobs_api, guidance_api, ar_sessions, phones, openapi, dashboard):
         app.register_blueprint(module.bp)
 
-    security = [("X-Content-Type-Options", "nosniff"), ("Referrer-Policy", "no-referrer"),
-                ("X-Frame-Options", "SAMEORIGIN")]
+    security = [
+        ("X-Content-Type-Options", "nosniff"),
+        ("Referrer-Policy", "no-referrer"),
+        ("X-Frame-Options", "SAMEORIGIN"),
+    ]
 
     @app.before_request
     def _started():

@@ -8,6 +8,7 @@ poses from then on. Before there are enough views to localize against, the user 
 the first photo's spot, or starting the grid again. Until then every pose of that AR session is refused with 409
 ``ar_session_unregistered``: never a silent mix of two worlds.
 """
+
 from __future__ import annotations
 
 import json
@@ -30,8 +31,12 @@ FIT_PHOTOS = 3
 
 
 def unregistered(ar_session: str) -> ApiError:
-    return ApiError(409, f"the AR session {ar_session} is not registered to this scene yet: point the phone at the "
-                         "subject so it can find where it is (relocalize)", code="ar_session_unregistered")
+    return ApiError(
+        409,
+        f"the AR session {ar_session} is not registered to this scene yet: point the phone at the "
+        "subject so it can find where it is (relocalize)",
+        code="ar_session_unregistered",
+    )
 
 
 def scene_pose(live: LiveSession, ar_session: str | None, world_from_cam16: list[float]) -> list[float]:
@@ -66,8 +71,14 @@ def map_spec(session_id: str, views) -> dict:
     spec_views = []
     for row, meta in views:
         K, cam_from_world = view_camera(meta, row["width"], row["height"])
-        spec_views.append({"id": row["id"], "path": str(storage.file(session_id, row["file"])), "K": K.tolist(),
-                           "cam_from_world": cam_from_world.tolist()})
+        spec_views.append(
+            {
+                "id": row["id"],
+                "path": str(storage.file(session_id, row["file"])),
+                "K": K.tolist(),
+                "cam_from_world": cam_from_world.tolist(),
+            }
+        )
     return {"key": session_id, "views": spec_views}
 
 
@@ -78,32 +89,55 @@ def _row(session_id: str, ar_session: str):
 def _status(session_id: str, row, views=None) -> dict:
     views = posed_views(session_id) if views is None else views
     photos = json.loads(row["photos_json"]) if row is not None else []
-    out = {"ar_session": row["id"], "registered": row["registered"] is not None, "method": row["method"],
-           "scene_from_ar": json.loads(row["scene_from_ar_json"]) if row["scene_from_ar_json"] else None,
-           "registration_error_m": row["registration_error_m"],
-           "photos": len(photos), "localized": sum(1 for p in photos if p.get("success"))}
+    out = {
+        "ar_session": row["id"],
+        "registered": row["registered"] is not None,
+        "method": row["method"],
+        "scene_from_ar": json.loads(row["scene_from_ar_json"]) if row["scene_from_ar_json"] else None,
+        "registration_error_m": row["registration_error_m"],
+        "photos": len(photos),
+        "localized": sum(1 for p in photos if p.get("success")),
+    }
     if row["registered"] is None:
         first = views[0] if views else None
         out["relocalize"] = {
-            "possible": len(views) >= MIN_VIEWS_TO_LOCALIZE, "views": len(views), "min_views": MIN_VIEWS_TO_LOCALIZE,
-            "first_view": None if first is None else {
-                "id": first[0]["id"], "world_from_cam": first[1]["world_from_cam"],
+            "possible": len(views) >= MIN_VIEWS_TO_LOCALIZE,
+            "views": len(views),
+            "min_views": MIN_VIEWS_TO_LOCALIZE,
+            "first_view": None
+            if first is None
+            else {
+                "id": first[0]["id"],
+                "world_from_cam": first[1]["world_from_cam"],
                 "thumb_url": f"/api/v1/sessions/{session_id}/views/{first[0]['id']}/thumb.jpg",
-                "image_url": f"/api/v1/sessions/{session_id}/views/{first[0]['id']}/image"}}
+                "image_url": f"/api/v1/sessions/{session_id}/views/{first[0]['id']}/image",
+            },
+        }
     return out
 
 
-def _register(session_id: str, ar_session: str, method: str, scene_from_ar: np.ndarray, photos=None,
-              error_m: float | None = None) -> None:
+def _register(
+    session_id: str, ar_session: str, method: str, scene_from_ar: np.ndarray, photos=None, error_m: float | None = None
+) -> None:
     v = service()
     with v.db.transaction() as conn:
-        conn.execute("INSERT OR IGNORE INTO ar_sessions (session_id, id, created) VALUES (?, ?, ?)",
-                     (session_id, ar_session, time.time()))
-        conn.execute("UPDATE ar_sessions SET registered = ?, method = ?, scene_from_ar_json = ?, registration_error_m "
-                     "= ?"
-                     + (", photos_json = ?" if photos is not None else "") + " WHERE session_id = ? AND id = ?",
-                     (time.time(), method, json.dumps(np.asarray(scene_from_ar).tolist()), error_m,
-                      *([json.dumps(photos)] if photos is not None else []), session_id, ar_session))
+        conn.execute(
+            "INSERT OR IGNORE INTO ar_sessions (session_id, id, created) VALUES (?, ?, ?)",
+            (session_id, ar_session, time.time()),
+        )
+        conn.execute(
+            "UPDATE ar_sessions SET registered = ?, method = ?, scene_from_ar_json = ?, registration_error_m "
+            "= ?" + (", photos_json = ?" if photos is not None else "") + " WHERE session_id = ? AND id = ?",
+            (
+                time.time(),
+                method,
+                json.dumps(np.asarray(scene_from_ar).tolist()),
+                error_m,
+                *([json.dumps(photos)] if photos is not None else []),
+                session_id,
+                ar_session,
+            ),
+        )
 
 
 @bp.post("/sessions/<session_id>/ar-sessions")
@@ -121,10 +155,18 @@ def start_ar_session(session_id: str):
         with v.db.transaction() as conn:
             if origin:  # (an earlier AR session without photos defined a frame nothing uses any more)
                 conn.execute("DELETE FROM ar_sessions WHERE session_id = ?", (session_id,))
-            conn.execute("INSERT OR IGNORE INTO ar_sessions (session_id, id, created, registered, method,"
-                         " scene_from_ar_json) VALUES (?, ?, ?, ?, ?, ?)",
-                         (session_id, ar_session, time.time(), time.time() if origin else None,
-                          "origin" if origin else None, json.dumps(np.eye(4).tolist()) if origin else None))
+            conn.execute(
+                "INSERT OR IGNORE INTO ar_sessions (session_id, id, created, registered, method,"
+                " scene_from_ar_json) VALUES (?, ?, ?, ?, ?, ?)",
+                (
+                    session_id,
+                    ar_session,
+                    time.time(),
+                    time.time() if origin else None,
+                    "origin" if origin else None,
+                    json.dumps(np.eye(4).tolist()) if origin else None,
+                ),
+            )
         v.refresh(live)
         row = _row(session_id, ar_session)
         if row["registered"] is None and len(views) >= MIN_VIEWS_TO_LOCALIZE:
@@ -162,8 +204,12 @@ def relocalize_photo(session_id: str, ar_session: str):
         raise bad("world_from_cam", "is required (16 numbers, column-major): the photo's pose in the new AR world")
     views = posed_views(session_id)
     if len(views) < MIN_VIEWS_TO_LOCALIZE:
-        raise ApiError(409, f"only {len(views)} photo(s) so far, too few to find where the phone is: stand where the "
-                            "first photo was taken, or start the grid again", code="relocalization_unavailable")
+        raise ApiError(
+            409,
+            f"only {len(views)} photo(s) so far, too few to find where the phone is: stand where the "
+            "first photo was taken, or start the grid again",
+            code="relocalization_unavailable",
+        )
     K, _ = view_camera(meta, width, height)
     rel = f"relocalize/{new_id()}.{'png' if fmt == 'png' else 'jpg'}"
     path = v.storage.file(session_id, rel)
@@ -173,30 +219,49 @@ def relocalize_photo(session_id: str, ar_session: str):
     result = v.relocalizer.localize({**map_spec(session_id, views), "photo": str(path), "K": K.tolist()})
     seconds = time.perf_counter() - t0
     v.storage.remove_file(session_id, rel)
-    photo = {"success": bool(result.get("success")), "inliers": result.get("inliers", 0),
-             "matches": result.get("matches", 0), "message": result.get("message", ""),
-             "cam_from_world": result.get("cam_from_world"), "ar_world_from_cam": meta["world_from_cam"],
-             "centre_std_m": result.get("centre_std_m"),
-             "seconds": round(seconds, 3)}
+    photo = {
+        "success": bool(result.get("success")),
+        "inliers": result.get("inliers", 0),
+        "matches": result.get("matches", 0),
+        "message": result.get("message", ""),
+        "cam_from_world": result.get("cam_from_world"),
+        "ar_world_from_cam": meta["world_from_cam"],
+        "centre_std_m": result.get("centre_std_m"),
+        "seconds": round(seconds, 3),
+    }
     with v.db.transaction() as conn:
-        photos = json.loads(conn.execute("SELECT photos_json FROM ar_sessions WHERE session_id = ? AND id = ?",
-                                         (session_id, ar_session)).fetchone()[0])
+        photos = json.loads(
+            conn.execute(
+                "SELECT photos_json FROM ar_sessions WHERE session_id = ? AND id = ?", (session_id, ar_session)
+            ).fetchone()[0]
+        )
         photos = (photos + [photo])[-MAX_PHOTOS:]
-        conn.execute("UPDATE ar_sessions SET photos_json = ? WHERE session_id = ? AND id = ?",
-                     (json.dumps(photos), session_id, ar_session))
+        conn.execute(
+            "UPDATE ar_sessions SET photos_json = ? WHERE session_id = ? AND id = ?",
+            (json.dumps(photos), session_id, ar_session),
+        )
     good = [p for p in photos if p["success"]][-FIT_PHOTOS:]
-    reg = fit([np.asarray(p["cam_from_world"]) for p in good], [p["ar_world_from_cam"] for p in good],
-              centre_std_m=[p.get("centre_std_m") for p in good])
+    reg = fit(
+        [np.asarray(p["cam_from_world"]) for p in good],
+        [p["ar_world_from_cam"] for p in good],
+        centre_std_m=[p.get("centre_std_m") for p in good],
+    )
     if reg.ok:
         assert reg.scene_from_ar is not None  # (a registration that is ok has one)
         _register(session_id, ar_session, "relocalized", reg.scene_from_ar, error_m=reg.expected_error_m)
         v.refresh(live)
     out = _status(session_id, _row(session_id, ar_session), views)
-    out.update(photo={k: photo[k] for k in ("success", "inliers", "matches", "message", "seconds")},
-               fit=reg.to_json() if len(good) >= 2 else None,
-               message="Found: the phone knows where it is again" if reg.ok else
-               (photo["message"] if not photo["success"] else
-                (reg.reason if len(good) >= 2 else "One more photo from a slightly different spot")))
+    out.update(
+        photo={k: photo[k] for k in ("success", "inliers", "matches", "message", "seconds")},
+        fit=reg.to_json() if len(good) >= 2 else None,
+        message="Found: the phone knows where it is again"
+        if reg.ok
+        else (
+            photo["message"]
+            if not photo["success"]
+            else (reg.reason if len(good) >= 2 else "One more photo from a slightly different spot")
+        ),
+    )
     return jsonify(out)
 
 
@@ -225,16 +290,20 @@ def reanchor(session_id: str, ar_session: str):
         v.refresh(live)
         return jsonify(_status(session_id, _row(session_id, ar_session)))
     if len(views) >= MIN_VIEWS_TO_LOCALIZE:
-        raise ApiError(409, f"this session already has {len(views)} photos: relocalize instead of discarding them",
-                       code="relocalization_possible")
+        raise ApiError(
+            409,
+            f"this session already has {len(views)} photos: relocalize instead of discarding them",
+            code="relocalization_possible",
+        )
     row = v.db.first("SELECT options_json FROM sessions WHERE id = ?", (session_id,))
     plan = plans.make_plan(here, json.loads(row["options_json"]))
     rows = v.db.query("SELECT id, file, thumb FROM views WHERE session_id = ?", (session_id,))
     with v.db.transaction() as conn:
         conn.execute("DELETE FROM views WHERE session_id = ?", (session_id,))
         conn.execute("DELETE FROM ar_sessions WHERE session_id = ? AND id != ?", (session_id, ar_session))
-        conn.execute("UPDATE sessions SET plan_json = ?, coach_state = NULL WHERE id = ?",
-                     (plans.plan_to_json(plan), session_id))
+        conn.execute(
+            "UPDATE sessions SET plan_json = ?, coach_state = NULL WHERE id = ?", (plans.plan_to_json(plan), session_id)
+        )
     _register(session_id, ar_session, "origin", np.eye(4), photos=[])
     for r in rows:
         v.storage.remove_file(session_id, r["file"])

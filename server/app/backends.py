@@ -9,6 +9,7 @@ Both answer the same calls, so the API, the jobs table and the dashboard do not 
 ``cancel(job_id)``, ``queued() -> int``, ``check()`` (one supervision pass), ``shutdown()``; ``submit`` raises
 ``server.app.errors.QueueUnreachable`` when the queue cannot take the job now.
 """
+
 from __future__ import annotations
 
 

@@ -11,6 +11,7 @@ fraction, error, last_error, cancel, result, times), ``PREFIX:lease:<id>`` (the 
 renewed by its heartbeat), ``PREFIX:workers`` (sorted set: worker name -> last heartbeat, for the dashboard).
 Every value is a string or JSON: nothing in Redis is ever unpickled or executed.
 """
+
 from __future__ import annotations
 
 import json
@@ -164,11 +165,21 @@ class JobState:
                 return None
             return value if isinstance(value, dict) else None
 
-        return cls(state=h.get("state", ""), attempts=int(number("attempts", 0)), worker=h.get("worker") or None,
-                   stage=h.get("stage", ""), fraction=min(1.0, max(0.0, number("fraction", 0.0))),
-                   error=h.get("error") or None, last_error=h.get("last_error") or None, cancel=h.get("cancel") == "1",
-                   result=h.get("result") or None, started=number("started"), leased=leased,
-                   message=loads("message"), names=loads("names"))
+        return cls(
+            state=h.get("state", ""),
+            attempts=int(number("attempts", 0)),
+            worker=h.get("worker") or None,
+            stage=h.get("stage", ""),
+            fraction=min(1.0, max(0.0, number("fraction", 0.0))),
+            error=h.get("error") or None,
+            last_error=h.get("last_error") or None,
+            cancel=h.get("cancel") == "1",
+            result=h.get("result") or None,
+            started=number("started"),
+            leased=leased,
+            message=loads("message"),
+            names=loads("names"),
+        )
 
 
 class JobClaims:
@@ -195,8 +206,16 @@ class JobClaims:
         key = self.keys(job_id)[0]
         with self.r.pipeline() as pipe:
             pipe.delete(key)
-            pipe.hset(key, mapping={"state": "queued", "attempts": 0, "message": json.dumps(message),
-                                    "names": json.dumps(names or {}), "created": time.time()})
+            pipe.hset(
+                key,
+                mapping={
+                    "state": "queued",
+                    "attempts": 0,
+                    "message": json.dumps(message),
+                    "names": json.dumps(names or {}),
+                    "created": time.time(),
+                },
+            )
             pipe.execute()
 
     def cancel(self, job_id: str) -> str:
@@ -240,10 +259,10 @@ class JobClaims:
     def worker_gone(self, name: str) -> None:
         self.r.zrem(f"{self.prefix}:workers", name)
 
-    def claim(self, job_id: str, worker: str, token: str, lease_s: float,
-              max_attempts: int = MAX_ATTEMPTS) -> Claim:
-        outcome, attempt = self._claim(keys=self.keys(job_id),
-                                       args=[token, worker, int(lease_s * 1000), max_attempts, time.time()])
+    def claim(self, job_id: str, worker: str, token: str, lease_s: float, max_attempts: int = MAX_ATTEMPTS) -> Claim:
+        outcome, attempt = self._claim(
+            keys=self.keys(job_id), args=[token, worker, int(lease_s * 1000), max_attempts, time.time()]
+        )
         return Claim(outcome, int(attempt))
 
     def renew(self, job_id: str, token: str, lease_s: float) -> int:

@@ -1,4 +1,5 @@
 """The per-app service object (database, storage, job pool, live session cache) and the token check."""
+
 from __future__ import annotations
 
 import hashlib
@@ -53,8 +54,9 @@ class RateLimiter:
                 return (1.0 - tokens) / self.rate
             self._buckets[key] = (tokens - 1.0, now)
             if len(self._buckets) > 10_000:
-                self._buckets = {k: (t, w) for k, (t, w) in self._buckets.items()
-                                 if t + (now - w) * self.rate < self.burst}
+                self._buckets = {
+                    k: (t, w) for k, (t, w) in self._buckets.items() if t + (now - w) * self.rate < self.burst
+                }
             return 0.0
 
 
@@ -94,9 +96,13 @@ class Vantage:
         self.config = config
         self.db = Database(config["DATA_DIR"] / "vantage.sqlite3")
         quota_gb = config.get("QUOTA_GB")
-        self.storage = Storage(config["DATA_DIR"], Quota(
-            max_bytes=int(quota_gb * 1e9) if quota_gb else None,
-            min_free_fraction=float(config.get("MIN_FREE_FRACTION", 0.10))))
+        self.storage = Storage(
+            config["DATA_DIR"],
+            Quota(
+                max_bytes=int(quota_gb * 1e9) if quota_gb else None,
+                min_free_fraction=float(config.get("MIN_FREE_FRACTION", 0.10)),
+            ),
+        )
         self.storage.remove_orphans(self.db)
         self.session_limiter = RateLimiter(float(config["SESSIONS_PER_MINUTE"]))
         self._live: dict[str, LiveSession] = {}
@@ -126,22 +132,27 @@ class Vantage:
         cutoff = time.time() - ttl
         stale = self.db.query(
             "SELECT id FROM sessions s WHERE COALESCE(last_used, created) < ? AND NOT EXISTS "
-            "(SELECT 1 FROM jobs j WHERE j.session_id = s.id AND j.state IN ('queued','running'))", (cutoff,))
+            "(SELECT 1 FROM jobs j WHERE j.session_id = s.id AND j.state IN ('queued','running'))",
+            (cutoff,),
+        )
         for row in stale:
             self.delete_session(row["id"], only_if_unused_since=cutoff)
             log.info("session %s expired (unused for %.0f s)", row["id"], ttl)
 
     def delete_session(self, session_id: str, only_if_unused_since: float | None = None) -> bool:
         """Remove a session, its rows and its files (cancelling its jobs first)."""
-        for job in self.db.query("SELECT id FROM jobs WHERE session_id = ? AND state IN ('queued','running')",
-                                 (session_id,)):
+        for job in self.db.query(
+            "SELECT id FROM jobs WHERE session_id = ? AND state IN ('queued','running')", (session_id,)
+        ):
             self.jobs.cancel(job["id"])
         with self.db.transaction() as conn:
             if only_if_unused_since is None:
                 deleted = conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,)).rowcount
             else:  # expiry: not if a request used it meanwhile
-                deleted = conn.execute("DELETE FROM sessions WHERE id = ? AND COALESCE(last_used, created) < ?",
-                                       (session_id, only_if_unused_since)).rowcount
+                deleted = conn.execute(
+                    "DELETE FROM sessions WHERE id = ? AND COALESCE(last_used, created) < ?",
+                    (session_id, only_if_unused_since),
+                ).rowcount
         if deleted:
             self.forget(session_id)
             self.storage.remove_tree(self.storage.session_dir(session_id))
@@ -173,12 +184,17 @@ class Vantage:
         row = self.db.one("SELECT plan_json, coach_state, result_job FROM sessions WHERE id = ?", (live.id,))
         if row is None:
             return
-        poses = [json.loads(r["meta_json"]).get("world_from_cam") for r in
-                 self.db.query("SELECT meta_json FROM views WHERE session_id = ? ORDER BY seq", (live.id,))]
+        poses = [
+            json.loads(r["meta_json"]).get("world_from_cam")
+            for r in self.db.query("SELECT meta_json FROM views WHERE session_id = ? ORDER BY seq", (live.id,))
+        ]
         plan = plans.plan_from_json(row["plan_json"]) if row["plan_json"] else None
         coverage = plans.coverage(plan, [p for p in poses if p is not None])
-        registered = self.db.query("SELECT id, scene_from_ar_json, registration_error_m FROM ar_sessions WHERE "
-                                   "session_id = ? AND registered IS NOT NULL", (live.id,))
+        registered = self.db.query(
+            "SELECT id, scene_from_ar_json, registration_error_m FROM ar_sessions WHERE "
+            "session_id = ? AND registered IS NOT NULL",
+            (live.id,),
+        )
         frames = {r["id"]: np.asarray(json.loads(r["scene_from_ar_json"]), dtype=np.float64) for r in registered}
         frame_errors = {r["id"]: r["registration_error_m"] for r in registered if r["registration_error_m"] is not None}
         best, kind, problem = None, "best", None
@@ -212,8 +228,11 @@ class Vantage:
 
 def ar_matrix(value) -> np.ndarray | None:
     """A 4x4 world_from_cam from 16 column-major numbers of a rigid pose; None when ``value`` is anything else."""
-    if not isinstance(value, list) or len(value) != 16 \
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+    if (
+        not isinstance(value, list)
+        or len(value) != 16
+        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value)
+    ):
         return None
     M = np.asarray(value, dtype=np.float64).reshape(4, 4).T
     if not np.isfinite(M).all() or np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-3 or np.abs(M[:3, 3]).max() > 1e6:
@@ -252,8 +271,14 @@ def guidance_target(result: dict | None) -> tuple[np.ndarray | None, str, str | 
     if not keep and ar_matrix(best_ar) is not None:
         return ar_matrix(best_ar), "best", None
     what = f"photo {target.get('name')}" if keep and isinstance(target.get("name"), str) else "target"
-    return None, kind, (f"the recommendation's {what} has a malformed pose (target.ar_world_from_cam must be 16 "
-                        f"numbers, column-major, of a rigid transform); run the recommendation again")
+    return (
+        None,
+        kind,
+        (
+            f"the recommendation's {what} has a malformed pose (target.ar_world_from_cam must be 16 "
+            f"numbers, column-major, of a rigid transform); run the recommendation again"
+        ),
+    )
 
 
 def service() -> Vantage:
@@ -265,8 +290,11 @@ def authorize(session_id: str) -> LiveSession:
     header = request.headers.get("Authorization", "")
     scheme, _, token = header.partition(" ")
     if scheme.lower() != "bearer" or not token.strip():
-        raise ApiError(401, "this route needs 'Authorization: Bearer <session token>'",
-                       headers={"WWW-Authenticate": 'Bearer realm="vantage"'})
+        raise ApiError(
+            401,
+            "this route needs 'Authorization: Bearer <session token>'",
+            headers={"WWW-Authenticate": 'Bearer realm="vantage"'},
+        )
     if not is_id(session_id):
         raise ApiError(404, "no such session")
     live = service().live(session_id)
@@ -283,8 +311,11 @@ _SESSION_TABLES = {"jobs": "job", "views": "view"}  # table -> what a 404 calls 
 def session_row(table: str, session_id: str, row_id: str):
     """A row of ``table`` that belongs to the session, or 404 (ids of other sessions look the same as unknown ids)."""
     what = _SESSION_TABLES[table]  # a fixed table name, never user input
-    row = service().db.one(f"SELECT * FROM {table} WHERE id = ? AND session_id = ?", (row_id, session_id)) \
-        if is_id(row_id) else None
+    row = (
+        service().db.one(f"SELECT * FROM {table} WHERE id = ? AND session_id = ?", (row_id, session_id))
+        if is_id(row_id)
+        else None
+    )
     if row is None:
         raise ApiError(404, f"no such {what} in this session")
     return row

@@ -1,4 +1,5 @@
 """The desktop dashboard at ``/``, the phone client's static files at ``/client/``, and the CA at ``/ca.crt``."""
+
 from __future__ import annotations
 
 import mimetypes

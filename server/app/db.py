@@ -3,6 +3,7 @@
 A write that another process holds the database locked against fails after the busy timeout; the job system
 retries its state writes with :func:`retry` (backoff) so such a lock delays a job but never strands it.
 """
+
 from __future__ import annotations
 
 import logging
@@ -99,8 +100,12 @@ class Database:
         columns = {r["name"] for r in conn.execute("PRAGMA table_info(jobs)")}
         if "input" not in columns:  # (NULL: the views)
             conn.execute("ALTER TABLE jobs ADD COLUMN input TEXT")
-        for name, decl in (("backend", "TEXT"), ("worker", "TEXT"), ("attempts", "INTEGER NOT NULL DEFAULT 0"),
-                           ("note", "TEXT")):  # a database from before the queue backend (NULL backend: local)
+        for name, decl in (
+            ("backend", "TEXT"),
+            ("worker", "TEXT"),
+            ("attempts", "INTEGER NOT NULL DEFAULT 0"),
+            ("note", "TEXT"),
+        ):  # a database from before the queue backend (NULL backend: local)
             if name not in columns:
                 conn.execute(f"ALTER TABLE jobs ADD COLUMN {name} {decl}")
         columns = {r["name"] for r in conn.execute("PRAGMA table_info(ar_sessions)")}
@@ -135,6 +140,7 @@ class Database:
 
     def write(self, fn, what: str, *, deadline_s: float = 600.0, stop: threading.Event | None = None):
         """``fn(conn)`` in one transaction, retried (``retry``) while the database is locked elsewhere."""
+
         def once():
             with self.transaction() as conn:
                 return fn(conn)

@@ -1,4 +1,5 @@
 """API errors: every failure is ``{"error": {"code", "message"}}`` with the matching HTTP status."""
+
 from __future__ import annotations
 
 import errno
@@ -12,14 +13,28 @@ from server.errors import VantageError
 
 log = logging.getLogger("vantage.server")
 
-CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found", 405: "method_not_allowed",
-         406: "not_acceptable", 409: "conflict", 411: "length_required", 413: "too_large",
-         415: "unsupported_media_type",
-         429: "rate_limited", 431: "headers_too_large", 500: "internal_error", 503: "unavailable",
-         507: "insufficient_storage"}
+CODES = {
+    400: "bad_request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    406: "not_acceptable",
+    409: "conflict",
+    411: "length_required",
+    413: "too_large",
+    415: "unsupported_media_type",
+    429: "rate_limited",
+    431: "headers_too_large",
+    500: "internal_error",
+    503: "unavailable",
+    507: "insufficient_storage",
+}
 FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT}
-FULL_MESSAGE = ("the server's disk is full, so nothing new can be stored (what is stored is kept): free space on "
-                "the server's disk or delete old sessions, then try again")
+FULL_MESSAGE = (
+    "the server's disk is full, so nothing new can be stored (what is stored is kept): free space on "
+    "the server's disk or delete old sessions, then try again"
+)
 
 
 def storage_full() -> "ApiError":
@@ -83,8 +98,9 @@ def register(app: Flask) -> None:
             return error_response(507, "insufficient_storage", FULL_MESSAGE)
         if "locked" in text or "busy" in text:  # another process holds the database: worth a retry
             log.warning("database busy on %s %s: %s", request.method, request.path, exc)
-            return error_response(503, "unavailable", "the server's database is busy; try again shortly",
-                                  {"Retry-After": "2"})
+            return error_response(
+                503, "unavailable", "the server's database is busy; try again shortly", {"Retry-After": "2"}
+            )
         return _unexpected(exc)
 
     @app.errorhandler(Exception)

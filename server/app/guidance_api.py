@@ -3,6 +3,7 @@
 This is the hot path (10-30 Hz per phone): it reads only the in-memory session and persists the coach state
 at most once a second.
 """
+
 from __future__ import annotations
 
 import logging
@@ -31,8 +32,11 @@ def rate_limit(live: LiveSession, hz: float, burst: float) -> None:
         live.refilled = now
         if live.tokens < 1.0:
             retry = (1.0 - live.tokens) / hz
-            raise ApiError(429, f"more than {hz:g} guidance requests a second for this session; slow down",
-                           headers={"Retry-After": str(max(1, int(np.ceil(retry))))})
+            raise ApiError(
+                429,
+                f"more than {hz:g} guidance requests a second for this session; slow down",
+                headers={"Retry-After": str(max(1, int(np.ceil(retry))))},
+            )
         live.tokens -= 1.0
 
 
@@ -50,9 +54,15 @@ def plain(value):
 
 
 def _done_instruction(text: str) -> dict:
-    return {"aligned": False, "capture": False, "position_error_m": 0.0, "angle_error_deg": 0.0,
-            "steps": [{"action": "hold", "amount": 0, "unit": ""}], "text": text,
-            "velocity": {"linear_mps": [0.0, 0.0, 0.0], "angular_dps": [0.0, 0.0, 0.0], "frame": "camera"}}
+    return {
+        "aligned": False,
+        "capture": False,
+        "position_error_m": 0.0,
+        "angle_error_deg": 0.0,
+        "steps": [{"action": "hold", "amount": 0, "unit": ""}],
+        "text": text,
+        "velocity": {"linear_mps": [0.0, 0.0, 0.0], "angular_dps": [0.0, 0.0, 0.0], "frame": "camera"},
+    }
 
 
 # the least error a relocalized session's scene_from_ar is taken to have (e2e: 0.1-1.6 cm)
@@ -110,8 +120,11 @@ def guidance(session_id: str):
             if live.target_problem:
                 raise ApiError(409, live.target_problem, code="bad_target")
             if live.best_world_from_cam is None:
-                raise ApiError(409, "there is no recommended pose in the phone's frame yet; run the recommendation",
-                               code="no_recommendation")
+                raise ApiError(
+                    409,
+                    "there is no recommended pose in the phone's frame yet; run the recommendation",
+                    code="no_recommendation",
+                )
             target_key = (live.target_kind,)  # "best" (the recommended move) or "photo" (back to the kept photo)
             target = live.best_world_from_cam
         if live.coach is None:

@@ -20,6 +20,7 @@ head itself, which is what bounds what a stranger can hold (``FrontLimits``):
 - ``X-Forwarded-For`` is set to the client's address (any copy the client sent is removed) and waitress trusts
   it, as only the front end can reach its socket: the app's ``request.remote_addr`` is the real client.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -40,8 +41,15 @@ MULTIPART = re.compile(rb"\r\ncontent-type:[ \t]*multipart/form-data")  # in a l
 VIDEO_ROUTE = re.compile(rb"put /api/v1/sessions/[0-9a-f]{32}/video(?:\?[^ ]*)? http/1\.[01]\r\n")  # ditto
 VIDEO_TYPE = re.compile(rb"\r\ncontent-type:[ \t]*video/(?:mp4|quicktime|webm)[ \t]*(?:;[^\r]*)?\r\n")
 # headers only the front end may set (compared lower-case, '_' as '-'; waitress drops names with '_' anyway)
-FRONT_HEADERS = {b"x-forwarded-for", b"x-forwarded-proto", b"x-forwarded-host", b"x-forwarded-port",
-                 b"x-forwarded-by", b"forwarded", b"x-real-ip"}
+FRONT_HEADERS = {
+    b"x-forwarded-for",
+    b"x-forwarded-proto",
+    b"x-forwarded-host",
+    b"x-forwarded-port",
+    b"x-forwarded-by",
+    b"forwarded",
+    b"x-real-ip",
+}
 
 
 @dataclass
@@ -95,14 +103,26 @@ class Refused(Exception):
         self.linger = linger  # an upload refused at its body (a phone's doing): closed lingering, so it sees why
 
 
-REASONS = {400: "Bad Request", 408: "Request Timeout", 411: "Length Required", 413: "Content Too Large",
-           415: "Unsupported Media Type", 431: "Request Header Fields Too Large", 503: "Service Unavailable"}
+REASONS = {
+    400: "Bad Request",
+    408: "Request Timeout",
+    411: "Length Required",
+    413: "Content Too Large",
+    415: "Unsupported Media Type",
+    431: "Request Header Fields Too Large",
+    503: "Service Unavailable",
+}
 
 
 def error_bytes(status: int, code: str, message: str, retry_after: int | None = None) -> bytes:
     body = json.dumps({"error": {"code": code, "message": message}}).encode()
-    head = [f"HTTP/1.1 {status} {REASONS.get(status, 'Error')}", "Content-Type: application/json",
-            f"Content-Length: {len(body)}", "Connection: close", "Cache-Control: no-store"]
+    head = [
+        f"HTTP/1.1 {status} {REASONS.get(status, 'Error')}",
+        "Content-Type: application/json",
+        f"Content-Length: {len(body)}",
+        "Connection: close",
+        "Cache-Control: no-store",
+    ]
     if retry_after is not None:
         head.append(f"Retry-After: {retry_after}")
     return ("\r\n".join(head) + "\r\n\r\n").encode() + body
@@ -112,8 +132,10 @@ def too_large(limit: int, kind: str, length: int | None = None) -> Refused:
     """The 413 for a body over its route's limit; an upload's (a phone's doing) is closed lingering, so it sees why."""
     size = f" ({length} bytes)" if length is not None else ""
     if kind == "video":
-        message = (f"the video{size} is larger than this server's limit of {limit} bytes; trim or re-encode it, "
-                   f"or start the server with a larger --max-video-mb")
+        message = (
+            f"the video{size} is larger than this server's limit of {limit} bytes; trim or re-encode it, "
+            f"or start the server with a larger --max-video-mb"
+        )
     else:
         message = f"the body{size} is larger than this route takes ({limit} bytes)"
     return Refused(413, "too_large", message, linger=kind != "small")
@@ -151,8 +173,9 @@ class Connection:
 class Front:
     """The listener on (host, port), TLS with ``context`` or plain without, relaying requests to a unix socket."""
 
-    def __init__(self, host: str, port: int, context: ssl.SSLContext | None, upstream: Path,
-                 limits: FrontLimits | None = None):
+    def __init__(
+        self, host: str, port: int, context: ssl.SSLContext | None, upstream: Path, limits: FrontLimits | None = None
+    ):
         self.host, self.port, self.context, self.upstream = host, port, context, str(upstream)
         self.limits = limits or FrontLimits()
         self.loop = asyncio.new_event_loop()
@@ -178,8 +201,9 @@ class Front:
         self.loop.set_exception_handler(_quiet_tls_errors)
         try:
             # TLS starts in _handle, after admission: a refused client costs no handshake
-            server = self.loop.run_until_complete(asyncio.start_server(
-                self._handle, self.host, self.port, backlog=512, limit=self.limits.max_head_bytes))
+            server = self.loop.run_until_complete(
+                asyncio.start_server(self._handle, self.host, self.port, backlog=512, limit=self.limits.max_head_bytes)
+            )
             self._server = server
             self.port = server.sockets[0].getsockname()[1]
         except BaseException as exc:  # report a bind failure to the starting thread
@@ -212,10 +236,15 @@ class Front:
         if bucket is None:
             bucket = self._bytes[peer] = [float(lim.client_burst_bytes), now]
             if len(self._bytes) > 10_000:  # forget the addresses with full buckets
-                self._bytes = {k: b for k, b in self._bytes.items()
-                               if b[0] + (now - b[1]) * lim.client_bytes_per_s < lim.client_burst_bytes or k == peer}
-        wait = max(_spend(bucket, n, now, lim.client_bytes_per_s, lim.client_burst_bytes),
-                   _spend(self._all_bytes, n, now, lim.total_bytes_per_s, lim.total_burst_bytes))
+                self._bytes = {
+                    k: b
+                    for k, b in self._bytes.items()
+                    if b[0] + (now - b[1]) * lim.client_bytes_per_s < lim.client_burst_bytes or k == peer
+                }
+        wait = max(
+            _spend(bucket, n, now, lim.client_bytes_per_s, lim.client_burst_bytes),
+            _spend(self._all_bytes, n, now, lim.total_bytes_per_s, lim.total_burst_bytes),
+        )
         if wait > 0:
             await asyncio.sleep(wait)
 
@@ -243,9 +272,15 @@ class Front:
                     log.info("TLS connection failed: %s", exc)
                     return
             if not admitted:
-                await self._refuse(writer, Refused(503, "too_many_connections", f"more than "
-                                                   f"{self.limits.per_client} connections from this address",
-                                                   retry_after=5))
+                await self._refuse(
+                    writer,
+                    Refused(
+                        503,
+                        "too_many_connections",
+                        f"more than {self.limits.per_client} connections from this address",
+                        retry_after=5,
+                    ),
+                )
                 return
             await self._serve(reader, writer, conn, peer)
         finally:
@@ -260,8 +295,11 @@ class Front:
         if bucket is None:
             bucket = self._connects[peer] = [float(lim.connect_burst), now]
             if len(self._connects) > 10_000:
-                self._connects = {k: b for k, b in self._connects.items()
-                                  if b[0] + (now - b[1]) * lim.connects_per_s < lim.connect_burst or k == peer}
+                self._connects = {
+                    k: b
+                    for k, b in self._connects.items()
+                    if b[0] + (now - b[1]) * lim.connects_per_s < lim.connect_burst or k == peer
+                }
         bucket[0] = min(float(lim.connect_burst), bucket[0] + (now - bucket[1]) * lim.connects_per_s)
         bucket[1] = now
         if bucket[0] < 1:
@@ -269,8 +307,9 @@ class Front:
         bucket[0] -= 1
         return True
 
-    async def _refuse(self, writer: asyncio.StreamWriter, refused: Refused,
-                      reader: asyncio.StreamReader | None = None) -> None:
+    async def _refuse(
+        self, writer: asyncio.StreamWriter, refused: Refused, reader: asyncio.StreamReader | None = None
+    ) -> None:
         """Answer ``refused`` and close. With ``reader``, a lingering close: what the client still sends is read
         and dropped for a moment (2 s, 8 MiB at most), else closing on unread data would reset the connection
         and the client might never see the answer."""
@@ -312,11 +351,13 @@ class Front:
                 try:
                     rest = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), lim.header_timeout_s)
                 except asyncio.TimeoutError:
-                    raise Refused(408, "header_timeout", f"the request head took longer than "
-                                                         f"{lim.header_timeout_s:g} s to arrive") from None
+                    raise Refused(
+                        408, "header_timeout", f"the request head took longer than {lim.header_timeout_s:g} s to arrive"
+                    ) from None
                 except asyncio.LimitOverrunError:
-                    raise Refused(431, "headers_too_large", f"the request head is larger than "
-                                                             f"{lim.max_head_bytes} bytes") from None
+                    raise Refused(
+                        431, "headers_too_large", f"the request head is larger than {lim.max_head_bytes} bytes"
+                    ) from None
                 except asyncio.IncompleteReadError:
                     return
                 head, length, chunked, limit, kind = self._rewrite(first + rest, peer)
@@ -383,9 +424,13 @@ class Front:
             return self.limits.max_body_bytes, "small"
         if VIDEO_ROUTE.match(lower):
             if not VIDEO_TYPE.search(lower):  # refused at the head: a wrong type must not send 300 MB first
-                raise Refused(415, "unsupported_media_type", "send the video file itself as the request body with "
-                              "'Content-Type: video/mp4', 'video/quicktime' or 'video/webm' (not multipart/form-data)",
-                              linger=True)
+                raise Refused(
+                    415,
+                    "unsupported_media_type",
+                    "send the video file itself as the request body with "
+                    "'Content-Type: video/mp4', 'video/quicktime' or 'video/webm' (not multipart/form-data)",
+                    linger=True,
+                )
             return self.limits.max_video_bytes, "video"
         if MULTIPART.search(lower):
             return self.limits.max_upload_bytes, "upload"
@@ -492,18 +537,37 @@ class Front:
 class FrontProcess:
     """The front end in its own process: relaying bytes then never waits on the app's GIL (nor the app on it)."""
 
-    def __init__(self, host: str, port: int, cert: Path | None, key: Path | None, upstream: Path,
-                 limits: FrontLimits | None = None):
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        cert: Path | None,
+        key: Path | None,
+        upstream: Path,
+        limits: FrontLimits | None = None,
+    ):
         import subprocess
         import sys
 
         root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
-        spec = json.dumps({"host": host, "port": port, "cert": str(cert) if cert else None,
-                           "key": str(key) if key else None, "upstream": str(upstream),
-                           "limits": asdict(limits or FrontLimits())})
-        self.proc = subprocess.Popen([sys.executable, "-m", "server.app.httpserver", "front", spec],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+        spec = json.dumps(
+            {
+                "host": host,
+                "port": port,
+                "cert": str(cert) if cert else None,
+                "key": str(key) if key else None,
+                "upstream": str(upstream),
+                "limits": asdict(limits or FrontLimits()),
+            }
+        )
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "server.app.httpserver", "front", spec],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
 
     def start(self) -> int:
         assert self.proc.stdout is not None  # (a pipe)
@@ -560,8 +624,17 @@ def _front_main(spec_text: str) -> int:
     return 0
 
 
-def serve(app, host: str, port: int, *, tls_files=None, socket_dir: Path | None = None,
-          threads: int = 4, on_ready=None, limits: FrontLimits | None = None) -> None:
+def serve(
+    app,
+    host: str,
+    port: int,
+    *,
+    tls_files=None,
+    socket_dir: Path | None = None,
+    threads: int = 4,
+    on_ready=None,
+    limits: FrontLimits | None = None,
+) -> None:
     """Run until SIGINT / SIGTERM. ``on_ready(port)`` is called once the listening port is known.
     waitress serves a private unix socket; the front end process (TLS with ``tls_files``, a
     server.app.tls.TlsFiles, else plain HTTP) faces the network and enforces ``limits``."""
@@ -577,15 +650,25 @@ def serve(app, host: str, port: int, *, tls_files=None, socket_dir: Path | None 
     sock = Path(socket_dir) / "waitress.sock"
     sock.unlink(missing_ok=True)
     server = create_server(
-        app, unix_socket=str(sock), unix_socket_perms="600", url_scheme="https" if tls_files else "http",
-        threads=threads, channel_timeout=60, ident="vantage", connection_limit=limits.max_connections + 16,
+        app,
+        unix_socket=str(sock),
+        unix_socket_perms="600",
+        url_scheme="https" if tls_files else "http",
+        threads=threads,
+        channel_timeout=60,
+        ident="vantage",
+        connection_limit=limits.max_connections + 16,
         max_request_body_size=max(limits.max_upload_bytes, limits.max_video_bytes),
         max_request_header_size=limits.max_head_bytes + 1024,
         # only the front end can reach the socket, and it sets X-Forwarded-For to the client's address
-        trusted_proxy="*", trusted_proxy_count=1, trusted_proxy_headers={"x-forwarded-for"},
-        clear_untrusted_proxy_headers=True)
-    front = FrontProcess(host, port, tls_files.cert if tls_files else None, tls_files.key if tls_files else None,
-                         sock, limits)
+        trusted_proxy="*",
+        trusted_proxy_count=1,
+        trusted_proxy_headers={"x-forwarded-for"},
+        clear_untrusted_proxy_headers=True,
+    )
+    front = FrontProcess(
+        host, port, tls_files.cert if tls_files else None, tls_files.key if tls_files else None, sock, limits
+    )
     try:
         actual = front.start()
     except OSError:

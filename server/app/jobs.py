@@ -1,5 +1,6 @@
 """A bounded pool of job runners (default 1). Each job runs the pipeline in a child process; progress goes to
 the jobs table; a cancel request is passed down the pipe; a job that a restart interrupted is marked failed."""
+
 from __future__ import annotations
 
 import json
@@ -19,8 +20,14 @@ import numpy as np
 from server.app.db import is_busy
 from server.app.storage import atomic_write_text
 from server.pipeline.threads import child_thread_env
-from server.app.supervisor import (CANCEL, GO_ON, STAGE_WEIGHTS, overall_fraction,  # noqa: F401  (re-exported)
-                                   start_pipeline_process, supervise)
+from server.app.supervisor import (
+    CANCEL,
+    GO_ON,
+    STAGE_WEIGHTS,  # noqa: F401  (re-exported)
+    overall_fraction,  # noqa: F401  (re-exported)
+    start_pipeline_process,
+    supervise,
+)
 
 log = logging.getLogger("vantage.jobs")
 RESTART_REASON = "interrupted by a server restart"
@@ -61,9 +68,13 @@ class JobPool:
         return self.v.db.write(fn, what, deadline_s=deadline_s, stop=self._stopping)
 
     def _mark_interrupted(self) -> None:
-        self._write(lambda conn: conn.execute(
-            "UPDATE jobs SET state = 'failed', error = ?, finished = ? WHERE state IN ('queued', 'running')",
-            (RESTART_REASON, time.time())), "marking interrupted jobs")
+        self._write(
+            lambda conn: conn.execute(
+                "UPDATE jobs SET state = 'failed', error = ?, finished = ? WHERE state IN ('queued', 'running')",
+                (RESTART_REASON, time.time()),
+            ),
+            "marking interrupted jobs",
+        )
 
     def start(self) -> None:
         with self._lock:
@@ -71,8 +82,7 @@ class JobPool:
                 return
             self._ensure_runners()
             if self._supervisor is None:
-                self._supervisor = threading.Thread(target=self._supervise, name="vantage-job-supervisor",
-                                                    daemon=True)
+                self._supervisor = threading.Thread(target=self._supervise, name="vantage-job-supervisor", daemon=True)
                 self._supervisor.start()
 
     def _ensure_runners(self) -> None:
@@ -113,8 +123,10 @@ class JobPool:
 
         def write(conn):
             conn.execute("UPDATE jobs SET cancel_requested = 1 WHERE id = ?", (job_id,))
-            conn.execute("UPDATE jobs SET state = 'cancelled', finished = ? WHERE id = ? AND state = 'queued'",
-                         (time.time(), job_id))
+            conn.execute(
+                "UPDATE jobs SET state = 'cancelled', finished = ? WHERE id = ? AND state = 'queued'",
+                (time.time(), job_id),
+            )
 
         self._write(write, f"cancelling job {job_id}", deadline_s=20.0)
 
@@ -159,7 +171,8 @@ class JobPool:
             with self._lock:
                 self._unfinished.pop(job_id, None)
         rows = self.v.db.query(
-            "SELECT id, state, cancel_requested, created FROM jobs WHERE state IN ('queued','running')")
+            "SELECT id, state, cancel_requested, created FROM jobs WHERE state IN ('queued','running')"
+        )
         for row in rows:
             with self._lock:
                 handled = row["id"] in self._active or row["id"] in self._unfinished
@@ -170,9 +183,14 @@ class JobPool:
                 else:
                     state, reason = "failed", ORPHAN_REASON
                 log.error("job %s was running with no runner behind it: marked %s", row["id"], state)
-                self._write(lambda conn, r=row, st=state, why=reason: conn.execute(
-                    "UPDATE jobs SET state = ?, error = ?, finished = ? WHERE id = ? AND state = 'running'",
-                    (st, why, time.time(), r["id"])), f"failing orphaned job {row['id']}", deadline_s=0)
+                self._write(
+                    lambda conn, r=row, st=state, why=reason: conn.execute(
+                        "UPDATE jobs SET state = ?, error = ?, finished = ? WHERE id = ? AND state = 'running'",
+                        (st, why, time.time(), r["id"]),
+                    ),
+                    f"failing orphaned job {row['id']}",
+                    deadline_s=0,
+                )
             elif row["state"] == "queued" and not handled and not waiting and time.time() - row["created"] > 5:
                 log.error("job %s was queued in no queue: queued again", row["id"])
                 self.submit(row["id"])
@@ -214,8 +232,13 @@ class JobPool:
 
     def _write_finish(self, job_id: str, fields: dict, deadline_s: float = 600.0) -> None:
         cols = ", ".join(f"{k} = ?" for k in fields)
-        self._write(lambda conn: conn.execute(f"UPDATE jobs SET {cols} WHERE id = ? AND state IN ('queued','running')",
-                                              (*fields.values(), job_id)), f"finishing job {job_id}", deadline_s)
+        self._write(
+            lambda conn: conn.execute(
+                f"UPDATE jobs SET {cols} WHERE id = ? AND state IN ('queued','running')", (*fields.values(), job_id)
+            ),
+            f"finishing job {job_id}",
+            deadline_s,
+        )
 
     def _finish(self, job_id: str, state: str, error: str | None = None, **extra) -> None:
         """The job's final state, retried; if even that fails, the supervisor keeps retrying it."""
@@ -241,10 +264,17 @@ class JobPool:
         with self._lock:
             if job_id in self._cancel:
                 return False
-        return self._write(lambda conn: conn.execute(
-            "UPDATE jobs SET state = 'running', started = ?, stage = 'preparing', fraction = 0"
-            " WHERE id = ? AND state = 'queued' AND cancel_requested = 0", (time.time(), job_id)).rowcount == 1,
-            f"starting job {job_id}")
+        return self._write(
+            lambda conn: (
+                conn.execute(
+                    "UPDATE jobs SET state = 'running', started = ?, stage = 'preparing', fraction = 0"
+                    " WHERE id = ? AND state = 'queued' AND cancel_requested = 0",
+                    (time.time(), job_id),
+                ).rowcount
+                == 1
+            ),
+            f"starting job {job_id}",
+        )
 
     def _run(self, job_id: str) -> None:
         row = self.v.db.one("SELECT * FROM jobs WHERE id = ?", (job_id,))
@@ -265,10 +295,17 @@ class JobPool:
         out_dir = job_dir / "result"
         out_dir.mkdir(parents=True, exist_ok=True)
         cfg = self.v.config
-        spec = {"function": cfg["RECOMMEND_FUNCTION"], "input": str(input_path), "out_dir": str(out_dir),
-                "options": {**self._resource_options(session_id), **cfg.get("RECOMMEND_OPTIONS", {}),
-                            **json.loads(row["options_json"] or "{}")},
-                "nice": cfg.get("JOB_NICE", 19)}
+        spec = {
+            "function": cfg["RECOMMEND_FUNCTION"],
+            "input": str(input_path),
+            "out_dir": str(out_dir),
+            "options": {
+                **self._resource_options(session_id),
+                **cfg.get("RECOMMEND_OPTIONS", {}),
+                **json.loads(row["options_json"] or "{}"),
+            },
+            "nice": cfg.get("JOB_NICE", 19),
+        }
         threads = child_thread_env(int(cfg["JOB_THREADS"])) if cfg.get("JOB_THREADS") else {}
         with self._lock:
             if self._stopping.is_set():
@@ -281,8 +318,13 @@ class JobPool:
                 return CANCEL if job_id in self._cancel else GO_ON
 
         try:
-            end = supervise(proc, spec, control=control, grace_s=cfg.get("CANCEL_GRACE_S", 10),
-                            progress=lambda stage, fraction: self._update(job_id, stage=stage, fraction=fraction))
+            end = supervise(
+                proc,
+                spec,
+                control=control,
+                grace_s=cfg.get("CANCEL_GRACE_S", 10),
+                progress=lambda stage, fraction: self._update(job_id, stage=stage, fraction=fraction),
+            )
         finally:
             with self._lock:
                 self._procs.pop(job_id, None)
@@ -299,8 +341,10 @@ class JobPool:
                     return
                 atomic_write_text(result_file, json.dumps(result))
             scrub_results(out_dir, job_dir, self.v.config["DATA_DIR"])
-            self._write(lambda conn: conn.execute("UPDATE sessions SET result_job = ? WHERE id = ?",
-                                                  (job_id, session_id)), f"publishing job {job_id}")
+            self._write(
+                lambda conn: conn.execute("UPDATE sessions SET result_job = ? WHERE id = ?", (job_id, session_id)),
+                f"publishing job {job_id}",
+            )
             self._finish(job_id, "done")
             self.v.refresh_id(session_id)
         else:
@@ -312,8 +356,11 @@ class JobPool:
         share divided among the workers (``vantage serve --memory-gb`` overrides it through RECOMMEND_OPTIONS)."""
         from server.pipeline.budget import default_memory_gb
 
-        return {"cache_dir": str(self.v.storage.session_dir(session_id) / "cache"),
-                "memory_gb": round(default_memory_gb(self.workers), 3)}
+        return {
+            "cache_dir": str(self.v.storage.session_dir(session_id) / "cache"),
+            "memory_gb": round(default_memory_gb(self.workers), 3),
+        }
+
 
 def drop_video_link(job_dir: Path) -> None:
     """A video job's link to the session's video goes when the job ends: it would keep a replaced or deleted
@@ -350,8 +397,7 @@ def _prepare_video(v, session_id: str, job_dir) -> str:
     try:
         os.link(src, dst)
     except FileNotFoundError:
-        raise VantageError("the session's video was replaced or deleted as the job started; start it again") \
-            from None
+        raise VantageError("the session's video was replaced or deleted as the job started; start it again") from None
     except OSError:
         shutil.copy2(src, dst)  # (the same time stamp: the SfM cache still knows it)
     return str(dst)
@@ -406,10 +452,15 @@ def write_ar_scene(folder, items) -> None:
     views = []
     for path, width, height, meta in items:
         K, cam_from_world = view_camera(meta, width, height)
-        views.append(View(str(path), Camera(K, int(width), int(height)), cam_from_world,
-                          ar_world_from_cam=[float(x) for x in meta["world_from_cam"]]))
+        views.append(
+            View(
+                str(path),
+                Camera(K, int(width), int(height)),
+                cam_from_world,
+                ar_world_from_cam=[float(x) for x in meta["world_from_cam"]],
+            )
+        )
     write_scene(Scene(views, units="metric", source="ar", root=folder), folder)
-
 
 
 _VIEW_FILE = re.compile(r"""(?:[^\s'"]*/)?images/(view\d{4})\.[A-Za-z]+""")
@@ -425,8 +476,11 @@ def client_message(message: str, names: dict[str, str], data_dir) -> str:
 
 def scrub_results(out_dir: Path, job_dir: Path, data_dir) -> None:
     """Make result.json and report.html name files relative to the result folder, never by a server path."""
-    prefixes = sorted({str(out_dir) + "/", str(job_dir) + "/", str(data_dir) + "/", str(out_dir), str(job_dir),
-                       str(data_dir)}, key=len, reverse=True)
+    prefixes = sorted(
+        {str(out_dir) + "/", str(job_dir) + "/", str(data_dir) + "/", str(out_dir), str(job_dir), str(data_dir)},
+        key=len,
+        reverse=True,
+    )
 
     def clean(text: str) -> str:
         for prefix in prefixes:

@@ -1,4 +1,5 @@
 """The recommendation job: start (one at a time per session), progress, cancel, and its results."""
+
 from __future__ import annotations
 
 import json
@@ -14,8 +15,7 @@ from server.app.validation import bad, json_body
 
 bp = Blueprint("jobs", __name__, url_prefix="/api/v1")
 
-RESULT_FILES = {"heatmap.png": "image/png", "best.png": "image/png", "top.png": "image/png",
-                "report.html": "text/html"}
+RESULT_FILES = {"heatmap.png": "image/png", "best.png": "image/png", "top.png": "image/png", "report.html": "text/html"}
 
 
 def _options(doc: dict) -> dict:
@@ -40,26 +40,39 @@ def choose_input(requested: str | None, views: int, has_video: bool) -> str:
     which (409 otherwise): a phone's posed photos and a clip are different captures, and neither is silently
     dropped; nothing is deleted either way."""
     if requested == "video" and not has_video:
-        raise ApiError(409, "the session has no video; upload one with PUT .../video, or start with the photos",
-                       code="no_video")
+        raise ApiError(
+            409, "the session has no video; upload one with PUT .../video, or start with the photos", code="no_video"
+        )
     if requested == "views" and not views:
         raise ApiError(409, "the session has no views yet; capture some first", code="no_views")
     if requested is not None:
         return requested
     if views and has_video:
-        raise ApiError(409, f"the session has {views} photo(s) and a video: say which to use, {{\"input\": \"video\"}} "
-                            f"or {{\"input\": \"views\"}} (or delete one)", code="input_ambiguous")
+        raise ApiError(
+            409,
+            f'the session has {views} photo(s) and a video: say which to use, {{"input": "video"}} '
+            f'or {{"input": "views"}} (or delete one)',
+            code="input_ambiguous",
+        )
     if has_video:
         return "video"
     if not views:
-        raise ApiError(409, "the session has no views yet; capture some first, or upload a video with PUT .../video",
-                       code="no_views")
+        raise ApiError(
+            409,
+            "the session has no views yet; capture some first, or upload a video with PUT .../video",
+            code="no_views",
+        )
     return "views"
 
 
 def _unreachable(why: str) -> ApiError:
-    return ApiError(503, f"the job queue is unreachable ({why}); nothing was started and nothing stored is lost: "
-                         "try again when it is back", code="queue_unreachable", headers={"Retry-After": "10"})
+    return ApiError(
+        503,
+        f"the job queue is unreachable ({why}); nothing was started and nothing stored is lost: "
+        "try again when it is back",
+        code="queue_unreachable",
+        headers={"Retry-After": "10"},
+    )
 
 
 @bp.post("/sessions/<session_id>/recommendation")
@@ -69,7 +82,7 @@ def start_recommendation(session_id: str):
     options = _options(doc)
     requested = doc.get("input")
     if requested is not None and requested not in INPUTS:
-        raise bad("input", "must be \"views\" (the photos) or \"video\"")
+        raise bad("input", 'must be "views" (the photos) or "video"')
     v = service()
     full = v.storage.room_for(16 * 1024 * 1024)  # a job writes its input scene and results
     if full:
@@ -82,26 +95,37 @@ def start_recommendation(session_id: str):
     with v.db.transaction() as conn:
         waiting = conn.execute("SELECT COUNT(*) FROM jobs WHERE state = 'queued'").fetchone()[0]
         if waiting >= limit:  # one client's many sessions must not starve everyone else's
-            raise ApiError(503, f"{waiting} recommendation jobs are already waiting, the server's limit; try again "
-                                "in a minute", code="queue_full", headers={"Retry-After": "60"})
-        running = conn.execute("SELECT id FROM jobs WHERE session_id = ? AND state IN ('queued','running')",
-                               (session_id,)).fetchone()
+            raise ApiError(
+                503,
+                f"{waiting} recommendation jobs are already waiting, the server's limit; try again in a minute",
+                code="queue_full",
+                headers={"Retry-After": "60"},
+            )
+        running = conn.execute(
+            "SELECT id FROM jobs WHERE session_id = ? AND state IN ('queued','running')", (session_id,)
+        ).fetchone()
         if running is not None:
-            raise ApiError(409, f"a recommendation job is already running ({running[0]}); wait or cancel it",
-                           code="job_running")
+            raise ApiError(
+                409, f"a recommendation job is already running ({running[0]}); wait or cancel it", code="job_running"
+            )
         views = conn.execute("SELECT COUNT(*) FROM views WHERE session_id = ?", (session_id,)).fetchone()[0]
         video = conn.execute("SELECT video_json FROM sessions WHERE id = ?", (session_id,)).fetchone()[0]
         source = choose_input(requested, views, bool(video))
-        conn.execute("INSERT INTO jobs (id, session_id, kind, state, created, options_json, input, backend)"
-                     " VALUES (?, ?, 'recommendation', 'queued', ?, ?, ?, ?)",
-                     (job_id, session_id, time.time(), json.dumps(options), source, v.jobs.name))
+        conn.execute(
+            "INSERT INTO jobs (id, session_id, kind, state, created, options_json, input, backend)"
+            " VALUES (?, ?, 'recommendation', 'queued', ?, ?, ?, ?)",
+            (job_id, session_id, time.time(), json.dumps(options), source, v.jobs.name),
+        )
     try:
         v.jobs.submit(job_id)
     except QueueUnreachable as exc:  # (the job and its folder are gone again; nothing stored before is touched)
         raise _unreachable(str(exc)) from None
     row = v.db.one("SELECT * FROM jobs WHERE id = ?", (job_id,))
-    return jsonify({"job_id": job_id, "job": job_json(row)}), 202, \
-        {"Location": f"/api/v1/sessions/{session_id}/jobs/{job_id}"}
+    return (
+        jsonify({"job_id": job_id, "job": job_json(row)}),
+        202,
+        {"Location": f"/api/v1/sessions/{session_id}/jobs/{job_id}"},
+    )
 
 
 @bp.get("/sessions/<session_id>/jobs/<job_id>")

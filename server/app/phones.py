@@ -3,6 +3,7 @@ its smoothing state) belongs to one; another phone is told so and may take over 
 
 Kept in memory (the live session): after a server restart the first phone to ask is the active one.
 """
+
 from __future__ import annotations
 
 import time
@@ -26,8 +27,11 @@ def phone_id(value) -> str:
 
 
 def busy(live: LiveSession) -> ApiError:
-    return ApiError(409, "another phone is guiding this session; take over on this phone to continue here",
-                    code="another_phone_active")
+    return ApiError(
+        409,
+        "another phone is guiding this session; take over on this phone to continue here",
+        code="another_phone_active",
+    )
 
 
 def check_phone(live: LiveSession, phone: str | None) -> None:

@@ -1,4 +1,5 @@
 """The server's only contact with ``guidance``: capture plans, coverage and coaches (pure functions there)."""
+
 from __future__ import annotations
 
 import json
@@ -37,8 +38,11 @@ def coverage(plan, captured_world_from_cam16: list[list[float]]) -> dict:
 
     mats = [matrix_from_column_major(m) for m in captured_world_from_cam16]
     cov = plan.coverage(mats)
-    return {"done": [int(i) for i in cov["done"]], "total": int(cov["total"]),
-            "next": None if cov["next"] is None else int(cov["next"])}
+    return {
+        "done": [int(i) for i in cov["done"]],
+        "total": int(cov["total"]),
+        "next": None if cov["next"] is None else int(cov["next"]),
+    }
 
 
 def cell_world_from_cam(plan, index: int) -> np.ndarray:

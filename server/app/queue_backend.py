@@ -8,6 +8,7 @@ stopped) is queued again for another worker, never failed by a watchdog, until i
 Redis away: the API answers 503 ``queue_unreachable`` for new jobs, the jobs table keeps what it has, and the relay
 picks up where it was when Redis is back (a job Redis lost, e.g. restarted without persistence, is sent again).
 """
+
 from __future__ import annotations
 
 import json
@@ -58,9 +59,14 @@ class QueueBackend:
 
     def _mark_interrupted(self) -> None:
         """Jobs the local pool was running when the server stopped are gone; queued ones live on in Redis."""
-        self._write(lambda conn: conn.execute(
-            "UPDATE jobs SET state = 'failed', error = ?, finished = ? WHERE state IN ('queued', 'running')"
-            " AND COALESCE(backend, 'local') = 'local'", (RESTART_REASON, time.time())), "marking interrupted jobs")
+        self._write(
+            lambda conn: conn.execute(
+                "UPDATE jobs SET state = 'failed', error = ?, finished = ? WHERE state IN ('queued', 'running')"
+                " AND COALESCE(backend, 'local') = 'local'",
+                (RESTART_REASON, time.time()),
+            ),
+            "marking interrupted jobs",
+        )
 
     # ------------------------------------------------------------ the seam
 
@@ -114,8 +120,11 @@ class QueueBackend:
 
     def cancel(self, job_id: str) -> None:
         """Recorded at once; passed to Redis now, or by the relay once Redis is reachable again."""
-        self._write(lambda conn: conn.execute("UPDATE jobs SET cancel_requested = 1 WHERE id = ?", (job_id,)),
-                    f"cancelling job {job_id}", deadline_s=20.0)
+        self._write(
+            lambda conn: conn.execute("UPDATE jobs SET cancel_requested = 1 WHERE id = ?", (job_id,)),
+            f"cancelling job {job_id}",
+            deadline_s=20.0,
+        )
         try:
             self.claims.cancel(job_id)
             self.sync([job_id])
@@ -149,17 +158,25 @@ class QueueBackend:
         # the server's own options that travel (plain values: a message never names a path or a model; the worker
         # brings its own), then the client's; the worker checks them with the same options.job_options
         travels = set(job_option_names(QUEUE))
-        options = {**{k: v for k, v in self.v.config.get("RECOMMEND_OPTIONS", {}).items() if k in travels},
-                   **json.loads(row["options_json"] or "{}")}
-        return {"format": MESSAGE_FORMAT, "job": row["id"], "session": row["session_id"],
-                "input": Path(input_path).relative_to(job_dir).as_posix(), "options": options}
+        options = {
+            **{k: v for k, v in self.v.config.get("RECOMMEND_OPTIONS", {}).items() if k in travels},
+            **json.loads(row["options_json"] or "{}"),
+        }
+        return {
+            "format": MESSAGE_FORMAT,
+            "job": row["id"],
+            "session": row["session_id"],
+            "input": Path(input_path).relative_to(job_dir).as_posix(),
+            "options": options,
+        }
 
     def _send(self, message: dict) -> None:
         self.celery.send_task(TASK, args=[message], queue=QUEUE, retry=False, serializer="json")
 
     def _discard(self, row) -> None:
-        self._write(lambda conn: conn.execute("DELETE FROM jobs WHERE id = ?", (row["id"],)),
-                    f"removing unsent job {row['id']}")
+        self._write(
+            lambda conn: conn.execute("DELETE FROM jobs WHERE id = ?", (row["id"],)), f"removing unsent job {row['id']}"
+        )
         shutil.rmtree(self.v.storage.job_dir(row["session_id"], row["id"]), ignore_errors=True)
 
     def _resend(self, row) -> None:
@@ -204,8 +221,11 @@ class QueueBackend:
             workers = self.claims.live_workers()
         except unreachable_errors() as exc:
             if self._reachable is not False:
-                log.warning("the queue (Redis at %s) is unreachable: %s; jobs go on when it is back",
-                            redact(self.url), _reason(exc))
+                log.warning(
+                    "the queue (Redis at %s) is unreachable: %s; jobs go on when it is back",
+                    redact(self.url),
+                    _reason(exc),
+                )
             self._reachable = False
             for row in rows:
                 self._set(row["id"], note="the queue is unreachable; the job goes on when it is back", row=row)
@@ -242,14 +262,23 @@ class QueueBackend:
         if st.state in FINAL:
             self._finalize(row, st)
         elif st.state == "running":
-            self._set(job_id, row=row, state="running", started=row["started"] or st.started or time.time(),
-                      stage=(st.stage or "starting")[:80], fraction=max(row["fraction"], st.fraction),
-                      worker=st.worker[:80] if st.worker else None,
-                      attempts=st.attempts, note=None)
+            self._set(
+                job_id,
+                row=row,
+                state="running",
+                started=row["started"] or st.started or time.time(),
+                stage=(st.stage or "starting")[:80],
+                fraction=max(row["fraction"], st.fraction),
+                worker=st.worker[:80] if st.worker else None,
+                attempts=st.attempts,
+                note=None,
+            )
         else:
             if st.attempts:
-                note = (f"waiting for another worker to take it over ({st.last_error or 'its attempt failed'}; "
-                        f"attempt {st.attempts + 1} of {MAX_ATTEMPTS} next)")
+                note = (
+                    f"waiting for another worker to take it over ({st.last_error or 'its attempt failed'}; "
+                    f"attempt {st.attempts + 1} of {MAX_ATTEMPTS} next)"
+                )
             else:
                 note = NO_WORKER_NOTE + ("" if workers else " (no worker is connected to the queue)")
             self._set(job_id, row=row, state="queued", attempts=st.attempts, note=note)
@@ -263,8 +292,10 @@ class QueueBackend:
         cols = ", ".join(f"{k} = ?" for k in fields)
         try:
             with self.v.db.transaction() as conn:
-                conn.execute(f"UPDATE jobs SET {cols} WHERE id = ? AND state IN ('queued', 'running')",
-                             (*fields.values(), job_id))
+                conn.execute(
+                    f"UPDATE jobs SET {cols} WHERE id = ? AND state IN ('queued', 'running')",
+                    (*fields.values(), job_id),
+                )
         except sqlite3.OperationalError as exc:
             log.warning("job %s: progress not written (%s)", job_id, exc)
 
@@ -273,8 +304,12 @@ class QueueBackend:
         if state == "done":
             fields.update(fraction=1.0, stage="done")
         cols = ", ".join(f"{k} = ?" for k in fields)
-        self._write(lambda conn: conn.execute(f"UPDATE jobs SET {cols} WHERE id = ? AND state IN ('queued','running')",
-                                              (*fields.values(), job_id)), f"finishing job {job_id}")
+        self._write(
+            lambda conn: conn.execute(
+                f"UPDATE jobs SET {cols} WHERE id = ? AND state IN ('queued','running')", (*fields.values(), job_id)
+            ),
+            f"finishing job {job_id}",
+        )
 
     def _finalize(self, row, st) -> None:
         """The job's end, from Redis into the jobs table; on ``done`` its committed attempt becomes ``result/``."""
@@ -285,18 +320,28 @@ class QueueBackend:
         who = {"worker": st.worker[:80] if st.worker else None, "attempts": st.attempts}
         if st.state == "done":
             if not self._publish(job_dir, st.result):
-                self._finish(job_id, "failed", "the worker's result is not in the server's data folder (do the "
-                                               "server and the workers share one data folder?)", **who)
+                self._finish(
+                    job_id,
+                    "failed",
+                    "the worker's result is not in the server's data folder (do the "
+                    "server and the workers share one data folder?)",
+                    **who,
+                )
             else:
                 scrub_results(job_dir / "result", job_dir, self.v.config["DATA_DIR"])
-                self._write(lambda conn: conn.execute("UPDATE sessions SET result_job = ? WHERE id = ?",
-                                                      (job_id, session_id)), f"publishing job {job_id}")
+                self._write(
+                    lambda conn: conn.execute("UPDATE sessions SET result_job = ? WHERE id = ?", (job_id, session_id)),
+                    f"publishing job {job_id}",
+                )
                 self._finish(job_id, "done", **who)
                 self.v.refresh_id(session_id)
         else:
             error = client_message(st.error[:2000], st.names or {}, self.v.config["DATA_DIR"]) if st.error else None
-            extra = {"stage": st.stage or row["stage"], "fraction": max(row["fraction"], st.fraction)} \
-                if st.state == "cancelled" else {}
+            extra = (
+                {"stage": st.stage or row["stage"], "fraction": max(row["fraction"], st.fraction)}
+                if st.state == "cancelled"
+                else {}
+            )
             self._finish(job_id, st.state, error, **who, **extra)
         shutil.rmtree(job_dir / "attempts", ignore_errors=True)
         self.claims.forget(job_id)

@@ -6,6 +6,7 @@ machine's resources are the worker's own settings. Each attempt writes into its 
 committed folder to ``result/`` (so a killed run and its re-run never share a folder, and ``result/`` only ever
 appears whole).
 """
+
 from __future__ import annotations
 
 import json
@@ -107,27 +108,39 @@ def run_job(doc, ctx: WorkerContext) -> str:
         log.error("refused a message: %s", exc)
         return "refused"
     token = secrets.token_hex(8)
-    claim = _until_reachable(ctx, f"claiming job {m.job}",
-                             lambda: ctx.claims.claim(m.job, ctx.name, token, ctx.lease_s, ctx.max_attempts))
+    claim = _until_reachable(
+        ctx, f"claiming job {m.job}", lambda: ctx.claims.claim(m.job, ctx.name, token, ctx.lease_s, ctx.max_attempts)
+    )
     if claim.outcome != "claimed":
-        log.info("job %s: not run here (%s)", m.job, {
-            "leased": "a re-delivered copy: another worker holds its lease", "finished": "it has already ended",
-            "unknown": "the server does not know it", "cancelled": "cancelled before it started",
-            "exhausted": f"failed after {ctx.max_attempts} attempts"}.get(claim.outcome, claim.outcome))
+        log.info(
+            "job %s: not run here (%s)",
+            m.job,
+            {
+                "leased": "a re-delivered copy: another worker holds its lease",
+                "finished": "it has already ended",
+                "unknown": "the server does not know it",
+                "cancelled": "cancelled before it started",
+                "exhausted": f"failed after {ctx.max_attempts} attempts",
+            }.get(claim.outcome, claim.outcome),
+        )
         return claim.outcome
     log.info("job %s: attempt %d of %d on %s", m.job, claim.attempt, ctx.max_attempts, ctx.name)
     if m.bad_options is not None:  # the same message fails the same way on every worker: no retry
         log.error("job %s: %s", m.job, m.bad_options)
-        _until_reachable(ctx, f"failing job {m.job}",
-                         lambda: ctx.claims.finish(m.job, token, "failed", error=m.bad_options))
+        _until_reachable(
+            ctx, f"failing job {m.job}", lambda: ctx.claims.finish(m.job, token, "failed", error=m.bad_options)
+        )
         return "failed"
     job_dir = ctx.job_dir(m)
     if not (job_dir / m.input).exists():  # this worker's --data is not the server's folder: another worker may do
-        reason = (f"the job's input is not in the data folder of worker {ctx.name} (is its --data the server's data "
-                  "folder, shared?)")
+        reason = (
+            f"the job's input is not in the data folder of worker {ctx.name} (is its --data the server's data "
+            "folder, shared?)"
+        )
         log.error("job %s: %s", m.job, reason)
-        return _until_reachable(ctx, f"failing job {m.job}",
-                                lambda: ctx.claims.fail_attempt(m.job, token, reason, ctx.max_attempts))
+        return _until_reachable(
+            ctx, f"failing job {m.job}", lambda: ctx.claims.fail_attempt(m.job, token, reason, ctx.max_attempts)
+        )
     attempt_dir = job_dir / "attempts" / token
     outcome, error, unexpected = _run_child(m, ctx, token, job_dir, attempt_dir)
     if outcome == "lost":
@@ -136,8 +149,9 @@ def run_job(doc, ctx: WorkerContext) -> str:
         return "lost"
     if outcome == "done":
         scrub_results(attempt_dir, job_dir, ctx.data)
-        committed = _until_reachable(ctx, f"finishing job {m.job}", lambda: ctx.claims.finish(
-            m.job, token, "done", result=f"attempts/{token}"))
+        committed = _until_reachable(
+            ctx, f"finishing job {m.job}", lambda: ctx.claims.finish(m.job, token, "done", result=f"attempts/{token}")
+        )
         if not committed:
             shutil.rmtree(attempt_dir, ignore_errors=True)
             return "lost"
@@ -145,8 +159,9 @@ def run_job(doc, ctx: WorkerContext) -> str:
         return "done"
     shutil.rmtree(attempt_dir, ignore_errors=True)
     if outcome == "failed" and unexpected:
-        result = _until_reachable(ctx, f"failing job {m.job}",
-                                  lambda: ctx.claims.fail_attempt(m.job, token, error, ctx.max_attempts))
+        result = _until_reachable(
+            ctx, f"failing job {m.job}", lambda: ctx.claims.fail_attempt(m.job, token, error, ctx.max_attempts)
+        )
         log.warning("job %s: attempt %d failed (%s): %s", m.job, claim.attempt, error, result)
         return result
     _until_reachable(ctx, f"finishing job {m.job}", lambda: ctx.claims.finish(m.job, token, outcome, error=error))
@@ -157,10 +172,18 @@ def run_job(doc, ctx: WorkerContext) -> str:
 def _run_child(m: JobMessage, ctx: WorkerContext, token: str, job_dir: Path, attempt_dir: Path):
     """The pipeline in ``python -m server.app.worker`` with the heartbeat beside it. -> (outcome, error, unexpected)."""
     attempt_dir.mkdir(parents=True, exist_ok=True)
-    spec = {"function": ctx.function, "input": str(job_dir / m.input), "out_dir": str(attempt_dir),
-            "options": {**m.options, "cache_dir": str(ctx.data / "sessions" / m.session / "cache"),
-                        "show_progress": False, **ctx.options},
-            "nice": ctx.nice}
+    spec = {
+        "function": ctx.function,
+        "input": str(job_dir / m.input),
+        "out_dir": str(attempt_dir),
+        "options": {
+            **m.options,
+            "cache_dir": str(ctx.data / "sessions" / m.session / "cache"),
+            "show_progress": False,
+            **ctx.options,
+        },
+        "nice": ctx.nice,
+    }
     env = {"VANTAGE_PARENT_PID": str(os.getpid())}
     if ctx.threads:
         env.update(child_thread_env(ctx.threads))

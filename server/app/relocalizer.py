@@ -5,6 +5,7 @@ CPU-bound task that must neither wait for that job nor hold the request threads'
 long-lived process of its own, niced between the two and on one OpenCV thread, which keeps each session's map (features
 of the basis views, triangulated points) between requests (server/pipeline/locate.py: ``localize_request``).
 """
+
 from __future__ import annotations
 
 import multiprocessing
@@ -26,8 +27,9 @@ class Relocalizer:
     def _executor(self) -> ProcessPoolExecutor:
         with self._lock:
             if self._pool is None:
-                self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                                 initializer=_lower_priority)
+                self._pool = ProcessPoolExecutor(
+                    max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=_lower_priority
+                )
             return self._pool
 
     def warm(self, spec: dict) -> None:
@@ -50,8 +52,9 @@ class Relocalizer:
                 self._pool = None
             if isinstance(exc, ApiError):
                 raise
-            raise ApiError(503, f"the photo could not be localized ({type(exc).__name__}); try again",
-                           code="relocalization_failed") from None
+            raise ApiError(
+                503, f"the photo could not be localized ({type(exc).__name__}); try again", code="relocalization_failed"
+            ) from None
 
     def shutdown(self) -> None:
         with self._lock:

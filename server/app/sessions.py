@@ -1,4 +1,5 @@
 """Sessions: create, state, pairing QR code, plan anchoring, delete."""
+
 from __future__ import annotations
 
 import io
@@ -25,8 +26,12 @@ def plan_options(doc: dict) -> dict:
     for name, (low, high) in PLAN_OPTIONS.items():
         if doc.get(name) is not None:
             value = doc[name]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                    or not low <= value <= high:
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not math.isfinite(value)
+                or not low <= value <= high
+            ):
                 raise bad(name, f"must be a number from {low} to {high}")
             options[name] = float(value)
     if doc.get("n_views") is not None:
@@ -61,48 +66,96 @@ def create_session():
     ``SESSIONS_PER_MINUTE`` per client address (429 with Retry-After beyond)."""
     wait = service().session_limiter.take(client_address())
     if wait > 0:
-        raise ApiError(429, f"more than {current_app.config['SESSIONS_PER_MINUTE']:g} new sessions a minute from "
-                            "this address; wait and try again", headers={"Retry-After": str(max(1, math.ceil(wait)))})
+        raise ApiError(
+            429,
+            f"more than {current_app.config['SESSIONS_PER_MINUTE']:g} new sessions a minute from "
+            "this address; wait and try again",
+            headers={"Retry-After": str(max(1, math.ceil(wait)))},
+        )
     doc = json_body(request, require_json=True)
     options = plan_options(doc)
-    start = rigid_column_major(doc["start_world_from_cam"], "start_world_from_cam") \
-        if doc.get("start_world_from_cam") is not None else None
+    start = (
+        rigid_column_major(doc["start_world_from_cam"], "start_world_from_cam")
+        if doc.get("start_world_from_cam") is not None
+        else None
+    )
     plan = plans.make_plan(start, options)
     session_id, token = new_id(), secrets.token_urlsafe(32)
     v = service()
     with v.db.transaction() as conn:
         now = time.time()
-        conn.execute("INSERT INTO sessions (id, token_sha256, created, plan_json, options_json, last_used)"
-                     " VALUES (?, ?, ?, ?, ?, ?)",
-                     (session_id, token_digest(token), now, plans.plan_to_json(plan), json.dumps(options), now))
+        conn.execute(
+            "INSERT INTO sessions (id, token_sha256, created, plan_json, options_json, last_used)"
+            " VALUES (?, ?, ?, ?, ?, ?)",
+            (session_id, token_digest(token), now, plans.plan_to_json(plan), json.dumps(options), now),
+        )
     v.storage.session_dir(session_id).mkdir(parents=True, exist_ok=True)
-    body = {"id": session_id, "token": token, "pair_url": pair_url(session_id, token),
-            "dashboard_url": f"{public_base()}/#session={session_id}&token={token}", "plan": plan.to_json()}
+    body = {
+        "id": session_id,
+        "token": token,
+        "pair_url": pair_url(session_id, token),
+        "dashboard_url": f"{public_base()}/#session={session_id}&token={token}",
+        "plan": plan.to_json(),
+    }
     return jsonify(body), 201, {"Location": f"/api/v1/sessions/{session_id}"}
 
 
 def view_json(session_id: str, row) -> dict:
     meta = json.loads(row["meta_json"])
     base = f"/api/v1/sessions/{session_id}/views/{row['id']}"
-    return {"id": row["id"], "seq": row["seq"], "width": row["width"], "height": row["height"], "bytes": row["bytes"],
-            "sha256": row["sha256"], "created": row["created"], "timestamp": meta.get("timestamp"),
-            "world_from_cam": meta.get("world_from_cam"), "ar_session": meta.get("ar_session"),
-            "ar_session_world_from_cam": meta.get("ar_session_world_from_cam"), "image_url": f"{base}/image",
-            "thumb_url": f"{base}/thumb.jpg"}
+    return {
+        "id": row["id"],
+        "seq": row["seq"],
+        "width": row["width"],
+        "height": row["height"],
+        "bytes": row["bytes"],
+        "sha256": row["sha256"],
+        "created": row["created"],
+        "timestamp": meta.get("timestamp"),
+        "world_from_cam": meta.get("world_from_cam"),
+        "ar_session": meta.get("ar_session"),
+        "ar_session_world_from_cam": meta.get("ar_session_world_from_cam"),
+        "image_url": f"{base}/image",
+        "thumb_url": f"{base}/thumb.jpg",
+    }
 
 
 def job_json(row) -> dict | None:
     if row is None:
         return None
-    return {"id": row["id"], "kind": row["kind"], "state": row["state"], "stage": row["stage"],
-            "fraction": row["fraction"], "error": row["error"], "created": row["created"], "started": row["started"],
-            "finished": row["finished"], "cancel_requested": bool(row["cancel_requested"]),
-            "input": row["input"] or "views", "backend": row["backend"] or "local", "worker": row["worker"],
-            "attempts": row["attempts"], "note": row["note"]}
+    return {
+        "id": row["id"],
+        "kind": row["kind"],
+        "state": row["state"],
+        "stage": row["stage"],
+        "fraction": row["fraction"],
+        "error": row["error"],
+        "created": row["created"],
+        "started": row["started"],
+        "finished": row["finished"],
+        "cancel_requested": bool(row["cancel_requested"]),
+        "input": row["input"] or "views",
+        "backend": row["backend"] or "local",
+        "worker": row["worker"],
+        "attempts": row["attempts"],
+        "note": row["note"],
+    }
 
 
-VIDEO_KEYS = ("bytes", "sha256", "created", "container", "content_type", "width", "height", "fps", "frame_count",
-              "duration_s", "rotation_deg", "codec")
+VIDEO_KEYS = (
+    "bytes",
+    "sha256",
+    "created",
+    "container",
+    "content_type",
+    "width",
+    "height",
+    "fps",
+    "frame_count",
+    "duration_s",
+    "rotation_deg",
+    "codec",
+)
 
 
 def video_state(record) -> dict | None:
@@ -115,10 +168,34 @@ def video_state(record) -> dict | None:
     return {k: record.get(k) for k in VIDEO_KEYS}
 
 
-BEST_KEYS = ("overall", "rating", "attributes", "coverage", "cam_from_world", "ar_world_from_cam", "width", "height",
-             "viewpoint", "gain", "subject")
-POSE_KEYS = ("name", "index", "kind", "cam_from_world", "K", "width", "height", "viewpoint", "ar_world_from_cam",
-             "overall", "rating", "coverage", "photo_overall")
+BEST_KEYS = (
+    "overall",
+    "rating",
+    "attributes",
+    "coverage",
+    "cam_from_world",
+    "ar_world_from_cam",
+    "width",
+    "height",
+    "viewpoint",
+    "gain",
+    "subject",
+)
+POSE_KEYS = (
+    "name",
+    "index",
+    "kind",
+    "cam_from_world",
+    "K",
+    "width",
+    "height",
+    "viewpoint",
+    "ar_world_from_cam",
+    "overall",
+    "rating",
+    "coverage",
+    "photo_overall",
+)
 
 
 def job_estimate(views) -> dict | None:
@@ -133,9 +210,12 @@ def job_estimate(views) -> dict | None:
     width, height = Counter((int(r["width"]), int(r["height"])) for r in views).most_common(1)[0][0]
     try:
         options = current_app.config["RECOMMEND_OPTIONS"]
-        job = job_for_photos(len(views), width, height, **{k: v for k, v in options.items()
-                                                           if k in ("mpi_size", "memory_gb", "planes",
-                                                                    "scoring_width")})
+        job = job_for_photos(
+            len(views),
+            width,
+            height,
+            **{k: v for k, v in options.items() if k in ("mpi_size", "memory_gb", "planes", "scoring_width")},
+        )
     except (VantageError, ValueError):
         return None
     est = estimate(job)
@@ -160,21 +240,26 @@ def recommendation_summary(result: dict | None) -> dict | None:
     decision = result.get("decision") if result.get("decision") in ("move", "keep_photo") else "move"
     target = _pick(result.get("target"), POSE_KEYS)
     if target is None:  # a result from before decisions: guidance goes to the best move
-        target = {"kind": "move", **{k: best[k] for k in ("cam_from_world", "K", "width", "height", "ar_world_from_cam")
-                                     if k in best}}
+        target = {
+            "kind": "move",
+            **{k: best[k] for k in ("cam_from_world", "K", "width", "height", "ar_world_from_cam") if k in best},
+        }
     top = result.get("top")
     if not isinstance(top, list):
         top = []
-    return {"best": _pick(best, BEST_KEYS),
-            "top": [{k: t.get(k) for k in ("overall", "rating", "coverage") if k in t}
-                    for t in top if isinstance(t, dict)],
-            "best_basis": result.get("best_basis"), "timings": result.get("timings"),
-            "candidates": len(result.get("candidates", []) or []),
-            "decision": decision, "target": target,
-            "keep": _pick(result.get("keep"), POSE_KEYS) if decision == "keep_photo" else None,
-            "best_captured": _pick(result.get("best_captured"), POSE_KEYS),
-            "why": result.get("why") if isinstance(result.get("why"), str) else None,
-            "subject": _pick(result.get("subject"), ("center", "radius", "source", "points"))}
+    return {
+        "best": _pick(best, BEST_KEYS),
+        "top": [{k: t.get(k) for k in ("overall", "rating", "coverage") if k in t} for t in top if isinstance(t, dict)],
+        "best_basis": result.get("best_basis"),
+        "timings": result.get("timings"),
+        "candidates": len(result.get("candidates", []) or []),
+        "decision": decision,
+        "target": target,
+        "keep": _pick(result.get("keep"), POSE_KEYS) if decision == "keep_photo" else None,
+        "best_captured": _pick(result.get("best_captured"), POSE_KEYS),
+        "why": result.get("why") if isinstance(result.get("why"), str) else None,
+        "subject": _pick(result.get("subject"), ("center", "radius", "source", "points")),
+    }
 
 
 @bp.get("/sessions/<session_id>")
@@ -187,24 +272,47 @@ def get_session(session_id: str):
     result = v.result_document(session_id, row["result_job"]) if row["result_job"] else None
     final = json.loads(row["final_json"]) if row["final_json"] else None
     if final:
-        final = {k: final[k] for k in ("width", "height", "bytes", "created", "world_from_cam", "timestamp",
-                                       "ar_session",
-                                          "ar_session_world_from_cam") if k in final}
+        final = {
+            k: final[k]
+            for k in (
+                "width",
+                "height",
+                "bytes",
+                "created",
+                "world_from_cam",
+                "timestamp",
+                "ar_session",
+                "ar_session_world_from_cam",
+            )
+            if k in final
+        }
         final["image_url"] = f"/api/v1/sessions/{session_id}/final/image"
     with live.lock:
         plan, coverage = live.plan, dict(live.coverage)
     cfg = current_app.config
-    return jsonify({
-        "id": session_id, "created": row["created"], "view_count": len(views),
-        "views": [view_json(session_id, r) for r in views],
-        "plan": plans.plan_document(plan), "coverage": coverage, "job": job_json(job),
-        "recommendation": recommendation_summary(result), "final": final, "estimate": job_estimate(views),
-        "video": video_state(row["video_json"]),
-        "pair_url": pair_url(session_id, bearer_token()),
-        "limits": {"max_views": cfg["MAX_VIEWS"], "max_image_bytes": cfg["MAX_IMAGE_BYTES"],
-                   "max_video_bytes": cfg["MAX_VIDEO_BYTES"], "max_pixels": cfg["MAX_PIXELS"],
-                   "guidance_hz": cfg["GUIDANCE_HZ"]},
-    })
+    return jsonify(
+        {
+            "id": session_id,
+            "created": row["created"],
+            "view_count": len(views),
+            "views": [view_json(session_id, r) for r in views],
+            "plan": plans.plan_document(plan),
+            "coverage": coverage,
+            "job": job_json(job),
+            "recommendation": recommendation_summary(result),
+            "final": final,
+            "estimate": job_estimate(views),
+            "video": video_state(row["video_json"]),
+            "pair_url": pair_url(session_id, bearer_token()),
+            "limits": {
+                "max_views": cfg["MAX_VIEWS"],
+                "max_image_bytes": cfg["MAX_IMAGE_BYTES"],
+                "max_video_bytes": cfg["MAX_VIDEO_BYTES"],
+                "max_pixels": cfg["MAX_PIXELS"],
+                "guidance_hz": cfg["GUIDANCE_HZ"],
+            },
+        }
+    )
 
 
 @bp.delete("/sessions/<session_id>")
@@ -231,8 +339,10 @@ def anchor_plan(session_id: str):
     options.update(plan_options(doc))
     plan = plans.make_plan(start, options)
     with v.db.transaction() as conn:
-        conn.execute("UPDATE sessions SET plan_json = ?, options_json = ? WHERE id = ?",
-                     (plans.plan_to_json(plan), json.dumps(options), session_id))
+        conn.execute(
+            "UPDATE sessions SET plan_json = ?, options_json = ? WHERE id = ?",
+            (plans.plan_to_json(plan), json.dumps(options), session_id),
+        )
     v.refresh(live)
     with live.lock:
         coverage = dict(live.coverage)
@@ -271,4 +381,3 @@ def health():
     from server.app.version import API_VERSION
 
     return jsonify({"ok": True, "api": API_VERSION})
-

@@ -2,6 +2,7 @@
 
 Paths are built only from ids the server generated (checked against ``ID_RE``), never from user input.
 """
+
 from __future__ import annotations
 
 import logging
@@ -110,8 +111,10 @@ class Storage:
         """None when ``nbytes`` more may be stored; else why not (for a 507)."""
         q = self.quota
         if q.max_bytes is not None and self.used_bytes() + nbytes > q.max_bytes:
-            return (f"the server's storage quota ({q.max_bytes / 1e9:.3g} GB for all sessions) is reached; "
-                    "delete old sessions or raise --quota-gb")
+            return (
+                f"the server's storage quota ({q.max_bytes / 1e9:.3g} GB for all sessions) is reached; "
+                "delete old sessions or raise --quota-gb"
+            )
         if q.min_free_fraction <= 0:  # the disk check is off: a full disk is then an ENOSPC (still a 507)
             return None
         try:
@@ -119,8 +122,10 @@ class Storage:
         except OSError:
             return None
         if disk.free - nbytes < q.min_free_fraction * disk.total:
-            return (f"the server's disk is nearly full (it keeps {q.min_free_fraction:.0%} free); free space on it "
-                    "or delete old sessions")
+            return (
+                f"the server's disk is nearly full (it keeps {q.min_free_fraction:.0%} free); free space on it "
+                "or delete old sessions"
+            )
         return None
 
     def count(self, nbytes: int) -> None:
@@ -132,8 +137,10 @@ class Storage:
         """Remove what interrupted uploads left: temp files, files no row names, folders of deleted sessions."""
         removed = 0
         sessions = self.root / "sessions"
-        known = {r["id"]: (r["final_json"], r["video_json"])
-                 for r in db.query("SELECT id, final_json, video_json FROM sessions")}
+        known = {
+            r["id"]: (r["final_json"], r["video_json"])
+            for r in db.query("SELECT id, final_json, video_json FROM sessions")
+        }
         for folder in list(sessions.iterdir()) if sessions.is_dir() else []:
             if not folder.is_dir():
                 continue
@@ -154,8 +161,11 @@ class Storage:
                     if not path.is_file():
                         continue
                     rel = path.name if sub == "." else f"{sub}/{path.name}"
-                    stray = path.name.endswith(".tmp") or (sub != "." and rel not in named) or \
-                        (sub == "." and path.name.startswith(("final-", "video-")) and rel not in named)
+                    stray = (
+                        path.name.endswith(".tmp")
+                        or (sub != "." and rel not in named)
+                        or (sub == "." and path.name.startswith(("final-", "video-")) and rel not in named)
+                    )
                     if stray:
                         path.unlink(missing_ok=True)
                         removed += 1

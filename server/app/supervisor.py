@@ -8,6 +8,7 @@ differs between the backends: ``control()`` (where a cancel comes from: the pool
 which can also say that another worker took the job over) and ``progress(stage, fraction)`` (where progress goes: the
 jobs table; the claim in Redis), called at most every ``PROGRESS_EVERY_S``.
 """
+
 from __future__ import annotations
 
 import json
@@ -60,12 +61,24 @@ def start_pipeline_process(cwd: Path, env_extra: dict | None = None) -> subproce
     root = str(Path(__file__).resolve().parents[2])  # the worker imports server.* even from a bare checkout
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
     env.update(env_extra or {})
-    return subprocess.Popen([sys.executable, "-m", "server.app.worker"], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True, env=env, cwd=str(cwd))
+    return subprocess.Popen(
+        [sys.executable, "-m", "server.app.worker"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=str(cwd),
+    )
 
 
-def supervise(proc: subprocess.Popen, spec: dict, *, control: Callable[[], str | None],
-              progress: Callable[[str, float], None], grace_s: float) -> Ending:
+def supervise(
+    proc: subprocess.Popen,
+    spec: dict,
+    *,
+    control: Callable[[], str | None],
+    progress: Callable[[str, float], None],
+    grace_s: float,
+) -> Ending:
     """Run the job ``spec`` in ``proc`` (from `start_pipeline_process`) to its end; the process has exited (or
     was killed) when this returns."""
     stdin, stdout = _pipes(proc)
@@ -126,8 +139,7 @@ def supervise(proc: subprocess.Popen, spec: dict, *, control: Callable[[], str |
 def _pipes(proc: subprocess.Popen) -> tuple[IO[str], IO[str]]:
     """The process's (stdin, stdout); both must be pipes (`start_pipeline_process` makes them so)."""
     if proc.stdin is None or proc.stdout is None:
-        raise ValueError("supervise() needs a process started with stdin=PIPE and stdout=PIPE "
-                         "(start_pipeline_process)")
+        raise ValueError("supervise() needs a process started with stdin=PIPE and stdout=PIPE (start_pipeline_process)")
     return proc.stdin, proc.stdout
 
 

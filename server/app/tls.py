@@ -3,6 +3,7 @@
 The CA is made once and kept in the data dir (a phone installs it from ``/ca.crt``); the server certificate is
 re-issued whenever the machine's names or addresses change or it nears expiry. Keys are written mode 0600.
 """
+
 from __future__ import annotations
 
 import datetime as dt
@@ -20,8 +21,17 @@ CA_DAYS = 3650
 SERVER_DAYS = 397  # browsers reject longer-lived server certificates
 # what the local CA may vouch for (X.509 name constraints): a phone that trusts it trusts nothing on the internet,
 # and it still covers the server wherever it moves on a private network (so a new network needs no new trust)
-PERMITTED_NETWORKS = ("10.0.0.0/8", "172.16.0.0/12", "192.168.0.0/16", "127.0.0.0/8", "169.254.0.0/16",
-                      "100.64.0.0/10", "::1/128", "fc00::/7", "fe80::/10")
+PERMITTED_NETWORKS = (
+    "10.0.0.0/8",
+    "172.16.0.0/12",
+    "192.168.0.0/16",
+    "127.0.0.0/8",
+    "169.254.0.0/16",
+    "100.64.0.0/10",
+    "::1/128",
+    "fc00::/7",
+    "fe80::/10",
+)
 PERMITTED_DOMAINS = ("localhost", "local")  # "local" permits every name under .local (mDNS)
 
 
@@ -109,8 +119,10 @@ def allowed_by(ca_cert, name: str) -> bool:
     permitted = nc.permitted_subtrees or []
     if _is_ip(name):
         ip = ipaddress.ip_address(name)
-        return any(isinstance(g, x509.IPAddress) and ip in g.value  # type: ignore[operator]  # (networks here)
-                   for g in permitted)
+        return any(
+            isinstance(g, x509.IPAddress) and ip in g.value  # type: ignore[operator]  # (networks here)
+            for g in permitted
+        )
     name = name.lower().rstrip(".")
     return any(isinstance(g, x509.DNSName) and (name == g.value or name.endswith("." + g.value)) for g in permitted)
 
@@ -118,8 +130,9 @@ def allowed_by(ca_cert, name: str) -> bool:
 def _write_key(path: Path, key) -> None:
     from cryptography.hazmat.primitives import serialization
 
-    data = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                             serialization.NoEncryption())
+    data = key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
     atomic_write_bytes(path, data)
     os.chmod(path, 0o600)
 
@@ -150,19 +163,39 @@ def ensure_certificates(folder: Path, names: list[str] | None = None) -> TlsFile
         ca_key = serialization.load_pem_private_key(ca_key_path.read_bytes(), None)
     else:
         ca_key = ec.generate_private_key(ec.SECP256R1())
-        subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"Vantage local CA ({socket.gethostname()})"),
-                             x509.NameAttribute(NameOID.ORGANIZATION_NAME, "Vantage")])
-        ca_cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject)
-                   .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-                   .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=CA_DAYS))
-                   .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-                   .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                                content_commitment=False, key_encipherment=False,
-                                                data_encipherment=False, key_agreement=False, encipher_only=False,
-                                                decipher_only=False), critical=True)
-                   .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
-                   .add_extension(name_constraints(), critical=True)
-                   .sign(ca_key, hashes.SHA256()))
+        subject = x509.Name(
+            [
+                x509.NameAttribute(NameOID.COMMON_NAME, f"Vantage local CA ({socket.gethostname()})"),
+                x509.NameAttribute(NameOID.ORGANIZATION_NAME, "Vantage"),
+            ]
+        )
+        ca_cert = (
+            x509.CertificateBuilder()
+            .subject_name(subject)
+            .issuer_name(subject)
+            .public_key(ca_key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5))
+            .not_valid_after(now + dt.timedelta(days=CA_DAYS))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(
+                x509.KeyUsage(
+                    digital_signature=True,
+                    key_cert_sign=True,
+                    crl_sign=True,
+                    content_commitment=False,
+                    key_encipherment=False,
+                    data_encipherment=False,
+                    key_agreement=False,
+                    encipher_only=False,
+                    decipher_only=False,
+                ),
+                critical=True,
+            )
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+            .add_extension(name_constraints(), critical=True)
+            .sign(ca_key, hashes.SHA256())
+        )
         _write_key(ca_key_path, ca_key)
         atomic_write_bytes(files.cert.with_name("ca.crt"), ca_cert.public_bytes(serialization.Encoding.PEM))
         for stale in (files.cert, files.key):
@@ -170,22 +203,29 @@ def ensure_certificates(folder: Path, names: list[str] | None = None) -> TlsFile
 
     outside = [n for n in names if not allowed_by(ca_cert, n)]
     if outside:
-        print(f"vantage: the local CA covers private addresses, localhost and .local names only; the certificate "
-              f"leaves out {', '.join(outside)} (use a private address or NAME.local)", file=sys.stderr)
+        print(
+            f"vantage: the local CA covers private addresses, localhost and .local names only; the certificate "
+            f"leaves out {', '.join(outside)} (use a private address or NAME.local)",
+            file=sys.stderr,
+        )
         names = [n for n in names if n not in outside]
     if files.cert.exists() and files.key.exists() and _covers(_load(files.cert), names, ca_cert, now):
         return files
     key = ec.generate_private_key(ec.SECP256R1())
-    cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, names[0])]))
-            .issuer_name(ca_cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=SERVER_DAYS))
-            .add_extension(x509.SubjectAlternativeName(_general_names(names)), critical=False)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
-            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(
-                ca_key.public_key()), critical=False)  # type: ignore[arg-type]  # (the CA key is the EC key written here)
-            .sign(ca_key, hashes.SHA256()))  # type: ignore[arg-type]
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, names[0])]))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=SERVER_DAYS))
+        .add_extension(x509.SubjectAlternativeName(_general_names(names)), critical=False)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)  # type: ignore[arg-type]  # (the CA key is the EC key written here)
+        .sign(ca_key, hashes.SHA256())  # type: ignore[arg-type]  # (the CA key is the EC key written here)
+    )
     _write_key(files.key, key)
     atomic_write_bytes(files.cert, cert.public_bytes(serialization.Encoding.PEM))
     return files

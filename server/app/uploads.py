@@ -1,5 +1,6 @@
 """Reading an uploaded photo (multipart: an ``image`` file and a ``meta`` JSON field), validated; shared by the view
 uploads and the AR sessions' relocalization photos."""
+
 from __future__ import annotations
 
 from flask import current_app, request

@@ -1,4 +1,5 @@
 """Checks on what a phone sends: pose and intrinsics metadata, and uploaded images (validated by decoding)."""
+
 from __future__ import annotations
 
 import io
@@ -44,8 +45,13 @@ def rigid_column_major(value, field: str = "world_from_cam") -> list[float]:
 
 
 def positive_int(value, field: str, limit: int = 1 << 16) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-            or value != int(value) or not 0 < value <= limit:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not math.isfinite(value)
+        or value != int(value)
+        or not 0 < value <= limit
+    ):
         raise bad(field, f"must be a positive whole number (at most {limit})")
     return int(value)
 
@@ -86,9 +92,12 @@ def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width: int, hei
     size = max(width, height)
     for name in ("fx", "fy"):
         if not size / MAX_FOCAL_FACTOR <= values[name] <= MAX_FOCAL_FACTOR * size:
-            raise bad(field, f"gives the focal length {name} = {values[name]:.4g} pixels for a {width}x{height} "
-                             f"image; it must be positive, from 1/{MAX_FOCAL_FACTOR:g} to {MAX_FOCAL_FACTOR:g} x "
-                             "the image size")
+            raise bad(
+                field,
+                f"gives the focal length {name} = {values[name]:.4g} pixels for a {width}x{height} "
+                f"image; it must be positive, from 1/{MAX_FOCAL_FACTOR:g} to {MAX_FOCAL_FACTOR:g} x "
+                "the image size",
+            )
     if not 0 <= cx <= width or not 0 <= cy <= height:
         raise bad(field, f"puts the principal point at ({cx:.4g}, {cy:.4g}), outside the {width}x{height} image")
 
@@ -120,8 +129,12 @@ def parse_meta(text: str | None, require_pose: bool = False) -> dict:
         raise bad("world_from_cam", "is required (16 numbers, column-major)")
     if doc.get("projection") is not None:
         meta["projection"] = projection(doc["projection"])
-        check_intrinsics(*projection_intrinsics(meta["projection"], meta["width"], meta["height"]),
-                         meta["width"], meta["height"], "projection")
+        check_intrinsics(
+            *projection_intrinsics(meta["projection"], meta["width"], meta["height"]),
+            meta["width"],
+            meta["height"],
+            "projection",
+        )
     if doc.get("K") is not None:
         meta["K"] = intrinsics_K(doc["K"])
         K = meta["K"]
@@ -176,8 +189,11 @@ def decode_image(data: bytes, max_pixels: int, posed: bool = False) -> tuple[str
             im.load()  # a truncated or corrupt file fails here
             orientation = exif_orientation(im)
         if orientation != 1 and posed:
-            raise bad("image", f"has EXIF orientation {orientation} (the pixels are stored rotated or mirrored); a "
-                               "view with a pose must be sent upright, as its projection describes it")
+            raise bad(
+                "image",
+                f"has EXIF orientation {orientation} (the pixels are stored rotated or mirrored); a "
+                "view with a pose must be sent upright, as its projection describes it",
+            )
         if orientation in ROTATING_ORIENTATIONS:
             width, height = height, width
     except ApiError:
@@ -209,8 +225,11 @@ def json_body(request, require_json: bool = False) -> dict:
     or ``text/plain`` POST, which a browser sends without asking, cannot reach the route.
     """
     if require_json and request.mimetype != "application/json":
-        raise ApiError(415, "send the body as JSON with 'Content-Type: application/json' (an empty object {} "
-                            "is fine)", code="unsupported_media_type")
+        raise ApiError(
+            415,
+            "send the body as JSON with 'Content-Type: application/json' (an empty object {} is fine)",
+            code="unsupported_media_type",
+        )
     try:
         doc = request.get_json(silent=True)
     except RecursionError:

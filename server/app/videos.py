@@ -8,6 +8,7 @@ decodes its first frames (a decoder crash or hang on a hostile file must not tak
 that passed all of that is renamed into place and recorded; until then the session keeps what it had (its views,
 results and earlier video), and a refused upload leaves no file behind.
 """
+
 from __future__ import annotations
 
 import json
@@ -34,18 +35,25 @@ VIDEO_TYPES = ("video/mp4", "video/quicktime", "video/webm")
 CHUNK = 1 << 20
 MIN_VIDEO_FRAMES = 8  # FrameChoiceConfig.min_frames: fewer leave no parallax to choose frames by
 FACTS = ("width", "height", "fps", "frame_count", "duration_s", "rotation_deg", "codec")
-WRONG_TYPE = ("send the video file itself as the request body with 'Content-Type: video/mp4', 'video/quicktime' or "
-              "'video/webm' (not multipart/form-data)")
-NOT_A_VIDEO = ("the body is not an MP4, MOV or WebM video (its first bytes are no such container's); send the video "
-               "file itself, as the phone saved it")
+WRONG_TYPE = (
+    "send the video file itself as the request body with 'Content-Type: video/mp4', 'video/quicktime' or "
+    "'video/webm' (not multipart/form-data)"
+)
+NOT_A_VIDEO = (
+    "the body is not an MP4, MOV or WebM video (its first bytes are no such container's); send the video "
+    "file itself, as the phone saved it"
+)
 SHOOT = "sweep the phone slowly and steadily past the subject for 10-30 s"
 
 
 def too_large(limit: int, length: int | None = None) -> ApiError:
     size = f" ({length} bytes)" if length is not None else ""
-    return ApiError(413, f"video: larger{size} than this server's limit of {limit} bytes ({limit / 2**20:.4g} MB); "
-                         f"trim or re-encode it (a 20-30 s 1080p sweep is 40-80 MB), or start the server with a "
-                         f"larger --max-video-mb")
+    return ApiError(
+        413,
+        f"video: larger{size} than this server's limit of {limit} bytes ({limit / 2**20:.4g} MB); "
+        f"trim or re-encode it (a 20-30 s 1080p sweep is 40-80 MB), or start the server with a "
+        f"larger --max-video-mb",
+    )
 
 
 def container_of(head: bytes) -> str | None:
@@ -83,24 +91,40 @@ def check_video(path: Path) -> dict:
     root = str(Path(__file__).resolve().parents[2])
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p))
     try:
-        done = subprocess.run([sys.executable, "-m", "server.pipeline.video", "check", str(path),
-                               str(MIN_VIDEO_FRAMES)], stdin=subprocess.DEVNULL, capture_output=True, text=True,
-                              timeout=timeout, env=env)
+        done = subprocess.run(
+            [sys.executable, "-m", "server.pipeline.video", "check", str(path), str(MIN_VIDEO_FRAMES)],
+            stdin=subprocess.DEVNULL,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            env=env,
+        )
     except subprocess.TimeoutExpired:
-        raise ApiError(400, f"video: its first frames could not be decoded within {timeout:g} s; re-encode it as "
-                            f"H.264 MP4 (any phone's default) and upload it again", code="invalid_video") from None
+        raise ApiError(
+            400,
+            f"video: its first frames could not be decoded within {timeout:g} s; re-encode it as "
+            f"H.264 MP4 (any phone's default) and upload it again",
+            code="invalid_video",
+        ) from None
     try:
         facts = json.loads(done.stdout.strip().splitlines()[-1])
     except (IndexError, ValueError):
         log.warning("video check exited with %s: %s", done.returncode, done.stderr[-2000:])
         facts = {"ok": False, "problem": "undecodable", "frames": 0}
     if facts.get("problem") == "too_short":
-        raise ApiError(400, f"video: only {facts.get('frames', 0)} decodable frame(s); at least {MIN_VIDEO_FRAMES} "
-                            f"are needed to choose frames with parallax from: {SHOOT}", code="invalid_video")
+        raise ApiError(
+            400,
+            f"video: only {facts.get('frames', 0)} decodable frame(s); at least {MIN_VIDEO_FRAMES} "
+            f"are needed to choose frames with parallax from: {SHOOT}",
+            code="invalid_video",
+        )
     if not facts.get("ok"):
-        raise ApiError(400, "video: it cannot be decoded (no frame could be read: the file may be incomplete, or in "
-                            "a codec this server lacks); check that it plays, or re-encode it as H.264 MP4",
-                       code="invalid_video")
+        raise ApiError(
+            400,
+            "video: it cannot be decoded (no frame could be read: the file may be incomplete, or in "
+            "a codec this server lacks); check that it plays, or re-encode it as H.264 MP4",
+            code="invalid_video",
+        )
     return {k: facts[k] for k in FACTS}
 
 
@@ -131,15 +155,23 @@ def upload_video(session_id: str):
         except FileNotFoundError:  # the session was deleted (its folder with this file) as the body came in
             raise session_gone(v, session_id) from None
         if not head:
-            raise ApiError(400, "video: the body is empty; send the video file itself as the body",
-                           code="invalid_video")
+            raise ApiError(
+                400, "video: the body is empty; send the video file itself as the body", code="invalid_video"
+            )
         container = container_of(head)
         if container is None:
             raise ApiError(400, f"video: {NOT_A_VIDEO}", code="invalid_video")
         facts = check_video(tmp)
         file_rel = f"video-{new_id()}.{container}"
-        record = {"file": file_rel, "bytes": size, "sha256": sha256, "created": time.time(), "container": container,
-                  "content_type": request.mimetype, **facts}
+        record = {
+            "file": file_rel,
+            "bytes": size,
+            "sha256": sha256,
+            "created": time.time(),
+            "container": container,
+            "content_type": request.mimetype,
+            **facts,
+        }
         try:
             os.replace(tmp, v.storage.file(session_id, file_rel))
         except FileNotFoundError:  # ... or while it was checked
@@ -164,8 +196,10 @@ def upload_video(session_id: str):
     views = v.db.first("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
     note = None
     if views:
-        note = (f"the session also has {views} photo(s): start the recommendation with {{\"input\": \"video\"}} or "
-                f"{{\"input\": \"views\"}} to say which it uses")
+        note = (
+            f'the session also has {views} photo(s): start the recommendation with {{"input": "video"}} or '
+            f'{{"input": "views"}} to say which it uses'
+        )
     body = {"video": video_state(record), "replaced": old is not None, "view_count": views, "note": note}
     return jsonify(body), (200 if old else 201)
 

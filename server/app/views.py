@@ -1,4 +1,5 @@
 """Uploads: basis views (with pose and intrinsics) and the final photo; their images and thumbnails."""
+
 from __future__ import annotations
 
 import hashlib
@@ -71,8 +72,15 @@ def upload_view(session_id: str):
         return v.db.one("SELECT * FROM views WHERE session_id = ? AND idempotency_key = ?", (session_id, key))
 
     def duplicate(row):
-        return jsonify({"id": row["id"], "view": view_json(session_id, row), "coverage": _coverage(live),
-                        "view_count": count(), "duplicate": True}), 200
+        return jsonify(
+            {
+                "id": row["id"],
+                "view": view_json(session_id, row),
+                "coverage": _coverage(live),
+                "view_count": count(),
+                "duplicate": True,
+            }
+        ), 200
 
     def count() -> int:
         return v.db.first("SELECT COUNT(*) AS n FROM views WHERE session_id = ?", (session_id,))["n"]
@@ -103,14 +111,29 @@ def upload_view(session_id: str):
                 stored = "gone"
                 raise session_gone(v, session_id)
             again = existing()
-            n = conn.execute("SELECT COUNT(*), COALESCE(MAX(seq), -1) FROM views WHERE session_id = ?",
-                             (session_id,)).fetchone()
+            n = conn.execute(
+                "SELECT COUNT(*), COALESCE(MAX(seq), -1) FROM views WHERE session_id = ?", (session_id,)
+            ).fetchone()
             if again is None and n[0] < max_views:
-                conn.execute("INSERT INTO views (id, session_id, seq, idempotency_key, created, file, thumb, width, "
-                             "height,"
-                             " bytes, sha256, meta_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                             (view_id, session_id, n[1] + 1, key, time.time(), file_rel, thumb_rel, width, height,
-                              len(data), hashlib.sha256(data).hexdigest(), json.dumps(meta)))
+                conn.execute(
+                    "INSERT INTO views (id, session_id, seq, idempotency_key, created, file, thumb, width, "
+                    "height,"
+                    " bytes, sha256, meta_json) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (
+                        view_id,
+                        session_id,
+                        n[1] + 1,
+                        key,
+                        time.time(),
+                        file_rel,
+                        thumb_rel,
+                        width,
+                        height,
+                        len(data),
+                        hashlib.sha256(data).hexdigest(),
+                        json.dumps(meta),
+                    ),
+                )
                 stored = True
             else:
                 stored = again
@@ -132,8 +155,13 @@ def upload_view(session_id: str):
     row = v.db.one("SELECT * FROM views WHERE id = ?", (view_id,))
     if row is None:  # stored, then its session was deleted before this answer
         raise session_gone(v, session_id)
-    body = {"id": view_id, "view": view_json(session_id, row), "coverage": _coverage(live), "view_count": count(),
-            "duplicate": False}
+    body = {
+        "id": view_id,
+        "view": view_json(session_id, row),
+        "coverage": _coverage(live),
+        "view_count": count(),
+        "duplicate": False,
+    }
     return jsonify(body), 201, {"Location": f"/api/v1/sessions/{session_id}/views/{view_id}/image"}
 
 
@@ -176,10 +204,15 @@ def upload_final(session_id: str):
     ensure_room(v, len(data))
     ext = IMAGE_FORMATS[fmt][0]
     file_rel = f"final-{new_id()}.{ext}"
-    final = {"file": file_rel, "width": width, "height": height, "bytes": len(data), "created": time.time(),
-             "sha256": hashlib.sha256(data).hexdigest(),
-             **{k: meta[k] for k in ("world_from_cam", "timestamp", "ar_session",
-                                     "ar_session_world_from_cam") if k in meta}}
+    final = {
+        "file": file_rel,
+        "width": width,
+        "height": height,
+        "bytes": len(data),
+        "created": time.time(),
+        "sha256": hashlib.sha256(data).hexdigest(),
+        **{k: meta[k] for k in ("world_from_cam", "timestamp", "ar_session", "ar_session_world_from_cam") if k in meta},
+    }
     written = False
     try:
         try:

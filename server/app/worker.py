@@ -7,6 +7,7 @@ explained why: the same input fails the same way), ["failed", message, "unexpect
 meet) or ["cancelled"]; anything the pipeline prints goes to stderr.
 A separate, lower-priority process keeps the pipeline's CPU work from stalling the server's request threads.
 """
+
 from __future__ import annotations
 
 import importlib

@@ -1,4 +1,5 @@
 """`vantage demo [-o OUT_DIR]`: the whole pipeline on the bundled synthetic scene; says where the report is."""
+
 from __future__ import annotations
 
 import json
@@ -12,9 +13,13 @@ DEFAULT_OUT = "vantage-demo"
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("-o", "--out", default=DEFAULT_OUT, metavar="OUT_DIR",
-                        help=f"folder for the synthetic scene (OUT_DIR/scene) and the outputs "
-                             f"(default ./{DEFAULT_OUT})")
+    parser.add_argument(
+        "-o",
+        "--out",
+        default=DEFAULT_OUT,
+        metavar="OUT_DIR",
+        help=f"folder for the synthetic scene (OUT_DIR/scene) and the outputs (default ./{DEFAULT_OUT})",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic world (default 0)")
     parser.add_argument("--views", type=int, default=24, help="basis views of the synthetic capture (default 24)")
     parser.add_argument("--width", type=int, default=384, help="basis view width in px (default 384; height is 3/4)")

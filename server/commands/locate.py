@@ -4,6 +4,7 @@ The same code the server uses to relocalize a phone whose AR session changed (se
 scene's views are matched and triangulated with their known poses, then each photo is localized against those
 points (pycolmap absolute pose, RANSAC).
 """
+
 from __future__ import annotations
 
 HELP = "localize photos in a scene (their cam_from_world in the scene's frame)"
@@ -13,9 +14,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("scene", metavar="SCENE", help="folder with a scene.json (or an importable capture with poses)")
     parser.add_argument("images_in", nargs="+", metavar="IMAGE", help="photos to localize (JPEG or PNG)")
     parser.add_argument("--images", metavar="NAME", help="image folder of a capture (e.g. images_8 for LLFF)")
-    parser.add_argument("--K", metavar="FX,FY,CX,CY",
-                        help="the photos' intrinsics in pixels (default: the scene's first camera, scaled to each "
-                             "photo's size: the same camera)")
+    parser.add_argument(
+        "--K",
+        metavar="FX,FY,CX,CY",
+        help="the photos' intrinsics in pixels (default: the scene's first camera, scaled to each "
+        "photo's size: the same camera)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 
 
@@ -82,8 +86,10 @@ def run(args) -> int:
             if r["success"]:
                 m = np.asarray(r["cam_from_world"])
                 centre = -m[:3, :3].T @ m[:3, 3]
-                print(f"{r['image']}: localized, {r['inliers']} inliers of {r['matches']} matches; camera centre "
-                      f"({centre[0]:.3f}, {centre[1]:.3f}, {centre[2]:.3f}); cam_from_world {json.dumps(np.round(m, 6).tolist())}")
+                print(
+                    f"{r['image']}: localized, {r['inliers']} inliers of {r['matches']} matches; camera centre "
+                    f"({centre[0]:.3f}, {centre[1]:.3f}, {centre[2]:.3f}); cam_from_world {json.dumps(np.round(m, 6).tolist())}"
+                )
             else:
                 print(f"{r['image']}: {r['message']}")
     return 0 if all(r["success"] for r in rows) else 1

@@ -1,4 +1,5 @@
 """`vantage recommend INPUT -o OUT_DIR`: the best pose to shoot from, with a heat-map, the top views and a report."""
+
 from __future__ import annotations
 
 import json
@@ -46,11 +47,18 @@ def add_common_arguments(parser) -> None:
 def add_arguments(parser) -> None:
     from server.pipeline.options import add_arguments as add_options
 
-    parser.add_argument("input", metavar="INPUT",
-                        help="a scene folder (scene.json), a capture (COLMAP, LLFF, transforms.json) or a folder of "
-                             "photos")
-    parser.add_argument("-o", "--out", required=True, metavar="OUT_DIR",
-                        help="folder for result.json, heatmap.png, best.png, top.png and report.html")
+    parser.add_argument(
+        "input",
+        metavar="INPUT",
+        help="a scene folder (scene.json), a capture (COLMAP, LLFF, transforms.json) or a folder of photos",
+    )
+    parser.add_argument(
+        "-o",
+        "--out",
+        required=True,
+        metavar="OUT_DIR",
+        help="folder for result.json, heatmap.png, best.png, top.png and report.html",
+    )
     add_options(parser, ("images", "accept_unreliable_poses"))
     add_common_arguments(parser)
     add_candidate_arguments(parser)
@@ -85,15 +93,27 @@ def print_result(doc: dict, out_dir, as_json: bool) -> None:
     out_dir = Path(out_dir)
     s, b, bb = doc["summary"], doc["best"], doc["best_basis"]
     if as_json:
-        print(json.dumps({"report": str(out_dir / "report.html"), "result": str(out_dir / "result.json"),
-                          "best": {k: b[k] for k in ("cam_from_world", "overall", "rating", "coverage", "kind")},
-                          "best_basis": {k: bb[k] for k in ("name", "overall", "rating")},
-                          "candidates": s["candidates"], "candidates_rendered": s["candidates_rendered"],
-                          "valid_candidates": s["valid_candidates"],
-                          "refine_gain": s["refine_gain"], "timings": doc["timings"],
-                          "decision": doc.get("decision"), "gain": b.get("gain"), "why": doc.get("why"),
-                          "target": {k: v for k, v in (doc.get("target") or {}).items() if k != "K"},
-                          "total_seconds": s["total_seconds"]}, indent=1))
+        print(
+            json.dumps(
+                {
+                    "report": str(out_dir / "report.html"),
+                    "result": str(out_dir / "result.json"),
+                    "best": {k: b[k] for k in ("cam_from_world", "overall", "rating", "coverage", "kind")},
+                    "best_basis": {k: bb[k] for k in ("name", "overall", "rating")},
+                    "candidates": s["candidates"],
+                    "candidates_rendered": s["candidates_rendered"],
+                    "valid_candidates": s["valid_candidates"],
+                    "refine_gain": s["refine_gain"],
+                    "timings": doc["timings"],
+                    "decision": doc.get("decision"),
+                    "gain": b.get("gain"),
+                    "why": doc.get("why"),
+                    "target": {k: v for k, v in (doc.get("target") or {}).items() if k != "K"},
+                    "total_seconds": s["total_seconds"],
+                },
+                indent=1,
+            )
+        )
         return
     import numpy as np
 
@@ -101,26 +121,36 @@ def print_result(doc: dict, out_dir, as_json: bool) -> None:
     c = -m[:, :3].T @ m[:, 3]
     g = b.get("gain") or {}
     if doc.get("decision") == "keep_photo":
-        print(f"keep your photo {bb.get('index', 0) + 1} ({bb['name']}): it is already the best view found "
-              f"(best move {g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f}, within the noise); "
-              f"guidance leads back to its pose")
+        print(
+            f"keep your photo {bb.get('index', 0) + 1} ({bb['name']}): it is already the best view found "
+            f"(best move {g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f}, within the noise); "
+            f"guidance leads back to its pose"
+        )
     else:
-        print(f"move: {b['kind']} view at camera centre ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}), "
-              f"{g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f} over your photo {bb.get('index', 0) + 1} "
-              f"({bb['name']})")
+        print(
+            f"move: {b['kind']} view at camera centre ({c[0]:+.3f}, {c[1]:+.3f}, {c[2]:+.3f}), "
+            f"{g.get('mean', 0):+.3f} ± {g.get('sigma', 0):.3f} over your photo {bb.get('index', 0) + 1} "
+            f"({bb['name']})"
+        )
     if doc.get("why"):
         print(doc["why"])
-    print(f"{s['valid_candidates']} valid of {s['candidates']} candidates ({s['candidates_rendered']} fully rendered), "
-          f"refinement gain {s['refine_gain']:+.4f}, "
-          f"{s['total_seconds']:.1f} s", file=sys.stderr)
+    print(
+        f"{s['valid_candidates']} valid of {s['candidates']} candidates ({s['candidates_rendered']} fully rendered), "
+        f"refinement gain {s['refine_gain']:+.4f}, "
+        f"{s['total_seconds']:.1f} s",
+        file=sys.stderr,
+    )
     actual = (s.get("cost") or {}).get("actual")
     if actual:
         est = (s.get("cost") or {}).get("estimate") or {}
         from server.pipeline.cost import size_text
 
         said = f" (estimated {est['seconds']:.0f} s, {size_text(est['memory_gb'])})" if est else ""
-        print(f"actual: {actual['seconds']:.0f} s, {size_text(actual['peak_rss_gb'])} peak memory, "
-              f"{size_text(actual['cache_gb'] or 0)} of cache{said}", file=sys.stderr)
+        print(
+            f"actual: {actual['seconds']:.0f} s, {size_text(actual['peak_rss_gb'])} peak memory, "
+            f"{size_text(actual['cache_gb'] or 0)} of cache{said}",
+            file=sys.stderr,
+        )
     print(f"report: {(out_dir / 'report.html').resolve()}")
 
 

@@ -7,6 +7,7 @@ averaged over small shifts; ``mean`` and ``spread`` over those shifts). With ``-
 the scene (same file, else same file name) also get the subject term from the scene's geometry at their pose:
 ``viewpoint.mean = viewpoint.image + viewpoint.subject``, and ``subject`` says how that pose frames the subject.
 """
+
 from __future__ import annotations
 
 import json
@@ -20,11 +21,19 @@ HELP = "score images for aesthetics (photo score, attributes, and the viewpoint 
 def add_arguments(parser) -> None:
     parser.add_argument("images", nargs="+", metavar="IMAGE", help="image files (JPEG, PNG, ...)")
     parser.add_argument("--json", action="store_true", help="print one JSON document instead of a table")
-    parser.add_argument("--scene", metavar="SCENE", default=None,
-                        help="a scene folder (scene.json) or a capture the recommender reads: images that are its "
-                             "views also get the subject term of the viewpoint objective at their pose")
-    parser.add_argument("--aesthetic-model", metavar="PATH", default=None,
-                        help="a plug-in ONNX model with the Vantage contract metadata (default: the bundled model)")
+    parser.add_argument(
+        "--scene",
+        metavar="SCENE",
+        default=None,
+        help="a scene folder (scene.json) or a capture the recommender reads: images that are its "
+        "views also get the subject term of the viewpoint objective at their pose",
+    )
+    parser.add_argument(
+        "--aesthetic-model",
+        metavar="PATH",
+        default=None,
+        help="a plug-in ONNX model with the Vantage contract metadata (default: the bundled model)",
+    )
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all cores)")
     parser.add_argument("--batch-size", type=int, default=32)
 
@@ -87,8 +96,14 @@ class SceneSubject:
         from server.pipeline.subject import frame_subject
 
         view = self.scene.views[index]
-        framing = frame_subject(self.subject, view.camera.K, view.camera.width, view.camera.height,
-                                view.cam_from_world[None], self.objective.config.framing)
+        framing = frame_subject(
+            self.subject,
+            view.camera.K,
+            view.camera.width,
+            view.camera.height,
+            view.cam_from_world[None],
+            self.objective.config.framing,
+        )
         return framing.entry(0), float(self.objective.subject_term(framing)[0])
 
 
@@ -120,16 +135,28 @@ def run(args) -> int:
                 term = round(term, 6)
                 entry["view"] = {"name": subject.scene.views[i].name, "index": i}
                 entry["subject"] = framing
-                entry["viewpoint"] = {"mean": round(image_term + term, 6), "spread": spread, "image": image_term,
-                                      "subject": term}
+                entry["viewpoint"] = {
+                    "mean": round(image_term + term, 6),
+                    "spread": spread,
+                    "image": image_term,
+                    "subject": term,
+                }
         entries.append(entry)
 
     if args.json:
-        doc: dict[str, object] = {"format": "vantage.scores/1", "model": scorer.name, "version": scorer.version,
-               "viewpoint_objective": objective.name, "images": entries}
+        doc: dict[str, object] = {
+            "format": "vantage.scores/1",
+            "model": scorer.name,
+            "version": scorer.version,
+            "viewpoint_objective": objective.name,
+            "images": entries,
+        }
         if subject is not None:
-            doc["scene"] = {"path": str(args.scene), "views": len(subject.scene.views),
-                            "subject": subject.subject.to_json()}
+            doc["scene"] = {
+                "path": str(args.scene),
+                "views": len(subject.scene.views),
+                "subject": subject.subject.to_json(),
+            }
         print(json.dumps(doc, indent=1))
         return 0
     print(f"model: {scorer.name} ({scorer.version})")
@@ -143,14 +170,18 @@ def run(args) -> int:
         line = f"  viewpoint {v['mean']:.3f} ± {v['spread']:.3f}"
         if "subject" in v:
             f = entry["subject"]
-            line += (f"   (image {v['image']:.3f} {'+' if v['subject'] >= 0 else '-'} subject {abs(v['subject']):.3f};"
-                     f" view {entry['view']['index'] + 1} of the scene: {f['inside']:.0%} of the subject inside,"
-                     f" placement {f['placement']:+.2f}{', cuts it' if f['cuts'] else ''})")
+            line += (
+                f"   (image {v['image']:.3f} {'+' if v['subject'] >= 0 else '-'} subject {abs(v['subject']):.3f};"
+                f" view {entry['view']['index'] + 1} of the scene: {f['inside']:.0%} of the subject inside,"
+                f" placement {f['placement']:+.2f}{', cuts it' if f['cuts'] else ''})"
+            )
         elif "note" in entry:
             line += "   (not a view of the scene: no subject term)"
         print(line)
         for name, value in a.attributes.items():
             bar = "+" * round(max(0.0, value) * 10) if value >= 0 else "-" * round(-value * 10)
-            extra = f"   (contributes {a.contributions[name]:+.3f})" if a.contributions and name in a.contributions else ""
+            extra = (
+                f"   (contributes {a.contributions[name]:+.3f})" if a.contributions and name in a.contributions else ""
+            )
             print(f"  {name:18s} {value:+.2f} {bar:10s}{extra}")
     return 0

@@ -1,4 +1,5 @@
 """`vantage serve`: the web server for the phone client and the dashboard (waitress; HTTPS with a local CA)."""
+
 from __future__ import annotations
 
 import argparse
@@ -11,49 +12,106 @@ HELP = "run the web server for the phone client and the dashboard"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--host", default=None,
-                        help="address to listen on (default 0.0.0.0 so a phone on the LAN can reach it; "
-                             "127.0.0.1 with --http)")
+    parser.add_argument(
+        "--host",
+        default=None,
+        help="address to listen on (default 0.0.0.0 so a phone on the LAN can reach it; 127.0.0.1 with --http)",
+    )
     parser.add_argument("--port", type=int, default=8443, help="port (default 8443; 0 picks a free one)")
-    parser.add_argument("--data", default=None, metavar="DIR",
-                        help="data folder for sessions, uploads, results and certificates "
-                             "(default $VANTAGE_DATA or ~/.local/share/vantage)")
-    parser.add_argument("--http", action="store_true",
-                        help="plain HTTP (for localhost, or a phone on USB with `adb reverse tcp:PORT tcp:PORT`)")
-    parser.add_argument("--threads", type=int, default=4,
-                        help="request threads (default 4: on a few cores more threads only queue on the GIL)")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="recommendation jobs run at once on this machine (default 1; not with --queue)")
-    parser.add_argument("--queue", default=None, metavar="URL",
-                        help="send recommendation jobs to `vantage worker`s through this Redis "
-                             "(redis://[:PASSWORD@]HOST:6379/0) instead of running them here")
+    parser.add_argument(
+        "--data",
+        default=None,
+        metavar="DIR",
+        help="data folder for sessions, uploads, results and certificates "
+        "(default $VANTAGE_DATA or ~/.local/share/vantage)",
+    )
+    parser.add_argument(
+        "--http",
+        action="store_true",
+        help="plain HTTP (for localhost, or a phone on USB with `adb reverse tcp:PORT tcp:PORT`)",
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=4,
+        help="request threads (default 4: on a few cores more threads only queue on the GIL)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="recommendation jobs run at once on this machine (default 1; not with --queue)",
+    )
+    parser.add_argument(
+        "--queue",
+        default=None,
+        metavar="URL",
+        help="send recommendation jobs to `vantage worker`s through this Redis "
+        "(redis://[:PASSWORD@]HOST:6379/0) instead of running them here",
+    )
     parser.add_argument("--max-views", type=int, default=200, help="views per session (default 200)")
     parser.add_argument("--max-image-mb", type=float, default=25, help="bytes per uploaded image, in MB (default 25)")
-    parser.add_argument("--max-video-mb", type=float, default=300,
-                        help="bytes of a session's uploaded video (PUT .../video), in MB (default 300)")
-    parser.add_argument("--aesthetic-model", default=None, metavar="ONNX",
-                        help="plug-in aesthetic model for recommendation jobs (default: the bundled one)")
-    parser.add_argument("--public-url", default=None,
-                        help="base URL the phone uses (default: this machine's LAN address and the port)")
+    parser.add_argument(
+        "--max-video-mb",
+        type=float,
+        default=300,
+        help="bytes of a session's uploaded video (PUT .../video), in MB (default 300)",
+    )
+    parser.add_argument(
+        "--aesthetic-model",
+        default=None,
+        metavar="ONNX",
+        help="plug-in aesthetic model for recommendation jobs (default: the bundled one)",
+    )
+    parser.add_argument(
+        "--public-url", default=None, help="base URL the phone uses (default: this machine's LAN address and the port)"
+    )
     parser.add_argument("--no-session", action="store_true", help="do not create a session at start")
-    limits = parser.add_argument_group("limits for clients (docs/server.md, \"Limits\")")
-    limits.add_argument("--session-ttl", type=float, default=7 * 86400, metavar="SECONDS",
-                        help="delete a session unused for this long (default 604800: 7 days)")
-    limits.add_argument("--quota-gb", type=float, default=None,
-                        help="most the data folder may hold, in GB (default: no cap; the disk always keeps 10%% free)")
-    limits.add_argument("--min-free-percent", type=float, default=10.0,
-                        help="never fill the data folder's disk beyond this share of free space (default 10)")
-    limits.add_argument("--sessions-per-minute", type=float, default=30,
-                        help="new sessions a minute per client address (default 30)")
-    limits.add_argument("--max-queued-jobs", type=int, default=16,
-                        help="recommendation jobs waiting at once, all sessions together (default 16)")
-    limits.add_argument("--max-client-connections", type=int, default=32,
-                        help="open connections per client address (default 32)")
-    limits.add_argument("--header-timeout", type=float, default=10.0, metavar="SECONDS",
-                        help="time a request head may take to arrive (default 10)")
-    parser.add_argument("--group", default=None,
-                        help="let this group read the data folder (umask 027, folder 2750); default: private to "
-                             "this user (umask 077, folder 0700, files 0600)")
+    limits = parser.add_argument_group('limits for clients (docs/server.md, "Limits")')
+    limits.add_argument(
+        "--session-ttl",
+        type=float,
+        default=7 * 86400,
+        metavar="SECONDS",
+        help="delete a session unused for this long (default 604800: 7 days)",
+    )
+    limits.add_argument(
+        "--quota-gb",
+        type=float,
+        default=None,
+        help="most the data folder may hold, in GB (default: no cap; the disk always keeps 10%% free)",
+    )
+    limits.add_argument(
+        "--min-free-percent",
+        type=float,
+        default=10.0,
+        help="never fill the data folder's disk beyond this share of free space (default 10)",
+    )
+    limits.add_argument(
+        "--sessions-per-minute", type=float, default=30, help="new sessions a minute per client address (default 30)"
+    )
+    limits.add_argument(
+        "--max-queued-jobs",
+        type=int,
+        default=16,
+        help="recommendation jobs waiting at once, all sessions together (default 16)",
+    )
+    limits.add_argument(
+        "--max-client-connections", type=int, default=32, help="open connections per client address (default 32)"
+    )
+    limits.add_argument(
+        "--header-timeout",
+        type=float,
+        default=10.0,
+        metavar="SECONDS",
+        help="time a request head may take to arrive (default 10)",
+    )
+    parser.add_argument(
+        "--group",
+        default=None,
+        help="let this group read the data folder (umask 027, folder 2750); default: private to "
+        "this user (umask 077, folder 0700, files 0600)",
+    )
     from server.commands.recommend import add_resource_arguments
 
     add_resource_arguments(parser, workers=True)
@@ -109,23 +167,41 @@ def run(args) -> int:
     phone_host = host if host not in ("0.0.0.0", "::") else (lan[0] if lan else "127.0.0.1")
     if args.max_views < 1 or not args.max_image_mb > 0 or not args.max_video_mb > 0:
         raise VantageError("--max-views must be at least 1, and --max-image-mb and --max-video-mb positive")
-    if not args.session_ttl > 0 or (args.quota_gb is not None and not args.quota_gb > 0) \
-            or not args.sessions_per_minute > 0 or args.max_queued_jobs < 1 or args.max_client_connections < 1 \
-            or not args.header_timeout > 0 or not 0 <= args.min_free_percent < 100:
-        raise VantageError("--session-ttl, --quota-gb, --sessions-per-minute, --max-queued-jobs, "
-                           "--max-client-connections and --header-timeout must be positive")
+    if (
+        not args.session_ttl > 0
+        or (args.quota_gb is not None and not args.quota_gb > 0)
+        or not args.sessions_per_minute > 0
+        or args.max_queued_jobs < 1
+        or args.max_client_connections < 1
+        or not args.header_timeout > 0
+        or not 0 <= args.min_free_percent < 100
+    ):
+        raise VantageError(
+            "--session-ttl, --quota-gb, --sessions-per-minute, --max-queued-jobs, "
+            "--max-client-connections and --header-timeout must be positive"
+        )
     try:
         storage.secure_data_dir(data, args.group)
     except (ValueError, OSError) as exc:
         raise VantageError(f"cannot set the data folder's permissions: {exc}") from None
-    config = {"DATA_DIR": data, "JOB_WORKERS": args.workers, "MAX_VIEWS": args.max_views,
-              "MAX_IMAGE_BYTES": int(args.max_image_mb * 1024 * 1024),
-              "MAX_VIDEO_BYTES": int(args.max_video_mb * 1024 * 1024), "SESSION_TTL_S": args.session_ttl,
-              "QUOTA_GB": args.quota_gb, "SESSIONS_PER_MINUTE": args.sessions_per_minute,
-              "MAX_QUEUED_JOBS": args.max_queued_jobs, "MIN_FREE_FRACTION": args.min_free_percent / 100}
-    limits = httpserver.FrontLimits(header_timeout_s=args.header_timeout, per_client=args.max_client_connections,
-                                    max_upload_bytes=int(args.max_image_mb * 1024 * 1024) + 1024 * 1024,
-                                    max_video_bytes=int(args.max_video_mb * 1024 * 1024))
+    config = {
+        "DATA_DIR": data,
+        "JOB_WORKERS": args.workers,
+        "MAX_VIEWS": args.max_views,
+        "MAX_IMAGE_BYTES": int(args.max_image_mb * 1024 * 1024),
+        "MAX_VIDEO_BYTES": int(args.max_video_mb * 1024 * 1024),
+        "SESSION_TTL_S": args.session_ttl,
+        "QUOTA_GB": args.quota_gb,
+        "SESSIONS_PER_MINUTE": args.sessions_per_minute,
+        "MAX_QUEUED_JOBS": args.max_queued_jobs,
+        "MIN_FREE_FRACTION": args.min_free_percent / 100,
+    }
+    limits = httpserver.FrontLimits(
+        header_timeout_s=args.header_timeout,
+        per_client=args.max_client_connections,
+        max_upload_bytes=int(args.max_image_mb * 1024 * 1024) + 1024 * 1024,
+        max_video_bytes=int(args.max_video_mb * 1024 * 1024),
+    )
     if args.queue:
         from server.app.taskqueue import check_url
 
@@ -167,16 +243,20 @@ def run(args) -> int:
             from server.app.taskqueue import redact
 
             down = app.extensions["vantage"].jobs.ready()
-            print(f"Jobs go to the queue at {redact(args.queue)}: run `vantage worker --queue URL --data DIR` on "
-                  f"machines that share {data}" + (f" (warning: {down}; new jobs get 503 until it is reachable)"
-                                                   if down else ""), flush=True)
+            print(
+                f"Jobs go to the queue at {redact(args.queue)}: run `vantage worker --queue URL --data DIR` on "
+                f"machines that share {data}"
+                + (f" (warning: {down}; new jobs get 503 until it is reachable)" if down else ""),
+                flush=True,
+            )
         if files is not None:
             print(f"First time on a phone? Install the CA certificate from {base}/ca.crt", flush=True)
         sys.stdout.flush()
 
     try:
-        httpserver.serve(app, host, args.port, tls_files=files, socket_dir=data, threads=args.threads,
-                         on_ready=ready, limits=limits)
+        httpserver.serve(
+            app, host, args.port, tls_files=files, socket_dir=data, threads=args.threads, on_ready=ready, limits=limits
+        )
     except OSError as exc:
         raise VantageError(f"cannot listen on {host}:{args.port}: {exc.strerror or exc}") from None
     finally:

@@ -1,5 +1,6 @@
 """An SfM scene and the phone's AR poses: the AR camera centres of a scene's views, and the Sim(3) (robust
 Umeyama) that moves an up-to-scale SfM scene into the AR frame (metres)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -54,7 +55,14 @@ def make_metric(scene: Scene, ar_centres: dict, seed: int = 0) -> Scene:
         scene.points_world = sim.apply(scene.points_world)
     scene.bounds = scene_bounds(scene.views)
     scene.units = "metric"
-    record.update({"applied": True, "scale": float(sim.scale), "rms_m": float(sim.rms),
-                   "inliers": inliers, "views_with_ar": len(pairs),
-                   "note": "sparse/0 stays in the SfM frame; scene.json and points3D.npy are in the AR frame"})
+    record.update(
+        {
+            "applied": True,
+            "scale": float(sim.scale),
+            "rms_m": float(sim.rms),
+            "inliers": inliers,
+            "views_with_ar": len(pairs),
+            "note": "sparse/0 stays in the SfM frame; scene.json and points3D.npy are in the AR frame",
+        }
+    )
     return scene

@@ -6,6 +6,7 @@ on a 23 GB machine 11.5 GB. ``--memory-gb`` overrides it. Within the budget the 
 ``MPI_SHARE`` of it, at most ``MPI_CACHE_MAX_BYTES`` (renders are ordered so that consecutive poses share their MPIs:
 a bigger LRU saves almost no loads) and at least enough for the MPIs one rendering blends.
 """
+
 from __future__ import annotations
 
 import os
@@ -16,7 +17,7 @@ from pathlib import Path
 
 from server.errors import VantageError
 
-GIB = 1024 ** 3
+GIB = 1024**3
 SAFE_SHARE = 0.5  # of physical memory (or of the cgroup limit), divided among the workers
 MPI_SHARE = 0.25  # of the job's budget for the MPIs held in memory
 MPI_CACHE_MAX_BYTES = 1 * GIB
@@ -123,5 +124,9 @@ class ByteLRU:
             self.bytes = 0
 
     def stats(self) -> dict:
-        return {"max_mb": round(self.max_bytes / 2 ** 20, 1), "peak_mb": round(self.peak_bytes / 2 ** 20, 1),
-                "hits": self.hits, "misses": self.misses}
+        return {
+            "max_mb": round(self.max_bytes / 2**20, 1),
+            "peak_mb": round(self.peak_bytes / 2**20, 1),
+            "hits": self.hits,
+            "misses": self.misses,
+        }

@@ -7,6 +7,7 @@ default ``DEFAULT_MAX_GB``) applies between jobs: before a job builds, older ent
 it will write; after it, to bring the cache under the cap again. A running job *leases* its own folder, so no other
 job (another server worker, another command) evicts what it is using; a lease of a process that died is ignored.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -24,7 +25,7 @@ DEFAULT_MAX_GB = 2.0
 ENTRY_NAMES = ("poses", "triangulated")  # besides mpi-* folders
 MAX_DEPTH = 4  # entries lie at most this deep below the root
 LEASES = ".leases"
-GB = 1024 ** 3
+GB = 1024**3
 
 
 def cache_root() -> Path:
@@ -70,8 +71,11 @@ def cache_bytes(root: Path) -> int:
     root = Path(root)
     if not root.is_dir():
         return 0
-    return sum(folder_bytes(p) if p.is_dir() else p.stat().st_size
-               for p in root.iterdir() if p.name != LEASES and not p.is_symlink())
+    return sum(
+        folder_bytes(p) if p.is_dir() else p.stat().st_size
+        for p in root.iterdir()
+        if p.name != LEASES and not p.is_symlink()
+    )
 
 
 def _is_entry(path: Path) -> bool:
@@ -138,8 +142,9 @@ def lease(root: Path, paths: list[Path]):
     folder = Path(root) / LEASES
     folder.mkdir(parents=True, exist_ok=True)
     file = folder / f"{os.getpid()}-{uuid.uuid4().hex[:8]}.json"
-    file.write_text(json.dumps({"pid": os.getpid(), "started": time.time(),
-                                "paths": [str(Path(p).resolve()) for p in paths]}))
+    file.write_text(
+        json.dumps({"pid": os.getpid(), "started": time.time(), "paths": [str(Path(p).resolve()) for p in paths]})
+    )
     try:
         yield
     finally:

@@ -9,6 +9,7 @@ Three families, as the thesis (section 4.1.4) and the product brief describe:
 
 Everything is ``cam_from_world`` in the OpenCV frame (x right, y down, z forward).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -111,7 +112,7 @@ def local_rotations(basis_cam_from_world: np.ndarray, centers_world: np.ndarray,
     out = []
     for p in np.asarray(centers_world, dtype=np.float64).reshape(-1, 3):
         d2 = ((c - p) ** 2).sum(1)
-        w = np.exp(-(d2 - d2.min()) / (2 * sigma ** 2))  # shifted so the nearest view always has weight 1
+        w = np.exp(-(d2 - d2.min()) / (2 * sigma**2))  # shifted so the nearest view always has weight 1
         out.append(rots.mean(weights=w).as_matrix())
     return np.stack(out)
 
@@ -188,8 +189,10 @@ def auto_offsets(basis_cam_from_world: np.ndarray, fov_deg: tuple[float, float] 
 def field_of_view_deg(K: np.ndarray, width: int, height: int) -> tuple[float, float]:
     """Horizontal and vertical field of view of a pinhole camera, degrees."""
     K = np.asarray(K, dtype=np.float64)
-    return (float(np.degrees(2 * np.arctan(width / (2 * K[0, 0])))),
-            float(np.degrees(2 * np.arctan(height / (2 * K[1, 1])))))
+    return (
+        float(np.degrees(2 * np.arctan(width / (2 * K[0, 0])))),
+        float(np.degrees(2 * np.arctan(height / (2 * K[1, 1])))),
+    )
 
 
 def focus_depth(near: float, far: float, dt: float = 0.75) -> float:
@@ -209,9 +212,14 @@ def _axis(lo: float, hi: float, n: int, margin: float, min_extent: float) -> np.
     return np.linspace(centre - half, centre + half, n)
 
 
-def make_candidates(basis_cam_from_world: np.ndarray, near: float, far: float,
-                    config: CandidateConfig | None = None, subject_world: np.ndarray | None = None,
-                    fov_deg: tuple[float, float] | None = None) -> CandidateSet:
+def make_candidates(
+    basis_cam_from_world: np.ndarray,
+    near: float,
+    far: float,
+    config: CandidateConfig | None = None,
+    subject_world: np.ndarray | None = None,
+    fov_deg: tuple[float, float] | None = None,
+) -> CandidateSet:
     """Grid + semi-cylinder + orientation offsets around the basis views (see the module docstring).
 
     ``near``/``far`` are the scene's depth bounds (for the focus depth); ``subject_world`` overrides the point the arc
@@ -293,9 +301,22 @@ def make_candidates(basis_cam_from_world: np.ndarray, near: float, far: float,
                 yaws.append(a)
                 pitches.append(0.0)
 
-    return CandidateSet(np.stack(poses), np.array(kinds), np.array(cells, dtype=int), np.array(yaws, dtype=float),
-                        np.array(pitches, dtype=float), mean, gx, gy, angles, heights, depth, subject_world, step,
-                        {"offsets_deg": [list(o) for o in offsets]})
+    return CandidateSet(
+        np.stack(poses),
+        np.array(kinds),
+        np.array(cells, dtype=int),
+        np.array(yaws, dtype=float),
+        np.array(pitches, dtype=float),
+        mean,
+        gx,
+        gy,
+        angles,
+        heights,
+        depth,
+        subject_world,
+        step,
+        {"offsets_deg": [list(o) for o in offsets]},
+    )
 
 
 def with_captured(candidates: CandidateSet, basis_cam_from_world: np.ndarray) -> CandidateSet:
@@ -303,14 +324,22 @@ def with_captured(candidates: CandidateSet, basis_cam_from_world: np.ndarray) ->
     views rendered the same way (same MPIs, resolution and blending), never against a photograph."""
     basis = np.asarray(basis_cam_from_world, dtype=np.float64)[:, :3]
     n = len(basis)
-    return CandidateSet(np.concatenate([candidates.cam_from_world, basis]),
-                        np.concatenate([candidates.kind, np.array([KIND_BASIS] * n)]),
-                        np.concatenate([candidates.cell, -np.ones((n, 2), dtype=int)]),
-                        np.concatenate([candidates.yaw_deg, np.zeros(n)]),
-                        np.concatenate([candidates.pitch_deg, np.zeros(n)]),
-                        candidates.mean_cam_from_world, candidates.grid_x, candidates.grid_y, candidates.arc_angles_deg,
-                        candidates.arc_heights, candidates.focus_depth, candidates.subject_world, candidates.step,
-                        dict(candidates.extra, captured=n))
+    return CandidateSet(
+        np.concatenate([candidates.cam_from_world, basis]),
+        np.concatenate([candidates.kind, np.array([KIND_BASIS] * n)]),
+        np.concatenate([candidates.cell, -np.ones((n, 2), dtype=int)]),
+        np.concatenate([candidates.yaw_deg, np.zeros(n)]),
+        np.concatenate([candidates.pitch_deg, np.zeros(n)]),
+        candidates.mean_cam_from_world,
+        candidates.grid_x,
+        candidates.grid_y,
+        candidates.arc_angles_deg,
+        candidates.arc_heights,
+        candidates.focus_depth,
+        candidates.subject_world,
+        candidates.step,
+        dict(candidates.extra, captured=n),
+    )
 
 
 def render_reach(near_depths: np.ndarray, focal_px: np.ndarray, planes: int) -> np.ndarray:
@@ -321,8 +350,9 @@ def render_reach(near_depths: np.ndarray, focal_px: np.ndarray, planes: int) -> 
     near = np.asarray(near_depths, dtype=np.float64)
     f = np.asarray(focal_px, dtype=np.float64)
     if near.shape != f.shape or (near <= 0).any() or (f <= 0).any() or planes < 1:
-        raise ValueError("render_reach needs positive near depths and focal lengths, one each per view, and "
-                         "planes >= 1")
+        raise ValueError(
+            "render_reach needs positive near depths and focal lengths, one each per view, and planes >= 1"
+        )
     return planes * near / f
 
 

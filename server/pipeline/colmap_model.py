@@ -1,5 +1,6 @@
 """A pycolmap model as the scene's numbers: poses, cameras, points and their observations, depth bounds, and the
 quality verdict (`server.pipeline.sfm_quality`) with its view-graph check against the database's matches."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -68,8 +69,17 @@ def posed_views(scene, poses: np.ndarray, rec: pycolmap.Reconstruction, names: l
     image name in the model)."""
     by_name = {img.name: img for img in rec.images.values()}
     xyz, seen = points_and_observations(rec)
-    return [View(v.name, v.camera, poses[i], view_bounds(xyz, seen, by_name[names[i]].image_id, poses[i]),
-                 v.ar_world_from_cam, dict(v.extra)) for i, v in enumerate(scene.views)]
+    return [
+        View(
+            v.name,
+            v.camera,
+            poses[i],
+            view_bounds(xyz, seen, by_name[names[i]].image_id, poses[i]),
+            v.ar_world_from_cam,
+            dict(v.extra),
+        )
+        for i, v in enumerate(scene.views)
+    ]
 
 
 def pair_agreements(rec: pycolmap.Reconstruction, db_path: Path) -> list[tuple[str, str, float, int]]:
@@ -102,14 +112,20 @@ def pair_agreements(rec: pycolmap.Reconstruction, db_path: Path) -> list[tuple[s
                 matches = matches[np.linspace(0, len(matches) - 1, VIEW_GRAPH_MAX_MATCHES).astype(int)]
             ia, ib = by_name[na], by_name[nb]
             focal = float(rec.cameras[ia.camera_id].mean_focal_length())
-            share = sfm_quality.pair_agreement(cam_from_world(ia), cam_from_world(ib), rays[na][matches[:, 0]],
-                                               rays[nb][matches[:, 1]], focal)
+            share = sfm_quality.pair_agreement(
+                cam_from_world(ia), cam_from_world(ib), rays[na][matches[:, 0]], rays[nb][matches[:, 1]], focal
+            )
             out.append((na, nb, share, len(geom.inlier_matches)))
         return out
 
 
-def model_quality(rec: pycolmap.Reconstruction, names: list[str], ordered: bool, ar_centres: dict | None = None,
-                  db_path: Path | None = None) -> sfm_quality.Quality:
+def model_quality(
+    rec: pycolmap.Reconstruction,
+    names: list[str],
+    ordered: bool,
+    ar_centres: dict | None = None,
+    db_path: Path | None = None,
+) -> sfm_quality.Quality:
     """The quality verdict of a pycolmap model over the input ``names`` (in input order); ``db_path`` (the
     database it was mapped from) adds the view-graph check."""
     reg = registered(rec)

@@ -10,6 +10,7 @@ hints read from COLMAP's log), and checks ``cancel()``. A cancel (or any excepti
 the child and discards its result; `server.errors.Cancelled` is raised. The child dies with its parent (Linux
 PR_SET_PDEATHSIG), so a killed job leaves no pycolmap process running on behind it.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -104,8 +105,9 @@ class ChildProcess:
         self.target = target
         ctx = multiprocessing.get_context(CONTEXT)
         self.conn, child_conn = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_child_main, args=(child_conn, os.getpid(), target), daemon=True,
-                                name="vantage-colmap")
+        self.proc = ctx.Process(
+            target=_child_main, args=(child_conn, os.getpid(), target), daemon=True, name="vantage-colmap"
+        )
         self._child_conn = child_conn
         self._result_seen = False
 
@@ -118,8 +120,15 @@ class ChildProcess:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def run(self, job, *, stages, cancel: Callable[[], bool] | None = None, log: Path | None = None,
-            markers: Markers | None = None):
+    def run(
+        self,
+        job,
+        *,
+        stages,
+        cancel: Callable[[], bool] | None = None,
+        log: Path | None = None,
+        markers: Markers | None = None,
+    ):
         """``target(job, stages=relay)`` in the child; returns its result or raises its exception here."""
         check_cancel(cancel)
         self.conn.send(("run", job, str(log) if log is not None else None))

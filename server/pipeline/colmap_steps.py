@@ -2,6 +2,7 @@
 triangulation (`server.pipeline.triangulation`): feature extraction, focal-length and position priors, matching
 (exhaustive, sequential with loop pairs, spatial) with geometric verification, view-graph calibration, and
 triangulation from fixed poses."""
+
 from __future__ import annotations
 
 import re
@@ -10,8 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from server.pipeline.colmap_util import (colmap_log, database, extraction_options, matching_options, threads,
-                                         verification_options)
+from server.pipeline.colmap_util import (
+    colmap_log,
+    database,
+    extraction_options,
+    matching_options,
+    threads,
+    verification_options,
+)
 
 EXHAUSTIVE_MAX_IMAGES = 60  # above this, sequential (or spatial) matching
 SEQUENTIAL_OVERLAP = 10  # neighbours each frame is matched with (plus quadratic ones: 2, 4, 8, ...)
@@ -28,14 +35,15 @@ def extract_in_chunks(db: Path, folder: Path, names: list[str], stages, log: Pat
 
     chunk = max(1, len(names) // 10)
     for i in range(0, len(names), chunk):
-        part = names[i:i + chunk]
+        part = names[i : i + chunk]
         with colmap_log(log):
             pycolmap.extract_features(str(db), str(folder), image_names=part, **options)
         stages.update(len(part))
 
 
-def extract(db: Path, images, max_size: int, focal_px: float | None, stages, log: Path,
-            max_features: int | None = None) -> None:
+def extract(
+    db: Path, images, max_size: int, focal_px: float | None, stages, log: Path, max_features: int | None = None
+) -> None:
     """Import ``images`` (an `ImageSet`: one SIMPLE_RADIAL camera when all have one size) and extract SIFT."""
     import pycolmap
 
@@ -48,12 +56,20 @@ def extract(db: Path, images, max_size: int, focal_px: float | None, stages, log
     with colmap_log(log):
         with database(db):
             pass  # (creates it)
-        pycolmap.import_images(str(db), str(images.folder), camera_mode=mode, image_names=images.names,
-                               options=reader)
+        pycolmap.import_images(str(db), str(images.folder), camera_mode=mode, image_names=images.names, options=reader)
     if focal_px is not None:
         set_focal_prior(db, float(focal_px))
-    extract_in_chunks(db, images.folder, images.names, stages, log, camera_mode=mode, reader_options=reader,
-                      extraction_options=extraction, device=pycolmap.Device.cpu)
+    extract_in_chunks(
+        db,
+        images.folder,
+        images.names,
+        stages,
+        log,
+        camera_mode=mode,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
 
 
 def focal_prior_source(db_path: Path) -> str:
@@ -120,7 +136,7 @@ def loop_pairs(n: int, overlap: int = 10, keyframes: int = LOOP_KEYFRAMES) -> li
         return []
     step = max(1, n // keyframes)
     keys = list(range(0, n, step))
-    return [(a, b) for k, a in enumerate(keys) for b in keys[k + 1:] if b - a > overlap]
+    return [(a, b) for k, a in enumerate(keys) for b in keys[k + 1 :] if b - a > overlap]
 
 
 def expected_pairs(n: int, strategy: str) -> int:
@@ -136,8 +152,16 @@ def resolve_strategy(strategy: str, n: int) -> str:
     return ("exhaustive" if n <= EXHAUSTIVE_MAX_IMAGES else "sequential") if strategy == "auto" else strategy
 
 
-def match(db: Path, n: int, strategy: str, seed: int, stages, log: Path, loops: bool = True,
-          seconds_per_image: float | None = None) -> str:
+def match(
+    db: Path,
+    n: int,
+    strategy: str,
+    seed: int,
+    stages,
+    log: Path,
+    loops: bool = True,
+    seconds_per_image: float | None = None,
+) -> str:
     """Feature matching + geometric verification; returns the strategy used. ``seconds_per_image`` (what feature
     extraction took per image) sizes the time-based progress estimate."""
     import pycolmap
@@ -145,27 +169,41 @@ def match(db: Path, n: int, strategy: str, seed: int, stages, log: Path, loops: 
     matching = matching_options()
     verification = verification_options(seed)
     strategy = resolve_strategy(strategy, n)
-    expected = (MATCH_PAIR_COST * seconds_per_image * expected_pairs(n, strategy)
-                if seconds_per_image and strategy in ("exhaustive", "sequential", "spatial") else None)
+    expected = (
+        MATCH_PAIR_COST * seconds_per_image * expected_pairs(n, strategy)
+        if seconds_per_image and strategy in ("exhaustive", "sequential", "spatial")
+        else None
+    )
     stages.start("matching", 1, f"matching ({strategy})", expected_s=expected)
     with colmap_log(log):
         if strategy == "exhaustive":
-            pycolmap.match_exhaustive(str(db), matching_options=matching, verification_options=verification,
-                                      device=pycolmap.Device.cpu)
+            pycolmap.match_exhaustive(
+                str(db), matching_options=matching, verification_options=verification, device=pycolmap.Device.cpu
+            )
         elif strategy == "sequential":
             pairing = pycolmap.SequentialPairingOptions()
             pairing.overlap = SEQUENTIAL_OVERLAP
             pairing.quadratic_overlap = True
-            pycolmap.match_sequential(str(db), matching_options=matching, pairing_options=pairing,
-                                      verification_options=verification, device=pycolmap.Device.cpu)
+            pycolmap.match_sequential(
+                str(db),
+                matching_options=matching,
+                pairing_options=pairing,
+                verification_options=verification,
+                device=pycolmap.Device.cpu,
+            )
             if loops:
                 _match_loop_pairs(db, matching, verification)
         elif strategy == "spatial":
             spatial = pycolmap.SpatialPairingOptions()
             spatial.ignore_z = False  # AR positions are 3D
             spatial.max_num_neighbors = min(50, max(10, n // 2))
-            pycolmap.match_spatial(str(db), matching_options=matching, pairing_options=spatial,
-                                   verification_options=verification, device=pycolmap.Device.cpu)
+            pycolmap.match_spatial(
+                str(db),
+                matching_options=matching,
+                pairing_options=spatial,
+                verification_options=verification,
+                device=pycolmap.Device.cpu,
+            )
         else:
             raise ValueError(f"unknown matching strategy {strategy!r}")
     stages.update()
@@ -185,8 +223,13 @@ def _match_loop_pairs(db: Path, matching, verification) -> None:
     pair_file.write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
     imported = pycolmap.ImportedPairingOptions()
     imported.match_list_path = str(pair_file)
-    pycolmap.match_image_pairs(str(db), matching_options=matching, pairing_options=imported,
-                               verification_options=verification, device=pycolmap.Device.cpu)
+    pycolmap.match_image_pairs(
+        str(db),
+        matching_options=matching,
+        pairing_options=imported,
+        verification_options=verification,
+        device=pycolmap.Device.cpu,
+    )
 
 
 def clear_matches(db: Path) -> None:
@@ -226,5 +269,6 @@ def triangulate(rec, db: Path, root: Path, work: Path, seed: int, log: Path, loo
     tri_dir = work / "triangulated"
     tri_dir.mkdir(exist_ok=True)
     with colmap_log(log):
-        return pycolmap.triangulate_points(rec, str(db), str(root), str(tri_dir), clear_points=True,
-                                           options=options, refine_intrinsics=False)
+        return pycolmap.triangulate_points(
+            rec, str(db), str(root), str(tri_dir), clear_points=True, options=options, refine_intrinsics=False
+        )

@@ -1,5 +1,6 @@
 """Small pycolmap helpers used by structure from motion and known-pose triangulation: COLMAP's log capture, the
 feature database opened with ``with`` (closed in ``finally``), and the option sets every step shares."""
+
 from __future__ import annotations
 
 import contextlib

@@ -20,6 +20,7 @@ pycolmap's options follow hloc's confs: ``PYCOLMAP_OPTIONS`` are this project's 
 pycolmap's own defaults; ``PosesConfig.pycolmap`` holds overrides merged over them (``PosesConfig.pycolmap_options``),
 and ``set_options`` applies one call's options to its pycolmap options object (an unknown name is an error).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -46,18 +47,20 @@ def _frozen_mapping(value: Mapping) -> Mapping:
 # the call's options object (GlobalPipelineOptions, IncrementalPipelineOptions). ``num_threads`` and
 # ``random_seed`` are set by the pipeline; global mapping's ``mapper.keep_max_num_tracks`` scales with the views
 # (``max(3000, 100 * n)``) unless an override names it.
-PYCOLMAP_OPTIONS = _frozen_mapping({
-    "global_mapping": {
-        # bounded track set for global positioning (10x faster); retriangulation restores all points
-        "mapper.track_required_tracks_per_view": 300,
-        "mapper.global_positioning.use_gpu": False,
-        "mapper.bundle_adjustment.ceres.use_gpu": False,
-    },
-    "incremental_mapping": {
-        "mapper.init_min_tri_angle": 4.0,  # forward-facing captures have small baselines
-        "min_model_size": 3,
-    },
-})
+PYCOLMAP_OPTIONS = _frozen_mapping(
+    {
+        "global_mapping": {
+            # bounded track set for global positioning (10x faster); retriangulation restores all points
+            "mapper.track_required_tracks_per_view": 300,
+            "mapper.global_positioning.use_gpu": False,
+            "mapper.bundle_adjustment.ceres.use_gpu": False,
+        },
+        "incremental_mapping": {
+            "mapper.init_min_tri_angle": 4.0,  # forward-facing captures have small baselines
+            "min_model_size": 3,
+        },
+    }
+)
 
 
 def merge_options(defaults: Mapping, overrides: Mapping | None) -> dict:

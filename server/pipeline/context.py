@@ -12,6 +12,7 @@ motion: ``estimate_poses(..., progress=, cancel=)``) gets ``context.progress_for
 ``context.cancelled``. Progress bars exist only at the edges: the CLI subscribes a ``ProgressBar`` as a sink; no
 step ever sees one.
 """
+
 from __future__ import annotations
 
 import logging
@@ -58,9 +59,16 @@ class RunContext:
     cost estimate, cache notices); ``sinks`` receive ``(stage, fraction, overall)`` on every report (the CLI's bar).
     """
 
-    def __init__(self, progress: Progress | None = None, cancel: Callable[[], bool] | None = None, *,
-                 notify: Callable[[str], None] | None = None, log: logging.Logger | None = None,
-                 sinks: list[Sink] | tuple = (), stages=STAGES):
+    def __init__(
+        self,
+        progress: Progress | None = None,
+        cancel: Callable[[], bool] | None = None,
+        *,
+        notify: Callable[[str], None] | None = None,
+        log: logging.Logger | None = None,
+        sinks: list[Sink] | tuple = (),
+        stages=STAGES,
+    ):
         self._progress = progress
         self._cancel = cancel
         self._notify = notify
@@ -137,8 +145,14 @@ class ProgressBar:
                 return
             from tqdm import tqdm
 
-            self.bar = tqdm(total=100, unit="%", leave=False, file=self.file or sys.stderr, dynamic_ncols=True,
-                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}")
+            self.bar = tqdm(
+                total=100,
+                unit="%",
+                leave=False,
+                file=self.file or sys.stderr,
+                dynamic_ncols=True,
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed}",
+            )
         if self.bar.desc != stage:
             self.bar.set_description_str(stage, refresh=False)
         self.bar.update(max(0, int(round(100 * overall)) - self.bar.n))

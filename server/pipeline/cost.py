@@ -17,6 +17,7 @@ fails costs less, so the scene's share of those moves it). The wall-clock second
 PARALLEL cores busy on an otherwise idle machine, and scale with the load average the way fox and flower did at a load
 of 10-12 (wall = 2.0 x CPU). ``python -m benchmarks.recommend --sweep`` prints the model beside the measurements.
 """
+
 from __future__ import annotations
 
 import os
@@ -33,8 +34,8 @@ SCORE = 0.025  # cpu s per candidate (the viewpoint objective with its test-time
 FIXED = 5.0  # cpu s: model loading, the report
 PARALLEL = 1.3  # cores kept busy on an idle 2-core machine
 BUSY_EXPONENT = 0.6
-BASE_BYTES = 900 * 2 ** 20  # the interpreter with torch, onnxruntime and OpenCV loaded, and their working buffers
-GB = 1024 ** 3
+BASE_BYTES = 900 * 2**20  # the interpreter with torch, onnxruntime and OpenCV loaded, and their working buffers
+GB = 1024**3
 
 
 def busy_factor(load: float | None = None, cores: int | None = None) -> float:
@@ -92,18 +93,26 @@ def estimate(job: Job, busy: float | None = None) -> CostEstimate:
     render_pixels = job.render_width * job.render_height
     stages = {
         "load": LOAD * job.views * job.photo_width * job.photo_height / 1e6,
-        "mpi": 0.0 if job.mpis_cached else
-        SWEEP * job.views * job.planes * (job.neighbors * job.sweep_pixels + LAYER * mpi_pixels),
+        "mpi": 0.0
+        if job.mpis_cached
+        else SWEEP * job.views * job.planes * (job.neighbors * job.sweep_pixels + LAYER * mpi_pixels),
         "render": RENDER * job.candidates * job.planes * job.num_mpis * render_pixels,
         "score": SCORE * job.candidates,
         "fixed": FIXED,
     }
     resident_mpis = min(job.views * one_mpi, max(job.mpi_memory_bytes, (job.num_mpis + 1) * one_mpi))
-    build = (job.views * job.sweep_pixels * 3 * 4  # the cost-resolution images
-             + 3 * job.neighbors * job.planes * job.sweep_pixels * 4 * 2  # the sweep's cost volumes
-             + job.planes * mpi_pixels * 4 * 4)  # one view's planes being upsampled
-    memory = (BASE_BYTES + resident_mpis + job.candidates * render_pixels * 3
-              + job.views * (mpi_pixels + render_pixels) * 3 + (0 if job.mpis_cached else build))
+    build = (
+        job.views * job.sweep_pixels * 3 * 4  # the cost-resolution images
+        + 3 * job.neighbors * job.planes * job.sweep_pixels * 4 * 2  # the sweep's cost volumes
+        + job.planes * mpi_pixels * 4 * 4
+    )  # one view's planes being upsampled
+    memory = (
+        BASE_BYTES
+        + resident_mpis
+        + job.candidates * render_pixels * 3
+        + job.views * (mpi_pixels + render_pixels) * 3
+        + (0 if job.mpis_cached else build)
+    )
     cache = job.views * one_mpi
     busy = busy_factor() if busy is None else float(busy)
     cpu = sum(stages.values())
@@ -119,18 +128,30 @@ def describe(job: Job, est: CostEstimate) -> str:
     """One line for the user, e.g. "67 photos at 1080x1920: about 150 s, 2.1 GB of memory, 1.9 GB of cache"."""
     built = "MPIs cached" if job.mpis_cached else f"MPIs at {job.mpi_width}x{job.mpi_height}"
     busy = f" (the machine is busy: x{est.busy:.1f})" if est.busy > 1.05 else ""
-    return (f"{job.views} photos at {job.photo_width}x{job.photo_height} ({built}, {job.candidates} candidates): "
-            f"about {est.seconds:.0f} s{busy}, {size_text(est.memory_gb)} of memory, "
-            f"{size_text(est.cache_gb)} of cache")
+    return (
+        f"{job.views} photos at {job.photo_width}x{job.photo_height} ({built}, {job.candidates} candidates): "
+        f"about {est.seconds:.0f} s{busy}, {size_text(est.memory_gb)} of memory, "
+        f"{size_text(est.cache_gb)} of cache"
+    )
 
 
 DEFAULT_CANDIDATES = CandidateConfig().count  # the default grid with its 5 orientations and the arc
 DEFAULT_REFINE = SearchConfig.refine_budget
 
 
-def job_for_photos(views: int, width: int, height: int, *, planes: int | None = None, neighbors: int | None = None,
-                   scoring_width: int | None = None, mpi_size: int | None = None, memory_gb: float | None = None,
-                   candidates: int = DEFAULT_CANDIDATES, refine: int = DEFAULT_REFINE) -> Job:
+def job_for_photos(
+    views: int,
+    width: int,
+    height: int,
+    *,
+    planes: int | None = None,
+    neighbors: int | None = None,
+    scoring_width: int | None = None,
+    mpi_size: int | None = None,
+    memory_gb: float | None = None,
+    candidates: int = DEFAULT_CANDIDATES,
+    refine: int = DEFAULT_REFINE,
+) -> Job:
     """The Job a recommendation with default settings makes of ``views`` photos of ``width x height`` (what the
     dashboard can estimate before the scene exists: the same rules as the recommender's). ``planes``,
     ``neighbors`` and ``scoring_width`` default to the configuration tree's."""
@@ -146,7 +167,18 @@ def job_for_photos(views: int, width: int, height: int, *, planes: int | None = 
     w, h = working_size(width, height, max_side)
     f = cost_factor(w, h, MPIParams().cost_width)
     lru = MemoryBudget.from_gb(memory_gb).mpi_cache_bytes(mpi_bytes(w, h, planes), DEFAULT_NUM_MPIS)
-    return Job(views=int(views), photo_width=int(width), photo_height=int(height), mpi_width=w, mpi_height=h,
-               sweep_pixels=(w // f) * (h // f), planes=planes, neighbors=neighbors,
-               candidates=candidates + int(views) + refine, render_width=sw, render_height=sh,
-               num_mpis=DEFAULT_NUM_MPIS, mpi_memory_bytes=lru)
+    return Job(
+        views=int(views),
+        photo_width=int(width),
+        photo_height=int(height),
+        mpi_width=w,
+        mpi_height=h,
+        sweep_pixels=(w // f) * (h // f),
+        planes=planes,
+        neighbors=neighbors,
+        candidates=candidates + int(views) + refine,
+        render_width=sw,
+        render_height=sh,
+        num_mpis=DEFAULT_NUM_MPIS,
+        mpi_memory_bytes=lru,
+    )

@@ -7,6 +7,7 @@ paired: jitter sample j of the move is compared with jitter sample j of the capt
 every score alike, which is no reason to doubt a gain), and the gain is recommended only when its mean over the samples
 exceeds both ``min_gain`` and ``z`` standard errors. Otherwise the user's own photo is the answer.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -38,8 +39,11 @@ class Decision:
     out_of_reach: bool = False  # no move stands within the renderer's reach of the captured cameras (nothing to weigh)
 
     def to_json(self) -> dict:
-        doc = {"mean": round(float(self.gain), 6), "sigma": round(float(self.sigma), 6),
-               "threshold": round(float(self.threshold), 6)}
+        doc = {
+            "mean": round(float(self.gain), 6),
+            "sigma": round(float(self.sigma), 6),
+            "threshold": round(float(self.threshold), 6),
+        }
         if self.unreliable:
             doc["unreliable"] = True
         if self.out_of_reach:
@@ -61,32 +65,55 @@ def decide(move_samples: np.ndarray, kept_samples: np.ndarray, config: DecisionC
 
 
 # attribute names as a sentence can say them ("it improves ... and ...")
-_PHRASES = {"no_middle": "keeping the subject off the centre", "edge_subject": "keeping the subject off the edges",
-            "empty_space": "the empty space", "golden_ratio": "the golden-ratio placement",
-            "rule_of_thirds": "the rule of thirds", "balancing_element": "the balance",
-            "color_harmony": "colour harmony",
-            "vivid_color": "colour vividness", "object_emphasis": "the emphasis on the subject",
-            "depth_of_field": "the depth of field", "content": "the content", "light": "the light",
-            "repetition": "the repeated patterns", "symmetry": "the symmetry", "motion_blur": "the sharpness"}
+_PHRASES = {
+    "no_middle": "keeping the subject off the centre",
+    "edge_subject": "keeping the subject off the edges",
+    "empty_space": "the empty space",
+    "golden_ratio": "the golden-ratio placement",
+    "rule_of_thirds": "the rule of thirds",
+    "balancing_element": "the balance",
+    "color_harmony": "colour harmony",
+    "vivid_color": "colour vividness",
+    "object_emphasis": "the emphasis on the subject",
+    "depth_of_field": "the depth of field",
+    "content": "the content",
+    "light": "the light",
+    "repetition": "the repeated patterns",
+    "symmetry": "the symmetry",
+    "motion_blur": "the sharpness",
+}
 
 
 def _words(name: str) -> str:
     return _PHRASES.get(name, name.replace("_", " "))
 
 
-def why(decision: Decision, move_attrs: dict, kept_attrs: dict, move_framing: dict | None,
-        kept_framing: dict | None, photo_label: str, offset_text: str = "") -> str:
+def why(
+    decision: Decision,
+    move_attrs: dict,
+    kept_attrs: dict,
+    move_framing: dict | None,
+    kept_framing: dict | None,
+    photo_label: str,
+    offset_text: str = "",
+) -> str:
     """One sentence for the report: what the move changes (attributes and the subject's framing), or why not."""
     if decision.decision == KEEP_PHOTO and decision.out_of_reach:
-        return (f"{photo_label} is the best view found: no other viewpoint lies within the renderer's reach of your "
-                f"photos (your capture is sparser than the views it would need; take more photos, closer together, "
-                f"where you would like Vantage to look).")
+        return (
+            f"{photo_label} is the best view found: no other viewpoint lies within the renderer's reach of your "
+            f"photos (your capture is sparser than the views it would need; take more photos, closer together, "
+            f"where you would like Vantage to look)."
+        )
     if decision.decision == KEEP_PHOTO and decision.unreliable:
-        return (f"{photo_label} is already the best view found: no view the renderer shows faithfully beats it "
-                f"(the best-scoring moves are ghosted or smeared renderings).")
+        return (
+            f"{photo_label} is already the best view found: no view the renderer shows faithfully beats it "
+            f"(the best-scoring moves are ghosted or smeared renderings)."
+        )
     if decision.decision == KEEP_PHOTO:
-        return (f"{photo_label} is already the best view found: the best move scores {decision.gain:+.3f} "
-                f"± {decision.sigma:.3f}, within the noise (it had to beat {decision.threshold:.3f}).")
+        return (
+            f"{photo_label} is already the best view found: the best move scores {decision.gain:+.3f} "
+            f"± {decision.sigma:.3f}, within the noise (it had to beat {decision.threshold:.3f})."
+        )
     reasons: list[str] = []
     despite: list[str] = []
     if move_framing and kept_framing:
@@ -98,17 +125,26 @@ def why(decision: Decision, move_attrs: dict, kept_attrs: dict, move_framing: di
         if abs(dp) >= 0.1:
             (reasons if dp > 0 else despite).append(
                 f"the subject sits {'better' if dp > 0 else 'less well'} in the frame "
-                f"(placement {kept_framing['placement']:+.2f} -> {move_framing['placement']:+.2f})")
+                f"(placement {kept_framing['placement']:+.2f} -> {move_framing['placement']:+.2f})"
+            )
         ds = move_framing["size"] / max(kept_framing["size"], 1e-6)
         if abs(np.log(max(ds, 1e-6))) >= np.log(1.15):
             reasons.append(f"the subject is {'larger' if ds > 1 else 'smaller'} (x{ds:.2f})")
-    changes = sorted(((move_attrs.get(k, 0.0) - v, k) for k, v in kept_attrs.items()
-                      if k in move_attrs and k not in ("naturalness", "technical_quality")), reverse=True)
+    changes = sorted(
+        (
+            (move_attrs.get(k, 0.0) - v, k)
+            for k, v in kept_attrs.items()
+            if k in move_attrs and k not in ("naturalness", "technical_quality")
+        ),
+        reverse=True,
+    )
     ups = [_words(k) for d, k in changes[:2] if d > 0.1]
     if ups:
         reasons.append("it improves " + " and ".join(ups))
     because = "; ".join(reasons) if reasons else "the learned score prefers its composition"
     if despite:
         because += ", although " + " and ".join(despite)
-    return (f"Move{(' ' + offset_text) if offset_text else ''}: {decision.gain:+.3f} ± {decision.sigma:.3f} over "
-            f"{photo_label}, because {because}.")
+    return (
+        f"Move{(' ' + offset_text) if offset_text else ''}: {decision.gain:+.3f} ± {decision.sigma:.3f} over "
+        f"{photo_label}, because {because}."
+    )

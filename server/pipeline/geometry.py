@@ -2,6 +2,7 @@
 
 Poses are ``cam_from_world`` 3x4 (or 4x4) matrices: ``x_cam = R @ x_world + t``; the camera centre is ``-R.T @ t``.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -4,6 +4,7 @@
 mean camera), hatches cells without a valid candidate, marks the basis view positions and the best pose, and adds a
 colour bar. ``contact_sheet`` tiles the top-k renderings with their scores.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -92,15 +93,21 @@ def draw_panel(panel: Panel, vmin: float, vmax: float, cell: int = 56) -> np.nda
     for r in range(rows):
         for c in range(cols):
             y0, x0 = top + r * cell, left + c * cell
-            tile = img[y0:y0 + cell, x0:x0 + cell]
+            tile = img[y0 : y0 + cell, x0 : x0 + cell]
             v = values[r, c]
             if np.isfinite(v):
                 rgb = colormap((v - vmin) / span)
                 tile[:] = rgb
                 lum = 0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2]
                 if cell >= 40:
-                    _text(tile, f"{v:.2f}", (cell // 2, 14), 0.36,
-                          (0, 0, 0) if lum > 128 else (255, 255, 255), anchor="center")
+                    _text(
+                        tile,
+                        f"{v:.2f}",
+                        (cell // 2, 14),
+                        0.36,
+                        (0, 0, 0) if lum > 128 else (255, 255, 255),
+                        anchor="center",
+                    )
             else:
                 _hatch(tile)
     cv2.rectangle(img, (left - 1, top - 1), (left + cols * cell, top + rows * cell), INK, 1)
@@ -108,22 +115,27 @@ def draw_panel(panel: Panel, vmin: float, vmax: float, cell: int = 56) -> np.nda
     xs, ys = np.asarray(panel.xs), np.asarray(panel.ys)
     every_x = max(1, int(np.ceil(cols / 6)))
     for c in range(0, cols, every_x):
-        _text(img, panel.x_fmt.format(xs[c]), (left + c * cell + cell // 2, top + rows * cell + 15), 0.36,
-              anchor="center")
+        _text(
+            img, panel.x_fmt.format(xs[c]), (left + c * cell + cell // 2, top + rows * cell + 15), 0.36, anchor="center"
+        )
     every_y = max(1, int(np.ceil(rows / 8)))
     for r in range(0, rows, every_y):
         _text(img, panel.y_fmt.format(ys[r]), (left - 6, top + r * cell + cell // 2 + 4), 0.36, anchor="right")
     _text(img, panel.x_label, (left + cols * cell // 2, H - 10), 0.42, anchor="center")
     ylab = np.full((20, rows * cell, 3), BG, np.uint8)
     _text(ylab, panel.y_label, (rows * cell // 2, 14), 0.42, anchor="center")
-    img[top:top + rows * cell, 2:22] = np.rot90(ylab, 1)[:rows * cell]
+    img[top : top + rows * cell, 2:22] = np.rot90(ylab, 1)[: rows * cell]
 
     def inside(px, py):  # markers are drawn only inside the plotting area
         return left <= px < left + cols * cell and top <= py < top + rows * cell
+
     if panel.points is not None:
         points = np.asarray(panel.points).reshape(-1, 2)
-        fill = (np.full(len(points), np.nan) if panel.point_values is None
-                else np.asarray(panel.point_values, dtype=np.float64).reshape(len(points)))
+        fill = (
+            np.full(len(points), np.nan)
+            if panel.point_values is None
+            else np.asarray(panel.point_values, dtype=np.float64).reshape(len(points))
+        )
         for (x, y), v in zip(points, fill):
             px, py = _axis_to_px(x, xs, left, cell), _axis_to_px(y, ys, top, cell)
             if inside(px, py):
@@ -144,7 +156,7 @@ def colour_bar(vmin: float, vmax: float, height: int, label: str = "overall scor
     img = np.full((height, W, 3), BG, np.uint8)
     h = max(height - top - bottom, 10)
     ramp = colormap(np.linspace(1, 0, h))[:, None, :].repeat(bar_w, axis=1)
-    img[top:top + h, 8:8 + bar_w] = ramp
+    img[top : top + h, 8 : 8 + bar_w] = ramp
     cv2.rectangle(img, (7, top - 1), (8 + bar_w, top + h), INK, 1)
     for k in range(5):
         f = k / 4
@@ -155,8 +167,10 @@ def colour_bar(vmin: float, vmax: float, height: int, label: str = "overall scor
     return img
 
 
-STAR_NOTE = ("the star need not be the brightest cell: refinement searches between cells,",
-             "and the finalists are scored again under jitter, faithful renderings only")
+STAR_NOTE = (
+    "the star need not be the brightest cell: refinement searches between cells,",
+    "and the finalists are scored again under jitter, faithful renderings only",
+)
 
 
 def legend(width: int) -> np.ndarray:
@@ -169,7 +183,7 @@ def legend(width: int) -> np.ndarray:
     _star(img, (x + 8, 13), 9, BEST)
     w, _ = _text(img, "recommended pose", (x + 22, 18), 0.4)
     x += 40 + w
-    _hatch(img[5:21, x:x + 18])
+    _hatch(img[5:21, x : x + 18])
     _text(img, "no valid candidate (holes, or beyond the renderer's reach)", (x + 24, 18), 0.4)
     # why the star may sit off the brightest cell: the heat-map shows the first pass, the star the decision
     why = np.full((34, width, 3), BG, np.uint8)
@@ -180,9 +194,10 @@ def legend(width: int) -> np.ndarray:
 
 def heatmap_image(panels: list[Panel], cell: int = 56) -> np.ndarray:
     """Panels side by side sharing one colour scale, a colour bar and a legend; RGB uint8."""
-    finite = np.concatenate([np.asarray(p.values, dtype=np.float64).ravel() for p in panels]
-                            + [np.asarray(p.point_values, dtype=np.float64).ravel() for p in panels
-                               if p.point_values is not None])
+    finite = np.concatenate(
+        [np.asarray(p.values, dtype=np.float64).ravel() for p in panels]
+        + [np.asarray(p.point_values, dtype=np.float64).ravel() for p in panels if p.point_values is not None]
+    )
     finite = finite[np.isfinite(finite)]
     vmin, vmax = (float(finite.min()), float(finite.max())) if len(finite) else (0.0, 1.0)
     if vmax - vmin < 1e-6:
@@ -203,8 +218,9 @@ def contact_sheet(images: list[np.ndarray], captions: list[str], columns: int = 
     tiles = []
     for im, cap in zip(images, captions):
         h = int(round(im.shape[0] * tile_width / im.shape[1]))
-        t = cv2.resize(im, (tile_width, h),
-                       interpolation=cv2.INTER_AREA if im.shape[1] > tile_width else cv2.INTER_LINEAR)
+        t = cv2.resize(
+            im, (tile_width, h), interpolation=cv2.INTER_AREA if im.shape[1] > tile_width else cv2.INTER_LINEAR
+        )
         strip = np.full((24, tile_width, 3), BG, np.uint8)
         _text(strip, cap, (6, 17), 0.45)
         tiles.append(np.concatenate([t, strip], axis=0))
@@ -214,7 +230,7 @@ def contact_sheet(images: list[np.ndarray], captions: list[str], columns: int = 
     rows = []
     pad = 6
     for r in range(0, len(tiles), columns):
-        row = tiles[r:r + columns]
+        row = tiles[r : r + columns]
         row += [np.full_like(tiles[0], 255)] * (columns - len(row))
         row = [np.pad(t, ((pad, pad), (pad, pad), (0, 0)), constant_values=255) for t in row]
         rows.append(np.concatenate(row, axis=1))
@@ -238,8 +254,9 @@ def png_bytes(rgb: np.ndarray) -> bytes:
 
 
 def jpeg_bytes(rgb: np.ndarray, quality: int = 90) -> bytes:
-    ok, data = cv2.imencode(".jpg", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR),
-                            [cv2.IMWRITE_JPEG_QUALITY, quality])
+    ok, data = cv2.imencode(
+        ".jpg", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
     if not ok:
         raise OSError("cannot encode JPEG")
     return data.tobytes()

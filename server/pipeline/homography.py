@@ -8,6 +8,7 @@ front of a, and the meeting point lies in front of b), which lets every warp mas
 Two warp back-ends: OpenCV's ``warpPerspective`` on the CPU (about 8x faster than ``torch.grid_sample`` on a 2-core
 machine, measured) and ``torch.grid_sample`` on CUDA (or anywhere, for checking the two agree).
 """
+
 from __future__ import annotations
 
 import os
@@ -28,8 +29,14 @@ def relative_pose(b_from_world: np.ndarray, a_from_world: np.ndarray) -> tuple[n
     return R, tb - R @ ta
 
 
-def plane_homographies(K_a: np.ndarray, a_from_world: np.ndarray, K_b: np.ndarray, b_from_world: np.ndarray,
-                       depths: np.ndarray, plane_in: str = "a") -> np.ndarray:
+def plane_homographies(
+    K_a: np.ndarray,
+    a_from_world: np.ndarray,
+    K_b: np.ndarray,
+    b_from_world: np.ndarray,
+    depths: np.ndarray,
+    plane_in: str = "a",
+) -> np.ndarray:
     """``H_b_from_a`` (D, 3, 3) through the fronto-parallel planes ``z = depth`` of camera a (``plane_in="a"``, the
     plane sweep) or of camera b (``plane_in="b"``, rendering an MPI of b at a).
 
@@ -77,8 +84,14 @@ def warp_cv2(image: np.ndarray, H_src_from_dst: np.ndarray, width: int, height: 
     shape = (height, width) + image.shape[2:]
     if np.all(w <= W_EPS):
         return np.zeros(shape, image.dtype)
-    out = cv2.warpPerspective(image, _shift(H), (width, height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = cv2.warpPerspective(
+        image,
+        _shift(H),
+        (width, height),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
     out = out.reshape(shape)
     if not np.all(w > W_EPS):
         u = np.arange(width) + 0.5
@@ -90,8 +103,11 @@ def warp_cv2(image: np.ndarray, H_src_from_dst: np.ndarray, width: int, height: 
 
 def pixel_grid(width: int, height: int, device=None) -> torch.Tensor:
     """Homogeneous pixel centres (H*W, 3), row-major."""
-    v, u = torch.meshgrid(torch.arange(height, device=device, dtype=torch.float32) + 0.5,
-                          torch.arange(width, device=device, dtype=torch.float32) + 0.5, indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(height, device=device, dtype=torch.float32) + 0.5,
+        torch.arange(width, device=device, dtype=torch.float32) + 0.5,
+        indexing="ij",
+    )
     return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)], dim=1)
 
 

@@ -4,6 +4,7 @@ SSIM is the standard form (11x11 Gaussian window, sigma 1.5, K1 = 0.01, K2 = 0.0
 RGB channel and averaged, over the 'valid' region (as NeRF's evaluation does); a few lines of OpenCV instead of a
 heavy dependency.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -13,7 +14,7 @@ import numpy as np
 def psnr(a: np.ndarray, b: np.ndarray, data_range: float = 255.0) -> float:
     """Peak signal-to-noise ratio in dB of two images of the same shape."""
     mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
-    return float("inf") if mse == 0 else 10.0 * np.log10(data_range ** 2 / mse)
+    return float("inf") if mse == 0 else 10.0 * np.log10(data_range**2 / mse)
 
 
 def ssim(a: np.ndarray, b: np.ndarray, data_range: float = 255.0, window: int = 11, sigma: float = 1.5) -> float:

@@ -1,4 +1,5 @@
 """The photos structure from motion may use: every decodable image of a folder, and what was skipped, with why."""
+
 from __future__ import annotations
 
 import hashlib
@@ -70,7 +71,7 @@ def list_images(images_dir: str | os.PathLike, stages=None, exclude=None) -> Ima
 
 
 def describe_skipped(skipped: list[dict], limit: int = 3) -> str:
-    """"; skipped a.txt (not an image file), ..." for an error message ("" when nothing was skipped)."""
+    """ "; skipped a.txt (not an image file), ..." for an error message ("" when nothing was skipped)."""
     if not skipped:
         return ""
     parts = [f"{s['name']} ({s['reason'].split(' (')[0]})" for s in skipped[:limit]]

@@ -8,6 +8,7 @@ field of view enough to be worth a new K. OpenCV does the resampling (``initUndi
 fisheye models through ``cv2.fisheye``); pixel coordinates are COLMAP's (origin at the top-left pixel's corner), so K is
 shifted by half a pixel for OpenCV, whose pixel centres are integers.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -30,8 +31,15 @@ _FISHEYE = {
     "RADIAL_FISHEYE": lambda p: [p[0], p[1], 0.0, 0.0],
     "OPENCV_FISHEYE": lambda p: list(p[:4]),
 }
-_NEEDS = {"SIMPLE_RADIAL": 1, "RADIAL": 2, "OPENCV": 4, "FULL_OPENCV": 8, "SIMPLE_RADIAL_FISHEYE": 1,
-          "RADIAL_FISHEYE": 2, "OPENCV_FISHEYE": 4}
+_NEEDS = {
+    "SIMPLE_RADIAL": 1,
+    "RADIAL": 2,
+    "OPENCV": 4,
+    "FULL_OPENCV": 8,
+    "SIMPLE_RADIAL_FISHEYE": 1,
+    "RADIAL_FISHEYE": 2,
+    "OPENCV_FISHEYE": 4,
+}
 _MAPS: dict = {}  # (K, coefficients, size) -> remap tables; a capture has one or a few cameras
 _MAX_MAPS = 8
 
@@ -48,9 +56,11 @@ def coefficients(distortion: dict | None) -> tuple[str, np.ndarray] | None:
     elif model in _FISHEYE:
         kind, table = "fisheye", _FISHEYE
     else:
-        raise VantageError(f"lens model {model or '(none)'} is not supported; use one of "
-                           f"{', '.join(sorted(_PERSPECTIVE) + sorted(_FISHEYE))} (COLMAP's names), or undistort the "
-                           f"photos first (e.g. `colmap image_undistorter`)")
+        raise VantageError(
+            f"lens model {model or '(none)'} is not supported; use one of "
+            f"{', '.join(sorted(_PERSPECTIVE) + sorted(_FISHEYE))} (COLMAP's names), or undistort the "
+            f"photos first (e.g. `colmap image_undistorter`)"
+        )
     if len(params) < _NEEDS.get(model, 0):
         raise VantageError(f"lens model {model} needs {_NEEDS[model]} distortion parameters, got {len(params)}")
     coeffs = np.asarray(table[model](params), dtype=np.float64)

@@ -9,6 +9,7 @@ photo's own intrinsics. The map is built once per set of basis views and reused 
 
 Pixel coordinates follow COLMAP (origin at the top-left pixel's corner): OpenCV keypoints get +0.5.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -62,10 +63,14 @@ class Localization:
     centre_std_m: float | None = None  # how far off the camera centre is likely to be (RMS, scene units)
 
     def to_json(self) -> dict:
-        return {"success": self.success, "inliers": int(self.inliers), "matches": int(self.matches),
-                "cam_from_world": None if self.cam_from_world is None else np.asarray(self.cam_from_world).tolist(),
-                "message": self.message,
-                "centre_std_m": None if self.centre_std_m is None else round(float(self.centre_std_m), 5)}
+        return {
+            "success": self.success,
+            "inliers": int(self.inliers),
+            "matches": int(self.matches),
+            "cam_from_world": None if self.cam_from_world is None else np.asarray(self.cam_from_world).tolist(),
+            "message": self.message,
+            "centre_std_m": None if self.centre_std_m is None else round(float(self.centre_std_m), 5),
+        }
 
 
 # ---------------------------------------------------------------- features
@@ -89,8 +94,9 @@ def extract(image_rgb: np.ndarray) -> Features:
     grey = cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_RGB2GRAY)
     scale = min(1.0, MAX_SIDE / max(grey.shape))
     if scale < 1.0:
-        grey = cv2.resize(grey, (round(grey.shape[1] * scale), round(grey.shape[0] * scale)),
-                          interpolation=cv2.INTER_AREA)
+        grey = cv2.resize(
+            grey, (round(grey.shape[1] * scale), round(grey.shape[0] * scale)), interpolation=cv2.INTER_AREA
+        )
     kps, desc = _sift().detectAndCompute(grey, None)
     if desc is None or len(kps) == 0:
         return Features(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
@@ -134,8 +140,16 @@ def _project(K, cam_from_world, xyz) -> tuple[np.ndarray, np.ndarray]:
     return uv, z
 
 
-def triangulate_pair(K_a, cam_from_world_a, xy_a, K_b, cam_from_world_b, xy_b,
-                     max_reproj_px: float = MAX_REPROJ_PX, min_angle_deg: float = MIN_TRIANGULATION_DEG):
+def triangulate_pair(
+    K_a,
+    cam_from_world_a,
+    xy_a,
+    K_b,
+    cam_from_world_b,
+    xy_b,
+    max_reproj_px: float = MAX_REPROJ_PX,
+    min_angle_deg: float = MIN_TRIANGULATION_DEG,
+):
     """Points (n, 3) from matched pixels of two views with known poses, and the mask of the matches kept
     (in front of both cameras, reprojection below ``max_reproj_px`` in both, rays at least ``min_angle_deg`` apart)."""
     P_a = np.asarray(K_a) @ np.asarray(cam_from_world_a)[:3]
@@ -148,10 +162,14 @@ def triangulate_pair(K_a, cam_from_world_a, xy_a, K_b, cam_from_world_b, xy_b,
     ray_a = xyz - _center(cam_from_world_a)
     ray_b = xyz - _center(cam_from_world_b)
     cos = np.sum(ray_a * ray_b, axis=1) / (np.linalg.norm(ray_a, axis=1) * np.linalg.norm(ray_b, axis=1) + 1e-12)
-    keep = (np.isfinite(xyz).all(axis=1) & (z_a > 0) & (z_b > 0)
-            & (np.linalg.norm(uv_a - xy_a, axis=1) < max_reproj_px)
-            & (np.linalg.norm(uv_b - xy_b, axis=1) < max_reproj_px)
-            & (cos < np.cos(np.radians(min_angle_deg))))
+    keep = (
+        np.isfinite(xyz).all(axis=1)
+        & (z_a > 0)
+        & (z_b > 0)
+        & (np.linalg.norm(uv_a - xy_a, axis=1) < max_reproj_px)
+        & (np.linalg.norm(uv_b - xy_b, axis=1) < max_reproj_px)
+        & (cos < np.cos(np.radians(min_angle_deg)))
+    )
     return xyz, keep
 
 
@@ -161,7 +179,7 @@ def neighbour_pairs(cam_from_worlds: list[np.ndarray], k: int = NEIGHBOURS) -> l
     d = np.linalg.norm(centres[:, None] - centres[None], axis=2)
     pairs = set()
     for i in range(len(centres)):
-        for j in np.argsort(d[i])[1:k + 1]:
+        for j in np.argsort(d[i])[1 : k + 1]:
             pairs.add((min(i, int(j)), max(i, int(j))))
     return sorted(pairs)
 
@@ -216,17 +234,25 @@ class LocalizationMap:
         return keys, sums / np.bincount(inverse, minlength=len(keys))[:, None]
 
 
-def build_map(names: list[str], images: list, Ks: list[np.ndarray], cam_from_worlds: list[np.ndarray],
-              features: list[Features] | None = None, pair_cache: dict | None = None,
-              keys: list[str] | None = None) -> LocalizationMap:
+def build_map(
+    names: list[str],
+    images: list,
+    Ks: list[np.ndarray],
+    cam_from_worlds: list[np.ndarray],
+    features: list[Features] | None = None,
+    pair_cache: dict | None = None,
+    keys: list[str] | None = None,
+) -> LocalizationMap:
     """Features of every basis view (or the given ones), matched with each view's nearest views and triangulated
     with the known poses. With ``pair_cache`` (and a ``keys`` entry per view that changes with its image and pose),
     pairs already triangulated are reused: adding a view costs its own pairs only."""
     if len(names) < 2:
         raise LocateError(f"localization needs a scene of at least 2 views with poses, this one has {len(names)}")
     feats = features if features is not None else [extract(img) for img in images]
-    views = [MapView(n, np.asarray(K, dtype=np.float64), np.asarray(m, dtype=np.float64)[:3], f)
-             for n, K, m, f in zip(names, Ks, cam_from_worlds, feats)]
+    views = [
+        MapView(n, np.asarray(K, dtype=np.float64), np.asarray(m, dtype=np.float64)[:3], f)
+        for n, K, m, f in zip(names, Ks, cam_from_worlds, feats)
+    ]
     for i, j in neighbour_pairs([v.cam_from_world for v in views]):
         a, b = views[i], views[j]
         key = (keys[i], keys[j]) if pair_cache is not None and keys is not None else None
@@ -247,23 +273,35 @@ def _triangulated_pair(a: MapView, b: MapView) -> tuple[np.ndarray, np.ndarray, 
     pairs = match(a.features.desc, b.features.desc)
     if len(pairs) < 8:
         return np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3))
-    xyz, keep = triangulate_pair(a.K, a.cam_from_world, a.features.xy[pairs[:, 0]],
-                                 b.K, b.cam_from_world, b.features.xy[pairs[:, 1]])
+    xyz, keep = triangulate_pair(
+        a.K, a.cam_from_world, a.features.xy[pairs[:, 0]], b.K, b.cam_from_world, b.features.xy[pairs[:, 1]]
+    )
     return pairs[keep, 0], pairs[keep, 1], xyz[keep]
 
 
 def map_from_scene(scene) -> LocalizationMap:
     """The map of a ``server.pipeline.scene.Scene`` (its views' images, K and cam_from_world)."""
-    return build_map([v.name for v in scene.views], [scene.load_pinhole_image(i) for i in range(len(scene.views))],
-                     [v.camera.K for v in scene.views], [v.cam_from_world for v in scene.views])
+    return build_map(
+        [v.name for v in scene.views],
+        [scene.load_pinhole_image(i) for i in range(len(scene.views))],
+        [v.camera.K for v in scene.views],
+        [v.cam_from_world for v in scene.views],
+    )
 
 
 def _max_error_px(width: int, height: int) -> float:
     return max(4.0, 0.006 * max(width, height))
 
 
-def localize(world_map: LocalizationMap, image_rgb: np.ndarray, K: np.ndarray, exclude: int | None = None,
-             features: Features | None = None, min_inliers: int = MIN_INLIERS, seed: int = 0) -> Localization:
+def localize(
+    world_map: LocalizationMap,
+    image_rgb: np.ndarray,
+    K: np.ndarray,
+    exclude: int | None = None,
+    features: Features | None = None,
+    min_inliers: int = MIN_INLIERS,
+    seed: int = 0,
+) -> Localization:
     """Scene-frame ``cam_from_world`` of a photo with intrinsics ``K``; ``exclude`` leaves one map view out (its
     features and every point it helped triangulate: leave-one-out evaluation)."""
     import pycolmap
@@ -350,13 +388,22 @@ def cached_map(key: str, views: list[dict]) -> LocalizationMap:
         if v["path"] not in _FEATURES:
             _FEATURES[v["path"]] = extract(_load_rgb(v["path"]))
         feats.append(_FEATURES[v["path"]])
-    keys = [f'{v["path"]}|{np.round(np.asarray(v["cam_from_world"], float), 9).tobytes().hex()}|'
-            f'{np.round(np.asarray(v["K"], float), 6).tobytes().hex()}' for v in views]
+    keys = [
+        f"{v['path']}|{np.round(np.asarray(v['cam_from_world'], float), 9).tobytes().hex()}|"
+        f"{np.round(np.asarray(v['K'], float), 6).tobytes().hex()}"
+        for v in views
+    ]
     if len(_PAIRS) > _MAX_PAIRS:
         _PAIRS.clear()
-    world_map = build_map([v["id"] for v in views], [None] * len(views), [np.asarray(v["K"]) for v in views],
-                          [np.asarray(v["cam_from_world"]) for v in views], features=feats, pair_cache=_PAIRS,
-                          keys=keys)
+    world_map = build_map(
+        [v["id"] for v in views],
+        [None] * len(views),
+        [np.asarray(v["K"]) for v in views],
+        [np.asarray(v["cam_from_world"]) for v in views],
+        features=feats,
+        pair_cache=_PAIRS,
+        keys=keys,
+    )
     world_map.index()
     _MAPS.pop(key, None)
     _MAPS[key] = (signature, world_map)

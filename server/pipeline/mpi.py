@@ -31,6 +31,7 @@ on first use into a ``budget.ByteLRU`` with a byte budget (``MPISet.set_memory_b
 the number of views. During the build only the small cost-resolution images and one view's planes are in memory (the
 depth distributions of pass 1 wait on disk for pass 2).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -55,8 +56,15 @@ from server.errors import SceneError, VantageError
 from server.pipeline.budget import ByteLRU
 from server.pipeline.config import MPIParams  # noqa: F401  (the tree's node, re-exported: mpi.MPIParams)
 from server.pipeline.geometry import camera_center, scale_intrinsics, viewing_direction
-from server.pipeline.homography import (_shift, corner_w, plane_homographies, resolve_device, use_torch_warps, warp_cv2,
-                                        warp_torch)
+from server.pipeline.homography import (
+    _shift,
+    corner_w,
+    plane_homographies,
+    resolve_device,
+    use_torch_warps,
+    warp_cv2,
+    warp_torch,
+)
 from server.pipeline.scene import Scene
 from server.pipeline.threads import step_threads
 
@@ -65,7 +73,7 @@ CACHE_DIRNAME = ".vantage-cache"
 KEEP_CACHES = 3  # newest MPI sets kept per cache folder
 DEFAULT_MPI_SIZE = 640  # px, long side of the recommender's MPIs (candidates render at 256 px wide)
 RENDER_MARGIN = 1.25  # the MPIs' long side is at least this many times the largest rendering's
-DEFAULT_LRU_BYTES = 512 * 2 ** 20  # in-memory MPIs of a cached set until set_memory_budget says otherwise
+DEFAULT_LRU_BYTES = 512 * 2**20  # in-memory MPIs of a cached set until set_memory_budget says otherwise
 
 
 def working_max_side(photo_long_side: int, render_long_side: int, mpi_size: int | None = DEFAULT_MPI_SIZE) -> int:
@@ -160,8 +168,11 @@ class MPISet:
             f[..., :3] *= f[..., 3:4] / 255.0
             s = cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA)
             a = s[..., 3:4]
-            s[..., :3] = np.where(a > 0.5, s[..., :3] * 255.0 / np.maximum(a, 1e-6),
-                                  cv2.resize(rgba[d, ..., :3], (w, h), interpolation=cv2.INTER_AREA))
+            s[..., :3] = np.where(
+                a > 0.5,
+                s[..., :3] * 255.0 / np.maximum(a, 1e-6),
+                cv2.resize(rgba[d, ..., :3], (w, h), interpolation=cv2.INTER_AREA),
+            )
             out[d] = np.clip(s + 0.5, 0, 255).astype(np.uint8)
         K = scale_intrinsics(self.K[i], w / W, h / H)
         self._levels[(i, factor)] = (out, K)
@@ -209,10 +220,19 @@ class MPIPlanes:
 # ---------------------------------------------------------------- public entry point
 
 
-def build_mpis(scene: Scene, planes: int | None = None, neighbors: int | None = None, device=None, cache_dir=None,
-               progress: Callable[[float], None] | None = None, use_cache: bool = True,
-               params: MPIParams | None = None, max_side: int | None = None, images: list | None = None,
-               keep: int | None = KEEP_CACHES) -> MPISet:
+def build_mpis(
+    scene: Scene,
+    planes: int | None = None,
+    neighbors: int | None = None,
+    device=None,
+    cache_dir=None,
+    progress: Callable[[float], None] | None = None,
+    use_cache: bool = True,
+    params: MPIParams | None = None,
+    max_side: int | None = None,
+    images: list | None = None,
+    keep: int | None = KEEP_CACHES,
+) -> MPISet:
     """One MPI per view of ``scene`` (cached on disk; rebuilt only when images, poses, intrinsics, bounds or
     parameters change). ``params`` (default ``MPIParams()``) says how; ``planes``, ``neighbors`` and ``max_side``,
     when given, override its fields. ``cache_dir`` defaults to ``SCENE_DIR/.vantage-cache`` (or a user cache folder
@@ -223,9 +243,11 @@ def build_mpis(scene: Scene, planes: int | None = None, neighbors: int | None = 
         raise SceneError("an MPI needs at least 2 posed views; capture more basis views")
     params = params or MPIParams()
     params = dataclasses.replace(
-        params, planes=int(params.planes if planes is None else planes),
+        params,
+        planes=int(params.planes if planes is None else planes),
         neighbors=int(params.neighbors if neighbors is None else neighbors),
-        max_side=params.max_side if max_side is None else max(0, int(max_side)))
+        max_side=params.max_side if max_side is None else max(0, int(max_side)),
+    )
     if params.planes < 2:
         raise VantageError(f"planes must be at least 2, got {params.planes}")
     for i in range(len(scene.views)):
@@ -267,10 +289,14 @@ def scene_key(scene: Scene, params: MPIParams) -> str:
     h.update(json.dumps({"algorithm": ALGORITHM, "params": params.to_json()}, sort_keys=True).encode())
     for i, view in enumerate(scene.views):
         b = scene.view_bounds(i)
-        item = {"name": view.name, "w": view.camera.width, "h": view.camera.height,
-                "K": (np.round(np.asarray(view.camera.K, float), 9) + 0.0).tolist(),  # no -0.0
-                "pose": (np.round(np.asarray(view.cam_from_world, float)[:3], 9) + 0.0).tolist(),
-                "bounds": [round(b.near, 9), round(b.far, 9)]}
+        item = {
+            "name": view.name,
+            "w": view.camera.width,
+            "h": view.camera.height,
+            "K": (np.round(np.asarray(view.camera.K, float), 9) + 0.0).tolist(),  # no -0.0
+            "pose": (np.round(np.asarray(view.cam_from_world, float)[:3], 9) + 0.0).tolist(),
+            "bounds": [round(b.near, 9), round(b.far, 9)],
+        }
         if view.camera.distortion:  # the photos are undistorted before the sweep (pinhole scenes keep their keys)
             item["distortion"] = view.camera.distortion
         h.update(json.dumps(item).encode())
@@ -288,8 +314,9 @@ def plane_depths(near: float, far: float, planes: int) -> np.ndarray:
     return 1.0 / disp
 
 
-def pose_distances(centers_a: np.ndarray, dirs_a: np.ndarray, centers_b: np.ndarray, dirs_b: np.ndarray,
-                   depth_scale: float) -> np.ndarray:
+def pose_distances(
+    centers_a: np.ndarray, dirs_a: np.ndarray, centers_b: np.ndarray, dirs_b: np.ndarray, depth_scale: float
+) -> np.ndarray:
     """(Na, Nb) dissimilarity of poses: centre distance plus the viewing-angle difference times half the scene depth
     (how far a point at that depth appears to move)."""
     dc = np.linalg.norm(centers_a[:, None] - centers_b[None], axis=-1)
@@ -332,20 +359,39 @@ def load_mpis(folder: Path, key: str) -> MPISet | None:
         meta = json.loads(meta_file.read_text())
         if meta.get("key") != key or meta.get("algorithm") != ALGORITHM:
             return None
-        rgba = MPIPlanes([Path(folder) / f"view-{i:04d}.npy" for i in range(len(meta["names"]))],
-                         ByteLRU(DEFAULT_LRU_BYTES))
+        rgba = MPIPlanes(
+            [Path(folder) / f"view-{i:04d}.npy" for i in range(len(meta["names"]))], ByteLRU(DEFAULT_LRU_BYTES)
+        )
         os.utime(folder)  # last used: the size-capped cache evicts the least recently used sets first
     except (OSError, ValueError, KeyError):
         return None
-    return MPISet(rgba, np.asarray(meta["depths"]), np.asarray(meta["K"]), np.asarray(meta["cam_from_world"]),
-                  list(meta["names"]), meta["params"], key, Path(folder), meta.get("build_seconds", 0.0), True,
-                  _levels=rgba.memory)
+    return MPISet(
+        rgba,
+        np.asarray(meta["depths"]),
+        np.asarray(meta["K"]),
+        np.asarray(meta["cam_from_world"]),
+        list(meta["names"]),
+        meta["params"],
+        key,
+        Path(folder),
+        meta.get("build_seconds", 0.0),
+        True,
+        _levels=rgba.memory,
+    )
 
 
 def _finish_cache(tmp: Path, folder: Path, mpis: MPISet, keep: int | None = KEEP_CACHES) -> MPISet:
-    meta = {"format": "vantage.mpi/1", "algorithm": ALGORITHM, "key": mpis.key, "names": mpis.names,
-            "depths": mpis.depths.tolist(), "K": mpis.K.tolist(), "cam_from_world": mpis.cam_from_world.tolist(),
-            "params": mpis.params, "build_seconds": mpis.build_seconds}
+    meta = {
+        "format": "vantage.mpi/1",
+        "algorithm": ALGORITHM,
+        "key": mpis.key,
+        "names": mpis.names,
+        "depths": mpis.depths.tolist(),
+        "K": mpis.K.tolist(),
+        "cam_from_world": mpis.cam_from_world.tolist(),
+        "params": mpis.params,
+        "build_seconds": mpis.build_seconds,
+    }
     (tmp / "meta.json").write_text(json.dumps(meta))
     try:
         os.replace(tmp, folder)
@@ -355,9 +401,12 @@ def _finish_cache(tmp: Path, folder: Path, mpis: MPISet, keep: int | None = KEEP
     if loaded is not None:
         loaded.from_cache = False  # built just now
     if keep is not None:  # keep the newest few MPI sets of this folder
-        siblings = sorted((p for p in folder.parent.glob("mpi-*") if p.is_dir() and p != folder),
-                          key=lambda p: p.stat().st_mtime, reverse=True)
-        for old in siblings[keep - 1:]:
+        siblings = sorted(
+            (p for p in folder.parent.glob("mpi-*") if p.is_dir() and p != folder),
+            key=lambda p: p.stat().st_mtime,
+            reverse=True,
+        )
+        for old in siblings[keep - 1 :]:
             shutil.rmtree(old, ignore_errors=True)
     return loaded if loaded is not None else mpis
 
@@ -422,8 +471,14 @@ def _sweep_cost_cv2(ref: np.ndarray, src: np.ndarray, Hs: np.ndarray, params: MP
     out = np.empty((len(Hs), h, w), np.float32)
     nan4 = (np.nan,) * 4
     for d, H in enumerate(Hs):
-        warped = cv2.warpPerspective(src, _shift(H), (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                     borderMode=cv2.BORDER_CONSTANT, borderValue=nan4)
+        warped = cv2.warpPerspective(
+            src,
+            _shift(H),
+            (w, h),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=nan4,
+        )
         if not np.all(corner_w(H, w, h) > 0):
             warped = warp_cv2(src, H, w, h)  # some rays miss: the masked (slow) path
             warped[np.all(warped == 0, axis=-1)] = np.nan
@@ -484,8 +539,17 @@ def working_images(scene: Scene, max_side: int, images: list | None = None) -> t
     return out, np.stack(Ks)
 
 
-def _build(scene: Scene, params: MPIParams, device: torch.device, progress, folder: Path | None, key: str,
-           only=None, images: list | None = None, keep: int | None = KEEP_CACHES) -> MPISet:
+def _build(
+    scene: Scene,
+    params: MPIParams,
+    device: torch.device,
+    progress,
+    folder: Path | None,
+    key: str,
+    only=None,
+    images: list | None = None,
+    keep: int | None = KEEP_CACHES,
+) -> MPISet:
     V, D = len(scene.views), params.planes
     work, Ks = working_images(scene, params.max_side, images)
     poses = np.stack([np.asarray(v.cam_from_world, float)[:3] for v in scene.views])
@@ -513,14 +577,48 @@ def _build(scene: Scene, params: MPIParams, device: torch.device, progress, fold
         Ks_small.append(scale_intrinsics(Ks[i], w / W, h / H))
     spill = tempfile.TemporaryDirectory(prefix="vantage-mpi-")  # pass 1's distributions, until pass 2 takes them
     try:
-        return _sweep_and_layers(scene, params, device, folder, key, only, keep, work, Ks, poses, depths, disp_step,
-                                 nbrs, small, Ks_small, tick, Path(spill.name))
+        return _sweep_and_layers(
+            scene,
+            params,
+            device,
+            folder,
+            key,
+            only,
+            keep,
+            work,
+            Ks,
+            poses,
+            depths,
+            disp_step,
+            nbrs,
+            small,
+            Ks_small,
+            tick,
+            Path(spill.name),
+        )
     finally:
         spill.cleanup()
 
 
-def _sweep_and_layers(scene, params, device, folder, key, only, keep, work, Ks, poses, depths, disp_step, nbrs,
-                      small, Ks_small, tick, spill: Path) -> MPISet:
+def _sweep_and_layers(
+    scene,
+    params,
+    device,
+    folder,
+    key,
+    only,
+    keep,
+    work,
+    Ks,
+    poses,
+    depths,
+    disp_step,
+    nbrs,
+    small,
+    Ks_small,
+    tick,
+    spill: Path,
+) -> MPISet:
     V = len(work)
     # ---- pass 1: plane sweep at the cost resolution -> depth distributions
     dists: list[Path] = []  # spilled to disk: V distributions would not fit in memory for a long capture
@@ -560,8 +658,9 @@ def _sweep_and_layers(scene, params, device, folder, key, only, keep, work, Ks, 
                 rgba_out.append(None)
                 continue
             p = torch.from_numpy(np.load(dists[r])).to(device)
-            alpha, vis_ref, nbr_col = _layers(r, small, modes, p, poses, Ks_small, depths, disp_step, nbrs[r],
-                                              params, device)
+            alpha, vis_ref, nbr_col = _layers(
+                r, small, modes, p, poses, Ks_small, depths, disp_step, nbrs[r], params, device
+            )
             rgba_out.append(_full_rgba(work[r].astype(np.float32) / 255.0, alpha, vis_ref, nbr_col, r, tmp))
             tick()
         mpis = MPISet(rgba_out, depths, Ks, poses, [v.name for v in scene.views], params.to_json(), key)
@@ -574,8 +673,19 @@ def _sweep_and_layers(scene, params, device, folder, key, only, keep, work, Ks, 
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _layers(r: int, small, modes, p: torch.Tensor, poses, Ks_small, depths, disp_step, nbr_idx, params: MPIParams,
-            device: torch.device):
+def _layers(
+    r: int,
+    small,
+    modes,
+    p: torch.Tensor,
+    poses,
+    Ks_small,
+    depths,
+    disp_step,
+    nbr_idx,
+    params: MPIParams,
+    device: torch.device,
+):
     """At the cost resolution: alphas (D, h, w), visibility from the reference (D, h, w) and the colour the
     neighbours that see each plane point agree on (D, h, w, 3)."""
     h, w = small[r].shape[:2]
@@ -612,8 +722,9 @@ def _layers(r: int, small, modes, p: torch.Tensor, poses, Ks_small, depths, disp
     return alpha, vis_ref, nbr_col
 
 
-def _full_rgba(ref_full: np.ndarray, alpha: torch.Tensor, vis_ref: torch.Tensor, nbr_col: torch.Tensor, r: int,
-               tmp: Path | None) -> np.ndarray:
+def _full_rgba(
+    ref_full: np.ndarray, alpha: torch.Tensor, vis_ref: torch.Tensor, nbr_col: torch.Tensor, r: int, tmp: Path | None
+) -> np.ndarray:
     """(D, H, W, 4) uint8: the reference's own colour where it sees a plane, the neighbours' where it does not;
     alphas and visibility upsampled from the cost resolution."""
     H, W = ref_full.shape[:2]
@@ -636,8 +747,9 @@ def _full_rgba(ref_full: np.ndarray, alpha: torch.Tensor, vis_ref: torch.Tensor,
     return out
 
 
-def _hidden_alphas(alpha: torch.Tensor, vis_ref: torch.Tensor, warped_cols, color: torch.Tensor,
-                   params: MPIParams) -> torch.Tensor:
+def _hidden_alphas(
+    alpha: torch.Tensor, vis_ref: torch.Tensor, warped_cols, color: torch.Tensor, params: MPIParams
+) -> torch.Tensor:
     """Alphas for the planes the reference cannot see, from the agreement of the neighbours that do see them."""
     cost_num = torch.zeros_like(alpha)
     wsum = torch.zeros_like(alpha)

@@ -19,6 +19,7 @@ argparse group and its help text (``--planes``, not ``--mpi.planes``), several f
 server's job-option validation (with per-caller scopes and bounds that a CLI does not have), and the CLI must stay
 one argparse sub-command tree. That is this one module instead of a dependency that would change all of the above.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,9 +32,25 @@ from server.errors import VantageError
 from server.pipeline.candidates import CandidateConfig
 from server.pipeline.config import InvalidOption, RecommendConfig, UnknownOption, default_of
 
-__all__ = ["CLIENT", "QUEUE", "SERVER", "OPTIONS", "Option", "UnknownOption", "InvalidOption", "option",
-           "job_options", "job_option_names", "from_options", "from_args", "add_arguments", "candidate_config",
-           "json_schema", "pair", "pair_text"]
+__all__ = [
+    "CLIENT",
+    "QUEUE",
+    "SERVER",
+    "OPTIONS",
+    "Option",
+    "UnknownOption",
+    "InvalidOption",
+    "option",
+    "job_options",
+    "job_option_names",
+    "from_options",
+    "from_args",
+    "add_arguments",
+    "candidate_config",
+    "json_schema",
+    "pair",
+    "pair_text",
+]
 
 
 CLIENT = "client"  # a phone / dashboard may set it (POST .../recommendation), and it travels in queue messages
@@ -90,45 +107,146 @@ class Option:
 G_CAND, G_RES = "candidates", "resources"
 OPTIONS: tuple[Option, ...] = (
     Option("images", "images", str, "image folder of the capture (e.g. images_8 for LLFF)", metavar="NAME"),
-    Option("accept_unreliable_poses", "poses.accept_unreliable", bool,
-           "recommend even when the camera poses fail their quality checks (default: stop with exit code 3)",
-           job=CLIENT),
-    Option("top_k", "search.top_k", int, "how many top views to report (default {default})", job=CLIENT,
-           bounds=(1, 20), metavar="K"),
-    Option("scoring_width", "scoring.width", int, "width candidates are rendered and scored at (default {default})",
-           job=QUEUE, bounds=(32, 4096), metavar="PX"),
-    Option("aesthetic_model", "scoring.aesthetic_model", "path",
-           "your own ONNX aesthetic model with the plug-in contract (default: the bundled model)", job=SERVER,
-           metavar="PATH.onnx"),
-    Option("device", "device", str, "where MPIs are built and rendered (default: cuda when available)", job=SERVER,
-           choices=("cpu", "cuda")),
+    Option(
+        "accept_unreliable_poses",
+        "poses.accept_unreliable",
+        bool,
+        "recommend even when the camera poses fail their quality checks (default: stop with exit code 3)",
+        job=CLIENT,
+    ),
+    Option(
+        "top_k",
+        "search.top_k",
+        int,
+        "how many top views to report (default {default})",
+        job=CLIENT,
+        bounds=(1, 20),
+        metavar="K",
+    ),
+    Option(
+        "scoring_width",
+        "scoring.width",
+        int,
+        "width candidates are rendered and scored at (default {default})",
+        job=QUEUE,
+        bounds=(32, 4096),
+        metavar="PX",
+    ),
+    Option(
+        "aesthetic_model",
+        "scoring.aesthetic_model",
+        "path",
+        "your own ONNX aesthetic model with the plug-in contract (default: the bundled model)",
+        job=SERVER,
+        metavar="PATH.onnx",
+    ),
+    Option(
+        "device",
+        "device",
+        str,
+        "where MPIs are built and rendered (default: cuda when available)",
+        job=SERVER,
+        choices=("cpu", "cuda"),
+    ),
     Option("no_synthesis", "no_synthesis", bool, "score the basis views only (no novel views)", job=CLIENT),
-    Option("mpi_size", "resources.mpi_size", int,
-           "long side the MPIs are built at (default 640, or 1.25x the largest rendering when that is more; "
-           "0 = the photos' full resolution)", job=QUEUE, bounds=(0, 20000), metavar="PX", group=G_RES),
-    Option("memory_gb", "resources.memory_gb", float,
-           "memory budget of a job (default: 50%% of the machine's memory or cgroup limit{workers}", job=SERVER,
-           bounds=(0.5, None), metavar="GB", group=G_RES),
-    Option("cache_max_gb", "cache.max_gb", float,
-           "cap of the MPI/poses cache, least recently used evicted first (default $VANTAGE_CACHE_MAX_GB or 2)",
-           job=SERVER, bounds=(0, None), metavar="GB", group=G_RES),
-    Option("grid", "candidates.grid", "pair",
-           "positions on the grid in the mean camera frame, across x right by y down (default {default})",
-           metavar="NXxNY", group=G_CAND),
-    Option("margin", "candidates.margin", float,
-           "grid and arc extent beyond the basis views', as a fraction of theirs (default {default})", group=G_CAND),
-    Option("yaw", None, float, "yaw offsets +-DEG tried at every grid position (default: automatic, from the field of "
-           "view and the basis orientations' spread; 0 for none)", metavar="DEG", group=G_CAND),
-    Option("pitch", None, float, "pitch offsets +-DEG at every grid position (default: automatic; giving only --yaw "
-           "means no pitch)", metavar="DEG", group=G_CAND),
-    Option("arc", "candidates.arc", "pair", "semi-cylinder around the subject at the focus depth: angles x heights "
-           "(default {default}; 0x0 for none)", metavar="NAxNH", group=G_CAND),
-    Option("arc_span", "candidates.arc_span_deg", float, "total angle of the arc (default: the basis views' angular "
-           "extent plus the margin; 180 = thesis)", metavar="DEG", group=G_CAND),
-    Option("refine_budget", "search.refine_budget", int, "extra renders for the local refinement around the top "
-           "candidates (default {default}; 0 for none)", job=QUEUE, bounds=(0, 10000), metavar="N", group=G_CAND),
-    Option("planes", "mpi.planes", int, "MPI planes per basis view (default {default})", job=QUEUE, bounds=(2, 256),
-           group=G_CAND),
+    Option(
+        "mpi_size",
+        "resources.mpi_size",
+        int,
+        "long side the MPIs are built at (default 640, or 1.25x the largest rendering when that is more; "
+        "0 = the photos' full resolution)",
+        job=QUEUE,
+        bounds=(0, 20000),
+        metavar="PX",
+        group=G_RES,
+    ),
+    Option(
+        "memory_gb",
+        "resources.memory_gb",
+        float,
+        "memory budget of a job (default: 50%% of the machine's memory or cgroup limit{workers}",
+        job=SERVER,
+        bounds=(0.5, None),
+        metavar="GB",
+        group=G_RES,
+    ),
+    Option(
+        "cache_max_gb",
+        "cache.max_gb",
+        float,
+        "cap of the MPI/poses cache, least recently used evicted first (default $VANTAGE_CACHE_MAX_GB or 2)",
+        job=SERVER,
+        bounds=(0, None),
+        metavar="GB",
+        group=G_RES,
+    ),
+    Option(
+        "grid",
+        "candidates.grid",
+        "pair",
+        "positions on the grid in the mean camera frame, across x right by y down (default {default})",
+        metavar="NXxNY",
+        group=G_CAND,
+    ),
+    Option(
+        "margin",
+        "candidates.margin",
+        float,
+        "grid and arc extent beyond the basis views', as a fraction of theirs (default {default})",
+        group=G_CAND,
+    ),
+    Option(
+        "yaw",
+        None,
+        float,
+        "yaw offsets +-DEG tried at every grid position (default: automatic, from the field of "
+        "view and the basis orientations' spread; 0 for none)",
+        metavar="DEG",
+        group=G_CAND,
+    ),
+    Option(
+        "pitch",
+        None,
+        float,
+        "pitch offsets +-DEG at every grid position (default: automatic; giving only --yaw means no pitch)",
+        metavar="DEG",
+        group=G_CAND,
+    ),
+    Option(
+        "arc",
+        "candidates.arc",
+        "pair",
+        "semi-cylinder around the subject at the focus depth: angles x heights (default {default}; 0x0 for none)",
+        metavar="NAxNH",
+        group=G_CAND,
+    ),
+    Option(
+        "arc_span",
+        "candidates.arc_span_deg",
+        float,
+        "total angle of the arc (default: the basis views' angular extent plus the margin; 180 = thesis)",
+        metavar="DEG",
+        group=G_CAND,
+    ),
+    Option(
+        "refine_budget",
+        "search.refine_budget",
+        int,
+        "extra renders for the local refinement around the top candidates (default {default}; 0 for none)",
+        job=QUEUE,
+        bounds=(0, 10000),
+        metavar="N",
+        group=G_CAND,
+    ),
+    Option(
+        "planes",
+        "mpi.planes",
+        int,
+        "MPI planes per basis view (default {default})",
+        job=QUEUE,
+        bounds=(2, 256),
+        group=G_CAND,
+    ),
     Option("neighbors", "mpi.neighbors", int, "views swept against each reference (default {default})"),
     # keyword options only (no flag of `vantage recommend`)
     Option("refine_seeds", "search.refine_seeds", int, job=QUEUE, bounds=(0, 100), flag=""),
@@ -176,8 +294,10 @@ def job_options(options: Mapping[str, Any], scope: str, also: tuple[str, ...] = 
         if opt is None or opt.job is None:
             raise UnknownOption(name, f"unknown job option {name!r}; the job options are: {known}")
         if opt.job not in allowed:
-            raise UnknownOption(name, f"job option {name!r} is the server's own setting and cannot be set here; "
-                                      f"the job options are: {known}")
+            raise UnknownOption(
+                name,
+                f"job option {name!r} is the server's own setting and cannot be set here; the job options are: {known}",
+            )
         if value is None and scope == CLIENT:
             continue
         out[name] = checked_value(opt, value)
@@ -196,13 +316,22 @@ def checked_value(opt: Option, value):
             raise InvalidOption(opt.name, "must be true or false")
         return value
     if opt.kind is int:
-        if isinstance(value, bool) or not isinstance(value, int) or (lo is not None and value < lo) \
-                or (hi is not None and value > hi):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int)
+            or (lo is not None and value < lo)
+            or (hi is not None and value > hi)
+        ):
             raise InvalidOption(opt.name, _range_text("a whole number", lo, hi))
         return value
     if opt.kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-                or (lo is not None and value < lo) or (hi is not None and value > hi):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or not math.isfinite(value)
+            or (lo is not None and value < lo)
+            or (hi is not None and value > hi)
+        ):
             raise InvalidOption(opt.name, _range_text("a number", lo, hi))
         return value
     if opt.kind in (str, "path"):
@@ -240,8 +369,9 @@ def from_options(options: Mapping[str, Any], base: RecommendConfig | None = None
     return config.replace(**values) if values else config
 
 
-def add_arguments(parser, names, *, helps: Mapping[str, str] | None = None, workers: bool = False,
-                  grouped: bool = True) -> None:
+def add_arguments(
+    parser, names, *, helps: Mapping[str, str] | None = None, workers: bool = False, grouped: bool = True
+) -> None:
     """Add the CLI flags of ``names`` (in that order) to ``parser``, each in its argparse group (none with
     ``grouped=False``), with its default and help text from the tree. ``helps`` overrides a flag's help text
     (``{default}`` still filled in)."""
@@ -291,13 +421,21 @@ def from_args(args: argparse.Namespace, base: RecommendConfig | None = None) -> 
             continue
         values[opt.path] = getattr(args, opt.name)
     if all(hasattr(args, name) for name in CANDIDATE_FLAGS):
-        values["candidates"] = candidate_config(args.grid, args.margin, args.yaw, args.pitch, args.arc,
-                                                args.arc_span, base=config.candidates)
+        values["candidates"] = candidate_config(
+            args.grid, args.margin, args.yaw, args.pitch, args.arc, args.arc_span, base=config.candidates
+        )
     return config.replace(**values) if values else config
 
 
-def candidate_config(grid: str, margin: float, yaw: float | None, pitch: float | None, arc: str,
-                     arc_span: float | None, base: CandidateConfig | None = None) -> CandidateConfig:
+def candidate_config(
+    grid: str,
+    margin: float,
+    yaw: float | None,
+    pitch: float | None,
+    arc: str,
+    arc_span: float | None,
+    base: CandidateConfig | None = None,
+) -> CandidateConfig:
     """The CandidateConfig of the candidate flags (``--yaw``/``--pitch`` make the orientation offsets)."""
     if (yaw or 0) < 0 or (pitch or 0) < 0 or margin < 0:
         raise VantageError("--yaw, --pitch and --margin must not be negative")
@@ -315,8 +453,9 @@ def candidate_config(grid: str, margin: float, yaw: float | None, pitch: float |
     arc_nm = pair(arc, "--arc")
     if arc_span is not None and not 0 < arc_span <= 180:
         raise VantageError(f"--arc-span must be in (0, 180] degrees, got {arc_span}")
-    return dataclasses.replace(base or CandidateConfig(), grid=grid_nm, margin=margin, offsets_deg=offsets,
-                               arc=arc_nm, arc_span_deg=arc_span)
+    return dataclasses.replace(
+        base or CandidateConfig(), grid=grid_nm, margin=margin, offsets_deg=offsets, arc=arc_nm, arc_span_deg=arc_span
+    )
 
 
 def json_schema(scope: str) -> dict:
@@ -333,4 +472,3 @@ def json_schema(scope: str) -> dict:
             schema["maximum"] = hi
         out[name] = schema
     return out
-

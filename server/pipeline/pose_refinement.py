@@ -2,6 +2,7 @@
 when leave-out renderings say it helps (`server.pipeline.refine_check`). `server.pipeline.triangulation` calls it.
 
 The ``REFINE_*`` settings are read when a refinement runs: set them on this module to change them."""
+
 from __future__ import annotations
 
 import time
@@ -36,8 +37,19 @@ def refinement_steps() -> int:
     return REFINE_ROUNDS + int(REFINE_CHECK)
 
 
-def refine(scene: Scene, rec, given: np.ndarray, names: list[str], db: Path, root: Path, work: Path, seed: int,
-           log: Path, free_lens: bool, stages):
+def refine(
+    scene: Scene,
+    rec,
+    given: np.ndarray,
+    names: list[str],
+    db: Path,
+    root: Path,
+    work: Path,
+    seed: int,
+    log: Path,
+    free_lens: bool,
+    stages,
+):
     """Bundle adjustment from the given poses, mapped back onto their frame, then the leave-out check. Returns the
     model to keep (the refined one, or the triangulation with the given poses) and the refinement record."""
     import pycolmap
@@ -60,9 +72,13 @@ def refine(scene: Scene, rec, given: np.ndarray, names: list[str], db: Path, roo
     sim = align_poses(refined, given)
     rec.transform(pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t))
     refined = sim.transform_cam_from_world(refined)
-    record = {"rounds": REFINE_ROUNDS, "first_round_loose": REFINE_FIRST_LOOSE,
-              "sim3_scale": round(float(sim.scale), 6),
-              "proposed": shift_record(given, refined, scene.units), "lens": _lens_record(scene, rec, free_lens)}
+    record = {
+        "rounds": REFINE_ROUNDS,
+        "first_round_loose": REFINE_FIRST_LOOSE,
+        "sim3_scale": round(float(sim.scale), 6),
+        "proposed": shift_record(given, refined, scene.units),
+        "lens": _lens_record(scene, rec, free_lens),
+    }
     adjust_seconds = time.perf_counter() - t0
     if REFINE_CHECK:
         record = _checked(scene, original, given, refined, names) | record
@@ -79,8 +95,13 @@ def _checked(scene: Scene, original, given: np.ndarray, refined: np.ndarray, nam
 
     views = posed_views(scene, given, original, names)
     before = Scene(views, scene.units, scene.source, scene_bounds(views), root=scene.root)
-    after = Scene([View(v.name, v.camera, p, v.bounds) for v, p in zip(views, refined)], scene.units,
-                  scene.source, before.bounds, root=scene.root)  # the same depth bounds: only the poses differ
+    after = Scene(
+        [View(v.name, v.camera, p, v.bounds) for v, p in zip(views, refined)],
+        scene.units,
+        scene.source,
+        before.bounds,
+        root=scene.root,
+    )  # the same depth bounds: only the poses differ
     try:
         return check_refinement(before, after).to_json()
     except VantageError as exc:  # (e.g. no depth bounds): unjudged is not kept
@@ -117,12 +138,14 @@ def shift_record(before: np.ndarray, after: np.ndarray, units: str) -> dict:
     shift = np.linalg.norm(camera_center(after) - camera_center(before), axis=1)
     turn = rotation_error_deg(after[:, :, :3], before[:, :, :3])
     spacing = mean_camera_spacing(camera_center(before))
-    return {"refined_shift_median": round(float(np.median(shift)), 6),
-            "refined_shift_max": round(float(np.max(shift)), 6),
-            "refined_shift_units": "m" if units == "metric" else "up-to-scale (scene units)",
-            "refined_shift_rel_spacing_median": round(float(np.median(shift) / spacing), 5) if spacing > 0 else None,
-            "refined_turn_deg_median": round(float(np.median(turn)), 5),
-            "refined_turn_deg_max": round(float(np.max(turn)), 5)}
+    return {
+        "refined_shift_median": round(float(np.median(shift)), 6),
+        "refined_shift_max": round(float(np.max(shift)), 6),
+        "refined_shift_units": "m" if units == "metric" else "up-to-scale (scene units)",
+        "refined_shift_rel_spacing_median": round(float(np.median(shift) / spacing), 5) if spacing > 0 else None,
+        "refined_turn_deg_median": round(float(np.median(turn)), 5),
+        "refined_turn_deg_max": round(float(np.max(turn)), 5),
+    }
 
 
 def _lens_record(scene: Scene, rec, free_lens: bool) -> dict:
@@ -132,5 +155,8 @@ def _lens_record(scene: Scene, rec, free_lens: bool) -> dict:
         models = sorted({str(v.camera.distortion["model"]) for v in scene.views if v.camera.distortion})
         return {"model": models[0] if len(models) == 1 else models or "PINHOLE", "refined": False}
     cams = list(rec.cameras.values())
-    return {"model": cams[0].model.name, "refined": True,
-            "fitted_params": [[round(float(c.params[i]), 6) for i in c.extra_params_idxs()] for c in cams]}
+    return {
+        "model": cams[0].model.name,
+        "refined": True,
+        "fitted_params": [[round(float(c.params[i]), 6) for i in c.extra_params_idxs()] for c in cams],
+    }

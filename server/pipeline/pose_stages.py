@@ -6,6 +6,7 @@ two steps ``tick`` moves the bar and the fraction by a time-based estimate that 
 reaches it; ``hint`` (what COLMAP's log says, e.g. "global positioning done") narrows where in the stage that estimate
 lies. Reported fractions never go backwards.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -41,8 +42,13 @@ class Stages:
     _t_low: float
     current: float
 
-    def __init__(self, progress: Progress | None, weights: dict | None = None, show: bool = True,
-                 clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        progress: Progress | None,
+        weights: dict | None = None,
+        show: bool = True,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.progress = progress
         self.weights = weights or self.WEIGHTS
         self.clock = clock
@@ -67,8 +73,14 @@ class Stages:
         self.t_stage = self.clock()
         self.last_step = 1
         self._new_window()
-        self.bar = tqdm(total=self.total, desc=desc, file=self.term or sys.stderr, leave=True,
-                        disable=self.term is None, dynamic_ncols=True)
+        self.bar = tqdm(
+            total=self.total,
+            desc=desc,
+            file=self.term or sys.stderr,
+            leave=True,
+            disable=self.term is None,
+            dynamic_ncols=True,
+        )
         self._report()
 
     def update(self, n: int = 1) -> None:

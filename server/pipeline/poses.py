@@ -19,17 +19,36 @@
 COLMAP's own log goes to ``OUT/colmap.log``; the terminal gets one progress bar per stage. The constants below are
 re-exported for reading; to change one, set it on the module that owns it.
 """
+
 from __future__ import annotations
 
 from server.pipeline.ar_alignment import ar_centres_of, make_metric
-from server.pipeline.colmap_model import (VIEW_GRAPH_MAX_MATCHES, VIEW_GRAPH_MIN_INLIERS, model_quality,
-                                          pair_agreements, points_and_observations, scene_bounds)
-from server.pipeline.colmap_steps import (EXHAUSTIVE_MAX_IMAGES, LOOP_KEYFRAMES, SEQUENTIAL_MAX_FEATURES,
-                                          SEQUENTIAL_OVERLAP, looks_ordered, loop_pairs)
+from server.pipeline.colmap_model import (
+    VIEW_GRAPH_MAX_MATCHES,
+    VIEW_GRAPH_MIN_INLIERS,
+    model_quality,
+    pair_agreements,
+    points_and_observations,
+    scene_bounds,
+)
+from server.pipeline.colmap_steps import (
+    EXHAUSTIVE_MAX_IMAGES,
+    LOOP_KEYFRAMES,
+    SEQUENTIAL_MAX_FEATURES,
+    SEQUENTIAL_OVERLAP,
+    looks_ordered,
+    loop_pairs,
+)
 from server.pipeline.colmap_util import DB_NAME, LOG_NAME, colmap_log
 from server.pipeline.image_set import IMAGE_EXTENSIONS, MIN_IMAGE_SIDE, ImageSet, list_images
-from server.pipeline.pose_refinement import (REFINE_CHECK, REFINE_FIRST_LOOSE, REFINE_FREE_RADIAL, REFINE_ROUNDS,
-                                             REFINE_UPSAMPLE_BELOW, shift_record)
+from server.pipeline.pose_refinement import (
+    REFINE_CHECK,
+    REFINE_FIRST_LOOSE,
+    REFINE_FREE_RADIAL,
+    REFINE_ROUNDS,
+    REFINE_UPSAMPLE_BELOW,
+    shift_record,
+)
 from server.pipeline.pose_stages import Progress
 from server.pipeline.sfm import MIN_VIEWS, estimate_poses, estimate_poses_from_video
 from server.pipeline.sfm_repair import MAPPERS, REGISTERED_FALLBACK
@@ -37,11 +56,39 @@ from server.pipeline.triangulation import colmap_camera as _colmap_camera
 from server.pipeline.triangulation import triangulate_known_poses
 
 __all__ = [
-    "estimate_poses", "estimate_poses_from_video", "triangulate_known_poses", "ar_centres_of", "make_metric",
-    "list_images", "ImageSet", "model_quality", "pair_agreements", "points_and_observations", "scene_bounds",
-    "looks_ordered", "loop_pairs", "shift_record", "colmap_log", "Progress",
-    "IMAGE_EXTENSIONS", "MIN_IMAGE_SIDE", "MIN_VIEWS", "MAPPERS", "REGISTERED_FALLBACK", "EXHAUSTIVE_MAX_IMAGES",
-    "SEQUENTIAL_OVERLAP", "LOOP_KEYFRAMES", "SEQUENTIAL_MAX_FEATURES", "VIEW_GRAPH_MIN_INLIERS",
-    "VIEW_GRAPH_MAX_MATCHES", "LOG_NAME", "DB_NAME", "REFINE_ROUNDS", "REFINE_FIRST_LOOSE", "REFINE_FREE_RADIAL",
-    "REFINE_CHECK", "REFINE_UPSAMPLE_BELOW", "_colmap_camera",
+    "estimate_poses",
+    "estimate_poses_from_video",
+    "triangulate_known_poses",
+    "ar_centres_of",
+    "make_metric",
+    "list_images",
+    "ImageSet",
+    "model_quality",
+    "pair_agreements",
+    "points_and_observations",
+    "scene_bounds",
+    "looks_ordered",
+    "loop_pairs",
+    "shift_record",
+    "colmap_log",
+    "Progress",
+    "IMAGE_EXTENSIONS",
+    "MIN_IMAGE_SIDE",
+    "MIN_VIEWS",
+    "MAPPERS",
+    "REGISTERED_FALLBACK",
+    "EXHAUSTIVE_MAX_IMAGES",
+    "SEQUENTIAL_OVERLAP",
+    "LOOP_KEYFRAMES",
+    "SEQUENTIAL_MAX_FEATURES",
+    "VIEW_GRAPH_MIN_INLIERS",
+    "VIEW_GRAPH_MAX_MATCHES",
+    "LOG_NAME",
+    "DB_NAME",
+    "REFINE_ROUNDS",
+    "REFINE_FIRST_LOOSE",
+    "REFINE_FREE_RADIAL",
+    "REFINE_CHECK",
+    "REFINE_UPSAMPLE_BELOW",
+    "_colmap_camera",
 ]

@@ -21,6 +21,7 @@ triangulated bounds, so a re-run with another model or candidate set rebuilds ne
 the job's cost is estimated before the heavy work (``cost``) and measured at its end (``summary.cost`` in
 result.json).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -42,9 +43,19 @@ import numpy as np
 from server.errors import SceneError, VantageError
 from server.pipeline import sfm_quality
 from server.pipeline.aesthetics import Assessment, rating_from_overall
-from server.pipeline.candidates import (KIND_ARC, KIND_BASIS, KIND_GRID, CandidateSet, capture_extent,
-                                        field_of_view_deg, focus_depth, make_candidates, reach_ratio, render_reach,
-                                        with_captured)
+from server.pipeline.candidates import (
+    KIND_ARC,
+    KIND_BASIS,
+    KIND_GRID,
+    CandidateSet,
+    capture_extent,
+    field_of_view_deg,
+    focus_depth,
+    make_candidates,
+    reach_ratio,
+    render_reach,
+    with_captured,
+)
 from server.pipeline.config import CacheConfig, PosesConfig, RecommendConfig, ScoringConfig, SearchConfig
 from server.pipeline.context import ProgressBar, RunContext
 from server.pipeline.decision import KEEP_PHOTO, MOVE, Decision, DecisionConfig, decide, why
@@ -97,10 +108,19 @@ def _has_bounds(scene: Scene) -> bool:
     return scene.bounds is not None or all(v.bounds is not None for v in scene.views)
 
 
-def load_input(input_path, images: str | None = None, cache_dir: Path | None = None, device=None,
-               show_progress: bool = True, accept_unreliable_poses: bool = False, *,
-               progress: Callable[[str, float], None] | None = None, cancel: Callable[[], bool] | None = None,
-               context: RunContext | None = None, poses: PosesConfig | None = None) -> tuple[Scene, str]:
+def load_input(
+    input_path,
+    images: str | None = None,
+    cache_dir: Path | None = None,
+    device=None,
+    show_progress: bool = True,
+    accept_unreliable_poses: bool = False,
+    *,
+    progress: Callable[[str, float], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+    context: RunContext | None = None,
+    poses: PosesConfig | None = None,
+) -> tuple[Scene, str]:
     """The scene for INPUT (a scene folder / scene.json, an importable capture, a folder of photos or a video), with
     depth bounds; and a word for how it was obtained ("scene" | "import" | "poses"). Poses that failed their quality
     checks raise UnreliablePoses (exit code 3) unless ``accept_unreliable_poses``. Structure from motion reports
@@ -111,8 +131,10 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
     poses = poses or PosesConfig()
     path = Path(input_path)
     if not path.exists():
-        raise VantageError(f"{path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
-                           f"transforms.json) or a folder of photos")
+        raise VantageError(
+            f"{path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
+            f"transforms.json) or a folder of photos"
+        )
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir(path)
     how = "scene"
     is_scene = scene_file(path).is_file() and scene_file(path).name == "scene.json"
@@ -142,18 +164,24 @@ def load_input(input_path, images: str | None = None, cache_dir: Path | None = N
                     folder = path / "images"  # a capture folder with its photos in images/
                 photos = list_images(folder)  # in sub-folders too, as `vantage poses` takes them
                 if not photos:
-                    raise VantageError(f"no images found in {folder} (looked for "
-                                       f"{', '.join(sorted(IMAGE_EXTENSIONS))}); give a folder of photos, a scene "
-                                       f"folder or a capture")
+                    raise VantageError(
+                        f"no images found in {folder} (looked for "
+                        f"{', '.join(sorted(IMAGE_EXTENSIONS))}); give a folder of photos, a scene "
+                        f"folder or a capture"
+                    )
                 if len(photos) < MIN_VIEWS:
-                    raise VantageError(f"only {len(photos)} photo(s) in {folder}; at least {MIN_VIEWS} overlapping "
-                                       f"views are needed (30-40 on a grid is best)")
+                    raise VantageError(
+                        f"only {len(photos)} photo(s) in {folder}; at least {MIN_VIEWS} overlapping "
+                        f"views are needed (30-40 on a grid is best)"
+                    )
                 scene = _poses_from_photos(folder, photos, cache_dir / "poses", context, poses, show_progress)
                 how = "poses"
     sfm_quality.require_reliable(scene.extra, accept_unreliable_poses)
     if len(scene.views) < MIN_VIEWS:
-        raise VantageError(f"only {len(scene.views)} usable (posed) view(s) in {path}; at least {MIN_VIEWS} are "
-                           f"needed: capture more overlapping photos")
+        raise VantageError(
+            f"only {len(scene.views)} usable (posed) view(s) in {path}; at least {MIN_VIEWS} are "
+            f"needed: capture more overlapping photos"
+        )
     if not _has_bounds(scene):
         scene = _triangulated(scene, cache_dir / "triangulated", poses.bounds_max_size)
     return scene, how
@@ -171,20 +199,39 @@ def _poses_from_video(video: Path, out: Path, context: RunContext, poses: PosesC
     the context's "poses" stage, and the context's cancel stops it."""
     from server.pipeline.poses import estimate_poses_from_video
 
-    return _cached_sfm(out, "video:" + _fingerprint([video]), lambda: estimate_poses_from_video(
-        video, out, progress=context.progress_for("poses"), cancel=context.cancelled, show_progress=show_progress,
-        pycolmap_options=poses.pycolmap_options()))
+    return _cached_sfm(
+        out,
+        "video:" + _fingerprint([video]),
+        lambda: estimate_poses_from_video(
+            video,
+            out,
+            progress=context.progress_for("poses"),
+            cancel=context.cancelled,
+            show_progress=show_progress,
+            pycolmap_options=poses.pycolmap_options(),
+        ),
+    )
 
 
-def _poses_from_photos(folder: Path, photos: list[Path], out: Path, context: RunContext, poses: PosesConfig,
-                       show_progress: bool) -> Scene:
+def _poses_from_photos(
+    folder: Path, photos: list[Path], out: Path, context: RunContext, poses: PosesConfig, show_progress: bool
+) -> Scene:
     """Structure from motion on a folder of photos, cached on the photos' names, sizes and times: its progress is
     the context's "poses" stage, and the context's cancel stops it."""
     from server.pipeline.poses import estimate_poses
 
-    return _cached_sfm(out, _fingerprint(photos), lambda: estimate_poses(
-        folder, out, progress=context.progress_for("poses"), cancel=context.cancelled, show_progress=show_progress,
-        pycolmap_options=poses.pycolmap_options()))
+    return _cached_sfm(
+        out,
+        _fingerprint(photos),
+        lambda: estimate_poses(
+            folder,
+            out,
+            progress=context.progress_for("poses"),
+            cancel=context.cancelled,
+            show_progress=show_progress,
+            pycolmap_options=poses.pycolmap_options(),
+        ),
+    )
 
 
 def _cached_sfm(out: Path, stamp: str, estimate) -> Scene:
@@ -201,8 +248,9 @@ def _triangulated(scene: Scene, out: Path, max_size: int) -> Scene:
     """Depth bounds (and points) for a scene that has poses only (e.g. phone AR poses), cached on the scene."""
     from server.pipeline.poses import triangulate_known_poses
 
-    stamp = hashlib.sha1(json.dumps({"scene": scene_to_json(scene), "max_size": max_size},
-                                    sort_keys=True).encode()).hexdigest()
+    stamp = hashlib.sha1(
+        json.dumps({"scene": scene_to_json(scene), "max_size": max_size}, sort_keys=True).encode()
+    ).hexdigest()
     cached = _cached_scene(out, stamp, accept=_has_bounds)
     if cached is not None:
         return cached
@@ -252,8 +300,15 @@ def scene_subject(scene: Scene):
     as scene.json names it."""
     near, far = scene_depth_range(scene)
     ref = reference_camera(scene)
-    return estimate_subject(np.stack([v.cam_from_world for v in scene.views]), ref.K, ref.width, ref.height,
-                            focus_depth(near, far), scene.points_world, scene.extra.get("subject"))
+    return estimate_subject(
+        np.stack([v.cam_from_world for v in scene.views]),
+        ref.K,
+        ref.width,
+        ref.height,
+        focus_depth(near, far),
+        scene.points_world,
+        scene.extra.get("subject"),
+    )
 
 
 def ar_pose(scene: Scene, cam_from_world: np.ndarray) -> list[float] | None:
@@ -268,8 +323,10 @@ def ar_pose(scene: Scene, cam_from_world: np.ndarray) -> list[float] | None:
     ar = np.stack([cam_from_world_from_webxr(scene.views[i].ar_world_from_cam) for i in have])
     ours = np.stack([scene.views[i].cam_from_world for i in have])
     scale = max(float(np.ptp(camera_center(ours), axis=0).max()), 1e-6)
-    same = (np.abs(camera_center(ar) - camera_center(ours)).max() < 1e-4 * max(scale, 1.0)
-            and float(np.max(rotation_error_deg(ar[:, :3, :3], ours[:, :3, :3]))) < 0.05)
+    same = (
+        np.abs(camera_center(ar) - camera_center(ours)).max() < 1e-4 * max(scale, 1.0)
+        and float(np.max(rotation_error_deg(ar[:, :3, :3], ours[:, :3, :3]))) < 0.05
+    )
     if same:
         return webxr_from_cam_from_world(cam_from_world)
     if len(have) < 3:
@@ -292,8 +349,9 @@ def _prepare_out_dir(out_dir: Path) -> Path:
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir()
     except OSError as exc:
-        raise VantageError(f"cannot write to {out_dir}: {exc.strerror or exc}; give a writable folder with -o") \
-            from None
+        raise VantageError(
+            f"cannot write to {out_dir}: {exc.strerror or exc}; give a writable folder with -o"
+        ) from None
     return staging
 
 
@@ -315,16 +373,18 @@ def _load_scorer(aesthetic_model):
     from server.pipeline.aesthetics import load_scorer
 
     if aesthetic_model is not None and not Path(aesthetic_model).is_file():
-        raise VantageError(f"aesthetic model {aesthetic_model} does not exist; give an .onnx file (see "
-                           f"docs/aesthetics.md)")
+        raise VantageError(
+            f"aesthetic model {aesthetic_model} does not exist; give an .onnx file (see docs/aesthetics.md)"
+        )
     return load_scorer(aesthetic_model)
 
 
 # ---------------------------------------------------------------- main entry point
 
 
-def run_recommendation(input_path, out_dir, config: RecommendConfig | None = None, context: RunContext | None = None,
-                       **options) -> dict:
+def run_recommendation(
+    input_path, out_dir, config: RecommendConfig | None = None, context: RunContext | None = None, **options
+) -> dict:
     """Recommend the pose to shoot from for INPUT; writes OUT_DIR and returns the ``result.json`` document.
 
     ``config`` (``server.pipeline.config.RecommendConfig``, default: every default) says how; ``context``
@@ -387,8 +447,9 @@ def _recommend(input_path: Path, out_dir: Path, config: RecommendConfig, context
             if config.no_synthesis:
                 outcome = score_photos(plan, config, context, seconds)
             else:
-                mpis, mpi_info, estimate = build_scene_mpis(plan, config, context, budget, job_cache, cache_root,
-                                                            cap_bytes, seconds)
+                mpis, mpi_info, estimate = build_scene_mpis(
+                    plan, config, context, budget, job_cache, cache_root, cap_bytes, seconds
+                )
                 found = search_candidates(plan, mpis, config, context, seconds)
                 outcome = decide_move(plan, found, mpis, mpi_info, estimate, config, context, seconds)
                 del mpis
@@ -397,8 +458,17 @@ def _recommend(input_path: Path, out_dir: Path, config: RecommendConfig, context
         context.check_cancel()
         t0 = time.perf_counter()
         context.report("report", 0.0)
-        _write_outputs(staging, doc, images_out, context, seconds, t0, t_start,
-                       config.title or f"Vantage: {input_path.name}", job_cache)
+        _write_outputs(
+            staging,
+            doc,
+            images_out,
+            context,
+            seconds,
+            t0,
+            t_start,
+            config.title or f"Vantage: {input_path.name}",
+            job_cache,
+        )
         _publish(staging, out_dir)
         context.report("report", 1.0)
         context.log.info("recommendation: %s, written to %s", doc.get("decision"), out_dir)
@@ -409,9 +479,11 @@ def _recommend(input_path: Path, out_dir: Path, config: RecommendConfig, context
         with contextlib.suppress(OSError):  # the cap holds again between jobs
             evicted = cache_mod.enforce_cap(cache_root, cap_bytes)
             if evicted.removed and finished:  # (a failed run says only why it failed)
-                context.notify(f"cache: evicted {len(evicted.removed)} least recently used entries "
-                               f"({evicted.freed_bytes / cache_mod.GB:.2f} GB) to stay under "
-                               f"{cap_bytes / cache_mod.GB:.1f} GB")
+                context.notify(
+                    f"cache: evicted {len(evicted.removed)} least recently used entries "
+                    f"({evicted.freed_bytes / cache_mod.GB:.2f} GB) to stay under "
+                    f"{cap_bytes / cache_mod.GB:.1f} GB"
+                )
 
 
 def peak_rss_bytes() -> int:
@@ -431,8 +503,9 @@ def load_photos(scene: Scene, scoring_size: tuple[int, int], max_side: int | Non
         if max_side is None:
             continue
         w, h = working_size(view.camera.width, view.camera.height, max_side)
-        work.append(rgb if (w, h) == (rgb.shape[1], rgb.shape[0]) else cv2.resize(rgb, (w, h),
-                                                                               interpolation=cv2.INTER_AREA))
+        work.append(
+            rgb if (w, h) == (rgb.shape[1], rgb.shape[0]) else cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        )
     return small, (work if max_side is not None else None)
 
 
@@ -446,8 +519,10 @@ def check_config(config: RecommendConfig, input_path: Path) -> None:
     if int(config.scoring.width) < 32:
         raise VantageError(f"the scoring width must be at least 32 px, got {config.scoring.width}")
     if not input_path.exists():
-        raise VantageError(f"{input_path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
-                           f"transforms.json) or a folder of photos")
+        raise VantageError(
+            f"{input_path} does not exist; give a scene folder (scene.json), a capture (COLMAP, LLFF, "
+            f"transforms.json) or a folder of photos"
+        )
     mpi_size = config.resources.mpi_size
     if mpi_size is not None and int(mpi_size) < 0:
         raise VantageError(f"--mpi-size must be 0 (the photos' resolution) or a number of pixels, got {mpi_size}")
@@ -462,15 +537,23 @@ def cache_folders(input_path: Path, cache: CacheConfig) -> tuple[Path, Path]:
     return default_cache_dir(input_path), cache_mod.cache_root()
 
 
-def load_scene(input_path: Path, config: RecommendConfig, context: RunContext, cache_dir: Path,
-               seconds: dict) -> tuple[Scene, str]:
+def load_scene(
+    input_path: Path, config: RecommendConfig, context: RunContext, cache_dir: Path, seconds: dict
+) -> tuple[Scene, str]:
     """Step 1: the scene with poses and depth bounds (``load_input``)."""
     t0 = time.perf_counter()
     context.report("poses", 0.0)
     # (show_progress False: the context's sinks show SfM's progress as the "poses" stage; no second set of bars)
-    scene, how = load_input(input_path, images=config.images, cache_dir=cache_dir, device=config.device,
-                            show_progress=False, accept_unreliable_poses=config.poses.accept_unreliable,
-                            context=context, poses=config.poses)
+    scene, how = load_input(
+        input_path,
+        images=config.images,
+        cache_dir=cache_dir,
+        device=config.device,
+        show_progress=False,
+        accept_unreliable_poses=config.poses.accept_unreliable,
+        context=context,
+        poses=config.poses,
+    )
     seconds["poses"] = time.perf_counter() - t0
     context.report("poses", 1.0)
     context.log.info("scene: %d views (%s, %s)", len(scene.views), how, scene.units)
@@ -509,8 +592,10 @@ class Plan:
 
     def score_view(self, images_):  # the image term of the viewpoint objective, with its spread over test-time shifts
         s = self.objective.image_scores(images_)
-        return [Assessment(float(m), rating_from_overall(m), {}, extras={"spread": round(float(sp), 6)})
-                for m, sp in zip(s.mean, s.spread)]
+        return [
+            Assessment(float(m), rating_from_overall(m), {}, extras={"spread": round(float(sp), 6)})
+            for m, sp in zip(s.mean, s.spread)
+        ]
 
 
 def plan_run(scene: Scene, how: str, scorer, config: RecommendConfig) -> Plan:
@@ -529,15 +614,33 @@ def plan_run(scene: Scene, how: str, scorer, config: RecommendConfig) -> Plan:
     mpi_size = config.resources.mpi_size
     max_side = working_max_side(max(ref.width, ref.height), max(sw, sh), None if mpi_size is None else int(mpi_size))
     basis_small, basis_work = load_photos(scene, (sw, sh), None if config.no_synthesis else max_side)
-    geometry = make_candidates(basis_poses, near, far, config.candidates,
-                               fov_deg=field_of_view_deg(ref.K, ref.width, ref.height))
-    versions = package_versions() | {"scorer": {"name": str(getattr(scorer, "name", "")),
-                                                "version": str(getattr(scorer, "version", ""))},
-                                     "viewpoint_objective": objective.name}
+    geometry = make_candidates(
+        basis_poses, near, far, config.candidates, fov_deg=field_of_view_deg(ref.K, ref.width, ref.height)
+    )
+    versions = package_versions() | {
+        "scorer": {"name": str(getattr(scorer, "name", "")), "version": str(getattr(scorer, "version", ""))},
+        "viewpoint_objective": objective.name,
+    }
     extent = capture_extent(basis_poses)
     min_distance = max(config.search.top_min_distance * extent, 0.5 * geometry.step if extent == 0 else 0.0)
-    return Plan(scene, how, ref, sw, sh, ref.scaled(sw, sh), basis_poses, objective, subject, max_side, basis_small,
-                basis_work, geometry, versions, extent, min_distance)
+    return Plan(
+        scene,
+        how,
+        ref,
+        sw,
+        sh,
+        ref.scaled(sw, sh),
+        basis_poses,
+        objective,
+        subject,
+        max_side,
+        basis_small,
+        basis_work,
+        geometry,
+        versions,
+        extent,
+        min_distance,
+    )
 
 
 @dataclass
@@ -573,20 +676,49 @@ def score_photos(plan: Plan, config: RecommendConfig, context: RunContext, secon
     t0 = time.perf_counter()
     context.report("score", 0.0)
     n = len(plan.basis_poses)
-    pool = Evaluated(plan.basis_poses.copy(), np.ones(n), plan.score_view(plan.basis_small), np.stack(plan.basis_small),
-                     np.array([KIND_BASIS] * n), -np.ones((n, 2), int), np.zeros(n), np.zeros(n),
-                     term=plan.pose_term(plan.basis_poses))
+    pool = Evaluated(
+        plan.basis_poses.copy(),
+        np.ones(n),
+        plan.score_view(plan.basis_small),
+        np.stack(plan.basis_small),
+        np.array([KIND_BASIS] * n),
+        -np.ones((n, 2), int),
+        np.zeros(n),
+        np.zeros(n),
+        term=plan.pose_term(plan.basis_poses),
+    )
     seconds["score"] += time.perf_counter() - t0
     top = top_indices(pool, int(config.search.top_k), plan.min_distance, config.search.top_min_angle_deg)
     best = top[0]
     stats = {i: (float(pool.overall[i]), float(pool.assessments[i].extras["spread"])) for i in top}
     rgb = plan.scene.load_image(best)
-    return Outcome(pool, plan.geometry, 0, top, best, best, stats, {}, {}, Decision(KEEP_PHOTO, 0.0, 0.0, 0.0), rgb,
-                   rgb, grid_best=best)
+    return Outcome(
+        pool,
+        plan.geometry,
+        0,
+        top,
+        best,
+        best,
+        stats,
+        {},
+        {},
+        Decision(KEEP_PHOTO, 0.0, 0.0, 0.0),
+        rgb,
+        rgb,
+        grid_best=best,
+    )
 
 
-def build_scene_mpis(plan: Plan, config: RecommendConfig, context: RunContext, budget, job_cache: Path,
-                     cache_root: Path, cap_bytes: int, seconds: dict):
+def build_scene_mpis(
+    plan: Plan,
+    config: RecommendConfig,
+    context: RunContext,
+    budget,
+    job_cache: Path,
+    cache_root: Path,
+    cap_bytes: int,
+    seconds: dict,
+):
     """Step 3: the cost estimate, room in the cache, and one MPI per view (``mpi.build_mpis``, cached).
     -> (mpis, what result.json says of them, the estimate)."""
     from server.pipeline.mpi import build_mpis
@@ -603,25 +735,49 @@ def build_scene_mpis(plan: Plan, config: RecommendConfig, context: RunContext, b
     # every input's MPIs go to the (size-capped) cache, never into the user's own folders
     mpi_cache = Path(job_cache) / "mpi"
     params = dataclasses.replace(config.mpi, planes=int(config.mpi.planes), max_side=plan.max_side)
-    estimate = _estimate(scene, plan.ref, params, plan.geometry, config.search.refine_budget, (plan.sw, plan.sh),
-                         budget, mpi_cache)
+    estimate = _estimate(
+        scene, plan.ref, params, plan.geometry, config.search.refine_budget, (plan.sw, plan.sh), budget, mpi_cache
+    )
     context.notify(estimate["line"])
     if estimate["estimate"]["memory_gb"] > budget.gb:
-        context.notify(f"memory: the estimate is above the budget of {budget.gb:.1f} GB (--memory-gb): the MPIs held "
-                       f"in memory are already at their minimum; a smaller --mpi-size or fewer photos would fit")
-    room = _make_room(cache_root, cap_bytes, 0 if estimate["job"]["mpis_cached"] else estimate["cache_bytes"],
-                      context.notify)
-    mpis = build_mpis(scene, device=config.device, cache_dir=mpi_cache, progress=mpi_progress, params=params,
-                      images=plan.basis_work, keep=None)
+        context.notify(
+            f"memory: the estimate is above the budget of {budget.gb:.1f} GB (--memory-gb): the MPIs held "
+            f"in memory are already at their minimum; a smaller --mpi-size or fewer photos would fit"
+        )
+    room = _make_room(
+        cache_root, cap_bytes, 0 if estimate["job"]["mpis_cached"] else estimate["cache_bytes"], context.notify
+    )
+    mpis = build_mpis(
+        scene,
+        device=config.device,
+        cache_dir=mpi_cache,
+        progress=mpi_progress,
+        params=params,
+        images=plan.basis_work,
+        keep=None,
+    )
     plan.basis_work = None  # the MPIs are built: the working-size photos are not needed again
     mpis.set_memory_budget(budget.mpi_cache_bytes(mpis.nbytes(0), DEFAULT_NUM_MPIS))
     seconds["mpi"] = time.perf_counter() - t0
     context.report("mpi", 1.0)
     w_mpi, h_mpi = mpis.size(0)
-    context.log.info("mpis: %d x %d planes at %dx%d (%s)", len(mpis), mpis.planes, w_mpi, h_mpi,
-                     "cached" if mpis.from_cache else "built")
-    mpi_info = {"planes": mpis.planes, "from_cache": bool(mpis.from_cache), "key": mpis.key[:20],
-                "width": w_mpi, "height": h_mpi, "max_side": plan.max_side, "cache_over_cap": room}
+    context.log.info(
+        "mpis: %d x %d planes at %dx%d (%s)",
+        len(mpis),
+        mpis.planes,
+        w_mpi,
+        h_mpi,
+        "cached" if mpis.from_cache else "built",
+    )
+    mpi_info = {
+        "planes": mpis.planes,
+        "from_cache": bool(mpis.from_cache),
+        "key": mpis.key[:20],
+        "width": w_mpi,
+        "height": h_mpi,
+        "max_side": plan.max_side,
+        "cache_over_cap": room,
+    }
     context.check_cancel()
     return mpis, mpi_info, estimate
 
@@ -665,26 +821,61 @@ def search_candidates(plan: Plan, mpis, config: RecommendConfig, context: RunCon
         return render_views(mpis, low_K, poses, lw, lh, device=device).coverage.reshape(len(poses), -1).mean(1)
 
     geometry = with_captured(plan.geometry, plan.basis_poses)  # the captured poses, rendered like any other candidate
-    evaluator = Evaluator(render, plan.score_view, batch_size=config.search.batch_size, progress=context.report,
-                          cancel=context.cancelled, precheck=precheck if config.search.precheck_coverage else None,
-                          size=(sw, sh), pose_term=plan.pose_term,
-                          reach=None if reach is None else (lambda poses: reach_ratio(poses, plan.basis_poses, reach)))
-    found = search(geometry, evaluator, top_k=int(config.search.top_k), refine_seeds=config.search.refine_seeds,
-                   refine_budget=config.search.refine_budget, min_distance=plan.min_distance,
-                   min_angle_deg=config.search.top_min_angle_deg,
-                   refine_step=None if reach is None else min(geometry.step / 2, 0.5 * float(np.median(reach))))
+    evaluator = Evaluator(
+        render,
+        plan.score_view,
+        batch_size=config.search.batch_size,
+        progress=context.report,
+        cancel=context.cancelled,
+        precheck=precheck if config.search.precheck_coverage else None,
+        size=(sw, sh),
+        pose_term=plan.pose_term,
+        reach=None if reach is None else (lambda poses: reach_ratio(poses, plan.basis_poses, reach)),
+    )
+    found = search(
+        geometry,
+        evaluator,
+        top_k=int(config.search.top_k),
+        refine_seeds=config.search.refine_seeds,
+        refine_budget=config.search.refine_budget,
+        min_distance=plan.min_distance,
+        min_angle_deg=config.search.top_min_angle_deg,
+        refine_step=None if reach is None else min(geometry.step / 2, 0.5 * float(np.median(reach))),
+    )
     seconds["render"] += evaluator.seconds.get("render", 0.0)
     seconds["score"] += evaluator.seconds.get("score", 0.0)
     seconds["refine"] += evaluator.seconds.get("refine", 0.0)
-    context.log.info("search: %d candidates, %d rendered, %d pre-checked out, %d beyond reach, refinement gain %+.4f",
-                     len(found.pool), evaluator.renders, evaluator.skipped, evaluator.beyond_reach, found.refine_gain)
+    context.log.info(
+        "search: %d candidates, %d rendered, %d pre-checked out, %d beyond reach, refinement gain %+.4f",
+        len(found.pool),
+        evaluator.renders,
+        evaluator.skipped,
+        evaluator.beyond_reach,
+        found.refine_gain,
+    )
     context.check_cancel()
-    return Found(found.pool, geometry, found.grid_best, found.refine_gain, evaluator.renders, evaluator.skipped,
-                 evaluator.beyond_reach, reach)
+    return Found(
+        found.pool,
+        geometry,
+        found.grid_best,
+        found.refine_gain,
+        evaluator.renders,
+        evaluator.skipped,
+        evaluator.beyond_reach,
+        reach,
+    )
 
 
-def decide_move(plan: Plan, found: Found, mpis, mpi_info: dict, estimate: dict, config: RecommendConfig,
-                context: RunContext, seconds: dict) -> Outcome:
+def decide_move(
+    plan: Plan,
+    found: Found,
+    mpis,
+    mpi_info: dict,
+    estimate: dict,
+    config: RecommendConfig,
+    context: RunContext,
+    seconds: dict,
+) -> Outcome:
     """Step 5: reliable finalists scored again under jitter, the best move against the best captured pose
     (``decision.decide``), and the two shown renderings."""
     from server.pipeline.mpi import working_size
@@ -694,7 +885,7 @@ def decide_move(plan: Plan, found: Found, mpis, mpi_info: dict, estimate: dict, 
     t0 = time.perf_counter()
     context.report("score", 0.0)
     captured = np.nonzero((pool.kind == KIND_BASIS) & pool.rendered)[0]
-    captured = captured[np.argsort(-pool.overall[captured], kind="stable")][:scoring.finalist_captured]
+    captured = captured[np.argsort(-pool.overall[captured], kind="stable")][: scoring.finalist_captured]
     top_k = int(config.search.top_k)
     moves, reliability = _reliable_moves(pool, mpis, ref, captured, top_k, plan.min_distance, config)
     finalists = moves + [int(i) for i in captured]
@@ -720,14 +911,34 @@ def decide_move(plan: Plan, found: Found, mpis, mpi_info: dict, estimate: dict, 
     context.report("score", 0.75)
     t0 = time.perf_counter()
     shown_cam = ref.scaled(*working_size(ref.width, ref.height, plan.max_side))  # above the MPIs' size: no detail
-    full = render_views(mpis, shown_cam.K, pool.cam_from_world[[best, kept]], shown_cam.width, shown_cam.height,
-                        device=config.device).rgb
+    full = render_views(
+        mpis, shown_cam.K, pool.cam_from_world[[best, kept]], shown_cam.width, shown_cam.height, device=config.device
+    ).rgb
     seconds["render"] += time.perf_counter() - t0
     mpi_info["memory"] = mpis.memory_stats()
     context.log.info("decision: %s (gain %+.4f, threshold %.4f)", verdict.decision, verdict.gain, verdict.threshold)
-    return Outcome(pool, found.geometry, len(found.geometry), top, best, kept, stats, samples, reliability, verdict,
-                   full[0], full[1], found.n_rendered, found.n_skipped, found.n_beyond, found.reach,
-                   found.refine_gain, found.grid_best, mpi_info, estimate)
+    return Outcome(
+        pool,
+        found.geometry,
+        len(found.geometry),
+        top,
+        best,
+        kept,
+        stats,
+        samples,
+        reliability,
+        verdict,
+        full[0],
+        full[1],
+        found.n_rendered,
+        found.n_skipped,
+        found.n_beyond,
+        found.reach,
+        found.refine_gain,
+        found.grid_best,
+        mpi_info,
+        estimate,
+    )
 
 
 def score_for_report(plan: Plan, outcome: Outcome, scorer, context: RunContext, seconds: dict) -> dict:
@@ -740,12 +951,17 @@ def score_for_report(plan: Plan, outcome: Outcome, scorer, context: RunContext, 
     *rendered_scores, photo_assessment = scorer.score([pool.thumbs[i] for i in shown] + [plan.basis_small[kept_view]])
     seconds["score"] += time.perf_counter() - t0
     context.report("score", 1.0)
-    return {"kept_view": kept_view, "shown": shown, "photo_scores": dict(zip(shown, rendered_scores)),
-            "photo": photo_assessment}
+    return {
+        "kept_view": kept_view,
+        "shown": shown,
+        "photo_scores": dict(zip(shown, rendered_scores)),
+        "photo": photo_assessment,
+    }
 
 
-def result_document_of(input_path: Path, plan: Plan, outcome: Outcome, shown: dict, config: RecommendConfig,
-                       budget, seconds: dict) -> tuple[dict, dict]:
+def result_document_of(
+    input_path: Path, plan: Plan, outcome: Outcome, shown: dict, config: RecommendConfig, budget, seconds: dict
+) -> tuple[dict, dict]:
     """Step 7: the ``result.json`` document (``vantage.result/1``) and what the images and the report need."""
     from server.pipeline.result import candidate_entry, result_document
 
@@ -760,8 +976,12 @@ def result_document_of(input_path: Path, plan: Plan, outcome: Outcome, shown: di
     def viewpoint_doc(i: int) -> dict:
         mean, spread = stats.get(i, (float(pool.overall[i]), 0.0))
         term = float(pool.term[i]) if pool.term is not None else 0.0
-        doc = {"mean": round(mean, 6), "spread": round(spread, 6), "image": round(mean - term, 6),
-               "subject": round(term, 6)}
+        doc = {
+            "mean": round(mean, 6),
+            "spread": round(spread, 6),
+            "image": round(mean - term, 6),
+            "subject": round(term, 6),
+        }
         if i in samples:  # the jitter samples: as rendered, each principal-point shift, the second resolution
             doc["samples"] = [round(float(v), 6) for v in samples[i]]
         return doc
@@ -773,17 +993,30 @@ def result_document_of(input_path: Path, plan: Plan, outcome: Outcome, shown: di
         extra: dict = {"name": scene.views[view].name} if view is not None else {}
         if i in reliability:
             extra["reliability"] = dict(reliability[i])
-        return pose_entry(pool.cam_from_world[i], cam.K, cam.width, cam.height,
-                          photo_scores.get(i, pool.assessments[i]), float(pool.coverage[i]),
-                          ar_pose(scene, pool.cam_from_world[i]), kind=str(pool.kind[i]), index=int(i),
-                          viewpoint=viewpoint_doc(i), subject=framed.get(i), **extra)
+        return pose_entry(
+            pool.cam_from_world[i],
+            cam.K,
+            cam.width,
+            cam.height,
+            photo_scores.get(i, pool.assessments[i]),
+            float(pool.coverage[i]),
+            ar_pose(scene, pool.cam_from_world[i]),
+            kind=str(pool.kind[i]),
+            index=int(i),
+            viewpoint=viewpoint_doc(i),
+            subject=framed.get(i),
+            **extra,
+        )
 
     best_doc = entry(best)
     best_doc["gain"] = verdict.to_json()
     top_docs = [entry(i) for i in top]
     kept_doc = entry(kept)
-    kept_doc.update(name=_photo_name(scene, kept_view, input_path), index=int(kept_view),
-                    photo_overall=round(photo_assessment.overall, 6))
+    kept_doc.update(
+        name=_photo_name(scene, kept_view, input_path),
+        index=int(kept_view),
+        photo_overall=round(photo_assessment.overall, 6),
+    )
     photo_label = f"your photo {kept_view + 1} ({Path(scene.views[kept_view].name).name})"
     target: dict
     if verdict.decision == KEEP_PHOTO:
@@ -791,59 +1024,111 @@ def result_document_of(input_path: Path, plan: Plan, outcome: Outcome, shown: di
         target_src = kept_doc
     else:
         target, target_src = {"kind": "move"}, best_doc
-    target.update({k: target_src[k] for k in ("cam_from_world", "K", "width", "height", "ar_world_from_cam")
-                   if k in target_src})
-    because = why(verdict, best_doc["attributes"], photo_scores[kept].attributes, framed.get(best), framed.get(kept),
-                  photo_label, _offset_text(pool.cam_from_world[kept], pool.cam_from_world[best], scene.units,
-                                            plan.extent))
-    cand_docs = [candidate_entry(pool.cam_from_world[i], pool.overall[i], pool.coverage[i], pool.valid[i],
-                                 None if pool.cell[i][0] < 0 else pool.cell[i], kind=str(pool.kind[i]),
-                                 yaw_deg=round(float(pool.yaw_deg[i]), 4), pitch_deg=round(float(pool.pitch_deg[i]), 4),
-                                 rating=None if pool.assessments[i] is None else int(pool.assessments[i].rating),
-                                 rendered=pool.assessments[i] is not None,
-                                 reach=None if pool.reach is None else round(float(pool.reach[i]), 4),
-                                 subject_term=None if pool.term is None else round(float(pool.term[i]), 6))
-                 for i in range(len(pool))]
+    target.update(
+        {k: target_src[k] for k in ("cam_from_world", "K", "width", "height", "ar_world_from_cam") if k in target_src}
+    )
+    because = why(
+        verdict,
+        best_doc["attributes"],
+        photo_scores[kept].attributes,
+        framed.get(best),
+        framed.get(kept),
+        photo_label,
+        _offset_text(pool.cam_from_world[kept], pool.cam_from_world[best], scene.units, plan.extent),
+    )
+    cand_docs = [
+        candidate_entry(
+            pool.cam_from_world[i],
+            pool.overall[i],
+            pool.coverage[i],
+            pool.valid[i],
+            None if pool.cell[i][0] < 0 else pool.cell[i],
+            kind=str(pool.kind[i]),
+            yaw_deg=round(float(pool.yaw_deg[i]), 4),
+            pitch_deg=round(float(pool.pitch_deg[i]), 4),
+            rating=None if pool.assessments[i] is None else int(pool.assessments[i].rating),
+            rendered=pool.assessments[i] is not None,
+            reach=None if pool.reach is None else round(float(pool.reach[i]), 4),
+            subject_term=None if pool.term is None else round(float(pool.term[i]), 6),
+        )
+        for i in range(len(pool))
+    ]
     grid_best_score = float(pool.overall[outcome.grid_best])
-    best_basis = basis_entry(kept_doc["name"], photo_assessment, index=kept_view,
-                             rendering_overall=round(float(photo_scores[kept].overall), 6))
+    best_basis = basis_entry(
+        kept_doc["name"],
+        photo_assessment,
+        index=kept_view,
+        rendering_overall=round(float(photo_scores[kept].overall), 6),
+    )
     no_synthesis = config.no_synthesis
     estimate, reach = outcome.estimate, outcome.reach
     summary_doc = {
-        "input": str(input_path), "how": plan.how, "scene": summary(scene), "views": len(scene.views),
-        "units": scene.units, "no_synthesis": bool(no_synthesis),
-        "candidates": int(len(pool)), "candidates_rendered": int(outcome.n_rendered),
-        "coverage_prechecked_invalid": int(outcome.n_skipped), "beyond_reach": int(outcome.n_beyond),
+        "input": str(input_path),
+        "how": plan.how,
+        "scene": summary(scene),
+        "views": len(scene.views),
+        "units": scene.units,
+        "no_synthesis": bool(no_synthesis),
+        "candidates": int(len(pool)),
+        "candidates_rendered": int(outcome.n_rendered),
+        "coverage_prechecked_invalid": int(outcome.n_skipped),
+        "beyond_reach": int(outcome.n_beyond),
         "valid_candidates": int(pool.valid.sum()),
-        "reach": None if no_synthesis or reach is None else
-        {"factor": float(config.candidates.reach or 0.0), "median": round(float(np.median(reach)), 6),
-         "min": round(float(reach.min()), 6), "max": round(float(reach.max()), 6)},
+        "reach": None
+        if no_synthesis or reach is None
+        else {
+            "factor": float(config.candidates.reach or 0.0),
+            "median": round(float(np.median(reach)), 6),
+            "min": round(float(reach.min()), 6),
+            "max": round(float(reach.max()), 6),
+        },
         "captured_candidates": int((pool.kind == KIND_BASIS).sum()),
         "offsets_deg": geometry.extra.get("offsets_deg"),
         "refine_renders": int(len(pool) - n_geometry) if not no_synthesis else 0,
-        "refine_gain": round(float(outcome.refine_gain), 6), "grid_best_overall": round(grid_best_score, 6),
-        "min_coverage": MIN_COVERAGE, "scoring": {"width": plan.sw, "height": plan.sh},
-        "objective": "viewpoint", "diversity": {"min_distance": round(plan.min_distance, 6),
-                                                "min_angle_deg": config.search.top_min_angle_deg},
+        "refine_gain": round(float(outcome.refine_gain), 6),
+        "grid_best_overall": round(grid_best_score, 6),
+        "min_coverage": MIN_COVERAGE,
+        "scoring": {"width": plan.sw, "height": plan.sh},
+        "objective": "viewpoint",
+        "diversity": {"min_distance": round(plan.min_distance, 6), "min_angle_deg": config.search.top_min_angle_deg},
         "mean_cam_from_world": np.round(geometry.mean_cam_from_world, 9).tolist(),
-        "grid": {"x": np.round(geometry.grid_x, 6).tolist(), "y": np.round(geometry.grid_y, 6).tolist(),
-                 "step": round(geometry.step, 6)},
-        "arc": {"angles_deg": np.round(geometry.arc_angles_deg, 4).tolist(),
-                "heights": np.round(geometry.arc_heights, 6).tolist(), "focus_depth": round(geometry.focus_depth, 6),
-                "subject_world": np.round(geometry.subject_world, 6).tolist()},
+        "grid": {
+            "x": np.round(geometry.grid_x, 6).tolist(),
+            "y": np.round(geometry.grid_y, 6).tolist(),
+            "step": round(geometry.step, 6),
+        },
+        "arc": {
+            "angles_deg": np.round(geometry.arc_angles_deg, 4).tolist(),
+            "heights": np.round(geometry.arc_heights, 6).tolist(),
+            "focus_depth": round(geometry.focus_depth, 6),
+            "subject_world": np.round(geometry.subject_world, 6).tolist(),
+        },
         "mpi": outcome.mpi_info,
-        "cost": {"estimate": estimate["estimate"] if estimate else None,
-                 "memory_budget_gb": round(budget.gb, 2)},
+        "cost": {"estimate": estimate["estimate"] if estimate else None, "memory_budget_gb": round(budget.gb, 2)},
     }
-    extra = {"decision": verdict.decision, "best_captured": kept_doc, "target": target, "why": because,
-             "subject": plan.subject.to_json()}
+    extra = {
+        "decision": verdict.decision,
+        "best_captured": kept_doc,
+        "target": target,
+        "why": because,
+        "subject": plan.subject.to_json(),
+    }
     if verdict.decision == KEEP_PHOTO:
         extra["keep"] = kept_doc
-    doc = result_document(best_doc, top_docs, cand_docs, best_basis, dict(seconds), plan.versions,
-                          **extra, summary=summary_doc)
-    images_out = {"best": outcome.best_rgb, "best_basis": scene.load_image(kept_view), "kept_render": outcome.kept_rgb,
-                  "pool": pool, "geometry": geometry, "basis_poses": plan.basis_poses, "top": top, "best_index": best,
-                  "scene_summary": summary(scene)}
+    doc = result_document(
+        best_doc, top_docs, cand_docs, best_basis, dict(seconds), plan.versions, **extra, summary=summary_doc
+    )
+    images_out = {
+        "best": outcome.best_rgb,
+        "best_basis": scene.load_image(kept_view),
+        "kept_render": outcome.kept_rgb,
+        "pool": pool,
+        "geometry": geometry,
+        "basis_poses": plan.basis_poses,
+        "top": top,
+        "best_index": best,
+        "scene_summary": summary(scene),
+    }
     return doc, images_out
 
 
@@ -870,8 +1155,9 @@ def _view_index(pool: Evaluated, i: int, n_geometry: int, scene: Scene) -> int:
     return int(i - first)
 
 
-def _reliable_moves(pool: Evaluated, mpis, ref, captured: np.ndarray, top_k: int, min_distance: float,
-                    config: RecommendConfig) -> tuple[list[int], dict[int, dict]]:
+def _reliable_moves(
+    pool: Evaluated, mpis, ref, captured: np.ndarray, top_k: int, min_distance: float, config: RecommendConfig
+) -> tuple[list[int], dict[int, dict]]:
     """Up to ``top_k`` diverse moves that the renderer shows faithfully, best first by the first pass, with every
     checked candidate's reliability. A move is reliable when the MPIs its rendering blends agree
     (``render.mpi_disagreement``) within ``scoring.reliability_factor`` times their agreement at the best captured
@@ -879,22 +1165,34 @@ def _reliable_moves(pool: Evaluated, mpis, ref, captured: np.ndarray, top_k: int
     from server.pipeline.render import mpi_disagreement
 
     scoring = config.scoring
-    checked = top_indices(pool, scoring.reliability_candidates * top_k, min_distance, config.search.top_min_angle_deg,
-                          among=pool.kind != KIND_BASIS)
+    checked = top_indices(
+        pool,
+        scoring.reliability_candidates * top_k,
+        min_distance,
+        config.search.top_min_angle_deg,
+        among=pool.kind != KIND_BASIS,
+    )
     w = scoring.reliability_width
     cam = ref.scaled(w, max(1, int(round(w * ref.height / ref.width))))
     reference = [int(captured[0])] if len(captured) else []
     values = mpi_disagreement(mpis, cam.K, pool.cam_from_world[checked + reference], cam.width, cam.height)
     limit = scoring.reliability_factor * float(values[-1]) if reference and np.isfinite(values[-1]) else np.inf
     limit = max(limit, scoring.reliability_floor)
-    info = {int(i): {"disagreement": round(float(v), 3), "limit": round(float(limit), 3),
-                     "reliable": bool(np.isfinite(v) and v <= limit)} for i, v in zip(checked, values)}
+    info = {
+        int(i): {
+            "disagreement": round(float(v), 3),
+            "limit": round(float(limit), 3),
+            "reliable": bool(np.isfinite(v) and v <= limit),
+        }
+        for i, v in zip(checked, values)
+    }
     reliable = [i for i in checked if info[i]["reliable"]][:top_k]
     return (reliable if reliable else checked[:top_k]), info
 
 
-def _jittered(finalists: list[int], pool: Evaluated, mpis, ref, sw: int, sh: int, objective, config: DecisionConfig,
-              device) -> dict[int, np.ndarray]:
+def _jittered(
+    finalists: list[int], pool: Evaluated, mpis, ref, sw: int, sh: int, objective, config: DecisionConfig, device
+) -> dict[int, np.ndarray]:
     """Each finalist's objective over its rendering and the jittered ones (principal-point shifts and a second
     resolution): pool index -> (S,) samples, in the same order for every finalist. Every sample is rendered anew at
     ``config.supersample`` times its size and area-downsampled, as the photos were taken (a sensor integrates over
@@ -929,12 +1227,17 @@ def _offset_text(kept_cam_from_world: np.ndarray, best_cam_from_world: np.ndarra
 
     d = world_to_camera(kept_cam_from_world, camera_center(best_cam_from_world)[None])[0]
     if units == "metric" or extent <= 0:
-        parts = [f"{abs(v):.2f} m {word[int(v < 0)]}" for v, word in
-                 ((d[0], ("right", "left")), (-d[1], ("up", "down")), (d[2], ("forward", "back"))) if abs(v) >= 0.005]
+        parts = [
+            f"{abs(v):.2f} m {word[int(v < 0)]}"
+            for v, word in ((d[0], ("right", "left")), (-d[1], ("up", "down")), (d[2], ("forward", "back")))
+            if abs(v) >= 0.005
+        ]
     else:
-        parts = [f"{word[int(v < 0)]} {100 * abs(v) / extent:.0f}%" for v, word in
-                 ((d[0], ("right", "left")), (-d[1], ("up", "down")), (d[2], ("forward", "back")))
-                 if abs(v) >= 0.005 * extent]
+        parts = [
+            f"{word[int(v < 0)]} {100 * abs(v) / extent:.0f}%"
+            for v, word in ((d[0], ("right", "left")), (-d[1], ("up", "down")), (d[2], ("forward", "back")))
+            if abs(v) >= 0.005 * extent
+        ]
         if parts:
             parts[-1] += " of the capture's size"
     turn = float(rotation_error_deg(best_cam_from_world[:3, :3], kept_cam_from_world[:3, :3]))
@@ -953,16 +1256,28 @@ def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int
     panels = []
     kind = pool.kind
     captured = np.nonzero(kind == KIND_BASIS)[0]  # the captured poses, in view order, as rendered and scored
-    captured_values = (np.where(pool.valid[captured], pool.overall[captured], np.nan)
-                       if len(captured) == len(basis_poses) else None)
+    captured_values = (
+        np.where(pool.valid[captured], pool.overall[captured], np.nan) if len(captured) == len(basis_poses) else None
+    )
     if (kind == KIND_GRID).any():
         values = np.full((ny, nx), np.nan)
         for i in map(int, np.nonzero((kind == KIND_GRID) & pool.valid)[0]):
             r, c = int(pool.cell[i][0]), int(pool.cell[i][1])
             if not np.isfinite(values[r, c]) or pool.overall[i] > values[r, c]:
                 values[r, c] = pool.overall[i]
-        panels.append(Panel(values, geometry.grid_x, geometry.grid_y, "score over the grid (mean camera frame)",
-                            "x (right)", "y (down)", basis_xy, best_xy, point_values=captured_values))
+        panels.append(
+            Panel(
+                values,
+                geometry.grid_x,
+                geometry.grid_y,
+                "score over the grid (mean camera frame)",
+                "x (right)",
+                "y (down)",
+                basis_xy,
+                best_xy,
+                point_values=captured_values,
+            )
+        )
     elif (kind == KIND_BASIS).any():  # --no-synthesis: the basis views binned onto the grid
         values = np.full((ny, nx), np.nan)
         for i in range(len(pool)):
@@ -970,8 +1285,18 @@ def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int
             r = int(np.argmin(np.abs(geometry.grid_y - basis_xy[i, 1])))
             if not np.isfinite(values[r, c]) or pool.overall[i] > values[r, c]:
                 values[r, c] = pool.overall[i]
-        panels.append(Panel(values, geometry.grid_x, geometry.grid_y, "basis views binned on the grid",
-                            "x (right)", "y (down)", basis_xy, best_xy))
+        panels.append(
+            Panel(
+                values,
+                geometry.grid_x,
+                geometry.grid_y,
+                "basis views binned on the grid",
+                "x (right)",
+                "y (down)",
+                basis_xy,
+                best_xy,
+            )
+        )
     if (kind == KIND_ARC).any():
         nh, na = len(geometry.arc_heights), len(geometry.arc_angles_deg)
         values = np.full((nh, na), np.nan)
@@ -980,10 +1305,23 @@ def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int
             values[r, c] = pool.overall[i]
         arc_best = None
         if pool.kind[best] == KIND_ARC:
-            arc_best = (float(geometry.arc_angles_deg[pool.cell[best][1]]),
-                        float(geometry.arc_heights[pool.cell[best][0]]))
-        panels.append(Panel(values, geometry.arc_angles_deg, geometry.arc_heights, "semi-cylinder around the subject",
-                            "angle around the subject (deg)", "height", None, arc_best, x_fmt="{:+.1f}"))
+            arc_best = (
+                float(geometry.arc_angles_deg[pool.cell[best][1]]),
+                float(geometry.arc_heights[pool.cell[best][0]]),
+            )
+        panels.append(
+            Panel(
+                values,
+                geometry.arc_angles_deg,
+                geometry.arc_heights,
+                "semi-cylinder around the subject",
+                "angle around the subject (deg)",
+                "height",
+                None,
+                arc_best,
+                x_fmt="{:+.1f}",
+            )
+        )
     return panels
 
 
@@ -993,17 +1331,22 @@ def _make_room(root: Path, cap_bytes: int, need_bytes: int, say) -> bool:
 
     evicted = cache_mod.enforce_cap(root, cap_bytes, need_bytes)
     if evicted.removed:
-        say(f"cache: evicted {len(evicted.removed)} least recently used entries "
-            f"({evicted.freed_bytes / cache_mod.GB:.2f} GB) to make room")
+        say(
+            f"cache: evicted {len(evicted.removed)} least recently used entries "
+            f"({evicted.freed_bytes / cache_mod.GB:.2f} GB) to make room"
+        )
     if need_bytes > cap_bytes:
-        say(f"cache: this job alone needs about {need_bytes / cache_mod.GB:.1f} GB, more than the cap of "
-            f"{cap_bytes / cache_mod.GB:.1f} GB (--cache-max-gb); it runs, and the cap holds again once it is done")
+        say(
+            f"cache: this job alone needs about {need_bytes / cache_mod.GB:.1f} GB, more than the cap of "
+            f"{cap_bytes / cache_mod.GB:.1f} GB (--cache-max-gb); it runs, and the cap holds again once it is done"
+        )
         return True
     return False
 
 
-def _estimate(scene: Scene, ref, params, geometry, refine_budget: int, scoring: tuple[int, int], budget,
-              mpi_cache: Path) -> dict:
+def _estimate(
+    scene: Scene, ref, params, geometry, refine_budget: int, scoring: tuple[int, int], budget, mpi_cache: Path
+) -> dict:
     """The cost model's estimate for this job (``cost.estimate``), with the line shown to the user."""
     from server.pipeline.cost import Job, describe, estimate
     from server.pipeline.mpi import cost_factor, load_mpis, mpi_bytes, scene_key, working_size
@@ -1013,20 +1356,42 @@ def _estimate(scene: Scene, ref, params, geometry, refine_budget: int, scoring: 
     f = cost_factor(w, h, params.cost_width)
     key = scene_key(scene, params)
     cached = load_mpis(mpi_cache / f"mpi-{key[:20]}", key) is not None
-    job = Job(views=len(scene.views), photo_width=ref.width, photo_height=ref.height, mpi_width=w, mpi_height=h,
-              sweep_pixels=(w // f) * (h // f), planes=params.planes, neighbors=params.neighbors,
-              candidates=len(geometry) + len(scene.views) + refine_budget, render_width=scoring[0],
-              render_height=scoring[1],
-              num_mpis=DEFAULT_NUM_MPIS, mpi_memory_bytes=budget.mpi_cache_bytes(mpi_bytes(w, h, params.planes),
-                                                                                 DEFAULT_NUM_MPIS),
-              mpis_cached=cached)
+    job = Job(
+        views=len(scene.views),
+        photo_width=ref.width,
+        photo_height=ref.height,
+        mpi_width=w,
+        mpi_height=h,
+        sweep_pixels=(w // f) * (h // f),
+        planes=params.planes,
+        neighbors=params.neighbors,
+        candidates=len(geometry) + len(scene.views) + refine_budget,
+        render_width=scoring[0],
+        render_height=scoring[1],
+        num_mpis=DEFAULT_NUM_MPIS,
+        mpi_memory_bytes=budget.mpi_cache_bytes(mpi_bytes(w, h, params.planes), DEFAULT_NUM_MPIS),
+        mpis_cached=cached,
+    )
     est = estimate(job)
-    return {"job": job.__dict__, "estimate": est.to_json(), "line": "estimate: " + describe(job, est),
-            "cache_bytes": int(est.cache_gb * 2 ** 30)}
+    return {
+        "job": job.__dict__,
+        "estimate": est.to_json(),
+        "line": "estimate: " + describe(job, est),
+        "cache_bytes": int(est.cache_gb * 2**30),
+    }
 
 
-def _write_outputs(staging: Path, doc: dict, data: dict, context: RunContext, seconds: dict, t0: float,
-                   t_start: float, title: str, job_cache: Path | None = None) -> None:
+def _write_outputs(
+    staging: Path,
+    doc: dict,
+    data: dict,
+    context: RunContext,
+    seconds: dict,
+    t0: float,
+    t_start: float,
+    title: str,
+    job_cache: Path | None = None,
+) -> None:
     """Step 8: heat-map, contact sheet, best view, report and result.json, into the staging folder."""
     from server.pipeline.heatmap import contact_sheet, heatmap_image, write_png
     from server.pipeline.report import render_report
@@ -1036,8 +1401,11 @@ def _write_outputs(staging: Path, doc: dict, data: dict, context: RunContext, se
     heat = heatmap_image(heatmap_panels(pool, geometry, data["basis_poses"], data["best_index"]))
     from server.pipeline.report import KIND_WORDS
 
-    captions = [f"#{r + 1}  {pool.overall[i]:.3f}  {pool.assessments[i].rating}/10  "
-                f"{KIND_WORDS.get(pool.kind[i], pool.kind[i])}" for r, i in enumerate(data["top"])]
+    captions = [
+        f"#{r + 1}  {pool.overall[i]:.3f}  {pool.assessments[i].rating}/10  "
+        f"{KIND_WORDS.get(pool.kind[i], pool.kind[i])}"
+        for r, i in enumerate(data["top"])
+    ]
     sheet = contact_sheet([pool.thumbs[i] for i in data["top"]], captions)
     write_png(staging / "heatmap.png", heat)
     write_png(staging / "top.png", sheet)
@@ -1046,8 +1414,16 @@ def _write_outputs(staging: Path, doc: dict, data: dict, context: RunContext, se
     seconds["report"] = time.perf_counter() - t0
     doc["timings"] = {k: round(float(v), 3) for k, v in seconds.items()}
     doc["summary"]["total_seconds"] = round(time.perf_counter() - t_start, 3)
-    html = render_report(doc, heatmap=heat, best=data["best"], best_basis=data["best_basis"], top=sheet, title=title,
-                         scene_summary=data["scene_summary"], kept_render=data["kept_render"])
+    html = render_report(
+        doc,
+        heatmap=heat,
+        best=data["best"],
+        best_basis=data["best_basis"],
+        top=sheet,
+        title=title,
+        scene_summary=data["scene_summary"],
+        kept_render=data["kept_render"],
+    )
     (staging / "report.html").write_text(html, encoding="utf-8")
     seconds["report"] = time.perf_counter() - t0
     doc["timings"]["report"] = round(seconds["report"], 3)
@@ -1055,8 +1431,10 @@ def _write_outputs(staging: Path, doc: dict, data: dict, context: RunContext, se
     from server.pipeline.cache import folder_bytes
 
     cost = doc["summary"].setdefault("cost", {})
-    cost["actual"] = {"seconds": doc["summary"]["total_seconds"],
-                      "seconds_after_poses": round(doc["summary"]["total_seconds"] - seconds["poses"], 3),
-                      "peak_rss_gb": round(peak_rss_bytes() / 2 ** 30, 2),
-                      "cache_gb": round(folder_bytes(job_cache) / 2 ** 30, 4) if job_cache is not None else None}
+    cost["actual"] = {
+        "seconds": doc["summary"]["total_seconds"],
+        "seconds_after_poses": round(doc["summary"]["total_seconds"] - seconds["poses"], 3),
+        "peak_rss_gb": round(peak_rss_bytes() / 2**30, 2),
+        "cache_gb": round(folder_bytes(job_cache) / 2**30, 4) if job_cache is not None else None,
+    }
     write_json_atomic(staging / "result.json", doc)

@@ -17,6 +17,7 @@ rendered two ways:
 The refinement is kept when the consistency gain beats its noise (twice the paired standard error of the per-probe
 gains, and at least ``MIN_GAIN_DB``) and the anchor loses no more than its own noise allows.
 """
+
 from __future__ import annotations
 
 import math
@@ -67,8 +68,10 @@ class RefinementCheck:
         out["probe_gains_db"] = [round(g, 4) for g in self.probe_gains_db]
         out["probe_anchor_gains_db"] = [round(g, 4) for g in self.probe_anchor_gains_db]
         out["size"] = list(self.size)
-        out["measure"] = ("leave-out PSNR of probe views rendered from MPIs of the other views: at their own poses "
-                          "(consistency) and at their given poses (anchor)")
+        out["measure"] = (
+            "leave-out PSNR of probe views rendered from MPIs of the other views: at their own poses "
+            "(consistency) and at their given poses (anchor)"
+        )
         return out
 
 
@@ -93,8 +96,8 @@ def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     if not mask.any():
         return float("nan")
     diff = a.astype(np.float64)[mask] - b.astype(np.float64)[mask]
-    mse = float(np.mean(diff ** 2))
-    return float("inf") if mse == 0 else 10.0 * math.log10(255.0 ** 2 / mse)
+    mse = float(np.mean(diff**2))
+    return float("inf") if mse == 0 else 10.0 * math.log10(255.0**2 / mse)
 
 
 def _leave_out_mpis(scene: Scene, probes: list[int], images: list[np.ndarray], device=None):
@@ -102,11 +105,13 @@ def _leave_out_mpis(scene: Scene, probes: list[int], images: list[np.ndarray], d
     from server.pipeline.mpi import MPIParams, build_mpis
 
     rest = [i for i in range(len(scene.views)) if i not in probes]
-    sub = Scene([scene.views[i] for i in rest], scene.units, scene.source, scene.bounds, scene.root, [],
-                scene.points_world, {})
+    sub = Scene(
+        [scene.views[i] for i in rest], scene.units, scene.source, scene.bounds, scene.root, [], scene.points_world, {}
+    )
     params = MPIParams(planes=CHECK_PLANES, max_side=CHECK_MAX_SIDE, cost_width=CHECK_COST_WIDTH)
-    return build_mpis(sub, planes=CHECK_PLANES, device=device, use_cache=False, params=params,
-                      images=[images[i] for i in rest])
+    return build_mpis(
+        sub, planes=CHECK_PLANES, device=device, use_cache=False, params=params, images=[images[i] for i in rest]
+    )
 
 
 def _probe_psnr(mpis, scene: Scene, probes: list[int], images: list[np.ndarray], Ks: np.ndarray, device=None):
@@ -116,8 +121,7 @@ def _probe_psnr(mpis, scene: Scene, probes: list[int], images: list[np.ndarray],
     h, w = images[probes[0]].shape[:2]
     poses = np.stack([np.asarray(scene.views[i].cam_from_world, np.float64)[:3] for i in probes])
     out = render_views(mpis, Ks[probes], poses, w, h, device=device)
-    return np.array([masked_psnr(out.rgb[j], images[i], out.coverage[j] > MIN_COVERAGE)
-                     for j, i in enumerate(probes)])
+    return np.array([masked_psnr(out.rgb[j], images[i], out.coverage[j] > MIN_COVERAGE) for j, i in enumerate(probes)])
 
 
 def _paired(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -139,12 +143,18 @@ def check_refinement(before: Scene, after: Scene, device=None, probes: int | Non
     if n != len(after.views):
         raise ValueError(f"the two scenes have {n} and {len(after.views)} views")
     if n < MIN_VIEWS:
-        return RefinementCheck(False, f"not checked: {n} views are too few to hold some out (need {MIN_VIEWS}); "
-                                      "the original poses are kept")
+        return RefinementCheck(
+            False,
+            f"not checked: {n} views are too few to hold some out (need {MIN_VIEWS}); the original poses are kept",
+        )
     given = np.stack([np.asarray(v.cam_from_world, np.float64)[:3] for v in before.views])
     if np.array_equal(given, np.stack([np.asarray(v.cam_from_world, np.float64)[:3] for v in after.views])):
-        return RefinementCheck(False, "rejected: the refinement did not move the poses; the original poses are kept",
-                               gain_db=0.0, seconds=time.perf_counter() - t0)
+        return RefinementCheck(
+            False,
+            "rejected: the refinement did not move the poses; the original poses are kept",
+            gain_db=0.0,
+            seconds=time.perf_counter() - t0,
+        )
     count = probes or int(np.clip(n // 5, 3, 6))
     idx = probe_indices(camera_center(given), count)
     names = [before.views[i].name for i in idx]
@@ -160,24 +170,51 @@ def check_refinement(before: Scene, after: Scene, device=None, probes: int | Non
     g, gain, noise = _paired(p0, p1)
     ga, anchor, anchor_noise = _paired(p0, a1)
     if not (math.isfinite(noise) and math.isfinite(anchor_noise)):
-        return RefinementCheck(False, "not checked: the probe views are not covered by the other views' MPIs; "
-                                      "the original poses are kept", probes=names, size=(w, h),
-                               seconds=time.perf_counter() - t0)
+        return RefinementCheck(
+            False,
+            "not checked: the probe views are not covered by the other views' MPIs; the original poses are kept",
+            probes=names,
+            size=(w, h),
+            seconds=time.perf_counter() - t0,
+        )
     threshold = max(MIN_GAIN_DB, NOISE_FACTOR * noise)
     allowed = max(MIN_GAIN_DB, NOISE_FACTOR * anchor_noise)
     ok = np.isfinite(p1 - p0)
     before_db, after_db = float(np.mean(p0[ok])), float(np.mean(p1[ok]))
     change = f"leave-out PSNR {before_db:.2f} -> {after_db:.2f} dB ({gain:+.2f} dB"
     if gain <= threshold:
-        kept, reason = False, (f"rejected, original poses kept: {change}, not above the {threshold:.2f} dB its "
-                               f"noise allows)")
+        kept, reason = (
+            False,
+            (f"rejected, original poses kept: {change}, not above the {threshold:.2f} dB its noise allows)"),
+        )
     elif anchor < -allowed:
-        kept, reason = False, (f"rejected, original poses kept: {change}, but {anchor:+.2f} dB at the given poses, "
-                               f"more than the {allowed:.2f} dB loss its noise allows: the refined poses moved away "
-                               f"from the given ones)")
+        kept, reason = (
+            False,
+            (
+                f"rejected, original poses kept: {change}, but {anchor:+.2f} dB at the given poses, "
+                f"more than the {allowed:.2f} dB loss its noise allows: the refined poses moved away "
+                f"from the given ones)"
+            ),
+        )
     else:
-        kept, reason = True, (f"kept: {change}, above the {threshold:.2f} dB its noise allows; {anchor:+.2f} dB at "
-                              f"the given poses)")
-    return RefinementCheck(kept, reason, before_db, after_db, gain, noise, threshold, anchor, anchor_noise, allowed,
-                           names, [float(x) for x in p1 - p0], [float(x) for x in a1 - p0], (w, h),
-                           time.perf_counter() - t0)
+        kept, reason = (
+            True,
+            (f"kept: {change}, above the {threshold:.2f} dB its noise allows; {anchor:+.2f} dB at the given poses)"),
+        )
+    return RefinementCheck(
+        kept,
+        reason,
+        before_db,
+        after_db,
+        gain,
+        noise,
+        threshold,
+        anchor,
+        anchor_noise,
+        allowed,
+        names,
+        [float(x) for x in p1 - p0],
+        [float(x) for x in a1 - p0],
+        (w, h),
+        time.perf_counter() - t0,
+    )

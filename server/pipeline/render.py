@@ -6,6 +6,7 @@ they actually cover.
 MPI's back plane is opaque), 0 where no MPI sees. Many poses render in one call; rendering smaller than the MPIs uses
 a downsampled (premultiplied, area-filtered) MPI level, so 256 px candidates cost about a quarter of full size.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,7 +22,7 @@ from server.pipeline.budget import ByteLRU
 from server.pipeline.mpi import MPIPlanes, MPISet, pose_distances
 
 DEFAULT_NUM_MPIS = 4  # 3: -0.3 dB on held-out views, 20 % faster (measured)
-DEVICE_CACHE_BYTES = 2 * 2 ** 30  # MPIs kept on the accelerator for an in-memory (not streamed) set
+DEVICE_CACHE_BYTES = 2 * 2**30  # MPIs kept on the accelerator for an in-memory (not streamed) set
 
 
 @dataclass
@@ -62,8 +63,9 @@ def blend_weights(mpis: MPISet, poses: np.ndarray, num_mpis: int) -> tuple[np.nd
     idx = np.argsort(dist, axis=1, kind="stable")[:, :M]
     d = np.take_along_axis(dist, idx, axis=1)
     if len(mpis) > 1:
-        spacing = np.median(np.sort(pose_distances(centers, mpis.directions, centers, mpis.directions,
-                                                   depth_scale), axis=1)[:, 1])
+        spacing = np.median(
+            np.sort(pose_distances(centers, mpis.directions, centers, mpis.directions, depth_scale), axis=1)[:, 1]
+        )
     else:
         spacing = depth_scale * 0.1
     w = 1.0 / (d + 1e-3 * max(spacing, 1e-9)) ** BLEND_POWER
@@ -92,8 +94,16 @@ def _level_factor(mpi_width: int, width: int) -> int:
     return max(1, int(mpi_width / (0.9 * width)))
 
 
-def render_views(mpis: MPISet, K, cam_from_world, width: int, height: int, device=None, batch_size: int | None = None,
-                 num_mpis: int = DEFAULT_NUM_MPIS) -> Rendering:
+def render_views(
+    mpis: MPISet,
+    K,
+    cam_from_world,
+    width: int,
+    height: int,
+    device=None,
+    batch_size: int | None = None,
+    num_mpis: int = DEFAULT_NUM_MPIS,
+) -> Rendering:
     """Render N poses: ``K`` (3, 3) or (N, 3, 3) for ``width x height`` (the caller scales it), ``cam_from_world``
     (N, 3, 4). ``batch_size`` bounds how many poses are warped together on an accelerator."""
     if width < 1 or height < 1:
@@ -175,8 +185,9 @@ def fill_holes(rgb: np.ndarray, weight: np.ndarray, threshold: float = 0.5) -> n
     while max(levels[-1][1].shape) > 1 and levels[-1][1].min() < 1e-3:  # until every cell has seen colour
         c, ww = levels[-1]
         size = (max(1, c.shape[1] // 2), max(1, c.shape[0] // 2))
-        levels.append((cv2.resize(c, size, interpolation=cv2.INTER_AREA),
-                       cv2.resize(ww, size, interpolation=cv2.INTER_AREA)))
+        levels.append(
+            (cv2.resize(c, size, interpolation=cv2.INTER_AREA), cv2.resize(ww, size, interpolation=cv2.INTER_AREA))
+        )
     filled = levels[-1][0] / np.maximum(levels[-1][1], 1e-6)[..., None]
     for c, ww in reversed(levels[:-1]):
         up = cv2.resize(filled, (c.shape[1], c.shape[0]), interpolation=cv2.INTER_LINEAR)
@@ -195,7 +206,7 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
     cache = ByteLRU(memory)
     order = mpi_order(idx)
     for start in range(0, N, batch_size):
-        sel = order[start:start + batch_size]
+        sel = order[start : start + batch_size]
         num = torch.zeros((len(sel), 3, height, width), device=device)
         seen = torch.zeros((len(sel), height, width), device=device)
         den = torch.zeros((len(sel), height, width), device=device)
@@ -210,9 +221,18 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
                 entry = (torch.as_tensor(np.asarray(rgba), device=device).permute(0, 3, 1, 2), K_s)
                 cache[(s, factor)] = entry
             planes, K_s = entry
-            Hs = torch.as_tensor(np.stack([plane_homographies(Ks[sel[r]], poses[sel[r]], K_s, mpis.cam_from_world[s],
-                                                              mpis.depths[s], plane_in="b") for r in rows]),
-                                 dtype=torch.float32, device=device)  # (n, D, 3, 3)
+            Hs = torch.as_tensor(
+                np.stack(
+                    [
+                        plane_homographies(
+                            Ks[sel[r]], poses[sel[r]], K_s, mpis.cam_from_world[s], mpis.depths[s], plane_in="b"
+                        )
+                        for r in rows
+                    ]
+                ),
+                dtype=torch.float32,
+                device=device,
+            )  # (n, D, 3, 3)
             acc = torch.zeros((len(rows), 4, height, width), device=device)
             for d in range(planes.shape[0]):
                 src = planes[d].float().div_(255.0)[None].expand(len(rows), -1, -1, -1)
@@ -237,8 +257,9 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
         coverage[sel] = cover.clamp(0, 1).cpu().numpy()
 
 
-def mpi_disagreement(mpis: MPISet, K, cam_from_world, width: int, height: int,
-                     num_mpis: int = DEFAULT_NUM_MPIS, blur_px: float = 1.0) -> np.ndarray:
+def mpi_disagreement(
+    mpis: MPISet, K, cam_from_world, width: int, height: int, num_mpis: int = DEFAULT_NUM_MPIS, blur_px: float = 1.0
+) -> np.ndarray:
     """(N,) how much the MPIs a rendering blends disagree: each pose is rendered from each of its ``num_mpis``
     nearest MPIs alone, and the mean absolute deviation of those renderings from their mean (grey levels 0-255,
     lightly blurred, over the pixels all of them cover) is returned; NaN where they share no pixel.
@@ -252,8 +273,9 @@ def mpi_disagreement(mpis: MPISet, K, cam_from_world, width: int, height: int,
         renders, covered = [], []
         for j in idx[n]:
             rgb, cov = _render_one_cpu(mpis, Ks[n], poses[n], width, height, np.array([j]), np.array([1.0]))
-            renders.append(cv2.GaussianBlur(rgb.astype(np.float32), (0, 0),
-                                            blur_px) if blur_px > 0 else rgb.astype(np.float32))
+            renders.append(
+                cv2.GaussianBlur(rgb.astype(np.float32), (0, 0), blur_px) if blur_px > 0 else rgb.astype(np.float32)
+            )
             covered.append(cov > 0.5)
         stack = np.stack(renders)
         both = np.stack(covered).all(0)

@@ -5,6 +5,7 @@ best photo you took, its rendering and the recommended rendering (the decision c
 same way), with each attribute of both (the thesis's section 5.5 comparison), the heat-map, the top-k contact sheet,
 the poses and the stage timings.
 """
+
 from __future__ import annotations
 
 import base64
@@ -68,18 +69,25 @@ def _bar(v) -> str:
     v = max(-1.0, min(1.0, float(v)))
     width = abs(v) * 50
     left = 50 if v >= 0 else 50 - width
-    return (f'<div class="bar"><span class="{"pos" if v >= 0 else "neg"}" '
-            f'style="left:{left:.1f}%;width:{width:.1f}%"></span></div>')
+    return (
+        f'<div class="bar"><span class="{"pos" if v >= 0 else "neg"}" '
+        f'style="left:{left:.1f}%;width:{width:.1f}%"></span></div>'
+    )
 
 
-SUBJECT_ROWS = (("inside", "the 3D subject: share inside the frame"), ("placement", "the 3D subject: placement"),
-                ("facing", "the 3D subject: how much of it faces the camera"))
+SUBJECT_ROWS = (
+    ("inside", "the 3D subject: share inside the frame"),
+    ("placement", "the 3D subject: placement"),
+    ("facing", "the 3D subject: how much of it faces the camera"),
+)
 
 
 def _row(label: str, b, a) -> str:
     diff = "" if a is None or b is None else f'<span class="{"up" if a >= b else "down"}">{a - b:+.2f}</span>'
-    return (f"<tr><td>{_e(label)}</td><td class=num>{_fmt(b, 2)}</td><td>{_bar(b)}</td>"
-            f"<td class=num>{_fmt(a, 2)}</td><td>{_bar(a)}</td><td class=num>{diff}</td></tr>")
+    return (
+        f"<tr><td>{_e(label)}</td><td class=num>{_fmt(b, 2)}</td><td>{_bar(b)}</td>"
+        f"<td class=num>{_fmt(a, 2)}</td><td>{_bar(a)}</td><td class=num>{diff}</td></tr>"
+    )
 
 
 def attribute_table(novel: dict, basis: dict) -> str:
@@ -94,27 +102,41 @@ def attribute_table(novel: dict, basis: dict) -> str:
     novel_attrs, basis_attrs = novel.get("attributes", {}), basis.get("attributes", {})
     attrs = list(novel_attrs) + [k for k in basis_attrs if k not in novel_attrs]
     if rows and attrs:
-        rows.append('<tr><td colspan=6 class=muted>image attributes (the photo score; the composition ones follow the '
-                    'most salient region of the image)</td></tr>')
+        rows.append(
+            "<tr><td colspan=6 class=muted>image attributes (the photo score; the composition ones follow the "
+            "most salient region of the image)</td></tr>"
+        )
     for name in attrs:
         rows.append(_row(name.replace("_", " "), basis_attrs.get(name), novel_attrs.get(name)))
     if not attrs:
-        rows.append('<tr><td colspan=6 class=muted>this aesthetic model reports no named attributes</td></tr>')
-    return ("<table><tr><th>attribute</th><th class=num>your photo (rendered)</th><th></th>"
-            "<th class=num>recommended</th><th></th><th class=num>difference</th></tr>" + "".join(rows) + "</table>")
+        rows.append("<tr><td colspan=6 class=muted>this aesthetic model reports no named attributes</td></tr>")
+    return (
+        "<table><tr><th>attribute</th><th class=num>your photo (rendered)</th><th></th>"
+        "<th class=num>recommended</th><th></th><th class=num>difference</th></tr>" + "".join(rows) + "</table>"
+    )
 
 
 def _pose_text(entry: dict) -> str:
     m = np.asarray(entry["cam_from_world"], dtype=np.float64)
     centre = -m[:, :3].T @ m[:, 3]
     forward = m[2, :3]
-    return (f"centre ({centre[0]:+.3f}, {centre[1]:+.3f}, {centre[2]:+.3f}), "
-            f"looking ({forward[0]:+.2f}, {forward[1]:+.2f}, {forward[2]:+.2f})")
+    return (
+        f"centre ({centre[0]:+.3f}, {centre[1]:+.3f}, {centre[2]:+.3f}), "
+        f"looking ({forward[0]:+.2f}, {forward[1]:+.2f}, {forward[2]:+.2f})"
+    )
 
 
-def render_report(doc: dict, *, heatmap: np.ndarray, best: np.ndarray, best_basis: np.ndarray, top: np.ndarray,
-                  title: str = "Vantage recommendation", scene_summary: str = "",
-                  kept_render: np.ndarray | None = None) -> str:
+def render_report(
+    doc: dict,
+    *,
+    heatmap: np.ndarray,
+    best: np.ndarray,
+    best_basis: np.ndarray,
+    top: np.ndarray,
+    title: str = "Vantage recommendation",
+    scene_summary: str = "",
+    kept_render: np.ndarray | None = None,
+) -> str:
     """The HTML text of the report for a ``vantage.result/1`` document and its images (RGB uint8): ``best_basis`` is
     the best photo taken, ``kept_render`` its rendering, ``best`` the recommended rendering."""
     b, bb = doc["best"], doc["best_basis"]
@@ -132,46 +154,58 @@ def render_report(doc: dict, *, heatmap: np.ndarray, best: np.ndarray, best_basi
         f"<td class=num>{_fmt(t['overall'])}</td><td class=num>{t['rating']}/10</td>"
         f"<td>{_e(_kind(t))}</td><td class=num>{_fmt(t.get('coverage'), 3)}</td>"
         f"<td><code>{_e(_pose_text(t))}</code></td></tr>"
-        for i, t in enumerate(doc.get("top", [])))
+        for i, t in enumerate(doc.get("top", []))
+    )
     ar = ""
     target = doc.get("target") or b
     if target.get("ar_world_from_cam"):
-        ar = (f"<p>Guidance target in the phone's AR frame (WebXR <code>world_from_cam</code>, column-major):</p>"
-              f"<pre>{_e(', '.join(f'{v:.4f}' for v in target['ar_world_from_cam']))}</pre>")
-    versions = ", ".join(f"{_e(k)} {_e(v if not isinstance(v, dict) else ' '.join(map(str, v.values())))}"
-                         for k, v in doc.get("versions", {}).items())
+        ar = (
+            f"<p>Guidance target in the phone's AR frame (WebXR <code>world_from_cam</code>, column-major):</p>"
+            f"<pre>{_e(', '.join(f'{v:.4f}' for v in target['ar_world_from_cam']))}</pre>"
+        )
+    versions = ", ".join(
+        f"{_e(k)} {_e(v if not isinstance(v, dict) else ' '.join(map(str, v.values())))}"
+        for k, v in doc.get("versions", {}).items()
+    )
     when = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     photo_no = (kept.get("index", bb.get("index", 0)) or 0) + 1
-    headline = (f"Keep your photo {photo_no}: it is already the best view found" if decision == "keep_photo"
-                else f"Move: the recommended view beats your photo {photo_no}")
-    rendered_kept = "" if kept_render is None else f"""
- <figure><img alt="rendering at your photo's pose" src="{data_uri(kept_render, 'jpeg')}">
-  <figcaption><span class=score>{_fmt(kvp.get('mean'))}</span> ± {_fmt(kvp.get('spread'))} · the same pose, rendered
+    headline = (
+        f"Keep your photo {photo_no}: it is already the best view found"
+        if decision == "keep_photo"
+        else f"Move: the recommended view beats your photo {photo_no}"
+    )
+    rendered_kept = (
+        ""
+        if kept_render is None
+        else f"""
+ <figure><img alt="rendering at your photo's pose" src="{data_uri(kept_render, "jpeg")}">
+  <figcaption><span class=score>{_fmt(kvp.get("mean"))}</span> ± {_fmt(kvp.get("spread"))} · the same pose, rendered
   (what the decision compares)</figcaption></figure>"""
+    )
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width,initial-scale=1">
 <title>{_e(title)}</title><style>{CSS}</style></head>
 <body><main>
 <h1>{_e(title)}</h1>
 <p class="sub">{_e(scene_summary)} · generated {when}</p>
-<div class="card"><p class="verdict {'keep' if decision == 'keep_photo' else 'move'}">{_e(headline)}</p>
-<p>{_e(doc.get('why', ''))}</p></div>
+<div class="card"><p class="verdict {"keep" if decision == "keep_photo" else "move"}">{_e(headline)}</p>
+<p>{_e(doc.get("why", ""))}</p></div>
 <div class="card kpi">
- <div><b>{'–' if g.get('mean') is None else f"{g['mean']:+.3f} ± {g.get('sigma', 0):.3f}"}</b><span class=muted>gain of the best move over photo {photo_no} (viewpoint objective; had to beat {_fmt(g.get('threshold'))})</span></div>
- <div><b>{_fmt(vp.get('mean'))}</b><span class=muted>best move, viewpoint objective</span></div>
- <div><b>{_fmt(b['overall'])}</b><span class=muted>best move, photo score ({b['rating']}/10)</span></div>
- <div><b>{_fmt(bb['overall'])}</b><span class=muted>photo {photo_no}, photo score ({bb['rating']}/10)</span></div>
- <div><b>{'–' if gain is None else f'{gain:+.4f}'}</b><span class=muted>gain from local refinement</span></div>
- <div><b>{s.get('valid_candidates', '–')} / {s.get('candidates', s.get('candidates_rendered', '–'))}</b><span class=muted>valid / all candidates ({s.get('candidates_rendered', '–')} fully rendered, {s.get('captured_candidates', 0)} of them your poses; {s.get('beyond_reach', 0)} beyond the renderer's reach of your photos, not ranked)</span></div>
+ <div><b>{"–" if g.get("mean") is None else f"{g['mean']:+.3f} ± {g.get('sigma', 0):.3f}"}</b><span class=muted>gain of the best move over photo {photo_no} (viewpoint objective; had to beat {_fmt(g.get("threshold"))})</span></div>
+ <div><b>{_fmt(vp.get("mean"))}</b><span class=muted>best move, viewpoint objective</span></div>
+ <div><b>{_fmt(b["overall"])}</b><span class=muted>best move, photo score ({b["rating"]}/10)</span></div>
+ <div><b>{_fmt(bb["overall"])}</b><span class=muted>photo {photo_no}, photo score ({bb["rating"]}/10)</span></div>
+ <div><b>{"–" if gain is None else f"{gain:+.4f}"}</b><span class=muted>gain from local refinement</span></div>
+ <div><b>{s.get("valid_candidates", "–")} / {s.get("candidates", s.get("candidates_rendered", "–"))}</b><span class=muted>valid / all candidates ({s.get("candidates_rendered", "–")} fully rendered, {s.get("captured_candidates", 0)} of them your poses; {s.get("beyond_reach", 0)} beyond the renderer's reach of your photos, not ranked)</span></div>
  <div><b>{_fmt(total, 1)} s</b><span class=muted>total time</span></div>
 </div>
 
 <h2>Your best photo, its rendering, and the recommended view</h2>
 <div class="card"><div class="trio">
- <figure><img alt="your best photo" src="{data_uri(best_basis, 'jpeg')}">
-  <figcaption>your photo {photo_no} <code>{_e(bb.get('name', ''))}</code> · photo score {_fmt(bb['overall'])}</figcaption></figure>{rendered_kept}
- <figure><img alt="recommended view" src="{data_uri(best, 'jpeg')}">
-  <figcaption><span class=score>{_fmt(vp.get('mean'))}</span> ± {_fmt(vp.get('spread'))} · best move ({_e(_kind(b))} view, coverage {_fmt(b.get('coverage'), 3)})</figcaption></figure>
+ <figure><img alt="your best photo" src="{data_uri(best_basis, "jpeg")}">
+  <figcaption>your photo {photo_no} <code>{_e(bb.get("name", ""))}</code> · photo score {_fmt(bb["overall"])}</figcaption></figure>{rendered_kept}
+ <figure><img alt="recommended view" src="{data_uri(best, "jpeg")}">
+  <figcaption><span class=score>{_fmt(vp.get("mean"))}</span> ± {_fmt(vp.get("spread"))} · best move ({_e(_kind(b))} view, coverage {_fmt(b.get("coverage"), 3)})</figcaption></figure>
 </div>
 <p class=muted>Viewpoints are compared through renderings made the same way (same MPIs, resolution and blending), with
 the viewpoint objective: the learned model on a lightly blurred, shift-averaged image (blind to rendering artefacts)
@@ -182,9 +216,9 @@ plus the framing of the 3D subject. The photo score (quality included) is for ph
 
 <h2>Where to stand</h2>
 <div class="card">
-<p>Best move: <code>{_e(_pose_text(b))}</code> ({b['width']}×{b['height']} px, scene frame, OpenCV axes).</p>
-<pre>cam_from_world = {_e(b['cam_from_world'])}
-K = {_e(b['K'])}</pre>
+<p>Best move: <code>{_e(_pose_text(b))}</code> ({b["width"]}×{b["height"]} px, scene frame, OpenCV axes).</p>
+<pre>cam_from_world = {_e(b["cam_from_world"])}
+K = {_e(b["K"])}</pre>
 {ar}
 </div>
 
@@ -194,8 +228,8 @@ K = {_e(b['K'])}</pre>
 camera frame (x right, y down, as seen from behind the cameras); hatched cells had no rendering with coverage ≥ 0.97
 (candidates whose cheap low-resolution rendering already showed holes were not rendered in full).</p></div>
 
-<h2>Top {len(doc.get('top', []))}</h2>
-<div class="card"><img class="full" alt="top views" src="{data_uri(top, 'jpeg')}">
+<h2>Top {len(doc.get("top", []))}</h2>
+<div class="card"><img class="full" alt="top views" src="{data_uri(top, "jpeg")}">
 <table><tr><th>rank</th><th class=num>viewpoint</th><th class=num>photo score</th><th class=num>rating</th><th>kind</th><th class=num>coverage</th><th>pose</th></tr>{top_rows}</table></div>
 
 <h2>Timings</h2>

@@ -3,6 +3,7 @@
 DESIGN.md fixes the field names; this module only *adds* fields (``kind``, ``rating``, ``yaw_deg``, ... and a
 ``summary``), never renames them.
 """
+
 from __future__ import annotations
 
 import json
@@ -33,13 +34,28 @@ def _attributes(attrs: dict | None) -> dict:
     return {str(k): _num(v) for k, v in (attrs or {}).items()}
 
 
-def pose_entry(cam_from_world, K, width: int, height: int, assessment, coverage: float,
-               ar_world_from_cam: list[float] | None = None, **extra) -> dict:
+def pose_entry(
+    cam_from_world,
+    K,
+    width: int,
+    height: int,
+    assessment,
+    coverage: float,
+    ar_world_from_cam: list[float] | None = None,
+    **extra,
+) -> dict:
     """A ``best`` / ``top`` entry: pose + camera + score + attributes (+ the AR pose when the scene has a phone
     frame)."""
-    entry = {"cam_from_world": _matrix(np.asarray(cam_from_world)[:3]), "K": _matrix(K), "width": int(width),
-             "height": int(height), "overall": _num(assessment.overall), "rating": int(assessment.rating),
-             "attributes": _attributes(assessment.attributes), "coverage": _num(coverage, 4)}
+    entry = {
+        "cam_from_world": _matrix(np.asarray(cam_from_world)[:3]),
+        "K": _matrix(K),
+        "width": int(width),
+        "height": int(height),
+        "overall": _num(assessment.overall),
+        "rating": int(assessment.rating),
+        "attributes": _attributes(assessment.attributes),
+        "coverage": _num(coverage, 4),
+    }
     contributions = getattr(assessment, "contributions", None)
     if contributions:
         entry["contributions"] = _attributes(contributions)
@@ -51,16 +67,24 @@ def pose_entry(cam_from_world, K, width: int, height: int, assessment, coverage:
 
 def candidate_entry(cam_from_world, overall: float, coverage: float, valid: bool, grid=None, **extra) -> dict:
     """One element of ``candidates``; ``grid`` is ``[row, col]`` on the grid, or None off it."""
-    entry = {"cam_from_world": _matrix(np.asarray(cam_from_world)[:3]), "overall": _num(overall),
-             "coverage": _num(coverage, 4), "valid": bool(valid),
-             "grid": None if grid is None else [int(grid[0]), int(grid[1])]}
+    entry = {
+        "cam_from_world": _matrix(np.asarray(cam_from_world)[:3]),
+        "overall": _num(overall),
+        "coverage": _num(coverage, 4),
+        "valid": bool(valid),
+        "grid": None if grid is None else [int(grid[0]), int(grid[1])],
+    }
     entry.update(extra)
     return entry
 
 
 def basis_entry(name: str, assessment, index: int | None = None, **extra) -> dict:
-    entry = {"name": name, "overall": _num(assessment.overall), "rating": int(assessment.rating),
-             "attributes": _attributes(assessment.attributes)}
+    entry = {
+        "name": name,
+        "overall": _num(assessment.overall),
+        "rating": int(assessment.rating),
+        "attributes": _attributes(assessment.attributes),
+    }
     if index is not None:
         entry["index"] = int(index)
     entry.update(extra)
@@ -70,8 +94,14 @@ def basis_entry(name: str, assessment, index: int | None = None, **extra) -> dic
 def package_versions() -> dict:
     """Versions of Vantage and the packages whose behaviour shapes the result."""
     out = {"python": platform.python_version()}
-    for name, dist in (("vantage", "vantage"), ("numpy", "numpy"), ("torch", "torch"), ("onnxruntime", "onnxruntime"),
-                       ("opencv", "opencv-contrib-python-headless"), ("pycolmap", "pycolmap")):
+    for name, dist in (
+        ("vantage", "vantage"),
+        ("numpy", "numpy"),
+        ("torch", "torch"),
+        ("onnxruntime", "onnxruntime"),
+        ("opencv", "opencv-contrib-python-headless"),
+        ("pycolmap", "pycolmap"),
+    ):
         try:
             out[name] = metadata.version(dist)
         except metadata.PackageNotFoundError:
@@ -79,13 +109,20 @@ def package_versions() -> dict:
     return out
 
 
-def result_document(best: dict, top: list[dict], candidates: list[dict], best_basis: dict, timings: dict,
-                    versions: dict, **extra) -> dict:
+def result_document(
+    best: dict, top: list[dict], candidates: list[dict], best_basis: dict, timings: dict, versions: dict, **extra
+) -> dict:
     """The whole ``vantage.result/1`` document, in DESIGN.md's key order; ``extra`` keys come after."""
-    doc = {"format": RESULT_FORMAT, "best": best, "top": top, "candidates": candidates, "best_basis": best_basis,
-           "timings": {k: _num(timings.get(k, 0.0), 3) for k in STAGES} | {k: _num(v, 3) for k, v in timings.items()
-                                                                         if k not in STAGES},
-           "versions": versions}
+    doc = {
+        "format": RESULT_FORMAT,
+        "best": best,
+        "top": top,
+        "candidates": candidates,
+        "best_basis": best_basis,
+        "timings": {k: _num(timings.get(k, 0.0), 3) for k in STAGES}
+        | {k: _num(v, 3) for k, v in timings.items() if k not in STAGES},
+        "versions": versions,
+    }
     doc.update(extra)
     return doc
 

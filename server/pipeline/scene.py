@@ -3,6 +3,7 @@
 Every importer produces a :class:`Scene`; every later step (poses, MPIs, rendering, recommendation) reads one.
 Poses are ``cam_from_world`` in the OpenCV / COLMAP frame; see DESIGN.md.
 """
+
 from __future__ import annotations
 
 import json
@@ -182,7 +183,7 @@ def checked_bounds(value, where: str) -> Bounds:
     try:
         near, far = float(value["near"]), float(value["far"])
     except (TypeError, KeyError, ValueError):
-        raise SceneError(f"{where} must be {{\"near\": number, \"far\": number}}") from None
+        raise SceneError(f'{where} must be {{"near": number, "far": number}}') from None
     if not (math.isfinite(near) and math.isfinite(far)) or not 0 < near < far:
         raise SceneError(f"{where} must satisfy 0 < near < far, got near={near}, far={far}")
     return Bounds(near, far)
@@ -190,9 +191,12 @@ def checked_bounds(value, where: str) -> Bounds:
 
 def checked_distortion(value, where: str) -> dict:
     """``{"model": name, "params": [finite numbers]}`` (COLMAP camera model names and parameter order)."""
-    if (not isinstance(value, dict) or not isinstance(value.get("model"), str)
-            or not isinstance(value.get("params"), list)):
-        raise SceneError(f"{where} must be {{\"model\": \"OPENCV\", \"params\": [k1, k2, p1, p2]}}")
+    if (
+        not isinstance(value, dict)
+        or not isinstance(value.get("model"), str)
+        or not isinstance(value.get("params"), list)
+    ):
+        raise SceneError(f'{where} must be {{"model": "OPENCV", "params": [k1, k2, p1, p2]}}')
     params = value["params"]
     if not all(isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) for p in params):
         raise SceneError(f"{where}: params must be finite numbers")
@@ -214,8 +218,9 @@ def checked_subject(value, where: str) -> dict:
     except (KeyError, TypeError, ValueError):
         center, radius = np.zeros(0), float("nan")
     if center.shape != (3,) or not np.all(np.isfinite(center)) or not np.isfinite(radius) or radius <= 0:
-        raise SceneError(f'{where} must be {{"center": [x, y, z], "radius": r}} with finite numbers and r > 0, '
-                         f"got {value!r}")
+        raise SceneError(
+            f'{where} must be {{"center": [x, y, z], "radius": r}} with finite numbers and r > 0, got {value!r}'
+        )
     return {**value, "center": center.tolist(), "radius": radius}
 
 
@@ -297,8 +302,16 @@ def scene_from_json(doc, root: Path, check_images: bool = True, where: str = "sc
         if item.get("distortion") is not None:
             checked_distortion(item["distortion"], f"{at}: distortion")
         known = {"name", "width", "height", "K", "cam_from_world", "bounds", "distortion", "ar_world_from_cam"}
-        views.append(View(name, Camera(K, width, height, item.get("distortion")), pose, view_bounds, ar,
-                          {k: v for k, v in item.items() if k not in known}))
+        views.append(
+            View(
+                name,
+                Camera(K, width, height, item.get("distortion")),
+                pose,
+                view_bounds,
+                ar,
+                {k: v for k, v in item.items() if k not in known},
+            )
+        )
     extra = {k: v for k, v in doc.items() if k not in {"format", "units", "source", "bounds", "images", "unregistered"}}
     if extra.get("subject") is not None:
         extra["subject"] = checked_subject(extra["subject"], f"{where}: subject")
@@ -316,8 +329,10 @@ def check_scene_images(scene: Scene, where: str = "scene") -> None:
             raise SceneError(f"{where}: image {view.name!r}: name: file {path} does not exist")
         w, h = image_size(path)
         if (w, h) != (view.camera.width, view.camera.height):
-            raise SceneError(f"{where}: image {view.name!r}: width/height say {view.camera.width}x{view.camera.height}"
-                             f" but the file is {w}x{h}")
+            raise SceneError(
+                f"{where}: image {view.name!r}: width/height say {view.camera.width}x{view.camera.height}"
+                f" but the file is {w}x{h}"
+            )
 
 
 def scene_to_json(scene: Scene, folder: Path | None = None) -> dict:
@@ -325,9 +340,13 @@ def scene_to_json(scene: Scene, folder: Path | None = None) -> dict:
     folder = Path(folder) if folder is not None else scene.root
     images = []
     for i, view in enumerate(scene.views):
-        item = {"name": _relative_name(scene.image_path(i), folder), "width": view.camera.width,
-                "height": view.camera.height, "K": np.asarray(view.camera.K).tolist(),
-                "cam_from_world": np.asarray(view.cam_from_world)[:3].tolist()}
+        item = {
+            "name": _relative_name(scene.image_path(i), folder),
+            "width": view.camera.width,
+            "height": view.camera.height,
+            "K": np.asarray(view.camera.K).tolist(),
+            "cam_from_world": np.asarray(view.cam_from_world)[:3].tolist(),
+        }
         if view.bounds is not None:
             item["bounds"] = view.bounds.to_json()
         if view.camera.distortion is not None:
@@ -382,8 +401,9 @@ def summary(scene: Scene) -> str:
     return f"{len(scene.views)} images{extra}, {scene.units}, {bounds}, source {scene.source}"
 
 
-def depth_bounds_from_points(points_world: np.ndarray | None, cam_from_world: np.ndarray,
-                             low: float = 0.1, high: float = 99.9) -> Bounds | None:
+def depth_bounds_from_points(
+    points_world: np.ndarray | None, cam_from_world: np.ndarray, low: float = 0.1, high: float = 99.9
+) -> Bounds | None:
     """LLFF-style robust depth bounds of the points in front of a camera (percentiles of their z)."""
     if points_world is None or len(points_world) == 0:
         return None

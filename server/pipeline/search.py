@@ -8,6 +8,7 @@ rendering is an extrapolation, so it is not rendered in full nor ranked); invali
 never recommended. Refinement keeps the best pose seen, so its result is
 never worse than the grid's best.
 """
+
 from __future__ import annotations
 
 import time
@@ -73,15 +74,19 @@ class Evaluated:
         return len(self.cam_from_world)
 
     def concat(self, other: "Evaluated") -> "Evaluated":
-        return Evaluated(np.concatenate([self.cam_from_world, other.cam_from_world]),
-                         np.concatenate([self.coverage, other.coverage]), self.assessments + other.assessments,
-                         np.concatenate([self.thumbs, other.thumbs]), np.concatenate([self.kind, other.kind]),
-                         np.concatenate([self.cell, other.cell]), np.concatenate([self.yaw_deg, other.yaw_deg]),
-                         np.concatenate([self.pitch_deg, other.pitch_deg]), self.min_coverage,
-                         None if self.term is None and other.term is None else
-                         np.concatenate([self._terms(), other._terms()]),
-                         None if self.reach is None and other.reach is None else
-                         np.concatenate([self._reaches(), other._reaches()]))
+        return Evaluated(
+            np.concatenate([self.cam_from_world, other.cam_from_world]),
+            np.concatenate([self.coverage, other.coverage]),
+            self.assessments + other.assessments,
+            np.concatenate([self.thumbs, other.thumbs]),
+            np.concatenate([self.kind, other.kind]),
+            np.concatenate([self.cell, other.cell]),
+            np.concatenate([self.yaw_deg, other.yaw_deg]),
+            np.concatenate([self.pitch_deg, other.pitch_deg]),
+            self.min_coverage,
+            None if self.term is None and other.term is None else np.concatenate([self._terms(), other._terms()]),
+            None if self.reach is None and other.reach is None else np.concatenate([self._reaches(), other._reaches()]),
+        )
 
     def _terms(self) -> np.ndarray:
         return np.zeros(len(self)) if self.term is None else self.term
@@ -136,8 +141,14 @@ class Evaluator:
         if self.cancel is not None and self.cancel():
             raise _cancelled()("the recommendation was cancelled")
 
-    def __call__(self, poses: np.ndarray, render_key: str = "render", score_key: str = "score",
-                 stage: str | None = None, bar=None) -> tuple[np.ndarray, list, np.ndarray]:
+    def __call__(
+        self,
+        poses: np.ndarray,
+        render_key: str = "render",
+        score_key: str = "score",
+        stage: str | None = None,
+        bar=None,
+    ) -> tuple[np.ndarray, list, np.ndarray]:
         """(coverage (N,), assessments (None where skipped), rgb (N,h,w,3)) of ``poses``; ``stage`` names the
         progress callback's stage."""
         poses = np.asarray(poses, dtype=np.float64)
@@ -189,19 +200,31 @@ class Evaluator:
 def evaluate_candidates(candidates: CandidateSet, evaluator: Evaluator, bar=None) -> Evaluated:
     """Render and score every candidate (stage ``render``/``score``)."""
     coverage, assessments, rgb = evaluator(candidates.cam_from_world, "render", "score", stage="render", bar=bar)
-    return Evaluated(candidates.cam_from_world.copy(), coverage, assessments, rgb, candidates.kind.copy(),
-                     candidates.cell.copy(), candidates.yaw_deg.copy(), candidates.pitch_deg.copy(),
-                     evaluator.min_coverage, evaluator.term(candidates.cam_from_world),
-                     evaluator.reach_of(candidates.cam_from_world))
+    return Evaluated(
+        candidates.cam_from_world.copy(),
+        coverage,
+        assessments,
+        rgb,
+        candidates.kind.copy(),
+        candidates.cell.copy(),
+        candidates.yaw_deg.copy(),
+        candidates.pitch_deg.copy(),
+        evaluator.min_coverage,
+        evaluator.term(candidates.cam_from_world),
+        evaluator.reach_of(candidates.cam_from_world),
+    )
 
 
 def _same_place(a: np.ndarray, b: np.ndarray, dist: float, angle_deg: float) -> bool:
-    return (bool(np.linalg.norm(camera_center(a) - camera_center(b)) < dist)
-            and float(rotation_error_deg(a[:3, :3], b[:3, :3])) < angle_deg)
+    return (
+        bool(np.linalg.norm(camera_center(a) - camera_center(b)) < dist)
+        and float(rotation_error_deg(a[:3, :3], b[:3, :3])) < angle_deg
+    )
 
 
-def top_indices(pool: Evaluated, k: int, min_distance: float, min_angle_deg: float = 2.5,
-                among: np.ndarray | None = None) -> list[int]:
+def top_indices(
+    pool: Evaluated, k: int, min_distance: float, min_angle_deg: float = 2.5, among: np.ndarray | None = None
+) -> list[int]:
     """Indices of the ``k`` best valid poses, best first, skipping near-duplicates of a better one (centres closer
     than ``min_distance`` and orientations within ``min_angle_deg``); ``among`` (bool, N) limits the choice."""
     scores = np.where(pool.valid if among is None else pool.valid & among, pool.overall, -np.inf)
@@ -209,8 +232,9 @@ def top_indices(pool: Evaluated, k: int, min_distance: float, min_angle_deg: flo
     for i in np.argsort(-scores, kind="stable"):
         if not np.isfinite(scores[i]) or len(chosen) >= k:
             break
-        if any(_same_place(pool.cam_from_world[i], pool.cam_from_world[j], min_distance, min_angle_deg)
-               for j in chosen):
+        if any(
+            _same_place(pool.cam_from_world[i], pool.cam_from_world[j], min_distance, min_angle_deg) for j in chosen
+        ):
             continue
         chosen.append(int(i))
     return chosen
@@ -224,8 +248,17 @@ class _Seed:
     step_deg: float
 
 
-def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: np.ndarray, step: float,
-           step_deg: float, rounds: int = 3, budget: int = SearchConfig.refine_budget, bar=None) -> Evaluated:
+def refine(
+    seeds: list[int],
+    pool: Evaluated,
+    evaluator: Evaluator,
+    axes_world: np.ndarray,
+    step: float,
+    step_deg: float,
+    rounds: int = 3,
+    budget: int = SearchConfig.refine_budget,
+    bar=None,
+) -> Evaluated:
     """Local pattern search around ``pool[seeds]``: each round tries +-step along two world axes (the mean camera's x
     and y) and +-step_deg of yaw and pitch at every seed, moves a seed to its best valid improving neighbour, and halves
     its steps where none improves. At most ``budget`` extra renders; returns what it rendered (kind "refine")."""
@@ -235,7 +268,7 @@ def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: 
     for _ in range(rounds):
         active = [s for s in states if s.step > 0]
         per_seed = 8
-        active = active[:max(0, (budget - used) // per_seed)]
+        active = active[: max(0, (budget - used) // per_seed)]
         if not active:
             break
         tried: list[np.ndarray] = []  # the neighbours' poses, their seed (index in active) and move
@@ -255,9 +288,19 @@ def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: 
         coverage, assessments, rgb = evaluator(poses, "refine", "refine", stage="refine", bar=bar)
         used += len(poses)
         n = len(poses)
-        ev = Evaluated(poses, coverage, assessments, rgb, np.array([KIND_REFINE] * n), -np.ones((n, 2), int),
-                       np.array([m[0] for m in moves], float), np.array([m[1] for m in moves], float),
-                       evaluator.min_coverage, evaluator.term(poses), evaluator.reach_of(poses))
+        ev = Evaluated(
+            poses,
+            coverage,
+            assessments,
+            rgb,
+            np.array([KIND_REFINE] * n),
+            -np.ones((n, 2), int),
+            np.array([m[0] for m in moves], float),
+            np.array([m[1] for m in moves], float),
+            evaluator.min_coverage,
+            evaluator.term(poses),
+            evaluator.reach_of(poses),
+        )
         out = ev if out is None else out.concat(ev)
         scores = np.where(ev.valid, ev.overall, -np.inf)
         owner = np.array(owners)
@@ -270,9 +313,17 @@ def refine(seeds: list[int], pool: Evaluated, evaluator: Evaluator, axes_world: 
                 s.step /= 2
                 s.step_deg /= 2
     if out is None:
-        return Evaluated(np.zeros((0, 3, 4)), np.zeros(0), [], np.zeros((0,) + pool.thumbs.shape[1:], np.uint8),
-                         np.array([], dtype=str), np.zeros((0, 2), int), np.zeros(0), np.zeros(0),
-                         evaluator.min_coverage)
+        return Evaluated(
+            np.zeros((0, 3, 4)),
+            np.zeros(0),
+            [],
+            np.zeros((0,) + pool.thumbs.shape[1:], np.uint8),
+            np.array([], dtype=str),
+            np.zeros((0, 2), int),
+            np.zeros(0),
+            np.zeros(0),
+            evaluator.min_coverage,
+        )
     return out
 
 
@@ -290,11 +341,20 @@ class SearchResult:
         return len(self.pool) - self.n_candidates
 
 
-def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = SearchConfig.top_k,
-           refine_seeds: int = SearchConfig.refine_seeds, refine_rounds: int = 3,
-           refine_budget: int = SearchConfig.refine_budget, refine_step_deg: float | None = None,
-           bar=None, refine_bar=None, min_distance: float | None = None, min_angle_deg: float = 2.5,
-           refine_step: float | None = None) -> SearchResult:
+def search(
+    candidates: CandidateSet,
+    evaluator: Evaluator,
+    top_k: int = SearchConfig.top_k,
+    refine_seeds: int = SearchConfig.refine_seeds,
+    refine_rounds: int = 3,
+    refine_budget: int = SearchConfig.refine_budget,
+    refine_step_deg: float | None = None,
+    bar=None,
+    refine_bar=None,
+    min_distance: float | None = None,
+    min_angle_deg: float = 2.5,
+    refine_step: float | None = None,
+) -> SearchResult:
     """Render + score every candidate, refine around the best ``refine_seeds`` distinct ones, pick the top-k.
 
     Top-k are diverse: no two closer than ``min_distance`` (default half the grid step) with orientations within
@@ -308,7 +368,8 @@ def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = SearchCo
     if not pool.valid.any():
         raise NoValidCandidate(
             f"no candidate view is fully covered by the basis views (best coverage {np.nanmax(pool.coverage):.3f} < "
-            f"{evaluator.min_coverage}); capture more overlapping views, or use --margin 0 or --no-synthesis")
+            f"{evaluator.min_coverage}); capture more overlapping views, or use --margin 0 or --no-synthesis"
+        )
     min_distance = 0.5 * candidates.step if min_distance is None else float(min_distance)
     distinct = top_indices(pool, max(top_k, refine_seeds), min_distance, min_angle_deg)
     moves = candidates.kind != KIND_BASIS
@@ -318,13 +379,19 @@ def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = SearchCo
     # and the caller keeps the best captured pose)
     sparse = (~(pool.coverage < pool.min_coverage) & ~pool.within_reach & moves).any()  # NaN: not measured
     if not (pool.valid & moves).any() and not sparse:
-        raise NoValidCandidate("no candidate view is fully covered by the basis views, except the captured poses "
-                               "themselves; capture more overlapping views, or use --margin 0 or --no-synthesis")
-    grid_best = top_indices(pool, 1, min_distance, min_angle_deg,
-                            among=moves if (pool.valid & moves).any() else None)[0]
+        raise NoValidCandidate(
+            "no candidate view is fully covered by the basis views, except the captured poses "
+            "themselves; capture more overlapping views, or use --margin 0 or --no-synthesis"
+        )
+    grid_best = top_indices(pool, 1, min_distance, min_angle_deg, among=moves if (pool.valid & moves).any() else None)[
+        0
+    ]
     if refine_step_deg is None:
-        offsets = np.abs(np.concatenate([candidates.yaw_deg[candidates.kind == "grid"],
-                                         candidates.pitch_deg[candidates.kind == "grid"]]))
+        offsets = np.abs(
+            np.concatenate(
+                [candidates.yaw_deg[candidates.kind == "grid"], candidates.pitch_deg[candidates.kind == "grid"]]
+            )
+        )
         offsets = offsets[offsets > 0]
         refine_step_deg = float(offsets.min()) / 2 if len(offsets) else 2.5
     axes = candidates.mean_cam_from_world[:2, :3]  # world directions of the mean camera's x and y
@@ -332,8 +399,17 @@ def search(candidates: CandidateSet, evaluator: Evaluator, top_k: int = SearchCo
         rbar = refine_bar() if callable(refine_bar) else refine_bar  # a factory: the bar starts when refining does
         first_step = candidates.step / 2 if refine_step is None else float(refine_step)
         try:
-            extra = refine(distinct[:refine_seeds], pool, evaluator, axes, first_step, refine_step_deg,
-                           refine_rounds, refine_budget, bar=rbar)
+            extra = refine(
+                distinct[:refine_seeds],
+                pool,
+                evaluator,
+                axes,
+                first_step,
+                refine_step_deg,
+                refine_rounds,
+                refine_budget,
+                bar=rbar,
+            )
         finally:
             if rbar is not None and rbar is not refine_bar:
                 rbar.close()

@@ -7,6 +7,7 @@ while pycolmap works, and a cancel stops it at once. The model is checked (`serv
 unreliable one is flagged in ``scene.json``. COLMAP's own log goes to ``OUT/colmap.log``; the terminal gets one
 progress bar per stage.
 """
+
 from __future__ import annotations
 
 import os
@@ -21,17 +22,37 @@ import numpy as np
 from server.errors import VantageError
 from server.pipeline import sfm_quality
 from server.pipeline.ar_alignment import make_metric
-from server.pipeline.colmap_model import (cam_from_world, camera_of, points_and_observations, registered,
-                                          scene_bounds, view_bounds)
+from server.pipeline.colmap_model import (
+    cam_from_world,
+    camera_of,
+    points_and_observations,
+    registered,
+    scene_bounds,
+    view_bounds,
+)
 from server.pipeline.colmap_process import ChildProcess
-from server.pipeline.colmap_steps import (EXHAUSTIVE_MAX_IMAGES, SEQUENTIAL_MAX_FEATURES, calibrate_view_graph,
-                                          extract, focal_prior_source, looks_ordered, match, write_pose_priors)
+from server.pipeline.colmap_steps import (
+    EXHAUSTIVE_MAX_IMAGES,
+    SEQUENTIAL_MAX_FEATURES,
+    calibrate_view_graph,
+    extract,
+    focal_prior_source,
+    looks_ordered,
+    match,
+    write_pose_priors,
+)
 from server.pipeline.colmap_util import DB_NAME, LOG_NAME, database
 from server.pipeline.image_set import ImageSet, describe_skipped, list_images
 from server.pipeline.pose_stages import Progress, Stages
 from server.pipeline.scene import Scene, View, write_scene
-from server.pipeline.sfm_repair import (GLOBAL_MAPPER_MARKERS, MAPPERS, MAPPING_SHARE_OF_MATCHING, Attempt, Mapping,
-                                        map_with_repairs)
+from server.pipeline.sfm_repair import (
+    GLOBAL_MAPPER_MARKERS,
+    MAPPERS,
+    MAPPING_SHARE_OF_MATCHING,
+    Attempt,
+    Mapping,
+    map_with_repairs,
+)
 
 if TYPE_CHECKING:  # (imported where used: pycolmap is a heavy import)
     import pycolmap
@@ -57,11 +78,23 @@ class SfmJob:
     pycolmap_options: dict | None = None  # {call: {option: value}} over config.PYCOLMAP_OPTIONS
 
 
-def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "global", focal_px: float | None = None,
-                   seed: int = 0, progress: Progress | None = None, *, matcher: str = "auto",
-                   ordered: bool | None = None, repair: bool = True, ar_centres: dict | None = None,
-                   cancel: Callable[[], bool] | None = None, show_progress: bool = True,
-                   pycolmap_options: dict | None = None) -> Scene:
+def estimate_poses(
+    images_dir,
+    out_dir,
+    max_size: int = 1600,
+    mapper: str = "global",
+    focal_px: float | None = None,
+    seed: int = 0,
+    progress: Progress | None = None,
+    *,
+    matcher: str = "auto",
+    ordered: bool | None = None,
+    repair: bool = True,
+    ar_centres: dict | None = None,
+    cancel: Callable[[], bool] | None = None,
+    show_progress: bool = True,
+    pycolmap_options: dict | None = None,
+) -> Scene:
     """Structure from motion for the photos in ``images_dir``; writes ``out_dir/scene.json`` (units up-to-scale,
     source colmap, per-view and scene depth bounds), ``points3D.npy``, the sparse model ``out_dir/sparse/0`` and
     ``out_dir/colmap.log``, and returns the scene.
@@ -95,16 +128,32 @@ def estimate_poses(images_dir, out_dir, max_size: int = 1600, mapper: str = "glo
             images = list_images(images_dir, stages, exclude=None if inside_out else out)
             timings = {"images": time.perf_counter() - t0}
             if len(images.names) < MIN_VIEWS:
-                raise VantageError(f"{images.folder} holds {len(images.names)} usable image(s)"
-                                   f"{describe_skipped(images.skipped)}; at least {MIN_VIEWS} overlapping photos of "
-                                   f"the scene are needed")
+                raise VantageError(
+                    f"{images.folder} holds {len(images.names)} usable image(s)"
+                    f"{describe_skipped(images.skipped)}; at least {MIN_VIEWS} overlapping photos of "
+                    f"the scene are needed"
+                )
             overrides = {call: dict(opts) for call, opts in (pycolmap_options or {}).items()}  # (plain: pickled)
-            job = SfmJob(images, out, int(max_size), mapper, focal_px, seed, matcher, ordered, repair, ar_centres,
-                         timings, overrides or None)
+            job = SfmJob(
+                images,
+                out,
+                int(max_size),
+                mapper,
+                focal_px,
+                seed,
+                matcher,
+                ordered,
+                repair,
+                ar_centres,
+                timings,
+                overrides or None,
+            )
             return child.run(job, stages=stages, cancel=cancel, log=log, markers={"mapping": GLOBAL_MAPPER_MARKERS})
     except (RuntimeError, ValueError) as exc:  # pycolmap raises these for a failed check inside COLMAP
-        raise VantageError(f"COLMAP failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
-                           f"see {log} for details") from exc
+        raise VantageError(
+            f"COLMAP failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+            f"see {log} for details"
+        ) from exc
     finally:
         stages.close()
 
@@ -122,11 +171,21 @@ def reconstruct(job: SfmJob, stages) -> Scene:
     matcher, focal_source, ordered = _features_and_matches(job, db, work, stages, log)
     n = len(images.names)
     t0 = time.perf_counter()
-    mapping = Mapping(images.folder, images.names, work, job.seed, ordered, job.ar_centres, stages, log,
-                      expected_s=MAPPING_SHARE_OF_MATCHING * job.timings["matching"],
-                      pycolmap_options=job.pycolmap_options)
-    best = map_with_repairs(mapping, db, job.mapper, matcher, focal_source, job.repair,
-                            seconds_per_image=job.timings["features"] / n)
+    mapping = Mapping(
+        images.folder,
+        images.names,
+        work,
+        job.seed,
+        ordered,
+        job.ar_centres,
+        stages,
+        log,
+        expected_s=MAPPING_SHARE_OF_MATCHING * job.timings["matching"],
+        pycolmap_options=job.pycolmap_options,
+    )
+    best = map_with_repairs(
+        mapping, db, job.mapper, matcher, focal_source, job.repair, seconds_per_image=job.timings["features"] / n
+    )
     job.timings["mapping"] = time.perf_counter() - t0
     if best.rec is None:
         raise VantageError(_failure_message(db, images, 0))
@@ -144,19 +203,28 @@ def _features_and_matches(job: SfmJob, db: Path, work: Path, stages, log: Path) 
     (the matcher used, where the focal lengths come from, whether the input is ordered)."""
     images, timings, n = job.images, job.timings, len(job.images.names)
     t0 = time.perf_counter()
-    sequential = job.matcher == "sequential" or (job.matcher == "auto" and n > EXHAUSTIVE_MAX_IMAGES
-                                                 and not job.ar_centres)
+    sequential = job.matcher == "sequential" or (
+        job.matcher == "auto" and n > EXHAUSTIVE_MAX_IMAGES and not job.ar_centres
+    )
     # a frame matched with ~15 neighbours sharing most of its view needs fewer features (matching cost ~ n^2)
-    extract(db, images, job.max_size, job.focal_px, stages, log,
-            max_features=SEQUENTIAL_MAX_FEATURES if sequential else None)
+    extract(
+        db,
+        images,
+        job.max_size,
+        job.focal_px,
+        stages,
+        log,
+        max_features=SEQUENTIAL_MAX_FEATURES if sequential else None,
+    )
     timings["features"] = time.perf_counter() - t0
     focal_source = "given" if job.focal_px is not None else focal_prior_source(db)
     t0 = time.perf_counter()
     priors = write_pose_priors(db, job.ar_centres) if job.ar_centres else 0
     matcher = job.matcher
     if matcher == "spatial" and priors < n:
-        raise VantageError(f"--matcher spatial needs a position prior (AR pose) for every image; {priors} of "
-                           f"{n} have one")
+        raise VantageError(
+            f"--matcher spatial needs a position prior (AR pose) for every image; {priors} of {n} have one"
+        )
     if matcher == "auto" and n > EXHAUSTIVE_MAX_IMAGES and priors == n:
         matcher = "spatial"
     used = match(db, n, matcher, job.seed, stages, log, seconds_per_image=timings["features"] / n)
@@ -215,14 +283,25 @@ def _failure_message(db: Path, images: ImageSet, registered_count: int, rec=None
     if registered_count == 0:
         why.append("no initial image pair with enough matches and baseline was found")
     reason = "; ".join(why) or "the images do not form one consistent model"
-    return (f"only {registered_count} of {n} images registered (need at least {MIN_VIEWS} and at least half): "
-            f"{reason}{describe_skipped(images.skipped)}. Try photos of one scene that overlap by 60-80% and are "
-            f"sharp and textured, a larger --max-size, --focal-px if you know the focal length, or --mapper "
-            f"incremental")
+    return (
+        f"only {registered_count} of {n} images registered (need at least {MIN_VIEWS} and at least half): "
+        f"{reason}{describe_skipped(images.skipped)}. Try photos of one scene that overlap by 60-80% and are "
+        f"sharp and textured, a larger --max-size, --focal-px if you know the focal length, or --mapper "
+        f"incremental"
+    )
 
 
-def _scene_from_model(rec: pycolmap.Reconstruction, images: ImageSet, out: Path, quality: sfm_quality.Quality,
-                      attempts: list, matcher: str, max_size: int, seed: int, timings: dict) -> Scene:
+def _scene_from_model(
+    rec: pycolmap.Reconstruction,
+    images: ImageSet,
+    out: Path,
+    quality: sfm_quality.Quality,
+    attempts: list,
+    matcher: str,
+    max_size: int,
+    seed: int,
+    timings: dict,
+) -> Scene:
     reg = registered(rec)
     xyz, seen = points_and_observations(rec)
     views = []
@@ -233,23 +312,53 @@ def _scene_from_model(rec: pycolmap.Reconstruction, images: ImageSet, out: Path,
         pose = cam_from_world(img)
         rel = Path(os.path.relpath((images.folder / name).resolve(), out.resolve())).as_posix()
         views.append(View(rel, camera_of(rec.cameras[img.camera_id]), pose, view_bounds(xyz, seen, img.image_id, pose)))
-    unregistered = [Path(os.path.relpath((images.folder / n).resolve(), out.resolve())).as_posix()
-                    for n in images.names if n not in reg]
-    extra: dict = {"poses_quality": quality.to_json() | {"attempts": attempts},
-                   "colmap": {"matcher": matcher, "max_size": int(max_size), "seed": int(seed), "log": LOG_NAME,
-                              "sparse": "sparse/0", "timings_s": {k: round(v, 2) for k, v in timings.items()}}}
+    unregistered = [
+        Path(os.path.relpath((images.folder / n).resolve(), out.resolve())).as_posix()
+        for n in images.names
+        if n not in reg
+    ]
+    extra: dict = {
+        "poses_quality": quality.to_json() | {"attempts": attempts},
+        "colmap": {
+            "matcher": matcher,
+            "max_size": int(max_size),
+            "seed": int(seed),
+            "log": LOG_NAME,
+            "sparse": "sparse/0",
+            "timings_s": {k: round(v, 2) for k, v in timings.items()},
+        },
+    }
     if images.skipped:
         extra["skipped"] = images.skipped
     if not quality.reliable:
         extra["poses_quality"]["unreliable"] = "; ".join(quality.reasons)
-    return Scene(views, units="up-to-scale", source="colmap", bounds=scene_bounds(views), root=out,
-                 unregistered=unregistered, points_world=xyz, extra=extra)
+    return Scene(
+        views,
+        units="up-to-scale",
+        source="colmap",
+        bounds=scene_bounds(views),
+        root=out,
+        unregistered=unregistered,
+        points_world=xyz,
+        extra=extra,
+    )
 
 
-def estimate_poses_from_video(video, out_dir, max_size: int = 1600, mapper: str = "global",
-                              focal_px: float | None = None, seed: int = 0, progress: Progress | None = None, *,
-                              repair: bool = True, frame_choice=None, cancel: Callable[[], bool] | None = None,
-                              show_progress: bool = True, pycolmap_options: dict | None = None) -> Scene:
+def estimate_poses_from_video(
+    video,
+    out_dir,
+    max_size: int = 1600,
+    mapper: str = "global",
+    focal_px: float | None = None,
+    seed: int = 0,
+    progress: Progress | None = None,
+    *,
+    repair: bool = True,
+    frame_choice=None,
+    cancel: Callable[[], bool] | None = None,
+    show_progress: bool = True,
+    pycolmap_options: dict | None = None,
+) -> Scene:
     """Structure from motion for a handheld video: frames chosen (sharp, with parallax, capped, in order; see
     `server.pipeline.video`) into ``out_dir/frames``, then `estimate_poses` with sequential matching (neighbours,
     quadratic steps and loop pairs: COLMAP's advice for video) and the neighbour-jump check of an ordered input.
@@ -265,11 +374,25 @@ def estimate_poses_from_video(video, out_dir, max_size: int = 1600, mapper: str 
     frames = choose_frames(video, out / FRAMES_DIR, frame_choice)
     check_cancel(cancel)
     if len(frames.names) < MIN_VIEWS:
-        raise VantageError(f"only {len(frames.names)} usable frame(s) in {video} (the others blurred or without "
-                           f"motion); sweep the phone slowly and steadily past the subject for 10-30 s")
-    scene = estimate_poses(out / FRAMES_DIR, out, max_size=max_size, mapper=mapper, focal_px=focal_px, seed=seed,
-                           progress=progress, matcher="sequential", ordered=True, repair=repair, cancel=cancel,
-                           show_progress=show_progress, pycolmap_options=pycolmap_options)
+        raise VantageError(
+            f"only {len(frames.names)} usable frame(s) in {video} (the others blurred or without "
+            f"motion); sweep the phone slowly and steadily past the subject for 10-30 s"
+        )
+    scene = estimate_poses(
+        out / FRAMES_DIR,
+        out,
+        max_size=max_size,
+        mapper=mapper,
+        focal_px=focal_px,
+        seed=seed,
+        progress=progress,
+        matcher="sequential",
+        ordered=True,
+        repair=repair,
+        cancel=cancel,
+        show_progress=show_progress,
+        pycolmap_options=pycolmap_options,
+    )
     scene.extra["video"] = frames.record()
     write_scene(scene, out)
     return scene

@@ -5,6 +5,7 @@ guess far off). These checks are pure functions of numbers taken from the model 
 mean reprojection error, track length, points per view, orientation / position jumps between neighbours for an
 ordered input, and the Sim(3) residual against AR poses of the same views.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -64,15 +65,22 @@ class Quality:
         return (self.registered, self.reliable, -len(self.reasons), -self.mean_reprojection_error_px)
 
     def to_json(self) -> dict:
-        return {"reliable": self.reliable, "reasons": list(self.reasons), "registered": self.registered,
-                "total": self.total, "mean_reprojection_error_px": _round(self.mean_reprojection_error_px),
-                "mean_track_length": _round(self.mean_track_length), "points": int(self.points),
-                "points_per_view_median": _round(self.points_per_view_median),
-                "points_per_view_min": int(self.points_per_view_min),
-                "neighbour_jumps": self.neighbour_jumps,
-                "view_graph_outliers": list(self.view_graph_outliers), "view_graph_pairs": int(self.view_graph_pairs),
-                "confirmed_steps": self.confirmed_steps,
-                "ar_residual_rel": None if self.ar_residual_rel is None else _round(self.ar_residual_rel)}
+        return {
+            "reliable": self.reliable,
+            "reasons": list(self.reasons),
+            "registered": self.registered,
+            "total": self.total,
+            "mean_reprojection_error_px": _round(self.mean_reprojection_error_px),
+            "mean_track_length": _round(self.mean_track_length),
+            "points": int(self.points),
+            "points_per_view_median": _round(self.points_per_view_median),
+            "points_per_view_min": int(self.points_per_view_min),
+            "neighbour_jumps": self.neighbour_jumps,
+            "view_graph_outliers": list(self.view_graph_outliers),
+            "view_graph_pairs": int(self.view_graph_pairs),
+            "confirmed_steps": self.confirmed_steps,
+            "ar_residual_rel": None if self.ar_residual_rel is None else _round(self.ar_residual_rel),
+        }
 
 
 def _round(x: float, digits: int = 4) -> float:
@@ -116,13 +124,20 @@ def neighbour_jumps(names: list[str], cam_from_world: np.ndarray) -> list[dict]:
         big_turn = turns[i] > gaps[i] * max(JUMP_FACTOR * med_turn, MIN_JUMP_DEG)
         big_step = steps[i] > gaps[i] * max(JUMP_FACTOR * med_step, MIN_JUMP_REL * extent) and extent > 0
         if big_turn or big_step:
-            jumps.append({"from": names[i], "to": names[i + 1], "turn_deg": _round(turns[i], 2),
-                          "step_rel_median": _round(steps[i] / med_step, 2) if med_step > 0 else None})
+            jumps.append(
+                {
+                    "from": names[i],
+                    "to": names[i + 1],
+                    "turn_deg": _round(turns[i], 2),
+                    "step_rel_median": _round(steps[i] / med_step, 2) if med_step > 0 else None,
+                }
+            )
     return jumps
 
 
-def pair_agreement(cam1_from_world: np.ndarray, cam2_from_world: np.ndarray, rays1: np.ndarray, rays2: np.ndarray,
-                   focal_px: float) -> float:
+def pair_agreement(
+    cam1_from_world: np.ndarray, cam2_from_world: np.ndarray, rays1: np.ndarray, rays2: np.ndarray, focal_px: float
+) -> float:
     """Share of a pair's verified matches (normalised image coordinates, N x 2 each) that the model's relative pose
     explains: Sampson error under the model's essential matrix, or, for a pair the model barely moves between, the
     transfer error of the rotation alone, below VIEW_GRAPH_MAX_PX pixels (``focal_px`` converts)."""
@@ -192,8 +207,9 @@ def view_graph_outliers(pair_agreements: list[tuple]) -> list[str]:
         total = sum(w for _, w in v)
         return sum(w for ok, w in v if ok) / total if total > 0 else 1.0
 
-    return sorted(name for name, v in votes.items()
-                  if len(v) >= VIEW_GRAPH_MIN_PAIRS and agreeing(v) < VIEW_GRAPH_VIEW_AGREES)
+    return sorted(
+        name for name, v in votes.items() if len(v) >= VIEW_GRAPH_MIN_PAIRS and agreeing(v) < VIEW_GRAPH_VIEW_AGREES
+    )
 
 
 def ar_residual(sfm_centres: np.ndarray, ar_centres: np.ndarray) -> float:
@@ -203,41 +219,67 @@ def ar_residual(sfm_centres: np.ndarray, ar_centres: np.ndarray) -> float:
     return fit.rms / extent if extent > 0 else float("inf")
 
 
-def assess(names: list[str], cam_from_world: np.ndarray, total: int, mean_reprojection_error_px: float,
-           mean_track_length: float, points_per_view: list[int], points: int, ordered: bool = False,
-           ar_centres: np.ndarray | None = None, pair_agreements: list | None = None) -> Quality:
+def assess(
+    names: list[str],
+    cam_from_world: np.ndarray,
+    total: int,
+    mean_reprojection_error_px: float,
+    mean_track_length: float,
+    points_per_view: list[int],
+    points: int,
+    ordered: bool = False,
+    ar_centres: np.ndarray | None = None,
+    pair_agreements: list | None = None,
+) -> Quality:
     """Verdict on a model from its numbers; ``names`` / ``cam_from_world`` are the registered views in input order;
     ``ar_centres`` (same order, NaN rows where unknown) are the AR camera centres when the views carry AR poses."""
     ppv = np.asarray(points_per_view if len(points_per_view) else [0])
-    q = Quality(len(names), total, float(mean_reprojection_error_px), float(mean_track_length), int(points),
-                float(np.median(ppv)), int(ppv.min()))
+    q = Quality(
+        len(names),
+        total,
+        float(mean_reprojection_error_px),
+        float(mean_track_length),
+        int(points),
+        float(np.median(ppv)),
+        int(ppv.min()),
+    )
     if not np.isfinite(q.mean_reprojection_error_px) or q.mean_reprojection_error_px > MAX_REPROJ_PX:
-        q.reasons.append(f"mean reprojection error {q.mean_reprojection_error_px:.2f} px is above {MAX_REPROJ_PX} px "
-                         "(wrong matches or a poor focal length)")
+        q.reasons.append(
+            f"mean reprojection error {q.mean_reprojection_error_px:.2f} px is above {MAX_REPROJ_PX} px "
+            "(wrong matches or a poor focal length)"
+        )
     if q.mean_track_length < MIN_TRACK_LENGTH:
-        q.reasons.append(f"mean track length {q.mean_track_length:.2f} is below {MIN_TRACK_LENGTH} "
-                         "(views barely overlap)")
+        q.reasons.append(
+            f"mean track length {q.mean_track_length:.2f} is below {MIN_TRACK_LENGTH} (views barely overlap)"
+        )
     if q.points_per_view_median < MIN_POINTS_PER_VIEW:
-        q.reasons.append(f"a view sees {q.points_per_view_median:.0f} 3D points (median), fewer than "
-                         f"{MIN_POINTS_PER_VIEW} (too little texture or overlap)")
+        q.reasons.append(
+            f"a view sees {q.points_per_view_median:.0f} 3D points (median), fewer than "
+            f"{MIN_POINTS_PER_VIEW} (too little texture or overlap)"
+        )
     if pair_agreements:
         q.view_graph_pairs = len(pair_agreements)
         q.view_graph_outliers = view_graph_outliers(pair_agreements)
         if q.view_graph_outliers:
-            q.reasons.append(f"{len(q.view_graph_outliers)} view(s) contradict their own verified feature matches "
-                             f"(view-graph check; a flipped or mirrored part of the model, typical of symmetric scenes "
-                             f"and repeating tiles), first {q.view_graph_outliers[0]}")
+            q.reasons.append(
+                f"{len(q.view_graph_outliers)} view(s) contradict their own verified feature matches "
+                f"(view-graph check; a flipped or mirrored part of the model, typical of symmetric scenes "
+                f"and repeating tiles), first {q.view_graph_outliers[0]}"
+            )
     if ordered:
         jumps = neighbour_jumps(names, cam_from_world)
         step_of = {n: i for i, n in enumerate(names)}
-        confirmed = confirmed_steps(names, pair_agreements or [], q.view_graph_outliers,
-                                    [step_of[j["from"]] for j in jumps])
+        confirmed = confirmed_steps(
+            names, pair_agreements or [], q.view_graph_outliers, [step_of[j["from"]] for j in jumps]
+        )
         q.neighbour_jumps = [j for j in jumps if step_of[j["from"]] not in confirmed]
         q.confirmed_steps = [j for j in jumps if step_of[j["from"]] in confirmed]
         if q.neighbour_jumps:
             first = q.neighbour_jumps[0]
-            q.reasons.append(f"{len(q.neighbour_jumps)} jump(s) between neighbouring views of the ordered input, "
-                             f"first {first['from']} -> {first['to']} (a folded or misplaced branch)")
+            q.reasons.append(
+                f"{len(q.neighbour_jumps)} jump(s) between neighbouring views of the ordered input, "
+                f"first {first['from']} -> {first['to']} (a folded or misplaced branch)"
+            )
     if ar_centres is not None:
         ar = np.asarray(ar_centres, dtype=np.float64)
         known = np.all(np.isfinite(ar), axis=1)
@@ -247,14 +289,18 @@ def assess(names: list[str], cam_from_world: np.ndarray, total: int, mean_reproj
             except ValueError:
                 q.ar_residual_rel = None
             if q.ar_residual_rel is not None and q.ar_residual_rel > MAX_AR_RESIDUAL_REL:
-                q.reasons.append(f"camera centres disagree with the AR poses: Sim(3) residual "
-                                 f"{100 * q.ar_residual_rel:.1f}% of the capture's extent (over "
-                                 f"{100 * MAX_AR_RESIDUAL_REL:.0f}%)")
+                q.reasons.append(
+                    f"camera centres disagree with the AR poses: Sim(3) residual "
+                    f"{100 * q.ar_residual_rel:.1f}% of the capture's extent (over "
+                    f"{100 * MAX_AR_RESIDUAL_REL:.0f}%)"
+                )
     return q
 
 
-ADVICE = ("re-shoot slower (a steady sweep, no fast turns), add --focal-px if you know the focal length, or use the "
-          "phone app for AR poses; --accept-unreliable-poses runs anyway")
+ADVICE = (
+    "re-shoot slower (a steady sweep, no fast turns), add --focal-px if you know the focal length, or use the "
+    "phone app for AR poses; --accept-unreliable-poses runs anyway"
+)
 
 
 def _frames_of(quality: dict, limit: int = 4) -> str:

@@ -1,5 +1,6 @@
 """Mapping for structure from motion: one mapper run (GLOMAP's ``global_mapping`` or the incremental mapper), and the
 repair ladder that tries other settings while the model fails its quality checks (`server.pipeline.sfm_quality`)."""
+
 from __future__ import annotations
 
 import shutil
@@ -29,8 +30,10 @@ GLOBAL_MAPPER_MARKERS: list[tuple[str, MarkerFraction]] = [
     (r"=== Running track establishment ===", 0.02),
     (r"=== Running global positioning ===", 0.03),
     (r"=== Running iterative bundle adjustment ===", 0.5),
-    (r"Global bundle adjustment iteration (\d+) / (\d+) finished",
-     lambda m: 0.5 + 0.22 * int(m.group(1)) / max(1, int(m.group(2)))),
+    (
+        r"Global bundle adjustment iteration (\d+) / (\d+) finished",
+        lambda m: 0.5 + 0.22 * int(m.group(1)) / max(1, int(m.group(2))),
+    ),
     (r"=== Running iterative retriangulation", 0.72),
     (r"Reconstruction done in", 0.97),
 ]
@@ -66,13 +69,28 @@ class Mapping:
     pycolmap_options: dict | None = None  # {call: {option: value}} over config.PYCOLMAP_OPTIONS
 
     def attempt(self, label: str, db_path: Path, mapper: str) -> Attempt:
-        rec = map_images(db_path, self.folder, self.work / label, mapper, len(self.names), self.seed, self.stages,
-                         self.log, self.expected_s, self.pycolmap_options)
+        rec = map_images(
+            db_path,
+            self.folder,
+            self.work / label,
+            mapper,
+            len(self.names),
+            self.seed,
+            self.stages,
+            self.log,
+            self.expected_s,
+            self.pycolmap_options,
+        )
         q = model_quality(rec, self.names, self.ordered, self.ar_centres, db_path) if rec is not None else None
-        self.attempts.append({"attempt": label, "mapper": mapper,
-                              "registered": q.registered if q else 0,
-                              "reliable": q.reliable if q else False,
-                              "reasons": q.reasons if q else ["no model"]})
+        self.attempts.append(
+            {
+                "attempt": label,
+                "mapper": mapper,
+                "registered": q.registered if q else 0,
+                "reliable": q.reliable if q else False,
+                "reasons": q.reasons if q else ["no model"],
+            }
+        )
         return Attempt(rec, q, label, mapper)
 
 
@@ -84,8 +102,15 @@ def bad(result: Attempt) -> bool:
     return result.quality is None or not result.quality.reliable
 
 
-def map_with_repairs(mapping: Mapping, db: Path, mapper: str, matcher: str, focal_source: str, repair: bool,
-                     seconds_per_image: float | None = None) -> Attempt:
+def map_with_repairs(
+    mapping: Mapping,
+    db: Path,
+    mapper: str,
+    matcher: str,
+    focal_source: str,
+    repair: bool,
+    seconds_per_image: float | None = None,
+) -> Attempt:
     """The first mapping, the other mapper when too few images registered, then (``repair``) the ladder: while the
     best model is unreliable, sequential matching for an ordered input, the other mapper, the focal length of the
     first pass (no EXIF), focal lengths from view-graph calibration. The best attempt by its quality score."""
@@ -100,8 +125,16 @@ def map_with_repairs(mapping: Mapping, db: Path, mapper: str, matcher: str, foca
         seq_db = work / "sequential.db"
         shutil.copy(db, seq_db)
         clear_matches(seq_db)
-        match(seq_db, n, "sequential", mapping.seed, mapping.stages, mapping.log, loops=False,  # neighbours only
-              seconds_per_image=seconds_per_image)
+        match(
+            seq_db,
+            n,
+            "sequential",
+            mapping.seed,
+            mapping.stages,
+            mapping.log,
+            loops=False,  # neighbours only
+            seconds_per_image=seconds_per_image,
+        )
         best = better(best, mapping.attempt("sequential-matching", seq_db, mapper))
     if bad(best) and not any(a["mapper"] == other for a in mapping.attempts):
         best = better(best, mapping.attempt("other-mapper", db, other))
@@ -118,9 +151,18 @@ def map_with_repairs(mapping: Mapping, db: Path, mapper: str, matcher: str, foca
     return best
 
 
-def map_images(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: int, stages, log: Path,
-               expected_s: float | None = None,
-               pycolmap_options: dict | None = None) -> pycolmap.Reconstruction | None:
+def map_images(
+    db: Path,
+    image_dir: Path,
+    out: Path,
+    mapper: str,
+    n: int,
+    seed: int,
+    stages,
+    log: Path,
+    expected_s: float | None = None,
+    pycolmap_options: dict | None = None,
+) -> pycolmap.Reconstruction | None:
     """Run one mapper; returns the largest reconstruction or None. The mappers' options are the configuration
     tree's (``config.PYCOLMAP_OPTIONS``, hloc-style), with ``pycolmap_options`` {call: {option: value}} over them."""
     import pycolmap
@@ -147,8 +189,9 @@ def map_images(db: Path, image_dir: Path, out: Path, mapper: str, n: int, seed: 
             incremental_options.num_threads = threads()
             incremental_options.random_seed = seed
             set_options(incremental_options, conf.get("incremental_mapping", {}), "incremental_mapping")
-            recs = pycolmap.incremental_mapping(str(db), str(image_dir), str(out), incremental_options,
-                                                next_image_callback=lambda: stages.update())
+            recs = pycolmap.incremental_mapping(
+                str(db), str(image_dir), str(out), incremental_options, next_image_callback=lambda: stages.update()
+            )
         else:
             raise VantageError(f"unknown mapper {mapper!r}; use one of {', '.join(MAPPERS)}")
     if not recs:

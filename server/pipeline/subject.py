@@ -20,6 +20,7 @@ its projected extent inside the frame, or its centre within ``edge_margin`` of a
 it whole. A scene may also name its subject (``scene.json``'s optional top-level ``"subject": {"center": [x, y, z],
 "radius": r}``, e.g. from a tap on the phone); that overrides the estimate.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -52,8 +53,12 @@ class Subject:
     reference_facing: float | None = None  # the best facing (``facing``) among the basis views
 
     def to_json(self) -> dict:
-        out = {"center": np.round(self.center_world, 6).tolist(), "radius": round(float(self.radius), 6),
-               "source": self.source, "points": int(len(self.points_world))}
+        out = {
+            "center": np.round(self.center_world, 6).tolist(),
+            "radius": round(float(self.radius), 6),
+            "source": self.source,
+            "points": int(len(self.points_world)),
+        }
         if self.reference_facing is not None:
             out["reference_facing"] = round(float(self.reference_facing), 4)
         return out
@@ -83,9 +88,13 @@ class Framing:
     faces_away: np.ndarray | None = None  # bool: facing below min_facing (seen from behind or above)
 
     def entry(self, i: int) -> dict:
-        out = {"inside": round(float(self.inside[i]), 4), "center": np.round(self.center_xy[i], 4).tolist(),
-               "size": round(float(self.size[i]), 4), "cuts": bool(self.cuts[i]),
-               "placement": round(float(self.placement[i]), 4)}
+        out = {
+            "inside": round(float(self.inside[i]), 4),
+            "center": np.round(self.center_xy[i], 4).tolist(),
+            "size": round(float(self.size[i]), 4),
+            "cuts": bool(self.cuts[i]),
+            "placement": round(float(self.placement[i]), 4),
+        }
         if self.facing is not None and self.faces_away is not None:  # (set together)
             out.update(facing=round(float(self.facing[i]), 4), faces_away=bool(self.faces_away[i]))
         return out
@@ -108,8 +117,15 @@ def ray_convergence(cam_from_world: np.ndarray) -> tuple[np.ndarray, float]:
     return np.linalg.lstsq(A, b, rcond=None)[0], spread
 
 
-def estimate_subject(cam_from_world: np.ndarray, K: np.ndarray, width: int, height: int, focus_depth: float,
-                     points_world: np.ndarray | None = None, given: dict | None = None) -> Subject:
+def estimate_subject(
+    cam_from_world: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    focus_depth: float,
+    points_world: np.ndarray | None = None,
+    given: dict | None = None,
+) -> Subject:
     """The subject the basis views look at (see the module docstring). ``K``/``width``/``height``: the basis camera."""
     m = np.asarray(cam_from_world, dtype=np.float64)[:, :3]
     centres = camera_center(m)
@@ -147,13 +163,19 @@ def estimate_subject(cam_from_world: np.ndarray, K: np.ndarray, width: int, heig
     return subject
 
 
-def point_normals(points_world: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray, width: int, height: int,
-                  neighbours: int = NORMAL_NEIGHBOURS) -> np.ndarray:
+def point_normals(
+    points_world: np.ndarray,
+    cam_from_world: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    neighbours: int = NORMAL_NEIGHBOURS,
+) -> np.ndarray:
     """(M, 3) unit normals: the least-spread direction of each point's nearest neighbours, turned towards the
     cameras that have the point in frame (the side it was seen from)."""
     p = np.asarray(points_world, dtype=np.float64)
     k = min(neighbours, len(p))
-    sq = np.sum(p ** 2, axis=1)
+    sq = np.sum(p**2, axis=1)
     d2 = sq[:, None] + sq[None] - 2 * p @ p.T  # (M, M) without the (M, M, 3) differences
     nn = np.argpartition(d2, k - 1, axis=1)[:, :k]
     q = p[nn] - p[nn].mean(axis=1, keepdims=True)  # (M, k, 3)
@@ -181,8 +203,15 @@ def facing(subject: Subject, camera_centres: np.ndarray) -> np.ndarray:
     return np.clip(np.einsum("nmi,mi->nm", v, subject.normals_world), 0, 1).mean(axis=1)
 
 
-def aimed_at_points(points_world: np.ndarray, cam_from_world: np.ndarray, K: np.ndarray, width: int, height: int,
-                    center: np.ndarray, radius: float) -> np.ndarray | None:
+def aimed_at_points(
+    points_world: np.ndarray,
+    cam_from_world: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    center: np.ndarray,
+    radius: float,
+) -> np.ndarray | None:
     """The sparse points in the middle of at least MIN_CENTRAL_SHARE of the basis frames and within MAX_SEARCH_RADII
     sphere radii of ``center``, less stragglers more than twice as far from their median as 90% of them are
     (subsampled to at most ~2000), or None when they are too few or too thin."""
@@ -214,7 +243,7 @@ def fibonacci_sphere(n: int) -> np.ndarray:
     """``n`` nearly evenly spread unit vectors (a deterministic sample of the sphere)."""
     i = np.arange(n) + 0.5
     phi = np.arccos(1 - 2 * i / n)
-    theta = np.pi * (1 + 5 ** 0.5) * i
+    theta = np.pi * (1 + 5**0.5) * i
     return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
 
 
@@ -227,8 +256,14 @@ def placement_score(center_xy: np.ndarray) -> np.ndarray:
     return np.clip(2 * np.exp(-0.5 * (d / 0.1) ** 2) - 1, -1, 1)
 
 
-def frame_subject(subject: Subject, K: np.ndarray, width: int, height: int, cam_from_world: np.ndarray,
-                  config: FramingConfig | None = None) -> Framing:
+def frame_subject(
+    subject: Subject,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    cam_from_world: np.ndarray,
+    config: FramingConfig | None = None,
+) -> Framing:
     """Project the subject into each camera (N, 3, 4) of intrinsics ``K`` and size ``width x height``."""
     config = config or FramingConfig()
     poses = np.asarray(cam_from_world, dtype=np.float64).reshape(-1, 3, 4)

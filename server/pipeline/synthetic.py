@@ -4,6 +4,7 @@ Tests and `vantage demo` use it: every pose and every depth is known, so reconst
 recommendation can be checked against the truth. The world is in the OpenCV convention (y down, z forward);
 the basis cameras sit near the origin looking down +z at a subject about 3.5 m away.
 """
+
 from __future__ import annotations
 
 import functools
@@ -48,8 +49,15 @@ class SyntheticWorld:
     background: tuple[int, int, int] = (70, 80, 95)
     meta: dict = field(default_factory=dict)
 
-    def render(self, K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int,
-               return_points: bool = False, supersample: int = 1):
+    def render(
+        self,
+        K: np.ndarray,
+        cam_from_world: np.ndarray,
+        width: int,
+        height: int,
+        return_points: bool = False,
+        supersample: int = 1,
+    ):
         """Exact rendering (nearest ray-plane hit, bilinear texture lookup) at pixel centres.
 
         Returns ``(rgb uint8 HxWx3, depth float32 HxW)`` where depth is the camera z (inf where nothing is hit),
@@ -60,8 +68,9 @@ class SyntheticWorld:
             if return_points:
                 raise ValueError("return_points needs supersample=1 (points are per pixel centre)")
             scale = np.diag([supersample, supersample, 1.0])
-            rgb, depth = self.render(scale @ np.asarray(K, dtype=np.float64), cam_from_world,
-                                     width * supersample, height * supersample)
+            rgb, depth = self.render(
+                scale @ np.asarray(K, dtype=np.float64), cam_from_world, width * supersample, height * supersample
+            )
             rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
             depth = depth.reshape(height, supersample, width, supersample).min(axis=(1, 3))
             return rgb, depth
@@ -133,16 +142,21 @@ def _noise(rng: np.random.Generator, h: int, w: int, octaves: int = 5) -> np.nda
     out = np.zeros((h, w), np.float32)
     total = 0.0
     for o in range(octaves):
-        cells = 4 * 2 ** o
+        cells = 4 * 2**o
         grid = rng.random((max(2, h * cells // max(h, w)) + 1, cells + 1)).astype(np.float32)
-        out += cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC) * (0.6 ** o)
-        total += 0.6 ** o
+        out += cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC) * (0.6**o)
+        total += 0.6**o
     out /= total
     return np.clip((out - out.min()) / (np.ptp(out) + 1e-6), 0, 1)
 
 
-def _texture(rng: np.random.Generator, size_m: tuple[float, float], palette: list[tuple[int, int, int]],
-             blobs: int = 40, px_per_m: float = TEXTURE_PX_PER_M) -> np.ndarray:
+def _texture(
+    rng: np.random.Generator,
+    size_m: tuple[float, float],
+    palette: list[tuple[int, int, int]],
+    blobs: int = 40,
+    px_per_m: float = TEXTURE_PX_PER_M,
+) -> np.ndarray:
     """Colour noise mapped through a palette, with random discs and strokes on top."""
     w = max(16, int(size_m[0] * px_per_m))
     h = max(16, int(size_m[1] * px_per_m))
@@ -179,7 +193,7 @@ def _flower_texture(rng: np.random.Generator, size_px: int = 480) -> np.ndarray:
     noise = _noise(rng, size_px, size_px, octaves=6)
     tex[petal_mask] = np.stack([235 + 20 * noise, 170 + 60 * noise, 30 + 40 * noise], -1)[petal_mask].astype(np.uint8)
     centre = radius < 0.32
-    seeds = (np.sin(40 * radius) * np.sin(13 * angle) > 0)
+    seeds = np.sin(40 * radius) * np.sin(13 * angle) > 0
     tex[centre] = np.where(seeds[centre, None], [110, 60, 20], [60, 35, 10]).astype(np.uint8)
     tex[~petal_mask] = (np.stack([60, 120, 50], -1) * (0.6 + 0.6 * noise[..., None]))[~petal_mask].astype(np.uint8)
     return tex
@@ -195,8 +209,18 @@ def make_world(seed: int = 0) -> SyntheticWorld:
 
     def plane(name, origin, u, v, size, palette, shape="rect", texture=None, blobs=40, px_per_m=TEXTURE_PX_PER_M):
         tex = texture if texture is not None else _texture(rng, size, palette, blobs, px_per_m)
-        planes.append(TexturedPlane(name, np.asarray(origin, float), np.asarray(u, float), np.asarray(v, float),
-                                    size[0] / 2, size[1] / 2, tex, shape))
+        planes.append(
+            TexturedPlane(
+                name,
+                np.asarray(origin, float),
+                np.asarray(u, float),
+                np.asarray(v, float),
+                size[0] / 2,
+                size[1] / 2,
+                tex,
+                shape,
+            )
+        )
 
     sky = [(40, 70, 140), (90, 130, 190), (170, 200, 230), (235, 240, 250)]
     foliage = [(20, 50, 20), (40, 90, 35), (90, 140, 60), (150, 170, 90)]
@@ -239,8 +263,15 @@ def grid_shape(n_views: int, aspect: float = 0.75) -> tuple[int, int]:
     return rows, math.ceil(n_views / rows)
 
 
-def basis_poses(world: SyntheticWorld, n_views: int = 36, side_m: float = 0.8, aspect: float = 0.75,
-                jitter_m: float = 0.0, seed: int = 0, capture_center=(0.0, 0.0, 0.0)) -> list[np.ndarray]:
+def basis_poses(
+    world: SyntheticWorld,
+    n_views: int = 36,
+    side_m: float = 0.8,
+    aspect: float = 0.75,
+    jitter_m: float = 0.0,
+    seed: int = 0,
+    capture_center=(0.0, 0.0, 0.0),
+) -> list[np.ndarray]:
     """Basis cameras on a rows x cols grid on the plane z = 0 (centred on ``capture_center``), serpentine order,
     each looking at the subject: the capture plan of DESIGN.md."""
     rows, cols = grid_shape(n_views, aspect)
@@ -253,15 +284,27 @@ def basis_poses(world: SyntheticWorld, n_views: int = 36, side_m: float = 0.8, a
                 break
             cx = (c / max(cols - 1, 1) - 0.5) * side_m
             cy = (r / max(rows - 1, 1) - 0.5) * side_m * aspect
-            centre = (np.array([cx, cy, 0.0]) + np.asarray(capture_center, float)
-                      + rng.normal(0, jitter_m, 3) * (jitter_m > 0))
+            centre = (
+                np.array([cx, cy, 0.0])
+                + np.asarray(capture_center, float)
+                + rng.normal(0, jitter_m, 3) * (jitter_m > 0)
+            )
             poses.append(look_at(centre, world.subject_point))
     return poses
 
 
-def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, height: int = 360,
-               side_m: float = 0.8, points: int = 4000, supersample: int = 2, capture_center=(0.0, 0.0, 0.0),
-               cam_from_worlds: list[np.ndarray] | None = None) -> Scene:
+def make_scene(
+    folder,
+    seed: int = 0,
+    n_views: int = 36,
+    width: int = 480,
+    height: int = 360,
+    side_m: float = 0.8,
+    points: int = 4000,
+    supersample: int = 2,
+    capture_center=(0.0, 0.0, 0.0),
+    cam_from_worlds: list[np.ndarray] | None = None,
+) -> Scene:
     """Render basis views of ``make_world(seed)`` into ``folder/images`` and write ``folder/scene.json``
     with the exact poses, intrinsics and depth bounds (and sparse points sampled from the true depth).
     ``cam_from_worlds`` replaces the capture grid with given basis poses."""
@@ -273,8 +316,11 @@ def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, heigh
     views: list[View] = []
     samples: list[np.ndarray] = []
     view_bounds: list[Bounds] = []
-    poses = cam_from_worlds if cam_from_worlds is not None else basis_poses(world, n_views, side_m,
-                                                                            capture_center=capture_center)
+    poses = (
+        cam_from_worlds
+        if cam_from_worlds is not None
+        else basis_poses(world, n_views, side_m, capture_center=capture_center)
+    )
     n_views = len(poses)
     for i, cam_from_world in enumerate(poses):
         rgb, depth = world.render(K, cam_from_world, width, height, supersample=supersample)
@@ -286,12 +332,17 @@ def make_scene(folder, seed: int = 0, n_views: int = 36, width: int = 480, heigh
         view_bounds.append(bounds)
         rows, cols = np.nonzero(finite)
         pick = rng.choice(len(rows), size=max(1, points // n_views), replace=False)
-        samples.append(backproject(K, cam_from_world, cols[pick] + 0.5, rows[pick] + 0.5,
-                                   depth[rows[pick], cols[pick]]))
-    scene = Scene(views, units="metric", source="synthetic",
-                  bounds=Bounds(min(b.near for b in view_bounds), max(b.far for b in view_bounds)),
-                  root=folder, points_world=np.concatenate(samples),
-                  extra={"synthetic": {"seed": seed, "subject_point": world.subject_point.tolist(),
-                                       "supersample": supersample}})
+        samples.append(
+            backproject(K, cam_from_world, cols[pick] + 0.5, rows[pick] + 0.5, depth[rows[pick], cols[pick]])
+        )
+    scene = Scene(
+        views,
+        units="metric",
+        source="synthetic",
+        bounds=Bounds(min(b.near for b in view_bounds), max(b.far for b in view_bounds)),
+        root=folder,
+        points_world=np.concatenate(samples),
+        extra={"synthetic": {"seed": seed, "subject_point": world.subject_point.tolist(), "supersample": supersample}},
+    )
     write_scene(scene, folder)
     return scene

@@ -6,6 +6,7 @@ motion blur (a jerk of the hand) on top of the mild blur every frame has. Writte
 phone-like files (H.264 with a rotation tag, stored landscape and displayed portrait), by PyAV when installed.
 Tests and ``benchmarks/poses.py --video`` use it, so a fresh clone covers the video path.
 """
+
 from __future__ import annotations
 
 import copy
@@ -41,8 +42,13 @@ def tile_texture(px_per_m: float, size_m: tuple[float, float], seed: int = 0) ->
     tile = np.full((n, n, 3), (185, 175, 160), np.uint8)
     for _ in range(6):  # a fixed speckle, the same in every tile
         c = rng.integers(2, n - 2, 2)
-        cv2.circle(tile, (int(c[0]), int(c[1])), int(rng.integers(1, max(2, n // 8))),
-                   tuple(int(v) for v in rng.integers(90, 150, 3)), -1)
+        cv2.circle(
+            tile,
+            (int(c[0]), int(c[1])),
+            int(rng.integers(1, max(2, n // 8))),
+            tuple(int(v) for v in rng.integers(90, 150, 3)),
+            -1,
+        )
     tile[: max(1, n // 12)] = (90, 85, 80)
     tile[:, : max(1, n // 12)] = (90, 85, 80)
     h, w = int(size_m[1] * px_per_m), int(size_m[0] * px_per_m)
@@ -62,7 +68,7 @@ def tiled_world(seed: int = 0):
 def _smooth_noise(rng, n: int, dims: int, scale: float, width: float) -> np.ndarray:
     raw = rng.normal(0, 1, (n + 40, dims))
     kernel = np.exp(-0.5 * (np.arange(-20, 21) / width) ** 2)
-    smooth = np.stack([np.convolve(raw[:, d], kernel / kernel.sum(), "same") for d in range(dims)], 1)[20:20 + n]
+    smooth = np.stack([np.convolve(raw[:, d], kernel / kernel.sum(), "same") for d in range(dims)], 1)[20 : 20 + n]
     return scale * smooth / max(float(smooth.std()), 1e-9)
 
 
@@ -113,8 +119,10 @@ def _write_pyav(path: Path, frames_bgr: list[np.ndarray], fps: float, codec: str
     stored = [np.ascontiguousarray(np.rot90(f, k=-rotation // 90)) for f in frames_bgr]  # what the sensor wrote
     h, w = stored[0].shape[:2]
     with av.open(str(path), "w") as container:
-        stream = cast("av.video.stream.VideoStream",
-                      container.add_stream({"h264": "libx264", "hevc": "libx265"}[codec], rate=int(round(fps))))
+        stream = cast(
+            "av.video.stream.VideoStream",
+            container.add_stream({"h264": "libx264", "hevc": "libx265"}[codec], rate=int(round(fps))),
+        )
         stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
         stream.options = {"crf": "18"}
         if rotation:
@@ -126,16 +134,24 @@ def _write_pyav(path: Path, frames_bgr: list[np.ndarray], fps: float, codec: str
             container.mux(packet)
 
 
-def make_tile_wall_video(path, frames: int = 40, width: int = 320, height: int = 240, fps: float = 15.0,
-                         seed: int = 0) -> HandheldVideo:
+def make_tile_wall_video(
+    path, frames: int = 40, width: int = 320, height: int = 240, fps: float = 15.0, seed: int = 0
+) -> HandheldVideo:
     """A capture made to fail: the same handheld sweep in front of a wall of identical tiles and nothing else, so
     every match is ambiguous by a tile. Vantage must refuse it, never pose it silently."""
     from server.pipeline.synthetic import SyntheticWorld, TexturedPlane
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    wall = TexturedPlane("tiles", np.array([0.0, 0.0, 3.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), 6.0, 4.0,
-                         tile_texture(160, (12.0, 8.0), seed))
+    wall = TexturedPlane(
+        "tiles",
+        np.array([0.0, 0.0, 3.0]),
+        np.array([1.0, 0, 0]),
+        np.array([0, 1.0, 0]),
+        6.0,
+        4.0,
+        tile_texture(160, (12.0, 8.0), seed),
+    )
     world = SyntheticWorld([wall], np.array([0.0, 0.0, 3.0]), seed)
     K = default_K(width, height)
     poses = handheld_poses(world, frames, seed=seed)
@@ -144,9 +160,18 @@ def make_tile_wall_video(path, frames: int = 40, width: int = 320, height: int =
     return HandheldVideo(path, K, poses, width, height, fps, [])
 
 
-def make_handheld_video(path, seed: int = 0, frames: int = 90, width: int = 320, height: int = 240,
-                        fps: float = 15.0, codec: str = "mp4v", rotation: int = 0, blur_every: int = 11,
-                        reference_dir=None) -> HandheldVideo:
+def make_handheld_video(
+    path,
+    seed: int = 0,
+    frames: int = 90,
+    width: int = 320,
+    height: int = 240,
+    fps: float = 15.0,
+    codec: str = "mp4v",
+    rotation: int = 0,
+    blur_every: int = 11,
+    reference_dir=None,
+) -> HandheldVideo:
     """Render and write the video; ``rotation`` (0 / 90 / 270, with codec "h264" or "hevc") stores the frames
     rotated with a tag that displays them upright. Every ``blur_every``-th frame gets a strong motion blur.
     ``reference_dir`` also writes the true poses as a scene (frames as PNG, named frame_NNNNNN like the video's
@@ -179,6 +204,14 @@ def make_handheld_video(path, seed: int = 0, frames: int = 90, width: int = 320,
     else:
         _write_pyav(path, out, fps, codec, rotation)
     if ref is not None:
-        write_scene(Scene(views, units="metric", source="synthetic", root=ref,
-                          extra={"synthetic_video": {"seed": seed, "fps": fps, "video": str(path)}}), ref)
+        write_scene(
+            Scene(
+                views,
+                units="metric",
+                source="synthetic",
+                root=ref,
+                extra={"synthetic_video": {"seed": seed, "fps": fps, "video": str(path)}},
+            ),
+            ref,
+        )
     return HandheldVideo(path, K, poses, width, height, fps, blurred)

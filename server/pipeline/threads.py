@@ -3,6 +3,7 @@ a queue worker, a benchmark) hands a child process its share.
 
 A child gets ``VANTAGE_THREADS`` (read here, for torch's steps) and ``OMP_NUM_THREADS`` (read by the OpenMP runtimes
 of torch, OpenCV and onnxruntime when they start) set alike."""
+
 from __future__ import annotations
 
 import os

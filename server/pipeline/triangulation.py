@@ -1,6 +1,7 @@
 """Sparse points and depth bounds for a scene whose poses are known (the phone's metric AR poses): features and
 matches, then triangulation with the poses and intrinsics fixed; ``refine=True`` adds the bundle adjustment of
 `server.pipeline.pose_refinement`, kept only when leave-out renderings say it helps."""
+
 from __future__ import annotations
 
 import os
@@ -11,8 +12,7 @@ import numpy as np
 from server.errors import VantageError
 from server.pipeline import pose_refinement, sfm_quality
 from server.pipeline.colmap_model import cam_from_world, points_and_observations, posed_views, scene_bounds
-from server.pipeline.colmap_steps import (EXHAUSTIVE_MAX_IMAGES, extract_in_chunks, match, triangulate,
-                                          write_pose_priors)
+from server.pipeline.colmap_steps import EXHAUSTIVE_MAX_IMAGES, extract_in_chunks, match, triangulate, write_pose_priors
 from server.pipeline.colmap_util import DB_NAME, LOG_NAME, database, extraction_options
 from server.pipeline.geometry import camera_center
 from server.pipeline.pose_stages import Progress, Stages
@@ -22,8 +22,16 @@ KNOWN_POSE_WEIGHTS = {"features": 0.35, "matching": 0.35, "mapping": 0.25, "qual
 MIN_POINTS = 5
 
 
-def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progress: Progress | None = None,
-                            *, max_size: int = 1600, seed: int = 0, matcher: str = "auto") -> Scene:
+def triangulate_known_poses(
+    scene: Scene,
+    work_dir,
+    refine: bool = False,
+    progress: Progress | None = None,
+    *,
+    max_size: int = 1600,
+    seed: int = 0,
+    matcher: str = "auto",
+) -> Scene:
     """Sparse points and depth bounds for a scene whose poses are known (the phone's metric AR poses): match
     features, triangulate with the poses and intrinsics (and the lens model, when the scene has one) fixed.
 
@@ -48,8 +56,9 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
         db = work / DB_NAME
         if db.exists():
             db.unlink()
-        free_lens = bool(refine and pose_refinement.REFINE_FREE_RADIAL
-                         and not any(v.camera.distortion for v in scene.views))
+        free_lens = bool(
+            refine and pose_refinement.REFINE_FREE_RADIAL and not any(v.camera.distortion for v in scene.views)
+        )
         rec = _known_pose_model(scene, names, free_lens)
         _mirror_into_database(rec, db)
         given = np.stack([np.asarray(v.cam_from_world, dtype=np.float64)[:3] for v in scene.views])
@@ -64,13 +73,16 @@ def triangulate_known_poses(scene: Scene, work_dir, refine: bool = False, progre
         rec = triangulate(rec, db, root, work, seed, log)
         stages.update()
         if rec.num_points3D() < MIN_POINTS:
-            raise VantageError(f"triangulation with the known poses found {rec.num_points3D()} 3D points: the views "
-                               "share too few feature matches or the poses do not fit the images; capture more "
-                               "overlapping, textured views")
+            raise VantageError(
+                f"triangulation with the known poses found {rec.num_points3D()} 3D points: the views "
+                "share too few feature matches or the poses do not fit the images; capture more "
+                "overlapping, textured views"
+            )
         refinement = None
         if refine:
-            rec, refinement = pose_refinement.refine(scene, rec, given, names, db, root, work, seed, log, free_lens,
-                                                     stages)
+            rec, refinement = pose_refinement.refine(
+                scene, rec, given, names, db, root, work, seed, log, free_lens, stages
+            )
             refinement["upsampled_features"] = upsample
         stages.start("quality", 1, "writing the scene")
         out = _known_pose_scene(scene, rec, given, names, refinement, log)
@@ -120,8 +132,9 @@ def _mirror_into_database(rec, db: Path) -> None:
             d.write_image(rec.images[image_id], use_image_id=True)
 
 
-def _extract_features(scene: Scene, db: Path, root: Path, names: list[str], max_size: int, refine: bool, stages,
-                      log: Path) -> bool:
+def _extract_features(
+    scene: Scene, db: Path, root: Path, names: list[str], max_size: int, refine: bool, stages, log: Path
+) -> bool:
     """SIFT for every view (upsampled first octave for a refinement of small photos); returns whether upsampled."""
     import pycolmap
 
@@ -133,8 +146,9 @@ def _extract_features(scene: Scene, db: Path, root: Path, names: list[str], max_
     return upsample
 
 
-def _known_pose_scene(scene: Scene, rec, given: np.ndarray, names: list[str], refinement: dict | None,
-                      log: Path) -> Scene:
+def _known_pose_scene(
+    scene: Scene, rec, given: np.ndarray, names: list[str], refinement: dict | None, log: Path
+) -> Scene:
     """The new scene: the given poses (or the kept refinement's, the originals recorded), per-view bounds, points,
     and the triangulation's quality record in ``extra["known_pose_triangulation"]``."""
     kept = bool(refinement and refinement["kept"])
@@ -150,9 +164,16 @@ def _known_pose_scene(scene: Scene, rec, given: np.ndarray, names: list[str], re
     if refinement is not None:
         quality["refinement"] = refinement
     xyz, _ = points_and_observations(rec)
-    return Scene(views, units=scene.units, source=scene.source, bounds=scene_bounds(views), root=scene.root,
-                 unregistered=list(scene.unregistered), points_world=xyz,
-                 extra=dict(scene.extra) | {"known_pose_triangulation": quality | {"refined": kept, "log": str(log)}})
+    return Scene(
+        views,
+        units=scene.units,
+        source=scene.source,
+        bounds=scene_bounds(views),
+        root=scene.root,
+        unregistered=list(scene.unregistered),
+        points_world=xyz,
+        extra=dict(scene.extra) | {"known_pose_triangulation": quality | {"refined": kept, "log": str(log)}},
+    )
 
 
 def _quality(scene: Scene, rec, names: list[str]) -> dict:
@@ -163,20 +184,29 @@ def _quality(scene: Scene, rec, names: list[str]) -> dict:
     track = float(rec.compute_mean_track_length())
     empty = [v.name for v, nm in zip(scene.views, names) if by_name[nm].num_points3D == 0]
     if len(empty) > n / 2:
-        raise VantageError(f"{len(empty)} of {n} views see none of the triangulated points: the poses do not fit "
-                           "the images (wrong AR poses, or the wrong images); re-capture or run `vantage poses "
-                           "IMAGES_DIR -o SCENE_DIR` to estimate poses from the images")
+        raise VantageError(
+            f"{len(empty)} of {n} views see none of the triangulated points: the poses do not fit "
+            "the images (wrong AR poses, or the wrong images); re-capture or run `vantage poses "
+            "IMAGES_DIR -o SCENE_DIR` to estimate poses from the images"
+        )
     reasons = []
     if reproj > sfm_quality.MAX_REPROJ_PX:
         reasons.append(f"mean reprojection error {reproj:.2f} px is above {sfm_quality.MAX_REPROJ_PX} px")
     if track < sfm_quality.MIN_TRACK_LENGTH:
-        reasons.append(f"mean track length {track:.2f} is below {sfm_quality.MIN_TRACK_LENGTH} "
-                       "(the poses barely agree with the matches)")
+        reasons.append(
+            f"mean track length {track:.2f} is below {sfm_quality.MIN_TRACK_LENGTH} "
+            "(the poses barely agree with the matches)"
+        )
     if empty:
         reasons.append(f"{len(empty)} view(s) see no triangulated point: {', '.join(empty[:4])}")
-    quality = {"reliable": not reasons, "reasons": reasons, "points": int(rec.num_points3D()),
-               "mean_reprojection_error_px": round(reproj, 4), "mean_track_length": round(track, 4),
-               "views_without_points": empty}
+    quality = {
+        "reliable": not reasons,
+        "reasons": reasons,
+        "points": int(rec.num_points3D()),
+        "mean_reprojection_error_px": round(reproj, 4),
+        "mean_track_length": round(track, 4),
+        "views_without_points": empty,
+    }
     if reasons:
         quality["unreliable"] = "; ".join(reasons)
     return quality
@@ -198,18 +228,18 @@ def colmap_camera(camera: Camera, camera_id: int, free_radial: bool):
     else:
         model, extra = "PINHOLE", []
     try:
-        cam = pycolmap.Camera.create_from_model_name(camera_id, model, float(fx), int(camera.width),
-                                                     int(camera.height))
+        cam = pycolmap.Camera.create_from_model_name(camera_id, model, float(fx), int(camera.width), int(camera.height))
     except Exception as exc:  # an unknown model name
         raise VantageError(f"lens model {model} is not a COLMAP camera model ({exc})") from None
     params = np.asarray(cam.params, dtype=np.float64)
     focal, pp = list(cam.focal_length_idxs()), list(cam.principal_point_idxs())
     extra_idx = list(cam.extra_params_idxs())
-    params[focal] = [fx, fy][:len(focal)] if len(focal) == 2 else [0.5 * (fx + fy)]
+    params[focal] = [fx, fy][: len(focal)] if len(focal) == 2 else [0.5 * (fx + fy)]
     params[pp] = [cx, cy]
     if len(extra) != len(extra_idx):
-        raise VantageError(f"lens model {model} has {len(extra_idx)} distortion parameters, the scene gives "
-                           f"{len(extra)}")
+        raise VantageError(
+            f"lens model {model} has {len(extra_idx)} distortion parameters, the scene gives {len(extra)}"
+        )
     params[extra_idx] = extra
     # pycolmap's stub types the setter as Sequence[float]; pybind11 takes the float64 array as it is
     cam.params = params  # type: ignore[assignment]

@@ -9,6 +9,7 @@ its 80th percentile, since a sweep keeps the subject fixated and the tracks near
 the second writes the chosen frames at full resolution. What was chosen and why each other analysed frame was dropped
 goes into ``scene.json`` (``"video"``).
 """
+
 from __future__ import annotations
 
 import os
@@ -69,11 +70,21 @@ class ChosenFrames:
         for d in self.dropped:
             key = d["reason"].split(" (")[0]
             reasons[key] = reasons.get(key, 0) + 1
-        return {"file": self.info.path, "fps": round(self.info.fps, 3), "frame_count": self.info.frame_count,
-                "width": self.info.width, "height": self.info.height, "rotation_deg": self.info.rotation_deg,
-                "codec": self.info.codec, "analysis_stride": self.analysis_stride, "frames_dir": FRAMES_DIR,
-                "chosen": self.chosen, "dropped": self.dropped, "dropped_by_reason": reasons,
-                "config": asdict(self.config)}
+        return {
+            "file": self.info.path,
+            "fps": round(self.info.fps, 3),
+            "frame_count": self.info.frame_count,
+            "width": self.info.width,
+            "height": self.info.height,
+            "rotation_deg": self.info.rotation_deg,
+            "codec": self.info.codec,
+            "analysis_stride": self.analysis_stride,
+            "frames_dir": FRAMES_DIR,
+            "chosen": self.chosen,
+            "dropped": self.dropped,
+            "dropped_by_reason": reasons,
+            "config": asdict(self.config),
+        }
 
 
 def is_video(path) -> bool:
@@ -84,8 +95,10 @@ def is_video(path) -> bool:
 def _open(path: Path) -> cv2.VideoCapture:
     cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
     if not cap.isOpened():
-        raise VantageError(f"cannot open the video {path} (OpenCV's FFmpeg decoder could not read it); give an "
-                           f".mp4 / .mov / .webm file, or extract its frames into a folder of photos")
+        raise VantageError(
+            f"cannot open the video {path} (OpenCV's FFmpeg decoder could not read it); give an "
+            f".mp4 / .mov / .webm file, or extract its frames into a folder of photos"
+        )
     cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)  # frames as displayed: the rotation metadata applied
     return cap
 
@@ -103,9 +116,15 @@ def probe(path) -> VideoInfo:
         fourcc = int(cap.get(cv2.CAP_PROP_FOURCC))
         codec = "".join(chr((fourcc >> (8 * i)) & 0xFF) for i in range(4)).strip("\x00 ") or "?"
         fps = float(cap.get(cv2.CAP_PROP_FPS)) or 30.0
-        return VideoInfo(str(path), fps if np.isfinite(fps) and fps > 0 else 30.0,
-                         int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), int(frame.shape[1]), int(frame.shape[0]),
-                         float(cap.get(cv2.CAP_PROP_ORIENTATION_META)), codec)
+        return VideoInfo(
+            str(path),
+            fps if np.isfinite(fps) and fps > 0 else 30.0,
+            int(cap.get(cv2.CAP_PROP_FRAME_COUNT)),
+            int(frame.shape[1]),
+            int(frame.shape[0]),
+            float(cap.get(cv2.CAP_PROP_ORIENTATION_META)),
+            codec,
+        )
     finally:
         cap.release()
 
@@ -113,8 +132,9 @@ def probe(path) -> VideoInfo:
 def _grey(frame: np.ndarray, side: int) -> np.ndarray:
     h, w = frame.shape[:2]
     scale = min(1.0, side / max(h, w))
-    small = cv2.resize(frame, (round(w * scale), round(h * scale)),
-                       interpolation=cv2.INTER_AREA) if scale < 1 else frame
+    small = (
+        cv2.resize(frame, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA) if scale < 1 else frame
+    )
     return cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
 
 
@@ -176,14 +196,16 @@ def _select(greys: list[np.ndarray], rel_sharp: np.ndarray, config: FrameChoiceC
     n0 = max(len(origin), 1)
     for i in range(first + 1, len(greys)):
         if len(current):
-            nxt, status, _ = cv2.calcOpticalFlowPyrLK(greys[i - 1], greys[i], current.astype(np.float32),
-                                                      None, **lk)  # type: ignore[call-overload]  # (None: no guess)
+            nxt, status, _ = cv2.calcOpticalFlowPyrLK(greys[i - 1], greys[i], current.astype(np.float32), None, **lk)  # type: ignore[call-overload]  # (None: no guess)
             good = status.reshape(-1).astype(bool)
             origin, current = origin[good], nxt.reshape(-1, 2)[good]
         # a high percentile, not the median: a hand-held sweep keeps the subject fixated, so the tracks near its
         # depth barely move while the parallax shows in front of and behind it
-        moved = float(np.percentile(np.linalg.norm(current - origin, axis=1), DISPLACEMENT_PERCENTILE)) / diag \
-            if len(current) else 1.0
+        moved = (
+            float(np.percentile(np.linalg.norm(current - origin, axis=1), DISPLACEMENT_PERCENTILE)) / diag
+            if len(current)
+            else 1.0
+        )
         tracked = len(current) / n0
         if not sharp[i]:
             reasons[i] = f"blurred (sharpness {rel_sharp[i]:.2f} of its neighbours')"
@@ -193,8 +215,9 @@ def _select(greys: list[np.ndarray], rel_sharp: np.ndarray, config: FrameChoiceC
             origin = corners(greys[i])
             current, n0 = origin.copy(), max(len(origin), 1)
         else:
-            reasons[i] = (f"too little parallax since the last kept frame (tracks moved {100 * moved:.1f}% of the "
-                          "diagonal)")
+            reasons[i] = (
+                f"too little parallax since the last kept frame (tracks moved {100 * moved:.1f}% of the diagonal)"
+            )
     return kept, reasons
 
 
@@ -240,15 +263,23 @@ def choose_frames(video, out_folder, config: FrameChoiceConfig | None = None) ->
                 cv2.imwrite(str(folder / name), frame, [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])
                 pos = wanted[index]
                 names.append(name)
-                chosen.append({"name": f"{FRAMES_DIR}/{name}", "frame": index, "time_s": round(index / info.fps, 3),
-                               "sharpness_rel": round(float(rel[pos]), 3)})
+                chosen.append(
+                    {
+                        "name": f"{FRAMES_DIR}/{name}",
+                        "frame": index,
+                        "time_s": round(index / info.fps, 3),
+                        "sharpness_rel": round(float(rel[pos]), 3),
+                    }
+                )
             elif not cap.grab():
                 break
             index += 1
     finally:
         cap.release()
-    dropped = [{"frame": indices[pos], "time_s": round(indices[pos] / info.fps, 3), "reason": reason}
-               for pos, reason in sorted(reasons.items())]
+    dropped = [
+        {"frame": indices[pos], "time_s": round(indices[pos] / info.fps, 3), "reason": reason}
+        for pos, reason in sorted(reasons.items())
+    ]
     info.path = os.path.abspath(path)
     return ChosenFrames(folder, names, info, chosen, dropped, stride, config)
 
@@ -277,8 +308,16 @@ def check_upload(path, min_frames: int) -> dict:
     frames = info.frame_count if info.frame_count > 0 else decoded
     if decoded < min_frames or frames < min_frames:
         return {"ok": False, "problem": "too_short", "frames": min(decoded, frames)}
-    return {"ok": True, "width": info.width, "height": info.height, "fps": round(info.fps, 3), "frame_count": frames,
-            "duration_s": round(frames / info.fps, 3), "rotation_deg": info.rotation_deg, "codec": info.codec}
+    return {
+        "ok": True,
+        "width": info.width,
+        "height": info.height,
+        "fps": round(info.fps, 3),
+        "frame_count": frames,
+        "duration_s": round(frames / info.fps, 3),
+        "rotation_deg": info.rotation_deg,
+        "codec": info.codec,
+    }
 
 
 def _main(argv: list[str]) -> int:

@@ -11,6 +11,7 @@ SYN_FROM_AR = diag(1, -1, -1): a phone that starts at the AR origin looking down
 origin looking down +z, as the synthetic basis cameras do. Poses are converted with guidance.frames, the project's one
 conversion.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,8 +53,9 @@ def main() -> int:
                 w, h = int(req["width"]), int(req["height"])
                 K = np.asarray(K_from_projection(req["projection"], w, h), dtype=np.float64)
                 rgb, _ = world.render(K, cam_from_synthetic(req["world_from_cam"]), w, h)
-                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                                       [cv2.IMWRITE_JPEG_QUALITY, args.quality])
+                ok, buf = cv2.imencode(
+                    ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, args.quality]
+                )
                 out = {"jpeg": base64.b64encode(buf.tobytes()).decode("ascii")}
             elif op == "compare":
                 w, h = int(req["width"]), int(req["height"])
@@ -61,9 +63,12 @@ def main() -> int:
                 rgb, _ = world.render(K, cam_from_synthetic(req["world_from_cam"]), w, h)
                 data = np.frombuffer(base64.b64decode(req["jpeg"]), dtype=np.uint8)
                 got = cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-                mse = (float(np.mean((got.astype(np.float64) - rgb.astype(np.float64)) ** 2))
-                       if got.shape == rgb.shape else float("inf"))
-                out = {"psnr": 99.0 if mse == 0 else (10 * np.log10(255.0 ** 2 / mse) if np.isfinite(mse) else 0.0)}
+                mse = (
+                    float(np.mean((got.astype(np.float64) - rgb.astype(np.float64)) ** 2))
+                    if got.shape == rgb.shape
+                    else float("inf")
+                )
+                out = {"psnr": 99.0 if mse == 0 else (10 * np.log10(255.0**2 / mse) if np.isfinite(mse) else 0.0)}
             elif op == "cam_from_world":
                 out = {"cam_from_world": np.asarray(cam_from_world_from_webxr(req["world_from_cam"]))[:3].tolist()}
             elif op == "K":

@@ -9,6 +9,7 @@ estimators.
 type), `rating` is the thesis's 1..10 scale, `attributes` maps names to [-1, 1] (negative = hurts). `contributions` says
 how much each attribute moved `overall` when a content-adaptive blend is in use, else None.
 """
+
 from __future__ import annotations
 
 import json
@@ -28,7 +29,13 @@ from server.pipeline.aesthetics.resources import bundled_path
 from server.pipeline.threads import analysis_workers
 
 __all__ = [
-    "ATTRIBUTES", "Assessment", "ModelContract", "ModelContractError", "Scorer", "load_scorer", "rating_from_overall",
+    "ATTRIBUTES",
+    "Assessment",
+    "ModelContract",
+    "ModelContractError",
+    "Scorer",
+    "load_scorer",
+    "rating_from_overall",
     "BUNDLED_MODEL",
 ]
 
@@ -63,8 +70,9 @@ def _as_rgb(img) -> np.ndarray:
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=2)
     if a.ndim != 3 or a.shape[2] not in (3, 4) or min(a.shape[:2]) < 8:
-        raise VantageError("an image to score must be an RGB array of shape (H, W, 3), H and W >= 8; got shape "
-                           f"{a.shape}")
+        raise VantageError(
+            f"an image to score must be an RGB array of shape (H, W, 3), H and W >= 8; got shape {a.shape}"
+        )
     if a.dtype != np.uint8:
         if np.issubdtype(a.dtype, np.floating) and a.size and float(np.nanmax(a)) <= 1.0:
             a = a * 255.0
@@ -113,11 +121,17 @@ class Scorer:
                     attrs["technical_quality"] = round(float(np.clip(2 * extras["quality"][i] - 1, -1, 1)), 4)
                 if self.blend:
                     overall, contrib = self._blend(overall, attrs, kind)
-            out.append(Assessment(
-                overall=float(np.clip(overall, 0, 1)), rating=rating_from_overall(overall), attributes=attrs,
-                contributions=contrib, content=kind, model_score=float(unit[i]),
-                extras={k: round(float(v[i]), 4) for k, v in extras.items()},
-            ))
+            out.append(
+                Assessment(
+                    overall=float(np.clip(overall, 0, 1)),
+                    rating=rating_from_overall(overall),
+                    attributes=attrs,
+                    contributions=contrib,
+                    content=kind,
+                    model_score=float(unit[i]),
+                    extras={k: round(float(v[i]), 4) for k, v in extras.items()},
+                )
+            )
         return out
 
     def _analyse_all(self, imgs: list[np.ndarray]) -> list[tuple[dict, str]]:
@@ -128,8 +142,9 @@ class Scorer:
             return [_analyse_one(i) for i in imgs]
         chunk = -(-len(imgs) // workers)
         try:
-            pending = [_process_pool(workers).submit(_analyse_many, imgs[i : i + chunk])
-                       for i in range(0, len(imgs), chunk)]
+            pending = [
+                _process_pool(workers).submit(_analyse_many, imgs[i : i + chunk]) for i in range(0, len(imgs), chunk)
+            ]
             return [r for f in pending for r in f.result()]
         except (BrokenProcessPool, OSError, RuntimeError):  # no worker could start, or one was killed: use threads
             _POOLS.pop(workers, None)
@@ -144,8 +159,11 @@ class Scorer:
         if c.output_kind != "score" or len(names) != raw.shape[1]:
             return {}
         lo, hi = c.score_range
-        return {n.replace("_mean", ""): np.clip((raw[:, j] - lo) / (hi - lo), 0, 1)
-                for j, n in enumerate(names) if j != c.score_index}
+        return {
+            n.replace("_mean", ""): np.clip((raw[:, j] - lo) / (hi - lo), 0, 1)
+            for j, n in enumerate(names)
+            if j != c.score_index
+        }
 
     def _blend(self, unit: float, attrs: dict[str, float], kind: str) -> tuple[float, dict[str, float]]:
         assert self.blend is not None  # (called only with a blend)

@@ -4,6 +4,7 @@ grey, Lab, HSV, saliency and sharpness maps, the main subject and faces (``analy
 Its own module so that ``attributes`` (which uses naturalness) and ``naturalness`` (which uses the analysis) import it
 without importing each other.
 """
+
 from __future__ import annotations
 
 import queue

@@ -6,6 +6,7 @@ pure function of the image; they share one `Analysis` (grey, Lab, HSV, saliency 
 faces) computed once at a small working size, so scoring many candidate views stays cheap. See docs/aesthetics.md for
 the table.
 """
+
 from __future__ import annotations
 
 import math
@@ -24,8 +25,17 @@ from server.pipeline.aesthetics.naturalness import naturalness
 PHI = (1 + 5**0.5) / 2
 
 AADB_ATTRIBUTES = (
-    "balancing_element", "color_harmony", "content", "depth_of_field", "light", "motion_blur",
-    "object_emphasis", "repetition", "rule_of_thirds", "symmetry", "vivid_color",
+    "balancing_element",
+    "color_harmony",
+    "content",
+    "depth_of_field",
+    "light",
+    "motion_blur",
+    "object_emphasis",
+    "repetition",
+    "rule_of_thirds",
+    "symmetry",
+    "vivid_color",
 )
 COMPOSITION_RULES = ("golden_ratio", "no_middle", "empty_space", "edge_subject")
 QUALITY_ATTRIBUTES = ("naturalness",)  # natural-scene statistics with a read-out fitted on PARA (naturalness.py)
@@ -58,8 +68,13 @@ def balancing_element(a: Analysis) -> float:
 
 # Cohen-Or et al. (SIGGRAPH 2006) hue templates: (sector centre offset deg, width deg) lists, after Matsuda.
 HUE_TEMPLATES: dict[str, list[tuple[float, float]]] = {
-    "i": [(0, 18)], "V": [(0, 93.6)], "L": [(0, 18), (90, 79.2)], "I": [(0, 18), (180, 18)],
-    "T": [(0, 180)], "Y": [(0, 93.6), (180, 18)], "X": [(0, 93.6), (180, 93.6)],
+    "i": [(0, 18)],
+    "V": [(0, 93.6)],
+    "L": [(0, 18), (90, 79.2)],
+    "I": [(0, 18), (180, 18)],
+    "T": [(0, 180)],
+    "Y": [(0, 93.6), (180, 18)],
+    "X": [(0, 93.6), (180, 93.6)],
 }
 
 
@@ -256,10 +271,21 @@ def edge_subject(a: Analysis) -> float:
 
 
 ESTIMATORS = {
-    "balancing_element": balancing_element, "color_harmony": color_harmony, "content": content,
-    "depth_of_field": depth_of_field, "light": light, "motion_blur": motion_blur, "object_emphasis": object_emphasis,
-    "repetition": repetition, "rule_of_thirds": rule_of_thirds, "symmetry": symmetry, "vivid_color": vivid_color,
-    "golden_ratio": golden_ratio, "no_middle": no_middle, "empty_space": empty_space, "edge_subject": edge_subject,
+    "balancing_element": balancing_element,
+    "color_harmony": color_harmony,
+    "content": content,
+    "depth_of_field": depth_of_field,
+    "light": light,
+    "motion_blur": motion_blur,
+    "object_emphasis": object_emphasis,
+    "repetition": repetition,
+    "rule_of_thirds": rule_of_thirds,
+    "symmetry": symmetry,
+    "vivid_color": vivid_color,
+    "golden_ratio": golden_ratio,
+    "no_middle": no_middle,
+    "empty_space": empty_space,
+    "edge_subject": edge_subject,
 }
 
 
@@ -290,8 +316,9 @@ def content_type(a: Analysis) -> str:
             return "architecture"
     hue, sat, val = a.hsv[..., 0], a.hsv[..., 1], a.hsv[..., 2]
     top = slice(0, h // 3)
-    sky = (((hue[top] > 180) & (hue[top] < 250) & (sat[top] > 0.15) & (val[top] > 0.35))
-           | ((sat[top] < 0.12) & (val[top] > 0.75)))
+    sky = ((hue[top] > 180) & (hue[top] < 250) & (sat[top] > 0.15) & (val[top] > 0.35)) | (
+        (sat[top] < 0.12) & (val[top] > 0.75)
+    )
     green = (hue > 60) & (hue < 170) & (sat > 0.2) & (val > 0.15)
     if float(sky.mean()) > 0.35 or float(green.mean()) > 0.3:
         return "landscape"

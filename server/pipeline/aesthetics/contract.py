@@ -10,6 +10,7 @@ Metadata keys (ONNX `metadata_props`, all strings; documented in docs/aesthetics
                        vantage.score_range "lo,hi") or "distribution" (N,10) NIMA-style probabilities of ratings 1..10
   vantage.name, vantage.version  reported in results (optional)
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -61,12 +62,14 @@ def read_contract(session, path: str | Path) -> ModelContract:
     hint = "add it to the model's metadata_props (see docs/aesthetics.md, 'Plug-in models')"
     inputs, outputs = session.get_inputs(), session.get_outputs()
     if len(inputs) != 1:
-        raise ModelContractError(f"{path.name}: an aesthetics model needs exactly one input (an image batch), it has "
-                                 f"{len(inputs)}")
+        raise ModelContractError(
+            f"{path.name}: an aesthetics model needs exactly one input (an image batch), it has {len(inputs)}"
+        )
     inp = inputs[0]
     if len(inp.shape) != 4:
-        raise ModelContractError(f"{path.name}: input {inp.name!r} has rank {len(inp.shape)}, the contract needs a "
-                                 "rank-4 image batch")
+        raise ModelContractError(
+            f"{path.name}: input {inp.name!r} has rank {len(inp.shape)}, the contract needs a rank-4 image batch"
+        )
     if "float" not in inp.type:
         raise ModelContractError(f"{path.name}: input {inp.name!r} is {inp.type}, the contract needs tensor(float)")
     if "vantage.input_size" not in meta:
@@ -88,8 +91,9 @@ def read_contract(session, path: str | Path) -> ModelContract:
             )
     color = meta.get("vantage.color_order", "").upper()
     if color not in ("RGB", "BGR"):
-        raise ModelContractError(f"{path.name}: metadata vantage.color_order must be RGB or BGR (got "
-                                 f"{color or 'nothing'}); {hint}")
+        raise ModelContractError(
+            f"{path.name}: metadata vantage.color_order must be RGB or BGR (got {color or 'nothing'}); {hint}"
+        )
     kind = meta.get("vantage.output_kind", "")
     if kind not in OUTPUT_KINDS:
         raise ModelContractError(
@@ -100,15 +104,17 @@ def read_contract(session, path: str | Path) -> ModelContract:
     if kind == "distribution":
         last = out.shape[-1] if out.shape else None
         if len(out.shape) != 2 or (isinstance(last, int) and last != 10):
-            raise ModelContractError(f"{path.name}: output kind 'distribution' needs an (N, 10) output, got "
-                                     f"{list(out.shape)}")
+            raise ModelContractError(
+                f"{path.name}: output kind 'distribution' needs an (N, 10) output, got {list(out.shape)}"
+            )
         score_range, index = (1.0, 10.0), 0
     else:
         if len(out.shape) not in (1, 2):
-            raise ModelContractError(f"{path.name}: output kind 'score' needs an (N,) or (N, K) output, got "
-                                     f"{list(out.shape)}")
+            raise ModelContractError(
+                f"{path.name}: output kind 'score' needs an (N,) or (N, K) output, got {list(out.shape)}"
+            )
         if "vantage.score_range" not in meta:
-            raise ModelContractError(f"{path.name}: metadata vantage.score_range (\"lo,hi\") is missing; {hint}")
+            raise ModelContractError(f'{path.name}: metadata vantage.score_range ("lo,hi") is missing; {hint}')
         lo, hi = _floats(meta["vantage.score_range"], 2, "vantage.score_range", path)
         if not hi > lo:
             raise ModelContractError(f"{path.name}: vantage.score_range {lo},{hi} must have lo < hi")
@@ -118,10 +124,18 @@ def read_contract(session, path: str | Path) -> ModelContract:
         if isinstance(k, int) and not 0 <= index < k:
             raise ModelContractError(f"{path.name}: vantage.score_index {index} is outside the output's {k} columns")
     return ModelContract(
-        input_name=inp.name, output_name=out.name, height=height, width=width, layout=layout, color_order=color,
+        input_name=inp.name,
+        output_name=out.name,
+        height=height,
+        width=width,
+        layout=layout,
+        color_order=color,
         scale=float(meta.get("vantage.scale", 1 / 255)),
         mean=_floats(meta.get("vantage.mean", "0"), 3, "vantage.mean", path),
         std=_floats(meta.get("vantage.std", "1"), 3, "vantage.std", path),
-        output_kind=kind, score_range=score_range, score_index=index,
-        name=meta.get("vantage.name", path.stem), version=meta.get("vantage.version", "unversioned"),
+        output_kind=kind,
+        score_range=score_range,
+        score_index=index,
+        name=meta.get("vantage.name", path.stem),
+        version=meta.get("vantage.version", "unversioned"),
     )

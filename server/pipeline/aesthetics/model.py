@@ -1,4 +1,5 @@
 """onnxruntime runner for an aesthetics model that fits the plug-in contract (see contract.py)."""
+
 from __future__ import annotations
 
 from pathlib import Path

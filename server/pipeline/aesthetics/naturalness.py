@@ -10,6 +10,7 @@ exposure, contrast, colour and sharpness statistics. The read-out is a small MLP
 `server/pipeline/aesthetics/models/aesthetic.naturalness.json`. The validation split never sees it until the blend is
 judged.
 """
+
 from __future__ import annotations
 
 import json
@@ -25,10 +26,30 @@ from server.pipeline.aesthetics.resources import bundled_path
 NATURALNESS_FILE = "aesthetic.naturalness.json"
 FORMAT = "vantage.naturalness/1"
 FEATURE_NAMES = tuple(f"brisque_{i}" for i in range(36)) + (
-    "lum_mean", "lum_std", "lum_p05", "lum_p50", "lum_p95", "dark_clip", "bright_clip",
-    "sat_mean", "sat_std", "colourfulness", "a_mean", "a_std", "b_mean", "b_std",
-    "log_lap_var", "log_lap_var_half", "log_grad_mean",
-    "sharp_q10", "sharp_q50", "sharp_q90", "sharp_max", "sharp_centre_ratio", "noise_sigma", "dynamic_range",
+    "lum_mean",
+    "lum_std",
+    "lum_p05",
+    "lum_p50",
+    "lum_p95",
+    "dark_clip",
+    "bright_clip",
+    "sat_mean",
+    "sat_std",
+    "colourfulness",
+    "a_mean",
+    "a_std",
+    "b_mean",
+    "b_std",
+    "log_lap_var",
+    "log_lap_var_half",
+    "log_grad_mean",
+    "sharp_q10",
+    "sharp_q50",
+    "sharp_q90",
+    "sharp_max",
+    "sharp_centre_ratio",
+    "noise_sigma",
+    "dynamic_range",
     "coarse_contrast",
 )
 
@@ -52,10 +73,23 @@ def nss_features(rgb_u8: np.ndarray, analysis: Analysis | None = None) -> np.nda
     half = cv2.resize(g, (max(8, g.shape[1] // 2), max(8, g.shape[0] // 2)), interpolation=cv2.INTER_AREA)
     lap_half = cv2.Laplacian(half, cv2.CV_32F, ksize=3)
     stats = [
-        g.mean(), g.std(), p05, p50, p95, (g < 0.03).mean(), (g > 0.97).mean(),
-        sat.mean(), sat.std(), colourfulness(rgb) / 100.0,
-        lab[..., 1].mean() / 128 - 1, lab[..., 1].std() / 128, lab[..., 2].mean() / 128 - 1, lab[..., 2].std() / 128,
-        np.log(lap.var() + 1e-6), np.log(lap_half.var() + 1e-6), np.log(np.hypot(gx, gy).mean() + 1e-6),
+        g.mean(),
+        g.std(),
+        p05,
+        p50,
+        p95,
+        (g < 0.03).mean(),
+        (g > 0.97).mean(),
+        sat.mean(),
+        sat.std(),
+        colourfulness(rgb) / 100.0,
+        lab[..., 1].mean() / 128 - 1,
+        lab[..., 1].std() / 128,
+        lab[..., 2].mean() / 128 - 1,
+        lab[..., 2].std() / 128,
+        np.log(lap.var() + 1e-6),
+        np.log(lap_half.var() + 1e-6),
+        np.log(np.hypot(gx, gy).mean() + 1e-6),
     ]
     stats += sharpness_and_noise(g, lap, p99 - p01)
     return np.nan_to_num(np.concatenate([brisque, np.asarray(stats, np.float64)]), nan=0.0, posinf=0.0, neginf=0.0)
@@ -93,8 +127,10 @@ class NaturalnessReadout:
 
     def __init__(self, doc: dict):
         if doc.get("format") != FORMAT or list(doc.get("features", [])) != list(FEATURE_NAMES):
-            raise ValueError("naturalness read-out does not match this version's features; refit it with "
-                             "`python -m models.fit_naturalness`")
+            raise ValueError(
+                "naturalness read-out does not match this version's features; refit it with "
+                "`python -m models.fit_naturalness`"
+            )
         self.doc = doc
         self.mean = np.asarray(doc["feature_mean"], np.float64)
         self.std = np.asarray(doc["feature_std"], np.float64)

@@ -3,6 +3,7 @@ model, its blend, naturalness and viewpoint read-outs), found the same way from 
 installed wheel. The training / export scripts in the top-level ``models`` package write them here and import the
 pipeline; the pipeline never imports them. The model card stays with those scripts (``models/MODEL_CARD_aesthetic.md``).
 """
+
 from importlib import resources
 from pathlib import Path
 

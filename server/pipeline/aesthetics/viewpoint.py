@@ -20,6 +20,7 @@ what a viewpoint changes and drops what the renderer changes:
 Both are deterministic; the spread over the shifts is kept, so decisions can weigh a gain against noise. The settings
 were chosen on the fox capture's photos (``benchmarks.score_stability`` reports them on flower).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -90,8 +91,9 @@ class ViewpointObjective:
         interp = cv2.INTER_AREA if a.shape[0] > h else cv2.INTER_LINEAR
         side = self.head.head.common_side if self.head is not None else 0
         if 0 < side < min(h, w):  # the head's common resolution (as in its training): area down, then up
-            x = cv2.resize(cv2.resize(a, (side, side), interpolation=cv2.INTER_AREA), (w, h),
-                           interpolation=cv2.INTER_LINEAR)
+            x = cv2.resize(
+                cv2.resize(a, (side, side), interpolation=cv2.INTER_AREA), (w, h), interpolation=cv2.INTER_LINEAR
+            )
         else:
             x = cv2.resize(a, (w, h), interpolation=interp)
         x = x.astype(np.float32)
@@ -103,8 +105,11 @@ class ViewpointObjective:
         for dy in steps:
             for dx in steps:
                 m = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
-                v = x if dx == 0 and dy == 0 else cv2.warpAffine(x, m, (w, h), flags=cv2.INTER_LINEAR,
-                                                                 borderMode=cv2.BORDER_REFLECT)
+                v = (
+                    x
+                    if dx == 0 and dy == 0
+                    else cv2.warpAffine(x, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+                )
                 out.append(np.clip(v + 0.5, 0, 255).astype(np.uint8))
         return out
 

@@ -17,6 +17,7 @@ the torch checkpoints are not bundled. So the head is learned on the features th
 The surgery needs no ``onnx`` package at run time (it appends ``GraphProto.output`` entries in the protobuf wire format;
 ``onnx`` is an optional dependency); the fitting script and the tests use ``onnx`` to find and check the tensors.
 """
+
 from __future__ import annotations
 
 import json
@@ -35,6 +36,7 @@ SCORE_OUTPUT = "scores"
 
 
 # --- graph surgery --------------------------------------------------------------------------------------------------
+
 
 def _varint(n: int) -> bytes:
     out = bytearray()
@@ -136,8 +138,11 @@ class FeatureExtractor:
         self.outputs = [self.model.outputs[0]] + names
         widths = [int(self.session.get_outputs()[self._index(g[0])].shape[1]) for g in self.groups]
         self.widths = widths
-        self.n_outputs = int(self.session.get_outputs()[0].shape[1]) if isinstance(
-            self.session.get_outputs()[0].shape[1], int) else 2
+        self.n_outputs = (
+            int(self.session.get_outputs()[0].shape[1])
+            if isinstance(self.session.get_outputs()[0].shape[1], int)
+            else 2
+        )
         self.dim = sum(widths) + self.n_outputs
 
     def _index(self, name: str) -> int:
@@ -171,6 +176,7 @@ class FeatureExtractor:
 
 # --- the read-out ---------------------------------------------------------------------------------------------------
 
+
 def _gelu(x: np.ndarray) -> np.ndarray:
     """GELU, tanh form (torch's approximate='tanh')."""
     return 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x**3)))
@@ -196,8 +202,11 @@ class ViewpointHead:
         self.mean = np.asarray(h["mean"], np.float64)
         self.std = np.asarray(h["std"], np.float64)
         self.layers = [(np.asarray(w, np.float64), np.asarray(b, np.float64)) for w, b in h["layers"]]
-        if (self.columns.max() >= self.dim or self.mean.shape != (len(self.columns),)
-                or self.layers[0][0].shape[1] != len(self.columns)):
+        if (
+            self.columns.max() >= self.dim
+            or self.mean.shape != (len(self.columns),)
+            or self.layers[0][0].shape[1] != len(self.columns)
+        ):
             raise ValueError("viewpoint head: feature width does not match its layers")
 
     @property
@@ -248,8 +257,9 @@ class HeadScorer:
 
 
 @lru_cache(maxsize=4)
-def _head_scorer(model_path: str, head_path: str, mtime_ns: int, model_version: str,
-                 threads: int | None) -> HeadScorer | None:
+def _head_scorer(
+    model_path: str, head_path: str, mtime_ns: int, model_version: str, threads: int | None
+) -> HeadScorer | None:
     head = read_head(head_path, model_version)
     if head is None:
         return None
@@ -277,5 +287,10 @@ def head_scorer_for(model, head_path: str | Path | None = None) -> HeadScorer | 
         threads = model.session.get_session_options().intra_op_num_threads or None
     except AttributeError:
         pass
-    return _head_scorer(str(bundled), str(Path(head_path).resolve()), Path(head_path).stat().st_mtime_ns,
-                        model.contract.version, threads)
+    return _head_scorer(
+        str(bundled),
+        str(Path(head_path).resolve()),
+        Path(head_path).stat().st_mtime_ns,
+        model.contract.version,
+        threads,
+    )

@@ -4,6 +4,7 @@ pycolmap (COLMAP >= 3.12) also writes ``rigs.txt`` and ``frames.txt`` (one trivi
 ignore them. Image names are written relative to the folder that holds the images (COLMAP's ``--image_path``), which is
 returned so that callers can point COLMAP at it. Tracks are not part of a scene, so points have empty tracks.
 """
+
 from __future__ import annotations
 
 import os
@@ -66,8 +67,9 @@ def build_reconstruction(scene: Scene, image_root: Path):
         key = (model, view.camera.width, view.camera.height, tuple(params))
         if key not in cameras:
             cameras[key] = len(cameras) + 1
-            cam = pycolmap.Camera(model=model, width=view.camera.width, height=view.camera.height, params=params,
-                                  camera_id=cameras[key])
+            cam = pycolmap.Camera(
+                model=model, width=view.camera.width, height=view.camera.height, params=params, camera_id=cameras[key]
+            )
             rec.add_camera_with_trivial_rig(cam)
         name = _relative(scene.image_path(i), image_root)
         image = pycolmap.Image(name=name, camera_id=cameras[key], image_id=i + 1)

@@ -1,4 +1,5 @@
 """LLFF ``poses_bounds.npy`` exporter (the inverse of :mod:`server.pipeline.importers.llff`)."""
+
 from __future__ import annotations
 
 import os
@@ -40,8 +41,10 @@ def poses_bounds_array(scene: Scene) -> np.ndarray:
             lossy.append(f"image {view.name!r}: {cam.distortion.get('model')} distortion dropped (LLFF is pinhole)")
         bounds = view.bounds or scene.bounds or depth_bounds_from_points(scene.points_world, view.cam_from_world)
         if bounds is None:
-            raise SceneError(f"image {view.name!r} has no depth bounds (neither per view nor for the scene) and there "
-                             f"are no points to compute them; run `vantage poses` first")
+            raise SceneError(
+                f"image {view.name!r} has no depth bounds (neither per view nor for the scene) and there "
+                f"are no points to compute them; run `vantage poses` first"
+            )
         m = np.zeros((3, 5))
         m[:, :4] = world_from_cam_llff(invert_rigid(np.asarray(view.cam_from_world, dtype=np.float64)[:3]))
         m[:, 4] = (H, W, fx)
@@ -60,8 +63,16 @@ def write_llff(scene: Scene, out_path: str | os.PathLike) -> Path:
     file = out if out.suffix == ".npy" else out / POSES_BOUNDS
     file.parent.mkdir(parents=True, exist_ok=True)
     order = sorted(range(len(scene.views)), key=lambda i: Path(scene.views[i].name).name)
-    ordered = Scene([scene.views[i] for i in order], scene.units, scene.source, scene.bounds, scene.root,
-                    scene.unregistered, scene.points_world, scene.extra)
+    ordered = Scene(
+        [scene.views[i] for i in order],
+        scene.units,
+        scene.source,
+        scene.bounds,
+        scene.root,
+        scene.unregistered,
+        scene.points_world,
+        scene.extra,
+    )
     np.save(file, poses_bounds_array(ordered))
     return file
 

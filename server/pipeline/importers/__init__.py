@@ -4,6 +4,7 @@ Formats: ``transforms`` (nerfstudio / instant-ngp ``transforms.json``), ``llff``
 ``colmap`` (a sparse model, binary or text). Detection prefers them in that order (LLFF captures also hold a COLMAP
 model).
 """
+
 from __future__ import annotations
 
 import os
@@ -20,12 +21,14 @@ FORMATS = ("colmap", "llff", "transforms")
 
 
 def detect_format(path: str | os.PathLike) -> str:
-    """"transforms" | "llff" | "colmap" for a capture folder or a model file/folder, preferring transforms.json, then
+    """ "transforms" | "llff" | "colmap" for a capture folder or a model file/folder, preferring transforms.json, then
     poses_bounds.npy, then a COLMAP model."""
     path = Path(path)
     if not path.exists():
-        raise SceneError(f"{path} does not exist; give a capture folder (with transforms.json, poses_bounds.npy and "
-                         f"images*/, or a COLMAP model) or the model file itself")
+        raise SceneError(
+            f"{path} does not exist; give a capture folder (with transforms.json, poses_bounds.npy and "
+            f"images*/, or a COLMAP model) or the model file itself"
+        )
     if path.is_file():
         if path.suffix == ".json":
             return "transforms"
@@ -33,8 +36,9 @@ def detect_format(path: str | os.PathLike) -> str:
             return "llff"
         if path.stem in ("cameras", "images", "points3D", "rigs", "frames") and path.suffix in (".bin", ".txt"):
             return "colmap"
-        raise SceneError(f"{path} is not a capture file: give a transforms.json, a poses_bounds.npy or a COLMAP model "
-                         "folder")
+        raise SceneError(
+            f"{path} is not a capture file: give a transforms.json, a poses_bounds.npy or a COLMAP model folder"
+        )
     if (path / TRANSFORMS).is_file():
         return "transforms"
     if (path / POSES_BOUNDS).is_file():
@@ -42,8 +46,10 @@ def detect_format(path: str | os.PathLike) -> str:
     for folder in (path, path / "0", path / "sparse" / "0", path / "sparse", path / "colmap" / "sparse" / "0"):
         if is_model_dir(folder):
             return "colmap"
-    raise SceneError(f"no capture found in {path}: expected {TRANSFORMS}, {POSES_BOUNDS} (with images*/), or a COLMAP "
-                     f"model (cameras/images/points3D .bin|.txt, also in sparse/0); choose one with --format")
+    raise SceneError(
+        f"no capture found in {path}: expected {TRANSFORMS}, {POSES_BOUNDS} (with images*/), or a COLMAP "
+        f"model (cameras/images/points3D .bin|.txt, also in sparse/0); choose one with --format"
+    )
 
 
 def read_capture(path: str | os.PathLike, format: str | None = None, images: str | None = None) -> Scene:
@@ -58,8 +64,13 @@ def read_capture(path: str | os.PathLike, format: str | None = None, images: str
     raise SceneError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
 
 
-def import_capture(path: str | os.PathLike, format: str | None = None, images: str | None = None,
-                   copy: bool = False, out_dir: str | os.PathLike | None = None) -> Scene:
+def import_capture(
+    path: str | os.PathLike,
+    format: str | None = None,
+    images: str | None = None,
+    copy: bool = False,
+    out_dir: str | os.PathLike | None = None,
+) -> Scene:
     """Import a capture. With ``out_dir``, write ``out_dir/scene.json`` (images referenced by relative path, or copied
     into ``out_dir/images/`` with ``copy=True``) and return the scene as read back and validated from there."""
     scene = read_capture(path, format, images)

@@ -6,6 +6,7 @@ A model folder holds ``cameras``, ``images`` and ``points3D`` (``.bin`` or ``.tx
 The camera model's focal lengths and principal point go into ``K``; any further parameters are kept in the view's
 ``distortion`` as ``{"model": <COLMAP model name>, "params": [...]}`` (e.g. OPENCV: k1, k2, p1, p2).
 """
+
 from __future__ import annotations
 
 import os
@@ -45,13 +46,20 @@ def find_model_dir(path: str | os.PathLike) -> Path:
             missing = [p for p in MODEL_PARTS if not _has(folder, p)]
             if missing:
                 have = ", ".join(sorted(f.name for f in folder.iterdir() if f.stem in MODEL_PARTS))
-                hint = (" (its poses are in poses_bounds.npy: import it with --format llff)"
-                        if (folder.parent.parent / "poses_bounds.npy").is_file() else "")
-                raise SceneError(f"{folder} is not a complete COLMAP model: it has {have} but no "
-                                 f"{' / '.join(m + '.bin|.txt' for m in missing)}{hint}")
+                hint = (
+                    " (its poses are in poses_bounds.npy: import it with --format llff)"
+                    if (folder.parent.parent / "poses_bounds.npy").is_file()
+                    else ""
+                )
+                raise SceneError(
+                    f"{folder} is not a complete COLMAP model: it has {have} but no "
+                    f"{' / '.join(m + '.bin|.txt' for m in missing)}{hint}"
+                )
             return folder
-    raise SceneError(f"no COLMAP model in {path}: expected cameras, images and points3D (.bin or .txt) there, "
-                     f"in sparse/0 or in sparse/")
+    raise SceneError(
+        f"no COLMAP model in {path}: expected cameras, images and points3D (.bin or .txt) there, "
+        f"in sparse/0 or in sparse/"
+    )
 
 
 def project_dir(model_dir: Path) -> Path:
@@ -88,8 +96,9 @@ def read_reconstruction(model_dir: Path):
         raise SceneError(f"pycolmap cannot read the COLMAP model in {model_dir}: {message}") from None
 
 
-def read_colmap(model_dir: str | os.PathLike, images_dir: str | os.PathLike | None = None, *,
-                check_images: bool = True) -> Scene:
+def read_colmap(
+    model_dir: str | os.PathLike, images_dir: str | os.PathLike | None = None, *, check_images: bool = True
+) -> Scene:
     """Scene of a COLMAP sparse model, with ``points_world`` and LLFF-style depth bounds from its points
     (per view from the points it observes, else from all points in front of it).
 
@@ -111,8 +120,10 @@ def read_colmap(model_dir: str | os.PathLike, images_dir: str | os.PathLike | No
     else:
         folder = find_images_dir(model, posed[0].name)
         if folder is None and check_images:
-            raise SceneError(f"the images of the COLMAP model in {model} are not in <project>/images "
-                             f"(looked for {posed[0].name!r}); give their folder with --images")
+            raise SceneError(
+                f"the images of the COLMAP model in {model} are not in <project>/images "
+                f"(looked for {posed[0].name!r}); give their folder with --images"
+            )
     root = folder.parent if folder is not None else model
 
     ids = np.array(sorted(rec.points3D.keys()), dtype=np.int64)
@@ -142,8 +153,15 @@ def read_colmap(model_dir: str | os.PathLike, images_dir: str | os.PathLike | No
 
     per_view = [v.bounds for v in views if v.bounds is not None]
     scene_bounds = Bounds(min(b.near for b in per_view), max(b.far for b in per_view)) if per_view else None
-    return Scene(views, units="up-to-scale", source="colmap", bounds=scene_bounds, root=root,
-                 unregistered=unregistered, points_world=points if len(points) else None)
+    return Scene(
+        views,
+        units="up-to-scale",
+        source="colmap",
+        bounds=scene_bounds,
+        root=root,
+        unregistered=unregistered,
+        points_world=points if len(points) else None,
+    )
 
 
 def camera_from_colmap(cam, where: str) -> Camera:
@@ -191,8 +209,9 @@ def read_points3D(path: str | Path) -> np.ndarray:
     if path.suffix == ".bin":
         return read_points3D_binary(path)
     try:
-        rows = [line.split()[1:4] for line in path.read_text().splitlines()
-                if line.strip() and not line.startswith("#")]
+        rows = [
+            line.split()[1:4] for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")
+        ]
         return np.array(rows, dtype=np.float64).reshape(-1, 3)
     except (OSError, ValueError, UnicodeDecodeError):
         raise SceneError(f"{path} is not a readable COLMAP points3D.txt") from None

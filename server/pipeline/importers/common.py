@@ -1,4 +1,5 @@
 """Helpers shared by the importers: finding image files, matching their sizes, clear errors."""
+
 from __future__ import annotations
 
 import os
@@ -40,6 +41,8 @@ def scale_factor(stored: tuple[int, int], actual: tuple[int, int], what: str) ->
     sx, sy = w / W, h / H
     # a resized image is rounded to whole pixels: allow one pixel of slack on each side
     if abs(sx * H - h) > 1.0 + 1e-9 and abs(sy * W - w) > 1.0 + 1e-9:
-        raise SceneError(f"{what} is {w}x{h} but its camera is {W}x{H} (a different aspect ratio); "
-                         f"choose the matching image folder with --images")
+        raise SceneError(
+            f"{what} is {w}x{h} but its camera is {W}x{H} (a different aspect ratio); "
+            f"choose the matching image folder with --images"
+        )
     return sx, sy

@@ -5,6 +5,7 @@ row-major, where ``[R | t]`` is camera-to-world with camera axes [down, right, b
 focal) at the full resolution of the capture, then the view's near and far depth. The world frame is COLMAP's (LLFF
 writes the file from a COLMAP model), so the capture's ``sparse/0/points3D.bin`` lies in the same frame.
 """
+
 from __future__ import annotations
 
 import os
@@ -49,8 +50,9 @@ def load_poses_bounds(path: Path) -> np.ndarray:
     if data.ndim == 1 and data.size == 17:
         data = data[None]
     if data.ndim != 2 or data.shape[1] != 17 or data.shape[0] == 0:
-        raise SceneError(f"{path} must hold an N x 17 array (3x5 pose+hwf and near, far per image), got shape "
-                         f"{list(data.shape)}")
+        raise SceneError(
+            f"{path} must hold an N x 17 array (3x5 pose+hwf and near, far per image), got shape {list(data.shape)}"
+        )
     try:
         data = data.astype(np.float64)
     except (TypeError, ValueError):
@@ -67,7 +69,7 @@ def default_images_folder(capture_dir: Path) -> Path:
         return capture_dir / "images"
     candidates = []
     for p in capture_dir.glob("images_*"):
-        suffix = p.name[len("images_"):]
+        suffix = p.name[len("images_") :]
         if p.is_dir() and suffix.isdigit():
             candidates.append((int(suffix), p))
     if not candidates:
@@ -95,8 +97,10 @@ def read_llff(capture_dir: str | os.PathLike, images: str | os.PathLike | None =
     if not files:
         raise SceneError(f"image folder {folder} holds no images (.png/.jpg); choose another with --images")
     if len(files) != len(data):
-        raise SceneError(f"{file} has {len(data)} poses but {folder} holds {len(files)} images; "
-                         f"the counts must match (one row per image, sorted by name)")
+        raise SceneError(
+            f"{file} has {len(data)} poses but {folder} holds {len(files)} images; "
+            f"the counts must match (one row per image, sorted by name)"
+        )
 
     mats = data[:, :15].reshape(-1, 3, 5)
     hwf = mats[:, :, 4]
@@ -115,15 +119,21 @@ def read_llff(capture_dir: str | os.PathLike, images: str | os.PathLike | None =
         K = np.array([[f * sx, 0.0, w / 2.0], [0.0, f * sy, h / 2.0], [0.0, 0.0, 1.0]])
         near, far = near_far[i]
         if not 0 < near < far:
-            raise SceneError(f"{file}: image {name!r}: bounds must satisfy 0 < near < far, got near={near:g}, "
-                             f"far={far:g}")
+            raise SceneError(
+                f"{file}: image {name!r}: bounds must satisfy 0 < near < far, got near={near:g}, far={far:g}"
+            )
         views.append(View(name, Camera(K, int(w), int(h)), cam_from_world, Bounds(float(near), float(far))))
 
-    scene = Scene(views, units="up-to-scale", source="llff",
-                  bounds=Bounds(float(near_far[:, 0].min()), float(near_far[:, 1].max())), root=capture)
+    scene = Scene(
+        views,
+        units="up-to-scale",
+        source="llff",
+        bounds=Bounds(float(near_far[:, 0].min()), float(near_far[:, 1].max())),
+        root=capture,
+    )
     full = {(int(round(h)), int(round(w))) for h, w, _ in hwf}
     if len(full) == 1:
-        (H, W), = full
+        ((H, W),) = full
         scene.extra["llff"] = {"full_width": W, "full_height": H}
     points = capture / "sparse" / "0" / "points3D.bin"
     if points.is_file():

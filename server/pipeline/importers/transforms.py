@@ -8,6 +8,7 @@ the scene as a COLMAP camera model: OPENCV [k1, k2, p1, p2], FULL_OPENCV when k3
 ``camera_model: OPENCV_FISHEYE``. Poses are up to scale (instant-ngp's ``scale``/``offset`` are applied by that tool at
 load time and are not part of the file's world).
 """
+
 from __future__ import annotations
 
 import math
@@ -24,8 +25,23 @@ from server.pipeline.scene import Camera, Scene, View, checked_rotation, image_s
 
 TRANSFORMS = "transforms.json"
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
-INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y",
-                  "k1", "k2", "k3", "k4", "p1", "p2", "camera_model")
+INTRINSIC_KEYS = (
+    "fl_x",
+    "fl_y",
+    "cx",
+    "cy",
+    "w",
+    "h",
+    "camera_angle_x",
+    "camera_angle_y",
+    "k1",
+    "k2",
+    "k3",
+    "k4",
+    "p1",
+    "p2",
+    "camera_model",
+)
 
 
 def cam_from_world_from_gl(world_from_cam_gl: np.ndarray) -> np.ndarray:
@@ -80,8 +96,9 @@ def read_transforms(path: str | os.PathLike, images_dir: str | os.PathLike | Non
         if not listed:
             raise SceneError(f"image folder {folder} holds no images")
         if len(listed) != len(frames):
-            raise SceneError(f"{file} has {len(frames)} frames but {folder} holds {len(listed)} images; "
-                             f"the counts must match")
+            raise SceneError(
+                f"{file} has {len(frames)} frames but {folder} holds {len(listed)} images; the counts must match"
+            )
 
     views = []
     for i, frame in enumerate(frames):
@@ -102,8 +119,11 @@ def read_transforms(path: str | os.PathLike, images_dir: str | os.PathLike | Non
         T = T.copy()
         T[:3, :3] = checked_rotation(T[:3, :3], f"{at}: transform_matrix")
         image = _find_image(base, fp, folder, at)
-        camera = _camera({**{k: doc[k] for k in INTRINSIC_KEYS if k in doc},
-                          **{k: frame[k] for k in INTRINSIC_KEYS if k in frame}}, image, at)
+        camera = _camera(
+            {**{k: doc[k] for k in INTRINSIC_KEYS if k in doc}, **{k: frame[k] for k in INTRINSIC_KEYS if k in frame}},
+            image,
+            at,
+        )
         name = _name(image, base)
         views.append(View(name, camera, cam_from_world_from_gl(T)))
     names = [v.name for v in views]
@@ -144,8 +164,10 @@ def _camera(fields: dict, image: Path, at: str) -> Camera:
 
 
 def _distortion(fields: dict, at: str) -> dict | None:
-    k = {key: _number(fields[key], f"{at}: {key}") if key in fields else 0.0
-         for key in ("k1", "k2", "k3", "k4", "p1", "p2")}
+    k = {
+        key: _number(fields[key], f"{at}: {key}") if key in fields else 0.0
+        for key in ("k1", "k2", "k3", "k4", "p1", "p2")
+    }
     model = str(fields.get("camera_model", "OPENCV")).upper()
     if model == "OPENCV_FISHEYE":
         return {"model": "OPENCV_FISHEYE", "params": [k["k1"], k["k2"], k["k3"], k["k4"]]}
