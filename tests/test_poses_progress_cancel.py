@@ -61,7 +61,9 @@ def test_a_cancel_stops_sfm_at_once_and_leaves_no_process(images, tmp_path, when
             images, tmp_path / "out", seed=0, show_progress=False, progress=progress, cancel=lambda: bool(fired)
         )
     assert fired and time.monotonic() - fired[0] < 2.0
-    assert pycolmap_children() == []  # the child was terminated and reaped, not left to run on
+    # the child was terminated and reaped, not left to run on (spawn children other tests left, such as the
+    # attribute workers' pool, were there before and are not this run's)
+    assert [p for p in pycolmap_children() if p not in before] == []
     # (multiprocessing's resource tracker, one per process that ever started a child, may stay: it is no SfM)
     new = [p for p in descendants() if p not in before and "resource_tracker" not in cmdline(p)]
     assert wait_gone(new, 2.0) == []
@@ -72,9 +74,10 @@ def test_a_cancel_that_raises_cancelled_itself_works_too(images, tmp_path):
     def cancel():
         raise Cancelled("stop")
 
+    before = set(descendants())
     with pytest.raises(Cancelled):
         estimate_poses(images, tmp_path / "out", seed=0, show_progress=False, cancel=cancel)
-    assert pycolmap_children() == []
+    assert [p for p in pycolmap_children() if p not in before] == []
 
 
 # ---------------------------------------------------------------- the child process itself (targets below)
@@ -124,11 +127,12 @@ class _Recorder:
 
 def test_the_child_relays_stages_and_returns_its_result():
     rec = _Recorder()
+    before = set(descendants())
     with ChildProcess("test_poses_progress_cancel:_counts") as child:
         result = child.run(3, stages=rec)
     assert result["counted"] == 3 and result["pid"] != os.getpid()
     assert rec.events == [("start", "features", 3), ("update", 1), ("update", 1), ("update", 1)]
-    assert pycolmap_children() == []
+    assert [p for p in pycolmap_children() if p not in before] == []
 
 
 def test_a_child_that_dies_is_an_error_naming_its_exit_code():

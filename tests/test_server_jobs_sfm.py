@@ -43,7 +43,7 @@ def test_progress_moves_during_sfm_and_a_cancel_ends_the_job_at_once(tmp_path, m
         while time.monotonic() < deadline:
             job = client.get(url, headers=auth).get_json()
             assert job["state"] in ("queued", "running"), job
-            children = pycolmap_children()
+            children = [p for p in pycolmap_children() if p not in before]  # (not other tests' spawn children)
             if job["stage"] == "poses" and children:
                 seen.append(job["fraction"])
                 if len(set(seen)) >= 3:  # the stage's start and two moves of SfM's progress
