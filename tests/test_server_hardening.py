@@ -412,6 +412,31 @@ def test_chunked_100mb_bodies_refused_early(served):
     assert served.call("GET", "/api/v1/health")[0] == 200
 
 
+def _refused_once(served: Serve, source: str) -> int:
+    """One chunked POST /sessions (refused 411 at its head) from ``source``: the status, 0 if closed unanswered."""
+    try:
+        sock = socket.create_connection(("127.0.0.1", served.port), timeout=10, source_address=(source, 0))
+        if served.ctx:
+            sock = served.ctx.wrap_socket(sock, server_hostname="127.0.0.1")
+        sock.sendall(b"POST /api/v1/sessions HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n")
+        data = sock.recv(200)
+        sock.close()
+    except (OSError, ssl.SSLError):
+        return 0
+    m = re.match(rb"HTTP/1\.1 (\d+)", data)
+    return int(m.group(1)) if m else 0
+
+
+def test_an_address_refused_again_and_again_loses_its_handshakes(served):
+    """Each refused request spends 8 of its address's 64 new connections: a client that keeps sending what is
+    refused is soon closed before any TLS work (that CPU is the phones' tail), and nobody else is affected."""
+    answers = [_refused_once(served, "127.0.0.8") for _ in range(24)]
+    assert answers[0] == 411, answers
+    assert answers.count(411) <= 16 and answers[-1] == 0, answers  # without the penalty all 24 are answered
+    assert _refused_once(served, "127.0.0.9") == 411  # another address still gets its answer
+    assert served.call("GET", "/api/v1/health")[0] == 200
+
+
 def test_idle_and_slow_connections_do_not_lock_out_the_phone(tmp_path, scheme):
     served = Serve(tmp_path / "data", "--header-timeout", "3", http_only=scheme == "http")
     held = []

@@ -66,6 +66,11 @@ class FrontLimits:
     max_body_bytes: int = 64 * 1024  # every other route takes small JSON (a guidance request is 0.5 kB)
     connects_per_s: float = 4.0  # new connections per client address (bursts of connect_burst) ...
     connect_burst: int = 64  # ... beyond, they are closed at once, before any TLS handshake
+    # a request the front end refuses (408, 411, 413, 431, ...; not per_client's 503) also spends this many of
+    # its address's new connections: an address that keeps sending what is refused soon gets no TLS handshakes
+    # (each costs the front end about a millisecond of CPU, which comes out of the phones' tail); a phone that
+    # sends one over-long upload loses 8 of 64
+    refusal_penalty: int = 8
     max_head_bytes: int = 64 * 1024
     # upload bodies (the only large ones; small bodies are never held back, so guidance never waits here) per
     # client address: bursts of 32 MiB at full speed (a whole image), then 8 MB/s (a school's 30 phones behind
@@ -307,6 +312,15 @@ class Front:
         bucket[0] -= 1
         return True
 
+    def _penalize(self, peer: str) -> None:
+        """A refused request spends ``refusal_penalty`` of ``peer``'s new connections, into debt (at most two
+        penalties: 4 s at the default rate), so a client refused again and again gets one handshake per
+        ``(refusal_penalty + 1) / connects_per_s`` seconds (2.25 s by default); its open connections are untouched."""
+        bucket = self._connects.get(peer)
+        if bucket is not None:
+            penalty = self.limits.refusal_penalty
+            bucket[0] = max(-2.0 * penalty, bucket[0] - penalty)
+
     async def _refuse(
         self, writer: asyncio.StreamWriter, refused: Refused, reader: asyncio.StreamReader | None = None
     ) -> None:
@@ -385,6 +399,7 @@ class Front:
                 pump.cancel()
             # an over-long upload gets a lingering close, so the phone sees why; a JSON route's over-long body
             # is no phone's doing and gets none (the lingering is what a flood of them would cost)
+            self._penalize(peer)
             await self._refuse(writer, refused, reader if refused.linger else None)
         except (OSError, ssl.SSLError, asyncio.IncompleteReadError, asyncio.TimeoutError, RuntimeError):
             pass
