@@ -106,12 +106,13 @@ class Scorer:
         imgs = [_as_rgb(i) for i in images]
         if not imgs:
             return []
-        # The model first, then the attributes: onnxruntime's threads spin, so running both at once was slower (81 vs
-        # 93/s).
+        # The attributes start first, in their worker processes, and the model runs meanwhile (its idle threads
+        # sleep rather than spin: model.session_options).
+        collect = self._analyse_all(imgs) if attributes else (lambda: [None] * len(imgs))
         raw = self.model.raw(imgs, batch_size)
         unit = self.model.to_unit(raw)
         extras = self._extras(raw)
-        analysed: list = self._analyse_all(imgs) if attributes else [None] * len(imgs)
+        analysed: list = collect()
         out = []
         for i in range(len(imgs)):
             attrs, kind, contrib, overall = {}, None, None, float(unit[i])
@@ -134,22 +135,34 @@ class Scorer:
             )
         return out
 
-    def _analyse_all(self, imgs: list[np.ndarray]) -> list[tuple[dict, str]]:
-        """Attributes and content type per image; a batch is split over worker processes, one chunk each. The
-        estimators are many small numpy steps that hold the GIL: threads gained ~15 % on 2 cores, processes ~2x."""
+    def _analyse_all(self, imgs: list[np.ndarray]):
+        """Start the attributes and content type of each image; returns a function that waits for them. A batch is
+        split over worker processes, one chunk each (the estimators are many small numpy steps that hold the GIL:
+        threads gained ~15 % on 2 cores, processes ~2x); with one worker they run when collected."""
         workers = analysis_workers(self.threads)
         if workers <= 1 or len(imgs) < 8:
-            return [_analyse_one(i) for i in imgs]
+            return lambda: [_analyse_one(i) for i in imgs]
         chunk = -(-len(imgs) // workers)
+
+        def in_threads() -> list[tuple[dict, str]]:
+            _POOLS.pop(workers, None)
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                return list(pool.map(_analyse_one, imgs))
+
         try:
             pending = [
                 _process_pool(workers).submit(_analyse_many, imgs[i : i + chunk]) for i in range(0, len(imgs), chunk)
             ]
-            return [r for f in pending for r in f.result()]
-        except (BrokenProcessPool, OSError, RuntimeError):  # no worker could start, or one was killed: use threads
-            _POOLS.pop(workers, None)
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                return list(pool.map(_analyse_one, imgs))
+        except (BrokenProcessPool, OSError, RuntimeError):  # no worker could start: use threads
+            return in_threads
+
+        def collect() -> list[tuple[dict, str]]:
+            try:
+                return [r for f in pending for r in f.result()]
+            except (BrokenProcessPool, OSError, RuntimeError):  # a worker was killed: use threads
+                return in_threads()
+
+        return collect
 
     def _extras(self, raw: np.ndarray) -> dict[str, np.ndarray]:
         """Named secondary outputs (e.g. the bundled model's quality mean), mapped to [0, 1] over the score range."""

@@ -20,6 +20,8 @@ def session_options(threads: int | None = None):
         opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # idle intra-op threads sleep instead of spinning: the attribute workers run beside the model on the same cores
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return opts
 
 
