@@ -17,7 +17,13 @@
    ``distance_spearman_image_term``) and over the candidates that do not cut the subject (``distance_spearman_uncut``),
    so a cut penalty that grows with distance is told apart from a render bias; and per k in 1, 1.5, 2 the Spearman
    over the candidates within k capture spacings of a capture (``distance_spearman_within_spacings``), which shows
-   whether the correlation comes from extrapolated renderings far outside the capture.
+   whether the correlation comes from extrapolated renderings far outside the capture. And, to tell the renderer's
+   fall with distance from the scene's (candidates far from every capture are also far from the capture's centre,
+   and the photos themselves may be better framed there): ``distance_spearman_gap`` (each candidate's score minus
+   the score of the rendering at its nearest captured pose, against distance; within the capture's extent a
+   renderer that loses with distance makes it fall, the scene does not), ``centre_spearman`` (against the distance
+   from the captures' centroid), and from part 1, ``photo_centre_spearman`` / ``render_centre_spearman`` (the
+   photos' and their renderings' viewpoint objective against their distance from the centroid).
 
 Targets (issue #13): ``|mean_gap| <= 0.01``, ``spearman_photo_vs_render >= 0.8``, ``|distance_spearman| <= 0.15``.
 
@@ -85,6 +91,7 @@ def distance_spearman(candidates: list[dict], captured_centers: np.ndarray) -> d
             rho_k = spearman(overall[near], dist[near]) if near.sum() >= 10 else None
             within[f"{k:g}"] = {"candidates": int(near.sum()), "spearman": None if rho_k is None else round(rho_k, 4)}
         out.update({"capture_spacing": round(spacing, 6), "distance_spearman_within_spacings": within})
+    out.update(_position_controls(candidates, use, overall, dist, captured_centers))
     if all(c.get("subject_term") is not None for c in use):  # context: the image term alone, and uncut candidates
         term = np.array([float(c["subject_term"]) for c in use])
         image = spearman(overall - term, dist)
@@ -97,6 +104,31 @@ def distance_spearman(candidates: list[dict], captured_centers: np.ndarray) -> d
                 "distance_candidates_cut": int(cut.sum()),
             }
         )
+    return out
+
+
+def _position_controls(candidates, use, overall, dist, captured_centers) -> dict:
+    """Is the fall with distance the renderer's, or the scene's? Candidates far from every capture are also far from
+    the capture's centre, and a scene's photos may themselves be better framed near its centre. Printed:
+    ``distance_spearman_gap``, the Spearman against distance of each candidate's score minus the score of the
+    rendering at its nearest captured pose (what moving away from that capture gained or lost: a renderer that loses
+    sharpness with distance makes it fall); ``centre_spearman``, the candidates' scores against their distance from
+    the centroid of the captured cameras. The photos' own version of ``centre_spearman`` (no
+    rendering at all) is ``photo_centre_spearman`` in main."""
+    from benchmarks.score_stability import spearman
+
+    out: dict = {}
+    centres = camera_centers([c["cam_from_world"] for c in use])
+    from_centre = np.linalg.norm(centres - captured_centers.mean(axis=0), axis=1)
+    out["centre_spearman"] = _r(spearman(overall, from_centre))
+    basis = [c for c in candidates if c.get("kind") == "basis" and c.get("overall") is not None]
+    if basis:
+        basis_centres = camera_centers([c["cam_from_world"] for c in basis])
+        basis_overall = np.array([float(c["overall"]) for c in basis])
+        nearest = np.linalg.norm(centres[:, None] - basis_centres[None], axis=-1).argmin(axis=1)
+        gain = overall - basis_overall[nearest]
+        out["distance_spearman_gap"] = _r(spearman(gain, dist))
+        out["gap_to_nearest_capture_mean"] = round(float(gain.mean()), 6)
     return out
 
 
@@ -170,6 +202,9 @@ def main(argv: list[str] | None = None) -> int:
             "photo_score_spearman": _r(spearman(ps_photo, ps_render)),
             "photo_score_spread": round(ps_spread, 6),
             "photo_score_renders_below_photo": int((ps_gap > 0).sum()),
+            # the photos themselves (no rendering): does the objective prefer the capture's central views?
+            "photo_centre_spearman": _r(spearman(vp_photo, _from_centroid(poses))),
+            "render_centre_spearman": _r(spearman(vp_render, _from_centroid(poses))),
             "holdout_psnr_mean": round(float(np.mean(psnrs)), 3),
             "holdout_coverage_mean": round(float(np.mean(coverage)), 4),
             "holdout_seconds": round(holdout_seconds, 2),
@@ -199,6 +234,11 @@ def main(argv: list[str] | None = None) -> int:
         tmp.cleanup()
     print(json.dumps(result))
     return 0
+
+
+def _from_centroid(cam_from_world) -> np.ndarray:
+    centres = camera_centers(cam_from_world)
+    return np.linalg.norm(centres - centres.mean(axis=0), axis=1)
 
 
 def _r(x, nd=4):

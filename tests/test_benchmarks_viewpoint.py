@@ -205,6 +205,39 @@ def test_distance_spearman_within_spacings_tells_extrapolation_apart():
     assert within["2"]["candidates"] == 20  # the far ones start beyond two spacings
 
 
+def test_distance_controls_tell_the_scene_apart_from_the_renderer():
+    """A scene whose views are better near its centre, rendered without any loss: the raw Spearman against distance
+    is negative, but each candidate scores about what its nearest capture scores (the gap does not fall with
+    distance). A renderer that loses with distance makes the gap fall."""
+    R = np.eye(3)
+    captured = np.array([[x, 0.0, 0.0] for x in range(-3, 4)])  # 7 cameras on a line, spacing 1
+
+    def merit(x):  # the scene: views near its centre are better
+        return 1.0 - 0.1 * np.abs(x)
+
+    def pose(x, y):
+        return np.hstack([R, -np.array([[x], [y], [0.0]])]).tolist()
+
+    basis = [
+        {"cam_from_world": pose(x, 0.0), "overall": merit(x), "valid": True, "kind": "basis"} for x in captured[:, 0]
+    ]
+    rng = np.random.default_rng(1)
+    xs = rng.uniform(-3, 3, 60)
+    ys = rng.uniform(0.0, 1.5, 60) * (np.abs(xs) / 3 + 0.1)  # the outer candidates also stand further off the line
+    honest = [
+        {"cam_from_world": pose(x, y), "overall": merit(x), "valid": True, "kind": "grid"} for x, y in zip(xs, ys)
+    ]
+    res = distance_spearman(basis + honest, captured)
+    assert res["distance_spearman"] < -0.3 and res["centre_spearman"] < -0.9
+    assert abs(res["distance_spearman_gap"]) < 0.3
+    lossy = [
+        dict(c, overall=c["overall"] - 0.3 * d)
+        for c, d in zip(honest, nearest_distance(camera_centers([c["cam_from_world"] for c in honest]), captured))
+    ]
+    res = distance_spearman(basis + lossy, captured)
+    assert res["distance_spearman_gap"] < -0.5
+
+
 def test_score_stability_main_prints_one_json(synthetic_scene, tmp_path, capsys):
     import cv2
 

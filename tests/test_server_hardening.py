@@ -345,19 +345,22 @@ def test_queued_job_bound_503_and_cancel_of_queued_jobs(tmp_path):
 # ---------------------------------------------------------------- 2. bounded resources for strangers
 
 
-def _spooled_bytes(pid: int) -> int:
-    """Bytes in the regular files the server process holds open (waitress spools bodies to temp files)."""
-    total = 0
+def _spooled_files(pid: int) -> dict[str, int]:
+    """The regular files the server process holds open (waitress spools bodies to temp files): path -> bytes."""
+    files = {}
     for fd in os.listdir(f"/proc/{pid}/fd"):
         try:
             st = os.stat(f"/proc/{pid}/fd/{fd}")
+            path = os.readlink(f"/proc/{pid}/fd/{fd}")
         except OSError:
             continue
-        if (st.st_mode & 0o170000) == 0o100000 and not os.readlink(f"/proc/{pid}/fd/{fd}").endswith(
-            ("sqlite3", "sqlite3-wal", "sqlite3-shm")
-        ):
-            total += st.st_size
-    return total
+        if (st.st_mode & 0o170000) == 0o100000 and not path.endswith(("sqlite3", "sqlite3-wal", "sqlite3-shm")):
+            files[f"{fd}:{path}"] = st.st_size
+    return files
+
+
+def _spooled_bytes(pid: int) -> int:
+    return sum(_spooled_files(pid).values())
 
 
 def _chunked_flood(served: Serve, path: str, token: str | None, total: int, peak: list[int]) -> tuple[int, int]:
@@ -379,7 +382,11 @@ def _chunked_flood(served: Serve, path: str, token: str | None, total: int, peak
             sock.sendall(chunk)
             sent += 65536
             if sent % (4 << 20) == 0:
-                peak.append(_spooled_bytes(served.proc.pid))
+                files = _spooled_files(served.proc.pid)
+                peak.append(sum(files.values()))
+                spool = str((served.data / "spool").resolve())
+                elsewhere = [f for f, n in files.items() if n and spool not in f and "/tls/" not in f]
+                assert not elsewhere, f"bodies spooled outside {spool}: {elsewhere}"
     except (BrokenPipeError, ConnectionResetError, ssl.SSLError, OSError):
         pass
     sock.settimeout(10)

@@ -30,6 +30,7 @@ import os
 import re
 import signal
 import ssl
+import tempfile
 import threading
 from collections import defaultdict
 from dataclasses import asdict, dataclass
@@ -664,6 +665,12 @@ def serve(
         raise ValueError("serve() needs a socket_dir for waitress's unix socket")
     sock = Path(socket_dir) / "waitress.sock"
     sock.unlink(missing_ok=True)
+    # waitress spools request bodies to temporary files (tempfile.TemporaryFile, unlinked at once): keep them in the
+    # data dir (0700, on the disk the storage checks watch) rather than the system's temp folder, which may be a
+    # small RAM-backed tmpfs that other users share
+    spool = Path(socket_dir) / "spool"
+    spool.mkdir(mode=0o700, exist_ok=True)
+    tempfile.tempdir = str(spool)
     server = create_server(
         app,
         unix_socket=str(sock),
