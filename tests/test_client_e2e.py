@@ -1,6 +1,7 @@
 """Runs the phone client's JavaScript tests (node --test) under pytest, so `make test` covers them.
 
 - the unit tests of the client's pure modules (pose packing, upload queue, instruction rendering, support checks);
+- the dashboard's video upload in headless Chromium against a real `vantage serve --http` (dashboard.test.mjs);
 - the end-to-end test: headless Chromium (playwright-core) with iwer as the synthetic XR device against a real
   `vantage serve --http` on 127.0.0.1 (tests/client/e2e.test.mjs; screenshots under out/client-e2e/).
 
@@ -19,7 +20,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT_TESTS = ROOT / "tests" / "client"
-UNIT_TESTS = sorted(p for p in CLIENT_TESTS.glob("*.test.mjs") if p.name != "e2e.test.mjs")
+BROWSER_TESTS = ("e2e.test.mjs", "dashboard.test.mjs")  # need Chromium and a server: run on their own below
+UNIT_TESTS = sorted(p for p in CLIENT_TESTS.glob("*.test.mjs") if p.name not in BROWSER_TESTS)
 CHROMIUM = os.environ.get("CHROMIUM_PATH", "/usr/bin/chromium")
 NODE = shutil.which("node")
 
@@ -63,3 +65,10 @@ def test_client_end_to_end_in_headless_chromium():
     rc, out = _run_node([CLIENT_TESTS / "e2e.test.mjs"], timeout=20 * 60)
     assert rc == 0, f"the end-to-end test failed:\n{out[-8000:]}"
     assert "fail 0" in out and "pass 4" in out
+
+
+@pytest.mark.skipif(_e2e_missing() is not None, reason=str(_e2e_missing()))
+def test_dashboard_uploads_a_video_in_headless_chromium():
+    rc, out = _run_node([CLIENT_TESTS / "dashboard.test.mjs"], timeout=5 * 60)
+    assert rc == 0, f"the dashboard test failed:\n{out[-8000:]}"
+    assert "fail 0" in out and "pass 1" in out

@@ -198,6 +198,55 @@ async function deleteVideo() {
   try { await api("DELETE", `/sessions/${state.current.id}/video`); refresh(); } catch (e) { showError(e.message); }
 }
 
+const VIDEO_TYPES = { mp4: "video/mp4", m4v: "video/mp4", mov: "video/quicktime", webm: "video/webm" };
+
+function videoType(file) {
+  // the browser's type when it knows one, else from the name (some systems give .mov files no type)
+  if (Object.values(VIDEO_TYPES).includes(file.type)) return file.type;
+  const ext = (file.name.split(".").pop() || "").toLowerCase();
+  return VIDEO_TYPES[ext] || null;
+}
+
+function uploadVideo(ev) {
+  // PUT .../video with the file itself as the body (issue 16); XMLHttpRequest, because fetch reports no upload progress
+  ev.preventDefault();
+  const file = $("video-file").files[0];
+  const status = $("video-upload-status");
+  if (!file) { showError("Choose a video file first."); return; }
+  const type = videoType(file);
+  if (!type) { showError(`${file.name} is not an MP4, MOV or WebM video; record one with the phone's camera app.`); return; }
+  const s = state.current;
+  const bar = $("video-progress");
+  const xhr = new XMLHttpRequest();
+  xhr.open("PUT", `${API}/sessions/${s.id}/video`);
+  xhr.setRequestHeader("Authorization", `Bearer ${s.token}`);
+  xhr.setRequestHeader("Content-Type", type);
+  xhr.upload.onprogress = (e) => { if (e.lengthComputable) bar.value = e.loaded / e.total; };
+  const done = (message, bad) => {
+    bar.hidden = true;
+    $("upload-video").disabled = false;
+    status.textContent = bad ? "" : message;
+    if (bad) showError(message);
+    refresh();
+  };
+  xhr.onload = () => {
+    let doc = null;
+    try { doc = JSON.parse(xhr.responseText); } catch { doc = null; }
+    if (xhr.status === 200 || xhr.status === 201) {
+      $("video-file").value = "";
+      done(`Uploaded ${file.name}${doc && doc.replaced ? " (it replaced the earlier video)" : ""}.${doc && doc.note ? ` Note: ${doc.note}` : ""}`, false);
+    } else {
+      done(`The video was not taken: ${(doc && doc.error && doc.error.message) || `HTTP ${xhr.status}`}`, true);
+    }
+  };
+  xhr.onerror = () => done("The upload failed: the server could not be reached. Check the connection and try again.", true);
+  bar.value = 0;
+  bar.hidden = false;
+  $("upload-video").disabled = true;
+  status.textContent = `Uploading ${file.name} ...`;
+  xhr.send(file);
+}
+
 function renderJob(job) {
   const running = job && (job.state === "queued" || job.state === "running");
   $("start-job").disabled = running;
@@ -346,6 +395,7 @@ $("open-report").addEventListener("click", openReport);
 $("start-job").addEventListener("click", startJob);
 $("cancel-job").addEventListener("click", cancelJob);
 $("delete-video").addEventListener("click", deleteVideo);
+$("video-form").addEventListener("submit", uploadVideo);
 const initial = fromHash() || saved()[0] || null;
 renderList();
 select(initial);
