@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     from server.pipeline.aesthetics import load_scorer
     from server.pipeline.aesthetics.viewpoint import ViewpointConfig, ViewpointObjective
     from server.pipeline.image_metrics import psnr
-    from server.pipeline.recommend import load_input
+    from server.pipeline.inputs import load_input
 
     t0 = time.perf_counter()
     tmp = tempfile.TemporaryDirectory(prefix="vantage-render-bias-")

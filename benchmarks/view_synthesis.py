@@ -55,7 +55,7 @@ def load_scene(path: str, images: str | None) -> Scene:
     if (folder / "scene.json").exists() or folder.suffix == ".json":
         return read_scene(folder)
     if (folder / "transforms.json").exists():  # (no depth bounds: triangulated with the known poses, as recommend does)
-        from server.pipeline.recommend import load_input
+        from server.pipeline.inputs import load_input
 
         return load_input(folder, images=images, show_progress=False)[0]
     from server.pipeline.importers.llff import read_llff

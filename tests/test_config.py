@@ -343,7 +343,7 @@ def test_structure_from_motion_reports_progress_as_the_poses_stage(small, tmp_pa
 
     from recommend_fixtures import make_scene
     from server.pipeline import poses
-    from server.pipeline.recommend import load_input
+    from server.pipeline.inputs import load_input
 
     scene_dir, _ = small
     photos = tmp_path / "photos"

@@ -6,7 +6,7 @@ import shutil
 import pytest
 
 from server.pipeline import image_files
-from server.pipeline import recommend as recommend_module
+from server.pipeline import inputs as inputs_module
 from server.pipeline.importers.common import list_images as importer_list_images
 from server.pipeline.poses import list_images as poses_list_images
 from server.pipeline.synthetic import make_scene
@@ -33,11 +33,11 @@ def sfm_inputs(monkeypatch):
     def reached(folder, photos, *_, **__):  # (the step's other arguments: where SfM writes, its context)
         raise _Reached(folder, photos)
 
-    monkeypatch.setattr(recommend_module, "_poses_from_photos", reached)
+    monkeypatch.setattr(inputs_module, "_poses_from_photos", reached)
 
     def run(path, **kwargs):
         with pytest.raises(_Reached) as info:
-            recommend_module.load_input(path, cache_dir=path.parent / "cache", show_progress=False, **kwargs)
+            inputs_module.load_input(path, cache_dir=path.parent / "cache", show_progress=False, **kwargs)
         return info.value.folder, info.value.photos
 
     return run

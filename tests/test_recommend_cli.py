@@ -145,7 +145,7 @@ def test_small_demo_says_where_the_report_is(capsys, tmp_path, model):
 
 
 def test_llff_capture_is_imported_with_bounds(flower_dir, tmp_path):
-    from server.pipeline.recommend import default_cache_dir, load_input
+    from server.pipeline.inputs import default_cache_dir, load_input
 
     scene, how = load_input(flower_dir, images="images_8", cache_dir=tmp_path / "cache")
     assert how == "import" and len(scene.views) >= 20

@@ -93,7 +93,8 @@ def test_scene_views_get_the_subject_term_and_others_a_note(capsys, scene_dir, o
 
 def test_subject_term_is_the_objectives_at_the_views_pose(capsys, scene_dir):
     from server.pipeline.candidates import focus_depth
-    from server.pipeline.recommend import load_input, reference_camera, scene_depth_range
+    from server.pipeline.inputs import load_input
+    from server.pipeline.recommend import reference_camera, scene_depth_range
     from server.pipeline.subject import estimate_subject, frame_subject
 
     doc = score_json(capsys, ["--scene", str(scene_dir / "scene.json"), *views(scene_dir, 4)])  # scene.json itself

@@ -52,7 +52,7 @@ def read_rgb(path: str | Path):
 
 def load_scene(path: str):
     """The scene for ``--scene`` (anything ``vantage recommend`` reads), with depth bounds; VantageError otherwise."""
-    from server.pipeline.recommend import load_input
+    from server.pipeline.inputs import load_input
 
     p = Path(path)
     if not p.exists():
