@@ -13,7 +13,7 @@ from process_tree import cmdline, descendants, pycolmap_children, wait_gone
 from server.errors import Cancelled, VantageError
 from server.pipeline.colmap_process import ChildProcess
 from server.pipeline.pose_stages import Stages
-from server.pipeline.poses import estimate_poses
+from server.pipeline.poses import estimate_poses, triangulate_known_poses
 from server.pipeline.synthetic import make_scene
 
 
@@ -68,6 +68,45 @@ def test_a_cancel_stops_sfm_at_once_and_leaves_no_process(images, tmp_path, when
     new = [p for p in descendants() if p not in before and "resource_tracker" not in cmdline(p)]
     assert wait_gone(new, 2.0) == []
     assert not (tmp_path / "out" / "scene.json").exists()  # the result was discarded
+
+
+@pytest.fixture(scope="module")
+def known_pose_scene(tmp_path_factory):
+    """A scene whose poses are known (the phone's AR poses) and that has no structure yet."""
+    scene = make_scene(tmp_path_factory.mktemp("known"), seed=1, n_views=10, width=320, height=240)
+    scene.points_world, scene.bounds = None, None
+    for v in scene.views:
+        v.bounds = None
+    return scene
+
+
+def test_known_pose_triangulation_moves_its_progress_and_stops_at_a_cancel(known_pose_scene, tmp_path):
+    """The poses step of a phone job (triangulation with the poses fixed) runs in the child process too: its progress
+    arrives while pycolmap works, and a cancel stops it at once, leaving no process behind."""
+    calls = []
+    out = triangulate_known_poses(
+        known_pose_scene, tmp_path / "done", show_progress=False, progress=lambda s, f: calls.append((s, f))
+    )
+    assert out.points_world is not None and len(out.points_world) > 50
+    stages = [s for s, _ in calls]
+    assert {"features", "matching", "mapping"} <= set(stages), calls
+    assert [f for _, f in calls] == sorted(f for _, f in calls)
+
+    fired = []
+
+    def progress(stage, fraction):
+        if stage == "matching" and not fired:
+            fired.append(time.monotonic())
+
+    before = set(descendants())
+    with pytest.raises(Cancelled):
+        triangulate_known_poses(
+            known_pose_scene, tmp_path / "cancelled", show_progress=False, progress=progress, cancel=lambda: bool(fired)
+        )
+    assert fired and time.monotonic() - fired[0] < 2.0
+    assert [p for p in pycolmap_children() if p not in before] == []
+    new = [p for p in descendants() if p not in before and "resource_tracker" not in cmdline(p)]
+    assert wait_gone(new, 2.0) == []
 
 
 def test_a_cancel_that_raises_cancelled_itself_works_too(images, tmp_path):

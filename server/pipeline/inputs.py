@@ -122,7 +122,7 @@ def load_input(
             f"needed: capture more overlapping photos"
         )
     if not _has_bounds(scene):
-        scene = _triangulated(scene, cache_dir / "triangulated", poses.bounds_max_size)
+        scene = _triangulated(scene, cache_dir / "triangulated", poses.bounds_max_size, context, show_progress)
     return scene, how
 
 
@@ -183,8 +183,9 @@ def _cached_sfm(out: Path, stamp: str, estimate) -> Scene:
     return scene
 
 
-def _triangulated(scene: Scene, out: Path, max_size: int) -> Scene:
-    """Depth bounds (and points) for a scene that has poses only (e.g. phone AR poses), cached on the scene."""
+def _triangulated(scene: Scene, out: Path, max_size: int, context: RunContext, show_progress: bool) -> Scene:
+    """Depth bounds (and points) for a scene that has poses only (e.g. phone AR poses), cached on the scene: its
+    progress is the context's "poses" stage, and the context's cancel stops it."""
     from server.pipeline.poses import triangulate_known_poses
 
     stamp = hashlib.sha1(
@@ -193,7 +194,14 @@ def _triangulated(scene: Scene, out: Path, max_size: int) -> Scene:
     cached = _cached_scene(out, stamp, accept=_has_bounds)
     if cached is not None:
         return cached
-    result = triangulate_known_poses(scene, out, max_size=max_size)
+    result = triangulate_known_poses(
+        scene,
+        out,
+        max_size=max_size,
+        progress=context.progress_for("poses"),
+        cancel=context.cancelled,
+        show_progress=show_progress,
+    )
     if not _has_bounds(result):
         raise VantageError("could not triangulate depth bounds from the photos; capture views with more overlap")
     write_scene(result, out)

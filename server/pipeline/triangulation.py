@@ -5,12 +5,15 @@ matches, then triangulation with the poses and intrinsics fixed; ``refine=True``
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from server.errors import VantageError
 from server.pipeline import pose_refinement, sfm_quality
+from server.pipeline.colmap_process import ChildProcess
 from server.pipeline.colmap_model import cam_from_world, points_and_observations, posed_views, scene_bounds
 from server.pipeline.colmap_steps import EXHAUSTIVE_MAX_IMAGES, extract_in_chunks, match, triangulate, write_pose_priors
 from server.pipeline.colmap_util import DB_NAME, LOG_NAME, database, extraction_options
@@ -31,6 +34,8 @@ def triangulate_known_poses(
     max_size: int = 1600,
     seed: int = 0,
     matcher: str = "auto",
+    cancel: Callable[[], bool] | None = None,
+    show_progress: bool = True,
 ) -> Scene:
     """Sparse points and depth bounds for a scene whose poses are known (the phone's metric AR poses): match
     features, triangulate with the poses and intrinsics (and the lens model, when the scene has one) fixed.
@@ -43,53 +48,85 @@ def triangulate_known_poses(
     refinement records each original pose in ``view.extra["ar_cam_from_world"]`` and the shift in the scene's units.
     Returns a new Scene (units unchanged, points_world filled, bounds set); COLMAP's log goes to
     ``work_dir/colmap.log``. Matching is exhaustive up to 60 views, else spatial (neighbours by the known
-    positions); ``matcher`` forces one."""
+    positions); ``matcher`` forces one.
+
+    pycolmap runs in a child process (`server.pipeline.colmap_process`, as structure from motion does):
+    ``progress(stage, fraction)`` moves inside its single long calls, and ``cancel()`` returning True stops it
+    within ~0.2 s with `server.errors.Cancelled`, leaving no process behind."""
     if len(scene.views) < 2:
         raise VantageError(f"known-pose triangulation needs at least 2 views, the scene has {len(scene.views)}")
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     log = work / LOG_NAME
     log.write_text("")
-    stages = Stages(progress, KNOWN_POSE_WEIGHTS)
+    stages = Stages(progress, KNOWN_POSE_WEIGHTS, show=show_progress)
     try:
-        root, names = _image_names(scene)
-        db = work / DB_NAME
-        if db.exists():
-            db.unlink()
-        free_lens = bool(
-            refine and pose_refinement.REFINE_FREE_RADIAL and not any(v.camera.distortion for v in scene.views)
-        )
-        rec = _known_pose_model(scene, names, free_lens)
-        _mirror_into_database(rec, db)
-        given = np.stack([np.asarray(v.cam_from_world, dtype=np.float64)[:3] for v in scene.views])
-        n = len(scene.views)
-        strategy = matcher if matcher != "auto" else ("exhaustive" if n <= EXHAUSTIVE_MAX_IMAGES else "spatial")
-        if strategy == "spatial":
-            write_pose_priors(db, {Path(nm).name: c for nm, c in zip(names, camera_center(given))})
-        upsample = _extract_features(scene, db, root, names, max_size, refine, stages, log)
-        match(db, n, strategy, seed, stages, log)
-        steps = 1 + (pose_refinement.refinement_steps() if refine else 0)
-        stages.start("mapping", steps, "triangulating (poses fixed)" + (", refining" if refine else ""))
-        rec = triangulate(rec, db, root, work, seed, log)
-        stages.update()
-        if rec.num_points3D() < MIN_POINTS:
-            raise VantageError(
-                f"triangulation with the known poses found {rec.num_points3D()} 3D points: the views "
-                "share too few feature matches or the poses do not fit the images; capture more "
-                "overlapping, textured views"
-            )
-        refinement = None
-        if refine:
-            rec, refinement = pose_refinement.refine(
-                scene, rec, given, names, db, root, work, seed, log, free_lens, stages
-            )
-            refinement["upsampled_features"] = upsample
-        stages.start("quality", 1, "writing the scene")
-        out = _known_pose_scene(scene, rec, given, names, refinement, log)
-        stages.update()
-        return out
+        with ChildProcess("server.pipeline.triangulation:triangulate_in_child") as child:
+            job = TriangulationJob(scene, work, bool(refine), int(max_size), int(seed), matcher, _refinement_settings())
+            return child.run(job, stages=stages, cancel=cancel, log=log)
     finally:
         stages.close()
+
+
+@dataclass(frozen=True)
+class TriangulationJob:
+    """What the child needs (pickled to it)."""
+
+    scene: Scene
+    work: Path
+    refine: bool
+    max_size: int
+    seed: int
+    matcher: str
+    refinement_settings: dict  # pose_refinement's REFINE_* settings as the parent has them
+
+
+def _refinement_settings() -> dict:
+    """`pose_refinement`'s module settings (``REFINE_*``) as this process has them: a fresh child would read the
+    defaults, and a caller (a benchmark, a test) may have changed them."""
+    return {k: v for k, v in vars(pose_refinement).items() if k.startswith("REFINE_")}
+
+
+def triangulate_in_child(job: TriangulationJob, stages) -> Scene:
+    """The triangulation itself, in the child process; ``stages`` relays its progress to the parent."""
+    for name, value in job.refinement_settings.items():
+        setattr(pose_refinement, name, value)
+    scene, work, refine, seed = job.scene, job.work, job.refine, job.seed
+    log = work / LOG_NAME
+    root, names = _image_names(scene)
+    db = work / DB_NAME
+    if db.exists():
+        db.unlink()
+    free_lens = bool(
+        refine and pose_refinement.REFINE_FREE_RADIAL and not any(v.camera.distortion for v in scene.views)
+    )
+    rec = _known_pose_model(scene, names, free_lens)
+    _mirror_into_database(rec, db)
+    given = np.stack([np.asarray(v.cam_from_world, dtype=np.float64)[:3] for v in scene.views])
+    n = len(scene.views)
+    strategy = job.matcher if job.matcher != "auto" else ("exhaustive" if n <= EXHAUSTIVE_MAX_IMAGES else "spatial")
+    if strategy == "spatial":
+        write_pose_priors(db, {Path(nm).name: c for nm, c in zip(names, camera_center(given))})
+    upsample = _extract_features(scene, db, root, names, job.max_size, refine, stages, log)
+    match(db, n, strategy, seed, stages, log)
+    steps = 1 + (pose_refinement.refinement_steps() if refine else 0)
+    stages.start("mapping", steps, "triangulating (poses fixed)" + (", refining" if refine else ""))
+    rec = triangulate(rec, db, root, work, seed, log)
+    stages.update()
+    if rec.num_points3D() < MIN_POINTS:
+        raise VantageError(
+            f"triangulation with the known poses found {rec.num_points3D()} 3D points: the views "
+            "share too few feature matches or the poses do not fit the images; capture more "
+            "overlapping, textured views"
+        )
+    refinement = None
+    if refine:
+        rec, refinement = pose_refinement.refine(scene, rec, given, names, db, root, work, seed, log, free_lens, stages)
+        refinement["upsampled_features"] = upsample
+    stages.start("quality", 1, "writing the scene")
+    out = _known_pose_scene(scene, rec, given, names, refinement, log)
+    stages.update()
+    return out
 
 
 def _image_names(scene: Scene) -> tuple[Path, list[str]]:
