@@ -5,8 +5,10 @@
                 + RENDER x candidates x planes x blended MPIs x rendered pixels              (warp + composite)
                 + SCORE x candidates + FIXED
     seconds     = cpu seconds / PARALLEL x busy,  busy = max(1, load average / cores) ** BUSY_EXPONENT
-    memory      = BASE + the MPIs held in memory (all of them, or the LRU budget) + the candidates' thumbnails
+    memory      = BASE + the MPIs held in memory + the candidates' thumbnails
                 + the build's working set (cost-resolution images and one view's planes)
+                  (MPIs held: all of them or the LRU budget; when the candidates render through downsampled
+                   levels, every view's level and the few full-size MPIs of the full-size renderings)
     cache       = views x planes x MPI pixels x 4 bytes (uint8 RGBA)
 
 It covers the job from the MPIs on (the estimate is made once the scene's poses and bounds are known; structure from
@@ -100,7 +102,17 @@ def estimate(job: Job, busy: float | None = None) -> CostEstimate:
         "score": SCORE * job.candidates,
         "fixed": FIXED,
     }
-    resident_mpis = min(job.views * one_mpi, max(job.mpi_memory_bytes, (job.num_mpis + 1) * one_mpi))
+    from server.pipeline.mpi import level_factor
+
+    factor = level_factor(job.mpi_width, job.render_width)
+    full_size = min(job.views * one_mpi, max(job.mpi_memory_bytes, (job.num_mpis + 1) * one_mpi))
+    if factor > 1:
+        # the candidates render through each MPI's downsampled level, all of which stay in memory; full-size MPIs
+        # are read (through the LRU) only by the few full-size renderings: best.png and the finalists' jitter
+        one_level = job.planes * (job.mpi_width // factor) * (job.mpi_height // factor) * 4
+        resident_mpis = job.views * one_level + min(full_size, (job.num_mpis + 1) * one_mpi)
+    else:
+        resident_mpis = full_size
     build = (
         job.views * job.sweep_pixels * 3 * 4  # the cost-resolution images
         + 3 * job.neighbors * job.planes * job.sweep_pixels * 4 * 2  # the sweep's cost volumes

@@ -101,6 +101,12 @@ def mpi_bytes(width: int, height: int, planes: int) -> int:
     return int(width) * int(height) * int(planes) * 4
 
 
+def level_factor(mpi_width: int, width: int) -> int:
+    """The integer downsampling of an MPI (``MPISet.level``) a rendering ``width`` pixels wide uses: the largest that
+    keeps the MPI at least ~90% of the requested width."""
+    return max(1, int(mpi_width / (0.9 * width)))
+
+
 @dataclass
 class MPISet:
     """Per basis view: ``rgba[i]`` (D, H, W, 4) uint8 straight (non-premultiplied) colour and alpha, plane 0 farthest;

@@ -19,7 +19,7 @@ from server.errors import VantageError
 from server.pipeline.geometry import camera_center, viewing_direction
 from server.pipeline.homography import plane_homographies, resolve_device, use_torch_warps, warp_cv2, warp_torch
 from server.pipeline.budget import ByteLRU
-from server.pipeline.mpi import MPIPlanes, MPISet, pose_distances
+from server.pipeline.mpi import MPIPlanes, MPISet, level_factor, pose_distances
 
 DEFAULT_NUM_MPIS = 4  # 3: -0.3 dB on held-out views, 20 % faster (measured)
 DEVICE_CACHE_BYTES = 2 * 2**30  # MPIs kept on the accelerator for an in-memory (not streamed) set
@@ -89,11 +89,6 @@ def feather(width: int, height: int) -> np.ndarray:
     return _FEATHERS[key]
 
 
-def _level_factor(mpi_width: int, width: int) -> int:
-    """Largest integer downsampling that keeps the MPI at least ~90% of the requested width."""
-    return max(1, int(mpi_width / (0.9 * width)))
-
-
 def render_views(
     mpis: MPISet,
     K,
@@ -151,7 +146,7 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights):
     seen = np.zeros((height, width), np.float32)  # blending-weighted coverage, without the feather
     for s, w in zip(idx, weights):
         W_s, _ = mpis.size(s)
-        rgba, K_s = mpis.level(s, _level_factor(W_s, width))
+        rgba, K_s = mpis.level(s, level_factor(W_s, width))
         Hs = plane_homographies(K, pose, K_s, mpis.cam_from_world[s], mpis.depths[s], plane_in="b")
         acc = np.zeros((height, width, 4), np.float32)  # straight rgb (0..255) over black, alpha (0..255)
         for d in range(len(Hs)):
@@ -214,7 +209,7 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
         for s in np.unique(idx[sel]):
             rows, slots = np.nonzero(idx[sel] == s)
             W_s, _ = mpis.size(s)
-            factor = _level_factor(W_s, width)
+            factor = level_factor(W_s, width)
             entry = cache.get((s, factor))
             if entry is None:
                 rgba, K_s = mpis.level(s, factor)
