@@ -9,6 +9,8 @@ basis view reprojected through one plane at the scene's mean depth.
 
 ``--mpi-size`` builds the MPIs at the recommender's working resolution (long side in px; 0, the default, keeps the
 photos' own) while the held-out views are still rendered and compared at the photos' full resolution.
+``--compare-size PX`` adds the same comparison at a long side of PX (photos resized with an area filter), the size a
+job uses its renderings at (the recommender's report image is rendered at the MPIs' size).
 
 ``--pose-noise C,R`` perturbs the basis poses before the build (seeded by ``--noise-seed``): every centre moves by C x
 the mean camera spacing, every orientation turns by R degrees (e.g. ``0.02,0.5``: phone AR drift). ``--refine`` then
@@ -48,6 +50,26 @@ from server.pipeline.image_metrics import psnr, ssim
 from server.pipeline.mpi import MPIParams, build_mpis, pose_distances
 from server.pipeline.render import DEFAULT_NUM_MPIS, render_views
 from server.pipeline.scene import Scene, read_scene
+
+
+def compare_at_size(mpis, scene: Scene, held, Ks, poses, width: int, height: int, args) -> dict:
+    """The held-out views rendered with a long side of ``args.compare_size`` and compared with the photos resized to
+    that size (area filter): PSNR / SSIM at the size a job uses its renderings."""
+    import cv2
+
+    s = args.compare_size / max(width, height)
+    w, h = max(1, round(width * s)), max(1, round(height * s))
+    out = render_views(mpis, scale_intrinsics(Ks, w / width), poses, w, h, device=args.device, num_mpis=args.num_mpis)
+    per = []
+    for n, i in enumerate(held):
+        truth = cv2.resize(scene.load_pinhole_image(i), (w, h), interpolation=cv2.INTER_AREA)
+        per.append((psnr(out.rgb[n], truth), ssim(out.rgb[n], truth)))
+    return {
+        "compare_size": [w, h],
+        "psnr_mean_at_compare_size": round(float(np.mean([p for p, _ in per])), 3),
+        "ssim_mean_at_compare_size": round(float(np.mean([q for _, q in per])), 4),
+        "psnr_at_compare_size": [round(p, 3) for p, _ in per],
+    }
 
 
 def load_scene(path: str, images: str | None) -> Scene:
@@ -205,6 +227,14 @@ def main(argv=None) -> int:
         metavar="C,R",
         help="perturb the basis poses: centres by C x the mean camera spacing, rotations by R degrees",
     )
+    ap.add_argument(
+        "--compare-size",
+        type=int,
+        default=0,
+        metavar="PX",
+        help="also render the held-out views with a long side of PX and compare them with the photos resized to "
+        "that size (INTER_AREA): the quality at the size a job uses, e.g. 640 for the recommender's report image",
+    )
     ap.add_argument("--noise-seed", type=int, default=0, help="seed of --pose-noise (default 0)")
     ap.add_argument(
         "--refine",
@@ -303,8 +333,10 @@ def main(argv=None) -> int:
             }
         )
         print(f"  {scene.views[i].name}: {p:.2f} dB, ssim {s:.3f} (baseline {base[-1]:.2f} dB)", file=sys.stderr)
+    compared = compare_at_size(mpis, scene, held, Ks, poses, width, height, args) if args.compare_size else {}
     result = {
         "scene": label,
+        **compared,
         "psnr_mean": round(float(np.mean([v["psnr"] for v in per_view])), 3),
         "ssim_mean": round(float(np.mean([v["ssim"] for v in per_view])), 4),
         "per_view": per_view,
