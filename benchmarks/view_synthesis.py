@@ -9,8 +9,9 @@ basis view reprojected through one plane at the scene's mean depth.
 
 ``--mpi-size`` builds the MPIs at the recommender's working resolution (long side in px; 0, the default, keeps the
 photos' own) while the held-out views are still rendered and compared at the photos' full resolution.
-``--compare-size PX`` adds the same comparison at a long side of PX (photos resized with an area filter), the size a
-job uses its renderings at (the recommender's report image is rendered at the MPIs' size).
+Views larger than their MPIs get the photos' residual detail (`server.pipeline.detail`; ``--no-photo-detail``
+without). ``--compare-size PX`` adds the same comparison at a long side of PX (photos resized with an area filter),
+the size a job uses its renderings at (the recommender's report image is rendered at the MPIs' size).
 
 ``--pose-noise C,R`` perturbs the basis poses before the build (seeded by ``--noise-seed``): every centre moves by C x
 the mean camera spacing, every orientation turns by R degrees (e.g. ``0.02,0.5``: phone AR drift). ``--refine`` then
@@ -45,6 +46,7 @@ from server.pipeline.geometry import (
     viewing_direction,
 )
 from server.pipeline.config import default_of
+from server.pipeline.detail import PhotoDetail
 from server.pipeline.homography import plane_homographies, warp_cv2
 from server.pipeline.image_metrics import psnr, ssim
 from server.pipeline.mpi import MPIParams, build_mpis, pose_distances
@@ -235,6 +237,11 @@ def main(argv=None) -> int:
         help="also render the held-out views with a long side of PX and compare them with the photos resized to "
         "that size (INTER_AREA): the quality at the size a job uses, e.g. 640 for the recommender's report image",
     )
+    ap.add_argument(
+        "--no-photo-detail",
+        action="store_true",
+        help="render views larger than the MPIs without the photos' residual detail (server.pipeline.detail)",
+    )
     ap.add_argument("--noise-seed", type=int, default=0, help="seed of --pose-noise (default 0)")
     ap.add_argument(
         "--refine",
@@ -292,9 +299,10 @@ def main(argv=None) -> int:
     width, height = views[0].camera.width, views[0].camera.height
     Ks = np.stack([v.camera.K for v in views])
     poses = np.stack([np.asarray(v.cam_from_world)[:3] for v in views])
+    detail = None if args.no_photo_detail else PhotoDetail(basis)  # (only where a view is larger than its MPIs)
     render_views(mpis, Ks[:1], poses[:1], width, height, device=args.device, num_mpis=args.num_mpis)  # warm-up
     t1, c1 = time.perf_counter(), time.process_time()
-    out = render_views(mpis, Ks, poses, width, height, device=args.device, num_mpis=args.num_mpis)
+    out = render_views(mpis, Ks, poses, width, height, device=args.device, num_mpis=args.num_mpis, photo_detail=detail)
     render_seconds = (time.perf_counter() - t1) / len(views)
     render_cpu = (time.process_time() - c1) / len(views)
     # candidate-scoring speed: the recommendation renders at ~256 px width (a downsampled MPI level)
@@ -355,6 +363,7 @@ def main(argv=None) -> int:
         "planes": args.planes,
         "neighbors": args.neighbors,
         "num_mpis": args.num_mpis,
+        "photo_detail": detail is not None and detail.applies(mpis.size(0)[0], width),
         "basis_views": len(basis.views),
         "device": str(args.device or "auto"),
         "mpi_size": list(mpis.size(0)),

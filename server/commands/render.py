@@ -70,6 +70,7 @@ def run(args) -> int:
 
     from server.commands.mpi import load_scene_arg, scene_max_side
     from server.errors import VantageError
+    from server.pipeline.detail import PhotoDetail
     from server.pipeline.mpi import build_mpis
     from server.pipeline.render import DEFAULT_NUM_MPIS, render_views
 
@@ -83,8 +84,15 @@ def run(args) -> int:
         cache_dir=args.cache_dir,
         max_side=scene_max_side(scene, args.mpi_size, max(width, height)),
     )
-    out = render_views(
-        mpis, K, cam_from_world, width, height, device=args.device, num_mpis=args.num_mpis or DEFAULT_NUM_MPIS
+    out = render_views(  # (a view larger than the MPIs, with a forced --mpi-size, gets the photos' detail)
+        mpis,
+        K,
+        cam_from_world,
+        width,
+        height,
+        device=args.device,
+        num_mpis=args.num_mpis or DEFAULT_NUM_MPIS,
+        photo_detail=PhotoDetail(scene),
     )
     if not cv2.imwrite(str(args.out), cv2.cvtColor(out.rgb[0], cv2.COLOR_RGB2BGR)):
         raise VantageError(f"cannot write {args.out}; check the folder exists and the extension (.png, .jpg)")

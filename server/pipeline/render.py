@@ -10,6 +10,7 @@ a downsampled (premultiplied, area-filtered) MPI level, so 256 px candidates cos
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -20,6 +21,9 @@ from server.pipeline.geometry import camera_center, viewing_direction
 from server.pipeline.homography import plane_homographies, resolve_device, use_torch_warps, warp_cv2, warp_torch
 from server.pipeline.budget import ByteLRU
 from server.pipeline.mpi import MPIPlanes, MPISet, level_factor, pose_distances
+
+if TYPE_CHECKING:
+    from server.pipeline.detail import PhotoDetail
 
 DEFAULT_NUM_MPIS = 4  # 3: -0.3 dB on held-out views, 20 % faster (measured)
 DEVICE_CACHE_BYTES = 2 * 2**30  # MPIs kept on the accelerator for an in-memory (not streamed) set
@@ -98,9 +102,12 @@ def render_views(
     device=None,
     batch_size: int | None = None,
     num_mpis: int = DEFAULT_NUM_MPIS,
+    photo_detail: PhotoDetail | None = None,
 ) -> Rendering:
     """Render N poses: ``K`` (3, 3) or (N, 3, 3) for ``width x height`` (the caller scales it), ``cam_from_world``
-    (N, 3, 4). ``batch_size`` bounds how many poses are warped together on an accelerator."""
+    (N, 3, 4). ``batch_size`` bounds how many poses are warped together on an accelerator. ``photo_detail``
+    (`server.pipeline.detail`) adds the photos' fine detail where the rendering is larger than the MPIs (on the CPU
+    path, which it then takes)."""
     if width < 1 or height < 1:
         raise VantageError(f"width and height must be positive, got {width}x{height}")
     Ks, poses = _as_batch(K, cam_from_world)
@@ -111,11 +118,13 @@ def render_views(
     coverage = np.zeros((N, height, width), np.float32)
     if N == 0:
         return Rendering(rgb, coverage, idx)
-    if use_torch_warps(device):
+    if use_torch_warps(device) and photo_detail is None:
         _render_torch(mpis, Ks, poses, width, height, idx, weights, device, batch_size or 16, rgb, coverage)
     else:
         for n in mpi_order(idx):  # poses that share MPIs one after the other: a streamed set loads each MPI ~once
-            rgb[n], coverage[n] = _render_one_cpu(mpis, Ks[n], poses[n], width, height, idx[n], weights[n])
+            rgb[n], coverage[n] = _render_one_cpu(
+                mpis, Ks[n], poses[n], width, height, idx[n], weights[n], photo_detail
+            )
     return Rendering(rgb, coverage, idx)
 
 
@@ -137,9 +146,11 @@ def composite_over(colors: np.ndarray, alphas: np.ndarray) -> tuple[np.ndarray, 
     return acc, acc_a
 
 
-def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights):
+def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_detail: PhotoDetail | None = None):
     """CPU path: OpenCV warps and ``blendLinear`` "over" (acc = (1 - a) acc + a c, with the plane's alpha channel
-    set to 1 so the same blend accumulates alpha): about 4 ms a plane at 504x378 on 2 busy cores."""
+    set to 1 so the same blend accumulates alpha): about 4 ms a plane at 504x378 on 2 busy cores. With
+    ``photo_detail``, an MPI smaller than the rendering adds its residual to every plane's colour (warped by the
+    plane's homography from the photo's camera): about twice the time."""
     num = np.zeros((height, width, 3), np.float32)
     den = np.zeros((height, width), np.float32)
     cover = np.zeros((height, width), np.float32)
@@ -148,6 +159,10 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights):
         W_s, _ = mpis.size(s)
         rgba, K_s = mpis.level(s, level_factor(W_s, width))
         Hs = plane_homographies(K, pose, K_s, mpis.cam_from_world[s], mpis.depths[s], plane_in="b")
+        extra, Hd = None, None
+        if photo_detail is not None and photo_detail.applies(rgba.shape[2], width):
+            extra, K_photo = photo_detail.residual(int(s), rgba)
+            Hd = plane_homographies(K, pose, K_photo, mpis.cam_from_world[s], mpis.depths[s], plane_in="b")
         acc = np.zeros((height, width, 4), np.float32)  # straight rgb (0..255) over black, alpha (0..255)
         for d in range(len(Hs)):
             plane = warp_cv2(rgba[d], Hs[d], width, height)
@@ -155,7 +170,10 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights):
             if not a.any():
                 continue
             plane[..., 3] = 255
-            acc = cv2.blendLinear(acc, plane.astype(np.float32), 1.0 - a, a)
+            colour = plane.astype(np.float32)
+            if extra is not None and Hd is not None:
+                colour[..., :3] += warp_cv2(extra, Hd[d], width, height)
+            acc = cv2.blendLinear(acc, colour, 1.0 - a, a)
         alpha = acc[..., 3] * (1.0 / 255.0)
         mid = len(Hs) // 2
         f = warp_cv2(feather(rgba.shape[2], rgba.shape[1]), Hs[mid], width, height) + FEATHER_FLOOR

@@ -1,0 +1,64 @@
+"""Photo detail for renderings larger than the MPIs: what an MPI built at the working resolution cannot hold.
+
+MPIs are built at a working resolution (``mpi.working_size``: a long side of 640 px for phone photos), which is all
+the candidates' 256 px renderings need. A rendering at the photos' own size (``vantage render``, the view-synthesis
+benchmark at full resolution) then lacks the photos' fine detail. Each MPI's *residual* restores it: its photo at
+full size minus the MPI's own rendering at its own pose, upsampled (``residual``). Compositing is linear in colour,
+so adding that residual to every plane's colour makes the MPI reproduce its photo exactly at its own pose, and at a
+nearby pose carries each detail with the plane it sits on (the planes' homographies move it; transparent planes add
+nothing). Measured on fox's held-out frames at 1080x1920 from 360x640 MPIs: +0.2 to +0.5 dB (docs/view-synthesis.md).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from server.pipeline.budget import ByteLRU
+from server.pipeline.scene import Scene
+
+RESIDUAL_CACHE_BYTES = 256 * 2**20  # ~10 residuals of a 1080x1920 photo (25 MB each, float32)
+MIN_UPSAMPLING = 1.1  # detail is added only when a rendering is at least this much larger than the MPI
+
+
+def own_composite(rgba: np.ndarray) -> np.ndarray:
+    """The MPI (D, H, W, 4) uint8, plane 0 farthest, seen from its own camera as the renderer shows it: back-to-front
+    "over", divided by the accumulated alpha where there is any (the renderer's colour is straight, not over black);
+    (H, W, 3) float32 in 0..255."""
+    acc = np.zeros(rgba.shape[1:3] + (3,), np.float32)
+    acc_a = np.zeros(rgba.shape[1:3] + (1,), np.float32)
+    for plane in rgba:
+        a = plane[..., 3:4].astype(np.float32) * (1.0 / 255.0)
+        acc = acc * (1.0 - a) + plane[..., :3].astype(np.float32) * a
+        acc_a = acc_a * (1.0 - a) + a
+    return np.where(acc_a > 1e-3, acc / np.maximum(acc_a, 1e-3), 0.0).astype(np.float32)
+
+
+def residual(photo: np.ndarray, rgba: np.ndarray) -> np.ndarray:
+    """``photo`` (h, w, 3) uint8 at full size minus the MPI's own composite upsampled to it (bilinear): (h, w, 3)
+    float32, signed."""
+    h, w = photo.shape[:2]
+    up = cv2.resize(own_composite(rgba), (w, h), interpolation=cv2.INTER_LINEAR)
+    return photo.astype(np.float32) - up
+
+
+class PhotoDetail:
+    """The residuals of a scene's MPIs, computed on first use and kept in a small LRU. MPI ``s`` of the set built
+    from ``scene`` is the MPI of view ``s`` (``build_mpis`` keeps the views' order)."""
+
+    def __init__(self, scene: Scene, max_bytes: int = RESIDUAL_CACHE_BYTES):
+        self.scene = scene
+        self._cache = ByteLRU(max_bytes)
+
+    def applies(self, mpi_width: int, width: int) -> bool:
+        """Whether a rendering ``width`` pixels wide is enough larger than an MPI ``mpi_width`` wide to need it."""
+        return width >= MIN_UPSAMPLING * mpi_width
+
+    def residual(self, s: int, rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(residual of MPI ``s`` (h, w, 3) float32 at its photo's size, that photo's pinhole K)."""
+        hit = self._cache.get(s)
+        if hit is None:
+            photo = self.scene.load_pinhole_image(s)
+            hit = (residual(photo, np.asarray(rgba)), np.asarray(self.scene.views[s].camera.K, np.float64))
+            self._cache[s] = hit
+        return hit
