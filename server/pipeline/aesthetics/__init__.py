@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
@@ -135,7 +136,7 @@ class Scorer:
             )
         return out
 
-    def _analyse_all(self, imgs: list[np.ndarray]):
+    def _analyse_all(self, imgs: list[np.ndarray]) -> Callable[[], list[tuple[dict, str]]]:
         """Start the attributes and content type of each image; returns a function that waits for them. A batch is
         split over worker processes, one chunk each (the estimators are many small numpy steps that hold the GIL:
         threads gained ~15 % on 2 cores, processes ~2x); with one worker they run when collected."""
