@@ -5,39 +5,21 @@ import test from "node:test";
 import assert from "node:assert/strict";
 import { spawn, spawnSync } from "node:child_process";
 import fs from "node:fs";
-import net from "node:net";
 import os from "node:os";
 import path from "node:path";
 import { fileURLToPath } from "node:url";
 import { createRequire } from "node:module";
+import { freePort, waitHttp } from "./server_helpers.mjs";
 
 const ROOT = path.resolve(path.dirname(fileURLToPath(import.meta.url)), "../..");
 const require = createRequire(import.meta.url);
 const CHROMIUM = process.env.CHROMIUM_PATH || "/usr/bin/chromium";
 const PY = process.env.VANTAGE_PYTHON || (fs.existsSync(path.join(ROOT, ".venv/bin/python")) ? path.join(ROOT, ".venv/bin/python") : "python3");
-const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
 let playwright = null;
 try { playwright = require("playwright-core"); } catch { playwright = null; }
 const skip = !fs.existsSync(CHROMIUM) ? `no Chromium at ${CHROMIUM}` : !playwright ? "playwright-core is not installed (npm ci)" : false;
 
-function freePort() {
-  return new Promise((resolve, reject) => {
-    const srv = net.createServer();
-    srv.listen(0, "127.0.0.1", () => { const { port } = srv.address(); srv.close(() => resolve(port)); });
-    srv.on("error", reject);
-  });
-}
-
-async function waitHttp(url, proc, timeoutMs = 60000) {
-  const t0 = Date.now();
-  while (Date.now() - t0 < timeoutMs) {
-    if (proc.exitCode !== null) throw new Error(`the server exited with ${proc.exitCode}`);
-    try { const r = await fetch(url); if (r.ok) return; } catch { /* not up yet */ }
-    await sleep(200);
-  }
-  throw new Error(`the server did not answer ${url} within ${timeoutMs} ms`);
-}
 
 test("the dashboard uploads a handheld video and refuses a file that is none", { skip, timeout: 180000 }, async () => {
   const tmp = fs.mkdtempSync(path.join(os.tmpdir(), "vantage-dashboard-"));

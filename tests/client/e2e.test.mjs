@@ -7,12 +7,12 @@ import test from "node:test";
 import assert from "node:assert/strict";
 import { spawn } from "node:child_process";
 import fs from "node:fs";
-import net from "node:net";
 import os from "node:os";
 import path from "node:path";
 import readline from "node:readline";
 import { fileURLToPath } from "node:url";
 import { createRequire } from "node:module";
+import { freePort, sleep, waitHttp } from "./server_helpers.mjs";
 
 const ROOT = path.resolve(path.dirname(fileURLToPath(import.meta.url)), "../..");
 const require = createRequire(import.meta.url);
@@ -24,20 +24,11 @@ const VIEWPORT = { width: 640, height: 480 };
 const FOVY = 2 * Math.atan(120 / 288);  // the synthetic scene's phone-like camera (f = 0.9 W at 4:3)
 const PLAN = { subject_distance_m: 3.5, side_m: 0.8, width_px: 1050 };  // ceil((1050*0.8/(80*3.5))^2) = 9 views
 const log = (...a) => console.error("[e2e]", ...a);
-const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
 const haveChromium = fs.existsSync(CHROMIUM);
 let playwright = null;
 try { playwright = require("playwright-core"); } catch { playwright = null; }
 const skip = !haveChromium ? `no Chromium at ${CHROMIUM}` : !playwright ? "playwright-core is not installed (npm ci)" : false;
-
-function freePort() {
-  return new Promise((resolve, reject) => {
-    const srv = net.createServer();
-    srv.listen(0, "127.0.0.1", () => { const { port } = srv.address(); srv.close(() => resolve(port)); });
-    srv.on("error", reject);
-  });
-}
 
 function startServer(port, dataDir) {
   const vantage = path.join(ROOT, ".venv/bin/vantage");
@@ -53,15 +44,6 @@ function startServer(port, dataDir) {
   return { proc, lines };
 }
 
-async function waitHttp(url, proc, timeoutMs = 60000) {
-  const t0 = Date.now();
-  while (Date.now() - t0 < timeoutMs) {
-    if (proc.exitCode !== null) throw new Error(`the server exited with ${proc.exitCode}`);
-    try { const r = await fetch(url); if (r.ok) return; } catch { /* not up yet */ }
-    await sleep(200);
-  }
-  throw new Error(`the server did not answer ${url} within ${timeoutMs} ms`);
-}
 
 /** The Python helper that renders the synthetic scene and converts poses with guidance.frames. */
 class SceneHelper {
