@@ -18,28 +18,31 @@ from server.pipeline.budget import ByteLRU
 from server.pipeline.scene import Scene
 
 RESIDUAL_CACHE_BYTES = 256 * 2**20  # ~10 residuals of a 1080x1920 photo (25 MB each, float32)
-MIN_UPSAMPLING = 1.1  # detail is added only when a rendering is at least this much larger than the MPI
+MIN_UPSAMPLING = 1.1  # a rendering this much wider than an MPI upsamples its planes first (render.py), adds detail
 
 
-def own_composite(rgba: np.ndarray) -> np.ndarray:
+def own_composite(rgba: np.ndarray, size: tuple[int, int] | None = None) -> np.ndarray:
     """The MPI (D, H, W, 4) uint8, plane 0 farthest, seen from its own camera as the renderer shows it: back-to-front
-    "over", divided by the accumulated alpha where there is any (the renderer's colour is straight, not over black);
-    (H, W, 3) float32 in 0..255."""
-    acc = np.zeros(rgba.shape[1:3] + (3,), np.float32)
-    acc_a = np.zeros(rgba.shape[1:3] + (1,), np.float32)
+    "over" of its planes, each first upsampled to ``size`` (w, h) when given (bilinearly, as the renderer's warps
+    sample them), divided by the accumulated alpha where there is any (the renderer's colour is straight, not over
+    black); (h, w, 3) float32 in 0..255."""
+    h, w = (rgba.shape[1], rgba.shape[2]) if size is None else (size[1], size[0])
+    acc = np.zeros((h, w, 3), np.float32)
+    acc_a = np.zeros((h, w, 1), np.float32)
     for plane in rgba:
-        a = plane[..., 3:4].astype(np.float32) * (1.0 / 255.0)
-        acc = acc * (1.0 - a) + plane[..., :3].astype(np.float32) * a
+        p = plane if size is None else cv2.resize(plane, (w, h), interpolation=cv2.INTER_LINEAR)
+        a = p[..., 3:4].astype(np.float32) * (1.0 / 255.0)
+        acc = acc * (1.0 - a) + p[..., :3].astype(np.float32) * a
         acc_a = acc_a * (1.0 - a) + a
     return np.where(acc_a > 1e-3, acc / np.maximum(acc_a, 1e-3), 0.0).astype(np.float32)
 
 
 def residual(photo: np.ndarray, rgba: np.ndarray) -> np.ndarray:
-    """``photo`` (h, w, 3) uint8 at full size minus the MPI's own composite upsampled to it (bilinear): (h, w, 3)
-    float32, signed."""
+    """``photo`` (h, w, 3) uint8 at full size minus the MPI's own composite at that size: (h, w, 3) float32, signed.
+    The planes are upsampled before they are composited, as a rendering does; upsampling the composite instead
+    misses the detail at the planes' alpha edges (fox frame 0001 from its nearest MPI: 27.7 dB against 30.4)."""
     h, w = photo.shape[:2]
-    up = cv2.resize(own_composite(rgba), (w, h), interpolation=cv2.INTER_LINEAR)
-    return photo.astype(np.float32) - up
+    return photo.astype(np.float32) - own_composite(rgba, (w, h))
 
 
 class PhotoDetail:

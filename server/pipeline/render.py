@@ -10,20 +10,18 @@ a downsampled (premultiplied, area-filtered) MPI level, so 256 px candidates cos
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 import torch
 
 from server.errors import VantageError
-from server.pipeline.geometry import camera_center, viewing_direction
+from server.pipeline.geometry import camera_center, scale_intrinsics, viewing_direction
 from server.pipeline.homography import plane_homographies, resolve_device, use_torch_warps, warp_cv2, warp_torch
 from server.pipeline.budget import ByteLRU
+from server.pipeline.detail import MIN_UPSAMPLING, PhotoDetail
 from server.pipeline.mpi import MPIPlanes, MPISet, level_factor, pose_distances
 
-if TYPE_CHECKING:
-    from server.pipeline.detail import PhotoDetail
 
 DEFAULT_NUM_MPIS = 4  # 3: -0.3 dB on held-out views, 20 % faster (measured)
 DEVICE_CACHE_BYTES = 2 * 2**30  # MPIs kept on the accelerator for an in-memory (not streamed) set
@@ -105,9 +103,9 @@ def render_views(
     photo_detail: PhotoDetail | None = None,
 ) -> Rendering:
     """Render N poses: ``K`` (3, 3) or (N, 3, 3) for ``width x height`` (the caller scales it), ``cam_from_world``
-    (N, 3, 4). ``batch_size`` bounds how many poses are warped together on an accelerator. ``photo_detail``
-    (`server.pipeline.detail`) adds the photos' fine detail where the rendering is larger than the MPIs (on the CPU
-    path, which it then takes)."""
+    (N, 3, 4). ``batch_size`` bounds how many poses are warped together on an accelerator. A rendering larger than
+    the MPIs takes the CPU path (its planes are upsampled before they are warped); ``photo_detail``
+    (`server.pipeline.detail`) then also adds the photos' fine detail."""
     if width < 1 or height < 1:
         raise VantageError(f"width and height must be positive, got {width}x{height}")
     Ks, poses = _as_batch(K, cam_from_world)
@@ -118,7 +116,9 @@ def render_views(
     coverage = np.zeros((N, height, width), np.float32)
     if N == 0:
         return Rendering(rgb, coverage, idx)
-    if use_torch_warps(device) and photo_detail is None:
+    # a rendering larger than the MPIs takes the CPU path, which upsamples the planes first (_render_one_cpu)
+    upsampling = width >= MIN_UPSAMPLING * min(mpis.size(i)[0] for i in range(len(mpis)))
+    if use_torch_warps(device) and photo_detail is None and not upsampling:
         _render_torch(mpis, Ks, poses, width, height, idx, weights, device, batch_size or 16, rgb, coverage)
     else:
         for n in mpi_order(idx):  # poses that share MPIs one after the other: a streamed set loads each MPI ~once
@@ -148,9 +148,12 @@ def composite_over(colors: np.ndarray, alphas: np.ndarray) -> tuple[np.ndarray, 
 
 def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_detail: PhotoDetail | None = None):
     """CPU path: OpenCV warps and ``blendLinear`` "over" (acc = (1 - a) acc + a c, with the plane's alpha channel
-    set to 1 so the same blend accumulates alpha): about 4 ms a plane at 504x378 on 2 busy cores. With
-    ``photo_detail``, an MPI smaller than the rendering adds its residual to every plane's colour (warped by the
-    plane's homography from the photo's camera): about twice the time."""
+    set to 1 so the same blend accumulates alpha): about 4 ms a plane at 504x378 on 2 busy cores.
+
+    A rendering larger than the MPI it samples (``MIN_UPSAMPLING``) upsamples each plane in the MPI's own frame
+    first (``_upsampled_source``): a warp straight from the small plane fades its outermost half pixel to
+    transparent, which at 3x is a 1.5 px seam wherever an MPI's border falls in the view (fox frame 0001: 27.9 dB
+    against 30.5). With ``photo_detail`` the planes also get their photo's residual: about twice the time."""
     num = np.zeros((height, width, 3), np.float32)
     den = np.zeros((height, width), np.float32)
     cover = np.zeros((height, width), np.float32)
@@ -159,21 +162,26 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_de
         W_s, _ = mpis.size(s)
         rgba, K_s = mpis.level(s, level_factor(W_s, width))
         Hs = plane_homographies(K, pose, K_s, mpis.cam_from_world[s], mpis.depths[s], plane_in="b")
-        extra, Hd = None, None
-        if photo_detail is not None and photo_detail.applies(rgba.shape[2], width):
-            extra, K_photo = photo_detail.residual(int(s), rgba)
-            Hd = plane_homographies(K, pose, K_photo, mpis.cam_from_world[s], mpis.depths[s], plane_in="b")
+        up = _upsampled_source(int(s), rgba, K_s, width, photo_detail)
+        if up is not None:
+            size, K_up, extra = up
+            Hs_up = plane_homographies(K, pose, K_up, mpis.cam_from_world[s], mpis.depths[s], plane_in="b")
         acc = np.zeros((height, width, 4), np.float32)  # straight rgb (0..255) over black, alpha (0..255)
         for d in range(len(Hs)):
-            plane = warp_cv2(rgba[d], Hs[d], width, height)
+            if up is None:
+                plane = warp_cv2(rgba[d], Hs[d], width, height)
+            elif rgba[d, ..., 3].any():
+                big = cv2.resize(rgba[d], size, interpolation=cv2.INTER_LINEAR).astype(np.float32)
+                if extra is not None:
+                    big[..., :3] += extra
+                plane = warp_cv2(big, Hs_up[d], width, height)
+            else:
+                continue
             a = plane[..., 3].astype(np.float32) * (1.0 / 255.0)
             if not a.any():
                 continue
             plane[..., 3] = 255
-            colour = plane.astype(np.float32)
-            if extra is not None and Hd is not None:
-                colour[..., :3] += warp_cv2(extra, Hd[d], width, height)
-            acc = cv2.blendLinear(acc, colour, 1.0 - a, a)
+            acc = cv2.blendLinear(acc, plane.astype(np.float32), 1.0 - a, a)
         alpha = acc[..., 3] * (1.0 / 255.0)
         mid = len(Hs) // 2
         f = warp_cv2(feather(rgba.shape[2], rgba.shape[1]), Hs[mid], width, height) + FEATHER_FLOOR
@@ -185,6 +193,22 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_de
     # holes: where the near MPIs see little (feathered: frustum seams count as half seen); a basis pose keeps its view
     out = fill_holes(out, np.clip(np.maximum(den, seen), 0.0, 1.0))
     return np.clip(out + 0.5, 0, 255).astype(np.uint8), np.clip(cover, 0.0, 1.0)
+
+
+def _upsampled_source(s: int, rgba: np.ndarray, K_s: np.ndarray, width: int, photo_detail: PhotoDetail | None):
+    """For a rendering ``width`` pixels wide at least ``MIN_UPSAMPLING`` times the MPI's (D, H, W, 4) planes: the size
+    (w, h) to upsample them to, its K, and the residual to add to their colour (None without ``photo_detail``): the
+    photo's size and camera when there is a residual, else the MPI scaled to the rendering's width. None when the
+    rendering is not that much larger."""
+    H_s, W_s = rgba.shape[1:3]
+    if width < MIN_UPSAMPLING * W_s:
+        return None
+    if photo_detail is not None:
+        extra, K_photo = photo_detail.residual(s, rgba)
+        return (extra.shape[1], extra.shape[0]), K_photo, extra
+    r = width / W_s
+    w, h = max(1, round(W_s * r)), max(1, round(H_s * r))
+    return (w, h), scale_intrinsics(K_s, w / W_s, h / H_s), None
 
 
 def fill_holes(rgb: np.ndarray, weight: np.ndarray, threshold: float = 0.5) -> np.ndarray:
