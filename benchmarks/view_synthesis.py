@@ -9,9 +9,10 @@ basis view reprojected through one plane at the scene's mean depth.
 
 ``--mpi-size`` builds the MPIs at the recommender's working resolution (long side in px; 0, the default, keeps the
 photos' own) while the held-out views are still rendered and compared at the photos' full resolution.
-Views larger than their MPIs get the photos' residual detail (`server.pipeline.detail`; ``--no-photo-detail``
-without). ``--compare-size PX`` adds the same comparison at a long side of PX (photos resized with an area filter),
-the size a job uses its renderings at (the recommender's report image is rendered at the MPIs' size).
+Views larger than their MPIs have their planes upsampled before the warp and get the photos' residual detail
+(`server.pipeline.detail`; ``--no-residual``: upsampled only; ``--no-photo-detail``: neither).
+``--compare-size PX`` adds the same comparison at a long side of PX (photos resized with an area filter), the size a
+job uses its renderings at (the recommender's report image is rendered at the MPIs' size).
 
 ``--pose-noise C,R`` perturbs the basis poses before the build (seeded by ``--noise-seed``): every centre moves by C x
 the mean camera spacing, every orientation turns by R degrees (e.g. ``0.02,0.5``: phone AR drift). ``--refine`` then
@@ -240,7 +241,12 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--no-photo-detail",
         action="store_true",
-        help="render views larger than the MPIs without the photos' residual detail (server.pipeline.detail)",
+        help="render views larger than the MPIs by warping the planes as they are (no upsampling first, no residual)",
+    )
+    ap.add_argument(
+        "--no-residual",
+        action="store_true",
+        help="views larger than the MPIs: upsample the planes first, without the photos' residual (an ablation)",
     )
     ap.add_argument("--noise-seed", type=int, default=0, help="seed of --pose-noise (default 0)")
     ap.add_argument(
@@ -299,7 +305,8 @@ def main(argv=None) -> int:
     width, height = views[0].camera.width, views[0].camera.height
     Ks = np.stack([v.camera.K for v in views])
     poses = np.stack([np.asarray(v.cam_from_world)[:3] for v in views])
-    detail = None if args.no_photo_detail else PhotoDetail(basis)  # (only where a view is larger than its MPIs)
+    # (only where a view is larger than its MPIs)
+    detail = None if args.no_photo_detail else PhotoDetail(basis, residuals=not args.no_residual)
     render_views(mpis, Ks[:1], poses[:1], width, height, device=args.device, num_mpis=args.num_mpis)  # warm-up
     t1, c1 = time.perf_counter(), time.process_time()
     out = render_views(mpis, Ks, poses, width, height, device=args.device, num_mpis=args.num_mpis, photo_detail=detail)
@@ -364,6 +371,7 @@ def main(argv=None) -> int:
         "neighbors": args.neighbors,
         "num_mpis": args.num_mpis,
         "photo_detail": detail is not None and detail.applies(mpis.size(0)[0], width),
+        "photo_residual": detail is not None and detail.residuals and detail.applies(mpis.size(0)[0], width),
         "basis_views": len(basis.views),
         "device": str(args.device or "auto"),
         "mpi_size": list(mpis.size(0)),

@@ -53,16 +53,20 @@ def test_at_an_mpis_own_pose_the_rendering_is_its_photo(built):
 
 
 def test_an_upsampled_rendering_has_no_seam_at_the_mpis_border(built):
-    """At an MPI's own pose and twice its size, the rendering is the MPI's planes upsampled and composited, up to
-    its outermost pixels: a warp straight from the small planes faded their outer half pixel to transparent (a seam
-    the hole filling then smeared)."""
+    """At an MPI's own pose and twice its size, the rendering (planes upsampled first) is the MPI's planes upsampled
+    and composited, its outermost pixels included; a warp straight from the small planes fades their outer half
+    pixel to transparent (a seam the hole filling then smears)."""
     _, basis, _, mpis = built
     cam = basis.views[2].camera
     pose = np.asarray(basis.views[2].cam_from_world)[:3][None]
-    out = render_views(mpis, cam.K, pose, cam.width, cam.height, device="cpu", num_mpis=1).rgb[0].astype(float)
+    upsampled = PhotoDetail(basis, residuals=False)
+    args = (mpis, cam.K, pose, cam.width, cam.height)
+    out = render_views(*args, device="cpu", num_mpis=1, photo_detail=upsampled).rgb[0].astype(float)
     expected = own_composite(np.asarray(mpis.rgba[2]), (cam.width, cam.height))
     diff = np.abs(out - expected).max(axis=2)
     assert diff.max() <= 2.0, (diff.max(), np.unravel_index(diff.argmax(), diff.shape))
+    direct = render_views(*args, device="cpu", num_mpis=1).rgb[0].astype(float)  # the warp straight from the planes
+    assert np.abs(direct - expected).max() > 20.0
 
 
 def test_held_out_views_gain_and_small_renderings_do_not_change(built):

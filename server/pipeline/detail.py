@@ -46,22 +46,30 @@ def residual(photo: np.ndarray, rgba: np.ndarray) -> np.ndarray:
 
 
 class PhotoDetail:
-    """The residuals of a scene's MPIs, computed on first use and kept in a small LRU. MPI ``s`` of the set built
-    from ``scene`` is the MPI of view ``s`` (``build_mpis`` keeps the views' order)."""
+    """How to render views larger than the MPIs of ``scene``: each plane upsampled to its photo's size before the
+    warp (a warp straight from the small plane fades its outermost half pixel: a seam), and with ``residuals`` its
+    photo's residual added. The residuals are computed on first use and kept in a small LRU. MPI ``s`` of the set
+    built from ``scene`` is the MPI of view ``s`` (``build_mpis`` keeps the views' order)."""
 
-    def __init__(self, scene: Scene, max_bytes: int = RESIDUAL_CACHE_BYTES):
+    def __init__(self, scene: Scene, residuals: bool = True, max_bytes: int = RESIDUAL_CACHE_BYTES):
         self.scene = scene
+        self.residuals = residuals
         self._cache = ByteLRU(max_bytes)
 
     def applies(self, mpi_width: int, width: int) -> bool:
         """Whether a rendering ``width`` pixels wide is enough larger than an MPI ``mpi_width`` wide to need it."""
         return width >= MIN_UPSAMPLING * mpi_width
 
-    def residual(self, s: int, rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(residual of MPI ``s`` (h, w, 3) float32 at its photo's size, that photo's pinhole K)."""
+    def source(self, s: int, rgba: np.ndarray) -> tuple[tuple[int, int], np.ndarray, np.ndarray | None]:
+        """For MPI ``s`` (its planes ``rgba``): its photo's size (w, h) and pinhole K, which its planes are upsampled
+        to, and its residual (h, w, 3) float32 at that size (None without ``residuals``)."""
+        view = self.scene.views[s]
+        K = np.asarray(view.camera.K, np.float64)
+        size = (int(view.camera.width), int(view.camera.height))
+        if not self.residuals:
+            return size, K, None
         hit = self._cache.get(s)
         if hit is None:
-            photo = self.scene.load_pinhole_image(s)
-            hit = (residual(photo, np.asarray(rgba)), np.asarray(self.scene.views[s].camera.K, np.float64))
+            hit = residual(self.scene.load_pinhole_image(s), np.asarray(rgba))
             self._cache[s] = hit
-        return hit
+        return (hit.shape[1], hit.shape[0]), K, hit

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from server.errors import VantageError
-from server.pipeline.geometry import camera_center, scale_intrinsics, viewing_direction
+from server.pipeline.geometry import camera_center, viewing_direction
 from server.pipeline.homography import plane_homographies, resolve_device, use_torch_warps, warp_cv2, warp_torch
 from server.pipeline.budget import ByteLRU
 from server.pipeline.detail import MIN_UPSAMPLING, PhotoDetail
@@ -103,9 +103,10 @@ def render_views(
     photo_detail: PhotoDetail | None = None,
 ) -> Rendering:
     """Render N poses: ``K`` (3, 3) or (N, 3, 3) for ``width x height`` (the caller scales it), ``cam_from_world``
-    (N, 3, 4). ``batch_size`` bounds how many poses are warped together on an accelerator. A rendering larger than
-    the MPIs takes the CPU path (its planes are upsampled before they are warped); ``photo_detail``
-    (`server.pipeline.detail`) then also adds the photos' fine detail."""
+    (N, 3, 4). ``batch_size`` bounds how many poses are warped together on an accelerator. ``photo_detail``
+    (`server.pipeline.detail`, for views larger than the MPIs: full-size view synthesis) upsamples the planes of
+    such a view before the warp and adds the photos' residual detail; it takes the CPU path. The recommender's own
+    renderings do without (its finalists' 2x jitter renders keep the direct warp its benchmarks were measured with)."""
     if width < 1 or height < 1:
         raise VantageError(f"width and height must be positive, got {width}x{height}")
     Ks, poses = _as_batch(K, cam_from_world)
@@ -116,9 +117,7 @@ def render_views(
     coverage = np.zeros((N, height, width), np.float32)
     if N == 0:
         return Rendering(rgb, coverage, idx)
-    # a rendering larger than the MPIs takes the CPU path, which upsamples the planes first (_render_one_cpu)
-    upsampling = width >= MIN_UPSAMPLING * min(mpis.size(i)[0] for i in range(len(mpis)))
-    if use_torch_warps(device) and photo_detail is None and not upsampling:
+    if use_torch_warps(device) and photo_detail is None:
         _render_torch(mpis, Ks, poses, width, height, idx, weights, device, batch_size or 16, rgb, coverage)
     else:
         for n in mpi_order(idx):  # poses that share MPIs one after the other: a streamed set loads each MPI ~once
@@ -150,10 +149,10 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_de
     """CPU path: OpenCV warps and ``blendLinear`` "over" (acc = (1 - a) acc + a c, with the plane's alpha channel
     set to 1 so the same blend accumulates alpha): about 4 ms a plane at 504x378 on 2 busy cores.
 
-    A rendering larger than the MPI it samples (``MIN_UPSAMPLING``) upsamples each plane in the MPI's own frame
-    first (``_upsampled_source``): a warp straight from the small plane fades its outermost half pixel to
-    transparent, which at 3x is a 1.5 px seam wherever an MPI's border falls in the view (fox frame 0001: 27.9 dB
-    against 30.5). With ``photo_detail`` the planes also get their photo's residual: about twice the time."""
+    With ``photo_detail``, a rendering larger than the MPI it samples (``MIN_UPSAMPLING``) upsamples each plane to
+    its photo's size in the MPI's own frame first (``_upsampled_source``): a warp straight from the small plane
+    fades its outermost half pixel to transparent, which at 3x is a 1.5 px seam wherever an MPI's border falls in
+    the view (fox frame 0001: 27.9 dB against 30.5); and adds the photo's residual (about 3x the time in all)."""
     num = np.zeros((height, width, 3), np.float32)
     den = np.zeros((height, width), np.float32)
     cover = np.zeros((height, width), np.float32)
@@ -162,7 +161,7 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_de
         W_s, _ = mpis.size(s)
         rgba, K_s = mpis.level(s, level_factor(W_s, width))
         Hs = plane_homographies(K, pose, K_s, mpis.cam_from_world[s], mpis.depths[s], plane_in="b")
-        up = _upsampled_source(int(s), rgba, K_s, width, photo_detail)
+        up = _upsampled_source(int(s), rgba, width, photo_detail)
         if up is not None:
             size, K_up, extra = up
             Hs_up = plane_homographies(K, pose, K_up, mpis.cam_from_world[s], mpis.depths[s], plane_in="b")
@@ -195,20 +194,13 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_de
     return np.clip(out + 0.5, 0, 255).astype(np.uint8), np.clip(cover, 0.0, 1.0)
 
 
-def _upsampled_source(s: int, rgba: np.ndarray, K_s: np.ndarray, width: int, photo_detail: PhotoDetail | None):
-    """For a rendering ``width`` pixels wide at least ``MIN_UPSAMPLING`` times the MPI's (D, H, W, 4) planes: the size
-    (w, h) to upsample them to, its K, and the residual to add to their colour (None without ``photo_detail``): the
-    photo's size and camera when there is a residual, else the MPI scaled to the rendering's width. None when the
-    rendering is not that much larger."""
-    H_s, W_s = rgba.shape[1:3]
-    if width < MIN_UPSAMPLING * W_s:
+def _upsampled_source(s: int, rgba: np.ndarray, width: int, photo_detail: PhotoDetail | None):
+    """With ``photo_detail`` and a rendering ``width`` pixels wide at least ``MIN_UPSAMPLING`` times the MPI's (D, H,
+    W, 4) planes: the size (w, h) to upsample them to, its K, and the residual to add to their colour (or None);
+    else None (the planes are warped as they are)."""
+    if photo_detail is None or width < MIN_UPSAMPLING * rgba.shape[2]:
         return None
-    if photo_detail is not None:
-        extra, K_photo = photo_detail.residual(s, rgba)
-        return (extra.shape[1], extra.shape[0]), K_photo, extra
-    r = width / W_s
-    w, h = max(1, round(W_s * r)), max(1, round(H_s * r))
-    return (w, h), scale_intrinsics(K_s, w / W_s, h / H_s), None
+    return photo_detail.source(s, rgba)
 
 
 def fill_holes(rgb: np.ndarray, weight: np.ndarray, threshold: float = 0.5) -> np.ndarray:
