@@ -3,7 +3,7 @@ bounded by the working resolution and the LRU rather than by the photos' megapix
 
 import pytest
 
-from server.pipeline.cost import busy_factor, describe, estimate, job_for_photos
+from server.pipeline.cost import BUSY_EXPONENT, busy_factor, describe, estimate, job_for_photos
 
 
 def test_a_phone_capture_gets_working_size_mpis():
@@ -39,7 +39,7 @@ def test_memory_is_bounded_by_the_lru_beyond_it():
 
 
 def test_busy_machine_and_the_line_shown():
-    assert busy_factor(0.5, 2) == 1.0 and busy_factor(10.0, 2) == pytest.approx(5**0.6)
+    assert busy_factor(0.5, 2) == 1.0 and busy_factor(10.0, 2) == pytest.approx(5**BUSY_EXPONENT)
     job = job_for_photos(67, 1080, 1920)
     idle, busy = estimate(job, busy=1.0), estimate(job, busy=2.0)
     assert busy.seconds == pytest.approx(2 * idle.seconds) and busy.cpu_seconds == idle.cpu_seconds

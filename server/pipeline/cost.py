@@ -3,6 +3,7 @@
     cpu seconds = LOAD x photo megapixels                        (decode + one resize per photo)
                 + SWEEP x views x planes x (neighbours x sweep pixels + LAYER x MPI pixels)   (the MPI build)
                 + RENDER x candidates x planes x blended MPIs x rendered pixels              (warp + composite)
+                + LEVEL x views x planes x MPI pixels, when candidates render through downsampled levels
                 + SCORE x candidates + FIXED
     seconds     = cpu seconds / PARALLEL x busy,  busy = max(1, load average / cores) ** BUSY_EXPONENT
     memory      = BASE + the MPIs held in memory + the candidates' thumbnails
@@ -12,12 +13,16 @@
     cache       = views x planes x MPI pixels x 4 bytes (uint8 RGBA)
 
 It covers the job from the MPIs on (the estimate is made once the scene's poses and bounds are known; structure from
-motion or the triangulation of bounds come before it). The CPU coefficients were fitted on this project's 2-core
-machine to the measured CPU seconds of fox (67 x 1080x1920) and flower images_8 (34 x 504x378), split by their stage
-times: SWEEP came out at 5.4e-8 and 5.5e-8, RENDER at 1.4e-8 and 1.8e-8 (a candidate whose cheap coverage pre-check
-fails costs less, so the scene's share of those moves it). The wall-clock seconds assume torch and OpenCV keep
-PARALLEL cores busy on an otherwise idle machine, and scale with the load average the way fox and flower did at a load
-of 10-12 (wall = 2.0 x CPU). ``python -m benchmarks.recommend --sweep`` prints the model beside the measurements.
+motion or the triangulation of bounds come before it). SWEEP was fitted on this project's 2-core machine to the
+measured CPU seconds of fox (67 x 1080x1920) and flower images_8 (34 x 504x378), split by their stage times (5.4e-8
+and 5.5e-8). RENDER and LEVEL were fitted in session 7 on a quiet machine to three jobs: the bundled demo (24 x
+384x288) and fox render their candidates straight from their MPIs (RENDER 1.1e-8 and 1.16e-8), flower through
+half-size levels, whose making from every view's MPI is LEVEL (1.26e-7). The scaling sweep was the test: wall-clock
+within -15 % to +18 % on its six rows (the model before, with RENDER 1.55e-8 and no level term, missed the small demo
+by +74 % and ran 17-25 % low on the sweep's larger rows). The wall-clock seconds assume PARALLEL cores busy on an
+otherwise idle machine (1.5-1.64 measured on those three jobs), and scale with the load average the way fox and flower
+did at a load of 10-12 (wall = 2.1 x CPU). ``python -m benchmarks.recommend --sweep`` prints the model beside the
+measurements.
 """
 
 from __future__ import annotations
@@ -31,11 +36,12 @@ from server.pipeline.config import ScoringConfig, SearchConfig
 LOAD = 0.03  # cpu s per photo megapixel
 SWEEP = 5.4e-8  # cpu s per view x plane x neighbour x sweep pixel
 LAYER = 1.0  # an MPI pixel of pass 2 costs this many sweep pixel-neighbours
-RENDER = 1.55e-8  # cpu s per candidate x plane x MPI x rendered pixel
+RENDER = 1.13e-8  # cpu s per candidate x plane x MPI x rendered pixel
+LEVEL = 1.26e-7  # cpu s per view x plane x MPI pixel: making the downsampled levels the candidates render from
 SCORE = 0.025  # cpu s per candidate (the viewpoint objective with its test-time shifts; ~0.038 per full rendering)
 FIXED = 5.0  # cpu s: model loading, the report
-PARALLEL = 1.3  # cores kept busy on an idle 2-core machine
-BUSY_EXPONENT = 0.6
+PARALLEL = 1.5  # cores kept busy on an idle 2-core machine
+BUSY_EXPONENT = 0.68  # (with PARALLEL 1.5: wall = 2.1 x CPU at load 11 on 2 cores, as fox and flower measured)
 BASE_BYTES = 900 * 2**20  # the interpreter with torch, onnxruntime and OpenCV loaded, and their working buffers
 GB = 1024**3
 
@@ -90,6 +96,9 @@ class CostEstimate:
 
 def estimate(job: Job, busy: float | None = None) -> CostEstimate:
     """The job's cost; ``busy`` (default: from the load average now) scales the wall-clock seconds."""
+    from server.pipeline.mpi import level_factor
+
+    factor = level_factor(job.mpi_width, job.render_width)  # > 1: candidates render through downsampled levels
     mpi_pixels = job.mpi_width * job.mpi_height
     one_mpi = mpi_pixels * job.planes * 4
     render_pixels = job.render_width * job.render_height
@@ -98,13 +107,11 @@ def estimate(job: Job, busy: float | None = None) -> CostEstimate:
         "mpi": 0.0
         if job.mpis_cached
         else SWEEP * job.views * job.planes * (job.neighbors * job.sweep_pixels + LAYER * mpi_pixels),
-        "render": RENDER * job.candidates * job.planes * job.num_mpis * render_pixels,
+        "render": RENDER * job.candidates * job.planes * job.num_mpis * render_pixels
+        + (LEVEL * job.views * job.planes * mpi_pixels if factor > 1 else 0.0),
         "score": SCORE * job.candidates,
         "fixed": FIXED,
     }
-    from server.pipeline.mpi import level_factor
-
-    factor = level_factor(job.mpi_width, job.render_width)
     full_size = min(job.views * one_mpi, max(job.mpi_memory_bytes, (job.num_mpis + 1) * one_mpi))
     if factor > 1:
         # the candidates render through each MPI's downsampled level, all of which stay in memory; full-size MPIs
