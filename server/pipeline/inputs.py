@@ -134,51 +134,38 @@ def _is_scene_json(path: Path) -> bool:
 
 
 def _poses_from_video(video: Path, out: Path, context: RunContext, poses: PosesConfig, show_progress: bool) -> Scene:
-    """Structure from motion on a video's chosen frames, cached on the video's name, size and time: its progress is
-    the context's "poses" stage, and the context's cancel stops it."""
+    """Structure from motion on a video's chosen frames, cached on the video's name, size and time."""
     from server.pipeline.poses import estimate_poses_from_video
 
-    return _cached_sfm(
-        out,
-        "video:" + _fingerprint([video]),
-        lambda: estimate_poses_from_video(
-            video,
-            out,
-            progress=context.progress_for("poses"),
-            cancel=context.cancelled,
-            show_progress=show_progress,
-            pycolmap_options=poses.pycolmap_options(),
-        ),
-    )
+    stamp = "video:" + _fingerprint([video])
+    return _cached_sfm(out, stamp, estimate_poses_from_video, video, context, poses, show_progress)
 
 
 def _poses_from_photos(
     folder: Path, photos: list[Path], out: Path, context: RunContext, poses: PosesConfig, show_progress: bool
 ) -> Scene:
-    """Structure from motion on a folder of photos, cached on the photos' names, sizes and times: its progress is
-    the context's "poses" stage, and the context's cancel stops it."""
+    """Structure from motion on a folder of photos, cached on the photos' names, sizes and times."""
     from server.pipeline.poses import estimate_poses
 
-    return _cached_sfm(
-        out,
-        _fingerprint(photos),
-        lambda: estimate_poses(
-            folder,
-            out,
-            progress=context.progress_for("poses"),
-            cancel=context.cancelled,
-            show_progress=show_progress,
-            pycolmap_options=poses.pycolmap_options(),
-        ),
-    )
+    return _cached_sfm(out, _fingerprint(photos), estimate_poses, folder, context, poses, show_progress)
 
 
-def _cached_sfm(out: Path, stamp: str, estimate) -> Scene:
-    """The scene in ``out`` when its fingerprint is ``stamp``, else ``estimate()``'s, fingerprinted."""
+def _cached_sfm(
+    out: Path, stamp: str, estimate, source: Path, context: RunContext, poses: PosesConfig, show_progress: bool
+) -> Scene:
+    """The scene in ``out`` when its fingerprint is ``stamp``, else ``estimate(source, out, ...)``'s, fingerprinted:
+    its progress is the context's "poses" stage, and the context's cancel stops it."""
     cached = _cached_scene(out, stamp)
     if cached is not None:
         return cached
-    scene = estimate()
+    scene = estimate(
+        source,
+        out,
+        progress=context.progress_for("poses"),
+        cancel=context.cancelled,
+        show_progress=show_progress,
+        pycolmap_options=poses.pycolmap_options(),
+    )
     (out / ".fingerprint").write_text(stamp)
     return scene
 
