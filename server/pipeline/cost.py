@@ -5,6 +5,7 @@
                 + RENDER x candidates x planes x blended MPIs x rendered pixels              (warp + composite)
                 + LEVEL x views x planes x MPI pixels, when candidates render through downsampled levels
                 + SCORE x candidates + FIXED
+    cpu seconds x= slowness                                       (this machine now against the fitted one)
     seconds     = cpu seconds / PARALLEL x busy,  busy = max(1, load average / cores) ** BUSY_EXPONENT
     memory      = BASE + the MPIs held in memory + the candidates' thumbnails
                 + the build's working set (cost-resolution images and one view's planes)
@@ -23,6 +24,10 @@ by +74 % and ran 17-25 % low on the sweep's larger rows). The wall-clock seconds
 otherwise idle machine (1.5-1.64 measured on those three jobs), and scale with the load average the way fox and flower
 did at a load of 10-12 (wall = 2.1 x CPU). ``python -m benchmarks.recommend --sweep`` prints the model beside the
 measurements.
+
+The coefficients are CPU seconds of that machine at one hour. The VM does not keep one speed (the same job took
+30-45 % less CPU an hour later, at the same load), so every estimate first times a 20 ms kernel of the job's own
+kind of work (``speed_probe.slowness``) and scales the CPU seconds by it.
 """
 
 from __future__ import annotations
@@ -80,23 +85,27 @@ class CostEstimate:
     cpu_seconds: float
     memory_gb: float
     cache_gb: float
-    stage_seconds: dict  # cpu seconds per stage
+    stage_seconds: dict  # cpu seconds per stage (at the machine's measured speed)
     busy: float = 1.0
+    slowness: float = 1.0  # CPU seconds here now per CPU second of the fitted machine (speed_probe)
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["seconds"] = round(self.seconds, 1)
         d["cpu_seconds"] = round(self.cpu_seconds, 1)
         d["busy"] = round(self.busy, 2)
+        d["slowness"] = round(self.slowness, 2)
         d["memory_gb"] = round(self.memory_gb, 3)
         d["cache_gb"] = round(self.cache_gb, 4)
         d["stage_seconds"] = {k: round(v, 1) for k, v in self.stage_seconds.items()}
         return d
 
 
-def estimate(job: Job, busy: float | None = None) -> CostEstimate:
-    """The job's cost; ``busy`` (default: from the load average now) scales the wall-clock seconds."""
+def estimate(job: Job, busy: float | None = None, slowness: float | None = None) -> CostEstimate:
+    """The job's cost; ``busy`` (default: from the load average now) scales the wall-clock seconds, ``slowness``
+    (default: measured now by ``speed_probe``) the CPU seconds."""
     from server.pipeline.mpi import level_factor
+    from server.pipeline.speed_probe import slowness as measured_slowness
 
     factor = level_factor(job.mpi_width, job.render_width)  # > 1: candidates render through downsampled levels
     mpi_pixels = job.mpi_width * job.mpi_height
@@ -134,8 +143,10 @@ def estimate(job: Job, busy: float | None = None) -> CostEstimate:
     )
     cache = job.views * one_mpi
     busy = busy_factor() if busy is None else float(busy)
+    slow = measured_slowness() if slowness is None else float(slowness)
+    stages = {k: v * slow for k, v in stages.items()}
     cpu = sum(stages.values())
-    return CostEstimate(cpu / PARALLEL * busy, cpu, memory / GB, cache / GB, stages, busy)
+    return CostEstimate(cpu / PARALLEL * busy, cpu, memory / GB, cache / GB, stages, busy, slow)
 
 
 def size_text(gb: float) -> str:
@@ -146,7 +157,10 @@ def size_text(gb: float) -> str:
 def describe(job: Job, est: CostEstimate) -> str:
     """One line for the user, e.g. "67 photos at 1080x1920: about 150 s, 2.1 GB of memory, 1.9 GB of cache"."""
     built = "MPIs cached" if job.mpis_cached else f"MPIs at {job.mpi_width}x{job.mpi_height}"
-    busy = f" (the machine is busy: x{est.busy:.1f})" if est.busy > 1.05 else ""
+    notes = [f"the machine is busy: x{est.busy:.1f}"] if est.busy > 1.05 else []
+    if abs(est.slowness - 1.0) > 0.1:
+        notes.append(f"its CPU runs at {1 / est.slowness:.0%} of the model's reference speed")
+    busy = f" ({'; '.join(notes)})" if notes else ""
     return (
         f"{job.views} photos at {job.photo_width}x{job.photo_height} ({built}, {job.candidates} candidates): "
         f"about {est.seconds:.0f} s{busy}, {size_text(est.memory_gb)} of memory, "
