@@ -31,14 +31,17 @@ def para_dir() -> Path:
 
 @pytest.fixture(autouse=True, scope="session")
 def _own_user_cache(tmp_path_factory):
-    """The tests' own user cache: the size cap evicts least-recently-used entries, and a test run must never evict
-    (or fill) the developer's ~/.cache/vantage."""
+    """The tests' own user cache and state: the size cap evicts least-recently-used entries, and a test run must
+    never evict (or fill) the developer's ~/.cache/vantage, nor teach the machine-speed history its tiny jobs."""
     import os
 
-    before = os.environ.get("VANTAGE_CACHE_DIR")
-    os.environ["VANTAGE_CACHE_DIR"] = str(tmp_path_factory.mktemp("user-cache"))
+    names = {"VANTAGE_CACHE_DIR": "user-cache", "VANTAGE_STATE_DIR": "user-state"}
+    before = {name: os.environ.get(name) for name in names}
+    for name, folder in names.items():
+        os.environ[name] = str(tmp_path_factory.mktemp(folder))
     yield
-    if before is None:
-        os.environ.pop("VANTAGE_CACHE_DIR", None)
-    else:
-        os.environ["VANTAGE_CACHE_DIR"] = before
+    for name, value in before.items():
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value

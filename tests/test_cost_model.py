@@ -1,9 +1,11 @@
 """The cost model: the recommender's rules applied to a capture's size, time growing with views and candidates, memory
 bounded by the working resolution and the LRU rather than by the photos' megapixels."""
 
+import json
+
 import pytest
 
-from server.pipeline import speed_probe
+from server.pipeline import machine_speed
 from server.pipeline.cost import BUSY_EXPONENT, busy_factor, describe, estimate, job_for_photos
 
 
@@ -50,10 +52,10 @@ def test_busy_machine_and_the_line_shown():
     assert "busy" in describe(job, busy)
 
 
-def test_the_estimate_follows_the_speed_the_machine_shows_now(monkeypatch):
-    """A VM's CPU does not keep one speed: the estimate times a small kernel of the job's kind of work and scales the
-    CPU seconds by it (memory and cache do not change)."""
-    one, two = speed_probe.kernel_seconds(), speed_probe.kernel_seconds(work=2)
+def test_the_estimate_follows_the_speed_the_machine_shows_now(monkeypatch, tmp_path):
+    """A machine with no job history: the estimate times a small kernel of the job's kind of work and scales the
+    seconds by it (memory and cache do not change)."""
+    one, two = machine_speed.kernel_seconds(work=2), machine_speed.kernel_seconds(work=4)
     assert 1.4 < two / one < 2.8, (one, two)  # it measures the work it does, not a constant
     job = job_for_photos(67, 1080, 1920)
     fitted, slower = estimate(job, busy=1.0, slowness=1.0), estimate(job, busy=1.0, slowness=1.5)
@@ -62,9 +64,36 @@ def test_the_estimate_follows_the_speed_the_machine_shows_now(monkeypatch):
     assert (slower.memory_gb, slower.cache_gb) == (fitted.memory_gb, fitted.cache_gb)
     assert "67% of the model's reference speed" in describe(job, slower)
     assert "reference speed" not in describe(job, fitted)
-    measured = speed_probe.slowness(refresh=True)
-    assert speed_probe.CLAMP[0] <= measured <= speed_probe.CLAMP[1]
-    assert speed_probe.slowness() == measured  # measured at most once a minute
+    monkeypatch.setenv("VANTAGE_STATE_DIR", str(tmp_path))  # no history: the probe
+    measured = machine_speed.slowness(refresh=True)
+    assert machine_speed.CLAMP[0] <= measured <= machine_speed.CLAMP[1]
+    assert machine_speed.slowness() == measured  # measured at most once a minute
     assert estimate(job, busy=1.0).slowness == measured
-    monkeypatch.setenv(speed_probe.ENV_OFF, "0")
-    assert speed_probe.slowness() == 1.0
+    monkeypatch.setenv(machine_speed.ENV_OFF, "0")
+    assert machine_speed.slowness() == 1.0
+
+
+def test_the_machine_speed_is_learnt_from_its_recent_jobs(monkeypatch, tmp_path):
+    """Each finished job records its time against the model's; the next estimates use the recency-weighted
+    geometric mean of those ratios (a job lasts long enough to average what a 25 ms probe cannot)."""
+    monkeypatch.setenv("VANTAGE_STATE_DIR", str(tmp_path))
+    path = tmp_path / machine_speed.FILE_NAME
+    assert machine_speed.from_history() is None
+    assert machine_speed.record(5.0, machine_speed.MIN_MODEL_SECONDS / 2) is None  # too short to say
+    assert machine_speed.record(60.0, 40.0) == pytest.approx(1.5)
+    assert machine_speed.slowness() == pytest.approx(1.5)  # recording refreshes the cached figure
+    now = json.loads(path.read_text())["jobs"][-1]["time"]
+    assert machine_speed.from_history(now + 7200) == pytest.approx(1.5)
+    assert machine_speed.from_history(now + 3600 * (machine_speed.HISTORY_HOURS + 1)) is None  # forgotten
+    # an older slow job and a fresh fast one: the fresh one counts more
+    path.write_text(json.dumps({"jobs": [{"time": now - 3600, "ratio": 2.0}, {"time": now, "ratio": 1.0}]}))
+    mixed = machine_speed.from_history(now)
+    assert 1.0 < mixed < 2**0.5  # geometric mean with weights 1/2 and 1
+    assert mixed == pytest.approx(2 ** (0.5 / 1.5))
+    assert machine_speed.record(1e6, 20.0) == machine_speed.CLAMP[1]  # a frozen VM is not a speed
+    for _ in range(2 * machine_speed.HISTORY_JOBS):
+        machine_speed.record(30.0, 20.0)
+    assert len(json.loads(path.read_text())["jobs"]) == machine_speed.HISTORY_JOBS
+    path.write_text("{not json")
+    assert machine_speed.from_history() is None  # a damaged file is started again, not a traceback
+    assert machine_speed.record(30.0, 20.0) == pytest.approx(1.5) and machine_speed.from_history() == pytest.approx(1.5)

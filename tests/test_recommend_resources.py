@@ -5,7 +5,7 @@ import cv2
 import pytest
 
 from recommend_fixtures import build_thirds_model, make_scene
-from server.pipeline import cache
+from server.pipeline import cache, machine_speed
 from server.pipeline.candidates import CandidateConfig
 from server.pipeline.recommend import run_recommendation
 
@@ -88,3 +88,14 @@ def test_bad_resource_options_fail_before_any_work(setup, tmp_path):
     for kw in ({"mpi_size": -5}, {"memory_gb": 0.01}, {"cache_max_gb": -1}):
         with pytest.raises(VantageError):
             run(setup, tmp_path / "out", cache_dir=tmp_path / "c", **kw)
+
+
+def test_a_finished_job_teaches_the_next_estimate_the_machines_speed(setup, tmp_path, monkeypatch):
+    monkeypatch.setenv("VANTAGE_STATE_DIR", str(tmp_path / "state"))
+    monkeypatch.setattr(machine_speed, "MIN_MODEL_SECONDS", 0.0)  # the test's job is tiny
+    first, _ = run(setup, tmp_path / "out", mpi_size=96, cache_dir=tmp_path / "cache")
+    est, actual = first["summary"]["cost"]["estimate"], first["summary"]["cost"]["actual"]
+    ratio = actual["seconds_after_poses"] / (est["seconds"] / est["slowness"])
+    assert actual["slowness"] == pytest.approx(min(max(ratio, 0.25), 4.0), rel=0.02)
+    second, lines = run(setup, tmp_path / "out2", mpi_size=96, cache_dir=tmp_path / "cache2")
+    assert second["summary"]["cost"]["estimate"]["slowness"] == pytest.approx(actual["slowness"], abs=0.01)

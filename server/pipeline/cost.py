@@ -2,7 +2,7 @@
 
     cpu seconds = LOAD x photo megapixels                        (decode + one resize per photo)
                 + SWEEP x views x planes x (neighbours x sweep pixels + LAYER x MPI pixels)   (the MPI build)
-                + RENDER x candidates x planes x blended MPIs x rendered pixels              (warp + composite)
+                + candidates x planes x blended MPIs x (RENDER x rendered pixels + RENDER_CALL)  (warp + composite)
                 + LEVEL x views x planes x MPI pixels, when candidates render through downsampled levels
                 + SCORE x candidates + FIXED
     cpu seconds x= slowness                                       (this machine now against the fitted one)
@@ -14,20 +14,23 @@
     cache       = views x planes x MPI pixels x 4 bytes (uint8 RGBA)
 
 It covers the job from the MPIs on (the estimate is made once the scene's poses and bounds are known; structure from
-motion or the triangulation of bounds come before it). SWEEP was fitted on this project's 2-core machine to the
-measured CPU seconds of fox (67 x 1080x1920) and flower images_8 (34 x 504x378), split by their stage times (5.4e-8
-and 5.5e-8). RENDER and LEVEL were fitted in session 7 on a quiet machine to three jobs: the bundled demo (24 x
-384x288) and fox render their candidates straight from their MPIs (RENDER 1.1e-8 and 1.16e-8), flower through
-half-size levels, whose making from every view's MPI is LEVEL (1.26e-7). The scaling sweep was the test: wall-clock
-within -15 % to +18 % on its six rows (the model before, with RENDER 1.55e-8 and no level term, missed the small demo
-by +74 % and ran 17-25 % low on the sweep's larger rows). The wall-clock seconds assume PARALLEL cores busy on an
-otherwise idle machine (1.5-1.64 measured on those three jobs), and scale with the load average the way fox and flower
-did at a load of 10-12 (wall = 2.1 x CPU). ``python -m benchmarks.recommend --sweep`` prints the model beside the
-measurements.
+motion or the triangulation of bounds come before it), so it is compared with the seconds after the poses. The
+coefficients were fitted in session 8 (2026-12-20 00:12-00:15, load 1-2) to the stage times of three jobs with the
+speed factor off (``VANTAGE_SPEED_PROBE=0``): the bundled demo (24 x 384x288, rendered straight from its MPIs), fox
+(67 x 1080x1920, MPIs at 360x640, also straight) and flower ``images_8`` (34 x 504x378, through half-size levels).
+The MPI build cost the same per unit on all three (SWEEP 3.7e-8, 0.68 x the session-4 fit, which had been fitted
+to fox's CPU seconds *including* its 26 s of poses). A rendering costs a per-pixel part and a per-plane-and-MPI part
+(RENDER, RENDER_CALL: the demo's 256x192 candidates cost 9.2e-9 per candidate-plane-MPI-pixel, fox's 256x455 ones
+6.9e-9); what flower's rendering took beyond that is LEVEL (4.4e-8; 1.26e-7 before, fitted at a slower hour). The
+test is the scaling sweep, which none of this was fitted on: ``python -m benchmarks.recommend --sweep`` prints the
+model beside the measurements. The wall-clock seconds assume PARALLEL cores busy on an otherwise idle machine
+(1.5-1.64 measured on those jobs), and scale with the load average the way fox and flower did at a load of 10-12
+(wall = 2.1 x CPU).
 
-The coefficients are CPU seconds of that machine at one hour. The VM does not keep one speed (the same job took
-30-45 % less CPU an hour later, at the same load), so every estimate first times a 20 ms kernel of the job's own
-kind of work (``speed_probe.slowness``) and scales the CPU seconds by it.
+The coefficients are CPU seconds of that machine at one hour. Other machines run at other speeds and this VM does
+not keep one (the same job took 30-45 % less CPU an hour later, at the same load), so every estimate scales its
+seconds by ``machine_speed.slowness()``: what this machine's recent jobs took against the model, or on a machine
+with no recent job a 25 ms probe of the job's kind of work.
 """
 
 from __future__ import annotations
@@ -39,10 +42,11 @@ from server.pipeline.candidates import CandidateConfig
 from server.pipeline.config import ScoringConfig, SearchConfig
 
 LOAD = 0.03  # cpu s per photo megapixel
-SWEEP = 5.4e-8  # cpu s per view x plane x neighbour x sweep pixel
+SWEEP = 3.7e-8  # cpu s per view x plane x neighbour x sweep pixel
 LAYER = 1.0  # an MPI pixel of pass 2 costs this many sweep pixel-neighbours
-RENDER = 1.13e-8  # cpu s per candidate x plane x MPI x rendered pixel
-LEVEL = 1.26e-7  # cpu s per view x plane x MPI pixel: making the downsampled levels the candidates render from
+RENDER = 5.3e-9  # cpu s per candidate x plane x MPI x rendered pixel
+RENDER_CALL = 1.94e-4  # cpu s per candidate x plane x MPI, whatever its size (the warp's and blend's set-up)
+LEVEL = 4.4e-8  # cpu s per view x plane x MPI pixel: making the downsampled levels the candidates render from
 SCORE = 0.025  # cpu s per candidate (the viewpoint objective with its test-time shifts; ~0.038 per full rendering)
 FIXED = 5.0  # cpu s: model loading, the report
 PARALLEL = 1.5  # cores kept busy on an idle 2-core machine
@@ -87,7 +91,7 @@ class CostEstimate:
     cache_gb: float
     stage_seconds: dict  # cpu seconds per stage (at the machine's measured speed)
     busy: float = 1.0
-    slowness: float = 1.0  # CPU seconds here now per CPU second of the fitted machine (speed_probe)
+    slowness: float = 1.0  # seconds here now per second of the fitted machine (machine_speed.slowness)
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -103,9 +107,9 @@ class CostEstimate:
 
 def estimate(job: Job, busy: float | None = None, slowness: float | None = None) -> CostEstimate:
     """The job's cost; ``busy`` (default: from the load average now) scales the wall-clock seconds, ``slowness``
-    (default: measured now by ``speed_probe``) the CPU seconds."""
+    (default: ``machine_speed.slowness()``, this machine's recent jobs or a probe) all the seconds."""
     from server.pipeline.mpi import level_factor
-    from server.pipeline.speed_probe import slowness as measured_slowness
+    from server.pipeline.machine_speed import slowness as measured_slowness
 
     factor = level_factor(job.mpi_width, job.render_width)  # > 1: candidates render through downsampled levels
     mpi_pixels = job.mpi_width * job.mpi_height
@@ -116,7 +120,7 @@ def estimate(job: Job, busy: float | None = None, slowness: float | None = None)
         "mpi": 0.0
         if job.mpis_cached
         else SWEEP * job.views * job.planes * (job.neighbors * job.sweep_pixels + LAYER * mpi_pixels),
-        "render": RENDER * job.candidates * job.planes * job.num_mpis * render_pixels
+        "render": job.candidates * job.planes * job.num_mpis * (RENDER * render_pixels + RENDER_CALL)
         + (LEVEL * job.views * job.planes * mpi_pixels if factor > 1 else 0.0),
         "score": SCORE * job.candidates,
         "fixed": FIXED,

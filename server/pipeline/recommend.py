@@ -907,7 +907,11 @@ def result_document_of(
             "subject_world": np.round(geometry.subject_world, 6).tolist(),
         },
         "mpi": outcome.mpi_info,
-        "cost": {"estimate": estimate["estimate"] if estimate else None, "memory_budget_gb": round(budget.gb, 2)},
+        "cost": {
+            "estimate": estimate["estimate"] if estimate else None,
+            "job": estimate["job"] if estimate else None,
+            "memory_budget_gb": round(budget.gb, 2),
+        },
     }
     extra = {
         "decision": verdict.decision,
@@ -1184,6 +1188,17 @@ def _estimate(
     }
 
 
+def _learn_machine_speed(cost: dict) -> None:
+    """Tell ``machine_speed`` how long this job took against the model, so the next estimate on this machine is
+    scaled by it (the estimate covers the job from the MPIs on, as ``seconds_after_poses`` does)."""
+    from server.pipeline import machine_speed
+
+    est = cost.get("estimate") or {}
+    if est.get("seconds") and est.get("slowness"):
+        reference = float(est["seconds"]) / float(est["slowness"])
+        cost["actual"]["slowness"] = machine_speed.record(cost["actual"]["seconds_after_poses"], reference)
+
+
 def _write_outputs(
     staging: Path,
     doc: dict,
@@ -1240,4 +1255,5 @@ def _write_outputs(
         "peak_rss_gb": round(peak_rss_bytes() / 2**30, 2),
         "cache_gb": round(folder_bytes(job_cache) / 2**30, 4) if job_cache is not None else None,
     }
+    _learn_machine_speed(cost)
     write_json_atomic(staging / "result.json", doc)
