@@ -5,8 +5,9 @@
 
 CSV columns: image,score (paths relative to --root). Prints one JSON object: n, srcc, plcc (of `overall`), model_srcc
 (the learned score alone), images_per_second (the full scorer, model + attributes, batch 32 at the model's input size),
-model_images_per_second (the model alone, same batch), model, attributes_only_srcc (the best single named attribute) and
-attributes_srcc (each attribute). Progress goes to stderr.
+model_images_per_second (the model alone, same batch; each the median of ``--timing-rounds`` interleaved 3-second
+rounds, with every round's figure beside it: this VM's speed flickers by a third from second to second), model,
+attributes_only_srcc (the best single named attribute) and attributes_srcc (each attribute). Progress goes to stderr.
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--limit", type=int, default=0, help="only the first N rows")
+    ap.add_argument("--timing-rounds", type=int, default=5, help="interleaved timing rounds (the median is printed)")
     args = ap.parse_args(argv)
 
     names, target = read_labels(args.labels)
@@ -101,8 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     while len(sample) < bs:
         sample += sample[: bs - len(sample)]
     print("timing ...", file=sys.stderr)
-    ips_full = throughput(lambda b: scorer.score(b, batch_size=bs), sample, bs)
-    ips_model = throughput(lambda b: scorer.model_scores(b, batch_size=bs), sample, bs)
+    rounds_full, rounds_model = [], []
+    for _ in range(max(1, args.timing_rounds)):
+        rounds_full.append(throughput(lambda b: scorer.score(b, batch_size=bs), sample, bs))
+        rounds_model.append(throughput(lambda b: scorer.model_scores(b, batch_size=bs), sample, bs))
+    ips_full, ips_model = float(np.median(rounds_full)), float(np.median(rounds_model))
     model_path = Path(args.aesthetic_model) if args.aesthetic_model else scorer.model.path
     print(
         json.dumps(
@@ -113,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
                 "model_srcc": round(corr(model_only)[0], 4),
                 "images_per_second": round(ips_full, 1),
                 "model_images_per_second": round(ips_model, 1),
+                "images_per_second_rounds": [round(v, 1) for v in rounds_full],
+                "model_images_per_second_rounds": [round(v, 1) for v in rounds_model],
                 "model": f"{scorer.name} {scorer.version}",
                 "model_file": model_path.name,
                 "model_mb": round(model_path.stat().st_size / 2**20, 2),
