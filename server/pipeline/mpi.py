@@ -545,6 +545,41 @@ def working_images(scene: Scene, max_side: int, images: list | None = None) -> t
     return out, np.stack(Ks)
 
 
+@dataclass(frozen=True)
+class _Views:
+    """The basis views as the build sees them: working-size images (uint8) and their cameras, the same at the cost
+    resolution (float32 [0, 1]), each view's plane depths and disparity step, and its nearest neighbours."""
+
+    work: list  # (H, W, 3) uint8 per view, the working size
+    Ks: np.ndarray  # (V, 3, 3) at the working size
+    poses: np.ndarray  # (V, 3, 4) cam_from_world
+    depths: np.ndarray  # (V, D) plane depths, near to far
+    disp_step: np.ndarray  # (V,) disparity between neighbouring planes
+    nbrs: np.ndarray  # (V, k) the neighbours each view's sweep compares against
+    small: list  # (h, w, 3) float32 per view, the cost resolution
+    Ks_small: list  # (3, 3) per view, at the cost resolution
+
+
+def _views_for_build(scene: Scene, params: MPIParams, images: list | None) -> _Views:
+    V, D = len(scene.views), params.planes
+    work, Ks = working_images(scene, params.max_side, images)
+    poses = np.stack([np.asarray(v.cam_from_world, float)[:3] for v in scene.views])
+    bounds = [scene.view_bounds(i) for i in range(V)]
+    depths = np.stack([plane_depths(b.near, b.far, D) for b in bounds])
+    disp_step = np.array([(1.0 / b.near - 1.0 / b.far) / max(D - 1, 1) for b in bounds])
+    depth_scale = float(np.median([2.0 / (1.0 / b.near + 1.0 / b.far) for b in bounds]))
+    nbrs = nearest_views(camera_center(poses), viewing_direction(poses), depth_scale, params.neighbors)
+    # images at the cost resolution (float32 [0, 1]); the working-size ones are converted one view at a time
+    small, Ks_small = [], []
+    for i, img in enumerate(work):
+        H, W = img.shape[:2]
+        f = cost_factor(W, H, params.cost_width)
+        w, h = max(8, W // f), max(8, H // f)
+        small.append(_resize(img.astype(np.float32) / 255.0, w, h))
+        Ks_small.append(scale_intrinsics(Ks[i], w / W, h / H))
+    return _Views(work, Ks, poses, depths, disp_step, nbrs, small, Ks_small)
+
+
 def _build(
     scene: Scene,
     params: MPIParams,
@@ -556,16 +591,9 @@ def _build(
     images: list | None = None,
     keep: int | None = KEEP_CACHES,
 ) -> MPISet:
-    V, D = len(scene.views), params.planes
-    work, Ks = working_images(scene, params.max_side, images)
-    poses = np.stack([np.asarray(v.cam_from_world, float)[:3] for v in scene.views])
-    bounds = [scene.view_bounds(i) for i in range(V)]
-    depths = np.stack([plane_depths(b.near, b.far, D) for b in bounds])
-    disp_step = np.array([(1.0 / b.near - 1.0 / b.far) / max(D - 1, 1) for b in bounds])
-    depth_scale = float(np.median([2.0 / (1.0 / b.near + 1.0 / b.far) for b in bounds]))
-    nbrs = nearest_views(camera_center(poses), viewing_direction(poses), depth_scale, params.neighbors)
-    total_steps = 2 * V
-    done = 0
+    """Pass 1 (the plane sweep, every view) then pass 2 (layers and full-size RGBA, every view or ``only``)."""
+    views = _views_for_build(scene, params, images)
+    total_steps, done = 2 * len(views.work), 0
 
     def tick():
         nonlocal done
@@ -573,67 +601,25 @@ def _build(
         if progress:
             progress(done / total_steps)
 
-    # images at the cost resolution (float32 [0, 1]); the working-size ones are converted one view at a time
-    small, Ks_small = [], []
-    for i, img in enumerate(work):
-        H, W = img.shape[:2]
-        f = cost_factor(W, H, params.cost_width)
-        w, h = max(8, W // f), max(8, H // f)
-        small.append(_resize(img.astype(np.float32) / 255.0, w, h))
-        Ks_small.append(scale_intrinsics(Ks[i], w / W, h / H))
     spill = tempfile.TemporaryDirectory(prefix="vantage-mpi-")  # pass 1's distributions, until pass 2 takes them
     try:
-        return _sweep_and_layers(
-            scene,
-            params,
-            device,
-            folder,
-            key,
-            only,
-            keep,
-            work,
-            Ks,
-            poses,
-            depths,
-            disp_step,
-            nbrs,
-            small,
-            Ks_small,
-            tick,
-            Path(spill.name),
-        )
+        dists, modes = _sweep(views, params, device, tick, Path(spill.name))
+        return _layers_pass(scene, views, dists, modes, params, device, folder, key, only, keep, tick)
     finally:
         spill.cleanup()
 
 
-def _sweep_and_layers(
-    scene,
-    params,
-    device,
-    folder,
-    key,
-    only,
-    keep,
-    work,
-    Ks,
-    poses,
-    depths,
-    disp_step,
-    nbrs,
-    small,
-    Ks_small,
-    tick,
-    spill: Path,
-) -> MPISet:
-    V = len(work)
-    # ---- pass 1: plane sweep at the cost resolution -> depth distributions
-    dists: list[Path] = []  # spilled to disk: V distributions would not fit in memory for a long capture
-    modes: list[np.ndarray] = []  # per view: disparity of the most likely plane, cost resolution
-    for r in range(V):
+def _sweep(views: _Views, params: MPIParams, device: torch.device, tick, spill: Path):
+    """Pass 1: a plane sweep at the cost resolution -> each view's depth distribution (spilled to ``spill``: V of
+    them would not fit in memory for a long capture) and the disparity of its most likely plane."""
+    dists: list[Path] = []
+    modes: list[np.ndarray] = []
+    small, Ks_small, poses, depths = views.small, views.Ks_small, views.poses, views.depths
+    for r in range(len(small)):
         h, w = small[r].shape[:2]
         ref = torch.from_numpy(small[r]).to(device)
         costs = []
-        for j in nbrs[r]:
+        for j in views.nbrs[r]:
             Hs = plane_homographies(Ks_small[r], poses[r], Ks_small[j], poses[j], depths[r], plane_in="a")
             if use_torch_warps(device):
                 src = np.concatenate([small[j], np.ones(small[j].shape[:2] + (1,), np.float32)], axis=-1)
@@ -651,26 +637,42 @@ def _sweep_and_layers(
         disp = (1.0 / torch.as_tensor(depths[r], dtype=torch.float32, device=device))[torch.argmax(p, dim=0)]
         modes.append(disp.cpu().numpy())
         tick()
+    return dists, modes
 
-    # ---- pass 2: visibility-weighted neighbour colours and hidden layers (cost resolution), full-size RGBA
+
+def _layers_pass(
+    scene: Scene,
+    views: _Views,
+    dists: list[Path],
+    modes: list[np.ndarray],
+    params: MPIParams,
+    device: torch.device,
+    folder: Path | None,
+    key: str,
+    only,
+    keep: int | None,
+    tick,
+) -> MPISet:
+    """Pass 2: visibility-weighted neighbour colours and hidden layers (cost resolution), full-size RGBA, written
+    to a temporary folder beside ``folder`` and moved into the cache when every view is done."""
     rgba_out: list = []  # (None for a view left out by ``only``)
     tmp = None
     if folder is not None:
         folder.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
     try:
-        for r in range(V):
+        for r in range(len(views.work)):
             if only is not None and r not in only:  # (tuning: build a subset)
                 rgba_out.append(None)
                 continue
             p = torch.from_numpy(np.load(dists[r])).to(device)
-            alpha, vis_ref, nbr_col = _layers(
-                r, small, modes, p, poses, Ks_small, depths, disp_step, nbrs[r], params, device
-            )
-            rgba_out.append(_full_rgba(work[r].astype(np.float32) / 255.0, alpha, vis_ref, nbr_col, r, tmp))
+            alpha, vis_ref, nbr_col = _layers(r, views, modes, p, params, device)
+            rgba_out.append(_full_rgba(views.work[r].astype(np.float32) / 255.0, alpha, vis_ref, nbr_col, r, tmp))
             tick()
-        mpis = MPISet(rgba_out, depths, Ks, poses, [v.name for v in scene.views], params.to_json(), key)
-        if tmp is not None:
+        mpis = MPISet(
+            rgba_out, views.depths, views.Ks, views.poses, [v.name for v in scene.views], params.to_json(), key
+        )
+        if tmp is not None and folder is not None:
             mpis = _finish_cache(tmp, folder, mpis, keep)
             tmp = None
         return mpis
@@ -679,21 +681,10 @@ def _sweep_and_layers(
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _layers(
-    r: int,
-    small,
-    modes,
-    p: torch.Tensor,
-    poses,
-    Ks_small,
-    depths,
-    disp_step,
-    nbr_idx,
-    params: MPIParams,
-    device: torch.device,
-):
+def _layers(r: int, views: _Views, modes, p: torch.Tensor, params: MPIParams, device: torch.device):
     """At the cost resolution: alphas (D, h, w), visibility from the reference (D, h, w) and the colour the
     neighbours that see each plane point agree on (D, h, w, 3)."""
+    small, Ks_small, poses, depths = views.small, views.Ks_small, views.poses, views.depths
     h, w = small[r].shape[:2]
     D = params.planes
     z = torch.as_tensor(depths[r], dtype=torch.float32, device=device)
@@ -707,7 +698,7 @@ def _layers(
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rays = np.stack([u, v, np.ones_like(u)], -1) @ Kinv.T  # (h, w, 3), z = 1
     seen = []
-    for j in nbr_idx:
+    for j in views.nbrs[r]:
         Hs = plane_homographies(Ks_small[r], poses[r], Ks_small[j], poses[j], depths[r], plane_in="a")
         src = np.concatenate([small[j], modes[j][..., None], np.ones(small[j].shape[:2] + (1,), np.float32)], -1)
         wp = _warp_planes(src, Hs, w, h, device)  # (D, h, w, 5)
@@ -716,7 +707,7 @@ def _layers(
         t_jr = poses[j][:, 3] - R_jr @ poses[r][:, 3]
         a = torch.as_tensor(rays @ R_jr[2], dtype=torch.float32, device=device)  # (h, w)
         disp_j = 1.0 / (z[:, None, None] * a[None] + float(t_jr[2])).clamp_min(1e-6)  # plane points seen from j
-        step = float(disp_step[j])
+        step = float(views.disp_step[j])
         vis = torch.sigmoid((disp_j - surf + 1.5 * step) / (0.5 * step)) * valid
         num = num + vis[..., None] * col
         den = den + vis
