@@ -86,9 +86,33 @@ def test_cameras_that_cut_the_subject_are_flagged(why):
     f = frame_subject(s, K, W, H, pose[None])
     assert f.cuts[0]
     assert (
-        not frame_subject(s, K, W, H, pose[None], FramingConfig(min_inside=0.0, edge_margin=0.0)).cuts[0]
+        not frame_subject(
+            s, K, W, H, pose[None], FramingConfig(min_inside=0.0, edge_margin=0.0, extent_margin=-1.0)
+        ).cuts[0]
         or why == "behind"
     )
+
+
+def test_a_subject_that_touches_the_frames_edge_is_cut():
+    """All of it inside, but its extent reaches the left edge (a side view that ends at the snout): cut."""
+    s = estimate_subject(converging(), K, W, H, 2.0, given={"center": TARGET.tolist(), "radius": 0.3})
+    base = look_at(np.zeros(3), TARGET)
+
+    def turned(angle: float) -> np.ndarray:  # the camera turned about its own y axis
+        c, si = np.cos(angle), np.sin(angle)
+        return np.concatenate([np.array([[c, 0, si], [0, 1, 0], [-si, 0, c]]) @ base[:, :3], base[:, 3:]], axis=1)
+
+    def left_of_box(pose) -> float:
+        cam = (pose[:, :3] @ s.points_world.T).T + pose[:, 3]
+        return float(np.percentile(K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2], 2) / W)
+
+    angles = np.linspace(-0.5, 0.5, 4001)
+    touching = turned(angles[np.argmin([abs(left_of_box(turned(a)) - 0.005) for a in angles])])
+    clear = turned(angles[np.argmin([abs(left_of_box(turned(a)) - 0.03) for a in angles])])
+    assert left_of_box(touching) == pytest.approx(0.005, abs=0.002)
+    f = frame_subject(s, K, W, H, np.stack([touching, clear]))
+    assert f.inside[0] == pytest.approx(1.0) and f.cuts[0] and not f.cuts[1]
+    assert not frame_subject(s, K, W, H, touching[None], FramingConfig(extent_margin=0.0)).cuts[0]
 
 
 def test_placement_prefers_thirds_and_middle_to_edges():

@@ -15,10 +15,11 @@ Projected into any candidate camera, the subject says what no 2D aesthetic score
 it, how big it is, where it sits, and how much of its surface faces the camera (each aimed-at point's normal, from
 its neighbours, against the direction to the camera: a rough self-occlusion test). A view of the back or the top of
 a head sees little of what the photographer aimed at; such a candidate (facing below ``FramingConfig.min_facing`` of
-the best captured view's) *faces away*. A candidate that *cuts* the subject (less than ``FramingConfig.min_inside`` of
-its projected extent inside the frame, or its centre within ``edge_margin`` of an edge) never wins over one that frames
-it whole. A scene may also name its subject (``scene.json``'s optional top-level ``"subject": {"center": [x, y, z],
-"radius": r}``, e.g. from a tap on the phone); that overrides the estimate.
+the best captured view's) *faces away*. A candidate that *cuts* the subject (less than ``FramingConfig.min_inside``
+of its projected extent inside the frame, its centre within ``edge_margin`` of an edge, or its extent touching an
+edge: closer than ``extent_margin``) never wins over one that frames it whole. A scene may also name its subject
+(``scene.json``'s optional top-level ``"subject": {"center": [x, y, z], "radius": r}``, e.g. from a tap on the
+phone); that overrides the estimate.
 """
 
 from __future__ import annotations
@@ -71,6 +72,8 @@ class FramingConfig:
     min_inside: float = 0.95  # share of the subject's projected extent (its 2-98 % box) that must be inside the frame
     #                           (the issue said 0.9; on fox, views with 0.93-0.94 inside crop the ears and the face)
     edge_margin: float = 0.05  # the projected centre must be at least this far (fraction of the frame) from every edge
+    extent_margin: float = 0.01  # and the extent's 2-98 % box this far: a subject that touches the edge is cut (on
+    #                              fox, a side view whose box began 0.9 % from the left edge had lost the snout)
     min_facing: float = 0.75  # a candidate facing less of the subject than this share of the best basis view faces away
     #                           (chosen on fox: its views from above the head face 0.58, its frontal ones 0.87-0.91)
 
@@ -286,7 +289,8 @@ def frame_subject(
         centre[i] = uv_c[0] / size
         area[i] = inner
         near_edge = (centre[i] < config.edge_margin).any() or (centre[i] > 1 - config.edge_margin).any()
-        cuts[i] = float(inside[i] < config.min_inside or near_edge)
+        touches = (lo < config.extent_margin).any() or (hi > 1 - config.extent_margin).any()
+        cuts[i] = float(inside[i] < config.min_inside or near_edge or touches)
     framing = Framing(inside, centre, area, cuts.astype(bool), placement_score(centre))
     if subject.normals_world is not None and subject.reference_facing:
         framing.facing = facing(subject, camera_center(poses)) / subject.reference_facing
