@@ -22,26 +22,33 @@ def images(tmp_path_factory):
     return make_scene(tmp_path_factory.mktemp("truth"), seed=0, n_views=12, width=320, height=240).root / "images"
 
 
-def test_progress_moves_inside_the_single_step_stages(images, tmp_path):
+@pytest.fixture(scope="module")
+def more_images(tmp_path_factory):
+    """20 views: mapping them takes ~0.8 s on this machine, several of the parent's 0.2 s polls (12 views took
+    0.4 s, and at this VM's fast moments one poll or none, which made the test below flaky)."""
+    return make_scene(tmp_path_factory.mktemp("truth20"), seed=0, n_views=20, width=320, height=240).root / "images"
+
+
+def test_progress_moves_inside_the_single_step_stages(more_images, tmp_path):
     """Matching and global mapping are one pycolmap call each: their fraction still moves while they run."""
     calls = []
     t0 = time.monotonic()
     scene = estimate_poses(
-        images,
+        more_images,
         tmp_path / "out",
         seed=0,
         show_progress=False,
         progress=lambda stage, f: calls.append((time.monotonic() - t0, stage, f)),
     )
-    assert len(scene.views) == 12
+    assert len(scene.views) == 20
     fractions = [f for _, _, f in calls]
     assert fractions == sorted(fractions)
     inside = {}
     for stage in ("matching", "mapping"):
         values = [f for _, s, f in calls if s == stage]
         inside[stage] = sorted(set(values[1:-1]))  # (not the stage's start, not its end)
-    # the clock (and for mapping the mapper's log) moved them before pycolmap's call came back; on 12 small views a
-    # fast mapping may see only one 0.2 s poll, so the two single-call stages are counted together
+    # the clock (and for mapping the mapper's log) moved them before pycolmap's call came back; the two single-call
+    # stages are counted together (matching 20 small views takes only 2-3 polls)
     assert len(inside["matching"]) + len(inside["mapping"]) >= 2 and inside["mapping"], calls
     before_quality = [f for _, s, f in calls if s in ("features", "matching", "mapping")]
     assert len(set(before_quality)) >= 4

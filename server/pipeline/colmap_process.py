@@ -6,9 +6,10 @@ child (multiprocessing's "spawn" context: a fresh interpreter, never a fork of a
 threads) when the block opens, so its imports overlap whatever the caller does next; ``run`` hands it the job and
 calls ``function(job, stages=relay)`` there. The parent polls every ``POLL_S``: it replays the child's stage events on
 its own `Stages` (bars and the progress callback stay in this process), moves the estimate between them (time, and
-hints read from COLMAP's log), and checks ``cancel()``. A cancel (or any exception here, Ctrl-C included) terminates
-the child and discards its result; `server.errors.Cancelled` is raised. The child dies with its parent (Linux
-PR_SET_PDEATHSIG), so a killed job leaves no pycolmap process running on behind it.
+hints read from COLMAP's log), and checks ``cancel()``. A cancel (or any exception here, Ctrl-C included) kills
+the child (SIGKILL: it has no handler, so a SIGTERM would run no cleanup either, and in one full test run a SIGTERM
+went unheeded until a 2 s grace ran out) and discards its result; `server.errors.Cancelled` is raised. The child
+dies with its parent (Linux PR_SET_PDEATHSIG), so a killed job leaves no pycolmap process running on behind it.
 """
 
 from __future__ import annotations
@@ -30,7 +31,6 @@ from typing import Callable, Final
 from server.errors import Cancelled, VantageError
 
 POLL_S = 0.2  # how often the parent looks at the child, the log and cancel()
-STOP_GRACE_S = 2.0  # after SIGTERM, SIGKILL
 EXIT_WAIT_S = 10.0  # a child that sent its result exits within this (else it is stopped)
 CONTEXT: Final = "spawn"
 _START_LOCK = threading.Lock()
@@ -167,9 +167,6 @@ class ChildProcess:
         if proc.pid is not None:
             with contextlib.suppress(Exception):
                 proc.join(EXIT_WAIT_S if self._result_seen else 0)
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(STOP_GRACE_S)
             if proc.is_alive():
                 proc.kill()
                 proc.join()
