@@ -143,7 +143,7 @@ def test_report_is_self_contained_and_compares_attributes():
 def test_ar_pose_in_the_same_frame_and_through_a_sim3():
     from guidance.frames import cam_from_world_from_webxr, webxr_from_cam_from_world
     from server.pipeline.geometry import look_at, rotation_about_axis
-    from server.pipeline.recommend import ar_pose
+    from server.pipeline.outputs import ar_pose
     from server.pipeline.scene import Camera, Scene, View
 
     K = np.array([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
