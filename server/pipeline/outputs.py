@@ -284,6 +284,16 @@ def _offset_text(kept_cam_from_world: np.ndarray, best_cam_from_world: np.ndarra
     return ("(" + ", ".join(parts) + " from it)") if parts else ""
 
 
+def _best_per_cell(shape: tuple[int, int], cells, scores) -> np.ndarray:
+    """The best score per (row, column) cell of a panel, NaN where no candidate landed."""
+    values = np.full(shape, np.nan)
+    for (r, c), v in zip(cells, scores):
+        r, c = int(r), int(c)
+        if not np.isfinite(values[r, c]) or v > values[r, c]:
+            values[r, c] = v
+    return values
+
+
 def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int) -> list:
     """The heat-map's panels: the grid (best valid score per position over its orientations) and the arc."""
     from server.pipeline.heatmap import Panel
@@ -297,44 +307,36 @@ def heatmap_panels(pool: Evaluated, geometry, basis_poses: np.ndarray, best: int
     captured_values = (
         np.where(pool.valid[captured], pool.overall[captured], np.nan) if len(captured) == len(basis_poses) else None
     )
-    if (kind == KIND_GRID).any():
-        values = np.full((ny, nx), np.nan)
-        for i in map(int, np.nonzero((kind == KIND_GRID) & pool.valid)[0]):
-            r, c = int(pool.cell[i][0]), int(pool.cell[i][1])
-            if not np.isfinite(values[r, c]) or pool.overall[i] > values[r, c]:
-                values[r, c] = pool.overall[i]
+
+    def grid_panel(cells, scores, title: str, **kw) -> None:
         panels.append(
             Panel(
-                values,
+                _best_per_cell((ny, nx), cells, scores),
                 geometry.grid_x,
                 geometry.grid_y,
-                "score over the grid (mean camera frame)",
+                title,
                 "x (right)",
                 "y (down)",
                 basis_xy,
                 best_xy,
-                point_values=captured_values,
+                **kw,
             )
+        )
+
+    if (kind == KIND_GRID).any():
+        on_grid = np.nonzero((kind == KIND_GRID) & pool.valid)[0]
+        grid_panel(
+            pool.cell[on_grid],
+            pool.overall[on_grid],
+            "score over the grid (mean camera frame)",
+            point_values=captured_values,
         )
     elif (kind == KIND_BASIS).any():  # --no-synthesis: the basis views binned onto the grid
-        values = np.full((ny, nx), np.nan)
-        for i in range(len(pool)):
-            c = int(np.argmin(np.abs(geometry.grid_x - basis_xy[i, 0])))
-            r = int(np.argmin(np.abs(geometry.grid_y - basis_xy[i, 1])))
-            if not np.isfinite(values[r, c]) or pool.overall[i] > values[r, c]:
-                values[r, c] = pool.overall[i]
-        panels.append(
-            Panel(
-                values,
-                geometry.grid_x,
-                geometry.grid_y,
-                "basis views binned on the grid",
-                "x (right)",
-                "y (down)",
-                basis_xy,
-                best_xy,
-            )
-        )
+        cells = [
+            (int(np.argmin(np.abs(geometry.grid_y - y))), int(np.argmin(np.abs(geometry.grid_x - x))))
+            for x, y in basis_xy[: len(pool), :2]
+        ]
+        grid_panel(cells, pool.overall, "basis views binned on the grid")
     if (kind == KIND_ARC).any():
         nh, na = len(geometry.arc_heights), len(geometry.arc_angles_deg)
         values = np.full((nh, na), np.nan)
