@@ -152,7 +152,7 @@ def record(actual_seconds: float, model_seconds: float, path: Path | None = None
     jobs = _read_history(path)[-(HISTORY_JOBS - 1) :] + [{"time": round(time.time(), 1), "ratio": round(ratio, 4)}]
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")  # (a server's jobs: threads)
         tmp.write_text(json.dumps({"format": "vantage.machine_speed/1", "jobs": jobs}))
         os.replace(tmp, path)
     except OSError:
