@@ -86,7 +86,8 @@ def test_the_machine_speed_is_learnt_from_its_recent_jobs(monkeypatch, tmp_path)
     assert machine_speed.from_history(now + 7200) == pytest.approx(1.5)
     assert machine_speed.from_history(now + 3600 * (machine_speed.HISTORY_HOURS + 1)) is None  # forgotten
     # an older slow job and a fresh fast one: the fresh one counts more
-    path.write_text(json.dumps({"jobs": [{"time": now - 3600, "ratio": 2.0}, {"time": now, "ratio": 1.0}]}))
+    older = now - 3600 * machine_speed.HALF_LIFE_HOURS  # half the weight of the fresh one
+    path.write_text(json.dumps({"jobs": [{"time": older, "ratio": 2.0}, {"time": now, "ratio": 1.0}]}))
     mixed = machine_speed.from_history(now)
     assert 1.0 < mixed < 2**0.5  # geometric mean with weights 1/2 and 1
     assert mixed == pytest.approx(2 ** (0.5 / 1.5))
@@ -97,3 +98,19 @@ def test_the_machine_speed_is_learnt_from_its_recent_jobs(monkeypatch, tmp_path)
     path.write_text("{not json")
     assert machine_speed.from_history() is None  # a damaged file is started again, not a traceback
     assert machine_speed.record(30.0, 20.0) == pytest.approx(1.5) and machine_speed.from_history() == pytest.approx(1.5)
+
+
+def test_a_stale_history_leans_on_the_probe():
+    """After a while without jobs the machine may have drifted: the history's weight halves every STALE_HOURS and
+    the probe (run only then) takes the rest; a job of minutes ago is trusted alone; no history, the probe alone."""
+    calls = []
+
+    def probe():
+        calls.append(1)
+        return 1.2
+
+    assert machine_speed.blend(0.9, 0.01, probe) == 0.9 and not calls  # fresh: no probe at all
+    stale = machine_speed.blend(0.9, machine_speed.STALE_HOURS, probe)
+    assert stale == pytest.approx((0.9 * 1.2) ** 0.5) and calls  # half and half, in logs
+    assert machine_speed.blend(0.9, 10 * machine_speed.STALE_HOURS, probe) == pytest.approx(1.2, rel=1e-3)
+    assert machine_speed.blend(None, 0.0, probe) == 1.2

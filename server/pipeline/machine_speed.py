@@ -7,12 +7,14 @@ hour than the hour before, at the same load average. The load average sees neith
 scaled by ``slowness()``:
 
 - **from this machine's own recent jobs**: each finished recommendation records how its time after the poses
-  compared with the model's (``record``); the slowness is the recency-weighted geometric mean of the ratios of the
-  last hours (half-life ``HALF_LIFE_HOURS``). A job lasts long enough to average the flicker, so this follows the
-  hour-to-hour drift and learns a new machine after its first job.
-- **on a machine with no recent job**: a probe times a kernel of the job's own kind of work (``kernel_seconds``:
-  a bilinear warp of RGBA planes, over-compositing, a soft argmin; NumPy on the calling thread) against what it took
-  when the model was fitted. It is a snapshot of the flicker (about +-25 %), but tells a laptop from a VM.
+  compared with the model's (``record``); the history says the recency-weighted geometric mean of the ratios
+  (half-life ``HALF_LIFE_HOURS``). A job lasts long enough to average the flicker, so this learns a new machine
+  after its first job and follows a drift one job behind.
+- **from a probe**, when there is no history or it has grown stale (its weight halves every ``STALE_HOURS`` since
+  the newest job; the probe takes the rest): a kernel of the job's own kind of work (``kernel_seconds``: a bilinear
+  warp of RGBA planes, over-compositing, a soft argmin; NumPy on the calling thread) timed against what it took when
+  the model was fitted. It is a snapshot of the flicker (about +-25 %), but it sees a drift that happened since the
+  last job (after an hour without jobs the VM ran 40 % slower: the probe read 1.2, the hour-old history 0.9).
 
 The history is a small JSON file in ``$VANTAGE_STATE_DIR`` (default ``$XDG_STATE_HOME/vantage``, i.e.
 ``~/.local/state/vantage``), outside the size-capped cache, so a ``vantage cache clear`` or a benchmark's fresh
@@ -36,7 +38,9 @@ REFERENCE_SECONDS = 0.024
 REPEATS = 9  # timed runs of the probe, after one warm-up; the median is kept
 CLAMP = (0.25, 4.0)  # outside this a reading is a misfire (a frozen VM, a clock jump), not the machine's speed
 CACHE_SECONDS = 60.0  # the dashboard asks for an estimate on every page view: look at most once a minute
-HALF_LIFE_HOURS = 1.0  # a job an hour old counts half as much as one just finished
+HALF_LIFE_HOURS = 0.25  # a job 15 minutes old counts half as much as one just finished (with an hour's half-life,
+#                         a dozen jobs of an hour ago outweighed the one just done, 40 % slower, after a drift)
+STALE_HOURS = 0.5  # the history's weight against the probe halves every this long since its newest job
 HISTORY_HOURS = 24.0  # older jobs are forgotten
 HISTORY_JOBS = 20  # the file keeps this many
 MIN_MODEL_SECONDS = 10.0  # shorter jobs are mostly fixed costs and say little about the speed
@@ -129,16 +133,34 @@ def _read_history(path: Path) -> list[dict]:
 
 def from_history(now: float | None = None, path: Path | None = None) -> float | None:
     """The recency-weighted geometric mean of the recent jobs' ratios, or None without a recent job."""
+    found = _history(now, path)
+    return None if found is None else found[0]
+
+
+def _history(now: float | None = None, path: Path | None = None) -> tuple[float, float] | None:
+    """(the recency-weighted geometric mean of the recent jobs' ratios, the newest job's age in hours), or None."""
     now = time.time() if now is None else now
-    weights, logs = [], []
+    weights, logs, ages = [], [], []
     for job in _read_history(path or state_dir() / FILE_NAME):
         age_h = max(0.0, (now - float(job.get("time", 0))) / 3600.0)  # (a clock a moment behind the file's)
         if age_h <= HISTORY_HOURS:
             weights.append(0.5 ** (age_h / HALF_LIFE_HOURS))
             logs.append(math.log(float(np.clip(float(job["ratio"]), *CLAMP))))
+            ages.append(age_h)
     if not weights:
         return None
-    return float(math.exp(np.average(logs, weights=weights)))
+    return float(math.exp(np.average(logs, weights=weights))), min(ages)
+
+
+def blend(history: float | None, newest_age_h: float, probe) -> float:
+    """The history, leaning on the probe (called only when needed) as the history grows stale: weights
+    ``0.5 ** (age / STALE_HOURS)`` and the rest, in logs. No history: the probe alone."""
+    if history is None:
+        return float(probe())
+    w = 0.5 ** (newest_age_h / STALE_HOURS)
+    if w > 0.95:  # a job finished minutes ago: it knows more than a 25 ms snapshot
+        return float(history)
+    return float(math.exp(w * math.log(history) + (1 - w) * math.log(float(probe()))))
 
 
 def record(actual_seconds: float, model_seconds: float, path: Path | None = None) -> float | None:
@@ -164,7 +186,8 @@ def record(actual_seconds: float, model_seconds: float, path: Path | None = None
 
 def slowness(refresh: bool = False) -> float:
     """How many times the reference machine's seconds a job takes here now (1: as fitted; 1.4: 40 % slower):
-    from the recent jobs, else from the probe. Looked up at most once a minute (``CACHE_SECONDS``)."""
+    from the recent jobs and, as they grow stale, the probe (``blend``). Looked up at most once a minute
+    (``CACHE_SECONDS``)."""
     global _cached
     if os.environ.get(ENV_OFF, "1").strip() == "0":
         return 1.0
@@ -172,8 +195,11 @@ def slowness(refresh: bool = False) -> float:
         now = time.monotonic()
         if _cached is not None and not refresh and now - _cached[0] < CACHE_SECONDS:
             return _cached[1]
-        factor = from_history()
-        if factor is None:
-            factor = float(np.clip(kernel_seconds() / REFERENCE_SECONDS, *CLAMP))
+        found = _history()
+        factor = blend(
+            None if found is None else found[0],
+            0.0 if found is None else found[1],
+            lambda: float(np.clip(kernel_seconds() / REFERENCE_SECONDS, *CLAMP)),
+        )
         _cached = (now, factor)
         return factor
