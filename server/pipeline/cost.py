@@ -164,10 +164,10 @@ def describe(job: Job, est: CostEstimate) -> str:
     notes = [f"the machine is busy: x{est.busy:.1f}"] if est.busy > 1.05 else []
     if abs(est.slowness - 1.0) > 0.1:
         notes.append(f"its CPU runs at {1 / est.slowness:.0%} of the model's reference speed")
-    busy = f" ({'; '.join(notes)})" if notes else ""
+    why = f" ({'; '.join(notes)})" if notes else ""
     return (
         f"{job.views} photos at {job.photo_width}x{job.photo_height} ({built}, {job.candidates} candidates): "
-        f"about {est.seconds:.0f} s{busy}, {size_text(est.memory_gb)} of memory, "
+        f"about {est.seconds:.0f} s{why}, {size_text(est.memory_gb)} of memory, "
         f"{size_text(est.cache_gb)} of cache"
     )
 
