@@ -179,3 +179,92 @@ def test_a_view_from_behind_faces_away_from_what_the_views_aimed_at():
     g = frame_subject(sphere, K, W, H, np.stack([front, behind]))
     assert g.faces_away is None and g.rejected().tolist() == g.cuts.tolist()
     assert ViewpointConfig().framing.min_facing == FramingConfig().min_facing
+
+
+# ---------------------------------------------------------------- the subject from the MPIs' depth
+
+WALL_Z, HEAD, HEAD_R, SNOUT, SNOUT_R = 5.0, np.array([0.0, 0.0, 4.5]), 0.4, np.array([0.45, 0.05, 4.4]), 0.12
+DW, DH = 64, 48
+DK = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
+
+
+def _ray_depth(pose, spheres, wall_z=WALL_Z):
+    """(DH, DW) z-depth of the nearest hit among a wall at z = wall_z and spheres, for a camera looking along +z."""
+    R, t = pose[:, :3], pose[:, 3]
+    c = -R.T @ t
+    y, x = np.mgrid[0:DH, 0:DW]
+    rays_cam = np.linalg.inv(DK) @ np.stack([x.ravel() + 0.5, y.ravel() + 0.5, np.ones(x.size)])
+    d = (R.T @ rays_cam).T  # world directions with camera-z 1
+    best = (wall_z - c[2]) / d[:, 2]
+    for centre, radius in spheres:
+        oc = c - centre
+        b = d @ oc
+        a = np.sum(d * d, axis=1)
+        disc = b * b - a * (oc @ oc - radius**2)
+        s = (-b - np.sqrt(np.maximum(disc, 0))) / a
+        best = np.where((disc > 0) & (s > 0) & (s < best), s, best)
+    return best.reshape(DH, DW)  # the ray parameter is the camera z (rays have camera-z 1)
+
+
+def _head_on_a_wall(spheres):
+    """A 5 x 5 grid of cameras looking at a head (with a snout SIFT found no points on) mounted on a wall: the
+    sparse points lie on the wall around it and on the head, the depth maps show everything."""
+    from server.pipeline.subject import DepthView
+
+    grid = [(x, y) for x in np.linspace(-0.6, 0.6, 5) for y in (-0.4, -0.2, 0, 0.2, 0.4)]
+    poses = np.stack([look_at(np.array([x, y, 0.0]), HEAD) for x, y in grid])
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1.5, 1.5, 1500), rng.uniform(-1.2, 1.2, 1500), np.full(1500, WALL_Z)])
+    wall = wall[np.linalg.norm(wall[:, :2] - HEAD[:2], axis=1) > HEAD_R]
+    u = rng.normal(size=(800, 3))
+    u[:, 2] = -np.abs(u[:, 2])  # the side facing the cameras
+    head = HEAD + HEAD_R * u / np.linalg.norm(u, axis=1, keepdims=True)
+    views = [DepthView(DK, p, _ray_depth(p, spheres)) for p in poses]
+    return poses, np.concatenate([wall, head]), views
+
+
+def test_the_depth_maps_give_the_whole_subject_without_the_wall_behind_it():
+    from server.pipeline.subject import foreground_subject
+
+    poses, points, views = _head_on_a_wall([(HEAD, HEAD_R), (SNOUT, SNOUT_R)])
+    sparse = estimate_subject(poses, DK, DW, DH, 4.5, points_world=points)
+    assert sparse.source == "points"
+    assert np.isclose(sparse.points_world[:, 2], WALL_Z).mean() > 0.25  # the aimed-at points include the wall
+    dense = foreground_subject(sparse, points, views, DK, DW, DH)
+    assert dense is not None and dense.source == "depth"
+    assert (dense.points_world[:, 2] < WALL_Z - 0.05).all()  # no wall
+    assert dense.points_world[:, 0].max() > SNOUT[0] + 0.5 * SNOUT_R  # the snout, which had no sparse point
+    assert sparse.points_world[:, 0][sparse.points_world[:, 2] < WALL_Z - 0.05].max() < HEAD_R + 0.01
+    # a camera whose right edge passes through the snout cuts the subject; one that takes in the snout does not
+    x = 0.5 - (DW - DK[0, 2]) / DK[0, 0] * SNOUT[2]
+    crop = look_at(np.array([x, 0.0, 0.0]), np.array([x, 0.0, 4.5]))
+    whole = look_at(np.array([0.1, 0.0, -0.6]), np.array([0.1, 0.0, 4.5]))
+    f = frame_subject(dense, DK, DW, DH, np.stack([crop, whole]))
+    assert f.cuts.tolist() == [True, False], (f.inside, f.center_xy)
+
+
+def test_a_flat_subject_or_a_scene_without_a_background_plane_keeps_the_sparse_points():
+    from server.pipeline.subject import foreground_subject
+
+    poses, points, views = _head_on_a_wall([])  # a painting on the wall: the aimed-at points lie on the plane
+    flat = points[np.isclose(points[:, 2], WALL_Z)]
+    sparse = estimate_subject(poses, DK, DW, DH, 4.5, points_world=flat)
+    assert sparse.source == "points" and foreground_subject(sparse, flat, views, DK, DW, DH) is None
+    rng = np.random.default_rng(1)
+    cloud = HEAD + rng.normal(0, 0.5, (3000, 3))  # foliage: no plane holds a third of the points
+    poses, _, views = _head_on_a_wall([(HEAD, HEAD_R)])
+    sparse = estimate_subject(poses, DK, DW, DH, 4.5, points_world=cloud)
+    assert foreground_subject(sparse, cloud, views, DK, DW, DH) is None
+
+
+def test_an_mpi_depth_map_is_the_depth_of_what_shows_through():
+    from server.pipeline.mpi import expected_depth
+
+    rgba = np.zeros((3, 4, 5, 4), np.uint8)
+    depths = np.array([8.0, 4.0, 2.0])  # plane 0 farthest
+    rgba[0, ..., 3] = 255
+    np.testing.assert_allclose(expected_depth(rgba, depths), 8.0, rtol=1e-6)
+    rgba[2, :2, ..., 3] = 255  # an opaque near plane over the top half hides the far one there
+    d = expected_depth(rgba, depths)
+    np.testing.assert_allclose(d[:2], 2.0, rtol=1e-6)
+    np.testing.assert_allclose(d[2:], 8.0, rtol=1e-6)

@@ -96,6 +96,41 @@ def working_size(width: int, height: int, max_side: int) -> tuple[int, int]:
     return max(8, int(round(width * s))), max(8, int(round(height * s)))
 
 
+def expected_depth(rgba: np.ndarray, plane_depths: np.ndarray) -> np.ndarray:
+    """(H, W) depth of an MPI (D, H, W, 4), plane 0 farthest, from its own camera: the harmonic mean of the plane
+    depths weighted by how much each plane shows through the nearer ones (disparity averages; depth would let a
+    far plane's small weight pull a near surface back)."""
+    alpha = np.asarray(rgba[..., 3], dtype=np.float32) / 255.0
+    through = np.ones(alpha.shape[1:], np.float32)
+    disparity = np.zeros(alpha.shape[1:], np.float32)
+    total = np.zeros(alpha.shape[1:], np.float32)
+    for k in range(len(alpha) - 1, -1, -1):  # front to back
+        w = alpha[k] * through
+        disparity += w / np.float32(plane_depths[k])
+        total += w
+        through *= 1.0 - alpha[k]
+    return total / np.maximum(disparity, 1e-12)
+
+
+def depth_samples(mpis: MPISet, samples: int = 80) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per MPI, its depth map on a grid of about ``samples`` points along the long side (every ``step``-th pixel,
+    from the middle of each step) and the K of that grid: (K, depth) pairs, read without keeping the planes."""
+    out = []
+    for i in range(len(mpis)):
+        w, h = mpis.size(i)
+        step = max(1, int(round(max(w, h) / samples)))
+        first = step // 2
+        rgba = mpis.rgba.source(i) if isinstance(mpis.rgba, MPIPlanes) else mpis.rgba[i]
+        depth = expected_depth(np.asarray(rgba[:, first::step, first::step]), mpis.depths[i])
+        shift = first + 0.5 - step / 2  # sample j's centre is pixel step * j + first + 0.5 of the MPI
+        K = np.array(mpis.K[i], dtype=np.float64)
+        K[:2] = K[:2] / step
+        K[0, 2] -= shift / step
+        K[1, 2] -= shift / step
+        out.append((K, depth))
+    return out
+
+
 def mpi_bytes(width: int, height: int, planes: int) -> int:
     """Bytes of one uint8 RGBA MPI."""
     return int(width) * int(height) * int(planes) * 4

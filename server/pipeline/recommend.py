@@ -58,7 +58,7 @@ from server.pipeline.outputs import result_document_of, write_outputs
 from server.pipeline.outputs import view_index
 from server.pipeline.scene import Camera, Scene
 from server.pipeline.search import Evaluated, Evaluator, search, top_indices
-from server.pipeline.subject import Subject, estimate_subject, frame_subject
+from server.pipeline.subject import DepthView, Subject, estimate_subject, foreground_subject, frame_subject
 
 if TYPE_CHECKING:
     from server.pipeline.aesthetics.viewpoint import ViewpointObjective
@@ -109,6 +109,17 @@ def scene_subject(scene: Scene):
         scene.points_world,
         scene.extra.get("subject"),
     )
+
+
+def subject_from_depth(plan: Plan, mpis) -> Subject:
+    """The subject refined by the MPIs' depth maps (``subject.foreground_subject``: the dense surface standing out
+    of a background plane), or the sparse estimate where they say nothing more."""
+    from server.pipeline.mpi import depth_samples
+
+    views = [DepthView(K, pose, depth) for (K, depth), pose in zip(depth_samples(mpis), mpis.cam_from_world)]
+    ref = plan.ref
+    dense = foreground_subject(plan.subject, plan.scene.points_world, views, ref.K, ref.width, ref.height)
+    return plan.subject if dense is None else dense
 
 
 def _prepare_out_dir(out_dir: Path) -> Path:
@@ -526,6 +537,8 @@ def build_scene_mpis(
         keep=None,
     )
     plan.basis_work = None  # the MPIs are built: the working-size photos are not needed again
+    plan.subject = subject_from_depth(plan, mpis)
+    context.log.info("subject: %s", plan.subject.to_json())
     mpis.set_memory_budget(budget.mpi_cache_bytes(mpis.nbytes(0), DEFAULT_NUM_MPIS))
     seconds["mpi"] = time.perf_counter() - t0
     context.report("mpi", 1.0)

@@ -20,6 +20,12 @@ of its projected extent inside the frame, its centre within ``edge_margin`` of a
 edge: closer than ``extent_margin``) never wins over one that frames it whole. A scene may also name its subject
 (``scene.json``'s optional top-level ``"subject": {"center": [x, y, z], "radius": r}``, e.g. from a tap on the
 phone); that overrides the estimate.
+
+Sparse points miss what SIFT cannot match (a snout's tip, plain fur), and the aimed-at ones include the background
+seen around the subject (the wallpaper behind a mounted head). Once the MPIs exist, their depth maps say more
+(``foreground_subject``): where the aimed-at points stand out of a background plane (a wall, a floor), the subject is
+the dense surface in front of that plane and near those points, kept only where several basis views' depths agree.
+That extent is whole (the snout included) and excludes the wall, so a frame that crops the snout cuts the subject.
 """
 
 from __future__ import annotations
@@ -40,6 +46,18 @@ MAX_SEARCH_RADII = 4.0  # and within this many sphere radii of the rays' centre 
 NORMAL_NEIGHBOURS = 16  # a point's normal is the flattest direction of this many nearest points
 SPHERE_SAMPLES = 200
 CONVERGENCE_MIN_ANGLE_DEG = 8.0  # axes spread less than this (forward-facing): the centre is on the mean axis
+SPARSE_EXTENT_PERCENTILE = 2.0  # the subject's projected extent: the box from this percentile to 100 minus it
+#                                 (sparse points have stragglers)
+# the subject from the MPIs' depth (``foreground_subject``); fractions are of the sparse subject's radius
+PLANE_TOLERANCE = 0.02  # a point within this of the background plane lies on it
+MIN_PLANE_SHARE = 0.3  # the plane must hold this share of the scene points near the subject
+MIN_AIMED_SHARE = 0.25  # and this share of the aimed-at points must lie on it, and this share stand out of it
+FOREGROUND_MARGIN = 0.1  # standing out: this far in front of the plane (on fox, mirror and picture frames are nearer)
+CORE_REACH = 0.15  # dense points within this of a standing-out aimed-at point (fox's snout: 0.09-0.13 from them)
+DEPTH_AGREEMENT = 0.02  # a dense point agrees with another view when its depth there is within 2 % of that view's
+MIN_AGREEING_VIEWS = 3  # kept when this many other basis views agree (lone floaters of one depth map are not)
+DENSE_EXTENT_PERCENTILE = 0.5  # fused dense points have few stragglers; 2 % would clip a snout's tip
+MAX_DENSE_POINTS = 3000
 
 
 @dataclass
@@ -49,9 +67,11 @@ class Subject:
     center_world: np.ndarray  # (3,)
     points_world: np.ndarray  # (M, 3) samples of the subject's extent
     radius: float  # scene units
-    source: str  # "points" (aimed-at sparse points) | "rays" | "axis" (a sphere there) | "given"
+    source: str  # "points" (aimed-at sparse points) | "depth" (the MPIs' dense foreground, ``foreground_subject``)
+    #              | "rays" | "axis" (a sphere there) | "given"
     normals_world: np.ndarray | None = None  # (M, 3) outward unit normals of the points, when they are real points
     reference_facing: float | None = None  # the best facing (``facing``) among the basis views
+    extent_percentile: float = SPARSE_EXTENT_PERCENTILE  # the projected extent's box: this to 100 minus this
 
     def to_json(self) -> dict:
         out = {
@@ -69,8 +89,9 @@ class Subject:
 class FramingConfig:
     """When a candidate cuts the subject, and how much the subject's placement counts in the viewpoint objective."""
 
-    min_inside: float = 0.95  # share of the subject's projected extent (its 2-98 % box) that must be inside the frame
-    #                           (the issue said 0.9; on fox, views with 0.93-0.94 inside crop the ears and the face)
+    min_inside: float = 0.95  # share of the subject's projected extent (its 2-98 % box; 0.5-99.5 % from depth) that
+    #                           must be inside the frame (the issue said 0.9; on fox, views with 0.93-0.94 inside crop
+    #                           the ears and the face)
     edge_margin: float = 0.05  # the projected centre must be at least this far (fraction of the frame) from every edge
     extent_margin: float = 0.01  # and the extent's 2-98 % box this far: a subject that touches the edge is cut (on
     #                              fox, a side view whose box began 0.9 % from the left edge had lost the snout)
@@ -282,7 +303,8 @@ def frame_subject(
             cuts[i] = 1
             continue
         xy = uv / size
-        lo, hi = np.percentile(xy, 2, axis=0), np.percentile(xy, 98, axis=0)
+        q = subject.extent_percentile
+        lo, hi = np.percentile(xy, q, axis=0), np.percentile(xy, 100 - q, axis=0)
         box = np.prod(np.maximum(hi - lo, 1e-9))
         inner = np.prod(np.clip(np.minimum(hi, 1) - np.maximum(lo, 0), 0, None))
         inside[i] = inner / box
@@ -296,3 +318,106 @@ def frame_subject(
         framing.facing = facing(subject, camera_center(poses)) / subject.reference_facing
         framing.faces_away = framing.facing < config.min_facing
     return framing
+
+
+@dataclass
+class DepthView:
+    """A basis view's depth map (z along the camera axis, at the pixel centres of ``K``) and its pose."""
+
+    K: np.ndarray
+    cam_from_world: np.ndarray  # 3x4
+    depth: np.ndarray  # (h, w)
+
+
+def background_plane(points_world: np.ndarray, seed: int = 0, iterations: int = 400, tolerance: float = 1.0):
+    """The plane (unit normal n, offset o: n.x + o = 0) holding the most ``points_world`` within ``tolerance``
+    (RANSAC with a fixed seed), and the share it holds; None for fewer than 3 points."""
+    p = np.asarray(points_world, dtype=np.float64)
+    if len(p) < 3:
+        return None
+    rng = np.random.default_rng(seed)
+    best, best_count = None, -1
+    for _ in range(iterations):
+        a, b, c = p[rng.choice(len(p), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n /= norm
+        count = int((np.abs(p @ n - n @ a) < tolerance).sum())
+        if count > best_count:
+            best, best_count = (n, float(-n @ a)), count
+    if best is None:
+        return None
+    return best[0], best[1], best_count / len(p)
+
+
+def fused_points(views: list[DepthView]) -> tuple[np.ndarray, np.ndarray]:
+    """Every depth pixel of every view in world coordinates (M, 3), and how many other views agree with it (M,):
+    it projects in front of them, inside their frame, at their depth within ``DEPTH_AGREEMENT``."""
+    pts, src = [], []
+    for i, v in enumerate(views):
+        h, w = v.depth.shape
+        y, x = np.mgrid[0:h, 0:w]
+        rays = np.linalg.inv(v.K) @ np.stack([x.ravel() + 0.5, y.ravel() + 0.5, np.ones(x.size)])
+        cam = rays * v.depth.ravel()
+        R, t = v.cam_from_world[:, :3], v.cam_from_world[:, 3:]
+        ok = np.isfinite(v.depth.ravel()) & (v.depth.ravel() > 0)
+        pts.append((R.T @ (cam - t)).T[ok])
+        src.append(np.full(int(ok.sum()), i))
+    p, s = np.concatenate(pts), np.concatenate(src)
+    agree = np.zeros(len(p), int)
+    for j, v in enumerate(views):
+        uv, z = project(v.K, v.cam_from_world, p)
+        h, w = v.depth.shape
+        u, r = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        ok = (s != j) & (z > 1e-9) & (u >= 0) & (u < w) & (r >= 0) & (r < h)
+        there = v.depth[np.clip(r, 0, h - 1), np.clip(u, 0, w - 1)]
+        agree += ok & (np.abs(there - z) < DEPTH_AGREEMENT * np.maximum(z, 1e-12))
+    return p, agree
+
+
+def foreground_subject(
+    subject: Subject, points_world: np.ndarray | None, views: list[DepthView], K, width: int, height: int
+) -> Subject | None:
+    """The subject as the dense surface in front of its background plane (see the module docstring), or None when
+    the capture has no such plane, the aimed-at points do not stand out of it, or the depth maps say too little;
+    ``K``/``width``/``height``: the basis camera (for the normals)."""
+    if subject.source != "points" or points_world is None or len(views) < MIN_AGREEING_VIEWS + 1:
+        return None
+    r, c = subject.radius, subject.center_world
+    p = np.asarray(points_world, dtype=np.float64)
+    near = p[np.linalg.norm(p - c, axis=1) <= 2 * r]
+    plane = background_plane(near, tolerance=PLANE_TOLERANCE * r)
+    if plane is None or plane[2] < MIN_PLANE_SHARE:
+        return None
+    n, o, _ = plane
+    poses = np.stack([v.cam_from_world for v in views])
+    if np.median(camera_center(poses) @ n + o) < 0:  # the cameras' side is "in front"
+        n, o = -n, -o
+    height_of = subject.points_world @ n + o
+    core = subject.points_world[height_of > FOREGROUND_MARGIN * r]
+    on_plane = np.abs(height_of) < PLANE_TOLERANCE * r
+    if on_plane.mean() < MIN_AIMED_SHARE or len(core) < max(MIN_POINTS, MIN_AIMED_SHARE * len(height_of)):
+        return None
+    from scipy.spatial import cKDTree
+
+    dense, agree = fused_points(views)
+    keep = (agree >= MIN_AGREEING_VIEWS) & (dense @ n + o > FOREGROUND_MARGIN * r)
+    dense = dense[keep]
+    if len(dense):
+        dense = dense[cKDTree(core).query(dense, distance_upper_bound=CORE_REACH * r)[0] <= CORE_REACH * r]
+    if len(dense) < 10 * MIN_POINTS or _cross_section(dense) < MIN_POINT_SPREAD * _cross_section(core):
+        return None
+    dense = dense[:: max(1, int(np.ceil(len(dense) / MAX_DENSE_POINTS)))]
+    center = np.median(dense, axis=0)
+    out = Subject(
+        center,
+        dense,
+        float(np.percentile(np.linalg.norm(dense - center, axis=1), 99)),
+        "depth",
+        extent_percentile=DENSE_EXTENT_PERCENTILE,
+    )
+    out.normals_world = point_normals(dense, poses, K, width, height)
+    out.reference_facing = float(facing(out, camera_center(poses)).max())
+    return out
