@@ -268,3 +268,27 @@ def test_an_mpi_depth_map_is_the_depth_of_what_shows_through():
     d = expected_depth(rgba, depths)
     np.testing.assert_allclose(d[:2], 2.0, rtol=1e-6)
     np.testing.assert_allclose(d[2:], 8.0, rtol=1e-6)
+
+
+def test_vantage_score_reads_the_subject_the_last_recommendation_found_from_depth(tmp_path):
+    """``vantage score --scene`` builds no MPIs: it reads the subject from depth a recommendation kept, and only
+    while the scene's poses are those it was found with."""
+    import copy
+
+    from server.pipeline.recommend import cached_depth_subject, save_depth_subject
+    from server.pipeline.subject import foreground_subject
+
+    poses, points, views = _head_on_a_wall([(HEAD, HEAD_R), (SNOUT, SNOUT_R)])
+    dense = foreground_subject(estimate_subject(poses, DK, DW, DH, 4.5, points_world=points), points, views, DK, DW, DH)
+    assert dense is not None
+    scene = scene_from_json(_doc(None), tmp_path, check_images=False)
+    scene.points_world = points
+    save_depth_subject(tmp_path / "cache", scene, dense)
+    back = cached_depth_subject(tmp_path / "cache", scene)
+    assert back is not None and back.source == "depth" and back.extent_percentile == dense.extent_percentile
+    np.testing.assert_array_equal(back.points_world, dense.points_world)
+    np.testing.assert_array_equal(back.normals_world, dense.normals_world)
+    moved = copy.deepcopy(scene)
+    moved.views[0].cam_from_world[0, 3] += 0.1  # re-posed since: the kept subject no longer holds
+    assert cached_depth_subject(tmp_path / "cache", moved) is None
+    assert cached_depth_subject(tmp_path / "elsewhere", scene) is None

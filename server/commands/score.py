@@ -6,6 +6,8 @@ quality included), and ``viewpoint``, the objective the recommendation decides w
 averaged over small shifts; ``mean`` and ``spread`` over those shifts). With ``--scene``, images that are views of
 the scene (same file, else same file name) also get the subject term from the scene's geometry at their pose:
 ``viewpoint.mean = viewpoint.image + viewpoint.subject``, and ``subject`` says how that pose frames the subject.
+The subject is the one ``vantage recommend`` last found for that input from its MPIs' depth (kept in the input's
+cache folder), else the sparse estimate; ``scene.subject.source`` says which.
 """
 
 from __future__ import annotations
@@ -85,11 +87,14 @@ def match_views(scene, paths: list[str]) -> list[int | None]:
 class SceneSubject:
     """The scene's 3D subject (as the recommender estimates it) and its framing at each view's pose."""
 
-    def __init__(self, scene, objective):
-        from server.pipeline.recommend import scene_subject
+    def __init__(self, scene, objective, scene_path: Path):
+        from server.pipeline.inputs import default_cache_dir
+        from server.pipeline.recommend import cached_depth_subject, scene_subject
 
         self.scene, self.objective = scene, objective
         self.subject = scene_subject(scene)  # scene.json's "subject" was validated when the scene was read
+        if self.subject.source != "given":  # the dense extent a recommendation found from its MPIs, when there is one
+            self.subject = cached_depth_subject(default_cache_dir(scene_path), scene) or self.subject
 
     def at_view(self, index: int) -> tuple[dict, float]:
         """(framing entry, subject term) of view ``index``'s pose."""
@@ -119,7 +124,7 @@ def run(args) -> int:
     results = scorer.score(images, batch_size=args.batch_size)
     objective = ViewpointObjective(scorer.model)
     vp = objective.image_scores(images)
-    subject = SceneSubject(scene, objective) if scene is not None else None
+    subject = SceneSubject(scene, objective, Path(args.scene)) if scene is not None else None
     matches = match_views(scene, args.images) if scene is not None else [None] * len(images)
 
     entries = []

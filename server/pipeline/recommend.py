@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import os
 import shutil
 import time
@@ -120,6 +121,56 @@ def subject_from_depth(plan: Plan, mpis) -> Subject:
     ref = plan.ref
     dense = foreground_subject(plan.subject, plan.scene.points_world, views, ref.K, ref.width, ref.height)
     return plan.subject if dense is None else dense
+
+
+SUBJECT_CACHE = "subject-depth.npz"  # the subject from depth, for ``vantage score --scene`` (which builds no MPIs)
+
+
+def _subject_key(scene: Scene) -> str:
+    """What the subject from depth depends on besides the MPIs' parameters: the poses and the sparse points."""
+    h = hashlib.sha256(np.round(np.stack([v.cam_from_world for v in scene.views]), 6).tobytes())
+    if scene.points_world is not None:
+        h.update(np.round(np.asarray(scene.points_world, dtype=np.float64), 6).tobytes())
+    return h.hexdigest()
+
+
+def save_depth_subject(job_cache: Path, scene: Scene, subject: Subject) -> None:
+    """Keep a subject from depth beside the input's MPIs (a failure to write costs only ``vantage score`` the
+    dense extent)."""
+    with contextlib.suppress(OSError):
+        if subject.source != "depth":
+            (Path(job_cache) / SUBJECT_CACHE).unlink(missing_ok=True)
+            return
+        Path(job_cache).mkdir(parents=True, exist_ok=True)
+        np.savez(
+            Path(job_cache) / SUBJECT_CACHE,
+            key=_subject_key(scene),
+            center=subject.center_world,
+            points=subject.points_world,
+            normals=subject.normals_world,
+            radius=subject.radius,
+            reference_facing=subject.reference_facing,
+            extent_percentile=subject.extent_percentile,
+        )
+
+
+def cached_depth_subject(job_cache: Path, scene: Scene) -> Subject | None:
+    """The subject from depth the last recommendation of this input found, when its poses and points still hold."""
+    try:
+        with np.load(Path(job_cache) / SUBJECT_CACHE) as f:
+            if str(f["key"]) != _subject_key(scene):
+                return None
+            return Subject(
+                f["center"],
+                f["points"],
+                float(f["radius"]),
+                "depth",
+                normals_world=f["normals"],
+                reference_facing=float(f["reference_facing"]),
+                extent_percentile=float(f["extent_percentile"]),
+            )
+    except (OSError, KeyError, ValueError):
+        return None
 
 
 def _prepare_out_dir(out_dir: Path) -> Path:
@@ -537,7 +588,9 @@ def build_scene_mpis(
         keep=None,
     )
     plan.basis_work = None  # the MPIs are built: the working-size photos are not needed again
-    plan.subject = subject_from_depth(plan, mpis)
+    if plan.subject.source != "given":
+        plan.subject = subject_from_depth(plan, mpis)
+        save_depth_subject(job_cache, scene, plan.subject)
     context.log.info("subject: %s", plan.subject.to_json())
     mpis.set_memory_budget(budget.mpi_cache_bytes(mpis.nbytes(0), DEFAULT_NUM_MPIS))
     seconds["mpi"] = time.perf_counter() - t0
