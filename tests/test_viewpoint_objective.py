@@ -58,3 +58,29 @@ def test_scores_below_the_model_range_are_not_clipped(tmp_path):
     assert photo[1] == photo[2] == 0.0
     vp = ViewpointObjective(scorer.model, ViewpointConfig(blur_sigma=0.0, shift_grid=1)).image_scores(imgs).mean
     assert vp[1] < 0 and vp[2] < vp[1] < vp[0]
+
+
+def test_the_image_term_does_not_see_what_a_renderer_filled_along_the_border(images):
+    # a candidate may have up to 3 % of its pixels unseen by every MPI, a band along its border that the renderer
+    # fills; whatever the fill, the image term is the same, and a change inside the frame still moves it
+    objective = ViewpointObjective(load_scorer().model)
+    h, w = images[0].shape[:2]
+    band = int(0.03 * w)  # 5 px of 192: within the 3 % left out
+    smeared, striped, inner = [], [], []
+    for img in images[:4]:
+        a = img.copy()
+        a[:, w - band :] = img[:, w - band - 1 : w - band].mean(0)  # a push-pull-like smear of the last seen column
+        smeared.append(a)
+        b = img.copy()
+        b[:, :band] = 255 * (np.arange(h)[:, None, None] % 2)  # stripes
+        striped.append(b)
+        c = img.copy()
+        c[h // 3 : h // 2, w // 3 : w // 2] = 0  # a dark patch well inside the frame
+        inner.append(c)
+    base = objective.image_scores(images[:4]).mean
+    np.testing.assert_allclose(objective.image_scores(smeared).mean, base, atol=1e-6)
+    np.testing.assert_allclose(objective.image_scores(striped).mean, base, atol=1e-6)
+    assert np.abs(objective.image_scores(inner).mean - base).min() > 1e-3
+    # without the crop the smeared border does change the score
+    bare = ViewpointObjective(load_scorer().model, ViewpointConfig(border_crop=0.0))
+    assert np.abs(bare.image_scores(smeared).mean - bare.image_scores(images[:4]).mean).max() > 1e-4
