@@ -6,9 +6,10 @@ viewpoints with it ranks how sharp each rendering is (nearest to a captured came
 what a viewpoint changes and drops what the renderer changes:
 
 * **image term**: the same learned model, on the frame's inner part (``border_crop``: the band along the border where
-  a rendering may show the renderer's hole fill rather than the scene) squashed to the model's input, lightly blurred (``blur_sigma``
-  pixels there, where MPI ghosting and sub-pixel resampling vanish) and averaged over a small grid of shifts (test-time
-  averaging: one 1-pixel shift moved the raw model by as much as the spread between photos). No quality terms.
+  a rendering may show the renderer's hole fill rather than the scene) squashed to the model's input, lightly blurred
+  (``blur_sigma`` pixels there, where MPI ghosting and sub-pixel resampling vanish) and averaged over a small grid of
+  shifts (test-time averaging: one 1-pixel shift moved the raw model by as much as the spread between photos). No
+  quality terms.
   With ``image_model="head"`` the score of each view is the viewpoint head's instead (``viewpoint_head.py``: the
   model's score plus a read-out of its frozen features trained on PARA to rank a photo's own framing above shifted,
   tilted and zoomed ones and to ignore ghosting, blur and stretched borders); only for the bundled model, and only when
