@@ -82,5 +82,5 @@ def test_the_image_term_does_not_see_what_a_renderer_filled_along_the_border(ima
     np.testing.assert_allclose(objective.image_scores(striped).mean, base, atol=1e-6)
     assert np.abs(objective.image_scores(inner).mean - base).min() > 1e-3
     # without the crop the smeared border does change the score
-    bare = ViewpointObjective(load_scorer().model, ViewpointConfig(border_crop=0.0))
+    bare = ViewpointObjective(load_scorer().model, ViewpointConfig(border_band=0.0))
     assert np.abs(bare.image_scores(smeared).mean - bare.image_scores(images[:4]).mean).max() > 1e-4

@@ -5,8 +5,8 @@ as a photograph, and so it also rates rendering artefacts: blur, ghosted edges, 
 viewpoints with it ranks how sharp each rendering is (nearest to a captured camera wins). The viewpoint objective keeps
 what a viewpoint changes and drops what the renderer changes:
 
-* **image term**: the same learned model, on the frame's inner part (``border_crop``: the band along the border where
-  a rendering may show the renderer's hole fill rather than the scene) squashed to the model's input, lightly blurred
+* **image term**: the same learned model, on the frame with its border band (``border_band``: where a rendering may
+  show the renderer's hole fill rather than the scene) replaced by the mirror image of its inside, squashed to the model's input, lightly blurred
   (``blur_sigma`` pixels there, where MPI ghosting and sub-pixel resampling vanish) and averaged over a small grid of
   shifts (test-time averaging: one 1-pixel shift moved the raw model by as much as the spread between photos). No
   quality terms.
@@ -37,11 +37,11 @@ from server.pipeline.subject import Framing, FramingConfig
 class ViewpointConfig:
     """The viewpoint objective's settings (see the module docstring)."""
 
-    # the frame's border left out of the image term, a fraction of each side: what a rendering may show there is the
-    # renderer's fill, not the scene (a candidate counts with up to 1 - search.MIN_COVERAGE = 3 % of its pixels unseen,
+    # the frame's border band, a fraction of each side, replaced by the mirror image of the inner frame before the image
+    # term: what a rendering may show there is the renderer's fill, not the scene (a candidate counts with up to 1 - search.MIN_COVERAGE = 3 % of its pixels unseen,
     # a band along its border). On the synthetic keep-the-photo scene the fill raised novel candidates by 0.0044 on
-    # average (std 0.0054, a third of the true spread); with 3 % left out the fill's effect was 0.0000
-    border_crop: float = 0.03
+    # average (std 0.0054, a third of the true spread); with the band replaced the fill's effect was 0.0000
+    border_band: float = 0.03
     # Gaussian blur at the model's input size, pixels (chosen on fox: 1.0 left a 0.012 photo-render gap)
     blur_sigma: float = 1.5
     shift_px: float = 1.0  # test-time shifts: a shift_grid x shift_grid lattice over +-shift_px at the input size
@@ -57,13 +57,18 @@ class ViewpointConfig:
     image_model: str = "model"
 
 
-def inner_frame(image: np.ndarray, border: float) -> np.ndarray:
-    """``image`` without ``border`` (a fraction of each side) around it; at least one pixel stays."""
+def without_border(image: np.ndarray, border: float) -> np.ndarray:
+    """``image`` with the band of ``border`` (a fraction of each side) along its edges replaced by the mirror image of
+    what lies inside it: whatever a renderer filled there is gone, while the frame keeps its size and geometry (the
+    thirds lines stay where the photographer's frame has them; cropping instead moved them by 1 % of the width)."""
     if border <= 0:
         return image
     h, w = image.shape[:2]
-    dy, dx = min(int(round(border * h)), (h - 1) // 2), min(int(round(border * w)), (w - 1) // 2)
-    return image[dy : h - dy, dx : w - dx]
+    dy, dx = min(int(round(border * h)), (h - 1) // 3), min(int(round(border * w)), (w - 1) // 3)
+    if dy == 0 and dx == 0:
+        return image
+    inner = np.ascontiguousarray(image[dy : h - dy, dx : w - dx])
+    return cv2.copyMakeBorder(inner, dy, dy, dx, dx, cv2.BORDER_REFLECT_101)
 
 
 @dataclass
@@ -103,7 +108,7 @@ class ViewpointObjective:
     def _views(self, rgb: np.ndarray) -> list[np.ndarray]:
         """The image at the model's input size, blurred, under each test-time shift."""
         h, w = self.model.input_size
-        a = inner_frame(np.asarray(rgb), self.config.border_crop)
+        a = without_border(np.asarray(rgb), self.config.border_band)
         interp = cv2.INTER_AREA if a.shape[0] > h else cv2.INTER_LINEAR
         side = self.head.head.common_side if self.head is not None else 0
         if 0 < side < min(h, w):  # the head's common resolution (as in its training): area down, then up
