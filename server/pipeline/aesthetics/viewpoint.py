@@ -6,10 +6,10 @@ viewpoints with it ranks how sharp each rendering is (nearest to a captured came
 what a viewpoint changes and drops what the renderer changes:
 
 * **image term**: the same learned model, on the frame with its border band (``border_band``: where a rendering may
-  show the renderer's hole fill rather than the scene) replaced by the mirror image of its inside, squashed to the model's input, lightly blurred
-  (``blur_sigma`` pixels there, where MPI ghosting and sub-pixel resampling vanish) and averaged over a small grid of
-  shifts (test-time averaging: one 1-pixel shift moved the raw model by as much as the spread between photos). No
-  quality terms.
+  show the renderer's hole fill rather than the scene) replaced by the mirror image of its inside, squashed to the
+  model's input, lightly blurred (``blur_sigma`` pixels there, where MPI ghosting and sub-pixel resampling vanish)
+  and averaged over a small grid of shifts (test-time averaging: one 1-pixel shift moved the raw model by as much as
+  the spread between photos). No quality terms.
   With ``image_model="head"`` the score of each view is the viewpoint head's instead (``viewpoint_head.py``: the
   model's score plus a read-out of its frozen features trained on PARA to rank a photo's own framing above shifted,
   tilted and zoomed ones and to ignore ghosting, blur and stretched borders); only for the bundled model, and only when
@@ -37,10 +37,11 @@ from server.pipeline.subject import Framing, FramingConfig
 class ViewpointConfig:
     """The viewpoint objective's settings (see the module docstring)."""
 
-    # the frame's border band, a fraction of each side, replaced by the mirror image of the inner frame before the image
-    # term: what a rendering may show there is the renderer's fill, not the scene (a candidate counts with up to 1 - search.MIN_COVERAGE = 3 % of its pixels unseen,
-    # a band along its border). On the synthetic keep-the-photo scene the fill raised novel candidates by 0.0044 on
-    # average (std 0.0054, a third of the true spread); with the band replaced the fill's effect was 0.0000
+    # the frame's border band, a fraction of each side, replaced by the mirror image of the inner frame before the
+    # image term: what a rendering may show there is the renderer's fill, not the scene (a candidate counts with up to
+    # 1 - search.MIN_COVERAGE = 3 % of its pixels unseen, a band along its border). On the synthetic keep-the-photo
+    # scene the fill raised novel candidates by 0.0044 on average (std 0.0054, a third of the true spread); with the
+    # band replaced the fill's effect was 0.0000
     border_band: float = 0.03
     # Gaussian blur at the model's input size, pixels (chosen on fox: 1.0 left a 0.012 photo-render gap)
     blur_sigma: float = 1.5
