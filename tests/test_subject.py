@@ -274,6 +274,7 @@ def test_vantage_score_reads_the_subject_the_last_recommendation_found_from_dept
     """``vantage score --scene`` builds no MPIs: it reads the subject from depth a recommendation kept, and only
     while the scene's poses are those it was found with."""
     import copy
+    import dataclasses
 
     from server.pipeline.recommend import cached_depth_subject, save_depth_subject
     from server.pipeline.subject import foreground_subject
@@ -288,6 +289,11 @@ def test_vantage_score_reads_the_subject_the_last_recommendation_found_from_dept
     assert back is not None and back.source == "depth" and back.extent_percentile == dense.extent_percentile
     np.testing.assert_array_equal(back.points_world, dense.points_world)
     np.testing.assert_array_equal(back.normals_world, dense.normals_world)
+    assert back.reference_facing == dense.reference_facing
+    bare = dataclasses.replace(dense, normals_world=None, reference_facing=None)  # no normals: no facing test
+    save_depth_subject(tmp_path / "bare", scene, bare)
+    back = cached_depth_subject(tmp_path / "bare", scene)
+    assert back is not None and back.normals_world is None and back.reference_facing is None
     moved = copy.deepcopy(scene)
     moved.views[0].cam_from_world[0, 3] += 0.1  # re-posed since: the kept subject no longer holds
     assert cached_depth_subject(tmp_path / "cache", moved) is None

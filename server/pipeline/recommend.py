@@ -147,9 +147,9 @@ def save_depth_subject(job_cache: Path, scene: Scene, subject: Subject) -> None:
             key=_subject_key(scene),
             center=subject.center_world,
             points=subject.points_world,
-            normals=subject.normals_world,
+            normals=np.zeros((0, 3)) if subject.normals_world is None else subject.normals_world,
             radius=subject.radius,
-            reference_facing=subject.reference_facing,
+            reference_facing=np.nan if subject.reference_facing is None else subject.reference_facing,
             extent_percentile=subject.extent_percentile,
         )
 
@@ -165,8 +165,8 @@ def cached_depth_subject(job_cache: Path, scene: Scene) -> Subject | None:
                 f["points"],
                 float(f["radius"]),
                 "depth",
-                normals_world=f["normals"],
-                reference_facing=float(f["reference_facing"]),
+                normals_world=f["normals"] if len(f["normals"]) else None,
+                reference_facing=None if np.isnan(f["reference_facing"]) else float(f["reference_facing"]),
                 extent_percentile=float(f["extent_percentile"]),
             )
     except (OSError, KeyError, ValueError):
