@@ -298,3 +298,44 @@ def test_vantage_score_reads_the_subject_the_last_recommendation_found_from_dept
     moved.views[0].cam_from_world[0, 3] += 0.1  # re-posed since: the kept subject no longer holds
     assert cached_depth_subject(tmp_path / "cache", moved) is None
     assert cached_depth_subject(tmp_path / "elsewhere", scene) is None
+
+
+def test_the_users_marks_say_which_of_two_things_is_the_subject():
+    """A capture that aims between two objects (a vase and a lamp): the views' own estimate sits between them; two
+    marks from different places, each pointed at the lamp, give the lamp, and so does one mark, where the first
+    sparse points along its axis are the lamp's (not the wall behind)."""
+    rng = np.random.default_rng(3)
+    lamp, vase = np.array([0.9, 0.0, 4.0]), np.array([-0.9, 0.0, 4.0])
+    cams = converging(9, np.array([0.0, 0.0, 4.0]))
+
+    def blob(c, n=300, r=0.6):
+        d = rng.normal(size=(n, 3))
+        return c + d / np.linalg.norm(d, axis=1, keepdims=True) * r * rng.uniform(0, 1, (n, 1)) ** (1 / 3)
+
+    wall = np.column_stack([rng.uniform(-3, 3, 800), rng.uniform(-2, 2, 800), np.full(800, 7.0)])
+    points = np.concatenate([blob(lamp), blob(vase), wall])
+    plain = estimate_subject(cams, K, W, H, 2.0, points_world=points)
+    assert np.linalg.norm(plain.center_world - lamp) > 0.5  # the views alone do not know it is the lamp
+
+    two = [look_at(np.array([-0.5, 0.0, 0.0]), lamp), look_at(np.array([1.5, -0.3, 0.5]), lamp)]
+    s = estimate_subject(cams, K, W, H, 2.0, points_world=points, given={"marks": np.stack(two).tolist()})
+    assert s.source == "marked" and np.linalg.norm(s.center_world - lamp) < 0.1
+    assert np.linalg.norm(s.points_world - lamp, axis=1).max() < 0.7  # the lamp's points, not the vase's
+    assert s.normals_world is not None  # real points: the facing test applies
+
+    one = estimate_subject(cams, K, W, H, 2.0, points_world=points, given={"marks": [two[0].tolist()]})
+    assert one.source == "marked" and np.linalg.norm(one.center_world - lamp) < 0.15
+    # without sparse points a single mark takes its depth from where the views' axes converge
+    alone = estimate_subject(cams, K, W, H, 2.0, given={"marks": [two[0].tolist()]})
+    assert alone.source == "marked" and abs(np.linalg.norm(alone.center_world - [-0.5, 0, 0]) - 4.0) < 0.6
+
+
+def test_scene_json_marks_are_validated(tmp_path):
+    mark = look_at(np.zeros(3), TARGET)
+    scene = scene_from_json(_doc({"marks": [mark.tolist()]}), tmp_path, check_images=False)
+    np.testing.assert_allclose(scene.extra["subject"]["marks"][0], mark[:3])
+    squashed = mark.copy()
+    squashed[:3, :3] *= 2
+    for bad in ({"marks": []}, {"marks": [[1, 2, 3]]}, {"marks": "lamp"}, {"marks": [squashed.tolist()]}):
+        with pytest.raises(SceneError, match="marks"):
+            scene_from_json(_doc(bad), tmp_path, check_images=False)

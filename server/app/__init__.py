@@ -77,6 +77,7 @@ def create_app(config: dict | None = None) -> Flask:
         openapi,
         phones,
         sessions,
+        subject_marks,
         videos,
         views,
     )
@@ -95,7 +96,18 @@ def create_app(config: dict | None = None) -> Flask:
     app.config["MAX_FORM_MEMORY_SIZE"] = 1024 * 1024
     app.json.sort_keys = False  # type: ignore[attr-defined]  # (the default provider has it)
     errors.register(app)
-    for module in (sessions, views, videos, jobs_api, guidance_api, ar_sessions, phones, openapi, dashboard):
+    for module in (
+        sessions,
+        subject_marks,
+        views,
+        videos,
+        jobs_api,
+        guidance_api,
+        ar_sessions,
+        phones,
+        openapi,
+        dashboard,
+    ):
         app.register_blueprint(module.bp)
 
     security = [

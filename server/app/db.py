@@ -29,7 +29,8 @@ CREATE TABLE IF NOT EXISTS sessions (
   result_job TEXT,
   options_json TEXT NOT NULL DEFAULT '{}',
   last_used REAL,
-  video_json TEXT
+  video_json TEXT,
+  subject_json TEXT
 );
 CREATE TABLE IF NOT EXISTS views (
   id TEXT PRIMARY KEY,
@@ -97,6 +98,8 @@ class Database:
             conn.execute("ALTER TABLE sessions ADD COLUMN last_used REAL")
         if "video_json" not in columns:  # a database from before video uploads
             conn.execute("ALTER TABLE sessions ADD COLUMN video_json TEXT")
+        if "subject_json" not in columns:  # a database from before the user could mark the subject
+            conn.execute("ALTER TABLE sessions ADD COLUMN subject_json TEXT")
         columns = {r["name"] for r in conn.execute("PRAGMA table_info(jobs)")}
         if "input" not in columns:  # (NULL: the views)
             conn.execute("ALTER TABLE jobs ADD COLUMN input TEXT")

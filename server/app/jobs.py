@@ -426,7 +426,11 @@ def _prepare_views(v, session_id: str, job_dir) -> tuple[str, dict[str, str]]:
     names = {dst.stem: row["id"] for dst, row, _ in metas}
     if not all("world_from_cam" in m for _, _, m in metas):
         return str(images), names  # no AR poses: the pipeline computes them (structure from motion)
-    write_ar_scene(input_dir, [(dst, row["width"], row["height"], meta) for dst, row, meta in metas])
+    write_ar_scene(
+        input_dir,
+        [(dst, row["width"], row["height"], meta) for dst, row, meta in metas],
+        scene_subject(stored_marks(v.db, session_id)),
+    )
     return str(input_dir), names
 
 
@@ -446,7 +450,24 @@ def view_camera(meta: dict, width: int, height: int) -> tuple[np.ndarray, np.nda
     return K, np.asarray(cam_from_world_from_webxr(meta["world_from_cam"]), dtype=np.float64)[:3]
 
 
-def write_ar_scene(folder, items) -> None:
+def stored_marks(db, session_id: str) -> list[dict]:
+    """The session's marks (``{"world_from_cam": 16 numbers in the scene frame, "created": t}``), oldest first, from
+    ``db`` (the service's database: jobs read it outside a request)."""
+    row = db.first("SELECT subject_json FROM sessions WHERE id = ?", (session_id,))
+    return json.loads(row["subject_json"]) if row and row["subject_json"] else []
+
+
+def scene_subject(marks: list[dict]) -> dict | None:
+    """scene.json's ``subject`` for the marks (OpenCV ``cam_from_world`` 3x4 each), or None without marks."""
+    if not marks:
+        return None
+    from guidance.frames import cam_from_world_from_webxr
+
+    return {"marks": [cam_from_world_from_webxr(m["world_from_cam"])[:3].tolist() for m in marks]}
+
+
+def write_ar_scene(folder, items, subject: dict | None = None) -> None:
+    """scene.json of the session's posed views (source "ar", metric), with the user's marks of the subject."""
     from server.pipeline.scene import Camera, Scene, View, write_scene
 
     views = []
@@ -460,7 +481,8 @@ def write_ar_scene(folder, items) -> None:
                 ar_world_from_cam=[float(x) for x in meta["world_from_cam"]],
             )
         )
-    write_scene(Scene(views, units="metric", source="ar", root=folder), folder)
+    extra = {"subject": subject} if subject else {}
+    write_scene(Scene(views, units="metric", source="ar", root=folder, extra=extra), folder)
 
 
 _VIEW_FILE = re.compile(r"""(?:[^\s'"]*/)?images/(view\d{4})\.[A-Za-z]+""")

@@ -459,6 +459,11 @@ SCHEMAS = {
             "pair_url": {"type": "string"},
             "limits": {"type": "object"},
             "video": {"oneOf": [ref("Video"), {"type": "null"}]},
+            "subject_marks": {
+                "type": "integer",
+                "minimum": 0,
+                "description": "how many times the user marked the subject",
+            },
             "estimate": {
                 "type": ["object", "null"],
                 "description": "the cost model's estimate of a recommendation on the "
@@ -476,6 +481,26 @@ SCHEMAS = {
             "side_m": {"type": "number", "minimum": 0.05, "maximum": 10},
             "width_px": {"type": "integer", "minimum": 64, "maximum": 8192},
             "n_views": {"type": "integer", "minimum": 4, "maximum": 100},
+        },
+    },
+    "SubjectMark": {
+        "type": "object",
+        "required": ["world_from_cam"],
+        "properties": {
+            "world_from_cam": M16,
+            "ar_session": AR_SESSION,
+        },
+        "description": "the phone's viewer pose when the centre of its screen pointed at the subject",
+    },
+    "SubjectMarks": {
+        "type": "object",
+        "required": ["marks", "subject"],
+        "properties": {
+            "marks": {"type": "integer", "minimum": 0},
+            "subject": {
+                "type": ["object", "null"],
+                "description": "what a job writes into scene.json: {marks: [cam_from_world 3x4, ...]} (OpenCV)",
+            },
         },
     },
     "PlanAnchored": {
@@ -615,6 +640,25 @@ PATHS = {
             params=session_param(),
             op_id="anchorPlan",
         )
+    },
+    S + "/subject": {
+        "post": op(
+            "Mark the subject: the phone's pose while its screen's centre points at it (two marks from different "
+            "places pin it down)",
+            {
+                "201": {"description": "stored", "content": json_content(ref("SubjectMarks"))},
+                **errors(400, 401, 404, 409),
+            },
+            body=json_content(ref("SubjectMark")),
+            params=session_param(),
+            op_id="markSubject",
+        ),
+        "delete": op(
+            "Forget the subject's marks",
+            {"200": {"description": "cleared", "content": json_content(ref("SubjectMarks"))}, **errors(401, 404)},
+            params=session_param(),
+            op_id="clearSubject",
+        ),
     },
     S + "/pair.svg": {
         "get": op(

@@ -303,6 +303,7 @@ def get_session(session_id: str):
             "final": final,
             "estimate": job_estimate(views),
             "video": video_state(row["video_json"]),
+            "subject_marks": len(json.loads(row["subject_json"])) if row["subject_json"] else 0,
             "pair_url": pair_url(session_id, bearer_token()),
             "limits": {
                 "max_views": cfg["MAX_VIEWS"],

@@ -211,7 +211,24 @@ def checked_distortion(value, where: str) -> dict:
 
 
 def checked_subject(value, where: str) -> dict:
-    """The optional named subject: ``{"center": [x, y, z], "radius": r}`` (world frame, scene units, r > 0)."""
+    """The optional named subject: ``{"center": [x, y, z], "radius": r}`` (world frame, scene units, r > 0), or
+    ``{"marks": [cam_from_world, ...]}``: poses (3x4 or 4x4, OpenCV) of a camera whose optical axis was pointed at
+    the subject (the phone's "Mark subject"), one or more."""
+    if isinstance(value, dict) and "marks" in value and "center" not in value:
+        marks = value["marks"]
+        try:
+            arr = np.asarray(marks, dtype=np.float64)
+        except (TypeError, ValueError):
+            arr = np.zeros(0)
+        if arr.ndim != 3 or len(arr) < 1 or arr.shape[1:] not in ((3, 4), (4, 4)) or not np.all(np.isfinite(arr)):
+            raise SceneError(
+                f'{where}: "marks" must be a list of one or more cam_from_world poses (3x4 or 4x4 finite numbers), '
+                f"got {marks!r}"
+            )
+        R = arr[:, :3, :3]
+        if np.abs(R @ np.transpose(R, (0, 2, 1)) - np.eye(3)).max() > 1e-3:
+            raise SceneError(f'{where}: "marks" must be rigid poses (their 3x3 part a rotation)')
+        return {**value, "marks": arr[:, :3].tolist()}
     try:
         center = np.asarray(value["center"], dtype=np.float64)
         radius = float(value["radius"])
@@ -219,7 +236,8 @@ def checked_subject(value, where: str) -> dict:
         center, radius = np.zeros(0), float("nan")
     if center.shape != (3,) or not np.all(np.isfinite(center)) or not np.isfinite(radius) or radius <= 0:
         raise SceneError(
-            f'{where} must be {{"center": [x, y, z], "radius": r}} with finite numbers and r > 0, got {value!r}'
+            f'{where} must be {{"center": [x, y, z], "radius": r}} with finite numbers and r > 0, or '
+            f'{{"marks": [cam_from_world, ...]}}, got {value!r}'
         )
     return {**value, "center": center.tolist(), "radius": radius}
 

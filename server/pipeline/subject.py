@@ -18,8 +18,10 @@ a head sees little of what the photographer aimed at; such a candidate (facing b
 the best captured view's) *faces away*. A candidate that *cuts* the subject (less than ``FramingConfig.min_inside``
 of its projected extent inside the frame, its centre within ``edge_margin`` of an edge, or its extent touching an
 edge: closer than ``extent_margin``) never wins over one that frames it whole. A scene may also name its subject
-(``scene.json``'s optional top-level ``"subject": {"center": [x, y, z], "radius": r}``, e.g. from a tap on the
-phone); that overrides the estimate.
+(``scene.json``'s optional top-level ``"subject": {"center": [x, y, z], "radius": r}``); that overrides the estimate.
+Or the user marks it: ``"subject": {"marks": [cam_from_world, ...]}``, the phone's poses when its centre was pointed
+at the subject ("Mark subject"). Two marks from different places are triangulated; one mark meets the first sparse
+points along its axis. The subject is then the aimed-at points around that centre (source "marked").
 
 Sparse points miss what SIFT cannot match (a snout's tip, plain fur), and the aimed-at ones include the background
 seen around the subject (the wallpaper behind a mounted head). Once the MPIs exist, their depth maps say more
@@ -46,6 +48,11 @@ MAX_SEARCH_RADII = 4.0  # and within this many sphere radii of the rays' centre 
 NORMAL_NEIGHBOURS = 16  # a point's normal is the flattest direction of this many nearest points
 SPHERE_SAMPLES = 200
 CONVERGENCE_MIN_ANGLE_DEG = 8.0  # axes spread less than this (forward-facing): the centre is on the mean axis
+MARK_MIN_ANGLE_DEG = 5.0  # marks whose axes spread at least this much (two marks 10 degrees apart) are triangulated
+MARK_CONE_DEG = 3.0  # else: the sparse points within this angle of the mark's axis are what it points at
+MARK_SEARCH_RADII = (
+    1.0  # a marked subject's aimed-at points lie within one sphere radius of the mark (not the next thing)
+)
 SPARSE_EXTENT_PERCENTILE = 2.0  # the subject's projected extent: the box from this percentile to 100 minus it
 #                                 (sparse points have stragglers)
 # the subject from the MPIs' depth (``foreground_subject``); fractions are of the sparse subject's radius
@@ -68,7 +75,7 @@ class Subject:
     points_world: np.ndarray  # (M, 3) samples of the subject's extent
     radius: float  # scene units
     source: str  # "points" (aimed-at sparse points) | "depth" (the MPIs' dense foreground, ``foreground_subject``)
-    #              | "rays" | "axis" (a sphere there) | "given"
+    #              | "rays" | "axis" (a sphere there) | "given" | "marked" (the user's marks, ``marked_center``)
     normals_world: np.ndarray | None = None  # (M, 3) outward unit normals of the points, when they are real points
     reference_facing: float | None = None  # the best facing (``facing``) among the basis views
     extent_percentile: float = SPARSE_EXTENT_PERCENTILE  # the projected extent's box: this to 100 minus this
@@ -141,6 +148,35 @@ def ray_convergence(cam_from_world: np.ndarray) -> tuple[np.ndarray, float]:
     return np.linalg.lstsq(A, b, rcond=None)[0], spread
 
 
+def marked_center(marks: np.ndarray, points_world: np.ndarray | None, views_center: np.ndarray) -> np.ndarray:
+    """Where ``marks`` point (poses whose optical axis the user pointed at the subject): the point their axes pass
+    closest to, when two or more cross at MARK_MIN_ANGLE_DEG or more in front of them; else a point on their mean
+    axis, at the depth of the nearest sparse points within MARK_CONE_DEG of it (the first surface the axis meets,
+    not the wall behind), or where it passes closest to ``views_center`` (the basis views' own estimate)."""
+    m = np.asarray(marks, dtype=np.float64)[:, :3]
+    origins = camera_center(m)
+    axes = viewing_direction(m)
+    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    if len(m) >= 2:
+        center, spread = ray_convergence(m)
+        if (
+            spread >= MARK_MIN_ANGLE_DEG
+            and np.isfinite(center).all()
+            and np.all(np.sum((center - origins) * axes, 1) > 0)
+        ):
+            return center
+    origin, axis = origins.mean(0), axes.mean(0) / np.linalg.norm(axes.mean(0))
+    if points_world is not None and len(points_world):
+        rel = np.asarray(points_world, dtype=np.float64) - origin
+        depth = rel @ axis
+        off_axis = np.linalg.norm(rel - depth[:, None] * axis, axis=1)
+        hit = depth[(depth > 0) & (off_axis <= np.tan(np.radians(MARK_CONE_DEG)) * depth)]
+        if len(hit) >= 3:
+            first = hit[hit <= 1.25 * np.percentile(hit, 10)]  # the nearest surface along the axis
+            return origin + float(np.median(first)) * axis
+    return origin + max(float((views_center - origin) @ axis), 1e-6) * axis
+
+
 def estimate_subject(
     cam_from_world: np.ndarray,
     K: np.ndarray,
@@ -153,7 +189,7 @@ def estimate_subject(
     """The subject the basis views look at (see the module docstring). ``K``/``width``/``height``: the basis camera."""
     m = np.asarray(cam_from_world, dtype=np.float64)[:, :3]
     centres = camera_center(m)
-    if given is not None:
+    if given is not None and "marks" not in given:
         center, radius, source = np.asarray(given["center"], dtype=np.float64), float(given["radius"]), "given"
     else:
         center, spread = ray_convergence(m)
@@ -163,12 +199,15 @@ def estimate_subject(
         source = "rays"
         if len(m) < 2 or spread < CONVERGENCE_MIN_ANGLE_DEG or not np.isfinite(center).all() or ahead <= 0:
             center, source = centres.mean(0) + focus_depth * mean_axis, "axis"
+        if given is not None:  # the user's marks say where the subject is; the views' axes only help find its depth
+            center, source = marked_center(np.asarray(given["marks"], dtype=np.float64), points_world, center), "marked"
         distance = float(np.median(np.linalg.norm(centres - center, axis=1)))
         f = float(min(K[0, 0], K[1, 1]))
         radius = 0.5 * SUBJECT_FILL * min(width, height) / f * distance  # half the fill of the short side
     pts = None
     if points_world is not None and len(points_world) and source != "given":
-        pts = aimed_at_points(np.asarray(points_world, dtype=np.float64), m, K, width, height, center, radius)
+        reach = MARK_SEARCH_RADII if source == "marked" else MAX_SEARCH_RADII
+        pts = aimed_at_points(np.asarray(points_world, dtype=np.float64), m, K, width, height, center, radius, reach)
     elif points_world is not None and len(points_world):  # a given subject: the points inside it, when they fill it
         p = np.asarray(points_world, dtype=np.float64)
         near = p[np.linalg.norm(p - center, axis=1) <= radius]
@@ -177,6 +216,9 @@ def estimate_subject(
     from_points = pts is not None
     if pts is None:
         pts = center + radius * fibonacci_sphere(SPHERE_SAMPLES)
+    elif source == "marked":  # the aimed-at points near the mark give its extent; the mark keeps its name
+        center = np.median(pts, axis=0)
+        radius = float(np.linalg.norm(pts - center, axis=1).max())
     elif source != "given":  # the aimed-at points say where the subject is better than where the axes cross
         center, source = np.median(pts, axis=0), "points"
         radius = float(np.linalg.norm(pts - center, axis=1).max())
@@ -235,11 +277,12 @@ def aimed_at_points(
     height: int,
     center: np.ndarray,
     radius: float,
+    reach: float = MAX_SEARCH_RADII,
 ) -> np.ndarray | None:
-    """The sparse points in the middle of at least MIN_CENTRAL_SHARE of the basis frames and within MAX_SEARCH_RADII
+    """The sparse points in the middle of at least MIN_CENTRAL_SHARE of the basis frames and within ``reach``
     sphere radii of ``center``, less stragglers more than twice as far from their median as 90% of them are
     (subsampled to at most ~2000), or None when they are too few or too thin."""
-    p = points_world[np.linalg.norm(points_world - center, axis=1) <= MAX_SEARCH_RADII * radius]
+    p = points_world[np.linalg.norm(points_world - center, axis=1) <= reach * radius]
     if len(p) < MIN_POINTS:
         return None
     counts = np.zeros(len(p))
@@ -383,7 +426,8 @@ def foreground_subject(
     """The subject as the dense surface in front of its background plane (see the module docstring), or None when
     the capture has no such plane, the aimed-at points do not stand out of it, or the depth maps say too little;
     ``K``/``width``/``height``: the basis camera (for the normals)."""
-    if subject.source != "points" or points_world is None or len(views) < MIN_AGREEING_VIEWS + 1:
+    from_points = subject.source == "points" or (subject.source == "marked" and subject.normals_world is not None)
+    if not from_points or points_world is None or len(views) < MIN_AGREEING_VIEWS + 1:
         return None
     r, c = subject.radius, subject.center_world
     p = np.asarray(points_world, dtype=np.float64)
