@@ -20,7 +20,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT_TESTS = ROOT / "tests" / "client"
-BROWSER_TESTS = ("e2e.test.mjs", "dashboard.test.mjs")  # need Chromium and a server: run on their own below
+BROWSER_TESTS = ("e2e.test.mjs", "dashboard.test.mjs", "subject.test.mjs")  # need Chromium and a server: run on their own below
 UNIT_TESTS = sorted(p for p in CLIENT_TESTS.glob("*.test.mjs") if p.name not in BROWSER_TESTS)
 CHROMIUM = os.environ.get("CHROMIUM_PATH", "/usr/bin/chromium")
 NODE = shutil.which("node")
@@ -71,4 +71,11 @@ def test_client_end_to_end_in_headless_chromium():
 def test_dashboard_uploads_a_video_in_headless_chromium():
     rc, out = _run_node([CLIENT_TESTS / "dashboard.test.mjs"], timeout=5 * 60)
     assert rc == 0, f"the dashboard test failed:\n{out[-8000:]}"
+    assert "fail 0" in out and "pass 1" in out
+
+
+@pytest.mark.skipif(_e2e_missing() is not None, reason=str(_e2e_missing()))
+def test_marking_the_subject_reaches_the_server_in_headless_chromium():
+    rc, out = _run_node([CLIENT_TESTS / "subject.test.mjs"], timeout=5 * 60)
+    assert rc == 0, f"the subject-marking test failed:\n{out[-8000:]}"
     assert "fail 0" in out and "pass 1" in out

@@ -51,6 +51,11 @@ export class Api {
   anchorPlan(worldFromCam16, arSession) {
     return this.request("POST", "/plan", { world_from_cam: worldFromCam16, ...(arSession ? { ar_session: arSession } : {}) });
   }
+  /** The user's "this is the subject" (the centre of the screen from this pose): the server triangulates the marks. */
+  markSubject(worldFromCam16, arSession) {
+    return this.request("POST", "/subject", { world_from_cam: worldFromCam16, ...(arSession ? { ar_session: arSession } : {}) });
+  }
+  clearSubject() { return this.request("DELETE", "/subject"); }
   guidance(body) { return this.request("POST", "/guidance", body, { timeoutMs: 4000 }); }
   startRecommendation(options = {}) { return this.request("POST", "/recommendation", options); }
   job(jobId) { return this.request("GET", `/jobs/${encodeURIComponent(jobId)}`); }

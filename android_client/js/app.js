@@ -24,6 +24,7 @@ const S = {
   anchored: false, video: null, liveBusy: false, lastLive: 0,
   arSession: null,  // the id of the current XR session: every pose sent carries it (its AR world)
   reloc: null,  // while a new AR session finds where it is in the scene (relocalization)
+  subjectBusy: false,  // a "Mark subject" request is on its way
 };
 const RELOC_STEP_M = 0.12;  // between relocalization photos: enough baseline to check the scale and agreement
 
@@ -180,6 +181,7 @@ async function boot() {
     S.anchored = S.viewCount > 0;
     $("session-line").textContent = `Session ${pairing.sessionId} · ${S.viewCount} photos so far`;
     if (doc.recommendation) S.result = doc.recommendation;
+    if (Number.isFinite(doc.subject_marks)) $("clear-subject").hidden = doc.subject_marks <= 0;
   }
   S.phone = phoneId();
   if (!(await claimPhone(false, items))) {
@@ -201,6 +203,8 @@ async function boot() {
   $("new-session").addEventListener("click", () => newSession());
   $("reanchor-here").addEventListener("click", () => reanchor("first_photo"));
   $("reanchor-restart").addEventListener("click", () => reanchor("restart"));
+  $("mark-subject").addEventListener("click", () => markSubject());
+  $("clear-subject").addEventListener("click", () => clearSubject());
   $("error-retry").addEventListener("click", () => location.reload());
   renderProgress();
 }
@@ -617,6 +621,48 @@ function relocalized(reply) {
   renderProgress();
   if (S.result && S.result.best) enterFinal().catch((e) => banner(`No guidance: ${e.message}`));
   else enterCapture();
+}
+
+// ---------- the user marks the subject (the centre of the screen, from where the phone is) ----------
+
+async function markSubject() {
+  if (S.subjectBusy) return;
+  const cur = S.latest;
+  if (!S.xr || !cur) { showSubject("Hold the phone up to the subject first"); return; }
+  S.subjectBusy = true;
+  try {
+    const reply = await S.api.markSubject(cur.world_from_cam, S.arSession);
+    const n = reply && Number.isFinite(reply.marks) ? reply.marks : 1;
+    showSubject(`Subject marked (${n}). Mark it again from another spot to pin it down.`, n);
+  } catch (err) {
+    subjectFailed("Could not mark the subject", err);
+  } finally {
+    S.subjectBusy = false;
+  }
+}
+
+async function clearSubject() {
+  try {
+    await S.api.clearSubject();
+    showSubject("Subject marks cleared: the subject is estimated from the photos again.", 0);
+  } catch (err) {
+    subjectFailed("Could not clear the subject marks", err);
+  }
+}
+
+function subjectFailed(what, err) {
+  banner(`${what}: ${err.message}`);
+  if (err instanceof ApiError && err.code === "ar_session_unregistered") relocalizeAgain();
+}
+
+/** The subject panel's line; ``marks`` (when known) shows or hides the clear control. */
+function showSubject(text, marks = null) {
+  $("subject").hidden = !text;
+  $("subject-text").textContent = text || "";
+  if (marks !== null) {
+    $("subject").dataset.marks = String(marks);
+    $("clear-subject").hidden = marks <= 0;
+  }
 }
 
 // ---------- recommendation ----------
