@@ -20,7 +20,11 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT_TESTS = ROOT / "tests" / "client"
-BROWSER_TESTS = ("e2e.test.mjs", "dashboard.test.mjs", "subject.test.mjs")  # need Chromium and a server: run on their own below
+BROWSER_TESTS = (
+    "e2e.test.mjs",
+    "dashboard.test.mjs",
+    "subject.test.mjs",
+)  # need Chromium and a server: run on their own below
 UNIT_TESTS = sorted(p for p in CLIENT_TESTS.glob("*.test.mjs") if p.name not in BROWSER_TESTS)
 CHROMIUM = os.environ.get("CHROMIUM_PATH", "/usr/bin/chromium")
 NODE = shutil.which("node")

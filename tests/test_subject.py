@@ -339,3 +339,17 @@ def test_scene_json_marks_are_validated(tmp_path):
     for bad in ({"marks": []}, {"marks": [[1, 2, 3]]}, {"marks": "lamp"}, {"marks": [squashed.tolist()]}):
         with pytest.raises(SceneError, match="marks"):
             scene_from_json(_doc(bad), tmp_path, check_images=False)
+
+
+def test_a_mark_takes_in_the_whole_thing_it_is_on_and_not_the_next():
+    """``connected_to``: from the points near the mark, through steps shorter than half a radius: a chain of
+    points reaching three radii away (a fox's head above the chest a mark is on) is in, a cluster beyond a gap of
+    one radius (the vase beside the lamp) is not."""
+    from server.pipeline.subject import connected_to
+
+    rng = np.random.default_rng(5)
+    chain = np.column_stack([np.linspace(0, 3, 120), rng.normal(0, 0.35, 120), rng.normal(0, 0.35, 120)])
+    apart = np.column_stack([rng.normal(-2.0, 0.2, 80), rng.normal(0, 0.2, 80), rng.normal(0, 0.2, 80)])
+    got = connected_to(np.concatenate([chain, apart]), np.zeros(3), 1.0)
+    assert got is not None and got[:, 0].max() > 2.9 and got[:, 0].min() > -0.5
+    assert connected_to(apart, np.zeros(3), 1.0) is None  # nothing near the mark: no extent from points

@@ -21,7 +21,8 @@ edge: closer than ``extent_margin``) never wins over one that frames it whole. A
 (``scene.json``'s optional top-level ``"subject": {"center": [x, y, z], "radius": r}``); that overrides the estimate.
 Or the user marks it: ``"subject": {"marks": [cam_from_world, ...]}``, the phone's poses when its centre was pointed
 at the subject ("Mark subject"). Two marks from different places are triangulated; one mark meets the first sparse
-points along its axis. The subject is then the aimed-at points around that centre (source "marked").
+points along its axis. The subject is then the aimed-at points joined to that centre (source "marked": the whole
+thing the mark is on, not the next thing beside it).
 
 Sparse points miss what SIFT cannot match (a snout's tip, plain fur), and the aimed-at ones include the background
 seen around the subject (the wallpaper behind a mounted head). Once the MPIs exist, their depth maps say more
@@ -50,9 +51,8 @@ SPHERE_SAMPLES = 200
 CONVERGENCE_MIN_ANGLE_DEG = 8.0  # axes spread less than this (forward-facing): the centre is on the mean axis
 MARK_MIN_ANGLE_DEG = 5.0  # marks whose axes spread at least this much (two marks 10 degrees apart) are triangulated
 MARK_CONE_DEG = 3.0  # else: the sparse points within this angle of the mark's axis are what it points at
-MARK_SEARCH_RADII = (
-    1.0  # a marked subject's aimed-at points lie within one sphere radius of the mark (not the next thing)
-)
+MARK_SEED_RADII = 1.0  # a marked subject grows from the aimed-at points within this many sphere radii of the mark ...
+MARK_GROW_RADII = 0.5  # ... through aimed-at points closer than this to it (a wider gap separates two things)
 SPARSE_EXTENT_PERCENTILE = 2.0  # the subject's projected extent: the box from this percentile to 100 minus it
 #                                 (sparse points have stragglers)
 # the subject from the MPIs' depth (``foreground_subject``); fractions are of the sparse subject's radius
@@ -206,8 +206,9 @@ def estimate_subject(
         radius = 0.5 * SUBJECT_FILL * min(width, height) / f * distance  # half the fill of the short side
     pts = None
     if points_world is not None and len(points_world) and source != "given":
-        reach = MARK_SEARCH_RADII if source == "marked" else MAX_SEARCH_RADII
-        pts = aimed_at_points(np.asarray(points_world, dtype=np.float64), m, K, width, height, center, radius, reach)
+        pts = aimed_at_points(np.asarray(points_world, dtype=np.float64), m, K, width, height, center, radius)
+        if source == "marked" and pts is not None:
+            pts = connected_to(pts, center, radius)
     elif points_world is not None and len(points_world):  # a given subject: the points inside it, when they fill it
         p = np.asarray(points_world, dtype=np.float64)
         near = p[np.linalg.norm(p - center, axis=1) <= radius]
@@ -277,12 +278,11 @@ def aimed_at_points(
     height: int,
     center: np.ndarray,
     radius: float,
-    reach: float = MAX_SEARCH_RADII,
 ) -> np.ndarray | None:
-    """The sparse points in the middle of at least MIN_CENTRAL_SHARE of the basis frames and within ``reach``
+    """The sparse points in the middle of at least MIN_CENTRAL_SHARE of the basis frames and within MAX_SEARCH_RADII
     sphere radii of ``center``, less stragglers more than twice as far from their median as 90% of them are
     (subsampled to at most ~2000), or None when they are too few or too thin."""
-    p = points_world[np.linalg.norm(points_world - center, axis=1) <= reach * radius]
+    p = points_world[np.linalg.norm(points_world - center, axis=1) <= MAX_SEARCH_RADII * radius]
     if len(p) < MIN_POINTS:
         return None
     counts = np.zeros(len(p))
@@ -297,6 +297,26 @@ def aimed_at_points(
     if len(aimed) < MIN_POINTS or _cross_section(aimed) < MIN_POINT_SPREAD * radius:
         return None
     return aimed[:: max(1, len(aimed) // 2000)]
+
+
+def connected_to(points: np.ndarray, center: np.ndarray, radius: float) -> np.ndarray | None:
+    """The points joined to those within MARK_SEED_RADII sphere radii of ``center`` by steps shorter than
+    MARK_GROW_RADII radii (the thing a mark points at, whole: a mark on a fox's chest takes in its head, a mark on a
+    lamp leaves the vase beside it out), or None when too few or too thin."""
+    from scipy.spatial import cKDTree
+
+    member = np.linalg.norm(points - center, axis=1) <= MARK_SEED_RADII * radius
+    if not member.any():
+        return None
+    tree, frontier = cKDTree(points), np.flatnonzero(member)
+    while len(frontier):
+        near = np.unique(np.concatenate(tree.query_ball_point(points[frontier], MARK_GROW_RADII * radius)).astype(int))
+        frontier = near[~member[near]]
+        member[frontier] = True
+    out = points[member]
+    if len(out) < MIN_POINTS or _cross_section(out) < MIN_POINT_SPREAD * radius:
+        return None
+    return out
 
 
 def _cross_section(points: np.ndarray) -> float:
