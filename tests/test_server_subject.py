@@ -52,7 +52,7 @@ def test_marks_are_counted_and_reach_the_jobs_scene(marked):
     want = [cam_from_world_from_webxr(marked["uploads"][i][1]["world_from_cam"])[:3] for i in (0, 5)]
     np.testing.assert_allclose(scene.extra["subject"]["marks"], want, atol=1e-9)
     result = c.get(f"/api/v1/sessions/{s['id']}/recommendation", headers=auth).get_json()
-    assert result["subject"]["source"] in ("marked", "depth"), result["subject"]  # the marks, maybe refined by depth
+    assert result["subject"]["source"] == "marked", result["subject"]  # the recommender used the marks
 
 
 def test_bad_marks_are_refused_and_store_nothing(marked):

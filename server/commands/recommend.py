@@ -59,7 +59,7 @@ def add_arguments(parser) -> None:
         metavar="OUT_DIR",
         help="folder for result.json, heatmap.png, best.png, top.png and report.html",
     )
-    add_options(parser, ("images", "accept_unreliable_poses"))
+    add_options(parser, ("images", "accept_unreliable_poses", "subject_photos"))
     add_common_arguments(parser)
     add_candidate_arguments(parser)
 

@@ -198,6 +198,8 @@ class RecommendConfig:
     """Everything a recommendation run can be told (see the module docstring)."""
 
     images: str | None = None  # image folder of a capture (e.g. images_8 for LLFF)
+    # photos whose centre points at the subject (comma-separated names): marks, as the phone's "Mark subject" makes
+    subject_photos: str | None = None
     no_synthesis: bool = False  # score the basis views only (no novel views)
     device: str | None = None  # where MPIs are built and rendered: "cpu" | "cuda"; None = cuda when available
     title: str | None = None  # the report's title; None = "Vantage: <input name>"

@@ -108,6 +108,14 @@ G_CAND, G_RES = "candidates", "resources"
 OPTIONS: tuple[Option, ...] = (
     Option("images", "images", str, "image folder of the capture (e.g. images_8 for LLFF)", metavar="NAME"),
     Option(
+        "subject_photos",
+        "subject_photos",
+        str,
+        "the photos whose centre points at the subject, comma-separated file names (like the phone's Mark subject: "
+        "two from different places are triangulated)",
+        metavar="NAMES",
+    ),
+    Option(
         "accept_unreliable_poses",
         "poses.accept_unreliable",
         bool,

@@ -279,6 +279,7 @@ def _recommend(input_path: Path, out_dir: Path, config: RecommendConfig, context
     try:
         with cache_mod.lease(cache_root, [job_cache]):  # no other job evicts what this one uses
             scene, how = load_scene(input_path, config, context, job_cache, seconds)
+            mark_subject_photos(scene, config.subject_photos)
             plan = plan_run(scene, how, scorer, config)
             if config.no_synthesis:
                 outcome = score_photos(plan, config, context, seconds)
@@ -427,6 +428,28 @@ class Plan:
             Assessment(float(m), rating_from_overall(m), {}, extras={"spread": round(float(sp), 6)})
             for m, sp in zip(s.mean, s.spread)
         ]
+
+
+def mark_subject_photos(scene: Scene, names: str | None) -> None:
+    """``--subject-photos``: the named photos' poses become the scene's subject marks (``subject.marked_center``),
+    replacing any subject scene.json named. A name is a photo's file name or its path in the scene."""
+    if not names:
+        return
+    wanted = [n.strip() for n in names.split(",") if n.strip()]
+    marks = []
+    for name in wanted:
+        hits = [v for v in scene.views if v.name == name or Path(v.name).name == name]
+        if len(hits) != 1:
+            known = ", ".join(Path(v.name).name for v in scene.views[:5])
+            why = "matches several photos; give its path" if hits else "is not a posed photo of this capture"
+            raise VantageError(
+                f"--subject-photos: {name!r} {why} (its photos are named like {known}, ...; "
+                f"{len(scene.unregistered)} got no pose)"
+            )
+        marks.append(np.asarray(hits[0].cam_from_world, dtype=np.float64)[:3].tolist())
+    if not marks:
+        raise VantageError("--subject-photos names no photo; give file names separated by commas")
+    scene.extra["subject"] = {"marks": marks}
 
 
 def plan_run(scene: Scene, how: str, scorer, config: RecommendConfig) -> Plan:
