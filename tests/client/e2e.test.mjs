@@ -10,14 +10,11 @@ import fs from "node:fs";
 import os from "node:os";
 import path from "node:path";
 import readline from "node:readline";
-import { fileURLToPath } from "node:url";
 import { createRequire } from "node:module";
-import { freePort, sleep, waitHttp } from "./server_helpers.mjs";
+import { PY, ROOT, freePort, phoneDeviceScript, sleep, startServer, waitHttp } from "./server_helpers.mjs";
 
-const ROOT = path.resolve(path.dirname(fileURLToPath(import.meta.url)), "../..");
 const require = createRequire(import.meta.url);
 const CHROMIUM = process.env.CHROMIUM_PATH || "/usr/bin/chromium";
-const PY = process.env.VANTAGE_PYTHON || (fs.existsSync(path.join(ROOT, ".venv/bin/python")) ? path.join(ROOT, ".venv/bin/python") : "python3");
 const OUT = path.resolve(process.env.VANTAGE_E2E_OUT || path.join(ROOT, "out/client-e2e"));
 const FRAME = 320;  // photo width: 320x240 frames keep the recommendation quick
 const VIEWPORT = { width: 640, height: 480 };
@@ -30,19 +27,6 @@ let playwright = null;
 try { playwright = require("playwright-core"); } catch { playwright = null; }
 const skip = !haveChromium ? `no Chromium at ${CHROMIUM}` : !playwright ? "playwright-core is not installed (npm ci)" : false;
 
-function startServer(port, dataDir) {
-  const vantage = path.join(ROOT, ".venv/bin/vantage");
-  const args = ["serve", "--http", "--host", "127.0.0.1", "--port", String(port), "--data", dataDir];
-  const [cmd, argv] = process.env.VANTAGE_E2E_SERVE
-    ? [PY, [process.env.VANTAGE_E2E_SERVE, String(port), dataDir]]  // development: a script that serves create_app
-    : fs.existsSync(vantage) ? [vantage, args] : [PY, ["-m", "server", ...args]];
-  const proc = spawn(cmd, argv, { cwd: ROOT, stdio: ["ignore", "pipe", "pipe"], env: { ...process.env, PYTHONUNBUFFERED: "1" } });
-  const lines = [];
-  const keep = (d) => { for (const l of String(d).split("\n")) if (l.trim()) { lines.push(l); if (lines.length > 200) lines.shift(); } };
-  proc.stdout.on("data", keep);
-  proc.stderr.on("data", keep);
-  return { proc, lines };
-}
 
 
 /** The Python helper that renders the synthetic scene and converts poses with guidance.frames. */
@@ -193,21 +177,7 @@ async function follow(page, person, { done, timeoutMs, settleMs = 350, onMove = 
     `moves: ${trace.join(" | ")}\napp state ${st}`);
 }
 
-const DEVICE_SCRIPT = (fovy) => `
-  (() => {
-    const config = {
-      name: "Synthetic Android phone (ARCore-like)", controllerConfig: undefined,
-      supportedSessionModes: ["inline", "immersive-ar"],
-      supportedFeatures: ["viewer", "local", "local-floor", "unbounded", "dom-overlay", "hit-test", "anchors"],
-      supportedFrameRates: [30, 60], isSystemKeyboardSupported: false, internalNominalFrameRate: 30,
-      environmentBlendModes: { "immersive-ar": "alpha-blend" }, interactionMode: "screen-space",
-      userAgent: navigator.userAgent,
-    };
-    // one camera, no eye offset (ipd 0), as on a phone
-    const device = new IWER.XRDevice(config, { stereoEnabled: false, ipd: 0, fovy: ${fovy} });
-    device.installRuntime({ forceInstall: true });
-    window.__xrDevice = device;
-  })();`;
+
 
 test("phone client end to end: capture plan, recommendation, final photo", { skip, timeout: 20 * 60 * 1000 }, async (t) => {
   fs.mkdirSync(OUT, { recursive: true });
@@ -249,7 +219,7 @@ test("phone client end to end: capture plan, recommendation, final photo", { ski
   });
   const context = await browser.newContext({ viewport: VIEWPORT, deviceScaleFactor: 1, hasTouch: true });
   await context.addInitScript({ path: require.resolve("iwer/build/iwer.min.js") });
-  await context.addInitScript({ content: DEVICE_SCRIPT(FOVY) });
+  await context.addInitScript({ content: phoneDeviceScript(FOVY) });
   await context.exposeFunction("__vantageTestCamera", async (req) => (await helper.request({ op: "render", ...req })).jpeg);
   const page = await context.newPage();
   const errors = [];
@@ -496,7 +466,7 @@ test("a new AR session is relocalized: exit and re-enter, a reload mid-capture, 
   });
   const context = await browser.newContext({ viewport: VIEWPORT, deviceScaleFactor: 1, hasTouch: true });
   await context.addInitScript({ path: require.resolve("iwer/build/iwer.min.js") });
-  await context.addInitScript({ content: DEVICE_SCRIPT(FOVY) });
+  await context.addInitScript({ content: phoneDeviceScript(FOVY) });
   // The AR session's 'local' origin is where the phone was when it started (iwer does as ARCore does); the
   // camera shows the scene from the phone's true pose: the session's origin (in the first session's frame) @ its pose.
   let origin = IDENTITY;
@@ -646,7 +616,7 @@ test("one phone guides at a time (the other may take over), and a reload while o
   async function phone(name) {
     const context = await browser.newContext({ viewport: VIEWPORT, deviceScaleFactor: 1, hasTouch: true });
     await context.addInitScript({ path: require.resolve("iwer/build/iwer.min.js") });
-    await context.addInitScript({ content: DEVICE_SCRIPT(FOVY) });
+    await context.addInitScript({ content: phoneDeviceScript(FOVY) });
     await context.exposeFunction("__vantageTestCamera", async (req) => (await helper.request({ op: "render", ...req })).jpeg);
     const page = await context.newPage();
     page.on("pageerror", (e) => log(name, "page error", String(e)));

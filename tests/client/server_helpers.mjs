@@ -1,5 +1,13 @@
-// What the browser tests share: a free loopback port, and waiting until a just-started server answers.
+// What the browser tests share: a free loopback port, a real `vantage serve --http` and waiting until it answers,
+// and the synthetic phone (iwer) they put in the page.
+import { spawn } from "node:child_process";
+import fs from "node:fs";
 import net from "node:net";
+import path from "node:path";
+import { fileURLToPath } from "node:url";
+
+export const ROOT = path.resolve(path.dirname(fileURLToPath(import.meta.url)), "../..");
+export const PY = process.env.VANTAGE_PYTHON || (fs.existsSync(path.join(ROOT, ".venv/bin/python")) ? path.join(ROOT, ".venv/bin/python") : "python3");
 
 export const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 
@@ -20,3 +28,35 @@ export async function waitHttp(url, proc, timeoutMs = 60000) {
   }
   throw new Error(`the server did not answer ${url} within ${timeoutMs} ms`);
 }
+
+/** `vantage serve --http` on 127.0.0.1:port with its data in dataDir; ``lines`` keeps its last 200 lines of output. */
+export function startServer(port, dataDir) {
+  const vantage = path.join(ROOT, ".venv/bin/vantage");
+  const args = ["serve", "--http", "--host", "127.0.0.1", "--port", String(port), "--data", dataDir];
+  const [cmd, argv] = process.env.VANTAGE_E2E_SERVE
+    ? [PY, [process.env.VANTAGE_E2E_SERVE, String(port), dataDir]]  // development: a script that serves create_app
+    : fs.existsSync(vantage) ? [vantage, args] : [PY, ["-m", "server", ...args]];
+  const proc = spawn(cmd, argv, { cwd: ROOT, stdio: ["ignore", "pipe", "pipe"], env: { ...process.env, PYTHONUNBUFFERED: "1" } });
+  const lines = [];
+  const keep = (d) => { for (const l of String(d).split("\n")) if (l.trim()) { lines.push(l); if (lines.length > 200) lines.shift(); } };
+  proc.stdout.on("data", keep);
+  proc.stderr.on("data", keep);
+  return { proc, lines };
+}
+
+/** The page script that installs iwer's synthetic Android phone (one camera, immersive-ar, a DOM overlay). */
+export const phoneDeviceScript = (fovy) => `
+  (() => {
+    const config = {
+      name: "Synthetic Android phone (ARCore-like)", controllerConfig: undefined,
+      supportedSessionModes: ["inline", "immersive-ar"],
+      supportedFeatures: ["viewer", "local", "local-floor", "unbounded", "dom-overlay", "hit-test", "anchors"],
+      supportedFrameRates: [30, 60], isSystemKeyboardSupported: false, internalNominalFrameRate: 30,
+      environmentBlendModes: { "immersive-ar": "alpha-blend" }, interactionMode: "screen-space",
+      userAgent: navigator.userAgent,
+    };
+    // one camera, no eye offset (ipd 0), as on a phone
+    const device = new IWER.XRDevice(config, { stereoEnabled: false, ipd: 0, fovy: ${fovy} });
+    device.installRuntime({ forceInstall: true });
+    window.__xrDevice = device;
+  })();`;

@@ -4,55 +4,20 @@
 // "Mark subject": the app sends its viewer pose to POST /sessions/<id>/subject and the HUD confirms it.
 import test from "node:test";
 import assert from "node:assert/strict";
-import { spawn } from "node:child_process";
 import fs from "node:fs";
 import os from "node:os";
 import path from "node:path";
-import { fileURLToPath } from "node:url";
 import { createRequire } from "node:module";
-import { freePort, waitHttp } from "./server_helpers.mjs";
+import { ROOT, freePort, phoneDeviceScript, startServer, waitHttp } from "./server_helpers.mjs";
 
-const ROOT = path.resolve(path.dirname(fileURLToPath(import.meta.url)), "../..");
 const require = createRequire(import.meta.url);
 const CHROMIUM = process.env.CHROMIUM_PATH || "/usr/bin/chromium";
-const PY = process.env.VANTAGE_PYTHON || (fs.existsSync(path.join(ROOT, ".venv/bin/python")) ? path.join(ROOT, ".venv/bin/python") : "python3");
 const OUT = path.resolve(process.env.VANTAGE_E2E_OUT || path.join(ROOT, "out/client-e2e"));
 const PLAN = { subject_distance_m: 3.5, side_m: 0.8, width_px: 1050 };
 
 let playwright = null;
 try { playwright = require("playwright-core"); } catch { playwright = null; }
 const skip = !fs.existsSync(CHROMIUM) ? `no Chromium at ${CHROMIUM}` : !playwright ? "playwright-core is not installed (npm ci)" : false;
-
-function startServer(port, dataDir) {
-  const vantage = path.join(ROOT, ".venv/bin/vantage");
-  const args = ["serve", "--http", "--host", "127.0.0.1", "--port", String(port), "--data", dataDir];
-  const [cmd, argv] = process.env.VANTAGE_E2E_SERVE
-    ? [PY, [process.env.VANTAGE_E2E_SERVE, String(port), dataDir]]  // development: a script that serves create_app
-    : fs.existsSync(vantage) ? [vantage, args] : [PY, ["-m", "server", ...args]];
-  const proc = spawn(cmd, argv, { cwd: ROOT, stdio: ["ignore", "pipe", "pipe"], env: { ...process.env, PYTHONUNBUFFERED: "1" } });
-  const lines = [];
-  const keep = (d) => { for (const l of String(d).split("\n")) if (l.trim()) { lines.push(l); if (lines.length > 200) lines.shift(); } };
-  proc.stdout.on("data", keep);
-  proc.stderr.on("data", keep);
-  return { proc, lines };
-}
-
-// the phone of e2e.test.mjs: one camera, no eye offset, immersive-ar with a DOM overlay (no camera image: no photo
-// is needed here, the app says so in its banner)
-const DEVICE_SCRIPT = `
-  (() => {
-    const config = {
-      name: "Synthetic Android phone (ARCore-like)", controllerConfig: undefined,
-      supportedSessionModes: ["inline", "immersive-ar"],
-      supportedFeatures: ["viewer", "local", "local-floor", "unbounded", "dom-overlay", "hit-test", "anchors"],
-      supportedFrameRates: [30, 60], isSystemKeyboardSupported: false, internalNominalFrameRate: 30,
-      environmentBlendModes: { "immersive-ar": "alpha-blend" }, interactionMode: "screen-space",
-      userAgent: navigator.userAgent,
-    };
-    const device = new IWER.XRDevice(config, { stereoEnabled: false, ipd: 0, fovy: ${2 * Math.atan(120 / 288)} });
-    device.installRuntime({ forceInstall: true });
-    window.__xrDevice = device;
-  })();`;
 
 test("Mark subject: the button sends the viewer pose to the server and the HUD confirms it", { skip, timeout: 3 * 60 * 1000 }, async (t) => {
   fs.mkdirSync(OUT, { recursive: true });
@@ -85,7 +50,7 @@ test("Mark subject: the button sends the viewer pose to the server and the HUD c
   });
   const context = await browser.newContext({ viewport: { width: 640, height: 480 }, deviceScaleFactor: 1, hasTouch: true });
   await context.addInitScript({ path: require.resolve("iwer/build/iwer.min.js") });
-  await context.addInitScript({ content: DEVICE_SCRIPT });
+  await context.addInitScript({ content: phoneDeviceScript(2 * Math.atan(120 / 288)) });
   const page = await context.newPage();
   const errors = [];
   page.on("pageerror", (e) => errors.push(String(e)));
