@@ -217,7 +217,7 @@ def estimate_subject(
     from_points = pts is not None
     if pts is None:
         pts = center + radius * fibonacci_sphere(SPHERE_SAMPLES)
-    elif source == "marked":  # the aimed-at points near the mark give its extent; the mark keeps its name
+    elif source == "marked":  # the aimed-at points joined to the mark give its extent; the mark keeps its name
         center = np.median(pts, axis=0)
         radius = float(np.linalg.norm(pts - center, axis=1).max())
     elif source != "given":  # the aimed-at points say where the subject is better than where the axes cross
