@@ -12,6 +12,7 @@ jobs table; the claim in Redis), called at most every ``PROGRESS_EVERY_S``.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import queue
 import subprocess
@@ -25,11 +26,14 @@ from typing import IO, Callable
 from server.pipeline.context import STAGES
 from server.pipeline.context import overall_fraction as context_overall_fraction
 
+log = logging.getLogger("vantage.supervisor")
+
 # the pipeline's one stage list and its weights (server.pipeline.context.STAGES; the CLI's bar uses the same)
 STAGE_WEIGHTS = dict(STAGES)
 PROGRESS_EVERY_S = 0.25
 POLL_S = 0.2
-EXIT_WAIT_S = 5.0
+EXIT_WAIT_S = 5.0  # after its last message the process has this long to exit before it is killed
+KILL_WAIT_S = 30.0  # and this long to be gone after SIGKILL (a large process is torn down slowly on a busy machine)
 
 # what control() returns
 GO_ON = None
@@ -169,8 +173,17 @@ def _send(stdin: IO[str], line: str) -> None:
 
 
 def _wait_or_kill(proc: subprocess.Popen) -> None:
+    """Wait for the process to exit, killing it after EXIT_WAIT_S; never raises. A pipeline that has sent its result
+    may take long to tear down on a busy machine (a CI run saw one outlive its 5 s and then 1 s more after SIGKILL,
+    and the finished job was reported failed); its outcome stands, and a process still there after KILL_WAIT_S is
+    left to a reaper thread."""
     try:
         proc.wait(EXIT_WAIT_S)
+        return
     except subprocess.TimeoutExpired:
         proc.kill()
-        proc.wait(1)
+    try:
+        proc.wait(KILL_WAIT_S)
+    except subprocess.TimeoutExpired:
+        log.warning("the job's process %d is still there %.0f s after SIGKILL; reaping it later", proc.pid, KILL_WAIT_S)
+        threading.Thread(target=proc.wait, daemon=True).start()
