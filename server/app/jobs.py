@@ -450,11 +450,16 @@ def view_camera(meta: dict, width: int, height: int) -> tuple[np.ndarray, np.nda
     return K, np.asarray(cam_from_world_from_webxr(meta["world_from_cam"]), dtype=np.float64)[:3]
 
 
+def marks_of(subject_json: str | None) -> list[dict]:
+    """A session's marks from its ``subject_json`` column (``{"world_from_cam": 16 numbers in the scene frame,
+    "created": t}`` each), oldest first."""
+    return json.loads(subject_json) if subject_json else []
+
+
 def stored_marks(db, session_id: str) -> list[dict]:
-    """The session's marks (``{"world_from_cam": 16 numbers in the scene frame, "created": t}``), oldest first, from
-    ``db`` (the service's database: jobs read it outside a request)."""
+    """The session's marks, from ``db`` (the service's database: jobs read it outside a request)."""
     row = db.first("SELECT subject_json FROM sessions WHERE id = ?", (session_id,))
-    return json.loads(row["subject_json"]) if row and row["subject_json"] else []
+    return marks_of(row["subject_json"]) if row else []
 
 
 def scene_subject(marks: list[dict]) -> dict | None:

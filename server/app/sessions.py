@@ -11,6 +11,7 @@ import time
 from flask import Blueprint, Response, current_app, jsonify, request
 
 from server.app import plans
+from server.app.jobs import marks_of
 from server.app.core import authorize, client_address, service, token_digest
 from server.app.errors import ApiError
 from server.app.storage import new_id
@@ -303,7 +304,7 @@ def get_session(session_id: str):
             "final": final,
             "estimate": job_estimate(views),
             "video": video_state(row["video_json"]),
-            "subject_marks": len(json.loads(row["subject_json"])) if row["subject_json"] else 0,
+            "subject_marks": len(marks_of(row["subject_json"])),
             "pair_url": pair_url(session_id, bearer_token()),
             "limits": {
                 "max_views": cfg["MAX_VIEWS"],

@@ -14,7 +14,7 @@ import time
 from flask import Blueprint, jsonify, request
 
 from server.app.core import authorize, service
-from server.app.jobs import scene_subject
+from server.app.jobs import marks_of, scene_subject
 from server.app.validation import ar_session_id, bad, json_body, rigid_column_major
 
 bp = Blueprint("subject_marks", __name__, url_prefix="/api/v1")
@@ -42,8 +42,9 @@ def mark_subject(session_id: str):
     v = service()
     with v.db.transaction() as conn:
         row = conn.execute("SELECT subject_json FROM sessions WHERE id = ?", (session_id,)).fetchone()
-        marks = json.loads(row["subject_json"]) if row["subject_json"] else []
-        marks = (marks + [{"world_from_cam": [float(x) for x in pose], "created": time.time()}])[-MAX_MARKS:]
+        marks = (
+            marks_of(row["subject_json"]) + [{"world_from_cam": [float(x) for x in pose], "created": time.time()}]
+        )[-MAX_MARKS:]
         conn.execute("UPDATE sessions SET subject_json = ? WHERE id = ?", (json.dumps(marks), session_id))
     return _reply(marks, 201)
 

@@ -436,6 +436,8 @@ def mark_subject_photos(scene: Scene, names: str | None) -> None:
     if not names:
         return
     wanted = [n.strip() for n in names.split(",") if n.strip()]
+    if not wanted:
+        raise VantageError("--subject-photos names no photo; give file names separated by commas")
     marks = []
     for name in wanted:
         hits = [v for v in scene.views if v.name == name or Path(v.name).name == name]
@@ -447,8 +449,6 @@ def mark_subject_photos(scene: Scene, names: str | None) -> None:
                 f"{len(scene.unregistered)} got no pose)"
             )
         marks.append(np.asarray(hits[0].cam_from_world, dtype=np.float64)[:3].tolist())
-    if not marks:
-        raise VantageError("--subject-photos names no photo; give file names separated by commas")
     scene.extra["subject"] = {"marks": marks}
 
 

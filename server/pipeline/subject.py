@@ -217,12 +217,10 @@ def estimate_subject(
     from_points = pts is not None
     if pts is None:
         pts = center + radius * fibonacci_sphere(SPHERE_SAMPLES)
-    elif source == "marked":  # the aimed-at points joined to the mark give its extent; the mark keeps its name
+    elif source != "given":  # the aimed-at points say where the subject is better than where the axes cross
         center = np.median(pts, axis=0)
         radius = float(np.linalg.norm(pts - center, axis=1).max())
-    elif source != "given":  # the aimed-at points say where the subject is better than where the axes cross
-        center, source = np.median(pts, axis=0), "points"
-        radius = float(np.linalg.norm(pts - center, axis=1).max())
+        source = "marked" if source == "marked" else "points"  # (the points joined to a mark: it keeps its name)
     subject = Subject(center, pts, radius, source)
     if from_points:
         subject.normals_world = point_normals(pts, m, K, width, height)
