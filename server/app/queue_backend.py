@@ -318,23 +318,26 @@ class QueueBackend:
         if row["input"] == "video":
             drop_video_link(job_dir)
         who = {"worker": st.worker[:80] if st.worker else None, "attempts": st.attempts}
-        if st.state == "done":
-            if not self._publish(job_dir, st.result):
-                self._finish(
-                    job_id,
-                    "failed",
-                    "the worker's result is not in the server's data folder (do the "
-                    "server and the workers share one data folder?)",
-                    **who,
-                )
-            else:
-                scrub_results(job_dir / "result", job_dir, self.v.config["DATA_DIR"])
-                self._write(
-                    lambda conn: conn.execute("UPDATE sessions SET result_job = ? WHERE id = ?", (job_id, session_id)),
-                    f"publishing job {job_id}",
-                )
-                self._finish(job_id, "done", **who)
-                self.v.refresh_id(session_id)
+        published = st.state == "done" and self._publish(job_dir, st.result)
+        if published:
+            scrub_results(job_dir / "result", job_dir, self.v.config["DATA_DIR"])
+        # Before the state changes: whoever sees the job ended sees its folder as it stays.
+        shutil.rmtree(job_dir / "attempts", ignore_errors=True)
+        if published:
+            self._write(
+                lambda conn: conn.execute("UPDATE sessions SET result_job = ? WHERE id = ?", (job_id, session_id)),
+                f"publishing job {job_id}",
+            )
+            self._finish(job_id, "done", **who)
+            self.v.refresh_id(session_id)
+        elif st.state == "done":
+            self._finish(
+                job_id,
+                "failed",
+                "the worker's result is not in the server's data folder (do the "
+                "server and the workers share one data folder?)",
+                **who,
+            )
         else:
             error = client_message(st.error[:2000], st.names or {}, self.v.config["DATA_DIR"]) if st.error else None
             extra = (
@@ -343,7 +346,6 @@ class QueueBackend:
                 else {}
             )
             self._finish(job_id, st.state, error, **who, **extra)
-        shutil.rmtree(job_dir / "attempts", ignore_errors=True)
         self.claims.forget(job_id)
 
     @staticmethod
