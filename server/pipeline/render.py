@@ -91,6 +91,44 @@ def feather(width: int, height: int) -> np.ndarray:
     return _FEATHERS[key]
 
 
+ROBUST_SIGMA = 20.0  # grey levels; flower images_8 26.84 -> 27.12 dB, synthetic 32.02 -> 32.66 (10-40 measured)
+ROBUST_WINDOW = 3  # px: an MPI's disagreement is judged over this window (shift-stabler weights, +0.01 dB)
+
+
+def _box_mean(x: torch.Tensor, size: int) -> torch.Tensor:
+    """(..., H, W) averaged over a ``size`` x ``size`` window (edges: over the pixels inside)."""
+    if size <= 1:
+        return x
+    flat = x.reshape(-1, 1, *x.shape[-2:])
+    return torch.nn.functional.avg_pool2d(flat, size, 1, size // 2, count_include_pad=False).reshape(x.shape)
+
+
+def robust_blend(
+    colors: list[torch.Tensor],
+    weights: list[torch.Tensor],
+    sigma: float,
+    iterations: int = 2,
+    channel_dim: int = -1,
+    window: int = ROBUST_WINDOW,
+) -> torch.Tensor:
+    """Blend the MPIs' straight colours (one tensor each, colour along ``channel_dim``) with their per-pixel weights
+    (the same shape without that dim, the last two H, W), down-weighting per pixel an MPI whose colour is far from
+    the blend: Cauchy weights ``1 / (1 + r^2 / sigma^2)``, ``r`` the RMS difference in grey levels over a ``window``,
+    re-estimated ``iterations`` times. Where one MPI's geometry is off at an edge, the blend keeps the agreeing ones
+    instead of a ghost; where they agree it is the plain weighted mean, as it is for ``sigma <= 0``."""
+
+    def mean_of(ws: list[torch.Tensor]) -> torch.Tensor:
+        num = sum(w.unsqueeze(channel_dim) * c for w, c in zip(ws, colors))
+        return num / sum(ws).clamp_min(1e-6).unsqueeze(channel_dim)
+
+    mean = mean_of(weights)
+    scale = 1.0 / (colors[0].shape[channel_dim] * sigma**2) if sigma > 0 else 0.0
+    for _ in range(iterations if sigma > 0 else 0):
+        r2 = [_box_mean(((c - mean) ** 2).sum(channel_dim), window) for c in colors]
+        mean = mean_of([w / (1.0 + r * scale) for w, r in zip(weights, r2)])
+    return mean
+
+
 def render_views(
     mpis: MPISet,
     K,
@@ -157,6 +195,7 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_de
     den = np.zeros((height, width), np.float32)
     cover = np.zeros((height, width), np.float32)
     seen = np.zeros((height, width), np.float32)  # blending-weighted coverage, without the feather
+    colors, omegas = [], []
     for s, w in zip(idx, weights):
         W_s, _ = mpis.size(s)
         rgba, K_s = mpis.level(s, level_factor(W_s, width))
@@ -188,7 +227,13 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_de
         den += w * f * alpha
         seen += w * alpha
         np.maximum(cover, alpha, out=cover)
-    out = num / np.maximum(den, 1e-6)[..., None]
+        if ROBUST_SIGMA > 0:
+            colors.append(torch.from_numpy(acc[..., :3] / np.maximum(alpha, 1e-6)[..., None]))
+            omegas.append(torch.from_numpy(w * f * alpha))
+    if ROBUST_SIGMA > 0 and len(colors) > 1:
+        out = robust_blend(colors, omegas, ROBUST_SIGMA).numpy()
+    else:
+        out = num / np.maximum(den, 1e-6)[..., None]
     # holes: where the near MPIs see little (feathered: frustum seams count as half seen); a basis pose keeps its view
     out = fill_holes(out, np.clip(np.maximum(den, seen), 0.0, 1.0))
     return np.clip(out + 0.5, 0, 255).astype(np.uint8), np.clip(cover, 0.0, 1.0)
@@ -240,6 +285,10 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
         seen = torch.zeros((len(sel), height, width), device=device)
         den = torch.zeros((len(sel), height, width), device=device)
         cover = torch.zeros((len(sel), height, width), device=device)
+        M = idx.shape[1]
+        if ROBUST_SIGMA > 0 and M > 1:  # per slot (k-th nearest MPI): its straight colour and blending weight
+            slot_rgb = torch.zeros((M, len(sel), 3, height, width), device=device)
+            slot_w = torch.zeros((M, len(sel), height, width), device=device)
         for s in np.unique(idx[sel]):
             rows, slots = np.nonzero(idx[sel] == s)
             W_s, _ = mpis.size(s)
@@ -278,7 +327,15 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
             den.index_add_(0, rt, w * acc[:, 3])
             seen.index_add_(0, rt, wb[:, None, None] * acc[:, 3])
             cover[rt] = torch.maximum(cover[rt], acc[:, 3])
-        out = (num / den.clamp_min(1e-6)[:, None] * 255.0).permute(0, 2, 3, 1).cpu().numpy()
+            if ROBUST_SIGMA > 0 and M > 1:
+                st = torch.as_tensor(slots, device=device)
+                slot_rgb[st, rt] = acc[:, :3] / acc[:, 3:4].clamp_min(1e-6)
+                slot_w[st, rt] = w * acc[:, 3]
+        if ROBUST_SIGMA > 0 and M > 1:
+            blend = robust_blend(list(slot_rgb), list(slot_w), ROBUST_SIGMA / 255.0, channel_dim=1)  # colours 0..1
+        else:
+            blend = num / den.clamp_min(1e-6)[:, None]
+        out = (blend * 255.0).permute(0, 2, 3, 1).cpu().numpy()
         den_np = torch.maximum(den, seen).clamp(0, 1).cpu().numpy()
         for k, n in enumerate(sel):
             filled = fill_holes(out[k], den_np[k])

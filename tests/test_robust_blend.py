@@ -1,0 +1,45 @@
+"""The MPIs' blend keeps the agreeing MPIs where one disagrees (a ghost), and is the plain weighted mean elsewhere."""
+
+import numpy as np
+import torch
+
+from server.pipeline.render import robust_blend
+
+
+def _stack(values, shape=(4, 5)):
+    colors = [torch.full((*shape, 3), float(v)) for v in values]
+    return colors
+
+
+def test_one_disagreeing_mpi_is_outvoted():
+    colors = _stack([100, 102, 98, 220])  # three MPIs see the same surface, the fourth a ghost of another
+    weights = [torch.full((4, 5), w) for w in (0.3, 0.3, 0.2, 0.2)]
+    plain = robust_blend(colors, weights, sigma=0)
+    robust = robust_blend(colors, weights, sigma=20)
+    assert abs(float(plain[0, 0, 0]) - (0.3 * 100 + 0.3 * 102 + 0.2 * 98 + 0.2 * 220)) < 1e-3
+    assert abs(float(robust[0, 0, 0]) - 100.4) < 4.0  # near the agreeing three (their mean is 100.4)
+    assert float(plain[0, 0, 0]) > 120
+
+
+def test_agreeing_mpis_give_the_weighted_mean():
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0, 255, (6, 7, 3)).astype(np.float32)
+    colors = [torch.from_numpy(base + rng.normal(0, 1.0, base.shape).astype(np.float32)) for _ in range(4)]
+    weights = [torch.from_numpy(rng.uniform(0.1, 1.0, (6, 7)).astype(np.float32)) for _ in range(4)]
+    plain, robust = robust_blend(colors, weights, 0), robust_blend(colors, weights, 20)
+    assert float((plain - robust).abs().max()) < 0.1
+
+
+def test_channel_first_layout_matches_channel_last():
+    rng = np.random.default_rng(1)
+    last = [torch.from_numpy(rng.uniform(0, 255, (2, 6, 7, 3)).astype(np.float32)) for _ in range(3)]
+    weights = [torch.from_numpy(rng.uniform(0, 1, (2, 6, 7)).astype(np.float32)) for _ in range(3)]
+    a = robust_blend(last, weights, 20)
+    b = robust_blend([c.permute(0, 3, 1, 2) for c in last], weights, 20, channel_dim=1).permute(0, 2, 3, 1)
+    assert torch.allclose(a, b, atol=1e-3)
+
+
+def test_zero_weight_pixels_stay_finite():
+    colors = _stack([10, 200])
+    weights = [torch.zeros(4, 5), torch.zeros(4, 5)]
+    assert torch.isfinite(robust_blend(colors, weights, 20)).all()
