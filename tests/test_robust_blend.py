@@ -21,6 +21,14 @@ def test_one_disagreeing_mpi_is_outvoted():
     assert float(plain[0, 0, 0]) > 120
 
 
+def test_no_majority_gives_the_weighted_mean():
+    """Four MPIs that all disagree (a view far from every photo): no colour to trust, so the least-squares mean."""
+    colors = _stack([20, 90, 160, 230])
+    weights = [torch.full((4, 5), 0.25) for _ in range(4)]
+    plain, robust = robust_blend(colors, weights, 0), robust_blend(colors, weights, 20)
+    assert abs(float(robust[0, 0, 0]) - float(plain[0, 0, 0])) < 8.0
+
+
 def test_agreeing_mpis_give_the_weighted_mean():
     rng = np.random.default_rng(0)
     base = rng.uniform(0, 255, (6, 7, 3)).astype(np.float32)

@@ -91,7 +91,8 @@ def feather(width: int, height: int) -> np.ndarray:
     return _FEATHERS[key]
 
 
-ROBUST_SIGMA = 20.0  # grey levels; flower images_8 26.84 -> 27.12 dB, synthetic 32.02 -> 32.66 (10-40 measured)
+ROBUST_SIGMA = 20.0  # grey levels (10-40 measured on flower images_8 and the synthetic scene)
+ROBUST_SPREAD = 1.0  # sigma^2 grows by this x the MPIs' median disagreement: where all disagree, the plain mean
 ROBUST_WINDOW = 3  # px: an MPI's disagreement is judged over this window (shift-stabler weights, +0.01 dB)
 
 
@@ -113,9 +114,11 @@ def robust_blend(
 ) -> torch.Tensor:
     """Blend the MPIs' straight colours (one tensor each, colour along ``channel_dim``) with their per-pixel weights
     (the same shape without that dim, the last two H, W), down-weighting per pixel an MPI whose colour is far from
-    the blend: Cauchy weights ``1 / (1 + r^2 / sigma^2)``, ``r`` the RMS difference in grey levels over a ``window``,
-    re-estimated ``iterations`` times. Where one MPI's geometry is off at an edge, the blend keeps the agreeing ones
-    instead of a ghost; where they agree it is the plain weighted mean, as it is for ``sigma <= 0``."""
+    the blend: Cauchy weights ``1 / (1 + r^2 / s^2)``, ``r`` the RMS difference in grey levels over a ``window``,
+    ``s^2 = sigma^2 + ROBUST_SPREAD x`` the median ``r^2`` of the MPIs, re-estimated ``iterations`` times. Where one
+    MPI's geometry is off at an edge, the blend keeps the agreeing ones instead of a ghost; where they agree, or all
+    disagree (no majority to trust: the mean is the least-squares guess), it is the plain weighted mean, as it is for
+    ``sigma <= 0``."""
 
     def mean_of(ws: list[torch.Tensor]) -> torch.Tensor:
         num = sum(w.unsqueeze(channel_dim) * c for w, c in zip(ws, colors))
@@ -125,7 +128,8 @@ def robust_blend(
     scale = 1.0 / (colors[0].shape[channel_dim] * sigma**2) if sigma > 0 else 0.0
     for _ in range(iterations if sigma > 0 else 0):
         r2 = [_box_mean(((c - mean) ** 2).sum(channel_dim), window) for c in colors]
-        mean = mean_of([w / (1.0 + r * scale) for w, r in zip(weights, r2)])
+        spread = 1.0 + torch.stack(r2).median(0).values * (ROBUST_SPREAD * scale)
+        mean = mean_of([w / (1.0 + r * scale / spread) for w, r in zip(weights, r2)])
     return mean
 
 
