@@ -51,7 +51,7 @@ from server.pipeline.detail import PhotoDetail
 from server.pipeline.homography import plane_homographies, warp_cv2
 from server.pipeline.image_metrics import psnr, ssim
 from server.pipeline.mpi import MPIParams, build_mpis, pose_distances
-from server.pipeline.render import DEFAULT_NUM_MPIS, render_views
+from server.pipeline.render import DEFAULT_NUM_MPIS, ROBUST_SIGMA, render_views
 from server.pipeline.scene import Scene, read_scene
 
 
@@ -62,7 +62,16 @@ def compare_at_size(mpis, scene: Scene, held, Ks, poses, width: int, height: int
 
     s = args.compare_size / max(width, height)
     w, h = max(1, round(width * s)), max(1, round(height * s))
-    out = render_views(mpis, scale_intrinsics(Ks, w / width), poses, w, h, device=args.device, num_mpis=args.num_mpis)
+    out = render_views(
+        mpis,
+        scale_intrinsics(Ks, w / width),
+        poses,
+        w,
+        h,
+        device=args.device,
+        num_mpis=args.num_mpis,
+        robust_sigma=args.robust_sigma,
+    )
     per = []
     for n, i in enumerate(held):
         truth = cv2.resize(scene.load_pinhole_image(i), (w, h), interpolation=cv2.INTER_AREA)
@@ -211,6 +220,13 @@ def main(argv=None) -> int:
     ap.add_argument("--planes", type=int, default=default_of("mpi.planes"))
     ap.add_argument("--neighbors", type=int, default=default_of("mpi.neighbors"))
     ap.add_argument("--num-mpis", type=int, default=DEFAULT_NUM_MPIS, help="MPIs blended per rendered view")
+    ap.add_argument(
+        "--robust-sigma",
+        type=float,
+        default=ROBUST_SIGMA,
+        metavar="GREY",
+        help="blend the MPIs robustly (render.robust_blend, e.g. 20 grey levels); 0, the default, the plain mean",
+    )
     ap.add_argument("--every", type=int, default=8, help="hold out views 0, EVERY, 2*EVERY, ...")
     ap.add_argument("--device", default=None)
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -307,16 +323,44 @@ def main(argv=None) -> int:
     poses = np.stack([np.asarray(v.cam_from_world)[:3] for v in views])
     # (only where a view is larger than its MPIs)
     detail = None if args.no_photo_detail else PhotoDetail(basis, residuals=not args.no_residual)
-    render_views(mpis, Ks[:1], poses[:1], width, height, device=args.device, num_mpis=args.num_mpis)  # warm-up
+    render_views(
+        mpis,
+        Ks[:1],
+        poses[:1],
+        width,
+        height,
+        device=args.device,
+        num_mpis=args.num_mpis,
+        robust_sigma=args.robust_sigma,
+    )  # warm-up
     t1, c1 = time.perf_counter(), time.process_time()
-    out = render_views(mpis, Ks, poses, width, height, device=args.device, num_mpis=args.num_mpis, photo_detail=detail)
+    out = render_views(
+        mpis,
+        Ks,
+        poses,
+        width,
+        height,
+        device=args.device,
+        num_mpis=args.num_mpis,
+        robust_sigma=args.robust_sigma,
+        photo_detail=detail,
+    )
     render_seconds = (time.perf_counter() - t1) / len(views)
     render_cpu = (time.process_time() - c1) / len(views)
     # candidate-scoring speed: the recommendation renders at ~256 px width (a downsampled MPI level)
     s = 256.0 / width
     K_small = scale_intrinsics(Ks, s)
     reps = 4
-    render_views(mpis, K_small, poses, 256, round(height * s), device=args.device, num_mpis=args.num_mpis)  # levels
+    render_views(
+        mpis,
+        K_small,
+        poses,
+        256,
+        round(height * s),
+        device=args.device,
+        num_mpis=args.num_mpis,
+        robust_sigma=args.robust_sigma,
+    )  # levels
     t2, c2 = time.perf_counter(), time.process_time()
     render_views(
         mpis,
@@ -326,6 +370,7 @@ def main(argv=None) -> int:
         round(height * s),
         device=args.device,
         num_mpis=args.num_mpis,
+        robust_sigma=args.robust_sigma,
     )
     render_256 = (time.perf_counter() - t2) / (reps * len(views))
     render_256_cpu = (time.process_time() - c2) / (reps * len(views))
@@ -370,6 +415,7 @@ def main(argv=None) -> int:
         "planes": args.planes,
         "neighbors": args.neighbors,
         "num_mpis": args.num_mpis,
+        "robust_sigma": args.robust_sigma,
         "photo_detail": detail is not None and detail.applies(mpis.size(0)[0], width),
         "photo_residual": detail is not None and detail.residuals and detail.applies(mpis.size(0)[0], width),
         "basis_views": len(basis.views),

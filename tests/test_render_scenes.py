@@ -105,3 +105,16 @@ def test_torch_path_matches_opencv_path(plane, monkeypatch):
     assert np.abs(out_t.rgb[inner].astype(float) - out_c.rgb[inner]).mean() < 1.0
     truth, _ = world.render(K, poses[0], W, H)
     assert psnr(out_t.rgb[0], truth) > 40
+
+
+def test_robust_blend_on_both_paths(plane, monkeypatch):
+    """The robust blend (an option of the renderer) keeps an exact plane exact, and the accelerator code agrees."""
+    scene, world, mpis = plane
+    poses = np.stack([translation_pose(0.05, 0.04, 0.1), translation_pose(-0.1, 0.0, 0.0)])
+    out_c = render_views(mpis, K, poses, W, H, robust_sigma=20.0)
+    monkeypatch.setenv("VANTAGE_WARP", "torch")
+    out_t = render_views(mpis, K, poses, W, H, batch_size=1, robust_sigma=20.0)
+    inner = np.s_[:, 6:-6, 6:-6]
+    assert np.abs(out_t.rgb[inner].astype(float) - out_c.rgb[inner]).mean() < 1.0
+    truth, _ = world.render(K, poses[0], W, H)
+    assert psnr(out_c.rgb[0], truth) > 40

@@ -91,7 +91,10 @@ def feather(width: int, height: int) -> np.ndarray:
     return _FEATHERS[key]
 
 
-ROBUST_SIGMA = 20.0  # grey levels (10-40 measured on flower images_8 and the synthetic scene)
+# Off by default: +0.22 dB on flower images_8 and +0.67 dB on the synthetic scene (sigma 20), but -0.05 dB on fox
+# (the test scene: it loses on the views far from every photo), 20-40 % more render time, and no better decisions on
+# recommend_fidelity (docs/view-synthesis.md#robust-blend). ``render_views(robust_sigma=20)`` turns it on.
+ROBUST_SIGMA = 0.0  # grey levels (10-40 measured on flower images_8 and the synthetic scene)
 ROBUST_SPREAD = 1.0  # sigma^2 grows by this x the MPIs' median disagreement: where all disagree, the plain mean
 ROBUST_WINDOW = 3  # px: an MPI's disagreement is judged over this window (shift-stabler weights, +0.01 dB)
 
@@ -121,8 +124,8 @@ def robust_blend(
     ``sigma <= 0``."""
 
     def mean_of(ws: list[torch.Tensor]) -> torch.Tensor:
-        num = sum(w.unsqueeze(channel_dim) * c for w, c in zip(ws, colors))
-        return num / sum(ws).clamp_min(1e-6).unsqueeze(channel_dim)
+        num = torch.stack([w.unsqueeze(channel_dim) * c for w, c in zip(ws, colors)]).sum(0)
+        return num / torch.stack(ws).sum(0).clamp_min(1e-6).unsqueeze(channel_dim)
 
     mean = mean_of(weights)
     scale = 1.0 / (colors[0].shape[channel_dim] * sigma**2) if sigma > 0 else 0.0
@@ -143,12 +146,14 @@ def render_views(
     batch_size: int | None = None,
     num_mpis: int = DEFAULT_NUM_MPIS,
     photo_detail: PhotoDetail | None = None,
+    robust_sigma: float = ROBUST_SIGMA,
 ) -> Rendering:
     """Render N poses: ``K`` (3, 3) or (N, 3, 3) for ``width x height`` (the caller scales it), ``cam_from_world``
     (N, 3, 4). ``batch_size`` bounds how many poses are warped together on an accelerator. ``photo_detail``
     (`server.pipeline.detail`, for views larger than the MPIs: full-size view synthesis) upsamples the planes of
     such a view before the warp and adds the photos' residual detail; it takes the CPU path. The recommender's own
-    renderings do without (its finalists' 2x jitter renders keep the direct warp its benchmarks were measured with)."""
+    renderings do without (its finalists' 2x jitter renders keep the direct warp its benchmarks were measured with).
+    ``robust_sigma`` > 0 blends the MPIs with `robust_blend` (grey levels; off by default, see ``ROBUST_SIGMA``)."""
     if width < 1 or height < 1:
         raise VantageError(f"width and height must be positive, got {width}x{height}")
     Ks, poses = _as_batch(K, cam_from_world)
@@ -160,11 +165,13 @@ def render_views(
     if N == 0:
         return Rendering(rgb, coverage, idx)
     if use_torch_warps(device) and photo_detail is None:
-        _render_torch(mpis, Ks, poses, width, height, idx, weights, device, batch_size or 16, rgb, coverage)
+        _render_torch(
+            mpis, Ks, poses, width, height, idx, weights, device, batch_size or 16, rgb, coverage, robust_sigma
+        )
     else:
         for n in mpi_order(idx):  # poses that share MPIs one after the other: a streamed set loads each MPI ~once
             rgb[n], coverage[n] = _render_one_cpu(
-                mpis, Ks[n], poses[n], width, height, idx[n], weights[n], photo_detail
+                mpis, Ks[n], poses[n], width, height, idx[n], weights[n], photo_detail, robust_sigma
             )
     return Rendering(rgb, coverage, idx)
 
@@ -187,7 +194,17 @@ def composite_over(colors: np.ndarray, alphas: np.ndarray) -> tuple[np.ndarray, 
     return acc, acc_a
 
 
-def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_detail: PhotoDetail | None = None):
+def _render_one_cpu(
+    mpis: MPISet,
+    K,
+    pose,
+    width,
+    height,
+    idx,
+    weights,
+    photo_detail: PhotoDetail | None = None,
+    robust_sigma: float = ROBUST_SIGMA,
+):
     """CPU path: OpenCV warps and ``blendLinear`` "over" (acc = (1 - a) acc + a c, with the plane's alpha channel
     set to 1 so the same blend accumulates alpha): about 4 ms a plane at 504x378 on 2 busy cores.
 
@@ -231,11 +248,11 @@ def _render_one_cpu(mpis: MPISet, K, pose, width, height, idx, weights, photo_de
         den += w * f * alpha
         seen += w * alpha
         np.maximum(cover, alpha, out=cover)
-        if ROBUST_SIGMA > 0:
+        if robust_sigma > 0:
             colors.append(torch.from_numpy(acc[..., :3] / np.maximum(alpha, 1e-6)[..., None]))
             omegas.append(torch.from_numpy(w * f * alpha))
-    if ROBUST_SIGMA > 0 and len(colors) > 1:
-        out = robust_blend(colors, omegas, ROBUST_SIGMA).numpy()
+    if robust_sigma > 0 and len(colors) > 1:
+        out = robust_blend(colors, omegas, robust_sigma).numpy()
     else:
         out = num / np.maximum(den, 1e-6)[..., None]
     # holes: where the near MPIs see little (feathered: frustum seams count as half seen); a basis pose keeps its view
@@ -275,7 +292,9 @@ def fill_holes(rgb: np.ndarray, weight: np.ndarray, threshold: float = 0.5) -> n
     return np.where(w[..., None] >= 1.0, rgb, filled)
 
 
-def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, batch_size, rgb, coverage):
+def _render_torch(
+    mpis: MPISet, Ks, poses, width, height, idx, weights, device, batch_size, rgb, coverage, robust_sigma: float
+):
     """Accelerator path: per MPI, all poses that use it warped together with ``grid_sample``."""
     N = len(poses)
     # the device copies of the MPIs (and levels) in use, bounded like the set's own memory; batches of poses that
@@ -290,7 +309,7 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
         den = torch.zeros((len(sel), height, width), device=device)
         cover = torch.zeros((len(sel), height, width), device=device)
         M = idx.shape[1]
-        if ROBUST_SIGMA > 0 and M > 1:  # per slot (k-th nearest MPI): its straight colour and blending weight
+        if robust_sigma > 0 and M > 1:  # per slot (k-th nearest MPI): its straight colour and blending weight
             slot_rgb = torch.zeros((M, len(sel), 3, height, width), device=device)
             slot_w = torch.zeros((M, len(sel), height, width), device=device)
         for s in np.unique(idx[sel]):
@@ -331,12 +350,12 @@ def _render_torch(mpis: MPISet, Ks, poses, width, height, idx, weights, device, 
             den.index_add_(0, rt, w * acc[:, 3])
             seen.index_add_(0, rt, wb[:, None, None] * acc[:, 3])
             cover[rt] = torch.maximum(cover[rt], acc[:, 3])
-            if ROBUST_SIGMA > 0 and M > 1:
+            if robust_sigma > 0 and M > 1:
                 st = torch.as_tensor(slots, device=device)
                 slot_rgb[st, rt] = acc[:, :3] / acc[:, 3:4].clamp_min(1e-6)
                 slot_w[st, rt] = w * acc[:, 3]
-        if ROBUST_SIGMA > 0 and M > 1:
-            blend = robust_blend(list(slot_rgb), list(slot_w), ROBUST_SIGMA / 255.0, channel_dim=1)  # colours 0..1
+        if robust_sigma > 0 and M > 1:
+            blend = robust_blend(list(slot_rgb), list(slot_w), robust_sigma / 255.0, channel_dim=1)  # colours 0..1
         else:
             blend = num / den.clamp_min(1e-6)[:, None]
         out = (blend * 255.0).permute(0, 2, 3, 1).cpu().numpy()
