@@ -293,7 +293,18 @@ def fill_holes(rgb: np.ndarray, weight: np.ndarray, threshold: float = 0.5) -> n
 
 
 def _render_torch(
-    mpis: MPISet, Ks, poses, width, height, idx, weights, device, batch_size, rgb, coverage, robust_sigma: float
+    mpis: MPISet,
+    Ks,
+    poses,
+    width,
+    height,
+    idx,
+    weights,
+    device,
+    batch_size,
+    rgb,
+    coverage,
+    robust_sigma: float = ROBUST_SIGMA,
 ):
     """Accelerator path: per MPI, all poses that use it warped together with ``grid_sample``."""
     N = len(poses)
