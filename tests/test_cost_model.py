@@ -55,8 +55,11 @@ def test_busy_machine_and_the_line_shown():
 def test_the_estimate_follows_the_speed_the_machine_shows_now(monkeypatch, tmp_path):
     """A machine with no job history: the estimate times a small kernel of the job's kind of work and scales the
     seconds by it (memory and cache do not change)."""
-    one, two = machine_speed.kernel_seconds(work=2), machine_speed.kernel_seconds(work=4)
-    assert 1.4 < two / one < 2.8, (one, two)  # it measures the work it does, not a constant
+    # it measures the work it does, not a constant: 4x the work, about 4x the time (the fastest of interleaved
+    # rounds, since a busy VM can slow any one of them by half)
+    rounds = [(machine_speed.kernel_seconds(work=1), machine_speed.kernel_seconds(work=4)) for _ in range(3)]
+    one, four = min(r[0] for r in rounds), min(r[1] for r in rounds)
+    assert 2.0 < four / one < 8.0, rounds
     job = job_for_photos(67, 1080, 1920)
     fitted, slower = estimate(job, busy=1.0, slowness=1.0), estimate(job, busy=1.0, slowness=1.5)
     assert slower.cpu_seconds == pytest.approx(1.5 * fitted.cpu_seconds)
