@@ -6,7 +6,16 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from server.pipeline.heatmap import HATCH_BG, HATCH_INK, Panel, colormap, contact_sheet, draw_panel, heatmap_image
+from server.pipeline.heatmap import (
+    HATCH_BG,
+    HATCH_INK,
+    Panel,
+    colormap,
+    contact_sheet,
+    draw_panel,
+    heatmap_image,
+    mark_unseen,
+)
 from server.pipeline.report import attribute_table, render_report
 from server.pipeline.result import (
     RESULT_FORMAT,
@@ -74,6 +83,20 @@ def test_heatmap_marks_best_and_has_colour_bar():
 def test_heatmap_with_only_invalid_cells_still_draws():
     img = heatmap_image([_panel(np.full((2, 3), np.nan))])
     assert img.ndim == 3 and img.dtype == np.uint8
+
+
+def test_best_view_hatches_what_no_photo_saw():
+    """best.png shows the renderer's fill of unseen pixels hatched, not as if it were the scene; seen pixels stay."""
+    rgb = np.full((40, 60, 3), (200, 30, 30), np.uint8)
+    coverage = np.ones((40, 60), np.float32)
+    assert mark_unseen(rgb, coverage) is rgb  # all seen: the rendering as it is
+    coverage[:, 52:] = 0.1  # a band at the right edge that no MPI covers
+    out = mark_unseen(rgb, coverage)
+    assert np.array_equal(out[:, :52], rgb[:, :52])
+    band = out[:, 52:].reshape(-1, 3).astype(int)
+    assert np.abs(band - (200, 30, 30)).max(axis=1).min() > 20  # every unseen pixel visibly changed
+    assert len(np.unique(band, axis=0)) > 2  # a pattern (the heat-map's hatch), not a flat tint
+    assert np.array_equal(rgb[0, 0], (200, 30, 30))  # the input is not modified
 
 
 def test_contact_sheet_tiles_with_captions():

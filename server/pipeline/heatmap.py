@@ -66,6 +66,23 @@ def _hatch(tile: np.ndarray, spacing: int = 7) -> None:
         cv2.line(tile, (k, h), (k + h, 0), HATCH_INK, 1, cv2.LINE_AA)
 
 
+UNSEEN_COVERAGE = 0.5  # below this no photo's MPI sees a pixel (the renderer's fill threshold)
+
+
+def mark_unseen(rgb: np.ndarray, coverage: np.ndarray, threshold: float = UNSEEN_COVERAGE) -> np.ndarray:
+    """A rendering with the pixels no photo saw (``coverage`` below ``threshold``) hatched at half strength, as the
+    heat-map hatches what was not rendered: the renderer fills them smoothly, and nobody should take the fill for
+    the scene. Covered pixels are left as they are."""
+    unseen = np.asarray(coverage) < threshold
+    if not unseen.any():
+        return rgb
+    hatch = np.empty_like(rgb)
+    _hatch(hatch)
+    out = rgb.copy()
+    out[unseen] = ((rgb[unseen].astype(np.uint16) + hatch[unseen]) // 2).astype(np.uint8)
+    return out
+
+
 def _star(img, center, radius, color, outline=(255, 255, 255)):
     cx, cy = center
     angles = np.pi / 2 + np.arange(10) * np.pi / 5

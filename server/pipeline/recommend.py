@@ -55,6 +55,7 @@ from server.pipeline.config import CacheConfig, PosesConfig, RecommendConfig, Sc
 from server.pipeline.context import ProgressBar, RunContext
 from server.pipeline.decision import KEEP_PHOTO, MOVE, Decision, DecisionConfig, decide
 from server.pipeline.inputs import default_cache_dir, load_input
+from server.pipeline.heatmap import mark_unseen
 from server.pipeline.outputs import result_document_of, write_outputs
 from server.pipeline.outputs import view_index
 from server.pipeline.scene import Camera, Scene
@@ -769,9 +770,10 @@ def decide_move(
     context.report("score", 0.75)
     t0 = time.perf_counter()
     shown_cam = ref.scaled(*working_size(ref.width, ref.height, plan.max_side))  # above the MPIs' size: no detail
-    full = render_views(
+    shown = render_views(
         mpis, shown_cam.K, pool.cam_from_world[[best, kept]], shown_cam.width, shown_cam.height, device=config.device
-    ).rgb
+    )
+    full = [mark_unseen(rgb, coverage) for rgb, coverage in zip(shown.rgb, shown.coverage)]
     seconds["render"] += time.perf_counter() - t0
     mpi_info["memory"] = mpis.memory_stats()
     context.log.info("decision: %s (gain %+.4f, threshold %.4f)", verdict.decision, verdict.gain, verdict.threshold)
