@@ -7,11 +7,10 @@ import test from "node:test";
 import assert from "node:assert/strict";
 import { spawn } from "node:child_process";
 import fs from "node:fs";
-import os from "node:os";
 import path from "node:path";
 import readline from "node:readline";
 import { createRequire } from "node:module";
-import { PY, ROOT, freePort, phoneDeviceScript, sleep, startServer, waitHttp } from "./server_helpers.mjs";
+import { PY, ROOT, phoneDeviceScript, serverForTest, sleep } from "./server_helpers.mjs";
 
 const require = createRequire(import.meta.url);
 const CHROMIUM = process.env.CHROMIUM_PATH || "/usr/bin/chromium";
@@ -182,24 +181,12 @@ async function follow(page, person, { done, timeoutMs, settleMs = 350, onMove = 
 test("phone client end to end: capture plan, recommendation, final photo", { skip, timeout: 20 * 60 * 1000 }, async (t) => {
   fs.mkdirSync(OUT, { recursive: true });
   console.log(`# screenshots: ${OUT}`);
-  const dataDir = fs.mkdtempSync(path.join(os.tmpdir(), "vantage-e2e-"));
-  const port = await freePort();
-  const server = startServer(port, dataDir);
   const helper = new SceneHelper();
-  const base = `http://127.0.0.1:${port}`;
   let browser;
-  t.after(async () => {
+  const { base, server } = await serverForTest(t, "vantage-e2e-", async () => {
     if (browser) await browser.close().catch(() => {});
     helper.close();
-    server.proc.kill("SIGTERM");
-    await new Promise((r) => (server.proc.exitCode !== null ? r() : server.proc.on("exit", r)));
-    fs.rmSync(dataDir, { recursive: true, force: true });
   });
-  try {
-    await waitHttp(`${base}/api/v1/health`, server.proc);
-  } catch (err) {
-    throw new Error(`${err.message}\n${server.lines.join("\n")}`);
-  }
   await helper.ready;
 
   // A session with a small plan, as the dashboard would create it.
@@ -365,18 +352,10 @@ test("phone client end to end: capture plan, recommendation, final photo", { ski
 });
 
 test("photo mode without AR (degraded, labelled), and the app shell loads offline", { skip, timeout: 5 * 60 * 1000 }, async (t) => {
-  const dataDir = fs.mkdtempSync(path.join(os.tmpdir(), "vantage-e2e-photo-"));
-  const port = await freePort();
-  const server = startServer(port, dataDir);
-  const base = `http://127.0.0.1:${port}`;
   let browser;
-  t.after(async () => {
+  const { base, server } = await serverForTest(t, "vantage-e2e-photo-", async () => {
     if (browser) await browser.close().catch(() => {});
-    server.proc.kill("SIGTERM");
-    await new Promise((r) => (server.proc.exitCode !== null ? r() : server.proc.on("exit", r)));
-    fs.rmSync(dataDir, { recursive: true, force: true });
   });
-  await waitHttp(`${base}/api/v1/health`, server.proc);
   const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
     body: JSON.stringify(PLAN) })).json();
   const auth = { Authorization: `Bearer ${created.token}` };
@@ -436,20 +415,12 @@ const IDENTITY = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1];
 test("a new AR session is relocalized: exit and re-enter, a reload mid-capture, a new session after the recommendation",
   { skip, timeout: 20 * 60 * 1000 }, async (t) => {
   fs.mkdirSync(OUT, { recursive: true });
-  const dataDir = fs.mkdtempSync(path.join(os.tmpdir(), "vantage-e2e-reloc-"));
-  const port = await freePort();
-  const server = startServer(port, dataDir);
   const helper = new SceneHelper();
-  const base = `http://127.0.0.1:${port}`;
   let browser;
-  t.after(async () => {
+  const { base, server } = await serverForTest(t, "vantage-e2e-reloc-", async () => {
     if (browser) await browser.close().catch(() => {});
     helper.close();
-    server.proc.kill("SIGTERM");
-    await new Promise((r) => (server.proc.exitCode !== null ? r() : server.proc.on("exit", r)));
-    fs.rmSync(dataDir, { recursive: true, force: true });
   });
-  await waitHttp(`${base}/api/v1/health`, server.proc);
   const ready = await helper.ready;
   // the subject in the person's (true AR) world: the synthetic world is y-down, z-forward (scene_helper.py)
   const subjectAt = [ready.subject_world_syn[0], -ready.subject_world_syn[1], -ready.subject_world_syn[2]];
@@ -589,20 +560,12 @@ test("a new AR session is relocalized: exit and re-enter, a reload mid-capture, 
 
 test("one phone guides at a time (the other may take over), and a reload while offline recovers by itself",
   { skip, timeout: 5 * 60 * 1000 }, async (t) => {
-  const dataDir = fs.mkdtempSync(path.join(os.tmpdir(), "vantage-e2e-phones-"));
-  const port = await freePort();
-  const server = startServer(port, dataDir);
   const helper = new SceneHelper();
-  const base = `http://127.0.0.1:${port}`;
   let browser;
-  t.after(async () => {
+  const { base, server } = await serverForTest(t, "vantage-e2e-phones-", async () => {
     if (browser) await browser.close().catch(() => {});
     helper.close();
-    server.proc.kill("SIGTERM");
-    await new Promise((r) => (server.proc.exitCode !== null ? r() : server.proc.on("exit", r)));
-    fs.rmSync(dataDir, { recursive: true, force: true });
   });
-  await waitHttp(`${base}/api/v1/health`, server.proc);
   await helper.ready;
   const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
     body: JSON.stringify(PLAN) })).json();

@@ -3,6 +3,7 @@
 import { spawn } from "node:child_process";
 import fs from "node:fs";
 import net from "node:net";
+import os from "node:os";
 import path from "node:path";
 import { fileURLToPath } from "node:url";
 
@@ -42,6 +43,28 @@ export function startServer(port, dataDir) {
   proc.stdout.on("data", keep);
   proc.stderr.on("data", keep);
   return { proc, lines };
+}
+
+/** A server for one test: its own data folder (``prefix``) and free port, up and answering when this returns.
+ * When the test ends, ``cleanup`` runs first (close the browser, a scene helper), then the server stops and its
+ * folder goes. A server that does not come up fails the test with its last lines of output. */
+export async function serverForTest(t, prefix, cleanup = async () => {}) {
+  const dataDir = fs.mkdtempSync(path.join(os.tmpdir(), prefix));
+  const port = await freePort();
+  const server = startServer(port, dataDir);
+  t.after(async () => {
+    await cleanup();
+    server.proc.kill("SIGTERM");
+    await new Promise((r) => (server.proc.exitCode !== null ? r() : server.proc.on("exit", r)));
+    fs.rmSync(dataDir, { recursive: true, force: true });
+  });
+  const base = `http://127.0.0.1:${port}`;
+  try {
+    await waitHttp(`${base}/api/v1/health`, server.proc);
+  } catch (err) {
+    throw new Error(`${err.message}\n${server.lines.join("\n")}`);
+  }
+  return { base, dataDir, server };
 }
 
 /** The page script that installs iwer's synthetic Android phone (one camera, immersive-ar, a DOM overlay). */

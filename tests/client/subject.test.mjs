@@ -5,10 +5,9 @@
 import test from "node:test";
 import assert from "node:assert/strict";
 import fs from "node:fs";
-import os from "node:os";
 import path from "node:path";
 import { createRequire } from "node:module";
-import { ROOT, freePort, phoneDeviceScript, startServer, waitHttp } from "./server_helpers.mjs";
+import { ROOT, phoneDeviceScript, serverForTest } from "./server_helpers.mjs";
 
 const require = createRequire(import.meta.url);
 const CHROMIUM = process.env.CHROMIUM_PATH || "/usr/bin/chromium";
@@ -21,22 +20,10 @@ const skip = !fs.existsSync(CHROMIUM) ? `no Chromium at ${CHROMIUM}` : !playwrig
 
 test("Mark subject: the button sends the viewer pose to the server and the HUD confirms it", { skip, timeout: 3 * 60 * 1000 }, async (t) => {
   fs.mkdirSync(OUT, { recursive: true });
-  const dataDir = fs.mkdtempSync(path.join(os.tmpdir(), "vantage-e2e-subject-"));
-  const port = await freePort();
-  const server = startServer(port, dataDir);
-  const base = `http://127.0.0.1:${port}`;
   let browser;
-  t.after(async () => {
+  const { base } = await serverForTest(t, "vantage-e2e-subject-", async () => {
     if (browser) await browser.close().catch(() => {});
-    server.proc.kill("SIGTERM");
-    await new Promise((r) => (server.proc.exitCode !== null ? r() : server.proc.on("exit", r)));
-    fs.rmSync(dataDir, { recursive: true, force: true });
   });
-  try {
-    await waitHttp(`${base}/api/v1/health`, server.proc);
-  } catch (err) {
-    throw new Error(`${err.message}\n${server.lines.join("\n")}`);
-  }
   const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
     body: JSON.stringify(PLAN) })).json();
   assert.ok(created.id && created.token && created.pair_url, JSON.stringify(created));
