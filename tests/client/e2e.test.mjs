@@ -10,7 +10,7 @@ import fs from "node:fs";
 import path from "node:path";
 import readline from "node:readline";
 import { createRequire } from "node:module";
-import { PY, ROOT, phoneDeviceScript, serverForTest, sleep } from "./server_helpers.mjs";
+import { PY, ROOT, phoneDeviceScript, createSession, serverForTest, sleep } from "./server_helpers.mjs";
 
 const require = createRequire(import.meta.url);
 const CHROMIUM = process.env.CHROMIUM_PATH || "/usr/bin/chromium";
@@ -190,12 +190,7 @@ test("phone client end to end: capture plan, recommendation, final photo", { ski
   await helper.ready;
 
   // A session with a small plan, as the dashboard would create it.
-  const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
-    body: JSON.stringify(PLAN) })).json();
-  assert.ok(created.id && created.token && created.pair_url, JSON.stringify(created));
-  const auth = { Authorization: `Bearer ${created.token}` };
-  const getSession = async () => (await fetch(`${base}/api/v1/sessions/${created.id}`, { headers: auth })).json();
-  const pair = new URL(created.pair_url);
+  const { created, auth, getSession, pair } = await createSession(base, PLAN);
   const pairUrl = `${base}${pair.pathname}${pair.search}${pair.search ? "&" : "?"}frame=${FRAME}${pair.hash}`;
   log("pairing", pairUrl.replace(/token=[^&]+/, "token=…"));
 
@@ -356,10 +351,7 @@ test("photo mode without AR (degraded, labelled), and the app shell loads offlin
   const { base, server } = await serverForTest(t, "vantage-e2e-photo-", async () => {
     if (browser) await browser.close().catch(() => {});
   });
-  const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
-    body: JSON.stringify(PLAN) })).json();
-  const auth = { Authorization: `Bearer ${created.token}` };
-  const pair = new URL(created.pair_url);
+  const { created, auth, pair } = await createSession(base, PLAN);
   browser = await playwright.chromium.launch({
     executablePath: CHROMIUM,
     // Chromium's fake camera stands in for the phone's; no XR device is injected, so AR is unavailable
@@ -424,11 +416,7 @@ test("a new AR session is relocalized: exit and re-enter, a reload mid-capture, 
   const ready = await helper.ready;
   // the subject in the person's (true AR) world: the synthetic world is y-down, z-forward (scene_helper.py)
   const subjectAt = [ready.subject_world_syn[0], -ready.subject_world_syn[1], -ready.subject_world_syn[2]];
-  const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
-    body: JSON.stringify(PLAN) })).json();
-  const auth = { Authorization: `Bearer ${created.token}` };
-  const getSession = async () => (await fetch(`${base}/api/v1/sessions/${created.id}`, { headers: auth })).json();
-  const pair = new URL(created.pair_url);
+  const { created, auth, getSession, pair } = await createSession(base, PLAN);
   const pairUrl = `${base}${pair.pathname}${pair.search}${pair.search ? "&" : "?"}frame=${FRAME}${pair.hash}`;
   browser = await playwright.chromium.launch({
     executablePath: CHROMIUM,
@@ -567,9 +555,7 @@ test("one phone guides at a time (the other may take over), and a reload while o
     helper.close();
   });
   await helper.ready;
-  const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
-    body: JSON.stringify(PLAN) })).json();
-  const pair = new URL(created.pair_url);
+  const { pair } = await createSession(base, PLAN);
   const pairUrl = `${base}${pair.pathname}${pair.search}${pair.search ? "&" : "?"}frame=${FRAME}${pair.hash}`;
   browser = await playwright.chromium.launch({
     executablePath: CHROMIUM,

@@ -67,6 +67,17 @@ export async function serverForTest(t, prefix, cleanup = async () => {}) {
   return { base, dataDir, server };
 }
 
+/** A session made as the dashboard makes one: the server's reply, the phone's auth header, a reader of the
+ * session's state and the pairing URL. */
+export async function createSession(base, plan) {
+  const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
+    body: JSON.stringify(plan) })).json();
+  if (!(created.id && created.token && created.pair_url)) throw new Error(`no session: ${JSON.stringify(created)}`);
+  const auth = { Authorization: `Bearer ${created.token}` };
+  const getSession = async () => (await fetch(`${base}/api/v1/sessions/${created.id}`, { headers: auth })).json();
+  return { created, auth, getSession, pair: new URL(created.pair_url) };
+}
+
 /** The page script that installs iwer's synthetic Android phone (one camera, immersive-ar, a DOM overlay). */
 export const phoneDeviceScript = (fovy) => `
   (() => {

@@ -7,7 +7,7 @@ import assert from "node:assert/strict";
 import fs from "node:fs";
 import path from "node:path";
 import { createRequire } from "node:module";
-import { ROOT, phoneDeviceScript, serverForTest } from "./server_helpers.mjs";
+import { ROOT, phoneDeviceScript, createSession, serverForTest } from "./server_helpers.mjs";
 
 const require = createRequire(import.meta.url);
 const CHROMIUM = process.env.CHROMIUM_PATH || "/usr/bin/chromium";
@@ -24,12 +24,7 @@ test("Mark subject: the button sends the viewer pose to the server and the HUD c
   const { base } = await serverForTest(t, "vantage-e2e-subject-", async () => {
     if (browser) await browser.close().catch(() => {});
   });
-  const created = await (await fetch(`${base}/api/v1/sessions`, { method: "POST", headers: { "Content-Type": "application/json" },
-    body: JSON.stringify(PLAN) })).json();
-  assert.ok(created.id && created.token && created.pair_url, JSON.stringify(created));
-  const auth = { Authorization: `Bearer ${created.token}` };
-  const getSession = async () => (await fetch(`${base}/api/v1/sessions/${created.id}`, { headers: auth })).json();
-  const pair = new URL(created.pair_url);
+  const { created, auth, getSession, pair } = await createSession(base, PLAN);
   browser = await playwright.chromium.launch({
     executablePath: CHROMIUM,
     args: ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
