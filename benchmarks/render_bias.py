@@ -25,6 +25,17 @@
    from the captures' centroid), and from part 1, ``photo_centre_spearman`` / ``render_centre_spearman`` (the
    photos' and their renderings' viewpoint objective against their distance from the centroid).
 
+3. How the renderer's output changes with distance on the real capture (``gap_by_distance``): the k-fold leave-out
+   renders every view from cameras about one spacing away; here, for ``--block-targets`` views spread over the capture
+   and each ``--block-sizes`` b, the view and its b - 1 nearest views are held out, so the views inside the hole are
+   rendered from two or three spacings away (by extrapolation at the capture's edge). Each rendering's gap (its photo's
+   viewpoint objective minus its own) is set against its distance to the nearest camera left in, in capture spacings:
+   per distance bin, the Spearman over all renderings, and ``slope_per_spacing``, the change of the gap per spacing
+   within the same view (each view's own photo is the reference, so the scene's composition cancels), with a 90 %
+   bootstrap interval over the views. A renderer that loses with distance gives a positive slope; with it the
+   candidates' ``distance_spearman`` is re-computed with that loss added back (``distance_spearman_render_corrected``)
+   to show how much of the fall the renderer explains.
+
 Targets (issue #13): ``|mean_gap| <= 0.01``, ``spearman_photo_vs_render >= 0.8``, ``|distance_spearman| <= 0.15``.
 
     python -m benchmarks.render_bias --scene ../shared/data/scenes/flower --images images_8 [--folds 8] [--planes 32]
@@ -107,6 +118,20 @@ def distance_spearman(candidates: list[dict], captured_centers: np.ndarray) -> d
     return out
 
 
+def render_corrected_spearman(candidates: list[dict], captured_centers, slope: float, spacing: float):
+    """``distance_spearman`` with the renderer's measured loss added back: each candidate's ``overall`` plus
+    ``slope`` per capture spacing of its distance to the nearest capture (what gap_by_distance says the renderer
+    took)."""
+    from benchmarks.score_stability import spearman
+
+    use = [c for c in candidates if c.get("valid") and c.get("kind") != "basis" and c.get("overall") is not None]
+    if len(use) < 3 or spacing <= 0:
+        return None
+    overall = np.array([float(c["overall"]) for c in use])
+    dist = nearest_distance(camera_centers([c["cam_from_world"] for c in use]), captured_centers)
+    return _r(spearman(overall + float(slope) * dist / spacing, dist))
+
+
 def _position_controls(candidates, use, overall, dist, captured_centers) -> dict:
     """Is the fall with distance the renderer's, or the scene's? Candidates far from every capture are also far from
     the capture's centre, and a scene's photos may themselves be better framed near its centre. Printed:
@@ -146,6 +171,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", choices=("cpu", "cuda"), default=None)
     ap.add_argument("--aesthetic-model", default=None, help="plug-in ONNX model (default: the bundled one)")
     ap.add_argument("--no-recommend", action="store_true", help="skip the recommendation (no distance_spearman)")
+    ap.add_argument("--block-targets", type=int, default=8, help="views the block leave-out is centred on (0: skip)")
+    ap.add_argument(
+        "--block-sizes", default="4,9", help="views each block holds out (comma-separated), for gap_by_distance"
+    )
     args = ap.parse_args(argv)
 
     from benchmarks.holdout import holdout_renderings
@@ -209,10 +238,14 @@ def main(argv: list[str] | None = None) -> int:
             "holdout_coverage_mean": round(float(np.mean(coverage)), 4),
             "holdout_seconds": round(holdout_seconds, 2),
         }
+        gap_part = None
+        if args.block_targets > 0:
+            gap_part = _gap_by_distance(args, work, scene, objective, vp_photo, vp_render, poses)
+            result["gap_by_distance"] = gap_part
         if args.no_recommend:
             result.update({"distance_spearman": None, "distance_note": "skipped (--no-recommend)"})
         else:
-            result.update(_distance(args, work, scene))
+            result.update(_distance(args, work, scene, gap_part))
         ok_gap = abs(result["mean_gap"]) <= TARGETS["abs_mean_gap_max"]
         ok_sp = (
             result["spearman_photo_vs_render"] is not None
@@ -245,7 +278,86 @@ def _r(x, nd=4):
     return None if x is None else round(float(x), nd)
 
 
-def _distance(args, work: Path, scene) -> dict:
+GAP_BINS = (0.0, 1.25, 1.75, 2.5, np.inf)  # capture spacings, for gap_by_distance
+
+
+def gap_statistics(view: np.ndarray, distance: np.ndarray, gap: np.ndarray, seed: int = 0) -> dict:
+    """How renderings' gaps (photo minus rendering, one per rendering) follow their distance (capture spacings):
+    mean per bin, the Spearman over all, and the within-view slope (gap per spacing after removing each view's own
+    mean gap and mean distance, least squares) with a 90 % bootstrap interval over the views (``seed`` fixed)."""
+    from benchmarks.score_stability import spearman
+
+    view, d, g = np.asarray(view), np.asarray(distance, np.float64), np.asarray(gap, np.float64)
+    bins = {}
+    for lo, hi in zip(GAP_BINS[:-1], GAP_BINS[1:]):
+        m = (d >= lo) & (d < hi)
+        if m.any():
+            key = f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">={lo:g}"
+            mean, std = round(float(g[m].mean()), 5), round(float(g[m].std()), 5)
+            bins[key] = {"n": int(m.sum()), "mean_gap": mean, "std": std}
+    views = np.unique(view)
+
+    def slope(chosen) -> float | None:
+        dd, gg = [], []
+        for v in chosen:
+            m = view == v
+            if m.sum() >= 2:
+                dd.append(d[m] - d[m].mean())
+                gg.append(g[m] - g[m].mean())
+        if not dd:
+            return None
+        x, y = np.concatenate(dd), np.concatenate(gg)
+        return float((x * y).sum() / (x * x).sum()) if (x * x).sum() > 0 else None
+
+    s = slope(views)
+    rng = np.random.default_rng(seed)
+    boot = [b for b in (slope(rng.choice(views, len(views))) for _ in range(500)) if b is not None]
+    interval = [round(float(np.percentile(boot, q)), 5) for q in (5, 95)] if boot else None
+    return {
+        "renderings": int(len(g)),
+        "bins": bins,
+        "spearman": _r(spearman(g, d)),
+        "slope_per_spacing": None if s is None else round(s, 5),
+        "slope_interval_90": interval,
+    }
+
+
+def _gap_by_distance(args, work: Path, scene, objective, vp_photo, vp_render, poses) -> dict:
+    """Part 3: block leave-outs, each rendering's gap against its distance to the cameras left in."""
+    from benchmarks.holdout import block_holdout_renderings, fold_split, spread_targets
+    from server.pipeline.geometry import mean_camera_spacing
+
+    t = time.perf_counter()
+    centres = scene.centers
+    spacing = mean_camera_spacing(centres)
+    sizes = tuple(int(s) for s in str(args.block_sizes).split(",") if s.strip())
+    targets = spread_targets(centres, args.block_targets)
+    blocks = block_holdout_renderings(
+        scene, targets, sizes, args.planes, args.scoring_width, work / "block-mpi", device=args.device
+    )
+    view = [b.view for b in blocks]
+    distance = [b.distance for b in blocks]
+    gap = list(vp_photo[view] - objective.image_scores([b.render for b in blocks]).mean)
+    # the k-fold renderings of part 1 are the nearest level: each view, from the cameras outside its fold
+    n = len(scene.views)
+    for i in range(n):
+        _, basis = fold_split(n, args.folds, i % args.folds)
+        view.append(i)
+        distance.append(float(np.linalg.norm(centres[basis] - centres[i], axis=1).min()))
+        gap.append(float(vp_photo[i] - vp_render[i]))
+    out = gap_statistics(np.array(view), np.array(distance) / spacing, np.array(gap))
+    out.update(
+        {
+            "block_targets": targets,
+            "block_sizes": list(sizes),
+            "capture_spacing": round(spacing, 6),
+            "seconds": round(time.perf_counter() - t, 2),
+        }
+    )
+    return out
+
+
+def _distance(args, work: Path, scene, gap_part: dict | None = None) -> dict:
     """Run the recommendation cold and measure how its candidates' scores follow distance to the captures."""
     from server.pipeline.recommend import run_recommendation
 
@@ -270,6 +382,10 @@ def _distance(args, work: Path, scene) -> dict:
         return {"distance_spearman": None, "distance_note": f"recommendation failed: {type(exc).__name__}: {exc}"}
     cands = doc.get("candidates", [])
     res = distance_spearman(cands, scene.centers)
+    if gap_part and gap_part.get("slope_per_spacing") is not None:
+        res["distance_spearman_render_corrected"] = render_corrected_spearman(
+            cands, scene.centers, gap_part["slope_per_spacing"], gap_part["capture_spacing"]
+        )
     res.update(
         {
             "candidates_basis": sum(1 for c in cands if c.get("kind") == "basis"),

@@ -282,3 +282,79 @@ def test_render_error_by_distance_shows_a_renderer_that_blurs_far_from_the_photo
     assert sum(b["n"] for b in bins.values()) == 400
     assert bins["0-0.25"]["mean"] > bins["0.75-1"]["mean"] > bins[">=1.5"]["mean"]
     assert blurring["spearman"] < -0.7 and abs(flat["spearman"]) < 0.15
+
+
+def test_spread_targets_cover_the_middle_and_the_edges():
+    centres = np.array([[x, y, 0.0] for x in range(5) for y in range(3)], np.float64)
+    targets = holdout.spread_targets(centres, 5)
+    assert len(set(targets)) == 5
+    assert tuple(centres[targets[0]]) == (2.0, 1.0, 0.0)  # the middle first
+    corners = {(0.0, 0.0), (0.0, 2.0), (4.0, 0.0), (4.0, 2.0)}
+    assert corners <= {tuple(centres[t][:2]) for t in targets[1:]}  # then as far as it gets
+    assert holdout.spread_targets(centres, 99) == holdout.spread_targets(centres, 15)  # at most every view
+
+
+def test_neighbour_block_is_the_view_and_its_nearest():
+    centres = np.array([[x, 0.0, 0.0] for x in range(6)], np.float64)
+    assert holdout.neighbour_block(centres, 0, 1) == [0]
+    assert sorted(holdout.neighbour_block(centres, 3, 3)) == [2, 3, 4]
+    assert sorted(holdout.neighbour_block(centres, 0, 3)) == [0, 1, 2]
+
+
+def test_block_holdout_renders_from_further_without_leaking(synthetic_scene, tmp_path, monkeypatch):
+    import server.pipeline.mpi as mpi
+
+    built = []
+    real = mpi.build_mpis
+
+    def spy(scene, *a, **kw):
+        built.append({v.name for v in scene.views})
+        return real(scene, *a, **kw)
+
+    monkeypatch.setattr(mpi, "build_mpis", spy)
+    scene = synthetic_scene
+    target = holdout.spread_targets(scene.centers, 1)
+    records = holdout.block_holdout_renderings(scene, target, (1, 4), 8, 128, tmp_path / "blocks")
+    assert len(built) == 2 and [r.block_size for r in records] == [1, 4, 4, 4, 4]
+    block = holdout.neighbour_block(scene.centers, target[0], 4)
+    assert {r.view for r in records if r.block_size == 4} == set(block)
+    assert not {scene.views[i].name for i in block} & built[1]  # the block's MPIs never saw its photos
+    left = np.array([i for i in range(len(scene.views)) if i not in block])
+    for r in records:
+        assert r.render.shape == (96, 128, 3) and r.render.dtype == np.uint8
+        if r.block_size == 4:
+            expect = np.linalg.norm(scene.centers[left] - scene.centers[r.view], axis=1).min()
+            assert r.distance == pytest.approx(expect)
+    alone = next(r for r in records if r.block_size == 1)
+    inside = next(r for r in records if r.block_size == 4 and r.view == target[0])
+    assert inside.distance > alone.distance  # the hole puts the cameras left in further away
+
+
+def test_gap_statistics_finds_the_renderers_loss_within_each_view():
+    """Views whose photos differ (the scene) and a renderer that loses 0.01 per spacing: the within-view slope finds
+    0.01 whatever each view's own level; a renderer that loses nothing gives a slope near 0."""
+    from benchmarks.render_bias import gap_statistics, render_corrected_spearman
+
+    rng = np.random.default_rng(3)
+    views = np.repeat(np.arange(20), 3)
+    distance = np.tile([1.0, 1.6, 2.4], 20) + rng.uniform(-0.1, 0.1, 60)
+    level = rng.normal(0.0, 0.05, 20)[views]  # each view's own gap, 5x the renderer's effect
+    lossy = gap_statistics(views, distance, level + 0.01 * distance + rng.normal(0, 0.001, 60))
+    assert lossy["slope_per_spacing"] == pytest.approx(0.01, abs=0.002)
+    lo, hi = lossy["slope_interval_90"]
+    assert lo <= 0.01 <= hi and lo > 0
+    assert sum(b["n"] for b in lossy["bins"].values()) == 60
+    honest = gap_statistics(views, distance, level + rng.normal(0, 0.001, 60))
+    assert abs(honest["slope_per_spacing"]) < 0.002
+
+    # adding back a renderer's loss undoes a fall with distance it caused
+    R = np.eye(3)
+    captured = np.array([[x, 0.0, 0.0] for x in range(-3, 4)], np.float64)
+    ys = np.linspace(0.2, 2.0, 30)
+    cands = [
+        {"cam_from_world": np.hstack([R, -np.array([[0.0], [y], [0.0]])]).tolist(), "overall": 0.5 - 0.02 * y}
+        | {"valid": True, "kind": "grid"}
+        for y in ys
+    ]
+    assert render_corrected_spearman(cands, captured, 0.0, 1.0) == pytest.approx(-1.0)
+    assert render_corrected_spearman(cands, captured, 0.03, 1.0) == pytest.approx(1.0)
