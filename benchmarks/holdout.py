@@ -12,6 +12,7 @@ Used by ``benchmarks.render_bias`` (and meant for calibration scripts that pair 
 
 from __future__ import annotations
 
+import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,7 +81,7 @@ def holdout_renderings(
     Returns ``(photos_small, renders, poses)``, in view order: each photo resized to the scoring size
     (``width`` x height by the reference camera's aspect), its rendering from MPIs built without its fold (RGB uint8,
     the same size), and the views' ``cam_from_world`` (N, 3, 4). With ``with_coverage=True`` a fourth element, the
-    renderings' mean coverage (N,), follows. MPIs go to ``cache_dir/fold<k>`` (give a temporary folder).
+    renderings' mean coverage (N,), follows. MPIs go to ``cache_dir/fold<k>`` and are deleted after their fold.
     """
     from server.pipeline.mpi import build_mpis
     from server.pipeline.recommend import reference_camera
@@ -118,6 +119,7 @@ def holdout_renderings(
             coverage[i] = float(np.mean(out.coverage[j]))
             photos[i] = to_scoring(scene.load_image(i), (sw, sh))
         del mpis, out
+        shutil.rmtree(Path(cache_dir) / f"fold{k}", ignore_errors=True)  # a phone capture's fold is gigabytes
     if with_coverage:
         return photos, renders, poses, coverage
     return photos, renders, poses
@@ -202,4 +204,5 @@ def block_holdout_renderings(
             distance = float(np.linalg.norm(left - centres[i], axis=1).min())
             out.append(BlockRendering(i, int(size), distance, np.ascontiguousarray(rendered.rgb[k])))
         del mpis, rendered
+        shutil.rmtree(Path(cache_dir) / f"b{j}", ignore_errors=True)
     return out
