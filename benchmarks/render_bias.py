@@ -39,6 +39,7 @@
 Targets (issue #13): ``|mean_gap| <= 0.01``, ``spearman_photo_vs_render >= 0.8``, ``|distance_spearman| <= 0.15``.
 
     python -m benchmarks.render_bias --scene ../shared/data/scenes/flower --images images_8 [--folds 8] [--planes 32]
+        [--block-targets 8] [--block-sizes 4,9]
 
 Prints one JSON object on stdout; progress goes to stderr. Nothing is written beside the scene (MPIs and the
 recommendation go to temporary folders).
@@ -157,6 +158,17 @@ def _position_controls(candidates, use, overall, dist, captured_centers) -> dict
     return out
 
 
+def block_sizes(text: str) -> tuple[int, ...]:
+    """``--block-sizes``: positive whole numbers, comma-separated."""
+    try:
+        sizes = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        sizes = ()
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive whole numbers separated by commas, e.g. 4,9; got {text!r}")
+    return sizes
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m benchmarks.render_bias",
@@ -173,7 +185,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-recommend", action="store_true", help="skip the recommendation (no distance_spearman)")
     ap.add_argument("--block-targets", type=int, default=8, help="views the block leave-out is centred on (0: skip)")
     ap.add_argument(
-        "--block-sizes", default="4,9", help="views each block holds out (comma-separated), for gap_by_distance"
+        "--block-sizes",
+        type=block_sizes,
+        default=(4, 9),
+        help="views each block holds out, comma-separated (default 4,9), for gap_by_distance",
     )
     args = ap.parse_args(argv)
 
@@ -190,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("VANTAGE_CACHE_DIR", str(work / "user-cache"))
     try:
         scene, how = load_input(Path(args.scene), images=args.images, cache_dir=work / "load-cache", show_progress=True)
+        if args.block_targets > 0 and max(args.block_sizes) > len(scene.views) - 2:
+            ap.error(f"--block-sizes {max(args.block_sizes)} leaves fewer than 2 of the {len(scene.views)} views in")
         print(
             f"{len(scene.views)} views ({how}); leave-out in {args.folds} folds, {args.planes} planes ...",
             file=sys.stderr,
@@ -330,7 +347,7 @@ def _gap_by_distance(args, work: Path, scene, objective, vp_photo, vp_render, po
     t = time.perf_counter()
     centres = scene.centers
     spacing = mean_camera_spacing(centres)
-    sizes = tuple(int(s) for s in str(args.block_sizes).split(",") if s.strip())
+    sizes = tuple(args.block_sizes)
     targets = spread_targets(centres, args.block_targets)
     blocks = block_holdout_renderings(
         scene, targets, sizes, args.planes, args.scoring_width, work / "block-mpi", device=args.device

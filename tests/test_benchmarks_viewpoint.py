@@ -358,3 +358,14 @@ def test_gap_statistics_finds_the_renderers_loss_within_each_view():
     ]
     assert render_corrected_spearman(cands, captured, 0.0, 1.0) == pytest.approx(-1.0)
     assert render_corrected_spearman(cands, captured, 0.03, 1.0) == pytest.approx(1.0)
+
+
+def test_render_bias_refuses_block_sizes_it_cannot_use(synthetic_scene, capsys):
+    from benchmarks import render_bias
+
+    with pytest.raises(SystemExit) as bad:
+        render_bias.main(["--scene", str(synthetic_scene.root), "--block-sizes", "4,x"])
+    assert bad.value.code == 2 and "positive whole numbers" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as big:  # 12 views: a block of 11 leaves one camera to render from
+        render_bias.main(["--scene", str(synthetic_scene.root), "--block-sizes", "11", "--no-recommend"])
+    assert big.value.code == 2 and "fewer than 2 of the 12 views" in capsys.readouterr().err
