@@ -45,6 +45,34 @@ def recommender_max_side(ref, scoring: tuple[int, int]) -> int:
     return working_max_side(max(ref.width, ref.height), max(scoring))
 
 
+def render_without(
+    scene: Scene, basis: list[int], held: list[int], planes: int, width: int, folder: Path, device=None
+) -> tuple[list[np.ndarray], list[float]]:
+    """The ``held`` views rendered (RGB uint8 at the scoring size, and their mean coverage) from MPIs built from the
+    ``basis`` views alone, at the recommender's working resolution, in ``folder``; the folder is deleted afterwards
+    (a phone capture's MPIs are gigabytes)."""
+    from server.pipeline.mpi import build_mpis
+    from server.pipeline.recommend import reference_camera
+    from server.pipeline.render import render_views
+
+    ref = reference_camera(scene)
+    sw, sh = scoring_size(ref.width, ref.height, width)
+    poses = np.stack([np.asarray(scene.views[i].cam_from_world, np.float64)[:3] for i in held])
+    mpis = build_mpis(
+        subscene(scene, basis),
+        planes=planes,
+        device=device,
+        cache_dir=folder,
+        max_side=recommender_max_side(ref, (sw, sh)),
+    )
+    out = render_views(mpis, ref.scaled(sw, sh).K, poses, sw, sh, device=device)
+    rgb = [np.ascontiguousarray(out.rgb[j]) for j in range(len(held))]
+    coverage = [float(np.mean(out.coverage[j])) for j in range(len(held))]
+    del mpis, out
+    shutil.rmtree(folder, ignore_errors=True)
+    return rgb, coverage
+
+
 def fold_split(n_views: int, folds: int, k: int) -> tuple[list[int], list[int]]:
     """(held-out, basis) view indices of fold ``k``: held out are the i with ``i % folds == k``."""
     held = [i for i in range(n_views) if i % folds == k]
@@ -83,9 +111,7 @@ def holdout_renderings(
     the same size), and the views' ``cam_from_world`` (N, 3, 4). With ``with_coverage=True`` a fourth element, the
     renderings' mean coverage (N,), follows. MPIs go to ``cache_dir/fold<k>`` and are deleted after their fold.
     """
-    from server.pipeline.mpi import build_mpis
     from server.pipeline.recommend import reference_camera
-    from server.pipeline.render import render_views
 
     n = len(scene.views)
     folds = int(folds)
@@ -96,7 +122,6 @@ def holdout_renderings(
     say = progress or (lambda msg: print(msg, file=sys.stderr))
     ref = reference_camera(scene)
     sw, sh = scoring_size(ref.width, ref.height, width)
-    K = ref.scaled(sw, sh).K
     poses = np.stack([np.asarray(v.cam_from_world, np.float64)[:3] for v in scene.views])
     photos: list[np.ndarray | None] = [None] * n
     renders: list[np.ndarray | None] = [None] * n
@@ -106,20 +131,11 @@ def holdout_renderings(
         if not held:
             continue
         say(f"fold {k + 1}/{folds}: {len(held)} held out, MPIs from {len(basis)} views ...")
-        mpis = build_mpis(
-            subscene(scene, basis),
-            planes=planes,
-            device=device,
-            cache_dir=Path(cache_dir) / f"fold{k}",
-            max_side=recommender_max_side(ref, (sw, sh)),
-        )
-        out = render_views(mpis, K, poses[held], sw, sh, device=device)
+        rgb, cover = render_without(scene, basis, held, planes, width, Path(cache_dir) / f"fold{k}", device)
         for j, i in enumerate(held):
-            renders[i] = np.ascontiguousarray(out.rgb[j])
-            coverage[i] = float(np.mean(out.coverage[j]))
+            renders[i] = rgb[j]
+            coverage[i] = cover[j]
             photos[i] = to_scoring(scene.load_image(i), (sw, sh))
-        del mpis, out
-        shutil.rmtree(Path(cache_dir) / f"fold{k}", ignore_errors=True)  # a phone capture's fold is gigabytes
     if with_coverage:
         return photos, renders, poses, coverage
     return photos, renders, poses
@@ -172,17 +188,9 @@ def block_holdout_renderings(
     deep inside a large block is rendered from cameras two or three spacings away (and, at the capture's edge, by
     extrapolation), which a k-fold leave-out never does; pairing each rendering with its own photo measures how the
     renderer's output changes with distance on a real capture, where no candidate has a true image."""
-    from server.pipeline.mpi import build_mpis
-    from server.pipeline.recommend import reference_camera
-    from server.pipeline.render import render_views
-
     say = progress or (lambda msg: print(msg, file=sys.stderr))
     n = len(scene.views)
     centres = scene.centers
-    ref = reference_camera(scene)
-    sw, sh = scoring_size(ref.width, ref.height, width)
-    K = ref.scaled(sw, sh).K
-    poses = np.stack([np.asarray(v.cam_from_world, np.float64)[:3] for v in scene.views])
     out: list[BlockRendering] = []
     jobs = [(t, b) for b in block_sizes for t in targets]
     for j, (target, size) in enumerate(jobs):
@@ -191,18 +199,9 @@ def block_holdout_renderings(
         if len(basis) < 2:
             raise ValueError(f"a block of {size} views leaves {len(basis)} of {n}: at least 2 must stay in")
         say(f"block {j + 1}/{len(jobs)}: view {target} and {size - 1} neighbours held out ...")
-        mpis = build_mpis(
-            subscene(scene, basis),
-            planes=planes,
-            device=device,
-            cache_dir=Path(cache_dir) / f"b{j}",
-            max_side=recommender_max_side(ref, (sw, sh)),
-        )
-        rendered = render_views(mpis, K, poses[held], sw, sh, device=device)
+        rgb, _ = render_without(scene, basis, held, planes, width, Path(cache_dir) / f"b{j}", device)
         left = centres[basis]
         for k, i in enumerate(held):
             distance = float(np.linalg.norm(left - centres[i], axis=1).min())
-            out.append(BlockRendering(i, int(size), distance, np.ascontiguousarray(rendered.rgb[k])))
-        del mpis, rendered
-        shutil.rmtree(Path(cache_dir) / f"b{j}", ignore_errors=True)
+            out.append(BlockRendering(i, int(size), distance, rgb[k]))
     return out
