@@ -134,15 +134,11 @@ def render_error_by_distance(distance_spacings: np.ndarray, error: np.ndarray) -
     capture in capture spacings: per bin ``n``, ``mean``, ``std``, and the Spearman of error against distance. A
     renderer that blurs more far from the photos shows a falling mean (render_bias's distance_spearman cannot tell
     that from a scene framed best near the captures; the truth here can)."""
+    from benchmarks.score_stability import distance_bins
+
     d, e = np.asarray(distance_spacings, dtype=np.float64), np.asarray(error, dtype=np.float64)
-    bins = {}
-    for lo, hi in zip(DISTANCE_BINS[:-1], DISTANCE_BINS[1:]):
-        m = (d >= lo) & (d < hi)
-        if m.any():
-            key = f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">={lo:g}"
-            bins[key] = {"n": int(m.sum()), "mean": round(float(e[m].mean()), 5), "std": round(float(e[m].std()), 5)}
     rho = float(spearmanr(e, d)[0]) if len(d) > 2 else float("nan")
-    return {"bins": bins, "spearman": round(rho, 4)}
+    return {"bins": distance_bins(d, e, DISTANCE_BINS), "spearman": round(rho, 4)}
 
 
 def run_seed(seed: int, work: Path, args, cam_from_worlds=None) -> dict:

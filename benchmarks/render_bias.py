@@ -302,16 +302,10 @@ def gap_statistics(view: np.ndarray, distance: np.ndarray, gap: np.ndarray, seed
     """How renderings' gaps (photo minus rendering, one per rendering) follow their distance (capture spacings):
     mean per bin, the Spearman over all, and the within-view slope (gap per spacing after removing each view's own
     mean gap and mean distance, least squares) with a 90 % bootstrap interval over the views (``seed`` fixed)."""
-    from benchmarks.score_stability import spearman
+    from benchmarks.score_stability import distance_bins, spearman
 
     view, d, g = np.asarray(view), np.asarray(distance, np.float64), np.asarray(gap, np.float64)
-    bins = {}
-    for lo, hi in zip(GAP_BINS[:-1], GAP_BINS[1:]):
-        m = (d >= lo) & (d < hi)
-        if m.any():
-            key = f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">={lo:g}"
-            mean, std = round(float(g[m].mean()), 5), round(float(g[m].std()), 5)
-            bins[key] = {"n": int(m.sum()), "mean_gap": mean, "std": std}
+    bins = distance_bins(d, g, GAP_BINS, name="mean_gap")
     views = np.unique(view)
 
     def slope(chosen) -> float | None:

@@ -128,6 +128,20 @@ def spearman(a, b) -> float | None:
     return float(spearmanr(a, b)[0])
 
 
+def distance_bins(distance, values, edges, name: str = "mean") -> dict:
+    """``values`` binned by ``distance`` over ``edges`` (the last may be inf): per non-empty bin ``n``, the mean (as
+    ``name``) and ``std``, keyed "lo-hi" (or ">=lo"), rounded to 5 places. Shared by the benchmarks that ask whether
+    a rendering's error follows its distance to the photos."""
+    d, v = np.asarray(distance, np.float64), np.asarray(values, np.float64)
+    bins = {}
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (d >= lo) & (d < hi)
+        if m.any():
+            key = f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">={lo:g}"
+            bins[key] = {"n": int(m.sum()), name: round(float(v[m].mean()), 5), "std": round(float(v[m].std()), 5)}
+    return bins
+
+
 def _round(x, nd=6):
     return None if x is None or not np.isfinite(x) else round(float(x), nd)
 

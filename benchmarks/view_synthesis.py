@@ -51,6 +51,7 @@ from server.pipeline.detail import PhotoDetail
 from server.pipeline.homography import plane_homographies, resolve_device, warp_cv2
 from server.pipeline.image_metrics import psnr, ssim
 from server.pipeline.mpi import MPIParams, build_mpis, pose_distances
+from server.pipeline.outputs import photo_name
 from server.pipeline.render import DEFAULT_NUM_MPIS, ROBUST_SIGMA, render_views
 from server.pipeline.scene import Scene, read_scene
 
@@ -377,8 +378,6 @@ def main(argv=None) -> int:
     depth = mean_depth(basis)
     basis_images = [basis.load_pinhole_image(i) for i in range(len(basis.views))]
     per_view: list[dict] = []
-    from server.pipeline.outputs import photo_name
-
     base: list[float] = []
     for n, i in enumerate(held):
         name = photo_name(scene, i, Path(label)) if args.scene else scene.views[i].name  # (as the user knows it)

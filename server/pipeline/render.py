@@ -236,7 +236,7 @@ def _render_one_cpu(
     idx,
     weights,
     photo_detail: PhotoDetail | None = None,
-    robust_sigma: RobustBlend | float = ROBUST_SIGMA,
+    robust: RobustBlend = RobustBlend(),
 ):
     """CPU path: OpenCV warps and ``blendLinear`` "over" (acc = (1 - a) acc + a c, with the plane's alpha channel
     set to 1 so the same blend accumulates alpha): about 4 ms a plane at 504x378 on 2 busy cores.
@@ -245,7 +245,6 @@ def _render_one_cpu(
     its photo's size in the MPI's own frame first (``_upsampled_source``): a warp straight from the small plane
     fades its outermost half pixel to transparent, which at 3x is a 1.5 px seam wherever an MPI's border falls in
     the view (fox frame 0001: 27.9 dB against 30.5); and adds the photo's residual (about 3x the time in all)."""
-    robust = as_robust(robust_sigma)
     num = np.zeros((height, width, 3), np.float32)
     den = np.zeros((height, width), np.float32)
     cover = np.zeros((height, width), np.float32)
@@ -338,14 +337,13 @@ def _render_torch(
     batch_size,
     rgb,
     coverage,
-    robust_sigma: RobustBlend | float = ROBUST_SIGMA,
+    robust: RobustBlend = RobustBlend(),
     photo_detail: PhotoDetail | None = None,
 ):
     """Accelerator path: per MPI, all poses that use it warped together with ``grid_sample``. With
     ``photo_detail``, a rendering larger than the MPI upsamples each plane (and adds the photo's residual) in the
     MPI's own frame before the warp, as the CPU path does (``_upsampled_source``)."""
     N = len(poses)
-    robust = as_robust(robust_sigma)
     # the device copies of the MPIs (and levels) in use, bounded like the set's own memory; batches of poses that
     # share MPIs, so each is copied to the device about once
     memory = mpis.rgba.memory.max_bytes if isinstance(mpis.rgba, MPIPlanes) else DEVICE_CACHE_BYTES
@@ -371,15 +369,15 @@ def _render_torch(
                 entry = (torch.as_tensor(np.asarray(rgba), device=device).permute(0, 3, 1, 2), K_s)
                 cache[(s, factor)] = entry
             planes, K_s = entry
-            at = (Ks[sel[rows]], poses[sel[rows]])
-            Hs = _pose_homographies(*at, K_s, mpis.cam_from_world[s], mpis.depths[s], device)
+            K_rows, pose_rows = Ks[sel[rows]], poses[sel[rows]]
+            Hs = _pose_homographies(K_rows, pose_rows, K_s, mpis.cam_from_world[s], mpis.depths[s], device)
             up = None
             if photo_detail is not None and width >= MIN_UPSAMPLING * W_s:  # (the residual is made from the planes)
                 up = _upsampled_source(int(s), np.asarray(mpis.level(s, factor)[0]), width, photo_detail)
             H_warp, extra = Hs, None
             if up is not None:
                 size, K_up, residual = up
-                H_warp = _pose_homographies(*at, K_up, mpis.cam_from_world[s], mpis.depths[s], device)
+                H_warp = _pose_homographies(K_rows, pose_rows, K_up, mpis.cam_from_world[s], mpis.depths[s], device)
                 if residual is not None:
                     extra = torch.as_tensor(residual, device=device).permute(2, 0, 1).div(255.0)
             acc = torch.zeros((len(rows), 4, height, width), device=device)
